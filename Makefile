@@ -1,0 +1,51 @@
+# The two commands of the README: `make demo` and `make test`. Both set up .venv first.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+# Where torch comes from: the pinned CPU build (constraints.txt). Elsewhere, point pip at another
+# wheel index for torch, e.g. `make test TORCH_INDEX_URL=<your PyTorch CPU wheel index>`.
+TORCH_INDEX_URL ?=
+PIP_INDEX := $(if $(TORCH_INDEX_URL),--extra-index-url $(TORCH_INDEX_URL),)
+STAMP := $(VENV)/.installed
+PYTEST_ARGS ?=
+DEMO_OUT ?= results/demo
+
+.PHONY: install test validate bench demo lint format constraints clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+# Reinstalls only when the project's requirements change: a second `make test` starts at once.
+$(STAMP): pyproject.toml constraints.txt | $(BIN)/python
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check $(PIP_INDEX) -c constraints.txt -e ".[dev,dask]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: install
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+validate: install
+	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
+
+bench: install
+	@for script in benchmarks/bench_*.py; do echo "== $$script" >&2; $(BIN)/python $$script || exit 1; done
+
+demo: install
+	$(BIN)/tlocr case show
+
+lint: install
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: install
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+# Re-pin every dependency from a working environment (after changing pyproject.toml).
+constraints: install
+	{ head -n 3 constraints.txt; $(BIN)/python -m pip freeze --exclude-editable | sed 's/+cpu//'; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

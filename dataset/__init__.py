@@ -1,0 +1,1 @@
+"""Design spaces, Latin hypercube sampling, parallel solver runs and the resumable dataset store."""

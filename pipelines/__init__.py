@@ -1,0 +1,1 @@
+"""The `tlocr` command: simulate, generate, train, optimise and query, tracked in MLflow."""

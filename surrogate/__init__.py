@@ -1,0 +1,1 @@
+"""PyTorch ensemble surrogate from ring design to friction and oil film, with uncertainty."""

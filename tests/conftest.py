@@ -1,0 +1,29 @@
+"""Shared test fixtures.
+
+``report(name, value, unit)`` records a figure a test measured (a validation error, a fitted
+order, a reference value); the figures are printed in a section at the end of the run, so that
+numbers quoted in notes and the README are ones the test suite printed.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+_FIGURES: list[tuple[str, str, str]] = []
+
+
+@pytest.fixture
+def report(request: pytest.FixtureRequest):
+    def record(name: str, value: float | str, unit: str = "") -> None:
+        text = f"{value:.6g}" if isinstance(value, float) else str(value)
+        _FIGURES.append((request.node.nodeid, name, f"{text} {unit}".strip()))
+
+    return record
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
+    if not _FIGURES:
+        return
+    terminalreporter.section("measured figures")
+    for nodeid, name, value in _FIGURES:
+        terminalreporter.write_line(f"{name}: {value}    [{nodeid.split('::')[-1]}]")
