@@ -1,0 +1,42 @@
+"""What every `tlocr` command shares: the parser class, exit codes, option registration, cases."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
+
+from pipelines.config import UsageError
+
+__all__ = ["EXIT_FAILURE", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "Parser", "UsageError", "handler", "load_case"]
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line naming the command's help."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def handler(parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int], **defaults: Any) -> None:
+    """Attach a command's function and its resolvable options (name -> default) to its parser."""
+    parser.set_defaults(run=run, resolvable=defaults)
+
+
+def load_case(case_file: str | None, assignments: Sequence[str] = ()) -> Any:
+    """The default case or a case file, with ``path=value`` assignments applied."""
+    from hifi_solver.case import SimulationCase, default_case, parse_field_value
+
+    try:
+        case = SimulationCase.from_toml(case_file) if case_file else default_case()
+        changes = {}
+        for assignment in assignments:
+            path, sep, text = assignment.partition("=")
+            if not sep:
+                raise UsageError(f"--set {assignment!r}: expected path=value, e.g. ring.land_width_upper=2e-4")
+            changes[path.strip()] = parse_field_value(path.strip(), text.strip())
+        return case.replace(**changes) if changes else case
+    except ValueError as error:  # the case's own validation: the user's input, so a usage error
+        raise UsageError(str(error)) from None
