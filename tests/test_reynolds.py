@@ -1,0 +1,322 @@
+"""Validation of the film operator and solvers (DESIGN.md 6): references, orders, mass, Jacobians."""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from hifi_solver.reference import (
+    inclined_slider_load,
+    parabolic_slider_load,
+    parallel_squeeze_load,
+    parallel_squeeze_pressure,
+)
+from hifi_solver.reynolds import (
+    CAVITATION_MODELS,
+    FilmGrid,
+    Haggstrom,
+    HalfSommerfeld,
+    LinearComplementarity,
+    SmoothGap,
+    assemble,
+    flank_system,
+    solve_stationary,
+    solve_transient,
+    tridiagonal_matrix,
+)
+
+ETA, SPEED = 0.01, 10.0
+
+
+def double_parabolic_slider(nodes_per_pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """The Fig. 4 bearing: two 1 mm pads, h = h0 + delta xi^2, xi in [-1, 1] across each pad."""
+    xi = np.linspace(-1.0, 1.0, nodes_per_pad)
+    x_pad = (xi + 1.0) * 0.5e-3
+    x = np.concatenate([x_pad, 1e-3 + x_pad[1:]])
+    h = np.concatenate([3.0e-6 + 5.0e-6 * xi**2, (3.2e-6 + 4.8e-6 * xi**2)[1:]])
+    return x, h
+
+
+def fitted_order(sizes, errors) -> float:
+    """Slope of log(error) against log(1 / N)."""
+    return float(np.polyfit(np.log(1.0 / np.asarray(sizes)), np.log(errors), 1)[0])
+
+
+# -- references -----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("model", CAVITATION_MODELS)
+def test_inclined_slider_matches_the_analytic_load(model, report):
+    length, outlet, ratio = 1e-3, 1e-6, 2.0
+    x = np.linspace(0.0, length, 401)
+    film = solve_stationary(
+        x, outlet * (ratio - (ratio - 1) * x / length), speed=SPEED, viscosity=ETA, cavitation=model
+    )
+    exact = inclined_slider_load(viscosity=ETA, speed=SPEED, length=length, outlet_gap=outlet, gap_ratio=ratio)
+    error = abs(film.load / exact - 1)
+    report(f"inclined slider load error, {model}, 401 nodes", error)
+    # A converging gap has no sub-ambient pressure, so every model solves the same full film;
+    # its second-order error at 400 cells is ~1.3e-5 (see the order test), asserted at 3e-5.
+    assert error < 3e-5
+
+
+def test_full_film_converges_at_second_order(report):
+    sizes, errors = (51, 101, 201, 401, 801), []
+    exact = inclined_slider_load(viscosity=ETA, speed=SPEED, length=1e-3, outlet_gap=1e-6, gap_ratio=2.0)
+    for n in sizes:
+        x = np.linspace(0.0, 1e-3, n)
+        film = solve_stationary(x, 1e-6 * (2.0 - x / 1e-3), speed=SPEED, viscosity=ETA)
+        errors.append(abs(film.load / exact - 1))
+    order = fitted_order(sizes, errors)
+    report("full-film (inclined slider) convergence order", order)
+    assert order == pytest.approx(2.0, abs=0.15)  # central Poiseuille and face-averaged Couette terms
+
+
+@pytest.mark.parametrize(("model", "expected"), [("haggstrom", 1.0), ("lcp", 2.0)])
+def test_cavitating_film_convergence_order(model, expected, report):
+    """Load on the double parabolic slider against a 12800-cell solution.
+
+    Häggström transports the density front with the upwinded fill through the cavitated zone:
+    first order. LCP carries pressure only where the film is full and ends it at p = 0 with a
+    zero gradient, so its load converges at the full-film order; its fill is first order.
+    """
+    reference = solve_stationary(*double_parabolic_slider(6401), speed=SPEED, viscosity=ETA, cavitation=model)
+    sizes, errors = (101, 201, 401, 801), []
+    for n in sizes:
+        film = solve_stationary(*double_parabolic_slider(n), speed=SPEED, viscosity=ETA, cavitation=model)
+        errors.append(abs(film.load / reference.load - 1))
+    order = fitted_order(sizes, errors)
+    report(f"cavitating (double parabolic slider) load convergence order, {model}", order)
+    assert order == pytest.approx(expected, abs=0.3)  # +-0.3: 4 refinements against a finite reference
+
+
+def test_parabolic_slider_with_reynolds_conditions(report):
+    radius, min_gap, speed = 0.01, 1e-6, 2.0
+    contact = np.sqrt(radius * min_gap)
+    # Inlet 50 sqrt(R h0) upstream (the reference assumes a flooded inlet at infinity), nodes
+    # clustered at the minimum gap by an asinh map.
+    x = 2 * contact * np.sinh(np.linspace(np.arcsinh(-25.0), np.arcsinh(5.0), 1600))
+    film = solve_stationary(x, min_gap + x**2 / (2 * radius), speed=speed, viscosity=ETA, cavitation="lcp")
+    exact = parabolic_slider_load(viscosity=ETA, speed=speed, radius=radius, min_gap=min_gap)
+    error = film.load / exact - 1
+    report("parabolic slider (LCP) load error against 4.895 eta u_m R / h0", error)
+    assert abs(error) < 3e-3  # DESIGN 6: 0.3 %
+
+
+def test_constant_gap_squeeze_is_exact_and_its_load_is_the_trapezoidal_parabola(report):
+    length, gap, approach = 0.8e-3, 2e-6, 1e-3
+    rng = np.random.default_rng(3)
+    y = np.sort(np.concatenate([[0.0, length], rng.uniform(0.0, length, 40)]))  # non-uniform on purpose
+    grid = FilmGrid(y)
+    h = np.full(y.size, gap)
+    viscosity = np.full(y.size, ETA)
+    # Prescribed dh/dt = -V enters as the storage rate V_i dh/dt (history), the pressure is linear.
+    system = flank_system(grid, np.zeros(y.size), h, viscosity=viscosity, rate=0.0, history=-grid.volumes * approach)
+    pressure = np.zeros(y.size)
+    pressure[1:-1] = -np.linalg.solve(tridiagonal_matrix(system.d_pressure).toarray(), system.residual)
+    exact = parallel_squeeze_pressure(y, viscosity=ETA, length=length, gap=gap, approach_speed=approach)
+    error = np.max(np.abs(pressure - exact)) / exact.max()
+    report("constant-gap squeeze pressure, max relative error (non-uniform grid)", error)
+    assert error < 1e-12  # exact for a parabola: only round-off remains
+    # The trapezoidal rule on an exact parabola errs by sum dx^3 p'' / 12, known in closed form.
+    curvature = 12 * ETA * approach / gap**3
+    trapezoid = (
+        parallel_squeeze_load(viscosity=ETA, length=length, gap=gap, approach_speed=approach)
+        - np.sum(np.diff(y) ** 3) * curvature / 12
+    )
+    assert grid.integrate(pressure) == pytest.approx(trapezoid, rel=1e-12)
+
+
+# -- mass conservation ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("model", CAVITATION_MODELS)
+def test_steady_flow_is_the_same_through_every_face(model, report):
+    film = solve_stationary(*double_parabolic_slider(201), speed=SPEED, viscosity=ETA, cavitation=model)
+    spread = np.ptp(film.face_flux) / abs(film.flow)
+    report(f"steady face-flux spread, {model}", spread)
+    assert spread < 1e-8  # DESIGN 6; the Newton tolerance (1e-12 of the flux scale) sets ~1e-13
+
+
+@pytest.mark.parametrize("model", CAVITATION_MODELS)
+def test_transient_land_conserves_mass_with_the_time_scheme_weights(model, report):
+    x = np.linspace(-0.125e-3, 0.125e-3, 61)
+    half = 0.125e-3
+
+    def gap_at(t):  # sliding over a parabolic land that squeezes and tilts
+        return (
+            1.0e-6
+            + 0.5e-6 * np.sin(2 * np.pi * 50 * t)
+            + 1.2e-6 * (x / half) ** 2
+            + 0.3e-6 * np.sin(2 * np.pi * 100 * t) * (x / half)
+        )
+
+    times = np.concatenate([np.linspace(0.0, 2e-3, 31), 2e-3 + np.cumsum(np.geomspace(6e-5, 2e-4, 8))])
+    film = solve_transient(
+        x, times, gap_at, speed=lambda t: 5.0 * np.cos(2 * np.pi * 20 * t), viscosity=0.008, cavitation=model
+    )
+    error = np.max(np.abs(film.mass_error)) / np.max(np.abs(film.inflow))
+    report(f"transient mass balance error per step, {model}", error)
+    assert error < 1e-10  # DESIGN 6; the flux residual tolerance (1e-12) bounds it
+    assert np.ptp(film.stored) > 0.1 * film.stored.mean()  # the squeeze really moved oil in and out
+
+
+def test_lcp_solution_is_complementary(report):
+    film = solve_stationary(*double_parabolic_slider(401), speed=SPEED, viscosity=ETA, cavitation="lcp")
+    scale = film.pressure.max()
+    assert film.pressure.min() >= -1e-10 * scale  # FB residual 1e-12 bounds the violation
+    assert film.fill.min() >= 0.0
+    assert film.fill.max() <= 1.0 + 1e-12
+    violation = np.max(np.abs(film.pressure / scale * (1.0 - film.fill)))
+    report("LCP complementarity violation max|p (1 - theta)| / p_max", violation)
+    assert violation < 1e-10
+    assert film.fill.min() < 0.7  # the case does cavitate
+
+
+def test_haggstrom_approaches_lcp_as_beta_falls(report):
+    x, h = double_parabolic_slider(401)
+    pad_two = x >= 1e-3
+
+    def pad_two_load(film):
+        return FilmGrid(x[pad_two]).integrate(np.maximum(film.pressure[pad_two], 0.0))
+
+    lcp = pad_two_load(solve_stationary(x, h, speed=SPEED, viscosity=ETA, cavitation="lcp"))
+    differences = []
+    for beta in (2e5, 5e4, 1e4):
+        haggstrom = pad_two_load(solve_stationary(x, h, speed=SPEED, viscosity=ETA, beta=beta))
+        differences.append(abs(haggstrom - lcp) / lcp)
+        report(f"pad-2 load difference Häggström - LCP at beta = {beta:g} Pa", differences[-1])
+    assert differences[0] > differences[1] > differences[2]
+    assert lcp > 0.2 * pad_two_load(solve_stationary(x, h, speed=SPEED, viscosity=ETA, cavitation="half_sommerfeld"))
+
+
+def test_half_sommerfeld_drops_negative_pressures_from_the_load():
+    x, h = double_parabolic_slider(201)
+    film = solve_stationary(x, h, speed=SPEED, viscosity=ETA, cavitation="half_sommerfeld")
+    assert film.pressure.min() < 0
+    assert film.load == pytest.approx(FilmGrid(x).integrate(np.maximum(film.pressure, 0)), rel=1e-15)
+    np.testing.assert_array_equal(film.fill, 1.0)
+
+
+# -- Jacobians ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RoughLikeGap:
+    """A gap whose coefficients differ from the smooth ones, to exercise every derivative."""
+
+    def poiseuille(self, h):
+        return h**3 + 0.3e-6 * h**2, 3 * h**2 + 0.6e-6 * h
+
+    def couette(self, h):
+        return 2 * (h + 0.2e-6) - (h + 0.1e-6 * h / (h + 1e-6)), 1.0 - 0.1e-12 / (h + 1e-6) ** 2
+
+    def mean_gap(self, h):
+        return h + 0.2e-6, np.ones_like(h)
+
+
+def _states(model):
+    rng = np.random.default_rng(11)
+    n = 25
+    x = np.sort(np.concatenate([[0.0, 0.3e-3], rng.uniform(0.0, 0.3e-3, n - 2)]))
+    h = 1.5e-6 + 1e-6 * rng.uniform(size=n)
+    # Pressures across the Häggström transition and above it, away from its joints (f is C1
+    # there; finite differences straddling a joint would see its second derivative jump).
+    pressure = rng.choice([-1.5e5, -0.6e5, -0.3e5, 2e5, 8e5], size=n) + rng.uniform(-1e4, 1e4, n)
+    pressure[[0, -1]] = [1e4, 0.0]
+    fill = np.clip(0.6 + 0.5 * rng.uniform(size=n), None, 1.0) if model.complementarity else None
+    return x, h, pressure, fill
+
+
+@pytest.mark.parametrize("model", [Haggstrom(), LinearComplementarity(pressure_scale=5e5), HalfSommerfeld()],
+                         ids=lambda m: m.name)  # fmt: skip
+@pytest.mark.parametrize("speed", [3.0, -2.0])
+@pytest.mark.parametrize("gap", [SmoothGap(), RoughLikeGap()], ids=["smooth", "rough"])
+def test_jacobian_blocks_match_finite_differences(model, speed, gap):
+    x, h, pressure, fill = _states(model)
+    grid = FilmGrid(x)
+    viscosity = np.full(x.size, ETA) * (1 + 0.2 * np.sin(np.arange(x.size)))
+    history = 1e-3 * np.cos(np.arange(x.size))
+
+    def system_at(p=pressure, g=h, theta=fill):
+        return assemble(grid, p, g, speed=speed, viscosity=viscosity, gap=gap, model=model, fill=theta,
+                        rate=250.0, history=history)  # fmt: skip
+
+    base = system_at()
+
+    def central(perturb, size, step):
+        columns = []
+        for j in range(size):
+            plus, minus = perturb(j, step[j]), perturb(j, -step[j])
+            columns.append((plus - minus) / (2 * step[j]))
+        return np.array(columns).T
+
+    interior = np.arange(1, x.size - 1)
+    dp = 1e-3 * np.maximum(np.abs(pressure), 1e3)
+
+    def by_pressure(j, delta):
+        p = pressure.copy()
+        p[interior[j]] += delta
+        return system_at(p=p).residual
+
+    # Relative to the column scale: central differences err by O(step^2) of the smooth parts.
+    def assert_block(analytic, numeric, what):
+        scale = np.max(np.abs(numeric)) + 1e-300
+        np.testing.assert_allclose(analytic, numeric, rtol=0, atol=1e-6 * scale, err_msg=what)
+
+    assert_block(tridiagonal_matrix(base.d_pressure).toarray(), central(by_pressure, interior.size, dp[interior]),
+                 "d residual / d pressure")  # fmt: skip
+
+    dh = 1e-6 * h
+
+    def by_gap(j, delta):
+        g = h.copy()
+        g[j] += delta
+        return system_at(g=g).residual
+
+    assert_block(tridiagonal_matrix(base.d_gap, columns="all").toarray(), central(by_gap, x.size, dh),
+                 "d residual / d gap")  # fmt: skip
+
+    if model.complementarity:
+        df = np.full(interior.size, 1e-6)
+
+        def by_fill(j, delta):
+            theta = fill.copy()
+            theta[interior[j]] += delta
+            return system_at(theta=theta).residual
+
+        assert_block(
+            tridiagonal_matrix(base.d_fill).toarray(), central(by_fill, interior.size, df), "d residual / d fill"
+        )
+        _, dphi_dp, dphi_dfill = model.fischer_burmeister(pressure[interior], fill[interior])
+        step = 1e-3
+        numeric_p = (model.fischer_burmeister(pressure[interior] + step, fill[interior])[0]
+                     - model.fischer_burmeister(pressure[interior] - step, fill[interior])[0]) / (2 * step)  # fmt: skip
+        assert_block(dphi_dp, numeric_p, "d phi / d pressure")
+        numeric_fill = (model.fischer_burmeister(pressure[interior], fill[interior] + 1e-7)[0]
+                        - model.fischer_burmeister(pressure[interior], fill[interior] - 1e-7)[0]) / 2e-7  # fmt: skip
+        assert_block(dphi_dfill, numeric_fill, "d phi / d fill")
+
+
+# -- bad input ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("x", "h", "kwargs", "name"),
+    [
+        ([0.0, 2e-4, 1e-4], [1e-6] * 3, {}, "x"),
+        ([0.0, 1e-4, 2e-4], [1e-6, 0.0, 1e-6], {}, "h"),
+        ([0.0, 1e-4, 2e-4], [1e-6, np.nan, 1e-6], {}, "h"),
+        ([0.0, 1e-4, np.inf], [1e-6] * 3, {}, "x"),
+        ([0.0, 1e-4, 2e-4], [1e-6] * 4, {}, "h"),
+        ([0.0, 1e-4, 2e-4], [1e-6] * 3, {"cavitation": "elrod"}, "cavitation"),
+        ([0.0, 1e-4, 2e-4], [1e-6] * 3, {"viscosity": [0.01, 0.01]}, "viscosity"),
+        ([0.0, 1e-4, 2e-4], [1e-6] * 3, {"beta": -1.0}, "beta"),
+        ([0.0, 1e-4, 2e-4], [1e-6] * 3, {"a11": [1e-18, -1e-18, 1e-18]}, "a11"),
+        ([0.0, 1e-4, 2e-4], [1e-6] * 3, {"speed": float("nan")}, "speed"),
+    ],
+)
+def test_bad_input_names_the_argument(x, h, kwargs, name):
+    arguments = {"speed": 1.0, "viscosity": 0.01, **kwargs}
+    with pytest.raises(ValueError, match=rf"^{name} = "):
+        solve_stationary(x, h, **arguments)
