@@ -52,3 +52,17 @@ def parallel_squeeze_pressure(
 def parallel_squeeze_load(*, viscosity: float, length: float, gap: float, approach_speed: float) -> float:
     """Load per unit width [N/m] of the parallel squeeze film: eta V L^3 / h^3."""
     return viscosity * approach_speed * length**3 / gap**3
+
+
+def double_parabolic_slider(nodes_per_pad: int) -> tuple[NDArray, NDArray]:
+    """The bearing of the paper's Fig. 4: two 1 mm pads in series, h = h0 + delta xi^2, xi in [-1, 1].
+
+    Pad 1: h0 = 3.0 um, delta = 5.0 um; pad 2: h0 = 3.2 um, delta = 4.8 um (the paper gives no
+    geometry; unequal pads keep pad 2 from repeating pad 1). Returns nodes x [m] (2 n - 1,) and
+    the gap h [m] at them; at 10 m/s the film ruptures on pad 1 and reforms on pad 2.
+    """
+    xi = np.linspace(-1.0, 1.0, nodes_per_pad)
+    x_pad = (xi + 1.0) * 0.5e-3
+    x = np.concatenate([x_pad, 1e-3 + x_pad[1:]])
+    h = np.concatenate([3.0e-6 + 5.0e-6 * xi**2, (3.2e-6 + 4.8e-6 * xi**2)[1:]])
+    return x, h

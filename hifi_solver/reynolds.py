@@ -489,7 +489,8 @@ def _solve_with_continuation(problem: _FilmProblem, pressure, fill, tolerance, m
 
     Small beta makes the density front steep and Newton slow or divergent (DESIGN 3.9): beta
     is then lowered geometrically (factor 3) from a transition as wide as the pressures, each
-    step starting from the previous solution. Returns (pressure, fill, iterations, steps).
+    step starting from the previous solution. Returns (pressure, fill, iterations, steps), the
+    iterations including those of a failed first attempt.
     """
     try:
         return (*problem.solve(pressure, fill, tolerance, max_iterations), 0)
@@ -499,7 +500,7 @@ def _solve_with_continuation(problem: _FilmProblem, pressure, fill, tolerance, m
     target = problem.model
     start = max(4.0 * problem.scales.pressure, 10.0 * target.beta)
     count = max(2, math.ceil(math.log(start / target.beta) / math.log(3.0)) + 1)
-    total = 0
+    total = max_iterations  # the failed attempt counts
     for beta in np.geomspace(start, target.beta, count):
         step_problem = dataclasses.replace(problem, model=Haggstrom(beta=float(beta), alpha=target.alpha))
         pressure, fill, iterations = step_problem.solve(pressure, fill, tolerance, max_iterations)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hifi_solver.reference import (
+    double_parabolic_slider,
     inclined_slider_load,
     parabolic_slider_load,
     parallel_squeeze_load,
@@ -26,15 +27,6 @@ from hifi_solver.reynolds import (
 )
 
 ETA, SPEED = 0.01, 10.0
-
-
-def double_parabolic_slider(nodes_per_pad: int) -> tuple[np.ndarray, np.ndarray]:
-    """The Fig. 4 bearing: two 1 mm pads, h = h0 + delta xi^2, xi in [-1, 1] across each pad."""
-    xi = np.linspace(-1.0, 1.0, nodes_per_pad)
-    x_pad = (xi + 1.0) * 0.5e-3
-    x = np.concatenate([x_pad, 1e-3 + x_pad[1:]])
-    h = np.concatenate([3.0e-6 + 5.0e-6 * xi**2, (3.2e-6 + 4.8e-6 * xi**2)[1:]])
-    return x, h
 
 
 def fitted_order(sizes, errors) -> float:
@@ -320,3 +312,29 @@ def test_bad_input_names_the_argument(x, h, kwargs, name):
     arguments = {"speed": 1.0, "viscosity": 0.01, **kwargs}
     with pytest.raises(ValueError, match=rf"^{name} = "):
         solve_stationary(x, h, **arguments)
+
+
+def test_transient_with_boundary_pressures_that_change_in_time(report):
+    x = np.linspace(0.0, 0.25e-3, 41)
+    times = np.linspace(0.0, 1e-3, 21)
+    film = solve_transient(
+        x, times, lambda t: 1.2e-6 + 1.2e-6 * ((x - 0.125e-3) / 0.125e-3) ** 2, speed=lambda t: 2.0,
+        viscosity=0.008, pressure_ends=lambda t: (2e5 * t / 1e-3, 1e5),
+    )  # fmt: skip
+    np.testing.assert_allclose(film.pressure[:, 0], 2e5 * times / 1e-3, rtol=1e-15)
+    np.testing.assert_allclose(film.pressure[:, -1], 1e5, rtol=1e-15)
+    error = np.max(np.abs(film.mass_error)) / np.max(np.abs(film.inflow))
+    report("transient mass balance error with moving boundary pressures", error)
+    assert error < 1e-10
+
+
+def test_small_beta_converges_through_continuation_when_newton_alone_fails(report):
+    x, h = double_parabolic_slider(401)
+    direct = solve_stationary(x, h, speed=SPEED, viscosity=ETA, beta=2e5)
+    small = solve_stationary(x, h, speed=SPEED, viscosity=ETA, beta=2e3)
+    report("Newton iterations at beta = 2e5 Pa, 801 nodes", direct.iterations)
+    report("Newton iterations (continuation steps) at beta = 2e3 Pa, 801 nodes",
+           f"{small.iterations} ({small.continuation_steps})")  # fmt: skip
+    assert direct.continuation_steps == 0
+    assert small.continuation_steps > 0  # 60 Newton iterations from ambient pressure do not suffice here
+    assert np.ptp(small.face_flux) / abs(small.flow) < 1e-8  # and the continued solution is converged

@@ -1,0 +1,101 @@
+"""`tlocr figures`: the paper's studies as PNG plots, each with its data as CSV beside it."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from pipelines._common import EXIT_OK, Parser, handler
+
+# Fig. 6 of the paper: a smooth 0.25 mm land with a 1 um minimum gap, at mid-stroke and close to
+# reversal; the error in load is relative to the smallest beta.
+FIG6_BETAS = (1e4, 2e4, 5e4, 1e5, 2e5, 5e5, 1e6)  # [Pa]
+FIG6_OPENINGS = (0.4e-6, 0.8e-6, 1.2e-6, 2.0e-6)  # [m]
+FIG6_CONDITIONS = {"mid-stroke": (10.0, 10.5e-3), "close to reversal": (0.5, 6.7e-3)}  # speed [m/s], eta [Pa s]
+FIG6_LAND_WIDTH, FIG6_MIN_GAP, FIG6_NODES = 0.25e-3, 1e-6, 401
+
+
+def cavitation_figures(out: Path) -> list[Path]:
+    """Write the Fig. 4 and Fig. 6 plots and their CSV data into ``out``; return the PNG paths."""
+    import numpy as np
+    import pandas as pd
+
+    from hifi_solver._files import write_atomic
+    from hifi_solver.reference import double_parabolic_slider
+    from hifi_solver.reynolds import solve_stationary
+    from pipelines._figures import figure, save_png
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    # Fig. 4: Häggström against LCP on the double parabolic slider, 10 m/s, 0.01 Pa s, beta 2e5 Pa.
+    x, h = double_parabolic_slider(401)
+    films = {model: solve_stationary(x, h, speed=10.0, viscosity=0.01, cavitation=model, beta=2e5)
+             for model in ("haggstrom", "lcp")}  # fmt: skip
+    data = pd.DataFrame({"x": x, "h": h, **{f"pressure_{m}": f.pressure for m, f in films.items()},
+                         **{f"fill_{m}": f.fill for m, f in films.items()}})  # fmt: skip
+    write_atomic(out / "fig4_double_parabolic_slider.csv", data.to_csv(index=False))
+    fig, (ax, ax_fill) = figure(2, 1, figsize=(7, 6), sharex=True, height_ratios=(3, 1.3))
+    ax.plot(x * 1e3, films["lcp"].pressure / 1e6, "k-", lw=2.5, label="LCP (complementarity)")
+    ax.plot(x * 1e3, films["haggstrom"].pressure / 1e6, "C1--", lw=1.5, label="Häggström, beta = 2e5 Pa")
+    ax.axhline(0.0, color="0.6", lw=0.8)
+    ax.set_ylabel("pressure [MPa]")
+    ax.set_title("Fig. 4: double parabolic slider, 10 m/s, 0.01 Pa s")
+    ax.legend()
+    inset = ax.inset_axes((0.58, 0.35, 0.38, 0.3))
+    negative = films["haggstrom"].pressure < 0
+    inset.plot(x * 1e3, films["haggstrom"].pressure / 1e3, "C1--", lw=1)
+    inset.plot(x * 1e3, films["lcp"].pressure / 1e3, "k-", lw=1)
+    inset.set_xlim(x[negative].min() * 1e3, x[negative].max() * 1e3)
+    inset.set_ylim(-250, 100)
+    inset.set_title("Häggström's negative pressures [kPa]", fontsize=8)
+    inset.tick_params(labelsize=7)
+    for model, style in (("lcp", "k-"), ("haggstrom", "C1--")):
+        ax_fill.plot(x * 1e3, films[model].fill, style, label=model)
+    ax_fill.set_ylabel("fill rho/rho0, theta")
+    ax_fill.set_xlabel("x [mm]")
+    written.append(save_png(fig, out / "fig4_double_parabolic_slider.png"))
+
+    # Fig. 6: load error against beta for land openings, two operating points.
+    half = FIG6_LAND_WIDTH / 2
+    x = np.linspace(-half, half, FIG6_NODES)
+    rows = []
+    for condition, (speed, viscosity) in FIG6_CONDITIONS.items():
+        for opening in FIG6_OPENINGS:
+            h = FIG6_MIN_GAP + opening * (x / half) ** 2
+            loads = [solve_stationary(x, h, speed=speed, viscosity=viscosity, beta=beta).load for beta in FIG6_BETAS]
+            rows += [{"condition": condition, "speed": speed, "viscosity": viscosity, "land_opening": opening,
+                      "beta": beta, "load": load, "relative_error": load / loads[0] - 1.0}
+                     for beta, load in zip(FIG6_BETAS, loads, strict=True)]  # fmt: skip
+    data = pd.DataFrame(rows)
+    write_atomic(out / "fig6_beta_study.csv", data.to_csv(index=False))
+    fig, axes = figure(1, 2, figsize=(10, 4), sharey=False)
+    for ax, condition in zip(axes, ("close to reversal", "mid-stroke"), strict=True):
+        for opening in FIG6_OPENINGS:
+            part = data[(data.condition == condition) & (data.land_opening == opening)]
+            ax.semilogx(part.beta, 100 * part.relative_error.abs(), "o-", label=f"land opening {opening * 1e6:.1f} um")
+        speed, viscosity = FIG6_CONDITIONS[condition]
+        ax.set_title(f"{condition}: {speed:g} m/s, {viscosity * 1e3:.1f} mPa s")
+        ax.set_xlabel("beta [Pa]")
+        ax.set_ylabel("error in load carried [%] (vs beta = 1e4 Pa)")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend()
+    written.append(save_png(fig, out / "fig6_beta_study.png"))
+    return written
+
+
+def _figures_cavitation(args: argparse.Namespace) -> int:
+    for path in cavitation_figures(Path(args.options["out"])):
+        print(path)
+    return EXIT_OK
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add `tlocr figures` to the command parsers."""
+    figures = commands.add_parser("figures", help="reproduce the paper's studies as PNG plots")
+    sub = figures.add_subparsers(dest="figures_command", required=True, metavar="{cavitation}", parser_class=Parser)
+    cavitation = sub.add_parser(
+        "cavitation", help="Fig. 4 (Häggström against LCP) and Fig. 6 (load error against beta)"
+    )
+    cavitation.add_argument("--out", help="output directory (env TLOCR_OUT; default results/figures)")
+    handler(cavitation, _figures_cavitation, out="results/figures")
