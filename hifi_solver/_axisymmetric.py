@@ -1,0 +1,379 @@
+"""Axisymmetric linear elasticity on a meshed (r, z) profile: the generic part of the section model.
+
+Coordinates are (r, z): r the radius from the cylinder axis, z axial, both [m]; point arrays have
+shape (2, n) with row 0 = r, row 1 = z. The displacement is (u_r, u_z) and the strains are
+
+    eps = [du_r/dr, du_z/dz, u_r/r, gamma_rz = du_r/dz + du_z/dr],
+
+so the strain energy per radian of circumference is 1/2 int eps^T D eps r dA. Every integral here
+carries the weight r and is "per radian": multiply by 2 pi for the whole ring, divide by a
+radius R to get a quantity per unit circumference at R.
+
+The mesh: straight-sided triangles from a Delaunay triangulation of points placed on the
+boundary and interface segments (spacing at most the mesh size h) and of a hexagonal lattice of
+spacing h kept at least 0.6 h away from every segment. A segment piece then has an empty
+diametral circle (it is a Gabriel edge), so it is an edge of the triangulation: the mesh
+conforms to the boundary and to the material interfaces, which is checked, never assumed.
+Elements are quadratic (P2) Lagrange triangles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import skfem
+from scipy import sparse
+from scipy.spatial import Delaunay
+
+__all__ = [
+    "Arc",
+    "ElasticFE",
+    "Line",
+    "Material",
+    "build_fe",
+    "isotropic",
+    "mesh_profile",
+    "slotted_web",
+    "strains",
+]
+
+# Lattice points closer to a segment piece than this many times the larger of the piece length
+# and their own spacing are dropped: above 1/2 every piece has an empty diametral circle (a
+# Gabriel edge, so it is in the Delaunay triangulation); 0.6 leaves margin and avoids slivers.
+_LATTICE_CLEARANCE = 0.6
+
+# Each coarsening level of a graded mesh spans this many of its own lattice spacings.
+_LEVEL_WIDTH = 4.0
+
+
+# -- geometry ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Line:
+    """A straight segment from ``start`` to ``end``, (r, z) [m]."""
+
+    start: tuple[float, float]
+    end: tuple[float, float]
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        """Points at fractions s (k,) of the way from start to end, shape (k, 2)."""
+        a, b = np.asarray(self.start), np.asarray(self.end)
+        return a + s[:, None] * (b - a)
+
+    def length(self) -> float:
+        return float(np.hypot(self.end[0] - self.start[0], self.end[1] - self.start[1]))
+
+
+@dataclass(frozen=True)
+class Arc:
+    """A circular arc about ``centre`` from ``start`` to ``end`` (both on the circle), (r, z) [m].
+
+    ``clockwise`` gives the sense of travel; the arc is the one swept that way.
+    """
+
+    centre: tuple[float, float]
+    start: tuple[float, float]
+    end: tuple[float, float]
+    clockwise: bool
+
+    def _angles(self) -> tuple[float, float, float]:
+        c = np.asarray(self.centre)
+        a, b = np.asarray(self.start) - c, np.asarray(self.end) - c
+        t0, t1 = math.atan2(a[1], a[0]), math.atan2(b[1], b[0])
+        if self.clockwise and t1 > t0:
+            t1 -= 2 * math.pi
+        if not self.clockwise and t1 < t0:
+            t1 += 2 * math.pi
+        return float(np.hypot(*a)), t0, t1
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        radius, t0, t1 = self._angles()
+        t = t0 + s * (t1 - t0)
+        return np.asarray(self.centre) + radius * np.column_stack((np.cos(t), np.sin(t)))
+
+    def length(self) -> float:
+        radius, t0, t1 = self._angles()
+        return radius * abs(t1 - t0)
+
+
+Segment = Line | Arc
+
+
+def _discretise(segment: Segment, spacing) -> np.ndarray:
+    """Points along a segment, ends included, pieces at most the local ``spacing(points)`` [m] long.
+
+    The pieces are equal steps of the integral of ds / spacing, so a graded size varies smoothly.
+    """
+    samples = np.linspace(0.0, 1.0, 201)
+    local = spacing(segment.at(samples))
+    density = np.concatenate(([0.0], np.cumsum(0.5 * (1 / local[1:] + 1 / local[:-1]) * np.diff(samples))))
+    density *= segment.length()
+    n = max(1, math.ceil(density[-1] - 1e-9))
+    out = segment.at(np.interp(np.linspace(0.0, density[-1], n + 1), density, samples))
+    out[0], out[-1] = segment.start, segment.end  # ends exactly as given: neighbours share them
+    return out
+
+
+def _inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Even-odd point-in-polygon test; points (n, 2), polygon vertices (m, 2) in order."""
+    x, y = points[:, 0:1], points[:, 1:2]
+    x0, y0 = polygon[:, 0], polygon[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    straddles = (y0 > y) != (y1 > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crossing = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+    return (np.count_nonzero(straddles & (x < crossing), axis=1) % 2) == 1
+
+
+def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Distance [m] from points (n, 2) to the nearest box (k, 4) = (r_lo, z_lo, r_hi, z_hi); inf if none."""
+    if len(boxes) == 0:
+        return np.full(len(points), np.inf)
+    dr = np.maximum(np.maximum(boxes[None, :, 0] - points[:, None, 0], points[:, None, 0] - boxes[None, :, 2]), 0)
+    dz = np.maximum(np.maximum(boxes[None, :, 1] - points[:, None, 1], points[:, None, 1] - boxes[None, :, 3]), 0)
+    return np.min(np.hypot(dr, dz), axis=1)
+
+
+def mesh_profile(
+    boundary: Sequence[Segment],
+    interfaces: Sequence[Segment],
+    size: float,
+    *,
+    refine: Sequence[tuple[float, float, float, float]] = (),
+    levels: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A conforming triangle mesh of a profile: nodes (2, n_nodes) [m] and triangles (3, n_triangles).
+
+    ``boundary`` is the closed outline, segment after segment, each starting where the previous
+    one ended; ``interfaces`` are segments inside the profile (material boundaries) whose ends lie
+    on boundary points. ``size`` [m] is the element size; with ``refine`` boxes
+    (r_lo, z_lo, r_hi, z_hi) [m] it holds in the boxes and doubles ``levels`` times away from
+    them, each level ``_LEVEL_WIDTH`` of its spacings wide. Raises ValueError for a non-positive
+    size or negative levels, RuntimeError if a segment piece is not a mesh edge.
+    """
+    from scipy.spatial import cKDTree
+
+    if not size > 0:
+        raise ValueError(f"size = {size!r} is not allowed: expected a mesh size > 0 m")
+    if levels < 0 or (levels > 0 and not refine):
+        raise ValueError(f"levels = {levels!r} is not allowed: expected >= 0, and refine boxes when > 0")
+    boxes = np.asarray(refine, dtype=float).reshape(-1, 4)
+
+    def level(points: np.ndarray) -> np.ndarray:
+        if levels == 0:
+            return np.zeros(len(points), dtype=int)
+        far = _box_distance(points, boxes) / (_LEVEL_WIDTH * size)
+        return np.minimum(np.floor(np.log2(1 + far)).astype(int), levels)
+
+    def spacing(points: np.ndarray) -> np.ndarray:
+        return size * 2.0 ** level(points)
+
+    outline = [_discretise(segment, spacing) for segment in boundary]
+    polygon = np.concatenate([pts[:-1] for pts in outline])
+    chains = outline + [_discretise(segment, spacing) for segment in interfaces]
+    scale = float(np.max(np.ptp(polygon, axis=0)))
+    # Shared segment ends are given with the same coordinates; rounding merges them robustly.
+    key = np.round(np.concatenate(chains) / (1e-9 * scale)).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    fixed = np.concatenate(chains)[first]
+    piece_ids, offset = [], 0
+    for chain in chains:
+        ids = inverse[offset : offset + len(chain)]
+        piece_ids.append(np.column_stack((ids[:-1], ids[1:])))
+        offset += len(chain)
+    pieces = np.concatenate(piece_ids)
+    starts, ends = fixed[pieces[:, 0]], fixed[pieces[:, 1]]
+    lengths = np.hypot(*(ends - starts).T)
+
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    lattice = np.zeros((0, 2))
+    for k in range(levels + 1):
+        h = size * 2.0**k
+        rows = np.arange(lo[1], hi[1] + h, h * math.sqrt(3) / 2)
+        cols = np.arange(lo[0] - h, hi[0] + h, h)
+        shift = 0.5 * h * (np.arange(len(rows)) % 2)
+        points = np.column_stack(((cols[None, :] + shift[:, None]).ravel(), np.repeat(rows, len(cols))))
+        points = points[(level(points) == k) & _inside(points, polygon)]
+        if len(lattice) and len(points):
+            # Where a coarser lattice meets a finer one, points closer than 0.7 of the coarse
+            # spacing to a finer point would make slivers.
+            near, _ = cKDTree(lattice).query(points)
+            points = points[near > 0.7 * h]
+        lattice = np.concatenate((lattice, points))
+    own = spacing(lattice)
+    reach = _LATTICE_CLEARANCE * max(float(lengths.max()), float(own.max())) + float(lengths.max()) / 2
+    candidates = cKDTree((starts + ends) / 2).query_ball_point(lattice, reach)
+    point = np.repeat(np.arange(len(lattice)), [len(c) for c in candidates])
+    piece = np.concatenate([np.asarray(c, dtype=int) for c in candidates] + [np.zeros(0, dtype=int)])
+    d = ends[piece] - starts[piece]
+    t = np.clip(np.einsum("ij,ij->i", lattice[point] - starts[piece], d) / lengths[piece] ** 2, 0.0, 1.0)
+    gap = np.hypot(*(lattice[point] - starts[piece] - t[:, None] * d).T)
+    # the clearance holds for each piece against the larger of its length and the point's spacing
+    too_close = gap <= _LATTICE_CLEARANCE * np.maximum(lengths[piece], own[point])
+    keep = np.bincount(point[too_close], minlength=len(lattice)) == 0
+    lattice = lattice[keep]
+
+    nodes = np.concatenate((fixed, lattice))
+    triangles = Delaunay(nodes).simplices
+    centroids = nodes[triangles].mean(axis=1)
+    triangles = triangles[_inside(centroids, polygon)]
+    a, b, c = (nodes[triangles[:, k]] for k in range(3))
+    signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    # Qhull may return slivers of round-off area from cocircular lattice points on a boundary.
+    solid = np.abs(signed) > 1e-12 * size**2
+    triangles, signed = triangles[solid], signed[solid]
+    triangles[signed < 0] = triangles[signed < 0][:, [0, 2, 1]]
+
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    edge_set = set(map(tuple, edges.tolist()))
+    missing = [tuple(p) for p in np.sort(pieces, axis=1).tolist() if tuple(p) not in edge_set]
+    if missing:
+        raise RuntimeError(f"mesh does not conform: {len(missing)} boundary/interface pieces are not mesh edges")
+    used = np.unique(triangles)
+    renumber = np.full(len(nodes), -1)
+    renumber[used] = np.arange(len(used))
+    return nodes[used].T.copy(), renumber[triangles].T.copy()
+
+
+# -- materials -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Material:
+    """An elastic material: the 4x4 matrix D [Pa] on [eps_rr, eps_zz, eps_tt, gamma_rz] and density [kg/m3]."""
+
+    elasticity: tuple[tuple[float, ...], ...]
+    density: float
+
+
+def isotropic(elastic_modulus: float, poisson_ratio: float, density: float) -> Material:
+    """Isotropic solid: E [Pa], nu [-], rho [kg/m3]."""
+    e, nu = elastic_modulus, poisson_ratio
+    lam = e * nu / ((1 + nu) * (1 - 2 * nu))
+    mu = e / (2 * (1 + nu))
+    d = lam + 2 * mu
+    return Material(((d, lam, lam, 0.0), (lam, d, lam, 0.0), (lam, lam, d, 0.0), (0.0, 0.0, 0.0, mu)), density)
+
+
+def slotted_web(
+    elastic_modulus: float, poisson_ratio: float, density: float, solid_fraction: float, hoop_factor: float
+) -> Material:
+    """The web between drain slots, smeared into an orthotropic solid (DESIGN.md 3.8).
+
+    The slots cut the hoop, so the bridges between them carry in-plane (r, z) stress with free
+    slot faces: plane stress E/(1 - nu^2), shear modulus G, both scaled by the solid fraction, as
+    is the density. The hoop is carried only by bending of the bridges: hoop modulus
+    hoop_factor * solid_fraction * E, uncoupled from the in-plane strains.
+    """
+    e, nu, s = elastic_modulus, poisson_ratio, solid_fraction
+    plane = s * e / (1 - nu**2)
+    shear = s * e / (2 * (1 + nu))
+    hoop = hoop_factor * s * e
+    return Material(
+        ((plane, nu * plane, 0.0, 0.0), (nu * plane, plane, 0.0, 0.0), (0.0, 0.0, hoop, 0.0), (0.0, 0.0, 0.0, shear)),
+        s * density,
+    )
+
+
+# -- finite elements -----------------------------------------------------------------------
+
+
+def strains(u, x) -> tuple:
+    """The axisymmetric strains [eps_rr, eps_zz, eps_tt, gamma_rz] of a vector field u at points x = (r, z)."""
+    return (u.grad[0][0], u.grad[1][1], u[0] / x[0], u.grad[0][1] + u.grad[1][0])
+
+
+@skfem.BilinearForm
+def _stiffness(u, v, w):
+    eu, ev = strains(u, w.x), strains(v, w.x)
+    total = 0.0
+    for a in range(4):
+        for b in range(4):
+            name = f"d{a}{b}"
+            if name in w:
+                total = total + w[name] * eu[a] * ev[b]
+    return total * w.x[0]
+
+
+@skfem.LinearForm
+def _weighted_field(v, w):
+    # int rho (f . v) r dA for a vector field f = (w.fr, w.fz) given at the quadrature points
+    return w.rho * (w.fr * v[0] + w.fz * v[1]) * w.x[0]
+
+
+@dataclass(frozen=True, eq=False)
+class ElasticFE:
+    """A P2 axisymmetric elasticity model on one mesh, per radian of circumference.
+
+    ``mesh`` (skfem MeshTri), ``basis`` (vector P2 basis), ``stiffness`` [N/m per radian]
+    (n_dofs, n_dofs) sparse, ``material`` (n_triangles,) index into ``materials``.
+    Integrals of the element density are available from :meth:`integrate`.
+    """
+
+    mesh: object
+    basis: object
+    stiffness: object
+    material: np.ndarray
+    materials: tuple[Material, ...]
+
+    @property
+    def density(self) -> np.ndarray:
+        """Density [kg/m3] of each element, shape (n_triangles,)."""
+        return np.array([m.density for m in self.materials])[self.material]
+
+    def integrate(self, function, *, weight_density: bool = True) -> float:
+        """int f(r, z) [rho] r dA per radian; ``function`` maps (r, z) arrays to values."""
+        basis = self.basis
+        r, z = basis.mapping.F(basis.X)
+        rho = self.density[:, None] if weight_density else 1.0
+        return float(np.sum(function(r, z) * rho * r * basis.dx))
+
+    def load(self, fr, fz) -> np.ndarray:
+        """Load vector [N per radian] of the body force rho * (fr, fz) [N/kg]; fr, fz map (r, z) to values."""
+        basis = self.basis
+        r, z = basis.mapping.F(basis.X)
+        rho = np.broadcast_to(self.density[:, None], r.shape)
+        fr_q = np.broadcast_to(fr(r, z), r.shape)
+        fz_q = np.broadcast_to(fz(r, z), r.shape)
+        return _weighted_field.assemble(basis, rho=rho, fr=fr_q, fz=fz_q)
+
+    def component_dofs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Global DOF indices of u_r and u_z, in the order of ``basis.doflocs`` columns of each."""
+        r_dofs, z_dofs = self.basis.split_indices()
+        return r_dofs, z_dofs
+
+    def interpolate(self, ur, uz) -> np.ndarray:
+        """The DOF vector of the field (ur(r, z), uz(r, z)) (exact for polynomials of degree <= 2)."""
+        r_dofs, z_dofs = self.component_dofs()
+        x = self.basis.doflocs
+        u = np.zeros(self.basis.N)
+        u[r_dofs] = ur(*x[:, r_dofs])
+        u[z_dofs] = uz(*x[:, z_dofs])
+        return u
+
+
+def build_fe(
+    nodes: np.ndarray, triangles: np.ndarray, materials: Sequence[Material], material: np.ndarray
+) -> ElasticFE:
+    """Assemble the stiffness on a mesh: nodes (2, n) [m], triangles (3, m), material (m,) indices."""
+    if np.min(nodes[0]) <= 0:
+        raise ValueError(f"the profile must lie at r > 0 (off the axis); its smallest radius is {np.min(nodes[0]):g} m")
+    mesh = skfem.MeshTri(nodes, triangles)
+    # Order 4 integrates the P2 stiffness (degree 2 times r) exactly and the 1/r hoop term to
+    # far below the discretisation error at any r / h of interest here.
+    basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTriP2()), intorder=4)
+    nqp = basis.X.shape[1]
+    tables = np.array([m.elasticity for m in materials])  # (n_materials, 4, 4)
+    entries = {}
+    for a in range(4):
+        for b in range(4):
+            values = tables[:, a, b][material]
+            if np.any(values != 0.0):
+                entries[f"d{a}{b}"] = np.repeat(values[:, None], nqp, axis=1)
+    stiffness = _stiffness.assemble(basis, **entries)
+    return ElasticFE(mesh, basis, sparse.csr_matrix(stiffness), np.asarray(material), tuple(materials))

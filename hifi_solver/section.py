@@ -1,0 +1,552 @@
+"""The ring cross section: parametric profile, axisymmetric finite elements, twist stiffness and compliance.
+
+DESIGN.md 3.3, 3.8. The profile lives in the (r, z) half-plane: r the radius from the cylinder
+axis, z axial, up from the ring body's mid-height. With the ring on the liner the land faces lie
+at r = bore/2; the body's outer face is ``land_height`` further in, the inter-land groove
+``inter_land_depth`` deep from the land faces between the lands, the inner side at
+bore/2 - radial_width with the expander seat, a semicircle of radius ``expander_seat_radius``
+centred on the inner side at mid-height. 45 deg chamfers cut the body's outer corners. The web
+(behind the inter-land groove, between the groove bottom and the inner side, over the groove's
+axial extent) holds the drain slots and is orthotropic (:func:`hifi_solver._axisymmetric.slotted_web`):
+in-plane moduli and density scaled by the solid fraction s, hoop modulus
+``WEB_HOOP_FACTOR`` * s * E. A solid fraction of exactly 1 means no slots: the web is plain steel.
+
+Twist sign convention (used by the cycle solver): the rigid twist phi [rad] turns the section
+counter-clockwise in the (r, z) half-plane drawn with r to the right and z up, about its centroid
+(r_c, z_c): u_r = -phi (z - z_c), u_z = phi (r - r_c). phi > 0 moves the liner side up and retracts
+the upper land from the liner, so the film at a land node grows by phi * zeta, zeta = z - z_c.
+
+Per-length quantities are per unit bore circumference (DESIGN.md 3): a quantity per radian of the
+axisymmetric model divided by bore/2. Interface loads and displacements use the film grids of the
+cycle solver: ``numerics.land_nodes`` nodes spread uniformly across each land (edges included) and
+``numerics.flank_nodes`` across each flank's radial overlap (from the inner side to
+bore/2 - groove.flank_overlap_reduction). How a cycle solver uses a :class:`SectionModel`:
+
+    f = model.node_weights * p        # nodal loads [N/m] from film pressures p [Pa] at the nodes
+    u_el = model.compliance @ f       # elastic film opening [m] at every node
+    moment = model.twist_arm @ f      # [N m/m] about the centroid, in the sense of phi
+    h = h_r + phi * zeta + profile + u_el   (lands; flanks alike with their own rigid gap)
+
+A load is the film pressure pushing on the face (into the ring) and a displacement is the motion
+of the face into the ring, i.e. the opening of that film. The compliance carries only the local
+deformation: the mean radial and axial displacements and the mean rotation (mass-weighted, about
+the centroid) are held at zero by Lagrange multipliers, whose reactions are distributed like
+rigid-body inertia. So the net radial load is never carried by the closed ring's hoop stiffness
+(the real ring is split: the radial position is the rigid degree of freedom h_r, balanced by
+R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``twist_stiffness``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_MESH_SIZE",
+    "MAX_COARSENING",
+    "WEB_HOOP_FACTOR",
+    "InterfaceFace",
+    "RingProfile",
+    "SectionFE",
+    "SectionModel",
+    "build_section",
+    "rigid_mode_stiffness",
+    "ring_profile",
+    "section_model",
+]
+
+# Element size [m] at the lands of the default mesh: 10 P2 elements across a default 0.25 mm
+# land, and the default ring's SectionModel in about a second (benchmarks/bench_section.py).
+DEFAULT_MESH_SIZE = 25e-6
+
+# Away from the lands the element size doubles up to this many times.
+MAX_COARSENING = 2
+
+# Hoop modulus of the slotted web as a fraction of s * E. The slots cut the hoop; what is left
+# is bending of the bridges between slots, (bridge depth / slot pitch)^2 ~ 1e-2 of the solid for
+# bridges about as deep radially as the pitch. The result is insensitive to the exact value as
+# long as it is far below 1 (tests/test_section.py reports K_phi at 1e-2 and 1e-3).
+WEB_HOOP_FACTOR = 1e-2
+
+# Gauss-Legendre points per piece of the face integrals: the integrand (film hat times P2 trace
+# times r) is a cubic on each piece between film nodes and element vertices, exact with 2.
+_FACE_GAUSS = np.polynomial.legendre.leggauss(3)
+
+
+# -- the profile ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InterfaceFace:
+    """A straight face carrying a film: its film nodes and the direction of the film opening.
+
+    ``coordinate`` is "z" for a land face (at r = ``position``) or "r" for a flank (at
+    z = ``position``); ``nodes`` [m] are the film nodes along it, increasing; ``normal`` is the
+    outward normal's sign along r (lands, +1) or z (upper flank +1, lower flank -1).
+    """
+
+    name: str
+    coordinate: str
+    position: float
+    nodes: np.ndarray
+    normal: float
+
+
+@dataclass(frozen=True)
+class RingProfile:
+    """The dimensions of the cross section [m], derived from a case (see the module docstring)."""
+
+    face_radius: float  # land faces, bore/2
+    outer_face_radius: float  # body's outer face between and beyond the lands
+    groove_bottom_radius: float  # bottom of the inter-land groove = outer side of the web
+    inner_radius: float  # inner side
+    half_height: float
+    upper_land: tuple[float, float]  # (bottom, top) edge z
+    lower_land: tuple[float, float]
+    seat_radius: float
+    chamfer: float
+    flank_outer_radius: float  # outer end of the flank overlap
+
+    def boundary(self) -> list[Any]:
+        """The outline, counter-clockwise, as Line and Arc segments (material on the left)."""
+        from hifi_solver._axisymmetric import Arc, Line
+
+        ri, rw, rf, rb = self.inner_radius, self.groove_bottom_radius, self.outer_face_radius, self.face_radius
+        h2, c, a = self.half_height, self.chamfer, self.seat_radius
+        (l0, l1), (u0, u1) = self.lower_land, self.upper_land
+        outer = [(ri, -h2), (rf - c, -h2), (rf, -h2 + c), (rf, l0), (rb, l0), (rb, l1), (rw, l1), (rw, u0)]
+        outer += [(rb, u0), (rb, u1), (rf, u1), (rf, h2 - c), (rf - c, h2), (ri, h2)]
+        outer += [(ri, z) for z in sorted((u0, l1), reverse=True) if a < z < h2] + [(ri, a)]
+        segments: list[Any] = []
+        for start, end in itertools.pairwise(outer):
+            if start != end:
+                segments.append(Line(start, end))
+        cuts = [(ri, a)] + [self._seat_point(z) for z in (u0, l1) if -a < z < a] + [(ri, -a)]
+        for start, end in itertools.pairwise(cuts):
+            segments.append(Arc((ri, 0.0), start, end, clockwise=True))
+        inner = [(ri, -a)] + [(ri, z) for z in sorted((u0, l1), reverse=True) if -h2 < z < -a] + [(ri, -h2)]
+        segments += [Line(s, e) for s, e in itertools.pairwise(inner)]
+        return segments
+
+    def interfaces(self) -> list[Any]:
+        """The web's material boundaries: the lines z = lower land top and z = upper land bottom."""
+        from hifi_solver._axisymmetric import Line
+
+        return [
+            Line(self._seat_point(z), (self.groove_bottom_radius, z)) for z in (self.lower_land[1], self.upper_land[0])
+        ]
+
+    def _seat_point(self, z: float) -> tuple[float, float]:
+        """The inner boundary's point at height z: on the seat for |z| < seat radius."""
+        a = self.seat_radius
+        return (self.inner_radius + math.sqrt(a * a - z * z), z) if abs(z) < a else (self.inner_radius, z)
+
+    def land_boxes(self) -> list[tuple[float, float, float, float]]:
+        """Boxes (r_lo, z_lo, r_hi, z_hi) [m] around each land and its foot, where the mesh is finest."""
+        boxes = []
+        for bottom, top in (self.lower_land, self.upper_land):
+            margin = max(top - bottom, self.face_radius - self.outer_face_radius)
+            boxes.append((self.outer_face_radius - margin, bottom - margin, self.face_radius, top + margin))
+        return boxes
+
+    def in_web(self, r: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """True where (r, z) [m] lies in the web (the drain slot region)."""
+        return (r < self.groove_bottom_radius) & (z > self.lower_land[1]) & (z < self.upper_land[0])
+
+    def smallest_feature(self, *, near_lands: bool) -> tuple[str, float]:
+        """The smallest dimension a mesh must resolve [m], with its name: at the lands or elsewhere."""
+        features = {
+            "upper land width": self.upper_land[1] - self.upper_land[0],
+            "lower land width": self.lower_land[1] - self.lower_land[0],
+            "land height": self.face_radius - self.outer_face_radius,
+        }
+        if not near_lands:
+            features = {
+                "gap between the lands": self.upper_land[0] - self.lower_land[1],
+                "web behind the seat": self.groove_bottom_radius - self.inner_radius - self.seat_radius,
+            }
+        name = min(features, key=features.get)
+        return name, features[name]
+
+
+def ring_profile(case: Any) -> RingProfile:
+    """The cross-section dimensions of a case's ring (its fields are validated by the case)."""
+    ring = case.ring
+    rb = case.engine.bore / 2
+    flank_outer = rb - case.groove.flank_overlap_reduction
+    flat_end = rb - ring.land_height - ring.chamfer
+    if flank_outer > flat_end:
+        raise ValueError(
+            f"groove.flank_overlap_reduction = {case.groove.flank_overlap_reduction!r} is not allowed: the flank "
+            f"overlap would reach past the ring's flat side (r = {flat_end:g} m); it must be at least "
+            f"ring.land_height + ring.chamfer = {ring.land_height + ring.chamfer:g} m"
+        )
+
+    def land(name: str, width: float) -> tuple[float, float]:
+        centre = ring.land_centre(name)
+        return (centre - width / 2, centre + width / 2)
+
+    return RingProfile(
+        face_radius=rb,
+        outer_face_radius=rb - ring.land_height,
+        groove_bottom_radius=rb - ring.inter_land_depth,
+        inner_radius=rb - ring.radial_width,
+        half_height=ring.height / 2,
+        upper_land=land("upper", ring.land_width_upper),
+        lower_land=land("lower", ring.land_width_lower),
+        seat_radius=ring.expander_seat_radius,
+        chamfer=ring.chamfer,
+        flank_outer_radius=flank_outer,
+    )
+
+
+def interface_faces(profile: RingProfile, land_nodes: int, flank_nodes: int) -> tuple[InterfaceFace, ...]:
+    """The four film faces in the SectionModel's node order: upper land, lower land, upper flank, lower flank."""
+    flank = np.linspace(profile.inner_radius, profile.flank_outer_radius, flank_nodes)
+    return (
+        InterfaceFace("upper_land", "z", profile.face_radius, np.linspace(*profile.upper_land, land_nodes), 1.0),
+        InterfaceFace("lower_land", "z", profile.face_radius, np.linspace(*profile.lower_land, land_nodes), 1.0),
+        InterfaceFace("upper_flank", "r", profile.half_height, flank, 1.0),
+        InterfaceFace("lower_flank", "r", -profile.half_height, flank, -1.0),
+    )
+
+
+# -- the finite element model of one section -------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class SectionFE:
+    """The meshed section: FE model, centroid and the rigid-mode functionals (per radian).
+
+    ``rigid_rows`` (3, n_dofs): rows r . u giving int rho (mode . u) r dA for the modes radial
+    translation, axial translation and rotation about the centroid (in the phi sense); for the
+    modes themselves these are the generalised masses ``rigid_masses`` (3,) [kg per radian,
+    kg m^2 per radian]. ``faces``: the film faces; ``face_trace`` (n_dofs, n_nodes) and
+    ``face_moments`` (n_nodes,) define the loads (see :func:`section_model`).
+    """
+
+    fe: Any
+    profile: RingProfile
+    centroid: tuple[float, float]
+    rigid_rows: np.ndarray
+    rigid_masses: np.ndarray
+    faces: tuple[InterfaceFace, ...]
+    face_trace: Any
+    face_moments: np.ndarray
+
+    constrained: Any
+
+    def solve_free(self, loads: np.ndarray) -> np.ndarray:
+        """Displacements (n_dofs, k) under loads (n_dofs, k) [N per radian] with the rigid means held at zero.
+
+        The reactions of the three constraints are body forces distributed like rigid-body
+        inertia (density times the mode), so a load with a net force or moment is balanced the
+        way the ring's own inertia and the expander would balance it, never by the hoop.
+        """
+        return self.constrained.solve(loads)[0]
+
+    def vertex_displacement(self, u: np.ndarray) -> np.ndarray:
+        """(u_r, u_z) [m] at the mesh vertices, shape (2, n_vertices), from a DOF vector."""
+        return u[self.fe.basis.nodal_dofs]
+
+
+class _Constrained:
+    """The factorised bordered system K u + B^T lam = f, B u = g (B: the rigid-mode rows)."""
+
+    def __init__(self, stiffness: Any, rows: np.ndarray) -> None:
+        from scipy import sparse
+        from scipy.sparse.linalg import splu
+
+        # Multipliers are scaled to the stiffness so that the pivoting sees comparable entries.
+        self.scale = float(np.sqrt(abs(stiffness).max() / np.max(np.abs(rows))))
+        border = sparse.csr_matrix(rows * self.scale)
+        system = sparse.bmat([[stiffness, border.T], [border, None]], format="csc")
+        self.lu = splu(system)
+        self.n, self.k = stiffness.shape[0], rows.shape[0]
+
+    def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""
+        f = loads.reshape(self.n, -1)
+        g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
+        solution = self.lu.solve(np.vstack((f, self.scale * g)))
+        u, lam = solution[: self.n], solution[self.n :] * self.scale
+        return u.reshape(loads.shape), lam.reshape((self.k, *loads.shape[1:]))
+
+
+def build_section(
+    case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, hoop_factor: float = WEB_HOOP_FACTOR
+) -> SectionFE:
+    """Mesh and assemble the cross section of a case's ring (see the module docstring).
+
+    ``mesh_size`` [m]: the largest element edge; at least two elements must fit across the
+    smallest feature. ``hoop_factor`` [-]: the slotted web's hoop modulus over s * E.
+    Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
+    """
+    profile = ring_profile(case)
+    name, smallest = profile.smallest_feature(near_lands=True)
+    if not (isinstance(mesh_size, (int, float)) and 0 < mesh_size <= smallest / 2):
+        raise ValueError(
+            f"mesh_size = {mesh_size!r} is not allowed: expected > 0 m and at most half the {name} ({smallest / 2:g} m)"
+        )
+    # Away from the lands the mesh coarsens by up to 2^MAX_COARSENING, as far as the other
+    # features (the gap between the lands, the web behind the seat) keep two elements across.
+    _, elsewhere = profile.smallest_feature(near_lands=False)
+    levels = max(0, min(MAX_COARSENING, math.floor(math.log2(elsewhere / 2 / mesh_size))))
+    if not 0 < hoop_factor <= 1:
+        raise ValueError(f"hoop_factor = {hoop_factor!r} is not allowed: expected in (0, 1]")
+    from hifi_solver import _axisymmetric as axi
+
+    ring = case.ring
+    nodes, triangles = axi.mesh_profile(
+        profile.boundary(), profile.interfaces(), mesh_size, refine=profile.land_boxes(), levels=levels
+    )
+    steel = axi.isotropic(ring.elastic_modulus, ring.poisson_ratio, ring.density)
+    materials = [steel]
+    centroids = nodes[:, triangles].mean(axis=1)
+    material = np.zeros(triangles.shape[1], dtype=int)
+    if ring.web_solid_fraction < 1.0:
+        web = axi.slotted_web(
+            ring.elastic_modulus, ring.poisson_ratio, ring.density, ring.web_solid_fraction, hoop_factor
+        )
+        materials.append(web)
+        material[profile.in_web(*centroids)] = 1
+    fe = axi.build_fe(nodes, triangles, materials, material)
+    faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
+    return assemble_section(fe, profile, faces)
+
+
+def assemble_section(fe: Any, profile: Any, faces: tuple[InterfaceFace, ...]) -> SectionFE:
+    """Centroid, rigid-mode functionals and face traces of an assembled FE model."""
+    mass = fe.integrate(lambda r, z: np.ones_like(r))
+    rc = fe.integrate(lambda r, z: r) / mass
+    zc = fe.integrate(lambda r, z: z) / mass
+    modes = (
+        (lambda r, z: np.ones_like(r), lambda r, z: np.zeros_like(r)),
+        (lambda r, z: np.zeros_like(r), lambda r, z: np.ones_like(r)),
+        (lambda r, z: -(z - zc), lambda r, z: r - rc),
+    )
+    rows = np.array([fe.load(fr, fz) for fr, fz in modes])
+    masses = np.array([rows[k] @ fe.interpolate(*modes[k]) for k in range(3)])
+    trace, moments = _face_trace(fe, faces, (rc, zc)) if faces else (None, np.zeros(0))
+    return SectionFE(fe, profile, (rc, zc), rows, masses, faces, trace, moments, _Constrained(fe.stiffness, rows))
+
+
+def _face_trace(fe: Any, faces: tuple[InterfaceFace, ...], centroid: tuple[float, float]) -> tuple[Any, np.ndarray]:
+    """The matrix S (n_dofs, n_nodes), S[a, j] = int phi_j (opening of shape a) r ds, and the twist arms.
+
+    phi_j are the film grid's hat functions; the opening of a displacement is its component
+    along the face's inward normal. For film pressures p at the nodes the FE load vector is
+    S @ p [N per radian] and S.T @ u are the hat-weighted openings.
+    """
+    from scipy import sparse
+
+    mesh, basis = fe.mesh, fe.basis
+    facets = mesh.boundary_facets()
+    ends = mesh.p[:, mesh.facets[:, facets]]  # (2, 2, n_boundary_facets)
+    rows, cols, vals, arms = [], [], [], []
+    offset = 0
+    gauss_x, gauss_w = _FACE_GAUSS
+    for face in faces:
+        along, across = (1, 0) if face.coordinate == "z" else (0, 1)
+        tol = 1e-9 * abs(face.position)
+        on = np.all(np.abs(ends[across] - face.position) < tol, axis=0)
+        s_ends = ends[along][:, on]  # (2, k)
+        lo, hi = s_ends.min(axis=0), s_ends.max(axis=0)
+        keep = (hi > face.nodes[0]) & (lo < face.nodes[-1])
+        face_facets = facets[on][keep]
+        lo, hi, s_a = lo[keep], hi[keep], s_ends[0][keep]
+        order = np.argsort(lo)
+        face_facets, lo, hi, s_a = face_facets[order], lo[order], hi[order], s_a[order]
+        if len(face_facets) == 0 or lo[0] > face.nodes[0] + tol or hi[-1] < face.nodes[-1] - tol:
+            raise RuntimeError(f"the mesh does not cover the {face.name} face")
+        breaks = np.unique(np.concatenate((face.nodes, lo, hi)))
+        breaks = breaks[(breaks >= face.nodes[0]) & (breaks <= face.nodes[-1])]
+        left, right = breaks[:-1], breaks[1:]
+        s = ((left + right)[:, None] + (right - left)[:, None] * gauss_x[None, :]) / 2
+        weight = ((right - left)[:, None] / 2 * gauss_w[None, :]).ravel()
+        s = s.ravel()
+        which = np.clip(np.searchsorted(lo, s, side="right") - 1, 0, len(lo) - 1)
+        t = (s - s_a[which]) / np.where(s_a[which] == lo[which], hi[which] - lo[which], lo[which] - hi[which])
+        shapes = np.array([(1 - t) * (1 - 2 * t), t * (2 * t - 1), 4 * t * (1 - t)])
+        component = 0 if face.coordinate == "z" else 1
+        vertex = mesh.facets[:, face_facets[which]]
+        dofs = np.array([basis.nodal_dofs[component, vertex[0]], basis.nodal_dofs[component, vertex[1]]])
+        dofs = np.vstack((dofs, basis.facet_dofs[component, face_facets[which]]))
+        spacing = face.nodes[1] - face.nodes[0]
+        j = np.clip(((s - face.nodes[0]) // spacing).astype(int), 0, len(face.nodes) - 2)
+        xi = (s - face.nodes[j]) / spacing
+        radius = np.full_like(s, face.position) if face.coordinate == "z" else s
+        opening = -face.normal * weight * radius
+        for hat, node in ((1 - xi, j), (xi, j + 1)):
+            for k in range(3):
+                rows.append(dofs[k])
+                cols.append(node + offset)
+                vals.append(opening * hat * shapes[k])
+        if face.coordinate == "z":
+            arms.append(face.nodes - centroid[1])
+        else:
+            arms.append(-face.normal * (face.nodes - centroid[0]))
+        offset += len(face.nodes)
+    trace = sparse.csc_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(basis.N, offset)
+    )
+    return trace, np.concatenate(arms)
+
+
+def rigid_mode_stiffness(section: SectionFE, mode: int) -> float:
+    """Stiffness of one rigid mode under its own inertia-like load, the section free in its plane.
+
+    mode 0: radial translation [N/m per m], mode 2: twist about the centroid K_phi
+    [N m/m per rad]; per unit bore circumference. The load is rho * mode (zero net force for
+    the twist, the centroid being the centre of mass) and the response is its mass-weighted
+    mean, work-conjugate to the load. Only the mean axial displacement is held (the one
+    zero-energy mode). Mode 1 (axial translation) has no stiffness and is refused.
+    """
+    if mode not in (0, 2):
+        raise ValueError(f"mode = {mode!r} is not allowed: expected 0 (radial) or 2 (twist)")
+    other = 2 - mode
+    # Impose the mode's mean (B_mode u = 1) and free the other in-plane mode by cancelling its
+    # multiplier; what is left, -lam_mode * rows[mode], is the load that produced it.
+    zero = np.zeros(section.fe.basis.N)
+    _, lam_mode = section.constrained.solve(zero, np.eye(3)[mode])
+    _, lam_other = section.constrained.solve(zero, np.eye(3)[other])
+    lam = lam_mode - lam_mode[other] / lam_other[other] * lam_other
+    return float(-lam[mode] * section.rigid_masses[mode] ** 2 / section.profile.face_radius)
+
+
+# -- the model the cycle solver uses ---------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class SectionModel:
+    """The ring's structural model, per unit bore circumference (see the module docstring for its use).
+
+    Scalars: ``area`` [m^2] (geometric, of the profile), ``centroid_radius`` and
+    ``centroid_axial`` [m] (centre of mass of the section, density- and r-weighted; axial above
+    mid-height; the cycle solver's zeta is measured from it), ``mass_per_length`` [kg/m],
+    ``polar_inertia_per_length`` [kg m] about the centroid, ``twist_stiffness`` K_phi
+    [N m/m per rad] (applied couple, section free to deform in its plane), ``mesh_size`` [m].
+
+    Film nodes, in this order along every node array: upper land (``land_upper_z``, increasing
+    z), lower land (``land_lower_z``), upper flank and lower flank (both at ``flank_radius``,
+    increasing r); all positions [m], axial ones above mid-height. Node arrays (n,):
+    ``node_weights`` [m] (f = weights * p gives the nodal loads per unit bore circumference; the
+    trapezoid weights on lands, times r / (bore/2) on flanks), ``twist_arm`` [m] (film opening
+    per unit twist = moment about the centroid per unit load: zeta on lands, -(r - r_c) on the
+    upper flank, r - r_c on the lower). ``compliance`` (n, n) [m per N/m]: C[i, j] is the
+    opening at node i (mean of the opening over node i's hat function) under a unit load
+    [N/m] at node j (spread as node j's hat function); symmetric, local deformation only.
+    """
+
+    mesh_size: float
+    area: float
+    centroid_radius: float
+    centroid_axial: float
+    mass_per_length: float
+    polar_inertia_per_length: float
+    twist_stiffness: float
+    land_upper_z: np.ndarray
+    land_lower_z: np.ndarray
+    flank_radius: np.ndarray
+    node_weights: np.ndarray
+    twist_arm: np.ndarray
+    compliance: np.ndarray
+
+    def block(self, name: str) -> slice:
+        """Index range of "upper_land", "lower_land", "upper_flank" or "lower_flank" in the node arrays."""
+        sizes = {
+            "upper_land": len(self.land_upper_z),
+            "lower_land": len(self.land_lower_z),
+            "upper_flank": len(self.flank_radius),
+            "lower_flank": len(self.flank_radius),
+        }
+        if name not in sizes:
+            raise ValueError(f"name = {name!r} is not allowed: expected one of {', '.join(sizes)}")
+        start = 0
+        for key, size in sizes.items():
+            if key == name:
+                return slice(start, start + size)
+            start += size
+        raise AssertionError("unreachable")
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SectionModel:
+        values = {}
+        for f in dataclasses.fields(cls):
+            value = arrays[f.name]
+            values[f.name] = float(value) if value.ndim == 0 else value
+        return cls(**values)
+
+
+def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
+    """Compute a SectionModel from an assembled section (the work behind :func:`section_model`)."""
+    fe, profile = section.fe, section.profile
+    rb = profile.face_radius
+    trace = section.face_trace
+    hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()
+    # A unit load [N/m] at node j is the pressure phi_j / w_j with w_j = int phi_j r ds / rb.
+    weights = hat_masses / rb
+    responses = section.solve_free(trace.toarray())
+    compliance = rb * (trace.T @ responses) / np.outer(hat_masses, hat_masses)
+    faces = {face.name: face for face in section.faces}
+    return SectionModel(
+        mesh_size=float(mesh_size),
+        area=fe.integrate(lambda r, z: 1.0 / r, weight_density=False),
+        centroid_radius=section.centroid[0],
+        centroid_axial=section.centroid[1],
+        mass_per_length=float(section.rigid_masses[0] / rb),
+        polar_inertia_per_length=float(section.rigid_masses[2] / rb),
+        twist_stiffness=rigid_mode_stiffness(section, 2),
+        land_upper_z=faces["upper_land"].nodes,
+        land_lower_z=faces["lower_land"].nodes,
+        flank_radius=faces["upper_flank"].nodes,
+        node_weights=weights,
+        twist_arm=section.face_moments,
+        compliance=np.asarray(compliance),
+    )
+
+
+def _unit_opening(section: SectionFE) -> np.ndarray:
+    """A DOF vector whose opening is 1 on every face: u_r = -1 on lands, u_z = -normal on flanks.
+
+    Lands and flanks meet no common vertex, so one vector serves all faces: u_r = -1 and
+    u_z = -sign(z) (the flanks are at z = +-half height).
+    """
+    return section.fe.interpolate(lambda r, z: -np.ones_like(r), lambda r, z: -np.sign(z))
+
+
+def section_model(case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, use_cache: bool = True) -> SectionModel:
+    """The SectionModel of a case's ring, computed once per design and cached on disk.
+
+    The cache key holds the ring's fields, the bore, the flank overlap, the film node positions,
+    the mesh size, the web's hoop factor and the solver version (hifi_solver/_cache.py).
+    """
+    from hifi_solver import _cache
+
+    profile = ring_profile(case)
+    faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
+    key = _cache.cache_key(
+        "section",
+        [face.nodes for face in faces],
+        ring=dataclasses.asdict(case.ring),
+        bore=case.engine.bore,
+        flank_overlap_reduction=case.groove.flank_overlap_reduction,
+        mesh_size=mesh_size,
+        hoop_factor=WEB_HOOP_FACTOR,
+    )
+    if use_cache:
+        stored = _cache.load_arrays("section", key)
+        if stored is not None:
+            return SectionModel.from_arrays(stored)
+    model = model_from_section(build_section(case, mesh_size=mesh_size), mesh_size)
+    if use_cache:
+        _cache.store_arrays("section", key, model.to_arrays())
+    return model
