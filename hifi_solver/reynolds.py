@@ -286,6 +286,7 @@ class FilmSystem:
     d_pressure: tuple[NDArray, NDArray, NDArray]
     d_fill: tuple[NDArray, NDArray, NDArray]
     d_gap: tuple[NDArray, NDArray, NDArray]
+    d_speed: NDArray
     flux: NDArray
     stored: NDArray
     complementarity: NDArray | None = None
@@ -356,10 +357,12 @@ def assemble(
         for band, fill_band, offset in zip(d_pressure_only, d_fill, (0, 1, 2), strict=True)
     )
 
+    dq_dspeed = 0.5 * face_b * upwind_fill  # the upwind choice is fixed by the sign of the speed
+    d_speed = dq_dspeed[1:] - dq_dspeed[:-1]
     if not model.complementarity:
-        return FilmSystem(residual, d_pressure, d_fill, d_gap, flux, stored)
+        return FilmSystem(residual, d_pressure, d_fill, d_gap, d_speed, flux, stored)
     phi, dphi_dp, dphi_dfill = model.fischer_burmeister(pressure[interior], fill[interior])
-    return FilmSystem(residual, d_pressure, d_fill, d_gap, flux, stored, phi, (dphi_dp, dphi_dfill))
+    return FilmSystem(residual, d_pressure, d_fill, d_gap, d_speed, flux, stored, phi, (dphi_dp, dphi_dfill))
 
 
 def _interior_rows(dq_left: NDArray, dq_right: NDArray, storage: NDArray) -> tuple[NDArray, NDArray, NDArray]:

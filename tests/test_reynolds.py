@@ -269,6 +269,15 @@ def test_jacobian_blocks_match_finite_differences(model, speed, gap):
     assert_block(tridiagonal_matrix(base.d_gap, columns="all").toarray(), central(by_gap, x.size, dh),
                  "d residual / d gap")  # fmt: skip
 
+    step = 1e-6 * abs(speed)
+    numeric_speed = (
+        assemble(grid, pressure, h, speed=speed + step, viscosity=viscosity, gap=gap, model=model, fill=fill,
+                 rate=250.0, history=history).residual
+        - assemble(grid, pressure, h, speed=speed - step, viscosity=viscosity, gap=gap, model=model, fill=fill,
+                   rate=250.0, history=history).residual
+    ) / (2 * step)  # fmt: skip
+    assert_block(base.d_speed, numeric_speed, "d residual / d speed")
+
     if model.complementarity:
         df = np.full(interior.size, 1e-6)
 
