@@ -66,3 +66,65 @@ def double_parabolic_slider(nodes_per_pad: int) -> tuple[NDArray, NDArray]:
     x = np.concatenate([x_pad, 1e-3 + x_pad[1:]])
     h = np.concatenate([3.0e-6 + 5.0e-6 * xi**2, (3.2e-6 + 4.8e-6 * xi**2)[1:]])
     return x, h
+
+
+# -- ring cross section (hifi_solver.section) ---------------------------------------------------
+
+
+def lame_cylinder_radial_displacement(
+    r: ArrayLike,
+    *,
+    inner_radius: float,
+    outer_radius: float,
+    pressure: float,
+    elastic_modulus: float,
+    poisson_ratio: float,
+) -> NDArray:
+    """Radial displacement [m] of a thick-walled cylinder under internal pressure, plane strain (Lamé).
+
+    Cylinder a <= r <= b, pressure p on r = a, r = b free, axial displacement zero everywhere:
+    u_r = (1 + nu) p a^2 / (E (b^2 - a^2)) ((1 - 2 nu) r + b^2 / r); u_z = 0.
+    """
+    r = np.asarray(r, dtype=float)
+    a, b, nu = inner_radius, outer_radius, poisson_ratio
+    return (1 + nu) * pressure * a**2 / (elastic_modulus * (b**2 - a**2)) * ((1 - 2 * nu) * r + b**2 / r)
+
+
+def thin_ring_twist_stiffness(*, elastic_modulus: float, second_moment: float, centroid_radius: float) -> float:
+    """Twist stiffness [N m/m per rad] of a thin closed ring, per unit centroid circumference: E I / R_c^2.
+
+    A rotation phi of the cross section about its centroid strains the hoop by -phi (z - z_c) / r;
+    with the section free in its plane only the hoop stress E eps works, so the energy per unit
+    centroid circumference is E I phi^2 / (2 R_c^2) for a section thin against R_c, with
+    I = int (z - z_c)^2 dA (b h^3 / 12 for a solid b x h rectangle, b radial, h axial).
+    """
+    return elastic_modulus * second_moment / centroid_radius**2
+
+
+def thin_ring_radial_stiffness(*, elastic_modulus: float, area: float, radius: float) -> float:
+    """Radial stiffness [N/m per m] of a thin closed ring, per unit circumference: E A / R^2.
+
+    A uniform radial displacement u strains the hoop by u / R; the hoop force E A u / R balances a
+    radial line load E A u / R^2 per unit circumference.
+    """
+    return elastic_modulus * area / radius**2
+
+
+def timoshenko_cantilever_deflection(
+    *,
+    load: float,
+    length: float,
+    thickness: float,
+    elastic_modulus: float,
+    poisson_ratio: float,
+    shear_factor: float = 5 / 6,
+) -> float:
+    """Tip deflection [m] of a clamped strip of unit width under a tip line load [N/m], Timoshenko.
+
+    delta = P L^3 / (3 E' I) + P L / (k G t) with I = t^3 / 12, the plate modulus E' = E / (1 - nu^2)
+    (a wide strip bends in plane strain), G = E / (2 (1 + nu)) and the shear factor k.
+    """
+    plate = elastic_modulus / (1 - poisson_ratio**2)
+    shear = elastic_modulus / (2 * (1 + poisson_ratio))
+    bending = load * length**3 / (3 * plate * thickness**3 / 12)
+    return bending + load * length / (shear_factor * shear * thickness)

@@ -231,7 +231,8 @@ class SectionFE:
     """
 
     fe: Any
-    profile: RingProfile
+    profile: RingProfile | None
+    face_radius: float
     centroid: tuple[float, float]
     rigid_rows: np.ndarray
     rigid_masses: np.ndarray
@@ -317,11 +318,16 @@ def build_section(
         material[profile.in_web(*centroids)] = 1
     fe = axi.build_fe(nodes, triangles, materials, material)
     faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
-    return assemble_section(fe, profile, faces)
+    return assemble_section(fe, faces, face_radius=profile.face_radius, profile=profile)
 
 
-def assemble_section(fe: Any, profile: Any, faces: tuple[InterfaceFace, ...]) -> SectionFE:
-    """Centroid, rigid-mode functionals and face traces of an assembled FE model."""
+def assemble_section(
+    fe: Any, faces: tuple[InterfaceFace, ...] = (), *, face_radius: float, profile: RingProfile | None = None
+) -> SectionFE:
+    """Centroid, rigid-mode functionals and face traces of an assembled FE model (any profile).
+
+    ``face_radius`` [m]: the radius at which per-length quantities are taken (bore/2 for a ring).
+    """
     mass = fe.integrate(lambda r, z: np.ones_like(r))
     rc = fe.integrate(lambda r, z: r) / mass
     zc = fe.integrate(lambda r, z: z) / mass
@@ -333,7 +339,9 @@ def assemble_section(fe: Any, profile: Any, faces: tuple[InterfaceFace, ...]) ->
     rows = np.array([fe.load(fr, fz) for fr, fz in modes])
     masses = np.array([rows[k] @ fe.interpolate(*modes[k]) for k in range(3)])
     trace, moments = _face_trace(fe, faces, (rc, zc)) if faces else (None, np.zeros(0))
-    return SectionFE(fe, profile, (rc, zc), rows, masses, faces, trace, moments, _Constrained(fe.stiffness, rows))
+    return SectionFE(
+        fe, profile, face_radius, (rc, zc), rows, masses, faces, trace, moments, _Constrained(fe.stiffness, rows)
+    )
 
 
 def _face_trace(fe: Any, faces: tuple[InterfaceFace, ...], centroid: tuple[float, float]) -> tuple[Any, np.ndarray]:
@@ -416,7 +424,7 @@ def rigid_mode_stiffness(section: SectionFE, mode: int) -> float:
     _, lam_mode = section.constrained.solve(zero, np.eye(3)[mode])
     _, lam_other = section.constrained.solve(zero, np.eye(3)[other])
     lam = lam_mode - lam_mode[other] / lam_other[other] * lam_other
-    return float(-lam[mode] * section.rigid_masses[mode] ** 2 / section.profile.face_radius)
+    return float(-lam[mode] * section.rigid_masses[mode] ** 2 / section.face_radius)
 
 
 # -- the model the cycle solver uses ---------------------------------------------------------
@@ -488,8 +496,8 @@ class SectionModel:
 
 def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
     """Compute a SectionModel from an assembled section (the work behind :func:`section_model`)."""
-    fe, profile = section.fe, section.profile
-    rb = profile.face_radius
+    fe = section.fe
+    rb = section.face_radius
     trace = section.face_trace
     hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()
     # A unit load [N/m] at node j is the pressure phi_j / w_j with w_j = int phi_j r ds / rb.
