@@ -1,0 +1,224 @@
+"""Rough-surface contact: elastic-perfectly-plastic FFT half-space contact against a flat (DESIGN.md 3.6).
+
+The rough surface (heights [m], indexed [i_x, i_y], mean plane at zero) is pressed against a
+flat at mean separation d: the undeformed gap is ``d - heights``. Both bodies' elasticity is
+lumped into the composite modulus E* = 1 / ((1 - nu1^2) / E1 + (1 - nu2^2) / E2) on the rough
+side, the flat rigid; the local pressure is capped at the hardness H (a perfectly plastic
+pixel), and where the cap is reached the rough surface is flattened (the penetration of the
+rigid-plastic model), so the deformed gap is max(d - heights + u, 0) with u the elastic
+deflection. ContactMechanics' constrained conjugate gradient (Polonsky & Keer, with Almqvist's
+plastic extension) solves each separation.
+
+On the periodic patch the elastic deflection has zero mean: a uniform deflection is a
+macro-scale displacement (the liner bulk, the ring section), not part of the roughness cell.
+So d is the separation of the flat from the rough surface's mean plane, and without plastic
+flow the mean gap (fluid volume per area, zeros in contact included) is exactly d; plastic
+flattening raises it above d. Each separation is a first loading of the virgin surface, so a
+table entry does not depend on which other separations are in the table.
+
+The groove flank contact uses the liner surface turned upside down (DESIGN.md 3.5):
+:func:`upside_down` gives its heights; its honing valleys become the first asperities, softer
+contact than the liner's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hifi_solver.topography import validate_heights
+
+__all__ = ["ContactCurve", "ContactSolution", "composite_modulus", "contact_curve", "solve_contact", "upside_down"]
+
+# Convergence of the constrained conjugate gradient, separate from any discretisation error:
+# the penetration tolerance is this share of the peak-to-valley height, the pressure tolerance
+# this share of E* (about 80 kPa at the defaults, far below the GPa pixel pressures in contact).
+PENETRATION_TOLERANCE = 1e-5
+PRESSURE_TOLERANCE = 1e-6
+
+
+def composite_modulus(e1: float, nu1: float, e2: float, nu2: float) -> float:
+    """E* [Pa] = 1 / ((1 - nu1^2) / E1 + (1 - nu2^2) / E2) of two bodies in contact."""
+    for name, value in (("e1", e1), ("e2", e2)):
+        if not value > 0:
+            raise ValueError(f"{name} = {value!r} is not allowed: Young's modulus must be > 0 [Pa]")
+    for name, value in (("nu1", nu1), ("nu2", nu2)):
+        if not 0 <= value < 0.5:
+            raise ValueError(f"{name} = {value!r} is not allowed: Poisson ratio in [0, 0.5)")
+    return 1.0 / ((1 - nu1**2) / e1 + (1 - nu2**2) / e2)
+
+
+def upside_down(heights: ArrayLike) -> NDArray:
+    """The surface turned over (heights negated), mean plane kept at zero: the groove flank's counterface."""
+    flipped = -np.asarray(heights, dtype=float)
+    return flipped - flipped.mean()
+
+
+@dataclass(frozen=True)
+class ContactSolution:
+    """One contact state: ``pressure`` [Pa] and deformed ``gap`` [m] (>= 0) fields, shape of the heights.
+
+    ``plastic`` marks the pixels at the hardness; ``iterations`` of the solver.
+    """
+
+    separation: float
+    pressure: NDArray
+    gap: NDArray
+    plastic: NDArray
+    iterations: int
+
+    @property
+    def mean_pressure(self) -> float:
+        """Mean contact pressure over the whole patch [Pa]."""
+        return float(self.pressure.mean())
+
+    @property
+    def area_fraction(self) -> float:
+        """Share of the patch in contact (pressure > 0) [-]."""
+        return float(np.mean(self.pressure > 0))
+
+
+def _check_material(e_star: float, hardness: float | None) -> None:
+    if not (isinstance(e_star, (int, float)) and np.isfinite(e_star) and e_star > 0):
+        raise ValueError(f"e_star = {e_star!r} is not allowed: the composite modulus must be > 0 [Pa]")
+    if hardness is not None and not (isinstance(hardness, (int, float)) and np.isfinite(hardness) and hardness > 0):
+        raise ValueError(f"hardness = {hardness!r} is not allowed: must be > 0 [Pa] (or None for elastic contact)")
+
+
+def _substrate(shape: tuple[int, int], pixel: tuple[float, float], e_star: float, boundary: str):
+    from ContactMechanics import FreeFFTElasticHalfSpace, PeriodicFFTElasticHalfSpace
+
+    sizes = (shape[0] * pixel[0], shape[1] * pixel[1])
+    if boundary == "periodic":
+        # stiffness_q0 = 0: the deflection has zero mean (module docstring).
+        return PeriodicFFTElasticHalfSpace(shape, e_star, physical_sizes=sizes, stiffness_q0=0.0)
+    if boundary == "free":
+        return FreeFFTElasticHalfSpace(shape, e_star, physical_sizes=sizes)
+    raise ValueError(f"boundary = {boundary!r} is not allowed: 'periodic' or 'free'")
+
+
+def solve_contact(
+    heights: ArrayLike,
+    pixel_size: float | tuple[float, float],
+    separation: float,
+    *,
+    e_star: float,
+    hardness: float | None,
+    boundary: str = "periodic",
+    initial_displacement: NDArray | None = None,
+    _substrate_cache: object | None = None,
+) -> tuple[ContactSolution, NDArray]:
+    """The contact of the rough ``heights`` [m] against a flat at ``separation`` [m].
+
+    ``boundary`` "periodic" (the patch repeats; zero-mean deflection) or "free" (a finite
+    patch on an infinite half space, zero-padded FFT: the heights are used as given, no mean
+    removed, and the deflection's mean is physical). Returns the solution and the solver's
+    displacement field (a warm start for a nearby separation). Raises RuntimeError if the
+    solver does not converge.
+    """
+    from ContactMechanics.Optimization import constrained_conjugate_gradients
+
+    h, pixel = validate_heights(heights, pixel_size)
+    _check_material(e_star, hardness)
+    substrate = _substrate_cache if _substrate_cache is not None else _substrate(h.shape, pixel, e_star, boundary)
+    area = pixel[0] * pixel[1]
+    relief = float(h.max() - h.min())
+    result = constrained_conjugate_gradients(
+        substrate,
+        h,
+        hardness=None if hardness is None else hardness * area,
+        offset=-separation,
+        initial_displacements=initial_displacement,
+        pentol=PENETRATION_TOLERANCE * relief if relief > 0 else None,
+        forcetol=PRESSURE_TOLERANCE * e_star * area,
+        maxiter=20000,
+    )
+    if not result.success:
+        raise RuntimeError(
+            f"contact solver did not converge at separation {separation:g} m: {result.message} "
+            f"(max penetration {result.maxcv['max_pen']:.3g} m, pressure residual {result.maxcv['max_pres']:.3g} N)"
+        )
+    window = tuple(slice(0, n) for n in h.shape)  # the topography inside the free solver's padding
+    displacement = np.asarray(result.x)
+    pressure = np.asarray(result.jac)[window] / area
+    gap = displacement[window] - h + separation
+    plastic = np.zeros(h.shape, dtype=bool) if hardness is None else pressure >= hardness * (1 - 1e-12)
+    solution = ContactSolution(
+        separation=float(separation),
+        pressure=np.clip(pressure, 0.0, None),
+        gap=np.clip(gap, 0.0, None),
+        plastic=plastic,
+        iterations=int(result.nit),
+    )
+    return solution, displacement
+
+
+@dataclass(frozen=True)
+class ContactCurve:
+    """Contact versus mean separation (DESIGN.md 3.6); arrays over the n separations.
+
+    ``separation`` [m] increasing; ``pressure`` mean contact pressure [Pa]; ``area_fraction``
+    [-]; ``plastic_fraction`` [-] share of the patch at the hardness; ``max_pressure`` [Pa]
+    largest pixel pressure; ``mean_gap`` [m] mean deformed gap (>= separation); ``gaps`` [m],
+    shape (n, n_x, n_y), the deformed gap fields that the flow factors are computed on;
+    ``pixel_size`` (dx, dy) [m].
+    """
+
+    separation: NDArray
+    pressure: NDArray
+    area_fraction: NDArray
+    plastic_fraction: NDArray
+    max_pressure: NDArray
+    mean_gap: NDArray
+    gaps: NDArray
+    pixel_size: tuple[float, float]
+
+
+def check_separations(separations: ArrayLike) -> NDArray:
+    """Separations [m] as a 1D float array, finite and strictly increasing; ValueError otherwise."""
+    d = np.asarray(separations, dtype=float)
+    if d.ndim != 1 or d.size < 1 or not np.all(np.isfinite(d)):
+        raise ValueError(f"separations = {separations!r} is not allowed: a 1D array of finite lengths [m]")
+    if np.any(np.diff(d) <= 0):
+        raise ValueError(f"separations = {d.tolist()!r} is not allowed: they must be strictly increasing")
+    return d
+
+
+def contact_curve(
+    heights: ArrayLike,
+    pixel_size: float | tuple[float, float],
+    separations: ArrayLike,
+    *,
+    e_star: float,
+    hardness: float | None,
+) -> ContactCurve:
+    """Mean contact pressure, contact area and deformed gaps of a periodic rough surface versus separation.
+
+    ``heights`` [m] (n_x, n_y), periodic, mean removed here; ``separations`` [m] strictly
+    increasing (between the flat and the mean plane); ``e_star`` composite modulus [Pa];
+    ``hardness`` [Pa] the pressure cap (None: purely elastic). Separations are solved from the
+    largest down, each warm-started from the previous one (the answer does not depend on it).
+    Above the highest asperity the pressure is exactly zero and the gap is ``d - heights``.
+    """
+    h, pixel = validate_heights(heights, pixel_size)
+    h = h - h.mean()
+    d = check_separations(separations)
+    _check_material(e_star, hardness)
+    substrate = _substrate(h.shape, pixel, e_star, "periodic")
+    n = d.size
+    pressure, area, plastic, peak, mean_gap = (np.zeros(n) for _ in range(5))
+    gaps = np.empty((n, *h.shape))
+    warm: NDArray | None = None
+    for k in range(n - 1, -1, -1):
+        solution, warm = solve_contact(
+            h, pixel, d[k], e_star=e_star, hardness=hardness, initial_displacement=warm, _substrate_cache=substrate
+        )
+        pressure[k] = solution.mean_pressure
+        area[k] = solution.area_fraction
+        plastic[k] = float(np.mean(solution.plastic))
+        peak[k] = float(solution.pressure.max())
+        gaps[k] = solution.gap
+        mean_gap[k] = float(solution.gap.mean())
+    return ContactCurve(d, pressure, area, plastic, peak, mean_gap, gaps, pixel)

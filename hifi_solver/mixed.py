@@ -1,0 +1,454 @@
+"""The mixed-lubrication inputs of the film model: smooth interpolation of the rough-surface tables.
+
+:func:`mixed_lubrication` gives the liner/land interface of a case, :func:`groove_contact` the
+groove flank contact (DESIGN.md 3.5, 3.6). Both are built once per surface from the contact
+curve and the flow factors (:mod:`hifi_solver.contact`, :mod:`hifi_solver.flow_factors`) at the
+table separations and cached on disk (:mod:`hifi_solver._cache`), keyed by the hash of the
+heights and of every parameter; the heights themselves are cached too, keyed by what determines
+them (the synthetic generator's inputs, or a file's bytes), so a cached case loads without
+regenerating or re-reading its surface.
+
+Every function of the local mean separation h [m] (node arrays of any shape, h > 0) returns its
+value and its derivative d/dh, and is C1 in h:
+- inside the table, a monotone cubic (PCHIP) through the logarithm of the tabled values, so
+  that the contact pressure P_c stays decreasing and a11, h_T increasing, as the data are;
+- below the smallest separation (contact dominated), the logarithm continues linearly with its
+  end slope: exponential growth of P_c, exponential decay of a11, all values stay positive;
+- above the largest separation, P_c decays exponentially with the end slope (it is exactly zero
+  above the highest asperity; the exponential tail is below 1e-10 of the tabled range within
+  a few table steps), and each flow factor tends to its smooth limit S(h) (h^3, h, h, h/2, 1/h)
+  as S(h) (1 + c2 x^2 + c3 x^3), x = h_last / h, the two leading terms of its expansion in the
+  roughness over the separation, with c2, c3 set by the value and slope at the last entry.
+a11 is floored at 1e-6 h^3 in the table, so a closed gap never makes the Jacobian singular.
+
+The Couette coefficient returned to the film model is b = 2 h_T - b12 (the rough liner is the
+moving surface; DESIGN.md 3.4, 3.6), interpolated from its own tabled values.
+
+Homogenisation assumes the roughness wavelength is small against the land width: honing
+valleys ~0.1 mm apart on a 0.1 mm land are at that limit.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from hifi_solver._cache import cache_key, load_arrays, store_arrays
+from hifi_solver.contact import check_separations, composite_modulus, contact_curve, upside_down
+from hifi_solver.flow_factors import MIN_FILM, compute_flow_factors
+from hifi_solver.topography import validate_heights
+
+__all__ = [
+    "A11_FLOOR",
+    "ContactInterpolation",
+    "MixedLubrication",
+    "SurfaceTables",
+    "case_surface",
+    "groove_contact",
+    "mixed_lubrication",
+    "surface_tables",
+    "table_separations",
+]
+
+# a11 >= A11_FLOOR h^3 in the table (DESIGN.md 3.6): a closed gap keeps a tiny conductance.
+A11_FLOOR = 1e-6
+
+# The table spans from the height with 30 % rigid bearing area (heavy, mostly plastic-free
+# contact) to this many Sq above the highest asperity (well into the smooth-limit expansion).
+_TOP_MARGIN_SQ = 3.0
+_BEARING_AREA_AT_SMALLEST = 0.30
+
+_TABLE_VERSION = "1"  # bump when the table contents change for the same inputs
+
+
+# -- the tables -----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SurfaceTables:
+    """Contact and flow tables of one surface over ``separation`` [m] (n,), increasing.
+
+    ``pressure`` mean contact pressure [Pa], ``area_fraction`` and ``plastic_fraction`` [-],
+    ``a11``, ``a22`` [m^3], ``b12``, ``mean_gap``, ``shear_p`` [m], ``shear_c`` [1/m].
+    """
+
+    separation: NDArray
+    pressure: NDArray
+    area_fraction: NDArray
+    plastic_fraction: NDArray
+    a11: NDArray
+    a22: NDArray
+    b12: NDArray
+    mean_gap: NDArray
+    shear_p: NDArray
+    shear_c: NDArray
+
+    def as_arrays(self) -> dict[str, NDArray]:
+        return {name: np.asarray(getattr(self, name)) for name in self.__dataclass_fields__}
+
+
+def table_separations(heights: ArrayLike, count: int) -> NDArray:
+    """``count`` geometrically spaced separations [m] for the tables of a surface (heights [m], mean zero).
+
+    From the height with 30 % rigid bearing area (at least 0.1 Sq above the mean plane) to the
+    highest asperity plus 3 Sq; geometric spacing puts half the entries in the contact range.
+    """
+    h = np.asarray(heights, dtype=float)
+    h = h - h.mean()
+    if not (isinstance(count, (int, np.integer)) and count >= 4):
+        raise ValueError(f"count = {count!r} is not allowed: an integer >= 4")
+    sq = float(np.sqrt(np.mean(h**2)))
+    if sq == 0.0:
+        raise ValueError("heights are all equal: a smooth surface needs no tables (use surface.kind = 'smooth')")
+    low = max(float(np.quantile(h, 1 - _BEARING_AREA_AT_SMALLEST)), 0.1 * sq)
+    high = float(h.max()) + _TOP_MARGIN_SQ * sq
+    return np.geomspace(low, high, count)
+
+
+def surface_tables(
+    heights: ArrayLike,
+    pixel_size: float | tuple[float, float],
+    separations: ArrayLike,
+    *,
+    e_star: float,
+    hardness: float,
+    flow: bool = True,
+    use_cache: bool = True,
+) -> SurfaceTables:
+    """Contact curve and (if ``flow``) flow factors of a surface at ``separations`` [m], from the disk cache if there.
+
+    Without ``flow`` the flow-factor columns are NaN (the groove contact needs only P_c).
+    """
+    h, pixel = validate_heights(heights, pixel_size)
+    h = h - h.mean()
+    d = check_separations(separations)
+    if not (isinstance(hardness, (int, float)) and math.isfinite(hardness) and hardness > 0):
+        raise ValueError(f"hardness = {hardness!r} is not allowed: must be > 0 [Pa]")
+    key = cache_key(
+        "surface-tables",
+        [h, d],
+        pixel_size=pixel,
+        e_star=float(e_star),
+        hardness=float(hardness),
+        flow=flow,
+        min_film=MIN_FILM,
+        version=_TABLE_VERSION,
+    )
+    if use_cache and (stored := load_arrays("surface-tables", key)) is not None:
+        return SurfaceTables(**stored)
+    contact = contact_curve(h, pixel, d, e_star=e_star, hardness=hardness)
+    if flow:
+        factors = compute_flow_factors(h, pixel, d, contact=contact)
+        columns = {name: getattr(factors, name) for name in ("a11", "a22", "b12", "mean_gap", "shear_p", "shear_c")}
+    else:
+        columns = dict.fromkeys(("a11", "a22", "b12", "shear_p", "shear_c"), np.full(d.size, np.nan))
+        columns["mean_gap"] = contact.mean_gap
+    tables = SurfaceTables(
+        separation=d,
+        pressure=contact.pressure,
+        area_fraction=contact.area_fraction,
+        plastic_fraction=contact.plastic_fraction,
+        **columns,
+    )
+    if use_cache:
+        store_arrays("surface-tables", key, tables.as_arrays())
+    return tables
+
+
+# -- smooth interpolation -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class _Curve:
+    """A C1 function of h: exp of a piecewise cubic, optionally with a smooth-limit tail above the last knot.
+
+    Segment 0 is h <= knots[0], segment j the interval (knots[j-1], knots[j]], the last one
+    h > knots[-1]; ``coefficients[s]`` are (c0, c1, c2, c3) of log Q in t = h - ``origins[s]``.
+    With ``limit`` = (n, f, c2, c3) the last segment is instead f h^n (1 + c2 x^2 + c3 x^3), x = knots[-1] / h.
+    """
+
+    knots: NDArray
+    origins: NDArray
+    coefficients: NDArray
+    limit: tuple[float, float, float, float] | None = None
+
+    @classmethod
+    def build(cls, x: NDArray, values: NDArray, name: str, limit: tuple[float, float] | None = None) -> _Curve:
+        """From positive ``values`` at increasing ``x``; ``limit`` = (n, f) for a tail to f h^n."""
+        from scipy.interpolate import PchipInterpolator
+
+        if x.size < 2:
+            raise ValueError(f"{name}: at least two table entries are needed, got {x.size}")
+        if not np.all(values > 0) or not np.all(np.isfinite(values)):
+            raise ValueError(f"{name}: the tabled values must be finite and > 0, got {values.tolist()}")
+        log_q = np.log(values)
+        pchip = PchipInterpolator(x, log_q)
+        interior = pchip.c[::-1].T  # rows (c0, c1, c2, c3) in t = h - x[j]
+        step = x[-1] - x[-2]
+        end_value = log_q[-1]
+        end_slope = float(interior[-1, 1] + 2 * interior[-1, 2] * step + 3 * interior[-1, 3] * step**2)
+        start = [log_q[0], interior[0, 1], 0.0, 0.0]
+        end = [end_value, end_slope, 0.0, 0.0]
+        coefficients = np.vstack([start, interior, end])
+        origins = np.concatenate([[x[0]], x[:-1], [x[-1]]])
+        tail = None
+        if limit is not None:
+            power, factor = limit
+            length = float(x[-1])
+            ratio = values[-1] / (factor * length**power) - 1  # c2 + c3
+            log_slope = end_slope * length  # L Q'(L) / Q(L)
+            slope = log_slope * (1 + ratio)  # L Q'(L) / (f L^n)
+            c3 = power * (1 + ratio) - slope - 2 * ratio
+            c2 = ratio - c3
+            tail = (float(power), float(factor), float(c2), float(c3))
+        return cls(x.copy(), origins, coefficients, tail)
+
+    def __post_init__(self) -> None:
+        # Columns of the value and slope polynomials, so that a call gathers 1D arrays only (cheap).
+        c = self.coefficients
+        columns = (c[:, 0], c[:, 1], c[:, 2], c[:, 3], 2 * c[:, 2], 3 * c[:, 3])
+        object.__setattr__(self, "_columns", tuple(np.ascontiguousarray(col) for col in columns))
+
+    def __call__(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        h = np.asarray(h, dtype=float)
+        segment = np.searchsorted(self.knots, h)
+        t = h - self.origins.take(segment)
+        c0, c1, c2, c3, d2, d3 = (column.take(segment) for column in self._columns)
+        value = np.exp(c0 + t * (c1 + t * (c2 + t * c3)))
+        slope = value * (c1 + t * (d2 + t * d3))
+        if self.limit is not None:
+            beyond = h > self.knots[-1]
+            if beyond.any():
+                value[beyond], slope[beyond] = self.tail(h[beyond])
+        return value, slope
+
+    def tail(self, h: NDArray) -> tuple[NDArray, NDArray]:
+        """The smooth-limit tail f h^n (1 + c2 x^2 + c3 x^3) and its derivative, x = knots[-1] / h."""
+        power, factor, c2, c3 = self.limit
+        x = self.knots[-1] / h
+        base = factor * h**power
+        shape = 1 + x * x * (c2 + c3 * x)
+        return base * shape, base / h * (power * shape - x * x * (2 * c2 + 3 * c3 * x))
+
+    def tail_slope_factor(self, x: NDArray) -> NDArray:
+        """h Q'(h) / (f h^n) on the tail as a function of x = knots[-1] / h (its sign is the slope's)."""
+        power, _, c2, c3 = self.limit
+        return power * (1 + x * x * (c2 + c3 * x)) - x * x * (2 * c2 + 3 * c3 * x)
+
+
+def _check_monotone(name: str, values: NDArray, increasing: bool) -> None:
+    steps = np.diff(values)
+    bad = steps < 0 if increasing else steps > 0
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise ValueError(
+            f"{name} table is not {'increasing' if increasing else 'decreasing'} in separation: "
+            f"{values[k]:.6g} then {values[k + 1]:.6g} at entries {k}, {k + 1}"
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ContactInterpolation:
+    """Mean asperity contact pressure P_c(h) [Pa] and dP_c/dh [Pa/m]; zero everywhere for a smooth surface."""
+
+    curve: _Curve | None
+
+    @classmethod
+    def from_table(cls, separation: ArrayLike, pressure: ArrayLike) -> ContactInterpolation:
+        """From a contact curve; entries with zero pressure (above the highest asperity) are left out."""
+        d = check_separations(separation)
+        p = np.asarray(pressure, dtype=float)
+        _check_monotone("contact pressure", p, increasing=False)
+        touching = p > 0
+        return cls(_Curve.build(d[touching], p[touching], "contact pressure"))
+
+    def contact_pressure(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(P_c [Pa], dP_c/dh [Pa/m]) at mean separations h [m]; decreasing, positive, C1."""
+        if self.curve is None:
+            zero = np.zeros(np.shape(h))
+            return zero, zero.copy()
+        return self.curve(h)
+
+
+@dataclass(frozen=True, eq=False)
+class MixedLubrication:
+    """Contact pressure and homogenised film coefficients versus local mean separation (module docstring).
+
+    Build with :func:`mixed_lubrication` (a case), :meth:`from_tables` or :meth:`smooth`. Every
+    method takes h [m] (any shape, > 0) and returns (value, d value / dh).
+    """
+
+    contact: ContactInterpolation
+    curves: dict[str, _Curve] | None = field(default=None)
+
+    @classmethod
+    def smooth(cls) -> MixedLubrication:
+        """The smooth gap: a11 = h^3, b = b12 = h_T = h, s_p = h/2, s_c = 1/h, no contact."""
+        return cls(ContactInterpolation(None), None)
+
+    @classmethod
+    def from_tables(cls, tables: SurfaceTables) -> MixedLubrication:
+        """From the tables of a rough surface (module docstring for the extrapolation)."""
+        d = check_separations(tables.separation)
+        a11 = np.maximum(np.asarray(tables.a11, dtype=float), A11_FLOOR * d**3)
+        _check_monotone("a11", a11, increasing=True)
+        _check_monotone("mean gap", np.asarray(tables.mean_gap, dtype=float), increasing=True)
+        couette = 2 * np.asarray(tables.mean_gap) - np.asarray(tables.b12)
+        curves = {
+            "a11": _Curve.build(d, a11, "a11", (3, 1.0)),
+            "couette": _Curve.build(d, couette, "couette coefficient 2 h_T - b12", (1, 1.0)),
+            "mean_gap": _Curve.build(d, np.asarray(tables.mean_gap, dtype=float), "mean gap", (1, 1.0)),
+            "shear_p": _Curve.build(d, np.asarray(tables.shear_p, dtype=float), "shear_p", (1, 0.5)),
+            "shear_c": _Curve.build(d, np.asarray(tables.shear_c, dtype=float), "shear_c", (-1, 1.0)),
+        }
+        x = np.linspace(1e-3, 1.0, 1000)
+        for name in ("a11", "mean_gap"):
+            if np.any(curves[name].tail_slope_factor(x) < 0):
+                raise ValueError(
+                    f"{name}: the table's last entries do not lead monotonically to the smooth limit; "
+                    "extend the separations beyond the highest asperity"
+                )
+        return cls(ContactInterpolation.from_table(d, tables.pressure), curves)
+
+    @property
+    def is_smooth(self) -> bool:
+        return self.curves is None
+
+    def contact_pressure(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(P_c [Pa], dP_c/dh [Pa/m]): mean asperity contact pressure."""
+        return self.contact.contact_pressure(h)
+
+    def poiseuille(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(a11 [m^3], da11/dh [m^2]): the Poiseuille coefficient along the sliding direction."""
+        if self.curves is None:
+            h = np.asarray(h, dtype=float)
+            return h**3, 3 * h**2
+        return self.curves["a11"](h)
+
+    def couette(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(b [m], db/dh [-]): the moving-roughness Couette coefficient b = 2 h_T - b12."""
+        if self.curves is None:
+            h = np.asarray(h, dtype=float)
+            return h.copy(), np.ones_like(h)
+        return self.curves["couette"](h)
+
+    def mean_gap(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(h_T [m], dh_T/dh [-]): the mean fluid gap (film volume per area)."""
+        if self.curves is None:
+            h = np.asarray(h, dtype=float)
+            return h.copy(), np.ones_like(h)
+        return self.curves["mean_gap"](h)
+
+    def shear_poiseuille(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(s_p [m], ds_p/dh [-]): mean ring-face shear per unit pressure gradient."""
+        if self.curves is None:
+            h = np.asarray(h, dtype=float)
+            return h / 2, np.full_like(h, 0.5)
+        return self.curves["shear_p"](h)
+
+    def shear_couette(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """(s_c [1/m], ds_c/dh [1/m^2]): mean ring-face shear per unit eta U."""
+        if self.curves is None:
+            h = np.asarray(h, dtype=float)
+            return 1 / h, -1 / h**2
+        return self.curves["shear_c"](h)
+
+
+# -- from a case ----------------------------------------------------------------------------------------
+
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def case_surface(case: Any, *, use_cache: bool = True) -> tuple[NDArray, tuple[float, float]]:
+    """The liner heights [m] (periodic, mean zero, [i_x, i_y]) and pixel size [m] of a rough case surface.
+
+    Synthetic surfaces are generated from ``case.surface``; files are read with
+    :func:`hifi_solver.topography.read_height_map`. Both are cached, keyed by the generator's
+    inputs or the file's bytes. Raises ValueError for kind "smooth" (no heights).
+    """
+    from hifi_solver.topography import read_height_map, synthetic_liner
+
+    surface = case.surface
+    if surface.kind == "smooth":
+        raise ValueError("surface.kind = 'smooth' has no heights")
+    if surface.kind == "synthetic":
+        inputs: dict[str, Any] = {
+            name: getattr(surface, name) for name in ("seed", "patch_size", "pixels", "rpk", "rk", "rvk")
+        }
+        inputs["honing_angle_deg"] = surface.honing_angle_deg
+        key = cache_key("surface-heights", [], source="synthetic", **inputs)
+    else:
+        path = Path(surface.file)
+        if not path.is_file():
+            raise ValueError(f"surface.file = {surface.file!r} does not exist")
+        key = cache_key("surface-heights", [], source="file", digest=_file_digest(path))
+    if use_cache and (stored := load_arrays("surface-heights", key)) is not None:
+        return stored["heights"], (float(stored["pixel_size"][0]), float(stored["pixel_size"][1]))
+    if surface.kind == "synthetic":
+        made = synthetic_liner(**inputs)
+        heights, pixel = made.heights, made.pixel_size
+    else:
+        measured = read_height_map(surface.file)
+        heights, pixel = measured.heights, measured.pixel_size
+    if use_cache:
+        store_arrays("surface-heights", key, {"heights": heights, "pixel_size": np.array(pixel)})
+    return heights, pixel
+
+
+def _liner_e_star(case: Any) -> float:
+    return composite_modulus(
+        case.liner.elastic_modulus, case.liner.poisson_ratio, case.ring.elastic_modulus, case.ring.poisson_ratio
+    )
+
+
+def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
+    """The liner/land interface of a case: smooth for surface.kind = 'smooth', else from the cached tables.
+
+    Composite modulus of liner and ring, the liner's hardness, ``case.surface.separations``
+    table entries (:func:`table_separations`).
+    """
+    if case.surface.kind == "smooth":
+        return MixedLubrication.smooth()
+    heights, pixel = case_surface(case, use_cache=use_cache)
+    separations = table_separations(heights, case.surface.separations)
+    tables = surface_tables(
+        heights,
+        pixel,
+        separations,
+        e_star=_liner_e_star(case),
+        hardness=case.liner.hardness,
+        use_cache=use_cache,
+    )
+    return MixedLubrication.from_tables(tables)
+
+
+def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation:
+    """The groove flank contact P_c(h) of a case, from the liner surface turned upside down (DESIGN.md 3.5).
+
+    Modulus and hardness are the liner's unless ``case.groove`` sets others (the Poisson ratio
+    is the liner's), composed with the ring's; zero pressure for a smooth surface.
+    """
+    if case.surface.kind == "smooth":
+        return ContactInterpolation(None)
+    heights, pixel = case_surface(case, use_cache=use_cache)
+    flipped = upside_down(heights)
+    modulus = case.groove.elastic_modulus if case.groove.elastic_modulus is not None else case.liner.elastic_modulus
+    hardness = case.groove.hardness if case.groove.hardness is not None else case.liner.hardness
+    e_star = composite_modulus(modulus, case.liner.poisson_ratio, case.ring.elastic_modulus, case.ring.poisson_ratio)
+    separations = table_separations(flipped, case.surface.separations)
+    tables = surface_tables(
+        flipped, pixel, separations, e_star=e_star, hardness=hardness, flow=False, use_cache=use_cache
+    )
+    return ContactInterpolation.from_table(tables.separation, tables.pressure)
