@@ -128,3 +128,62 @@ def timoshenko_cantilever_deflection(
     shear = elastic_modulus / (2 * (1 + poisson_ratio))
     bending = load * length**3 / (3 * plate * thickness**3 / 12)
     return bending + load * length / (shear_factor * shear * thickness)
+
+
+# -- rough surfaces (hifi_solver.contact, hifi_solver.flow_factors) -------------------------------------
+
+
+def sinusoid_gap_moments(mean_gap: float, amplitude: float) -> dict[int, float]:
+    """Averages <h^n> over a period of h = mean_gap + amplitude cos(theta), |amplitude| < mean_gap.
+
+    Keys n = 3, 1, -1, -2, -3: <h^3> = h0^3 (1 + 3 e^2 / 2), <h> = h0, <h^-1> = 1 / (h0 sqrt(1 - e^2)),
+    <h^-2> = 1 / (h0^2 (1 - e^2)^(3/2)), <h^-3> = (1 + e^2 / 2) / (h0^3 (1 - e^2)^(5/2)), e = amplitude / h0.
+    """
+    e = amplitude / mean_gap
+    if not abs(e) < 1:
+        raise ValueError(f"amplitude = {amplitude!r} is not allowed: |amplitude| < mean_gap = {mean_gap!r}")
+    root = math.sqrt(1 - e * e)
+    return {
+        3: mean_gap**3 * (1 + 1.5 * e * e),
+        1: mean_gap,
+        -1: 1 / (mean_gap * root),
+        -2: 1 / (mean_gap**2 * root**3),
+        -3: (1 + e * e / 2) / (mean_gap**3 * root**5),
+    }
+
+
+def ridge_flow_factors(moments: dict[int, float], normal_x: float) -> dict[str, float]:
+    """Homogenised coefficients of a gap varying along one direction only (straight ridges), DESIGN.md 3.6.
+
+    ``moments`` the averages <h^n> (as :func:`sinusoid_gap_moments`), ``normal_x`` the x component
+    n_x of the unit normal to the ridges (1: transverse ridges, 0: longitudinal). With the
+    corrector depending on the normal coordinate only:
+    a11 = (1 - n_x^2) <h^3> + n_x^2 / <h^-3>, a22 = n_x^2 <h^3> + (1 - n_x^2) / <h^-3>,
+    b12 = (1 - n_x^2) <h> + n_x^2 <h^-2> / <h^-3>, s_p = b12 / 2,
+    s_c = (1 + 3 n_x^2) <h^-1> - 3 n_x^2 <h^-2>^2 / <h^-3>, h_T = <h>.
+    """
+    across = normal_x**2
+    transverse_b = moments[-2] / moments[-3]
+    b12 = (1 - across) * moments[1] + across * transverse_b
+    return {
+        "a11": (1 - across) * moments[3] + across / moments[-3],
+        "a22": across * moments[3] + (1 - across) / moments[-3],
+        "b12": b12,
+        "mean_gap": moments[1],
+        "shear_p": b12 / 2,
+        "shear_c": (1 + 3 * across) * moments[-1] - 3 * across * moments[-2] ** 2 / moments[-3],
+    }
+
+
+def hertz_sphere(*, load: float, radius: float, e_star: float) -> dict[str, float]:
+    """Elastic sphere on a flat (Hertz): contact radius a [m], peak pressure p0 [Pa], approach delta [m].
+
+    a = (3 W R / (4 E*))^(1/3), p0 = 3 W / (2 pi a^2), delta = a^2 / R for a load W [N].
+    """
+    a = (3 * load * radius / (4 * e_star)) ** (1 / 3)
+    return {"contact_radius": a, "peak_pressure": 3 * load / (2 * math.pi * a * a), "approach": a * a / radius}
+
+
+def hertz_load(*, approach: float, radius: float, e_star: float) -> float:
+    """Hertz load W [N] of a sphere pressed ``approach`` [m] into a flat: W = 4/3 E* sqrt(R) delta^(3/2)."""
+    return 4 / 3 * e_star * math.sqrt(radius) * approach**1.5
