@@ -36,6 +36,7 @@ __all__ = [
     "build_fe",
     "isotropic",
     "mesh_profile",
+    "refine_mesh",
     "slotted_web",
     "strains",
 ]
@@ -238,6 +239,12 @@ def mesh_profile(
     renumber = np.full(len(nodes), -1)
     renumber[used] = np.arange(len(used))
     return nodes[used].T.copy(), renumber[triangles].T.copy()
+
+
+def refine_mesh(nodes: np.ndarray, triangles: np.ndarray, times: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split every triangle into four, ``times`` times: nested meshes of one discrete geometry."""
+    mesh = skfem.MeshTri(nodes, triangles).refined(times)
+    return mesh.p, mesh.t
 
 
 # -- materials -----------------------------------------------------------------------------

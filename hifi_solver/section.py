@@ -274,18 +274,23 @@ class _Constrained:
         """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""
         f = loads.reshape(self.n, -1)
         g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
-        solution = self.lu.solve(np.vstack((f, self.scale * g)))
+        rhs = np.vstack((f, self.scale * g))
+        # One column at a time: SuperLU's many-column solve calls multithreaded BLAS, which on a
+        # busy machine (other solver processes) runs 30x slower than these single-column sweeps.
+        solution = np.column_stack([self.lu.solve(rhs[:, j]) for j in range(rhs.shape[1])])
         u, lam = solution[: self.n], solution[self.n :] * self.scale
         return u.reshape(loads.shape), lam.reshape((self.k, *loads.shape[1:]))
 
 
 def build_section(
-    case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, hoop_factor: float = WEB_HOOP_FACTOR
+    case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, hoop_factor: float = WEB_HOOP_FACTOR, refinements: int = 0
 ) -> SectionFE:
     """Mesh and assemble the cross section of a case's ring (see the module docstring).
 
     ``mesh_size`` [m]: the largest element edge; at least two elements must fit across the
     smallest feature. ``hoop_factor`` [-]: the slotted web's hoop modulus over s * E.
+    ``refinements``: uniform refinements of that mesh, each halving every element, for
+    convergence studies on one fixed discrete geometry (the seat keeps the first mesh's chords).
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
     """
     profile = ring_profile(case)
@@ -298,6 +303,8 @@ def build_section(
     # features (the gap between the lands, the web behind the seat) keep two elements across.
     _, elsewhere = profile.smallest_feature(near_lands=False)
     levels = max(0, min(MAX_COARSENING, math.floor(math.log2(elsewhere / 2 / mesh_size))))
+    if not (isinstance(refinements, int) and 0 <= refinements <= 4):
+        raise ValueError(f"refinements = {refinements!r} is not allowed: expected an integer in [0, 4]")
     if not 0 < hoop_factor <= 1:
         raise ValueError(f"hoop_factor = {hoop_factor!r} is not allowed: expected in (0, 1]")
     from hifi_solver import _axisymmetric as axi
@@ -306,6 +313,8 @@ def build_section(
     nodes, triangles = axi.mesh_profile(
         profile.boundary(), profile.interfaces(), mesh_size, refine=profile.land_boxes(), levels=levels
     )
+    if refinements:
+        nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
     steel = axi.isotropic(ring.elastic_modulus, ring.poisson_ratio, ring.density)
     materials = [steel]
     centroids = nodes[:, triangles].mean(axis=1)

@@ -1,0 +1,398 @@
+"""The ring cross section: exactness, analytic references, convergence and the SectionModel contract."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import skfem
+from skfem import condense, solve
+
+from hifi_solver import _axisymmetric as axi
+from hifi_solver import default_case, reference
+from hifi_solver import section as sec
+
+E, NU, RHO = 200e9, 0.3, 7850.0
+STEEL = axi.isotropic(E, NU, RHO)
+
+# The energy error of the P2 elements is limited by the 270 deg re-entrant corners (land feet,
+# groove bottom): Williams' exponent lambda = 0.5445 gives h^(2 lambda) asymptotically; a smooth
+# solution would converge as h^(2 p) = h^4. A fitted order must lie in between.
+CORNER_ORDER = 2 * 0.5445
+SMOOTH_ORDER = 4.0
+
+
+def rectangle(r0: float, r1: float, z0: float, z1: float) -> list:
+    return [
+        axi.Line((r0, z0), (r1, z0)),
+        axi.Line((r1, z0), (r1, z1)),
+        axi.Line((r1, z1), (r0, z1)),
+        axi.Line((r0, z1), (r0, z0)),
+    ]
+
+
+def solid(r0: float, r1: float, z0: float, z1: float, size: float) -> axi.ElasticFE:
+    nodes, triangles = axi.mesh_profile(rectangle(r0, r1, z0, z1), [], size)
+    return axi.build_fe(nodes, triangles, [STEEL], np.zeros(triangles.shape[1], dtype=int))
+
+
+def facet_load(fe: axi.ElasticFE, facets: np.ndarray, traction) -> np.ndarray:
+    """Load vector [N per radian] of a traction (t_r, t_z) = traction(r, z, n_r, n_z) on facets."""
+
+    @skfem.LinearForm
+    def form(v, w):
+        tr, tz = traction(w.x[0], w.x[1], w.n[0], w.n[1])
+        return (tr * v[0] + tz * v[1]) * w.x[0]
+
+    return form.assemble(skfem.FacetBasis(fe.mesh, fe.basis.elem, facets=facets, intorder=6))
+
+
+@pytest.fixture(scope="module")
+def default_section() -> sec.SectionFE:
+    return sec.build_section(default_case())
+
+
+@pytest.fixture(scope="module")
+def default_model(default_section) -> sec.SectionModel:
+    return sec.model_from_section(default_section, sec.DEFAULT_MESH_SIZE)
+
+
+# -- exactness --------------------------------------------------------------------------------
+
+
+def test_linear_displacement_fields_are_reproduced_on_the_ring_mesh(report):
+    case = default_case().replace(**{"ring.web_solid_fraction": 1.0})  # one material: constant stress
+    fe = sec.build_section(case, mesh_size=50e-6).fe
+    a, c = 1.0e-3, -2.0e-3
+    d = np.array(STEEL.elasticity)
+    stress = d @ np.array([a, c, a, 0.0])  # [rr, zz, tt, rz]; rr = tt, so div sigma = 0
+    inner_radius = default_case().engine.bore / 2 - default_case().ring.radial_width
+    mesh = fe.mesh
+    fixed = mesh.facets_satisfying(lambda x: np.isclose(x[0], inner_radius, rtol=0, atol=1e-12))
+    loaded = np.setdiff1d(mesh.boundary_facets(), fixed)
+    load = facet_load(fe, loaded, lambda r, z, nr, nz: (stress[0] * nr, stress[1] * nz))
+    exact = fe.interpolate(lambda r, z: a * r, lambda r, z: c * z)
+    dofs = fe.basis.get_dofs(fixed).all()
+    u = solve(*condense(fe.stiffness, load, x=exact, D=dofs))
+    error = np.max(np.abs(u - exact)) / np.max(np.abs(exact))
+    report("linear field (u_r = a r, u_z = c z) max relative error", error)
+    # Round-off of a sparse direct solve at a condition number ~1e6 lands near 1e-13; 1e-10 is the issue's bar.
+    assert error < 1e-10
+
+
+def test_axial_translation_carries_no_energy(default_section, report):
+    fe = default_section.fe
+    translation = fe.interpolate(lambda r, z: np.zeros_like(r), lambda r, z: np.ones_like(r))
+    energy = translation @ fe.stiffness @ translation
+    scale = translation @ abs(fe.stiffness) @ translation  # the size of the terms that must cancel
+    report("axial translation energy / sum of |terms|", abs(energy) / scale)
+    # Exact cancellation up to round-off: ~1e-16 per term, accumulated over ~1e6 terms.
+    assert abs(energy) < 1e-12 * scale
+
+
+# -- analytic references ------------------------------------------------------------------
+
+
+def test_lame_cylinder_converges_at_element_degree_plus_one(report):
+    a, b, pressure = 0.010, 0.020, 1e8
+    height = (b - a) / 2
+    sizes, errors = [], []
+    for n in (4, 8, 16, 32):
+        size = (b - a) / n
+        fe = solid(a, b, 0.0, height, size)
+        mesh = fe.mesh
+        inner = mesh.facets_satisfying(lambda x: np.isclose(x[0], a))
+        load = facet_load(fe, inner, lambda r, z, nr, nz: (-pressure * nr, 0.0 * nz))
+        ends = mesh.facets_satisfying(lambda x: np.isclose(x[1], 0.0) | np.isclose(x[1], height))
+        u = solve(*condense(fe.stiffness, load, D=fe.basis.get_dofs(ends).all("u^2")))
+        fine = skfem.Basis(mesh, fe.basis.elem, intorder=8)
+        uh = np.asarray(fine.interpolate(u))
+        r, _ = fine.mapping.F(fine.X)
+        exact = reference.lame_cylinder_radial_displacement(
+            r, inner_radius=a, outer_radius=b, pressure=pressure, elastic_modulus=E, poisson_ratio=NU
+        )
+        error = np.sqrt(np.sum(((uh[0] - exact) ** 2 + uh[1] ** 2) * r * fine.dx) / np.sum(exact**2 * r * fine.dx))
+        sizes.append(size)
+        errors.append(error)
+    order = np.polyfit(np.log(sizes), np.log(errors), 1)[0]
+    report("Lamé cylinder L2 displacement error, finest", errors[-1])
+    report("Lamé cylinder fitted order (P2: expected 3)", order)
+    # Unstructured, non-nested meshes scatter the error by some 10 % per level: +-0.25 on the order.
+    assert abs(order - 3.0) < 0.25
+
+
+@pytest.mark.parametrize("face_radius", [0.0325, 0.065, 0.13])
+def test_solid_rectangle_twist_and_radial_stiffness_match_thin_ring_theory(face_radius, report):
+    width, height = 2.8e-3, 4.0e-3
+    fe = solid(face_radius - width, face_radius, -height / 2, height / 2, 0.2e-3)
+    section = sec.assemble_section(fe, face_radius=face_radius)
+    rc = section.centroid[0]
+    to_centroid = face_radius / rc  # per unit bore circumference -> per unit centroid circumference
+    twist = sec.rigid_mode_stiffness(section, 2) * to_centroid
+    radial = sec.rigid_mode_stiffness(section, 0) * to_centroid
+    twist_theory = reference.thin_ring_twist_stiffness(
+        elastic_modulus=E, second_moment=width * height**3 / 12, centroid_radius=rc
+    )
+    radial_theory = reference.thin_ring_radial_stiffness(elastic_modulus=E, area=width * height, radius=rc)
+    report(f"K_phi / (E I / R_c^2) - 1 at R = {face_radius} m", twist / twist_theory - 1)
+    report(f"k_radial / (E A / R^2) - 1 at R = {face_radius} m", radial / radial_theory - 1)
+    # Thin-ring theory drops terms of order (width / R_c)^2 ~ 1e-3 at the smallest radius; the issue's bar is 1 %.
+    assert abs(twist / twist_theory - 1) < 0.01
+    assert abs(radial / radial_theory - 1) < 0.01
+    # An imposed rigid rotation also stores in-plane strain energy: (1 - nu) / ((1 + nu) (1 - 2 nu)) more.
+    rigid = fe.interpolate(lambda r, z: -(z - section.centroid[1]), lambda r, z: r - rc)
+    imposed = rigid @ fe.stiffness @ rigid / rc
+    constrained = (1 - NU) / ((1 + NU) * (1 - 2 * NU))
+    report(f"imposed rotation / free twist stiffness at R = {face_radius} m", imposed / twist)
+    assert abs(imposed / twist / constrained - 1) < 0.01  # same thin-ring approximation as above
+
+
+def test_twist_stiffness_falls_as_the_centroid_radius_squared(report):
+    width, height = 2.8e-3, 4.0e-3
+    radii, stiffness = [], []
+    for face_radius in (0.0325, 0.065, 0.13, 0.26):
+        fe = solid(face_radius - width, face_radius, -height / 2, height / 2, 0.2e-3)
+        section = sec.assemble_section(fe, face_radius=face_radius)
+        radii.append(section.centroid[0])
+        stiffness.append(sec.rigid_mode_stiffness(section, 2) * face_radius / section.centroid[0])
+    slope = np.polyfit(np.log(radii), np.log(stiffness), 1)[0]
+    report("d log K_phi / d log R_c (expected -2)", slope)
+    # The thin-ring corrections of order (width / R_c)^2 < 1e-2 bend the line by less than 0.01.
+    assert abs(slope + 2) < 0.01
+
+
+def test_thin_radial_flange_matches_timoshenko_beam(report):
+    radius, length, thickness, load = 0.050, 1.0e-3, 0.1e-3, 100.0  # R / L = 50
+    fe = solid(radius, radius + length, -thickness / 2, thickness / 2, thickness / 4)
+    mesh = fe.mesh
+    tip = mesh.facets_satisfying(lambda x: np.isclose(x[0], radius + length))
+    root = mesh.facets_satisfying(lambda x: np.isclose(x[0], radius))
+    force = facet_load(fe, tip, lambda r, z, nr, nz: (0.0 * r, np.full_like(r, load / thickness)))
+    u = solve(*condense(fe.stiffness, force, D=fe.basis.get_dofs(root).all()))
+    tip_basis = skfem.FacetBasis(mesh, fe.basis.elem, facets=tip, intorder=4)
+    deflection = np.sum(np.asarray(tip_basis.interpolate(u))[1] * tip_basis.dx) / np.sum(tip_basis.dx)
+    theory = reference.timoshenko_cantilever_deflection(
+        load=load, length=length, thickness=thickness, elastic_modulus=E, poisson_ratio=NU
+    )
+    report("flange tip deflection / Timoshenko - 1 (R/L = 50, L/t = 10)", deflection / theory - 1)
+    # The annular plate differs from the strip by O(L / R) = 2 %, the clamp and the shear factor by ~1 %.
+    assert abs(deflection / theory - 1) < 0.05
+
+
+# -- convergence ----------------------------------------------------------------------------
+
+
+def _nested_study(levels: int, base_size: float, report, tag: str) -> None:
+    case = default_case().replace(**{"numerics.land_nodes": 11, "numerics.flank_nodes": 5})
+    sizes, values = [], []
+    for k in range(levels):
+        model = sec.model_from_section(sec.build_section(case, mesh_size=base_size, refinements=k), base_size / 2**k)
+        land = slice(0, 22)
+        values.append(
+            (
+                model.twist_stiffness,
+                np.trace(model.compliance[land, land]) / 22,
+                model.compliance[5, 16],  # upper land centre on lower land centre: the relative twist
+            )
+        )
+        sizes.append(base_size / 2**k)
+    values = np.array(values)
+    names = ("K_phi", "mean land compliance", "upper-lower land compliance")
+    for column, name in enumerate(names):
+        steps = np.abs(np.diff(values[:, column]))
+        # Successive differences of nested meshes fall like h^p, whatever the limit.
+        order = np.polyfit(np.log(sizes[:-1]), np.log(steps), 1)[0]
+        report(f"{name}: fitted order over {levels} nested meshes ({tag})", order)
+        report(f"{name}: last change relative to the value ({tag})", steps[-1] / abs(values[-1, column]))
+        # At least the corner-limited rate (0.1 below for the scatter of 2-3 ratios); an energy
+        # (K_phi, a diagonal compliance) cannot beat the smooth rate, a cross term may.
+        assert order > CORNER_ORDER - 0.1
+        if name != "upper-lower land compliance":
+            assert order < SMOOTH_ORDER
+
+
+def test_twist_stiffness_and_land_compliance_converge(report):
+    _nested_study(3, 113e-6, report, "default")
+
+
+@pytest.mark.slow
+def test_twist_stiffness_and_land_compliance_converge_four_levels(report):
+    _nested_study(4, 80e-6, report, "slow")
+
+
+# -- the SectionModel contract ------------------------------------------------------------------
+
+
+def test_compliance_is_symmetric_and_positive(default_model, report):
+    c = default_model.compliance
+    asymmetry = np.max(np.abs(c - c.T)) / np.max(np.abs(c))
+    eigenvalues = np.linalg.eigvalsh((c + c.T) / 2)
+    report("compliance asymmetry max|C - C^T| / max|C|", asymmetry)
+    report("compliance smallest eigenvalue / largest", eigenvalues[0] / eigenvalues[-1])
+    assert asymmetry < 1e-10  # reciprocity; round-off of one factorisation is ~1e-14
+    # Positive semi-definite (the work of any load is >= 0), to round-off of the largest eigenvalue.
+    assert eigenvalues[0] > -1e-12 * eigenvalues[-1]
+
+
+def test_twist_arm_is_the_opening_of_the_rigid_twist(default_section, default_model):
+    # The sign convention: phi > 0 opens the upper land's film by phi * zeta.
+    rc, zc = default_section.centroid
+    phi = 1e-3
+    twist = default_section.fe.interpolate(lambda r, z: -phi * (z - zc), lambda r, z: phi * (r - rc))
+    masses = default_model.node_weights * default_section.face_radius
+    opening = (default_section.face_trace.T @ twist) / masses
+    upper = default_model.block("upper_land")
+    assert np.all(opening[upper] > 0)
+    assert np.all(opening[default_model.block("lower_land")] < 0)
+    lower = default_model.block("lower_land")
+    lands = np.r_[upper.start + 1 : upper.stop - 1, lower.start + 1 : lower.stop - 1]  # not the half hats
+    # On a land (r constant) the hat-weighted mean of a linear field is its nodal value: round-off only.
+    np.testing.assert_allclose(opening[lands], phi * default_model.twist_arm[lands], rtol=1e-9)
+    flank = np.arange(default_model.block("upper_flank").start + 1, default_model.block("upper_flank").stop - 1)
+    spacing = default_model.flank_radius[1] - default_model.flank_radius[0]
+    # The r-weighting moves a flank hat's mean radius out by spacing^2 / (6 r): that much arm, times phi.
+    shift = phi * spacing**2 / (6 * default_model.flank_radius[0])
+    np.testing.assert_allclose(opening[flank], phi * default_model.twist_arm[flank], rtol=0, atol=1.01 * shift)
+    assert np.max(np.abs(opening[flank] - phi * default_model.twist_arm[flank])) > 0.5 * shift  # and it is there
+
+
+def test_compliance_keeps_the_net_radial_load_off_the_hoop(default_section, default_model, report):
+    lands = np.r_[default_model.block("upper_land"), default_model.block("lower_land")]
+    load = np.zeros(len(default_model.node_weights))
+    load[lands] = default_model.node_weights[lands] * 750.0 / (2 * 0.25e-3)  # R_t over both lands
+    mean_opening = np.mean((default_model.compliance @ load)[lands])
+    hoop = 750.0 / sec.rigid_mode_stiffness(default_section, 0)  # what a closed ring would add
+    report("local land opening under R_t / closed-ring hoop displacement", mean_opening / hoop)
+    # Without the radial constraint the mean opening would equal the hoop displacement (ratio 1).
+    assert abs(mean_opening) < 0.1 * hoop
+
+
+def test_web_hoop_factor_hardly_matters(report):
+    case = default_case()
+    stiff = sec.rigid_mode_stiffness(sec.build_section(case, mesh_size=80e-6, hoop_factor=1e-2), 2)
+    soft = sec.rigid_mode_stiffness(sec.build_section(case, mesh_size=80e-6, hoop_factor=1e-3), 2)
+    report("K_phi change, web hoop factor 1e-2 -> 1e-3", soft / stiff - 1)
+    # The web holds ~25 % of the section's I; a tenfold softer hoop in it moves K_phi by < 1 %
+    # (so the hoop factor's uncertainty is not a design-relevant one).
+    assert abs(soft / stiff - 1) < 0.01
+
+
+def seat_chords(section: sec.SectionFE) -> np.ndarray:
+    """The mesh's boundary vertices on the expander seat circle, (2, k) sorted by z."""
+    profile = section.profile
+    nodes = section.fe.mesh.p[:, section.fe.mesh.boundary_nodes()]
+    distance = np.hypot(nodes[0] - profile.inner_radius, nodes[1])
+    on = np.abs(distance - profile.seat_radius) < 1e-9 * profile.seat_radius
+    on &= nodes[0] > profile.inner_radius - 1e-12
+    seat = nodes[:, on]
+    return seat[:, np.argsort(seat[1])]
+
+
+def test_area_mass_and_centroid_of_the_default_ring(default_section, default_model, report):
+    ring = default_case().ring
+    a = ring.expander_seat_radius
+    gap = ring.land_spacing - (ring.land_width_upper + ring.land_width_lower) / 2
+    groove = ring.inter_land_depth * gap
+    steps = ring.land_height * (ring.height - ring.land_width_upper - ring.land_width_lower - gap)
+    area = ring.radial_width * ring.height - groove - steps - math.pi * a**2 / 2
+    seat = seat_chords(default_section)
+    angles = np.arctan2(seat[1], seat[0] - default_section.profile.inner_radius)
+    sag = np.sum(a**2 / 2 * (np.diff(angles) - np.sin(np.diff(angles))))  # chords cut into the seat
+    report("seat chord sag / area (geometry error of the default mesh)", sag / area)
+    report("area / (analytic + chord sag) - 1", default_model.area / (area + sag) - 1)
+    # Straight triangles integrate the area exactly: round-off only.
+    assert abs(default_model.area / (area + sag) - 1) < 1e-12
+    report("centroid above mid-height (symmetric default)", default_model.centroid_axial, "m")
+    report("centroid radius", default_model.centroid_radius, "m")
+    report("mass per length", default_model.mass_per_length, "kg/m")
+    report("polar inertia per length", default_model.polar_inertia_per_length, "kg m")
+    report("twist stiffness K_phi", default_model.twist_stiffness, "N m/m/rad")
+    assert abs(default_model.centroid_axial) < 1e-9 * ring.height  # the default ring is symmetric
+
+
+def test_web_density_is_scaled_by_the_solid_fraction():
+    case = default_case()
+    slotted = sec.build_section(case, mesh_size=80e-6)
+    full = sec.build_section(case.replace(**{"ring.web_solid_fraction": 1.0}), mesh_size=80e-6)
+    profile = slotted.profile
+    # int_web r dA between the meshed seat (its chords) and the groove bottom, from the lower
+    # land's top to the upper land's bottom (both on the seat in the default ring): per chord
+    # the integrand (R_w^2 - r(z)^2) / 2 is quadratic in z, so Simpson's rule is exact.
+    seat = seat_chords(slotted)
+    inside = (seat[1] >= profile.lower_land[1] - 1e-12) & (seat[1] <= profile.upper_land[0] + 1e-12)
+    r, z = seat[:, inside]
+    mid = (r[1:] + r[:-1]) / 2
+    f = (profile.groove_bottom_radius**2 - np.array([r[:-1], mid, r[1:]]) ** 2) / 2
+    web = np.sum(np.diff(z) / 6 * (f[0] + 4 * f[1] + f[2]))
+    expected = (1 - case.ring.web_solid_fraction) * RHO * web
+    difference = full.rigid_masses[0] - slotted.rigid_masses[0]
+    assert abs(difference / expected - 1) < 1e-10  # same mesh, exact integrals: round-off only
+
+
+def test_offset_lands_move_the_centroid(report):
+    case = default_case().replace(**{"ring.land_offset": 0.3e-3})
+    model = sec.model_from_section(sec.build_section(case, mesh_size=80e-6), 80e-6)
+    report("centroid above mid-height, lands offset 0.3 mm up", model.centroid_axial, "m")
+    # The groove and the light web move up with the lands: the centroid moves down, by about
+    # (groove area + web mass deficit) * offset / area ~ 0.08 mm.
+    assert -0.3e-3 < model.centroid_axial < 0
+    centre = case.ring.land_centre("upper")
+    half = case.ring.land_width_upper / 2
+    np.testing.assert_allclose(model.land_upper_z, np.linspace(centre - half, centre + half, 81), rtol=1e-12)
+
+
+def test_section_model_is_cached_by_design(tmp_path, monkeypatch):
+    monkeypatch.setenv("TLOCR_CACHE_DIR", str(tmp_path))
+    case = default_case().replace(**{"numerics.land_nodes": 11, "numerics.flank_nodes": 5})
+    first = sec.section_model(case, mesh_size=80e-6)
+    assert len(list(tmp_path.glob("section-*.npz"))) == 1
+    calls = []
+
+    def count_and_stop(*args, **kwargs):
+        calls.append(1)
+        raise RuntimeError("built")
+
+    monkeypatch.setattr(sec, "build_section", count_and_stop)
+    again = sec.section_model(case, mesh_size=80e-6)
+    assert not calls
+    np.testing.assert_array_equal(again.compliance, first.compliance)
+    assert again.twist_stiffness == first.twist_stiffness
+    with pytest.raises(RuntimeError, match="built"):  # a new design is a miss: it reaches the builder
+        sec.section_model(case.replace(**{"ring.land_width_upper": 0.2e-3}), mesh_size=80e-6)
+    assert calls == [1]
+
+
+@pytest.mark.parametrize(
+    ("changes", "named"),
+    [
+        ({"ring.land_spacing": 0.2e-3}, "ring.land_spacing"),  # lands overlap
+        ({"ring.land_spacing": 3.9e-3}, "ring.land_spacing"),  # outside the ring height
+        ({"ring.inter_land_depth": 2.8e-3}, "ring.inter_land_depth"),  # web of zero width
+        ({"ring.land_width_upper": -1e-4}, "ring.land_width_upper"),
+        ({"ring.radial_width": -2e-3}, "ring.radial_width"),
+        ({"ring.web_solid_fraction": 0.0}, "ring.web_solid_fraction"),
+        ({"ring.web_solid_fraction": 1.2}, "ring.web_solid_fraction"),
+    ],
+)
+def test_bad_ring_geometry_is_refused_with_the_field_named(changes, named):
+    with pytest.raises(ValueError, match=named):
+        sec.section_model(default_case().replace(**changes), use_cache=False)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "case_changes", "named"),
+    [
+        ({"mesh_size": 0.0}, {}, "mesh_size"),
+        ({"mesh_size": 0.2e-3}, {}, "mesh_size"),  # coarser than half a land
+        ({"mesh_size": 40e-6, "refinements": -1}, {}, "refinements"),
+        ({}, {"groove.flank_overlap_reduction": 0.1e-3}, "groove.flank_overlap_reduction"),
+    ],
+)
+def test_bad_section_input_is_refused_before_meshing(kwargs, case_changes, named, monkeypatch):
+    def no_meshing(*args, **kwargs):
+        raise AssertionError("meshed before checking the input")
+
+    monkeypatch.setattr(axi, "mesh_profile", no_meshing)
+    with pytest.raises(ValueError, match=named):
+        sec.build_section(default_case().replace(**case_changes), **kwargs)
