@@ -24,6 +24,7 @@ contact than the liner's.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -92,8 +93,10 @@ def _substrate(shape: tuple[int, int], pixel: tuple[float, float], e_star: float
 
     sizes = (shape[0] * pixel[0], shape[1] * pixel[1])
     if boundary == "periodic":
-        # stiffness_q0 = 0: the deflection has zero mean (module docstring).
-        return PeriodicFFTElasticHalfSpace(shape, e_star, physical_sizes=sizes, stiffness_q0=0.0)
+        # A finite stiffness of the mean mode (the library's default, the lowest wavevector's):
+        # the solver stalls on some loads with a zero one. solve_contact removes the mean
+        # deflection afterwards by adjusting the rigid offset (module docstring).
+        return PeriodicFFTElasticHalfSpace(shape, e_star, physical_sizes=sizes)
     if boundary == "free":
         return FreeFFTElasticHalfSpace(shape, e_star, physical_sizes=sizes)
     raise ValueError(f"boundary = {boundary!r} is not allowed: 'periodic' or 'free'")
@@ -125,25 +128,53 @@ def solve_contact(
     substrate = _substrate_cache if _substrate_cache is not None else _substrate(h.shape, pixel, e_star, boundary)
     area = pixel[0] * pixel[1]
     relief = float(h.max() - h.min())
-    result = constrained_conjugate_gradients(
-        substrate,
-        h,
-        hardness=None if hardness is None else hardness * area,
-        offset=-separation,
-        initial_displacements=initial_displacement,
-        pentol=PENETRATION_TOLERANCE * relief if relief > 0 else None,
-        forcetol=PRESSURE_TOLERANCE * e_star * area,
-        maxiter=20000,
-    )
-    if not result.success:
-        raise RuntimeError(
-            f"contact solver did not converge at separation {separation:g} m: {result.message} "
-            f"(max penetration {result.maxcv['max_pen']:.3g} m, pressure residual {result.maxcv['max_pres']:.3g} N)"
+    tolerance = PENETRATION_TOLERANCE * relief if relief > 0 else None
+
+    def solve(offset: float, start: NDArray | None) -> tuple[Any, float]:
+        result = constrained_conjugate_gradients(
+            substrate,
+            h,
+            hardness=None if hardness is None else hardness * area,
+            offset=offset,
+            initial_displacements=start,
+            pentol=tolerance,
+            forcetol=PRESSURE_TOLERANCE * e_star * area,
+            maxiter=5000,
         )
+        if not result.success:
+            raise RuntimeError(
+                f"contact solver did not converge at separation {separation:g} m: {result.message} (max "
+                f"penetration {result.maxcv['max_pen']:.3g} m, pressure residual {result.maxcv['max_pres']:.3g} N)"
+            )
+        window = tuple(slice(0, n) for n in h.shape)
+        # The separation this state has: the mean of the gap, penetrations (plastic) included.
+        return result, float(np.mean(np.asarray(result.x)[window] - h - offset) + h.mean())
+
+    # Periodic: the library's mean-mode stiffness adds a uniform deflection u0 to the zero-mean
+    # solution, which is that solution at separation u0 - offset; a secant on the offset finds
+    # the one whose separation is the requested one (the mean deflection is smooth in it).
+    offset = -separation
+    result, reached = solve(offset, initial_displacement)
+    if boundary == "periodic":
+        step_tolerance = 1e-3 * tolerance if tolerance else 1e-15
+        previous: tuple[float, float] | None = None
+        for _ in range(50):
+            error = reached - separation
+            if abs(error) <= step_tolerance:
+                break
+            if previous is None or previous[1] == error:
+                new_offset = offset + error
+            else:
+                new_offset = offset - error * (offset - previous[0]) / (error - previous[1])
+            previous = (offset, error)
+            offset = new_offset
+            result, reached = solve(offset, np.asarray(result.x))
+        else:
+            raise RuntimeError(f"contact solver: mean deflection not removed at separation {separation:g} m")
     window = tuple(slice(0, n) for n in h.shape)  # the topography inside the free solver's padding
     displacement = np.asarray(result.x)
     pressure = np.asarray(result.jac)[window] / area
-    gap = displacement[window] - h + separation
+    gap = displacement[window] - h - offset
     plastic = np.zeros(h.shape, dtype=bool) if hardness is None else pressure >= hardness * (1 - 1e-12)
     solution = ContactSolution(
         separation=float(separation),
