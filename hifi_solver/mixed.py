@@ -51,6 +51,7 @@ __all__ = [
     "SurfaceTables",
     "case_surface",
     "groove_contact",
+    "liner_composite_modulus",
     "mixed_lubrication",
     "surface_tables",
     "table_separations",
@@ -407,7 +408,8 @@ def case_surface(case: Any, *, use_cache: bool = True) -> tuple[NDArray, tuple[f
     return heights, pixel
 
 
-def _liner_e_star(case: Any) -> float:
+def liner_composite_modulus(case: Any) -> float:
+    """E* [Pa] of the liner against the ring (80.9 GPa at the defaults)."""
     return composite_modulus(
         case.liner.elastic_modulus, case.liner.poisson_ratio, case.ring.elastic_modulus, case.ring.poisson_ratio
     )
@@ -427,7 +429,7 @@ def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
         heights,
         pixel,
         separations,
-        e_star=_liner_e_star(case),
+        e_star=liner_composite_modulus(case),
         hardness=case.liner.hardness,
         use_cache=use_cache,
     )
