@@ -542,10 +542,11 @@ class Numerics(_Section):
         30, unit="-", source="numerics", doc="Newton iterations per step", ge=2, le=1000
     )
     step_tolerance: float = parameter(
-        1e-4,
+        1e-2,
         unit="-",
         source="numerics",
-        doc="local time error tolerance on the ring's degrees of freedom",
+        doc="local time error per step on the ring's degrees of freedom and stored film volumes, relative to "
+        "their scales (1 um, the groove clearance, 1 um / land spacing)",
         gt=0.0,
         lt=1.0,
     )
@@ -554,6 +555,14 @@ class Numerics(_Section):
     )
     min_step_deg: float = parameter(
         1e-7, unit="deg", source="numerics", doc="smallest time step before the run is declared failed", gt=0.0
+    )
+    elastic_modes: int = parameter(
+        8,
+        unit="-",
+        source="numerics",
+        ge=0,
+        le=64,
+        doc="land-face compliance modes kept (largest eigenvalues of the FE compliance); 0 is a rigid section",
     )
     max_cycles: int = parameter(
         8, unit="-", source="numerics", doc="cycles before giving up on periodicity", ge=1, le=100

@@ -14,6 +14,8 @@ cavitation boundary.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import CubicSpline
@@ -58,13 +60,19 @@ def liner_temperature(travel: ArrayLike, liner: Liner, engine: Engine) -> NDArra
     slope, which keeps it twice continuously differentiable since a natural spline has zero
     curvature at its ends.
     """
-    knots = np.array([0.0, engine.stroke / 2, engine.stroke])
-    values = np.array([liner.temperature_tdc, liner.temperature_mid, liner.temperature_bdc])
-    spline = CubicSpline(knots, values, bc_type="natural")
+    spline = _liner_spline(liner, engine)
     travel = np.asarray(travel, dtype=float)
     inside = np.clip(travel, 0.0, engine.stroke)
     end_slope = np.where(travel < 0.0, spline(0.0, 1), spline(engine.stroke, 1))
     return spline(inside) + end_slope * (travel - inside)
+
+
+@functools.lru_cache(maxsize=64)
+def _liner_spline(liner: Liner, engine: Engine) -> CubicSpline:
+    """The spline of one liner and engine, built once (the cycle solver asks at every step)."""
+    knots = np.array([0.0, engine.stroke / 2, engine.stroke])
+    values = np.array([liner.temperature_tdc, liner.temperature_mid, liner.temperature_bdc])
+    return CubicSpline(knots, values, bc_type="natural")
 
 
 def haggstrom_fraction(pressure: ArrayLike, beta: float) -> tuple[NDArray, NDArray]:

@@ -1,0 +1,137 @@
+"""The ring in its groove: film geometry, loads and moments on the rigid ring (DESIGN.md 3.3, 3.5, 3.8).
+
+Frame and signs. zeta is the axial coordinate from the section centroid, up positive; r the
+radius. The rigid degrees of freedom are h_r (clearance of the face reference line, the crest
+of the land profiles, from the liner: up is away from the liner), z_g (axial position in the
+groove: 0 on the lower flank, c_g on the upper) and phi, the twist about the centroid, positive
+when the upper part of the face moves away from the liner: a material point at (dr, dzeta) from
+the centroid moves by (-phi dzeta, +phi dr). So
+
+    land gap     h(zeta) = h_r + phi zeta + profile_k(zeta) + u_el(zeta)
+    lower flank  g_lo(r) = z_g + phi (r - R_c)
+    upper flank  g_up(r) = c_g - z_g - phi (r - R_c)
+
+and the moment conjugate to phi of a force (F_r, F_z) applied at (dr, dzeta) is
+-F_r dzeta + F_z dr. A land pressure p pushes the face inward (F_r = -p per unit length), so it
+contributes +p zeta; an axial force at the land face (friction) contributes F_z (R_face - R_c);
+the expander, pushing outward at the seat, -R_t (zeta_seat).
+
+Everything is per unit bore circumference (DESIGN 3): a flank load at radius r is weighted by
+r / (bore / 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from hifi_solver.case import SimulationCase
+from hifi_solver.reynolds import FilmGrid
+
+__all__ = ["RingGeometry", "SectionProperties"]
+
+
+@dataclass(frozen=True)
+class SectionProperties:
+    """What the cycle solver needs of the cross section, per unit bore circumference.
+
+    mass [kg/m] (the ring body; the expander is added from the case), polar_inertia [kg m] (per
+    unit length, about the centroid), twist_stiffness K_phi [N m/m per rad], centroid_axial [m]
+    (above the body's mid-height), centroid_radius R_c [m], face_radius [m] (the land faces),
+    and the elastic land-face modes: ``mode_shapes`` (N_upper + N_lower, k) radial face
+    displacements [m per unit modal amplitude] at the land nodes (upper land first) and
+    ``mode_compliance`` (k,) so that u_el = mode_shapes @ a, a = mode_compliance * (mode_shapes.T
+    @ f) with f the nodal land loads [N/m]; k = 0 is a rigid section.
+    """
+
+    mass: float
+    polar_inertia: float
+    twist_stiffness: float
+    centroid_axial: float
+    centroid_radius: float
+    face_radius: float
+    mode_shapes: NDArray = field(default_factory=lambda: np.zeros((0, 0)))
+    mode_compliance: NDArray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def modes(self) -> int:
+        return int(self.mode_compliance.size)
+
+
+@dataclass(frozen=True)
+class RingGeometry:
+    """Film grids, profiles and arms of one ring design.
+
+    zeta_upper, zeta_lower: land nodes (N,) from the centroid [m]; profile_upper/lower (N,) [m];
+    flank_radius (M,) the radial nodes across the flank overlap [m], flank_weight (M,) their
+    trapezoidal weights times r / (bore / 2) [m]; seat_zeta the expander seat's axial position
+    from the centroid [m]; face_arm R_face - R_c [m].
+    """
+
+    zeta_upper: NDArray
+    zeta_lower: NDArray
+    profile_upper: NDArray
+    profile_lower: NDArray
+    flank_radius: NDArray
+    flank_weight: NDArray
+    seat_zeta: float
+    face_arm: float
+    centroid_radius: float
+    clearance: float
+    mass: float
+    polar_inertia: float
+    twist_stiffness: float
+    expander_load: float
+    section: SectionProperties
+
+    @classmethod
+    def from_case(cls, case: SimulationCase, section: SectionProperties) -> RingGeometry:
+        ring, n = case.ring, case.numerics.land_nodes
+        profiles, zetas = {}, {}
+        for land, width, opening in (
+            ("upper", ring.land_width_upper, ring.land_opening_upper),
+            ("lower", ring.land_width_lower, ring.land_opening_lower),
+        ):
+            local = np.linspace(-width / 2, width / 2, n)
+            zetas[land] = ring.land_centre(land) + local - section.centroid_axial
+            profiles[land] = opening * (local / (width / 2)) ** 2
+        inner = case.engine.bore / 2 - ring.radial_width
+        overlap = ring.radial_width - case.groove.flank_overlap_reduction
+        flank_radius = inner + np.linspace(0.0, overlap, case.numerics.flank_nodes)
+        flank_weight = FilmGrid(flank_radius).volumes * flank_radius / (case.engine.bore / 2)
+        return cls(
+            zeta_upper=zetas["upper"],
+            zeta_lower=zetas["lower"],
+            profile_upper=profiles["upper"],
+            profile_lower=profiles["lower"],
+            flank_radius=flank_radius,
+            flank_weight=flank_weight,
+            seat_zeta=-section.centroid_axial,  # the seat is at the body's mid-height
+            face_arm=section.face_radius - section.centroid_radius,
+            centroid_radius=section.centroid_radius,
+            clearance=case.groove.clearance,
+            mass=section.mass + ring.expander_mass,
+            polar_inertia=section.polar_inertia,
+            twist_stiffness=section.twist_stiffness,
+            expander_load=ring.expander_load,
+            section=section,
+        )
+
+    @property
+    def flank_arm(self) -> NDArray:
+        """r - R_c at the flank nodes [m]."""
+        return self.flank_radius - self.centroid_radius
+
+    def land_gaps(self, h_r: float, phi: float, u_el: NDArray) -> tuple[NDArray, NDArray]:
+        """Gaps [m] at the upper and lower land nodes; u_el (N_upper + N_lower,) upper first."""
+        n = self.zeta_upper.size
+        upper = h_r + phi * self.zeta_upper + self.profile_upper + u_el[:n]
+        lower = h_r + phi * self.zeta_lower + self.profile_lower + u_el[n:]
+        return upper, lower
+
+    def flank_gaps(self, z_g: float, phi: float) -> tuple[NDArray, NDArray]:
+        """Axial gaps [m] of the upper and lower flank at the flank nodes."""
+        tilt = phi * self.flank_arm
+        return self.clearance - z_g - tilt, z_g + tilt
