@@ -39,6 +39,7 @@ __all__ = [
     "refine_mesh",
     "slotted_web",
     "strains",
+    "traction_load",
 ]
 
 # Lattice points closer to a segment piece than this many times the larger of the piece length
@@ -362,6 +363,21 @@ class ElasticFE:
         u[r_dofs] = ur(*x[:, r_dofs])
         u[z_dofs] = uz(*x[:, z_dofs])
         return u
+
+
+def traction_load(fe: ElasticFE, facets: np.ndarray, traction) -> np.ndarray:
+    """Load vector [N per radian] of a surface traction on boundary facets.
+
+    ``traction(r, z, n_r, n_z) -> (t_r, t_z)`` [Pa] at facet quadrature points, n the outward normal.
+    """
+
+    @skfem.LinearForm
+    def form(v, w):
+        tr, tz = traction(w.x[0], w.x[1], w.n[0], w.n[1])
+        return (tr * v[0] + tz * v[1]) * w.x[0]
+
+    # Order 6 integrates a traction up to quadratic in s against P2 times r exactly.
+    return form.assemble(skfem.FacetBasis(fe.mesh, fe.basis.elem, facets=facets, intorder=6))
 
 
 def build_fe(

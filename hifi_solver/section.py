@@ -55,6 +55,8 @@ __all__ = [
     "SectionFE",
     "SectionModel",
     "build_section",
+    "default_loads",
+    "face_openings",
     "rigid_mode_stiffness",
     "ring_profile",
     "section_model",
@@ -436,6 +438,48 @@ def rigid_mode_stiffness(section: SectionFE, mode: int) -> float:
     return float(-lam[mode] * section.rigid_masses[mode] ** 2 / section.face_radius)
 
 
+def default_loads(section: SectionFE, expander_load: float) -> np.ndarray:
+    """FE load vector [N per radian] of the ring at rest on the liner: R_t [N/m] in, R_t out.
+
+    The expander pushes with R_t per unit bore circumference on the seat, with the pressure
+    p0 cos(theta) of a cylinder in a conforming groove (theta from the radial direction, so the
+    seat's ends are not pried apart); the two lands carry R_t / 2 each as uniform film
+    pressures. Net radial force zero.
+    """
+    if section.profile is None or not expander_load > 0:
+        raise ValueError(f"expander_load = {expander_load!r} is not allowed: expected > 0 N/m on a ring section")
+    from hifi_solver import _axisymmetric as axi
+
+    profile, fe = section.profile, section.fe
+    mesh = fe.mesh
+    facets = mesh.boundary_facets()
+    ends = mesh.p[:, mesh.facets[:, facets]]
+    distance = np.hypot(ends[0] - profile.inner_radius, ends[1])
+    on_seat = np.all(np.abs(distance - profile.seat_radius) < 1e-9 * profile.seat_radius, axis=0)
+
+    def contact(r, z, nr, nz):
+        cosine = np.clip((r - profile.inner_radius) / profile.seat_radius, 0.0, 1.0)
+        return -cosine * nr, -cosine * nz  # pressure into the material, along the inward normal
+
+    seat = axi.traction_load(fe, facets[on_seat], contact)
+    radial = fe.interpolate(lambda r, z: np.ones_like(r), lambda r, z: np.zeros_like(r))
+    seat *= expander_load / (radial @ seat / section.face_radius)
+    pressure = np.zeros(section.face_trace.shape[1])
+    start = 0
+    for face in section.faces:
+        if face.coordinate == "z":
+            width = face.nodes[-1] - face.nodes[0]
+            pressure[start : start + len(face.nodes)] = expander_load / 2 / width
+        start += len(face.nodes)
+    return seat + section.face_trace @ pressure
+
+
+def face_openings(section: SectionFE, u: np.ndarray) -> np.ndarray:
+    """Film openings [m] at every face node (hat-weighted means), node order of the SectionModel."""
+    unit = np.asarray(section.face_trace.T @ _unit_opening(section)).ravel()
+    return np.asarray(section.face_trace.T @ u).ravel() / unit
+
+
 # -- the model the cycle solver uses ---------------------------------------------------------
 
 
@@ -508,7 +552,7 @@ def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
     fe = section.fe
     rb = section.face_radius
     trace = section.face_trace
-    hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()
+    hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()  # int phi_j r ds [m^2]
     # A unit load [N/m] at node j is the pressure phi_j / w_j with w_j = int phi_j r ds / rb.
     weights = hat_masses / rb
     responses = section.solve_free(trace.toarray())

@@ -37,17 +37,6 @@ def solid(r0: float, r1: float, z0: float, z1: float, size: float) -> axi.Elasti
     return axi.build_fe(nodes, triangles, [STEEL], np.zeros(triangles.shape[1], dtype=int))
 
 
-def facet_load(fe: axi.ElasticFE, facets: np.ndarray, traction) -> np.ndarray:
-    """Load vector [N per radian] of a traction (t_r, t_z) = traction(r, z, n_r, n_z) on facets."""
-
-    @skfem.LinearForm
-    def form(v, w):
-        tr, tz = traction(w.x[0], w.x[1], w.n[0], w.n[1])
-        return (tr * v[0] + tz * v[1]) * w.x[0]
-
-    return form.assemble(skfem.FacetBasis(fe.mesh, fe.basis.elem, facets=facets, intorder=6))
-
-
 @pytest.fixture(scope="module")
 def default_section() -> sec.SectionFE:
     return sec.build_section(default_case())
@@ -71,7 +60,7 @@ def test_linear_displacement_fields_are_reproduced_on_the_ring_mesh(report):
     mesh = fe.mesh
     fixed = mesh.facets_satisfying(lambda x: np.isclose(x[0], inner_radius, rtol=0, atol=1e-12))
     loaded = np.setdiff1d(mesh.boundary_facets(), fixed)
-    load = facet_load(fe, loaded, lambda r, z, nr, nz: (stress[0] * nr, stress[1] * nz))
+    load = axi.traction_load(fe, loaded, lambda r, z, nr, nz: (stress[0] * nr, stress[1] * nz))
     exact = fe.interpolate(lambda r, z: a * r, lambda r, z: c * z)
     dofs = fe.basis.get_dofs(fixed).all()
     u = solve(*condense(fe.stiffness, load, x=exact, D=dofs))
@@ -103,7 +92,7 @@ def test_lame_cylinder_converges_at_element_degree_plus_one(report):
         fe = solid(a, b, 0.0, height, size)
         mesh = fe.mesh
         inner = mesh.facets_satisfying(lambda x: np.isclose(x[0], a))
-        load = facet_load(fe, inner, lambda r, z, nr, nz: (-pressure * nr, 0.0 * nz))
+        load = axi.traction_load(fe, inner, lambda r, z, nr, nz: (-pressure * nr, 0.0 * nz))
         ends = mesh.facets_satisfying(lambda x: np.isclose(x[1], 0.0) | np.isclose(x[1], height))
         u = solve(*condense(fe.stiffness, load, D=fe.basis.get_dofs(ends).all("u^2")))
         fine = skfem.Basis(mesh, fe.basis.elem, intorder=8)
@@ -168,7 +157,7 @@ def test_thin_radial_flange_matches_timoshenko_beam(report):
     mesh = fe.mesh
     tip = mesh.facets_satisfying(lambda x: np.isclose(x[0], radius + length))
     root = mesh.facets_satisfying(lambda x: np.isclose(x[0], radius))
-    force = facet_load(fe, tip, lambda r, z, nr, nz: (0.0 * r, np.full_like(r, load / thickness)))
+    force = axi.traction_load(fe, tip, lambda r, z, nr, nz: (0.0 * r, np.full_like(r, load / thickness)))
     u = solve(*condense(fe.stiffness, force, D=fe.basis.get_dofs(root).all()))
     tip_basis = skfem.FacetBasis(mesh, fe.basis.elem, facets=tip, intorder=4)
     deflection = np.sum(np.asarray(tip_basis.interpolate(u))[1] * tip_basis.dx) / np.sum(tip_basis.dx)
