@@ -518,6 +518,15 @@ class SectionModel:
     twist_arm: np.ndarray
     compliance: np.ndarray
 
+    def __post_init__(self) -> None:
+        # Shared between the cycle solver's threads and steps, and cached: never to be edited.
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                frozen = np.array(value, dtype=float)
+                frozen.setflags(write=False)
+                object.__setattr__(self, f.name, frozen)
+
     def block(self, name: str) -> slice:
         """Index range of "upper_land", "lower_land", "upper_flank" or "lower_flank" in the node arrays."""
         sizes = {

@@ -385,3 +385,83 @@ def test_bad_section_input_is_refused_before_meshing(kwargs, case_changes, named
     monkeypatch.setattr(axi, "mesh_profile", no_meshing)
     with pytest.raises(ValueError, match=named):
         sec.build_section(default_case().replace(**case_changes), **kwargs)
+
+
+# -- meshing across the design space -----------------------------------------------------------
+
+# The ring levers of the default design space (DESIGN.md 3.11) that change the section.
+DESIGN_RANGES = {
+    "ring.land_width_upper": (0.10e-3, 0.40e-3),
+    "ring.land_width_lower": (0.10e-3, 0.40e-3),
+    "ring.land_spacing": (1.2e-3, 2.6e-3),
+    "ring.land_offset": (-0.3e-3, 0.3e-3),
+    "ring.radial_width": (2.0e-3, 3.5e-3),
+    "ring.web_solid_fraction": (0.3, 0.8),
+}
+
+# Delaunay triangles of a lattice with boundary points 0.6 to 1 spacing apart stay well shaped;
+# these bounds hold with margin for every design sampled (the default mesh: 18.6 and 128 deg).
+MIN_ANGLE_DEG, MAX_ANGLE_DEG = 15.0, 140.0
+
+
+def mesh_angles(section: sec.SectionFE) -> np.ndarray:
+    """Interior angles [deg] of every triangle, shape (3, n_triangles)."""
+    p, t = section.fe.mesh.p, section.fe.mesh.t
+    corners = [p[:, t[k]] for k in range(3)]
+    out = []
+    for k in range(3):
+        u, v = corners[(k + 1) % 3] - corners[k], corners[(k + 2) % 3] - corners[k]
+        cosine = np.sum(u * v, axis=0) / (np.linalg.norm(u, axis=0) * np.linalg.norm(v, axis=0))
+        out.append(np.degrees(np.arccos(cosine)))
+    return np.array(out)
+
+
+def check_design(changes: dict, size: float) -> np.ndarray:
+    case = default_case().replace(**{"numerics.land_nodes": 11, "numerics.flank_nodes": 5, **changes})
+    section = sec.build_section(case, mesh_size=size)
+    model = sec.model_from_section(section, size)
+    c = model.compliance
+    assert np.max(np.abs(c - c.T)) < 1e-10 * np.max(np.abs(c))
+    assert model.twist_stiffness > 0
+    return mesh_angles(section)
+
+
+def test_mesh_quality_of_the_default_ring(default_section, report):
+    angles = mesh_angles(default_section)
+    report("default mesh smallest angle", float(angles.min()), "deg")
+    report("default mesh largest angle", float(angles.max()), "deg")
+    assert angles.min() > MIN_ANGLE_DEG
+    assert angles.max() < MAX_ANGLE_DEG
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sampled_designs_mesh_well_and_solve(seed):
+    rng = np.random.default_rng(seed)
+    while True:
+        changes = {path: float(rng.uniform(low, high)) for path, (low, high) in DESIGN_RANGES.items()}
+        try:
+            default_case().replace(**changes)
+            break
+        except ValueError:  # lands past the ring's height: not a design
+            continue
+    angles = check_design(changes, 50e-6)
+    assert angles.min() > MIN_ANGLE_DEG
+    assert angles.max() < MAX_ANGLE_DEG
+
+
+@pytest.mark.slow
+def test_every_corner_of_the_design_space_meshes_well_and_solves(report):
+    import itertools
+
+    worst = [180.0, 0.0]
+    for values in itertools.product(*DESIGN_RANGES.values()):
+        changes = dict(zip(DESIGN_RANGES, values, strict=True))
+        try:
+            default_case().replace(**changes)
+        except ValueError:
+            continue
+        angles = check_design(changes, 40e-6)
+        worst = [min(worst[0], float(angles.min())), max(worst[1], float(angles.max()))]
+    report("design-space corners: smallest and largest mesh angle", f"{worst[0]:.1f}, {worst[1]:.1f}", "deg")
+    assert worst[0] > MIN_ANGLE_DEG
+    assert worst[1] < MAX_ANGLE_DEG
