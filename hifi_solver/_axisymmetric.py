@@ -10,10 +10,11 @@ carries the weight r and is "per radian": multiply by 2 pi for the whole ring, d
 radius R to get a quantity per unit circumference at R.
 
 The mesh: straight-sided triangles from a Delaunay triangulation of points placed on the
-boundary and interface segments (spacing at most the mesh size h) and of a hexagonal lattice of
-spacing h kept at least 0.6 h away from every segment. A segment piece then has an empty
-diametral circle (it is a Gabriel edge), so it is an edge of the triangulation: the mesh
-conforms to the boundary and to the material interfaces, which is checked, never assumed.
+boundary and interface segments (pieces at most the local spacing h long) and of hexagonal
+lattices of spacing h (h doubling away from refinement boxes), each lattice point kept at least
+0.6 times the larger of h and the piece length away from every segment piece. A piece then has
+an empty diametral circle (it is a Gabriel edge), so it is an edge of the triangulation: the
+mesh conforms to the boundary and to the material interfaces, which is checked, never assumed.
 Elements are quadratic (P2) Lagrange triangles.
 """
 
@@ -226,9 +227,9 @@ def mesh_profile(
     triangles = triangles[_inside(centroids, polygon)]
     a, b, c = (nodes[triangles[:, k]] for k in range(3))
     signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    # Qhull may return slivers of round-off area from cocircular lattice points on a boundary.
-    solid = np.abs(signed) > 1e-12 * size**2
-    triangles, signed = triangles[solid], signed[solid]
+    if np.any(np.abs(signed) <= 1e-12 * size**2) or len(np.unique(triangles)) < len(nodes):
+        # A flat triangle or a point Qhull left out (collinear input) would leave a hanging node.
+        raise RuntimeError("mesh has a degenerate triangle or an unused point; change the mesh size slightly")
     triangles[signed < 0] = triangles[signed < 0][:, [0, 2, 1]]
 
     edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
@@ -236,10 +237,7 @@ def mesh_profile(
     missing = [tuple(p) for p in np.sort(pieces, axis=1).tolist() if tuple(p) not in edge_set]
     if missing:
         raise RuntimeError(f"mesh does not conform: {len(missing)} boundary/interface pieces are not mesh edges")
-    used = np.unique(triangles)
-    renumber = np.full(len(nodes), -1)
-    renumber[used] = np.arange(len(used))
-    return nodes[used].T.copy(), renumber[triangles].T.copy()
+    return nodes.T.copy(), triangles.T.copy()
 
 
 def refine_mesh(nodes: np.ndarray, triangles: np.ndarray, times: int) -> tuple[np.ndarray, np.ndarray]:

@@ -69,10 +69,10 @@ DEFAULT_MESH_SIZE = 25e-6
 # Away from the lands the element size doubles up to this many times.
 MAX_COARSENING = 2
 
-# Hoop modulus of the slotted web as a fraction of s * E. The slots cut the hoop; what is left
-# is bending of the bridges between slots, (bridge depth / slot pitch)^2 ~ 1e-2 of the solid for
-# bridges about as deep radially as the pitch. The result is insensitive to the exact value as
-# long as it is far below 1 (tests/test_section.py reports K_phi at 1e-2 and 1e-3).
+# Hoop modulus of the slotted web as a fraction of s * E. The slots cut the hoop: what is left
+# of the hoop path is bending of the bridges between the slots, a small fraction of the solid's
+# stretching stiffness. 1e-2 is our assumption, not a measurement; it hardly matters as long as
+# it is far below 1: cutting it to 1e-3 changes K_phi by about 1e-4 (tests/test_section.py).
 WEB_HOOP_FACTOR = 1e-2
 
 # Gauss-Legendre points per piece of the face integrals: the integrand (film hat times P2 trace
@@ -229,7 +229,8 @@ class SectionFE:
     translation, axial translation and rotation about the centroid (in the phi sense); for the
     modes themselves these are the generalised masses ``rigid_masses`` (3,) [kg per radian,
     kg m^2 per radian]. ``faces``: the film faces; ``face_trace`` (n_dofs, n_nodes) and
-    ``face_moments`` (n_nodes,) define the loads (see :func:`section_model`).
+    ``face_moments`` (n_nodes,) define the loads (see :func:`_face_trace`); ``constrained``: the
+    factorised stiffness bordered by the three rigid-mode constraints.
     """
 
     fe: Any
@@ -241,7 +242,6 @@ class SectionFE:
     faces: tuple[InterfaceFace, ...]
     face_trace: Any
     face_moments: np.ndarray
-
     constrained: Any
 
     def solve_free(self, loads: np.ndarray) -> np.ndarray:
@@ -289,15 +289,19 @@ def build_section(
 ) -> SectionFE:
     """Mesh and assemble the cross section of a case's ring (see the module docstring).
 
-    ``mesh_size`` [m]: the largest element edge; at least two elements must fit across the
-    smallest feature. ``hoop_factor`` [-]: the slotted web's hoop modulus over s * E.
+    ``mesh_size`` [m]: the element size at the lands (up to 2^MAX_COARSENING times larger away
+    from them); at least two elements must fit across every feature. ``hoop_factor`` [-]: the
+    slotted web's hoop modulus over s * E.
     ``refinements``: uniform refinements of that mesh, each halving every element, for
     convergence studies on one fixed discrete geometry (the seat keeps the first mesh's chords).
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
     """
     profile = ring_profile(case)
-    name, smallest = profile.smallest_feature(near_lands=True)
-    if not (isinstance(mesh_size, (int, float)) and 0 < mesh_size <= smallest / 2):
+    name, smallest = min(
+        profile.smallest_feature(near_lands=True), profile.smallest_feature(near_lands=False), key=lambda f: f[1]
+    )
+    # 1e-9: a land of exactly twice the mesh size, computed from its edges, is admitted
+    if not (isinstance(mesh_size, (int, float)) and 0 < mesh_size <= smallest / 2 * (1 + 1e-9)):
         raise ValueError(
             f"mesh_size = {mesh_size!r} is not allowed: expected > 0 m and at most half the {name} ({smallest / 2:g} m)"
         )
