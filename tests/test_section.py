@@ -224,6 +224,20 @@ def test_compliance_is_symmetric_and_positive(default_model, report):
     assert eigenvalues[0] > -1e-12 * eigenvalues[-1]
 
 
+def test_mirror_symmetric_ring_has_mirror_symmetric_compliance(default_model, report):
+    # z -> -z maps the upper land (increasing z) onto the lower land reversed and swaps the flanks.
+    index = np.arange(len(default_model.node_weights))
+    upper, lower = index[default_model.block("upper_land")], index[default_model.block("lower_land")]
+    top, bottom = index[default_model.block("upper_flank")], index[default_model.block("lower_flank")]
+    mirror = np.concatenate((lower[::-1], upper[::-1], bottom, top))
+    c = default_model.compliance
+    asymmetry = np.max(np.abs(c - c[np.ix_(mirror, mirror)])) / np.max(np.abs(c))
+    report("compliance mirror asymmetry (the mesh is not mirror symmetric)", asymmetry)
+    # The mesh's own asymmetry at the land edges' corner singularities: ~1 %, the size of the
+    # last change in the nested study; a wrong face normal or node order would give ~100 %.
+    assert asymmetry < 0.02
+
+
 def test_twist_arm_is_the_opening_of_the_rigid_twist(default_section, default_model):
     # The sign convention: phi > 0 opens the upper land's film by phi * zeta.
     rc, zc = default_section.centroid
