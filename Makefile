@@ -32,7 +32,7 @@ bench: install
 	@for script in benchmarks/bench_*.py; do echo "== $$script" >&2; $(BIN)/python $$script || exit 1; done
 
 demo: install
-	$(BIN)/tlocr case show
+	$(BIN)/tlocr simulate --out $(DEMO_OUT)
 
 lint: install
 	$(BIN)/ruff check .

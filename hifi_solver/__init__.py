@@ -8,4 +8,18 @@ elastic cross section, coupled in one implicit solve. See DESIGN.md for the mode
 from hifi_solver._version import SOLVER_VERSION, __version__
 from hifi_solver.case import SimulationCase, default_case
 
-__all__ = ["SOLVER_VERSION", "SimulationCase", "__version__", "default_case"]
+__all__ = ["SOLVER_VERSION", "CycleResult", "SimulationCase", "__version__", "default_case", "simulate_cycle"]
+
+
+def __getattr__(name: str):
+    # Deferred: the solver pulls in scipy and the surface and section models, which `tlocr
+    # --help` and `tlocr case validate` must not pay for.
+    if name == "simulate_cycle":
+        from hifi_solver.cycle import simulate_cycle
+
+        return simulate_cycle
+    if name == "CycleResult":
+        from hifi_solver.results import CycleResult
+
+        return CycleResult
+    raise AttributeError(f"module 'hifi_solver' has no attribute {name!r}")

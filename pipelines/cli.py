@@ -26,7 +26,13 @@ log = logging.getLogger("tlocr")
 
 # Each module adds its commands with `register(commands)`; they import heavy libraries only
 # inside the command functions.
-COMMAND_MODULES = ("pipelines._case_cli", "pipelines._figures_cli", "pipelines._section_cli", "pipelines._surface_cli")
+COMMAND_MODULES = (
+    "pipelines._case_cli",
+    "pipelines._simulate_cli",
+    "pipelines._surface_cli",
+    "pipelines._section_cli",
+    "pipelines._figures_cli",
+)
 
 
 # -- the parser and main -----------------------------------------------------------------------

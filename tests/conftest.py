@@ -7,9 +7,23 @@ numbers quoted in notes and the README are ones the test suite printed.
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 _FIGURES: list[tuple[str, str, str]] = []
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _session_cache(tmp_path_factory: pytest.TempPathFactory):
+    """Surface and section tables go to one temporary cache for the whole run, not the working tree."""
+    previous = os.environ.get("TLOCR_CACHE_DIR")
+    os.environ["TLOCR_CACHE_DIR"] = str(tmp_path_factory.mktemp("tlocr-cache"))
+    yield
+    if previous is None:
+        os.environ.pop("TLOCR_CACHE_DIR", None)
+    else:
+        os.environ["TLOCR_CACHE_DIR"] = previous
 
 
 @pytest.fixture

@@ -1,0 +1,134 @@
+"""`tlocr simulate`: one design over the engine cycle, with its arrays, summary and plots."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from pipelines._common import EXIT_FAILURE, EXIT_OK, handler, load_case
+
+# What `tlocr simulate` prints: (summary key, label, scale, unit).
+HEADLINE = (
+    ("fmep_total", "FMEP total", 1e-3, "kPa"),
+    ("fmep_viscous", "FMEP viscous", 1e-3, "kPa"),
+    ("fmep_boundary", "FMEP boundary", 1e-3, "kPa"),
+    ("moft_min_upper", "minimum MOFT upper land", 1e6, "um"),
+    ("moft_min_lower", "minimum MOFT lower land", 1e6, "um"),
+    ("oil_left_downstroke", "oil left, down-strokes", 1e6, "um"),
+    ("oil_left_upstroke", "oil left, up-strokes", 1e6, "um"),
+    ("contact_pressure_max", "peak asperity pressure", 1e-6, "MPa"),
+    ("cycles", "cycles", 1, ""),
+    ("steps", "time steps (all cycles)", 1, ""),
+    ("wall_time", "wall time", 1, "s"),
+)
+FRICTION_PARTS = (("friction_total", "total"), ("friction_viscous", "viscous"), ("friction_boundary", "boundary"))
+
+
+def write_result(result: Any, case: Any, out: Path) -> list[Path]:
+    """Write curves (Parquet), summary (JSON), the case (TOML) and the PNG plots into ``out``."""
+    import numpy as np
+
+    from hifi_solver._files import write_atomic
+    from pipelines._figures import figure, save_png
+
+    out.mkdir(parents=True, exist_ok=True)
+    frame = result.to_frame()
+    temporary = out / ".cycle.parquet.tmp"
+    frame.to_parquet(temporary, index=False)
+    temporary.replace(out / "cycle.parquet")
+    summary = {**result.summary(), "reason": result.reason}
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    case.to_toml(out / "case.toml")
+    written = [out / "cycle.parquet", out / "summary.json", out / "case.toml"]
+    angle = frame.crank_angle_deg.to_numpy()
+
+    fig, ax = figure(figsize=(9, 4))
+    ax.plot(angle, frame.moft_upper * 1e6, "-", label="upper land")
+    ax.plot(angle, frame.moft_lower * 1e6, "--", label="lower land")
+    ax.set(xlabel="crank angle [deg]", ylabel="minimum oil film [um]", title="MOFT of both lands (cf. paper Fig. 7)")
+    ax.legend()
+    written.append(save_png(fig, out / "moft.png"))
+
+    fig, ax = figure(figsize=(9, 4))
+    for name, label in (
+        ("friction_total", "total"),
+        ("friction_viscous", "viscous"),
+        ("friction_boundary", "boundary"),
+    ):
+        ax.plot(angle, frame[name], label=label)
+    ax.set(xlabel="crank angle [deg]", ylabel="friction force on the ring [N]", title="Friction (cf. paper Fig. 11)")
+    ax.legend()
+    written.append(save_png(fig, out / "friction.png"))
+
+    # Cumulative FMEP on the output grid: -integral of F U dt / swept volume.
+    swept = np.pi / 4 * case.engine.bore**2 * case.engine.stroke
+    seconds = angle / (6.0 * case.engine.speed_rpm)
+    fig, ax = figure(figsize=(9, 4))
+    for name, label in (
+        ("friction_total", "total"),
+        ("friction_viscous", "viscous"),
+        ("friction_boundary", "boundary"),
+    ):
+        power = -frame[name].to_numpy() * frame.sliding_speed.to_numpy()
+        cumulative = np.concatenate([[0.0], np.cumsum(0.5 * (power[1:] + power[:-1]) * np.diff(seconds))])
+        ax.plot(angle, cumulative / swept / 1e3, label=label)
+    ax.set(xlabel="crank angle [deg]", ylabel="cumulative FMEP [kPa]", title="FMEP over the cycle (cf. paper Fig. 10)")
+    ax.legend()
+    written.append(save_png(fig, out / "fmep.png"))
+
+    fig, axes = figure(3, 1, figsize=(9, 8), sharex=True)
+    axes[0].plot(angle, frame.twist * 1e3)
+    axes[0].set_ylabel("twist [mrad]")
+    axes[1].plot(angle, frame.groove_position * 1e6)
+    axes[1].set_ylabel("groove position [um]")
+    axes[2].plot(angle, frame.oil_left * 1e6)
+    axes[2].set_ylabel("oil left on the liner [um]")
+    axes[2].set_xlabel("crank angle [deg]")
+    axes[0].set_title("Ring motion and the oil it leaves behind")
+    written.append(save_png(fig, out / "motion.png"))
+    return written
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from hifi_solver import simulate_cycle
+
+    case = load_case(args.options["case"], args.set)
+    out = Path(args.options["out"])
+    show_bar = sys.stderr.isatty()
+    if show_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=case.numerics.max_cycles, unit="cycle", file=sys.stderr, desc="simulate")
+
+        def progress(fraction: float) -> None:
+            bar.update(round(fraction * case.numerics.max_cycles) - bar.n)
+
+    result = simulate_cycle(case, progress=progress if show_bar else None)
+    if show_bar:
+        bar.close()
+    write_result(result, case, out)
+    summary = result.summary()
+    if args.json:
+        print(json.dumps({**summary, "reason": result.reason}))
+    else:
+        for key, label, scale, unit in HEADLINE:
+            print(f"{label:28s} {summary.get(key, float('nan')) * scale:10.4g} {unit}")
+        print(f"{'converged':28s} {'yes' if result.converged else 'no: ' + result.reason}")
+        print(f"results in {out}")
+    return EXIT_OK if result.converged else EXIT_FAILURE
+
+
+def register(commands: argparse._SubParsersAction) -> None:
+    """Add `tlocr simulate` to the command parsers."""
+    simulate = commands.add_parser(
+        "simulate", help="simulate one design over the engine cycle until periodic; write arrays, summary and plots"
+    )
+    simulate.add_argument("--case", help="case TOML file (env TLOCR_CASE); default: the embedded default case")
+    simulate.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                          help="change one case field by its dotted path (repeatable)")  # fmt: skip
+    simulate.add_argument("--out", help="output directory (env TLOCR_OUT; default results/simulate)")
+    simulate.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    handler(simulate, _simulate, case=None, out="results/simulate")

@@ -1,0 +1,160 @@
+"""The coupled cycle solver: Jacobian, conservation, friction work, convergence and failures."""
+
+import math
+
+import numpy as np
+import pytest
+
+from hifi_solver import default_case, simulate_cycle
+from hifi_solver.cycle import RIGID, CoupledSystem, section_properties
+from hifi_solver.mixed import groove_contact, mixed_lubrication
+from hifi_solver.ring import RingGeometry
+
+# A small synthetic liner (64 x 64 pixels at the default pixel size, 16 table separations) and
+# coarse film grids keep each run to seconds; the physics is the default case's.
+SMALL = {
+    "surface.pixels": 64,
+    "surface.patch_size": 0.125e-3,
+    "surface.separations": 16,
+    "numerics.land_nodes": 21,
+    "numerics.flank_nodes": 9,
+}
+
+
+def small_case(**changes):
+    return default_case().replace(**{**SMALL, **changes})
+
+
+def _system(case):
+    geometry = RingGeometry.from_case(case, section_properties(case))
+    return CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
+
+
+def _state(system, crank_angle_deg, *, h_r, z_g, phi, v_z, seed=0):
+    """A state with film pressures across the cavitation transition and above it, in contact."""
+    layout = system.layout
+    s = layout.slices
+    rng = np.random.default_rng(seed)
+    y = np.zeros(layout.size)
+    for name in ("p_upper", "p_lower", "flank_upper", "flank_lower"):
+        count = s[name].stop - s[name].start
+        y[s[name]] = rng.choice([-1.5e5, -0.5e5, 3e5, 2e6], size=count) + rng.uniform(-1e4, 1e4, count)
+    if layout.lcp:
+        for name in ("fill_upper", "fill_lower"):
+            y[s[name]] = rng.uniform(0.5, 0.95, layout.land_interior)
+    y[s["modes"]] = 1e-9 * rng.normal(size=layout.modes)
+    for name, value in {"h_r": h_r, "z_g": z_g, "phi": phi, "v_r": 1e-4, "v_z": v_z, "omega": 0.3}.items():
+        y[layout.index(name)] = value
+    rigid = y[[layout.index(name) for name in RIGID]]
+    films = ("upper", "lower", "flank_upper", "flank_lower")
+    unknowns = {"upper": "p_upper", "lower": "p_lower", "flank_upper": "flank_upper", "flank_lower": "flank_lower"}
+    stored = {}
+    for name in films:
+        count = s[unknowns[name]].stop - s[unknowns[name]].start
+        stored[name] = (np.full(count, 2e-10), np.full(count, 1.9e-10))
+    inputs = system.inputs(crank_angle_deg, (3000.0, -4000.0, 1000.0), (0.99 * rigid, 0.97 * rigid), stored)
+    return y, inputs
+
+
+SUMMARY_KEYS = (
+    "fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "oil_left_downstroke",
+    "oil_left_upstroke", "contact_pressure_max", "friction_work", "wall_time",
+)  # fmt: skip
+
+STATES = {
+    "mid-stroke": {"crank_angle_deg": 90.0, "h_r": 0.9e-6, "z_g": 40e-6, "phi": 2e-5, "v_z": 0.05},
+    "near TDC": {"crank_angle_deg": 359.0, "h_r": 0.6e-6, "z_g": 95e-6, "phi": -1e-5, "v_z": -0.01},
+    "near BDC": {"crank_angle_deg": 181.0, "h_r": 0.6e-6, "z_g": 5e-6, "phi": 1e-5, "v_z": 0.02},
+    "in contact": {"crank_angle_deg": 10.0, "h_r": 0.35e-6, "z_g": 99e-6, "phi": 3e-5, "v_z": 0.0},
+}
+
+
+@pytest.mark.parametrize("model", ["haggstrom", "lcp", "half_sommerfeld"])
+@pytest.mark.parametrize("where", list(STATES))
+def test_coupled_jacobian_matches_finite_differences(model, where):
+    friction_speed = "ring" if where == "near TDC" else "piston"  # exercise the ring-speed ramp too
+    case = small_case(**{"interface.cavitation": model, "interface.friction_speed": friction_speed,
+                         "numerics.land_nodes": 9, "numerics.flank_nodes": 5, "numerics.elastic_modes": 3})  # fmt: skip
+    system = _system(case)
+    y, inputs = _state(system, **STATES[where])
+    analytic = system.evaluate(y, inputs).jacobian
+    numeric = np.zeros_like(analytic)
+    for j in range(y.size):
+        step = 1e-6 * system.scales.unknowns[j]
+        plus, minus = y.copy(), y.copy()
+        plus[j] += step
+        minus[j] -= step
+        numeric[:, j] = (system.evaluate(plus, inputs).residual - system.evaluate(minus, inputs).residual) / (2 * step)
+    scale = system.scales.unknowns[None, :] / system.scales.residuals[:, None]
+    error = np.abs((analytic - numeric) * scale)
+    row_size = np.max(np.abs(numeric * scale), axis=1, keepdims=True)
+    # Central differences with a step of 1e-6 of each unknown's scale err by ~1e-10 of the row
+    # size on the smooth parts; 1e-5 leaves room for the C1 kinks (Häggström joints, FB).
+    worst = np.unravel_index(np.argmax(error / (row_size + 1e-30)), error.shape)
+    assert np.all(error <= 1e-5 * row_size + 1e-12), f"worst entry {worst}: {analytic[worst]} vs {numeric[worst]}"
+
+
+@pytest.fixture(scope="module")
+def small_run():
+    return simulate_cycle(small_case())
+
+
+def test_small_default_case_becomes_periodic(small_run, report):
+    result = small_run
+    summary = result.summary()
+    assert result.converged, result.reason
+    for key in SUMMARY_KEYS:
+        assert math.isfinite(summary[key]), key
+    assert summary["fmep_total"] == pytest.approx(summary["fmep_viscous"] + summary["fmep_boundary"], rel=1e-12)
+    assert 0 < summary["moft_min_upper"] < 5e-6
+    assert summary["periodicity_error"] < 1e-3
+    report("small case FMEP total", summary["fmep_total"], "Pa")
+    report("small case cycles, steps, Newton iterations",
+           f"{summary['cycles']:.0f}, {summary['steps']:.0f}, {summary['newton_iterations']:.0f}")  # fmt: skip
+
+
+def test_mass_balance_over_the_cycle(small_run, report):
+    for land in ("upper", "lower"):
+        error = small_run.summary()[f"mass_balance_error_{land}"]
+        report(f"cycle mass balance error, {land} land", error)
+        assert error < 1e-4  # the issue's bound; the trapezoidal rule on the steps sets it
+
+
+def test_friction_work_from_the_output_arrays(small_run, report):
+    """-integral of friction_total * sliding_speed over the output grid against the solver's own steps.
+
+    The output grid is linear interpolation of the step values at 1 deg: the trapezoidal rule
+    on it errs by O(1 deg^2) of the power's curvature, largest at the reversals; seen ~1.5e-4
+    on the small case, asserted at 1e-3.
+    """
+    case = small_case()
+    curves = small_run.curves
+    seconds = curves["crank_angle_deg"] / (6.0 * case.engine.speed_rpm)
+    power = -curves["friction_total"] * curves["sliding_speed"]
+    work = float(np.sum(0.5 * (power[1:] + power[:-1]) * np.diff(seconds)))
+    error = work / small_run.summary()["friction_work"] - 1
+    report("friction work: output grid against solver steps, relative difference", error)
+    assert abs(error) < 1e-3
+
+
+def test_curves_are_on_the_fixed_output_grid(small_run):
+    points = small_case().numerics.output_points
+    np.testing.assert_allclose(small_run.crank_angle_deg, np.linspace(0, 720, points))
+    frame = small_run.to_frame()
+    assert len(frame) == points
+    at_dead_centres = frame.oil_left.to_numpy()[[0, (points - 1) // 4, (points - 1) // 2]]
+    assert np.isnan(at_dead_centres).all()  # |U| ~ 0 at 0, 180, 360 deg: no oil-left value
+    assert np.isfinite(frame.oil_left.to_numpy()[(points - 1) // 8])  # mid-stroke
+
+
+def test_a_run_out_of_time_says_why():
+    result = simulate_cycle(small_case(**{"numerics.wall_time_limit": 0.5}))
+    assert not result.converged
+    assert "wall-clock limit" in result.reason
+    assert result.summary()["converged"] == 0.0
+
+
+def test_not_periodic_within_max_cycles_says_why():
+    result = simulate_cycle(small_case(**{"numerics.max_cycles": 1}))
+    assert not result.converged
+    assert "not periodic" in result.reason
