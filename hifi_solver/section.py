@@ -500,12 +500,14 @@ class SectionModel:
     Film nodes, in this order along every node array: upper land (``land_upper_z``, increasing
     z), lower land (``land_lower_z``), upper flank and lower flank (both at ``flank_radius``,
     increasing r); all positions [m], axial ones above mid-height. Node arrays (n,):
-    ``node_weights`` [m] (f = weights * p gives the nodal loads per unit bore circumference; the
-    trapezoid weights on lands, times r / (bore/2) on flanks), ``twist_arm`` [m] (film opening
-    per unit twist = moment about the centroid per unit load: zeta on lands, -(r - r_c) on the
-    upper flank, r - r_c on the lower). ``compliance`` (n, n) [m per N/m]: C[i, j] is the
-    opening at node i (mean of the opening over node i's hat function) under a unit load
-    [N/m] at node j (spread as node j's hat function); symmetric, local deformation only.
+    ``node_weights`` [m] (f = weights * p gives the nodal loads per unit bore circumference;
+    w_j = int phi_j r ds / (bore/2): the trapezoid weights on lands, on flanks the trapezoid
+    weights times r_j / (bore/2), with the two end nodes' r_j a third of the spacing further
+    onto the flank), ``twist_arm`` [m] (film opening per unit twist = moment about the centroid
+    per unit load: zeta on lands, -(r - r_c) on the upper flank, r - r_c on the lower).
+    ``compliance`` (n, n) [m per N/m]: C[i, j] is the opening at node i (mean of the opening over
+    node i's hat function) under a unit load [N/m] at node j (spread as node j's hat function);
+    symmetric, local deformation only.
     """
 
     mesh_size: float

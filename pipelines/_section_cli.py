@@ -99,10 +99,15 @@ def _section(args: argparse.Namespace) -> int:
     if not options["out"]:
         raise UsageError("--out DIR is required (or env TLOCR_OUT)")
     mesh_size = options["mesh_size"]
-    if mesh_size is not None and not float(mesh_size) > 0:
-        raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
+    if mesh_size is not None:  # from the command line a float, from TLOCR_MESH_SIZE or a config text
+        try:
+            mesh_size = float(mesh_size)
+        except ValueError:
+            raise UsageError(f"--mesh-size {mesh_size!r}: expected a size in m") from None
+        if not mesh_size > 0:
+            raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
     case = load_case(options["case"], args.set)
-    values, fe_section, u = section_report(case, None if mesh_size is None else float(mesh_size))
+    values, fe_section, u = section_report(case, mesh_size)
     paths = write_plots(fe_section, u, Path(options["out"]))
     if args.json:
         print(json.dumps({**values, "plots": [str(p) for p in paths]}))
