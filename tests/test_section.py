@@ -479,3 +479,20 @@ def test_every_corner_of_the_design_space_meshes_well_and_solves(report):
     report("design-space corners: smallest and largest mesh angle", f"{worst[0]:.1f}, {worst[1]:.1f}", "deg")
     assert worst[0] > MIN_ANGLE_DEG
     assert worst[1] < MAX_ANGLE_DEG
+
+
+def test_twist_stiffness_grows_with_material(report):
+    # Removing material can only soften the section: web nearly gone < slotted web < solid web
+    # < the solid bounding rectangle (Tian and Wong's rectangle with a correction factor).
+    case = default_case()
+    stiffness = {}
+    for fraction in (0.01, 0.5, 1.0):
+        changed = case.replace(**{"ring.web_solid_fraction": fraction})
+        stiffness[fraction] = sec.rigid_mode_stiffness(sec.build_section(changed, mesh_size=60e-6), 2)
+    face_radius = case.engine.bore / 2
+    ring = case.ring
+    box = solid(face_radius - ring.radial_width, face_radius, -ring.height / 2, ring.height / 2, 0.2e-3)
+    rectangle = sec.rigid_mode_stiffness(sec.assemble_section(box, face_radius=face_radius), 2)
+    for fraction, value in stiffness.items():
+        report(f"K_phi / K_phi(solid bounding rectangle), web solid fraction {fraction}", value / rectangle)
+    assert stiffness[0.01] < stiffness[0.5] < stiffness[1.0] < rectangle
