@@ -560,7 +560,9 @@ def _newton(system: CoupledSystem, y: NDArray, inputs: StepInputs, tolerance: fl
                     raise _StepFailure("Newton steps close a gap")
                 break
         y, evaluation, scaled, merit = trial, trial_evaluation, trial_scaled, trial_merit
-        if np.max(np.abs(scaled)) < tolerance and step * np.max(np.abs(update)) < max(tolerance, 1e-6):
+        # Converged: the residual after a full, small update is below tolerance (in Newton's
+        # quadratic range an update of 1e-2 of the scales leaves an error of ~1e-4 of that).
+        if np.max(np.abs(scaled)) < tolerance and step == 1.0 and np.max(np.abs(update)) < 1e-2:
             return y, evaluation, iteration
     raise _StepFailure(
         f"Newton did not converge in {max_iterations} iterations (residual {np.max(np.abs(scaled)):.2g})"
