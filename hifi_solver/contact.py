@@ -110,16 +110,16 @@ def solve_contact(
     e_star: float,
     hardness: float | None,
     boundary: str = "periodic",
-    initial_displacement: NDArray | None = None,
+    warm_start: tuple[NDArray, float] | None = None,
     _substrate_cache: object | None = None,
-) -> tuple[ContactSolution, NDArray]:
+) -> tuple[ContactSolution, tuple[NDArray, float]]:
     """The contact of the rough ``heights`` [m] against a flat at ``separation`` [m].
 
     ``boundary`` "periodic" (the patch repeats; zero-mean deflection) or "free" (a finite
     patch on an infinite half space, zero-padded FFT: the heights are used as given, no mean
-    removed, and the deflection's mean is physical). Returns the solution and the solver's
-    displacement field (a warm start for a nearby separation). Raises RuntimeError if the
-    solver does not converge.
+    removed, and the deflection's mean is physical). Returns the solution and a warm start
+    for a nearby separation (the solver's displacement field and the mean deflection of the
+    library's mean mode). Raises RuntimeError if the solver does not converge.
     """
     from ContactMechanics.Optimization import constrained_conjugate_gradients
 
@@ -153,10 +153,12 @@ def solve_contact(
     # Periodic: the library's mean-mode stiffness adds a uniform deflection u0 to the zero-mean
     # solution, which is that solution at separation u0 - offset; a secant on the offset finds
     # the one whose separation is the requested one (the mean deflection is smooth in it).
-    offset = -separation
-    result, reached = solve(offset, initial_displacement)
+    start, mean_deflection = warm_start if warm_start is not None else (None, 0.0)
+    offset = mean_deflection - separation
+    result, reached = solve(offset, start)
     if boundary == "periodic":
-        step_tolerance = 1e-3 * tolerance if tolerance else 1e-15
+        # The solver's own accuracy: a mean gap is known to about the penetration tolerance.
+        step_tolerance = tolerance if tolerance else 1e-15
         previous: tuple[float, float] | None = None
         for _ in range(50):
             error = reached - separation
@@ -183,7 +185,7 @@ def solve_contact(
         plastic=plastic,
         iterations=int(result.nit),
     )
-    return solution, displacement
+    return solution, (displacement, offset + separation)
 
 
 @dataclass(frozen=True)
@@ -241,10 +243,10 @@ def contact_curve(
     n = d.size
     pressure, area, plastic, peak, mean_gap = (np.zeros(n) for _ in range(5))
     gaps = np.empty((n, *h.shape))
-    warm: NDArray | None = None
+    warm: tuple[NDArray, float] | None = None
     for k in range(n - 1, -1, -1):
         solution, warm = solve_contact(
-            h, pixel, d[k], e_star=e_star, hardness=hardness, initial_displacement=warm, _substrate_cache=substrate
+            h, pixel, d[k], e_star=e_star, hardness=hardness, warm_start=warm, _substrate_cache=substrate
         )
         pressure[k] = solution.mean_pressure
         area[k] = solution.area_fraction

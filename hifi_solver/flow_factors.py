@@ -130,7 +130,10 @@ def cell_flow_factors(
         return ((face - np.roll(face, 1, axis=1)) / aspect).ravel()
 
     rhs = np.column_stack([divergence_x(kx), divergence_y(ky), -divergence_x(gx)]) * keep[:, None]
-    solution = splu(system).solve(rhs)
+    # The pinned system is symmetric positive definite: no pivoting is needed, and a symmetric
+    # fill-reducing ordering keeps the factor small (partial pivoting can cost 30x here).
+    factor = splu(system, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    solution = factor.solve(rhs)
     chi_p, chi_q, chi_c = (solution[:, m].reshape(nx, ny) for m in range(3))
 
     def gradient_x(chi: NDArray) -> NDArray:

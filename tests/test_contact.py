@@ -80,9 +80,10 @@ def test_contact_pressure_decreases_with_separation_and_vanishes_above_the_highe
     np.testing.assert_allclose(curve.gaps[-1], separations[-1] - (heights - heights.mean()), rtol=0, atol=1e-18)
     # Without plastic flow the mean deformed gap is the separation (zero-mean deflection), with it above.
     elastic = curve.plastic_fraction == 0
-    # The offset secant stops within 1e-3 of the penetration tolerance: ~3e-14 m on this surface.
-    np.testing.assert_allclose(curve.mean_gap[elastic], separations[elastic], rtol=0, atol=1e-13)
-    assert np.all(curve.mean_gap >= separations - 1e-13)
+    # The offset secant stops at the solver's penetration tolerance, 1e-5 of the relief (~5e-11 m here).
+    tolerance = 1e-5 * np.ptp(heights)
+    np.testing.assert_allclose(curve.mean_gap[elastic], separations[elastic], rtol=0, atol=tolerance)
+    assert np.all(curve.mean_gap >= separations - tolerance)
 
 
 def test_upside_down_surface_is_the_softer_contact():
