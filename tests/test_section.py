@@ -496,3 +496,17 @@ def test_twist_stiffness_grows_with_material(report):
     for fraction, value in stiffness.items():
         report(f"K_phi / K_phi(solid bounding rectangle), web solid fraction {fraction}", value / rectangle)
     assert stiffness[0.01] < stiffness[0.5] < stiffness[1.0] < rectangle
+
+
+def test_chamfers_cut_two_right_isosceles_corners(report):
+    chamfer = 0.2e-3
+    base = default_case().replace(**{"groove.flank_overlap_reduction": 0.5e-3})  # the flank stays on the flat
+    plain = sec.build_section(base, mesh_size=60e-6)
+    cut = sec.build_section(base.replace(**{"ring.chamfer": chamfer}), mesh_size=60e-6)
+
+    def area(section):
+        return section.fe.integrate(lambda r, z: 1.0 / r, weight_density=False)
+
+    report("area removed by the chamfers / chamfer^2", (area(plain) - area(cut)) / chamfer**2)
+    # Two 45 deg corners of legs c: c^2 in all, exact for straight triangles up to round-off.
+    assert abs((area(plain) - area(cut)) / chamfer**2 - 1) < 1e-9
