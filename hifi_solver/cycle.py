@@ -725,7 +725,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
                 break
     last = run.records[cycle_starts[-2] :]
     change = _periodicity_change(cycle_metrics)
-    periodic = change < numerics.periodicity_tolerance
+    periodic = bool(change < numerics.periodicity_tolerance)
     diagnostics = {
         "cycles": float(len(cycle_metrics)),
         "steps": float(run.steps),
@@ -824,7 +824,7 @@ def _periodicity_change(cycles: list[dict[str, float]]) -> float:
         return math.inf
     last, before = cycles[-1], cycles[-2]
     keys = ("friction_work", "moft_min_upper", "moft_min_lower", "moft_mean_upper", "moft_mean_lower")
-    return max(abs(last[k] - before[k]) / max(abs(last[k]), 1e-300) for k in keys)
+    return float(max(abs(last[k] - before[k]) / max(abs(last[k]), 1e-300) for k in keys))
 
 
 def _result(case, records, metrics, diagnostics, converged: bool, reason: str) -> CycleResult:
