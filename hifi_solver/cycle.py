@@ -520,6 +520,7 @@ class _Run:
 
     steps: int = 0
     rejected: int = 0
+    failed_newton: int = 0
     newton: int = 0
     records: list[dict[str, float]] = field(default_factory=list)
 
@@ -672,6 +673,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     cycle_metrics: list[dict[str, float]] = []
     cycle_start_record = 0
     cycle_starts = [0]
+    rejected_last = False
     while True:
         cycle_end = (len(cycle_metrics) + 1) * CYCLE_DEG
         step_deg = min(step_deg, numerics.max_step_deg, cycle_end - angle)
@@ -694,6 +696,8 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             )
         except _StepFailure as failure:
             run.rejected += 1
+            run.failed_newton += 1
+            rejected_last = True
             step_deg /= 4
             if step_deg < numerics.min_step_deg:
                 raise SolverFailure(f"step below {numerics.min_step_deg:g} deg at {angle:.4f} deg: {failure}") from None
@@ -705,13 +709,16 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
         if error > numerics.step_tolerance and step_deg > numerics.min_step_deg:
             run.rejected += 1
+            rejected_last = True
             step_deg = max(step_deg * max(0.2, factor), numerics.min_step_deg)
             continue
         run.steps += 1
         angle = target
         history = [*history[-2:], (angle, y_new, evaluation)]
         run.records.append(_record(evaluation, inputs))
-        step_deg *= min(MAX_STEP_RATIO, max(0.5, factor))
+        # No growth right after a rejection: the controller would otherwise oscillate.
+        step_deg *= min(1.0 if rejected_last else MAX_STEP_RATIO, max(0.5, factor))
+        rejected_last = False
         if angle >= cycle_end - 1e-9:
             angle = cycle_end
             metrics = _cycle_metrics(case, run.records[cycle_start_record:])
@@ -730,6 +737,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         "cycles": float(len(cycle_metrics)),
         "steps": float(run.steps),
         "rejected_steps": float(run.rejected),
+        "failed_newton_steps": float(run.failed_newton),
         "newton_iterations": float(run.newton),
         "periodicity_error": change,
         "wall_time": time.perf_counter() - started,
