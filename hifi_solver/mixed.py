@@ -18,7 +18,10 @@ value and its derivative d/dh, and is C1 in h:
   above the highest asperity; the exponential tail is below 1e-10 of the tabled range within
   a few table steps), and each flow factor tends to its smooth limit S(h) (h^3, h, h, h/2, 1/h)
   as S(h) (1 + c2 x^2 + c3 x^3), x = h_last / h, the two leading terms of its expansion in the
-  roughness over the separation, with c2, c3 set by the value and slope at the last entry.
+  roughness over the separation, with c2, c3 set by the value and slope at the last entry; the
+  expansion is sampled on knots 10 % apart (cubic Hermite in log, within 1e-5 of it) out to
+  1e4 h_last, beyond which no film goes (log Q then continues linearly).
+So every call is one search among the knots and one cubic: no branches, no scipy objects.
 a11 is floored at 1e-6 h^3 in the table, so a closed gap never makes the Jacobian singular.
 
 The Couette coefficient returned to the film model is b = 2 h_T - b12 (the rough liner is the
@@ -165,18 +168,38 @@ def surface_tables(
 # -- smooth interpolation -------------------------------------------------------------------------------
 
 
+# The smooth-limit tail is sampled on knots this ratio apart (cubic Hermite in log Q with its
+# exact slopes: relative error ~ (ratio - 1)^4 n / 64, below 1e-5) out to this many times the
+# last separation (28 mm at the defaults, far thicker than any film); beyond, log Q goes on
+# linearly with the power law's end slope.
+_TAIL_RATIO = 1.1
+_TAIL_REACH = 1e4
+
+
+def _hermite(x: NDArray, y: NDArray, slope: NDArray) -> NDArray:
+    """Rows (c0, c1, c2, c3) of the cubic Hermite pieces through (x, y) with the given slopes, in t = h - x[j]."""
+    step = np.diff(x)
+    secant = np.diff(y) / step
+    c2 = (3 * secant - 2 * slope[:-1] - slope[1:]) / step
+    c3 = (slope[:-1] + slope[1:] - 2 * secant) / step**2
+    return np.column_stack([y[:-1], slope[:-1], c2, c3])
+
+
 @dataclass(frozen=True, eq=False)
 class _Curve:
-    """A C1 function of h: exp of a piecewise cubic, optionally with a smooth-limit tail above the last knot.
+    """A C1 positive function of h: Q = exp(piecewise cubic in h).
 
     Segment 0 is h <= knots[0], segment j the interval (knots[j-1], knots[j]], the last one
-    h > knots[-1]; ``coefficients[s]`` are (c0, c1, c2, c3) of log Q in t = h - ``origins[s]``.
-    With ``limit`` = (n, f, c2, c3) the last segment is instead f h^n (1 + c2 x^2 + c3 x^3), x = knots[-1] / h.
+    h > knots[-1]; ``coefficients[s]`` are (c0, c1, c2, c3) of log Q in t = h - ``origins[s]``;
+    the two end segments are linear in log Q. ``table_end`` is the last tabled separation;
+    with ``limit`` = (n, f, c2, c3) the knots above it sample the smooth-limit expansion
+    f h^n (1 + c2 x^2 + c3 x^3), x = table_end / h.
     """
 
     knots: NDArray
     origins: NDArray
     coefficients: NDArray
+    table_end: float
     limit: tuple[float, float, float, float] | None = None
 
     @classmethod
@@ -189,26 +212,31 @@ class _Curve:
         if not np.all(values > 0) or not np.all(np.isfinite(values)):
             raise ValueError(f"{name}: the tabled values must be finite and > 0, got {values.tolist()}")
         log_q = np.log(values)
-        pchip = PchipInterpolator(x, log_q)
-        interior = pchip.c[::-1].T  # rows (c0, c1, c2, c3) in t = h - x[j]
-        step = x[-1] - x[-2]
-        end_value = log_q[-1]
-        end_slope = float(interior[-1, 1] + 2 * interior[-1, 2] * step + 3 * interior[-1, 3] * step**2)
-        start = [log_q[0], interior[0, 1], 0.0, 0.0]
-        end = [end_value, end_slope, 0.0, 0.0]
-        coefficients = np.vstack([start, interior, end])
-        origins = np.concatenate([[x[0]], x[:-1], [x[-1]]])
-        tail = None
+        slopes = PchipInterpolator(x, log_q).derivative()(x)  # monotone (Fritsch-Carlson) slopes
+        knots, logs = x.copy(), log_q
+        expansion = None
         if limit is not None:
             power, factor = limit
             length = float(x[-1])
             ratio = values[-1] / (factor * length**power) - 1  # c2 + c3
-            log_slope = end_slope * length  # L Q'(L) / Q(L)
-            slope = log_slope * (1 + ratio)  # L Q'(L) / (f L^n)
-            c3 = power * (1 + ratio) - slope - 2 * ratio
+            scaled_slope = slopes[-1] * length * (1 + ratio)  # L Q'(L) / (f L^n)
+            c3 = power * (1 + ratio) - scaled_slope - 2 * ratio
             c2 = ratio - c3
-            tail = (float(power), float(factor), float(c2), float(c3))
-        return cls(x.copy(), origins, coefficients, tail)
+            expansion = (float(power), float(factor), float(c2), float(c3))
+            count = int(np.ceil(np.log(_TAIL_REACH) / np.log(_TAIL_RATIO)))
+            tail = length * _TAIL_RATIO ** np.arange(1, count + 1)
+            tail_values, tail_slopes = _expansion(expansion, length, tail)
+            if not np.all(tail_values > 0):
+                raise ValueError(f"{name}: the smooth-limit tail fitted to the last entries is not positive")
+            knots = np.concatenate([x, tail])
+            logs = np.concatenate([log_q, np.log(tail_values)])
+            slopes = np.concatenate([slopes, tail_slopes / tail_values])
+        pieces = _hermite(knots, logs, slopes)
+        start = [logs[0], slopes[0], 0.0, 0.0]
+        end = [logs[-1], slopes[-1], 0.0, 0.0]
+        coefficients = np.vstack([start, pieces, end])
+        origins = np.concatenate([[knots[0]], knots[:-1], [knots[-1]]])
+        return cls(knots, origins, coefficients, float(x[-1]), expansion)
 
     def __post_init__(self) -> None:
         # Columns of the value and slope polynomials, so that a call gathers 1D arrays only (cheap).
@@ -222,25 +250,25 @@ class _Curve:
         t = h - self.origins.take(segment)
         c0, c1, c2, c3, d2, d3 = (column.take(segment) for column in self._columns)
         value = np.exp(c0 + t * (c1 + t * (c2 + t * c3)))
-        slope = value * (c1 + t * (d2 + t * d3))
-        if self.limit is not None:
-            beyond = h > self.knots[-1]
-            if beyond.any():
-                value[beyond], slope[beyond] = self.tail(h[beyond])
-        return value, slope
+        return value, value * (c1 + t * (d2 + t * d3))
 
-    def tail(self, h: NDArray) -> tuple[NDArray, NDArray]:
-        """The smooth-limit tail f h^n (1 + c2 x^2 + c3 x^3) and its derivative, x = knots[-1] / h."""
-        power, factor, c2, c3 = self.limit
-        x = self.knots[-1] / h
-        base = factor * h**power
-        shape = 1 + x * x * (c2 + c3 * x)
-        return base * shape, base / h * (power * shape - x * x * (2 * c2 + 3 * c3 * x))
+    def expansion(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
+        """The smooth-limit expansion the tail samples, and its derivative, at h > table_end."""
+        return _expansion(self.limit, self.table_end, np.asarray(h, dtype=float))
 
     def tail_slope_factor(self, x: NDArray) -> NDArray:
-        """h Q'(h) / (f h^n) on the tail as a function of x = knots[-1] / h (its sign is the slope's)."""
+        """h Q'(h) / (f h^n) of the expansion as a function of x = table_end / h (its sign is the slope's)."""
         power, _, c2, c3 = self.limit
         return power * (1 + x * x * (c2 + c3 * x)) - x * x * (2 * c2 + 3 * c3 * x)
+
+
+def _expansion(limit: tuple[float, float, float, float], length: float, h: NDArray) -> tuple[NDArray, NDArray]:
+    """f h^n (1 + c2 x^2 + c3 x^3) and its derivative, x = length / h."""
+    power, factor, c2, c3 = limit
+    x = length / h
+    base = factor * h**power
+    shape = 1 + x * x * (c2 + c3 * x)
+    return base * shape, base / h * (power * shape - x * x * (2 * c2 + 3 * c3 * x))
 
 
 def _check_monotone(name: str, values: NDArray, increasing: bool) -> None:

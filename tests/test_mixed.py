@@ -50,7 +50,8 @@ def test_cached_tables_load_fast(small_case, report):
 def test_every_function_is_c1_with_exact_derivatives(small_case, report):
     _, mixed, _, _ = small_case
     knots = mixed.curves["a11"].knots
-    h = np.concatenate([np.geomspace(0.2 * knots[0], 50 * knots[-1], 400), knots])
+    knots = knots[knots < 100e-6]  # the table and the first tail knots
+    h = np.concatenate([np.geomspace(0.2 * knots[0], 100e-6, 400), knots])
     for name in METHODS:
         function = getattr(mixed, name)
         value, slope = function(h)
@@ -64,10 +65,15 @@ def test_every_function_is_c1_with_exact_derivatives(small_case, report):
         report(f"{name}: max |FD - derivative| / (|slope| + |value| / h)", float(error))
         assert error < 1e-4, name
         left, right = function(knots * (1 - 1e-9)), function(knots * (1 + 1e-9))
-        for side in (0, 1):  # value and slope continuous across every knot (C1)
-            size = np.abs(left[side]) + (0.0 if side == 0 else np.abs(left[0]) / knots)
-            jump = np.max(np.abs(right[side] - left[side]) / np.maximum(size, 1e-300))
-            assert jump < 1e-6, (name, side, jump)
+        # Value and slope continuous across every knot (C1): over the 2e-9 h wide step a smooth
+        # function moves by ~2e-9 of its scale (x100 for the steep P_c), a jump would be >= 1e-3.
+        value_scale = np.abs(left[0]) + np.abs(left[1]) * knots
+        slope_scale = np.abs(left[1]) + np.abs(left[0]) / knots
+        alive = value_scale > 1e-250
+        value_jump = np.max((np.abs(right[0] - left[0]))[alive] / value_scale[alive])
+        slope_jump = np.max((np.abs(right[1] - left[1]))[alive] / slope_scale[alive])
+        assert value_jump < 1e-6, (name, value_jump)
+        assert slope_jump < 1e-5, (name, slope_jump)
 
 
 def test_monotone_where_physics_says_so_and_the_smooth_limit_beyond(small_case, report):
@@ -94,6 +100,19 @@ def test_monotone_where_physics_says_so_and_the_smooth_limit_beyond(small_case, 
         report(f"smooth-limit tail of {name}: max relative error at 1.5-4 x the last separation", float(error))
         # Two matched terms of the expansion in Sq / h leave an error of order (Sq / h)^4.
         assert error < 0.02, name
+
+
+def test_sampled_tail_follows_the_smooth_limit_expansion(small_case, report):
+    _, mixed, _, _ = small_case
+    for name, curve in mixed.curves.items():
+        h = np.geomspace(curve.table_end * 1.0001, 1e3 * curve.table_end, 3000)
+        exact, exact_slope = curve.expansion(h)
+        value, slope = curve(h)
+        error = float(np.max(np.abs(value / exact - 1)))
+        report(f"{name}: sampled tail vs its expansion, max relative error", error)
+        # Cubic Hermite in log Q on knots 10 % apart: (0.1)^4 n / 64 < 1e-5 for |n| <= 3.
+        assert error < 1e-5, name
+        assert np.max(np.abs(slope - exact_slope) / (np.abs(exact) / h)) < 1e-3, name
 
 
 def test_node_arrays_of_any_shape(small_case):
