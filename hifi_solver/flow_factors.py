@@ -22,8 +22,8 @@ friction of the contact pressure); faces next to it have zero conductance. Each 
 cluster of open pixels, and each closed pixel, gets one pinned corrector value, so no system is
 singular; a cluster that does not wrap around the cell (no percolation) carries no mean flow,
 which is how a11 goes to zero as the gap closes. In the shear factors a film thinner than
-``min_film`` counts as ``min_film`` thick: below a few molecular layers the viscous shear
-of a continuum film is meaningless and 1/g would be set by the pixel next to a contact edge.
+``min_film`` counts as ``min_film`` thick (10 nm by default): thinner films are boundary
+films, and 1/g would otherwise be set by the pixels next to the contact edges.
 """
 
 from __future__ import annotations
@@ -38,8 +38,11 @@ from hifi_solver.topography import validate_heights
 
 __all__ = ["FlowFactors", "cell_flow_factors", "compute_flow_factors"]
 
-# Thinnest film that carries viscous shear [m] (module docstring): a few molecular layers of oil.
-MIN_FILM = 1e-9
+# Thinnest film that carries viscous shear [m] (module docstring): the scale of the adsorbed and
+# tribo-films on a run-in liner, whose shear is boundary friction. In heavy contact s_c depends
+# on it (at 25 % contact area it is ~6x larger with 1 nm, and jagged in the separation), so it
+# is a named parameter.
+MIN_FILM = 10e-9
 
 # Faces conducting less than this share of the best face are closed (see cell_flow_factors).
 CLOSED_FACE = 1e-12
