@@ -84,6 +84,83 @@ def cavitation_figures(out: Path) -> list[Path]:
     return written
 
 
+U_LIM_VALUES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)  # [m/s], the paper's Fig. 7 and 9 study
+
+
+def paper_figures(out: Path, *, log=print) -> list[Path]:
+    """The paper's cycle studies: Fig. 7 (u_lim with half-Sommerfeld), Fig. 9 (the same at a constant
+    0.03 Pa s), Figs. 10 and 11 (the default case: land opening 1.2 um, u_lim 0.4 m/s, beta 2e5 Pa,
+    1200 rpm). Writes the PNGs and, per run, the curves as CSV; returns the PNG paths."""
+    import numpy as np
+
+    from hifi_solver import default_case, simulate_cycle
+    from hifi_solver._files import write_atomic
+    from pipelines._figures import figure, save_png
+    from pipelines._simulate_cli import FRICTION_PARTS
+
+    out.mkdir(parents=True, exist_ok=True)
+    base = default_case()
+    written = []
+
+    def run(name: str, case):
+        result = simulate_cycle(case)
+        status = "converged" if result.converged else f"NOT converged ({result.reason})"
+        log(f"{name}: {status}, FMEP {result.summary().get('fmep_total', float('nan')) / 1e3:.3f} kPa")
+        write_atomic(out / f"{name}.csv", result.to_frame().to_csv(index=False))
+        return result
+
+    studies = {
+        "fig7": ("Fig. 7: MOFT, half-Sommerfeld, u_lim varied", {"interface.cavitation": "half_sommerfeld"}),
+        "fig9": ("Fig. 9: MOFT at a constant 0.03 Pa s, u_lim varied",
+                 {"interface.cavitation": "half_sommerfeld", "oil.constant_viscosity": 0.03}),
+    }  # fmt: skip
+    for key, (title, changes) in studies.items():
+        results = {
+            u: run(f"{key}_u_lim_{u:.1f}", base.replace(**{**changes, "interface.u_lim": u})) for u in U_LIM_VALUES
+        }
+        windows = (("full cycle", (0, 720)), ("BDC", (170, 200)), ("TDC", (350, 380)))
+        fig, axes = figure(1, 3, figsize=(15, 4.5), width_ratios=(2.2, 1, 1))
+        for ax, (label, (low, high)) in zip(axes, windows, strict=True):
+            for index, (u, result) in enumerate(results.items()):
+                angle = result.crank_angle_deg
+                inside = (angle >= low) & (angle <= high)
+                color = f"C{index}"
+                ax.plot(angle[inside], result.moft_upper[inside] * 1e6, "-", color=color, label=f"u_lim = {u:.1f} m/s")
+                ax.plot(angle[inside], result.moft_lower[inside] * 1e6, "--", color=color)
+            ax.set(title=label, xlabel="crank angle [deg]", ylabel="MOFT [um] (solid upper, dashed lower)")
+        axes[0].legend(fontsize=8)
+        fig.suptitle(title)
+        written.append(save_png(fig, out / f"{key}_moft.png"))
+
+    result = run("fig10_11_default", base)
+    angle = result.crank_angle_deg
+    seconds = angle / (6.0 * base.engine.speed_rpm)
+    swept = np.pi / 4 * base.engine.bore**2 * base.engine.stroke
+    fig, ax = figure(figsize=(9, 4))
+    for name, label in FRICTION_PARTS:
+        power = -result.curves[name] * result.sliding_speed
+        cumulative = np.concatenate([[0.0], np.cumsum(0.5 * (power[1:] + power[:-1]) * np.diff(seconds))])
+        ax.plot(angle, cumulative / swept / 1e3, label=label)
+    ax.set(xlabel="crank angle [deg]", ylabel="cumulative FMEP [kPa]", title="Fig. 10: FMEP over the cycle")
+    ax.legend()
+    written.append(save_png(fig, out / "fig10_fmep.png"))
+    fig, ax = figure(figsize=(9, 4))
+    for name, label in FRICTION_PARTS:
+        ax.plot(angle, result.curves[name], label=label)
+    ax.set(xlabel="crank angle [deg]", ylabel="friction force [N]", title="Fig. 11: friction force")
+    ax.legend()
+    written.append(save_png(fig, out / "fig11_friction.png"))
+    return written
+
+
+def _figures_paper(args: argparse.Namespace) -> int:
+    import sys
+
+    for path in paper_figures(Path(args.options["out"]), log=lambda line: print(line, file=sys.stderr)):
+        print(path)
+    return EXIT_OK
+
+
 def _figures_cavitation(args: argparse.Namespace) -> int:
     for path in cavitation_figures(Path(args.options["out"])):
         print(path)
@@ -93,9 +170,16 @@ def _figures_cavitation(args: argparse.Namespace) -> int:
 def register(commands: argparse._SubParsersAction) -> None:
     """Add `tlocr figures` to the command parsers."""
     figures = commands.add_parser("figures", help="reproduce the paper's studies as PNG plots")
-    sub = figures.add_subparsers(dest="figures_command", required=True, metavar="{cavitation}", parser_class=Parser)
+    sub = figures.add_subparsers(
+        dest="figures_command", required=True, metavar="{cavitation,paper}", parser_class=Parser
+    )
     cavitation = sub.add_parser(
         "cavitation", help="Fig. 4 (Häggström against LCP) and Fig. 6 (load error against beta)"
     )
     cavitation.add_argument("--out", help="output directory (env TLOCR_OUT; default results/figures)")
     handler(cavitation, _figures_cavitation, out="results/figures")
+    paper = sub.add_parser(
+        "paper", help="Figs. 7, 9, 10 and 11: u_lim studies (half-Sommerfeld) and the default friction (13 cycle runs)"
+    )
+    paper.add_argument("--out", help="output directory (env TLOCR_OUT; default results/figures)")
+    handler(paper, _figures_paper, out="results/figures")
