@@ -13,8 +13,12 @@ On the periodic patch the elastic deflection has zero mean: a uniform deflection
 macro-scale displacement (the liner bulk, the ring section), not part of the roughness cell.
 So d is the separation of the flat from the rough surface's mean plane, and without plastic
 flow the mean gap (fluid volume per area, zeros in contact included) is exactly d; plastic
-flattening raises it above d. Each separation is a first loading of the virgin surface, so a
-table entry does not depend on which other separations are in the table.
+flattening raises it above d. (ContactMechanics' periodic half space gives the mean mode a
+finite stiffness, the lowest wavevector's, because its solver stalls on some loads without;
+:func:`solve_contact` moves the rigid offset by a secant until the mean gap, plastic
+penetrations included, is d, which removes that uniform deflection.) Each separation is a
+first loading of the virgin surface, so a table entry does not depend on which other
+separations are in the table.
 
 The groove flank contact uses the liner surface turned upside down (DESIGN.md 3.5):
 :func:`upside_down` gives its heights; its honing valleys become the first asperities, softer
@@ -31,7 +35,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from hifi_solver.topography import validate_heights
 
-__all__ = ["ContactCurve", "ContactSolution", "composite_modulus", "contact_curve", "solve_contact", "upside_down"]
+__all__ = [
+    "ContactCurve",
+    "ContactSolution",
+    "check_separations",
+    "composite_modulus",
+    "contact_curve",
+    "solve_contact",
+    "upside_down",
+]
 
 # Convergence of the constrained conjugate gradient, separate from any discretisation error:
 # the penetration tolerance is this share of the peak-to-valley height, the pressure tolerance
