@@ -14,9 +14,10 @@ value and its derivative d/dh, and is C1 in h:
   that the contact pressure P_c stays decreasing and a11, h_T increasing, as the data are;
 - below the smallest separation (contact dominated), the logarithm continues linearly with its
   end slope: exponential growth of P_c, exponential decay of a11, all values stay positive;
-- above the largest separation, P_c decays exponentially with the end slope (it is exactly zero
-  above the highest asperity; the exponential tail is below 1e-10 of the tabled range within
-  a few table steps), and each flow factor tends to its smooth limit S(h) (h^3, h, h, h/2, 1/h)
+- above the last separation in contact, P_c decays exponentially with the end slope of its
+  logarithm (the contact curve itself is exactly zero above the highest asperity; the tail
+  keeps P_c positive and C1, and is steep because log P_c falls fast toward that asperity);
+- above the largest separation each flow factor tends to its smooth limit S(h) (h^3, h, h, h/2, 1/h)
   as S(h) (1 + c2 x^2 + c3 x^3), x = h_last / h, the two leading terms of its expansion in the
   roughness over the separation, with c2, c3 set by the value and slope at the last entry; the
   expansion is sampled on knots 10 % apart (cubic Hermite in log, within 1e-5 of it) out to
