@@ -86,7 +86,7 @@ def test_contact_pressure_decreases_with_separation_and_vanishes_above_the_highe
     assert np.all(curve.mean_gap >= separations - tolerance)
 
 
-def test_upside_down_surface_is_the_softer_contact():
+def test_upside_down_surface_is_the_softer_contact(report):
     heights, pixel = _rough(seed=4, pixels=128)
     flipped = upside_down(heights)
     assert abs(flipped.mean()) < 1e-20
@@ -99,6 +99,8 @@ def test_upside_down_surface_is_the_softer_contact():
         where = np.interp(np.log(pressure), log_p[::-1], d[::-1])
         slope = np.gradient(log_p, d)
         stiffness.append(pressure * -np.interp(where, d, slope))
+    report("contact stiffness dP/dd at 10 MPa, liner", float(stiffness[0]), "Pa/m")
+    report("contact stiffness dP/dd at 10 MPa, upside down (groove)", float(stiffness[1]), "Pa/m")
     assert stiffness[1] < stiffness[0]
 
 
