@@ -670,13 +670,17 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     error_scale = np.concatenate([scales.unknowns[rigid_index], stored_scale])
     step_deg = min(0.01, numerics.max_step_deg)
     angle = 0.0
-    cycle_metrics: list[dict[str, float]] = []
-    cycle_start_record = 0
-    cycle_starts = [0]
+    # Without gas pressures the forcing (kinematics, liner temperature) repeats every revolution,
+    # so periodicity is checked revolution by revolution and the cycle is the last two of them.
+    period = CYCLE_DEG / 2 if not case.gas.crank_angle_deg else CYCLE_DEG
+    per_cycle = round(CYCLE_DEG / period)
+    max_periods = numerics.max_cycles * per_cycle
+    period_metrics: list[dict[str, float]] = []
+    period_starts = [0]
     rejected_last = False
     while True:
-        cycle_end = (len(cycle_metrics) + 1) * CYCLE_DEG
-        step_deg = min(step_deg, numerics.max_step_deg, cycle_end - angle)
+        period_end = (len(period_metrics) + 1) * period
+        step_deg = min(step_deg, numerics.max_step_deg, period_end - angle)
         if len(history) >= 2:
             step_deg = min(step_deg, MAX_STEP_RATIO * (history[-1][0] - history[-2][0]))
         if time.perf_counter() > deadline:
@@ -719,34 +723,34 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         # No growth right after a rejection: the controller would otherwise oscillate.
         step_deg *= min(1.0 if rejected_last else MAX_STEP_RATIO, max(0.5, factor))
         rejected_last = False
-        if angle >= cycle_end - 1e-9:
-            angle = cycle_end
-            metrics = _cycle_metrics(case, run.records[cycle_start_record:])
-            cycle_metrics.append(metrics)
-            cycle_start_record = len(run.records) - 1
-            cycle_starts.append(cycle_start_record)
+        if angle >= period_end - 1e-9:
+            angle = period_end
+            period_metrics.append(_cycle_metrics(case, run.records[period_starts[-1] :]))
+            period_starts.append(len(run.records) - 1)
             if progress is not None:
-                progress(len(cycle_metrics) / numerics.max_cycles)
-            change = _periodicity_change(cycle_metrics)
-            if change < numerics.periodicity_tolerance or len(cycle_metrics) >= numerics.max_cycles:
+                progress(len(period_metrics) / max_periods)
+            change = _periodicity_change(period_metrics)
+            if (change < numerics.periodicity_tolerance and len(period_metrics) >= per_cycle) or len(
+                period_metrics
+            ) >= max_periods:
                 break
-    last = run.records[cycle_starts[-2] :]
-    change = _periodicity_change(cycle_metrics)
+    last = run.records[period_starts[-1 - per_cycle] :]
+    metrics = _cycle_metrics(case, last)
+    change = _periodicity_change(period_metrics)
     periodic = bool(change < numerics.periodicity_tolerance)
+    cycles = len(period_metrics) / per_cycle
     diagnostics = {
-        "cycles": float(len(cycle_metrics)),
+        "cycles": cycles,
         "steps": float(run.steps),
         "rejected_steps": float(run.rejected),
         "failed_newton_steps": float(run.failed_newton),
         "newton_iterations": float(run.newton),
         "periodicity_error": change,
         "wall_time": time.perf_counter() - started,
-        **{
-            f"mass_balance_error_{land}": cycle_metrics[-1][f"mass_balance_error_{land}"] for land in ("upper", "lower")
-        },
+        **{key: metrics[key] for key in ("mass_balance_error_upper", "mass_balance_error_lower")},
     }
-    reason = "" if periodic else f"not periodic after {len(cycle_metrics)} cycles (change {change:.2g})"
-    result = _result(case, last, cycle_metrics[-1], diagnostics, periodic, reason)
+    reason = "" if periodic else f"not periodic after {cycles:g} cycles (change {change:.2g})"
+    result = _result(case, last, metrics, diagnostics, periodic, reason)
     result.extra["step_angles"] = _column(last, "crank_angle_deg") - last[0]["crank_angle_deg"]
     return result
 
@@ -827,7 +831,7 @@ def _cycle_metrics(case: SimulationCase, records: list[dict[str, float]]) -> dic
 
 
 def _periodicity_change(cycles: list[dict[str, float]]) -> float:
-    """Largest relative change of friction work and MOFT (minimum and mean, both lands) between the last two cycles."""
+    """Largest relative change of friction work and MOFT (minimum and mean, both lands) between the last two periods."""
     if len(cycles) < 2:
         return math.inf
     last, before = cycles[-1], cycles[-2]

@@ -137,6 +137,16 @@ def test_friction_work_from_the_output_arrays(small_run, report):
     assert abs(error) < 1e-3
 
 
+def test_revolution_periodicity_matches_the_full_cycle(small_run, report):
+    """Without gas pressures the forcing repeats every revolution; gas curves (here zero) force 720 deg periods."""
+    zero_gas = {"gas.crank_angle_deg": (0.0, 720.0), "gas.pressure_above": (0.0, 0.0), "gas.pressure_below": (0.0, 0.0)}
+    full = simulate_cycle(small_case(**zero_gas))
+    assert full.converged, full.reason
+    difference = full.summary()["fmep_total"] / small_run.summary()["fmep_total"] - 1
+    report("FMEP, 720 deg periods against revolution periods, relative difference", difference)
+    assert abs(difference) < 1e-3  # both are periodic to 1e-3 (numerics.periodicity_tolerance)
+
+
 def test_curves_are_on_the_fixed_output_grid(small_run):
     points = small_case().numerics.output_points
     np.testing.assert_allclose(small_run.crank_angle_deg, np.linspace(0, 720, points))
@@ -155,6 +165,6 @@ def test_a_run_out_of_time_says_why():
 
 
 def test_not_periodic_within_max_cycles_says_why():
-    result = simulate_cycle(small_case(**{"numerics.max_cycles": 1}))
+    result = simulate_cycle(small_case(**{"numerics.max_cycles": 1, "numerics.periodicity_tolerance": 1e-12}))
     assert not result.converged
     assert "not periodic" in result.reason
