@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipelines._common import EXIT_OK, Parser, handler, load_case
+from pipelines._common import EXIT_OK, Parser, add_case_options, handler, load_case
 
 
 def _case_show(args: argparse.Namespace) -> int:
@@ -40,14 +40,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     case = commands.add_parser("case", help="show, validate and list simulation cases")
     sub = case.add_subparsers(dest="case_command", required=True, metavar="{show,validate,fields}", parser_class=Parser)
     show = sub.add_parser("show", help="print a case as TOML (the default case unless --case is given)")
-    show.add_argument("--case", help="case TOML file (env TLOCR_CASE)")
-    show.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        help="change one field by its dotted path, e.g. ring.land_width_upper=2e-4 (repeatable)",
-    )
+    add_case_options(show)
     handler(show, _case_show, case=None)
     validate = sub.add_parser("validate", help="check a case file: exit 0 if valid, 2 naming the bad field if not")
     validate.add_argument("file", help="case TOML file")

@@ -8,7 +8,17 @@ from typing import Any, NoReturn
 
 from pipelines.config import UsageError
 
-__all__ = ["EXIT_FAILURE", "EXIT_INTERRUPTED", "EXIT_OK", "EXIT_USAGE", "Parser", "UsageError", "handler", "load_case"]
+__all__ = [
+    "EXIT_FAILURE",
+    "EXIT_INTERRUPTED",
+    "EXIT_OK",
+    "EXIT_USAGE",
+    "Parser",
+    "UsageError",
+    "add_case_options",
+    "handler",
+    "load_case",
+]
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -23,6 +33,20 @@ class Parser(argparse.ArgumentParser):
 def handler(parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int], **defaults: Any) -> None:
     """Attach a command's function and its resolvable options (name -> default) to its parser."""
     parser.set_defaults(run=run, resolvable=defaults)
+
+
+def add_case_options(parser: argparse.ArgumentParser, *, what: str = "the case") -> None:
+    """The --case FILE and repeatable --set PATH=VALUE options that every case-taking command has."""
+    parser.add_argument(
+        "--case", help=f"case TOML file for {what} (env TLOCR_CASE; default: the embedded default case)"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="PATH=VALUE",
+        help="change one case field by its dotted path, e.g. ring.land_width_upper=2e-4 (repeatable)",
+    )
 
 
 def load_case(case_file: str | None, assignments: Sequence[str] = ()) -> Any:

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, UsageError, handler, load_case
+from pipelines._common import EXIT_OK, UsageError, add_case_options, handler, load_case
 
 # Printed properties: SectionModel field, label, unit.
 PROPERTIES = (
@@ -135,14 +135,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "of the mesh and of the deformed shape (exaggerated) under the default loads: the expander load R_t "
         "on the seat, carried by the two lands.",
     )
-    section.add_argument("--case", help="case TOML file (env TLOCR_CASE; default: the default case)")
-    section.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="PATH=VALUE",
-        help="change one field by its dotted path, e.g. ring.web_solid_fraction=0.6 (repeatable)",
-    )
+    add_case_options(section, what="the ring")
     section.add_argument("--out", metavar="DIR", help="directory for the PNG plots (env TLOCR_OUT); required")
     section.add_argument(
         "--mesh-size", type=float, metavar="M", help="element size at the lands [m] (default: the section model's)"

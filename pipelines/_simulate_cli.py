@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_FAILURE, EXIT_OK, handler, load_case
+from pipelines._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, load_case
 
 # What `tlocr simulate` prints: (summary key, label, scale, unit).
 HEADLINE = (
@@ -126,9 +126,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     simulate = commands.add_parser(
         "simulate", help="simulate one design over the engine cycle until periodic; write arrays, summary and plots"
     )
-    simulate.add_argument("--case", help="case TOML file (env TLOCR_CASE); default: the embedded default case")
-    simulate.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
-                          help="change one case field by its dotted path (repeatable)")  # fmt: skip
+    add_case_options(simulate, what="the design")
     simulate.add_argument("--out", help="output directory (env TLOCR_OUT; default results/simulate)")
     simulate.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
     handler(simulate, _simulate, case=None, out="results/simulate")

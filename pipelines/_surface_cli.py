@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, UsageError, handler, load_case
+from pipelines._common import EXIT_OK, UsageError, add_case_options, handler, load_case
 
 
 def _case_for(args: argparse.Namespace) -> Any:
@@ -133,7 +133,6 @@ def register(commands: argparse._SubParsersAction) -> None:
     surface.add_argument("--rvk", type=float, help="target reduced valley depth Rvk [m]")
     surface.add_argument("--honing-angle", dest="honing_angle", type=float, help="included cross-hatch angle [deg]")
     surface.add_argument("--separations", type=int, help="table entries (default the case's)")
-    surface.add_argument("--case", help="case TOML file for the materials (env TLOCR_CASE)")
-    surface.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", help="change one case field")
+    add_case_options(surface, what="the materials")
     surface.add_argument("--out", help="output directory (env TLOCR_OUT; default results/surface)")
     handler(surface, _surface, case=None, out="results/surface")
