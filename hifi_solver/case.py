@@ -542,7 +542,7 @@ class Numerics(_Section):
         30, unit="-", source="numerics", doc="Newton iterations per step", ge=2, le=1000
     )
     step_tolerance: float = parameter(
-        1e-2,
+        5e-2,
         unit="-",
         source="numerics",
         doc="local time error per step on the ring's degrees of freedom and stored film volumes, relative to "
