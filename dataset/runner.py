@@ -1,0 +1,415 @@
+"""Running the solver over many designs: local processes or Dask, failures as rows (DESIGN.md 5).
+
+:func:`run_designs` runs :class:`DesignTask` s and yields one row per design as it finishes,
+never raising for a design's sake:
+
+- local (default): ``concurrent.futures`` processes (spawned, so no thread or lock state is
+  inherited), one per core, at most one design in flight per process. If a process dies (a
+  crash, an out-of-memory kill) the pool breaks; the designs in flight are then rerun one at a
+  time in a fresh single-process pool, so the culprit is found and recorded as ``crashed``
+  while the innocent ones complete, and a new pool takes the rest.
+- Dask (``scheduler`` an address, or ``"local"`` for a loopback LocalCluster): one task per
+  design. A task whose worker dies is rerun by Dask at most ``allowed-failures`` = 1 more time;
+  after that it is recorded as ``worker_lost``. A LocalCluster is configured so (and with one
+  task per worker thread, so a worker's death can only count against the design it was
+  running); an external scheduler must be started with
+  ``distributed.scheduler.allowed-failures: 1`` itself.
+
+Each design runs with one BLAS/OpenMP thread, so a result does not depend on where it ran. The
+solver's wall-clock limit (``numerics.wall_time_limit``) is enforced inside ``simulate_cycle``;
+its failures come back as ``failed`` or ``timeout`` rows with the solver's reason.
+
+:func:`generate` ties it together: sample, skip the ids already stored, run, store.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dataset.design_space import DesignSpace, default_design_space
+
+__all__ = ["DesignTask", "Generation", "generate", "prepare_tables", "run_design", "run_designs"]
+
+log = logging.getLogger("tlocr.dataset")
+
+Simulate = Callable[[Any], Any]
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+@dataclass(frozen=True)
+class DesignTask:
+    """One design to run: its row ``id``, place in the sample, values (in ``space.paths`` order)
+    and the base case the values are set on."""
+
+    id: str
+    block: int
+    index: int
+    values: tuple[float, ...]
+    space: DesignSpace
+    base: Any
+
+
+def _default_simulate(case: Any) -> Any:
+    from hifi_solver import simulate_cycle
+
+    return simulate_cycle(case)
+
+
+def _row(task: DesignTask, status: str, reason: str, summary: dict[str, float], curves: dict[str, Any]) -> dict:
+    return {
+        "id": task.id,
+        "block": task.block,
+        "index": task.index,
+        "status": status,
+        "reason": reason,
+        **dict(zip(task.space.paths, task.values, strict=True)),
+        **{key: float(value) for key, value in summary.items()},
+        **curves,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "finished_at": time.time(),
+    }
+
+
+def _failure_row(task: DesignTask, status: str, reason: str, wall_time: float = float("nan")) -> dict:
+    from hifi_solver.results import CycleResult
+
+    failed = CycleResult.failed(task.base.numerics.output_points, reason, {"wall_time": wall_time})
+    return _row(task, status, reason, failed.summary(), failed.curves)
+
+
+def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
+    """Run one design; a row, whatever happens inside (an exception becomes a ``failed`` row)."""
+    from threadpoolctl import threadpool_limits
+
+    simulate = _default_simulate if simulate is None else simulate
+    started = time.perf_counter()
+    try:
+        with threadpool_limits(limits=1):
+            result = simulate(task.space.case(task.values, task.base))
+    except Exception as error:  # a design's failure is data, never the batch's end
+        return _failure_row(task, "failed", f"{type(error).__name__}: {error}", time.perf_counter() - started)
+    if result.converged:
+        status = "ok"
+    elif "wall-clock limit" in result.reason:  # the message of simulate_cycle's limit
+        status = "timeout"
+    else:
+        status = "failed"
+    return _row(task, status, result.reason, result.summary(), result.curves)
+
+
+def prepare_tables(base: Any) -> None:
+    """Build the base case's surface tables into the disk cache before designs fan out.
+
+    No design variable of a space changes the surface, liner or ring modulus, so every design
+    reads these tables; built once here, workers load them instead of building them N times.
+    """
+    from hifi_solver.mixed import groove_contact, mixed_lubrication
+
+    mixed_lubrication(base)
+    groove_contact(base)
+
+
+# -- local processes ----------------------------------------------------------------------------
+
+
+def _init_worker(cache_dir: str | None) -> None:
+    for name in _THREAD_VARIABLES:
+        os.environ[name] = "1"
+    if cache_dir is not None:
+        os.environ["TLOCR_CACHE_DIR"] = cache_dir
+
+
+def _pool(workers: int, cache_dir: str | None) -> Any:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(cache_dir,),
+    )
+
+
+def _run_local(tasks: Sequence[DesignTask], workers: int, simulate: Simulate | None, cache_dir: str | None):
+    from concurrent.futures import FIRST_COMPLETED, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    pending = list(reversed(tasks))
+    while pending:
+        in_flight: dict[Any, DesignTask] = {}
+        broken = False
+        with _pool(workers, cache_dir) as pool:
+            while pending or in_flight:
+                # One design per process at a time: when the pool breaks, these are the suspects.
+                while pending and len(in_flight) < workers:
+                    task = pending.pop()
+                    in_flight[pool.submit(run_design, task, simulate)] = task
+                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+                for future in done:
+                    try:
+                        row = future.result()
+                    except BrokenProcessPool:
+                        broken = True
+                        continue
+                    del in_flight[future]
+                    yield row
+                if broken:
+                    break
+        if broken:
+            for future in [f for f in in_flight if f.done() and f.exception() is None]:
+                yield future.result()  # finished before the pool broke: not a suspect
+                del in_flight[future]
+            suspects = list(in_flight.values())
+            log.warning("a solver process died; rerunning its %d in-flight design(s) one at a time", len(suspects))
+            for task in suspects:
+                yield _run_alone(task, simulate, cache_dir)
+
+
+def _run_alone(task: DesignTask, simulate: Simulate | None, cache_dir: str | None) -> dict:
+    from concurrent.futures.process import BrokenProcessPool
+
+    started = time.perf_counter()
+    with _pool(1, cache_dir) as pool:
+        try:
+            return pool.submit(run_design, task, simulate).result()
+        except BrokenProcessPool:
+            return _failure_row(
+                task, "crashed", "the solver process died running this design", time.perf_counter() - started
+            )
+
+
+# -- Dask -------------------------------------------------------------------------------------
+
+
+def _run_dask(
+    tasks: Sequence[DesignTask], scheduler: str, workers: int, simulate: Simulate | None, temporary: Path
+) -> Iterator[dict]:
+    import dask
+    from distributed import Client, KilledWorker, LocalCluster, as_completed
+
+    temporary.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "temporary-directory": str(temporary),
+        "distributed.scheduler.allowed-failures": 1,
+        # One task per worker thread: a dying worker then takes only its own design's count.
+        "distributed.scheduler.worker-saturation": 1.0,
+    }
+    with dask.config.set(settings):
+        if scheduler == "local":
+            from hifi_solver._cache import cache_dir
+
+            cluster = LocalCluster(
+                n_workers=workers,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                dashboard_address=None,
+                env={"TLOCR_CACHE_DIR": str(cache_dir())},
+            )
+        else:
+            cluster = None
+        try:
+            with Client(cluster if cluster is not None else scheduler) as client:
+                futures = {client.submit(run_design, task, simulate, key=f"design-{task.id}"): task for task in tasks}
+                for future in as_completed(futures):
+                    task = futures[future]
+                    try:
+                        row = future.result()
+                    except KilledWorker:
+                        row = _failure_row(task, "worker_lost", "the Dask worker running this design died twice")
+                    except Exception as error:  # run_design returns failures; this is the engine's own
+                        row = _failure_row(task, "crashed", f"Dask: {type(error).__name__}: {error}")
+                    future.release()
+                    yield row
+        finally:
+            if cluster is not None:
+                cluster.close()
+
+
+def run_designs(
+    tasks: Sequence[DesignTask],
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    simulate: Simulate | None = None,
+    progress: bool | None = None,
+    temporary: str | os.PathLike[str] | None = None,
+) -> Iterator[dict]:
+    """Yield a row per task as designs finish (in completion order).
+
+    ``workers``: local processes (default one per core), or LocalCluster workers with
+    ``scheduler="local"``; ``scheduler``: None (local processes), "local" or a Dask scheduler
+    address (``tcp://host:port``); ``simulate``: case -> CycleResult (default
+    ``simulate_cycle``; must be picklable); ``progress``: a tqdm bar with rate and ETA on
+    stderr (default: only when stderr is a terminal); ``temporary``: Dask's temporary folder.
+    """
+    from hifi_solver._cache import cache_dir
+
+    workers = _check_workers(workers)
+    bar = None
+    if progress if progress is not None else sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(tasks), unit="design", desc="generate", file=sys.stderr, dynamic_ncols=True)
+    if scheduler is None:
+        rows: Iterable[dict] = _run_local(tasks, workers, simulate, str(cache_dir()))
+    else:
+        folder = Path(temporary) if temporary is not None else Path.cwd() / ".dask"
+        rows = _run_dask(tasks, scheduler, workers, simulate, folder)
+    try:
+        for row in rows:
+            if bar is not None:
+                bar.update(1)
+            yield row
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _check_workers(workers: int | None) -> int:
+    if workers is None:
+        return max(1, len(os.sched_getaffinity(0)))
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers = {workers!r} is not allowed: expected an integer >= 1")
+    return workers
+
+
+# -- a whole generation -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Generation:
+    """What one :func:`generate` call did.
+
+    ``designs``: designs in the store's sample (all blocks); ``skipped``: already stored before
+    this call; ``counts``: status -> rows written by this call; ``seconds``: its wall time [s];
+    ``design_seconds``: wall time of each design it ran [s]; ``discrepancy``: centred L2
+    discrepancy of the whole sample.
+    """
+
+    path: Path
+    designs: int
+    skipped: int
+    counts: dict[str, int]
+    seconds: float
+    design_seconds: tuple[float, ...]
+    discrepancy: float
+    metadata: dict[str, Any] = field(repr=False)
+
+    @property
+    def simulated(self) -> int:
+        return sum(self.counts.values())
+
+
+def generate(
+    out: str | os.PathLike[str],
+    *,
+    n: int,
+    seed: int,
+    space: DesignSpace | None = None,
+    base: Any = None,
+    extend: int = 0,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    simulate: Simulate | None = None,
+    prepare: Callable[[Any], None] | None = prepare_tables,
+    flush_rows: int = 4,
+    flush_seconds: float = 30.0,
+    progress: bool | None = None,
+) -> Generation:
+    """Generate (or resume, or extend) the dataset store ``out``; returns what this call did.
+
+    ``n`` designs of ``space`` (default DESIGN 3.11) drawn with ``seed`` around ``base`` (default
+    the default case). On an existing store, the space, seed, n, solver version and base case
+    must match its metadata (else ValueError, nothing written); the designs not yet stored are
+    run. ``extend`` > 0 adds a block of that many designs first (rerun without ``extend`` to
+    resume an interrupted extension). ``prepare(base)`` runs once before the designs fan out
+    (default: build the surface tables; None skips it). Rows are flushed to a new part every
+    ``flush_rows`` designs or ``flush_seconds`` [s]. Raises :class:`dataset.store.StoreLocked`
+    if another process writes ``out``.
+    """
+    from dataset.sampling import sample_blocks
+    from dataset.store import (
+        METADATA,
+        StoreWriter,
+        check_compatible,
+        design_id,
+        new_metadata,
+        read_metadata,
+        stored_ids,
+    )
+    from hifi_solver import __version__
+    from hifi_solver.case import default_case
+
+    space = default_design_space() if space is None else space
+    base = default_case() if base is None else base
+    for name, value, least in (("n", n, 1), ("seed", seed, 0), ("extend", extend, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} = {value!r} is not allowed: expected an integer >= {least}")
+    workers = _check_workers(workers)
+    space.check_corners(base)
+    out = Path(out)
+    wanted = new_metadata(space, base, seed, [n])
+    if (out / METADATA).exists():
+        metadata = read_metadata(out)
+        check_compatible(metadata, wanted, out)
+        metadata["blocks"] = [*metadata["blocks"], *([extend] if extend else [])]
+    else:
+        if extend:
+            raise ValueError(f"extend = {extend}: {str(out)!r} holds no dataset to extend")
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise ValueError(f"out = {str(out)!r} is not allowed: it exists and is not a dataset store")
+        metadata = wanted
+    metadata["n"] = sum(metadata["blocks"])
+    metadata.setdefault("generations", []).append(
+        {
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "package_version": __version__,
+            "git_commit": wanted["git_commit"],
+            "workers": workers,
+            "scheduler": scheduler or "local processes",
+        }
+    )
+    sample = sample_blocks(space, seed, metadata["blocks"])
+    tasks: dict[str, DesignTask] = {}
+    for values, block, index in zip(sample.values, sample.block, sample.index, strict=True):
+        values = tuple(float(v) for v in values)
+        key = design_id(values, space, metadata["solver_config_digest"], metadata["solver_version"])
+        tasks.setdefault(key, DesignTask(key, int(block), int(index), values, space, base))
+
+    started = time.perf_counter()
+    counts: dict[str, int] = {}
+    design_seconds = []
+    with StoreWriter(out, metadata, flush_rows=flush_rows, flush_seconds=flush_seconds) as writer:
+        done = stored_ids(out)
+        todo = [task for key, task in tasks.items() if key not in done]
+        log.info("%s: %d designs, %d stored, %d to run", out, len(tasks), len(tasks) - len(todo), len(todo))
+        if todo and prepare is not None:
+            prepare(base)
+        rows = run_designs(
+            todo, workers=workers, scheduler=scheduler, simulate=simulate, progress=progress, temporary=out / ".dask"
+        )
+        for row in rows:
+            writer.add(row)
+            counts[row["status"]] = counts.get(row["status"], 0) + 1
+            design_seconds.append(row["wall_time"])
+    return Generation(
+        path=out,
+        designs=len(tasks),
+        skipped=len(tasks) - len(todo),
+        counts=counts,
+        seconds=time.perf_counter() - started,
+        design_seconds=tuple(design_seconds),
+        discrepancy=sample.discrepancy,
+        metadata=metadata,
+    )

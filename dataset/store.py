@@ -1,0 +1,353 @@
+"""The dataset store (DESIGN.md 5): one directory of Parquet parts, written so a kill loses nothing.
+
+Layout of a store directory::
+
+    metadata.json        how every row was made (space, sampler, seed, blocks, solver, versions)
+    parts/part-NNNNNN.parquet   one per flushed batch: scalars and curves (list<float64>)
+    .lock                held (fcntl.flock) by the one process writing
+
+A part is written as a hidden temporary file in ``parts/``, fsynced and renamed into place, so
+a reader never sees half a part and a kill leaves at most an unfinished hidden file, which
+readers ignore and the next writer deletes. The lock is an OS-level lock: a killed writer's
+lock dies with its process, so a resume is never blocked by a stale file.
+
+Each row is one design: ``id`` (hash of the design values, the solver configuration and
+SOLVER_VERSION), ``block`` and ``index`` (its place in the sample), ``status`` (one of
+STATUSES) and ``reason`` (why it failed; empty when ok), the design values (a column per
+variable path, in the variable's unit), the solver's summary scalars, the curves of
+:data:`hifi_solver.results.CURVES` (NaN for failed rows), and TIMING_COLUMNS (where and how
+long it ran; they differ between runs of the same design and are left out of comparisons).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import re
+import subprocess
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+from dataset.design_space import DesignSpace
+from hifi_solver._files import write_atomic
+
+__all__ = [
+    "FORMAT",
+    "STATUSES",
+    "TIMING_COLUMNS",
+    "Dataset",
+    "StoreLocked",
+    "StoreWriter",
+    "check_compatible",
+    "dataset_digest",
+    "design_id",
+    "load_dataset",
+    "new_metadata",
+    "read_metadata",
+    "solver_config",
+    "stored_ids",
+]
+
+FORMAT = "tlocr-dataset/1"
+STATUSES = ("ok", "failed", "timeout", "crashed", "worker_lost")
+TIMING_COLUMNS = ("wall_time", "host", "pid", "finished_at")
+HEAD_COLUMNS = ("id", "block", "index", "status", "reason")
+METADATA = "metadata.json"
+PARTS = "parts"
+_PART = re.compile(r"^part-(\d{6})\.parquet$")
+
+
+class Dataset(NamedTuple):
+    """A loaded store: ``designs`` (DataFrame, one row per design, sorted by ``id``), ``curves``
+    (name -> array (n_designs, n_points) in the rows' order; ``crank_angle_deg`` included) and
+    ``metadata`` (the dict of metadata.json)."""
+
+    designs: Any
+    curves: dict[str, Any]
+    metadata: dict[str, Any]
+
+
+class StoreLocked(RuntimeError):
+    """Another process holds the store's writer lock."""
+
+
+# -- identity of a row ------------------------------------------------------------------------------
+
+
+def solver_config(base: Any, space: DesignSpace) -> dict[str, Any]:
+    """Every field of the base case that the design does not set: path -> value."""
+    from hifi_solver.case import SimulationCase
+
+    return {path: base.get(path) for path in SimulationCase.field_paths() if path not in space.paths}
+
+
+def _config_digest(config: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=repr).encode()).hexdigest()
+
+
+def design_id(values: Sequence[float], space: DesignSpace, config_digest: str, solver_version: str) -> str:
+    """Content hash (32 hex digits) of the design values, the solver configuration and the solver version.
+
+    Values enter by their exact binary (float.hex), so two designs share an id only if they are
+    bitwise the same design run by the same solver on the same configuration.
+    """
+    design = {path: float(value).hex() for path, value in zip(space.paths, values, strict=True)}
+    text = json.dumps({"design": design, "config": config_digest, "solver": solver_version}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+# -- metadata ---------------------------------------------------------------------------------------
+
+
+def _git_commit() -> str | None:
+    """The commit of the source tree this package runs from, or None without git."""
+    try:
+        done = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() or None if done.returncode == 0 else None
+
+
+def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence[int]) -> dict[str, Any]:
+    """The metadata of a store drawn from ``space`` around the case ``base``."""
+    from dataset.sampling import SAMPLER
+    from hifi_solver import SOLVER_VERSION, __version__
+    from hifi_solver.results import CURVES
+
+    config = solver_config(base, space)
+    return {
+        "format": FORMAT,
+        "space": space.to_dict(),
+        "sampler": SAMPLER,
+        "seed": int(seed),
+        "blocks": [int(n) for n in block_sizes],
+        "n": int(sum(block_sizes)),
+        "solver_version": SOLVER_VERSION,
+        "solver_config": base.to_toml(comments=False),
+        "solver_config_digest": _config_digest(config),
+        "output_points": int(base.numerics.output_points),
+        "curves": list(CURVES),
+        "package_version": __version__,
+        "git_commit": _git_commit(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The metadata of the store at ``path``; ValueError if ``path`` is not a store."""
+    file = Path(path) / METADATA
+    try:
+        metadata = json.loads(file.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{str(path)!r} is not a dataset store: it has no {METADATA}") from None
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{str(file)!r} cannot be read: {error}") from None
+    if metadata.get("format") != FORMAT:
+        raise ValueError(f"{str(file)!r}: format {metadata.get('format')!r} is not allowed: expected {FORMAT!r}")
+    return metadata
+
+
+def check_compatible(stored: Mapping[str, Any], wanted: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
+    """Refuse to write ``wanted``'s designs into the store made with metadata ``stored``.
+
+    The space, seed, first block size, solver version and solver configuration must agree; a
+    ValueError names the first that does not.
+    """
+    checks = (
+        ("design space", stored["space"], wanted["space"]),
+        ("seed", stored["seed"], wanted["seed"]),
+        ("n (the first block)", stored["blocks"][0], wanted["blocks"][0]),
+        ("solver version", stored["solver_version"], wanted["solver_version"]),
+        ("solver configuration (base case)", stored["solver_config_digest"], wanted["solver_config_digest"]),
+    )
+    for what, old, new in checks:
+        if old != new:
+            shown = (old, new) if what != "design space" else ("[stored]", "[another space]")
+            raise ValueError(
+                f"{str(path)!r} was made with {what} {shown[0]!r}, not {shown[1]!r}: "
+                "use the same options to resume, --extend N to add designs, or a new directory"
+            )
+
+
+# -- writing ----------------------------------------------------------------------------------------
+
+
+class StoreWriter:
+    """The one writer of a store: holds its lock, buffers rows and writes them as Parquet parts.
+
+    ``add`` buffers a row and writes a part once ``flush_rows`` rows are waiting or
+    ``flush_seconds`` [s] have passed since the last part; ``close`` writes the rest. Use it as
+    a context manager. Raises :class:`StoreLocked` if another process writes the store.
+    """
+
+    def __init__(
+        self, path: str | os.PathLike[str], metadata: Mapping[str, Any], *, flush_rows: int = 4, flush_seconds=30.0
+    ) -> None:
+        if flush_rows < 1 or not flush_seconds > 0:
+            raise ValueError(f"flush_rows = {flush_rows!r}, flush_seconds = {flush_seconds!r}: expected >= 1 and > 0")
+        self.path = Path(path)
+        self.metadata = dict(metadata)
+        self.flush_rows, self.flush_seconds = flush_rows, flush_seconds
+        self._rows: list[dict[str, Any]] = []
+        self._last_flush = time.monotonic()
+        self._lock_file: Any = None
+
+    def __enter__(self) -> StoreWriter:
+        parts = self.path / PARTS
+        parts.mkdir(parents=True, exist_ok=True)
+        self._lock_file = (self.path / ".lock").open("a+")
+        try:
+            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock_file.seek(0)
+            holder = self._lock_file.read().strip() or "?"
+            self._lock_file.close()
+            raise StoreLocked(f"{str(self.path)!r} is being written by another process (pid {holder})") from None
+        self._lock_file.seek(0)
+        self._lock_file.truncate()
+        self._lock_file.write(str(os.getpid()))
+        self._lock_file.flush()
+        # Unfinished parts of a killed writer: never renamed, so never read; safe to remove under the lock.
+        for leftover in parts.glob(".part-*.tmp"):
+            leftover.unlink(missing_ok=True)
+        numbers = [int(m.group(1)) for p in parts.iterdir() if (m := _PART.match(p.name))]
+        self._next_part = max(numbers, default=0) + 1
+        write_atomic(self.path / METADATA, json.dumps(self.metadata, indent=2) + "\n")
+        return self
+
+    def __exit__(self, *exc_info: Any) -> None:
+        try:
+            self.flush()
+        finally:
+            fcntl.flock(self._lock_file, fcntl.LOCK_UN)
+            self._lock_file.close()
+
+    def add(self, row: Mapping[str, Any]) -> None:
+        self._rows.append(dict(row))
+        if len(self._rows) >= self.flush_rows or time.monotonic() - self._last_flush >= self.flush_seconds:
+            self.flush()
+
+    def flush(self) -> Path | None:
+        """Write the buffered rows as one part (atomically); returns its path, None if there were none."""
+        import pyarrow.parquet as pq
+
+        self._last_flush = time.monotonic()
+        if not self._rows:
+            return None
+        table = _rows_table(self._rows, self.metadata)
+        target = self.path / PARTS / f"part-{self._next_part:06d}.parquet"
+        temporary = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        try:
+            with temporary.open("wb") as stream:
+                pq.write_table(table, stream)
+                stream.flush()
+                os.fsync(stream.fileno())
+            os.replace(temporary, target)
+        finally:
+            temporary.unlink(missing_ok=True)
+        # The rename is durable only once the directory entry is on disk.
+        directory = os.open(target.parent, os.O_RDONLY)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
+        self._next_part += 1
+        self._rows = []
+        return target
+
+
+def _rows_table(rows: list[dict[str, Any]], metadata: Mapping[str, Any]) -> Any:
+    """An Arrow table of rows in the store's column order and types."""
+    import numpy as np
+    import pyarrow as pa
+
+    paths = [v["path"] for v in metadata["space"]["variable"]]
+    curves = metadata["curves"]
+    known = set(HEAD_COLUMNS) | set(paths) | set(curves) | set(TIMING_COLUMNS)
+    scalars = sorted({key for row in rows for key in row} - known)
+    columns: dict[str, Any] = {
+        "id": pa.array([row["id"] for row in rows], pa.string()),
+        "block": pa.array([row["block"] for row in rows], pa.int64()),
+        "index": pa.array([row["index"] for row in rows], pa.int64()),
+        "status": pa.array([row["status"] for row in rows], pa.string()),
+        "reason": pa.array([row.get("reason", "") for row in rows], pa.string()),
+    }
+    for name in (*paths, *scalars):
+        columns[name] = pa.array([float(row.get(name, np.nan)) for row in rows], pa.float64())
+    for name in curves:
+        columns[name] = pa.array([np.asarray(row[name], dtype=np.float64) for row in rows], pa.list_(pa.float64()))
+    columns["wall_time"] = pa.array([float(row.get("wall_time", np.nan)) for row in rows], pa.float64())
+    columns["host"] = pa.array([str(row.get("host", "")) for row in rows], pa.string())
+    columns["pid"] = pa.array([int(row.get("pid", -1)) for row in rows], pa.int64())
+    columns["finished_at"] = pa.array([float(row.get("finished_at", np.nan)) for row in rows], pa.float64())
+    return pa.table(columns)
+
+
+# -- reading ----------------------------------------------------------------------------------------
+
+
+def _part_files(path: Path) -> list[Path]:
+    parts = path / PARTS
+    if not parts.is_dir():
+        return []
+    return sorted(p for p in parts.iterdir() if _PART.match(p.name))
+
+
+def stored_ids(path: str | os.PathLike[str]) -> set[str]:
+    """The ids of every row stored at ``path`` (reads only the id column)."""
+    import pyarrow.parquet as pq
+
+    ids: set[str] = set()
+    for part in _part_files(Path(path)):
+        ids.update(pq.read_table(part, columns=["id"]).column("id").to_pylist())
+    return ids
+
+
+def load_dataset(path: str | os.PathLike[str]) -> Dataset:
+    """The store at ``path``: designs sorted by ``id``, one row per design, and their curves.
+
+    Safe while a writer is running (it sees the parts renamed so far). Should an id appear in
+    two parts (only if two writers ever raced past the lock), the row of the earlier part is kept.
+    """
+    import numpy as np
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    metadata = read_metadata(path)
+    curve_names = metadata["curves"]
+    tables = [pq.read_table(part) for part in _part_files(path)]
+    if not tables:
+        empty = pd.DataFrame({"id": pd.Series(dtype=str)})
+        points = metadata["output_points"]
+        return Dataset(empty, {name: np.empty((0, points)) for name in curve_names}, metadata)
+    frame = pa.concat_tables(tables, promote_options="default").to_pandas()
+    frame = frame.drop_duplicates("id", keep="first").sort_values("id", kind="stable").reset_index(drop=True)
+    curves = {name: np.stack([np.asarray(value, dtype=np.float64) for value in frame[name]]) for name in curve_names}
+    paths = [v["path"] for v in metadata["space"]["variable"]]
+    scalars = sorted(set(frame.columns) - set(HEAD_COLUMNS) - set(paths) - set(curve_names) - set(TIMING_COLUMNS))
+    designs = frame[[*HEAD_COLUMNS, *paths, *scalars, *TIMING_COLUMNS]]
+    return Dataset(designs, curves, metadata)
+
+
+def dataset_digest(designs: Any) -> str:
+    """A 16-hex-digit digest of a dataset: its sorted ids with their status.
+
+    The id already fixes the design, the solver configuration and its version, so the rows'
+    results are fixed by it too (the solver is deterministic); the status tells apart a design
+    lost to a dead worker from one that ran.
+    """
+    text = "\n".join(f"{i} {s}" for i, s in sorted(zip(designs["id"], designs["status"], strict=True)))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -1,0 +1,203 @@
+"""The runner: local processes and Dask, failures as rows, crashes and dead workers recorded.
+
+Two kinds of tests. Most use ``standin_simulate``, a fast deterministic stand-in for
+``simulate_cycle`` (scalars and curves computed from the design values, a real CycleResult), so
+that the machinery (processes, Dask, crashes, kills, resume, dedup) can be exercised on many
+designs in seconds; the stand-in is honest about what it tests: the plumbing, not the solver.
+Tests named ``*_real_solver`` run ``simulate_cycle`` itself on the small case of test_cycle.py.
+
+The stand-ins live here (a module the spawned worker processes can import) and are shared by
+test_store.py and test_dataset_cli.py.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataset.design_space import DesignSpace, DesignVariable, default_design_space
+from dataset.runner import DesignTask, generate, run_design, run_designs
+from dataset.store import TIMING_COLUMNS, load_dataset
+from hifi_solver import SOLVER_VERSION, default_case
+from hifi_solver.results import CURVES, CycleResult
+
+# The small, fast case of tests/test_cycle.py (~5-10 s a design), two cycles at most.
+SMALL = {
+    "surface.pixels": 64,
+    "surface.patch_size": 0.125e-3,
+    "surface.separations": 16,
+    "numerics.land_nodes": 21,
+    "numerics.flank_nodes": 9,
+    "numerics.max_cycles": 2,
+}
+# Stand-in behaviours, keyed on the expander load [N/m] of the design (default space: 400..1400).
+FAIL_ABOVE = 1300.0  # returns converged=False
+RAISE_ABOVE = 1360.0  # raises inside the "solver"
+
+
+def standin_simulate(case) -> CycleResult:
+    """A deterministic function of the design values shaped like simulate_cycle's result.
+
+    ``STANDIN_SECONDS`` (env) makes each call sleep that long (for kills midway);
+    ``STANDIN_LOG`` (env, a folder) gets one file per call, to count what was simulated.
+    """
+    seconds = float(os.environ.get("STANDIN_SECONDS", "0"))
+    if seconds:
+        time.sleep(seconds)
+    ring = case.ring
+    if folder := os.environ.get("STANDIN_LOG"):
+        Path(folder, f"{os.getpid()}-{time.monotonic_ns()}.call").write_text(repr(ring.expander_load))
+    if ring.expander_load > RAISE_ABOVE:
+        raise FloatingPointError("stand-in: diverged")
+    angle = np.linspace(0.0, 720.0, case.numerics.output_points)
+    scale = ring.land_width_upper * ring.expander_load * case.oil.viscosity_scale
+    curves = {name: np.cos(np.deg2rad(angle) * (k + 1)) * scale for k, name in enumerate(CURVES)}
+    curves["crank_angle_deg"] = angle
+    scalars = {"fmep_total": 1e5 * scale, "moft_min_upper": ring.land_opening_upper * case.engine.speed_rpm}
+    converged = ring.expander_load <= FAIL_ABOVE
+    reason = "" if converged else "stand-in: not periodic after 2 cycles"
+    return CycleResult(curves, scalars, {"wall_time": seconds, "steps": 7.0}, converged, reason)
+
+
+def crashing_simulate(case) -> CycleResult:
+    """The stand-in, except that designs with expander load above ``STANDIN_CRASH_ABOVE`` (env) kill their process."""
+    if case.ring.expander_load > float(os.environ.get("STANDIN_CRASH_ABOVE", "inf")):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return standin_simulate(case)
+
+
+def comparable(designs):
+    """The designs without the columns that say where and how long a design ran."""
+    return designs.drop(columns=list(TIMING_COLUMNS)).reset_index(drop=True)
+
+
+def assert_same_rows(first, second) -> None:
+    """Rows bitwise equal in every column except timing and host (curves compared as arrays)."""
+    a, b = comparable(first.designs), comparable(second.designs)
+    assert list(a.columns) == list(b.columns)
+    assert a["id"].tolist() == b["id"].tolist()
+    for column in a.columns:
+        if a[column].dtype.kind == "f":
+            assert np.array_equal(a[column].to_numpy(), b[column].to_numpy(), equal_nan=True), column
+        else:
+            assert a[column].tolist() == b[column].tolist(), column
+    for name in first.curves:
+        assert np.array_equal(first.curves[name], second.curves[name], equal_nan=True), name
+
+
+def _tasks(n: int, seed: int = 3) -> list[DesignTask]:
+    from dataset.sampling import sample_blocks
+    from dataset.store import design_id
+
+    space = default_design_space()
+    base = default_case()
+    sample = sample_blocks(space, seed, [n])
+    return [
+        DesignTask(design_id(v, space, "config", SOLVER_VERSION), 0, i, tuple(map(float, v)), space, base)
+        for i, v in enumerate(sample.values)
+    ]
+
+
+def test_run_design_statuses_from_the_result_and_from_exceptions():
+    space = DesignSpace((DesignVariable("ring.expander_load", 400.0, 1400.0, 750.0),))
+    base = default_case()
+    rows = {load: run_design(DesignTask(f"id{load}", 0, 0, (load,), space, base), standin_simulate)
+            for load in (500.0, 1350.0, 1390.0)}  # fmt: skip
+    assert rows[500.0]["status"] == "ok"
+    assert rows[500.0]["reason"] == ""
+    assert rows[1350.0]["status"] == "failed"
+    assert rows[1350.0]["reason"] == "stand-in: not periodic after 2 cycles"
+    assert rows[1390.0]["status"] == "failed"
+    assert rows[1390.0]["reason"] == "FloatingPointError: stand-in: diverged"
+    # A failed row keeps the full curve layout (NaN) so every row has the same columns.
+    assert rows[1390.0]["moft_upper"].shape == (base.numerics.output_points,)
+    assert np.all(np.isnan(rows[1390.0]["moft_upper"]))
+
+
+def test_wall_clock_limit_is_a_timeout_row():
+    space = DesignSpace((DesignVariable("ring.expander_load", 400.0, 1400.0, 750.0),))
+
+    def limited(case):
+        # simulate_cycle's own message for its limit (hifi_solver/cycle.py).
+        return CycleResult.failed(case.numerics.output_points, "wall-clock limit of 1 s reached at 3.00 deg", {})
+
+    row = run_design(DesignTask("x", 0, 0, (700.0,), space, default_case()), limited)
+    assert row["status"] == "timeout"
+
+
+def _crash_above(loads, culprits: int, monkeypatch) -> float:
+    """Make the ``culprits`` designs of highest load crash; returns the threshold [N/m]."""
+    ordered = sorted(loads, reverse=True)
+    threshold = float(0.5 * (ordered[culprits - 1] + ordered[culprits]))
+    monkeypatch.setenv("STANDIN_CRASH_ABOVE", repr(threshold))
+    return threshold
+
+
+def test_local_processes_record_a_crash_and_finish_the_rest(monkeypatch):
+    tasks = _tasks(12)
+    loads = {t.id: t.values[default_design_space().paths.index("ring.expander_load")] for t in tasks}
+    threshold = _crash_above(loads.values(), 2, monkeypatch)
+    culprits = {key for key, load in loads.items() if load > threshold}
+    rows = list(run_designs(tasks, workers=2, simulate=crashing_simulate, progress=False))
+    assert sorted(r["id"] for r in rows) == sorted(t.id for t in tasks)  # all there, once each
+    crashed = {r["id"] for r in rows if r["status"] == "crashed"}
+    assert crashed == culprits
+
+
+def test_generation_rows_do_not_depend_on_workers_or_dask(tmp_path):
+    """Same seed, same designs; rows bitwise equal for workers=1, workers=2 and a local Dask cluster."""
+    pytest.importorskip("distributed")
+    options = {"n": 10, "seed": 11, "simulate": standin_simulate, "prepare": None, "progress": False}
+    one = generate(tmp_path / "w1", workers=1, **options)
+    two = generate(tmp_path / "w2", workers=2, **options)
+    dask = generate(tmp_path / "dask", workers=2, scheduler="local", **options)
+    assert one.simulated == two.simulated == dask.simulated == 10
+    first = load_dataset(tmp_path / "w1")
+    assert_same_rows(first, load_dataset(tmp_path / "w2"))
+    assert_same_rows(first, load_dataset(tmp_path / "dask"))
+    assert set(first.designs["status"]) <= {"ok", "failed"}
+
+
+def test_dask_worker_killed_midway_is_recorded_and_the_rest_completes(tmp_path, monkeypatch):
+    """A design that kills its Dask worker (each time it runs) ends as worker_lost after one retry."""
+    pytest.importorskip("distributed")
+    space = DesignSpace((DesignVariable("ring.expander_load", 400.0, 1400.0, 750.0),))
+    from dataset.sampling import sample_blocks
+
+    threshold = _crash_above(sample_blocks(space, 5, [16]).values[:, 0], 1, monkeypatch)
+    run = generate(tmp_path / "d", n=16, seed=5, space=space, workers=2, scheduler="local",
+                   simulate=crashing_simulate, prepare=None, progress=False)  # fmt: skip
+    data = load_dataset(tmp_path / "d")
+    loads = data.designs["ring.expander_load"]
+    assert len(data.designs) == 16 == data.designs["id"].nunique()
+    lost = data.designs["status"] == "worker_lost"
+    assert lost.tolist() == (loads > threshold).tolist()
+    assert run.counts.get("worker_lost") == int(lost.sum())
+    assert (data.designs.loc[~lost, "status"] != "crashed").all()
+
+
+def test_bad_workers_are_refused():
+    with pytest.raises(ValueError, match="workers = 0 is not allowed"):
+        list(run_designs([], workers=0))
+
+
+@pytest.mark.slow
+def test_generation_rows_do_not_depend_on_workers_or_dask_real_solver(tmp_path):
+    """The determinism of the issue with simulate_cycle itself (3 x 4 small designs, ~2 min)."""
+    pytest.importorskip("distributed")
+    base = default_case().replace(**SMALL)
+    options = {"n": 4, "seed": 2, "base": base, "progress": False}
+    generate(tmp_path / "w1", workers=1, **options)
+    generate(tmp_path / "w2", workers=2, **options)
+    generate(tmp_path / "dask", workers=2, scheduler="local", **options)
+    first = load_dataset(tmp_path / "w1")
+    assert len(first.designs) == 4
+    assert_same_rows(first, load_dataset(tmp_path / "w2"))
+    assert_same_rows(first, load_dataset(tmp_path / "dask"))
+    assert not math.isnan(first.designs["fmep_total"].iloc[0]) or first.designs["status"].iloc[0] != "ok"
