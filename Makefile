@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 DEMO_OUT ?= results/demo
 
-.PHONY: install test validate bench demo lint format constraints clean
+.PHONY: install test validate bench robustness demo lint format constraints clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -28,8 +28,14 @@ test: install
 validate: install
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
+# Each benchmark prints one JSON object. The robustness run (200 cycle simulations, most of an
+# hour on 2 cores) has its own target.
 bench: install
-	@for script in benchmarks/bench_*.py; do echo "== $$script" >&2; $(BIN)/python $$script || exit 1; done
+	@for script in $(filter-out benchmarks/bench_robustness.py,$(wildcard benchmarks/bench_*.py)); do \
+		echo "== $$script" >&2; $(BIN)/python $$script || exit 1; done
+
+robustness: install
+	$(BIN)/python benchmarks/bench_robustness.py --n 200 --workers 2
 
 demo: install
 	$(BIN)/tlocr simulate --out $(DEMO_OUT)
