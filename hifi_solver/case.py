@@ -536,7 +536,13 @@ class Numerics(_Section):
         721, unit="-", source="numerics", doc="points of the fixed output grid over the 720 deg cycle", ge=9, le=100001
     )
     newton_tolerance: float = parameter(
-        1e-8, unit="-", source="numerics", doc="Newton stop: scaled residual and update norm", gt=0.0, lt=1e-2
+        1e-6,
+        unit="-",
+        source="numerics",
+        doc="Newton stop: largest scaled residual (flux rows relative to U h / 2, force rows to R_t); "
+        "1e-6 keeps the cycle mass balance near 1e-5 and FMEP within 2e-5 of 1e-8",
+        gt=0.0,
+        lt=1e-2,
     )
     newton_max_iterations: int = parameter(
         30, unit="-", source="numerics", doc="Newton iterations per step", ge=2, le=1000
