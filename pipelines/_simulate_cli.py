@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -27,6 +28,11 @@ HEADLINE = (
 FRICTION_PARTS = (("friction_total", "total"), ("friction_viscous", "viscous"), ("friction_boundary", "boundary"))
 
 
+def json_safe(values: dict[str, Any]) -> dict[str, Any]:
+    """Non-finite numbers (a failed run's scalars) become null: strict JSON has no NaN."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in values.items()}
+
+
 def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     """Write curves (Parquet), summary (JSON), the case (TOML) and the PNG plots into ``out``."""
     import numpy as np
@@ -39,8 +45,8 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     temporary = out / ".cycle.parquet.tmp"
     frame.to_parquet(temporary, index=False)
     temporary.replace(out / "cycle.parquet")
-    summary = {**result.summary(), "reason": result.reason}
-    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=True) + "\n")
+    summary = json_safe({**result.summary(), "reason": result.reason})
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     case.to_toml(out / "case.toml")
     written = [out / "cycle.parquet", out / "summary.json", out / "case.toml"]
     angle = frame.crank_angle_deg.to_numpy()
@@ -112,7 +118,7 @@ def _simulate(args: argparse.Namespace) -> int:
     write_result(result, case, out)
     summary = result.summary()
     if args.json:
-        print(json.dumps({**summary, "reason": result.reason}))
+        print(json.dumps(json_safe({**summary, "reason": result.reason}), allow_nan=False))
     else:
         for key, label, scale, unit in HEADLINE:
             print(f"{label:28s} {summary.get(key, float('nan')) * scale:10.4g} {unit}")

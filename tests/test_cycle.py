@@ -168,3 +168,23 @@ def test_not_periodic_within_max_cycles_says_why():
     result = simulate_cycle(small_case(**{"numerics.max_cycles": 1, "numerics.periodicity_tolerance": 1e-12}))
     assert not result.converged
     assert "not periodic" in result.reason
+
+
+def test_simulate_command_writes_its_results_and_says_when_it_failed(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    assignments = [f"{path}={value}" for path, value in {**SMALL, "numerics.wall_time_limit": 0.5}.items()]
+    command = [sys.executable, "-m", "pipelines.cli", "simulate", "--out", str(out), "--json"]
+    for assignment in assignments:
+        command += ["--set", assignment]
+    result = subprocess.run(command, capture_output=True, text=True)
+    assert result.returncode == 1, result.stderr  # a run that did not converge is a runtime failure
+    summary = json.loads(result.stdout)  # strict JSON: a failed run's scalars are null, not NaN
+    assert summary["converged"] == 0.0
+    assert "wall-clock limit" in summary["reason"]
+    assert json.loads((out / "summary.json").read_text())["reason"] == summary["reason"]
+    for name in ("cycle.parquet", "case.toml", "moft.png", "friction.png", "fmep.png", "motion.png"):
+        assert (out / name).exists(), name
