@@ -1,0 +1,256 @@
+"""The dataset store: ids, atomic parts, the writer lock, resume, extension, refusals, a SIGKILL midway.
+
+All generations here run the deterministic stand-in of test_runner.py (``standin_simulate``),
+which exercises the store and runner on many designs in seconds; the same resume after a kill
+with the real solver is test_dataset_cli.py::test_kill_and_resume_real_solver (slow).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_runner import assert_same_rows, standin_simulate
+
+from dataset.design_space import DesignSpace, DesignVariable, default_design_space
+from dataset.runner import generate
+from dataset.store import (
+    StoreLocked,
+    StoreWriter,
+    dataset_digest,
+    design_id,
+    load_dataset,
+    new_metadata,
+    read_metadata,
+    solver_config,
+    stored_ids,
+)
+from hifi_solver import SOLVER_VERSION, default_case
+from hifi_solver.results import CURVES
+
+FAST = {"simulate": standin_simulate, "prepare": None, "progress": False}
+TESTS = Path(__file__).resolve().parent
+
+
+def _snapshot(path: Path) -> dict[str, bytes]:
+    """Every file under ``path`` with its bytes (to show that a refused command wrote nothing)."""
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def test_id_depends_on_values_config_and_solver_version():
+    space = default_design_space()
+    values = [v.default for v in space.variables]
+    key = design_id(values, space, "config-a", SOLVER_VERSION)
+    assert key == design_id(list(values), space, "config-a", SOLVER_VERSION)
+    assert len(key) == 32
+    nudged = [np.nextafter(values[0], 1.0), *values[1:]]  # one ulp: another design
+    assert design_id(nudged, space, "config-a", SOLVER_VERSION) != key
+    assert design_id(values, space, "config-b", SOLVER_VERSION) != key
+    assert design_id(values, space, "config-a", SOLVER_VERSION + "-next") != key
+
+
+def test_solver_config_leaves_out_exactly_the_design_variables():
+    space = default_design_space()
+    config = solver_config(default_case(), space)
+    assert not set(space.paths) & set(config)
+    assert "numerics.land_nodes" in config
+    changed = solver_config(default_case().replace(**{"ring.land_width_upper": 3e-4}), space)
+    assert changed == config  # a design variable's base value is not part of the configuration
+    finer = solver_config(default_case().replace(**{"numerics.land_nodes": 41}), space)
+    assert finer != config
+
+
+def test_metadata_records_how_the_rows_were_made(tmp_path):
+    run = generate(tmp_path / "d", n=5, seed=9, workers=1, **FAST)
+    metadata = read_metadata(tmp_path / "d")
+    assert metadata == run.metadata
+    assert metadata["space"] == default_design_space().to_dict()
+    assert (metadata["seed"], metadata["blocks"], metadata["n"]) == (9, [5], 5)
+    assert metadata["solver_version"] == SOLVER_VERSION
+    assert "LatinHypercube" in metadata["sampler"]
+    assert metadata["solver_config"] == default_case().to_toml(comments=False)
+    assert {"package_version", "git_commit", "created", "generations"} <= set(metadata)
+
+
+def test_load_dataset_sorted_one_row_per_design_with_curves(tmp_path):
+    generate(tmp_path / "d", n=9, seed=2, workers=2, **FAST)
+    data = load_dataset(tmp_path / "d")
+    ids = data.designs["id"].tolist()
+    assert ids == sorted(ids)
+    assert len(set(ids)) == 9
+    points = default_case().numerics.output_points
+    assert set(data.curves) == set(CURVES)
+    assert all(curve.shape == (9, points) for curve in data.curves.values())
+    # Curves follow the rows' order: the stand-in's first curve is cos(angle) * its scale.
+    scale = data.designs["ring.land_width_upper"] * data.designs["ring.expander_load"]
+    scale = (scale * data.designs["oil.viscosity_scale"]).to_numpy()
+    ok = (data.designs["status"] == "ok").to_numpy()
+    assert ok.sum() >= 5, "seed 2 must give enough converged stand-in designs to compare"
+    assert np.array_equal(data.curves["piston_speed"][ok, 0], scale[ok])  # cos(0) = 1 exactly
+    assert np.all(np.isnan(data.curves["piston_speed"][~ok & (data.designs["reason"] != "").to_numpy(), 1:]))
+    assert stored_ids(tmp_path / "d") == set(ids)
+
+
+def test_resume_runs_nothing_twice_and_extend_adds_a_block(tmp_path):
+    first = generate(tmp_path / "d", n=8, seed=1, workers=2, **FAST)
+    assert (first.skipped, first.simulated) == (0, 8)
+    again = generate(tmp_path / "d", n=8, seed=1, workers=2, **FAST)
+    assert (again.skipped, again.simulated) == (8, 0)
+    before = load_dataset(tmp_path / "d").designs
+    more = generate(tmp_path / "d", n=8, seed=1, extend=5, workers=2, **FAST)
+    assert (more.designs, more.skipped, more.simulated) == (13, 8, 5)
+    after = load_dataset(tmp_path / "d")
+    assert after.metadata["blocks"] == [8, 5]
+    assert len(after.designs) == 13 == after.designs["id"].nunique()
+    assert set(before["id"]) <= set(after.designs["id"])
+    assert sorted(after.designs["block"].tolist()) == [0] * 8 + [1] * 5
+
+
+def test_a_second_writer_is_refused_and_a_killed_writer_leaves_no_stale_lock(tmp_path):
+    metadata = new_metadata(default_design_space(), default_case(), 0, [1])
+    with StoreWriter(tmp_path, metadata), pytest.raises(StoreLocked, match="another process"):
+        StoreWriter(tmp_path, metadata).__enter__()
+    # A writer killed while holding the lock: the lock dies with its process.
+    holder = subprocess.Popen(
+        [sys.executable, "-c", textwrap.dedent(f"""
+            import sys, time
+            sys.path.insert(0, {str(TESTS)!r})
+            from dataset.store import StoreWriter, new_metadata
+            from dataset.design_space import default_design_space
+            from hifi_solver import default_case
+            with StoreWriter({str(tmp_path)!r}, new_metadata(default_design_space(), default_case(), 0, [1])):
+                print("locked", flush=True)
+                time.sleep(60)
+        """)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    assert holder.stdout.readline().strip() == "locked"
+    with pytest.raises(StoreLocked):
+        StoreWriter(tmp_path, metadata).__enter__()
+    holder.kill()
+    holder.wait()
+    holder.stdout.close()
+    with StoreWriter(tmp_path, metadata):
+        pass
+
+
+def test_unfinished_parts_are_never_read_and_are_cleaned_by_the_next_writer(tmp_path):
+    generate(tmp_path / "d", n=4, seed=3, workers=1, **FAST)
+    leftover = tmp_path / "d" / "parts" / ".part-000099.parquet.12345.tmp"
+    leftover.write_bytes(b"PAR1 half a part")  # what a kill during a write leaves
+    assert len(load_dataset(tmp_path / "d").designs) == 4
+    generate(tmp_path / "d", n=4, seed=3, workers=1, **FAST)
+    assert not leftover.exists()
+
+
+def test_a_duplicate_row_is_read_once(tmp_path):
+    generate(tmp_path / "d", n=3, seed=3, workers=1, **FAST)
+    parts = sorted((tmp_path / "d" / "parts").glob("part-*.parquet"))
+    (tmp_path / "d" / "parts" / "part-000900.parquet").write_bytes(parts[0].read_bytes())
+    data = load_dataset(tmp_path / "d")
+    assert len(data.designs) == 3 == data.designs["id"].nunique()
+
+
+def test_digest_follows_ids_and_status(tmp_path):
+    generate(tmp_path / "d", n=4, seed=3, workers=1, **FAST)
+    designs = load_dataset(tmp_path / "d").designs
+    digest = dataset_digest(designs)
+    assert digest == dataset_digest(designs.iloc[::-1])  # order does not matter
+    lost = designs.copy()
+    lost.loc[0, "status"] = "worker_lost"
+    assert dataset_digest(lost) != digest
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"seed": 2}, "seed"),
+        ({"n": 7}, "n \\(the first block\\)"),
+        ({"space": DesignSpace((DesignVariable("ring.expander_load", 400.0, 1400.0, 750.0),))}, "design space"),
+        ({"base": default_case().replace(**{"numerics.land_nodes": 41})}, "solver configuration"),
+    ],
+)
+def test_a_mismatch_with_the_store_is_refused_and_writes_nothing(tmp_path, change, message):
+    generate(tmp_path / "d", n=6, seed=1, workers=1, **FAST)
+    before = _snapshot(tmp_path / "d")
+    with pytest.raises(ValueError, match=message):
+        generate(tmp_path / "d", **{"n": 6, "seed": 1, "workers": 1, **FAST, **change})
+    assert _snapshot(tmp_path / "d") == before
+
+
+def test_bad_input_writes_nothing(tmp_path):
+    with pytest.raises(ValueError, match="n = 0 is not allowed"):
+        generate(tmp_path / "a", n=0, seed=1, **FAST)
+    with pytest.raises(ValueError, match="holds no dataset to extend"):
+        generate(tmp_path / "b", n=3, seed=1, extend=2, **FAST)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a dataset store"):
+        generate(tmp_path / "c", n=3, seed=1, **FAST)
+    # Bounds valid for each field but a corner that is not a valid case (lands wider than the ring).
+    wide = DesignSpace((DesignVariable("ring.land_spacing", 1.2e-3, 3.9e-3, 1.8e-3),))
+    with pytest.raises(ValueError, match="corner"):
+        generate(tmp_path / "e", n=3, seed=1, space=wide, **FAST)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c"]
+    assert _snapshot(tmp_path / "c") == {"notes.txt": b"mine"}
+
+
+def test_killed_midway_and_rerun_gives_every_design_once_as_if_never_killed(tmp_path, report):
+    """The issue's kill test: 40 designs, SIGKILL to the whole process group midway, rerun.
+
+    The store is read again and again while the generation runs (it must always load), the
+    rerun simulates exactly the designs that were not stored (counted by the stand-in's call
+    log), and the rows equal those of a generation that was never killed.
+    """
+    out, log = tmp_path / "killed", tmp_path / "calls"
+    log.mkdir()
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(TESTS)!r})
+        from test_runner import standin_simulate
+        from dataset.runner import generate
+        generate({str(out)!r}, n=40, seed=6, workers=2, simulate=standin_simulate, prepare=None,
+                 flush_rows=2, progress=False)
+    """)
+    environment = {**os.environ, "STANDIN_SECONDS": "0.1"}
+    writer = subprocess.Popen([sys.executable, "-c", script], env=environment, start_new_session=True)
+    seen = 0
+    deadline = time.monotonic() + 60
+    try:
+        while seen < 12:  # kill once a good part of the 40, but far from all, is stored
+            assert writer.poll() is None, "the generation ended before it could be killed"
+            assert time.monotonic() < deadline, "the generation stored too little in 60 s"
+            if (out / "metadata.json").exists():
+                count = len(load_dataset(out).designs)  # readable at every moment
+                assert count >= seen  # rows never disappear
+                seen = count
+            time.sleep(0.02)
+    finally:
+        os.killpg(writer.pid, signal.SIGKILL)  # the writer and its solver processes
+        writer.wait()
+    stored = stored_ids(out)
+    assert 12 <= len(stored) < 40
+    rerun_log = tmp_path / "rerun-calls"
+    rerun_log.mkdir()
+    os.environ["STANDIN_LOG"] = str(rerun_log)
+    try:
+        rerun = generate(out, n=40, seed=6, workers=2, **FAST)
+    finally:
+        del os.environ["STANDIN_LOG"]
+    report("kill test (stand-in): designs stored when killed, of 40", len(stored))
+    report("kill test (stand-in): designs the rerun simulated", rerun.simulated)
+    assert rerun.skipped == len(stored)
+    assert len(list(rerun_log.iterdir())) == 40 - len(stored)  # simulated only what was missing
+    killed = load_dataset(out)
+    assert len(killed.designs) == 40 == killed.designs["id"].nunique()
+    never_killed = generate(tmp_path / "whole", n=40, seed=6, workers=2, **FAST)
+    assert never_killed.simulated == 40
+    assert_same_rows(killed, load_dataset(tmp_path / "whole"))
