@@ -36,7 +36,17 @@ from typing import Any
 
 from dataset.design_space import DesignSpace, default_design_space
 
-__all__ = ["DesignTask", "Generation", "generate", "prepare_tables", "run_design", "run_designs"]
+__all__ = [
+    "DesignTask",
+    "Generation",
+    "Plan",
+    "generate",
+    "plan_generation",
+    "prepare_tables",
+    "run_design",
+    "run_designs",
+    "run_generation",
+]
 
 log = logging.getLogger("tlocr.dataset")
 
@@ -311,7 +321,20 @@ class Generation:
         return sum(self.counts.values())
 
 
-def generate(
+@dataclass(frozen=True)
+class Plan:
+    """A checked generation, not yet run: where, with what metadata, and every design of the sample."""
+
+    out: Path
+    metadata: dict[str, Any]
+    tasks: tuple[DesignTask, ...]
+    base: Any
+    workers: int
+    scheduler: str | None
+    discrepancy: float
+
+
+def plan_generation(
     out: str | os.PathLike[str],
     *,
     n: int,
@@ -321,33 +344,15 @@ def generate(
     extend: int = 0,
     workers: int | None = None,
     scheduler: str | None = None,
-    simulate: Simulate | None = None,
-    prepare: Callable[[Any], None] | None = prepare_tables,
-    flush_rows: int = 4,
-    flush_seconds: float = 30.0,
-    progress: bool | None = None,
-) -> Generation:
-    """Generate (or resume, or extend) the dataset store ``out``; returns what this call did.
+) -> Plan:
+    """Check a generation's inputs against each other and against the store ``out``; writes nothing.
 
-    ``n`` designs of ``space`` (default DESIGN 3.11) drawn with ``seed`` around ``base`` (default
-    the default case). On an existing store, the space, seed, n, solver version and base case
-    must match its metadata (else ValueError, nothing written); the designs not yet stored are
-    run. ``extend`` > 0 adds a block of that many designs first (rerun without ``extend`` to
-    resume an interrupted extension). ``prepare(base)`` runs once before the designs fan out
-    (default: build the surface tables; None skips it). Rows are flushed to a new part every
-    ``flush_rows`` designs or ``flush_seconds`` [s]. Raises :class:`dataset.store.StoreLocked`
-    if another process writes ``out``.
+    Raises ValueError naming the argument for a bad ``n``, ``seed``, ``extend``, ``workers``, a
+    space corner that is not a valid case, an ``out`` that exists but is not a store, or a store
+    made with another space, seed, n, solver version or base case.
     """
     from dataset.sampling import sample_blocks
-    from dataset.store import (
-        METADATA,
-        StoreWriter,
-        check_compatible,
-        design_id,
-        new_metadata,
-        read_metadata,
-        stored_ids,
-    )
+    from dataset.store import METADATA, check_compatible, design_id, new_metadata, read_metadata
     from hifi_solver import __version__
     from hifi_solver.case import default_case
 
@@ -386,30 +391,88 @@ def generate(
         values = tuple(float(v) for v in values)
         key = design_id(values, space, metadata["solver_config_digest"], metadata["solver_version"])
         tasks.setdefault(key, DesignTask(key, int(block), int(index), values, space, base))
+    return Plan(out, metadata, tuple(tasks.values()), base, workers, scheduler, sample.discrepancy)
+
+
+def run_generation(
+    plan: Plan,
+    *,
+    simulate: Simulate | None = None,
+    prepare: Callable[[Any], None] | None = prepare_tables,
+    flush_rows: int = 4,
+    flush_seconds: float = 30.0,
+    progress: bool | None = None,
+) -> Generation:
+    """Run the designs of ``plan`` not yet in its store, storing each as it finishes.
+
+    ``prepare(base)`` runs once before the designs fan out (default: build the surface tables;
+    None skips it). Rows go to a new part every ``flush_rows`` designs or ``flush_seconds`` [s].
+    Raises :class:`dataset.store.StoreLocked` if another process writes the store.
+    """
+    from dataset.store import StoreWriter, stored_ids
 
     started = time.perf_counter()
     counts: dict[str, int] = {}
     design_seconds = []
-    with StoreWriter(out, metadata, flush_rows=flush_rows, flush_seconds=flush_seconds) as writer:
-        done = stored_ids(out)
-        todo = [task for key, task in tasks.items() if key not in done]
-        log.info("%s: %d designs, %d stored, %d to run", out, len(tasks), len(tasks) - len(todo), len(todo))
+    with StoreWriter(plan.out, plan.metadata, flush_rows=flush_rows, flush_seconds=flush_seconds) as writer:
+        done = stored_ids(plan.out)
+        todo = [task for task in plan.tasks if task.id not in done]
+        log.info(
+            "%s: %d designs, %d stored, %d to run", plan.out, len(plan.tasks), len(plan.tasks) - len(todo), len(todo)
+        )
         if todo and prepare is not None:
-            prepare(base)
+            prepare(plan.base)
         rows = run_designs(
-            todo, workers=workers, scheduler=scheduler, simulate=simulate, progress=progress, temporary=out / ".dask"
+            todo,
+            workers=plan.workers,
+            scheduler=plan.scheduler,
+            simulate=simulate,
+            progress=progress,
+            temporary=plan.out / ".dask",
         )
         for row in rows:
             writer.add(row)
             counts[row["status"]] = counts.get(row["status"], 0) + 1
             design_seconds.append(row["wall_time"])
     return Generation(
-        path=out,
-        designs=len(tasks),
-        skipped=len(tasks) - len(todo),
+        path=plan.out,
+        designs=len(plan.tasks),
+        skipped=len(plan.tasks) - len(todo),
         counts=counts,
         seconds=time.perf_counter() - started,
         design_seconds=tuple(design_seconds),
-        discrepancy=sample.discrepancy,
-        metadata=metadata,
+        discrepancy=plan.discrepancy,
+        metadata=plan.metadata,
+    )
+
+
+def generate(
+    out: str | os.PathLike[str],
+    *,
+    n: int,
+    seed: int,
+    space: DesignSpace | None = None,
+    base: Any = None,
+    extend: int = 0,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    simulate: Simulate | None = None,
+    prepare: Callable[[Any], None] | None = prepare_tables,
+    flush_rows: int = 4,
+    flush_seconds: float = 30.0,
+    progress: bool | None = None,
+) -> Generation:
+    """Generate (or resume, or extend) the dataset store ``out``: :func:`plan_generation` then
+    :func:`run_generation`; see those for the arguments.
+
+    ``n`` designs of ``space`` (default DESIGN 3.11) drawn with ``seed`` around ``base`` (default
+    the default case). On an existing store the designs not yet stored are run; ``extend`` > 0
+    adds a block of that many designs first (rerun without ``extend`` to resume an interrupted
+    extension).
+    """
+    plan = plan_generation(
+        out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers, scheduler=scheduler
+    )
+    return run_generation(
+        plan, simulate=simulate, prepare=prepare, flush_rows=flush_rows, flush_seconds=flush_seconds, progress=progress
     )
