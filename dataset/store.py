@@ -329,14 +329,16 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
     metadata = read_metadata(path)
     curve_names = metadata["curves"]
     tables = [pq.read_table(part) for part in _part_files(path)]
+    paths = [v["path"] for v in metadata["space"]["variable"]]
     if not tables:
-        empty = pd.DataFrame({"id": pd.Series(dtype=str)})
+        text = ("id", "status", "reason", "host")
+        empty = pd.DataFrame({name: pd.Series(dtype=object if name in text else float)
+                              for name in (*HEAD_COLUMNS, *paths, *TIMING_COLUMNS)})  # fmt: skip
         points = metadata["output_points"]
         return Dataset(empty, {name: np.empty((0, points)) for name in curve_names}, metadata)
     frame = pa.concat_tables(tables, promote_options="default").to_pandas()
     frame = frame.drop_duplicates("id", keep="first").sort_values("id", kind="stable").reset_index(drop=True)
     curves = {name: np.stack([np.asarray(value, dtype=np.float64) for value in frame[name]]) for name in curve_names}
-    paths = [v["path"] for v in metadata["space"]["variable"]]
     scalars = sorted(set(frame.columns) - set(HEAD_COLUMNS) - set(paths) - set(curve_names) - set(TIMING_COLUMNS))
     designs = frame[[*HEAD_COLUMNS, *paths, *scalars, *TIMING_COLUMNS]]
     return Dataset(designs, curves, metadata)

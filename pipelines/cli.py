@@ -32,6 +32,7 @@ COMMAND_MODULES = (
     "pipelines._surface_cli",
     "pipelines._section_cli",
     "pipelines._figures_cli",
+    "pipelines._dataset_cli",
 )
 
 

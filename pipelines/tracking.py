@@ -1,0 +1,74 @@
+"""MLflow tracking for the `tlocr` commands (DESIGN.md 5), shared by generate, train and optimise.
+
+Where runs go: ``--tracking-uri``, then ``MLFLOW_TRACKING_URI``, then ``sqlite:///mlflow.db``
+in the working directory (MLflow 3 refuses the old ./mlruns file store). Artifacts go beside a
+sqlite database, in ``mlartifacts/<experiment>``, set explicitly when the experiment is
+created so that nothing lands wherever the MLflow default points; a tracking server chooses
+its own. mlflow is imported inside these functions, never when `tlocr --help` runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+__all__ = ["DATASETS_EXPERIMENT", "artifact_location", "start_run", "tracking_uri"]
+
+DATASETS_EXPERIMENT = "tlocr-datasets"
+
+
+def tracking_uri(option: str | None = None) -> str:
+    """The tracking URI: ``option``, else $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db."""
+    if option:
+        return option
+    if environment := os.environ.get("MLFLOW_TRACKING_URI"):
+        return environment
+    return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+
+
+def artifact_location(uri: str, experiment: str) -> str | None:
+    """Where an experiment's artifacts go: ``mlartifacts/<experiment>`` beside a sqlite database
+    (a file URI), or None (the server's choice) for any other store."""
+    prefix = "sqlite:///"
+    if not uri.startswith(prefix):
+        return None
+    database = Path(uri[len(prefix) :])
+    database = database if database.is_absolute() else Path.cwd() / database
+    return (database.parent / "mlartifacts" / experiment).as_uri()
+
+
+@contextlib.contextmanager
+def start_run(
+    experiment: str, *, uri: str | None = None, run_name: str | None = None, tags: Mapping[str, str] | None = None
+) -> Iterator[Any]:
+    """An active MLflow run in ``experiment`` (created with its artifact location if new); yields mlflow.
+
+    The run ends FAILED if the block raises, FINISHED otherwise.
+    """
+    import warnings
+
+    import mlflow
+
+    uri = tracking_uri(uri)
+    with warnings.catch_warnings():
+        # MLflow's SQLAlchemy store configures its mappers on import with a loader strategy that
+        # SQLAlchemy 2.1 deprecates; not ours to fix, and not the user's concern.
+        warnings.filterwarnings(
+            "ignore", message="The ``noload`` loader strategy is deprecated", category=DeprecationWarning
+        )
+        client = mlflow.MlflowClient(tracking_uri=uri)
+    found = client.get_experiment_by_name(experiment)
+    if found is None:
+        experiment_id = client.create_experiment(experiment, artifact_location=artifact_location(uri, experiment))
+    else:
+        experiment_id = found.experiment_id
+    previous = mlflow.get_tracking_uri()
+    mlflow.set_tracking_uri(uri)
+    try:
+        with mlflow.start_run(experiment_id=experiment_id, run_name=run_name, tags=dict(tags or {})):
+            yield mlflow
+    finally:
+        mlflow.set_tracking_uri(previous)
