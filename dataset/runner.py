@@ -224,7 +224,7 @@ def _run_dask(
                 processes=True,
                 host="127.0.0.1",
                 dashboard_address=None,
-                env={"TLOCR_CACHE_DIR": str(cache_dir())},
+                env={"TLOCR_CACHE_DIR": str(cache_dir()), "DASK_TEMPORARY_DIRECTORY": str(temporary)},
             )
         else:
             cluster = None

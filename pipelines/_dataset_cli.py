@@ -238,9 +238,11 @@ def _generate(args: argparse.Namespace) -> int:
                     "git_commit": str(plan.metadata["git_commit"]),
                 }
             )
+            mlflow.log_dict(dict(options), "options.json")  # the resolved configuration (DESIGN 5)
             generation = run()
             data = load_dataset(out)
             _log_generation(mlflow, generation, data, out)
+            mlflow.log_text(space.to_toml(), "space.toml")
     seconds = np.array(generation.design_seconds, dtype=float)
     report = {
         "path": str(out),
@@ -251,7 +253,8 @@ def _generate(args: argparse.Namespace) -> int:
         "counts": dataset_summary(data)["counts"],
         "seconds": generation.seconds,
         "designs_per_hour": 3600 * generation.simulated / generation.seconds if generation.simulated else 0.0,
-        "median_design_seconds": float(np.median(seconds)) if seconds.size else float("nan"),
+        # NaN for designs lost with their process, whose time is unknown.
+        "median_design_seconds": float(np.nanmedian(seconds)) if np.isfinite(seconds).any() else float("nan"),
         "discrepancy": generation.discrepancy,
         "digest": dataset_digest(data.designs),
     }
@@ -287,9 +290,9 @@ def _log_generation(mlflow: Any, generation: Any, data: Any, out: Path) -> None:
         "discrepancy": generation.discrepancy,
         **{f"count_{status}": count for status, count in summary["counts"].items()},
     }
-    if seconds.size:
-        metrics["median_design_seconds"] = float(np.median(seconds))
-        metrics["p95_design_seconds"] = float(np.percentile(seconds, 95))
+    if np.isfinite(seconds).any():  # NaN for designs lost with their process
+        metrics["median_design_seconds"] = float(np.nanmedian(seconds))
+        metrics["p95_design_seconds"] = float(np.nanpercentile(seconds, 95))
     mlflow.log_metrics(metrics)
     for path in write_plots(data, out / "plots"):
         mlflow.log_artifact(str(path), "plots")
