@@ -66,9 +66,19 @@ def standin_simulate(case) -> CycleResult:
 
 
 def crashing_simulate(case) -> CycleResult:
-    """The stand-in, except that designs with expander load above ``STANDIN_CRASH_ABOVE`` (env) kill their process."""
-    if case.ring.expander_load > float(os.environ.get("STANDIN_CRASH_ABOVE", "inf")):
-        os.kill(os.getpid(), signal.SIGKILL)
+    """The stand-in, except that designs with expander load above ``STANDIN_CRASH_ABOVE`` (env) kill their process.
+
+    With ``STANDIN_KILL_ONCE`` (env, a folder) each such design kills its process only the
+    first time it runs (a marker file remembers), as a worker lost to something outside would.
+    """
+    load = case.ring.expander_load
+    if load > float(os.environ.get("STANDIN_CRASH_ABOVE", "inf")):
+        once = os.environ.get("STANDIN_KILL_ONCE")
+        marker = Path(once, f"{load.hex()}.killed") if once else None
+        if marker is None or not marker.exists():
+            if marker is not None:
+                marker.write_text("killed once")
+            os.kill(os.getpid(), signal.SIGKILL)
     return standin_simulate(case)
 
 
@@ -180,6 +190,26 @@ def test_dask_worker_killed_midway_is_recorded_and_the_rest_completes(tmp_path, 
     assert lost.tolist() == (loads > threshold).tolist()
     assert run.counts.get("worker_lost") == int(lost.sum())
     assert (data.designs.loc[~lost, "status"] != "crashed").all()
+
+
+def test_dask_worker_killed_once_midway_reruns_its_design(tmp_path, monkeypatch):
+    """A worker dies once under a design (allowed-failures 1): Dask reruns it elsewhere and it completes."""
+    pytest.importorskip("distributed")
+    space = DesignSpace((DesignVariable("ring.expander_load", 400.0, 1400.0, 750.0),))
+    from dataset.sampling import sample_blocks
+
+    loads = sample_blocks(space, 5, [16]).values[:, 0]
+    threshold = _crash_above(loads, 2, monkeypatch)
+    (tmp_path / "markers").mkdir()
+    monkeypatch.setenv("STANDIN_KILL_ONCE", str(tmp_path / "markers"))
+    generate(tmp_path / "d", n=16, seed=5, space=space, workers=2, scheduler="local",
+             simulate=crashing_simulate, prepare=None, progress=False)  # fmt: skip
+    data = load_dataset(tmp_path / "d")
+    assert len(data.designs) == 16 == data.designs["id"].nunique()
+    assert len(list((tmp_path / "markers").iterdir())) == 2  # two workers did die
+    killed = data.designs["ring.expander_load"] > threshold
+    expected = ["ok" if load <= FAIL_ABOVE else "failed" for load in data.designs.loc[killed, "ring.expander_load"]]
+    assert data.designs.loc[killed, "status"].tolist() == expected  # ran to the end the second time
 
 
 def test_bad_workers_are_refused():
