@@ -231,8 +231,8 @@ class CoupledSystem:
             return 0.0, 0.0
         angle = crank_angle_deg % CYCLE_DEG
         return (
-            float(np.interp(angle, gas.crank_angle_deg, gas.pressure_above)),
-            float(np.interp(angle, gas.crank_angle_deg, gas.pressure_below)),
+            float(np.interp(angle, gas.crank_angle_deg, gas.pressure_above, period=CYCLE_DEG)),
+            float(np.interp(angle, gas.crank_angle_deg, gas.pressure_below, period=CYCLE_DEG)),
         )
 
     # -- the residual and Jacobian ---------------------------------------------------------------
@@ -278,7 +278,6 @@ class CoupledSystem:
         friction_total = 0.0
         d_friction = np.zeros(size)  # d(F_h + F_c)/dy
         contact_load = 0.0
-        d_contact_load_gap: dict[str, NDArray] = {}
         ends = {"upper": (0.0, inputs.pressure_above), "lower": (inputs.pressure_below, 0.0)}
         viscosities = {"upper": inputs.viscosity_upper, "lower": inputs.viscosity_lower}
 
@@ -313,18 +312,17 @@ class CoupledSystem:
                 _add_diagonal(jacobian, fill_rows, fill_rows, dphi_dfill)
                 viscosity_factor, d_factor_dp = fill, np.zeros(grid.size)
             else:
-                viscosity_factor, d_factor_dp = model.fill(pressure)
+                fill_nodes, d_factor_dp = model.fill(pressure)
+                viscosity_factor = model.viscosity_factor(pressure, fill_nodes)
                 if model.name == "half_sommerfeld":
-                    viscosity_factor = np.ones(grid.size)
+                    d_factor_dp = np.zeros(grid.size)  # the full-film viscosity everywhere
             stored[land] = system.stored[1:-1]
 
             contact, d_contact = self.mixed.contact_pressure(h)
-            positive = pressure > 0
             load = grid.volumes * (load_pressure(pressure) + contact)  # nodal radial loads [N/m]
             land_loads[land] = load
             d_load_d_gap[land] = grid.volumes * d_contact
             contact_load += float(grid.volumes @ contact)
-            d_contact_load_gap[land] = grid.volumes * d_contact
 
             viscous = land_friction(
                 grid, pressure, h, speed=sliding, viscosity=viscosities[land], viscosity_factor=viscosity_factor,
@@ -350,7 +348,6 @@ class CoupledSystem:
             outputs[f"contact_max_{land}"] = float(contact.max())
             outputs[f"hydrodynamic_load_{land}"] = float(grid.volumes @ load_pressure(pressure))
             outputs[f"contact_load_{land}"] = float(grid.volumes @ contact)
-            del positive
 
         # Boundary friction F_c = -mu_b W_c g.
         interface = case.interface
@@ -358,7 +355,7 @@ class CoupledSystem:
         g, dg = boundary_scaling(g_speed, interface.u_lim)
         boundary = -interface.mu_boundary * contact_load * g
         for land in ("upper", "lower"):
-            d_nodes = -interface.mu_boundary * g * d_contact_load_gap[land]
+            d_nodes = -interface.mu_boundary * g * d_load_d_gap[land]
             d_friction[col["h_r"]] += d_nodes.sum()
             d_friction[col["phi"]] += d_nodes @ self.zeta[land]
             if layout.modes:
@@ -432,7 +429,14 @@ class CoupledSystem:
         moment = sum(float(self.zeta[land] @ land_loads[land]) for land in ("upper", "lower"))
         moment += -geometry.expander_load * geometry.seat_zeta + friction * geometry.face_arm
         moment += flank_moment["flank_lower"] - flank_moment["flank_upper"]
-        gas_force = (inputs.pressure_below - inputs.pressure_above) * case.ring.radial_width
+        # Gas on the ring's flat sides, per unit bore circumference (area weighted by r / (bore / 2)).
+        mean_radius = case.engine.bore / 2 - case.ring.radial_width / 2
+        gas_force = (
+            (inputs.pressure_below - inputs.pressure_above)
+            * case.ring.radial_width
+            * mean_radius
+            / (case.engine.bore / 2)
+        )
         axial = friction + flank_force["flank_lower"] - flank_force["flank_upper"] + gas_force
         axial -= m * inputs.piston_acceleration
         for position, velocity in (("h_r", "v_r"), ("z_g", "v_z"), ("phi", "omega")):
@@ -597,8 +601,10 @@ def _initial_state(system: CoupledSystem, inputs: StepInputs) -> NDArray:
     def flank_balance(gap: float) -> float:
         return weight_sum * float(system.groove_contact.contact_pressure(np.array([gap]))[0][0]) - abs(axial)
 
-    if flank_balance(1e-9) < 0 or axial == 0:
+    if axial == 0:
         gap = geometry.clearance / 2
+    elif flank_balance(1e-9) < 0:
+        raise SolverFailure("the groove contact curve cannot carry the ring's inertia at TDC (smooth surface?)")
     else:
         gap = brentq(flank_balance, 1e-9, geometry.clearance / 2, xtol=1e-13)
     y[layout.index("z_g")] = geometry.clearance - gap if axial > 0 else gap
@@ -680,7 +686,10 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     rejected_last = False
     while True:
         period_end = (len(period_metrics) + 1) * period
-        step_deg = min(step_deg, numerics.max_step_deg, period_end - angle)
+        step_deg = min(step_deg, numerics.max_step_deg)
+        remaining = period_end - angle
+        # Land on the period's end without a sliver of a step: split what is left in two.
+        step_deg = remaining if remaining <= step_deg else min(step_deg, max(remaining / 2, remaining - step_deg))
         if len(history) >= 2:
             step_deg = min(step_deg, MAX_STEP_RATIO * (history[-1][0] - history[-2][0]))
         if time.perf_counter() > deadline:
@@ -709,9 +718,16 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         run.newton += iterations
         estimate = np.concatenate([y_new[rigid_index] - predicted[rigid_index],
                                    _stored_totals(evaluation) - _predicted_stored(history, target)])  # fmt: skip
+        # Local error ~ C |solution - predictor|: C = 2/11 for constant-step BDF2 with a quadratic
+        # predictor (Milne); 1/3 is a rounder, more cautious value for variable steps. The first
+        # step (backward Euler from the steady state, 0.01 deg) has no predictor to compare with.
         error = float(np.max(np.abs(estimate) / error_scale)) / 3.0 if len(history) >= 2 else 0.0
         factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
-        if error > numerics.step_tolerance and step_deg > numerics.min_step_deg:
+        if error > numerics.step_tolerance:
+            if step_deg <= numerics.min_step_deg:
+                raise SolverFailure(
+                    f"local error {error:.2g} above numerics.step_tolerance at the minimum step, at {angle:.4f} deg"
+                )
             run.rejected += 1
             rejected_last = True
             step_deg = max(step_deg * max(0.2, factor), numerics.min_step_deg)
@@ -831,11 +847,13 @@ def _cycle_metrics(case: SimulationCase, records: list[dict[str, float]]) -> dic
 
 
 def _periodicity_change(cycles: list[dict[str, float]]) -> float:
-    """Largest relative change of friction work and MOFT (minimum and mean, both lands) between the last two periods."""
+    """Largest relative change of friction work, MOFT (minimum and mean, both lands) and oil left between the
+    last two periods."""
     if len(cycles) < 2:
         return math.inf
     last, before = cycles[-1], cycles[-2]
-    keys = ("friction_work", "moft_min_upper", "moft_min_lower", "moft_mean_upper", "moft_mean_lower")
+    keys = ("friction_work", "moft_min_upper", "moft_min_lower", "moft_mean_upper", "moft_mean_lower",
+            "oil_left_downstroke", "oil_left_upstroke")  # fmt: skip
     return float(max(abs(last[k] - before[k]) / max(abs(last[k]), 1e-300) for k in keys))
 
 

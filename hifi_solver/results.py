@@ -9,7 +9,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CURVES", "CycleResult"]
+__all__ = ["CURVES", "SCALARS", "CycleResult"]
+
+# The scalars of a result's summary (a failed run reports them as NaN).
+SCALARS = (
+    "fmep_total", "fmep_viscous", "fmep_boundary", "friction_work", "moft_min_upper", "moft_min_lower",
+    "moft_mean_upper", "moft_mean_lower", "oil_left_downstroke", "oil_left_upstroke", "contact_pressure_max",
+)  # fmt: skip
 
 # The arrays of a result, all on the fixed crank-angle grid (output_points over 0..720 deg).
 CURVES = (
@@ -65,4 +71,5 @@ class CycleResult:
         grid = np.linspace(0.0, 720.0, points)
         curves = {name: np.full(points, math.nan) for name in CURVES}
         curves["crank_angle_deg"] = grid
-        return cls(curves=curves, scalars={}, diagnostics=diagnostics, converged=False, reason=reason)
+        scalars = dict.fromkeys(SCALARS, math.nan)
+        return cls(curves=curves, scalars=scalars, diagnostics=diagnostics, converged=False, reason=reason)

@@ -2,7 +2,7 @@
 
 Frame and signs. zeta is the axial coordinate from the section centroid, up positive; r the
 radius. The rigid degrees of freedom are h_r (clearance of the face reference line, the crest
-of the land profiles, from the liner: up is away from the liner), z_g (axial position in the
+of the land profiles, from the liner: positive away from the liner), z_g (axial position in the
 groove: 0 on the lower flank, c_g on the upper) and phi, the twist about the centroid, positive
 when the upper part of the face moves away from the liner: a material point at (dr, dzeta) from
 the centroid moves by (-phi dzeta, +phi dr). So
@@ -14,7 +14,9 @@ the centroid moves by (-phi dzeta, +phi dr). So
 and the moment conjugate to phi of a force (F_r, F_z) applied at (dr, dzeta) is
 -F_r dzeta + F_z dr. A land pressure p pushes the face inward (F_r = -p per unit length), so it
 contributes +p zeta; an axial force at the land face (friction) contributes F_z (R_face - R_c);
-the expander, pushing outward at the seat, -R_t (zeta_seat).
+the expander, pushing outward at the seat, -R_t (zeta_seat). The pressure push of the friction
+(-p dh/dzeta, an axial force on the face) takes the face arm like the shear. A flank pressure
+pushes the ring axially at r: the lower flank's moment is +p (r - R_c), the upper's -p (r - R_c).
 
 Everything is per unit bore circumference (DESIGN 3): a flank load at radius r is weighted by
 r / (bore / 2).

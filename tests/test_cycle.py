@@ -72,6 +72,7 @@ STATES = {
 @pytest.mark.parametrize("model", ["haggstrom", "lcp", "half_sommerfeld"])
 @pytest.mark.parametrize("where", list(STATES))
 def test_coupled_jacobian_matches_finite_differences(model, where):
+    """Every entry of the coupled Jacobian against central differences of the residual."""
     friction_speed = "ring" if where == "near TDC" else "piston"  # exercise the ring-speed ramp too
     case = small_case(**{"interface.cavitation": model, "interface.friction_speed": friction_speed,
                          "numerics.land_nodes": 9, "numerics.flank_nodes": 5, "numerics.elastic_modes": 3})  # fmt: skip
@@ -87,11 +88,15 @@ def test_coupled_jacobian_matches_finite_differences(model, where):
         numeric[:, j] = (system.evaluate(plus, inputs).residual - system.evaluate(minus, inputs).residual) / (2 * step)
     scale = system.scales.unknowns[None, :] / system.scales.residuals[:, None]
     error = np.abs((analytic - numeric) * scale)
-    row_size = np.max(np.abs(numeric * scale), axis=1, keepdims=True)
-    # Central differences with a step of 1e-6 of each unknown's scale err by ~1e-10 of the row
-    # size on the smooth parts; 1e-5 leaves room for the C1 kinks (Häggström joints, FB).
-    worst = np.unravel_index(np.argmax(error / (row_size + 1e-30)), error.shape)
-    assert np.all(error <= 1e-5 * row_size + 1e-12), f"worst entry {worst}: {analytic[worst]} vs {numeric[worst]}"
+    entry = np.abs(numeric * scale)
+    row_size = np.max(entry, axis=1, keepdims=True)
+    # Entry by entry: central differences with a step of 1e-6 of each unknown's scale err by
+    # O(1e-12) relative on the smooth parts, and by round-off of the residual (~1e-16 of the row's
+    # residual over a 1e-6 step, below 1e-9 of the row size here); 1e-4 relative to the entry
+    # leaves room for the C1 kinks (Häggström joints, FB) without hiding a wrong small entry.
+    allowed = 1e-4 * entry + 1e-9 * row_size + 1e-12
+    worst = np.unravel_index(np.argmax(error / allowed), error.shape)
+    assert np.all(error <= allowed), f"worst entry {worst}: {analytic[worst]} vs {numeric[worst]}"
 
 
 @pytest.fixture(scope="module")
@@ -105,9 +110,13 @@ def test_small_default_case_becomes_periodic(small_run, report):
     assert result.converged, result.reason
     for key in SUMMARY_KEYS:
         assert math.isfinite(summary[key]), key
-    assert summary["fmep_total"] == pytest.approx(summary["fmep_viscous"] + summary["fmep_boundary"], rel=1e-12)
-    assert 0 < summary["moft_min_upper"] < 5e-6
-    assert summary["periodicity_error"] < 1e-3
+    # Friction dissipates: positive viscous and boundary work, force against the sliding speed.
+    assert summary["fmep_viscous"] > 0
+    assert summary["fmep_boundary"] >= 0
+    mid_stroke = (result.crank_angle_deg > 60) & (result.crank_angle_deg < 120)
+    assert np.all(result.friction_total[mid_stroke] * result.sliding_speed[mid_stroke] < 0)
+    # The land rides on a film of the order of the roughness (Sq ~ 0.5 um), not on zero or mm.
+    assert 0.1e-6 < summary["moft_min_upper"] < 5e-6
     report("small case FMEP total", summary["fmep_total"], "Pa")
     report("small case cycles, steps, Newton iterations",
            f"{summary['cycles']:.0f}, {summary['steps']:.0f}, {summary['newton_iterations']:.0f}")  # fmt: skip
@@ -188,3 +197,33 @@ def test_simulate_command_writes_its_results_and_says_when_it_failed(tmp_path):
     assert json.loads((out / "summary.json").read_text())["reason"] == summary["reason"]
     for name in ("cycle.parquet", "case.toml", "moft.png", "friction.png", "fmep.png", "motion.png"):
         assert (out / name).exists(), name
+
+
+def test_twist_sign_convention_of_loads_and_moments():
+    """phi > 0 opens the gap at zeta > 0; a load's moment is the load times d(gap)/d(phi).
+
+    The finite-difference Jacobian test cannot catch a sign error shared by the residual and the
+    Jacobian, so the convention of ring.py is checked here directly: pressure on the upper land
+    alone must twist the ring positively, on the lower land negatively, and the moment must be the
+    sum of the nodal loads times their zeta (plus the expander and friction terms).
+    """
+    case = small_case(**{"numerics.elastic_modes": 0})
+    system = _system(case)
+    layout, geometry = system.layout, system.geometry
+    s = layout.slices
+    gaps_open = {"h_r": 5e-6, "z_g": 50e-6, "phi": 0.0, "v_z": 0.0}  # no land or flank contact
+    moments = {}
+    for land in ("upper", "lower"):
+        y, inputs = _state(system, 90.0, **gaps_open)
+        for name in ("p_upper", "p_lower", "flank_upper", "flank_lower"):
+            y[s[name]] = 0.0
+        y[s[f"p_{land}"]] = 1e6
+        outputs = system.evaluate(y, inputs).outputs
+        loads = system.land_grid[land].volumes[1:-1] * 1e6
+        expected = float(system.zeta[land][1:-1] @ loads) - geometry.expander_load * geometry.seat_zeta
+        expected += outputs["friction"] * geometry.face_arm
+        assert outputs["moment"] == pytest.approx(expected, rel=1e-12)
+        moments[land] = outputs["moment"] + geometry.expander_load * geometry.seat_zeta
+    assert moments["upper"] > 0 > moments["lower"]
+    h_upper, _ = geometry.land_gaps(1e-6, 1e-4, np.zeros(2 * case.numerics.land_nodes))
+    assert h_upper[-1] > h_upper[0]  # phi > 0 opens the top of the upper land

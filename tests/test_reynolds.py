@@ -5,6 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from hifi_solver.integration import bdf_weights
 from hifi_solver.reference import (
     double_parabolic_slider,
     inclined_slider_load,
@@ -150,6 +151,14 @@ def test_transient_land_conserves_mass_with_the_time_scheme_weights(model, repor
     error = np.max(np.abs(film.mass_error)) / np.max(np.abs(film.inflow))
     report(f"transient mass balance error per step, {model}", error)
     assert error < 1e-10  # DESIGN 6; the flux residual tolerance (1e-12) bounds it
+    # The same balance rebuilt here from the stored volumes and the BDF2 weights, independent of
+    # the solver's own history bookkeeping (a swapped history would be off by ~1e-2).
+    independent = []
+    for n in range(1, times.size):
+        weights = bdf_weights(times[n] - times[n - 1], times[n - 1] - times[n - 2] if n >= 2 else None)
+        rate = sum(w * film.stored[n - k] for k, w in enumerate(weights))
+        independent.append(rate + film.outflow[n] - film.inflow[n])
+    assert np.max(np.abs(independent)) / np.max(np.abs(film.inflow)) < 1e-10
     assert np.ptp(film.stored) > 0.1 * film.stored.mean()  # the squeeze really moved oil in and out
 
 
