@@ -362,10 +362,14 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="simulate a Latin hypercube of designs into a resumable dataset directory",
         description=sys.modules[__name__].__doc__.split("\n\n")[1],
     )
-    generate.add_argument("--space", metavar="FILE", help="design space TOML file (env TLOCR_SPACE; default: DESIGN.md 3.11)")
+    generate.add_argument(
+        "--space", metavar="FILE", help="design space TOML file (env TLOCR_SPACE; default: DESIGN.md 3.11)"
+    )
     generate.add_argument("--n", type=int, help="designs in the first block (env TLOCR_N; required)")
     generate.add_argument("--seed", type=int, metavar="S", help="sampling seed (env TLOCR_SEED; default 0)")
-    generate.add_argument("--out", metavar="DIR", help="dataset directory: new, or an existing one to resume (env TLOCR_OUT)")
+    generate.add_argument(
+        "--out", metavar="DIR", help="dataset directory: new, or an existing one to resume (env TLOCR_OUT)"
+    )
     generate.add_argument("--extend", type=int, default=0, metavar="N", help="add a new block of N designs")
     generate.add_argument("--workers", type=int, metavar="N",
                           help="solver processes, or LocalCluster workers with --scheduler local "
@@ -374,7 +378,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                           help="run on Dask: a scheduler address tcp://host:port (started with "
                                "distributed.scheduler.allowed-failures: 1), or 'local' for a loopback "
                                "LocalCluster (env TLOCR_SCHEDULER)")  # fmt: skip
-    generate.add_argument("--case", metavar="FILE", help="base case TOML the designs are set on (env TLOCR_CASE; default case)")
+    generate.add_argument(
+        "--case", metavar="FILE", help="base case TOML the designs are set on (env TLOCR_CASE; default case)"
+    )
     generate.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                           help="change one base case field by its dotted path (repeatable)")  # fmt: skip
     generate.add_argument(
