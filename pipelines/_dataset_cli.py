@@ -384,7 +384,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     generate.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                           help="change one base case field by its dotted path (repeatable)")  # fmt: skip
     generate.add_argument(
-        "--tracking-uri", help="MLflow tracking URI (then MLFLOW_TRACKING_URI, then sqlite:///mlflow.db)"
+        "--tracking-uri", metavar="URI", help="MLflow tracking URI (then MLFLOW_TRACKING_URI, then sqlite:///mlflow.db)"
     )
     generate.add_argument("--no-track", action="store_true", help="do not log the generation to MLflow")
     generate.add_argument("--json", action="store_true", help="print the generation's figures as JSON on stdout")
