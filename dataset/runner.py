@@ -15,7 +15,8 @@ never raising for a design's sake:
   running); an external scheduler must be started with
   ``distributed.scheduler.allowed-failures: 1`` itself.
 
-Each design runs with one BLAS/OpenMP thread, so a result does not depend on where it ran. The
+Each design runs with one BLAS/OpenMP thread (threadpoolctl), so a result does not depend on
+where it ran. The
 solver's wall-clock limit (``numerics.wall_time_limit``) is enforced inside ``simulate_cycle``;
 its failures come back as ``failed`` or ``timeout`` rows with the solver's reason.
 
@@ -51,7 +52,6 @@ __all__ = [
 log = logging.getLogger("tlocr.dataset")
 
 Simulate = Callable[[Any], Any]
-_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -132,8 +132,8 @@ def prepare_tables(base: Any) -> None:
 
 
 def _init_worker(cache_dir: str | None) -> None:
-    for name in _THREAD_VARIABLES:
-        os.environ[name] = "1"
+    # Thread counts are set per design by threadpoolctl (run_design): environment variables
+    # would come too late here, numpy is loaded by the time an initializer runs.
     if cache_dir is not None:
         os.environ["TLOCR_CACHE_DIR"] = cache_dir
 
