@@ -345,6 +345,8 @@ class CoupledSystem:
             outputs[f"flux_first_{land}"] = float(system.flux[0])
             outputs[f"flux_last_{land}"] = float(system.flux[-1])
             outputs[f"stored_{land}"] = float(stored[land].sum())
+            # sum of the land's rows: the discrete balance d/dt(stored) + outflow - inflow with the BDF weights
+            outputs[f"balance_{land}"] = float(system.residual.sum())
             outputs[f"contact_max_{land}"] = float(contact.max())
             outputs[f"hydrodynamic_load_{land}"] = float(grid.volumes @ load_pressure(pressure))
             outputs[f"contact_load_{land}"] = float(grid.volumes @ contact)
@@ -763,7 +765,11 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         "newton_iterations": float(run.newton),
         "periodicity_error": change,
         "wall_time": time.perf_counter() - started,
-        **{key: metrics[key] for key in ("mass_balance_error_upper", "mass_balance_error_lower")},
+        **{
+            f"{kind}_error_{land}": metrics[f"{kind}_error_{land}"]
+            for kind in ("mass_balance", "step_balance")
+            for land in ("upper", "lower")
+        },
     }
     reason = "" if periodic else f"not periodic after {cycles:g} cycles (change {change:.2g})"
     result = _result(case, last, metrics, diagnostics, periodic, reason)
@@ -835,6 +841,14 @@ def _cycle_metrics(case: SimulationCase, records: list[dict[str, float]]) -> dic
                                         np.abs(_column(records, f"flux_last_{land}"))), times)  # fmt: skip
         stored = _column(records, f"stored_{land}")
         metrics[f"mass_balance_error_{land}"] = abs(net_in - (stored[-1] - stored[0])) / through
+        # The same balance step by step with the time scheme's own weights (the Newton tolerance
+        # bounds it), relative to the largest flux through the land's edges.
+        edge_flux = np.maximum(
+            np.abs(_column(records, f"flux_first_{land}")), np.abs(_column(records, f"flux_last_{land}"))
+        )
+        metrics[f"step_balance_error_{land}"] = float(
+            np.max(np.abs(_column(records, f"balance_{land}"))) / edge_flux.max()
+        )
     outflow = _trailing_outflow(records)
     for stroke, mask in (("downstroke", sliding < 0), ("upstroke", sliding > 0)):
         carried = _trapezoid(np.where(mask, outflow, 0.0), times)
@@ -886,6 +900,7 @@ def _result(case, records, metrics, diagnostics, converged: bool, reason: str) -
         "oil_left": oil_on_grid,
     }
     scalars = {key: value for key, value in metrics.items() if not key.startswith("work_")}
-    scalars.pop("mass_balance_error_upper", None)
-    scalars.pop("mass_balance_error_lower", None)
+    for key in ("mass_balance_error_upper", "mass_balance_error_lower", "step_balance_error_upper",
+                "step_balance_error_lower"):  # fmt: skip
+        scalars.pop(key, None)
     return CycleResult(curves=curves, scalars=scalars, diagnostics=diagnostics, converged=converged, reason=reason)

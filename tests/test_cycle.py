@@ -123,10 +123,17 @@ def test_small_default_case_becomes_periodic(small_run, report):
 
 
 def test_mass_balance_over_the_cycle(small_run, report):
+    """Two measures: the cycle balance with the fluxes integrated by the trapezoidal rule on the
+    steps (bounded by the O(dt^2) difference between that rule and BDF2; the issue asks < 1e-4),
+    and the step-by-step balance with BDF2's own weights (bounded by the Newton tolerance, 1e-6
+    of the flux scale per row, summed over the land's ~20 rows)."""
     for land in ("upper", "lower"):
-        error = small_run.summary()[f"mass_balance_error_{land}"]
-        report(f"cycle mass balance error, {land} land", error)
-        assert error < 1e-4  # the issue's bound; the trapezoidal rule on the steps sets it
+        cycle_error = small_run.summary()[f"mass_balance_error_{land}"]
+        step_error = small_run.summary()[f"step_balance_error_{land}"]
+        report(f"cycle mass balance error (trapezoid on the steps), {land} land", cycle_error)
+        report(f"largest step mass balance error (BDF2 weights), {land} land", step_error)
+        assert cycle_error < 1e-4
+        assert step_error < 1e-4
 
 
 def test_friction_work_from_the_output_arrays(small_run, report):
