@@ -703,6 +703,10 @@ def solve_transient(
         pressure = pressures[-1].copy()
         pressure[0], pressure[-1] = pressure_ends(t)
         scales = _FilmScales.of(grid, h, speed(t), viscosity, max(float(np.max(np.abs(pressure))), 1.0))
+        # With little sliding the squeeze sets the flux scale: the storage rate at the new gap
+        # with the previous fill.
+        squeeze = weights[0] * grid.volumes * fills[-1] * h + history
+        scales = dataclasses.replace(scales, flux=max(scales.flux, float(np.max(np.abs(squeeze[interior])))))
         problem = _FilmProblem(grid, h, speed(t), viscosity, gap, model, scales, rate=weights[0], history=history)
         try:
             pressure, fill, _, _ = _solve_with_continuation(problem, pressure, fills[-1], tolerance, max_iterations)

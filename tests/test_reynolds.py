@@ -356,3 +356,27 @@ def test_small_beta_converges_through_continuation_when_newton_alone_fails(repor
     assert direct.continuation_steps == 0
     assert small.continuation_steps > 0  # 60 Newton iterations from ambient pressure do not suffice here
     assert np.ptp(small.face_flux) / abs(small.flow) < 1e-8  # and the continued solution is converged
+
+
+def test_squeeze_term_is_second_order_in_time(report):
+    """Parallel plates with a prescribed h(t): exact in space, so the pressure error at the end is
+    the variable-step BDF2 approximation of dh/dt alone; its order must be 2."""
+    length, h0, omega = 0.5e-3, 2e-6, 2 * np.pi * 50
+    x = np.linspace(0.0, length, 11)
+
+    def gap_at(t):
+        return np.full(x.size, h0 * (1 + 0.3 * np.sin(omega * t)))
+
+    end = 3.1e-3
+    errors, sizes = [], (20, 40, 80, 160)
+    for count in sizes:
+        # Steps alternating by a factor 1.5 (variable-step BDF2), ending at `end`.
+        pattern = np.tile([1.0, 1.5], count // 2)
+        times = np.concatenate([[0.0], np.cumsum(pattern) / pattern.sum() * end])
+        film = solve_transient(x, times, gap_at, speed=lambda t: 0.0, viscosity=ETA, cavitation="half_sommerfeld")
+        rate = h0 * 0.3 * omega * np.cos(omega * end)
+        exact = parallel_squeeze_pressure(x, viscosity=ETA, length=length, gap=gap_at(end)[0], approach_speed=-rate)
+        errors.append(abs(film.pressure[-1][5] - exact[5]) / np.abs(exact).max())
+    order = fitted_order(sizes, errors)
+    report("BDF2 squeeze film, fitted order in time", order)
+    assert order == pytest.approx(2.0, abs=0.2)  # BDF2's local differentiation error is O(dt^2)
