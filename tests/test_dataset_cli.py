@@ -175,7 +175,8 @@ def test_kill_and_resume_real_solver(tmp_path, report):
     """
     command = [sys.executable, "-m", "pipelines.cli", "generate", "--n", "40", "--seed", "3", "--workers", "2",
                "--no-track", "--json", *SMALL_SET]  # fmt: skip
-    environment = {**os.environ, "TLOCR_CACHE_DIR": os.environ["TLOCR_CACHE_DIR"]}
+    # The subprocesses inherit TLOCR_CACHE_DIR (conftest's session cache): tables are built once.
+    environment = dict(os.environ)
     writer = subprocess.Popen([*command, "--out", str(tmp_path / "killed")], env=environment,
                               start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     deadline = time.monotonic() + 400
