@@ -58,6 +58,8 @@ __all__ = ["CoupledSystem", "Layout", "SolverFailure", "StepInputs", "section_pr
 
 RIGID = ("h_r", "z_g", "phi", "v_r", "v_z", "omega")
 
+MILNE_BDF2 = 2.0 / 11.0  # local error of BDF2 over its difference from a quadratic predictor
+
 
 # -- the unknowns -----------------------------------------------------------------------------------
 
@@ -720,10 +722,10 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         run.newton += iterations
         estimate = np.concatenate([y_new[rigid_index] - predicted[rigid_index],
                                    _stored_totals(evaluation) - _predicted_stored(history, target)])  # fmt: skip
-        # Local error ~ C |solution - predictor|: C = 2/11 for constant-step BDF2 with a quadratic
-        # predictor (Milne); 1/3 is a rounder, more cautious value for variable steps. The first
+        # Local error ~ C |solution - predictor| with Milne's C = 2/11 for BDF2 and a quadratic
+        # predictor (exact for constant steps; the step ratio stays within [0.2, 2]). The first
         # step (backward Euler from the steady state, 0.01 deg) has no predictor to compare with.
-        error = float(np.max(np.abs(estimate) / error_scale)) / 3.0 if len(history) >= 2 else 0.0
+        error = float(np.max(np.abs(estimate) / error_scale)) * MILNE_BDF2 if len(history) >= 2 else 0.0
         factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
         if error > numerics.step_tolerance:
             if step_deg <= numerics.min_step_deg:
