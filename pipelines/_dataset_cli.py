@@ -15,20 +15,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, Parser, UsageError, handler, load_case
+from pipelines._common import EXIT_OK, SCALAR_DISPLAY, Parser, UsageError, handler, load_case
 
 # Summary scalars shown by `dataset info` and plotted by `dataset plot`: (column, label, scale, unit shown).
-OUTPUTS = (
-    ("fmep_total", "FMEP total", 1e-3, "kPa"),
-    ("fmep_viscous", "FMEP viscous", 1e-3, "kPa"),
-    ("fmep_boundary", "FMEP boundary", 1e-3, "kPa"),
-    ("moft_min_upper", "minimum MOFT upper land", 1e6, "um"),
-    ("moft_min_lower", "minimum MOFT lower land", 1e6, "um"),
-    ("oil_left_downstroke", "oil left, down-strokes", 1e6, "um"),
-    ("oil_left_upstroke", "oil left, up-strokes", 1e6, "um"),
-    ("contact_pressure_max", "peak asperity pressure", 1e-6, "MPa"),
-    ("wall_time", "wall time per design", 1.0, "s"),
-)
+OUTPUTS = (*SCALAR_DISPLAY, ("wall_time", "wall time per design", 1.0, "s"))
 # Curves drawn by `dataset plot` for a sample of designs: (curve, label, scale, unit shown).
 PLOTTED_CURVES = (
     ("friction_total", "friction force", 1.0, "N"),

@@ -9,18 +9,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, load_case
+from pipelines._common import EXIT_FAILURE, EXIT_OK, SCALAR_DISPLAY, add_case_options, handler, load_case
 
 # What `tlocr simulate` prints: (summary key, label, scale, unit).
 HEADLINE = (
-    ("fmep_total", "FMEP total", 1e-3, "kPa"),
-    ("fmep_viscous", "FMEP viscous", 1e-3, "kPa"),
-    ("fmep_boundary", "FMEP boundary", 1e-3, "kPa"),
-    ("moft_min_upper", "minimum MOFT upper land", 1e6, "um"),
-    ("moft_min_lower", "minimum MOFT lower land", 1e6, "um"),
-    ("oil_left_downstroke", "oil left, down-strokes", 1e6, "um"),
-    ("oil_left_upstroke", "oil left, up-strokes", 1e6, "um"),
-    ("contact_pressure_max", "peak asperity pressure", 1e-6, "MPa"),
+    *SCALAR_DISPLAY,
     ("cycles", "cycles", 1, ""),
     ("steps", "time steps (all cycles)", 1, ""),
     ("wall_time", "wall time", 1, "s"),

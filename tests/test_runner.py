@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import test_cycle
 
 from dataset.design_space import DesignSpace, DesignVariable, default_design_space
 from dataset.runner import DesignTask, generate, run_design, run_designs
@@ -27,15 +28,8 @@ from dataset.store import TIMING_COLUMNS, load_dataset
 from hifi_solver import SOLVER_VERSION, default_case
 from hifi_solver.results import CURVES, CycleResult
 
-# The small, fast case of tests/test_cycle.py (~5-10 s a design), two cycles at most.
-SMALL = {
-    "surface.pixels": 64,
-    "surface.patch_size": 0.125e-3,
-    "surface.separations": 16,
-    "numerics.land_nodes": 21,
-    "numerics.flank_nodes": 9,
-    "numerics.max_cycles": 2,
-}
+# The small, fast case of tests/test_cycle.py (a few seconds a design), two cycles at most.
+SMALL = {**test_cycle.SMALL, "numerics.max_cycles": 2}
 # Stand-in behaviours, keyed on the expander load [N/m] of the design (default space: 400..1400).
 FAIL_ABOVE = 1300.0  # returns converged=False
 RAISE_ABOVE = 1360.0  # raises inside the "solver"
