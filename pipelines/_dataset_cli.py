@@ -298,7 +298,7 @@ def _log_generation(mlflow: Any, generation: Any, data: Any, out: Path) -> None:
         dataset = mlflow.data.from_pandas(
             scalars, source=str(out.resolve()), name=out.name, digest=dataset_digest(data.designs)
         )
-    mlflow.log_input(dataset, context="generation")
+        mlflow.log_input(dataset, context="generation")  # infers the schema, so inside the filter
 
 
 def _info(args: argparse.Namespace) -> int:
