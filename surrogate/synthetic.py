@@ -1,0 +1,68 @@
+"""Synthetic stand-in datasets: known smooth functions of the design plus known Gaussian noise.
+
+They have the columns of a real store (dataset.store.load_dataset) so that the surrogate's
+accuracy and calibration can be asserted against a truth that is known exactly, without running
+the solver (about 5 s a design).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dataset.design_space import DesignSpace, default_design_space
+from dataset.store import Dataset
+
+__all__ = ["SYNTHETIC_OUTPUTS", "synthetic_dataset", "synthetic_truth"]
+
+SYNTHETIC_OUTPUTS = ("fmep_total", "moft_min_upper", "oil_left_downstroke")
+
+
+def synthetic_truth(scaled: NDArray) -> NDArray:
+    """Noise-free outputs (n, 3) at scaled inputs (n, d >= 11) in [-1, 1]: fmep_total [Pa] (log-normal
+    like), moft_min_upper [m] and oil_left_downstroke [m]."""
+    x = np.atleast_2d(scaled)
+    fmep = 8.0e4 * np.exp(0.4 * x[:, 9] + 0.3 * x[:, 10] + 0.25 * x[:, 6] - 0.15 * x[:, 0] + 0.1 * x[:, 9] * x[:, 6])
+    moft = 1.0e-6 * (1.5 + 0.4 * np.tanh(x[:, 10] - x[:, 6]) + 0.2 * x[:, 2] + 0.1 * np.sin(2.0 * x[:, 9]))
+    oil = 2.0e-6 * (1.0 + 0.3 * x[:, 3] - 0.2 * x[:, 6] + 0.1 * x[:, 4] ** 2)
+    return np.column_stack([fmep, moft, oil])
+
+
+def synthetic_dataset(
+    n: int, seed: int, noise: float = 0.02, space: DesignSpace | None = None, points: int = 73
+) -> Dataset:
+    """n designs uniform in the space; outputs synthetic_truth times exp(noise * N(0, 1)) each.
+
+    Curves: friction_total [N] = fmep-scaled cosine harmonics of crank angle, and oil_left [m] with
+    NaN where |sin(angle)| < 0.05 (the dead centres). Row 0 is "failed" and row 1 unconverged,
+    so that filters have something to leave out.
+    """
+    from surrogate.features import InputScaler
+
+    space = default_design_space() if space is None else space
+    rng = np.random.default_rng(seed)
+    values = space.values(rng.uniform(size=(n, space.dimension)))
+    scaled = InputScaler(space).transform(values)
+    outputs = synthetic_truth(scaled) * np.exp(noise * rng.standard_normal((n, len(SYNTHETIC_OUTPUTS))))
+    ids = [hashlib.sha256(f"{seed} {k}".encode()).hexdigest()[:32] for k in range(n)]
+    import pandas as pd
+
+    frame = pd.DataFrame({"id": ids, "status": "ok", "converged": 1.0, "source": "lhs"})
+    for k, path in enumerate(space.paths):
+        frame[path] = values[:, k]
+    for k, name in enumerate(SYNTHETIC_OUTPUTS):
+        frame[name] = outputs[:, k]
+    frame.loc[0, "status"] = "failed"
+    frame.loc[1, "converged"] = 0.0
+    angle = np.linspace(0.0, 720.0, points)
+    phase = np.radians(angle)
+    amplitude = outputs[:, :1] / 8.0e4
+    friction = amplitude * (10.0 * np.cos(phase) + 3.0 * scaled[:, 2:3] * np.cos(2.0 * phase))
+    oil = outputs[:, 2:3] * (1.0 + 0.2 * np.sin(phase))
+    oil[:, np.abs(np.sin(phase)) < 0.05] = np.nan
+    order = np.argsort(ids, kind="stable")
+    frame = frame.iloc[order].reset_index(drop=True)
+    curves = {"crank_angle_deg": np.tile(angle, (n, 1)), "friction_total": friction[order], "oil_left": oil[order]}
+    return Dataset(frame, curves, {"space": space.to_dict(), "output_points": points})
