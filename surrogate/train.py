@@ -1,0 +1,131 @@
+"""Training of the MLP ensemble: Gaussian NLL, early stopping on the validation split, sigma calibration.
+
+Imports no mlflow: tracking is the pipeline's, which reads the returned history.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
+
+__all__ = ["TrainConfig", "TrainHistory", "calibrate_sigma", "fit_ensemble", "predict"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser settings: Adam with ``learning_rate`` and ``weight_decay``, minibatches of
+    ``batch_size`` rows (each member draws its own), at most ``max_epochs``, stopped when the
+    validation NLL has not improved for ``patience`` epochs; ``device`` "auto", "cpu" or "cuda"."""
+
+    members: int = 5
+    width: int = 64
+    depth: int = 2
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-5
+    batch_size: int = 64
+    max_epochs: int = 400
+    patience: int = 40
+    seed: int = 0
+    device: str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in ("learning_rate", "batch_size", "max_epochs", "patience"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} = {getattr(self, name)!r} is not allowed: expected > 0")
+        if self.weight_decay < 0:
+            raise ValueError(f"weight_decay = {self.weight_decay!r} is not allowed: expected >= 0")
+
+
+@dataclass
+class TrainHistory:
+    """Per-epoch mean training NLL and validation NLL (per output, standardised units), and the best epoch."""
+
+    train_nll: list[float] = field(default_factory=list)
+    validation_nll: list[float] = field(default_factory=list)
+    best_epoch: int = -1
+
+
+def _member_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Gaussian NLL (without the constant log(2 pi) / 2), mean over rows and outputs, summed over members."""
+    return (0.5 * (log_var + (target - mean) ** 2 / log_var.exp())).mean(dim=(1, 2)).sum()
+
+
+def fit_ensemble(
+    x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_validation: ArrayLike, config: TrainConfig
+) -> tuple[MLPEnsemble, TrainHistory]:
+    """Ensemble trained on scaled inputs (n, d) and standardised outputs (n, k); returns it on the CPU
+    with the weights of the epoch of lowest validation NLL, and the history.
+
+    Deterministic for a seed on one device: the weights, the shuffles and nothing else are random.
+    """
+    device = resolve_device(config.device)
+    arrays = [np.asarray(a, dtype=np.float32) for a in (x_train, y_train, x_validation, y_validation)]
+    for name, array in zip(("x_train", "y_train", "x_validation", "y_validation"), arrays, strict=True):
+        if array.ndim != 2 or not np.all(np.isfinite(array)):
+            raise ValueError(f"{name} must be a finite 2-D array; got shape {array.shape}")
+    xt, yt, xv, yv = (torch.from_numpy(a).to(device) for a in arrays)
+    if len(xt) != len(yt) or len(xv) != len(yv) or len(xv) == 0:
+        raise ValueError(f"rows: x_train {len(xt)}, y_train {len(yt)}, x_validation {len(xv)}, y_validation {len(yv)}")
+    shape = EnsembleConfig(xt.shape[1], yt.shape[1], config.members, config.width, config.depth)
+    model = MLPEnsemble(shape, seed=config.seed).to(device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    generator = torch.Generator().manual_seed(config.seed + 1)
+    rows = len(xt)
+    batch = min(config.batch_size, rows)
+    history = TrainHistory()
+    best_loss, best_state, stale = float("inf"), copy.deepcopy(model.state_dict()), 0
+    for epoch in range(config.max_epochs):
+        model.train()
+        order = torch.stack([torch.randperm(rows, generator=generator) for _ in range(config.members)]).to(device)
+        total = 0.0
+        for start in range(0, rows - batch + 1, batch):
+            index = order[:, start : start + batch]
+            mean, log_var = model(xt[index])
+            loss = _member_nll(mean, log_var, yt[index])
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            total += float(loss.detach()) / config.members
+        history.train_nll.append(total / (rows // batch))
+        model.eval()
+        with torch.no_grad():
+            mean, log_var = model(xv)
+            validation = float(_member_nll(mean, log_var, yv)) / config.members
+        history.validation_nll.append(validation)
+        if validation < best_loss:
+            best_loss, best_state, stale = validation, copy.deepcopy(model.state_dict()), 0
+            history.best_epoch = epoch
+        else:
+            stale += 1
+            if stale >= config.patience:
+                break
+    model.load_state_dict(best_state)
+    return model.cpu(), history
+
+
+def predict(model: MLPEnsemble, x: ArrayLike, device: str = "cpu") -> tuple[NDArray, NDArray]:
+    """Mixture mean and standard deviation (n, k), standardised units, at scaled inputs x (n, d)."""
+    target = resolve_device(device)
+    model = model.to(target)
+    mean, std = model.predict(torch.as_tensor(np.asarray(x, dtype=np.float32), device=target))
+    return mean.cpu().double().numpy(), std.cpu().double().numpy()
+
+
+def calibrate_sigma(mean: ArrayLike, std: ArrayLike, target: ArrayLike) -> NDArray:
+    """Scale factor (k,) per output for the predicted std, fitted by maximum likelihood on a calibration split.
+
+    For a Gaussian with std s * sigma the likelihood is maximal at s^2 = mean(((y - mu) / sigma)^2);
+    all arrays (n, k), in the same units.
+    """
+    mean, std, target = (np.asarray(a, dtype=float) for a in (mean, std, target))
+    if mean.shape != std.shape or mean.shape != target.shape or mean.ndim != 2 or len(mean) == 0:
+        raise ValueError(f"shapes mean {mean.shape}, std {std.shape}, target {target.shape}: expected equal (n, k)")
+    if np.any(std <= 0):
+        raise ValueError("std must be positive")
+    return np.sqrt(np.mean(((target - mean) / std) ** 2, axis=0))

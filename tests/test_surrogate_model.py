@@ -1,0 +1,116 @@
+"""The batched MLP ensemble (surrogate.model) and its training and sigma calibration (surrogate.train)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dataset.design_space import default_design_space
+from surrogate.features import InputScaler, OutputTransform, split_masks, usable_rows
+from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
+from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset, synthetic_truth
+from surrogate.train import TrainConfig, calibrate_sigma, fit_ensemble, predict
+
+
+@pytest.fixture(autouse=True)
+def _torch_determinism():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_batched_forward_is_each_member_mlp_and_one_pass_serves_a_batch():
+    model = MLPEnsemble(EnsembleConfig(inputs=3, outputs=2, members=5, width=8, depth=2), seed=1)
+    x = torch.randn(7, 3)
+    mean, log_var = model(x)
+    assert mean.shape == (5, 7, 2)
+    for m in range(5):
+        h = x
+        for k, (weight, bias) in enumerate(zip(model.weights, model.biases, strict=True)):
+            h = h @ weight[m] + bias[m]
+            if k < len(model.weights) - 1:
+                h = torch.nn.functional.silu(h)
+        # float32 products of the same numbers in another order: agree to a few ulps (1e-6 relative)
+        torch.testing.assert_close(mean[m], h[:, :2], rtol=1e-6, atol=1e-6)
+    mixture_mean, std = model.predict(x)
+    torch.testing.assert_close(mixture_mean, mean.mean(dim=0))
+    torch.testing.assert_close(std**2, log_var.exp().mean(dim=0) + mean.var(dim=0, unbiased=False))
+
+
+def test_configuration_and_device_are_checked():
+    with pytest.raises(ValueError, match="members"):
+        EnsembleConfig(inputs=2, outputs=1, members=4)
+    with pytest.raises(ValueError, match="width"):
+        EnsembleConfig(inputs=2, outputs=1, width=129)
+    with pytest.raises(ValueError, match="device"):
+        resolve_device("tpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert resolve_device("cpu").type == "cpu"
+
+
+def test_training_is_deterministic_for_a_seed_and_the_saved_state_is_on_the_cpu():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1, 1, size=(40, 2))
+    y = np.sin(x[:, :1])
+    config = TrainConfig(max_epochs=3, batch_size=16, device="cpu", seed=7)
+    first, history = fit_ensemble(x, y, x, y, config)
+    second, _ = fit_ensemble(x, y, x, y, config)
+    assert len(history.validation_nll) == 3
+    for name, tensor in first.cpu_state().items():
+        assert tensor.device.type == "cpu"
+        torch.testing.assert_close(tensor, second.cpu_state()[name], rtol=0, atol=0)
+    other, _ = fit_ensemble(x, y, x, y, TrainConfig(max_epochs=3, batch_size=16, device="cpu", seed=8))
+    assert not torch.equal(first.weights[0], other.weights[0])
+
+
+def test_calibrate_sigma_is_the_maximum_likelihood_scale():
+    mean = np.zeros((4, 1))
+    std = np.array([[1.0], [2.0], [1.0], [2.0]])
+    target = np.array([[1.0], [-4.0], [3.0], [2.0]])  # z = 1, -2, 3, 1: mean z^2 = 15 / 4
+    np.testing.assert_allclose(calibrate_sigma(mean, std, target), [np.sqrt(15.0 / 4.0)], rtol=1e-15)
+    with pytest.raises(ValueError, match="positive"):
+        calibrate_sigma(mean, np.zeros((4, 1)), target)
+
+
+def test_ensemble_learns_a_smooth_function_with_calibrated_uncertainty(report):
+    data = synthetic_dataset(1000, seed=5, noise=0.02)
+    keep, _ = usable_rows(data.designs, SYNTHETIC_OUTPUTS)
+    designs = data.designs[keep]
+    space = default_design_space()
+    x = InputScaler(space).transform(designs[list(space.paths)].to_numpy())
+    y = designs[list(SYNTHETIC_OUTPUTS)].to_numpy()
+    splits = split_masks(designs["id"].tolist())
+    transform = OutputTransform.fit(y[splits["train"]], SYNTHETIC_OUTPUTS)
+    z = transform.transform(y)
+    train, validation, calibration, test = (splits[k] for k in ("train", "validation", "calibration", "test"))
+    config = TrainConfig(max_epochs=400, patience=50, device="cpu", seed=0)
+    model, history = fit_ensemble(x[train], z[train], x[validation], z[validation], config)
+    mean, std = predict(model, x)
+    scale = calibrate_sigma(mean[calibration], std[calibration], z[calibration])
+
+    predicted = transform.inverse(mean[test])
+    truth = y[test]
+    total = ((truth - truth.mean(axis=0)) ** 2).sum(axis=0)
+    r2 = 1 - ((predicted - truth) ** 2).sum(axis=0) / total
+    # the noise-free function's own R2 against the noisy targets: the ceiling any model can reach
+    ceiling = 1 - ((synthetic_truth(x[test]) - truth) ** 2).sum(axis=0) / total
+    for k, name in enumerate(SYNTHETIC_OUTPUTS):
+        report(f"ensemble R2 {name}", float(r2[k]))
+        report(f"noise ceiling R2 {name}", float(ceiling[k]))
+        report(f"sigma scale {name}", float(scale[k]))
+        # within 0.03 of the ceiling: 600 training rows of an 11-D function with one tanh/sin output
+        # leave a measured gap of ~0.02 on moft_min_upper, under 0.002 on the others
+        assert r2[k] >= ceiling[k] - 0.03, (name, r2[k], ceiling[k])
+    error = np.abs(z[test] - mean[test])
+    within_1 = float(np.mean(error <= scale * std[test]))
+    within_2 = float(np.mean(error <= 2 * scale * std[test]))
+    report("calibrated 1-sigma coverage (test, pooled)", within_1)
+    report("calibrated 2-sigma coverage (test, pooled)", within_2)
+    report("best epoch", float(history.best_epoch))
+    # the issue's bands (68.3 % and 95.4 % nominal); ~570 pooled values give a binomial standard
+    # error of ~2 %, so a calibrated model lands inside with ~4 standard errors to spare
+    assert 0.60 <= within_1 <= 0.76
+    assert 0.90 <= within_2 <= 0.98
