@@ -40,7 +40,7 @@ def test_gp_baseline_learns_the_smooth_function_on_the_same_splits(report):
     assert 0.55 <= coverage <= 0.82
     # inputs 1, 5, 7 and 8 do not enter the synthetic function: the marginal likelihood sends their
     # length scales towards the upper bound: above 100, twice the widest active one measured (~50),
-    # where a Matern 5/2 over [-1, 1] is flat to ~1e-4 of its variance
+    # where a Matern 5/2 across [-1, 1] departs from its variance by under 4e-4 (1 - 5 (2/100)^2 / 6)
     scales = gp.length_scales()
     assert np.all(scales[:, [1, 5, 7, 8]] >= 0.1 * LENGTH_SCALE_BOUNDS[1])
 
