@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from dataset.design_space import default_design_space
+from surrogate.evaluate import accuracy, calibration
 from surrogate.features import InputScaler, OutputTransform, split_masks, usable_rows
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
 from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset, synthetic_truth
@@ -85,11 +86,11 @@ def test_ensemble_learns_a_smooth_function_with_calibrated_uncertainty(report):
     splits = split_masks(designs["id"].tolist())
     transform = OutputTransform.fit(y[splits["train"]], SYNTHETIC_OUTPUTS)
     z = transform.transform(y)
-    train, validation, calibration, test = (splits[k] for k in ("train", "validation", "calibration", "test"))
+    train, validation, calibrating, test = (splits[k] for k in ("train", "validation", "calibration", "test"))
     config = TrainConfig(max_epochs=400, patience=50, device="cpu", seed=0)
     model, history = fit_ensemble(x[train], z[train], x[validation], z[validation], config)
     mean, std = predict(model, x)
-    scale = calibrate_sigma(mean[calibration], std[calibration], z[calibration])
+    scale = calibrate_sigma(mean[calibrating], std[calibrating], z[calibrating])
 
     predicted = transform.inverse(mean[test])
     truth = y[test]
@@ -114,3 +115,15 @@ def test_ensemble_learns_a_smooth_function_with_calibrated_uncertainty(report):
     # error of ~2 %, so a calibrated model lands inside with ~4 standard errors to spare
     assert 0.60 <= within_1 <= 0.76
     assert 0.90 <= within_2 <= 0.98
+
+    sigma = transform.inverse_std(mean[test], scale * std[test])  # physical units, first order
+    for k, name in enumerate(SYNTHETIC_OUTPUTS):
+        fit = accuracy(truth[:, k], predicted[:, k])
+        calibrated = calibration(truth[:, k], predicted[:, k], sigma[:, k])
+        report(f"ensemble NRMSE {name}", fit.nrmse)
+        report(f"ensemble MAPE {name}", fit.mape)
+        report(f"ensemble miscalibration area {name}", calibrated.miscalibration_area)
+        report(f"ensemble Spearman(sigma, |error|) {name}", calibrated.spearman)
+        np.testing.assert_allclose(fit.r2, r2[k], rtol=1e-12)  # one R2, two routes: only rounding differs
+        # the 0.05 plus the sampling noise of a coverage curve from ~190 values (~0.03)
+        assert calibrated.miscalibration_area <= 0.08, (name, calibrated.miscalibration_area)
