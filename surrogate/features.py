@@ -25,6 +25,7 @@ __all__ = [
     "OutputTransform",
     "RowFilterReport",
     "fill_gaps",
+    "latin_hypercube_rows",
     "split_masks",
     "split_of",
     "usable_rows",
@@ -205,8 +206,11 @@ def usable_rows(designs: Any, outputs: Sequence[str] = ()) -> tuple[NDArray, Row
     A row left out for several reasons is counted under the first: status, then converged, then
     non-finite output.
     """
+    missing = [name for name in ("status", "converged", *outputs) if name not in designs]
+    if missing:
+        raise ValueError(f"designs lacks the column(s) {', '.join(missing)}; expected a loaded dataset's designs")
     status_ok = (designs["status"] == "ok").to_numpy()
-    converged = (designs["converged"] == 1).to_numpy() if "converged" in designs else np.zeros(len(designs), bool)
+    converged = (designs["converged"] == 1).to_numpy()
     finite = np.ones(len(designs), bool)
     for name in outputs:
         finite &= np.isfinite(designs[name].to_numpy(dtype=float))
@@ -217,6 +221,14 @@ def usable_rows(designs: Any, outputs: Sequence[str] = ()) -> tuple[NDArray, Row
         "non-finite output": int(np.sum(status_ok & converged & ~finite)),
     }
     return keep, RowFilterReport(int(keep.sum()), int((~keep).sum()), reasons)
+
+
+def latin_hypercube_rows(designs: Any) -> NDArray:
+    """Boolean mask (n,) of the rows sampled from the design space (``source`` "lhs"), which headline
+    metrics use; a dataset without a ``source`` column holds only such rows."""
+    if "source" not in designs:
+        return np.ones(len(designs), bool)
+    return (designs["source"] == "lhs").to_numpy()
 
 
 def split_of(design_id: str) -> str:

@@ -14,6 +14,7 @@ from surrogate.features import (
     InputScaler,
     OutputTransform,
     fill_gaps,
+    latin_hypercube_rows,
     split_masks,
     split_of,
     usable_rows,
@@ -117,6 +118,15 @@ def test_row_filter_leaves_out_failed_unconverged_and_non_finite_rows():
     assert summary.left_out == 3
     assert dict(summary.reasons) == {"status not ok": 1, "not converged": 1, "non-finite output": 1}
     assert keep.sum() == 17
+    with pytest.raises(ValueError, match="converged"):
+        usable_rows(designs.drop(columns="converged"))
+
+
+def test_latin_hypercube_rows_follow_the_source_column_and_default_to_all():
+    designs = synthetic_dataset(6, seed=4).designs.copy()
+    assert latin_hypercube_rows(designs.drop(columns="source")).all()
+    designs.loc[[1, 4], "source"] = "optimisation"
+    np.testing.assert_array_equal(latin_hypercube_rows(designs), [True, False, True, True, False, True])
 
 
 def test_splits_are_fixed_by_the_id_and_stable_as_rows_are_added(report):
