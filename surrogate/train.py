@@ -110,7 +110,10 @@ def fit_ensemble(
 
 
 def predict(model: MLPEnsemble, x: ArrayLike, device: str = "cpu") -> tuple[NDArray, NDArray]:
-    """Mixture mean and standard deviation (n, k), standardised units, at scaled inputs x (n, d)."""
+    """Mixture mean and standard deviation (n, k), standardised units, at scaled inputs x (n, d).
+
+    Runs on ``device`` (the model is moved there, as torch's Module.to does, in place).
+    """
     target = resolve_device(device)
     model = model.to(target)
     mean, std = model.predict(torch.as_tensor(np.asarray(x, dtype=np.float32), device=target))
