@@ -126,8 +126,6 @@ class Evaluation:
     jacobian: NDArray
     outputs: dict[str, float]
     stored: dict[str, NDArray]
-    pressures: dict[str, NDArray]
-    gaps: dict[str, NDArray]
 
 
 class CoupledSystem:
@@ -274,7 +272,6 @@ class CoupledSystem:
         outputs: dict[str, float] = {}
         stored: dict[str, NDArray] = {}
         pressures: dict[str, NDArray] = {}
-        gaps: dict[str, NDArray] = {}
         land_loads: dict[str, NDArray] = {}
         d_load_d_gap: dict[str, NDArray] = {}
         friction_total = 0.0
@@ -341,7 +338,7 @@ class CoupledSystem:
                 d_friction[s["modes"]] += viscous.d_gap @ self.mode_shapes[land]
             d_friction[col["v_z"]] += viscous.d_speed
 
-            pressures[land], gaps[land] = pressure, h
+            pressures[land] = pressure
             outputs[f"moft_{land}"] = float(h.min())
             outputs[f"viscous_{land}"] = viscous.force
             outputs[f"flux_first_{land}"] = float(system.flux[0])
@@ -468,7 +465,7 @@ class CoupledSystem:
 
         outputs.update(radial_load=radial_load, moment=moment, sliding_speed=sliding, friction=friction)
         outputs.update({name: rigid[name] for name in RIGID})
-        return Evaluation(residual, jacobian, outputs, stored, pressures, {**gaps})
+        return Evaluation(residual, jacobian, outputs, stored)
 
 
 def _add_tridiagonal(matrix: NDArray, rows: slice, columns: slice, bands) -> None:
