@@ -8,6 +8,8 @@ the solver (about 5 s a design).
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -15,7 +17,7 @@ from numpy.typing import NDArray
 from dataset.design_space import DesignSpace, default_design_space
 from dataset.store import Dataset
 
-__all__ = ["SYNTHETIC_OUTPUTS", "synthetic_dataset", "synthetic_truth"]
+__all__ = ["SYNTHETIC_OUTPUTS", "SyntheticProblem", "synthetic_dataset", "synthetic_problem", "synthetic_truth"]
 
 SYNTHETIC_OUTPUTS = ("fmep_total", "moft_min_upper", "oil_left_downstroke")
 
@@ -66,3 +68,30 @@ def synthetic_dataset(
     frame = frame.iloc[order].reset_index(drop=True)
     curves = {"crank_angle_deg": np.tile(angle, (n, 1)), "friction_total": friction[order], "oil_left": oil[order]}
     return Dataset(frame, curves, {"space": space.to_dict(), "output_points": points})
+
+
+@dataclass(frozen=True)
+class SyntheticProblem:
+    """A synthetic dataset ready to fit: scaled inputs x (n, d), outputs y (n, k) in physical units,
+    their fitted transform (on the train split), z = transform(y), and the id splits."""
+
+    x: NDArray
+    y: NDArray
+    z: NDArray
+    transform: Any
+    splits: dict[str, NDArray]
+
+
+def synthetic_problem(n: int, seed: int, noise: float) -> SyntheticProblem:
+    """:func:`synthetic_dataset` filtered to usable rows, scaled, transformed and split."""
+    from surrogate.features import InputScaler, OutputTransform, split_masks, usable_rows
+
+    data = synthetic_dataset(n, seed=seed, noise=noise)
+    keep, _ = usable_rows(data.designs, SYNTHETIC_OUTPUTS)
+    designs = data.designs[keep]
+    space = default_design_space()
+    x = InputScaler(space).transform(designs[list(space.paths)].to_numpy())
+    y = designs[list(SYNTHETIC_OUTPUTS)].to_numpy()
+    splits = split_masks(designs["id"].tolist())
+    transform = OutputTransform.fit(y[splits["train"]], SYNTHETIC_OUTPUTS)
+    return SyntheticProblem(x=x, y=y, z=transform.transform(y), transform=transform, splits=splits)

@@ -5,23 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dataset.design_space import default_design_space
 from surrogate.baselines import LENGTH_SCALE_BOUNDS, fit_gp_baseline
-from surrogate.features import InputScaler, OutputTransform, split_masks, usable_rows
-from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset, synthetic_truth
+from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
 
 
 def test_gp_baseline_learns_the_smooth_function_on_the_same_splits(report):
-    data = synthetic_dataset(300, seed=6, noise=0.02)
-    keep, _ = usable_rows(data.designs, SYNTHETIC_OUTPUTS)
-    designs = data.designs[keep]
-    space = default_design_space()
-    x = InputScaler(space).transform(designs[list(space.paths)].to_numpy())
-    y = designs[list(SYNTHETIC_OUTPUTS)].to_numpy()
-    splits = split_masks(designs["id"].tolist())
-    train, test = splits["train"], splits["test"]
-    transform = OutputTransform.fit(y[train], SYNTHETIC_OUTPUTS)
-    z = transform.transform(y)
+    problem = synthetic_problem(300, seed=6, noise=0.02)
+    x, y, z, transform = problem.x, problem.y, problem.z, problem.transform
+    train, test = problem.splits["train"], problem.splits["test"]
     gp = fit_gp_baseline(x[train], z[train], SYNTHETIC_OUTPUTS, n_restarts=2, seed=0)
     mean, std = gp.predict(x[test])
     truth = y[test]

@@ -6,11 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from dataset.design_space import default_design_space
 from surrogate.evaluate import accuracy, calibration
-from surrogate.features import InputScaler, OutputTransform, split_masks, usable_rows
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
-from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset, synthetic_truth
+from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
 from surrogate.train import TrainConfig, calibrate_sigma, fit_ensemble, predict
 
 
@@ -77,15 +75,8 @@ def test_calibrate_sigma_is_the_maximum_likelihood_scale():
 
 
 def test_ensemble_learns_a_smooth_function_with_calibrated_uncertainty(report):
-    data = synthetic_dataset(1000, seed=5, noise=0.02)
-    keep, _ = usable_rows(data.designs, SYNTHETIC_OUTPUTS)
-    designs = data.designs[keep]
-    space = default_design_space()
-    x = InputScaler(space).transform(designs[list(space.paths)].to_numpy())
-    y = designs[list(SYNTHETIC_OUTPUTS)].to_numpy()
-    splits = split_masks(designs["id"].tolist())
-    transform = OutputTransform.fit(y[splits["train"]], SYNTHETIC_OUTPUTS)
-    z = transform.transform(y)
+    problem = synthetic_problem(1000, seed=5, noise=0.02)
+    x, y, z, transform, splits = problem.x, problem.y, problem.z, problem.transform, problem.splits
     train, validation, calibrating, test = (splits[k] for k in ("train", "validation", "calibration", "test"))
     config = TrainConfig(max_epochs=400, patience=50, device="cpu", seed=0)
     model, history = fit_ensemble(x[train], z[train], x[validation], z[validation], config)
