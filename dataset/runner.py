@@ -56,8 +56,8 @@ Simulate = Callable[[Any], Any]
 
 @dataclass(frozen=True)
 class DesignTask:
-    """One design to run: its row ``id``, place in the sample, values (in ``space.paths`` order)
-    and the base case the values are set on."""
+    """One design to run: its row ``id``, place in the sample, values (in ``space.paths`` order),
+    the base case the values are set on, and where it came from (``dataset.store.SOURCES``)."""
 
     id: str
     block: int
@@ -65,6 +65,7 @@ class DesignTask:
     values: tuple[float, ...]
     space: DesignSpace
     base: Any
+    source: str = "lhs"
 
 
 def _default_simulate(case: Any) -> Any:
@@ -80,6 +81,7 @@ def _row(task: DesignTask, status: str, reason: str, summary: dict[str, float], 
         "index": task.index,
         "status": status,
         "reason": reason,
+        "source": task.source,
         **dict(zip(task.space.paths, task.values, strict=True)),
         **{key: float(value) for key, value in summary.items()},
         **curves,

@@ -55,7 +55,10 @@ __all__ = [
 FORMAT = "tlocr-dataset/1"
 STATUSES = ("ok", "failed", "timeout", "crashed", "worker_lost")
 TIMING_COLUMNS = ("wall_time", "host", "pid", "finished_at")
-HEAD_COLUMNS = ("id", "block", "index", "status", "reason")
+HEAD_COLUMNS = ("id", "block", "index", "status", "reason", "source")
+# Where a design came from: the Latin hypercube of the space, or an optimisation's candidates.
+# Parts written before the column existed hold Latin hypercube rows only.
+SOURCES = ("lhs", "optimisation")
 METADATA = "metadata.json"
 PARTS = "parts"
 _PART = re.compile(r"^part-(\d{6})\.parquet$")
@@ -282,6 +285,7 @@ def _rows_table(rows: list[dict[str, Any]], metadata: Mapping[str, Any]) -> Any:
         "index": pa.array([row["index"] for row in rows], pa.int64()),
         "status": pa.array([row["status"] for row in rows], pa.string()),
         "reason": pa.array([row.get("reason", "") for row in rows], pa.string()),
+        "source": pa.array([row.get("source", "lhs") for row in rows], pa.string()),
     }
     for name in (*paths, *scalars):
         columns[name] = pa.array([float(row.get(name, np.nan)) for row in rows], pa.float64())
@@ -331,12 +335,13 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
     tables = [pq.read_table(part) for part in _part_files(path)]
     paths = [v["path"] for v in metadata["space"]["variable"]]
     if not tables:
-        text = ("id", "status", "reason", "host")
+        text = ("id", "status", "reason", "source", "host")
         empty = pd.DataFrame({name: pd.Series(dtype=object if name in text else float)
                               for name in (*HEAD_COLUMNS, *paths, *TIMING_COLUMNS)})  # fmt: skip
         points = metadata["output_points"]
         return Dataset(empty, {name: np.empty((0, points)) for name in curve_names}, metadata)
     frame = pa.concat_tables(tables, promote_options="default").to_pandas()
+    frame["source"] = frame["source"].fillna("lhs") if "source" in frame else "lhs"
     frame = frame.drop_duplicates("id", keep="first").sort_values("id", kind="stable").reset_index(drop=True)
     curves = {name: np.stack([np.asarray(value, dtype=np.float64) for value in frame[name]]) for name in curve_names}
     scalars = sorted(set(frame.columns) - set(HEAD_COLUMNS) - set(paths) - set(curve_names) - set(TIMING_COLUMNS))

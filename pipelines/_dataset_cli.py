@@ -262,11 +262,9 @@ def _generate(args: argparse.Namespace) -> int:
 
 
 def _log_generation(mlflow: Any, generation: Any, data: Any, out: Path) -> None:
-    import warnings
-
     import numpy as np
 
-    from dataset.store import dataset_digest
+    from pipelines.tracking import log_dataset
 
     summary = dataset_summary(data)
     seconds = np.array(generation.design_seconds, dtype=float)
@@ -287,18 +285,7 @@ def _log_generation(mlflow: Any, generation: Any, data: Any, out: Path) -> None:
     for path in write_plots(data, out / "plots"):
         mlflow.log_artifact(str(path), "plots")
     mlflow.log_artifact(str(out / "metadata.json"))
-    scalars = data.designs.drop(columns=["host"])
-    with warnings.catch_warnings():
-        # MLflow registers its local-file source under two schemes and warns that a local path
-        # matches both; both are the same class, so the choice it announces is the right one.
-        warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted in multiple ways")
-        # Its schema inference hints that integer columns cannot hold missing values; ours
-        # (block, index, pid) never miss one.
-        warnings.filterwarnings("ignore", message="Hint: Inferred schema contains integer column")
-        dataset = mlflow.data.from_pandas(
-            scalars, source=str(out.resolve()), name=out.name, digest=dataset_digest(data.designs)
-        )
-        mlflow.log_input(dataset, context="generation")  # infers the schema, so inside the filter
+    log_dataset(mlflow, data, out, context="generation")
 
 
 def _info(args: argparse.Namespace) -> int:

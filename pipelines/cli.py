@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "pipelines._section_cli",
     "pipelines._figures_cli",
     "pipelines._dataset_cli",
+    "pipelines._surrogate_cli",
 )
 
 

@@ -15,7 +15,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DATASETS_EXPERIMENT", "artifact_location", "start_run", "tracking_uri"]
+__all__ = ["DATASETS_EXPERIMENT", "artifact_location", "log_dataset", "start_run", "tracking_uri"]
 
 DATASETS_EXPERIMENT = "tlocr-datasets"
 
@@ -72,3 +72,23 @@ def start_run(
             yield mlflow
     finally:
         mlflow.set_tracking_uri(previous)
+
+
+def log_dataset(mlflow: Any, data: Any, path: Path, *, context: str) -> None:
+    """Log a loaded dataset store (its scalar table, with its digest) as an input of the active run."""
+    import warnings
+
+    from dataset.store import dataset_digest
+
+    scalars = data.designs.drop(columns=["host"])
+    with warnings.catch_warnings():
+        # MLflow registers its local-file source under two schemes and warns that a local path
+        # matches both; both are the same class, so the choice it announces is the right one.
+        warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted in multiple ways")
+        # Its schema inference hints that integer columns cannot hold missing values; ours
+        # (block, index, pid) never miss one.
+        warnings.filterwarnings("ignore", message="Hint: Inferred schema contains integer column")
+        dataset = mlflow.data.from_pandas(
+            scalars, source=str(Path(path).resolve()), name=Path(path).name, digest=dataset_digest(data.designs)
+        )
+        mlflow.log_input(dataset, context=context)  # infers the schema, so inside the filter

@@ -105,8 +105,10 @@ class OutputTransform:
         return (g - np.asarray(self.mean)) / np.asarray(self.std)
 
     def inverse(self, z: ArrayLike) -> NDArray:
-        g = np.asarray(z, dtype=float) * np.asarray(self.std) + np.asarray(self.mean)
-        return np.where(np.asarray(self.log), np.exp(g), g)
+        g = np.atleast_2d(np.asarray(z, dtype=float) * np.asarray(self.std) + np.asarray(self.mean))
+        log = np.asarray(self.log)
+        g[:, log] = np.exp(g[:, log])  # only there: an identity output's value would overflow exp
+        return g
 
     def inverse_std(self, z_mean: ArrayLike, z_std: ArrayLike) -> NDArray:
         """Physical standard deviation (n, k) of a prediction with mean and std (n, k) in z.
@@ -189,6 +191,10 @@ class CurveCompression:
     def decode(self, coefficients: ArrayLike) -> NDArray:
         """Curves (n, p) from coefficients (n, m)."""
         return np.atleast_2d(coefficients) @ self.components + self.mean
+
+    def point_std(self, coefficient_std: ArrayLike) -> NDArray:
+        """Std (n, p) of decoded points from the std (n, m) of independent coefficients."""
+        return np.sqrt(np.atleast_2d(coefficient_std) ** 2 @ self.components**2)
 
 
 @dataclass(frozen=True)

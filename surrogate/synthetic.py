@@ -95,3 +95,51 @@ def synthetic_problem(n: int, seed: int, noise: float) -> SyntheticProblem:
     splits = split_masks(designs["id"].tolist())
     transform = OutputTransform.fit(y[splits["train"]], SYNTHETIC_OUTPUTS)
     return SyntheticProblem(x=x, y=y, z=transform.transform(y), transform=transform, splits=splits)
+
+
+def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, points: int = 73) -> Any:
+    """A dataset store at ``path`` (as `tlocr generate` writes one) of :func:`synthetic_dataset` rows,
+    completed with every scalar the surrogate predicts and every stored curve.
+
+    The extra outputs are fixed smooth functions of the synthetic ones (so that the store has the
+    columns a real one has, for the pipeline's tests); returns the loaded Dataset.
+    """
+    from pathlib import Path
+
+    from dataset.store import StoreWriter, load_dataset, new_metadata
+    from hifi_solver.case import default_case
+    from hifi_solver.results import CURVES
+    from surrogate.features import InputScaler
+
+    data = synthetic_dataset(n, seed=seed, noise=noise, points=points)
+    space = default_design_space()
+    frame = data.designs
+    x = InputScaler(space).transform(frame[list(space.paths)].to_numpy())
+    fmep, moft, oil = (frame[name].to_numpy() for name in SYNTHETIC_OUTPUTS)
+    scalars = {
+        "fmep_viscous": 0.8 * fmep,
+        "fmep_boundary": 0.2 * fmep * np.exp(0.2 * x[:, 6]),
+        "friction_work": fmep * 2.1e-3,
+        "moft_min_lower": moft * (1.0 + 0.05 * x[:, 1]),
+        "moft_mean_upper": 1.3 * moft,
+        "moft_mean_lower": 1.3 * moft * (1.0 + 0.05 * x[:, 1]),
+        "oil_left_upstroke": 0.9 * oil * (1.0 + 0.1 * x[:, 5]),
+        "contact_pressure_max": 1.0e7 * np.exp(0.3 * x[:, 6] - 0.2 * x[:, 10]),
+    }
+    angle = data.curves["crank_angle_deg"]
+    phase = np.radians(angle)
+    speed = frame["engine.speed_rpm"].to_numpy()[:, None] / 1200.0
+    curves = dict(data.curves) | {
+        "piston_speed": 10.0 * speed * np.sin(phase),
+        "sliding_speed": 10.0 * speed * np.sin(phase),
+        "moft_upper": moft[:, None] * (1.2 + 0.2 * np.cos(phase)),
+        "moft_lower": scalars["moft_min_lower"][:, None] * (1.2 + 0.2 * np.cos(2 * phase)),
+    }
+    metadata = new_metadata(space, default_case(), seed, [n]) | {"output_points": points}
+    with StoreWriter(Path(path), metadata, flush_rows=max(n, 1)) as writer:
+        for row in range(n):
+            record = frame.iloc[row].to_dict() | {name: values[row] for name, values in scalars.items()}
+            record |= {"block": 0, "index": row, "reason": ""}
+            record |= {name: curves.get(name, np.zeros_like(angle))[row] for name in CURVES}
+            writer.add(record)
+    return load_dataset(path)

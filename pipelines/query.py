@@ -1,0 +1,112 @@
+"""Design queries behind `tlocr query`: designs from PATH=VALUE items or a CSV, answered by a surrogate.
+
+The model comes from ``--model``, then ``TLOCR_MODEL``, then the registry's champion
+(``models:/tlocr-surrogate@champion``). Every design variable of the model's space must be
+given (a CSV may carry an ``id`` column and nothing else besides); the answer per design is
+each scalar's mean and standard deviation in physical units (DESIGN.md 4), with warnings for
+designs outside the space or far from every training design.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["CHAMPION_URI", "QueryAnswer", "answer", "load_model", "parse_designs"]
+
+CHAMPION_URI = "models:/tlocr-surrogate@champion"
+
+
+@dataclass(frozen=True)
+class QueryAnswer:
+    """Per design: ``records`` (the DESIGN 4 JSON objects) and the ``warnings`` (one line each)."""
+
+    records: list[dict[str, Any]]
+    warnings: list[str]
+    outside: int
+    far: int
+
+
+def parse_designs(items: Sequence[str], csv_path: str | None) -> tuple[list[str], dict[str, list[str]]]:
+    """Ids and raw values (path -> strings) of the designs: one from PATH=VALUE items, or the rows of a CSV."""
+    if items and csv_path:
+        raise ValueError("give designs either as PATH=VALUE items or with --csv FILE, not both")
+    if csv_path:
+        try:
+            with Path(csv_path).open(newline="") as stream:
+                rows = list(csv.DictReader(stream))
+        except FileNotFoundError:
+            raise ValueError(f"--csv {csv_path}: no such file") from None
+        if not rows:
+            raise ValueError(f"--csv {csv_path}: no design rows (expected a header of variable paths, then rows)")
+        ids = [row.pop("id", None) or str(k) for k, row in enumerate(rows)]
+        return ids, {name: [row[name] for row in rows] for name in rows[0]}
+    if not items:
+        raise ValueError("no design given: PATH=VALUE items (every design variable) or --csv FILE")
+    values: dict[str, list[str]] = {}
+    for item in items:
+        path, sep, value = item.partition("=")
+        if not sep or not path.strip():
+            raise ValueError(f"{item!r} is not allowed: expected PATH=VALUE, e.g. ring.expander_load=750")
+        if path.strip() in values:
+            raise ValueError(f"{path.strip()} is given twice")
+        values[path.strip()] = [value.strip()]
+    return ["0"], values
+
+
+def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
+    import math
+
+    numbers = {}
+    for path, texts in raw.items():
+        column = []
+        for row, text in enumerate(texts):
+            try:
+                value = float(text)
+            except (TypeError, ValueError):
+                where = f" (row {row})" if len(texts) > 1 else ""
+                raise ValueError(f"{path} = {text!r}{where} is not allowed: expected a number") from None
+            if not math.isfinite(value):
+                raise ValueError(f"{path} = {text!r} is not allowed: expected a finite number")
+            column.append(value)
+        numbers[path] = column
+    return numbers
+
+
+def load_model(uri: str, tracking_uri: str) -> Any:
+    """The Surrogate of the pyfunc model at ``uri``; no champion gives a RuntimeError saying so."""
+    import mlflow
+
+    from surrogate.pyfunc import load_surrogate
+
+    mlflow.set_tracking_uri(tracking_uri)
+    try:
+        return load_surrogate(uri)
+    except mlflow.exceptions.MlflowException as error:
+        if uri == CHAMPION_URI:
+            raise RuntimeError(f"no champion in {tracking_uri}: run tlocr train") from None
+        raise RuntimeError(f"cannot load the model {uri}: {error.message.splitlines()[0]}") from None
+
+
+def answer(surrogate: Any, ids: Sequence[str], raw: dict[str, list[str]]) -> QueryAnswer:
+    """Predictions of the designs with their domain warnings."""
+    values = surrogate.design_matrix(_numbers(raw))
+    prediction = surrogate.predict(values)
+    check = surrogate.check_domain(values)
+    warnings = list(check.violations)
+    for row in range(len(values)):
+        if check.far[row]:
+            warnings.append(
+                f"design {ids[row]}: far from the training data (scaled distance {check.distance[row]:.3g} "
+                f"to the nearest training design, above {check.threshold:.3g}): extrapolation"
+            )
+    records = []
+    for row, design_id in enumerate(ids):
+        record: dict[str, Any] = {"id": design_id}
+        for name in surrogate.scalar_names:
+            record[name] = {"mean": float(prediction.mean[name][row]), "std": float(prediction.std[name][row])}
+        records.append(record)
+    return QueryAnswer(records, warnings, int(check.outside.sum()), int(check.far.sum()))

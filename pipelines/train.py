@@ -1,0 +1,419 @@
+"""The training pipeline behind `tlocr train`: dataset -> tuned, calibrated, evaluated, registered surrogate.
+
+Stages: usable rows and splits; an Optuna study of the scalar ensemble's hyperparameters (each
+trial a nested MLflow run); the final fit; evaluation on the test split's Latin hypercube rows
+against a Gaussian process baseline; optional learning curve and held-out corner; PNG plots;
+the pyfunc model registered as "tlocr-surrogate", whose "champion" alias moves only to a model
+that beats the champion (:func:`champion_decision`). Everything goes to the MLflow experiment
+"tlocr-surrogate" and to the output directory.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "CHAMPION_ALIAS",
+    "CHAMPION_TOLERANCE",
+    "MODEL_NAME",
+    "SURROGATE_EXPERIMENT",
+    "TrainOptions",
+    "TrainReport",
+    "champion_decision",
+    "train",
+]
+
+SURROGATE_EXPERIMENT = "tlocr-surrogate"
+MODEL_NAME = "tlocr-surrogate"
+CHAMPION_ALIAS = "champion"
+# A challenger may be worse than the champion on one headline output by at most 5 % (issue 8).
+CHAMPION_TOLERANCE = 0.05
+LEARNING_FRACTIONS = (0.25, 0.5, 1.0)
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """What `tlocr train` does: ``hpo_trials`` Optuna trials (0: the default hyperparameters),
+    the ``curve_mode``, the ``device``, whether to fit the GP ``baseline``, a ``learning_curve``
+    and a ``corner`` model (trained without the rows where ``corner_path`` > ``corner_above``)."""
+
+    hpo_trials: int = 10
+    seed: int = 0
+    device: str = "auto"
+    curve_mode: str = "pca"
+    baseline: bool = True
+    learning_curve: bool = False
+    corner: bool = False
+    corner_path: str = "ring.expander_load"
+    corner_above: float = 1300.0
+    register: bool = True
+
+
+@dataclass
+class TrainReport:
+    """What a training printed and logged: the evaluation tables (output -> figure -> value), timings [s]."""
+
+    out: Path
+    rows: dict[str, Any]
+    hyperparameters: dict[str, Any]
+    ensemble: dict[str, dict[str, float]]
+    curves: dict[str, dict[str, float]]
+    derived: dict[str, dict[str, float]]
+    baseline: dict[str, dict[str, float]] = field(default_factory=dict)
+    learning_curve: dict[str, dict[str, float]] = field(default_factory=dict)
+    corner: dict[str, Any] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    model_uri: str | None = None
+    model_version: str | None = None
+    champion: dict[str, Any] = field(default_factory=dict)
+    run_id: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["out"] = str(self.out)
+        return data
+
+
+def champion_decision(
+    challenger: Mapping[str, float], champion: Mapping[str, float] | None, tolerance: float = CHAMPION_TOLERANCE
+) -> tuple[bool, str]:
+    """Whether the challenger (headline output -> NRMSE on rows neither trained on) takes the alias.
+
+    It must have the lower mean NRMSE and no output worse than the champion's by more than
+    ``tolerance`` (relative); with no champion it wins.
+    """
+    if champion is None:
+        return True, "no champion yet"
+    names = sorted(set(challenger) & set(champion))
+    if not names:
+        return False, "no headline output in common with the champion"
+    new = float(np.mean([challenger[n] for n in names]))
+    old = float(np.mean([champion[n] for n in names]))
+    worse = [n for n in names if challenger[n] > (1 + tolerance) * champion[n]]
+    if worse:
+        return False, f"worse than the champion by more than {tolerance:.0%} on {', '.join(worse)}"
+    if not new < old:
+        return False, f"mean NRMSE {new:.4g} is not below the champion's {old:.4g}"
+    return True, f"mean NRMSE {new:.4g} below the champion's {old:.4g}"
+
+
+def _progress(total: int, description: str) -> Any:
+    import sys
+
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=description, unit="trial", disable=not sys.stderr.isatty(), file=sys.stderr)
+
+
+def train(
+    data_dir: str | Path,
+    options: TrainOptions,
+    *,
+    out: str | Path,
+    tracking_uri: str | None = None,
+    log: Callable[[str], None] = print,
+) -> TrainReport:
+    """Train, evaluate and (with ``options.register``) register a surrogate on the dataset at ``data_dir``."""
+    import torch
+
+    from dataset.store import load_dataset
+    from pipelines.tracking import start_run
+    from surrogate.fitting import SurrogateConfig, evaluate_surrogate, fit_surrogate, headline_nrmse, prepare_data
+    from surrogate.train import TrainConfig
+
+    data_dir, out = Path(data_dir), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = prepare_data(load_dataset(data_dir))
+    left = ", ".join(f"{k} {v}" for k, v in data.filter_report.reasons.items() if v) or "none"
+    log(f"{data_dir}: {data.filter_report.kept} usable rows, {data.filter_report.left_out} left out ({left})")
+    test = data.splits["test"] & data.lhs
+    if test.sum() < 2:
+        raise ValueError(f"the test split has {int(test.sum())} Latin hypercube rows; at least 2 are needed")
+    base = TrainConfig(seed=options.seed, device=options.device)
+    timings: dict[str, float] = {}
+    rows = {name: int(mask.sum()) for name, mask in data.splits.items()} | {
+        "usable": data.filter_report.kept,
+        "left_out": data.filter_report.left_out,
+        "left_out_reasons": dict(data.filter_report.reasons),
+        "test_lhs": int(test.sum()),
+    }
+    torch.manual_seed(options.seed)
+
+    with start_run(SURROGATE_EXPERIMENT, uri=tracking_uri, run_name=f"train {data_dir.name}") as mlflow:
+        run_id = mlflow.active_run().info.run_id
+        mlflow.log_params(
+            {f"option.{k}": v for k, v in asdict(options).items()}
+            | {"data": str(data_dir.resolve()), "dataset_digest": data.info["dataset_digest"]}
+        )
+        mlflow.set_tags({"dataset_digest": data.info["dataset_digest"], "solver_version": data.info["solver_version"]})
+        mlflow.log_metrics({f"rows_{k}": v for k, v in rows.items() if isinstance(v, int)})
+        _log_dataset(mlflow, data_dir)
+
+        hyperparameters: dict[str, Any] = {}
+        scalar_config = base
+        if options.hpo_trials > 0:
+            from surrogate.tuning import best_config, tune_hyperparameters
+
+            started = time.perf_counter()
+            with _progress(options.hpo_trials, "hyperparameter trials") as bar:
+
+                def log_trial(study: Any, trial: Any) -> None:
+                    with mlflow.start_run(run_name=f"trial {trial.number}", nested=True):
+                        mlflow.log_params(trial.params)
+                        mlflow.log_metric("validation_nll", trial.value)
+                        mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
+                    bar.update()
+
+                study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed,
+                                             callbacks=[log_trial])  # fmt: skip
+            timings["hpo"] = time.perf_counter() - started
+            scalar_config = best_config(study, base)
+            hyperparameters = dict(study.best_params) | {"best_validation_nll": study.best_value}
+            log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
+        mlflow.log_params({f"scalar.{k}": v for k, v in asdict(scalar_config).items()})
+        config = SurrogateConfig(scalar=scalar_config, curve=base, curve_mode=options.curve_mode)
+
+        started = time.perf_counter()
+        fit = fit_surrogate(data, config)
+        timings["ensemble"] = time.perf_counter() - started
+        timings |= {f"fit_{k}": v for k, v in fit.timings.items()}
+        log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
+            f"curve best epoch {fit.curve_history.best_epoch})")  # fmt: skip
+        for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
+            for epoch, (a, b) in enumerate(zip(history.train_nll, history.validation_nll, strict=True)):
+                mlflow.log_metrics({f"{name}_train_nll": a, f"{name}_validation_nll": b}, step=epoch)
+        surrogate = fit.surrogate
+        evaluation = evaluate_surrogate(surrogate, data, test)
+        report = TrainReport(out, rows, hyperparameters, evaluation.scalars, evaluation.curves, evaluation.derived)
+
+        if options.baseline:
+            started = time.perf_counter()
+            report.baseline = _gp_baseline(data, test, options.seed)
+            timings["gp_baseline"] = time.perf_counter() - started
+        if options.learning_curve:
+            started = time.perf_counter()
+            for fraction in LEARNING_FRACTIONS:
+                model = fit_surrogate(data, replace(config), train_fraction=fraction, curves=False).surrogate
+                figures = evaluate_surrogate(model, data, test)
+                report.learning_curve[f"{fraction:g}"] = {
+                    "train_rows": model.info["train_rows"],
+                    **{f"nrmse_{k}": v for k, v in headline_nrmse(figures).items()},
+                }
+            timings["learning_curve"] = time.perf_counter() - started
+        if options.corner:
+            started = time.perf_counter()
+            report.corner = _corner(data, config, test, options.corner_path, options.corner_above)
+            timings["corner"] = time.perf_counter() - started
+        report.timings = timings
+
+        model_dir = surrogate.save(out / "surrogate")
+        from surrogate.pyfunc import model_card, save_card
+
+        card = model_card(surrogate, evaluation.scalars)
+        save_card(model_dir, card)
+        (out / "evaluation.json").write_text(json.dumps(_json_safe(report.to_json()), indent=1))
+        plots = _plots(surrogate, data, test, report, fit, out / "plots")
+        for path in plots:
+            mlflow.log_artifact(str(path), "plots")
+        mlflow.log_artifact(str(out / "evaluation.json"))
+        mlflow.log_text(card, "model_card.md")
+        mlflow.log_metrics(_flat_metrics(report))
+        mlflow.set_tag("mlflow.note.content", card)
+
+        if options.register:
+            _register(mlflow, surrogate, model_dir, data, test, report, tracking_uri, log)
+        report.run_id = run_id
+    return report
+
+
+def _gp_baseline(data: Any, test: np.ndarray, seed: int) -> dict[str, dict[str, float]]:
+    """The GP baseline's figures on the test rows, physical units (sigma by the delta method)."""
+    from surrogate.baselines import fit_gp_baseline
+    from surrogate.features import InputScaler, OutputTransform
+    from surrogate.fitting import scalar_figures
+
+    train = data.splits["train"]
+    x = InputScaler(data.space).transform(data.values)
+    transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
+    z = transform.transform(data.scalars)
+    gp = fit_gp_baseline(x[train], z[train], data.scalar_names, seed=seed)
+    z_mean, z_std = gp.predict(x[test])
+    mean, std = transform.inverse(z_mean), transform.inverse_std(z_mean, z_std)
+    return {
+        name: scalar_figures(data.scalars[test, k], mean[:, k], std[:, k]) for k, name in enumerate(data.scalar_names)
+    }
+
+
+def _corner(data: Any, config: Any, test: np.ndarray, path: str, above: float) -> dict[str, Any]:
+    """Median calibrated sigma (standardised units) of a model trained without the corner
+    ``path`` > ``above``, on the test rows inside and outside the corner."""
+    from surrogate.fitting import fit_surrogate, standardised_std
+
+    corner = data.column(path) > above
+    if not (test & corner).any() or not (test & ~corner).any():
+        raise ValueError(f"the test split needs rows on both sides of {path} = {above:g}")
+    model = fit_surrogate(data, config, exclude=corner, curves=False).surrogate
+    inside = standardised_std(model, data.values[test & ~corner])
+    outside = standardised_std(model, data.values[test & corner])
+    result: dict[str, Any] = {"path": path, "above": above, "rows_inside": int((test & ~corner).sum()),
+                              "rows_corner": int((test & corner).sum())}  # fmt: skip
+    for k, name in enumerate(model.scalar_names):
+        result[name] = {"median_sigma_inside": float(np.median(inside[:, k])),
+                        "median_sigma_corner": float(np.median(outside[:, k]))}  # fmt: skip
+    return result
+
+
+def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,
+              tracking_uri: str | None, log: Callable[[str], None]) -> None:  # fmt: skip
+    """Log the pyfunc model, register it, and move the champion alias if it beats the champion."""
+    import warnings
+
+    import pandas as pd
+
+    from surrogate.fitting import evaluate_surrogate, headline_nrmse
+    from surrogate.pyfunc import SurrogateModel, load_surrogate, pip_requirements, signature
+
+    example = pd.DataFrame([{v.path: v.default for v in surrogate.space.variables}])
+    with warnings.catch_warnings():
+        # MLflow warns that pip_requirements given as pins skip its inference: that is the point.
+        warnings.filterwarnings("ignore", category=UserWarning, module="mlflow")
+        info = mlflow.pyfunc.log_model(
+            name="model",
+            python_model=SurrogateModel(),
+            artifacts={"surrogate": str(model_dir)},
+            signature=signature(surrogate),
+            input_example=example,
+            pip_requirements=pip_requirements(),
+            registered_model_name=MODEL_NAME,
+        )
+    version = str(info.registered_model_version)
+    report.model_uri, report.model_version = f"models:/{MODEL_NAME}/{version}", version
+    client = mlflow.MlflowClient()
+    challenger = headline_nrmse(evaluate_surrogate(surrogate, data, test))
+    try:
+        current = client.get_model_version_by_alias(MODEL_NAME, CHAMPION_ALIAS)
+    except mlflow.exceptions.MlflowException:
+        current = None
+    champion_figures = None
+    if current is not None:
+        champion = load_surrogate(f"models:/{MODEL_NAME}/{current.version}")
+        if champion.space.paths != surrogate.space.paths:
+            wins, reason = False, "the champion has another design space; promote by hand if intended"
+        else:
+            champion_figures = headline_nrmse(evaluate_surrogate(champion, data, test))
+            wins, reason = champion_decision(challenger, champion_figures)
+    else:
+        wins, reason = champion_decision(challenger, None)
+    if wins:
+        client.set_registered_model_alias(MODEL_NAME, CHAMPION_ALIAS, version)
+    client.set_model_version_tag(MODEL_NAME, version, "dataset_digest", data.info["dataset_digest"])
+    report.champion = {
+        "promoted": wins,
+        "reason": reason,
+        "challenger_nrmse": challenger,
+        "champion_version": None if current is None else str(current.version),
+        "champion_nrmse": champion_figures,
+    }
+    mlflow.set_tags({"model_version": version, "champion": str(wins)})
+    log(f"registered {MODEL_NAME} version {version}; champion: {'yes' if wins else 'no'} ({reason})")
+
+
+def _log_dataset(mlflow: Any, data_dir: Path) -> None:
+    from dataset.store import load_dataset
+    from pipelines.tracking import log_dataset
+
+    log_dataset(mlflow, load_dataset(data_dir), data_dir, context="training")
+
+
+def _flat_metrics(report: TrainReport) -> dict[str, float]:
+    metrics = {}
+    for prefix, table in (("test", report.ensemble), ("gp", report.baseline)):
+        for name, figures in table.items():
+            for key in ("r2", "nrmse", "median_relative_error", "coverage_1", "coverage_2", "nll", "spearman",
+                        "miscalibration_area"):  # fmt: skip
+                value = figures.get(key)
+                if value is not None and math.isfinite(value):
+                    metrics[f"{prefix}_{key}_{name}"] = value
+    for name, figures in report.curves.items():
+        metrics[f"test_curve_nrmse_{name}"] = figures["nrmse"]
+    metrics |= {f"seconds_{k}": v for k, v in report.timings.items()}
+    return metrics
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def _plots(surrogate: Any, data: Any, test: np.ndarray, report: TrainReport, fit: Any, out: Path) -> list[Path]:
+    """Parity plots of the scalars, curve overlays, the training history and the learning curve."""
+    from pipelines._figures import figure, save_png
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    prediction = surrogate.predict(data.values[test], curves=True)
+    names = surrogate.scalar_names
+    columns = 4
+    rows = -(-len(names) // columns)
+    fig, axes = figure(rows, columns, figsize=(3.2 * columns, 3.0 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names, strict=False):
+        truth = data.scalars[test, data.scalar_names.index(name)]
+        mean, std = prediction.mean[name], prediction.std[name]
+        ax.errorbar(truth, mean, yerr=2 * std, fmt=".", ms=3, lw=0.5, alpha=0.7)
+        low, high = float(min(truth.min(), mean.min())), float(max(truth.max(), mean.max()))
+        ax.plot([low, high], [low, high], "k-", lw=0.8)
+        ax.set(title=f"{name}\nR2 {report.ensemble[name]['r2']:.4f}", xlabel="solver", ylabel="surrogate (2 sigma)")
+        ax.title.set_fontsize(8)
+    for ax in list(axes.flat)[len(names) :]:
+        ax.set_visible(False)
+    written.append(save_png(fig, out / "parity.png"))
+
+    shown = np.flatnonzero(test)[:4]
+    at = {row: k for k, row in enumerate(np.flatnonzero(test))}
+    fig, axes = figure(len(surrogate.curve_names), 1, figsize=(9, 2.4 * len(surrogate.curve_names)), sharex=True,
+                       squeeze=False)  # fmt: skip
+    for ax, name in zip(axes[:, 0], surrogate.curve_names, strict=True):
+        for colour, row in enumerate(shown):
+            k = at[row]
+            mean, std = prediction.curve_mean[name][k], prediction.curve_std[name][k]
+            ax.plot(data.crank_angle_deg, data.curves[name][row], color=f"C{colour}", lw=1.0)
+            ax.plot(data.crank_angle_deg, mean, color=f"C{colour}", lw=1.0, ls="--")
+            ax.fill_between(data.crank_angle_deg, mean - 2 * std, mean + 2 * std, color=f"C{colour}", alpha=0.15)
+        ax.set_ylabel(name)
+    axes[0, 0].set_title("test designs: solver (solid), surrogate (dashed, 2 sigma band)")
+    axes[-1, 0].set_xlabel("crank angle [deg]")
+    written.append(save_png(fig, out / "curves.png"))
+
+    fig, ax = figure(figsize=(6, 4))
+    for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
+        ax.plot(history.train_nll, label=f"{name} train")
+        ax.plot(history.validation_nll, label=f"{name} validation", ls="--")
+    ax.set(xlabel="epoch", ylabel="NLL per output (standardised)", title="training history")
+    ax.legend()
+    written.append(save_png(fig, out / "history.png"))
+
+    if report.learning_curve:
+        fig, ax = figure(figsize=(6, 4))
+        counts = [entry["train_rows"] for entry in report.learning_curve.values()]
+        keys = [k for k in next(iter(report.learning_curve.values())) if k.startswith("nrmse_")]
+        for key in keys:
+            ax.loglog(counts, [entry[key] for entry in report.learning_curve.values()], "o-", label=key[6:])
+        ax.set(xlabel="training designs", ylabel="test NRMSE", title="learning curve")
+        ax.legend()
+        written.append(save_png(fig, out / "learning_curve.png"))
+    return written

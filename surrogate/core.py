@@ -1,0 +1,323 @@
+"""The trained surrogate: design values in, scalars and curves with standard deviations out.
+
+A :class:`Surrogate` holds everything a prediction needs (the design space's input scaling, the
+output transforms, the curve codecs, the two ensembles with their calibrated sigma scales and
+the training inputs for the distance check), so that a saved one answers queries with no
+dataset at hand. Scalars and curves have separate ensembles: the scalars are what the optimiser
+queries by the hundred thousand, and a curve head would multiply the cost of every such query.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+
+from dataset.design_space import DesignSpace
+from surrogate.features import CurveCompression, InputScaler, OutputTransform
+from surrogate.model import EnsembleConfig, MLPEnsemble
+
+__all__ = [
+    "CURVE_OUTPUTS",
+    "SCALAR_OUTPUTS",
+    "DirectCurves",
+    "DomainCheck",
+    "Prediction",
+    "Surrogate",
+]
+
+# The summary scalars the surrogate predicts: every scalar of a CycleResult except friction_work,
+# which is fmep_total times the (fixed) swept volume and would only be learned twice.
+SCALAR_OUTPUTS = (
+    "fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "moft_mean_upper",
+    "moft_mean_lower", "oil_left_downstroke", "oil_left_upstroke", "contact_pressure_max",
+)  # fmt: skip
+CURVE_OUTPUTS = ("friction_total", "moft_upper", "moft_lower", "oil_left")
+
+# A query is "far from the training data" when its nearest training design is farther (in scaled
+# inputs, [-1, 1] per variable) than this quantile of the training designs' own nearest-neighbour
+# distances: then fewer than 1 % of the training designs are as isolated as the query.
+FAR_QUANTILE = 0.99
+
+_STATE = "ensembles.pt"
+_META = "surrogate.json"
+
+
+@dataclass(frozen=True)
+class DirectCurves:
+    """The identity "compression": every point of the curves (n, p) standardised on its own.
+
+    ``mean`` and ``scale`` (p,) are the fitted rows' per-point mean and standard deviation
+    (floored, so a point where every curve agrees does not divide by zero).
+    """
+
+    mean: NDArray
+    scale: NDArray
+    retained_variance: float = 1.0
+    reconstruction_rmse: float = 0.0
+
+    @classmethod
+    def fit(cls, curves: ArrayLike) -> DirectCurves:
+        from surrogate.features import fill_gaps
+
+        curves = fill_gaps(curves)
+        scale = curves.std(axis=0)
+        return cls(curves.mean(axis=0), np.maximum(scale, 1e-9 * max(float(scale.max()), 1e-300)))
+
+    @property
+    def n_components(self) -> int:
+        return self.mean.shape[0]
+
+    def encode(self, curves: ArrayLike) -> NDArray:
+        from surrogate.features import fill_gaps
+
+        return (fill_gaps(curves) - self.mean) / self.scale
+
+    def decode(self, coefficients: ArrayLike) -> NDArray:
+        return np.atleast_2d(coefficients) * self.scale + self.mean
+
+    def point_std(self, coefficient_std: ArrayLike) -> NDArray:
+        """Std (n, p) of the points from the std (n, p) of their standardised values."""
+        return np.atleast_2d(coefficient_std) * self.scale
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """Means and standard deviations in physical units: ``mean``/``std`` name -> (n,) for the
+    scalars, ``curve_mean``/``curve_std`` name -> (n, p) on ``crank_angle_deg`` (p,) (empty when
+    curves were not asked for)."""
+
+    mean: dict[str, NDArray]
+    std: dict[str, NDArray]
+    curve_mean: dict[str, NDArray] = field(default_factory=dict)
+    curve_std: dict[str, NDArray] = field(default_factory=dict)
+    crank_angle_deg: NDArray | None = None
+
+
+@dataclass(frozen=True)
+class DomainCheck:
+    """Of n query designs: ``outside`` (n,) bool, some value outside its variable's bounds (with
+    ``violations``, one message per offending value), ``distance`` (n,) to the nearest training
+    design in scaled inputs, ``far`` (n,) bool, distance above ``threshold``."""
+
+    outside: NDArray
+    violations: tuple[str, ...]
+    distance: NDArray
+    far: NDArray
+    threshold: float
+
+
+@dataclass(frozen=True, eq=False)
+class Surrogate:
+    """A trained surrogate over ``space`` (its variables are the inputs, in their units)."""
+
+    space: DesignSpace
+    scalar_transform: OutputTransform
+    scalar_ensemble: MLPEnsemble
+    scalar_sigma_scale: NDArray  # (k,) calibration factors, standardised units
+    curve_names: tuple[str, ...]
+    curve_codecs: tuple[Any, ...]  # CurveCompression or DirectCurves, one per curve
+    curve_transform: OutputTransform  # of the concatenated codes
+    curve_ensemble: MLPEnsemble
+    curve_sigma_scale: NDArray
+    crank_angle_deg: NDArray  # (p,)
+    training_inputs: NDArray  # (n_train, d) scaled
+    far_threshold: float
+    info: Mapping[str, Any] = field(default_factory=dict)  # provenance: dataset digest, solver version, metrics
+
+    @property
+    def scalar_names(self) -> tuple[str, ...]:
+        return self.scalar_transform.names
+
+    @property
+    def curve_mode(self) -> str:
+        return "direct" if isinstance(self.curve_codecs[0], DirectCurves) else "pca"
+
+    # -- queries ---------------------------------------------------------------------------------
+
+    def design_matrix(self, designs: Mapping[str, ArrayLike] | Any) -> NDArray:
+        """Values (n, d) in the space's variable order from a mapping path -> values (or a DataFrame).
+
+        Every variable must be given, and nothing else; values must be finite numbers.
+        """
+        given = list(designs.keys()) if hasattr(designs, "keys") else list(designs)
+        unknown = [name for name in given if name not in self.space.paths]
+        missing = [path for path in self.space.paths if path not in given]
+        if unknown:
+            raise ValueError(
+                f"unknown design variable(s) {', '.join(map(repr, unknown))}; "
+                f"expected the variables {', '.join(self.space.paths)}"
+            )
+        if missing:
+            raise ValueError(f"missing design variable(s) {', '.join(missing)}: every variable of the space is needed")
+        columns = []
+        for path in self.space.paths:
+            try:
+                column = np.atleast_1d(np.asarray(designs[path], dtype=float))
+            except (TypeError, ValueError):
+                raise ValueError(f"{path} = {designs[path]!r} is not allowed: expected a number") from None
+            if not np.all(np.isfinite(column)):
+                bad = column[~np.isfinite(column)][0]
+                raise ValueError(f"{path} = {bad!r} is not allowed: expected a finite number")
+            columns.append(column)
+        if len({c.shape for c in columns}) != 1:
+            raise ValueError("design variables must all have the same number of values")
+        return np.column_stack(columns)
+
+    def predict(self, values: ArrayLike, *, curves: bool = False) -> Prediction:
+        """Prediction at design values (n, d) [the variables' units]."""
+        x = InputScaler(self.space).transform(values).astype(np.float32)
+        with torch.no_grad():
+            z_mean, z_std = self.scalar_ensemble.predict(torch.from_numpy(x))
+        z_mean, z_std = z_mean.double().numpy(), z_std.double().numpy() * self.scalar_sigma_scale
+        mean = self.scalar_transform.inverse(z_mean)
+        std = self.scalar_transform.inverse_std(z_mean, z_std)
+        names = self.scalar_names
+        prediction = Prediction(
+            {n: mean[:, k] for k, n in enumerate(names)}, {n: std[:, k] for k, n in enumerate(names)}
+        )
+        if not curves:
+            return prediction
+        with torch.no_grad():
+            c_mean, c_std = self.curve_ensemble.predict(torch.from_numpy(x))
+        c_mean, c_std = c_mean.double().numpy(), c_std.double().numpy() * self.curve_sigma_scale
+        code_mean = self.curve_transform.inverse(c_mean)
+        code_std = self.curve_transform.inverse_std(c_mean, c_std)
+        start = 0
+        for name, codec in zip(self.curve_names, self.curve_codecs, strict=True):
+            stop = start + codec.n_components
+            prediction.curve_mean[name] = codec.decode(code_mean[:, start:stop])
+            prediction.curve_std[name] = codec.point_std(code_std[:, start:stop])
+            start = stop
+        return Prediction(prediction.mean, prediction.std, prediction.curve_mean, prediction.curve_std,
+                          self.crank_angle_deg)  # fmt: skip
+
+    def check_domain(self, values: ArrayLike) -> DomainCheck:
+        """Box check against the space's bounds and nearest-neighbour distance to the training designs."""
+        from scipy.spatial import cKDTree
+
+        values = np.atleast_2d(np.asarray(values, dtype=float))
+        violations = []
+        outside = np.zeros(len(values), bool)
+        for k, variable in enumerate(self.space.variables):
+            bad = (values[:, k] < variable.low) | (values[:, k] > variable.high)
+            outside |= bad
+            for row in np.flatnonzero(bad):
+                violations.append(
+                    f"design {row}: {variable.path} = {values[row, k]:.6g} is outside the design space "
+                    f"[{variable.low:.6g}, {variable.high:.6g}] {variable.unit}"
+                )
+        distance, _ = cKDTree(self.training_inputs).query(InputScaler(self.space).transform(values))
+        return DomainCheck(outside, tuple(violations), distance, distance > self.far_threshold, self.far_threshold)
+
+    # -- persistence -----------------------------------------------------------------------------
+
+    def save(self, directory: str | Path) -> Path:
+        """Write the surrogate into ``directory`` (created): tensors in a torch file, the rest as JSON."""
+        from hifi_solver._files import write_atomic
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        state = {
+            "scalar_ensemble": self.scalar_ensemble.cpu_state(),
+            "curve_ensemble": self.curve_ensemble.cpu_state(),
+        }
+        temporary = directory / f".{_STATE}.tmp"
+        torch.save(state, temporary)
+        temporary.replace(directory / _STATE)
+        meta = {
+            "format": 1,
+            "space": self.space.to_dict(),
+            "scalar_transform": _transform_dict(self.scalar_transform),
+            "scalar_ensemble": _config_dict(self.scalar_ensemble.config),
+            "scalar_sigma_scale": self.scalar_sigma_scale.tolist(),
+            "curve_names": list(self.curve_names),
+            "curve_codecs": [_codec_dict(c) for c in self.curve_codecs],
+            "curve_transform": _transform_dict(self.curve_transform),
+            "curve_ensemble": _config_dict(self.curve_ensemble.config),
+            "curve_sigma_scale": self.curve_sigma_scale.tolist(),
+            "crank_angle_deg": self.crank_angle_deg.tolist(),
+            "training_inputs": self.training_inputs.tolist(),
+            "far_threshold": self.far_threshold,
+            "info": dict(self.info),
+        }
+        write_atomic(directory / _META, json.dumps(meta))
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path) -> Surrogate:
+        """A surrogate saved by :meth:`save` (model files are code: load only trusted ones)."""
+        directory = Path(directory)
+        try:
+            meta = json.loads((directory / _META).read_text())
+        except FileNotFoundError:
+            raise ValueError(f"{str(directory)!r} holds no surrogate (no {_META})") from None
+        state = torch.load(directory / _STATE, map_location="cpu", weights_only=True)
+        ensembles = {}
+        for name in ("scalar_ensemble", "curve_ensemble"):
+            model = MLPEnsemble(EnsembleConfig(**meta[name]))
+            model.load_state_dict(state[name])
+            ensembles[name] = model.eval()
+        return cls(
+            space=DesignSpace.from_dict(meta["space"]),
+            scalar_transform=OutputTransform(**{k: tuple(v) for k, v in meta["scalar_transform"].items()}),
+            scalar_ensemble=ensembles["scalar_ensemble"],
+            scalar_sigma_scale=np.asarray(meta["scalar_sigma_scale"]),
+            curve_names=tuple(meta["curve_names"]),
+            curve_codecs=tuple(_codec_from_dict(c) for c in meta["curve_codecs"]),
+            curve_transform=OutputTransform(**{k: tuple(v) for k, v in meta["curve_transform"].items()}),
+            curve_ensemble=ensembles["curve_ensemble"],
+            curve_sigma_scale=np.asarray(meta["curve_sigma_scale"]),
+            crank_angle_deg=np.asarray(meta["crank_angle_deg"]),
+            training_inputs=np.asarray(meta["training_inputs"]),
+            far_threshold=float(meta["far_threshold"]),
+            info=meta["info"],
+        )
+
+
+def far_threshold(training_inputs: NDArray) -> float:
+    """The FAR_QUANTILE of the training designs' nearest-neighbour distances (scaled inputs)."""
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(training_inputs).query(training_inputs, k=2)
+    return float(np.quantile(distance[:, 1], FAR_QUANTILE))
+
+
+def _transform_dict(transform: OutputTransform) -> dict[str, list]:
+    return {"names": list(transform.names), "log": list(transform.log), "mean": list(transform.mean),
+            "std": list(transform.std)}  # fmt: skip
+
+
+def _config_dict(config: EnsembleConfig) -> dict[str, int]:
+    return {"inputs": config.inputs, "outputs": config.outputs, "members": config.members, "width": config.width,
+            "depth": config.depth}  # fmt: skip
+
+
+def _codec_dict(codec: Any) -> dict[str, Any]:
+    if isinstance(codec, DirectCurves):
+        return {"kind": "direct", "mean": codec.mean.tolist(), "scale": codec.scale.tolist()}
+    return {
+        "kind": "pca",
+        "mean": codec.mean.tolist(),
+        "components": codec.components.tolist(),
+        "retained_variance": codec.retained_variance,
+        "reconstruction_rmse": codec.reconstruction_rmse,
+    }
+
+
+def _codec_from_dict(data: Mapping[str, Any]) -> Any:
+    if data["kind"] == "direct":
+        return DirectCurves(np.asarray(data["mean"]), np.asarray(data["scale"]))
+    return CurveCompression(np.asarray(data["mean"]), np.asarray(data["components"]), data["retained_variance"],
+                            data["reconstruction_rmse"])  # fmt: skip
+
+
+def stack_codes(codecs: Sequence[Any], curves: Sequence[NDArray]) -> NDArray:
+    """Concatenated codes (n, sum m) of curves (one (n, p) array per codec)."""
+    return np.hstack([codec.encode(c) for codec, c in zip(codecs, curves, strict=True)])

@@ -1,0 +1,70 @@
+"""Hyperparameters of the scalar ensemble from an Optuna study: minimise the validation NLL.
+
+Each trial trains the ensemble on the train split with early stopping on the validation split;
+its value is the best validation NLL (mean per output, standardised units). The test and
+calibration splits are never seen. Callbacks receive each finished trial (the pipeline logs them
+as nested MLflow runs); no mlflow here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from surrogate.features import InputScaler, OutputTransform
+from surrogate.fitting import SurrogateData
+from surrogate.train import TrainConfig, fit_ensemble
+
+__all__ = ["SEARCH_SPACE", "best_config", "tune_hyperparameters"]
+
+# name -> (suggest method, arguments). Widths stop at 128 (MAX_WIDTH: batched queries stay fast).
+SEARCH_SPACE: dict[str, tuple[str, dict[str, Any]]] = {
+    "width": ("suggest_categorical", {"choices": [32, 64, 128]}),
+    "depth": ("suggest_int", {"low": 2, "high": 4}),
+    "learning_rate": ("suggest_float", {"low": 5e-4, "high": 1e-2, "log": True}),
+    "weight_decay": ("suggest_float", {"low": 1e-7, "high": 1e-3, "log": True}),
+    "batch_size": ("suggest_categorical", {"choices": [16, 32, 64]}),
+}
+
+
+def tune_hyperparameters(
+    data: SurrogateData,
+    n_trials: int,
+    *,
+    base: TrainConfig | None = None,
+    seed: int = 0,
+    callbacks: Sequence[Callable[[Any, Any], None]] = (),
+) -> Any:
+    """An Optuna study (TPE, seeded) of ``n_trials`` trainings; returns the study.
+
+    Each trial's user attributes hold its best epoch and the epochs it ran.
+    """
+    import optuna
+
+    if n_trials < 1:
+        raise ValueError(f"n_trials = {n_trials!r} is not allowed: expected >= 1")
+    base = TrainConfig() if base is None else base
+    train, validation = data.splits["train"], data.splits["validation"]
+    x = InputScaler(data.space).transform(data.values)
+    z = OutputTransform.fit(data.scalars[train], data.scalar_names).transform(data.scalars)
+
+    def objective(trial: Any) -> float:
+        options = {name: getattr(trial, method)(name, **kwargs) for name, (method, kwargs) in SEARCH_SPACE.items()}
+        _, history = fit_ensemble(x[train], z[train], x[validation], z[validation], replace(base, **options))
+        trial.set_user_attr("best_epoch", history.best_epoch)
+        trial.set_user_attr("epochs", len(history.validation_nll))
+        return float(np.min(history.validation_nll))
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
+    study.optimize(objective, n_trials=n_trials, callbacks=list(callbacks))
+    return study
+
+
+def best_config(study: Any, base: TrainConfig | None = None) -> TrainConfig:
+    """``base`` with the study's best hyperparameters."""
+    base = TrainConfig() if base is None else base
+    return replace(base, **study.best_params)
