@@ -187,3 +187,40 @@ def hertz_sphere(*, load: float, radius: float, e_star: float) -> dict[str, floa
 def hertz_load(*, approach: float, radius: float, e_star: float) -> float:
     """Hertz load W [N] of a sphere pressed ``approach`` [m] into a flat: W = 4/3 E* sqrt(R) delta^(3/2)."""
     return 4 / 3 * e_star * math.sqrt(radius) * approach**1.5
+
+
+# -- global sensitivity (pipelines.optimize.sobol_sensitivity) ------------------------------------
+
+
+def ishigami_sobol_indices(*, a: float = 7.0, b: float = 0.1) -> dict[str, NDArray]:
+    """Exact Sobol indices of the Ishigami function f = sin x1 + a sin^2 x2 + b x3^4 sin x1, the
+    x_i independent and uniform on [-pi, pi] (Ishigami and Homma 1990).
+
+    Partial variances: V1 = (1 + b pi^4 / 5)^2 / 2, V2 = a^2 / 8, V3 = 0, V13 = 8 b^2 pi^8 / 225,
+    the others 0; V = V1 + V2 + V13. Returns ``first_order`` (V1, V2, V3) / V and ``total_order``
+    (V1 + V13, V2, V13) / V, both (3,).
+    """
+    v1 = 0.5 * (1 + b * math.pi**4 / 5) ** 2
+    v2 = a * a / 8
+    v13 = 8 * b * b * math.pi**8 / 225
+    total = v1 + v2 + v13
+    return {
+        "first_order": np.array([v1, v2, 0.0]) / total,
+        "total_order": np.array([v1 + v13, v2, v13]) / total,
+    }
+
+
+def zdt1_hypervolume(reference: tuple[float, float] = (1.0, 1.0)) -> float:
+    """Area dominated by the ZDT1 Pareto front f2 = 1 - sqrt(f1), f1 in [0, 1] (both minimised),
+    bounded by ``reference`` (r1, r2) with r1 >= 1 and 0 <= r2 <= 1 (Zitzler, Deb and Thiele 2000).
+
+    The front enters the box at f1 = s = (1 - r2)^2, so the area is the integral of
+    r2 - 1 + sqrt(f1) over [s, 1] plus the strip (r1 - 1) r2 right of f1 = 1:
+    (r2 - 1)(1 - s) + 2/3 (1 - s^(3/2)) + (r1 - 1) r2; 2/3 for the reference (1, 1).
+    """
+    r1, r2 = reference
+    if not (r1 >= 1 and 0 <= r2 <= 1):
+        raise ValueError(f"reference = {reference!r} is not allowed: expected r1 >= 1 and 0 <= r2 <= 1")
+    start = (1 - r2) ** 2
+    area_to_one = (r2 - 1) * (1 - start) + 2 / 3 * (1 - start**1.5)
+    return area_to_one + (r1 - 1) * r2
