@@ -515,3 +515,43 @@ def test_sobol_sensitivity_of_the_ishigami_function(report):
         # Variables the function ignores: A and AB^(i) give the same output, the indices are exactly 0.
         np.testing.assert_array_equal(estimate[3:], 0.0)
     assert table["variable"].tolist() == RING
+
+
+# -- on a trained surrogate -----------------------------------------------------------------------
+
+
+def test_search_on_a_surrogate_trained_on_synthetic_data():
+    from surrogate.fitting import SurrogateConfig, fit_surrogate, prepare_data
+    from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset
+    from surrogate.train import TrainConfig
+
+    dataset = synthetic_dataset(300, seed=0)
+    data = prepare_data(dataset, scalars=SYNTHETIC_OUTPUTS, curves=("friction_total",))
+    # A small, briefly trained ensemble: this test is about the interface, not the accuracy.
+    small = TrainConfig(width=16, max_epochs=40, patience=10, device="cpu")
+    config = SurrogateConfig(scalar=small, curve=small)
+    surrogate = fit_surrogate(data, config, curves=False).surrogate
+    with pytest.raises(ValueError, match=r"output\(s\) contact_pressure_max, moft_min_lower are not allowed"):
+        default_reference(surrogate, operating=DEFAULT_POINT)
+    failure = FailureClassifier.fit(dataset.designs, surrogate.space)  # its rows 0 and 1 failed
+    assert failure.failures == 2
+    points = parse_operating(["engine.speed_rpm=1000; engine.speed_rpm=1600"], surrogate.space)
+    # At least the default design's predicted MOFT at its worst point, on the mean (k_sigma = 0), so
+    # that the default design itself is feasible.
+    probe = Constraint("moft_min_upper", 1e-6, "min")
+    default = predict_designs(surrogate, [[v.default for v in ring_variables(SPACE)]], operating=points,
+                              constraints=[probe])  # fmt: skip
+    constraints = [Constraint("moft_min_upper", float(default["moft_min_upper_min_mean"].iloc[0]), "min")]
+    result = search(surrogate, operating=points, constraints=constraints, failure=failure, k_sigma=0.0,
+                    n_trials=200, seed=0)  # fmt: skip
+    assert 0 < result.n_feasible <= result.n_trials == 200
+    # What the study stored for each front design is what the surrogate predicts for it now.
+    again = predict_designs(surrogate, result.front[RING].to_numpy(), operating=points, constraints=constraints,
+                            k_sigma=0.0, failure=failure)  # fmt: skip
+    columns = [c for c in again.columns if c not in RING and c != "feasible"]
+    # The network computes in float32 (epsilon 6e-8) and the batch size changes the summation order
+    # of its matrix products: agreement to about 16 float32 rounding steps.
+    np.testing.assert_allclose(result.front[columns].to_numpy(), again[columns].to_numpy(), rtol=1e-6, atol=0)
+    assert again["feasible"].all()
+    chosen = select_candidates(result.front, 4)
+    assert len(chosen) == min(4, len(result.front))
