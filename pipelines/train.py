@@ -274,26 +274,21 @@ def _corner(data: Any, config: Any, test: np.ndarray, path: str, above: float) -
 def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,
               tracking_uri: str | None, log: Callable[[str], None]) -> None:  # fmt: skip
     """Log the pyfunc model, register it, and move the champion alias if it beats the champion."""
-    import warnings
-
     import pandas as pd
 
     from surrogate.fitting import evaluate_surrogate, headline_nrmse
-    from surrogate.pyfunc import SurrogateModel, load_surrogate, pip_requirements, signature
+    from surrogate.pyfunc import MODEL_CODE, load_surrogate, pip_requirements, signature
 
     example = pd.DataFrame([{v.path: v.default for v in surrogate.space.variables}])
-    with warnings.catch_warnings():
-        # MLflow warns that pip_requirements given as pins skip its inference: that is the point.
-        warnings.filterwarnings("ignore", category=UserWarning, module="mlflow")
-        info = mlflow.pyfunc.log_model(
-            name="model",
-            python_model=SurrogateModel(),
-            artifacts={"surrogate": str(model_dir)},
-            signature=signature(surrogate),
-            input_example=example,
-            pip_requirements=pip_requirements(),
-            registered_model_name=MODEL_NAME,
-        )
+    info = mlflow.pyfunc.log_model(
+        name="model",
+        python_model=str(MODEL_CODE),
+        artifacts={"surrogate": str(model_dir)},
+        signature=signature(surrogate),
+        input_example=example,
+        pip_requirements=pip_requirements(),
+        registered_model_name=MODEL_NAME,
+    )
     version = str(info.registered_model_version)
     report.model_uri, report.model_version = f"models:/{MODEL_NAME}/{version}", version
     client = mlflow.MlflowClient()

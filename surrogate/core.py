@@ -163,7 +163,7 @@ class Surrogate:
             except (TypeError, ValueError):
                 raise ValueError(f"{path} = {designs[path]!r} is not allowed: expected a number") from None
             if not np.all(np.isfinite(column)):
-                bad = column[~np.isfinite(column)][0]
+                bad = float(column[~np.isfinite(column)][0])
                 raise ValueError(f"{path} = {bad!r} is not allowed: expected a finite number")
             columns.append(column)
         if len({c.shape for c in columns}) != 1:

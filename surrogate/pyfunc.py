@@ -18,9 +18,11 @@ import mlflow.pyfunc
 
 from surrogate.core import Surrogate
 
-__all__ = ["MODEL_CARD", "SurrogateModel", "model_card", "pip_requirements", "signature"]
+__all__ = ["MODEL_CARD", "MODEL_CODE", "SurrogateModel", "model_card", "pip_requirements", "signature"]
 
 MODEL_CARD = "model_card.md"
+# The model is logged "from code" (this file's sibling sets it), so loading it unpickles nothing.
+MODEL_CODE = Path(__file__).with_name("_pyfunc_model.py")
 
 
 class SurrogateModel(mlflow.pyfunc.PythonModel):
@@ -29,7 +31,8 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
     def load_context(self, context: Any) -> None:
         self.surrogate = Surrogate.load(context.artifacts["surrogate"])
 
-    def predict(self, context: Any, model_input: Any, params: dict[str, Any] | None = None) -> Any:
+    # No type hints on predict: MLflow would read them as a (list-typed) schema; the signature is the schema.
+    def predict(self, context, model_input, params=None):
         import pandas as pd
 
         values = self.surrogate.design_matrix(model_input)

@@ -116,6 +116,8 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
     frame = data.designs
     x = InputScaler(space).transform(frame[list(space.paths)].to_numpy())
     fmep, moft, oil = (frame[name].to_numpy() for name in SYNTHETIC_OUTPUTS)
+    # Noisy like the rest, so that no output is an exact function (a GP would chase it to round-off).
+    rng = np.random.default_rng([seed, 1])
     scalars = {
         "fmep_viscous": 0.8 * fmep,
         "fmep_boundary": 0.2 * fmep * np.exp(0.2 * x[:, 6]),
@@ -126,6 +128,7 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
         "oil_left_upstroke": 0.9 * oil * (1.0 + 0.1 * x[:, 5]),
         "contact_pressure_max": 1.0e7 * np.exp(0.3 * x[:, 6] - 0.2 * x[:, 10]),
     }
+    scalars = {name: values * np.exp(noise * rng.standard_normal(n)) for name, values in scalars.items()}
     angle = data.curves["crank_angle_deg"]
     phase = np.radians(angle)
     speed = frame["engine.speed_rpm"].to_numpy()[:, None] / 1200.0
