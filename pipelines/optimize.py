@@ -528,7 +528,8 @@ def search(
     enough). The sampler works on an in-memory copy and each finished batch is added to the
     storage, one record per trial: a journal file then costs one fsync a trial instead of one per
     parameter and attribute. A study stored with other objectives, constraints, operating points,
-    k_sigma or variables is refused. A resumed search reaches the same number of trials, not the
+    k_sigma or variables is refused (the failure classifier itself is not compared, only its bound:
+    keep one study per classifier). A resumed search reaches the same number of trials, not the
     same trials as one uninterrupted run (the sampler's random state starts afresh).
 
     Raises NoFeasibleDesign when no complete trial meets every constraint (the trials stay stored).
@@ -626,7 +627,7 @@ def _feasible_front(
         row |= {f"{label}_violation": value for label, value in trial.constraints.items()}
         rows.append(row)
     front = pd.DataFrame(rows)
-    front = front.sort_values([f"{objectives[0].name}_mean", "trial"], ascending=[sign[0] > 0, True])
+    front = front.sort_values([f"{objectives[0].name}_mean", "trial"], ascending=[bool(sign[0] > 0), True])
     return front.reset_index(drop=True), len(feasible)
 
 

@@ -506,10 +506,10 @@ def test_sobol_sensitivity_of_the_ishigami_function(report):
         error = np.abs(estimate[:3] - exact[order])
         report(f"Sobol {order} (n = {n}): largest error against Ishigami", float(error.max()))
         report(f"Sobol {order} (n = {n}): largest 95 % interval half-width", float(half_width.max()))
-        # Estimator error is O(n^-1/2) (bootstrap intervals assume i.i.d. rows; the scrambled Sobol'
-        # rows do better): within two 95 % half-widths (about 4 bootstrap standard errors), and the
-        # half-widths below 0.05, the Saltelli estimators' spread at n = 4096 (about 1.5 / sqrt(n))
-        # with margin, so a useless wide interval fails.
+        # Estimator error is O(n^-1/2): within two 95 % half-widths (about 4 bootstrap standard
+        # errors; the bootstrap treats the rows as i.i.d., the scrambled Sobol' rows do better). The
+        # half-widths themselves (measured 0.028 and 0.038 at n = 4096) must stay below 0.05, so that
+        # a uselessly wide interval cannot pass the first check.
         assert np.all(error <= 2 * half_width[:3])
         assert np.all(half_width[:3] < 0.05)
         # Variables the function ignores: A and AB^(i) give the same output, the indices are exactly 0.
