@@ -35,6 +35,9 @@ def _train(args: argparse.Namespace) -> int:
     trials = options["hpo_trials"]
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 0:
         raise UsageError(f"--hpo-trials = {trials!r} is not allowed: expected an integer >= 0")
+    epochs = options["max_epochs"]
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise UsageError(f"--max-epochs = {epochs!r} is not allowed: expected an integer >= 1")
     if options["curve_mode"] not in ("pca", "direct"):
         raise UsageError(f"--curves = {options['curve_mode']!r} is not allowed: expected 'pca' or 'direct'")
     device = options["device"]
@@ -42,6 +45,7 @@ def _train(args: argparse.Namespace) -> int:
         raise UsageError(f"--device = {device!r} is not allowed: expected auto, cpu or cuda[:k]")
     train_options = TrainOptions(
         hpo_trials=trials,
+        max_epochs=epochs,
         seed=options["seed"],
         device=device,
         curve_mode=options["curve_mode"],
@@ -150,6 +154,12 @@ def register(commands: argparse._SubParsersAction) -> None:
                             f"default {DEFAULT_HPO_TRIALS})")  # fmt: skip
     train.add_argument("--out", metavar="DIR", help="folder for the model, evaluation and plots "
                                                     "(env TLOCR_OUT; default results/train)")  # fmt: skip
+    train.add_argument(
+        "--max-epochs",
+        type=int,
+        metavar="N",
+        help="epochs at most per training, early stopping aside (env TLOCR_MAX_EPOCHS; default 400)",
+    )
     train.add_argument("--seed", type=int, metavar="S", help="training seed (env TLOCR_SEED; default 0)")
     train.add_argument("--device", help="auto (a GPU when there is one), cpu or cuda[:k] (env TLOCR_DEVICE; "
                                         "default auto)")  # fmt: skip
@@ -161,8 +171,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                             "corner (ring.expander_load > 1300 N/m left out of training)")  # fmt: skip
     train.add_argument("--tracking-uri", metavar="URI", help=tracking)
     train.add_argument("--json", action="store_true", help="print the evaluation as JSON on stdout")
-    handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, out="results/train", seed=0, device="auto",
-            curve_mode="pca", tracking_uri="")  # fmt: skip
+    handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=400, out="results/train", seed=0,
+            device="auto", curve_mode="pca", tracking_uri="")  # fmt: skip
 
     query = commands.add_parser("query", help="predict designs with the surrogate, with standard deviations",
                                 description=doc[2])  # fmt: skip

@@ -46,6 +46,7 @@ class TrainOptions:
     and a ``corner`` model (trained without the rows where ``corner_path`` > ``corner_above``)."""
 
     hpo_trials: int = 10
+    max_epochs: int = 400
     seed: int = 0
     device: str = "auto"
     curve_mode: str = "pca"
@@ -125,6 +126,7 @@ def train(
     import torch
 
     from dataset.store import load_dataset
+    from hifi_solver._files import write_atomic
     from pipelines.tracking import start_run
     from surrogate.fitting import SurrogateConfig, evaluate_surrogate, fit_surrogate, headline_nrmse, prepare_data
     from surrogate.train import TrainConfig
@@ -137,7 +139,7 @@ def train(
     test = data.splits["test"] & data.lhs
     if test.sum() < 2:
         raise ValueError(f"the test split has {int(test.sum())} Latin hypercube rows; at least 2 are needed")
-    base = TrainConfig(seed=options.seed, device=options.device)
+    base = TrainConfig(seed=options.seed, device=options.device, max_epochs=options.max_epochs)
     timings: dict[str, float] = {}
     rows = {name: int(mask.sum()) for name, mask in data.splits.items()} | {
         "usable": data.filter_report.kept,
@@ -148,7 +150,7 @@ def train(
     torch.manual_seed(options.seed)
 
     with start_run(SURROGATE_EXPERIMENT, uri=tracking_uri, run_name=f"train {data_dir.name}") as mlflow:
-        run_id = mlflow.active_run().info.run_id
+        run_id, experiment_id = mlflow.active_run().info.run_id, mlflow.active_run().info.experiment_id
         mlflow.log_params(
             {f"option.{k}": v for k, v in asdict(options).items()}
             | {"data": str(data_dir.resolve()), "dataset_digest": data.info["dataset_digest"]}
@@ -166,7 +168,7 @@ def train(
             with _progress(options.hpo_trials, "hyperparameter trials") as bar:
 
                 def log_trial(study: Any, trial: Any) -> None:
-                    with mlflow.start_run(run_name=f"trial {trial.number}", nested=True):
+                    with mlflow.start_run(run_name=f"trial {trial.number}", nested=True, experiment_id=experiment_id):
                         mlflow.log_params(trial.params)
                         mlflow.log_metric("validation_nll", trial.value)
                         mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
@@ -219,11 +221,9 @@ def train(
 
         card = model_card(surrogate, evaluation.scalars)
         save_card(model_dir, card)
-        (out / "evaluation.json").write_text(json.dumps(_json_safe(report.to_json()), indent=1))
         plots = _plots(surrogate, data, test, report, fit, out / "plots")
         for path in plots:
             mlflow.log_artifact(str(path), "plots")
-        mlflow.log_artifact(str(out / "evaluation.json"))
         mlflow.log_text(card, "model_card.md")
         mlflow.log_metrics(_flat_metrics(report))
         mlflow.set_tag("mlflow.note.content", card)
@@ -231,6 +231,8 @@ def train(
         if options.register:
             _register(mlflow, surrogate, model_dir, data, test, report, tracking_uri, log)
         report.run_id = run_id
+        write_atomic(out / "evaluation.json", json.dumps(_json_safe(report.to_json()), indent=1))
+        mlflow.log_artifact(str(out / "evaluation.json"))
     return report
 
 
@@ -274,21 +276,26 @@ def _corner(data: Any, config: Any, test: np.ndarray, path: str, above: float) -
 def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,
               tracking_uri: str | None, log: Callable[[str], None]) -> None:  # fmt: skip
     """Log the pyfunc model, register it, and move the champion alias if it beats the champion."""
+    import warnings
+
     import pandas as pd
 
     from surrogate.fitting import evaluate_surrogate, headline_nrmse
     from surrogate.pyfunc import MODEL_CODE, load_surrogate, pip_requirements, signature
 
     example = pd.DataFrame([{v.path: v.default for v in surrogate.space.variables}])
-    info = mlflow.pyfunc.log_model(
-        name="model",
-        python_model=str(MODEL_CODE),
-        artifacts={"surrogate": str(model_dir)},
-        signature=signature(surrogate),
-        input_example=example,
-        pip_requirements=pip_requirements(),
-        registered_model_name=MODEL_NAME,
-    )
+    with warnings.catch_warnings():
+        # MLflow compares an input example's column index with a range, which pandas 3 deprecates.
+        warnings.filterwarnings("ignore", message="Operation with range is deprecated")
+        info = mlflow.pyfunc.log_model(
+            name="model",
+            python_model=str(MODEL_CODE),
+            artifacts={"surrogate": str(model_dir)},
+            signature=signature(surrogate),
+            input_example=example,
+            pip_requirements=pip_requirements(),
+            registered_model_name=MODEL_NAME,
+        )
     version = str(info.registered_model_version)
     report.model_uri, report.model_version = f"models:/{MODEL_NAME}/{version}", version
     client = mlflow.MlflowClient()

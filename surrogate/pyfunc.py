@@ -10,11 +10,18 @@ Model files are code: load only trusted ones.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import mlflow.pyfunc
+import pandas as pd
+
+with warnings.catch_warnings():
+    # MLflow infers schemas of its own response types when mlflow.pyfunc is first imported and
+    # warns about its own Any-typed fields; nothing of ours, and nothing a user can act on.
+    warnings.filterwarnings("ignore", message=r".*Any type hint is inferred as AnyType", category=UserWarning)
+    import mlflow.pyfunc
 
 from surrogate.core import Surrogate
 
@@ -31,10 +38,8 @@ class SurrogateModel(mlflow.pyfunc.PythonModel):
     def load_context(self, context: Any) -> None:
         self.surrogate = Surrogate.load(context.artifacts["surrogate"])
 
-    # No type hints on predict: MLflow would read them as a (list-typed) schema; the signature is the schema.
-    def predict(self, context, model_input, params=None):
-        import pandas as pd
-
+    # The input hint must be the DataFrame class itself: MLflow reads other hints as a schema.
+    def predict(self, context: Any, model_input: pd.DataFrame, params: dict[str, Any] | None = None) -> pd.DataFrame:
         values = self.surrogate.design_matrix(model_input)
         prediction = self.surrogate.predict(values)
         columns = {}

@@ -39,7 +39,8 @@ def test_prepare_data_reports_the_rows_it_leaves_out(data):
     # synthetic_dataset marks row 0 failed and row 1 unconverged
     assert data.filter_report.left_out == 2
     assert data.filter_report.reasons == {"status not ok": 1, "not converged": 1, "non-finite output": 0}
-    assert data.values.shape == (298, 11) and data.scalars.shape == (298, 10)
+    assert data.values.shape == (298, 11)
+    assert data.scalars.shape == (298, 10)
     assert set(data.curves) == {"friction_total", "moft_upper", "moft_lower", "oil_left"}
     assert sum(mask.sum() for mask in data.splits.values()) == 298
 
@@ -73,15 +74,15 @@ def test_design_matrix_names_bad_input(fitted):
     surrogate = fitted.surrogate
     design = {v.path: v.default for v in surrogate.space.variables}
     assert surrogate.design_matrix(design).shape == (1, 11)
-    with pytest.raises(ValueError, match="unknown design variable.*ring.colour"):
+    with pytest.raises(ValueError, match=r"unknown design variable.*ring\.colour"):
         surrogate.design_matrix(design | {"ring.colour": 1.0})
     missing = dict(design)
     del missing["ring.expander_load"]
-    with pytest.raises(ValueError, match="missing design variable.*ring.expander_load"):
+    with pytest.raises(ValueError, match=r"missing design variable.*ring\.expander_load"):
         surrogate.design_matrix(missing)
-    with pytest.raises(ValueError, match="ring.expander_load = 'much' is not allowed: expected a number"):
+    with pytest.raises(ValueError, match=r"ring\.expander_load = 'much' is not allowed: expected a number"):
         surrogate.design_matrix(design | {"ring.expander_load": "much"})
-    with pytest.raises(ValueError, match="ring.expander_load = nan is not allowed: expected a finite number"):
+    with pytest.raises(ValueError, match=r"ring\.expander_load = nan is not allowed: expected a finite number"):
         surrogate.design_matrix(design | {"ring.expander_load": float("nan")})
 
 
@@ -89,7 +90,8 @@ def test_domain_check_flags_the_box_and_distance(fitted, data):
     surrogate = fitted.surrogate
     inside = data.values[data.splits["train"]][:5]
     check = surrogate.check_domain(inside)
-    assert not check.outside.any() and not check.far.any()
+    assert not check.outside.any()
+    assert not check.far.any()
     np.testing.assert_allclose(check.distance, 0.0, atol=1e-12)  # training designs are their own neighbours
     outside = inside.copy()
     outside[0, surrogate.space.paths.index("ring.expander_load")] = 5000.0
@@ -129,7 +131,8 @@ def test_exclusion_and_train_fraction_shrink_the_training_rows(data):
     corner = data.column("ring.expander_load") > 1300.0
     fit = fit_surrogate(data, config, exclude=corner, curves=False)
     assert fit.train.sum() == (data.splits["train"] & ~corner).sum()
-    assert not (fit.train & corner).any() and not (fit.calibration & corner).any()
+    assert not (fit.train & corner).any()
+    assert not (fit.calibration & corner).any()
     quarter = fit_surrogate(data, config, train_fraction=0.25, curves=False)
     half = fit_surrogate(data, config, train_fraction=0.5, curves=False)
     assert quarter.train.sum() == round(0.25 * data.splits["train"].sum())

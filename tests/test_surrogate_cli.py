@@ -1,0 +1,226 @@
+"""`tlocr train` and `tlocr query` end to end on a synthetic store, the champion rule, and serving."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipelines.cli import main
+from pipelines.train import champion_decision
+from surrogate.synthetic import write_synthetic_store
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A synthetic store, and one `tlocr train` of it (2 HPO trials) into a fresh sqlite tracking store."""
+    root = tmp_path_factory.mktemp("surrogate")
+    store = root / "store"
+    write_synthetic_store(store, 200, seed=4, noise=0.01)
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    argv = ["train", "--data", str(store), "--hpo-trials", "2", "--no-baseline", "--device", "cpu",
+            "--max-epochs", "120", "--out", str(root / "train"), "--tracking-uri", uri, "--json"]  # fmt: skip
+    started = time.perf_counter()
+    code = main(argv)
+    return {"root": root, "store": store, "uri": uri, "code": code, "seconds": time.perf_counter() - started}
+
+
+def _design(store: Path) -> dict[str, float]:
+    from dataset.design_space import default_design_space
+
+    return {v.path: v.default for v in default_design_space().variables}
+
+
+def _items(design: dict[str, float]) -> list[str]:
+    return [f"{path}={value!r}" for path, value in design.items()]
+
+
+def test_train_registers_a_champion_with_its_lineage(trained, report):
+    import mlflow
+
+    assert trained["code"] == 0
+    report("tlocr train, 200 synthetic designs, 2 HPO trials, no GP", trained["seconds"], "s")
+    out = trained["root"] / "train"
+    evaluation = json.loads((out / "evaluation.json").read_text())
+    assert evaluation["champion"]["promoted"]
+    assert evaluation["champion"]["reason"] == "no champion yet"
+    assert evaluation["rows"]["left_out"] == 2
+    for name in ("parity.png", "curves.png", "history.png"):
+        assert (out / "plots" / name).stat().st_size > 1000
+    assert "Model files are code" in (out / "surrogate" / "model_card.md").read_text()
+    client = mlflow.MlflowClient(tracking_uri=trained["uri"])
+    champion = client.get_model_version_by_alias("tlocr-surrogate", "champion")
+    assert str(champion.version) == "1"
+    run = client.get_run(evaluation["run_id"])
+    assert len(run.data.tags["dataset_digest"]) == 16
+    assert run.inputs.dataset_inputs[0].dataset.digest == run.data.tags["dataset_digest"]
+    experiment = client.get_experiment_by_name("tlocr-surrogate")
+    trials = client.search_runs([experiment.experiment_id], f"tags.mlflow.parentRunId = '{run.info.run_id}'")
+    assert len(trials) == 2
+    assert all("validation_nll" in t.data.metrics for t in trials)
+    history = client.get_metric_history(run.info.run_id, "scalar_validation_nll")
+    assert len(history) > 10  # per-epoch metrics
+
+
+def test_champion_rule():
+    old = {"fmep_total": 0.02, "moft_min_upper": 0.03, "moft_min_lower": 0.03, "oil_left_downstroke": 0.04}
+    assert champion_decision(old, None) == (True, "no champion yet")
+    better = {k: 0.9 * v for k, v in old.items()}
+    assert champion_decision(better, old)[0]
+    # lower mean, but one output 6 % worse than the champion's: refused
+    mixed = dict(better, fmep_total=0.0212)
+    wins, reason = champion_decision(mixed, old)
+    assert not wins
+    assert "fmep_total" in reason
+    # 4 % worse on one output and a lower mean: accepted (within the 5 % allowance)
+    assert champion_decision(dict(better, fmep_total=0.0208), old)[0]
+    assert not champion_decision(old, old)[0]  # a tie is not a win
+
+
+def test_a_second_training_follows_the_champion_rule(trained, capsys):
+    capsys.readouterr()
+    argv = ["train", "--data", str(trained["store"]), "--hpo-trials", "0", "--no-baseline", "--device", "cpu",
+            "--max-epochs", "120", "--out", str(trained["root"] / "train2"), "--tracking-uri", trained["uri"],
+            "--json"]  # fmt: skip
+    assert main(argv) == 0
+    second = json.loads(capsys.readouterr().out)["champion"]
+    assert second["champion_version"] == "1"
+    assert (second["promoted"], second["reason"]) == champion_decision(
+        second["challenger_nrmse"], second["champion_nrmse"]
+    )
+
+
+def test_query_answers_in_the_design_json_format(trained, capsys):
+    from surrogate.core import Surrogate
+
+    design = _design(trained["store"])
+    capsys.readouterr()
+    assert main(["query", *_items(design), "--json", "--tracking-uri", trained["uri"]]) == 0
+    records = json.loads(capsys.readouterr().out)
+    assert len(records) == 1
+    assert records[0]["id"] == "0"
+    record = records[0]
+    assert set(record["fmep_total"]) == {"mean", "std"}
+    assert record["fmep_total"]["std"] > 0
+    # the champion is version 1 unless the second training beat it; either way it answers as its saved files do
+    local = Surrogate.load(trained["root"] / "train" / "surrogate").predict(np.array([list(design.values())]))
+    evaluation = json.loads((trained["root"] / "train" / "evaluation.json").read_text())
+    second = json.loads((trained["root"] / "train2" / "evaluation.json").read_text())
+    if not second["champion"]["promoted"]:
+        assert record["fmep_total"]["mean"] == pytest.approx(float(local.mean["fmep_total"][0]), rel=1e-12)
+    assert evaluation["model_uri"] == "models:/tlocr-surrogate/1"
+
+
+def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
+    design = _design(trained["store"])
+    paths = list(design)
+    rows = [dict(design), dict(design, **{"ring.expander_load": 5000.0})]
+    csv = tmp_path / "designs.csv"
+    csv.write_text(",".join(["id", *paths]) + "\n" + "\n".join(
+        ",".join([f"d{k}", *(repr(row[p]) for p in paths)]) for k, row in enumerate(rows)) + "\n")  # fmt: skip
+    capsys.readouterr()
+    assert main(["query", "--csv", str(csv), "--json", "--tracking-uri", trained["uri"]]) == 0
+    captured = capsys.readouterr()
+    assert [r["id"] for r in json.loads(captured.out)] == ["d0", "d1"]
+    assert "ring.expander_load = 5000 is outside the design space" in captured.err
+    assert main(["query", "--csv", str(csv), "--strict", "--tracking-uri", trained["uri"]]) == 2
+    assert "--strict" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"ring.colour": "1"}, "unknown design variable(s) 'ring.colour'"),
+        ({"ring.expander_load": None}, "missing design variable(s) ring.expander_load"),
+        ({"ring.expander_load": "heavy"}, "ring.expander_load = 'heavy' is not allowed: expected a number"),
+        ({"ring.expander_load": "nan"}, "ring.expander_load = 'nan' is not allowed: expected a finite number"),
+    ],
+)
+def test_query_bad_input_is_one_line_and_exit_2(trained, capsys, change, message):
+    design = {k: repr(v) for k, v in _design(trained["store"]).items()}
+    for key, value in change.items():
+        if value is None:
+            del design[key]
+        else:
+            design[key] = value
+    capsys.readouterr()
+    assert main(["query", *(f"{k}={v}" for k, v in design.items()), "--tracking-uri", trained["uri"]]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_query_without_a_champion_says_so(tmp_path, capsys):
+    uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", uri]) == 1
+    assert f"no champion in {uri}: run tlocr train" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _post(url: str, payload: dict) -> tuple[int, str]:
+    request = urllib.request.Request(url, json.dumps(payload).encode(), {"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(request, timeout=30) as response:
+            return response.status, response.read().decode()
+    except urllib.error.HTTPError as error:
+        return error.code, error.read().decode()
+
+
+def _serve(mlflow_cli: Path, port: int, env: dict, cwd: Path, stderr) -> subprocess.Popen:
+    command = [str(mlflow_cli), "models", "serve", "-m", "models:/tlocr-surrogate@champion", "--env-manager", "local",
+               "-h", "127.0.0.1", "-p", str(port), "-w", "1"]  # fmt: skip
+    return subprocess.Popen(command, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
+
+
+def test_mlflow_serves_the_champion(trained, tmp_path):
+    port = _free_port()
+    mlflow_cli = Path(sys.executable).with_name("mlflow")
+    # the server execs uvicorn by name: the environment's scripts must be on PATH
+    env = dict(os.environ, MLFLOW_TRACKING_URI=trained["uri"],
+               PATH=os.pathsep.join([str(mlflow_cli.parent), os.environ.get("PATH", "")]))  # fmt: skip
+    log = tmp_path / "server.log"
+    with log.open("wb") as stderr:
+        server = _serve(mlflow_cli, port, env, tmp_path, stderr)
+    try:
+        deadline = time.monotonic() + 90  # loading mlflow, torch and the model: ~10 s here, slower on a busy CI
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/ping", timeout=2) as response:
+                    if response.status == 200:
+                        break
+            except OSError:
+                pass
+            assert server.poll() is None, log.read_text()[-2000:]
+            assert time.monotonic() < deadline, "the model server did not start within 90 s"
+            time.sleep(0.5)
+        design = _design(trained["store"])
+        status, body = _post(f"http://127.0.0.1:{port}/invocations", {"dataframe_records": [design]})
+        assert status == 200, body
+        answer = json.loads(body)["predictions"][0]
+        assert answer["fmep_total_mean"] > 0
+        assert answer["fmep_total_std"] > 0
+        status, body = _post(f"http://127.0.0.1:{port}/invocations",
+                             {"dataframe_records": [dict(design, **{"ring.expander_load": "heavy"})]})  # fmt: skip
+        assert 400 <= status < 500, (status, body)
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait()
