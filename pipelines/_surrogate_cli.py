@@ -158,7 +158,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--max-epochs",
         type=int,
         metavar="N",
-        help="epochs at most per training, early stopping aside (env TLOCR_MAX_EPOCHS; default 400)",
+        help="epochs at most per training, early stopping aside (env TLOCR_MAX_EPOCHS; default 1000)",
     )
     train.add_argument("--seed", type=int, metavar="S", help="training seed (env TLOCR_SEED; default 0)")
     train.add_argument("--device", help="auto (a GPU when there is one), cpu or cuda[:k] (env TLOCR_DEVICE; "
@@ -171,7 +171,7 @@ def register(commands: argparse._SubParsersAction) -> None:
                             "corner (ring.expander_load > 1300 N/m left out of training)")  # fmt: skip
     train.add_argument("--tracking-uri", metavar="URI", help=tracking)
     train.add_argument("--json", action="store_true", help="print the evaluation as JSON on stdout")
-    handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=400, out="results/train", seed=0,
+    handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=1000, out="results/train", seed=0,
             device="auto", curve_mode="pca", tracking_uri="")  # fmt: skip
 
     query = commands.add_parser("query", help="predict designs with the surrogate, with standard deviations",

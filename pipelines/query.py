@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CHAMPION_URI", "QueryAnswer", "answer", "load_model", "parse_designs"]
+__all__ = ["CHAMPION_URI", "QueryAnswer", "answer", "load_model", "load_surrogate", "parse_designs"]
 
 CHAMPION_URI = "models:/tlocr-surrogate@champion"
 
@@ -76,11 +76,23 @@ def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
     return numbers
 
 
+def load_surrogate(uri: str) -> Any:
+    """The Surrogate inside the pyfunc model at ``uri`` (models:/, runs:/ or a path).
+
+    Reads the saved surrogate from the model's files rather than through mlflow.pyfunc, whose
+    loader costs seconds that a command-line query should not pay; the answers are the same.
+    """
+    import mlflow.artifacts
+
+    from surrogate.core import Surrogate
+
+    local = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri))
+    return Surrogate.load(local / "artifacts" / "surrogate")
+
+
 def load_model(uri: str, tracking_uri: str) -> Any:
     """The Surrogate of the pyfunc model at ``uri``; no champion gives a RuntimeError saying so."""
     import mlflow
-
-    from surrogate.pyfunc import load_surrogate
 
     mlflow.set_tracking_uri(tracking_uri)
     try:

@@ -46,7 +46,7 @@ class TrainOptions:
     and a ``corner`` model (trained without the rows where ``corner_path`` > ``corner_above``)."""
 
     hpo_trials: int = 10
-    max_epochs: int = 400
+    max_epochs: int = 1000
     seed: int = 0
     device: str = "auto"
     curve_mode: str = "pca"
@@ -170,7 +170,7 @@ def train(
                 def log_trial(study: Any, trial: Any) -> None:
                     with mlflow.start_run(run_name=f"trial {trial.number}", nested=True, experiment_id=experiment_id):
                         mlflow.log_params(trial.params)
-                        mlflow.log_metric("validation_nll", trial.value)
+                        mlflow.log_metric("validation_rmse", trial.value)
                         mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
                     bar.update()
 
@@ -178,7 +178,7 @@ def train(
                                              callbacks=[log_trial])  # fmt: skip
             timings["hpo"] = time.perf_counter() - started
             scalar_config = best_config(study, base)
-            hyperparameters = dict(study.best_params) | {"best_validation_nll": study.best_value}
+            hyperparameters = dict(study.best_params) | {"best_validation_rmse": study.best_value}
             log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
         mlflow.log_params({f"scalar.{k}": v for k, v in asdict(scalar_config).items()})
         config = SurrogateConfig(scalar=scalar_config, curve=base, curve_mode=options.curve_mode)
@@ -190,8 +190,10 @@ def train(
         log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
             f"curve best epoch {fit.curve_history.best_epoch})")  # fmt: skip
         for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
-            for epoch, (a, b) in enumerate(zip(history.train_nll, history.validation_nll, strict=True)):
-                mlflow.log_metrics({f"{name}_train_nll": a, f"{name}_validation_nll": b}, step=epoch)
+            for epoch, values in enumerate(zip(history.train_nll, history.validation_nll, history.validation_rmse,
+                                               strict=True)):  # fmt: skip
+                keys = (f"{name}_train_nll", f"{name}_validation_nll", f"{name}_validation_rmse")
+                mlflow.log_metrics(dict(zip(keys, values, strict=True)), step=epoch)
         surrogate = fit.surrogate
         evaluation = evaluate_surrogate(surrogate, data, test)
         report = TrainReport(out, rows, hyperparameters, evaluation.scalars, evaluation.curves, evaluation.derived)
@@ -280,8 +282,9 @@ def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.
 
     import pandas as pd
 
+    from pipelines.query import load_surrogate
     from surrogate.fitting import evaluate_surrogate, headline_nrmse
-    from surrogate.pyfunc import MODEL_CODE, load_surrogate, pip_requirements, signature
+    from surrogate.pyfunc import MODEL_CODE, pip_requirements, signature
 
     example = pd.DataFrame([{v.path: v.default for v in surrogate.space.variables}])
     with warnings.catch_warnings():
@@ -403,9 +406,9 @@ def _plots(surrogate: Any, data: Any, test: np.ndarray, report: TrainReport, fit
 
     fig, ax = figure(figsize=(6, 4))
     for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
-        ax.plot(history.train_nll, label=f"{name} train")
-        ax.plot(history.validation_nll, label=f"{name} validation", ls="--")
-    ax.set(xlabel="epoch", ylabel="NLL per output (standardised)", title="training history")
+        ax.semilogy(history.validation_rmse, label=f"{name} ensemble")
+        ax.axvline(history.best_epoch, color=ax.lines[-1].get_color(), lw=0.6, ls=":")
+    ax.set(xlabel="epoch", ylabel="validation RMSE (standardised)", title="training history (dotted: kept epoch)")
     ax.legend()
     written.append(save_png(fig, out / "history.png"))
 

@@ -5,6 +5,10 @@ output transforms, the curve codecs, the two ensembles with their calibrated sig
 the training inputs for the distance check), so that a saved one answers queries with no
 dataset at hand. Scalars and curves have separate ensembles: the scalars are what the optimiser
 queries by the hundred thousand, and a curve head would multiply the cost of every such query.
+
+Inference is numpy (:class:`EnsembleWeights`): a query then needs no torch, whose import alone
+costs a command-line query seconds; training stays in torch (surrogate.train), and a test holds
+the two forward passes equal.
 """
 
 from __future__ import annotations
@@ -16,18 +20,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from numpy.typing import ArrayLike, NDArray
 
 from dataset.design_space import DesignSpace
 from surrogate.features import CurveCompression, InputScaler, OutputTransform
-from surrogate.model import EnsembleConfig, MLPEnsemble
 
 __all__ = [
     "CURVE_OUTPUTS",
     "SCALAR_OUTPUTS",
     "DirectCurves",
     "DomainCheck",
+    "EnsembleWeights",
     "Prediction",
     "Surrogate",
 ]
@@ -45,8 +48,60 @@ CURVE_OUTPUTS = ("friction_total", "moft_upper", "moft_lower", "oil_left")
 # distances: then fewer than 1 % of the training designs are as isolated as the query.
 FAR_QUANTILE = 0.99
 
-_STATE = "ensembles.pt"
+_STATE = "ensembles.npz"
+_BLOCK = 4096
 _META = "surrogate.json"
+
+# The log-variance head is squashed into [LOG_VAR_MIN, LOG_VAR_MAX] (standardised units) so that
+# early, wild predictions cannot drive the NLL to -inf (variance -> 0) or flatten its gradient.
+# exp(-13.8) ~ (1e-3)^2: a member may claim 0.1 % of a standard deviation, far below any noise here.
+# Defined here, where inference lives, and used by the torch module (surrogate.model) too.
+LOG_VAR_MIN, LOG_VAR_MAX = -13.8, 4.0
+
+
+@dataclass(frozen=True, eq=False)
+class EnsembleWeights:
+    """The weights of an MLP ensemble (surrogate.model.MLPEnsemble) as float32 arrays:
+    ``weights[k]`` (members, fan_in, fan_out) and ``biases[k]`` (members, 1, fan_out) per layer."""
+
+    weights: tuple[NDArray, ...]
+    biases: tuple[NDArray, ...]
+
+    @classmethod
+    def from_module(cls, module: Any) -> EnsembleWeights:
+        state = module.cpu_state()
+        layers = len(module.weights)
+        return cls(tuple(state[f"weights.{k}"].numpy() for k in range(layers)),
+                   tuple(state[f"biases.{k}"].numpy() for k in range(layers)))  # fmt: skip
+
+    @property
+    def members(self) -> int:
+        return self.weights[0].shape[0]
+
+    @property
+    def outputs(self) -> int:
+        return self.weights[-1].shape[2] // 2
+
+    def predict(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        """Mixture mean and std (n, outputs), standardised units, at scaled inputs x (n, inputs);
+        the members' mean variance (aleatoric) plus the variance of their means (epistemic)."""
+        x = np.asarray(x, dtype=np.float32)
+        # Blocks of rows keep the (members, rows, width) activations in cache: 3x the designs per
+        # second of one pass over 1e5 rows (benchmarks/bench_surrogate.py).
+        parts = [self._forward(x[start : start + _BLOCK]) for start in range(0, max(len(x), 1), _BLOCK)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def _forward(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        h = x[None, :, :]
+        last = len(self.weights) - 1
+        for k, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = h @ weight + bias
+            if k < last:
+                h = h * (0.5 + 0.5 * np.tanh(0.5 * h))  # SiLU, h sigmoid(h), by the cheaper tanh
+        mean, raw = h[..., : self.outputs], h[..., self.outputs :]
+        log_var = LOG_VAR_MIN + (LOG_VAR_MAX - LOG_VAR_MIN) * (0.5 + 0.5 * np.tanh(0.5 * raw))
+        variance = np.exp(log_var).mean(axis=0) + mean.var(axis=0)
+        return mean.mean(axis=0).astype(np.float64), np.sqrt(variance).astype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -119,12 +174,12 @@ class Surrogate:
 
     space: DesignSpace
     scalar_transform: OutputTransform
-    scalar_ensemble: MLPEnsemble
+    scalar_ensemble: EnsembleWeights
     scalar_sigma_scale: NDArray  # (k,) calibration factors, standardised units
     curve_names: tuple[str, ...]
     curve_codecs: tuple[Any, ...]  # CurveCompression or DirectCurves, one per curve
     curve_transform: OutputTransform  # of the concatenated codes
-    curve_ensemble: MLPEnsemble
+    curve_ensemble: EnsembleWeights
     curve_sigma_scale: NDArray
     crank_angle_deg: NDArray  # (p,)
     training_inputs: NDArray  # (n_train, d) scaled
@@ -172,10 +227,9 @@ class Surrogate:
 
     def predict(self, values: ArrayLike, *, curves: bool = False) -> Prediction:
         """Prediction at design values (n, d) [the variables' units]."""
-        x = InputScaler(self.space).transform(values).astype(np.float32)
-        with torch.no_grad():
-            z_mean, z_std = self.scalar_ensemble.predict(torch.from_numpy(x))
-        z_mean, z_std = z_mean.double().numpy(), z_std.double().numpy() * self.scalar_sigma_scale
+        x = InputScaler(self.space).transform(values)
+        z_mean, z_std = self.scalar_ensemble.predict(x)
+        z_std = z_std * self.scalar_sigma_scale
         mean = self.scalar_transform.inverse(z_mean)
         std = self.scalar_transform.inverse_std(z_mean, z_std)
         names = self.scalar_names
@@ -184,9 +238,8 @@ class Surrogate:
         )
         if not curves:
             return prediction
-        with torch.no_grad():
-            c_mean, c_std = self.curve_ensemble.predict(torch.from_numpy(x))
-        c_mean, c_std = c_mean.double().numpy(), c_std.double().numpy() * self.curve_sigma_scale
+        c_mean, c_std = self.curve_ensemble.predict(x)
+        c_std = c_std * self.curve_sigma_scale
         code_mean = self.curve_transform.inverse(c_mean)
         code_std = self.curve_transform.inverse_std(c_mean, c_std)
         start = 0
@@ -219,28 +272,31 @@ class Surrogate:
     # -- persistence -----------------------------------------------------------------------------
 
     def save(self, directory: str | Path) -> Path:
-        """Write the surrogate into ``directory`` (created): tensors in a torch file, the rest as JSON."""
+        """Write the surrogate into ``directory`` (created): weights as .npz, the rest as JSON."""
+        import io
+
         from hifi_solver._files import write_atomic
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        state = {
-            "scalar_ensemble": self.scalar_ensemble.cpu_state(),
-            "curve_ensemble": self.curve_ensemble.cpu_state(),
-        }
-        temporary = directory / f".{_STATE}.tmp"
-        torch.save(state, temporary)
-        temporary.replace(directory / _STATE)
+        arrays = {}
+        for name in ("scalar_ensemble", "curve_ensemble"):
+            ensemble = getattr(self, name)
+            arrays |= {f"{name}.weights.{k}": w for k, w in enumerate(ensemble.weights)}
+            arrays |= {f"{name}.biases.{k}": b for k, b in enumerate(ensemble.biases)}
+        buffer = io.BytesIO()
+        np.savez(buffer, **arrays)
+        write_atomic(directory / _STATE, buffer.getvalue())
         meta = {
-            "format": 1,
+            "format": 2,
             "space": self.space.to_dict(),
             "scalar_transform": _transform_dict(self.scalar_transform),
-            "scalar_ensemble": _config_dict(self.scalar_ensemble.config),
+            "scalar_layers": len(self.scalar_ensemble.weights),
             "scalar_sigma_scale": self.scalar_sigma_scale.tolist(),
             "curve_names": list(self.curve_names),
             "curve_codecs": [_codec_dict(c) for c in self.curve_codecs],
             "curve_transform": _transform_dict(self.curve_transform),
-            "curve_ensemble": _config_dict(self.curve_ensemble.config),
+            "curve_layers": len(self.curve_ensemble.weights),
             "curve_sigma_scale": self.curve_sigma_scale.tolist(),
             "crank_angle_deg": self.crank_angle_deg.tolist(),
             "training_inputs": self.training_inputs.tolist(),
@@ -258,12 +314,14 @@ class Surrogate:
             meta = json.loads((directory / _META).read_text())
         except FileNotFoundError:
             raise ValueError(f"{str(directory)!r} holds no surrogate (no {_META})") from None
-        state = torch.load(directory / _STATE, map_location="cpu", weights_only=True)
+        if meta.get("format") != 2:
+            raise ValueError(f"{str(directory)!r} holds a surrogate of format {meta.get('format')!r}; expected 2")
         ensembles = {}
-        for name in ("scalar_ensemble", "curve_ensemble"):
-            model = MLPEnsemble(EnsembleConfig(**meta[name]))
-            model.load_state_dict(state[name])
-            ensembles[name] = model.eval()
+        with np.load(directory / _STATE) as arrays:
+            for name in ("scalar_ensemble", "curve_ensemble"):
+                layers = range(meta[name.replace("ensemble", "layers")])
+                ensembles[name] = EnsembleWeights(tuple(arrays[f"{name}.weights.{k}"] for k in layers),
+                                                  tuple(arrays[f"{name}.biases.{k}"] for k in layers))  # fmt: skip
         return cls(
             space=DesignSpace.from_dict(meta["space"]),
             scalar_transform=OutputTransform(**{k: tuple(v) for k, v in meta["scalar_transform"].items()}),
@@ -292,11 +350,6 @@ def far_threshold(training_inputs: NDArray) -> float:
 def _transform_dict(transform: OutputTransform) -> dict[str, list]:
     return {"names": list(transform.names), "log": list(transform.log), "mean": list(transform.mean),
             "std": list(transform.std)}  # fmt: skip
-
-
-def _config_dict(config: EnsembleConfig) -> dict[str, int]:
-    return {"inputs": config.inputs, "outputs": config.outputs, "members": config.members, "width": config.width,
-            "depth": config.depth}  # fmt: skip
 
 
 def _codec_dict(codec: Any) -> dict[str, Any]:

@@ -20,7 +20,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dataset.design_space import DesignSpace
-from surrogate.core import CURVE_OUTPUTS, SCALAR_OUTPUTS, DirectCurves, Surrogate, far_threshold, stack_codes
+from surrogate.core import (
+    CURVE_OUTPUTS,
+    SCALAR_OUTPUTS,
+    DirectCurves,
+    EnsembleWeights,
+    Surrogate,
+    far_threshold,
+    stack_codes,
+)
 from surrogate.evaluate import accuracy, calibration
 from surrogate.features import (
     CurveCompression,
@@ -224,12 +232,12 @@ def fit_surrogate(
     surrogate = Surrogate(
         space=data.space,
         scalar_transform=transform,
-        scalar_ensemble=scalar_model.eval(),
+        scalar_ensemble=EnsembleWeights.from_module(scalar_model),
         scalar_sigma_scale=scalar_scale,
         curve_names=names,
         curve_codecs=codecs,
         curve_transform=curve_transform,
-        curve_ensemble=curve_model.eval(),
+        curve_ensemble=EnsembleWeights.from_module(curve_model),
         curve_sigma_scale=curve_scale,
         crank_angle_deg=data.crank_angle_deg,
         training_inputs=x[train],
@@ -240,11 +248,8 @@ def fit_surrogate(
 
 
 def _sigma_scale(model: Any, x: NDArray, target: NDArray) -> NDArray:
-    import torch
-
-    with torch.no_grad():
-        mean, std = model.predict(torch.as_tensor(x, dtype=torch.float32))
-    return calibrate_sigma(mean.double().numpy(), std.double().numpy(), target)
+    mean, std = EnsembleWeights.from_module(model).predict(x)
+    return calibrate_sigma(mean, std, target)
 
 
 @dataclass(frozen=True)
@@ -343,12 +348,8 @@ def _derived(truth: NDArray, predicted: NDArray, from_truth: NDArray) -> dict[st
 
 def standardised_std(surrogate: Surrogate, values: NDArray) -> NDArray:
     """Calibrated sigma (n, k) of the scalars in standardised units (scale-free across designs)."""
-    import torch
-
-    x = InputScaler(surrogate.space).transform(values).astype(np.float32)
-    with torch.no_grad():
-        _, std = surrogate.scalar_ensemble.predict(torch.from_numpy(x))
-    return std.double().numpy() * surrogate.scalar_sigma_scale
+    _, std = surrogate.scalar_ensemble.predict(InputScaler(surrogate.space).transform(values))
+    return std * surrogate.scalar_sigma_scale
 
 
 def headline_nrmse(evaluation: SurrogateEvaluation) -> dict[str, float]:

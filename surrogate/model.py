@@ -15,16 +15,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from surrogate.core import LOG_VAR_MAX, LOG_VAR_MIN  # the squashing of the log-variance head, shared with inference
+
 __all__ = ["EnsembleConfig", "MLPEnsemble", "resolve_device"]
 
 MAX_WIDTH = 128  # batched queries must stay fast (issue 8)
 MIN_MEMBERS = 5
-
-# The log-variance head is squashed into [LOG_VAR_MIN, LOG_VAR_MAX] (standardised units) so that
-# early, wild predictions cannot drive the NLL to -inf (variance -> 0) or flatten its gradient.
-# exp(-13.8) ~ (1e-3)^2: a member may claim 0.1 % of a standard deviation, far below any noise here.
-LOG_VAR_MIN = -13.8
-LOG_VAR_MAX = 4.0
 
 
 def resolve_device(device: str) -> torch.device:

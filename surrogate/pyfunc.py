@@ -112,12 +112,6 @@ def model_card(surrogate: Surrogate, metrics: Mapping[str, Mapping[str, float]])
     return "\n".join(lines) + "\n"
 
 
-def load_surrogate(uri: str) -> Surrogate:
-    """The Surrogate inside an MLflow pyfunc model at ``uri`` (runs:/, models:/, or a path)."""
-    model = mlflow.pyfunc.load_model(uri)
-    return model.unwrap_python_model().surrogate
-
-
 def save_card(directory: Path, text: str) -> Path:
     from hifi_solver._files import write_atomic
 

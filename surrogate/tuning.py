@@ -1,7 +1,8 @@
-"""Hyperparameters of the scalar ensemble from an Optuna study: minimise the validation NLL.
+"""Hyperparameters of the scalar ensemble from an Optuna study: minimise the validation RMSE.
 
 Each trial trains the ensemble on the train split with early stopping on the validation split;
-its value is the best validation NLL (mean per output, standardised units). The test and
+its value is the best validation RMSE of the mixture mean (standardised units), the figure
+early stopping uses. The test and
 calibration splits are never seen. Callbacks receive each finished trial (the pipeline logs them
 as nested MLflow runs); no mlflow here.
 """
@@ -20,10 +21,11 @@ from surrogate.train import TrainConfig, fit_ensemble
 
 __all__ = ["SEARCH_SPACE", "best_config", "tune_hyperparameters"]
 
-# name -> (suggest method, arguments). Widths stop at 128 (MAX_WIDTH: batched queries stay fast).
+# name -> (suggest method, arguments). Widths stop at 128 and depths at 3, so that the largest
+# ensemble still answers 1e5 designs per second on one core (benchmarks/bench_surrogate.py).
 SEARCH_SPACE: dict[str, tuple[str, dict[str, Any]]] = {
     "width": ("suggest_categorical", {"choices": [32, 64, 128]}),
-    "depth": ("suggest_int", {"low": 2, "high": 4}),
+    "depth": ("suggest_int", {"low": 2, "high": 3}),
     "learning_rate": ("suggest_float", {"low": 5e-4, "high": 1e-2, "log": True}),
     "weight_decay": ("suggest_float", {"low": 1e-7, "high": 1e-3, "log": True}),
     "batch_size": ("suggest_categorical", {"choices": [16, 32, 64]}),
@@ -56,7 +58,8 @@ def tune_hyperparameters(
         _, history = fit_ensemble(x[train], z[train], x[validation], z[validation], replace(base, **options))
         trial.set_user_attr("best_epoch", history.best_epoch)
         trial.set_user_attr("epochs", len(history.validation_nll))
-        return float(np.min(history.validation_nll))
+        trial.set_user_attr("validation_nll", history.validation_nll[history.best_epoch])
+        return float(np.min(history.validation_rmse))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))

@@ -67,7 +67,7 @@ def test_train_registers_a_champion_with_its_lineage(trained, report):
     experiment = client.get_experiment_by_name("tlocr-surrogate")
     trials = client.search_runs([experiment.experiment_id], f"tags.mlflow.parentRunId = '{run.info.run_id}'")
     assert len(trials) == 2
-    assert all("validation_nll" in t.data.metrics for t in trials)
+    assert all("validation_rmse" in t.data.metrics for t in trials)
     history = client.get_metric_history(run.info.run_id, "scalar_validation_nll")
     assert len(history) > 10  # per-epoch metrics
 

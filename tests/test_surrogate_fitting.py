@@ -139,3 +139,17 @@ def test_exclusion_and_train_fraction_shrink_the_training_rows(data):
     assert np.all(half.train[quarter.train])  # nested subsets: a learning curve adds rows, never swaps them
     with pytest.raises(ValueError, match="train_fraction"):
         fit_surrogate(data, config, train_fraction=0.0)
+
+
+def test_numpy_inference_is_the_torch_forward_pass():
+    from surrogate.core import EnsembleWeights
+    from surrogate.model import EnsembleConfig, MLPEnsemble
+
+    module = MLPEnsemble(EnsembleConfig(inputs=4, outputs=3, members=5, width=16, depth=3), seed=3)
+    x = np.random.default_rng(1).uniform(-1, 1, size=(50, 4)).astype(np.float32)
+    with torch.no_grad():
+        mean, std = module.predict(torch.from_numpy(x))
+    numpy_mean, numpy_std = EnsembleWeights.from_module(module).predict(x)
+    # the same float32 arithmetic in another library: agreement to a few float32 ulps
+    np.testing.assert_allclose(numpy_mean, mean.numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(numpy_std, std.numpy(), rtol=1e-5, atol=1e-6)

@@ -1,0 +1,98 @@
+"""Surrogate query speed: one design in process, batched designs per second, `tlocr query` end to end.
+
+Targets (issue 8): one design under 5 ms in process, at least 1e5 designs per second in
+batches, `tlocr query` under 5 s from the shell. The model is `--model DIR` (a saved surrogate,
+e.g. results/train/surrogate from `tlocr train`), else one trained here on a synthetic store of
+the default space with the default hyperparameters (the query cost depends on the ensemble's
+shape, not on what it learned). Prints one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _median_seconds(function, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - started)
+    return float(np.median(times))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", help="a saved surrogate directory (default: train one on synthetic data)")
+    parser.add_argument("--batch", type=int, default=100_000, help="designs per batched call")
+    args = parser.parse_args()
+    # the per-core figure (a query server runs one model per core): numpy's BLAS on one thread
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+    from dataset.design_space import default_design_space
+    from surrogate.core import Surrogate
+
+    with tempfile.TemporaryDirectory() as scratch:
+        scratch = Path(scratch)
+        if args.model:
+            model_dir = Path(args.model)
+            tracking = None
+        else:
+            from pipelines.cli import main as tlocr
+            from surrogate.synthetic import write_synthetic_store
+
+            write_synthetic_store(scratch / "store", 300, seed=0)
+            tracking = f"sqlite:///{scratch / 'mlflow.db'}"
+            code = tlocr(["train", "--data", str(scratch / "store"), "--hpo-trials", "0", "--no-baseline",
+                          "--device", "cpu", "--max-epochs", "30", "--out", str(scratch / "train"),
+                          "--tracking-uri", tracking, "--json"])  # fmt: skip
+            if code != 0:
+                raise SystemExit(f"training the benchmark model failed with exit {code}")
+            model_dir = scratch / "train" / "surrogate"
+        surrogate = Surrogate.load(model_dir)
+        space = default_design_space()
+        rng = np.random.default_rng(0)
+        one = space.values(rng.uniform(size=(1, space.dimension)))
+        batch = space.values(rng.uniform(size=(args.batch, space.dimension)))
+        surrogate.predict(one)  # warm-up: first calls allocate
+        single = _median_seconds(lambda: surrogate.predict(one), 200)
+        single_curves = _median_seconds(lambda: surrogate.predict(one, curves=True), 50)
+        batched = _median_seconds(lambda: surrogate.predict(batch), 5)
+
+        end_to_end = None
+        if tracking is not None:
+            design = [f"{v.path}={v.default!r}" for v in space.variables]
+            command = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json", "--tracking-uri",
+                       tracking]  # fmt: skip
+            started = time.perf_counter()
+            result = subprocess.run(command, capture_output=True, text=True, check=False)
+            end_to_end = time.perf_counter() - started
+            if result.returncode != 0:
+                raise SystemExit(f"tlocr query failed: {result.stderr.strip()}")
+    weights = surrogate.scalar_ensemble.weights
+    print(json.dumps({
+        "benchmark": "surrogate_query",
+        "ensemble": {"members": weights[0].shape[0], "width": weights[0].shape[2], "depth": len(weights) - 1,
+                     "outputs": weights[-1].shape[2] // 2},
+        "single_design_ms": 1e3 * single,
+        "single_design_with_curves_ms": 1e3 * single_curves,
+        "batch": args.batch,
+        "designs_per_second": args.batch / batched,
+        "tlocr_query_seconds": end_to_end,
+        "targets": {"single_design_ms": 5.0, "designs_per_second": 1e5, "tlocr_query_seconds": 5.0},
+        "threads": 1,
+    }))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
