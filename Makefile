@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 DEMO_OUT ?= results/demo
 
-.PHONY: install test validate bench robustness demo lint format constraints clean
+.PHONY: install test validate validate-surrogate bench robustness demo lint format constraints clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -36,6 +36,22 @@ bench: install
 
 robustness: install
 	$(BIN)/python benchmarks/bench_robustness.py --n 200 --workers 2
+
+# The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
+# default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20
+# designs twice (default and tenfold tighter solver tolerances: the noise floor); trains with
+# HPO and the full evaluation; prints the table against the targets.
+VALIDATION_DATA ?= data
+VALIDATION_OUT ?= results/validate-surrogate
+TIGHT := --set numerics.newton_tolerance=1e-7 --set numerics.step_tolerance=5e-3 --set numerics.periodicity_tolerance=1e-4
+validate-surrogate: install
+	$(BIN)/tlocr generate --n 1000 --seed 0 --out $(VALIDATION_DATA)/default-1000
+	$(BIN)/tlocr generate --space validation/ring_only_space.toml --n 50 --seed 1 --out $(VALIDATION_DATA)/ring-only-50
+	$(BIN)/tlocr generate --n 20 --seed 2 --out $(VALIDATION_DATA)/noise-20
+	$(BIN)/tlocr generate --n 20 --seed 2 --out $(VALIDATION_DATA)/noise-20-tight $(TIGHT)
+	$(BIN)/tlocr train --data $(VALIDATION_DATA)/default-1000 --full-evaluation --out $(VALIDATION_OUT)
+	$(BIN)/python validation/validate_surrogate.py --train $(VALIDATION_OUT) --ranking $(VALIDATION_DATA)/ring-only-50 \
+		--noise $(VALIDATION_DATA)/noise-20 $(VALIDATION_DATA)/noise-20-tight
 
 demo: install
 	$(BIN)/tlocr simulate --out $(DEMO_OUT)

@@ -63,6 +63,7 @@ class TrainReport:
     """What a training printed and logged: the evaluation tables (output -> figure -> value), timings [s]."""
 
     out: Path
+    dataset: dict[str, Any]
     rows: dict[str, Any]
     hyperparameters: dict[str, Any]
     ensemble: dict[str, dict[str, float]]
@@ -196,7 +197,10 @@ def train(
                 mlflow.log_metrics(dict(zip(keys, values, strict=True)), step=epoch)
         surrogate = fit.surrogate
         evaluation = evaluate_surrogate(surrogate, data, test)
-        report = TrainReport(out, rows, hyperparameters, evaluation.scalars, evaluation.curves, evaluation.derived)
+        dataset = {"path": str(data_dir), "digest": data.info["dataset_digest"],
+                   "solver_version": data.info["solver_version"]}  # fmt: skip
+        report = TrainReport(out, dataset, rows, hyperparameters, evaluation.scalars, evaluation.curves,
+                             evaluation.derived)  # fmt: skip
 
         if options.baseline:
             started = time.perf_counter()
@@ -239,21 +243,23 @@ def train(
 
 
 def _gp_baseline(data: Any, test: np.ndarray, seed: int) -> dict[str, dict[str, float]]:
-    """The GP baseline's figures on the test rows, physical units (sigma by the delta method)."""
+    """The GP baseline's figures on the test rows for the headline outputs, physical units (sigma
+    by the delta method). Only those: one GP per output costs minutes at 600 rows (O(n^3) per
+    likelihood evaluation, with restarts), and the comparison the issue asks for is on them."""
     from surrogate.baselines import fit_gp_baseline
     from surrogate.features import InputScaler, OutputTransform
-    from surrogate.fitting import scalar_figures
+    from surrogate.fitting import HEADLINE_OUTPUTS, scalar_figures
 
     train = data.splits["train"]
+    columns = [data.scalar_names.index(name) for name in HEADLINE_OUTPUTS]
     x = InputScaler(data.space).transform(data.values)
-    transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
-    z = transform.transform(data.scalars)
-    gp = fit_gp_baseline(x[train], z[train], data.scalar_names, seed=seed)
+    transform = OutputTransform.fit(data.scalars[train][:, columns], HEADLINE_OUTPUTS)
+    z = transform.transform(data.scalars[:, columns])
+    gp = fit_gp_baseline(x[train], z[train], HEADLINE_OUTPUTS, seed=seed)
     z_mean, z_std = gp.predict(x[test])
     mean, std = transform.inverse(z_mean), transform.inverse_std(z_mean, z_std)
-    return {
-        name: scalar_figures(data.scalars[test, k], mean[:, k], std[:, k]) for k, name in enumerate(data.scalar_names)
-    }
+    truth = data.scalars[test][:, columns]
+    return {name: scalar_figures(truth[:, k], mean[:, k], std[:, k]) for k, name in enumerate(HEADLINE_OUTPUTS)}
 
 
 def _corner(data: Any, config: Any, test: np.ndarray, path: str, above: float) -> dict[str, Any]:

@@ -70,5 +70,10 @@ def fit_gp_baseline(x: ArrayLike, y: ArrayLike, names: Sequence[str], n_restarts
             warnings.filterwarnings(
                 "ignore", message=r".*length_scale is close to the specified upper bound", category=ConvergenceWarning
             )
+            # Likewise a noise level at its lower bound: the output is (nearly) noise-free, as a
+            # deterministic solver's outputs are.
+            warnings.filterwarnings(
+                "ignore", message=r".*noise_level is close to the specified lower bound", category=ConvergenceWarning
+            )
             regressors.append(regressor.fit(x, y[:, k]))
     return GPBaseline(tuple(names), tuple(regressors))
