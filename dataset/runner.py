@@ -30,6 +30,7 @@ import os
 import socket
 import sys
 import time
+import tomllib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -478,3 +479,65 @@ def generate(
     return run_generation(
         plan, simulate=simulate, prepare=prepare, flush_rows=flush_rows, flush_seconds=flush_seconds, progress=progress
     )
+
+
+# -- designs chosen elsewhere (optimisation candidates) ---------------------------------------------
+
+OPTIMISATION_BLOCK = -1  # the block of rows that were not sampled from the space
+
+
+def add_designs(
+    out: str | os.PathLike[str],
+    values: Any,
+    *,
+    source: str = "optimisation",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    simulate: Simulate | None = None,
+    prepare: Callable[[Any], None] | None = prepare_tables,
+    progress: bool | None = None,
+) -> list[dict]:
+    """Simulate designs (k, d) [the store's variables, their units] into the existing store ``out``
+    as rows of ``source``; returns their rows in the order given.
+
+    The designs run on the store's base case and solver configuration, so their ids are those a
+    sample would give them; designs already stored are not run again (a rerun resumes). Their
+    block is OPTIMISATION_BLOCK and their index counts the store's rows of that block.
+    """
+    import numpy as np
+
+    from dataset.store import SOURCES, StoreWriter, design_id, load_dataset, read_metadata
+    from hifi_solver.case import SimulationCase
+
+    if source not in SOURCES:
+        raise ValueError(f"source = {source!r} is not allowed: expected one of {', '.join(SOURCES)}")
+    out = Path(out)
+    metadata = read_metadata(out)
+    space = DesignSpace.from_dict(metadata["space"])
+    values = np.atleast_2d(np.asarray(values, dtype=float))
+    if values.shape[1] != space.dimension:
+        raise ValueError(f"values has {values.shape[1]} columns; the store's space has {space.dimension}")
+    base = SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{out} metadata")
+    stored = load_dataset(out).designs
+    start = int((stored["block"] == OPTIMISATION_BLOCK).sum())
+    ids = [design_id(tuple(map(float, row)), space, metadata["solver_config_digest"], metadata["solver_version"])
+           for row in values]  # fmt: skip
+    known = set(stored["id"])
+    tasks: dict[str, DesignTask] = {}
+    for row, key in zip(values, ids, strict=True):
+        if key not in known and key not in tasks:
+            index = start + len(tasks)
+            tasks[key] = DesignTask(key, OPTIMISATION_BLOCK, index, tuple(map(float, row)), space, base, source)
+    rows = {}
+    if tasks:
+        if prepare is not None:
+            prepare(base)
+        with StoreWriter(out, metadata, flush_rows=1) as writer:
+            for row in run_designs(list(tasks.values()), workers=workers, scheduler=scheduler, simulate=simulate,
+                                   progress=progress, temporary=out / ".dask"):  # fmt: skip
+                writer.add(row)
+                rows[row["id"]] = row
+    if len(rows) < len(set(ids)):
+        frame = load_dataset(out).designs.set_index("id")
+        rows |= {key: frame.loc[key].to_dict() | {"id": key} for key in ids if key not in rows}
+    return [rows[key] for key in ids]

@@ -225,3 +225,27 @@ def test_generation_rows_do_not_depend_on_workers_or_dask_real_solver(tmp_path):
     assert_same_rows(first, load_dataset(tmp_path / "w2"))
     assert_same_rows(first, load_dataset(tmp_path / "dask"))
     assert not math.isnan(first.designs["fmep_total"].iloc[0]) or first.designs["status"].iloc[0] != "ok"
+
+
+def test_add_designs_appends_optimisation_rows_once(tmp_path):
+    from dataset.runner import OPTIMISATION_BLOCK, add_designs
+
+    options = {"simulate": standin_simulate, "prepare": None, "progress": False}
+    generate(tmp_path / "store", n=4, seed=1, workers=1, **options)
+    sampled = load_dataset(tmp_path / "store").designs
+    paths = [c for c in sampled.columns if c.startswith(("ring.", "engine.", "oil."))]
+    candidates = sampled[paths].to_numpy()[:2] * np.array([1.01] + [1.0] * (len(paths) - 1))
+    rows = add_designs(tmp_path / "store", candidates, workers=1, **options)
+    assert [row["source"] for row in rows] == ["optimisation", "optimisation"]
+    data = load_dataset(tmp_path / "store").designs
+    assert len(data) == 6
+    added = data[data["source"] == "optimisation"]
+    assert sorted(added["index"]) == [0, 1]
+    assert set(added["block"]) == {OPTIMISATION_BLOCK}
+    # the stand-in's FMEP is 1e5 * land width * load * viscosity scale: the rows are these designs'
+    np.testing.assert_allclose(sorted(added["fmep_total"]), sorted(r["fmep_total"] for r in rows), rtol=0)
+    again = add_designs(tmp_path / "store", candidates, workers=1, **options)  # a rerun simulates nothing
+    assert [r["id"] for r in again] == [r["id"] for r in rows]
+    assert len(load_dataset(tmp_path / "store").designs) == 6
+    with pytest.raises(ValueError, match="source"):
+        add_designs(tmp_path / "store", candidates, source="guess", **options)
