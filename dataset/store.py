@@ -56,9 +56,10 @@ FORMAT = "tlocr-dataset/1"
 STATUSES = ("ok", "failed", "timeout", "crashed", "worker_lost")
 TIMING_COLUMNS = ("wall_time", "host", "pid", "finished_at")
 HEAD_COLUMNS = ("id", "block", "index", "status", "reason", "source")
-# Where a design came from: the Latin hypercube of the space, or an optimisation's candidates.
-# Parts written before the column existed hold Latin hypercube rows only.
-SOURCES = ("lhs", "optimisation")
+# Where a design came from: the Latin hypercube of the space, an optimisation's candidates, or
+# the reference (default) design an optimisation compares them with. Parts written before the
+# column existed hold Latin hypercube rows only.
+SOURCES = ("lhs", "optimisation", "reference")
 METADATA = "metadata.json"
 PARTS = "parts"
 _PART = re.compile(r"^part-(\d{6})\.parquet$")

@@ -34,6 +34,7 @@ COMMAND_MODULES = (
     "pipelines._figures_cli",
     "pipelines._dataset_cli",
     "pipelines._surrogate_cli",
+    "pipelines._optimize_cli",
 )
 
 

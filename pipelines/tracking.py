@@ -42,11 +42,18 @@ def artifact_location(uri: str, experiment: str) -> str | None:
 
 @contextlib.contextmanager
 def start_run(
-    experiment: str, *, uri: str | None = None, run_name: str | None = None, tags: Mapping[str, str] | None = None
+    experiment: str,
+    *,
+    uri: str | None = None,
+    run_name: str | None = None,
+    tags: Mapping[str, str] | None = None,
+    run_id: str | None = None,
 ) -> Iterator[Any]:
     """An active MLflow run in ``experiment`` (created with its artifact location if new); yields mlflow.
 
-    The run ends FAILED if the block raises, FINISHED otherwise.
+    ``run_id`` reopens that run (a resumed job logs into its first run). Started while another
+    run is active (a retraining inside an optimisation), it is that run's child. The run ends
+    FAILED if the block raises, FINISHED otherwise.
     """
     import warnings
 
@@ -68,7 +75,9 @@ def start_run(
     previous = mlflow.get_tracking_uri()
     mlflow.set_tracking_uri(uri)
     try:
-        with mlflow.start_run(experiment_id=experiment_id, run_name=run_name, tags=dict(tags or {})):
+        with mlflow.start_run(run_id=run_id, experiment_id=None if run_id else experiment_id,
+                              run_name=None if run_id else run_name, tags=dict(tags or {}),
+                              nested=mlflow.active_run() is not None):  # fmt: skip
             yield mlflow
     finally:
         mlflow.set_tracking_uri(previous)

@@ -17,7 +17,15 @@ from numpy.typing import NDArray
 from dataset.design_space import DesignSpace, default_design_space
 from dataset.store import Dataset
 
-__all__ = ["SYNTHETIC_OUTPUTS", "SyntheticProblem", "synthetic_dataset", "synthetic_problem", "synthetic_truth"]
+__all__ = [
+    "SYNTHETIC_OUTPUTS",
+    "SyntheticProblem",
+    "synthetic_dataset",
+    "synthetic_problem",
+    "synthetic_simulate",
+    "synthetic_truth",
+    "write_synthetic_store",
+]
 
 SYNTHETIC_OUTPUTS = ("fmep_total", "moft_min_upper", "oil_left_downstroke")
 
@@ -97,6 +105,37 @@ def synthetic_problem(n: int, seed: int, noise: float) -> SyntheticProblem:
     return SyntheticProblem(x=x, y=y, z=transform.transform(y), transform=transform, splits=splits)
 
 
+def _further_scalars(x: NDArray, fmep: NDArray, moft: NDArray, oil: NDArray) -> dict[str, NDArray]:
+    """The rest of the surrogate's scalars as fixed smooth functions of the synthetic ones (n,)."""
+    return {
+        "fmep_viscous": 0.8 * fmep,
+        "fmep_boundary": 0.2 * fmep * np.exp(0.2 * x[:, 6]),
+        "friction_work": fmep * 2.1e-3,
+        "moft_min_lower": moft * (1.0 + 0.05 * x[:, 1]),
+        "moft_mean_upper": 1.3 * moft,
+        "moft_mean_lower": 1.3 * moft * (1.0 + 0.05 * x[:, 1]),
+        "oil_left_upstroke": 0.9 * oil * (1.0 + 0.1 * x[:, 5]),
+        "contact_pressure_max": 1.0e7 * np.exp(0.3 * x[:, 6] - 0.2 * x[:, 10]),
+    }
+
+
+def synthetic_simulate(case: Any) -> Any:
+    """A stand-in for hifi_solver.simulate_cycle: the noise-free synthetic outputs of the case's
+    design values (default space), as a converged CycleResult with flat curves. Picklable, so the
+    dataset runner's processes can run it; tests of the optimisation loop use it as "the solver"."""
+    from hifi_solver.results import CURVES, CycleResult
+    from surrogate.features import InputScaler
+
+    space = default_design_space()
+    x = InputScaler(space).transform([[case.get(path) for path in space.paths]])
+    fmep, moft, oil = synthetic_truth(x).T
+    scalars = {"fmep_total": float(fmep[0]), "moft_min_upper": float(moft[0]), "oil_left_downstroke": float(oil[0])}
+    scalars |= {name: float(value[0]) for name, value in _further_scalars(x, fmep, moft, oil).items()}
+    angle = np.linspace(0.0, 720.0, case.numerics.output_points)
+    curves = {name: np.zeros_like(angle) for name in CURVES} | {"crank_angle_deg": angle}
+    return CycleResult(curves, scalars, {"wall_time": 0.0}, True)
+
+
 def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, points: int = 73) -> Any:
     """A dataset store at ``path`` (as `tlocr generate` writes one) of :func:`synthetic_dataset` rows,
     completed with every scalar the surrogate predicts and every stored curve.
@@ -118,16 +157,7 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
     fmep, moft, oil = (frame[name].to_numpy() for name in SYNTHETIC_OUTPUTS)
     # Noisy like the rest, so that no output is an exact function (a GP would chase it to round-off).
     rng = np.random.default_rng([seed, 1])
-    scalars = {
-        "fmep_viscous": 0.8 * fmep,
-        "fmep_boundary": 0.2 * fmep * np.exp(0.2 * x[:, 6]),
-        "friction_work": fmep * 2.1e-3,
-        "moft_min_lower": moft * (1.0 + 0.05 * x[:, 1]),
-        "moft_mean_upper": 1.3 * moft,
-        "moft_mean_lower": 1.3 * moft * (1.0 + 0.05 * x[:, 1]),
-        "oil_left_upstroke": 0.9 * oil * (1.0 + 0.1 * x[:, 5]),
-        "contact_pressure_max": 1.0e7 * np.exp(0.3 * x[:, 6] - 0.2 * x[:, 10]),
-    }
+    scalars = _further_scalars(x, fmep, moft, oil)
     scalars = {name: values * np.exp(noise * rng.standard_normal(n)) for name, values in scalars.items()}
     angle = data.curves["crank_angle_deg"]
     phase = np.radians(angle)
@@ -138,7 +168,7 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
         "moft_upper": moft[:, None] * (1.2 + 0.2 * np.cos(phase)),
         "moft_lower": scalars["moft_min_lower"][:, None] * (1.2 + 0.2 * np.cos(2 * phase)),
     }
-    metadata = new_metadata(space, default_case(), seed, [n]) | {"output_points": points}
+    metadata = new_metadata(space, default_case().replace(**{"numerics.output_points": points}), seed, [n])
     with StoreWriter(Path(path), metadata, flush_rows=max(n, 1)) as writer:
         for row in range(n):
             record = frame.iloc[row].to_dict() | {name: values[row] for name, values in scalars.items()}
