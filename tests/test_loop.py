@@ -61,8 +61,10 @@ def test_loop_verifies_retrains_and_beats_the_default(setup, report):
     if len(rounds) == 2:
         assert rounds[1]["model"].startswith("models:/tlocr-surrogate/")  # the retrained version
     for r in rounds:
-        report(f"loop round {r['round']}: median relative FMEP error on the candidates",
-               r["median_relative_error"]["fmep_total"])
+        report(
+            f"loop round {r['round']}: median relative FMEP error on the candidates",
+            r["median_relative_error"]["fmep_total"],
+        )
     # the synthetic FMEP falls by exp(-0.15) ~ 14 % along ring.land_width_upper with no constraint
     # in the way; 3 % (the bar) leaves room for a short search
     report("loop: verified FMEP improvement over the default design", result.improvement_over_default)
