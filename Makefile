@@ -53,8 +53,9 @@ validate-surrogate: install
 	$(BIN)/python validation/validate_surrogate.py --train $(VALIDATION_OUT) --ranking $(VALIDATION_DATA)/ring-only-50 \
 		--noise $(VALIDATION_DATA)/noise-20 $(VALIDATION_DATA)/noise-20-tight
 
+# The main job (pipelines/demo.py): 120 solver designs, the surrogate, a verified 2-round optimisation.
 demo: install
-	$(BIN)/tlocr simulate --out $(DEMO_OUT)
+	$(BIN)/python -m pipelines.demo --out $(DEMO_OUT)
 
 lint: install
 	$(BIN)/ruff check .

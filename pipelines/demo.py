@@ -1,0 +1,64 @@
+"""The main job on embedded defaults (`make demo`): dataset, surrogate, verified optimisation.
+
+1. `tlocr generate`: a Latin hypercube of 120 designs of the default design space (DESIGN.md
+   3.11) through the high-fidelity solver, on local processes;
+2. `tlocr train`: the surrogate on it, default hyperparameters (no HPO), registered in MLflow;
+3. `tlocr optimize`: 2000 trials on that model at the default operating point, 6 candidates per
+   round verified by the solver, 2 rounds (retraining in between);
+then the verified best designs, and where the plots and MLflow runs are. The steps are the
+commands' own functions, each resumable: a rerun of an interrupted demo continues it. The
+tracking store is ``<out>/mlflow.db`` so that the demo's model is the one its optimisation uses.
+
+Usage: ``python -m pipelines.demo [--out DIR] [--designs N] [--trials N] [--workers N]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", default="results/demo", help="folder of everything the demo makes")
+    parser.add_argument("--designs", type=int, default=120, help="designs of the initial Latin hypercube")
+    parser.add_argument("--trials", type=int, default=2000, help="trials per optimisation round")
+    parser.add_argument("--workers", type=int, default=None, help="solver processes (default one per core)")
+    args = parser.parse_args(argv)
+
+    from dataset.runner import generate
+    from pipelines.loop import LoopOptions, optimize
+    from pipelines.train import TrainOptions, train
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    uri = f"sqlite:///{(out / 'mlflow.db').resolve()}"
+    started = time.perf_counter()
+
+    def say(line: str) -> None:
+        print(f"[{time.perf_counter() - started:7.1f} s] {line}", file=sys.stderr, flush=True)
+
+    say(f"1/3 generating {args.designs} designs into {out / 'data'}")
+    generation = generate(out / "data", n=args.designs, seed=0, workers=args.workers)
+    say(f"    {generation.simulated} simulated, {generation.skipped} already stored, counts {generation.counts}")
+    say("2/3 training the surrogate (default hyperparameters)")
+    trained = train(out / "data", TrainOptions(hpo_trials=0, baseline=False), out=out / "train", tracking_uri=uri,
+                    log=say)  # fmt: skip
+    fmep = trained.ensemble["fmep_total"]
+    say(f"    {trained.model_uri}: test fmep_total R2 {fmep['r2']:.4f}, median relative error "
+        f"{fmep['median_relative_error']:.4f}")  # fmt: skip
+    say(f"3/3 optimising: {args.trials} trials a round, 6 candidates verified, 2 rounds")
+    report = optimize(out / "data", LoopOptions(trials=args.trials, verify=6, rounds=2, workers=args.workers),
+                      out=out / "optimize", model_uri=trained.model_uri, tracking_uri=uri, log=say)  # fmt: skip
+    print((out / "optimize" / "report.md").read_text())
+    print(f"plots: {', '.join(str(p) for p in report.plots)}")
+    print(f"dataset plots and model evaluation: {out / 'train' / 'plots'}")
+    print(f"MLflow: {uri} (experiments tlocr-surrogate and tlocr-optimization; `mlflow ui --backend-store-uri {uri}`)")
+    print(f"demo finished in {time.perf_counter() - started:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
