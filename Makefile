@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 DEMO_OUT ?= results/demo
 
-.PHONY: install test validate validate-surrogate bench robustness demo lint format constraints clean
+.PHONY: install test validate validate-surrogate bench robustness efficiency demo lint format constraints clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,13 +29,18 @@ validate: install
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
 # Each benchmark prints one JSON object. The robustness run (200 cycle simulations, most of an
-# hour on 2 cores) has its own target.
+# hour on 2 cores) and the optimisation efficiency run (TPE on the solver against the surrogate
+# loop, 3 seeds x 200 solver runs each: hours) have their own targets.
+LONG_BENCHMARKS := benchmarks/bench_robustness.py benchmarks/bench_optimize_efficiency.py
 bench: install
-	@for script in $(filter-out benchmarks/bench_robustness.py,$(wildcard benchmarks/bench_*.py)); do \
+	@for script in $(filter-out $(LONG_BENCHMARKS),$(wildcard benchmarks/bench_*.py)); do \
 		echo "== $$script" >&2; $(BIN)/python $$script || exit 1; done
 
 robustness: install
 	$(BIN)/python benchmarks/bench_robustness.py --n 200 --workers 2
+
+efficiency: install
+	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 50 100 200 --seeds 3 --workers 2
 
 # The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
 # default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20
