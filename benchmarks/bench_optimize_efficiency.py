@@ -1,0 +1,442 @@
+"""Efficiency of the surrogate loop against Optuna TPE run directly on the solver (issue 9); prints JSON.
+
+The problem: minimise fmep_total [Pa] over the nine ring variables of the default design space at
+the default operating point (engine.speed_rpm = 1200, oil.viscosity_scale = 1.0, the default
+case's values), subject to the default constraints of issue 9 against the default design's solver
+values (pipelines.optimize.default_constraints: each land's minimum MOFT at least, the peak
+contact pressure and the oil left on the down-strokes at most the default design's). Both methods
+get the same number of solver runs per budget, every run counted:
+
+- A, Optuna TPE on the solver: ``TPESampler(seed=s)``, constraints through ``Trial.set_constraint``
+  (TPE reads them in Optuna 5; the ``constraints_func`` argument is deprecated there). Trial 0 is
+  the default design (enqueued): its solve gives the constraints' bounds and counts as run 1. A
+  failed solve is a FAIL trial (TPE ignores it) and still a run. One study of max(budgets) runs per
+  seed; the best after b runs is read off its first b runs. With ``--workers`` w > 1 the trials are
+  asked and solved w at a time (TPE's usual batched parallelism).
+- B, the surrogate method, one run per (seed, budget) so that its initial sample scales with the
+  budget: a Latin hypercube of n0 = max(20, round(0.4 budget)) ring-only designs
+  (dataset.runner.generate; 20 is the fewest usable rows the surrogate trains on), a surrogate
+  trained on them (pipelines.train.train, no HPO, no GP baseline), then pipelines.loop.optimize:
+  the default design solved as its reference (1 run), and rounds of search on the surrogate,
+  verify, retrain. With one objective the predicted front is a single design, so each round
+  verifies one candidate (K = 1) and the loop runs budget - n0 - 1 rounds. A candidate already in
+  the store costs no run (the runner skips stored designs), so B may finish under budget; it never
+  counts more than ``budget`` runs.
+
+The default design's run is counted by both methods (A's trial 0, B's reference); both solve it
+once per seed (B once per budget, the solver being deterministic: the script checks that both get
+the same constraints). A method's best at a budget is the lowest fmep_total among its feasible
+(converged, every constraint met) solver runs within the budget, the default design included, so
+it is never above the default design's value.
+
+Printed: per method and budget the median, min and max over the seeds of that best [Pa], the
+ratios B/A of the medians, the runs B used, and wall times [s].
+
+Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 50 100 200] [--seeds 3]
+[--workers 2] [--simulate solver|synthetic]``. ``solver`` (default) is hifi_solver.simulate_cycle,
+about 6 s a run: the default settings make 3 x (200 + 50 + 100 + 200) = 1650 solver runs and
+about 200 retrainings per seed, which takes hours on 2 cores (progress on stderr). ``synthetic``
+is surrogate.synthetic.synthetic_simulate (noise-free functions of the design) and takes seconds
+per round: it exercises the script, its numbers say nothing about the solver.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+# The fewest usable rows pipelines.train trains on (surrogate.fitting.prepare_data refuses fewer).
+MIN_INITIAL_DESIGNS = 20
+# Share of B's budget spent on its initial Latin hypercube (the rest: reference and rounds).
+INITIAL_FRACTION = 0.4
+# Surrogate trials per round of B's search (LoopOptions' default, the `tlocr optimize` default).
+SEARCH_TRIALS = 2000
+# Outputs a run needs for the objective and the default constraints.
+OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
+
+
+def _log(message: str) -> None:
+    print(f"[bench_optimize_efficiency] {message}", file=sys.stderr, flush=True)
+
+
+def synthetic_solver(case: Any) -> Any:
+    """surrogate.synthetic.synthetic_simulate with curves that vary with the design.
+
+    synthetic_simulate returns flat (zero) curves, and the surrogate's curve compression refuses a
+    store whose curves are all the same ("nothing to compress"), so a store made by it alone cannot
+    be trained on. Its scalars are kept; the four curves the surrogate learns become the shapes
+    surrogate.synthetic.write_synthetic_store uses, scaled by the design's scalars [their units].
+    Picklable (module level), so the runner's processes can run it.
+    """
+    from dataclasses import replace
+
+    import numpy as np
+
+    from surrogate.synthetic import synthetic_simulate
+
+    result = synthetic_simulate(case)
+    phase = np.radians(result.curves["crank_angle_deg"])
+    s = result.scalars
+    shapes = {
+        "friction_total": s["fmep_total"] / 8.0e4 * 10.0 * np.cos(phase),
+        "moft_upper": s["moft_min_upper"] * (1.2 + 0.2 * np.cos(phase)),
+        "moft_lower": s["moft_min_lower"] * (1.2 + 0.2 * np.cos(2.0 * phase)),
+        "oil_left": s["oil_left_downstroke"] * (1.0 + 0.2 * np.sin(phase)),
+    }
+    return replace(result, curves=result.curves | shapes)
+
+
+def initial_designs(budget: int) -> int:
+    """B's Latin hypercube size n0 for a budget of solver runs."""
+    return max(MIN_INITIAL_DESIGNS, round(INITIAL_FRACTION * budget))
+
+
+def _ring_space() -> Any:
+    from dataset.design_space import DesignSpace, default_design_space
+    from pipelines.optimize import ring_variables
+
+    return DesignSpace(ring_variables(default_design_space()))
+
+
+def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any]:
+    """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
+    ``summary``: {"fmep_total" [Pa], "feasible", "ring"}, feasibility by the loop's own rule
+    (pipelines.loop._summarise), so that both methods and B's initial designs are judged alike."""
+    from pipelines.loop import _summarise
+    from pipelines.optimize import Objective
+
+    ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
+    verified = {"ok": ok} | {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}
+    judged = _summarise(verified, (Objective("fmep_total"),), constraints)
+    return {"fmep_total": judged["fmep_total"], "feasible": judged["feasible"], "ring": dict(ring)}
+
+
+def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
+    """Issue 9's default constraints against the default design's solver values (one operating point)."""
+    from pipelines.optimize import default_constraints
+
+    return default_constraints({name: float(reference[name]) for name in OUTPUTS})
+
+
+def best_within(runs: Sequence[dict[str, Any]], budget: int) -> dict[str, Any] | None:
+    """The feasible run of lowest fmep_total among the first ``budget`` runs (None if none is feasible)."""
+    feasible = [run for run in runs[:budget] if run["feasible"]]
+    return min(feasible, key=lambda run: run["fmep_total"]) if feasible else None
+
+
+# -- A: TPE on the solver -----------------------------------------------------------------------
+
+
+def _solve(tasks: Sequence[Any], simulate: Callable | None, pool: Any) -> list[dict]:
+    """Rows of dataset.runner.run_design for ``tasks``, in their order (in this process without a pool)."""
+    from dataset.runner import run_design
+
+    if pool is None:
+        return [run_design(task, simulate) for task in tasks]
+    return [future.result() for future in [pool.submit(run_design, task, simulate) for task in tasks]]
+
+
+def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
+    """Optuna TPE on the solver for ``runs`` solver runs; its runs in order [(fmep_total [Pa], feasible)],
+    the constraints and the wall time [s]."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import optuna
+
+    from dataset.runner import DesignTask
+    from hifi_solver.case import default_case
+
+    space, base = _ring_space(), default_case()
+    distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high) for v in space.variables}
+    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
+    study.enqueue_trial({v.path: v.default for v in space.variables})
+    started = time.perf_counter()
+    history: list[dict[str, Any]] = []
+    constraints: tuple[Any, ...] = ()
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        while len(history) < runs:
+            # The first batch is the default design alone: its solve sets the constraints' bounds.
+            batch = 1 if not history else min(workers, runs - len(history))
+            trials = [study.ask(distributions) for _ in range(batch)]
+            tasks = [
+                DesignTask(
+                    f"tpe-{seed}-{t.number}",
+                    0,
+                    t.number,
+                    tuple(t.params[p] for p in space.paths),
+                    space,
+                    base,
+                    "optimisation",
+                )
+                for t in trials
+            ]
+            for trial, row in zip(trials, _solve(tasks, simulate, pool), strict=True):
+                if not constraints:
+                    if row["status"] != "ok" or row.get("converged") != 1:
+                        raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
+                    constraints = _constraints_from(row)
+                run = _judge(row, trial.params, constraints)
+                history.append(run)
+                if row["status"] == "ok" and row.get("converged") == 1:
+                    for c in constraints:
+                        value = row[c.name]
+                        # Relative violations (<= 0 feasible), as the surrogate search sets them.
+                        excess = (value - c.bound) if c.kind == "max" else (c.bound - value)
+                        trial.set_constraint(c.label, excess / abs(c.bound))
+                    study.tell(trial, run["fmep_total"])
+                else:
+                    study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            if len(history) % 10 < batch or len(history) == runs:
+                _log(f"A seed {seed}: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa")
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started}
+
+
+# -- B: the surrogate loop ----------------------------------------------------------------------
+
+
+def run_surrogate_loop(
+    seed: int,
+    budget: int,
+    *,
+    workers: int,
+    simulate: Callable | None,
+    trials: int,
+    max_epochs: int,
+    k_sigma: float,
+    folder: Path,
+) -> dict[str, Any]:
+    """The surrogate method with ``budget`` solver runs in ``folder``; its runs in order
+    [(fmep_total [Pa], feasible)] (initial designs, reference, verified candidates), the
+    constraints, why it stopped early (or None) and the wall time [s]."""
+    from dataset.runner import generate, prepare_tables
+    from dataset.store import load_dataset
+    from hifi_solver.case import default_case
+    from pipelines.loop import RECORD, LoopOptions, optimize
+    from pipelines.optimize import NoFeasibleDesign, Objective
+    from pipelines.train import TrainOptions, train
+
+    n0 = initial_designs(budget)
+    rounds = budget - n0 - 1
+    if rounds < 1:
+        raise ValueError(
+            f"budget = {budget} is not allowed for the surrogate method: expected >= {n0 + 2} "
+            f"({n0} initial designs, the reference and at least one round)"
+        )
+    started = time.perf_counter()
+    store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
+    quiet = lambda line: None  # noqa: E731 (the loop's and training's chatter; progress is ours)
+    _log(f"B seed {seed} budget {budget}: {n0} initial designs, then up to {rounds} rounds")
+    generate(
+        store,
+        n=n0,
+        seed=seed,
+        space=_ring_space(),
+        base=default_case(),
+        workers=workers,
+        simulate=simulate,
+        prepare=prepare_tables if simulate is None else None,
+        progress=False,
+    )
+    trained = train(
+        store,
+        TrainOptions(hpo_trials=0, baseline=False, seed=seed, max_epochs=max_epochs),
+        out=folder / "train",
+        tracking_uri=uri,
+        log=quiet,
+    )
+    options = LoopOptions(
+        trials=trials,
+        verify=1,
+        rounds=rounds,
+        k_sigma=k_sigma,
+        seed=seed,
+        objectives=(Objective("fmep_total"),),
+        workers=workers,
+        max_epochs=max_epochs,
+    )
+    stopped = None
+    try:
+        optimize(
+            store,
+            options,
+            out=folder / "loop",
+            model_uri=trained.model_uri,
+            tracking_uri=uri,
+            simulate=simulate,
+            log=lambda line: _log(f"B seed {seed} budget {budget}: {line}"),
+        )
+    except NoFeasibleDesign as error:
+        stopped = str(error)
+    record = json.loads((folder / "loop" / RECORD).read_text())
+    reference = {name: values[0] for name, values in record["reference"].items() if name in OUTPUTS}
+    constraints = _constraints_from(reference)
+    if [c.describe() for c in constraints] != record.get("constraints", [c.describe() for c in constraints]):
+        raise RuntimeError(
+            f"the constraints rebuilt from the reference {constraints} differ from the loop's {record['constraints']}"
+        )
+
+    initial = load_dataset(store).designs
+    initial = initial[initial["source"] == "lhs"]
+    ring = [v.path for v in _ring_space().variables]
+    history = [_judge(row, {p: row[p] for p in ring}, constraints) for row in initial.to_dict("records")]
+    default = {v.path: v.default for v in _ring_space().variables}
+    history.append(_judge({"status": "ok", "converged": 1} | reference, default, constraints))
+    seen = set(initial["id"]) | set(record["reference"]["ids"])
+    for entry in record["rounds"]:
+        for design in entry["designs"]:
+            if design["ids"][0] in seen:
+                continue  # already stored: the runner did not solve it again
+            seen.add(design["ids"][0])
+            verified = design["verified"]
+            history.append(
+                {"fmep_total": verified["fmep_total"], "feasible": verified["feasible"], "ring": design["ring"]}
+            )
+    return {
+        "runs": history[:budget],
+        "constraints": constraints,
+        "stopped": stopped,
+        "seconds": time.perf_counter() - started,
+    }
+
+
+# -- the comparison -----------------------------------------------------------------------------
+
+
+def _fmep(run: dict[str, Any] | None) -> str:
+    return "none feasible" if run is None else f"{run['fmep_total']:.6g}"
+
+
+def _spread(bests: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
+    """Median, min and max [Pa] over the seeds of the best feasible fmep_total, and each seed's best
+    run (None where a seed found no feasible design: then the figures are NaN)."""
+    values = [math.nan if run is None else run["fmep_total"] for run in bests]
+    finite = all(math.isfinite(v) for v in values)
+    figures = (
+        {"median": statistics.median(values), "min": min(values), "max": max(values)}
+        if finite
+        else (dict.fromkeys(("median", "min", "max"), math.nan))
+    )
+    return figures | {"per_seed": list(bests)}
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run the comparison; prints the JSON object on stdout and returns it."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200], help="solver runs per method")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. SEEDS-1")
+    parser.add_argument("--workers", type=int, default=2, help="solver processes")
+    parser.add_argument("--simulate", choices=("solver", "synthetic"), default="solver")
+    parser.add_argument("--trials", type=int, default=SEARCH_TRIALS, help="surrogate trials per round of B")
+    parser.add_argument(
+        "--k-sigma", type=float, default=1.0, help="B's constraints hold on mean +- K_SIGMA std (the loop's default 1)"
+    )
+    parser.add_argument("--max-epochs", type=int, default=1000, help="training epochs at most (B's surrogate)")
+    args = parser.parse_args(argv)
+    budgets = sorted(set(args.budgets))
+    least = MIN_INITIAL_DESIGNS + 2  # B's initial designs, the reference and one round
+    for name, value, low in (
+        ("--seeds", args.seeds, 1),
+        ("--workers", args.workers, 1),
+        ("--trials", args.trials, 1),
+        ("--max-epochs", args.max_epochs, 1),
+        ("--budgets", budgets[0], least),
+    ):
+        if value < low:
+            raise ValueError(f"{name} {value} is not allowed: expected >= {low}")
+    if not (math.isfinite(args.k_sigma) and args.k_sigma >= 0):
+        raise ValueError(f"--k-sigma {args.k_sigma} is not allowed: expected a finite number >= 0")
+    simulate = synthetic_solver if args.simulate == "synthetic" else None
+
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if simulate is None:
+        from dataset.runner import prepare_tables
+        from hifi_solver.case import default_case
+
+        prepare_tables(default_case())  # built once here, loaded by every process
+    started = time.perf_counter()
+    best: dict[str, dict[int, list]] = {"tpe": {b: [] for b in budgets}, "surrogate": {b: [] for b in budgets}}
+    used: dict[int, list[int]] = {b: [] for b in budgets}
+    seconds = {"tpe": 0.0, "surrogate": 0.0}
+    stopped, default_fmep = [], math.nan
+    for seed in range(args.seeds):
+        tpe = run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate)
+        default_fmep = tpe["runs"][0]["fmep_total"]  # trial 0, the default design (the same every seed)
+        seconds["tpe"] += tpe["seconds"]
+        for budget in budgets:
+            best["tpe"][budget].append(best_within(tpe["runs"], budget))
+            with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
+                loop = run_surrogate_loop(
+                    seed,
+                    budget,
+                    workers=args.workers,
+                    simulate=simulate,
+                    trials=args.trials,
+                    max_epochs=args.max_epochs,
+                    k_sigma=args.k_sigma,
+                    folder=Path(folder),
+                )
+            if loop["constraints"] != tpe["constraints"]:
+                raise RuntimeError(
+                    f"seed {seed}: the methods' constraints differ: {loop['constraints']} (surrogate) "
+                    f"against {tpe['constraints']} (TPE)"
+                )
+            seconds["surrogate"] += loop["seconds"]
+            best["surrogate"][budget].append(best_within(loop["runs"], budget))
+            used[budget].append(len(loop["runs"]))
+            if loop["stopped"]:
+                stopped.append(f"seed {seed} budget {budget} after {len(loop['runs'])} runs: {loop['stopped']}")
+            _log(
+                f"seed {seed} budget {budget}: best feasible fmep_total TPE {_fmep(best['tpe'][budget][-1])} Pa, "
+                f"surrogate {_fmep(best['surrogate'][budget][-1])} Pa ({len(loop['runs'])} runs)"
+            )
+
+    tpe_figures = {str(b): _spread(best["tpe"][b]) for b in budgets}
+    surrogate_figures = {str(b): _spread(best["surrogate"][b]) | {"runs_used": used[b]} for b in budgets}
+    figures: dict[str, Any] = {
+        "benchmark": "optimize_efficiency",
+        "simulate": args.simulate,
+        "seeds": args.seeds,
+        "workers": args.workers,
+        "budgets": budgets,
+        "initial_designs": {str(b): initial_designs(b) for b in budgets},
+        "search_trials_per_round": args.trials,
+        "k_sigma": args.k_sigma,
+        "constraints": [c.describe() for c in tpe["constraints"]],
+        "unit": "Pa",
+        "default_fmep_total": default_fmep,
+        "tpe": tpe_figures,
+        "surrogate": surrogate_figures,
+        # Below 1: the surrogate method's median best is the lower (better) one.
+        "ratio_surrogate_over_tpe": {
+            b: surrogate_figures[b]["median"] / tpe_figures[b]["median"] for b in map(str, budgets)
+        },
+        "stopped_early": stopped,
+        "wall_seconds": {
+            "tpe": seconds["tpe"],
+            "surrogate": seconds["surrogate"],
+            "total": time.perf_counter() - started,
+        },
+    }
+    print(json.dumps(figures))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
