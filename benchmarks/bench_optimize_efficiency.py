@@ -145,8 +145,8 @@ def _solve(tasks: Sequence[Any], simulate: Callable | None, pool: Any) -> list[d
 
 
 def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
-    """Optuna TPE on the solver for ``runs`` solver runs; its runs in order [(fmep_total [Pa], feasible)],
-    the constraints and the wall time [s]."""
+    """Optuna TPE on the solver for ``runs`` solver runs (``simulate`` None: hifi_solver.simulate_cycle):
+    {"runs": its runs in order (see :func:`_judge`), "constraints", "seconds": wall time [s]}."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -156,7 +156,9 @@ def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) ->
     from hifi_solver.case import default_case
 
     space, base = _ring_space(), default_case()
-    distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high) for v in space.variables}
+    distributions = {
+        v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in space.variables
+    }
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
     study.enqueue_trial({v.path: v.default for v in space.variables})
     started = time.perf_counter()
@@ -192,7 +194,8 @@ def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) ->
                 if row["status"] == "ok" and row.get("converged") == 1:
                     for c in constraints:
                         value = row[c.name]
-                        # Relative violations (<= 0 feasible), as the surrogate search sets them.
+                        # Relative violations (<= 0 feasible), as the surrogate search sets them
+                        # (pipelines.optimize._evaluate), so that MOFT [m] and pressure [Pa] weigh alike.
                         excess = (value - c.bound) if c.kind == "max" else (c.bound - value)
                         trial.set_constraint(c.label, excess / abs(c.bound))
                     study.tell(trial, run["fmep_total"])
@@ -220,9 +223,9 @@ def run_surrogate_loop(
     k_sigma: float,
     folder: Path,
 ) -> dict[str, Any]:
-    """The surrogate method with ``budget`` solver runs in ``folder``; its runs in order
-    [(fmep_total [Pa], feasible)] (initial designs, reference, verified candidates), the
-    constraints, why it stopped early (or None) and the wall time [s]."""
+    """The surrogate method with ``budget`` solver runs, working in ``folder``: {"runs": its runs in
+    order (initial designs, reference, verified candidates; see :func:`_judge`), "constraints",
+    "stopped": why the loop ended before its last round (None if it did not), "seconds": wall time [s]}."""
     from dataset.runner import generate, prepare_tables
     from dataset.store import load_dataset
     from hifi_solver.case import default_case
@@ -239,7 +242,10 @@ def run_surrogate_loop(
         )
     started = time.perf_counter()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
-    quiet = lambda line: None  # noqa: E731 (the loop's and training's chatter; progress is ours)
+
+    def quiet(line: str) -> None:
+        """Drops the first training's chatter (its figures are in the MLflow run)."""
+
     _log(f"B seed {seed} budget {budget}: {n0} initial designs, then up to {rounds} rounds")
     generate(
         store,
@@ -285,7 +291,7 @@ def run_surrogate_loop(
     record = json.loads((folder / "loop" / RECORD).read_text())
     reference = {name: values[0] for name, values in record["reference"].items() if name in OUTPUTS}
     constraints = _constraints_from(reference)
-    if [c.describe() for c in constraints] != record.get("constraints", [c.describe() for c in constraints]):
+    if [c.describe() for c in constraints] != record["constraints"]:
         raise RuntimeError(
             f"the constraints rebuilt from the reference {constraints} differ from the loop's {record['constraints']}"
         )
