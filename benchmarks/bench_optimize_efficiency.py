@@ -291,7 +291,9 @@ def run_surrogate_loop(
     record = json.loads((folder / "loop" / RECORD).read_text())
     reference = {name: values[0] for name, values in record["reference"].items() if name in OUTPUTS}
     constraints = _constraints_from(reference)
-    if [c.describe() for c in constraints] != record["constraints"]:
+    # The loop writes its constraints with its first finished round (a round 0 with no feasible
+    # design leaves them out).
+    if "constraints" in record and [c.describe() for c in constraints] != record["constraints"]:
         raise RuntimeError(
             f"the constraints rebuilt from the reference {constraints} differ from the loop's {record['constraints']}"
         )
