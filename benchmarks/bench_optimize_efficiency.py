@@ -21,7 +21,10 @@ get the same number of solver runs per budget, every run counted:
   verify, retrain. With one objective the predicted front is a single design, so each round
   verifies one candidate (K = 1) and the loop runs budget - n0 - 1 rounds. A candidate already in
   the store costs no run (the runner skips stored designs), so B may finish under budget; it never
-  counts more than ``budget`` runs.
+  counts more than ``budget`` runs. Constraints hold on the predicted mean +- ``--k-sigma`` std (the
+  loop's default 1): with bounds equal to the default design's values, a surrogate of few designs
+  may predict no feasible design; the loop then raises NoFeasibleDesign and B ends with runs left
+  unused, listed under ``stopped_early`` (``--k-sigma 0`` constrains the predicted means only).
 
 The default design's run is counted by both methods (A's trial 0, B's reference); both solve it
 once per seed (B once per budget, the solver being deterministic: the script checks that both get
@@ -35,9 +38,12 @@ ratios B/A of the medians, the runs B used, and wall times [s].
 Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 50 100 200] [--seeds 3]
 [--workers 2] [--simulate solver|synthetic]``. ``solver`` (default) is hifi_solver.simulate_cycle,
 about 6 s a run: the default settings make 3 x (200 + 50 + 100 + 200) = 1650 solver runs and
-about 200 retrainings per seed, which takes hours on 2 cores (progress on stderr). ``synthetic``
-is surrogate.synthetic.synthetic_simulate (noise-free functions of the design) and takes seconds
-per round: it exercises the script, its numbers say nothing about the solver.
+about 200 retrainings per seed (40-65 s each on 2 shared cores with the default 1000 epochs at
+most), of the order of ten hours on 2 cores (progress on stderr). ``synthetic`` is
+:func:`synthetic_solver` (surrogate.synthetic.synthetic_simulate, noise-free functions of the
+design, with curves): runs cost nothing, a round costs its retraining (tens of seconds; ``--trials``
+and ``--max-epochs`` shorten a smoke run); it exercises the script, its numbers say nothing about
+the solver.
 """
 
 from __future__ import annotations
