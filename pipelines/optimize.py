@@ -485,8 +485,8 @@ class NoFeasibleDesign(RuntimeError):
 class SearchResult:
     """A finished search: the Optuna ``study`` (the stored one when a storage was given), the
     feasible predicted Pareto ``front`` (a DataFrame: ``trial`` number, the ring variable paths,
-    the :func:`predict_designs` columns; sorted by the first objective; for one objective the
-    feasible trial(s) with the best value), the complete trials ``n_trials`` and the feasible ones
+    the :func:`predict_designs` columns; sorted by the first objective; for one objective every
+    feasible trial, best first), the complete trials ``n_trials`` and the feasible ones
     ``n_feasible``, and the settings it ran with."""
 
     study: optuna.Study
@@ -618,7 +618,9 @@ def _feasible_front(
         return pd.DataFrame(), 0
     sign = np.array([1.0 if o.direction == "minimize" else -1.0 for o in objectives])
     values = np.array([t.values for t in feasible]) * sign
-    keep = _non_dominated(values)
+    # One objective has a one-point front; its "front" is then every feasible trial, best first,
+    # so that K candidates (the K best, select_candidates) can be verified, not one.
+    keep = _non_dominated(values) if len(objectives) > 1 else np.ones(len(feasible), bool)
     rows = []
     for k in np.flatnonzero(keep):
         trial = feasible[k]
@@ -654,7 +656,8 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
     objective space normalised to [0, 1] per objective over the front: the row with the smallest
     crowding distance (NSGA-II's: per objective, the gap between its two neighbours, summed; the
     extremes infinite) is dropped and the distances recomputed until k rows remain. Ties drop the
-    later row. A front with k rows or fewer is returned whole. Sorted as the front.
+    later row. A front with k rows or fewer is returned whole. Sorted as the front. With one
+    objective (no trade-off to spread along) the k best rows.
     """
     if not (isinstance(k, int) and k >= len(objectives)):
         raise ValueError(
@@ -667,6 +670,8 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
     unique = front.drop_duplicates(subset=names).reset_index(drop=True)
     if len(unique) <= k:
         return unique
+    if len(objectives) == 1:  # no trade-off to spread along: the k best (the front is sorted best first)
+        return unique.iloc[:k].reset_index(drop=True)
     values = unique[names].to_numpy(dtype=float)
     span = values.max(axis=0) - values.min(axis=0)
     normalised = (values - values.min(axis=0)) / np.where(span > 0, span, 1.0)

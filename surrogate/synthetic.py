@@ -121,7 +121,7 @@ def _further_scalars(x: NDArray, fmep: NDArray, moft: NDArray, oil: NDArray) -> 
 
 def synthetic_simulate(case: Any) -> Any:
     """A stand-in for hifi_solver.simulate_cycle: the noise-free synthetic outputs of the case's
-    design values (default space), as a converged CycleResult with flat curves. Picklable, so the
+    design values (default space), as a converged CycleResult. Picklable, so the
     dataset runner's processes can run it; tests of the optimisation loop use it as "the solver"."""
     from hifi_solver.results import CURVES, CycleResult
     from surrogate.features import InputScaler
@@ -131,8 +131,20 @@ def synthetic_simulate(case: Any) -> Any:
     fmep, moft, oil = synthetic_truth(x).T
     scalars = {"fmep_total": float(fmep[0]), "moft_min_upper": float(moft[0]), "oil_left_downstroke": float(oil[0])}
     scalars |= {name: float(value[0]) for name, value in _further_scalars(x, fmep, moft, oil).items()}
+    # Curves shaped like a synthetic store's (synthetic_dataset, write_synthetic_store), so that a
+    # store made by this stand-in alone can be trained on.
     angle = np.linspace(0.0, 720.0, case.numerics.output_points)
-    curves = {name: np.zeros_like(angle) for name in CURVES} | {"crank_angle_deg": angle}
+    phase = np.radians(angle)
+    speed = 10.0 * case.engine.speed_rpm / 1200.0 * np.sin(phase)
+    curves = {name: np.zeros_like(angle) for name in CURVES} | {
+        "crank_angle_deg": angle,
+        "piston_speed": speed,
+        "sliding_speed": speed,
+        "friction_total": fmep[0] / 8.0e4 * (10.0 * np.cos(phase) + 3.0 * x[0, 2] * np.cos(2.0 * phase)),
+        "oil_left": oil[0] * (1.0 + 0.2 * np.sin(phase)),
+        "moft_upper": moft[0] * (1.2 + 0.2 * np.cos(phase)),
+        "moft_lower": scalars["moft_min_lower"] * (1.2 + 0.2 * np.cos(2 * phase)),
+    }
     return CycleResult(curves, scalars, {"wall_time": 0.0}, True)
 
 
