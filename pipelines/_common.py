@@ -17,6 +17,7 @@ __all__ = [
     "Parser",
     "UsageError",
     "add_case_options",
+    "dataset_dir",
     "handler",
     "load_case",
 ]
@@ -41,6 +42,18 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
+def dataset_dir(value: str) -> Any:
+    """The --data option as a Path to an existing dataset store, or a UsageError saying what is wrong."""
+    from pathlib import Path
+
+    if not value:
+        raise UsageError("--data DIR is required: a dataset directory made by tlocr generate")
+    path = Path(value)
+    if not (path / "metadata.json").is_file():
+        raise UsageError(f"--data {path}: not a dataset directory (no metadata.json); make one with tlocr generate")
+    return path
 
 
 def handler(parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int], **defaults: Any) -> None:

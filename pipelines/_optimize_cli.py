@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from pipelines._common import EXIT_OK, UsageError, handler
+from pipelines._common import EXIT_OK, UsageError, dataset_dir, handler
 
 
 def _optimize(args: argparse.Namespace) -> int:
@@ -26,11 +26,7 @@ def _optimize(args: argparse.Namespace) -> int:
     from pipelines.optimize import Objective
 
     options = args.options
-    if not options["data"]:
-        raise UsageError("--data DIR is required: a dataset directory made by tlocr generate")
-    data = Path(options["data"])
-    if not (data / "metadata.json").is_file():
-        raise UsageError(f"--data {data}: not a dataset directory (no metadata.json); make one with tlocr generate")
+    data = dataset_dir(options["data"])
     try:
         objectives = tuple(Objective(name.strip()) for name in options["objectives"].split(",") if name.strip())
         constraints = tuple(parse_constraint(text) for text in args.constraint) if args.constraint else None

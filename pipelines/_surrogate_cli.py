@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from pipelines._common import EXIT_OK, EXIT_USAGE, SCALAR_DISPLAY, UsageError, handler
+from pipelines._common import EXIT_OK, EXIT_USAGE, SCALAR_DISPLAY, UsageError, dataset_dir, handler
 
 DEFAULT_HPO_TRIALS = 10
 
@@ -27,11 +27,7 @@ def _train(args: argparse.Namespace) -> int:
     from pipelines.train import TrainOptions, train
 
     options = args.options
-    if not options["data"]:
-        raise UsageError("--data DIR is required: a dataset directory made by tlocr generate")
-    data = Path(options["data"])
-    if not (data / "metadata.json").is_file():
-        raise UsageError(f"--data {data}: not a dataset directory (no metadata.json); make one with tlocr generate")
+    data = dataset_dir(options["data"])
     trials = options["hpo_trials"]
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 0:
         raise UsageError(f"--hpo-trials = {trials!r} is not allowed: expected an integer >= 0")
