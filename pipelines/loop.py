@@ -68,10 +68,9 @@ class LoopOptions:
                              "(the best design of each objective)")  # fmt: skip
 
     def settings(self) -> dict[str, Any]:
-        """What a resumed loop must share with the first run (workers and epochs may change)."""
+        """What a resumed loop must share with the first run (the number of workers may change)."""
         data = asdict(self)
-        for name in ("workers",):
-            data.pop(name)
+        data.pop("workers")
         return json.loads(json.dumps(data, default=str))
 
 
@@ -149,6 +148,7 @@ def optimize(
     from dataset.runner import add_designs
     from dataset.store import load_dataset, read_metadata
     from pipelines.optimize import (
+        DEFAULT_CONSTRAINT_KINDS,
         FailureClassifier,
         NoFeasibleDesign,
         default_constraints,
@@ -181,8 +181,9 @@ def optimize(
         log(f"resuming {out}: {len(record['rounds'])} round(s) finished")
     storage = JournalStorage(JournalFileBackend(str(out / JOURNAL)))
     points = len(operating)
-    names = sorted({o.name for o in options.objectives} | {"moft_min_upper", "moft_min_lower", "contact_pressure_max",
-                    "oil_left_downstroke", "fmep_total"})  # fmt: skip
+    # The solver outputs kept per verified design: the objectives and whatever a constraint reads.
+    names = sorted({o.name for o in options.objectives} | {name for name, _ in DEFAULT_CONSTRAINT_KINDS}
+                   | {c.name for c in options.constraints or ()})  # fmt: skip
 
     def verify(ring_values: np.ndarray, source: str) -> list[dict[str, Any]]:
         values = design_matrix(space, ring_values, operating)

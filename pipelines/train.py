@@ -235,7 +235,7 @@ def train(
         mlflow.set_tag("mlflow.note.content", card)
 
         if options.register:
-            _register(mlflow, surrogate, model_dir, data, test, report, tracking_uri, log)
+            _register(mlflow, surrogate, model_dir, data, test, report, log)
         report.run_id = run_id
         write_atomic(out / "evaluation.json", json.dumps(_json_safe(report.to_json()), indent=1))
         mlflow.log_artifact(str(out / "evaluation.json"))
@@ -282,7 +282,7 @@ def _corner(data: Any, config: Any, test: np.ndarray, path: str, above: float) -
 
 
 def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,
-              tracking_uri: str | None, log: Callable[[str], None]) -> None:  # fmt: skip
+              log: Callable[[str], None]) -> None:  # fmt: skip
     """Log the pyfunc model, register it, and move the champion alias if it beats the champion."""
     import warnings
 
