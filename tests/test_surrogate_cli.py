@@ -112,13 +112,20 @@ def test_query_answers_in_the_design_json_format(trained, capsys):
     record = records[0]
     assert set(record["fmep_total"]) == {"mean", "std"}
     assert record["fmep_total"]["std"] > 0
-    # the champion is version 1 unless the second training beat it; either way it answers as its saved files do
-    local = Surrogate.load(trained["root"] / "train" / "surrogate").predict(np.array([list(design.values())]))
+    # the champion answers as the saved files of the training that holds the alias
     evaluation = json.loads((trained["root"] / "train" / "evaluation.json").read_text())
-    second = json.loads((trained["root"] / "train2" / "evaluation.json").read_text())
-    if not second["champion"]["promoted"]:
-        assert record["fmep_total"]["mean"] == pytest.approx(float(local.mean["fmep_total"][0]), rel=1e-12)
     assert evaluation["model_uri"] == "models:/tlocr-surrogate/1"
+    second = json.loads((trained["root"] / "train2" / "evaluation.json").read_text())
+    champion = "train2" if second["champion"]["promoted"] else "train"
+    values = np.array([list(design.values())])
+    local = Surrogate.load(trained["root"] / champion / "surrogate").predict(values)
+    assert record["fmep_total"]["mean"] == pytest.approx(float(local.mean["fmep_total"][0]), rel=1e-12)
+    # and a version named by --model answers as its own files
+    assert main(["query", *_items(design), "--json", "--model", "models:/tlocr-surrogate/1",
+                 "--tracking-uri", trained["uri"]]) == 0  # fmt: skip
+    first = Surrogate.load(trained["root"] / "train" / "surrogate").predict(values)
+    answer = json.loads(capsys.readouterr().out)[0]
+    assert answer["fmep_total"]["mean"] == pytest.approx(float(first.mean["fmep_total"][0]), rel=1e-12)
 
 
 def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
