@@ -13,18 +13,20 @@ get the same number of solver runs per budget, every run counted:
   failed solve is a FAIL trial (TPE ignores it) and still a run. One study of max(budgets) runs per
   seed; the best after b runs is read off its first b runs. With ``--workers`` w > 1 the trials are
   asked and solved w at a time (TPE's usual batched parallelism).
-- B, the surrogate method, one run per (seed, budget) so that its initial sample scales with the
-  budget: a Latin hypercube of n0 = max(20, round(0.4 budget)) ring-only designs
-  (dataset.runner.generate; 20 is the fewest usable rows the surrogate trains on), a surrogate
-  trained on them (pipelines.train.train, no HPO, no GP baseline), then pipelines.loop.optimize:
-  the default design solved as its reference (1 run), and rounds of search on the surrogate,
-  verify, retrain. With one objective the predicted front is a single design, so each round
-  verifies one candidate (K = 1) and the loop runs budget - n0 - 1 rounds. A candidate already in
-  the store costs no run (the runner skips stored designs), so B may finish under budget; it never
-  counts more than ``budget`` runs. Constraints hold on the predicted mean +- ``--k-sigma`` std (the
-  loop's default 1): with bounds equal to the default design's values, a surrogate of few designs
-  may predict no feasible design; the loop then raises NoFeasibleDesign and B ends with runs left
-  unused, listed under ``stopped_early`` (``--k-sigma 0`` constrains the predicted means only).
+- B, the surrogate method, one run of max(budgets) solver runs per seed, read like A's: a Latin
+  hypercube of n0 = 20 ring-only designs (dataset.runner.generate; the fewest usable rows the
+  surrogate trains on, so that the smallest budget keeps most of its runs for the loop), a
+  surrogate trained on them (pipelines.train.train, no HPO, no GP baseline), then
+  pipelines.loop.optimize: the default design solved as its reference (1 run), and rounds of
+  search on the surrogate, verify K = ``--verify`` candidates (for one objective the best
+  predicted designs at least pipelines.optimize.MIN_SEPARATION apart), retrain, until max(budgets)
+  runs. The best after b runs is read off its first b runs (initial designs, reference, then the
+  candidates in the order the loop verified them). A candidate already in the store costs no run
+  (the runner skips stored designs), so B may finish under budget; it never counts more than
+  ``budget`` runs. Constraints hold on the predicted mean +- ``--k-sigma`` std (the loop's default
+  1): with bounds equal to the default design's values, a surrogate of 20 designs may predict no
+  feasible design; the loop then raises NoFeasibleDesign and B ends with runs left unused, listed
+  under ``stopped_early`` (``--k-sigma 0`` constrains the predicted means only).
 
 The default design's run is counted by both methods (A's trial 0, B's reference); both solve it
 once per seed (B once per budget, the solver being deterministic: the script checks that both get
@@ -36,10 +38,10 @@ Printed: per method and budget the median, min and max over the seeds of that be
 ratios B/A of the medians, the runs B used, and wall times [s].
 
 Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 50 100 200] [--seeds 3]
-[--workers 2] [--simulate solver|synthetic]``. ``solver`` (default) is hifi_solver.simulate_cycle,
-about 6 s a run: the default settings make 3 x (200 + 50 + 100 + 200) = 1650 solver runs and
-about 200 retrainings per seed (40-65 s each on 2 shared cores with the default 1000 epochs at
-most), of the order of ten hours on 2 cores (progress on stderr). ``synthetic`` is
+[--workers 2] [--verify 10] [--simulate solver|synthetic]``. ``solver`` (default) is
+hifi_solver.simulate_cycle, about 3 s a run on an idle core: the default settings make 3 x (200 +
+200) = 1200 solver runs and 3 x 18 retrainings, of the order of an hour and a half on 2 cores
+(progress on stderr). ``synthetic`` is
 :func:`synthetic_solver` (surrogate.synthetic.synthetic_simulate, noise-free functions of the
 design, with curves): runs cost nothing, a round costs its retraining (tens of seconds; ``--trials``
 and ``--max-epochs`` shorten a smoke run); it exercises the script, its numbers say nothing about
@@ -59,10 +61,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-# The fewest usable rows pipelines.train trains on (surrogate.fitting.prepare_data refuses fewer).
-MIN_INITIAL_DESIGNS = 20
-# Share of B's budget spent on its initial Latin hypercube (the rest: reference and rounds).
-INITIAL_FRACTION = 0.4
+# B's initial Latin hypercube: the fewest usable rows pipelines.train trains on
+# (surrogate.fitting.prepare_data refuses fewer).
+INITIAL_DESIGNS = 20
 # Surrogate trials per round of B's search (LoopOptions' default, the `tlocr optimize` default).
 SEARCH_TRIALS = 2000
 # Outputs a run needs for the objective and the default constraints.
@@ -98,11 +99,6 @@ def synthetic_solver(case: Any) -> Any:
         "oil_left": s["oil_left_downstroke"] * (1.0 + 0.2 * np.sin(phase)),
     }
     return replace(result, curves=result.curves | shapes)
-
-
-def initial_designs(budget: int) -> int:
-    """B's Latin hypercube size n0 for a budget of solver runs."""
-    return max(MIN_INITIAL_DESIGNS, round(INITIAL_FRACTION * budget))
 
 
 def _ring_space() -> Any:
@@ -222,6 +218,7 @@ def run_surrogate_loop(
     seed: int,
     budget: int,
     *,
+    verify: int,
     workers: int,
     simulate: Callable | None,
     trials: int,
@@ -239,8 +236,8 @@ def run_surrogate_loop(
     from pipelines.optimize import NoFeasibleDesign, Objective
     from pipelines.train import TrainOptions, train
 
-    n0 = initial_designs(budget)
-    rounds = budget - n0 - 1
+    n0 = INITIAL_DESIGNS
+    rounds = math.ceil((budget - n0 - 1) / verify)
     if rounds < 1:
         raise ValueError(
             f"budget = {budget} is not allowed for the surrogate method: expected >= {n0 + 2} "
@@ -273,7 +270,7 @@ def run_surrogate_loop(
     )
     options = LoopOptions(
         trials=trials,
-        verify=1,
+        verify=verify,
         rounds=rounds,
         k_sigma=k_sigma,
         seed=seed,
@@ -354,6 +351,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200], help="solver runs per method")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. SEEDS-1")
     parser.add_argument("--workers", type=int, default=2, help="solver processes")
+    parser.add_argument("--verify", type=int, default=10, help="candidates B verifies per round")
     parser.add_argument("--simulate", choices=("solver", "synthetic"), default="solver")
     parser.add_argument("--trials", type=int, default=SEARCH_TRIALS, help="surrogate trials per round of B")
     parser.add_argument(
@@ -362,10 +360,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--max-epochs", type=int, default=1000, help="training epochs at most (B's surrogate)")
     args = parser.parse_args(argv)
     budgets = sorted(set(args.budgets))
-    least = MIN_INITIAL_DESIGNS + 2  # B's initial designs, the reference and one round
+    least = INITIAL_DESIGNS + 2  # B's initial designs, the reference and one round
     for name, value, low in (
         ("--seeds", args.seeds, 1),
         ("--workers", args.workers, 1),
+        ("--verify", args.verify, 1),
         ("--trials", args.trials, 1),
         ("--max-epochs", args.max_epochs, 1),
         ("--budgets", budgets[0], least),
@@ -393,32 +392,33 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         tpe = run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate)
         default_fmep = tpe["runs"][0]["fmep_total"]  # trial 0, the default design (the same every seed)
         seconds["tpe"] += tpe["seconds"]
+        with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
+            loop = run_surrogate_loop(
+                seed,
+                budgets[-1],
+                verify=args.verify,
+                workers=args.workers,
+                simulate=simulate,
+                trials=args.trials,
+                max_epochs=args.max_epochs,
+                k_sigma=args.k_sigma,
+                folder=Path(folder),
+            )
+        if loop["constraints"] != tpe["constraints"]:
+            raise RuntimeError(
+                f"seed {seed}: the methods' constraints differ: {loop['constraints']} (surrogate) "
+                f"against {tpe['constraints']} (TPE)"
+            )
+        seconds["surrogate"] += loop["seconds"]
+        if loop["stopped"]:
+            stopped.append(f"seed {seed} after {len(loop['runs'])} runs: {loop['stopped']}")
         for budget in budgets:
             best["tpe"][budget].append(best_within(tpe["runs"], budget))
-            with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
-                loop = run_surrogate_loop(
-                    seed,
-                    budget,
-                    workers=args.workers,
-                    simulate=simulate,
-                    trials=args.trials,
-                    max_epochs=args.max_epochs,
-                    k_sigma=args.k_sigma,
-                    folder=Path(folder),
-                )
-            if loop["constraints"] != tpe["constraints"]:
-                raise RuntimeError(
-                    f"seed {seed}: the methods' constraints differ: {loop['constraints']} (surrogate) "
-                    f"against {tpe['constraints']} (TPE)"
-                )
-            seconds["surrogate"] += loop["seconds"]
             best["surrogate"][budget].append(best_within(loop["runs"], budget))
-            used[budget].append(len(loop["runs"]))
-            if loop["stopped"]:
-                stopped.append(f"seed {seed} budget {budget} after {len(loop['runs'])} runs: {loop['stopped']}")
+            used[budget].append(min(len(loop["runs"]), budget))
             _log(
                 f"seed {seed} budget {budget}: best feasible fmep_total TPE {_fmep(best['tpe'][budget][-1])} Pa, "
-                f"surrogate {_fmep(best['surrogate'][budget][-1])} Pa ({len(loop['runs'])} runs)"
+                f"surrogate {_fmep(best['surrogate'][budget][-1])} Pa ({used[budget][-1]} runs)"
             )
 
     tpe_figures = {str(b): _spread(best["tpe"][b]) for b in budgets}
@@ -429,7 +429,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "seeds": args.seeds,
         "workers": args.workers,
         "budgets": budgets,
-        "initial_designs": {str(b): initial_designs(b) for b in budgets},
+        "initial_designs": INITIAL_DESIGNS,
+        "verified_per_round": args.verify,
         "search_trials_per_round": args.trials,
         "k_sigma": args.k_sigma,
         "constraints": [c.describe() for c in tpe["constraints"]],

@@ -226,7 +226,7 @@ def optimize(
             except NoFeasibleDesign:
                 mlflow.set_tag("outcome", "no feasible design")
                 raise
-            candidates = select_candidates(found.front, options.verify, options.objectives)
+            candidates = select_candidates(found.front, options.verify, options.objectives, variables=ring)
             ring_values = candidates[[v.path for v in ring]].to_numpy(dtype=float)
             log(f"round {round_number}: {found.n_feasible} of {found.n_trials} trials feasible, front of "
                 f"{len(found.front)}; verifying {len(candidates)} candidates")  # fmt: skip

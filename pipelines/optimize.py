@@ -72,6 +72,10 @@ OPERATING_PREFIXES = ("engine.", "oil.")
 
 # Issue 9: a design whose solve is predicted to fail more often than this is not a candidate.
 MAX_FAILURE_PROBABILITY = 0.1
+# Least distance between two single-objective candidates in the unit cube of the ring variables:
+# a tenth of a variable's range (log range for log-scaled ones), so that K candidates probe K
+# neighbourhoods of the predicted optimum instead of K copies of it.
+MIN_SEPARATION = 0.1
 
 # The default constraints of issue 9, each against the default design's value: the thinnest film
 # of each land no thinner, the peak asperity pressure and the oil left on the down-strokes no larger.
@@ -647,8 +651,8 @@ def _non_dominated(values: NDArray) -> NDArray:
 # -- candidates and quality -----------------------------------------------------------------------
 
 
-def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objective] = DEFAULT_OBJECTIVES
-                      ) -> pd.DataFrame:  # fmt: skip
+def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objective] = DEFAULT_OBJECTIVES, *,
+                      variables: Sequence[DesignVariable] = ()) -> pd.DataFrame:  # fmt: skip
     """K diverse rows of a predicted front (``<name>_mean`` columns per objective).
 
     Rows with equal objective values are reduced to the first (they add no diversity). The best
@@ -656,8 +660,14 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
     objective space normalised to [0, 1] per objective over the front: the row with the smallest
     crowding distance (NSGA-II's: per objective, the gap between its two neighbours, summed; the
     extremes infinite) is dropped and the distances recomputed until k rows remain. Ties drop the
-    later row. A front with k rows or fewer is returned whole. Sorted as the front. With one
-    objective (no trade-off to spread along) the k best rows.
+    later row. A front with k rows or fewer is returned whole. Sorted as the front.
+
+    With one objective there is no trade-off to spread along, and the best rows of a converged
+    search are near copies of one design; diversity is then sought in the design: best first,
+    a row is taken when it lies at least MIN_SEPARATION from every row taken, in ``variables``
+    (the front's columns of these design variables) scaled to [0, 1] by their bounds (log for
+    log-scaled ones); the best rows left fill up to k if too few are that far apart. Without
+    ``variables``, the k best rows.
     """
     if not (isinstance(k, int) and k >= len(objectives)):
         raise ValueError(
@@ -670,8 +680,8 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
     unique = front.drop_duplicates(subset=names).reset_index(drop=True)
     if len(unique) <= k:
         return unique
-    if len(objectives) == 1:  # no trade-off to spread along: the k best (the front is sorted best first)
-        return unique.iloc[:k].reset_index(drop=True)
+    if len(objectives) == 1:  # the front is sorted best first
+        return unique.iloc[_separated_best(unique, k, variables)].reset_index(drop=True)
     values = unique[names].to_numpy(dtype=float)
     span = values.max(axis=0) - values.min(axis=0)
     normalised = (values - values.min(axis=0)) / np.where(span > 0, span, 1.0)
@@ -687,6 +697,21 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
         drop = len(remaining) - 1 - int(np.argmin(distance[::-1]))
         del remaining[drop]
     return unique.iloc[remaining].reset_index(drop=True)
+
+
+def _separated_best(front: pd.DataFrame, k: int, variables: Sequence[DesignVariable]) -> list[int]:
+    """Positions of k rows of a front sorted best first (see select_candidates), in front order."""
+    if not variables:
+        return list(range(k))
+    unit = np.column_stack([v.to_unit(front[v.path].to_numpy(dtype=float)) for v in variables])
+    taken: list[int] = []
+    for row in range(len(front)):
+        if len(taken) == k:
+            break
+        if not taken or np.min(np.linalg.norm(unit[taken] - unit[row], axis=1)) >= MIN_SEPARATION:
+            taken.append(row)
+    taken += [row for row in range(len(front)) if row not in taken][: k - len(taken)]
+    return sorted(taken)
 
 
 def _crowding_distance(points: NDArray) -> NDArray:

@@ -19,7 +19,7 @@ from surrogate.core import CURVE_OUTPUTS, SCALAR_OUTPUTS
 from surrogate.synthetic import synthetic_simulate
 
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
-BUDGETS = (22, 23)  # the smallest the surrogate method takes: 20 initial designs, the reference, 1 and 2 rounds
+BUDGETS = (22, 23)  # the smallest the surrogate method takes: 20 initial designs, the reference, 1 and 2 rounds of one candidate
 
 
 @pytest.fixture
@@ -72,7 +72,7 @@ def test_tpe_arm_counts_the_default_design_and_judges_every_run(bench, report):
 @pytest.mark.slow
 def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report):
     figures = bench.main(["--simulate", "synthetic", "--budgets", *map(str, BUDGETS), "--seeds", "1",
-                          "--workers", "1", "--trials", "200", "--max-epochs", "100"])  # fmt: skip
+                          "--workers", "1", "--verify", "1", "--trials", "200", "--max-epochs", "100"])  # fmt: skip
     printed = json.loads(capsys.readouterr().out)  # stdout is the one JSON object and nothing else
     assert printed == json.loads(json.dumps(figures))
     assert printed["budgets"] == list(BUDGETS)
@@ -107,9 +107,10 @@ def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report):
         assert math.isclose(printed["ratio_surrogate_over_tpe"][budget], expected, rel_tol=0, abs_tol=0)
         report(f"synthetic efficiency: surrogate/TPE median ratio at {budget} runs",
                printed["ratio_surrogate_over_tpe"][budget])  # fmt: skip
-    # TPE's bests come from one study read at each budget, so more runs never make them worse.
-    tpe = [printed["tpe"][str(b)]["median"] for b in BUDGETS]
-    assert tpe == sorted(tpe, reverse=True)
+    # Each method's bests come from one run per seed read at each budget, so more runs never make them worse.
+    for method in ("tpe", "surrogate"):
+        bests = [printed[method][str(b)]["median"] for b in BUDGETS]
+        assert bests == sorted(bests, reverse=True), method
 
 
 def test_budget_too_small_for_the_surrogate_method_is_refused(bench):

@@ -443,6 +443,22 @@ def front_frame(first, second) -> pd.DataFrame:
     return pd.DataFrame({"trial": range(len(first)), "fmep_total_mean": first, "oil_left_downstroke_mean": second})
 
 
+def test_select_candidates_with_one_objective_spreads_over_the_design():
+    # Best first: rows 0-2 are near copies of one design (0.01 of the range apart), row 3 lies 0.2
+    # of the first variable's range away, row 4 again near row 0.
+    first = ring_variables(SPACE)[0]
+    span = first.high - first.low
+    offsets = np.array([0.0, 0.01, 0.02, 0.2, 0.03])
+    front = pd.DataFrame({"trial": range(5), "fmep_total_mean": np.arange(5) + 4e3,
+                          first.path: first.low + span * (0.3 + offsets)})  # fmt: skip
+    one = (Objective("fmep_total"),)
+    assert select_candidates(front, 2, one, variables=[first])["trial"].tolist() == [0, 3]
+    # Too few rows that far apart: the best of the rest fill up.
+    assert select_candidates(front, 3, one, variables=[first])["trial"].tolist() == [0, 1, 3]
+    # Without variables: the k best.
+    assert select_candidates(front, 2, one)["trial"].tolist() == [0, 1]
+
+
 def test_select_candidates_keeps_extremes_and_truncates_by_crowding():
     # Normalised, the interior points 0.1, 0.2, 0.5 have crowding distances 0.4, 0.8, 1.6: 0.1 goes
     # first; then 0.2 (1.0 against 1.6 for 0.5).
