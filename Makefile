@@ -40,7 +40,7 @@ robustness: install
 	$(BIN)/python benchmarks/bench_robustness.py --n 200 --workers 2
 
 efficiency: install
-	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 50 100 200 --seeds 3 --workers 2 --verify 10 --k-sigma 0
+	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 50 100 200 --seeds 3 --workers 2 --initial 40 --verify 10 --k-sigma 0 --cache results/efficiency
 
 # The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
 # default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20

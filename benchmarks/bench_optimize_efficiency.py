@@ -14,9 +14,10 @@ get the same number of solver runs per budget, every run counted:
   seed; the best after b runs is read off its first b runs. With ``--workers`` w > 1 the trials are
   asked and solved w at a time (TPE's usual batched parallelism).
 - B, the surrogate method, one run of max(budgets) solver runs per seed, read like A's: a Latin
-  hypercube of n0 = 20 ring-only designs (dataset.runner.generate; the fewest usable rows the
-  surrogate trains on, so that the smallest budget keeps most of its runs for the loop), a
-  surrogate trained on them (pipelines.train.train, no HPO, no GP baseline), then
+  hypercube of n0 = ``--initial`` ring-only designs (dataset.runner.generate; default 40: with the
+  fewest the surrogate trains on, 20, its train split holds about 12 designs of the 9-D space and
+  the first model is far off, measured: 9503 Pa predicted for the default design's 5699 Pa, so
+  that no design is predicted feasible), a surrogate trained on them (pipelines.train.train, no HPO, no GP baseline), then
   pipelines.loop.optimize: the default design solved as its reference (1 run), and rounds of
   search on the surrogate, verify K = ``--verify`` candidates (for one objective the best
   predicted designs at least pipelines.optimize.MIN_SEPARATION apart), retrain, until max(budgets)
@@ -24,9 +25,12 @@ get the same number of solver runs per budget, every run counted:
   candidates in the order the loop verified them). A candidate already in the store costs no run
   (the runner skips stored designs), so B may finish under budget; it never counts more than
   ``budget`` runs. Constraints hold on the predicted mean +- ``--k-sigma`` std (the loop's default
-  1): with bounds equal to the default design's values, a surrogate of 20 designs may predict no
+  1): with bounds equal to the default design's values, a surrogate of few designs may predict no
   feasible design; the loop then raises NoFeasibleDesign and B ends with runs left unused, listed
   under ``stopped_early`` (``--k-sigma 0`` constrains the predicted means only).
+
+With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
+read back by a rerun with the same settings, so a killed run loses at most the arm in progress.
 
 The default design's run is counted by both methods (A's trial 0, B's reference); both solve it
 once per seed (B once per budget, the solver being deterministic: the script checks that both get
@@ -38,7 +42,7 @@ Printed: per method and budget the median, min and max over the seeds of that be
 ratios B/A of the medians, the runs B used, and wall times [s].
 
 Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 50 100 200] [--seeds 3]
-[--workers 2] [--verify 10] [--simulate solver|synthetic]``. ``solver`` (default) is
+[--workers 2] [--initial 40] [--verify 10] [--cache DIR] [--simulate solver|synthetic]``. ``solver`` (default) is
 hifi_solver.simulate_cycle, about 3 s a run on an idle core: the default settings make 3 x (200 +
 200) = 1200 solver runs and 3 x 18 retrainings, of the order of an hour and a half on 2 cores
 (progress on stderr). ``synthetic`` is
@@ -51,6 +55,7 @@ the solver.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import statistics
@@ -61,9 +66,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-# B's initial Latin hypercube: the fewest usable rows pipelines.train trains on
-# (surrogate.fitting.prepare_data refuses fewer).
-INITIAL_DESIGNS = 20
+# The fewest usable rows pipelines.train trains on (surrogate.fitting.prepare_data refuses fewer).
+MIN_INITIAL_DESIGNS = 20
 # Surrogate trials per round of B's search (LoopOptions' default, the `tlocr optimize` default).
 SEARCH_TRIALS = 2000
 # Outputs a run needs for the objective and the default constraints.
@@ -218,6 +222,7 @@ def run_surrogate_loop(
     seed: int,
     budget: int,
     *,
+    initial: int,
     verify: int,
     workers: int,
     simulate: Callable | None,
@@ -236,7 +241,7 @@ def run_surrogate_loop(
     from pipelines.optimize import NoFeasibleDesign, Objective
     from pipelines.train import TrainOptions, train
 
-    n0 = INITIAL_DESIGNS
+    n0 = initial
     rounds = math.ceil((budget - n0 - 1) / verify)
     if rounds < 1:
         raise ValueError(
@@ -345,13 +350,37 @@ def _spread(bests: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
     return figures | {"per_seed": list(bests)}
 
 
+def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callable[[], dict[str, Any]]
+            ) -> dict[str, Any]:  # fmt: skip
+    """The result of ``run()`` for one arm and seed, kept in ``folder`` (None: not kept) as JSON;
+    read back instead of run when kept with equal ``settings``. Constraints come back as such."""
+    from hifi_solver._files import write_atomic
+    from pipelines.optimize import Constraint
+
+    if folder is None:
+        return run()
+    path = folder / f"{arm}-seed{settings['seed']}.json"
+    if path.exists():
+        kept = json.loads(path.read_text())
+        if kept["settings"] == settings:
+            _log(f"{arm} seed {settings['seed']}: read from {path}")
+            return kept["result"] | {"constraints": tuple(Constraint(**c) for c in kept["result"]["constraints"])}
+    result = run()
+    folder.mkdir(parents=True, exist_ok=True)
+    stored = result | {"constraints": [dataclasses.asdict(c) for c in result["constraints"]]}
+    write_atomic(path, json.dumps({"settings": settings, "result": stored}))
+    return result
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the comparison; prints the JSON object on stdout and returns it."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200], help="solver runs per method")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. SEEDS-1")
     parser.add_argument("--workers", type=int, default=2, help="solver processes")
+    parser.add_argument("--initial", type=int, default=40, help="B's initial Latin hypercube designs")
     parser.add_argument("--verify", type=int, default=10, help="candidates B verifies per round")
+    parser.add_argument("--cache", type=Path, help="folder keeping each finished arm of a seed")
     parser.add_argument("--simulate", choices=("solver", "synthetic"), default="solver")
     parser.add_argument("--trials", type=int, default=SEARCH_TRIALS, help="surrogate trials per round of B")
     parser.add_argument(
@@ -360,11 +389,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--max-epochs", type=int, default=1000, help="training epochs at most (B's surrogate)")
     args = parser.parse_args(argv)
     budgets = sorted(set(args.budgets))
-    least = INITIAL_DESIGNS + 2  # B's initial designs, the reference and one round
+    least = args.initial + 2  # B's initial designs, the reference and one round
     for name, value, low in (
         ("--seeds", args.seeds, 1),
         ("--workers", args.workers, 1),
         ("--verify", args.verify, 1),
+        ("--initial", args.initial, MIN_INITIAL_DESIGNS),
         ("--trials", args.trials, 1),
         ("--max-epochs", args.max_epochs, 1),
         ("--budgets", budgets[0], least),
@@ -389,21 +419,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     seconds = {"tpe": 0.0, "surrogate": 0.0}
     stopped, default_fmep = [], math.nan
     for seed in range(args.seeds):
-        tpe = run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate)
+        settings = {"simulate": args.simulate, "budget": budgets[-1], "seed": seed}
+        tpe = _cached(args.cache, "tpe", settings,
+                      lambda: run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate))  # fmt: skip
         default_fmep = tpe["runs"][0]["fmep_total"]  # trial 0, the default design (the same every seed)
         seconds["tpe"] += tpe["seconds"]
-        with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
-            loop = run_surrogate_loop(
-                seed,
-                budgets[-1],
-                verify=args.verify,
-                workers=args.workers,
-                simulate=simulate,
-                trials=args.trials,
-                max_epochs=args.max_epochs,
-                k_sigma=args.k_sigma,
-                folder=Path(folder),
-            )
+        loop_settings = settings | {"initial": args.initial, "verify": args.verify, "trials": args.trials,
+                                    "max_epochs": args.max_epochs, "k_sigma": args.k_sigma}  # fmt: skip
+
+        def surrogate_arm(seed: int = seed) -> dict[str, Any]:
+            with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
+                return run_surrogate_loop(seed, budgets[-1], initial=args.initial, verify=args.verify,
+                                          workers=args.workers, simulate=simulate, trials=args.trials,
+                                          max_epochs=args.max_epochs, k_sigma=args.k_sigma,
+                                          folder=Path(folder))  # fmt: skip
+
+        loop = _cached(args.cache, "surrogate", loop_settings, surrogate_arm)
         if loop["constraints"] != tpe["constraints"]:
             raise RuntimeError(
                 f"seed {seed}: the methods' constraints differ: {loop['constraints']} (surrogate) "
@@ -429,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "seeds": args.seeds,
         "workers": args.workers,
         "budgets": budgets,
-        "initial_designs": INITIAL_DESIGNS,
+        "initial_designs": args.initial,
         "verified_per_round": args.verify,
         "search_trials_per_round": args.trials,
         "k_sigma": args.k_sigma,

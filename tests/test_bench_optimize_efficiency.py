@@ -70,11 +70,21 @@ def test_tpe_arm_counts_the_default_design_and_judges_every_run(bench, report):
 
 
 @pytest.mark.slow
-def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report):
-    figures = bench.main(["--simulate", "synthetic", "--budgets", *map(str, BUDGETS), "--seeds", "1",
-                          "--workers", "1", "--verify", "1", "--trials", "200", "--max-epochs", "100"])  # fmt: skip
+def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report, tmp_path):
+    arguments = ["--simulate", "synthetic", "--budgets", *map(str, BUDGETS), "--seeds", "1", "--workers", "1",
+                 "--initial", "20", "--verify", "1", "--trials", "200", "--max-epochs", "100",
+                 "--cache", str(tmp_path / "cache")]  # fmt: skip
+    figures = bench.main(arguments)
     printed = json.loads(capsys.readouterr().out)  # stdout is the one JSON object and nothing else
     assert printed == json.loads(json.dumps(figures))
+    # A rerun reads both arms back from the cache (nothing solved or trained again) and reports the same.
+    kept = {path.name: path.stat().st_mtime_ns for path in (tmp_path / "cache").iterdir()}
+    assert set(kept) == {"tpe-seed0.json", "surrogate-seed0.json"}
+    again = bench.main(arguments)
+    capsys.readouterr()
+    assert {path.name: path.stat().st_mtime_ns for path in (tmp_path / "cache").iterdir()} == kept
+    for key in ("tpe", "surrogate", "ratio_surrogate_over_tpe", "constraints"):
+        assert again[key] == figures[key], key
     assert printed["budgets"] == list(BUDGETS)
     assert set(printed["ratio_surrogate_over_tpe"]) == {str(b) for b in BUDGETS}
 
@@ -115,4 +125,6 @@ def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report):
 
 def test_budget_too_small_for_the_surrogate_method_is_refused(bench):
     with pytest.raises(ValueError, match="--budgets 21 is not allowed: expected >= 22"):
-        bench.main(["--simulate", "synthetic", "--budgets", "21", "--seeds", "1"])
+        bench.main(["--simulate", "synthetic", "--budgets", "21", "--seeds", "1", "--initial", "20"])
+    with pytest.raises(ValueError, match="--initial 19 is not allowed: expected >= 20"):
+        bench.main(["--simulate", "synthetic", "--budgets", "50", "--seeds", "1", "--initial", "19"])
