@@ -28,9 +28,7 @@ class TrainConfig:
     """Optimiser settings: Adam with ``learning_rate`` and ``weight_decay``, minibatches of
     ``batch_size`` rows (each member draws its own), at most ``max_epochs``, stopped when the
     validation RMSE has not improved for ``patience`` epochs; the learning rate halves after
-    ``patience // 4`` epochs without improvement; ``device`` "auto", "cpu" or "cuda". With
-    ``bootstrap`` each member trains on its own bootstrap resample of the rows (drawn once, with
-    replacement), so that members disagree more where the data are thin."""
+    ``patience // 4`` epochs without improvement; ``device`` "auto", "cpu" or "cuda"."""
 
     members: int = 5
     width: int = 64
@@ -42,7 +40,6 @@ class TrainConfig:
     patience: int = 50
     seed: int = 0
     device: str = "auto"
-    bootstrap: bool = False
 
     def __post_init__(self) -> None:
         for name in ("learning_rate", "batch_size", "max_epochs", "patience"):
@@ -93,16 +90,11 @@ def fit_ensemble(
     generator = torch.Generator().manual_seed(config.seed + 1)
     rows = len(xt)
     batch = min(config.batch_size, rows)
-    resample = torch.stack([
-        torch.randint(rows, (rows,), generator=generator) if config.bootstrap else torch.arange(rows)
-        for _ in range(config.members)
-    ]).to(device)  # fmt: skip
     history = TrainHistory()
     best_loss, best_state, stale = float("inf"), copy.deepcopy(model.state_dict()), 0
     for epoch in range(config.max_epochs):
         model.train()
         order = torch.stack([torch.randperm(rows, generator=generator) for _ in range(config.members)]).to(device)
-        order = torch.gather(resample, 1, order)
         total = 0.0
         for start in range(0, rows - batch + 1, batch):
             index = order[:, start : start + batch]
