@@ -30,7 +30,10 @@ class TrainConfig:
     validation RMSE has not improved for ``patience`` epochs; the learning rate halves after
     ``patience // 4`` epochs without improvement; ``device`` "auto", "cpu" or "cuda"."""
 
-    members: int = 5
+    # Ten members, not the fewest allowed (five): a variance of five member means has four degrees
+    # of freedom, so sigma ranks the errors poorly (measured on data/default-1000, seeds 0-2 against
+    # 0-3: Spearman(sigma, |error|) of moft_min_lower 0.28-0.41 against 0.23-0.33).
+    members: int = 10
     width: int = 64
     depth: int = 2
     learning_rate: float = 3e-3

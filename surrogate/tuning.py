@@ -21,10 +21,12 @@ from surrogate.train import TrainConfig, fit_ensemble
 
 __all__ = ["SEARCH_SPACE", "best_config", "tune_hyperparameters"]
 
-# name -> (suggest method, arguments). Widths stop at 128 and depths at 3, so that the largest
-# ensemble still answers 1e5 designs per second on one core (benchmarks/bench_surrogate.py).
+# name -> (suggest method, arguments). Widths stop at 64 and depths at 3, so that the largest
+# ensemble of the default ten members still answers 1e5 designs per second on one core
+# (benchmarks/bench_surrogate.py; the cost grows with members x width^2: ten of width 128 would
+# answer about half as many as the five of width 128 measured at 1.1e5 per second).
 SEARCH_SPACE: dict[str, tuple[str, dict[str, Any]]] = {
-    "width": ("suggest_categorical", {"choices": [32, 64, 128]}),
+    "width": ("suggest_categorical", {"choices": [32, 64]}),
     "depth": ("suggest_int", {"low": 2, "high": 3}),
     "learning_rate": ("suggest_float", {"low": 5e-4, "high": 1e-2, "log": True}),
     "weight_decay": ("suggest_float", {"low": 1e-7, "high": 1e-3, "log": True}),
