@@ -55,6 +55,9 @@ validate-surrogate: install
 	$(BIN)/tlocr generate --n 20 --seed 2 --out $(VALIDATION_DATA)/noise-20
 	$(BIN)/tlocr generate --n 20 --seed 2 --out $(VALIDATION_DATA)/noise-20-tight $(TIGHT)
 	$(BIN)/tlocr train --data $(VALIDATION_DATA)/default-1000 --full-evaluation --out $(VALIDATION_OUT)
+# The seed spread first: the table's verdict (exit 1 on a missed target) comes last.
+	$(BIN)/python validation/calibration_seeds.py --data $(VALIDATION_DATA)/default-1000 --train $(VALIDATION_OUT) \
+		--json $(VALIDATION_OUT)/calibration_seeds.json
 	$(BIN)/python validation/validate_surrogate.py --train $(VALIDATION_OUT) --ranking $(VALIDATION_DATA)/ring-only-50 \
 		--noise $(VALIDATION_DATA)/noise-20 $(VALIDATION_DATA)/noise-20-tight
 

@@ -95,11 +95,13 @@ def evaluation_table(report: object) -> str:
     if report.corner:
         c = report.corner
         lines.append(f"held-out corner {c['path']} > {c['above']:g} ({c['rows_corner']} test designs, "
-                     f"{c['rows_inside']} inside): median sigma (standardised) corner / inside")  # fmt: skip
+                     f"{c['rows_inside']} inside), standardised units: median sigma corner / inside, "
+                     "median error corner / inside")  # fmt: skip
         for name in report.ensemble:
             if name in c:
-                corner, inside = c[name]["median_sigma_corner"], c[name]["median_sigma_inside"]
-                lines.append(f"  {name:24s} {corner:.4f} / {inside:.4f}")
+                f = c[name]
+                lines.append(f"  {name:24s} {f['median_sigma_corner']:.4f} / {f['median_sigma_inside']:.4f}, "
+                             f"{f['median_error_corner']:.4f} / {f['median_error_inside']:.4f}")  # fmt: skip
     lines.append("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in report.timings.items()))
     return "\n".join(lines)
 

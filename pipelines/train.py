@@ -129,7 +129,8 @@ def train(
     from dataset.store import load_dataset
     from hifi_solver._files import write_atomic
     from pipelines.tracking import start_run
-    from surrogate.fitting import SurrogateConfig, evaluate_surrogate, fit_surrogate, headline_nrmse, prepare_data
+    from surrogate.fitting import (SurrogateConfig, evaluate_surrogate, fit_surrogate, headline_nrmse, held_out_corner,
+                                   prepare_data)
     from surrogate.train import TrainConfig
 
     data_dir, out = Path(data_dir), Path(out)
@@ -218,7 +219,7 @@ def train(
             timings["learning_curve"] = time.perf_counter() - started
         if options.corner:
             started = time.perf_counter()
-            report.corner = _corner(data, config, test, options.corner_path, options.corner_above)
+            report.corner = held_out_corner(data, config, test, options.corner_path, options.corner_above)
             timings["corner"] = time.perf_counter() - started
         report.timings = timings
 
@@ -260,25 +261,6 @@ def _gp_baseline(data: Any, test: np.ndarray, seed: int) -> dict[str, dict[str, 
     mean, std = transform.inverse(z_mean), transform.inverse_std(z_mean, z_std)
     truth = data.scalars[test][:, columns]
     return {name: scalar_figures(truth[:, k], mean[:, k], std[:, k]) for k, name in enumerate(HEADLINE_OUTPUTS)}
-
-
-def _corner(data: Any, config: Any, test: np.ndarray, path: str, above: float) -> dict[str, Any]:
-    """Median calibrated sigma (standardised units) of a model trained without the corner
-    ``path`` > ``above``, on the test rows inside and outside the corner."""
-    from surrogate.fitting import fit_surrogate, standardised_std
-
-    corner = data.column(path) > above
-    if not (test & corner).any() or not (test & ~corner).any():
-        raise ValueError(f"the test split needs rows on both sides of {path} = {above:g}")
-    model = fit_surrogate(data, config, exclude=corner, curves=False).surrogate
-    inside = standardised_std(model, data.values[test & ~corner])
-    outside = standardised_std(model, data.values[test & corner])
-    result: dict[str, Any] = {"path": path, "above": above, "rows_inside": int((test & ~corner).sum()),
-                              "rows_corner": int((test & corner).sum())}  # fmt: skip
-    for k, name in enumerate(model.scalar_names):
-        result[name] = {"median_sigma_inside": float(np.median(inside[:, k])),
-                        "median_sigma_corner": float(np.median(outside[:, k]))}  # fmt: skip
-    return result
 
 
 def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,

@@ -49,6 +49,7 @@ __all__ = [
     "SurrogateEvaluation",
     "evaluate_surrogate",
     "fit_surrogate",
+    "held_out_corner",
     "prepare_data",
 ]
 
@@ -350,6 +351,34 @@ def standardised_std(surrogate: Surrogate, values: NDArray) -> NDArray:
     """Calibrated sigma (n, k) of the scalars in standardised units (scale-free across designs)."""
     _, std = surrogate.scalar_ensemble.predict(InputScaler(surrogate.space).transform(values))
     return std * surrogate.scalar_sigma_scale
+
+
+def held_out_corner(
+    data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float
+) -> dict[str, Any]:
+    """A model trained without the corner ``path`` > ``above``, measured on ``rows`` (n,) bool on
+    both sides of it: per scalar the median calibrated sigma and the median absolute error, both
+    in standardised units (scale-free across designs), inside and in the corner. The errors say
+    whether sigma should grow there: the corner is where the model extrapolates, not necessarily
+    where it errs more."""
+    corner = data.column(path) > above
+    inside, outside = rows & ~corner, rows & corner
+    if not inside.any() or not outside.any():
+        raise ValueError(f"the rows need designs on both sides of {path} = {above:g}")
+    model = fit_surrogate(data, config, exclude=corner, curves=False).surrogate
+    result: dict[str, Any] = {"path": path, "above": above, "rows_inside": int(inside.sum()),
+                              "rows_corner": int(outside.sum())}  # fmt: skip
+    figures = {}
+    for side, mask in (("inside", inside), ("corner", outside)):
+        prediction = model.predict(data.values[mask])
+        mean = np.column_stack([prediction.mean[name] for name in model.scalar_names])
+        truth = data.scalars[mask][:, [data.scalar_names.index(name) for name in model.scalar_names]]
+        error = np.abs(model.scalar_transform.transform(mean) - model.scalar_transform.transform(truth))
+        figures[side] = (standardised_std(model, data.values[mask]), error)
+    for k, name in enumerate(model.scalar_names):
+        result[name] = {f"median_{figure}_{side}": float(np.median(figures[side][j][:, k]))
+                        for side in ("inside", "corner") for j, figure in enumerate(("sigma", "error"))}  # fmt: skip
+    return result
 
 
 def headline_nrmse(evaluation: SurrogateEvaluation) -> dict[str, float]:

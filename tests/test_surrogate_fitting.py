@@ -8,7 +8,8 @@ import torch
 
 from surrogate.core import DirectCurves, Surrogate
 from surrogate.features import CurveCompression
-from surrogate.fitting import SurrogateConfig, evaluate_surrogate, fit_surrogate, fmep_from_friction, prepare_data
+from surrogate.fitting import (SurrogateConfig, evaluate_surrogate, fit_surrogate, fmep_from_friction, held_out_corner,
+                               prepare_data, standardised_std)
 from surrogate.synthetic import write_synthetic_store
 from surrogate.train import TrainConfig
 
@@ -139,6 +140,28 @@ def test_exclusion_and_train_fraction_shrink_the_training_rows(data):
     assert np.all(half.train[quarter.train])  # nested subsets: a learning curve adds rows, never swaps them
     with pytest.raises(ValueError, match="train_fraction"):
         fit_surrogate(data, config, train_fraction=0.0)
+
+
+def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(data):
+    config = SurrogateConfig(scalar=TrainConfig(max_epochs=3, device="cpu"), curve=TrainConfig(max_epochs=1))
+    test = data.splits["test"]
+    corner = data.column("ring.expander_load") > 1300.0
+    result = held_out_corner(data, config, test, "ring.expander_load", 1300.0)
+    assert (result["rows_corner"], result["rows_inside"]) == ((test & corner).sum(), (test & ~corner).sum())
+    # Training is deterministic: the same model again, and its figures recomputed here.
+    model = fit_surrogate(data, config, exclude=corner, curves=False).surrogate
+    rows = test & corner
+    prediction = model.predict(data.values[rows])
+    transform = model.scalar_transform
+    for k, name in enumerate(model.scalar_names):
+        # |z - z_predicted| with z = (g(y) - mean) / std: the mean cancels.
+        g = np.log if transform.log[k] else np.asarray
+        error = np.abs(g(data.scalars[rows, k]) - g(prediction.mean[name])) / transform.std[k]
+        np.testing.assert_allclose(result[name]["median_error_corner"], np.median(error), rtol=1e-9)
+        sigma = standardised_std(model, data.values[rows])[:, k]
+        assert result[name]["median_sigma_corner"] == np.median(sigma)
+    with pytest.raises(ValueError, match="both sides of ring.expander_load = 5000"):
+        held_out_corner(data, config, test, "ring.expander_load", 5000.0)
 
 
 def test_numpy_inference_is_the_torch_forward_pass():

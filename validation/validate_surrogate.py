@@ -108,6 +108,9 @@ def main() -> int:
         c = corner[name]
         ratio = c["median_sigma_corner"] / c["median_sigma_inside"]
         check(f"{name} median sigma corner / inside", ratio, "> 1", ratio > 1)
+        if "median_error_corner" in c:  # evaluations before the corner errors were recorded lack them
+            errors = c["median_error_corner"] / c["median_error_inside"]
+            print(f"{name}: median error of the corner model corner / inside {errors:.3g} (sigma {ratio:.3g})")
 
     dataset = evaluation["dataset"]
     print(f"dataset {dataset['path']}: digest {dataset['digest']}, solver {dataset['solver_version']}")

@@ -1,0 +1,100 @@
+"""How much the calibration figures of issue 8 move with the training seed and the ensemble size.
+
+The calibration targets are judged on one trained model: coverage, miscalibration area and
+Spearman(sigma, |error|) on the test split (190 designs of data/default-1000), the sigma ratio on
+the 19 of them in the held-out corner. Their sampling noise is of the order of the targets'
+margins, so one model's pass or miss says little by itself. This retrains the scalar ensemble
+(the curves play no part in these figures) with the hyperparameters of a `tlocr train
+--full-evaluation` run for seeds 0 .. S-1 and each member count, and prints per output and
+figure the value of every seed, with the corner model's error ratio beside its sigma ratio:
+sigma should grow in the corner where the error does.
+
+Usage: ``python validation/calibration_seeds.py --data data/default-1000 --train
+results/validate-surrogate [--seeds 3] [--members 5 10] [--json FILE]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+TARGETS = {  # figure -> (label, test)
+    "coverage_1": ("1-sigma coverage 0.60-0.76", lambda v: 0.60 <= v <= 0.76),
+    "coverage_2": ("2-sigma coverage 0.90-0.98", lambda v: 0.90 <= v <= 0.98),
+    "miscalibration_area": ("miscalibration area <= 0.05", lambda v: v <= 0.05),
+    "spearman": ("Spearman(sigma, |error|) >= 0.3", lambda v: v >= 0.3),
+    "sigma_ratio": ("corner / inside median sigma > 1", lambda v: v > 1),
+    "error_ratio": ("corner / inside median error (no target)", None),
+}
+
+
+def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_above: float) -> dict[str, dict]:
+    """Calibration figures (physical units, as `tlocr train` reports them) per headline output of
+    one trained model, and the sigma and error ratios of its held-out-corner model."""
+    from surrogate.fitting import HEADLINE_OUTPUTS, evaluate_surrogate, fit_surrogate, held_out_corner
+
+    model = fit_surrogate(data, config, curves=False).surrogate
+    evaluation = evaluate_surrogate(model, data, test)
+    corner = held_out_corner(data, config, test, corner_path, corner_above)
+    figures = {}
+    for name in HEADLINE_OUTPUTS:
+        scalar, c = evaluation.scalars[name], corner[name]
+        figures[name] = {key: scalar[key] for key in ("coverage_1", "coverage_2", "miscalibration_area", "spearman")}
+        figures[name]["sigma_ratio"] = c["median_sigma_corner"] / c["median_sigma_inside"]
+        figures[name]["error_ratio"] = c["median_error_corner"] / c["median_error_inside"]
+    return figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="the dataset the training run used")
+    parser.add_argument("--train", type=Path, required=True, help="a `tlocr train --full-evaluation` --out folder")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--members", type=int, nargs="+", default=[5, 10])
+    parser.add_argument("--json", type=Path, help="also write the figures here")
+    args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds {args.seeds} is not allowed: expected >= 1")
+
+    import torch
+
+    from dataset.store import load_dataset
+    from hifi_solver._files import write_atomic
+    from pipelines.train import TrainOptions
+    from surrogate.fitting import HEADLINE_OUTPUTS, SurrogateConfig, prepare_data
+    from surrogate.train import TrainConfig
+
+    torch.set_num_threads(1)  # deterministic and comparable timings across seeds
+    evaluation = json.loads((args.train / "evaluation.json").read_text())
+    hyperparameters = {k: v for k, v in evaluation["hyperparameters"].items() if k != "best_validation_rmse"}
+    defaults = TrainOptions()
+    data = prepare_data(load_dataset(args.data))
+    test = data.splits["test"] & data.lhs
+    results: dict[str, dict[str, dict]] = {}
+    for members in args.members:
+        for seed in range(args.seeds):
+            config = SurrogateConfig(scalar=replace(TrainConfig(device="cpu"), **hyperparameters, members=members,
+                                                    seed=seed))  # fmt: skip
+            print(f"[calibration_seeds] {members} members, seed {seed}", file=sys.stderr, flush=True)
+            figures = seed_figures(data, config, test, defaults.corner_path, defaults.corner_above)
+            results[f"members {members} seed {seed}"] = figures
+
+    print(f"{data.info['dataset_digest']}: {int(test.sum())} test designs, hyperparameters {hyperparameters}")
+    for name in HEADLINE_OUTPUTS:
+        print(name)
+        for figure, (label, target) in TARGETS.items():
+            for members in args.members:
+                values = [results[f"members {members} seed {s}"][name][figure] for s in range(args.seeds)]
+                met = "" if target is None else f"  met by {sum(map(target, values))} of {len(values)}"
+                print(f"  {label:42s} {members:2d} members: " + " ".join(f"{v:6.3f}" for v in values) + met)
+    if args.json:
+        write_atomic(args.json, json.dumps({"hyperparameters": hyperparameters, "figures": results}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
