@@ -89,11 +89,18 @@ def test_champion_rule():
 
 def test_a_second_training_follows_the_champion_rule(trained, capsys):
     capsys.readouterr()
+    # With the full evaluation but the GP: the learning curve and the held-out corner run too.
     argv = ["train", "--data", str(trained["store"]), "--hpo-trials", "0", "--no-baseline", "--device", "cpu",
             "--max-epochs", "120", "--out", str(trained["root"] / "train2"), "--tracking-uri", trained["uri"],
-            "--json"]  # fmt: skip
+            "--full-evaluation", "--json"]  # fmt: skip
     assert main(argv) == 0
-    second = json.loads(capsys.readouterr().out)["champion"]
+    printed = json.loads(capsys.readouterr().out)
+    corner = printed["corner"]
+    assert corner["path"] == "ring.expander_load" and corner["rows_corner"] > 0
+    for name in ("fmep_total", "oil_left_downstroke"):
+        assert set(corner[name]) == {f"median_{f}_{side}" for f in ("sigma", "error") for side in ("inside", "corner")}
+    assert set(printed["learning_curve"]) == {"0.25", "0.5", "1"}
+    second = printed["champion"]
     assert second["champion_version"] == "1"
     assert (second["promoted"], second["reason"]) == champion_decision(
         second["challenger_nrmse"], second["champion_nrmse"]

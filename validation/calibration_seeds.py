@@ -9,8 +9,9 @@ margins, so one model's pass or miss says little by itself. This retrains the sc
 figure the value of every seed, with the corner model's error ratio beside its sigma ratio:
 sigma should grow in the corner where the error does.
 
-Usage: ``python validation/calibration_seeds.py --data data/default-1000 --train
-results/validate-surrogate [--seeds 3] [--members 5 10] [--json FILE]``.
+Usage: ``python validation/calibration_seeds.py --data data/default-1000 (--train
+results/validate-surrogate | --hyperparameters JSON) [--seeds 3] [--members 5 10] [--json FILE]``
+(``--hyperparameters '{"width": 64, ...}'``: those a training run printed).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from pathlib import Path
 from typing import Any
 
 TARGETS = {  # figure -> (label, test)
+    "r2": ("R2 (>= 0.99 fmep_total, >= 0.98 the others)", None),
+    "median_relative_error": ("median relative error (<= 0.01 fmep_total)", None),
     "coverage_1": ("1-sigma coverage 0.60-0.76", lambda v: 0.60 <= v <= 0.76),
     "coverage_2": ("2-sigma coverage 0.90-0.98", lambda v: 0.90 <= v <= 0.98),
     "miscalibration_area": ("miscalibration area <= 0.05", lambda v: v <= 0.05),
@@ -43,7 +46,8 @@ def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_abo
     figures = {}
     for name in HEADLINE_OUTPUTS:
         scalar, c = evaluation.scalars[name], corner[name]
-        figures[name] = {key: scalar[key] for key in ("coverage_1", "coverage_2", "miscalibration_area", "spearman")}
+        figures[name] = {key: scalar[key] for key in ("r2", "median_relative_error", "coverage_1", "coverage_2",
+                                                      "miscalibration_area", "spearman")}  # fmt: skip
         figures[name]["sigma_ratio"] = c["median_sigma_corner"] / c["median_sigma_inside"]
         figures[name]["error_ratio"] = c["median_error_corner"] / c["median_error_inside"]
     return figures
@@ -52,7 +56,9 @@ def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_abo
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True, help="the dataset the training run used")
-    parser.add_argument("--train", type=Path, required=True, help="a `tlocr train --full-evaluation` --out folder")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--train", type=Path, help="a `tlocr train --full-evaluation` --out folder")
+    source.add_argument("--hyperparameters", type=json.loads, help="the scalar TrainConfig fields, as JSON")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--members", type=int, nargs="+", default=[5, 10])
     parser.add_argument("--json", type=Path, help="also write the figures here")
@@ -69,8 +75,9 @@ def main(argv: list[str] | None = None) -> int:
     from surrogate.train import TrainConfig
 
     torch.set_num_threads(1)  # deterministic and comparable timings across seeds
-    evaluation = json.loads((args.train / "evaluation.json").read_text())
-    hyperparameters = {k: v for k, v in evaluation["hyperparameters"].items() if k != "best_validation_rmse"}
+    if args.train is not None:
+        args.hyperparameters = json.loads((args.train / "evaluation.json").read_text())["hyperparameters"]
+    hyperparameters = {k: v for k, v in args.hyperparameters.items() if k != "best_validation_rmse"}
     defaults = TrainOptions()
     data = prepare_data(load_dataset(args.data))
     test = data.splits["test"] & data.lhs
