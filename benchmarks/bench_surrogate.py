@@ -4,7 +4,8 @@ Targets (issue 8): one design under 5 ms in process, at least 1e5 designs per se
 batches, `tlocr query` under 5 s from the shell. The model is `--model DIR` (a saved surrogate,
 e.g. results/train/surrogate from `tlocr train`), else one trained here on a synthetic store of
 the default space with the default hyperparameters (the query cost depends on the ensemble's
-shape, not on what it learned). Prints one JSON object.
+shape, not on what it learned). ``--shape MEMBERS WIDTH DEPTH`` gives the scalar ensemble that
+shape (untrained weights) to time the largest one the HPO space allows. Prints one JSON object.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", help="a saved surrogate directory (default: train one on synthetic data)")
     parser.add_argument("--batch", type=int, default=100_000, help="designs per batched call")
+    parser.add_argument("--shape", type=int, nargs=3, metavar=("MEMBERS", "WIDTH", "DEPTH"),
+                        help="time a scalar ensemble of this shape (untrained weights) instead")  # fmt: skip
     args = parser.parse_args()
     # the per-core figure (a query server runs one model per core): numpy's BLAS on one thread
     from threadpoolctl import threadpool_limits
@@ -60,6 +63,15 @@ def main() -> None:
                 raise SystemExit(f"training the benchmark model failed with exit {code}")
             model_dir = scratch / "train" / "surrogate"
         surrogate = Surrogate.load(model_dir)
+        if args.shape:
+            from dataclasses import replace
+
+            from surrogate.core import EnsembleWeights
+            from surrogate.model import EnsembleConfig, MLPEnsemble
+
+            members, width, depth = args.shape
+            shape = EnsembleConfig(surrogate.space.dimension, len(surrogate.scalar_names), members, width, depth)
+            surrogate = replace(surrogate, scalar_ensemble=EnsembleWeights.from_module(MLPEnsemble(shape)))
         space = default_design_space()
         rng = np.random.default_rng(0)
         one = space.values(rng.uniform(size=(1, space.dimension)))

@@ -30,9 +30,10 @@ class TrainConfig:
     validation RMSE has not improved for ``patience`` epochs; the learning rate halves after
     ``patience // 4`` epochs without improvement; ``device`` "auto", "cpu" or "cuda"."""
 
-    # Ten members, not the fewest allowed (five): a variance of five member means has four degrees
-    # of freedom, so sigma ranks the errors poorly (measured on data/default-1000, seeds 0-2 against
-    # 0-3: Spearman(sigma, |error|) of moft_min_lower 0.28-0.41 against 0.23-0.33).
+    # Ten members, not the fewest allowed (five): the spread of five member means has four degrees
+    # of freedom. Measured by validation/calibration_seeds.py on data/default-1000 (HPO
+    # hyperparameters, seeds 0-2): fmep_total 1-sigma coverage 0.668-0.695 and miscalibration area
+    # 0.009-0.020 with ten, 0.700-0.774 and 0.022-0.063 with five.
     members: int = 10
     width: int = 64
     depth: int = 2
