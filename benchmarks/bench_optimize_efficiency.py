@@ -30,7 +30,9 @@ get the same number of solver runs per budget, every run counted:
   under ``stopped_early`` (``--k-sigma 0`` constrains the predicted means only).
 
 With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
-read back by a rerun with the same settings, so a killed run loses at most the arm in progress.
+read back by a rerun with the same settings, so a killed run loses at most the arm in progress;
+``--only-seed S`` runs one seed into the cache, so that seeds can run side by side and a final
+run of all the seeds reads them back.
 
 The default design's run is counted by both methods (A's trial 0, B's reference); both solve it
 once per seed (B once per budget, the solver being deterministic: the script checks that both get
@@ -377,6 +379,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200], help="solver runs per method")
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. SEEDS-1")
+    parser.add_argument("--only-seed", type=int, help="run this one seed into --cache (for runs side by side)")
     parser.add_argument("--workers", type=int, default=2, help="solver processes")
     parser.add_argument("--initial", type=int, default=40, help="B's initial Latin hypercube designs")
     parser.add_argument("--verify", type=int, default=10, help="candidates B verifies per round")
@@ -418,7 +421,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     used: dict[int, list[int]] = {b: [] for b in budgets}
     seconds = {"tpe": 0.0, "surrogate": 0.0}
     stopped, default_fmep = [], math.nan
-    for seed in range(args.seeds):
+    if args.only_seed is not None and args.cache is None:
+        raise ValueError("--only-seed needs --cache: its arms are kept there for a run of all the seeds")
+    for seed in range(args.seeds) if args.only_seed is None else [args.only_seed]:
         settings = {"simulate": args.simulate, "budget": budgets[-1], "seed": seed}
         tpe = _cached(args.cache, "tpe", settings,
                       lambda: run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate))  # fmt: skip

@@ -126,5 +126,7 @@ def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report, tm
 def test_budget_too_small_for_the_surrogate_method_is_refused(bench):
     with pytest.raises(ValueError, match="--budgets 21 is not allowed: expected >= 22"):
         bench.main(["--simulate", "synthetic", "--budgets", "21", "--seeds", "1", "--initial", "20"])
+    with pytest.raises(ValueError, match="--only-seed needs --cache"):
+        bench.main(["--simulate", "synthetic", "--budgets", "50", "--only-seed", "1"])
     with pytest.raises(ValueError, match="--initial 19 is not allowed: expected >= 20"):
         bench.main(["--simulate", "synthetic", "--budgets", "50", "--seeds", "1", "--initial", "19"])
