@@ -17,9 +17,9 @@ get the same number of solver runs per budget, every run counted:
   hypercube of n0 = ``--initial`` ring-only designs (dataset.runner.generate; default 40: with the
   fewest the surrogate trains on, 20, its train split holds about 12 designs of the 9-D space and
   the first model is far off, measured: 9503 Pa predicted for the default design's 5699 Pa, so
-  that no design is predicted feasible), a surrogate trained on them (pipelines.train.train, no HPO, no GP baseline), then
-  pipelines.loop.optimize: the default design solved as its reference (1 run), and rounds of
-  search on the surrogate, verify K = ``--verify`` candidates (for one objective the best
+  that no design is predicted feasible), a surrogate trained on them (pipelines.train.train, no
+  HPO, no GP baseline), then pipelines.loop.optimize: the default design solved as its reference
+  (1 run), and rounds of search on the surrogate, verify K = ``--verify`` candidates (for one objective the best
   predicted designs at least pipelines.optimize.MIN_SEPARATION apart), retrain, until max(budgets)
   runs. The best after b runs is read off its first b runs (initial designs, reference, then the
   candidates in the order the loop verified them). A candidate already in the store costs no run
@@ -425,8 +425,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         raise ValueError("--only-seed needs --cache: its arms are kept there for a run of all the seeds")
     for seed in range(args.seeds) if args.only_seed is None else [args.only_seed]:
         settings = {"simulate": args.simulate, "budget": budgets[-1], "seed": seed}
-        tpe = _cached(args.cache, "tpe", settings,
-                      lambda: run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate))  # fmt: skip
+
+        def tpe_arm(seed: int = seed) -> dict[str, Any]:
+            return run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate)
+
+        tpe = _cached(args.cache, "tpe", settings, tpe_arm)
         default_fmep = tpe["runs"][0]["fmep_total"]  # trial 0, the default design (the same every seed)
         seconds["tpe"] += tpe["seconds"]
         loop_settings = settings | {"initial": args.initial, "verify": args.verify, "trials": args.trials,

@@ -129,8 +129,14 @@ def train(
     from dataset.store import load_dataset
     from hifi_solver._files import write_atomic
     from pipelines.tracking import start_run
-    from surrogate.fitting import (SurrogateConfig, evaluate_surrogate, fit_surrogate, headline_nrmse, held_out_corner,
-                                   prepare_data)
+    from surrogate.fitting import (
+        SurrogateConfig,
+        evaluate_surrogate,
+        fit_surrogate,
+        headline_nrmse,
+        held_out_corner,
+        prepare_data,
+    )
     from surrogate.train import TrainConfig
 
     data_dir, out = Path(data_dir), Path(out)

@@ -19,7 +19,8 @@ from surrogate.core import CURVE_OUTPUTS, SCALAR_OUTPUTS
 from surrogate.synthetic import synthetic_simulate
 
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
-BUDGETS = (22, 23)  # the smallest the surrogate method takes: 20 initial designs, the reference, 1 and 2 rounds of one candidate
+# The smallest the surrogate method takes: 20 initial designs, the reference, 1 and 2 rounds of one candidate.
+BUDGETS = (22, 23)
 
 
 @pytest.fixture

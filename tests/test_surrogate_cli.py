@@ -96,7 +96,8 @@ def test_a_second_training_follows_the_champion_rule(trained, capsys):
     assert main(argv) == 0
     printed = json.loads(capsys.readouterr().out)
     corner = printed["corner"]
-    assert corner["path"] == "ring.expander_load" and corner["rows_corner"] > 0
+    assert corner["path"] == "ring.expander_load"
+    assert corner["rows_corner"] > 0
     for name in ("fmep_total", "oil_left_downstroke"):
         assert set(corner[name]) == {f"median_{f}_{side}" for f in ("sigma", "error") for side in ("inside", "corner")}
     assert set(printed["learning_curve"]) == {"0.25", "0.5", "1"}

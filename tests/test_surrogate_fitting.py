@@ -8,8 +8,15 @@ import torch
 
 from surrogate.core import DirectCurves, Surrogate
 from surrogate.features import CurveCompression
-from surrogate.fitting import (SurrogateConfig, evaluate_surrogate, fit_surrogate, fmep_from_friction, held_out_corner,
-                               prepare_data, standardised_std)
+from surrogate.fitting import (
+    SurrogateConfig,
+    evaluate_surrogate,
+    fit_surrogate,
+    fmep_from_friction,
+    held_out_corner,
+    prepare_data,
+    standardised_std,
+)
 from surrogate.synthetic import write_synthetic_store
 from surrogate.train import TrainConfig
 
@@ -160,7 +167,7 @@ def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(
         np.testing.assert_allclose(result[name]["median_error_corner"], np.median(error), rtol=1e-9)
         sigma = standardised_std(model, data.values[rows])[:, k]
         assert result[name]["median_sigma_corner"] == np.median(sigma)
-    with pytest.raises(ValueError, match="both sides of ring.expander_load = 5000"):
+    with pytest.raises(ValueError, match=r"both sides of ring\.expander_load = 5000"):
         held_out_corner(data, config, test, "ring.expander_load", 5000.0)
 
 
