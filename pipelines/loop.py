@@ -8,7 +8,9 @@ One run of :func:`optimize`:
    grown dataset), a failure classifier from the dataset's failed rows, an NSGA-II study on the
    surrogate (pipelines.optimize.search; one study per round in one Optuna journal file), K
    diverse candidates from the predicted front, solved by the high-fidelity solver through the
-   dataset runner into the dataset (source "optimisation");
+   dataset runner into the dataset (source "optimisation"). When no trial is predicted feasible:
+   "no feasible design" (NoFeasibleDesign) if no verified design, the default included, meets
+   the constraints; otherwise the K least violating trials are verified instead;
 3. stop after R rounds or when the verified front's hypervolume stops growing;
 4. the report: verified against predicted values, the improvement over the default design and
    over the best initial design at the same operating points, hypervolume and surrogate error per
@@ -154,6 +156,7 @@ def optimize(
         default_constraints,
         design_matrix,
         hypervolume_2d,
+        least_violating_candidates,
         parse_operating,
         ring_variables,
         search,
@@ -223,13 +226,23 @@ def optimize(
                 found = search(surrogate, operating=operating, constraints=constraints, objectives=options.objectives,
                                k_sigma=options.k_sigma, n_trials=options.trials, seed=options.seed + round_number,
                                failure=failure, storage=storage, study_name=study_name)  # fmt: skip
-            except NoFeasibleDesign:
-                mlflow.set_tag("outcome", "no feasible design")
-                raise
-            candidates = select_candidates(found.front, options.verify, options.objectives, variables=ring)
+                n_trials, n_feasible, selection = found.n_trials, found.n_feasible, "front"
+                candidates = select_candidates(found.front, options.verify, options.objectives, variables=ring)
+                log(f"round {round_number}: {n_feasible} of {n_trials} trials feasible, front of "
+                    f"{len(found.front)}; verifying {len(candidates)} candidates")  # fmt: skip
+            except NoFeasibleDesign as error:
+                # Only when no verified design meets the constraints may they be impossible: a
+                # model that predicts nothing feasible beside a verified feasible design is wrong,
+                # and the designs it finds least violating are the ones to correct it with.
+                verified_feasible = [d["verified"]["feasible"] for r in record["rounds"] for d in r["designs"]]
+                if not (_summarise(reference, options.objectives, constraints)["feasible"] or any(verified_feasible)):
+                    mlflow.set_tag("outcome", "no feasible design")
+                    raise
+                n_trials, n_feasible, selection = error.n_trials, 0, "least violating"
+                candidates = least_violating_candidates(error.least_violating, options.verify, ring)
+                log(f"round {round_number}: {error}; a verified design meets the constraints, so verifying "
+                    f"the {len(candidates)} least violating designs")  # fmt: skip
             ring_values = candidates[[v.path for v in ring]].to_numpy(dtype=float)
-            log(f"round {round_number}: {found.n_feasible} of {found.n_trials} trials feasible, front of "
-                f"{len(found.front)}; verifying {len(candidates)} candidates")  # fmt: skip
             verified = verify(ring_values, "optimisation")
             designs = []
             for k, v in enumerate(verified):
@@ -246,9 +259,10 @@ def optimize(
             front = np.array([[d["verified"][o.name] for o in options.objectives] for d in history
                               if d["verified"]["feasible"]]).reshape(-1, len(options.objectives))  # fmt: skip
             volume = hypervolume_2d(front, objective_ref) if len(options.objectives) == 2 and len(front) else math.nan
-            entry = {"round": round_number, "model": model, "study": study_name, "trials": found.n_trials,
-                     "feasible_trials": found.n_feasible, "candidate_ids": [i for d in designs for i in d["ids"]],
-                     "designs": designs, "median_relative_error": errors, "hypervolume": volume}  # fmt: skip
+            entry = {"round": round_number, "model": model, "study": study_name, "trials": n_trials,
+                     "feasible_trials": n_feasible, "selection": selection,
+                     "candidate_ids": [i for d in designs for i in d["ids"]], "designs": designs,
+                     "median_relative_error": errors, "hypervolume": volume}  # fmt: skip
             record["rounds"].append(entry)
             _write_record(out, record)
             mlflow.set_tags({f"round_{round_number}.model": model, f"round_{round_number}.study": study_name,
@@ -332,12 +346,12 @@ def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[
                 f"{d['predicted'][o.name]:.5g} | {d['verified'][o.name]:.5g}" for o in options.objectives
             )
             lines.append(f"| {r['round']} | {k} | {cells} | {'yes' if d['verified']['feasible'] else 'no'} |")
-    lines += ["", "| round | model | trials | feasible trials | hypervolume | median relative error |",
-              "| --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    lines += ["", "| round | model | trials | feasible trials | candidates from | hypervolume "
+              "| median relative error |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for r in record["rounds"]:
         errors = ", ".join(f"{k} {v:.3g}" for k, v in r["median_relative_error"].items())
         lines.append(f"| {r['round']} | {r['model']} | {r['trials']} | {r['feasible_trials']} | "
-                     f"{r['hypervolume']:.4g} | {errors} |")  # fmt: skip
+                     f"{r.get('selection', 'front')} | {r['hypervolume']:.4g} | {errors} |")  # fmt: skip
     lines.append("")
     if best:
         lines.append(f"Best verified design: {first} = {best['verified'][first]:.6g}, "

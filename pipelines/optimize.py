@@ -57,6 +57,7 @@ __all__ = [
     "default_reference",
     "design_matrix",
     "hypervolume_2d",
+    "least_violating_candidates",
     "operating_variables",
     "parse_operating",
     "predict_designs",
@@ -476,11 +477,16 @@ def _check_search_inputs(
 
 class NoFeasibleDesign(RuntimeError):
     """No trial of a search met every constraint; ``violations`` label -> number of trials that
-    violated it, most often first, of ``n_trials``."""
+    violated it, most often first, of ``n_trials``; ``least_violating`` the trials as rows of a
+    SearchResult.front, least total violation (the sum of the positive relative violations) first."""
 
-    def __init__(self, n_trials: int, violations: Mapping[str, int]) -> None:
+    def __init__(self, n_trials: int, violations: Mapping[str, int], least_violating: pd.DataFrame | None = None
+                 ) -> None:  # fmt: skip
+        import pandas as pd
+
         self.n_trials = n_trials
         self.violations = dict(violations)
+        self.least_violating = pd.DataFrame() if least_violating is None else least_violating
         worst = ", ".join(f"{label} in {count} of {n_trials} trials" for label, count in self.violations.items())
         super().__init__(f"no feasible design in {n_trials} trials; constraints violated most often: {worst}")
 
@@ -607,7 +613,9 @@ def search(
             for label, value in trial.constraints.items():
                 counts[label] += value > 0
         ordered = dict(sorted(counts.items(), key=lambda item: -item[1]))
-        raise NoFeasibleDesign(len(complete), ordered)
+        excess = [sum(max(value, 0.0) for value in t.constraints.values()) for t in complete]
+        least = _trial_rows([complete[k] for k in np.argsort(excess, kind="stable")], ring)
+        raise NoFeasibleDesign(len(complete), ordered, least)
     return SearchResult(study, front, len(complete), n_feasible, operating, objectives, constraints, k_sigma)
 
 
@@ -625,16 +633,22 @@ def _feasible_front(
     # One objective has a one-point front; its "front" is then every feasible trial, best first,
     # so that K candidates (the K best, select_candidates) can be verified, not one.
     keep = _non_dominated(values) if len(objectives) > 1 else np.ones(len(feasible), bool)
+    front = _trial_rows([feasible[k] for k in np.flatnonzero(keep)], ring)
+    front = front.sort_values([f"{objectives[0].name}_mean", "trial"], ascending=[bool(sign[0] > 0), True])
+    return front.reset_index(drop=True), len(feasible)
+
+
+def _trial_rows(trials: Sequence[optuna.trial.FrozenTrial], ring: Sequence[DesignVariable]) -> pd.DataFrame:
+    """One row per trial, in order: its number, ring variables, predictions and constraint violations."""
+    import pandas as pd
+
     rows = []
-    for k in np.flatnonzero(keep):
-        trial = feasible[k]
+    for trial in trials:
         row = {"trial": trial.number} | {v.path: trial.params[v.path] for v in ring}
         row |= trial.user_attrs[_PREDICTION_ATTR]
         row |= {f"{label}_violation": value for label, value in trial.constraints.items()}
         rows.append(row)
-    front = pd.DataFrame(rows)
-    front = front.sort_values([f"{objectives[0].name}_mean", "trial"], ascending=[bool(sign[0] > 0), True])
-    return front.reset_index(drop=True), len(feasible)
+    return pd.DataFrame(rows)
 
 
 def _non_dominated(values: NDArray) -> NDArray:
@@ -697,6 +711,16 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
         drop = len(remaining) - 1 - int(np.argmin(distance[::-1]))
         del remaining[drop]
     return unique.iloc[remaining].reset_index(drop=True)
+
+
+def least_violating_candidates(rows: pd.DataFrame, k: int, variables: Sequence[DesignVariable]) -> pd.DataFrame:
+    """K rows of NoFeasibleDesign.least_violating (least violation first), at least MIN_SEPARATION
+    apart in ``variables`` as select_candidates takes them for one objective. When no trial is
+    predicted feasible but a verified design is, the model is wrong near the constraints' edges:
+    solving these designs is what teaches it there."""
+    if not (isinstance(k, int) and k >= 1):
+        raise ValueError(f"k = {k!r} is not allowed: expected an integer >= 1")
+    return rows.iloc[_separated_best(rows, min(k, len(rows)), variables)].reset_index(drop=True)
 
 
 def _separated_best(front: pd.DataFrame, k: int, variables: Sequence[DesignVariable]) -> list[int]:

@@ -91,6 +91,22 @@ def test_constraints_no_design_meets_say_so(setup):
                  log=lambda line: None)  # fmt: skip
 
 
+def test_a_model_that_predicts_nothing_feasible_is_corrected_not_obeyed(setup):
+    """The default design meets _constraints() (it sets their bounds), so when no trial is
+    predicted to meet them, 1000 std below the mean, the loop verifies the least violating
+    designs rather than stopping."""
+    root, uri = setup
+    pessimistic = LoopOptions(trials=100, verify=2, rounds=1, workers=1, k_sigma=1000.0, constraints=_constraints())
+    lines = []
+    optimize(root / "store", pessimistic, out=root / "pessimistic", tracking_uri=uri, simulate=synthetic_simulate,
+             log=lines.append)  # fmt: skip
+    (entry,) = json.loads((root / "pessimistic" / "loop.json").read_text())["rounds"]
+    assert entry["selection"] == "least violating"
+    assert entry["feasible_trials"] == 0
+    assert len(entry["designs"]) == 2
+    assert any("verifying the 2 least violating designs" in line for line in lines)
+
+
 def test_constraint_parsing():
     assert parse_constraint("moft_min_upper>=6e-7") == Constraint("moft_min_upper", 6e-7, "min")
     assert parse_constraint("fmep_total <= 5000") == Constraint("fmep_total", 5000.0, "max")

@@ -25,6 +25,7 @@ from pipelines.optimize import (
     default_reference,
     design_matrix,
     hypervolume_2d,
+    least_violating_candidates,
     operating_variables,
     parse_operating,
     predict_designs,
@@ -360,6 +361,18 @@ def test_infeasible_constraints_raise_no_feasible_design():
     assert "moft_min_upper_min in 200 of 200 trials" in str(caught.value)
     assert list(caught.value.violations) == ["moft_min_upper_min", "fmep_total_max"]
     assert caught.value.violations["fmep_total_max"] == 0
+    # every trial, least total violation first: the thickest predicted film is the least short of 2 M0
+    least = caught.value.least_violating
+    assert len(least) == 200
+    excess = least[["moft_min_upper_min_violation", "fmep_total_max_violation"]].clip(lower=0).sum(axis=1)
+    assert np.all(np.diff(excess.to_numpy()) >= 0)
+    assert least["moft_min_upper_min_mean"].iloc[0] == least["moft_min_upper_min_mean"].max()
+    chosen = least_violating_candidates(least, 5, ring_variables(SPACE))
+    assert len(chosen) == 5
+    assert chosen["trial"].is_unique
+    assert chosen["trial"].iloc[0] == least["trial"].iloc[0]
+    with pytest.raises(ValueError, match="k = 0"):
+        least_violating_candidates(least, 0, ring_variables(SPACE))
 
 
 def test_search_never_varies_the_operating_variables():
