@@ -47,6 +47,7 @@ __all__ = [
     "SurrogateConfig",
     "SurrogateData",
     "SurrogateEvaluation",
+    "corner_model",
     "evaluate_surrogate",
     "fit_surrogate",
     "held_out_corner",
@@ -353,19 +354,25 @@ def standardised_std(surrogate: Surrogate, values: NDArray) -> NDArray:
     return std * surrogate.scalar_sigma_scale
 
 
+def corner_model(data: SurrogateData, config: SurrogateConfig, path: str, above: float) -> Surrogate:
+    """The scalar model trained, stopped and calibrated without the rows of the corner ``path`` > ``above``."""
+    return fit_surrogate(data, config, exclude=data.column(path) > above, curves=False).surrogate
+
+
 def held_out_corner(
-    data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float
-) -> dict[str, Any]:
-    """A model trained without the corner ``path`` > ``above``, measured on ``rows`` (n,) bool on
-    both sides of it: per scalar the median calibrated sigma and the median absolute error, both
-    in standardised units (scale-free across designs), inside and in the corner. The errors say
-    whether sigma should grow there: the corner is where the model extrapolates, not necessarily
-    where it errs more."""
+    data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float,
+    *, model: Surrogate | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """A model trained without the corner ``path`` > ``above`` (:func:`corner_model`; or ``model``,
+    one it made), measured on ``rows`` (n,) bool on both sides of it: per scalar the median
+    calibrated sigma and the median absolute error, both in standardised units (scale-free across
+    designs), inside and in the corner. The errors say whether sigma should grow there: the corner
+    is where the model extrapolates, not necessarily where it errs more."""
     corner = data.column(path) > above
     inside, outside = rows & ~corner, rows & corner
     if not inside.any() or not outside.any():
         raise ValueError(f"the rows need designs on both sides of {path} = {above:g}")
-    model = fit_surrogate(data, config, exclude=corner, curves=False).surrogate
+    model = corner_model(data, config, path, above) if model is None else model
     result: dict[str, Any] = {"path": path, "above": above, "rows_inside": int(inside.sum()),
                               "rows_corner": int(outside.sum())}  # fmt: skip
     figures = {}

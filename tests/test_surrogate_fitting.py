@@ -10,6 +10,7 @@ from surrogate.core import DirectCurves, Surrogate
 from surrogate.features import CurveCompression
 from surrogate.fitting import (
     SurrogateConfig,
+    corner_model,
     evaluate_surrogate,
     fit_surrogate,
     fmep_from_friction,
@@ -156,7 +157,7 @@ def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(
     result = held_out_corner(data, config, test, "ring.expander_load", 1300.0)
     assert (result["rows_corner"], result["rows_inside"]) == ((test & corner).sum(), (test & ~corner).sum())
     # Training is deterministic: the same model again, and its figures recomputed here.
-    model = fit_surrogate(data, config, exclude=corner, curves=False).surrogate
+    model = corner_model(data, config, "ring.expander_load", 1300.0)
     rows = test & corner
     prediction = model.predict(data.values[rows])
     transform = model.scalar_transform
@@ -167,6 +168,8 @@ def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(
         np.testing.assert_allclose(result[name]["median_error_corner"], np.median(error), rtol=1e-9)
         sigma = standardised_std(model, data.values[rows])[:, k]
         assert result[name]["median_sigma_corner"] == np.median(sigma)
+    # a corner model passed in is measured as the one held_out_corner trains itself
+    assert held_out_corner(data, config, test, "ring.expander_load", 1300.0, model=model) == result
     with pytest.raises(ValueError, match=r"both sides of ring\.expander_load = 5000"):
         held_out_corner(data, config, test, "ring.expander_load", 5000.0)
 

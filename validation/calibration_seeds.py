@@ -7,7 +7,9 @@ margins, so one model's pass or miss says little by itself. This retrains the sc
 (the curves play no part in these figures) with the hyperparameters of a `tlocr train
 --full-evaluation` run for seeds 0 .. S-1 and each member count, and prints per output and
 figure the value of every seed, with the corner model's error ratio beside its sigma ratio:
-sigma should grow in the corner where the error does.
+sigma should grow in the corner where the error does. The sigma ratio is also given on the
+validation and calibration rows (about as many corner designs, also unseen by the corner model;
+no target): how far apart the two are shows what 19 designs can say.
 
 Usage: ``python validation/calibration_seeds.py --data data/default-1000 (--train
 results/validate-surrogate | --hyperparameters JSON) [--seeds 3] [--members 5 10] [--json FILE]``
@@ -32,17 +34,21 @@ TARGETS = {  # figure -> (label, test)
     "spearman": ("Spearman(sigma, |error|) >= 0.3", lambda v: v >= 0.3),
     "sigma_ratio": ("corner / inside median sigma > 1", lambda v: v > 1),
     "error_ratio": ("corner / inside median error (no target)", None),
+    "sigma_ratio_other_rows": ("the sigma ratio, validation + calibration", None),
 }
 
 
 def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_above: float) -> dict[str, dict]:
     """Calibration figures (physical units, as `tlocr train` reports them) per headline output of
     one trained model, and the sigma and error ratios of its held-out-corner model."""
-    from surrogate.fitting import HEADLINE_OUTPUTS, evaluate_surrogate, fit_surrogate, held_out_corner
+    from surrogate.fitting import HEADLINE_OUTPUTS, corner_model, evaluate_surrogate, fit_surrogate, held_out_corner
 
     model = fit_surrogate(data, config, curves=False).surrogate
     evaluation = evaluate_surrogate(model, data, test)
-    corner = held_out_corner(data, config, test, corner_path, corner_above)
+    held_out = corner_model(data, config, corner_path, corner_above)
+    corner = held_out_corner(data, config, test, corner_path, corner_above, model=held_out)
+    other_rows = data.splits["validation"] | data.splits["calibration"]
+    other = held_out_corner(data, config, other_rows, corner_path, corner_above, model=held_out)
     figures = {}
     for name in HEADLINE_OUTPUTS:
         scalar, c = evaluation.scalars[name], corner[name]
@@ -50,6 +56,9 @@ def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_abo
                                                       "miscalibration_area", "spearman")}  # fmt: skip
         figures[name]["sigma_ratio"] = c["median_sigma_corner"] / c["median_sigma_inside"]
         figures[name]["error_ratio"] = c["median_error_corner"] / c["median_error_inside"]
+        figures[name]["sigma_ratio_other_rows"] = (
+            other[name]["median_sigma_corner"] / other[name]["median_sigma_inside"]
+        )
     return figures
 
 
