@@ -107,6 +107,22 @@ def test_a_model_that_predicts_nothing_feasible_is_corrected_not_obeyed(setup):
     assert any("verifying the 2 least violating designs" in line for line in lines)
 
 
+def test_cli_no_feasible_design_is_exit_1_with_one_line(setup, capsys, monkeypatch):
+    """The CLI's side of "no feasible design" (the loop raising it is tested above)."""
+    import pipelines.loop
+
+    root, uri = setup
+
+    def no_design(*args, **kwargs):
+        raise NoFeasibleDesign(100, {"fmep_total_max": 100})
+
+    monkeypatch.setattr(pipelines.loop, "optimize", no_design)
+    assert main(["optimize", "--data", str(root / "store"), "--tracking-uri", uri]) == 1
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    expected = "no feasible design in 100 trials; constraints violated most often: fmep_total_max in 100 of 100 trials"
+    assert line == f"tlocr: {expected}"
+
+
 def test_constraint_parsing():
     assert parse_constraint("moft_min_upper>=6e-7") == Constraint("moft_min_upper", 6e-7, "min")
     assert parse_constraint("fmep_total <= 5000") == Constraint("fmep_total", 5000.0, "max")
