@@ -226,10 +226,6 @@ def optimize(
                 found = search(surrogate, operating=operating, constraints=constraints, objectives=options.objectives,
                                k_sigma=options.k_sigma, n_trials=options.trials, seed=options.seed + round_number,
                                failure=failure, storage=storage, study_name=study_name)  # fmt: skip
-                n_trials, n_feasible, selection = found.n_trials, found.n_feasible, "front"
-                candidates = select_candidates(found.front, options.verify, options.objectives, variables=ring)
-                log(f"round {round_number}: {n_feasible} of {n_trials} trials feasible, front of "
-                    f"{len(found.front)}; verifying {len(candidates)} candidates")  # fmt: skip
             except NoFeasibleDesign as error:
                 # Only when no verified design meets the constraints may they be impossible: a
                 # model that predicts nothing feasible beside a verified feasible design is wrong,
@@ -242,6 +238,11 @@ def optimize(
                 candidates = least_violating_candidates(error.least_violating, options.verify, ring)
                 log(f"round {round_number}: {error}; a verified design meets the constraints, so verifying "
                     f"the {len(candidates)} least violating designs")  # fmt: skip
+            else:
+                n_trials, n_feasible, selection = found.n_trials, found.n_feasible, "front"
+                candidates = select_candidates(found.front, options.verify, options.objectives, variables=ring)
+                log(f"round {round_number}: {n_feasible} of {n_trials} trials feasible, front of "
+                    f"{len(found.front)}; verifying {len(candidates)} candidates")  # fmt: skip
             ring_values = candidates[[v.path for v in ring]].to_numpy(dtype=float)
             verified = verify(ring_values, "optimisation")
             designs = []
