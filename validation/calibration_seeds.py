@@ -99,7 +99,12 @@ def main(argv: list[str] | None = None) -> int:
             figures = seed_figures(data, config, test, defaults.corner_path, defaults.corner_above)
             results[f"members {members} seed {seed}"] = figures
 
-    print(f"{data.info['dataset_digest']}: {int(test.sum())} test designs, hyperparameters {hyperparameters}")
+    corner = data.column(defaults.corner_path) > defaults.corner_above
+    other = data.splits["validation"] | data.splits["calibration"]
+    counts = {name: (int(rows.sum()), int((rows & corner).sum())) for name, rows in
+              (("test", test), ("validation + calibration", other))}  # fmt: skip
+    shown = ", ".join(f"{n} {name} designs ({c} in the corner)" for name, (n, c) in counts.items())
+    print(f"{data.info['dataset_digest']}: {shown}, hyperparameters {hyperparameters}")
     for name in HEADLINE_OUTPUTS:
         print(name)
         for figure, (label, target) in TARGETS.items():
