@@ -83,10 +83,11 @@ def main() -> int:
     noise = noise_floor(*args.noise)
     corner = evaluation["corner"]
 
-    checks: list[tuple[str, float, str, bool]] = []
+    checks: list[tuple[str, float, str, bool | None]] = []
 
-    def check(label: str, value: float, target: str, ok: bool) -> None:
-        checks.append((label, value, target, bool(ok)))
+    def check(label: str, value: float, target: str, ok: bool | None) -> None:
+        """A row of the table; ``ok`` None for a figure shown beside the targets, with none of its own."""
+        checks.append((label, value, target, None if ok is None else bool(ok)))
 
     tests = evaluation["rows"]["test_lhs"]
     check("test designs (Latin hypercube)", tests, ">= 150", tests >= 150)
@@ -110,13 +111,13 @@ def main() -> int:
         check(f"{name} median sigma corner / inside", ratio, "> 1", ratio > 1)
         if "median_error_corner" in c:  # evaluations before the corner errors were recorded lack them
             errors = c["median_error_corner"] / c["median_error_inside"]
-            print(f"{name}: median error of the corner model corner / inside {errors:.3g} (sigma {ratio:.3g})")
+            check(f"{name} corner model's median error corner / inside", errors, "none", None)
 
     dataset = evaluation["dataset"]
     print(f"dataset {dataset['path']}: digest {dataset['digest']}, solver {dataset['solver_version']}")
     width = max(len(label) for label, *_ in checks)
     for label, value, target, ok in checks:
-        print(f"{label:{width}s} {value:10.4g}  target {target:10s} {'ok' if ok else 'MISSED'}")
+        print(f"{label:{width}s} {value:10.4g}  target {target:10s} {'' if ok is None else 'ok' if ok else 'MISSED'}")
     g = gp["fmep_total"]
     print(f"fmep_total median relative error: ensemble {f['median_relative_error']:.4g}, GP "
           f"{g['median_relative_error']:.4g}; NLL ensemble {f['nll']:.4g}, GP {g['nll']:.4g}; R2 ensemble "
@@ -127,7 +128,7 @@ def main() -> int:
           f"{rank['viscosity_scale']:g}; median relative FMEP error {rank['median_relative_error']:.4g}")  # fmt: skip
     for name, seconds in evaluation["timings"].items():
         print(f"seconds {name}: {seconds:.1f}")
-    missed = [label for label, _, _, ok in checks if not ok]
+    missed = [label for label, _, _, ok in checks if ok is False]
     if missed:
         print(f"{len(missed)} target(s) missed: {'; '.join(missed)}", file=sys.stderr)
         return 1
