@@ -19,11 +19,11 @@ get the same number of solver runs per budget, every run counted:
   the first model is far off, measured: 9503 Pa predicted for the default design's 5699 Pa, so
   that no design is predicted feasible), a surrogate trained on them (pipelines.train.train, no
   HPO, no GP baseline), then pipelines.loop.optimize: the default design solved as its reference
-  (1 run), and rounds of search on the surrogate, verify K = ``--verify`` candidates (for one objective the best
-  predicted designs at least pipelines.optimize.MIN_SEPARATION apart), retrain, until max(budgets)
-  runs. The best after b runs is read off its first b runs (initial designs, reference, then the
-  candidates in the order the loop verified them). A candidate already in the store costs no run
-  (the runner skips stored designs), so B may finish under budget; it never counts more than
+  (1 run), and rounds of search on the surrogate, verify K = ``--verify`` candidates (for one
+  objective the best predicted designs at least pipelines.optimize.MIN_SEPARATION apart),
+  retrain, until max(budgets) runs. The best after b runs is read off its first b runs (initial
+  designs, reference, then the candidates in the order the loop verified them). A candidate
+  already in the store costs no run (the runner skips stored designs), so B may finish under budget; it never counts more than
   ``budget`` runs. Constraints hold on the predicted mean +- ``--k-sigma`` std (the loop's default
   1; ``--k-sigma 0`` constrains the predicted means only). With bounds equal to the default
   design's values, a surrogate of few designs may predict no feasible design; the default design

@@ -89,7 +89,7 @@ def test_champion_rule():
 
 def test_a_second_training_follows_the_champion_rule(trained, capsys):
     capsys.readouterr()
-    # With the full evaluation but the GP: the learning curve and the held-out corner run too.
+    # The full evaluation less the GP (--no-baseline): the learning curve and the held-out corner run too.
     argv = ["train", "--data", str(trained["store"]), "--hpo-trials", "0", "--no-baseline", "--device", "cpu",
             "--max-epochs", "120", "--out", str(trained["root"] / "train2"), "--tracking-uri", trained["uri"],
             "--full-evaluation", "--json"]  # fmt: skip

@@ -38,6 +38,11 @@ TARGETS = {  # figure -> (label, test)
 }
 
 
+def other_rows(data: Any) -> Any:
+    """The rows besides the test split that the corner model has not trained on: (n,) bool."""
+    return data.splits["validation"] | data.splits["calibration"]
+
+
 def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_above: float) -> dict[str, dict]:
     """Calibration figures (physical units, as `tlocr train` reports them) per headline output of
     one trained model, and the sigma and error ratios of its held-out-corner model."""
@@ -47,8 +52,7 @@ def seed_figures(data: Any, config: Any, test: Any, corner_path: str, corner_abo
     evaluation = evaluate_surrogate(model, data, test)
     held_out = corner_model(data, config, corner_path, corner_above)
     corner = held_out_corner(data, config, test, corner_path, corner_above, model=held_out)
-    other_rows = data.splits["validation"] | data.splits["calibration"]
-    other = held_out_corner(data, config, other_rows, corner_path, corner_above, model=held_out)
+    other = held_out_corner(data, config, other_rows(data), corner_path, corner_above, model=held_out)
     figures = {}
     for name in HEADLINE_OUTPUTS:
         scalar, c = evaluation.scalars[name], corner[name]
@@ -100,9 +104,8 @@ def main(argv: list[str] | None = None) -> int:
             results[f"members {members} seed {seed}"] = figures
 
     corner = data.column(defaults.corner_path) > defaults.corner_above
-    other = data.splits["validation"] | data.splits["calibration"]
     counts = {name: (int(rows.sum()), int((rows & corner).sum())) for name, rows in
-              (("test", test), ("validation + calibration", other))}  # fmt: skip
+              (("test", test), ("validation + calibration", other_rows(data)))}  # fmt: skip
     shown = ", ".join(f"{n} {name} designs ({c} in the corner)" for name, (n, c) in counts.items())
     print(f"{data.info['dataset_digest']}: {shown}, hyperparameters {hyperparameters}")
     for name in HEADLINE_OUTPUTS:
