@@ -23,12 +23,13 @@ get the same number of solver runs per budget, every run counted:
   objective the best predicted designs at least pipelines.optimize.MIN_SEPARATION apart),
   retrain, until max(budgets) runs. The best after b runs is read off its first b runs (initial
   designs, reference, then the candidates in the order the loop verified them). A candidate
-  already in the store costs no run (the runner skips stored designs), so B may finish under budget; it never counts more than
-  ``budget`` runs. Constraints hold on the predicted mean +- ``--k-sigma`` std (the loop's default
-  1; ``--k-sigma 0`` constrains the predicted means only). With bounds equal to the default
-  design's values, a surrogate of few designs may predict no feasible design; the default design
-  being feasible, the loop then verifies the least violating designs (pipelines.loop). Should it
-  stop all the same (NoFeasibleDesign), B ends with runs left unused, listed under ``stopped_early``.
+  already in the store costs no run (the runner skips stored designs), so B may finish under
+  budget; it never counts more than ``budget`` runs. Constraints hold on the predicted mean +-
+  ``--k-sigma`` std (the loop's default 1; ``--k-sigma 0`` constrains the predicted means only).
+  With bounds equal to the default design's values, a surrogate of few designs may predict no
+  feasible design; the default design being feasible, the loop then verifies the least violating
+  designs (pipelines.loop). Should it stop all the same (NoFeasibleDesign), B ends with runs left
+  unused, listed under ``stopped_early``.
 
 With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
 read back by a rerun with the same settings, so a killed run loses at most the arm in progress;
