@@ -94,14 +94,16 @@ def evaluation_table(report: object) -> str:
         lines.append(f"learning curve {float(fraction):.0%} ({entry['train_rows']} designs): NRMSE {shown}")
     if report.corner:
         c = report.corner
-        lines.append(f"held-out corner {c['path']} > {c['above']:g} ({c['rows_corner']} test designs, "
-                     f"{c['rows_inside']} inside), standardised units: median sigma corner / inside, "
-                     "median error corner / inside")  # fmt: skip
+        lines.append(f"held-out corner {c['path']} > {c['above']:g}, standardised units: median sigma and median "
+                     f"error in the corner ({c['rows_corner']} designs, {c['rows_corner_of_rows']} of them test) / "
+                     f"inside ({c['rows_inside']} test designs)")  # fmt: skip
         for name in report.ensemble:
             if name in c:
                 f = c[name]
-                lines.append(f"  {name:24s} {f['median_sigma_corner']:.4f} / {f['median_sigma_inside']:.4f}, "
-                             f"{f['median_error_corner']:.4f} / {f['median_error_inside']:.4f}")  # fmt: skip
+                lines.append(f"  {name:24s} sigma {f['median_sigma_corner']:.4f} "
+                             f"({f['median_sigma_corner_of_rows']:.4f} test) / {f['median_sigma_inside']:.4f}, "
+                             f"error {f['median_error_corner']:.4f} ({f['median_error_corner_of_rows']:.4f} test) / "
+                             f"{f['median_error_inside']:.4f}")  # fmt: skip
     lines.append("seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in report.timings.items()))
     return "\n".join(lines)
 

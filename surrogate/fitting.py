@@ -363,28 +363,36 @@ def held_out_corner(
     data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float,
     *, model: Surrogate | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """A model trained without the corner ``path`` > ``above`` (:func:`corner_model`; or ``model``,
-    one it made), measured on ``rows`` (n,) bool on both sides of it: per scalar the median
+    """A model trained, stopped and calibrated without the corner ``path`` > ``above``
+    (:func:`corner_model`; or ``model``, one it made), measured per scalar by the median
     calibrated sigma and the median absolute error, both in standardised units (scale-free across
-    designs), inside and in the corner. The errors say whether sigma should grow there: the corner
-    is where the model extrapolates, not necessarily where it errs more."""
+    designs), on three sides (``rows_<side>`` designs each):
+
+    - ``inside``: the rows of ``rows`` (n,) bool outside the corner;
+    - ``corner``: every Latin hypercube row in the corner, whatever its split, since the model has
+      seen none of them (the largest sample of its extrapolation);
+    - ``corner_of_rows``: the rows of ``rows`` in the corner.
+
+    The errors say whether sigma should grow there: the corner is where the model extrapolates,
+    not necessarily where it errs more."""
     corner = data.column(path) > above
-    inside, outside = rows & ~corner, rows & corner
-    if not inside.any() or not outside.any():
+    sides = {"inside": rows & ~corner, "corner": data.lhs & corner, "corner_of_rows": rows & corner}
+    if not sides["inside"].any() or not sides["corner_of_rows"].any():
         raise ValueError(f"the rows need designs on both sides of {path} = {above:g}")
     model = corner_model(data, config, path, above) if model is None else model
-    result: dict[str, Any] = {"path": path, "above": above, "rows_inside": int(inside.sum()),
-                              "rows_corner": int(outside.sum())}  # fmt: skip
+    result: dict[str, Any] = {"path": path, "above": above} | {f"rows_{side}": int(mask.sum())
+                                                                for side, mask in sides.items()}  # fmt: skip
+    columns = [data.scalar_names.index(name) for name in model.scalar_names]
     figures = {}
-    for side, mask in (("inside", inside), ("corner", outside)):
+    for side, mask in sides.items():
         prediction = model.predict(data.values[mask])
         mean = np.column_stack([prediction.mean[name] for name in model.scalar_names])
-        truth = data.scalars[mask][:, [data.scalar_names.index(name) for name in model.scalar_names]]
+        truth = data.scalars[mask][:, columns]
         error = np.abs(model.scalar_transform.transform(mean) - model.scalar_transform.transform(truth))
-        figures[side] = (standardised_std(model, data.values[mask]), error)
+        figures[side] = {"sigma": standardised_std(model, data.values[mask]), "error": error}
     for k, name in enumerate(model.scalar_names):
-        result[name] = {f"median_{figure}_{side}": float(np.median(figures[side][j][:, k]))
-                        for side in ("inside", "corner") for j, figure in enumerate(("sigma", "error"))}  # fmt: skip
+        result[name] = {f"median_{figure}_{side}": float(np.median(values[:, k]))
+                        for side, by_figure in figures.items() for figure, values in by_figure.items()}  # fmt: skip
     return result
 
 

@@ -99,7 +99,8 @@ def test_a_second_training_follows_the_champion_rule(trained, capsys):
     assert corner["path"] == "ring.expander_load"
     assert corner["rows_corner"] > 0
     for name in ("fmep_total", "oil_left_downstroke"):
-        assert set(corner[name]) == {f"median_{f}_{side}" for f in ("sigma", "error") for side in ("inside", "corner")}
+        assert set(corner[name]) == {f"median_{f}_{side}" for f in ("sigma", "error")
+                                     for side in ("inside", "corner", "corner_of_rows")}  # fmt: skip
     assert set(printed["learning_curve"]) == {"0.25", "0.5", "1"}
     second = printed["champion"]
     assert second["champion_version"] == "1"

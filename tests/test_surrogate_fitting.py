@@ -155,10 +155,13 @@ def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(
     test = data.splits["test"]
     corner = data.column("ring.expander_load") > 1300.0
     result = held_out_corner(data, config, test, "ring.expander_load", 1300.0)
-    assert (result["rows_corner"], result["rows_inside"]) == ((test & corner).sum(), (test & ~corner).sum())
+    # the corner side is every Latin hypercube design there, whatever its split: the model saw none
+    sides = {"inside": test & ~corner, "corner": data.lhs & corner, "corner_of_rows": test & corner}
+    assert {side: result[f"rows_{side}"] for side in sides} == {side: rows.sum() for side, rows in sides.items()}
+    assert result["rows_corner"] > result["rows_corner_of_rows"] > 0
     # Training is deterministic: the same model again, and its figures recomputed here.
     model = corner_model(data, config, "ring.expander_load", 1300.0)
-    rows = test & corner
+    rows = data.lhs & corner
     prediction = model.predict(data.values[rows])
     transform = model.scalar_transform
     for k, name in enumerate(model.scalar_names):

@@ -34,14 +34,20 @@ def test_calibration_seeds_prints_and_writes_every_seed(tmp_path, capsys):
     finally:
         torch.set_num_threads(threads)  # the script pins one thread for the rest of its process
     lines = capsys.readouterr().out.splitlines()
-    assert "test designs (" in lines[0]
-    assert "validation + calibration designs (" in lines[0]
+    assert "test designs inside, " in lines[0]
+    assert " of them test)" in lines[0]
     figures = json.loads((tmp_path / "figures.json").read_text())["figures"]
     assert set(figures) == {"members 5 seed 0", "members 5 seed 1"}
     for seed in figures.values():
         assert set(seed) == set(HEADLINE_OUTPUTS)
         for output in seed.values():
             assert set(output) == set(script.TARGETS)
-    # per output, one line per figure with both seeds' values
-    other_rows = [line for line in lines if line.startswith("  the sigma ratio, validation + calibration")]
-    assert len(other_rows) == len(HEADLINE_OUTPUTS)
+    # per output, one line per figure with both seeds' values, counted against the output's target
+    test_corner = [line for line in lines if line.startswith("  the sigma ratio, test split's corner only")]
+    assert len(test_corner) == len(HEADLINE_OUTPUTS)
+    assert not any("met by" in line for line in test_corner)
+    r2 = [line for line in lines if line.startswith("  R2 >= 0.99")]
+    assert len(r2) == len(HEADLINE_OUTPUTS)
+    assert all(line.endswith(" of 2") for line in r2)
+    median_error = [line for line in lines if line.startswith("  median relative error")]
+    assert ["met by" in line for line in median_error] == [name == "fmep_total" for name in HEADLINE_OUTPUTS]

@@ -79,9 +79,12 @@ def main() -> int:
     args = parser.parse_args()
     evaluation = json.loads((args.train / "evaluation.json").read_text())
     ensemble, gp = evaluation["ensemble"], evaluation["baseline"]
+    corner = evaluation["corner"]
+    if "rows_corner_of_rows" not in corner:
+        raise SystemExit(f"{args.train / 'evaluation.json'} measures the corner on the test split only: rerun "
+                         "tlocr train --full-evaluation")  # fmt: skip
     rank = ranking(args.train / "surrogate", args.ranking)
     noise = noise_floor(*args.noise)
-    corner = evaluation["corner"]
 
     checks: list[tuple[str, float, str, bool | None]] = []
 
@@ -108,10 +111,13 @@ def main() -> int:
         check(f"{name} Spearman(sigma, |error|)", m["spearman"], ">= 0.3", m["spearman"] >= 0.3)
         c = corner[name]
         ratio = c["median_sigma_corner"] / c["median_sigma_inside"]
-        check(f"{name} median sigma corner / inside", ratio, "> 1", ratio > 1)
-        if "median_error_corner" in c:  # evaluations before the corner errors were recorded lack them
-            errors = c["median_error_corner"] / c["median_error_inside"]
-            check(f"{name} corner model's median error corner / inside", errors, "none", None)
+        check(f"{name} median sigma corner ({corner['rows_corner']} held out) / inside ({corner['rows_inside']} test)",
+              ratio, "> 1", ratio > 1)  # fmt: skip
+        ratio = c["median_sigma_corner_of_rows"] / c["median_sigma_inside"]
+        check(f"{name} the same, corner of the test split only ({corner['rows_corner_of_rows']})", ratio, "none",
+              None)  # fmt: skip
+        errors = c["median_error_corner"] / c["median_error_inside"]
+        check(f"{name} corner model's median error corner / inside", errors, "none", None)
 
     dataset = evaluation["dataset"]
     print(f"dataset {dataset['path']}: digest {dataset['digest']}, solver {dataset['solver_version']}")
