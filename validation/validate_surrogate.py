@@ -138,6 +138,7 @@ def main() -> int:
     if missed:
         print(f"{len(missed)} target(s) missed: {'; '.join(missed)}", file=sys.stderr)
         return 1
+    print(f"all {sum(ok is not None for *_, ok in checks)} targets met")
     return 0
 
 
