@@ -46,6 +46,7 @@ def _train(args: argparse.Namespace) -> int:
         device=device,
         curve_mode=options["curve_mode"],
         baseline=not args.no_baseline,
+        baseline_every_scalar=args.full_evaluation,
         learning_curve=args.full_evaluation,
         corner=args.full_evaluation,
         register=True,
@@ -167,8 +168,9 @@ def register(commands: argparse._SubParsersAction) -> None:
                        help="curve coding: pca or direct (env TLOCR_CURVE_MODE; default pca)")  # fmt: skip
     train.add_argument("--no-baseline", action="store_true", help="skip the Gaussian process baseline")
     train.add_argument("--full-evaluation", action="store_true",
-                       help="also the learning curve (25, 50, 100 %% of the train split) and the held-out "
-                            "corner (ring.expander_load > 1300 N/m left out of training)")  # fmt: skip
+                       help="also the GP baseline on every summary scalar (not only the headline outputs), "
+                            "the learning curve (25, 50, 100 %% of the train split) and the held-out corner "
+                            "(ring.expander_load > 1300 N/m left out of training)")  # fmt: skip
     train.add_argument("--tracking-uri", metavar="URI", help=tracking)
     train.add_argument("--json", action="store_true", help="print the evaluation as JSON on stdout")
     handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=1000, out="results/train", seed=0,

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -42,8 +42,10 @@ LEARNING_FRACTIONS = (0.25, 0.5, 1.0)
 @dataclass(frozen=True)
 class TrainOptions:
     """What `tlocr train` does: ``hpo_trials`` Optuna trials (0: the default hyperparameters),
-    the ``curve_mode``, the ``device``, whether to fit the GP ``baseline``, a ``learning_curve``
-    and a ``corner`` model (trained without the rows where ``corner_path`` > ``corner_above``)."""
+    the ``curve_mode``, the ``device``, whether to fit the GP ``baseline`` (on the headline outputs,
+    or with ``baseline_every_scalar`` on every summary scalar: minutes per output), a
+    ``learning_curve`` and a ``corner`` model (trained without the rows where ``corner_path`` >
+    ``corner_above``)."""
 
     hpo_trials: int = 10
     max_epochs: int = 1000
@@ -51,6 +53,7 @@ class TrainOptions:
     device: str = "auto"
     curve_mode: str = "pca"
     baseline: bool = True
+    baseline_every_scalar: bool = False
     learning_curve: bool = False
     corner: bool = False
     corner_path: str = "ring.expander_load"
@@ -130,6 +133,7 @@ def train(
     from hifi_solver._files import write_atomic
     from pipelines.tracking import start_run
     from surrogate.fitting import (
+        HEADLINE_OUTPUTS,
         SurrogateConfig,
         evaluate_surrogate,
         fit_surrogate,
@@ -211,7 +215,8 @@ def train(
 
         if options.baseline:
             started = time.perf_counter()
-            report.baseline = _gp_baseline(data, test, options.seed)
+            names = tuple(data.scalar_names) if options.baseline_every_scalar else HEADLINE_OUTPUTS
+            report.baseline = _gp_baseline(data, test, names, options.seed)
             timings["gp_baseline"] = time.perf_counter() - started
         if options.learning_curve:
             started = time.perf_counter()
@@ -249,24 +254,24 @@ def train(
     return report
 
 
-def _gp_baseline(data: Any, test: np.ndarray, seed: int) -> dict[str, dict[str, float]]:
-    """The GP baseline's figures on the test rows for the headline outputs, physical units (sigma
-    by the delta method). Only those: one GP per output costs minutes at 600 rows (O(n^3) per
-    likelihood evaluation, with restarts), and the comparison the issue asks for is on them."""
+def _gp_baseline(data: Any, test: np.ndarray, names: Sequence[str], seed: int) -> dict[str, dict[str, float]]:
+    """The GP baseline's figures on the test rows for the scalars ``names``, physical units (sigma
+    by the delta method). One GP per output costs minutes at 600 rows (O(n^3) per likelihood
+    evaluation, with restarts), so a plain training fits the headline outputs only."""
     from surrogate.baselines import fit_gp_baseline
     from surrogate.features import InputScaler, OutputTransform
-    from surrogate.fitting import HEADLINE_OUTPUTS, scalar_figures
+    from surrogate.fitting import scalar_figures
 
     train = data.splits["train"]
-    columns = [data.scalar_names.index(name) for name in HEADLINE_OUTPUTS]
+    columns = [data.scalar_names.index(name) for name in names]
     x = InputScaler(data.space).transform(data.values)
-    transform = OutputTransform.fit(data.scalars[train][:, columns], HEADLINE_OUTPUTS)
+    transform = OutputTransform.fit(data.scalars[train][:, columns], names)
     z = transform.transform(data.scalars[:, columns])
-    gp = fit_gp_baseline(x[train], z[train], HEADLINE_OUTPUTS, seed=seed)
+    gp = fit_gp_baseline(x[train], z[train], names, seed=seed)
     z_mean, z_std = gp.predict(x[test])
     mean, std = transform.inverse(z_mean), transform.inverse_std(z_mean, z_std)
     truth = data.scalars[test][:, columns]
-    return {name: scalar_figures(truth[:, k], mean[:, k], std[:, k]) for k, name in enumerate(HEADLINE_OUTPUTS)}
+    return {name: scalar_figures(truth[:, k], mean[:, k], std[:, k]) for k, name in enumerate(names)}
 
 
 def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,

@@ -89,12 +89,13 @@ def test_champion_rule():
 
 def test_a_second_training_follows_the_champion_rule(trained, capsys):
     capsys.readouterr()
-    # The full evaluation less the GP (--no-baseline): the learning curve and the held-out corner run too.
-    argv = ["train", "--data", str(trained["store"]), "--hpo-trials", "0", "--no-baseline", "--device", "cpu",
+    # The full evaluation: the GP on every scalar, the learning curve and the held-out corner.
+    argv = ["train", "--data", str(trained["store"]), "--hpo-trials", "0", "--device", "cpu",
             "--max-epochs", "120", "--out", str(trained["root"] / "train2"), "--tracking-uri", trained["uri"],
             "--full-evaluation", "--json"]  # fmt: skip
     assert main(argv) == 0
     printed = json.loads(capsys.readouterr().out)
+    assert set(printed["baseline"]) == set(printed["ensemble"])
     corner = printed["corner"]
     assert corner["path"] == "ring.expander_load"
     assert corner["rows_corner"] > 0
