@@ -87,6 +87,9 @@ def evaluation_table(report: object) -> str:
         )
     lines.append("curves (NRMSE over the test designs): " + ", ".join(
         f"{name} {c['nrmse']:.4f}" for name, c in report.curves.items()))  # fmt: skip
+    lines.append("curve coding on the train rows (components, retained variance, reconstruction RMSE in N or m): "
+                 + ", ".join(f"{name} {c['components']}, {c['retained_variance']:.6f}, {c['reconstruction_rmse']:.3g}"
+                             for name, c in report.curve_compression.items()))  # fmt: skip
     for name, d in report.derived.items():
         lines.append(f"derived {name}: median relative error {d['median_relative_error']:.4f} "
                      f"(true curves: {d['median_relative_error_true_curves']:.4f})")  # fmt: skip

@@ -72,6 +72,7 @@ class TrainReport:
     ensemble: dict[str, dict[str, float]]
     curves: dict[str, dict[str, float]]
     derived: dict[str, dict[str, float]]
+    curve_compression: dict[str, dict[str, float]] = field(default_factory=dict)
     baseline: dict[str, dict[str, float]] = field(default_factory=dict)
     learning_curve: dict[str, dict[str, float]] = field(default_factory=dict)
     corner: dict[str, Any] = field(default_factory=dict)
@@ -211,7 +212,7 @@ def train(
         dataset = {"path": str(data_dir), "digest": data.info["dataset_digest"],
                    "solver_version": data.info["solver_version"]}  # fmt: skip
         report = TrainReport(out, dataset, rows, hyperparameters, evaluation.scalars, evaluation.curves,
-                             evaluation.derived)  # fmt: skip
+                             evaluation.derived, _curve_compression(surrogate.info))  # fmt: skip
 
         if options.baseline:
             started = time.perf_counter()
@@ -252,6 +253,15 @@ def train(
         write_atomic(out / "evaluation.json", json.dumps(_json_safe(report.to_json()), indent=1))
         mlflow.log_artifact(str(out / "evaluation.json"))
     return report
+
+
+def _curve_compression(info: Mapping[str, Any]) -> dict[str, dict[str, float]]:
+    """Per curve the components kept, the fraction of the train rows' variance they keep and the
+    RMS error of decode(encode(curve)) on those rows [the curve's unit] (direct coding: every
+    point, 1 and 0)."""
+    return {name: {"components": components, "retained_variance": info["curve_retained_variance"][name],
+                   "reconstruction_rmse": info["curve_reconstruction_rmse"][name]}
+            for name, components in info["curve_components"].items()}  # fmt: skip
 
 
 def _gp_baseline(data: Any, test: np.ndarray, names: Sequence[str], seed: int) -> dict[str, dict[str, float]]:
@@ -348,6 +358,9 @@ def _flat_metrics(report: TrainReport) -> dict[str, float]:
                     metrics[f"{prefix}_{key}_{name}"] = value
     for name, figures in report.curves.items():
         metrics[f"test_curve_nrmse_{name}"] = figures["nrmse"]
+    for name, figures in report.curve_compression.items():
+        metrics[f"curve_retained_variance_{name}"] = figures["retained_variance"]
+        metrics[f"curve_reconstruction_rmse_{name}"] = figures["reconstruction_rmse"]
     metrics |= {f"seconds_{k}": v for k, v in report.timings.items()}
     return metrics
 

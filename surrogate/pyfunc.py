@@ -85,7 +85,8 @@ def model_card(surrogate: Surrogate, metrics: Mapping[str, Mapping[str, float]])
         f"- rows: {info.get('rows')} stored, {info.get('usable_rows')} usable; left out: {info.get('left_out')}",
         f"- train / validation / calibration rows: {info.get('train_rows')} / {info.get('validation_rows')} / "
         f"{info.get('calibration_rows')}",
-        f"- curves: {info.get('curve_mode')}, components {info.get('curve_components')}",
+        f"- curves: {info.get('curve_mode')}, components {info.get('curve_components')}, retained variance "
+        f"{info.get('curve_retained_variance')}, reconstruction RMSE (N or m) {info.get('curve_reconstruction_rmse')}",
         "",
         "## Design space (inputs, physical units)",
         "| variable | unit | low | high |",

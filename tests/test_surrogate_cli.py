@@ -18,6 +18,7 @@ import pytest
 
 from pipelines.cli import main
 from pipelines.train import champion_decision
+from surrogate.fitting import SurrogateConfig
 from surrogate.synthetic import write_synthetic_store
 
 
@@ -57,7 +58,18 @@ def test_train_registers_a_champion_with_its_lineage(trained, report):
     assert evaluation["rows"]["left_out"] == 2
     for name in ("parity.png", "curves.png", "history.png"):
         assert (out / "plots" / name).stat().st_size > 1000
-    assert "Model files are code" in (out / "surrogate" / "model_card.md").read_text()
+    card = (out / "surrogate" / "model_card.md").read_text()
+    assert "Model files are code" in card
+    assert "retained variance" in card
+    # PCA keeps the configured share of each curve's variance unless the component cap stops it first
+    defaults = SurrogateConfig()
+    compression = evaluation["curve_compression"]
+    assert set(compression) == set(evaluation["curves"])
+    for figures in compression.values():
+        assert 1 <= figures["components"] <= defaults.max_components
+        assert figures["retained_variance"] <= 1 + 1e-12
+        assert figures["retained_variance"] >= defaults.pca_variance or figures["components"] == defaults.max_components
+        assert figures["reconstruction_rmse"] >= 0
     client = mlflow.MlflowClient(tracking_uri=trained["uri"])
     champion = client.get_model_version_by_alias("tlocr-surrogate", "champion")
     assert str(champion.version) == "1"
@@ -68,6 +80,7 @@ def test_train_registers_a_champion_with_its_lineage(trained, report):
     trials = client.search_runs([experiment.experiment_id], f"tags.mlflow.parentRunId = '{run.info.run_id}'")
     assert len(trials) == 2
     assert all("validation_rmse" in t.data.metrics for t in trials)
+    assert run.data.metrics["curve_retained_variance_oil_left"] == compression["oil_left"]["retained_variance"]
     history = client.get_metric_history(run.info.run_id, "scalar_validation_nll")
     assert len(history) > 10  # per-epoch metrics
 
