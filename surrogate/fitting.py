@@ -360,13 +360,12 @@ def corner_model(data: SurrogateData, config: SurrogateConfig, path: str, above:
 
 
 def held_out_corner(
-    data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float,
-    *, model: Surrogate | None = None,
-) -> dict[str, Any]:  # fmt: skip
+    data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float
+) -> dict[str, Any]:
     """A model trained, stopped and calibrated without the corner ``path`` > ``above``
-    (:func:`corner_model`; or ``model``, one it made), measured per scalar by the median
-    calibrated sigma and the median absolute error, both in standardised units (scale-free across
-    designs), on three sides (``rows_<side>`` designs each):
+    (:func:`corner_model`), measured per scalar by the median calibrated sigma and the median
+    absolute error, both in standardised units (scale-free across designs), on three sides
+    (``rows_<side>`` designs each):
 
     - ``inside``: the rows of ``rows`` (n,) bool outside the corner;
     - ``corner``: every Latin hypercube row in the corner, whatever its split, since the model has
@@ -379,7 +378,7 @@ def held_out_corner(
     sides = {"inside": rows & ~corner, "corner": data.lhs & corner, "corner_of_rows": rows & corner}
     if not sides["inside"].any() or not sides["corner_of_rows"].any():
         raise ValueError(f"the rows need designs on both sides of {path} = {above:g}")
-    model = corner_model(data, config, path, above) if model is None else model
+    model = corner_model(data, config, path, above)
     result: dict[str, Any] = {"path": path, "above": above} | {f"rows_{side}": int(mask.sum())
                                                                 for side, mask in sides.items()}  # fmt: skip
     columns = [data.scalar_names.index(name) for name in model.scalar_names]

@@ -171,8 +171,6 @@ def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(
         np.testing.assert_allclose(result[name]["median_error_corner"], np.median(error), rtol=1e-9)
         sigma = standardised_std(model, data.values[rows])[:, k]
         assert result[name]["median_sigma_corner"] == np.median(sigma)
-    # a corner model passed in is measured as the one held_out_corner trains itself
-    assert held_out_corner(data, config, test, "ring.expander_load", 1300.0, model=model) == result
     with pytest.raises(ValueError, match=r"both sides of ring\.expander_load = 5000"):
         held_out_corner(data, config, test, "ring.expander_load", 5000.0)
 
