@@ -17,8 +17,10 @@ One run of :func:`optimize`:
    round, PNG plots and Sobol sensitivities. All in the MLflow experiment "tlocr-optimization".
 
 The loop record (``loop.json`` in the output folder, written atomically after every step) holds
-the settings, the reference, and per finished round the model, study and candidate ids: a rerun
-with the same settings skips the finished rounds and resumes the open study from its journal.
+the settings, the reference, per finished round the model, study and candidate ids, and the
+model retrained for the open round: a rerun with the same settings skips the finished rounds,
+searches the open round with that model rather than training it again, and resumes its study
+from the journal.
 """
 
 from __future__ import annotations
@@ -214,10 +216,16 @@ def optimize(
 
         for round_number in range(len(record["rounds"]), options.rounds):
             dataset = load_dataset(data_dir)
+            opened = record.get("open_round", {})
             if round_number == 0:
                 model = model_uri or CHAMPION_URI
+            elif opened.get("round") == round_number:
+                model = opened["model"]
+                log(f"round {round_number}: the model retrained before the interruption, {model}")
             else:
                 model = _retrain(data_dir, options, out / f"round-{round_number}" / "train", uri, log)
+                record["open_round"] = {"round": round_number, "model": model}
+                _write_record(out, record)
             surrogate = load_model(model, uri)
             failure = FailureClassifier.fit(dataset.designs, space)
             study_name = f"round-{round_number}"
@@ -265,6 +273,7 @@ def optimize(
                      "candidate_ids": [i for d in designs for i in d["ids"]], "designs": designs,
                      "median_relative_error": errors, "hypervolume": volume}  # fmt: skip
             record["rounds"].append(entry)
+            record.pop("open_round", None)
             _write_record(out, record)
             mlflow.set_tags({f"round_{round_number}.model": model, f"round_{round_number}.study": study_name,
                              f"round_{round_number}.candidates": ",".join(entry["candidate_ids"])[:4000]})  # fmt: skip

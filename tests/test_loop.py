@@ -82,6 +82,43 @@ def test_loop_verifies_retrains_and_beats_the_default(setup, report):
                  tracking_uri=uri, simulate=synthetic_simulate, log=lambda line: None)  # fmt: skip
 
 
+def test_a_loop_killed_after_retraining_resumes_with_that_model(setup, monkeypatch):
+    """A kill while round 1's candidates are being solved (the third batch: the reference, round
+    0, round 1): the rerun searches round 1 with the model retrained before the kill."""
+    import dataset.runner
+    import pipelines.loop
+
+    root, uri = setup
+    add_designs, retrain = dataset.runner.add_designs, pipelines.loop._retrain
+    batches, trainings = [], []
+
+    def killed_at_the_third_batch(*args, **kwargs):
+        batches.append(1)
+        if len(batches) == 3:
+            raise KeyboardInterrupt
+        return add_designs(*args, **kwargs)
+
+    def counted(*args, **kwargs):
+        trainings.append(retrain(*args, **kwargs))
+        return trainings[-1]
+
+    monkeypatch.setattr(dataset.runner, "add_designs", killed_at_the_third_batch)  # imported at each call
+    monkeypatch.setattr(pipelines.loop, "_retrain", counted)
+    options = LoopOptions(trials=100, verify=2, rounds=2, workers=1, constraints=_constraints())
+    run = {"out": root / "killed", "tracking_uri": uri, "simulate": synthetic_simulate, "log": lambda line: None}
+    with pytest.raises(KeyboardInterrupt):
+        optimize(root / "store", options, **run)
+    record = json.loads((root / "killed" / "loop.json").read_text())
+    assert len(record["rounds"]) == 1
+    assert record["open_round"] == {"round": 1, "model": trainings[0]}
+
+    optimize(root / "store", options, **run)
+    assert len(trainings) == 1  # not trained again
+    record = json.loads((root / "killed" / "loop.json").read_text())
+    assert [entry["model"] for entry in record["rounds"]] == ["models:/tlocr-surrogate@champion", trainings[0]]
+    assert "open_round" not in record
+
+
 def test_constraints_no_design_meets_say_so(setup):
     root, uri = setup
     impossible = LoopOptions(trials=100, verify=2, rounds=1, workers=1,
