@@ -1,43 +1,181 @@
-"""Wall time of `simulate_cycle` on the default case, caches warm, one core; prints JSON.
+"""CPU time of `simulate_cycle` on one core, against an earlier revision in the same run; prints JSON.
 
-Target under 5 s, stretch under 1 s (from the start until the cycle is periodic). The first,
-untimed run builds the surface tables and the section model into the cache.
+    python benchmarks/bench_cycle.py [--against REV] [--designs 20] [--nodes 41 81 161 321] [--deep]
+
+Each measurement runs in a child process pinned to one core with one BLAS thread, and is the
+process time of one `simulate_cycle` after an untimed warm-up (surface tables, section model
+and compiled kernels in their caches). Measured: the default case (target at most 0.25 s and
+at least 16 times faster than REV, stretch 0.1 s), ``--designs`` Latin hypercube designs of the
+default space (seed 0; the median, and each design's figures), and the CPU time per revolution
+at ``--nodes`` land nodes (linear growth: 8 times the nodes at most 9 times the cost).
+
+``--against REV`` builds REV in a temporary git worktree and measures it the same way in the
+same run, with the ratios and the largest relative differences of the reported figures over
+the designs. ``--deep`` also runs every design for a fixed number of periods far past the
+start-up (tolerance 1e-9, so the count is numerics.max_cycles): REV for 6 revolutions, this
+code for 5 (its start-up revolution is not counted in max_cycles), both reporting their last
+two. Their difference separates what the kernels change from what the periodicity rules change.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
-from hifi_solver import default_case, simulate_cycle
-from hifi_solver.case import parse_field_value
+REPOSITORY = Path(__file__).resolve().parent.parent
+FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "oil_left_downstroke",
+           "oil_left_upstroke")  # fmt: skip
+TARGET_SECONDS, STRETCH_SECONDS, TARGET_RATIO = 0.25, 0.1, 16.0
 
 
-def main(assignments: list[str]) -> None:
-    case = default_case()
-    for assignment in assignments:
-        path, _, text = assignment.partition("=")
-        case = case.replace(**{path: parse_field_value(path, text)})
-    simulate_cycle(case.replace(**{"numerics.wall_time_limit": 1.0}))  # warm the caches
-    start = time.perf_counter()
-    result = simulate_cycle(case)
-    seconds = time.perf_counter() - start
-    summary = result.summary()
-    print(json.dumps({
-        "benchmark": "cycle",
-        "converged": result.converged,
-        "seconds": seconds,
-        "target_seconds": 5.0,
-        "stretch_seconds": 1.0,
-        "cycles": summary["cycles"],
-        "steps": summary["steps"],
-        "rejected_steps": summary["rejected_steps"],
-        "newton_iterations": summary["newton_iterations"],
-        "seconds_per_step": seconds / summary["steps"],
-        "fmep_total": summary.get("fmep_total"),
-    }))  # fmt: skip
+# -- the child: measurements with whichever hifi_solver is on the path ----------------------------------
+
+
+def _child() -> None:
+    """Read runs from stdin, print one JSON line with their measurements."""
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    from threadpoolctl import threadpool_limits
+
+    import hifi_solver
+    from hifi_solver import default_case, simulate_cycle
+    from hifi_solver.cycle import section_properties
+    from hifi_solver.mixed import groove_contact, mixed_lubrication
+
+    job = json.loads(sys.stdin.read())
+    results = []
+    warmed = False
+    with threadpool_limits(limits=1):
+        for run in job["runs"]:
+            case = default_case().replace(**run["assignments"])
+            section_properties(case), mixed_lubrication(case), groove_contact(case)  # fill the caches untimed
+            if not warmed:  # the first solve of a process loads (or compiles) the kernels
+                simulate_cycle(case.replace(**{"numerics.max_cycles": 1}))
+                warmed = True
+            start_cpu, start_wall = time.process_time(), time.perf_counter()
+            result = simulate_cycle(case)
+            cpu, wall = time.process_time() - start_cpu, time.perf_counter() - start_wall
+            summary = result.summary()
+            results.append({
+                "label": run["label"], "cpu_seconds": cpu, "wall_seconds": wall, "converged": result.converged,
+                "reason": result.reason, "revolutions": 2 * summary["cycles"], "steps": summary["steps"],
+                "newton_iterations": summary["newton_iterations"],
+                **{name: summary[name] for name in FIGURES},
+            })  # fmt: skip
+    print(json.dumps({"solver": hifi_solver.__file__, "results": results}))
+
+
+def _measure(runs: list[dict], python_path: Path | None) -> dict:
+    cache = os.environ.get("TLOCR_CACHE_DIR", str(REPOSITORY / ".cache" / "tlocr"))
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+                   "TLOCR_CACHE_DIR": cache}  # fmt: skip
+    if python_path is not None:
+        environment["PYTHONPATH"] = str(python_path)
+    completed = subprocess.run([sys.executable, __file__, "--child"], input=json.dumps({"runs": runs}),
+                               capture_output=True, text=True, env=environment, check=False)  # fmt: skip
+    if completed.returncode != 0:
+        raise SystemExit(f"the measurement failed ({python_path or 'this revision'}):\n{completed.stderr[-3000:]}")
+    return json.loads(completed.stdout.strip().splitlines()[-1])
+
+
+# -- the parent ---------------------------------------------------------------------------------------
+
+
+def _runs(designs: int, nodes: list[int], deep: bool, deep_cycles: int) -> list[dict]:
+    from dataset.design_space import default_design_space
+    from dataset.sampling import latin_hypercube
+
+    space = default_design_space()
+    runs = [{"label": "default", "assignments": {}}]
+    for index, values in enumerate(space.values(latin_hypercube(space.dimension, designs, seed=0))):
+        assignments = {path: float(value) for path, value in zip(space.paths, values, strict=True)}
+        runs.append({"label": f"design {index}", "assignments": assignments})
+        if deep:
+            fixed = {"numerics.periodicity_tolerance": 1e-9, "numerics.max_cycles": deep_cycles}
+            runs.append({"label": f"design {index} deep", "assignments": {**assignments, **fixed}})
+    for count in nodes:
+        runs.append({"label": f"nodes {count}", "assignments": {"numerics.land_nodes": count}})
+    return runs
+
+
+def _summary(measured: dict) -> dict:
+    import numpy as np
+
+    by_label = {run["label"]: run for run in measured["results"]}
+    designs = [run for label, run in by_label.items() if label.startswith("design") and not label.endswith("deep")]
+    per_revolution = {label.split()[1]: run["cpu_seconds"] / run["revolutions"]
+                      for label, run in by_label.items() if label.startswith("nodes")}  # fmt: skip
+    return {
+        "solver": measured["solver"],
+        "default_cpu_seconds": by_label["default"]["cpu_seconds"],
+        "default": by_label["default"],
+        "designs_median_cpu_seconds": float(np.median([run["cpu_seconds"] for run in designs])) if designs else None,
+        "designs_converged": sum(run["converged"] for run in designs),
+        "cpu_seconds_per_revolution_by_land_nodes": per_revolution,
+        "by_label": by_label,
+    }
+
+
+def _largest_differences(this: dict, other: dict, suffix: str = "") -> dict:
+    worst = {}
+    for name in FIGURES:
+        differences = []
+        for label, run in this["by_label"].items():
+            if label.startswith("design") and label.endswith(suffix) and (suffix or not label.endswith("deep")):
+                reference = other["by_label"][label][name]
+                differences.append((abs(run[name] / reference - 1), label))
+        if differences:
+            value, label = max(differences)
+            worst[name] = {"relative": value, "design": label}
+    return worst
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--against", metavar="REV", help="a git revision to measure in the same run")
+    parser.add_argument("--designs", type=int, default=20)
+    parser.add_argument("--nodes", type=int, nargs="*", default=[41, 81, 161, 321])
+    parser.add_argument("--deep", action="store_true", help="also compare a fixed number of periods")
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        _child()
+        return
+    started = time.perf_counter()
+    this = _summary(_measure(_runs(args.designs, args.nodes, args.deep, 2), None))
+    report = {"benchmark": "cycle", "this": this, "target_seconds": TARGET_SECONDS, "stretch_seconds": STRETCH_SECONDS}
+    if args.nodes:
+        costs = this["cpu_seconds_per_revolution_by_land_nodes"]
+        low, high = str(min(args.nodes)), str(max(args.nodes))
+        report["cost_growth"] = {"nodes_ratio": int(high) / int(low), "cost_ratio": costs[high] / costs[low]}
+    if args.against:
+        commit = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.against], capture_output=True,
+                                text=True, check=True).stdout.strip()  # fmt: skip
+        with tempfile.TemporaryDirectory() as folder:
+            worktree = Path(folder) / "against"
+            subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "add", "--detach", str(worktree), commit],
+                           capture_output=True, check=True)  # fmt: skip
+            try:
+                other = _summary(_measure(_runs(args.designs, args.nodes, args.deep, 3), worktree))
+            finally:
+                subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "remove", "--force", str(worktree)],
+                               capture_output=True, check=False)  # fmt: skip
+        report["against"] = {"revision": commit, **other}
+        report["speedup_default"] = other["default_cpu_seconds"] / this["default_cpu_seconds"]
+        if this["designs_median_cpu_seconds"]:
+            report["speedup_designs_median"] = other["designs_median_cpu_seconds"] / this["designs_median_cpu_seconds"]
+        report["target_ratio"] = TARGET_RATIO
+        report["largest_differences"] = _largest_differences(this, other)
+        if args.deep:
+            report["largest_differences_deep"] = _largest_differences(this, other, " deep")
+    report["benchmark_seconds"] = time.perf_counter() - started
+    print(json.dumps(report))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -3,8 +3,8 @@
 A fresh store of ``--n`` (default 40) Latin hypercube designs of the default space (DESIGN 3.11)
 at the default resolution, ``--workers`` (default 2) solver processes, no MLflow. The surface
 tables are built (or loaded from the cache) once before the designs fan out and timed apart.
-Reports designs per hour (target at least 1000 on 2 cores), the median and 95th percentile of
-the time per design, and the failure rate with the reasons.
+Reports designs per hour (target at least 15 000 on 2 cores, with the compiled solver), the
+median and 95th percentile of the time per design, and the failure rate with the reasons.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def main() -> None:
         "table_seconds": table_seconds,
         "generation_seconds": run.seconds,
         "designs_per_hour": 3600 * run.simulated / run.seconds,
-        "target_designs_per_hour": 1000,
+        "target_designs_per_hour": 15000,
         "median_design_seconds": float(np.nanmedian(seconds)),  # NaN: a design lost with its process
         "p95_design_seconds": float(np.nanpercentile(seconds, 95)),
         "failure_rate": len(failures) / len(designs),

@@ -120,15 +120,16 @@ def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
 
 
 def prepare_tables(base: Any) -> None:
-    """Build the base case's surface tables into the disk cache before designs fan out.
+    """Build the base case's surface tables and the compiled solver kernels into their disk caches
+    before designs fan out.
 
     No design variable of a space changes the surface, liner or ring modulus, so every design
-    reads these tables; built once here, workers load them instead of building them N times.
+    reads these tables; built once here, workers load them (and the kernels) instead of building
+    them in every process.
     """
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
+    from hifi_solver.cycle import prepare
 
-    mixed_lubrication(base)
-    groove_contact(base)
+    prepare(base)
 
 
 # -- local processes ----------------------------------------------------------------------------

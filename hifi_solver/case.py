@@ -571,13 +571,15 @@ class Numerics(_Section):
         doc="land-face compliance modes kept (largest eigenvalues of the FE compliance); 0 is a rigid section",
     )
     max_cycles: int = parameter(
-        8, unit="-", source="numerics", doc="cycles before giving up on periodicity", ge=1, le=100
+        8, unit="-", source="numerics", doc="cycles after the start-up period before giving up on periodicity", ge=1,
+        le=100,
     )
     periodicity_tolerance: float = parameter(
         1e-3,
         unit="-",
         source="numerics",
-        doc="relative change of friction work and MOFT between cycles",
+        doc="largest change between the last two periods of the ring's state at the period boundary (relative "
+        "to its scales), the friction work and the oil left (relative)",
         gt=0.0,
         lt=1.0,
     )

@@ -12,7 +12,8 @@ integrals are discretised on the film grid: face differences for the two gradien
 same faces as the Reynolds fluxes) and the nodal control volumes for the Couette term.
 
 Boundary friction: F_c = -mu_b W_c g(speed), g = clip(speed / u_lim, -1, 1), g = sign(speed)
-for u_lim = 0, W_c the asperity load.
+for u_lim = 0, W_c the asperity load (hifi_solver._kernels.boundary_scaling, applied in the
+coupled system). Both are computed by the compiled kernels of :mod:`hifi_solver._kernels`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 
 from hifi_solver.reynolds import FilmGrid
 
-__all__ = ["LandFriction", "boundary_scaling", "land_friction"]
+__all__ = ["LandFriction", "land_friction"]
 
 
 @dataclass(frozen=True)
@@ -65,27 +66,14 @@ def land_friction(
     respect to p: nodal arrays (N,); shear factors (s_p [m], ds_p/dh) and (s_c [1/m], ds_c/dh)
     at the nodes; speed U [m/s], the ring's speed relative to the liner.
     """
-    positive = pressure > 0.0
-    p_load = np.where(positive, pressure, 0.0)
+    from hifi_solver._kernels import land_friction as kernel
+
     s_p, ds_p = shear_poiseuille
     s_c, ds_c = shear_couette
-    dp_load = np.diff(p_load)
-    dh = np.diff(h)
-    face_s_p = 0.5 * (s_p[:-1] + s_p[1:])
-    face_p_load = 0.5 * (p_load[:-1] + p_load[1:])
-
-    poiseuille = -float(face_s_p @ dp_load)
-    couette_density = grid.volumes * viscosity * viscosity_factor * s_c  # [Pa s]
-    couette = -speed * float(couette_density.sum())
-    pressure_push = -float(face_p_load @ dh)
-
-    # d/d p_L at node i from the faces i-1 (as its right node) and i (as its left node).
-    d_p_load = _from_faces(-face_s_p, face_s_p) + _from_faces(-0.5 * dh, -0.5 * dh)
-    d_pressure = d_p_load * positive - speed * grid.volumes * viscosity * s_c * d_viscosity_factor_dp
-    d_gap = (
-        _from_faces(-0.5 * dp_load, -0.5 * dp_load) * ds_p
-        - speed * grid.volumes * viscosity * viscosity_factor * ds_c
-        + _from_faces(-face_p_load, face_p_load)
+    arrays = (pressure, h, viscosity, viscosity_factor, d_viscosity_factor_dp, s_p, ds_p, s_c, ds_c)
+    contiguous = [np.ascontiguousarray(np.broadcast_to(a, grid.volumes.shape), dtype=float) for a in arrays]
+    poiseuille, couette, pressure_push, d_pressure, d_factor, d_gap, d_speed = kernel(
+        grid.volumes, *contiguous[:2], float(speed), *contiguous[2:]
     )
     return LandFriction(
         force=poiseuille + couette + pressure_push,
@@ -93,25 +81,7 @@ def land_friction(
         couette=couette,
         pressure_push=pressure_push,
         d_pressure=d_pressure,
-        d_viscosity_factor=-speed * grid.volumes * viscosity * s_c,
+        d_viscosity_factor=d_factor,
         d_gap=d_gap,
-        d_speed=-float(couette_density.sum()),
+        d_speed=d_speed,
     )
-
-
-def _from_faces(as_right: NDArray, as_left: NDArray) -> NDArray:
-    """Nodal sums of face contributions: node i gets as_right[i-1] (face i-1) + as_left[i] (face i)."""
-    nodal = np.zeros(as_right.size + 1)
-    nodal[1:] += as_right
-    nodal[:-1] += as_left
-    return nodal
-
-
-def boundary_scaling(speed: float, u_lim: float) -> tuple[float, float]:
-    """g(speed) = clip(speed / u_lim, -1, 1) (sign(speed) when u_lim = 0) and dg/dspeed [s/m]."""
-    if u_lim == 0.0:
-        return float(np.sign(speed)), 0.0
-    ratio = speed / u_lim
-    if abs(ratio) >= 1.0:
-        return float(np.sign(ratio)), 0.0
-    return ratio, 1.0 / u_lim

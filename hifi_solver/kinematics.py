@@ -6,7 +6,8 @@ and rod length l the pin height above the crank axis is
     x(theta) = r cos(theta) + sqrt(l^2 - r^2 sin^2(theta)),
 
 and the piston speed U_p = dx/dt is positive up. All functions take crank angles in degrees
-as arrays of any shape and return arrays of the same shape.
+as arrays of any shape and return arrays of the same shape; the arithmetic is the compiled
+:func:`hifi_solver._kernels.crank_slider`, which the cycle solver calls at every step.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from hifi_solver.case import Engine
 
 __all__ = [
     "angular_speed",
+    "crank_slider",
     "cycle_period",
     "piston_acceleration",
     "piston_position",
@@ -38,15 +40,19 @@ def cycle_period(engine: Engine) -> float:
     return CYCLE_DEG / 360.0 * 60.0 / engine.speed_rpm
 
 
-def _rod_term(engine: Engine, theta: NDArray) -> NDArray:
-    r, rod = engine.stroke / 2, engine.rod_length
-    return np.sqrt(rod**2 - (r * np.sin(theta)) ** 2)
+def crank_slider(crank_angle_deg: ArrayLike, engine: Engine) -> tuple[NDArray, NDArray, NDArray]:
+    """Pin height x [m], piston speed U_p [m/s] and acceleration a_p [m/s2] at crank angles [deg]."""
+    from hifi_solver._kernels import crank_slider as kernel
+
+    angles = np.asarray(crank_angle_deg, dtype=float)
+    flat = kernel(np.ascontiguousarray(angles.ravel()), engine.stroke, engine.rod_length, angular_speed(engine))
+    position, speed, acceleration = (values.reshape(angles.shape) for values in flat)
+    return position, speed, acceleration
 
 
 def piston_position(crank_angle_deg: ArrayLike, engine: Engine) -> NDArray:
     """Pin height x above the crank axis [m]; r + l at TDC, l - r at BDC."""
-    theta = np.radians(crank_angle_deg)
-    return engine.stroke / 2 * np.cos(theta) + _rod_term(engine, theta)
+    return crank_slider(crank_angle_deg, engine)[0]
 
 
 def ring_travel(crank_angle_deg: ArrayLike, engine: Engine) -> NDArray:
@@ -56,17 +62,9 @@ def ring_travel(crank_angle_deg: ArrayLike, engine: Engine) -> NDArray:
 
 def piston_speed(crank_angle_deg: ArrayLike, engine: Engine) -> NDArray:
     """Piston speed U_p = dx/dt [m/s], positive up."""
-    theta = np.radians(crank_angle_deg)
-    r = engine.stroke / 2
-    dx_dtheta = -r * np.sin(theta) - r**2 * np.sin(theta) * np.cos(theta) / _rod_term(engine, theta)
-    return angular_speed(engine) * dx_dtheta
+    return crank_slider(crank_angle_deg, engine)[1]
 
 
 def piston_acceleration(crank_angle_deg: ArrayLike, engine: Engine) -> NDArray:
     """Piston acceleration a_p = d2x/dt2 [m/s2], positive up (constant engine speed)."""
-    theta = np.radians(crank_angle_deg)
-    r = engine.stroke / 2
-    root = _rod_term(engine, theta)
-    sin, cos = np.sin(theta), np.cos(theta)
-    d2x_dtheta2 = -r * cos - r**2 * np.cos(2 * theta) / root - r**4 * sin**2 * cos**2 / root**3
-    return angular_speed(engine) ** 2 * d2x_dtheta2
+    return crank_slider(crank_angle_deg, engine)[2]

@@ -15,6 +15,7 @@ cavitation boundary.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -33,23 +34,25 @@ __all__ = [
 
 def vogel_viscosity(temperature: ArrayLike, a: float, b: float, c: float) -> NDArray:
     """Vogel law eta0 = a exp(b / (T + c)) [Pa s]; T, b, c in kelvin. Needs T + c > 0."""
-    temperature = np.asarray(temperature, dtype=float)
-    offset = temperature + c
-    if np.any(offset <= 0):
-        raise ValueError(
-            f"temperature = {temperature.min():g} K is not allowed: the Vogel law needs T + c > 0 (c = {c:g} K)"
-        )
-    return a * np.exp(b / offset)
+    return _viscosity(temperature, math.nan, a, b, c, 1.0)
 
 
 def oil_viscosity(temperature: ArrayLike, oil: Oil) -> NDArray:
     """Full-film viscosity eta0 [Pa s] of the case's oil at the given temperatures [K]."""
+    constant = math.nan if oil.constant_viscosity is None else oil.constant_viscosity
+    return _viscosity(temperature, constant, oil.vogel_a, oil.vogel_b, oil.vogel_c, oil.viscosity_scale)
+
+
+def _viscosity(temperature: ArrayLike, constant: float, a: float, b: float, c: float, scale: float) -> NDArray:
+    from hifi_solver._kernels import oil_viscosity as kernel
+
     temperature = np.asarray(temperature, dtype=float)
-    if oil.constant_viscosity is not None:
-        base = np.full_like(temperature, oil.constant_viscosity)
-    else:
-        base = vogel_viscosity(temperature, oil.vogel_a, oil.vogel_b, oil.vogel_c)
-    return oil.viscosity_scale * base
+    if math.isnan(constant) and np.any(temperature + c <= 0):
+        raise ValueError(
+            f"temperature = {temperature.min():g} K is not allowed: the Vogel law needs T + c > 0 (c = {c:g} K)"
+        )
+    flat = kernel(np.ascontiguousarray(temperature.ravel()), constant, a, b, c, scale)
+    return flat.reshape(temperature.shape)
 
 
 def liner_temperature(travel: ArrayLike, liner: Liner, engine: Engine) -> NDArray:
@@ -60,28 +63,29 @@ def liner_temperature(travel: ArrayLike, liner: Liner, engine: Engine) -> NDArra
     slope, which keeps it twice continuously differentiable since a natural spline has zero
     curvature at its ends.
     """
-    spline = _liner_spline(liner, engine)
+    from hifi_solver._kernels import spline_linear_ends
+
+    breaks, coefficients = _liner_spline(liner, engine)
     travel = np.asarray(travel, dtype=float)
-    inside = np.clip(travel, 0.0, engine.stroke)
-    end_slope = np.where(travel < 0.0, spline(0.0, 1), spline(engine.stroke, 1))
-    return spline(inside) + end_slope * (travel - inside)
+    return spline_linear_ends(breaks, coefficients, np.ascontiguousarray(travel.ravel())).reshape(travel.shape)
 
 
 @functools.lru_cache(maxsize=64)
-def _liner_spline(liner: Liner, engine: Engine) -> CubicSpline:
-    """The spline of one liner and engine, built once (the cycle solver asks at every step)."""
+def _liner_spline(liner: Liner, engine: Engine) -> tuple[NDArray, NDArray]:
+    """Breaks and piece coefficients of one liner's spline, built once (the solver asks every step)."""
     knots = np.array([0.0, engine.stroke / 2, engine.stroke])
     values = np.array([liner.temperature_tdc, liner.temperature_mid, liner.temperature_bdc])
-    return CubicSpline(knots, values, bc_type="natural")
+    spline = CubicSpline(knots, values, bc_type="natural")
+    return np.ascontiguousarray(spline.x), np.ascontiguousarray(spline.c)
 
 
 def haggstrom_fraction(pressure: ArrayLike, beta: float) -> tuple[NDArray, NDArray]:
     """The Häggström step f(p) and its derivative df/dp [1/Pa] (paper eq. 2)."""
+    from hifi_solver._kernels import haggstrom_fraction as kernel
+
     pressure = np.asarray(pressure, dtype=float)
-    s = np.clip((pressure + beta) / beta, 0.0, 1.0)
-    fraction = s * s * (3.0 - 2.0 * s)
-    derivative = 6.0 * s * (1.0 - s) / beta
-    return fraction, derivative
+    fraction, derivative = kernel(np.ascontiguousarray(pressure.ravel()), float(beta))
+    return fraction.reshape(pressure.shape), derivative.reshape(pressure.shape)
 
 
 def cavitation_scale(fraction: ArrayLike, alpha: float) -> NDArray:

@@ -61,6 +61,9 @@ __all__ = [
     "table_separations",
 ]
 
+# The flow curves in the order the compiled film model reads them (hifi_solver.coupled).
+FLOW_CURVES = ("a11", "couette", "mean_gap", "shear_p", "shear_c")
+
 # a11 >= A11_FLOOR h^3 in the table (DESIGN.md 3.6): a closed gap keeps a tiny conductance.
 A11_FLOOR = 1e-6
 
@@ -237,21 +240,11 @@ class _Curve:
         end = [logs[-1], slopes[-1], 0.0, 0.0]
         coefficients = np.vstack([start, pieces, end])
         origins = np.concatenate([[knots[0]], knots[:-1], [knots[-1]]])
-        return cls(knots, origins, coefficients, float(x[-1]), expansion)
-
-    def __post_init__(self) -> None:
-        # Columns of the value and slope polynomials, so that a call gathers 1D arrays only (cheap).
-        c = self.coefficients
-        columns = (c[:, 0], c[:, 1], c[:, 2], c[:, 3], 2 * c[:, 2], 3 * c[:, 3])
-        object.__setattr__(self, "_columns", tuple(np.ascontiguousarray(col) for col in columns))
+        return cls(knots, origins, np.ascontiguousarray(coefficients), float(x[-1]), expansion)
 
     def __call__(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
-        h = np.asarray(h, dtype=float)
-        segment = np.searchsorted(self.knots, h)
-        t = h - self.origins.take(segment)
-        c0, c1, c2, c3, d2, d3 = (column.take(segment) for column in self._columns)
-        value = np.exp(c0 + t * (c1 + t * (c2 + t * c3)))
-        return value, value * (c1 + t * (d2 + t * d3))
+        values, slopes = _evaluate(self.knots, self.origins, self.coefficients[None], h)
+        return values[0], slopes[0]
 
     def expansion(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
         """The smooth-limit expansion the tail samples, and its derivative, at h > table_end."""
@@ -281,6 +274,38 @@ def _check_monotone(name: str, values: NDArray, increasing: bool) -> None:
             f"{name} table is not {'increasing' if increasing else 'decreasing'} in separation: "
             f"{values[k]:.6g} then {values[k + 1]:.6g} at entries {k}, {k + 1}"
         )
+
+
+def _evaluate(knots: NDArray, origins: NDArray, coefficients: NDArray, h: ArrayLike) -> tuple[NDArray, NDArray]:
+    """Values and slopes (C, *h.shape) of C curves sharing knots: one compiled search per h."""
+    from hifi_solver._kernels import curves_at
+
+    h = np.asarray(h, dtype=float)
+    values, slopes = curves_at(knots, origins, coefficients, np.ascontiguousarray(h.ravel()))
+    shape = (coefficients.shape[0], *h.shape)
+    return values.reshape(shape), slopes.reshape(shape)
+
+
+@dataclass(frozen=True, eq=False)
+class _CurveSet:
+    """Curves with the same knots (the five flow curves of a surface), evaluated with one search per h.
+
+    ``coefficients`` (C, K + 1, 4): those of each _Curve, stacked in ``names`` order.
+    """
+
+    names: tuple[str, ...]
+    knots: NDArray
+    origins: NDArray
+    coefficients: NDArray
+
+    @classmethod
+    def of(cls, curves: dict[str, _Curve]) -> _CurveSet:
+        first = next(iter(curves.values()))
+        for name, curve in curves.items():
+            if not (np.array_equal(curve.knots, first.knots) and np.array_equal(curve.origins, first.origins)):
+                raise ValueError(f"{name}: the curve's knots differ from the others' (built from other separations)")
+        coefficients = np.ascontiguousarray(np.stack([curve.coefficients for curve in curves.values()]))
+        return cls(tuple(curves), first.knots, first.origins, coefficients)
 
 
 @dataclass(frozen=True, eq=False)
@@ -316,6 +341,11 @@ class MixedLubrication:
 
     contact: ContactInterpolation
     curves: dict[str, _Curve] | None = field(default=None)
+    flow: _CurveSet | None = field(default=None, repr=False)  # the curves in FLOW_CURVES order, for the kernels
+
+    def __post_init__(self) -> None:
+        if self.curves is not None and self.flow is None:
+            object.__setattr__(self, "flow", _CurveSet.of({name: self.curves[name] for name in FLOW_CURVES}))
 
     @classmethod
     def smooth(cls) -> MixedLubrication:

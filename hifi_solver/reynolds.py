@@ -138,6 +138,7 @@ class Cavitation(Protocol):
 
     name: ClassVar[str]
     complementarity: ClassVar[bool]  # True: fill is a second unknown with a complementarity equation
+    kernel_code: ClassVar[int]  # the model in the compiled coupled system (hifi_solver._kernels)
 
     def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
         """rho / rho0 and its derivative d/dp [1/Pa] (models whose fill follows the pressure)."""
@@ -156,6 +157,7 @@ class Haggstrom:
     alpha: float = 0.01
     name: ClassVar[str] = "haggstrom"
     complementarity: ClassVar[bool] = False
+    kernel_code: ClassVar[int] = 0
 
     def __post_init__(self) -> None:
         _require(self.beta > 0 and math.isfinite(self.beta), "beta", self.beta, "a positive pressure [Pa]")
@@ -175,6 +177,7 @@ class HalfSommerfeld:
 
     name: ClassVar[str] = "half_sommerfeld"
     complementarity: ClassVar[bool] = False
+    kernel_code: ClassVar[int] = 2
 
     def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
         return np.ones_like(pressure), np.zeros_like(pressure)
@@ -194,6 +197,7 @@ class LinearComplementarity:
     pressure_scale: float = 1e6
     name: ClassVar[str] = "lcp"
     complementarity: ClassVar[bool] = True
+    kernel_code: ClassVar[int] = 1
 
     def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
         raise TypeError("the LCP fill is an unknown of its own, not a function of the pressure")
@@ -207,13 +211,11 @@ class LinearComplementarity:
         At a = b = 0, where phi is not differentiable, the element (1 - 1/sqrt2) of the
         generalised Jacobian is taken for both arguments.
         """
-        a = pressure / self.pressure_scale
-        b = 1.0 - fill
-        radius = np.hypot(a, b)
-        safe = np.where(radius > 0, radius, 1.0)
-        da = np.where(radius > 0, 1.0 - a / safe, 1.0 - math.sqrt(0.5))
-        db = np.where(radius > 0, 1.0 - b / safe, 1.0 - math.sqrt(0.5))
-        return a + b - radius, da / self.pressure_scale, -db
+        from hifi_solver._kernels import fischer_burmeister
+
+        pressure, fill = np.broadcast_arrays(np.asarray(pressure, dtype=float), np.asarray(fill, dtype=float))
+        phi, d_pressure, d_fill = fischer_burmeister(pressure.ravel(), fill.ravel(), self.pressure_scale)
+        return phi.reshape(pressure.shape), d_pressure.reshape(pressure.shape), d_fill.reshape(pressure.shape)
 
 
 def cavitation_model(name: str, *, beta: float = 2e5, alpha: float = 0.01, pressure_scale: float = 1e6) -> Cavitation:
@@ -313,67 +315,30 @@ def assemble(
     ``rate * stored_i + history_i`` [m^2/s]: the caller's time discretisation of d/dt(V fill h_T)
     (rate = w_0 of the BDF weights, history = sum_k>0 w_k stored^{n-k}); zero for a steady film.
     """
+    from hifi_solver._kernels import film_balance
+
     if model.complementarity:
         if fill is None:
             raise ValueError("fill is required for the LCP model: it is an unknown of its own")
+        fill = np.asarray(fill, dtype=float)
         dfill_dp = np.zeros_like(pressure)
     else:
         fill, dfill_dp = model.fill(pressure)
     a11, da11 = gap.poiseuille(h)
     b, db = gap.couette(h)
     h_t, dh_t = gap.mean_gap(h)
-
-    conductance = a11 / (12.0 * viscosity)  # nodal a11 / (12 eta0) [m^3 / (Pa s)]
-    d_conductance = da11 / (12.0 * viscosity)
-    face_conductance = 0.5 * (conductance[:-1] + conductance[1:])
-    gradient = np.diff(pressure) / grid.spacing
-    face_b = 0.5 * (b[:-1] + b[1:])
-    forward = speed >= 0.0
-    upwind_fill = fill[:-1] if forward else fill[1:]
-    couette = 0.5 * speed * face_b
-    flux = -face_conductance * gradient + couette * upwind_fill
-
-    # Face partials with respect to the left (L) and right (R) node of each face.
-    dq_dp_left = face_conductance / grid.spacing
-    dq_dp_right = -dq_dp_left
-    dq_dfill_up = couette
-    zero = np.zeros_like(flux)
-    dq_dfill_left, dq_dfill_right = (dq_dfill_up, zero) if forward else (zero, dq_dfill_up)
-    dq_dh_left = -0.5 * d_conductance[:-1] * gradient + 0.25 * speed * db[:-1] * upwind_fill
-    dq_dh_right = -0.5 * d_conductance[1:] * gradient + 0.25 * speed * db[1:] * upwind_fill
-
-    stored = grid.volumes * fill * h_t
-    interior = slice(1, -1)
-    residual = rate * stored[interior] + np.broadcast_to(history, stored.shape)[interior] + flux[1:] - flux[:-1]
-
-    storage_fill = rate * grid.volumes * h_t
-    storage_gap = rate * grid.volumes * fill * dh_t
-    d_fill = _interior_rows(dq_dfill_left, dq_dfill_right, storage_fill)
-    d_pressure_only = _interior_rows(dq_dp_left, dq_dp_right, np.zeros_like(stored))
-    d_gap = _interior_rows(dq_dh_left, dq_dh_right, storage_gap)
-    # Chain rule through fill(p) on each of the three bands (columns k-1, k, k+1 are nodes k..k+2).
-    d_pressure = tuple(
-        band + fill_band * dfill_dp[offset : offset + fill_band.size]
-        for band, fill_band, offset in zip(d_pressure_only, d_fill, (0, 1, 2), strict=True)
-    )
-
-    dq_dspeed = 0.5 * face_b * upwind_fill  # the upwind choice is fixed by the sign of the speed
-    d_speed = dq_dspeed[1:] - dq_dspeed[:-1]
+    nodal = np.broadcast_to(np.asarray(history, dtype=float), pressure.shape)
+    residual, d_pressure, d_fill, d_gap, d_speed, flux, stored = film_balance(
+        grid.spacing, grid.volumes, *(np.ascontiguousarray(a, dtype=float) for a in (
+            pressure, fill, dfill_dp, a11, da11, b, db, h_t, dh_t, viscosity)),
+        float(speed), float(rate), np.ascontiguousarray(nodal),
+    )  # fmt: skip
+    bands = (tuple(d_pressure), tuple(d_fill), tuple(d_gap))
     if not model.complementarity:
-        return FilmSystem(residual, d_pressure, d_fill, d_gap, d_speed, flux, stored)
+        return FilmSystem(residual, *bands, d_speed, flux, stored)
+    interior = slice(1, -1)
     phi, dphi_dp, dphi_dfill = model.fischer_burmeister(pressure[interior], fill[interior])
-    return FilmSystem(residual, d_pressure, d_fill, d_gap, d_speed, flux, stored, phi, (dphi_dp, dphi_dfill))
-
-
-def _interior_rows(dq_left: NDArray, dq_right: NDArray, storage: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-    """Bands (lower, diag, upper) of d(q_i - q_{i-1} + storage_i)/d(nodal variable), interior rows.
-
-    Row k (node i = k + 1) gets +dq_i from its right face and -dq_{i-1} from its left face.
-    """
-    lower = -dq_left[:-1]  # node i - 1 through face i - 1
-    diag = dq_left[1:] - dq_right[:-1] + storage[1:-1]
-    upper = dq_right[1:]  # node i + 1 through face i
-    return lower, diag, upper
+    return FilmSystem(residual, *bands, d_speed, flux, stored, phi, (dphi_dp, dphi_dfill))
 
 
 def tridiagonal_matrix(bands: tuple[NDArray, NDArray, NDArray], columns: str = "interior") -> csc_matrix:

@@ -37,7 +37,7 @@ def _state(system, crank_angle_deg, *, h_r, z_g, phi, v_z, seed=0):
     rng = np.random.default_rng(seed)
     y = np.zeros(layout.size)
     for name in ("p_upper", "p_lower", "flank_upper", "flank_lower"):
-        count = s[name].stop - s[name].start
+        count = layout.count(name)
         y[s[name]] = rng.choice([-1.5e5, -0.5e5, 3e5, 2e6], size=count) + rng.uniform(-1e4, 1e4, count)
     if layout.lcp:
         for name in ("fill_upper", "fill_lower"):
@@ -46,12 +46,8 @@ def _state(system, crank_angle_deg, *, h_r, z_g, phi, v_z, seed=0):
     for name, value in {"h_r": h_r, "z_g": z_g, "phi": phi, "v_r": 1e-4, "v_z": v_z, "omega": 0.3}.items():
         y[layout.index(name)] = value
     rigid = y[[layout.index(name) for name in RIGID]]
-    films = ("upper", "lower", "flank_upper", "flank_lower")
-    unknowns = {"upper": "p_upper", "lower": "p_lower", "flank_upper": "flank_upper", "flank_lower": "flank_lower"}
-    stored = {}
-    for name in films:
-        count = s[unknowns[name]].stop - s[unknowns[name]].start
-        stored[name] = (np.full(count, 2e-10), np.full(count, 1.9e-10))
+    count = 2 * layout.land_interior + 2 * layout.flank_interior  # the interior film nodes
+    stored = (np.full(count, 2e-10), np.full(count, 1.9e-10))
     inputs = system.inputs(crank_angle_deg, (3000.0, -4000.0, 1000.0), (0.99 * rigid, 0.97 * rigid), stored)
     return y, inputs
 
@@ -174,10 +170,27 @@ def test_curves_are_on_the_fixed_output_grid(small_run):
 
 
 def test_a_run_out_of_time_says_why():
-    result = simulate_cycle(small_case(**{"numerics.wall_time_limit": 0.5}))
+    result = simulate_cycle(small_case(**{"numerics.wall_time_limit": 0.01}))
     assert not result.converged
     assert "wall-clock limit" in result.reason
     assert result.summary()["converged"] == 0.0
+
+
+def test_a_tight_periodicity_tolerance_converges_and_never_reports_the_start_up(small_run, report):
+    """Periodicity is judged on the ring's state at the revolution boundary with friction work and
+    oil left, so it converges geometrically (the ring's motion is damped) rather than stalling at
+    the jitter of MOFT minima read off the steps; the start-up revolution is never in the cycle."""
+    tight = simulate_cycle(small_case(**{"numerics.periodicity_tolerance": 1e-5}))
+    assert tight.converged, tight.reason
+    for result, tolerance in ((small_run, 1e-3), (tight, 1e-5)):
+        # Start-up revolution + the reported two: at least 1.5 cycles of 720 deg were simulated.
+        assert result.summary()["cycles"] >= 1.5
+        assert result.summary()["periodicity_error"] < tolerance
+    difference = small_run.summary()["fmep_total"] / tight.summary()["fmep_total"] - 1
+    report("small case: revolutions to periodicity at tolerance 1e-3 and 1e-5",
+           f"{2 * small_run.summary()['cycles']:.0f}, {2 * tight.summary()['cycles']:.0f}")  # fmt: skip
+    report("small case: FMEP at tolerance 1e-3 against 1e-5, relative difference", difference)
+    assert abs(difference) < 1e-3
 
 
 def test_not_periodic_within_max_cycles_says_why():
@@ -192,7 +205,7 @@ def test_simulate_command_writes_its_results_and_says_when_it_failed(tmp_path):
     import sys
 
     out = tmp_path / "run"
-    assignments = [f"{path}={value}" for path, value in {**SMALL, "numerics.wall_time_limit": 0.5}.items()]
+    assignments = [f"{path}={value}" for path, value in {**SMALL, "numerics.wall_time_limit": 0.01}.items()]
     command = [sys.executable, "-m", "pipelines.cli", "simulate", "--out", str(out), "--json"]
     for assignment in assignments:
         command += ["--set", assignment]

@@ -12,9 +12,10 @@ test_store.py and test_dataset_cli.py.
 
 from __future__ import annotations
 
-import math
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -211,20 +212,29 @@ def test_bad_workers_are_refused():
         list(run_designs([], workers=0))
 
 
-@pytest.mark.slow
-def test_generation_rows_do_not_depend_on_workers_or_dask_real_solver(tmp_path):
-    """The determinism of the issue with simulate_cycle itself (3 x 4 small designs, ~2 min)."""
+def test_real_solver_rows_do_not_depend_on_threads_workers_dask_or_load(tmp_path, monkeypatch):
+    """simulate_cycle's rows bitwise equal for workers 1 and 2, a local Dask cluster, and worker
+    processes started with two BLAS threads on a machine kept busy by two spinning processes
+    (4 x 3 small designs). Nothing the solver computes depends on threads, timing or order."""
     pytest.importorskip("distributed")
     base = default_case().replace(**SMALL)
-    options = {"n": 4, "seed": 2, "base": base, "progress": False}
+    options = {"n": 3, "seed": 2, "base": base, "progress": False}
     generate(tmp_path / "w1", workers=1, **options)
     generate(tmp_path / "w2", workers=2, **options)
     generate(tmp_path / "dask", workers=2, scheduler="local", **options)
+    for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        monkeypatch.setenv(variable, "2")
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        generate(tmp_path / "loaded", workers=2, **options)
+    finally:
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
     first = load_dataset(tmp_path / "w1")
-    assert len(first.designs) == 4
-    assert_same_rows(first, load_dataset(tmp_path / "w2"))
-    assert_same_rows(first, load_dataset(tmp_path / "dask"))
-    assert not math.isnan(first.designs["fmep_total"].iloc[0]) or first.designs["status"].iloc[0] != "ok"
+    assert (first.designs["status"] == "ok").all(), first.designs["reason"].tolist()
+    for other in ("w2", "dask", "loaded"):
+        assert_same_rows(first, load_dataset(tmp_path / other))
 
 
 def test_add_designs_appends_optimisation_rows_once(tmp_path):

@@ -1,0 +1,429 @@
+"""Compiled kernels of the film model and of the coupled ring system (numba, cached on disk).
+
+The one implementation of the model's inner loops: the Python functions of :mod:`reynolds`,
+:mod:`friction`, :mod:`mixed` and :mod:`lubricant` call these kernels, and the coupled system
+of :mod:`coupled` composes them into one residual, one structured Jacobian and one Newton solve
+per time step, so that a step costs compiled arithmetic rather than interpreter dispatch.
+
+Conventions are those of the calling modules (documented there); every kernel is a pure
+function of arrays and floats. Compiled code is cached next to this file (or in numba's user
+cache when that is read-only), so only the first solve in a fresh environment compiles; the
+module is imported only when a solve needs it, so that ``tlocr --help`` never loads numba.
+Nothing here uses threads or BLAS: results do not depend on the machine's thread count.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# error_model="numpy": a division by zero gives inf/nan (caught by the callers' finiteness
+# checks) rather than raising, and saves the zero tests in the inner loops.
+_jit = njit(cache=True, error_model="numpy")
+
+# Cavitation models, as the kernels know them (hifi_solver.reynolds.Cavitation.kernel_code).
+HAGGSTROM, LCP, HALF_SOMMERFELD = 0, 1, 2
+
+
+# -- forcing -----------------------------------------------------------------------------------------
+
+
+@_jit
+def crank_slider(crank_angle_deg, stroke, rod_length, angular_speed):
+    """Pin height x [m] above the crank axis, piston speed dx/dt [m/s] and acceleration [m/s2]
+    at crank angles (n,) [deg] (hifi_solver.kinematics documents the mechanism)."""
+    r = stroke / 2
+    position = np.empty_like(crank_angle_deg)
+    speed = np.empty_like(crank_angle_deg)
+    acceleration = np.empty_like(crank_angle_deg)
+    for i in range(crank_angle_deg.size):
+        theta = math.radians(crank_angle_deg[i])
+        sin, cos = math.sin(theta), math.cos(theta)
+        root = math.sqrt(rod_length**2 - (r * sin) ** 2)
+        position[i] = r * cos + root
+        speed[i] = angular_speed * (-r * sin - r**2 * sin * cos / root)
+        acceleration[i] = angular_speed**2 * (
+            -r * cos - r**2 * math.cos(2 * theta) / root - r**4 * sin**2 * cos**2 / root**3
+        )
+    return position, speed, acceleration
+
+
+@_jit
+def oil_viscosity(temperature, constant, a, b, c, scale):
+    """eta0 [Pa s] at temperatures (n,) [K]: scale * constant, or scale * a exp(b / (T + c)) (Vogel)
+    when ``constant`` is NaN. The callers check T + c > 0 (lubricant.vogel_viscosity)."""
+    viscosity = np.empty_like(temperature)
+    for i in range(temperature.size):
+        viscosity[i] = scale * (constant if not math.isnan(constant) else a * math.exp(b / (temperature[i] + c)))
+    return viscosity
+
+
+# -- constitutive pieces -----------------------------------------------------------------------------
+
+
+@_jit
+def haggstrom_fraction(pressure, beta):
+    """The Häggström step f(p) and df/dp [1/Pa] at pressures (n,) [Pa] (lubricant.haggstrom_fraction)."""
+    fraction = np.empty_like(pressure)
+    derivative = np.empty_like(pressure)
+    for i in range(pressure.size):
+        s = min(max((pressure[i] + beta) / beta, 0.0), 1.0)
+        fraction[i] = s * s * (3.0 - 2.0 * s)
+        derivative[i] = 6.0 * s * (1.0 - s) / beta
+    return fraction, derivative
+
+
+@_jit
+def pressure_fill(code, pressure, beta, alpha):
+    """rho / rho0 and d/dp of a model whose fill follows the pressure (Häggström, half-Sommerfeld)."""
+    if code == HALF_SOMMERFELD:
+        return np.ones_like(pressure), np.zeros_like(pressure)
+    fraction, derivative = haggstrom_fraction(pressure, beta)
+    return (fraction + alpha) / (1.0 + alpha), derivative / (1.0 + alpha)
+
+
+@_jit
+def fischer_burmeister(pressure, fill, pressure_scale):
+    """phi(a, b) = a + b - sqrt(a^2 + b^2), a = p / p_scale, b = 1 - theta, with d phi/dp and d phi/dtheta.
+
+    At a = b = 0, where phi is not differentiable, the element (1 - 1/sqrt2) of the generalised
+    Jacobian is taken for both arguments.
+    """
+    phi = np.empty_like(pressure)
+    d_pressure = np.empty_like(pressure)
+    d_fill = np.empty_like(pressure)
+    corner = 1.0 - math.sqrt(0.5)
+    for i in range(pressure.size):
+        a = pressure[i] / pressure_scale
+        b = 1.0 - fill[i]
+        radius = math.hypot(a, b)
+        phi[i] = a + b - radius
+        if radius > 0:
+            d_pressure[i] = (1.0 - a / radius) / pressure_scale
+            d_fill[i] = -(1.0 - b / radius)
+        else:
+            d_pressure[i] = corner / pressure_scale
+            d_fill[i] = -corner
+    return phi, d_pressure, d_fill
+
+
+@_jit
+def spline_linear_ends(breaks, coefficients, x):
+    """A cubic spline (scipy's PPoly form: ``coefficients`` (4, m) by descending power on the m
+    pieces of ``breaks`` (m + 1,)) at x (n,), continued linearly with its end slopes outside."""
+    values = np.empty_like(x)
+    last = breaks.size - 2
+    for i in range(x.size):
+        if x[i] < breaks[0]:
+            values[i] = coefficients[3, 0] + coefficients[2, 0] * (x[i] - breaks[0])
+            continue
+        piece = min(max(_segment(breaks, x[i]) - 1, 0), last)
+        t = min(x[i], breaks[-1]) - breaks[piece]
+        c0, c1, c2, c3 = coefficients[0, piece], coefficients[1, piece], coefficients[2, piece], coefficients[3, piece]
+        values[i] = c3 + t * (c2 + t * (c1 + t * c0))
+        if x[i] > breaks[-1]:
+            values[i] += (c2 + t * (2.0 * c1 + t * 3.0 * c0)) * (x[i] - breaks[-1])
+    return values
+
+
+@_jit
+def _segment(knots, h):
+    """The first index i with knots[i] >= h (numpy.searchsorted, side 'left')."""
+    low, high = 0, knots.size
+    while low < high:
+        middle = (low + high) >> 1
+        if knots[middle] < h:
+            low = middle + 1
+        else:
+            high = middle
+    return low
+
+
+@_jit
+def _hunt(knots, h, guess):
+    """:func:`_segment` of h, trying the guess and its neighbours first (film nodes in order have
+    nearby gaps, so the previous node's segment is almost always right)."""
+    size = knots.size
+    for segment in (guess, guess + 1, guess - 1):
+        inside = 0 <= segment <= size
+        if inside and (segment == 0 or knots[segment - 1] < h) and (segment == size or h <= knots[segment]):
+            return segment
+    return _segment(knots, h)
+
+
+@_jit
+def curves_at(knots, origins, coefficients, h):
+    """Curves Q = exp(cubic in h - origin) that share their knots (mixed._Curve), and dQ/dh.
+
+    knots (K,), origins (K + 1,), coefficients (C, K + 1, 4) of log Q per segment, h (N,) [m]:
+    one search per h serves all C curves. Returns values and slopes, both (C, N).
+    """
+    count = coefficients.shape[0]
+    values = np.empty((count, h.size))
+    slopes = np.empty((count, h.size))
+    segment = -1
+    for i in range(h.size):
+        segment = _hunt(knots, h[i], segment)
+        t = h[i] - origins[segment]
+        for c in range(count):
+            c0 = coefficients[c, segment, 0]
+            c1 = coefficients[c, segment, 1]
+            c2 = coefficients[c, segment, 2]
+            c3 = coefficients[c, segment, 3]
+            value = math.exp(c0 + t * (c1 + t * (c2 + t * c3)))
+            values[c, i] = value
+            slopes[c, i] = value * (c1 + t * (2.0 * c2 + t * (3.0 * c3)))
+    return values, slopes
+
+
+# -- one film -------------------------------------------------------------------------------------------
+
+
+@_jit
+def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, h_t, dh_t, viscosity, speed, rate,
+                 history):  # fmt: skip
+    """Residual and exact Jacobian bands of a film's interior balances (reynolds.assemble documents them).
+
+    Nodal arrays (N,): pressure, fill and d fill/dp, the gap coefficients a11, b, h_T with their
+    h-derivatives, viscosity eta0, history; spacing (N-1,). Returns residual (n,), the bands
+    (3, n) (rows lower, diag, upper) of d/dpressure (with the fill's chain rule), d/dfill and
+    d/dgap (row k on nodes k..k+2), d/dspeed (n,), face fluxes (N-1,) and stored volumes (N,).
+    """
+    nodes = pressure.size
+    faces = nodes - 1
+    n = nodes - 2
+    forward = speed >= 0.0
+    flux = np.empty(faces)
+    dq_dp_left = np.empty(faces)
+    dq_dfill_left = np.empty(faces)
+    dq_dfill_right = np.empty(faces)
+    dq_dh_left = np.empty(faces)
+    dq_dh_right = np.empty(faces)
+    dq_dspeed = np.empty(faces)
+    for j in range(faces):
+        conductance_left = a11[j] / (12.0 * viscosity[j])
+        conductance_right = a11[j + 1] / (12.0 * viscosity[j + 1])
+        face_conductance = 0.5 * (conductance_left + conductance_right)
+        gradient = (pressure[j + 1] - pressure[j]) / spacing[j]
+        face_b = 0.5 * (b[j] + b[j + 1])
+        upwind = fill[j] if forward else fill[j + 1]
+        couette = 0.5 * speed * face_b
+        flux[j] = -face_conductance * gradient + couette * upwind
+        dq_dp_left[j] = face_conductance / spacing[j]
+        dq_dfill_left[j] = couette if forward else 0.0
+        dq_dfill_right[j] = 0.0 if forward else couette
+        dq_dh_left[j] = -0.5 * (da11[j] / (12.0 * viscosity[j])) * gradient + 0.25 * speed * db[j] * upwind
+        dq_dh_right[j] = -0.5 * (da11[j + 1] / (12.0 * viscosity[j + 1])) * gradient + 0.25 * speed * db[j + 1] * upwind
+        dq_dspeed[j] = 0.5 * face_b * upwind
+    stored = volumes * fill * h_t
+    residual = np.empty(n)
+    d_pressure = np.empty((3, n))
+    d_fill = np.empty((3, n))
+    d_gap = np.empty((3, n))
+    d_speed = np.empty(n)
+    for k in range(n):
+        i = k + 1  # the node of interior row k; faces i - 1 (left) and i (right)
+        residual[k] = rate * stored[i] + history[i] + flux[i] - flux[i - 1]
+        # Row k gets +dq_i from its right face and -dq_{i-1} from its left face.
+        fill_lower = -dq_dfill_left[k]
+        fill_diag = dq_dfill_left[k + 1] - dq_dfill_right[k] + rate * volumes[i] * h_t[i]
+        fill_upper = dq_dfill_right[k + 1]
+        d_fill[0, k], d_fill[1, k], d_fill[2, k] = fill_lower, fill_diag, fill_upper
+        # dq/dp_right = -dq/dp_left on every face.
+        d_pressure[0, k] = -dq_dp_left[k] + fill_lower * d_fill_dp[k]
+        d_pressure[1, k] = dq_dp_left[k + 1] + dq_dp_left[k] + fill_diag * d_fill_dp[k + 1]
+        d_pressure[2, k] = -dq_dp_left[k + 1] + fill_upper * d_fill_dp[k + 2]
+        d_gap[0, k] = -dq_dh_left[k]
+        d_gap[1, k] = dq_dh_left[k + 1] - dq_dh_right[k] + rate * volumes[i] * fill[i] * dh_t[i]
+        d_gap[2, k] = dq_dh_right[k + 1]
+        d_speed[k] = dq_dspeed[k + 1] - dq_dspeed[k]
+    return residual, d_pressure, d_fill, d_gap, d_speed, flux, stored
+
+
+@_jit
+def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s_p, ds_p, s_c, ds_c):
+    """Viscous force on one land [N/m] and its derivatives (friction.land_friction documents them).
+
+    Returns poiseuille, couette, pressure_push, d_pressure (N,), d_factor (N,), d_gap (N,), d_speed.
+    """
+    nodes = pressure.size
+    p_load = np.maximum(pressure, 0.0)
+    poiseuille = 0.0
+    pressure_push = 0.0
+    d_pressure = np.zeros(nodes)
+    d_gap = np.zeros(nodes)
+    for j in range(nodes - 1):
+        dp_load = p_load[j + 1] - p_load[j]
+        dh = h[j + 1] - h[j]
+        face_s_p = 0.5 * (s_p[j] + s_p[j + 1])
+        face_p_load = 0.5 * (p_load[j] + p_load[j + 1])
+        poiseuille -= face_s_p * dp_load
+        pressure_push -= face_p_load * dh
+        # Face j: node j is its left node, node j + 1 its right one.
+        d_pressure[j] += face_s_p - 0.5 * dh
+        d_pressure[j + 1] += -face_s_p - 0.5 * dh
+        d_gap[j] += -0.5 * dp_load * ds_p[j] + face_p_load
+        d_gap[j + 1] += -0.5 * dp_load * ds_p[j + 1] - face_p_load
+    density_sum = 0.0
+    d_factor = np.empty(nodes)
+    for i in range(nodes):
+        shear = volumes[i] * viscosity[i] * s_c[i]
+        density_sum += shear * factor[i]
+        if pressure[i] <= 0.0:
+            d_pressure[i] = 0.0
+        d_pressure[i] -= speed * shear * d_factor_dp[i]
+        d_gap[i] -= speed * volumes[i] * viscosity[i] * factor[i] * ds_c[i]
+        d_factor[i] = -speed * shear
+    return poiseuille, -speed * density_sum, pressure_push, d_pressure, d_factor, d_gap, -density_sum
+
+
+@_jit
+def boundary_scaling(speed, u_lim):
+    """g(speed) = clip(speed / u_lim, -1, 1) (sign(speed) for u_lim = 0) and dg/dspeed [s/m]."""
+    if u_lim == 0.0:
+        return float(np.sign(speed)), 0.0
+    ratio = speed / u_lim
+    if abs(ratio) >= 1.0:
+        return float(np.sign(ratio)), 0.0
+    return ratio, 1.0 / u_lim
+
+
+# -- banded and bordered linear algebra -----------------------------------------------------------------
+
+
+@_jit
+def band_factor(window, lower, upper):
+    """LU with partial pivoting of a band matrix, in place (LAPACK's gbtf2, by rows).
+
+    ``window`` (F, 2 lower + upper + 1) holds A[r, c] at window[r, c - r + lower]: the ``lower``
+    sub- and ``upper`` super-diagonals, and room for the fill-in of the row interchanges.
+    Returns (pivots (F,), multipliers (F, lower), ok): ok is False for a zero pivot.
+    """
+    size = window.shape[0]
+    width = window.shape[1]
+    pivots = np.empty(size, dtype=np.int64)
+    multipliers = np.zeros((size, max(lower, 1)))
+    buffer = np.empty(width)
+    for k in range(size):
+        last_row = min(k + lower, size - 1)
+        last_column = min(k + lower + upper, size - 1)
+        best, pivot = -1.0, k
+        for r in range(k, last_row + 1):
+            value = abs(window[r, k - r + lower])
+            if value > best:
+                best, pivot = value, r
+        pivots[k] = pivot
+        if best == 0.0 or not math.isfinite(best):
+            return pivots, multipliers, False
+        if pivot != k:
+            for c in range(k, last_column + 1):
+                buffer[c - k] = window[k, c - k + lower]
+            for c in range(k, last_column + 1):
+                window[k, c - k + lower] = window[pivot, c - pivot + lower]
+            for c in range(k, last_column + 1):
+                window[pivot, c - pivot + lower] = buffer[c - k]
+        diagonal = window[k, lower]
+        for r in range(k + 1, last_row + 1):
+            factor = window[r, k - r + lower] / diagonal
+            multipliers[k, r - k - 1] = factor
+            window[r, k - r + lower] = 0.0
+            if factor != 0.0:
+                for c in range(k + 1, last_column + 1):
+                    window[r, c - r + lower] -= factor * window[k, c - k + lower]
+    return pivots, multipliers, True
+
+
+@_jit
+def band_solve(window, lower, upper, pivots, multipliers, rhs):
+    """Solve with the factors of :func:`band_factor`, in place: rhs (F, R), R right-hand sides."""
+    size = window.shape[0]
+    columns = rhs.shape[1]
+    for k in range(size):
+        pivot = pivots[k]
+        if pivot != k:
+            for j in range(columns):
+                rhs[k, j], rhs[pivot, j] = rhs[pivot, j], rhs[k, j]
+        for r in range(k + 1, min(k + lower, size - 1) + 1):
+            factor = multipliers[k, r - k - 1]
+            if factor != 0.0:
+                for j in range(columns):
+                    rhs[r, j] -= factor * rhs[k, j]
+    for k in range(size - 1, -1, -1):
+        for c in range(k + 1, min(k + lower + upper, size - 1) + 1):
+            entry = window[k, c - k + lower]
+            if entry != 0.0:
+                for j in range(columns):  # rows of rhs are contiguous: this loop vectorises
+                    rhs[k, j] -= entry * rhs[c, j]
+        diagonal = window[k, lower]
+        for j in range(columns):
+            rhs[k, j] /= diagonal
+
+
+@_jit
+def dense_solve(matrix, rhs):
+    """x with matrix x = rhs by Gaussian elimination with partial pivoting (small systems); ok flag."""
+    a = matrix.copy()
+    x = rhs.copy()
+    size = a.shape[0]
+    for k in range(size):
+        pivot = k
+        for r in range(k + 1, size):
+            if abs(a[r, k]) > abs(a[pivot, k]):
+                pivot = r
+        if a[pivot, k] == 0.0 or not math.isfinite(a[pivot, k]):
+            return x, False
+        if pivot != k:
+            for c in range(size):
+                a[k, c], a[pivot, c] = a[pivot, c], a[k, c]
+            x[k], x[pivot] = x[pivot], x[k]
+        for r in range(k + 1, size):
+            factor = a[r, k] / a[k, k]
+            if factor != 0.0:
+                for c in range(k, size):
+                    a[r, c] -= factor * a[k, c]
+                x[r] -= factor * x[k]
+    for k in range(size - 1, -1, -1):
+        total = x[k]
+        for c in range(k + 1, size):
+            total -= a[k, c] * x[c]
+        x[k] = total / a[k, k]
+    return x, True
+
+
+@_jit
+def bordered_solve(window, lower, upper, border_columns, border_rows, corner, rhs):
+    """Solve [[A, B], [C, D]] x = rhs: A banded (the films), bordered by a few dense rows and columns.
+
+    A in band storage (:func:`band_factor`, overwritten), B (F, b), C (b, F), D (b, b), rhs
+    (F + b,). The Schur complement D - C A^-1 B takes the bordering unknowns (modes and rigid
+    motion), so the cost grows linearly with the film size F. Returns (x, ok).
+    """
+    size = window.shape[0]
+    border = corner.shape[0]
+    pivots, multipliers, ok = band_factor(window, lower, upper)
+    if not ok:
+        return rhs.copy(), False
+    solved = np.empty((size, border + 1))
+    solved[:, 0] = rhs[:size]
+    solved[:, 1:] = border_columns
+    band_solve(window, lower, upper, pivots, multipliers, solved)
+    schur = corner.copy()
+    reduced = rhs[size:].copy()
+    for i in range(border):
+        for c in range(size):
+            weight = border_rows[i, c]
+            if weight != 0.0:
+                reduced[i] -= weight * solved[c, 0]
+                for j in range(border):
+                    schur[i, j] -= weight * solved[c, j + 1]
+    tail, ok = dense_solve(schur, reduced)
+    x = np.empty(size + border)
+    x[size:] = tail
+    for c in range(size):
+        total = solved[c, 0]
+        for j in range(border):
+            total -= solved[c, j + 1] * tail[j]
+        x[c] = total
+    return x, ok

@@ -1,0 +1,91 @@
+"""The compiled linear algebra of the cycle solver: banded LU with pivoting and the bordered solve.
+
+The physics kernels are checked through the functions that call them (test_reynolds.py,
+test_mixed.py, test_cycle.py: finite-difference Jacobians, analytic references, conservation);
+here the solver's linear algebra is checked against dense LAPACK solves.
+"""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hifi_solver import _kernels as kernels
+
+
+def _band_matrix(rng, size, lower, upper, weak_diagonal):
+    matrix = np.zeros((size, size))
+    for offset in range(-lower, upper + 1):
+        index = np.arange(max(0, -offset), min(size, size - offset))
+        matrix[index, index + offset] = rng.normal(size=index.size)
+    if weak_diagonal:  # zero pivots unless rows are interchanged (as an LCP film in cavitation has)
+        matrix[np.arange(0, size, 3), np.arange(0, size, 3)] = 0.0
+    return matrix
+
+
+def _window(matrix, lower, upper):
+    size = matrix.shape[0]
+    window = np.zeros((size, 2 * lower + upper + 1))
+    for r in range(size):
+        for c in range(max(0, r - lower), min(size, r + upper + 1)):
+            window[r, c - r + lower] = matrix[r, c]
+    return window
+
+
+@pytest.mark.parametrize(("lower", "upper"), [(1, 1), (2, 3), (3, 2)])
+@pytest.mark.parametrize("weak_diagonal", [False, True])
+def test_band_lu_with_pivoting_solves_like_dense_lapack(lower, upper, weak_diagonal):
+    rng = np.random.default_rng(lower * 10 + upper + weak_diagonal)
+    size = 40
+    matrix = _band_matrix(rng, size, lower, upper, weak_diagonal)
+    rhs = rng.normal(size=(size, 3))
+    window = _window(matrix, lower, upper)
+    pivots, multipliers, ok = kernels.band_factor(window, lower, upper)
+    assert ok
+    solution = rhs.copy()
+    kernels.band_solve(window, lower, upper, pivots, multipliers, solution)
+    expected = np.linalg.solve(matrix, rhs)
+    # Both are backward stable: the difference is round-off times the condition number.
+    tolerance = 1e-13 * np.linalg.cond(matrix)
+    np.testing.assert_allclose(solution, expected, rtol=0, atol=tolerance * np.abs(expected).max())
+
+
+def test_bordered_solve_matches_the_dense_system():
+    rng = np.random.default_rng(7)
+    films, border, lower, upper = 60, 9, 2, 3
+    band = _band_matrix(rng, films, lower, upper, weak_diagonal=True) + 4 * np.eye(films)
+    columns, rows = rng.normal(size=(films, border)), rng.normal(size=(border, films))
+    corner = rng.normal(size=(border, border)) + 5 * np.eye(border)
+    dense = np.block([[band, columns], [rows, corner]])
+    rhs = rng.normal(size=films + border)
+    solution, ok = kernels.bordered_solve(_window(band, lower, upper), lower, upper, columns, rows, corner, rhs)
+    assert ok
+    expected = np.linalg.solve(dense, rhs)
+    np.testing.assert_allclose(solution, expected, rtol=0, atol=1e-12 * np.linalg.cond(dense) * np.abs(expected).max())
+
+
+def test_a_singular_band_is_reported_not_divided_by():
+    matrix = np.diag(np.ones(5))
+    matrix[2, 2] = 0.0
+    _, _, ok = kernels.band_factor(_window(matrix, 1, 1), 1, 1)
+    assert not ok
+
+
+def test_the_command_line_and_case_checks_never_load_numba(tmp_path):
+    """`tlocr --help` and `tlocr case validate` stay fast: nothing compiles before a solve needs it."""
+    case_file = tmp_path / "case.toml"
+    script = (
+        "import sys\n"
+        "from pipelines.cli import main\n"
+        "from hifi_solver import default_case\n"
+        f"default_case().to_toml({str(case_file)!r})\n"
+        "for argv in (['--help'], ['case', 'validate', " + repr(str(case_file)) + "]):\n"
+        "    try:\n"
+        "        main(argv)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print('numba' in sys.modules)\n"
+    )
+    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert completed.stdout.strip().splitlines()[-1] == "False"
