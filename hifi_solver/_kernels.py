@@ -60,6 +60,31 @@ def oil_viscosity(temperature, constant, a, b, c, scale):
     return viscosity
 
 
+# -- the ring's gaps (hifi_solver.ring documents the frame and signs) -----------------------------------
+
+
+@_jit
+def land_gap(h_r, phi, zeta, profile, mode_shapes, amplitudes):
+    """h = h_r + phi zeta + profile + Phi a at the land nodes (N,) [m]; mode_shapes (N, k)."""
+    h = np.empty(zeta.size)
+    for i in range(zeta.size):
+        elastic = 0.0
+        for j in range(amplitudes.size):
+            elastic += mode_shapes[i, j] * amplitudes[j]
+        h[i] = h_r + phi * zeta[i] + profile[i] + elastic
+    return h
+
+
+@_jit
+def flank_gap(z_g, phi, arm, clearance, upper):
+    """Axial gap [m] at the flank nodes (M,) of arm r - R_c: c_g - z_g - phi arm (upper), z_g + phi arm."""
+    gap = np.empty(arm.size)
+    for i in range(arm.size):
+        tilt = phi * arm[i]
+        gap[i] = clearance - z_g - tilt if upper else z_g + tilt
+    return gap
+
+
 # -- constitutive pieces -----------------------------------------------------------------------------
 
 

@@ -571,7 +571,11 @@ class Numerics(_Section):
         doc="land-face compliance modes kept (largest eigenvalues of the FE compliance); 0 is a rigid section",
     )
     max_cycles: int = parameter(
-        8, unit="-", source="numerics", doc="cycles after the start-up period before giving up on periodicity", ge=1,
+        8,
+        unit="-",
+        source="numerics",
+        doc="cycles after the start-up period before giving up on periodicity",
+        ge=1,
         le=100,
     )
     periodicity_tolerance: float = parameter(

@@ -316,12 +316,7 @@ def _evaluate(data, step, y, with_jacobian):
         pressure[-1] = step.forcing.pressure_above if land == 0 else 0.0
         for q in range(n):
             pressure[q + 1] = y[start + stride * q]
-        h = np.empty(nodes)
-        for i in range(nodes):
-            elastic = 0.0
-            for j in range(k):
-                elastic += shapes[i, j] * amplitudes[j]
-            h[i] = h_r + phi * zeta[i] + data.profile[land, i] + elastic
+        h = kernels.land_gap(h_r, phi, zeta, data.profile[land], shapes, amplitudes)
         if h.min() <= 0.0:
             return (UPPER_LAND_CLOSED + land, h.min(), residual, window, columns, rows, corner, outputs, stored)
         if lcp:
@@ -373,9 +368,9 @@ def _evaluate(data, step, y, with_jacobian):
                 columns[row, k + H_R] += band_lower + band_diag + band_upper
                 columns[row, k + PHI] += band_lower * zeta[q] + band_diag * zeta[q + 1] + band_upper * zeta[q + 2]
                 for j in range(k):
-                    columns[row, j] += band_lower * shapes[q, j] + band_diag * shapes[q + 1, j] + band_upper * shapes[
-                        q + 2, j
-                    ]
+                    columns[row, j] += (
+                        band_lower * shapes[q, j] + band_diag * shapes[q + 1, j] + band_upper * shapes[q + 2, j]
+                    )
                 columns[row, k + V_Z] = -d_speed[q]  # the film sees the speed -U
                 d_friction_films[row] += f_pressure[q + 1]
                 if lcp:
@@ -432,10 +427,7 @@ def _evaluate(data, step, y, with_jacobian):
     for flank in range(2):
         gap_sign = -1.0 if flank == 0 else 1.0  # d gap / d z_g; d gap / d phi is gap_sign * arm
         axial_sign = -1.0 if flank == 0 else 1.0  # the upper flank pushes the ring down
-        gap = np.empty(flank_nodes)
-        for i in range(flank_nodes):
-            tilt = phi * arm[i]
-            gap[i] = data.clearance - z_g - tilt if flank == 0 else z_g + tilt
+        gap = kernels.flank_gap(z_g, phi, arm, data.clearance, flank == 0)
         if gap.min() <= 0.0:
             return (UPPER_FLANK_CLOSED + flank, gap.min(), residual, window, columns, rows, corner, outputs, stored)
         start = lands + flank * m
@@ -498,9 +490,9 @@ def _evaluate(data, step, y, with_jacobian):
             for land in range(2):
                 shapes, zeta = data.mode_shapes[land], data.zeta[land]
                 for q in range(n):
-                    rows[j, land * stride * n + stride * q] -= compliance[j] * shapes[q + 1, j] * positive_volumes[
-                        land, q + 1
-                    ]
+                    rows[j, land * stride * n + stride * q] -= (
+                        compliance[j] * shapes[q + 1, j] * positive_volumes[land, q + 1]
+                    )
                 for i in range(nodes):
                     d_node = -compliance[j] * shapes[i, j] * d_load_d_gap[land, i]
                     corner[j, k + H_R] += d_node
@@ -1017,4 +1009,3 @@ def _compiled(curves, count: int) -> _Curves:
     if coefficients.ndim == 2:
         coefficients = coefficients[None]
     return _Curves(True, curves.knots, curves.origins, np.ascontiguousarray(coefficients, dtype=float))
-

@@ -338,11 +338,11 @@ def _initial_state(system: CoupledSystem, inputs: StepInputs) -> NDArray:
     if layout.lcp:
         y[layout.slices["fill_upper"]] = y[layout.slices["fill_lower"]] = 1.0
 
+    at_rest = np.zeros(layout.modes)
+
     def radial_balance(h_r: float) -> float:
-        load = 0.0
-        for land in ("upper", "lower"):
-            h = h_r + system.profile[land]
-            load += system.land_grid[land].volumes @ system.mixed.contact_pressure(h)[0]
+        gaps = dict(zip(("upper", "lower"), geometry.land_gaps(h_r, 0.0, at_rest), strict=True))
+        load = sum(system.land_grid[land].volumes @ system.mixed.contact_pressure(h)[0] for land, h in gaps.items())
         return load - geometry.expander_load
 
     low, high = 1e-9, 1e-4

@@ -19,7 +19,7 @@ from hifi_solver.coupled import OUTPUTS
 from hifi_solver.kinematics import CYCLE_DEG, piston_speed
 from hifi_solver.results import CycleResult
 
-__all__ = ["StepRecord", "columns", "cycle_metrics", "cycle_result", "interpolated_minimum"]
+__all__ = ["StepRecord", "columns", "cycle_metrics", "cycle_result"]
 
 
 class StepRecord(NamedTuple):
@@ -82,23 +82,6 @@ def _trapezoid(values: NDArray, times: NDArray) -> float:
     return float(np.sum(0.5 * (values[1:] + values[:-1]) * np.diff(times)))
 
 
-def interpolated_minimum(times: NDArray, values: NDArray) -> float:
-    """The minimum of values sampled at increasing times, between the samples: the vertex of the
-    parabola through the smallest sample and its neighbours (the smallest sample at an end)."""
-    j = int(np.argmin(values))
-    if j == 0 or j == values.size - 1:
-        return float(values[j])
-    t, v = times[j - 1 : j + 2] - times[j], values[j - 1 : j + 2]
-    # Divided differences of the parabola through the three points.
-    first = (v[1] - v[0]) / (t[1] - t[0])
-    second = ((v[2] - v[1]) / (t[2] - t[1]) - first) / (t[2] - t[0])
-    if second <= 0.0:
-        return float(v[1])
-    # v(s) = v[0] + first (s - t0) + second (s - t0)(s - t1); its vertex is at v' = 0.
-    vertex = 0.5 * (t[0] + t[1]) - first / (2.0 * second)
-    return float(min(v[1], v[0] + first * (vertex - t[0]) + second * (vertex - t[0]) * (vertex - t[1])))
-
-
 def trailing_outflow(steps: StepRecord) -> NDArray:
     """|flux| leaving the trailing land at its trailing edge [m^2/s]: the upper land's top face on
     the down-stroke (U < 0, oil carried up past the ring), the lower land's bottom face on the up-stroke."""
@@ -122,7 +105,9 @@ def cycle_metrics(case: SimulationCase, steps: StepRecord) -> dict[str, float]:
     for land in ("upper", "lower"):
         moft = getattr(steps, f"moft_{land}")
         first, last = getattr(steps, f"flux_first_{land}"), getattr(steps, f"flux_last_{land}")
-        metrics[f"moft_min_{land}"] = interpolated_minimum(times, moft)
+        # The smallest sample, not an interpolation between the steps: at the default step
+        # tolerance the steps' own time error dominates (README, "The solver").
+        metrics[f"moft_min_{land}"] = float(moft.min())
         metrics[f"moft_mean_{land}"] = _trapezoid(moft, times) / (times[-1] - times[0])
         edge_flux = np.maximum(np.abs(first), np.abs(last))
         stored = getattr(steps, f"stored_{land}")

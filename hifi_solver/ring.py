@@ -7,7 +7,7 @@ groove: 0 on the lower flank, c_g on the upper) and phi, the twist about the cen
 when the upper part of the face moves away from the liner: a material point at (dr, dzeta) from
 the centroid moves by (-phi dzeta, +phi dr). So
 
-    land gap     h(zeta) = h_r + phi zeta + profile_k(zeta) + u_el(zeta)
+    land gap     h(zeta) = h_r + phi zeta + profile_k(zeta) + u_el(zeta),  u_el = Phi a (the modes)
     lower flank  g_lo(r) = z_g + phi (r - R_c)
     upper flank  g_up(r) = c_g - z_g - phi (r - R_c)
 
@@ -126,14 +126,25 @@ class RingGeometry:
         """r - R_c at the flank nodes [m]."""
         return self.flank_radius - self.centroid_radius
 
-    def land_gaps(self, h_r: float, phi: float, u_el: NDArray) -> tuple[NDArray, NDArray]:
-        """Gaps [m] at the upper and lower land nodes; u_el (N_upper + N_lower,) upper first."""
-        n = self.zeta_upper.size
-        upper = h_r + phi * self.zeta_upper + self.profile_upper + u_el[:n]
-        lower = h_r + phi * self.zeta_lower + self.profile_lower + u_el[n:]
-        return upper, lower
+    def land_gaps(self, h_r: float, phi: float, amplitudes: NDArray) -> tuple[NDArray, NDArray]:
+        """Gaps [m] at the upper and lower land nodes for modal amplitudes (k,) of the section's modes.
+
+        The compiled :func:`hifi_solver._kernels.land_gap`, the one definition the solver uses.
+        """
+        from hifi_solver._kernels import land_gap
+
+        n, section = self.zeta_upper.size, self.section
+        shapes = section.mode_shapes if section.modes else np.zeros((2 * n, 0))
+        a = np.asarray(amplitudes, dtype=float)
+        return (
+            land_gap(float(h_r), float(phi), self.zeta_upper, self.profile_upper, np.ascontiguousarray(shapes[:n]), a),
+            land_gap(float(h_r), float(phi), self.zeta_lower, self.profile_lower, np.ascontiguousarray(shapes[n:]), a),
+        )
 
     def flank_gaps(self, z_g: float, phi: float) -> tuple[NDArray, NDArray]:
-        """Axial gaps [m] of the upper and lower flank at the flank nodes."""
-        tilt = phi * self.flank_arm
-        return self.clearance - z_g - tilt, z_g + tilt
+        """Axial gaps [m] of the upper and lower flank at the flank nodes (the compiled flank_gap)."""
+        from hifi_solver._kernels import flank_gap
+
+        arm = np.ascontiguousarray(self.flank_arm)
+        return (flank_gap(float(z_g), float(phi), arm, self.clearance, True),
+                flank_gap(float(z_g), float(phi), arm, self.clearance, False))  # fmt: skip

@@ -245,5 +245,5 @@ def test_twist_sign_convention_of_loads_and_moments():
         assert outputs["moment"] == pytest.approx(expected, rel=1e-12)
         moments[land] = outputs["moment"] + geometry.expander_load * geometry.seat_zeta
     assert moments["upper"] > 0 > moments["lower"]
-    h_upper, _ = geometry.land_gaps(1e-6, 1e-4, np.zeros(2 * case.numerics.land_nodes))
+    h_upper, _ = geometry.land_gaps(1e-6, 1e-4, np.zeros(geometry.section.modes))
     assert h_upper[-1] > h_upper[0]  # phi > 0 opens the top of the upper land
