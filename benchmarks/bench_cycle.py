@@ -142,6 +142,22 @@ def _largest_differences(this: dict, other: dict, suffix: str = "") -> dict:
     return worst
 
 
+def _self_differences(summary: dict) -> dict:
+    runs = summary["by_label"]
+    labels = [label for label in runs if label.startswith("design") and not label.endswith("deep")]
+    return {name: max(abs(runs[label][name] / runs[f"{label} deep"][name] - 1) for label in labels)
+            for name in FIGURES}  # fmt: skip
+
+
+def _per_revolution(report: dict) -> float | None:
+    """The speed-up per simulated revolution of the default case (this code never reports the
+    start-up revolution, so it may simulate one more than REV)."""
+    if "against" not in report:
+        return None
+    this, other = report["this"]["default"], report["against"]["default"]
+    return (other["cpu_seconds"] / other["revolutions"]) / (this["cpu_seconds"] / this["revolutions"])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--against", metavar="REV", help="a git revision to measure in the same run")
@@ -180,6 +196,13 @@ def main() -> None:
         report["largest_differences"] = _largest_differences(this, other)
         if args.deep:
             report["largest_differences_deep"] = _largest_differences(this, other, " deep")
+    if args.deep:
+        # Each revision against itself: its default protocol against the fixed number of periods.
+        # What a revision's figures move by when it is run longer is the noise of its periodicity.
+        report["self_differences"] = {"this": _self_differences(this)}
+        if args.against:
+            report["self_differences"]["against"] = _self_differences(report["against"])
+    report["speedup_per_revolution"] = _per_revolution(report)
     report["benchmark_seconds"] = time.perf_counter() - started
     print(json.dumps(report))
 

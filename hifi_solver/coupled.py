@@ -566,8 +566,9 @@ def _newton(data, step, y, tolerance, max_iterations):
 
     Returns (status, detail, y, iterations, outputs, stored): status OK with the solution, or
     why it failed (detail: the smallest gap of a closed one, or the last scaled residual).
-    The trial points of the line search evaluate the residual alone; the Jacobian is built only
-    where the next Newton step needs it.
+    A Jacobian is built only where a Newton step will read it: with the residual of a full step
+    that cannot end the iteration, else at the accepted point (shortened line-search trials
+    evaluate the residual alone).
     """
     unknown_scale = data.unknown_scale
     inverse = 1.0 / data.residual_scale

@@ -15,7 +15,6 @@ the result is the last 720 deg.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -103,18 +102,9 @@ def section_properties(case: SimulationCase) -> SectionProperties:
 
 def prepare(case: SimulationCase) -> None:
     """Fill the caches that a solve of ``case`` reads: its section model, its surface tables and
-    the compiled kernels (compiled on the first call in a fresh environment, loaded after)."""
-    from threadpoolctl import threadpool_limits
-
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
-
-    with threadpool_limits(limits=1):
-        geometry = RingGeometry.from_case(case, section_properties(case))
-        system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
-        steady = system.inputs(0.0, (0.0,), (), ())
-        # A design whose steady state fails has compiled the kernels all the same.
-        with contextlib.suppress(StepFailure, SolverFailure):
-            system.solve(_initial_state(system, steady), system.step_data(steady), case.numerics.newton_tolerance, 1)
+    the compiled kernels (compiled on the first call in a fresh environment, loaded after), by
+    solving it once for a single cycle after the start-up period (its result is not needed)."""
+    simulate_cycle(case.replace(**{"numerics.max_cycles": 1}))
 
 
 # -- time integration -------------------------------------------------------------------------------

@@ -482,6 +482,10 @@ def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
     """
     if case.surface.kind == "smooth":
         return MixedLubrication.smooth()
+    ring = case.ring
+    key = ("mixed", case.surface, case.liner, ring.elastic_modulus, ring.poisson_ratio)
+    if use_cache and (built := _built(key)) is not None:
+        return built
     heights, pixel = case_surface(case, use_cache=use_cache)
     separations = table_separations(heights, case.surface.separations)
     tables = surface_tables(
@@ -492,7 +496,7 @@ def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
         hardness=case.liner.hardness,
         use_cache=use_cache,
     )
-    return MixedLubrication.from_tables(tables)
+    return _remember(key, MixedLubrication.from_tables(tables), use_cache)
 
 
 def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation:
@@ -503,6 +507,10 @@ def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation
     """
     if case.surface.kind == "smooth":
         return ContactInterpolation(None)
+    ring = case.ring
+    key = ("groove", case.surface, case.liner, case.groove, ring.elastic_modulus, ring.poisson_ratio)
+    if use_cache and (built := _built(key)) is not None:
+        return built
     heights, pixel = case_surface(case, use_cache=use_cache)
     flipped = upside_down(heights)
     modulus = case.groove.elastic_modulus if case.groove.elastic_modulus is not None else case.liner.elastic_modulus
@@ -512,4 +520,33 @@ def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation
     tables = surface_tables(
         flipped, pixel, separations, e_star=e_star, hardness=hardness, flow=False, use_cache=use_cache
     )
-    return ContactInterpolation.from_table(tables.separation, tables.pressure)
+    return _remember(key, ContactInterpolation.from_table(tables.separation, tables.pressure), use_cache)
+
+
+# The interpolations built in this process, by the case sections that determine them: the designs
+# of a dataset share one surface, and a worker that solves many of them builds it once. A surface
+# read from a file is keyed by the file's size and modification time as well.
+_BUILT: dict[tuple, Any] = {}
+_BUILT_LIMIT = 8
+
+
+def _file_stamp(surface: Any) -> tuple:
+    if surface.kind != "file":
+        return ()
+    path = Path(surface.file)
+    if not path.is_file():
+        return ("missing",)  # case_surface says so
+    status = path.stat()
+    return (status.st_size, status.st_mtime_ns)
+
+
+def _built(key: tuple) -> Any:
+    return _BUILT.get((*key, *_file_stamp(key[1])))
+
+
+def _remember(key: tuple, value: Any, use_cache: bool) -> Any:
+    if use_cache:
+        if len(_BUILT) >= _BUILT_LIMIT:
+            _BUILT.clear()
+        _BUILT[(*key, *_file_stamp(key[1]))] = value
+    return value

@@ -277,9 +277,14 @@ class _Constrained:
         f = loads.reshape(self.n, -1)
         g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
         rhs = np.vstack((f, self.scale * g))
-        # One column at a time: SuperLU's many-column solve calls multithreaded BLAS, which on a
-        # busy machine (other solver processes) runs 30x slower than these single-column sweeps.
-        solution = np.column_stack([self.lu.solve(rhs[:, j]) for j in range(rhs.shape[1])])
+        # All columns in one solve (2.5 times faster than column by column at the default mesh),
+        # with one BLAS thread: SuperLU's many-column solve calls BLAS, whose threads on a busy
+        # machine (other solver processes) run 30 times slower, and whose thread count would
+        # otherwise change the last bits of the result.
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1):
+            solution = self.lu.solve(rhs)
         u, lam = solution[: self.n], solution[self.n :] * self.scale
         return u.reshape(loads.shape), lam.reshape((self.k, *loads.shape[1:]))
 
