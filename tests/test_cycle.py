@@ -115,7 +115,7 @@ def test_small_default_case_becomes_periodic(small_run, report):
     assert 0.1e-6 < summary["moft_min_upper"] < 5e-6
     report("small case FMEP total", summary["fmep_total"], "Pa")
     report("small case cycles, steps, Newton iterations",
-           f"{summary['cycles']:.0f}, {summary['steps']:.0f}, {summary['newton_iterations']:.0f}")  # fmt: skip
+           f"{summary['cycles']:g}, {summary['steps']:.0f}, {summary['newton_iterations']:.0f}")  # fmt: skip
 
 
 def test_mass_balance_over_the_cycle(small_run, report):
