@@ -19,12 +19,14 @@ import math
 import numpy as np
 from numba import njit
 
+from hifi_solver.reynolds import Haggstrom, HalfSommerfeld, LinearComplementarity
+
 # error_model="numpy": a division by zero gives inf/nan (caught by the callers' finiteness
 # checks) rather than raising, and saves the zero tests in the inner loops.
 _jit = njit(cache=True, error_model="numpy")
 
-# Cavitation models, as the kernels know them (hifi_solver.reynolds.Cavitation.kernel_code).
-HAGGSTROM, LCP, HALF_SOMMERFELD = 0, 1, 2
+# Cavitation models, as the kernels know them (defined by hifi_solver.reynolds.Cavitation.kernel_code).
+HAGGSTROM, LCP, HALF_SOMMERFELD = Haggstrom.kernel_code, LinearComplementarity.kernel_code, HalfSommerfeld.kernel_code
 
 
 # -- forcing -----------------------------------------------------------------------------------------
@@ -101,12 +103,18 @@ def haggstrom_fraction(pressure, beta):
 
 
 @_jit
+def cavitation_scale(fraction, alpha):
+    """Density and viscosity factor (f + alpha) / (1 + alpha) of the Häggström model (lubricant.cavitation_scale)."""
+    return (fraction + alpha) / (1.0 + alpha)
+
+
+@_jit
 def pressure_fill(code, pressure, beta, alpha):
     """rho / rho0 and d/dp of a model whose fill follows the pressure (Häggström, half-Sommerfeld)."""
     if code == HALF_SOMMERFELD:
         return np.ones_like(pressure), np.zeros_like(pressure)
     fraction, derivative = haggstrom_fraction(pressure, beta)
-    return (fraction + alpha) / (1.0 + alpha), derivative / (1.0 + alpha)
+    return cavitation_scale(fraction, alpha), derivative / (1.0 + alpha)
 
 
 @_jit

@@ -434,9 +434,11 @@ def _evaluate(data, step, y, with_jacobian):
         pressure = np.zeros(flank_nodes)
         for q in range(m):
             pressure[q + 1] = y[start + q]
+        # Smooth, oil-filled and squeeze only (reynolds.flank_system): full fill, no sliding.
+        values, slopes = _smooth_coefficients(gap)
         film_residual, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
-            data.flank_spacing, data.flank_volumes, pressure, ones, zeros, gap * gap * gap, 3.0 * gap * gap, gap,
-            ones, gap, ones, step.forcing.viscosity_flank, 0.0, step.rate,
+            data.flank_spacing, data.flank_volumes, pressure, ones, zeros, values[0], slopes[0], values[1], slopes[1],
+            values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate,
             _nodal(step.stored_history[2 * n + flank * m : 2 * n + (flank + 1) * m]),
         )  # fmt: skip
         for q in range(m):

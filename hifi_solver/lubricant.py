@@ -90,4 +90,7 @@ def haggstrom_fraction(pressure: ArrayLike, beta: float) -> tuple[NDArray, NDArr
 
 def cavitation_scale(fraction: ArrayLike, alpha: float) -> NDArray:
     """Density and viscosity factor (f + alpha) / (1 + alpha) of the Häggström model (eq. 3-4)."""
-    return (np.asarray(fraction, dtype=float) + alpha) / (1.0 + alpha)
+    from hifi_solver._kernels import cavitation_scale as kernel
+
+    fraction = np.asarray(fraction, dtype=float)
+    return kernel(np.ascontiguousarray(fraction.ravel()), float(alpha)).reshape(fraction.shape)

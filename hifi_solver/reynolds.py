@@ -50,8 +50,6 @@ from scipy.linalg import solve_banded
 from scipy.sparse import csc_matrix, diags_array, hstack, vstack
 from scipy.sparse.linalg import splu
 
-from hifi_solver.lubricant import cavitation_scale, haggstrom_fraction
-
 __all__ = [
     "CAVITATION_MODELS",
     "Cavitation",
@@ -164,8 +162,13 @@ class Haggstrom:
         _require(0 < self.alpha < 1, "alpha", self.alpha, "in (0, 1)")
 
     def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
-        fraction, derivative = haggstrom_fraction(pressure, self.beta)
-        return cavitation_scale(fraction, self.alpha), derivative / (1.0 + self.alpha)
+        from hifi_solver._kernels import pressure_fill
+
+        pressure = np.asarray(pressure, dtype=float)
+        fill, derivative = pressure_fill(
+            self.kernel_code, np.ascontiguousarray(pressure.ravel()), self.beta, self.alpha
+        )
+        return fill.reshape(pressure.shape), derivative.reshape(pressure.shape)
 
     def viscosity_factor(self, pressure: NDArray, fill: NDArray) -> NDArray:
         return fill
