@@ -62,7 +62,7 @@ def _child() -> None:
                 warmed = True
             cpu, wall = math.inf, math.inf
             for _ in range(run.get("repeats", 1)):  # the fastest of the repeats
-                gc.collect()  # not a collection of what the warm-up left, inside the timing
+                gc.collect()  # so that no collection of the warm-up's garbage falls inside the timing
                 start_cpu, start_wall = time.process_time(), time.perf_counter()
                 result = simulate_cycle(case)
                 cpu = min(cpu, time.process_time() - start_cpu)
@@ -114,7 +114,7 @@ def _summary(measured: dict) -> dict:
     import numpy as np
 
     by_label = {run["label"]: run for run in measured["results"]}
-    designs = [run for label, run in by_label.items() if label.startswith("design") and not label.endswith("deep")]
+    designs = [by_label[label] for label in _design_labels(by_label, deep=False)]
     per_revolution = {label.split()[1]: run["cpu_seconds"] / run["revolutions"]
                       for label, run in by_label.items() if label.startswith("nodes")}  # fmt: skip
     return {
@@ -128,14 +128,17 @@ def _summary(measured: dict) -> dict:
     }
 
 
-def _largest_differences(this: dict, other: dict, suffix: str = "") -> dict:
+def _design_labels(runs: dict, deep: bool) -> list[str]:
+    """The labels of the Latin hypercube designs' runs: the default protocol's, or the deep ones."""
+    return [label for label in runs if label.startswith("design") and label.endswith(" deep") == deep]
+
+
+def _largest_differences(this: dict, other: dict, deep: bool = False) -> dict:
     worst = {}
+    labels = _design_labels(this["by_label"], deep)
     for name in FIGURES:
-        differences = []
-        for label, run in this["by_label"].items():
-            if label.startswith("design") and label.endswith(suffix) and (suffix or not label.endswith("deep")):
-                reference = other["by_label"][label][name]
-                differences.append((abs(run[name] / reference - 1), label))
+        differences = [(abs(this["by_label"][label][name] / other["by_label"][label][name] - 1), label)
+                       for label in labels]  # fmt: skip
         if differences:
             value, label = max(differences)
             worst[name] = {"relative": value, "design": label}
@@ -144,7 +147,7 @@ def _largest_differences(this: dict, other: dict, suffix: str = "") -> dict:
 
 def _self_differences(summary: dict) -> dict:
     runs = summary["by_label"]
-    labels = [label for label in runs if label.startswith("design") and not label.endswith("deep")]
+    labels = _design_labels(runs, deep=False)
     return {name: max(abs(runs[label][name] / runs[f"{label} deep"][name] - 1) for label in labels)
             for name in FIGURES}  # fmt: skip
 
@@ -195,7 +198,7 @@ def main() -> None:
         report["target_ratio"] = TARGET_RATIO
         report["largest_differences"] = _largest_differences(this, other)
         if args.deep:
-            report["largest_differences_deep"] = _largest_differences(this, other, " deep")
+            report["largest_differences_deep"] = _largest_differences(this, other, deep=True)
     if args.deep:
         # Each revision against itself: its default protocol against the fixed number of periods.
         # What a revision's figures move by when it is run longer is the noise of its periodicity.
