@@ -312,15 +312,38 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
     return poiseuille, -speed * density_sum, pressure_push, d_pressure, d_factor, d_gap, -density_sum
 
 
+# Below this sliding speed [m/s] the asperity force falls linearly to zero: a stick region, so
+# that the direction of the force is continuous in the ring's groove velocity (a sign() there
+# makes the Newton residual jump). The ring crosses it in about a microsecond at reversal.
+STICK_SPEED = 1e-3
+
+
 @_jit
-def boundary_scaling(speed, u_lim):
-    """g(speed) = clip(speed / u_lim, -1, 1) (sign(speed) for u_lim = 0) and dg/dspeed [s/m]."""
-    if u_lim == 0.0:
+def _ramp(speed, width):
+    """clip(speed / width, -1, 1) (sign(speed) for width = 0) and its derivative [s/m]."""
+    if width == 0.0:
         return float(np.sign(speed)), 0.0
-    ratio = speed / u_lim
+    ratio = speed / width
     if abs(ratio) >= 1.0:
         return float(np.sign(ratio)), 0.0
-    return ratio, 1.0 / u_lim
+    return ratio, 1.0 / width
+
+
+@_jit
+def boundary_scaling(piston_speed, sliding_speed, u_lim, ring_speed):
+    """g of the boundary friction F_c = -mu_b W_c g, and dg/d sliding_speed [s/m] (DESIGN.md 3.7).
+
+    The magnitude ramps over u_lim, clip(|u| / u_lim, 0, 1) (1 for u_lim = 0), of the piston's
+    speed (as the paper) or, with ``ring_speed``, of the ring's sliding speed on the liner. The
+    sign is always the sliding speed's, so that the asperity force opposes sliding and never
+    does positive work; while the ring crosses its groove near a dead centre the two speeds can
+    have opposite signs.
+    """
+    if ring_speed:
+        return _ramp(sliding_speed, u_lim)
+    magnitude = abs(_ramp(piston_speed, u_lim)[0])
+    direction, d_direction = _ramp(sliding_speed, STICK_SPEED)
+    return magnitude * direction, magnitude * d_direction
 
 
 # -- banded and bordered linear algebra -----------------------------------------------------------------

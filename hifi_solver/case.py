@@ -479,7 +479,8 @@ class Interface(_Section):
         unit="-",
         source="paper",
         choices=("piston", "ring"),
-        doc="speed that scales the boundary friction: the piston's (as the paper) or the ring's on the liner",
+        doc="speed whose ramp over u_lim scales the boundary friction: the piston's (as the paper) or the ring's "
+        "on the liner; the force always opposes the ring's sliding",
     )
 
     def _check(self) -> None:

@@ -405,7 +405,7 @@ def _evaluate(data, step, y, with_jacobian):
         outputs[CONTACT_LOAD_LAND + land] = contact_on_land
 
     # Boundary friction F_c = -mu_b W_c g.
-    g, dg = kernels.boundary_scaling(sliding if data.ring_speed_friction else step.forcing.piston_speed, data.u_lim)
+    g, dg = kernels.boundary_scaling(step.forcing.piston_speed, sliding, data.u_lim, data.ring_speed_friction)
     boundary = -data.mu_boundary * contact_load * g
     if with_jacobian:
         for land in range(2):
@@ -415,8 +415,7 @@ def _evaluate(data, step, y, with_jacobian):
                 d_friction_border[k + PHI] += d_node * data.zeta[land, i]
                 for j in range(k):
                     d_friction_border[j] += d_node * data.mode_shapes[land, i, j]
-        if data.ring_speed_friction:
-            d_friction_border[k + V_Z] += -data.mu_boundary * contact_load * dg
+        d_friction_border[k + V_Z] += -data.mu_boundary * contact_load * dg
     friction = viscous_total + boundary
 
     # Flank films and flank contact (0 upper, 1 lower).

@@ -11,9 +11,13 @@ axial push of the pressure on the curved or twisted face, is as large as the vis
 integrals are discretised on the film grid: face differences for the two gradient terms (the
 same faces as the Reynolds fluxes) and the nodal control volumes for the Couette term.
 
-Boundary friction: F_c = -mu_b W_c g(speed), g = clip(speed / u_lim, -1, 1), g = sign(speed)
-for u_lim = 0, W_c the asperity load (hifi_solver._kernels.boundary_scaling, applied in the
-coupled system). Both are computed by the compiled kernels of :mod:`hifi_solver._kernels`.
+Boundary friction: F_c = -mu_b W_c g, W_c the asperity load. The magnitude of g ramps as the
+paper's, clip(|u| / u_lim, 0, 1) (1 for u_lim = 0), on the piston's speed u (or the ring's, with
+``interface.friction_speed = "ring"``); its sign is always the ring's sliding speed's on the
+liner, so the asperity force opposes sliding and its power is never positive, also while the
+ring crosses its groove near a dead centre against the piston's motion
+(hifi_solver._kernels.boundary_scaling, applied in the coupled system). Both are computed by
+the compiled kernels of :mod:`hifi_solver._kernels`.
 """
 
 from __future__ import annotations

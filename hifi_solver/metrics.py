@@ -157,5 +157,5 @@ def cycle_result(case: SimulationCase, steps: StepRecord, metrics: dict[str, flo
     hidden = ("work_", "mass_balance_error_", "step_balance_error_")
     scalars = {key: value for key, value in metrics.items() if not key.startswith(hidden)}
     result = CycleResult(curves=curves, scalars=scalars, diagnostics=diagnostics, converged=converged, reason=reason)
-    result.extra["step_angles"] = angles
+    result.extra["steps"] = steps  # the reported cycle at the solver's own steps
     return result

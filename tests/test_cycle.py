@@ -149,6 +149,23 @@ def test_friction_work_from_the_output_arrays(small_run, report):
     assert abs(error) < 1e-3
 
 
+@pytest.mark.parametrize("u_lim", [0.4, 0.0])
+def test_boundary_friction_never_does_positive_work(small_run, u_lim, report):
+    """The asperity force opposes the ring's sliding at every step, also near the dead centres
+    where the ring crosses its groove against the piston (the paper's g on the piston speed
+    alone pushed the ring there). Exactly: the force is -mu_b W_c |g| times the sliding speed's
+    sign, so each step's power is a product of opposite signs."""
+    run = small_run if u_lim else simulate_cycle(small_case(**{"interface.u_lim": u_lim}))
+    assert run.converged, run.reason
+    steps = run.extra["steps"]
+    power = steps.boundary * steps.sliding_speed
+    against_piston = np.sign(steps.sliding_speed) != np.sign(steps.piston_speed)
+    report(f"u_lim = {u_lim}: steps sliding against the piston, largest boundary power [W/m]",
+           f"{int(against_piston.sum())}, {power.max():.3g}")  # fmt: skip
+    assert against_piston.any()  # the case exercises the reversal
+    assert power.max() <= 0.0
+
+
 def test_revolution_periodicity_matches_the_full_cycle(small_run, report):
     """Without gas pressures the forcing repeats every revolution; gas curves (here zero) force 720 deg periods."""
     zero_gas = {"gas.crank_angle_deg": (0.0, 720.0), "gas.pressure_above": (0.0, 0.0), "gas.pressure_below": (0.0, 0.0)}
