@@ -138,6 +138,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     deadline = started + numerics.wall_time_limit
     seconds_per_degree = 1.0 / (6.0 * case.engine.speed_rpm)
     run = _Run()
+    plateau = system.mixed.plateau_height
 
     # Steady state at TDC: no storage terms, the ring at rest on its asperities and a flank.
     steady = system.inputs(0.0, (0.0,), (), ())
@@ -222,7 +223,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         rejected_last = False
         if angle >= period_end - 1e-9:
             angle = period_end
-            periods.close(cycle_metrics(case, columns(run.records[periods.starts[-1] :])),
+            periods.close(cycle_metrics(case, columns(run.records[periods.starts[-1] :]), plateau),
                           _boundary_state(history[-1], rigid_index), len(run.records) - 1)  # fmt: skip
             # Each period starts afresh from its boundary state (backward Euler, the first step)
             # and, once the start-up period is over, on the step angles of the period before:
@@ -241,7 +242,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             if periods.change < numerics.periodicity_tolerance or len(periods.metrics) >= max_periods:
                 break
     steps = columns(run.records[periods.starts[-1 - per_cycle] :])
-    metrics = cycle_metrics(case, steps)
+    metrics = cycle_metrics(case, steps, plateau)
     change = periods.change
     periodic = bool(change < numerics.periodicity_tolerance)
     cycles = len(periods.metrics) / per_cycle
@@ -260,7 +261,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         },
     }
     reason = "" if periodic else f"not periodic after {cycles:g} cycles (change {change:.2g})"
-    return cycle_result(case, steps, metrics, diagnostics, periodic, reason)
+    return cycle_result(case, steps, metrics, diagnostics, periodic, reason, plateau)
 
 
 class _Periods:

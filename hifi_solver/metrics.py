@@ -88,8 +88,14 @@ def trailing_outflow(steps: StepRecord) -> NDArray:
     return np.where(steps.sliding_speed < 0, np.abs(steps.flux_last_upper), np.abs(steps.flux_first_lower))
 
 
-def cycle_metrics(case: SimulationCase, steps: StepRecord) -> dict[str, float]:
-    """Friction work [J], FMEP [Pa], MOFT [m], oil left [m] and mass balance of consecutive steps."""
+def cycle_metrics(case: SimulationCase, steps: StepRecord, plateau_height: float) -> dict[str, float]:
+    """Friction work [J], FMEP [Pa], MOFT [m], oil left [m] and mass balance of consecutive steps.
+
+    MOFT is the mean separation: the land's distance to the liner's mean plane. The film above
+    the plateau subtracts ``plateau_height`` [m], the core profile's upper limit above that plane
+    (hifi_solver.mixed.MixedLubrication.plateau_height): on a negatively skewed honed liner the
+    mean plane lies well below the plateau the ring runs on.
+    """
     engine = case.engine
     times = steps.time
     circumference = math.pi * engine.bore
@@ -108,6 +114,7 @@ def cycle_metrics(case: SimulationCase, steps: StepRecord) -> dict[str, float]:
         # The smallest sample, not an interpolation between the steps: at the default step
         # tolerance the steps' own time error dominates (README, "The solver").
         metrics[f"moft_min_{land}"] = float(moft.min())
+        metrics[f"moft_plateau_min_{land}"] = metrics[f"moft_min_{land}"] - plateau_height
         metrics[f"moft_mean_{land}"] = _trapezoid(moft, times) / (times[-1] - times[0])
         edge_flux = np.maximum(np.abs(first), np.abs(last))
         stored = getattr(steps, f"stored_{land}")
@@ -127,8 +134,11 @@ def cycle_metrics(case: SimulationCase, steps: StepRecord) -> dict[str, float]:
 
 
 def cycle_result(case: SimulationCase, steps: StepRecord, metrics: dict[str, float], diagnostics: dict[str, float],
-                 converged: bool, reason: str) -> CycleResult:  # fmt: skip
-    """The cycle of ``steps`` (720 deg) on the fixed output grid, with its scalars and the run's diagnostics."""
+                 converged: bool, reason: str, plateau_height: float) -> CycleResult:  # fmt: skip
+    """The cycle of ``steps`` (720 deg) on the fixed output grid, with its scalars and the run's diagnostics.
+
+    ``plateau_height`` [m] as for :func:`cycle_metrics`.
+    """
     points = case.numerics.output_points
     angles = steps.crank_angle_deg - steps.crank_angle_deg[0]
     grid = np.linspace(0.0, CYCLE_DEG, points)
@@ -147,6 +157,8 @@ def cycle_result(case: SimulationCase, steps: StepRecord, metrics: dict[str, flo
         "sliding_speed": on_grid(sliding),
         "moft_upper": on_grid(steps.moft_upper),
         "moft_lower": on_grid(steps.moft_lower),
+        "moft_plateau_upper": on_grid(steps.moft_upper) - plateau_height,
+        "moft_plateau_lower": on_grid(steps.moft_lower) - plateau_height,
         "friction_total": on_grid(steps.friction) * circumference,
         "friction_viscous": on_grid(steps.viscous) * circumference,
         "friction_boundary": on_grid(steps.boundary) * circumference,

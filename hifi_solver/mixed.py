@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from hifi_solver._cache import cache_key, load_arrays, store_arrays
 from hifi_solver.contact import check_separations, composite_modulus, contact_curve, upside_down
 from hifi_solver.flow_factors import MIN_FILM, compute_flow_factors
-from hifi_solver.topography import validate_heights
+from hifi_solver.topography import roughness_parameters, validate_heights
 
 __all__ = [
     "A11_FLOOR",
@@ -342,6 +342,9 @@ class MixedLubrication:
     contact: ContactInterpolation
     curves: dict[str, _Curve] | None = field(default=None)
     flow: _CurveSet | None = field(default=None, repr=False)  # the curves in FLOW_CURVES order, for the kernels
+    # [m] the liner's plateau above its mean plane: the core profile's upper limit (ISO 13565-2),
+    # from which the film above the plateau is measured (0 for a smooth liner).
+    plateau_height: float = 0.0
 
     def __post_init__(self) -> None:
         if self.curves is not None and self.flow is None:
@@ -353,8 +356,8 @@ class MixedLubrication:
         return cls(ContactInterpolation(None), None)
 
     @classmethod
-    def from_tables(cls, tables: SurfaceTables) -> MixedLubrication:
-        """From the tables of a rough surface (module docstring for the extrapolation)."""
+    def from_tables(cls, tables: SurfaceTables, *, plateau_height: float = 0.0) -> MixedLubrication:
+        """From the tables of a rough surface (module docstring for the extrapolation); ``plateau_height`` [m]."""
         d = check_separations(tables.separation)
         a11 = np.maximum(np.asarray(tables.a11, dtype=float), A11_FLOOR * d**3)
         _check_monotone("a11", a11, increasing=True)
@@ -374,7 +377,7 @@ class MixedLubrication:
                     f"{name}: the table's last entries do not lead monotonically to the smooth limit; "
                     "extend the separations beyond the highest asperity"
                 )
-        return cls(ContactInterpolation.from_table(d, tables.pressure), curves)
+        return cls(ContactInterpolation.from_table(d, tables.pressure), curves, plateau_height=float(plateau_height))
 
     @property
     def is_smooth(self) -> bool:
@@ -496,7 +499,8 @@ def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
         hardness=case.liner.hardness,
         use_cache=use_cache,
     )
-    return _remember(key, MixedLubrication.from_tables(tables), use_cache)
+    plateau_height = roughness_parameters(heights).core_upper_limit
+    return _remember(key, MixedLubrication.from_tables(tables, plateau_height=plateau_height), use_cache)
 
 
 def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation:

@@ -12,9 +12,12 @@ from numpy.typing import NDArray
 __all__ = ["CURVES", "SCALARS", "CycleResult"]
 
 # The scalars of a result's summary (a failed run reports them as NaN).
+# MOFT is measured from the liner's mean plane, moft_plateau from its plateau (the core profile's
+# upper limit, ISO 13565-2), which is how close the ring runs to the asperity tops.
 SCALARS = (
     "fmep_total", "fmep_viscous", "fmep_boundary", "friction_work", "moft_min_upper", "moft_min_lower",
-    "moft_mean_upper", "moft_mean_lower", "oil_left_downstroke", "oil_left_upstroke", "contact_pressure_max",
+    "moft_plateau_min_upper", "moft_plateau_min_lower", "moft_mean_upper", "moft_mean_lower", "oil_left_downstroke",
+    "oil_left_upstroke", "contact_pressure_max",
 )  # fmt: skip
 
 # The arrays of a result, all on the fixed crank-angle grid (output_points over 0..720 deg).
@@ -24,6 +27,8 @@ CURVES = (
     "sliding_speed",  # U = U_p + dz_g/dt, the ring's speed on the liner [m/s]
     "moft_upper",  # minimum film (mean separation) on the upper land [m]
     "moft_lower",  # minimum film on the lower land [m]
+    "moft_plateau_upper",  # minimum film above the liner's plateau, upper land [m]
+    "moft_plateau_lower",  # and lower land [m]
     "friction_total",  # [N] whole ring, axial force on the ring, positive up
     "friction_viscous",  # [N]
     "friction_boundary",  # [N]

@@ -73,7 +73,9 @@ class RoughnessParameters:
 
     ``sq`` rms height, ``ssk`` skewness, ``sku`` kurtosis (3 for a Gaussian); ``rk``, ``rpk``,
     ``rvk`` the ISO 13565-2 core depth, reduced peak height and reduced valley depth, ``mr1``,
-    ``mr2`` [-] the material ratios bounding the core.
+    ``mr2`` [-] the material ratios bounding the core; ``core_upper_limit`` the height of the core
+    profile's upper limit (where the equivalent straight line meets ratio 0) above the mean plane:
+    the plateau's top, above which only the Rpk peaks stand.
     """
 
     sq: float
@@ -84,6 +86,7 @@ class RoughnessParameters:
     rvk: float
     mr1: float
     mr2: float
+    core_upper_limit: float
 
     def as_dict(self) -> dict[str, float]:
         return {name: float(getattr(self, name)) for name in self.__dataclass_fields__}
@@ -130,7 +133,7 @@ def roughness_parameters(heights: ArrayLike) -> RoughnessParameters:
     valley_area = float(np.sum(np.clip(c1 - curve, 0.0, None)) * step)
     rpk = 2 * peak_area / mr1 if mr1 > 0 else 0.0
     rvk = 2 * valley_area / (1 - mr2) if mr2 < 1 else 0.0
-    return RoughnessParameters(sq, ssk, sku, float(c0 - c1), rpk, rvk, mr1, mr2)
+    return RoughnessParameters(sq, ssk, sku, float(c0 - c1), rpk, rvk, mr1, mr2, float(c0))
 
 
 # -- measured surfaces ------------------------------------------------------------------------------

@@ -31,6 +31,8 @@ SCALAR_DISPLAY = (
     ("fmep_boundary", "FMEP boundary", 1e-3, "kPa"),
     ("moft_min_upper", "minimum MOFT upper land", 1e6, "um"),
     ("moft_min_lower", "minimum MOFT lower land", 1e6, "um"),
+    ("moft_plateau_min_upper", "minimum plateau MOFT upper", 1e6, "um"),
+    ("moft_plateau_min_lower", "minimum plateau MOFT lower", 1e6, "um"),
     ("oil_left_downstroke", "oil left, down-strokes", 1e6, "um"),
     ("oil_left_upstroke", "oil left, up-strokes", 1e6, "um"),
     ("contact_pressure_max", "peak asperity pressure", 1e-6, "MPa"),

@@ -47,7 +47,12 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     fig, ax = figure(figsize=(9, 4))
     ax.plot(angle, frame.moft_upper * 1e6, "-", label="upper land")
     ax.plot(angle, frame.moft_lower * 1e6, "--", label="lower land")
-    ax.set(xlabel="crank angle [deg]", ylabel="minimum oil film [um]", title="MOFT of both lands (cf. paper Fig. 7)")
+    offsets = (frame.moft_upper - frame.moft_plateau_upper).to_numpy()
+    plateau = float(offsets[np.isfinite(offsets)][0]) if np.isfinite(offsets).any() else 0.0
+    if plateau:  # a rough liner: its plateau, from which moft_plateau is measured
+        ax.axhline(plateau * 1e6, color="0.5", linewidth=0.8, label="liner plateau (core upper limit)")
+    ax.set(xlabel="crank angle [deg]", ylabel="minimum oil film above the mean plane [um]",
+           title="MOFT of both lands (cf. paper Fig. 7)")  # fmt: skip
     ax.legend()
     written.append(save_png(fig, out / "moft.png"))
 

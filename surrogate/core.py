@@ -38,8 +38,9 @@ __all__ = [
 # The summary scalars the surrogate predicts: every scalar of a CycleResult except friction_work,
 # which is fmep_total times the (fixed) swept volume and would only be learned twice.
 SCALAR_OUTPUTS = (
-    "fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "moft_mean_upper",
-    "moft_mean_lower", "oil_left_downstroke", "oil_left_upstroke", "contact_pressure_max",
+    "fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "moft_plateau_min_upper",
+    "moft_plateau_min_lower", "moft_mean_upper", "moft_mean_lower", "oil_left_downstroke", "oil_left_upstroke",
+    "contact_pressure_max",
 )  # fmt: skip
 CURVE_OUTPUTS = ("friction_total", "moft_upper", "moft_lower", "oil_left")
 

@@ -105,6 +105,10 @@ def synthetic_problem(n: int, seed: int, noise: float) -> SyntheticProblem:
     return SyntheticProblem(x=x, y=y, z=transform.transform(y), transform=transform, splits=splits)
 
 
+# [m] the liner plateau's height above the mean plane in the synthetic stand-in (the default liner's is ~0.23 um).
+_PLATEAU_HEIGHT = 0.23e-6
+
+
 def _further_scalars(x: NDArray, fmep: NDArray, moft: NDArray, oil: NDArray) -> dict[str, NDArray]:
     """The rest of the surrogate's scalars as fixed smooth functions of the synthetic ones (n,)."""
     return {
@@ -112,6 +116,8 @@ def _further_scalars(x: NDArray, fmep: NDArray, moft: NDArray, oil: NDArray) -> 
         "fmep_boundary": 0.2 * fmep * np.exp(0.2 * x[:, 6]),
         "friction_work": fmep * 2.1e-3,
         "moft_min_lower": moft * (1.0 + 0.05 * x[:, 1]),
+        "moft_plateau_min_upper": moft - _PLATEAU_HEIGHT,
+        "moft_plateau_min_lower": moft * (1.0 + 0.05 * x[:, 1]) - _PLATEAU_HEIGHT,
         "moft_mean_upper": 1.3 * moft,
         "moft_mean_lower": 1.3 * moft * (1.0 + 0.05 * x[:, 1]),
         "oil_left_upstroke": 0.9 * oil * (1.0 + 0.1 * x[:, 5]),
@@ -145,6 +151,7 @@ def synthetic_simulate(case: Any) -> Any:
         "moft_upper": moft[0] * (1.2 + 0.2 * np.cos(phase)),
         "moft_lower": scalars["moft_min_lower"] * (1.2 + 0.2 * np.cos(2 * phase)),
     }
+    curves |= {f"moft_plateau_{land}": curves[f"moft_{land}"] - _PLATEAU_HEIGHT for land in ("upper", "lower")}
     return CycleResult(curves, scalars, {"wall_time": 0.0}, True)
 
 
@@ -180,6 +187,7 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
         "moft_upper": moft[:, None] * (1.2 + 0.2 * np.cos(phase)),
         "moft_lower": scalars["moft_min_lower"][:, None] * (1.2 + 0.2 * np.cos(2 * phase)),
     }
+    curves |= {f"moft_plateau_{land}": curves[f"moft_{land}"] - _PLATEAU_HEIGHT for land in ("upper", "lower")}
     metadata = new_metadata(space, default_case().replace(**{"numerics.output_points": points}), seed, [n])
     with StoreWriter(Path(path), metadata, flush_rows=max(n, 1)) as writer:
         for row in range(n):

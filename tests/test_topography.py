@@ -22,6 +22,7 @@ def test_iso_13565_parameters_of_a_uniform_height_distribution():
     heights = np.linspace(-1e-6, 1e-6, 10000).reshape(100, 100)
     found = roughness_parameters(heights)
     assert found.rk == pytest.approx(2e-6, rel=1e-3)  # the pixel sampling of the ends: 1e-4 of the range
+    assert found.core_upper_limit == pytest.approx(1e-6, rel=1e-3)  # the plateau is the highest point
     assert found.rpk < 1e-9
     assert found.rvk < 1e-9
     assert found.sq == pytest.approx(2e-6 / np.sqrt(12), rel=1e-3)
@@ -51,6 +52,8 @@ def test_synthetic_liner_lands_near_its_targets(report):
     report("synthetic Sku", p.sku)
     report("synthetic realised cross-hatch angle", surface.honing_angle_deg, "deg")
     assert p.ssk < -1  # plateau honed: deep valleys, negative skew
+    # The plateau sits above the mean plane (the valleys pull the mean down), the peaks above it.
+    assert 0 < p.core_upper_limit < surface.heights.max()
     assert abs(surface.heights.mean()) < 1e-20
 
 
