@@ -452,6 +452,14 @@ class Groove(_Section):
         gt=0.0,
         doc="groove oil viscosity; default the local liner value",
     )
+    flank_film: str = parameter(
+        "flooded",
+        unit="-",
+        source="paper",
+        choices=("flooded", "cavitating"),
+        doc="flank squeeze films: always full of oil (the paper's), or partly filled with the Häggström "
+        "mass-conserving cavitation (interface.beta, alpha) and oil at ambient pressure at both ends",
+    )
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from hifi_solver._kernels import _jit
 from hifi_solver.case import SimulationCase
 from hifi_solver.kinematics import CYCLE_DEG, angular_speed
 from hifi_solver.mixed import ContactInterpolation, MixedLubrication
-from hifi_solver.reynolds import FilmGrid, LinearComplementarity, cavitation_model
+from hifi_solver.reynolds import FilmGrid, Haggstrom, HalfSommerfeld, LinearComplementarity, cavitation_model
 from hifi_solver.ring import RingGeometry
 
 __all__ = [
@@ -44,6 +44,10 @@ __all__ = [
 ]  # fmt: skip
 
 RIGID = ("h_r", "z_g", "phi", "v_r", "v_z", "omega")
+
+# groove.flank_film -> the fill of the flank films: flooded (fill 1, negative pressures dropped:
+# the paper's eq. 5) or cavitating with the lands' Häggström fill (DESIGN.md 3.5).
+FLANK_MODELS = {"flooded": HalfSommerfeld, "cavitating": Haggstrom}
 H_R, Z_G, PHI, V_R, V_Z, OMEGA = range(6)  # positions of the rigid unknowns after the modes
 
 # What an evaluation reports besides the residual (its ``outputs`` vector), in this order:
@@ -161,6 +165,7 @@ class SystemData(NamedTuple):
     model: int  # kernels.HAGGSTROM, LCP or HALF_SOMMERFELD
     beta: float
     alpha: float
+    flank_model: int  # the flank films' fill: HALF_SOMMERFELD (flooded, fill 1) or HAGGSTROM (cavitating)
     pressure_scale: float
     land_spacing: NDArray  # (2, N - 1) [m]
     land_volumes: NDArray  # (2, N) [m]
@@ -422,7 +427,6 @@ def _evaluate(data, step, y, with_jacobian):
     arm, weight = data.flank_arm, data.flank_weight
     flank_force = np.zeros(2)
     flank_moment = np.zeros(2)
-    ones, zeros = np.ones(flank_nodes), np.zeros(flank_nodes)
     for flank in range(2):
         gap_sign = -1.0 if flank == 0 else 1.0  # d gap / d z_g; d gap / d phi is gap_sign * arm
         axial_sign = -1.0 if flank == 0 else 1.0  # the upper flank pushes the ring down
@@ -433,11 +437,14 @@ def _evaluate(data, step, y, with_jacobian):
         pressure = np.zeros(flank_nodes)
         for q in range(m):
             pressure[q + 1] = y[start + q]
-        # Smooth, oil-filled and squeeze only (reynolds.flank_system): full fill, no sliding.
+        # Smooth and squeeze only (reynolds.flank_system), oil at ambient pressure at both ends;
+        # flooded (fill 1, the paper's) or with the Häggström fill, so that a film drawn apart
+        # cavitates instead of sucking in oil, and must refill before it carries load again.
+        fill, d_fill_dp = kernels.pressure_fill(data.flank_model, pressure, data.beta, data.alpha)
         values, slopes = _smooth_coefficients(gap)
         film_residual, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
-            data.flank_spacing, data.flank_volumes, pressure, ones, zeros, values[0], slopes[0], values[1], slopes[1],
-            values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate,
+            data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
+            slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate,
             _nodal(step.stored_history[2 * n + flank * m : 2 * n + (flank + 1) * m]),
         )  # fmt: skip
         for q in range(m):
@@ -797,6 +804,7 @@ class CoupledSystem:
             model=model.kernel_code,
             beta=float(interface.beta),
             alpha=float(interface.alpha),
+            flank_model=FLANK_MODELS[case.groove.flank_film].kernel_code,
             pressure_scale=float(getattr(model, "pressure_scale", 1.0)),
             land_spacing=_stack(grid.spacing for grid in self.land_grid.values()),
             land_volumes=_stack(grid.volumes for grid in self.land_grid.values()),

@@ -70,8 +70,10 @@ STATES = {
 def test_coupled_jacobian_matches_finite_differences(model, where):
     """Every entry of the coupled Jacobian against central differences of the residual."""
     friction_speed = "ring" if where == "near TDC" else "piston"  # exercise the ring-speed ramp too
+    flank_film = "cavitating" if where in ("mid-stroke", "near BDC") else "flooded"  # and both flank films
     case = small_case(**{"interface.cavitation": model, "interface.friction_speed": friction_speed,
-                         "numerics.land_nodes": 9, "numerics.flank_nodes": 5, "numerics.elastic_modes": 3})  # fmt: skip
+                         "groove.flank_film": flank_film, "numerics.land_nodes": 9, "numerics.flank_nodes": 5,
+                         "numerics.elastic_modes": 3})  # fmt: skip
     system = _system(case)
     y, inputs = _state(system, **STATES[where])
     analytic = system.evaluate(y, inputs).jacobian
@@ -116,6 +118,22 @@ def test_small_default_case_becomes_periodic(small_run, report):
     report("small case FMEP total", summary["fmep_total"], "Pa")
     report("small case cycles, steps, Newton iterations",
            f"{summary['cycles']:g}, {summary['steps']:.0f}, {summary['newton_iterations']:.0f}")  # fmt: skip
+
+
+def test_film_above_the_plateau_is_the_moft_less_the_core_upper_limit(small_run, report):
+    """The plateau MOFT outputs are the mean-plane ones less the liner's core upper limit (ISO 13565-2)."""
+    from hifi_solver.mixed import case_surface
+    from hifi_solver.topography import roughness_parameters
+
+    plateau = roughness_parameters(case_surface(small_case())[0]).core_upper_limit
+    summary = small_run.summary()
+    report("small case liner plateau above the mean plane", plateau, "m")
+    assert plateau > 0  # a plateau-honed liner: deep valleys pull the mean plane below the plateau
+    for land in ("upper", "lower"):
+        # Exact up to the rounding of one subtraction (1e-22 m on films of 1e-6 m).
+        assert summary[f"moft_plateau_min_{land}"] == pytest.approx(summary[f"moft_min_{land}"] - plateau, abs=1e-20)
+        offset = small_run.curves[f"moft_{land}"] - small_run.curves[f"moft_plateau_{land}"]
+        np.testing.assert_allclose(offset, plateau, rtol=1e-12)
 
 
 def test_mass_balance_over_the_cycle(small_run, report):
