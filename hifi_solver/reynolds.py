@@ -52,6 +52,7 @@ from scipy.sparse.linalg import splu
 
 __all__ = [
     "CAVITATION_MODELS",
+    "ROUNDOFF_FACTOR",
     "Cavitation",
     "FilmGrid",
     "FilmSystem",
@@ -64,6 +65,7 @@ __all__ = [
     "StationaryFilm",
     "TransientFilm",
     "assemble",
+    "balance_magnitude",
     "cavitation_model",
     "flank_system",
     "load_pressure",
@@ -353,7 +355,47 @@ def tridiagonal_matrix(bands: tuple[NDArray, NDArray, NDArray], columns: str = "
     return csc_matrix(diags_array([lower, diag, upper], offsets=[0, 1, 2], shape=(n, n + 2)))
 
 
+def balance_magnitude(
+    grid: FilmGrid,
+    pressure: NDArray,
+    fill: NDArray,
+    h: NDArray,
+    *,
+    speed: float,
+    viscosity: NDArray,
+    gap: GapCoefficients,
+    storage: NDArray | float = 0.0,
+) -> NDArray:
+    """The sum of the magnitudes of the terms of each interior balance row (n,) [m^2/s].
+
+    Face j contributes (a11 / (12 eta0))_face (|p_j| + |p_{j+1}|) / dx_j, the Poiseuille term
+    before its difference cancels (each pressure carries a rounding error of eps |p|, not of
+    eps |p_{j+1} - p_j|), and |u / 2 b_face fill_upwind|; row i adds its two faces and
+    ``storage`` (N,), the magnitudes |rate stored_i| + |history_i| of the squeeze terms. Nodal
+    arrays (N,) as :func:`assemble` takes them, ``fill`` the nodal rho / rho0.
+    """
+    a11, _ = gap.poiseuille(h)
+    b, _ = gap.couette(h)
+    conductance = a11 / (12.0 * viscosity)
+    upwind = fill[:-1] if speed >= 0 else fill[1:]
+    face = 0.5 * (conductance[:-1] + conductance[1:]) * (np.abs(pressure[:-1]) + np.abs(pressure[1:])) / grid.spacing
+    face += np.abs(0.25 * speed * (b[:-1] + b[1:]) * upwind)
+    nodal = np.broadcast_to(np.abs(np.asarray(storage, dtype=float)), pressure.shape)
+    return face[:-1] + face[1:] + nodal[1:-1]
+
+
 # -- Newton on one film ---------------------------------------------------------------------------
+
+# Newton cannot take a row's residual below the error of evaluating it (it stagnates there;
+# Higham, Accuracy and Stability of Numerical Algorithms, 2002, ch. 25), and on fine grids with
+# large pressures or gap ratios that error exceeds the tolerance. The bound is ROUNDOFF_FACTOR
+# eps times the row's balance_magnitude: a face flux takes about four roundings on rounded
+# pressures (the difference, the division by dx, the products, the sum) and the row three more,
+# so 8 eps times the magnitudes bounds the evaluation error even when every rounding has the same
+# sign. The stagnated rows of the issue-17 cases (10^4 to 4 10^4 nodes, gap ratios 10^3 to 10^4)
+# sit at 0.43 to 0.78 eps times their magnitudes; a residual above the bound is unconverged.
+ROUNDOFF_FACTOR = 8.0
+_EPS = float(np.finfo(float).eps)
 
 
 class _NotConverged(RuntimeError):
@@ -401,6 +443,25 @@ class _FilmProblem:
             return system.residual / self.scales.flux
         return np.concatenate([system.residual / self.scales.flux, system.complementarity])
 
+    def roundoff(self, system: FilmSystem, pressure: NDArray, fill: NDArray) -> NDArray:
+        """The scaled residual that float64 cannot resolve, row by row (the layout of ``scaled_residual``).
+
+        ROUNDOFF_FACTOR eps times the sum of the magnitudes of the terms that cancel in each row
+        (:func:`balance_magnitude` for the flux rows; |a| + |b| + sqrt(a^2 + b^2) for the
+        Fischer-Burmeister rows), in the units of the scaled residual. ``fill`` is read for LCP
+        only; the other models' fill follows the pressure.
+        """
+        nodal_fill = fill if self.model.complementarity else self.model.fill(pressure)[0]
+        storage = np.abs(self.rate * system.stored) + np.abs(np.broadcast_to(self.history, pressure.shape))
+        magnitude = balance_magnitude(self.grid, pressure, nodal_fill, self.h, speed=self.speed,
+                                      viscosity=self.viscosity, gap=self.gap, storage=storage)  # fmt: skip
+        flux_rows = ROUNDOFF_FACTOR * _EPS * magnitude / self.scales.flux
+        if system.complementarity is None:
+            return flux_rows
+        a = pressure[1:-1] / self.model.pressure_scale
+        b = 1.0 - fill[1:-1]
+        return np.concatenate([flux_rows, ROUNDOFF_FACTOR * _EPS * (np.abs(a) + np.abs(b) + np.hypot(a, b))])
+
     def newton_step(self, system: FilmSystem) -> NDArray:
         """The Newton update of the interior unknowns ([p] or [p; theta]) for the scaled residual."""
         if system.complementarity is None:
@@ -417,7 +478,14 @@ class _FilmProblem:
         """Damped (semismooth) Newton with backtracking on the scaled residual's 2-norm.
 
         Returns (pressure, fill, iterations); raises _NotConverged. Converged means every
-        scaled residual below ``tolerance`` (flux rows relative to the film's flux scale).
+        scaled residual (flux rows relative to the film's flux scale) below ``tolerance``, or,
+        where float64 cannot resolve that (fine grids with large pressures or gap ratios, whose
+        rows' terms cancel to ~1e-11 of the flux scale), every row within its round-off bound
+        (:meth:`roundoff`) after a Newton step from an iterate that was already within it. That
+        one step at round-off is iterative refinement: the first iterate within the bound
+        carries a coherent error whose rows add up (the face fluxes of a 40 000-node inclined
+        slider of gap ratio 1e4 then differ by 1e-6 of the flow); the step leaves rows of random
+        sign (1e-8), and further steps change nothing.
         """
         n = self.grid.size - 2
         pressure, fill = pressure.copy(), fill.copy()
@@ -429,11 +497,16 @@ class _FilmProblem:
             return system, vector, float(vector @ vector)
 
         system, vector, merit = evaluate(pressure, fill)
+        refining = False  # the previous iterate was within its round-off bound
         for iteration in range(max_iterations + 1):
-            if np.max(np.abs(vector)) < tolerance:
+            size = np.abs(vector)
+            below = bool(np.max(size) < tolerance)
+            at_roundoff = below or bool(np.all(size <= np.maximum(tolerance, self.roundoff(system, pressure, fill))))
+            if below or (at_roundoff and refining):
                 if not lcp:
                     fill = self.model.fill(pressure)[0]
                 return pressure, fill, iteration
+            refining = at_roundoff
             if iteration == max_iterations:
                 break
             update = self.newton_step(system)
@@ -449,9 +522,11 @@ class _FilmProblem:
                 step *= 0.5
             pressure, fill = trial_p, trial_fill
             system, vector, merit = trial
+        bound = self.roundoff(system, pressure, fill)
         raise _NotConverged(
             f"{self.model.name} Newton did not converge in {max_iterations} iterations "
-            f"(scaled residual {np.max(np.abs(vector)):.3g})"
+            f"(scaled residual {np.max(np.abs(vector)):.3g}; tolerance {tolerance:.3g}, round-off bound "
+            f"{np.max(bound):.3g})"
         )
 
 
@@ -505,8 +580,8 @@ class StationaryFilm:
 
     pressure [Pa] and fill [-] at the nodes (N,); load [N/m], the integral of max(p, 0); flow
     [m^2/s], the volume flux per unit width of full-density fluid (the mean over the faces, which
-    all carry it to the solver tolerance); face_flux (N-1,); the Newton iterations and beta
-    continuation steps it took.
+    all carry it to the solver tolerance or round-off); face_flux (N-1,); the Newton iterations
+    and beta continuation steps it took.
     """
 
     x: NDArray
@@ -542,8 +617,10 @@ def solve_stationary(
     a scalar or one value per node; p_start, p_end: gauge pressures at x[0] and x[-1] [Pa];
     a11 [m^3] and b12 [m]: the Poiseuille and Couette coefficients at the nodes, used as given
     (default h^3 and h). ``tolerance`` bounds the flux residual relative to the film's flux
-    scale (that Newton converged, not that the grid is fine enough). Raises ValueError for bad
-    input and RuntimeError if Newton does not converge.
+    scale (that Newton converged, not that the grid is fine enough); a row whose terms cancel
+    to more than that in float64 (fine grids, large gap ratios) need only reach its round-off
+    bound (``ROUNDOFF_FACTOR`` eps times the magnitudes of its terms). Raises ValueError for
+    bad input and RuntimeError if Newton does not converge.
     """
     grid, h, viscosity, gap, model = _checked_film(x, h, speed, viscosity, cavitation, beta, alpha, a11, b12)
     for name, value in (("p_start", p_start), ("p_end", p_end)):
@@ -638,7 +715,8 @@ def solve_transient(
     gap_at(t) -> h at the nodes [m]; speed(t) [m/s]; pressure_ends(t) -> (p_start, p_end) [Pa].
     Starts from the steady film at times[0]; the squeeze term is BDF2 on the stored volume
     V fill h (backward Euler on the first step). The test of mass conservation and the cycle
-    solver use the same weights (hifi_solver.integration.bdf_weights).
+    solver use the same weights (hifi_solver.integration.bdf_weights). ``tolerance`` and
+    ``max_iterations`` hold for every step's Newton solve, as in :func:`solve_stationary`.
     """
     from hifi_solver.integration import MAX_STEP_RATIO, bdf_weights
 
@@ -650,7 +728,8 @@ def solve_transient(
              "step ratios at most 2 (BDF2 stability)")  # fmt: skip
     p_start, p_end = pressure_ends(times[0])
     first = solve_stationary(x, gap_at(times[0]), speed=speed(times[0]), viscosity=viscosity, cavitation=cavitation,
-                             beta=beta, alpha=alpha, p_start=p_start, p_end=p_end, tolerance=tolerance)  # fmt: skip
+                             beta=beta, alpha=alpha, p_start=p_start, p_end=p_end, tolerance=tolerance,
+                             max_iterations=max_iterations)  # fmt: skip
     grid = FilmGrid(np.asarray(x, dtype=float))
     viscosity = _node_array("viscosity", viscosity, grid.size)
     model = cavitation_model(cavitation, beta=beta, alpha=alpha)

@@ -15,12 +15,14 @@ from hifi_solver.reference import (
 )
 from hifi_solver.reynolds import (
     CAVITATION_MODELS,
+    ROUNDOFF_FACTOR,
     FilmGrid,
     Haggstrom,
     HalfSommerfeld,
     LinearComplementarity,
     SmoothGap,
     assemble,
+    balance_magnitude,
     flank_system,
     solve_stationary,
     solve_transient,
@@ -380,3 +382,157 @@ def test_squeeze_term_is_second_order_in_time(report):
     order = fitted_order(sizes, errors)
     report("BDF2 squeeze film, fitted order in time", order)
     assert order == pytest.approx(2.0, abs=0.2)  # BDF2's local differentiation error is O(dt^2)
+
+
+# -- round-off: fine grids, large gap ratios, long inlets (issue 17) ---------------------------------
+#
+# On 10^4 to 4 10^4 nodes with gap ratios of 10^3 to 10^4 the terms of a balance row cancel to
+# ~1e-11 of the flux scale, above the 1e-12 tolerance: Newton stagnated there and each of these
+# cases raised "did not converge" until the round-off bound (reynolds.ROUNDOFF_FACTOR) let it stop.
+
+EPS = float(np.finfo(float).eps)
+
+
+def inclined_slider(gap_ratio, nodes, length=1e-3, outlet=1e-6):
+    """Uniform nodes and the gap of the inclined slider of inclined_slider_load (full film at any ratio)."""
+    x = np.linspace(0.0, length, nodes)
+    return x, outlet * (gap_ratio - (gap_ratio - 1) * x / length)
+
+
+def long_inlet_slider(reach, nodes, *, radius=0.01, min_gap=1e-6, uniform=False):
+    """The cylinder-on-plane gap h0 + x^2 / (2 R) from ``reach`` contact half-widths sqrt(R h0) upstream
+    to 5 downstream (gap ratio 1 + reach^2 / 2), the nodes uniform or clustered at h0 by an asinh map."""
+    contact = np.sqrt(radius * min_gap)
+    if uniform:
+        x = contact * np.linspace(-reach, 5.0, nodes)
+    else:
+        x = 2 * contact * np.sinh(np.linspace(np.arcsinh(-reach / 2), np.arcsinh(2.5), nodes))
+    return x, min_gap + x**2 / (2 * radius)
+
+
+def roundoff_figures(film, h, speed, cavitation):
+    """The solution's balance rows against their terms: max |r| / (eps sum|terms|) over the rows,
+    and the largest row magnitude relative to the flow (its round-off is the faces' precision)."""
+    x = film.x
+    grid, viscosity = FilmGrid(x), np.full(x.size, ETA)
+    model = LinearComplementarity(pressure_scale=film.pressure.max()) if cavitation == "lcp" else Haggstrom()
+    residual = assemble(grid, film.pressure, h, speed=speed, viscosity=viscosity, gap=SmoothGap(), model=model,
+                        fill=film.fill).residual  # fmt: skip
+    magnitude = balance_magnitude(grid, film.pressure, film.fill, h, speed=speed, viscosity=viscosity, gap=SmoothGap())
+    return float(np.max(np.abs(residual) / (EPS * magnitude))), float(magnitude.max() / abs(film.flow))
+
+
+def assert_faces_agree_to_roundoff(film, largest_magnitude, report, what):
+    spread = np.ptp(film.face_flux) / abs(film.flow)
+    report(f"face-flux spread, {what}", spread)
+    # Each face flux carries the rounding of its own terms, a few eps of the largest row's
+    # magnitudes: ROUNDOFF_FACTOR eps of it bounds the spread (1e-7 of the flow on the 2e4-node
+    # slider of gap ratio 1e4). The first iterate within the row bound, before its refining
+    # Newton step, misses it (1.5e-7 there): its row errors are coherent and add up face by face.
+    assert spread <= ROUNDOFF_FACTOR * EPS * largest_magnitude
+
+
+def test_balance_magnitude_is_the_sum_of_the_row_terms():
+    x = np.array([0.0, 1e-4, 3e-4])
+    h, pressure, fill = np.full(3, 1e-6), np.array([1e5, -2e5, 0.0]), np.array([1.0, 0.5, 0.25])
+    conductance = 1e-18 / (12 * ETA)
+    # Face 0: conductance (|p0| + |p1|) / dx0 + |u / 2 b fill_0|; face 1 the same with fill_1 (u > 0).
+    faces = conductance * np.array([3e5 / 1e-4, 2e5 / 2e-4]) + 0.5 * 3.0 * 1e-6 * fill[:2]
+    magnitude = balance_magnitude(FilmGrid(x), pressure, fill, h, speed=3.0, viscosity=np.full(3, ETA),
+                                  gap=SmoothGap(), storage=np.array([0.0, -7e-9, 0.0]))  # fmt: skip
+    np.testing.assert_allclose(magnitude, [faces.sum() + 7e-9], rtol=1e-15)
+    upwind_left = balance_magnitude(FilmGrid(x), pressure, fill, h, speed=-3.0, viscosity=np.full(3, ETA),
+                                    gap=SmoothGap())  # fmt: skip
+    np.testing.assert_allclose(upwind_left, [faces.sum() + 0.5 * 3.0 * 1e-6 * (fill[2] - fill[0])], rtol=1e-15)
+
+
+def test_fine_grid_full_film_of_gap_ratio_1e4_converges_at_roundoff(report):
+    """20 001 nodes, gap falling 10^4-fold: both models raised at a stagnated 2.1-2.4e-12 before."""
+    x, h = inclined_slider(1e4, 20001)
+    films = {model: solve_stationary(x, h, speed=SPEED, viscosity=ETA, cavitation=model)
+             for model in ("lcp", "haggstrom")}  # fmt: skip
+    for model, film in films.items():
+        ratio, largest = roundoff_figures(film, h, SPEED, model)
+        report(f"max |row residual| / (eps sum|terms|), inclined slider 1e4, 20001 nodes, {model}", ratio)
+        # The case is one that float64 cannot take to the tolerance (its rows stagnate at 0.45-0.58
+        # eps of their terms), and the accepted rows are inside the bound.
+        assert 0.1 < ratio <= ROUNDOFF_FACTOR
+        assert_faces_agree_to_roundoff(film, largest, report, f"inclined slider 1e4, 20001 nodes, {model}")
+    # A converging gap never cavitates: both models solve the same full film, so they agree to
+    # the round-off of two solves (1e-14 measured), far inside 1e-10.
+    assert films["lcp"].fill.min() == pytest.approx(1.0, abs=1e-12)
+    assert films["haggstrom"].load == pytest.approx(films["lcp"].load, rel=1e-10)
+
+
+def test_fine_grid_inclined_slider_keeps_second_order_down_to_roundoff(report):
+    """Gap ratio 10^3 on 10^4 to 4 10^4 nodes (the finest raised before): the load error against
+    the analytic one keeps falling at second order, so no round-off spoils the accepted solutions."""
+    exact = inclined_slider_load(viscosity=ETA, speed=SPEED, length=1e-3, outlet_gap=1e-6, gap_ratio=1e3)
+    sizes, errors = (10001, 20001, 40001), []
+    for n in sizes:
+        film = solve_stationary(*inclined_slider(1e3, n), speed=SPEED, viscosity=ETA)
+        errors.append(abs(film.load / exact - 1))
+    order = fitted_order(sizes, errors)
+    report("inclined slider 1e3 load error at 40001 nodes", errors[-1])
+    report("inclined slider 1e3, 1e4-4e4 nodes, fitted order", order)
+    assert order == pytest.approx(2.0, abs=0.1)  # 3 fine grids deep in the asymptotic range
+    assert errors[-1] < 1e-4  # 4.2e-5 measured: the 4e4-node solution is the accurate one
+
+
+def test_long_inlet_cavitating_lcp_film_converges_at_roundoff(report):
+    """A flooded inlet 150 contact half-widths upstream (gap ratio 11 251), 20 001 nodes: LCP
+    raised at a stagnated 1.7e-12 before; now it meets the analytic load and conserves mass."""
+    x, h = long_inlet_slider(150, 20001)
+    film = solve_stationary(x, h, speed=2.0, viscosity=ETA, cavitation="lcp")
+    exact = parabolic_slider_load(viscosity=ETA, speed=2.0, radius=0.01, min_gap=1e-6)
+    error = film.load / exact - 1
+    report("long-inlet parabolic slider (LCP, 20001 nodes) load error against 4.895 eta u_m R / h0", error)
+    assert abs(error) < 3e-3  # DESIGN 6: 0.3 %
+    ratio, largest = roundoff_figures(film, h, 2.0, "lcp")
+    report("max |row residual| / (eps sum|terms|), long-inlet slider, 20001 nodes, lcp", ratio)
+    assert 0.1 < ratio <= ROUNDOFF_FACTOR  # at round-off (0.78 measured), inside the bound
+    assert_faces_agree_to_roundoff(film, largest, report, "long-inlet slider, 20001 nodes, lcp")
+    scale = film.pressure.max()
+    assert film.pressure.min() >= -1e-10 * scale  # the FB rows still meet the 1e-12 tolerance
+    assert 0.0 <= film.fill.min() < 0.7  # the film does rupture
+    assert film.fill.max() <= 1.0 + 1e-12
+    assert np.max(np.abs(film.pressure / scale * (1.0 - film.fill))) < 1e-10
+
+
+def test_transient_steps_on_a_fine_grid_converge_at_roundoff(report):
+    """Häggström on a squeezing inclined slider of gap ratio 10^3, 10 001 nodes: the steady start
+    converged before, but its first BDF step raised at a stagnated 1.05e-12."""
+    x, h = inclined_slider(1e3, 10001)
+    times = np.linspace(0.0, 5e-4, 5)
+    film = solve_transient(x, times, lambda t: h + 0.05e-6 * np.sin(2 * np.pi * 100 * t), speed=lambda t: SPEED,
+                           viscosity=ETA)  # fmt: skip
+    error = np.max(np.abs(film.mass_error)) / np.max(np.abs(film.inflow))
+    report("transient mass balance error per step, inclined slider 1e3, 10001 nodes", error)
+    assert error < 1e-10  # DESIGN 6, as on coarse grids: accepting round-off costs no mass
+
+
+@pytest.mark.parametrize("model", ["lcp", "haggstrom"])
+def test_unconverged_newton_still_raises_on_a_fine_grid(model):
+    """Two iterations leave the residual orders of magnitude above the fine grid's round-off bound."""
+    x, h = long_inlet_slider(150, 20001)
+    with pytest.raises(RuntimeError, match=r"did not converge in 2 iterations \(scaled residual .*round-off bound"):
+        solve_stationary(x, h, speed=2.0, viscosity=ETA, cavitation=model, max_iterations=2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["lcp", "haggstrom"])
+@pytest.mark.parametrize("nodes", [10001, 40001])
+@pytest.mark.parametrize(("reach", "uniform"), [(50, False), (50, True), (150, False), (150, True)])
+def test_long_inlets_and_fine_grids_converge_and_meet_the_references(model, nodes, reach, uniform, report):
+    """The table of issue 17: every case with 40 001 nodes raised before (both models)."""
+    x, h = long_inlet_slider(reach, nodes, uniform=uniform)
+    film = solve_stationary(x, h, speed=2.0, viscosity=ETA, cavitation=model)
+    what = f"long-inlet slider, reach {reach}, {nodes} nodes, {'uniform' if uniform else 'asinh'}, {model}"
+    _, largest = roundoff_figures(film, h, 2.0, model)
+    assert_faces_agree_to_roundoff(film, largest, report, what)
+    exact = parabolic_slider_load(viscosity=ETA, speed=2.0, radius=0.01, min_gap=1e-6)
+    error = film.load / exact - 1
+    report(f"load error against 4.895 eta u_m R / h0, {what}", error)
+    # LCP has the reference's Reynolds conditions (DESIGN 6: 0.3 %); Häggström's film ends over
+    # its transition width beta instead and carries 0.25-0.43 % less, asserted at 1 %.
+    assert abs(error) < (3e-3 if model == "lcp" else 1e-2)
