@@ -549,8 +549,9 @@ class Numerics(_Section):
         unit="-",
         source="numerics",
         doc="Newton stop: largest scaled residual (flux rows relative to U h / 2, force rows to R_t); "
-        "1e-6 keeps the cycle mass balance near 1e-5 and FMEP within 2e-5 of 1e-8",
-        gt=0.0,
+        "1e-6 keeps the cycle mass balance near 1e-5 and FMEP within 2e-5 of 1e-8; below 1e-10 the "
+        "rows' round-off is reached first on some steps (1e-12 fails the default case)",
+        ge=1e-10,
         lt=1e-2,
     )
     newton_max_iterations: int = parameter(
