@@ -165,8 +165,9 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="epochs at most per training, early stopping aside (env TLOCR_MAX_EPOCHS; default 1000)",
     )
     train.add_argument("--seed", type=int, metavar="S", help="training seed (env TLOCR_SEED; default 0)")
-    train.add_argument("--device", help="auto (a GPU when there is one), cpu or cuda[:k] (env TLOCR_DEVICE; "
-                                        "default auto)")  # fmt: skip
+    train.add_argument("--device", help="cpu (the same model from a seed on every machine), auto (a GPU when "
+                                        "there is one) or cuda[:k] (a GPU's kernels would give another model) "
+                                        "(env TLOCR_DEVICE; default cpu)")  # fmt: skip
     train.add_argument("--curves", dest="curve_mode", metavar="MODE",
                        help="curve coding: pca or direct (env TLOCR_CURVE_MODE; default pca)")  # fmt: skip
     train.add_argument("--no-baseline", action="store_true", help="skip the Gaussian process baseline")
@@ -177,7 +178,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     train.add_argument("--tracking-uri", metavar="URI", help=tracking)
     train.add_argument("--json", action="store_true", help="print the evaluation as JSON on stdout")
     handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=1000, out="results/train", seed=0,
-            device="auto", curve_mode="pca", tracking_uri="")  # fmt: skip
+            device="cpu", curve_mode="pca", tracking_uri="")  # fmt: skip
 
     query = commands.add_parser("query", help="predict designs with the surrogate, with standard deviations",
                                 description=doc[2])  # fmt: skip

@@ -317,6 +317,7 @@ class FailureClassifier:
         from sklearn.linear_model import LogisticRegression
 
         from surrogate.features import InputScaler
+        from surrogate.threads import fixed_threads
 
         missing = [name for name in ("status", "converged", *space.paths) if name not in designs]
         if missing:
@@ -334,7 +335,8 @@ class FailureClassifier:
         if failures in (0, rows):
             return cls(space, rows, failures)
         model = LogisticRegression(C=regularisation, max_iter=2000)
-        model.fit(InputScaler(space).transform(values), failed.astype(int))
+        with fixed_threads():  # its solver's products, like the surrogate's (surrogate.threads)
+            model.fit(InputScaler(space).transform(values), failed.astype(int))
         return cls(space, rows, failures, model)
 
     @property
@@ -345,11 +347,13 @@ class FailureClassifier:
     def probability(self, values: ArrayLike) -> NDArray:
         """Failure probability (n,) of designs ``values`` (n, d) in the space's order [their units]."""
         from surrogate.features import InputScaler
+        from surrogate.threads import fixed_threads
 
         scaled = InputScaler(self.space).transform(values)
         if self.model is None:
             return np.full(len(scaled), self.constant)
-        return self.model.predict_proba(scaled)[:, 1]
+        with fixed_threads():
+            return self.model.predict_proba(scaled)[:, 1]
 
 
 # -- prediction of designs ----------------------------------------------------------------------

@@ -50,7 +50,7 @@ class TrainOptions:
     hpo_trials: int = 10
     max_epochs: int = 1000
     seed: int = 0
-    device: str = "auto"
+    device: str = "cpu"  # not "auto": a GPU would train another model from the same seed (surrogate.train)
     curve_mode: str = "pca"
     baseline: bool = True
     baseline_every_scalar: bool = False

@@ -24,6 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dataset.design_space import DesignSpace
 from surrogate.features import CurveCompression, InputScaler, OutputTransform
+from surrogate.threads import one_blas_thread
 
 __all__ = [
     "CURVE_OUTPUTS",
@@ -88,8 +89,10 @@ class EnsembleWeights:
         the members' mean variance (aleatoric) plus the variance of their means (epistemic)."""
         x = np.asarray(x, dtype=np.float32)
         # Blocks of rows keep the (members, rows, width) activations in cache: 3x the designs per
-        # second of one pass over 1e5 rows (benchmarks/bench_surrogate.py).
-        parts = [self._forward(x[start : start + _BLOCK]) for start in range(0, max(len(x), 1), _BLOCK)]
+        # second of one pass over 1e5 rows (benchmarks/bench_surrogate.py). One BLAS thread: on
+        # more, the products of a few hundred rows come out with other last bits (surrogate.threads).
+        with one_blas_thread():
+            parts = [self._forward(x[start : start + _BLOCK]) for start in range(0, max(len(x), 1), _BLOCK)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
     def _forward(self, x: NDArray) -> tuple[NDArray, NDArray]:
@@ -244,11 +247,12 @@ class Surrogate:
         code_mean = self.curve_transform.inverse(c_mean)
         code_std = self.curve_transform.inverse_std(c_mean, c_std)
         start = 0
-        for name, codec in zip(self.curve_names, self.curve_codecs, strict=True):
-            stop = start + codec.n_components
-            prediction.curve_mean[name] = codec.decode(code_mean[:, start:stop])
-            prediction.curve_std[name] = codec.point_std(code_std[:, start:stop])
-            start = stop
+        with one_blas_thread():  # decoding is a matrix product too (surrogate.threads)
+            for name, codec in zip(self.curve_names, self.curve_codecs, strict=True):
+                stop = start + codec.n_components
+                prediction.curve_mean[name] = codec.decode(code_mean[:, start:stop])
+                prediction.curve_std[name] = codec.point_std(code_std[:, start:stop])
+                start = stop
         return Prediction(prediction.mean, prediction.std, prediction.curve_mean, prediction.curve_std,
                           self.crank_angle_deg)  # fmt: skip
 

@@ -39,6 +39,7 @@ from surrogate.features import (
     split_masks,
     usable_rows,
 )
+from surrogate.threads import fixed_threads
 from surrogate.train import TrainConfig, TrainHistory, calibrate_sigma, fit_ensemble
 
 __all__ = [
@@ -180,7 +181,16 @@ def fit_surrogate(
     """Train on ``data``'s train split (less the rows ``exclude`` (n,) marks, and keeping the first
     ``train_fraction`` of the train ids), stop early on the validation split, calibrate on the
     calibration split (both also less ``exclude``). Without ``curves`` the curve ensemble is a
-    placeholder trained for one epoch (for learning curves and HPO, which measure scalars)."""
+    placeholder trained for one epoch (for learning curves and HPO, which measure scalars).
+
+    Runs on one thread (surrogate.threads): the PCA's SVD and the calibration's products, like
+    the training, give other bits on more, so that the model would depend on the machine."""
+    with fixed_threads():
+        return _fit_surrogate(data, config, exclude, train_fraction, curves)
+
+
+def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude: NDArray | None,
+                   train_fraction: float, curves: bool) -> FitResult:  # fmt: skip
     config = SurrogateConfig() if config is None else config
     if not 0 < train_fraction <= 1:
         raise ValueError(f"train_fraction = {train_fraction!r} is not allowed: expected in (0, 1]")

@@ -19,6 +19,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
+from surrogate.threads import fixed_threads
 
 __all__ = ["TrainConfig", "TrainHistory", "calibrate_sigma", "fit_ensemble", "predict"]
 
@@ -28,7 +29,8 @@ class TrainConfig:
     """Optimiser settings: Adam with ``learning_rate`` and ``weight_decay``, minibatches of
     ``batch_size`` rows (each member draws its own), at most ``max_epochs``, stopped when the
     validation RMSE has not improved for ``patience`` epochs; the learning rate halves after
-    ``patience // 4`` epochs without improvement; ``device`` "auto", "cpu" or "cuda"."""
+    ``patience // 4`` epochs without improvement; ``device`` "cpu", "auto" (CUDA when available)
+    or "cuda"."""
 
     # Ten members, not the fewest allowed (five): the spread of five member means has four degrees
     # of freedom. Measured by validation/calibration_seeds.py on data/default-1000 (HPO
@@ -43,7 +45,9 @@ class TrainConfig:
     max_epochs: int = 1000
     patience: int = 50
     seed: int = 0
-    device: str = "auto"
+    # The CPU, not "auto": a GPU's kernels compute in another order than the CPU's (and than
+    # another GPU's), so "auto" would train another model from the same seed wherever a GPU is.
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         for name in ("learning_rate", "batch_size", "max_epochs", "patience"):
@@ -76,8 +80,25 @@ def fit_ensemble(
     with the weights of the epoch of lowest validation RMSE, and the history.
 
     Deterministic for a seed on one device: the weights, the shuffles and nothing else are random.
+    On the CPU it runs on one thread whatever the machine, since torch's reductions add in another
+    order on more (surrogate.threads), and with torch's deterministic algorithms, so that an op
+    without a deterministic kernel fails instead of changing bits from run to run.
     """
     device = resolve_device(config.device)
+    if device.type != "cpu":
+        return _fit(x_train, y_train, x_validation, y_validation, config, device)
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        with fixed_threads():
+            return _fit(x_train, y_train, x_validation, y_validation, config, device)
+    finally:
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_validation: ArrayLike,
+         config: TrainConfig, device: torch.device) -> tuple[MLPEnsemble, TrainHistory]:  # fmt: skip
+    """fit_ensemble's training on ``device``, under the thread settings its caller chose."""
     arrays = [np.asarray(a, dtype=np.float32) for a in (x_train, y_train, x_validation, y_validation)]
     for name, array in zip(("x_train", "y_train", "x_validation", "y_validation"), arrays, strict=True):
         if array.ndim != 2 or not np.all(np.isfinite(array)):
