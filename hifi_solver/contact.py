@@ -73,7 +73,8 @@ def upside_down(heights: ArrayLike) -> NDArray:
 class ContactSolution:
     """One contact state: ``pressure`` [Pa] and deformed ``gap`` [m] (>= 0) fields, shape of the heights.
 
-    ``plastic`` marks the pixels at the hardness; ``iterations`` of the solver.
+    The gap is zero wherever the pressure is positive. ``plastic`` marks the pixels at the
+    hardness; ``iterations`` of the solver.
     """
 
     separation: float
@@ -188,12 +189,15 @@ def solve_contact(
     window = tuple(slice(0, n) for n in h.shape)  # the topography inside the free solver's padding
     displacement = np.asarray(result.x)
     pressure = np.asarray(result.jac)[window] / area
-    gap = displacement[window] - h - offset
+    # A pixel that carries pressure is closed: the solver leaves it a gap of the order of its
+    # penetration tolerance (pm), either sign, which the flow factors would take for an open film
+    # (in s_c, at MIN_FILM thickness: half the contact pixels so, at random).
+    gap = np.where(pressure > 0, 0.0, np.clip(displacement[window] - h - offset, 0.0, None))
     plastic = np.zeros(h.shape, dtype=bool) if hardness is None else pressure >= hardness * (1 - 1e-12)
     solution = ContactSolution(
         separation=float(separation),
         pressure=np.clip(pressure, 0.0, None),
-        gap=np.clip(gap, 0.0, None),
+        gap=gap,
         plastic=plastic,
         iterations=int(result.nit),
     )
