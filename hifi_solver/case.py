@@ -294,10 +294,11 @@ class Surface(_Section):
         40.0, unit="deg", source="assumed", doc="included cross-hatch angle of the honing valleys", gt=0.0, lt=180.0
     )
     separations: int = parameter(
-        40,
+        80,
         unit="-",
         source="numerics",
-        doc="mean separations at which the contact and flow tables are computed",
+        doc="mean separations at which the contact and flow tables are computed (placed by "
+        "hifi_solver.mixed.table_separations, DESIGN.md 3.6)",
         ge=8,
         le=400,
     )

@@ -71,8 +71,18 @@ A11_FLOOR = 1e-6
 # contact) to this many Sq above the highest asperity (well into the smooth-limit expansion).
 _TOP_MARGIN_SQ = 3.0
 _BEARING_AREA_AT_SMALLEST = 0.30
+# Where the entries go (table_separations): _CONTACT_SHARE of them lie below the highest
+# asperity, their density growing linearly from the smallest separation to
+# 1 + _CONTACT_DENSITY_GROWTH times that at the top.
+# log P_c is nearly straight in heavy contact and bends ever faster toward the highest
+# asperities, which is also where the rings run (the default MOFT, 0.68 um, is above 99.2 % of
+# the liner's heights). Geometric spacing over the whole range, as before, put half the entries
+# in contact, densest in heavy contact: doubling its 40 entries moved the default boundary FMEP
+# by -0.95 %. Above the top the flow factors are smooth functions of Sq / h: geometric steps.
+_CONTACT_SHARE = 0.6
+_CONTACT_DENSITY_GROWTH = 2.0
 
-_TABLE_VERSION = "1"  # bump when the table contents change for the same inputs
+_TABLE_VERSION = "2"  # bump when the table contents change for the same inputs
 
 
 # -- the tables -----------------------------------------------------------------------------------------
@@ -102,10 +112,12 @@ class SurfaceTables:
 
 
 def table_separations(heights: ArrayLike, count: int) -> NDArray:
-    """``count`` geometrically spaced separations [m] for the tables of a surface (heights [m], mean zero).
+    """``count`` separations [m] (count,), increasing, for the tables of a surface (heights [m], mean zero).
 
     From the height with 30 % rigid bearing area (at least 0.1 Sq above the mean plane) to the
-    highest asperity plus 3 Sq; geometric spacing puts half the entries in the contact range.
+    highest asperity plus 3 Sq. 60 % of the entries lie below the highest asperity, their density
+    growing linearly to three times its value at the smallest separation; the rest are in
+    geometric progression from the highest asperity (the first of them, where P_c = 0) to the end.
     """
     h = np.asarray(heights, dtype=float)
     h = h - h.mean()
@@ -115,8 +127,22 @@ def table_separations(heights: ArrayLike, count: int) -> NDArray:
     if sq == 0.0:
         raise ValueError("heights are all equal: a smooth surface needs no tables (use surface.kind = 'smooth')")
     low = max(float(np.quantile(h, 1 - _BEARING_AREA_AT_SMALLEST)), 0.1 * sq)
-    high = float(h.max()) + _TOP_MARGIN_SQ * sq
-    return np.geomspace(low, high, count)
+    top = float(h.max())
+    high = top + _TOP_MARGIN_SQ * sq
+    if not top > low:
+        raise ValueError(
+            f"the highest asperity ({top:.3g} m above the mean plane) is not above the smallest table "
+            f"separation ({low:.3g} m, 0.1 Sq or the {_BEARING_AREA_AT_SMALLEST:.0%} bearing-area height): "
+            "such a surface has no contact range to tabulate"
+        )
+    below = min(max(round(_CONTACT_SHARE * count), 2), count - 2)
+    # Density 1 + g u over u = (d - low) / (top - low) in [0, 1): entry k at the (k / below)-th
+    # share of its integral u + g u^2 / 2.
+    growth = _CONTACT_DENSITY_GROWTH
+    level = np.arange(below) / below * (1 + growth / 2)
+    contact = low + (np.sqrt(1 + 2 * growth * level) - 1) / growth * (top - low)
+    # Above the top the flow factors depend on Sq / h: geometric steps, the first entry on the top.
+    return np.concatenate([contact, np.geomspace(top, high, count - below)])
 
 
 def surface_tables(
