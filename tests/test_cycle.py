@@ -168,12 +168,14 @@ def test_friction_work_from_the_output_arrays(small_run, report):
 
 
 @pytest.mark.parametrize("u_lim", [0.4, 0.0])
-def test_boundary_friction_never_does_positive_work(small_run, u_lim, report):
+def test_boundary_friction_never_does_positive_work(u_lim, report):
     """The asperity force opposes the ring's sliding at every step, also near the dead centres
     where the ring crosses its groove against the piston (the paper's g on the piston speed
     alone pushed the ring there). Exactly: the force is -mu_b W_c |g| times the sliding speed's
     sign, so each step's power is a product of opposite signs."""
-    run = small_run if u_lim else simulate_cycle(small_case(**{"interface.u_lim": u_lim}))
+    # A thinner oil (two thirds of the default viscosity) lets the ring cross its groove against
+    # the piston for more steps (24 at u_lim 0.4 m/s, 4 at 0) than the default oil (0 and 2).
+    run = simulate_cycle(small_case(**{"interface.u_lim": u_lim, "oil.vogel_a": 5e-5}))
     assert run.converged, run.reason
     steps = run.extra["steps"]
     power = steps.boundary * steps.sliding_speed

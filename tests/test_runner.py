@@ -29,8 +29,10 @@ from dataset.store import TIMING_COLUMNS, load_dataset
 from hifi_solver import SOLVER_VERSION, default_case
 from hifi_solver.results import CURVES, CycleResult
 
-# The small, fast case of tests/test_cycle.py (a few seconds a design), two cycles at most.
-SMALL = {**test_cycle.SMALL, "numerics.max_cycles": 2}
+# The small, fast case of tests/test_cycle.py (a few seconds a design), six cycles at most: a
+# heavily loaded slow design needs more than the default's 1.5 (seed 1's first, 1324 N/m at
+# 899 rpm, becomes periodic after 4.5).
+SMALL = {**test_cycle.SMALL, "numerics.max_cycles": 6}
 # Stand-in behaviours, keyed on the expander load [N/m] of the design (default space: 400..1400).
 FAIL_ABOVE = 1300.0  # returns converged=False
 RAISE_ABOVE = 1360.0  # raises inside the "solver"
