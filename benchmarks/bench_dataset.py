@@ -1,6 +1,6 @@
-"""Dataset generation throughput (DESIGN.md 5): designs per hour on local processes; prints JSON.
+"""Dataset generation throughput (docs/model.md 5): designs per hour on local processes; prints JSON.
 
-A fresh store of ``--n`` (default 40) Latin hypercube designs of the default space (DESIGN 3.11)
+A fresh store of ``--n`` (default 40) Latin hypercube designs of the default space (docs/model.md 3.11)
 at the default resolution, ``--workers`` (default 2) solver processes, no MLflow. The surface
 tables are built (or loaded from the cache) once before the designs fan out and timed apart.
 Reports designs per hour (target at least 15 000 on 2 cores, with the compiled solver), the

@@ -1,4 +1,4 @@
-"""Robustness of the cycle solver over the default design space (DESIGN.md 3.11); prints JSON.
+"""Robustness of the cycle solver over the default design space (docs/model.md 3.11); prints JSON.
 
 Runs ``--n`` designs drawn by a seeded Latin hypercube in ``--workers`` processes, no per-design
 tuning, and reports the share that converged to a periodic cycle (target at least 99 % of 200)

@@ -1,6 +1,6 @@
 """Design spaces, Latin hypercube sampling, parallel solver runs and the resumable dataset store.
 
-Modules: :mod:`dataset.design_space` (variables, the unit-cube map, DESIGN 3.11),
+Modules: :mod:`dataset.design_space` (variables, the unit-cube map, docs/model.md 3.11),
 :mod:`dataset.sampling` (seeded LHS blocks), :mod:`dataset.runner` (local processes or Dask,
 failures as rows, :func:`~dataset.runner.generate`), :mod:`dataset.store` (Parquet parts,
 :func:`~dataset.store.load_dataset`). The names below load their module on first use, so that

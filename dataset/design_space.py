@@ -1,6 +1,6 @@
 """Design spaces: named case fields with bounds, and the map between the unit cube and cases.
 
-DESIGN.md 3.11. A :class:`DesignVariable` names a case field by its dotted path (a public
+docs/model.md 3.11. A :class:`DesignVariable` names a case field by its dotted path (a public
 name), with its unit, bounds, default and whether it is sampled on a log scale. A
 :class:`DesignSpace` is an ordered tuple of them; a point of the unit cube [0, 1]^d maps to a
 case by placing each coordinate between its variable's bounds (geometrically for log scale).
@@ -169,7 +169,7 @@ class DesignSpace:
 
 
 def default_design_space() -> DesignSpace:
-    """The eleven variables of DESIGN.md 3.11: nine ring levers and two operating conditions."""
+    """The eleven variables of docs/model.md 3.11: nine ring levers and two operating conditions."""
     rows = (
         ("ring.land_width_upper", 0.10e-3, 0.40e-3, 0.25e-3),
         ("ring.land_width_lower", 0.10e-3, 0.40e-3, 0.25e-3),

@@ -1,4 +1,4 @@
-"""Running the solver over many designs: local processes or Dask, failures as rows (DESIGN.md 5).
+"""Running the solver over many designs: local processes or Dask, failures as rows (docs/model.md 5).
 
 :func:`run_designs` runs :class:`DesignTask` s and yields one row per design as it finishes,
 never raising for a design's sake:
@@ -469,7 +469,7 @@ def generate(
     """Generate (or resume, or extend) the dataset store ``out``: :func:`plan_generation` then
     :func:`run_generation`; see those for the arguments.
 
-    ``n`` designs of ``space`` (default DESIGN 3.11) drawn with ``seed`` around ``base`` (default
+    ``n`` designs of ``space`` (default docs/model.md 3.11) drawn with ``seed`` around ``base`` (default
     the default case). On an existing store the designs not yet stored are run; ``extend`` > 0
     adds a block of that many designs first (rerun without ``extend`` to resume an interrupted
     extension).

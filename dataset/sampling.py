@@ -1,4 +1,4 @@
-"""Latin hypercube samples of a design space, in seeded blocks (DESIGN.md 5).
+"""Latin hypercube samples of a design space, in seeded blocks (docs/model.md 5).
 
 A dataset's designs come in blocks: block 0 holds the first ``n`` points, and every extension
 adds a new block of its own size. Block ``b`` of seed ``s`` is a ``scipy.stats.qmc``

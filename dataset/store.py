@@ -1,4 +1,4 @@
-"""The dataset store (DESIGN.md 5): one directory of Parquet parts, written so a kill loses nothing.
+"""The dataset store (docs/model.md 5): one directory of Parquet parts, written so a kill loses nothing.
 
 Layout of a store directory::
 

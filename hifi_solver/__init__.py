@@ -2,7 +2,7 @@
 
 Söderfjäll, Almqvist, Larsson, "A model for twin land oil control rings": homogenised Reynolds
 films with mass-conserving cavitation, rough contact, ring dynamics in the groove and the
-elastic cross section, coupled in one implicit solve. See DESIGN.md for the model.
+elastic cross section, coupled in one implicit solve. See docs/model.md for the model.
 """
 
 from hifi_solver._version import SOLVER_VERSION, __version__

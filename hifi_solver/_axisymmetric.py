@@ -269,7 +269,7 @@ def isotropic(elastic_modulus: float, poisson_ratio: float, density: float) -> M
 def slotted_web(
     elastic_modulus: float, poisson_ratio: float, density: float, solid_fraction: float, hoop_factor: float
 ) -> Material:
-    """The web between drain slots, smeared into an orthotropic solid (DESIGN.md 3.8).
+    """The web between drain slots, smeared into an orthotropic solid (docs/model.md 3.8).
 
     The slots cut the hoop, so the bridges between them carry in-plane (r, z) stress with free
     slot faces: plane stress E/(1 - nu^2), shear modulus G, both scaled by the solid fraction, as

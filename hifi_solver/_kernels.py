@@ -331,7 +331,7 @@ def _ramp(speed, width):
 
 @_jit
 def boundary_scaling(piston_speed, sliding_speed, u_lim, ring_speed):
-    """g of the boundary friction F_c = -mu_b W_c g, and dg/d sliding_speed [s/m] (DESIGN.md 3.7).
+    """g of the boundary friction F_c = -mu_b W_c g, and dg/d sliding_speed [s/m] (docs/model.md 3.7).
 
     The magnitude ramps over u_lim, clip(|u| / u_lim, 0, 1) (1 for u_lim = 0), of the piston's
     speed (as the paper) or, with ``ring_speed``, of the ring's sliding speed on the liner. The

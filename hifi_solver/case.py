@@ -7,9 +7,9 @@ typical of a 130 mm bore heavy duty diesel ring) and its allowed range in the da
 metadata, so that validation, the TOML file and the documentation come from one place.
 
 Fields are addressed by dotted paths, ``"ring.land_width_upper"``; these paths are public
-names (DESIGN.md 3.11). SI units throughout; crank angles carry ``_deg`` and engine speed
+names (docs/model.md 3.11). SI units throughout; crank angles carry ``_deg`` and engine speed
 ``_rpm``. Temperatures are in kelvin; the Vogel law is written ``eta0 = a exp(b / (T + c))``
-with ``c`` in kelvin, so the DESIGN.md offset of 104.2 degC appears as -168.95 K.
+with ``c`` in kelvin, so the offset of 104.2 degC (docs/model.md 3.2) appears as -168.95 K.
 
 Invalid values raise :class:`ValueError` naming the field path, the value and the allowed
 range, at construction: a case that exists is a valid case.
@@ -184,7 +184,7 @@ class _Section:
 
 @dataclass(frozen=True)
 class Engine(_Section):
-    """Crank-slider geometry and speed (DESIGN.md 3.1)."""
+    """Crank-slider geometry and speed (docs/model.md 3.1)."""
 
     section: ClassVar[str] = "engine"
     bore: float = parameter(0.130, unit="m", source="paper", doc="cylinder bore", gt=0.0)
@@ -199,7 +199,7 @@ class Engine(_Section):
 
 @dataclass(frozen=True)
 class Oil(_Section):
-    """Lubricant: Vogel viscosity law and density (DESIGN.md 3.2)."""
+    """Lubricant: Vogel viscosity law and density (docs/model.md 3.2)."""
 
     section: ClassVar[str] = "oil"
     vogel_a: float = parameter(
@@ -298,7 +298,7 @@ class Surface(_Section):
         unit="-",
         source="numerics",
         doc="mean separations at which the contact and flow tables are computed (placed by "
-        "hifi_solver.mixed.table_separations, DESIGN.md 3.6)",
+        "hifi_solver.mixed.table_separations, docs/model.md 3.6)",
         ge=8,
         le=400,
     )
@@ -310,7 +310,7 @@ class Surface(_Section):
 
 @dataclass(frozen=True)
 class Ring(_Section):
-    """Twin land oil control ring: cross section, lands, material and expander (DESIGN.md 3.3, 3.10).
+    """Twin land oil control ring: cross section, lands, material and expander (docs/model.md 3.3, 3.10).
 
     Axial positions are measured up from the section's mid-height; the lands run on the liner
     side. ``land_spacing`` is centre to centre, ``land_offset`` moves the pair up.
@@ -428,7 +428,7 @@ class Ring(_Section):
 
 @dataclass(frozen=True)
 class Groove(_Section):
-    """Piston ring groove: clearance, flank overlap and the flank interface (DESIGN.md 3.5)."""
+    """Piston ring groove: clearance, flank overlap and the flank interface (docs/model.md 3.5)."""
 
     section: ClassVar[str] = "groove"
     clearance: float = parameter(100e-6, unit="m", source="paper", doc="groove height minus ring height, c_g", gt=0.0)
@@ -465,7 +465,7 @@ class Groove(_Section):
 
 @dataclass(frozen=True)
 class Interface(_Section):
-    """Liner/land interface: cavitation model and boundary friction (DESIGN.md 3.4, 3.7)."""
+    """Liner/land interface: cavitation model and boundary friction (docs/model.md 3.4, 3.7)."""
 
     section: ClassVar[str] = "interface"
     cavitation: str = parameter(
@@ -535,7 +535,7 @@ class Gas(_Section):
 
 @dataclass(frozen=True)
 class Numerics(_Section):
-    """Discretisation, tolerances, step control and cycle count of the solver (DESIGN.md 3.9)."""
+    """Discretisation, tolerances, step control and cycle count of the solver (docs/model.md 3.9)."""
 
     section: ClassVar[str] = "numerics"
     land_nodes: int = parameter(81, unit="-", source="numerics", doc="film nodes across each land", ge=5, le=5001)
@@ -757,7 +757,7 @@ def _toml_value(value: Any) -> str:
 
 
 def default_case() -> SimulationCase:
-    """The paper's engine and a typical 130 mm bore TLOCR (DESIGN.md 3.10)."""
+    """The paper's engine and a typical 130 mm bore TLOCR (docs/model.md 3.10)."""
     return SimulationCase()
 
 

@@ -1,4 +1,4 @@
-"""Rough-surface contact: elastic-perfectly-plastic FFT half-space contact against a flat (DESIGN.md 3.6).
+"""Rough-surface contact: elastic-perfectly-plastic FFT half-space contact against a flat (docs/model.md 3.6).
 
 The rough surface (heights [m], indexed [i_x, i_y], mean plane at zero) is pressed against a
 flat at mean separation d: the undeformed gap is ``d - heights``. Both bodies' elasticity is
@@ -20,7 +20,7 @@ penetrations included, is d, which removes that uniform deflection.) Each separa
 first loading of the virgin surface, so a table entry does not depend on which other
 separations are in the table.
 
-The groove flank contact uses the liner surface turned upside down (DESIGN.md 3.5):
+The groove flank contact uses the liner surface turned upside down (docs/model.md 3.5):
 :func:`upside_down` gives its heights; its honing valleys become the first asperities, softer
 contact than the liner's.
 """
@@ -206,7 +206,7 @@ def solve_contact(
 
 @dataclass(frozen=True)
 class ContactCurve:
-    """Contact versus mean separation (DESIGN.md 3.6); arrays over the n separations.
+    """Contact versus mean separation (docs/model.md 3.6); arrays over the n separations.
 
     ``separation`` [m] increasing; ``pressure`` mean contact pressure [Pa]; ``area_fraction``
     [-]; ``plastic_fraction`` [-] share of the patch at the hardness; ``max_pressure`` [Pa]

@@ -1,5 +1,5 @@
 """The coupled system of one time step: both land films, both flank films, the elastic land modes
-and the ring's rigid motion in its groove, as one residual with its exact Jacobian (DESIGN.md 3.9).
+and the ring's rigid motion in its groove, as one residual with its exact Jacobian (docs/model.md 3.9).
 
 The unknowns
 
@@ -10,7 +10,7 @@ is followed by its fill theta, so that a film stays banded), then the bordering 
 Jacobian is kept in that structure: a band matrix over the films (tridiagonal, or bandwidths 2
 and 3 for LCP) bordered by dense rows and columns for the modal and rigid unknowns. A Newton
 step factors the band, eliminates the border through its Schur complement and so costs time
-linear in the grid (the compiled :func:`_newton`). Unknowns and residuals are scaled as DESIGN
+linear in the grid (the compiled :func:`_newton`). Unknowns and residuals are scaled as docs/model.md
 3.9 says (:class:`Scales`).
 
 Equations of motion per unit bore circumference, in the piston frame (ring.py for the signs):
@@ -46,7 +46,7 @@ __all__ = [
 RIGID = ("h_r", "z_g", "phi", "v_r", "v_z", "omega")
 
 # groove.flank_film -> the fill of the flank films: flooded (fill 1, negative pressures dropped:
-# the paper's eq. 5) or cavitating with the lands' Häggström fill (DESIGN.md 3.5).
+# the paper's eq. 5) or cavitating with the lands' Häggström fill (docs/model.md 3.5).
 FLANK_MODELS = {"flooded": HalfSommerfeld, "cavitating": Haggstrom}
 H_R, Z_G, PHI, V_R, V_Z, OMEGA = range(6)  # positions of the rigid unknowns after the modes
 
@@ -709,7 +709,7 @@ def _step(data, engine, weights, angles, states, stored, totals, target, toleran
 
 @dataclass(frozen=True)
 class Scales:
-    """Scales of the unknowns and residuals (size,) and the pressure [Pa] and gap [m] scales (DESIGN 3.9)."""
+    """Scales of the unknowns and residuals (size,) and the pressure [Pa] and gap [m] scales (docs/model.md 3.9)."""
 
     unknowns: NDArray
     residuals: NDArray

@@ -1,5 +1,5 @@
 """The cycle solver: the coupled system of :mod:`hifi_solver.coupled` stepped over engine cycles
-until periodic (DESIGN.md 3.9).
+until periodic (docs/model.md 3.9).
 
 Time is variable-step BDF2 (backward Euler on the first step), the step ratio capped at 2, the
 local error estimated from the difference between the solution and a quadratic predictor on the
@@ -59,7 +59,7 @@ def simulate_cycle(case: SimulationCase, *, progress: Callable[[float], None] | 
 
     started = time.perf_counter()
     # One BLAS thread for everything a solve computes, the section's eigenvectors included:
-    # results must not depend on where a design ran (DESIGN 5), and small problems only contend.
+    # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
     with threadpool_limits(limits=1):
         try:
             geometry = RingGeometry.from_case(case, section_properties(case))

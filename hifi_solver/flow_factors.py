@@ -1,4 +1,4 @@
-"""Homogenised Reynolds flow and shear factors of a rough gap (Sahlin et al. 2007/2010; DESIGN.md 3.6).
+"""Homogenised Reynolds flow and shear factors of a rough gap (Sahlin et al. 2007/2010; docs/model.md 3.6).
 
 The rough surface is at rest and a smooth counter surface slides over it in +x (x the sliding,
 axial direction, axis 0 of the height map). On the periodic cell, with g the local gap and
@@ -50,7 +50,7 @@ CLOSED_FACE = 1e-12
 
 @dataclass(frozen=True)
 class FlowFactors:
-    """Homogenised coefficients over the separations, the rough surface at rest (DESIGN.md 3.6).
+    """Homogenised coefficients over the separations, the rough surface at rest (docs/model.md 3.6).
 
     Arrays of the n separations: ``separation`` [m]; ``a11``, ``a22`` [m^3] Poiseuille
     coefficients along and across the sliding direction; ``b12`` [m] Couette coefficient for
@@ -180,7 +180,7 @@ def compute_flow_factors(
     ``separations`` [m] strictly increasing. The gap at separation d is the deformed gap of
     ``contact`` (a :class:`ContactCurve` on these heights and separations), or without it the
     rigid gap max(d - heights, 0). The Couette coefficient is for the rough surface at rest; the
-    film model turns it into 2 h_T - b12 for the moving liner (DESIGN.md 3.6).
+    film model turns it into 2 h_T - b12 for the moving liner (docs/model.md 3.6).
     """
     h, pixel = validate_heights(heights, pixel_size)
     h = h - h.mean()

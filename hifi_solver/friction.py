@@ -1,6 +1,6 @@
 """Friction on the ring: viscous shear with the pressure push on the land faces, and boundary friction.
 
-DESIGN.md 3.7 (paper eq. 6-8). All forces are the axial force on the ring per unit bore
+docs/model.md 3.7 (paper eq. 6-8). All forces are the axial force on the ring per unit bore
 circumference [N/m], positive up. On one land, with p_L = max(p, 0),
 
     F_h = integral over the land of [ -s_p dp_L/dzeta - eta(p) U s_c - p_L dh/dzeta ] dzeta

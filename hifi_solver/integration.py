@@ -5,7 +5,7 @@ omega = dt_n / dt_{n-1}:
 
     dy/dt ~ [ (1 + 2 omega)/(1 + omega) y_n - (1 + omega) y_{n-1} + omega^2/(1 + omega) y_{n-2} ] / dt_n.
 
-It is zero-stable only for omega < 1 + sqrt(2) (DESIGN.md 3.9); callers cap the ratio at 2.
+It is zero-stable only for omega < 1 + sqrt(2) (docs/model.md 3.9); callers cap the ratio at 2.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Crank-slider kinematics of the piston (DESIGN.md 3.1).
+"""Crank-slider kinematics of the piston (docs/model.md 3.1).
 
 Crank angle theta is 0 at TDC; a four-stroke cycle is 720 deg. With crank radius r = stroke/2
 and rod length l the pin height above the crank axis is

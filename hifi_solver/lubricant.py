@@ -1,6 +1,6 @@
 """Lubricant properties: Vogel viscosity, the liner temperature, Häggström cavitation scaling.
 
-DESIGN.md 3.2 and 3.4. Temperatures are in kelvin. The Häggström model (paper eq. 2-4) scales
+docs/model.md 3.2 and 3.4. Temperatures are in kelvin. The Häggström model (paper eq. 2-4) scales
 density and viscosity together by the smooth step
 
     f(p) = 1                      p > 0

@@ -3,7 +3,7 @@
 :class:`StepRecord` holds one step (floats) or, built from a run's records with
 :func:`columns`, the same fields as arrays over the steps. :func:`cycle_metrics` computes friction
 work, FMEP, MOFT, oil left and the mass balance of one period on the solver's own steps
-(DESIGN.md 3.7, 4); :func:`cycle_result` puts a cycle on the fixed output grid.
+(docs/model.md 3.7, 4); :func:`cycle_result` puts a cycle on the fixed output grid.
 """
 
 from __future__ import annotations

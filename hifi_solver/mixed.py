@@ -1,7 +1,7 @@
 """The mixed-lubrication inputs of the film model: smooth interpolation of the rough-surface tables.
 
 :func:`mixed_lubrication` gives the liner/land interface of a case, :func:`groove_contact` the
-groove flank contact (DESIGN.md 3.5, 3.6). Both are built once per surface from the contact
+groove flank contact (docs/model.md 3.5, 3.6). Both are built once per surface from the contact
 curve and the flow factors (:mod:`hifi_solver.contact`, :mod:`hifi_solver.flow_factors`) at the
 table separations and cached on disk (:mod:`hifi_solver._cache`), keyed by the hash of the
 heights and of every parameter; the heights themselves are cached too, keyed by what determines
@@ -26,7 +26,7 @@ So every call is one search among the knots and one cubic: no branches, no scipy
 a11 is floored at 1e-6 h^3 in the table, so a closed gap never makes the Jacobian singular.
 
 The Couette coefficient returned to the film model is b = 2 h_T - b12 (the rough liner is the
-moving surface; DESIGN.md 3.4, 3.6), interpolated from its own tabled values.
+moving surface; docs/model.md 3.4, 3.6), interpolated from its own tabled values.
 
 Homogenisation assumes the roughness wavelength is small against the land width: honing
 valleys ~0.1 mm apart on a 0.1 mm land are at that limit.
@@ -64,7 +64,7 @@ __all__ = [
 # The flow curves in the order the compiled film model reads them (hifi_solver.coupled).
 FLOW_CURVES = ("a11", "couette", "mean_gap", "shear_p", "shear_c")
 
-# a11 >= A11_FLOOR h^3 in the table (DESIGN.md 3.6): a closed gap keeps a tiny conductance.
+# a11 >= A11_FLOOR h^3 in the table (docs/model.md 3.6): a closed gap keeps a tiny conductance.
 A11_FLOOR = 1e-6
 
 # The table spans from the height with 30 % rigid bearing area (heavy, mostly plastic-free
@@ -530,7 +530,7 @@ def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
 
 
 def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation:
-    """The groove flank contact P_c(h) of a case, from the liner surface turned upside down (DESIGN.md 3.5).
+    """The groove flank contact P_c(h) of a case, from the liner surface turned upside down (docs/model.md 3.5).
 
     Modulus and hardness are the liner's unless ``case.groove`` sets others (the Poisson ratio
     is the liner's), composed with the ring's; zero pressure for a smooth surface.

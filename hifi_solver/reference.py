@@ -1,7 +1,7 @@
 """Analytic reference solutions, shared by the tests and the documentation.
 
 Each function states the problem it solves exactly; the tests compare the discretised models
-against them (DESIGN.md 6).
+against them (docs/model.md 6).
 """
 
 from __future__ import annotations
@@ -153,7 +153,7 @@ def sinusoid_gap_moments(mean_gap: float, amplitude: float) -> dict[int, float]:
 
 
 def ridge_flow_factors(moments: dict[int, float], normal_x: float) -> dict[str, float]:
-    """Homogenised coefficients of a gap varying along one direction only (straight ridges), DESIGN.md 3.6.
+    """Homogenised coefficients of a gap varying along one direction only (straight ridges), docs/model.md 3.6.
 
     ``moments`` the averages <h^n> (as :func:`sinusoid_gap_moments`), ``normal_x`` the x component
     n_x of the unit normal to the ridges (1: transverse ridges, 0: longitudinal). With the

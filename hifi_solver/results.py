@@ -1,4 +1,4 @@
-"""The result of one cycle simulation (DESIGN.md 4): arrays over crank angle, scalars, diagnostics."""
+"""The result of one cycle simulation (docs/model.md 4): arrays over crank angle, scalars, diagnostics."""
 
 from __future__ import annotations
 

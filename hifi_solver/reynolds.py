@@ -1,4 +1,4 @@
-"""Thin lubricant films: the homogenised Reynolds equation with cavitation (DESIGN.md 3.4, 3.5).
+"""Thin lubricant films: the homogenised Reynolds equation with cavitation (docs/model.md 3.4, 3.5).
 
 One finite-volume operator serves every film of the model: the two lands on the liner (sliding,
 squeeze, rough-surface coefficients, a cavitation model) and the two groove flanks (squeeze
@@ -17,7 +17,7 @@ and node i (control volume V_i between the neighbouring face midpoints) balances
 
 ``fill`` is rho / rho0: the Häggström factor (f(p) + alpha) / (1 + alpha), the LCP void
 complement theta, or 1 for half-Sommerfeld. Only the fill is upwinded (the cell Péclet number of
-the Häggström density front is ~20, DESIGN 3.9); a11 and b are face averages, so a full film is
+the Häggström density front is ~20, docs/model.md 3.9); a11 and b are face averages, so a full film is
 second order accurate and a cavitating one first order. Häggström scales density and viscosity
 together, so the Poiseuille conductance rho a11 / (12 eta) keeps its full-film value rho0 a11 /
 (12 eta0) everywhere: that is the paper's model, not a simplification. The squeeze term is
@@ -26,7 +26,7 @@ caller's (BDF weights, :mod:`hifi_solver.integration`): the residual takes the s
 coefficient ``rate`` and the history of the stored mass.
 
 Couette coefficient. A smooth gap has b = h. For a rough liner moving under a smooth ring face
-the homogenised coefficient is 2 h_T - b12 (DESIGN 3.6); the gap object passed in gives b.
+the homogenised coefficient is 2 h_T - b12 (docs/model.md 3.6); the gap object passed in gives b.
 
 Cavitation models, behind one interface (:class:`Cavitation`):
 - ``haggstrom``: the paper's density/viscosity scaling, one unknown (p) per node;
@@ -145,7 +145,7 @@ class Cavitation(Protocol):
         ...
 
     def viscosity_factor(self, pressure: NDArray, fill: NDArray) -> NDArray:
-        """eta / eta0 at the nodes (for the friction of DESIGN 3.7)."""
+        """eta / eta0 at the nodes (for the friction of docs/model.md 3.7)."""
         ...
 
 
@@ -533,7 +533,7 @@ class _FilmProblem:
 def _solve_with_continuation(problem: _FilmProblem, pressure, fill, tolerance, max_iterations):
     """Newton; for Häggström, if it fails, continuation in beta from a wide transition.
 
-    Small beta makes the density front steep and Newton slow or divergent (DESIGN 3.9): beta
+    Small beta makes the density front steep and Newton slow or divergent (docs/model.md 3.9): beta
     is then lowered geometrically (factor 3) from a transition as wide as the pressures, each
     step starting from the previous solution. Returns (pressure, fill, iterations, steps), the
     iterations including those of a failed first attempt.
@@ -787,7 +787,7 @@ def solve_transient(
 
 def flank_system(grid: FilmGrid, pressure: NDArray, h: NDArray, *, viscosity: NDArray, rate: float,
                  history: NDArray | float) -> FilmSystem:  # fmt: skip
-    """The groove flank film (DESIGN 3.5, paper eq. 5): squeeze only, incompressible, oil-filled.
+    """The groove flank film (docs/model.md 3.5, paper eq. 5): squeeze only, incompressible, oil-filled.
 
     d/dy(h^3 / (12 eta) dp/dy) = dh/dt across the flank overlap y, p = 0 at both ends: the land
     operator with no sliding and the half-Sommerfeld model, whose loads drop negative pressures

@@ -1,4 +1,4 @@
-"""The ring in its groove: film geometry, loads and moments on the rigid ring (DESIGN.md 3.3, 3.5, 3.8).
+"""The ring in its groove: film geometry, loads and moments on the rigid ring (docs/model.md 3.3, 3.5, 3.8).
 
 Frame and signs. zeta is the axial coordinate from the section centroid, up positive; r the
 radius. The rigid degrees of freedom are h_r (clearance of the face reference line, the crest
@@ -18,7 +18,7 @@ the expander, pushing outward at the seat, -R_t (zeta_seat). The pressure push o
 (-p dh/dzeta, an axial force on the face) takes the face arm like the shear. A flank pressure
 pushes the ring axially at r: the lower flank's moment is +p (r - R_c), the upper's -p (r - R_c).
 
-Everything is per unit bore circumference (DESIGN 3): a flank load at radius r is weighted by
+Everything is per unit bore circumference (docs/model.md 3): a flank load at radius r is weighted by
 r / (bore / 2).
 """
 

@@ -1,6 +1,6 @@
 """The ring cross section: parametric profile, axisymmetric finite elements, twist stiffness and compliance.
 
-DESIGN.md 3.3, 3.8. The profile lives in the (r, z) half-plane: r the radius from the cylinder
+docs/model.md 3.3, 3.8. The profile lives in the (r, z) half-plane: r the radius from the cylinder
 axis, z axial, up from the ring body's mid-height. With the ring on the liner the land faces lie
 at r = bore/2; the body's outer face is ``land_height`` further in, the inter-land groove
 ``inter_land_depth`` deep from the land faces between the lands, the inner side at
@@ -16,7 +16,7 @@ counter-clockwise in the (r, z) half-plane drawn with r to the right and z up, a
 (r_c, z_c): u_r = -phi (z - z_c), u_z = phi (r - r_c). phi > 0 moves the liner side up and retracts
 the upper land from the liner, so the film at a land node grows by phi * zeta, zeta = z - z_c.
 
-Per-length quantities are per unit bore circumference (DESIGN.md 3): a quantity per radian of the
+Per-length quantities are per unit bore circumference (docs/model.md 3): a quantity per radian of the
 axisymmetric model divided by bore/2. Interface loads and displacements use the film grids of the
 cycle solver: ``numerics.land_nodes`` nodes spread uniformly across each land (edges included) and
 ``numerics.flank_nodes`` across each flank's radial overlap (from the inner side to

@@ -1,6 +1,6 @@
 """Liner topographies: measured height maps, synthetic plateau-honed surfaces, ISO 13565-2 parameters.
 
-Conventions (DESIGN.md 3.6): heights [m] are indexed ``[i_x, i_y]`` with x the sliding (axial)
+Conventions (docs/model.md 3.6): heights [m] are indexed ``[i_x, i_y]`` with x the sliding (axial)
 direction along axis 0 and y the circumferential direction; the mean plane is at zero, so the
 gap against a flat at mean separation d is ``d - heights``; every surface is periodic on its
 patch (the FFT contact solver and the homogenisation cell problems need that).
@@ -12,7 +12,7 @@ mirrored patch is continuous across its periodic boundary and keeps the height d
 would leave a step. The price is four times the pixels and a mirror symmetry in the valley
 directions (a cross-hatch stays a cross-hatch).
 
-The synthetic liner (DESIGN.md 3.10) is a fine Gaussian plateau with a peak-tail stretch plus
+The synthetic liner (docs/model.md 3.10) is a fine Gaussian plateau with a peak-tail stretch plus
 Gaussian-profile honing valleys in two cross-hatch families; the plateau amplitude, the peak
 stretch and the valley depth are calibrated by fixed-point iteration so that Rk, Rpk and Rvk land
 near the targets. The valley directions are lattice directions of the patch (so the valleys are

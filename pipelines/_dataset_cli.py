@@ -1,4 +1,4 @@
-"""`tlocr generate` and `tlocr dataset info|plot`: cycle datasets over a design space (DESIGN.md 5).
+"""`tlocr generate` and `tlocr dataset info|plot`: cycle datasets over a design space (docs/model.md 5).
 
 `tlocr generate` draws a seeded Latin hypercube of the space, runs the solver on every design
 (local processes, or Dask with --scheduler) and stores the rows in DIR; the same command on an
@@ -214,7 +214,7 @@ def _generate(args: argparse.Namespace) -> int:
         ) as mlflow:
             mlflow.log_params(
                 {
-                    "space": options["space"] or "DESIGN 3.11 default",
+                    "space": options["space"] or "the default space (docs/model.md 3.11)",
                     "space_dimension": space.dimension,
                     "n": n,
                     "seed": seed,
@@ -228,7 +228,7 @@ def _generate(args: argparse.Namespace) -> int:
                     "git_commit": str(plan.metadata["git_commit"]),
                 }
             )
-            mlflow.log_dict(dict(options), "options.json")  # the resolved configuration (DESIGN 5)
+            mlflow.log_dict(dict(options), "options.json")  # the resolved configuration (docs/model.md 5)
             generation = run()
             data = load_dataset(out)
             _log_generation(mlflow, generation, data, out)
@@ -340,7 +340,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         description=sys.modules[__name__].__doc__.split("\n\n")[1],
     )
     generate.add_argument(
-        "--space", metavar="FILE", help="design space TOML file (env TLOCR_SPACE; default: DESIGN.md 3.11)"
+        "--space", metavar="FILE", help="design space TOML file (env TLOCR_SPACE; default: docs/model.md 3.11)"
     )
     generate.add_argument("--n", type=int, help="designs in the first block (env TLOCR_N; required)")
     generate.add_argument("--seed", type=int, metavar="S", help="sampling seed (env TLOCR_SEED; default 0)")

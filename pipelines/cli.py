@@ -1,6 +1,6 @@
 """The `tlocr` command line.
 
-Conventions (DESIGN.md 5): exit 0 on success, 1 on a runtime failure, 2 on a usage error or
+Conventions (docs/model.md 5): exit 0 on success, 1 on a runtime failure, 2 on a usage error or
 invalid input, 130 when interrupted; results go to stdout, logs and progress to stderr; a user
 error is one line on stderr, never a traceback (``--debug`` shows it). Options come from the
 command line, then ``TLOCR_<NAME>`` environment variables, then ``--config FILE``, then

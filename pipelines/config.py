@@ -1,4 +1,4 @@
-"""Option resolution for the `tlocr` commands (DESIGN.md 5).
+"""Option resolution for the `tlocr` commands (docs/model.md 5).
 
 An option's value comes from the command line, then the environment (``TLOCR_<NAME>``), then
 the ``--config`` file (a TOML table named after the command, ``[simulate]``, ``[case.show]``,

@@ -1,6 +1,6 @@
 """The main job on embedded defaults (`make demo`): dataset, surrogate, verified optimisation.
 
-1. `tlocr generate`: a Latin hypercube of 120 designs of the default design space (DESIGN.md
+1. `tlocr generate`: a Latin hypercube of 120 designs of the default design space (docs/model.md
    3.11) through the high-fidelity solver, on local processes;
 2. `tlocr train`: the surrogate on it, default hyperparameters (no HPO), registered in MLflow;
 3. `tlocr optimize`: 2000 trials on that model at the default operating point, 6 candidates per

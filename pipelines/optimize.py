@@ -4,7 +4,7 @@ candidates for verification, hypervolume and global sensitivity.
 Only the ring variables of the design space are searched (:func:`ring_variables`); the operating
 variables (``engine.*``, ``oil.*``) are held at one or more operating points
 (:func:`parse_operating`), the same for every design, so that a design never "wins" by running
-slower or on thinner oil (DESIGN.md 3.11, issue 9).
+slower or on thinner oil (docs/model.md 3.11, issue 9).
 
 Aggregation over several operating points, and the uncertainty margin:
 
@@ -67,7 +67,7 @@ __all__ = [
     "sobol_sensitivity",
 ]
 
-# The operating conditions of DESIGN.md 3.11 are the variables under these case sections; every
+# The operating conditions of docs/model.md 3.11 are the variables under these case sections; every
 # other variable of a space is a ring designer's lever.
 OPERATING_PREFIXES = ("engine.", "oil.")
 

@@ -3,7 +3,7 @@
 The model comes from ``--model``, then ``TLOCR_MODEL``, then the registry's champion
 (``models:/tlocr-surrogate@champion``). Every design variable of the model's space must be
 given (a CSV may carry an ``id`` column and nothing else besides); the answer per design is
-each scalar's mean and standard deviation in physical units (DESIGN.md 4), with warnings for
+each scalar's mean and standard deviation in physical units (docs/model.md 4), with warnings for
 designs outside the space or far from every training design.
 """
 
@@ -22,7 +22,7 @@ CHAMPION_URI = "models:/tlocr-surrogate@champion"
 
 @dataclass(frozen=True)
 class QueryAnswer:
-    """Per design: ``records`` (the DESIGN 4 JSON objects) and the ``warnings`` (one line each)."""
+    """Per design: ``records`` (the docs/model.md 4 JSON objects) and the ``warnings`` (one line each)."""
 
     records: list[dict[str, Any]]
     warnings: list[str]

@@ -1,4 +1,4 @@
-"""MLflow tracking for the `tlocr` commands (DESIGN.md 5), shared by generate, train and optimise.
+"""MLflow tracking for the `tlocr` commands (docs/model.md 5), shared by generate, train and optimise.
 
 Where runs go: ``--tracking-uri``, then ``MLFLOW_TRACKING_URI``, then ``sqlite:///mlflow.db``
 in the working directory (MLflow 3 refuses the old ./mlruns file store). Artifacts go beside a

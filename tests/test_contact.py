@@ -23,13 +23,13 @@ def _rough(seed: int = 0, pixels: int = 64) -> tuple[np.ndarray, float]:
 
 
 def test_composite_modulus_of_the_default_materials():
-    assert composite_modulus(120e9, 0.25, 200e9, 0.3) == pytest.approx(80.9e9, rel=1e-3)  # DESIGN.md 3.10
+    assert composite_modulus(120e9, 0.25, 200e9, 0.3) == pytest.approx(80.9e9, rel=1e-3)  # docs/model.md 3.10
 
 
 @pytest.mark.parametrize("radius_over_patch", [0.03, 0.06, 0.09])
 def test_periodic_hertz_contact_radius_and_peak_pressure(radius_over_patch, report):
     heights, pixel = _sphere(128)
-    # The periodic solver shifts the approach (DESIGN.md 6), so compare against Hertz at the same load.
+    # The periodic solver shifts the approach (docs/model.md 6), so compare against Hertz at the same load.
     approach = (radius_over_patch * PATCH) ** 2 / RADIUS
     solution, _ = solve_contact(heights, pixel, -approach, e_star=E_STAR, hardness=None)
     load = solution.pressure.sum() * pixel**2

@@ -4,7 +4,7 @@ import pytest
 from dataset.design_space import DesignSpace, DesignVariable, default_design_space
 from hifi_solver import default_case
 
-DESIGN_TABLE = {  # DESIGN.md 3.11: path -> (low, high, default)
+DESIGN_TABLE = {  # docs/model.md 3.11: path -> (low, high, default)
     "ring.land_width_upper": (0.10e-3, 0.40e-3, 0.25e-3),
     "ring.land_width_lower": (0.10e-3, 0.40e-3, 0.25e-3),
     "ring.land_opening_upper": (0.2e-6, 3.0e-6, 1.2e-6),

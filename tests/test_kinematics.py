@@ -34,7 +34,7 @@ def test_speed_is_the_time_derivative_of_position():
     deg_per_second = np.degrees(angular_speed(ENGINE))
     expected = _complex_step(_position_complex, ANGLES) * deg_per_second
     scale = np.abs(expected).max()
-    # 1e-6 relative to the speed amplitude (DESIGN: to 1e-6); complex step is exact, so the
+    # 1e-6 relative to the speed amplitude (docs/model.md 6: to 1e-6); complex step is exact, so the
     # agreement is to round-off, far inside that.
     np.testing.assert_allclose(piston_speed(ANGLES, ENGINE), expected, rtol=0, atol=1e-6 * scale)
 

@@ -18,7 +18,7 @@ CASE = default_case()
 def test_vogel_reproduces_the_papers_viscosities(celsius, paper_viscosity, report):
     eta = float(oil_viscosity(celsius + ZERO_CELSIUS, CASE.oil))
     report(f"Vogel viscosity at {celsius:g} degC", eta, "Pa s")
-    assert eta == pytest.approx(paper_viscosity, rel=0.01)  # DESIGN.md 3.2: fitted to these, 1 %
+    assert eta == pytest.approx(paper_viscosity, rel=0.01)  # docs/model.md 3.2: fitted to these, 1 %
 
 
 def test_viscosity_scale_and_constant_viscosity():

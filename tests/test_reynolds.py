@@ -1,4 +1,4 @@
-"""Validation of the film operator and solvers (DESIGN.md 6): references, orders, mass, Jacobians."""
+"""Validation of the film operator and solvers (docs/model.md 6): references, orders, mass, Jacobians."""
 
 from dataclasses import dataclass
 
@@ -95,7 +95,7 @@ def test_parabolic_slider_with_reynolds_conditions(report):
     exact = parabolic_slider_load(viscosity=ETA, speed=speed, radius=radius, min_gap=min_gap)
     error = film.load / exact - 1
     report("parabolic slider (LCP) load error against 4.895 eta u_m R / h0", error)
-    assert abs(error) < 3e-3  # DESIGN 6: 0.3 %
+    assert abs(error) < 3e-3  # docs/model.md 6: 0.3 %
 
 
 def test_constant_gap_squeeze_is_exact_and_its_load_is_the_trapezoidal_parabola(report):
@@ -130,7 +130,7 @@ def test_steady_flow_is_the_same_through_every_face(model, report):
     film = solve_stationary(*double_parabolic_slider(201), speed=SPEED, viscosity=ETA, cavitation=model)
     spread = np.ptp(film.face_flux) / abs(film.flow)
     report(f"steady face-flux spread, {model}", spread)
-    assert spread < 1e-8  # DESIGN 6; the Newton tolerance (1e-12 of the flux scale) sets ~1e-13
+    assert spread < 1e-8  # docs/model.md 6; the Newton tolerance (1e-12 of the flux scale) sets ~1e-13
 
 
 @pytest.mark.parametrize("model", CAVITATION_MODELS)
@@ -152,7 +152,7 @@ def test_transient_land_conserves_mass_with_the_time_scheme_weights(model, repor
     )
     error = np.max(np.abs(film.mass_error)) / np.max(np.abs(film.inflow))
     report(f"transient mass balance error per step, {model}", error)
-    assert error < 1e-10  # DESIGN 6; the flux residual tolerance (1e-12) bounds it
+    assert error < 1e-10  # docs/model.md 6; the flux residual tolerance (1e-12) bounds it
     # The same balance rebuilt here from the stored volumes and the BDF2 weights, independent of
     # the solver's own history bookkeeping (a swapped history would be off by ~1e-2).
     independent = []
@@ -487,7 +487,7 @@ def test_long_inlet_cavitating_lcp_film_converges_at_roundoff(report):
     exact = parabolic_slider_load(viscosity=ETA, speed=2.0, radius=0.01, min_gap=1e-6)
     error = film.load / exact - 1
     report("long-inlet parabolic slider (LCP, 20001 nodes) load error against 4.895 eta u_m R / h0", error)
-    assert abs(error) < 3e-3  # DESIGN 6: 0.3 %
+    assert abs(error) < 3e-3  # docs/model.md 6: 0.3 %
     ratio, largest = roundoff_figures(film, h, 2.0, "lcp")
     report("max |row residual| / (eps sum|terms|), long-inlet slider, 20001 nodes, lcp", ratio)
     assert 0.1 < ratio <= ROUNDOFF_FACTOR  # at round-off (0.78 measured), inside the bound
@@ -508,7 +508,7 @@ def test_transient_steps_on_a_fine_grid_converge_at_roundoff(report):
                            viscosity=ETA)  # fmt: skip
     error = np.max(np.abs(film.mass_error)) / np.max(np.abs(film.inflow))
     report("transient mass balance error per step, inclined slider 1e3, 10001 nodes", error)
-    assert error < 1e-10  # DESIGN 6, as on coarse grids: accepting round-off costs no mass
+    assert error < 1e-10  # docs/model.md 6, as on coarse grids: accepting round-off costs no mass
 
 
 @pytest.mark.parametrize("model", ["lcp", "haggstrom"])
@@ -533,6 +533,6 @@ def test_long_inlets_and_fine_grids_converge_and_meet_the_references(model, node
     exact = parabolic_slider_load(viscosity=ETA, speed=2.0, radius=0.01, min_gap=1e-6)
     error = film.load / exact - 1
     report(f"load error against 4.895 eta u_m R / h0, {what}", error)
-    # LCP has the reference's Reynolds conditions (DESIGN 6: 0.3 %); Häggström's film ends over
+    # LCP has the reference's Reynolds conditions (docs/model.md 6: 0.3 %); Häggström's film ends over
     # its transition width beta instead and carries 0.25-0.43 % less, asserted at 1 %.
     assert abs(error) < (3e-3 if model == "lcp" else 1e-2)

@@ -403,7 +403,7 @@ def test_bad_section_input_is_refused_before_meshing(kwargs, case_changes, named
 
 # -- meshing across the design space -----------------------------------------------------------
 
-# The ring levers of the default design space (DESIGN.md 3.11) that change the section.
+# The ring levers of the default design space (docs/model.md 3.11) that change the section.
 DESIGN_RANGES = {
     "ring.land_width_upper": (0.10e-3, 0.40e-3),
     "ring.land_width_lower": (0.10e-3, 0.40e-3),
