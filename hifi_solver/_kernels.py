@@ -10,6 +10,10 @@ function of arrays and floats. Compiled code is cached next to this file (or in 
 cache when that is read-only), so only the first solve in a fresh environment compiles; the
 module is imported only when a solve needs it, so that ``tlocr --help`` never loads numba.
 Nothing here uses threads or BLAS: results do not depend on the machine's thread count.
+
+numba's cache checks only the stamp of the file that defines a function: the compiled code of
+hifi_solver/coupled.py, which inlines these kernels, is not rebuilt when only this file changes.
+After editing a kernel, remove hifi_solver/__pycache__ (or touch coupled.py).
 """
 
 from __future__ import annotations
@@ -314,8 +318,10 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
 
 # Below this sliding speed [m/s] the asperity force falls linearly to zero: a stick region, so
 # that the direction of the force is continuous in the ring's groove velocity (a sign() there
-# makes the Newton residual jump). The ring crosses it in about a microsecond at reversal.
-STICK_SPEED = 1e-3
+# makes the Newton residual jump). The ring crosses it in about ten microseconds at reversal
+# (0.1 deg at 1200 rpm). 1e-3 m/s took the default case 1245 steps, 1e-2 m/s 971 (770 with the
+# piston's sign), FMEP within 1.6e-6; a C1 cubic ramp took 1072.
+STICK_SPEED = 1e-2
 
 
 @_jit

@@ -174,7 +174,7 @@ def test_boundary_friction_never_does_positive_work(u_lim, report):
     alone pushed the ring there). Exactly: the force is -mu_b W_c |g| times the sliding speed's
     sign, so each step's power is a product of opposite signs."""
     # A thinner oil (two thirds of the default viscosity) lets the ring cross its groove against
-    # the piston for more steps (24 at u_lim 0.4 m/s, 4 at 0) than the default oil (0 and 2).
+    # the piston for more steps (26 at u_lim 0.4 m/s and at 0) than the default oil.
     run = simulate_cycle(small_case(**{"interface.u_lim": u_lim, "oil.vogel_a": 5e-5}))
     assert run.converged, run.reason
     steps = run.extra["steps"]
