@@ -319,8 +319,8 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
 # Below this sliding speed [m/s] the asperity force falls linearly to zero: a stick region, so
 # that the direction of the force is continuous in the ring's groove velocity (a sign() there
 # makes the Newton residual jump). The ring crosses it in about ten microseconds at reversal
-# (0.1 deg at 1200 rpm). 1e-3 m/s took the default case 1245 steps, 1e-2 m/s 971 (770 with the
-# piston's sign), FMEP within 1.6e-6; a C1 cubic ramp took 1072.
+# (0.1 deg at 1200 rpm). 1e-3 m/s took the default case 1245 steps, 1e-2 m/s 971, FMEP within
+# 1.6e-6; a C1 cubic ramp took 1072 (the piston's sign took 770, with the tables of 6b2297c).
 STICK_SPEED = 1e-2
 
 
