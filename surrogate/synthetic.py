@@ -105,7 +105,8 @@ def synthetic_problem(n: int, seed: int, noise: float) -> SyntheticProblem:
     return SyntheticProblem(x=x, y=y, z=transform.transform(y), transform=transform, splits=splits)
 
 
-# [m] the liner plateau's height above the mean plane in the synthetic stand-in (the default liner's is ~0.23 um).
+# [m] the liner plateau's height above the mean plane in the synthetic stand-in: a fixed offset of
+# the order of the default liner's core upper limit (0.45 um), so that its plateau films differ.
 _PLATEAU_HEIGHT = 0.23e-6
 
 

@@ -15,8 +15,8 @@ on two (threads waiting for cores that others hold).
 
 Not fixed by a thread count: the kernels a BLAS, MKL or torch choose for the CPU they find (an
 x86 without AVX2, or one with AVX-512, computes the same products with other instructions and
-other last bits). Those choices are made when the libraries load, from the environment
-(OPENBLAS_CORETYPE, MKL_CBWR, ATEN_CPU_CAPABILITY), not from here.
+other last bits). Those choices are made when the libraries load, from the environment, which
+the `tlocr` command pins on x86-64 before they load (pipelines._cpu_kernels).
 """
 
 from __future__ import annotations

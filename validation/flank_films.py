@@ -62,16 +62,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", nargs="*", default=[], metavar="PATH=VALUE", help="case changes")
     args = parser.parse_args(argv)
 
-    from hifi_solver import default_case, simulate_cycle
+    from hifi_solver import simulate_cycle
     from hifi_solver._files import write_atomic
-    from hifi_solver.case import parse_field_value
+    from pipelines._common import load_case
     from pipelines._figures import figure, save_png
 
-    changes = {}
-    for assignment in args.set:
-        path, _, text = assignment.partition("=")
-        changes[path] = parse_field_value(path, text)
-    base = default_case().replace(**changes)
+    base = load_case(None, args.set)
     runs, table = {}, {}
     for film in FILMS:
         result = simulate_cycle(base.replace(**{"groove.flank_film": film}))
