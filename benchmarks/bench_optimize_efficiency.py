@@ -1,59 +1,48 @@
-"""Efficiency of the surrogate loop against Optuna TPE run directly on the solver (issue 9); prints JSON.
+"""Solver runs to a good design: the surrogate loop against optimisers run on the solver directly; prints JSON.
 
 The problem: minimise fmep_total [Pa] over the nine ring variables of the default design space at
-the default operating point (engine.speed_rpm = 1200, oil.viscosity_scale = 1.0, the default
-case's values), subject to the default constraints of issue 9 against the default design's solver
-values (pipelines.optimize.default_constraints: each land's minimum MOFT at least, the peak
-contact pressure and the oil left on the down-strokes at most the default design's). Both methods
-get the same number of solver runs per budget, every run counted:
+the default operating point (engine.speed_rpm = 1200, oil.viscosity_scale = 1.0), subject to the
+default constraints against the default design's solver values
+(pipelines.optimize.default_constraints: each land's minimum MOFT at least, the peak contact
+pressure and the oil left on the down-strokes at most the default design's). The default design
+is feasible and sits on every bound. Every solver run is counted, the default design's included.
 
-- A, Optuna TPE on the solver: ``TPESampler(seed=s)``, constraints through ``Trial.set_constraint``
-  (TPE reads them in Optuna 5; the ``constraints_func`` argument is deprecated there). Trial 0 is
-  the default design (enqueued): its solve gives the constraints' bounds and counts as run 1. A
-  failed solve is a FAIL trial (TPE ignores it) and still a run. One study of max(budgets) runs per
-  seed; the best after b runs is read off its first b runs. With ``--workers`` w > 1 the trials are
-  asked and solved w at a time (TPE's usual batched parallelism).
-- B, the surrogate method, one run of max(budgets) solver runs per seed, read like A's: a Latin
-  hypercube of n0 = ``--initial`` ring-only designs (dataset.runner.generate; default 40: with the
-  fewest the surrogate trains on, 20, its train split holds about 12 designs of the 9-D space and
-  the first model is far off, measured: 9503 Pa predicted for the default design's 5699 Pa, so
-  that no design is predicted feasible), a surrogate trained on them (pipelines.train.train, no
-  HPO, no GP baseline), then pipelines.loop.optimize: the default design solved as its reference
-  (1 run), and rounds of search on the surrogate, verify K = ``--verify`` candidates (for one
-  objective the best predicted designs at least pipelines.optimize.MIN_SEPARATION apart),
-  retrain, until max(budgets) runs. The best after b runs is read off its first b runs (initial
-  designs, reference, then the candidates in the order the loop verified them). A candidate
-  already in the store costs no run (the runner skips stored designs), so B may finish under
-  budget; it never counts more than ``budget`` runs. Constraints hold on the predicted mean +-
-  ``--k-sigma`` std (the loop's default 1; ``--k-sigma 0`` constrains the predicted means only).
-  With bounds equal to the default design's values, a surrogate of few designs may predict no
-  feasible design; the default design being feasible, the loop then verifies the least violating
-  designs (pipelines.loop). Should it stop all the same (NoFeasibleDesign), B ends with runs left
-  unused, listed under ``stopped_early``.
+The arms (``--arms``), each run for max(budgets) solver runs per seed and read at each budget:
+
+- ``tpe_independent``: Optuna's TPE as the first comparison ran it (issue 9): univariate, no
+  constant liar; ``tpe``: TPE with multivariate sampling and the constant liar; ``gp``: Optuna's
+  GPSampler (logEI with the constraints' log probability of feasibility, q-batch for the running
+  trials, ``deterministic_objective``: the solver is). All three read the constraints from
+  ``Trial.set_constraint`` as relative violations, start from the default design (enqueued: its
+  solve sets the bounds) and ask ``--workers`` trials at a time, solved side by side. A failed
+  solve is a FAIL trial and still a run.
+- ``loop``: pipelines.loop.optimize from an empty store: the default design (the reference), the
+  loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen by
+  Thompson sampling of the ensemble in the trust region (pipelines.loop's docstring).
+- ``loop_warm``: the same loop started from an existing dataset of the full design space
+  (``--warm-data``, which also varies speed and viscosity); its dataset is not counted in its runs
+  (the "incremental" runs), and is reported apart with its cost amortised over T optimisation
+  tasks: runs per task = incremental + dataset / T; the break-even T is the least T for which
+  that is no more than the cold loop's runs to the same target.
+
+The target is the best feasible fmep_total the strongest solver-direct arm (the lowest median at
+the largest budget) reaches in max(budgets) runs, the median over the seeds; runs to target: the
+runs an arm needs for a feasible design at or below it (None where it never gets there).
 
 With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
 read back by a rerun with the same settings, so a killed run loses at most the arm in progress;
-``--only-seed S`` runs one seed into the cache, so that seeds can run side by side and a final
-run of all the seeds reads them back.
+``--only-seed S`` runs one seed into the cache.
 
-The default design's run is counted by both methods (A's trial 0, B's reference); both solve it
-once per seed (B once per budget, the solver being deterministic: the script checks that both get
-the same constraints). A method's best at a budget is the lowest fmep_total among its feasible
-(converged, every constraint met) solver runs within the budget, the default design included, so
-it is never above the default design's value.
+Printed: per arm and budget the median, min and max over the seeds of its best [Pa], the runs to
+target per seed with their median and range, wall times per arm [s], and the warm arm's
+amortised cost. Each arm's best design at the largest budget is kept under ``per_seed`` with its
+ring values, so that it can be solved again (``--resolve`` does: simulate_cycle from the printed
+values, every constraint checked, the result under ``resolved``).
 
-Printed: per method and budget the median, min and max over the seeds of that best [Pa], the
-ratios B/A of the medians, the runs B used, and wall times [s].
-
-Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 50 100 200] [--seeds 3]
-[--workers 2] [--initial 40] [--verify 10] [--cache DIR] [--simulate solver|synthetic]``. ``solver`` (default) is
-hifi_solver.simulate_cycle, about 3 s a run on an idle core: the default settings make 3 x (200 +
-200) = 1200 solver runs and 3 x 18 retrainings, of the order of an hour and a half on 2 cores
-(progress on stderr). ``synthetic`` is
-:func:`synthetic_solver` (surrogate.synthetic.synthetic_simulate, noise-free functions of the
-design, with curves): runs cost nothing, a round costs its retraining (tens of seconds; ``--trials``
-and ``--max-epochs`` shorten a smoke run); it exercises the script, its numbers say nothing about
-the solver.
+Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 25 50 100 200] [--seeds 5]
+[--workers 2] [--arms ...] [--warm-data DIR] [--cache DIR] [--resolve] [--simulate solver|synthetic]``.
+``synthetic`` is :func:`synthetic_solver`, a noise-free function of the design that costs nothing:
+it exercises the script, its numbers say nothing about the solver.
 """
 
 from __future__ import annotations
@@ -70,12 +59,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-# The fewest usable rows pipelines.train trains on (surrogate.fitting.prepare_data refuses fewer).
-MIN_INITIAL_DESIGNS = 20
-# Surrogate trials per round of B's search (LoopOptions' default, the `tlocr optimize` default).
-SEARCH_TRIALS = 2000
 # Outputs a run needs for the objective and the default constraints.
 OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
+SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
+LOOP_ARMS = ("loop", "loop_warm")
+ARMS = SAMPLER_ARMS + LOOP_ARMS
 
 
 def _log(message: str) -> None:
@@ -83,13 +71,11 @@ def _log(message: str) -> None:
 
 
 def synthetic_solver(case: Any) -> Any:
-    """surrogate.synthetic.synthetic_simulate with curves that vary with the design.
+    """tests/synthetic's synthetic_simulate with curves that vary with the design.
 
-    synthetic_simulate returns flat (zero) curves, and the surrogate's curve compression refuses a
-    store whose curves are all the same ("nothing to compress"), so a store made by it alone cannot
-    be trained on. Its scalars are kept; the four curves the surrogate learns become the shapes
-    surrogate.synthetic.write_synthetic_store uses, scaled by the design's scalars [their units].
-    Picklable (module level), so the runner's processes can run it.
+    synthetic_simulate returns flat (zero) curves; its scalars are kept, and the four curves the
+    surrogate learns become shapes scaled by the design's scalars [their units]. Picklable (module
+    level), so the runner's processes can run it.
     """
     from dataclasses import replace
 
@@ -119,18 +105,18 @@ def _ring_space() -> Any:
 def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any]:
     """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
     ``summary``: {"fmep_total" [Pa], "feasible", "ring"}, feasibility by the loop's own rule
-    (pipelines.loop._summarise), so that both methods and B's initial designs are judged alike."""
-    from pipelines.loop import _summarise
+    (pipelines.loop.judge), so that every arm is judged alike."""
+    from pipelines.loop import judge
     from pipelines.optimize import Objective
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
     verified = {"ok": ok} | {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}
-    judged = _summarise(verified, (Objective("fmep_total"),), constraints)
+    judged = judge(verified, (Objective("fmep_total"),), constraints)
     return {"fmep_total": judged["fmep_total"], "feasible": judged["feasible"], "ring": dict(ring)}
 
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
-    """Issue 9's default constraints against the default design's solver values (one operating point)."""
+    """The default constraints against the default design's solver values (one operating point)."""
     from pipelines.optimize import default_constraints
 
     return default_constraints({name: float(reference[name]) for name in OUTPUTS})
@@ -142,7 +128,28 @@ def best_within(runs: Sequence[dict[str, Any]], budget: int) -> dict[str, Any] |
     return min(feasible, key=lambda run: run["fmep_total"]) if feasible else None
 
 
-# -- A: TPE on the solver -----------------------------------------------------------------------
+def runs_to_target(runs: Sequence[dict[str, Any]], target: float) -> int | None:
+    """The number of runs after which a feasible run has fmep_total <= ``target`` (None: never)."""
+    for count, run in enumerate(runs, start=1):
+        if run["feasible"] and run["fmep_total"] <= target:
+            return count
+    return None
+
+
+# -- optimisers on the solver -------------------------------------------------------------------
+
+
+def make_sampler(arm: str, seed: int) -> Any:
+    """The Optuna sampler of a solver-direct arm (module docstring)."""
+    import optuna
+
+    if arm == "tpe_independent":
+        return optuna.samplers.TPESampler(seed=seed, multivariate=False, constant_liar=False)
+    if arm == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, multivariate=True, constant_liar=True)
+    if arm == "gp":
+        return optuna.samplers.GPSampler(seed=seed, deterministic_objective=True)
+    raise ValueError(f"arm = {arm!r} is not allowed: expected one of {', '.join(SAMPLER_ARMS)}")
 
 
 def _solve(tasks: Sequence[Any], simulate: Callable | None, pool: Any) -> list[dict]:
@@ -154,9 +161,10 @@ def _solve(tasks: Sequence[Any], simulate: Callable | None, pool: Any) -> list[d
     return [future.result() for future in [pool.submit(run_design, task, simulate) for task in tasks]]
 
 
-def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
-    """Optuna TPE on the solver for ``runs`` solver runs (``simulate`` None: hifi_solver.simulate_cycle):
-    {"runs": its runs in order (see :func:`_judge`), "constraints", "seconds": wall time [s]}."""
+def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
+    """The Optuna arm ``arm`` on the solver for ``runs`` solver runs (``simulate`` None:
+    hifi_solver.simulate_cycle): {"runs": its runs in order (see :func:`_judge`), "constraints",
+    "seconds": wall time [s]}."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -169,7 +177,7 @@ def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) ->
     distributions = {
         v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in space.variables
     }
-    study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
+    study = optuna.create_study(direction="minimize", sampler=make_sampler(arm, seed))
     study.enqueue_trial({v.path: v.default for v in space.variables})
     started = time.perf_counter()
     history: list[dict[str, Any]] = []
@@ -182,18 +190,8 @@ def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) ->
             # The first batch is the default design alone: its solve sets the constraints' bounds.
             batch = 1 if not history else min(workers, runs - len(history))
             trials = [study.ask(distributions) for _ in range(batch)]
-            tasks = [
-                DesignTask(
-                    f"tpe-{seed}-{t.number}",
-                    0,
-                    t.number,
-                    tuple(t.params[p] for p in space.paths),
-                    space,
-                    base,
-                    "optimisation",
-                )
-                for t in trials
-            ]
+            tasks = [DesignTask(f"{arm}-{seed}-{t.number}", 0, t.number, tuple(t.params[p] for p in space.paths),
+                                space, base, "optimisation") for t in trials]  # fmt: skip
             for trial, row in zip(trials, _solve(tasks, simulate, pool), strict=True):
                 if not constraints:
                     if row["status"] != "ok" or row.get("converged") != 1:
@@ -203,135 +201,66 @@ def run_tpe(seed: int, runs: int, *, workers: int, simulate: Callable | None) ->
                 history.append(run)
                 if row["status"] == "ok" and row.get("converged") == 1:
                     for c in constraints:
-                        value = row[c.name]
-                        # Relative violations (<= 0 feasible), as the surrogate search sets them
-                        # (pipelines.optimize._evaluate), so that MOFT [m] and pressure [Pa] weigh alike.
-                        excess = (value - c.bound) if c.kind == "max" else (c.bound - value)
-                        trial.set_constraint(c.label, excess / abs(c.bound))
+                        # Relative violations (<= 0 feasible), as the loop measures them, so that
+                        # MOFT [m] and pressure [Pa] weigh alike.
+                        trial.set_constraint(c.label, c.violation(row[c.name]))
                     study.tell(trial, run["fmep_total"])
                 else:
                     study.tell(trial, state=optuna.trial.TrialState.FAIL)
-            if len(history) % 10 < batch or len(history) == runs:
-                _log(f"A seed {seed}: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa")
+            if len(history) % 20 < batch or len(history) == runs:
+                _log(f"{arm} seed {seed}: {len(history)}/{runs} runs, best feasible "
+                     f"{_fmep(best_within(history, runs))} Pa")  # fmt: skip
     finally:
         if pool is not None:
             pool.shutdown()
     return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started}
 
 
-# -- B: the surrogate loop ----------------------------------------------------------------------
+# -- the surrogate loop -------------------------------------------------------------------------
 
 
-def run_surrogate_loop(
-    seed: int,
-    budget: int,
-    *,
-    initial: int,
-    verify: int,
-    workers: int,
-    simulate: Callable | None,
-    trials: int,
-    max_epochs: int,
-    k_sigma: float,
-    folder: Path,
-) -> dict[str, Any]:
-    """The surrogate method with ``budget`` solver runs, working in ``folder``: {"runs": its runs in
-    order (initial designs, reference, verified candidates; see :func:`_judge`), "constraints",
-    "stopped": why the loop ended before its last round (None if it did not), "seconds": wall time [s]}."""
-    from dataset.runner import generate, prepare_tables
-    from dataset.store import load_dataset
+def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None, folder: Path,
+             warm_data: Path | None = None) -> dict[str, Any]:  # fmt: skip
+    """pipelines.loop.optimize for ``budget`` solver runs, the reference included, working in
+    ``folder``: from an empty store of the ring variables, or from a copy of ``warm_data``.
+    {"runs": its runs in order (reference, initial designs, candidates; see :func:`_judge`),
+    "constraints", "dataset_runs": the warm dataset's rows (0 cold), "seconds": wall time [s]}."""
+    import shutil
+
+    from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
     from pipelines.loop import RECORD, LoopOptions, optimize
-    from pipelines.optimize import NoFeasibleDesign, Objective
-    from pipelines.train import TrainOptions, train
+    from pipelines.optimize import Objective
 
-    n0 = initial
-    rounds = math.ceil((budget - n0 - 1) / verify)
-    if rounds < 1:
-        raise ValueError(
-            f"budget = {budget} is not allowed for the surrogate method: expected >= {n0 + 2} "
-            f"({n0} initial designs, the reference and at least one round)"
-        )
     started = time.perf_counter()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
-
-    def quiet(line: str) -> None:
-        """Drops the first training's chatter (its figures are in the MLflow run)."""
-
-    _log(f"B seed {seed} budget {budget}: {n0} initial designs, then up to {rounds} rounds")
-    generate(
-        store,
-        n=n0,
-        seed=seed,
-        space=_ring_space(),
-        base=default_case(),
-        workers=workers,
-        simulate=simulate,
-        prepare=prepare_tables if simulate is None else None,
-        progress=False,
-    )
-    trained = train(
-        store,
-        TrainOptions(hpo_trials=0, baseline=False, seed=seed, max_epochs=max_epochs),
-        out=folder / "train",
-        tracking_uri=uri,
-        log=quiet,
-    )
-    options = LoopOptions(
-        trials=trials,
-        verify=verify,
-        rounds=rounds,
-        k_sigma=k_sigma,
-        seed=seed,
-        objectives=(Objective("fmep_total"),),
-        workers=workers,
-        max_epochs=max_epochs,
-    )
-    stopped = None
-    try:
-        optimize(
-            store,
-            options,
-            out=folder / "loop",
-            model_uri=trained.model_uri,
-            tracking_uri=uri,
-            simulate=simulate,
-            log=lambda line: _log(f"B seed {seed} budget {budget}: {line}"),
-        )
-    except NoFeasibleDesign as error:
-        stopped = str(error)
+    if warm_data is None:
+        with StoreWriter(store, new_metadata(_ring_space(), default_case(), seed, [])):
+            pass  # an empty store: the loop's runs are all there is
+        dataset_runs = 0
+    else:
+        shutil.copytree(warm_data, store, ignore=shutil.ignore_patterns(".lock", ".dask"))
+        dataset_runs = len(load_dataset(store).designs)
+    options = LoopOptions(budget=budget - 1, batch=workers, seed=seed, objectives=(Objective("fmep_total"),),
+                          workers=workers)  # fmt: skip
+    arm = "loop" if warm_data is None else "loop_warm"
+    optimize(store, options, out=folder / "loop", tracking_uri=uri, simulate=simulate,
+             log=lambda line: _log(f"{arm} seed {seed}: {line}"))  # fmt: skip
     record = json.loads((folder / "loop" / RECORD).read_text())
     reference = {name: values[0] for name, values in record["reference"].items() if name in OUTPUTS}
     constraints = _constraints_from(reference)
-    # The loop writes its constraints with its first finished round (a round 0 with no feasible
-    # design leaves them out).
-    if "constraints" in record and [c.describe() for c in constraints] != record["constraints"]:
-        raise RuntimeError(
-            f"the constraints rebuilt from the reference {constraints} differ from the loop's {record['constraints']}"
-        )
-
-    initial = load_dataset(store).designs
-    initial = initial[initial["source"] == "lhs"]
-    ring = [v.path for v in _ring_space().variables]
-    history = [_judge(row, {p: row[p] for p in ring}, constraints) for row in initial.to_dict("records")]
+    if [c.describe() for c in constraints] != record["constraints"]:
+        raise RuntimeError(f"the constraints rebuilt from the reference {constraints} differ from the loop's "
+                           f"{record['constraints']}")  # fmt: skip
     default = {v.path: v.default for v in _ring_space().variables}
-    history.append(_judge({"status": "ok", "converged": 1} | reference, default, constraints))
-    seen = set(initial["id"]) | set(record["reference"]["ids"])
+    history = [_judge({"status": "ok", "converged": 1} | reference, default, constraints)]
     for entry in record["rounds"]:
         for design in entry["designs"]:
-            if design["ids"][0] in seen:
-                continue  # already stored: the runner did not solve it again
-            seen.add(design["ids"][0])
-            verified = design["verified"]
-            history.append(
-                {"fmep_total": verified["fmep_total"], "feasible": verified["feasible"], "ring": design["ring"]}
-            )
-    return {
-        "runs": history[:budget],
-        "constraints": constraints,
-        "stopped": stopped,
-        "seconds": time.perf_counter() - started,
-    }
+            if design.get("solved", True):
+                history.append({"fmep_total": design["verified"]["fmep_total"],
+                                "feasible": design["verified"]["feasible"], "ring": design["ring"]})  # fmt: skip
+    return {"runs": history[:budget], "constraints": constraints, "dataset_runs": dataset_runs,
+            "seconds": time.perf_counter() - started}  # fmt: skip
 
 
 # -- the comparison -----------------------------------------------------------------------------
@@ -341,17 +270,11 @@ def _fmep(run: dict[str, Any] | None) -> str:
     return "none feasible" if run is None else f"{run['fmep_total']:.6g}"
 
 
-def _spread(bests: Sequence[dict[str, Any] | None]) -> dict[str, Any]:
-    """Median, min and max [Pa] over the seeds of the best feasible fmep_total, and each seed's best
-    run (None where a seed found no feasible design: then the figures are NaN)."""
-    values = [math.nan if run is None else run["fmep_total"] for run in bests]
-    finite = all(math.isfinite(v) for v in values)
-    figures = (
-        {"median": statistics.median(values), "min": min(values), "max": max(values)}
-        if finite
-        else (dict.fromkeys(("median", "min", "max"), math.nan))
-    )
-    return figures | {"per_seed": list(bests)}
+def _spread(values: Sequence[float | None]) -> dict[str, Any]:
+    """Median, min and max of per-seed figures (NaN when a seed has none)."""
+    if not values or any(v is None or not math.isfinite(v) for v in values):
+        return dict.fromkeys(("median", "min", "max"), math.nan)
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
 
 def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callable[[], dict[str, Any]]
@@ -376,41 +299,46 @@ def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callab
     return result
 
 
+def resolve(ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any]:
+    """simulate_cycle of the default case with the ring values ``ring`` as printed: its fmep_total
+    [Pa], whether it converged and the value and margin of every constraint."""
+    from hifi_solver import simulate_cycle
+    from hifi_solver.case import default_case
+
+    result = simulate_cycle(default_case().replace(**ring))
+    checks = {c.describe(): {"value": result.scalars[c.name], "met": c.violation(result.scalars[c.name]) <= 0}
+              for c in constraints}  # fmt: skip
+    return {"fmep_total": result.scalars["fmep_total"], "converged": bool(result.converged), "constraints": checks,
+            "feasible": bool(result.converged) and all(check["met"] for check in checks.values())}  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the comparison; prints the JSON object on stdout and returns it."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 200], help="solver runs per method")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. SEEDS-1")
-    parser.add_argument("--only-seed", type=int, help="run this one seed into --cache (for runs side by side)")
-    parser.add_argument("--workers", type=int, default=2, help="solver processes")
-    parser.add_argument("--initial", type=int, default=40, help="B's initial Latin hypercube designs")
-    parser.add_argument("--verify", type=int, default=10, help="candidates B verifies per round")
+    parser.add_argument("--budgets", type=int, nargs="+", default=[25, 50, 100, 200], help="solver runs per arm")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 0 .. SEEDS-1")
+    parser.add_argument("--only-seed", type=int, help="run this one seed into --cache")
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS[:-1]), metavar="ARM",
+                        help=f"arms to run: {', '.join(ARMS)} (default all but loop_warm)")  # fmt: skip
+    parser.add_argument("--warm-data", type=Path, help="the dataset loop_warm starts from")
+    parser.add_argument("--workers", type=int, default=2, help="solver processes, and designs per batch")
     parser.add_argument("--cache", type=Path, help="folder keeping each finished arm of a seed")
+    parser.add_argument("--resolve", action="store_true", help="solve each arm's best designs again")
     parser.add_argument("--simulate", choices=("solver", "synthetic"), default="solver")
-    parser.add_argument("--trials", type=int, default=SEARCH_TRIALS, help="surrogate trials per round of B")
-    parser.add_argument(
-        "--k-sigma", type=float, default=1.0, help="B's constraints hold on mean +- K_SIGMA std (the loop's default 1)"
-    )
-    parser.add_argument("--max-epochs", type=int, default=1000, help="training epochs at most (B's surrogate)")
     args = parser.parse_args(argv)
     budgets = sorted(set(args.budgets))
-    least = args.initial + 2  # B's initial designs, the reference and one round
-    for name, value, low in (
-        ("--seeds", args.seeds, 1),
-        ("--workers", args.workers, 1),
-        ("--verify", args.verify, 1),
-        ("--initial", args.initial, MIN_INITIAL_DESIGNS),
-        ("--trials", args.trials, 1),
-        ("--max-epochs", args.max_epochs, 1),
-        ("--budgets", budgets[0], least),
-    ):
+    for name, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1), ("--budgets", budgets[0], 2)):
         if value < low:
             raise ValueError(f"{name} {value} is not allowed: expected >= {low}")
-    if not (math.isfinite(args.k_sigma) and args.k_sigma >= 0):
-        raise ValueError(f"--k-sigma {args.k_sigma} is not allowed: expected a finite number >= 0")
+    if args.only_seed is not None and args.cache is None:
+        raise ValueError("--only-seed needs --cache: its arms are kept there for a run of all the seeds")
+    if ("loop_warm" in args.arms) != (args.warm_data is not None):
+        raise ValueError("--warm-data DIR and the arm loop_warm go together: give both or neither")
     simulate = synthetic_solver if args.simulate == "synthetic" else None
 
     import optuna
+
+    from hifi_solver import SOLVER_VERSION
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     if simulate is None:
@@ -419,77 +347,73 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
         prepare_tables(default_case())  # built once here, loaded by every process
     started = time.perf_counter()
-    best: dict[str, dict[int, list]] = {"tpe": {b: [] for b in budgets}, "surrogate": {b: [] for b in budgets}}
-    used: dict[int, list[int]] = {b: [] for b in budgets}
-    seconds = {"tpe": 0.0, "surrogate": 0.0}
-    stopped, default_fmep = [], math.nan
-    if args.only_seed is not None and args.cache is None:
-        raise ValueError("--only-seed needs --cache: its arms are kept there for a run of all the seeds")
-    for seed in range(args.seeds) if args.only_seed is None else [args.only_seed]:
-        settings = {"simulate": args.simulate, "budget": budgets[-1], "seed": seed}
+    largest = budgets[-1]
+    seeds = range(args.seeds) if args.only_seed is None else [args.only_seed]
+    results: dict[str, list[dict[str, Any]]] = {arm: [] for arm in args.arms}
+    for seed in seeds:
+        settings = {"simulate": args.simulate, "solver_version": SOLVER_VERSION, "budget": largest, "seed": seed,
+                    "workers": args.workers}  # fmt: skip
+        for arm in args.arms:
+            if arm in SAMPLER_ARMS:
 
-        def tpe_arm(seed: int = seed) -> dict[str, Any]:
-            return run_tpe(seed, budgets[-1], workers=args.workers, simulate=simulate)
+                def work(arm: str = arm, seed: int = seed) -> dict[str, Any]:
+                    return run_sampler(arm, seed, largest, workers=args.workers, simulate=simulate)
+            else:
+                warm = args.warm_data if arm == "loop_warm" else None
 
-        tpe = _cached(args.cache, "tpe", settings, tpe_arm)
-        default_fmep = tpe["runs"][0]["fmep_total"]  # trial 0, the default design (the same every seed)
-        seconds["tpe"] += tpe["seconds"]
-        loop_settings = settings | {"initial": args.initial, "verify": args.verify, "trials": args.trials,
-                                    "max_epochs": args.max_epochs, "k_sigma": args.k_sigma}  # fmt: skip
+                def work(seed: int = seed, warm: Path | None = warm) -> dict[str, Any]:
+                    with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
+                        return run_loop(seed, largest, workers=args.workers, simulate=simulate, folder=Path(folder),
+                                        warm_data=warm)  # fmt: skip
 
-        def surrogate_arm(seed: int = seed) -> dict[str, Any]:
-            with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
-                return run_surrogate_loop(seed, budgets[-1], initial=args.initial, verify=args.verify,
-                                          workers=args.workers, simulate=simulate, trials=args.trials,
-                                          max_epochs=args.max_epochs, k_sigma=args.k_sigma,
-                                          folder=Path(folder))  # fmt: skip
+            extra = {"warm_data": str(args.warm_data.resolve())} if arm == "loop_warm" else {}
+            results[arm].append(_cached(args.cache, arm, settings | extra, work))
+    constraints = [c.describe() for c in next(iter(results.values()))[0]["constraints"]]
+    for arm, per_seed in results.items():
+        for seed, result in zip(seeds, per_seed, strict=True):
+            if [c.describe() for c in result["constraints"]] != constraints:
+                raise RuntimeError(f"{arm} seed {seed}: other constraints than the first arm's {constraints}")
 
-        loop = _cached(args.cache, "surrogate", loop_settings, surrogate_arm)
-        if loop["constraints"] != tpe["constraints"]:
-            raise RuntimeError(
-                f"seed {seed}: the methods' constraints differ: {loop['constraints']} (surrogate) "
-                f"against {tpe['constraints']} (TPE)"
-            )
-        seconds["surrogate"] += loop["seconds"]
-        if loop["stopped"]:
-            stopped.append(f"seed {seed} after {len(loop['runs'])} runs: {loop['stopped']}")
-        for budget in budgets:
-            best["tpe"][budget].append(best_within(tpe["runs"], budget))
-            best["surrogate"][budget].append(best_within(loop["runs"], budget))
-            used[budget].append(min(len(loop["runs"]), budget))
-            _log(
-                f"seed {seed} budget {budget}: best feasible fmep_total TPE {_fmep(best['tpe'][budget][-1])} Pa, "
-                f"surrogate {_fmep(best['surrogate'][budget][-1])} Pa ({used[budget][-1]} runs)"
-            )
-
-    tpe_figures = {str(b): _spread(best["tpe"][b]) for b in budgets}
-    surrogate_figures = {str(b): _spread(best["surrogate"][b]) | {"runs_used": used[b]} for b in budgets}
+    table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") for r in per_seed])
+                   for b in budgets} for arm, per_seed in results.items()}  # fmt: skip
+    direct = [arm for arm in results if arm in SAMPLER_ARMS]
+    strongest = min(direct, key=lambda arm: table[arm][str(largest)]["median"]) if direct else None
+    target = table[strongest][str(largest)]["median"] if strongest else math.nan
+    arms: dict[str, Any] = {}
+    for arm, per_seed in results.items():
+        reached = [runs_to_target(r["runs"], target) for r in per_seed] if strongest else []
+        bests = [best_within(r["runs"], largest) for r in per_seed]
+        arms[arm] = {
+            "best": table[arm],
+            "runs_to_target": {"per_seed": reached, **_spread(reached)},
+            "wall_seconds": {
+                "per_seed": [r["seconds"] for r in per_seed],
+                "total": sum(r["seconds"] for r in per_seed),
+            },
+            "per_seed": bests,
+        }
+        if args.resolve:
+            arms[arm]["resolved"] = [None if b is None else resolve(b["ring"], per_seed[0]["constraints"])
+                                     for b in bests]  # fmt: skip
     figures: dict[str, Any] = {
-        "benchmark": "optimize_efficiency",
-        "simulate": args.simulate,
-        "seeds": args.seeds,
-        "workers": args.workers,
-        "budgets": budgets,
-        "initial_designs": args.initial,
-        "verified_per_round": args.verify,
-        "search_trials_per_round": args.trials,
-        "k_sigma": args.k_sigma,
-        "constraints": [c.describe() for c in tpe["constraints"]],
-        "unit": "Pa",
-        "default_fmep_total": default_fmep,
-        "tpe": tpe_figures,
-        "surrogate": surrogate_figures,
-        # Below 1: the surrogate method's median best is the lower (better) one.
-        "ratio_surrogate_over_tpe": {
-            b: surrogate_figures[b]["median"] / tpe_figures[b]["median"] for b in map(str, budgets)
-        },
-        "stopped_early": stopped,
-        "wall_seconds": {
-            "tpe": seconds["tpe"],
-            "surrogate": seconds["surrogate"],
-            "total": time.perf_counter() - started,
-        },
-    }
+        "benchmark": "optimize_efficiency", "simulate": args.simulate, "solver_version": SOLVER_VERSION,
+        "seeds": list(seeds), "workers": args.workers, "budgets": budgets, "constraints": constraints, "unit": "Pa",
+        "default_fmep_total": next(iter(results.values()))[0]["runs"][0]["fmep_total"],
+        "strongest_direct_arm": strongest, "target_fmep_total": target, "arms": arms,
+    }  # fmt: skip
+    if "loop_warm" in results and "loop" in results:
+        warm, cold = arms["loop_warm"]["runs_to_target"], arms["loop"]["runs_to_target"]
+        dataset = results["loop_warm"][0]["dataset_runs"]
+        saved = cold["median"] - warm["median"]
+        figures["warm_start"] = {
+            "dataset_runs": dataset,
+            "incremental_runs_to_target": warm["median"],
+            "cold_runs_to_target": cold["median"],
+            "amortised_runs_per_task": {str(t): warm["median"] + dataset / t for t in (1, 10, 100, 1000)},
+            # The least number of tasks T with incremental + dataset / T <= cold.
+            "break_even_tasks": math.ceil(dataset / saved) if saved > 0 else None,
+        }
+    figures["wall_seconds_total"] = time.perf_counter() - started
     print(json.dumps(figures))
     return figures
 

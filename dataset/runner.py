@@ -154,32 +154,79 @@ def _pool(workers: int, cache_dir: str | None) -> Any:
     )
 
 
-def _run_local(tasks: Sequence[DesignTask], workers: int, simulate: Simulate | None, cache_dir: str | None):
+class SolverPool:
+    """Solver processes kept open between calls of :func:`add_designs`, for a caller that solves
+    many small batches (the optimisation loop): starting the processes and importing the solver
+    costs about 3 s a batch on this 2-core machine, several times the solves of a batch of two.
+    A context manager; ``workers`` processes (default one per core), started at the first batch.
+    A pool that breaks (a process died) is replaced at the next batch."""
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = _check_workers(workers)
+        self._executor: Any = None
+        self._cache_dir: str | None = None
+
+    def executor(self, cache_dir: str | None) -> Any:
+        if self._executor is None or cache_dir != self._cache_dir:
+            self.close()
+            self._executor, self._cache_dir = _pool(self.workers, cache_dir), cache_dir
+        return self._executor
+
+    def discard(self) -> None:
+        """Forget a broken pool (its processes are gone)."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+        self._executor = None
+
+    def close(self) -> None:
+        self.discard()
+
+    def __enter__(self) -> SolverPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _run_local(tasks: Sequence[DesignTask], workers: int, simulate: Simulate | None, cache_dir: str | None,
+               pool: SolverPool | None = None):  # fmt: skip
+    owned = pool is None
+    pool = SolverPool(workers) if owned else pool
+    try:
+        yield from _run_pooled(list(reversed(tasks)), pool, simulate, cache_dir)
+    finally:
+        if owned:
+            pool.close()
+
+
+def _run_pooled(pending: list[DesignTask], pool: SolverPool, simulate: Simulate | None, cache_dir: str | None
+                ) -> Iterator[dict]:  # fmt: skip
     from concurrent.futures import FIRST_COMPLETED, wait
     from concurrent.futures.process import BrokenProcessPool
 
-    pending = list(reversed(tasks))
+    workers = pool.workers
     while pending:
         in_flight: dict[Any, DesignTask] = {}
         broken = False
-        with _pool(workers, cache_dir) as pool:
-            while pending or in_flight:
-                # One design per process at a time: when the pool breaks, these are the suspects.
-                while pending and len(in_flight) < workers:
-                    task = pending.pop()
-                    in_flight[pool.submit(run_design, task, simulate)] = task
-                done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
-                for future in done:
-                    try:
-                        row = future.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        continue
-                    del in_flight[future]
-                    yield row
-                if broken:
-                    break
+        executor = pool.executor(cache_dir)
+        while pending or in_flight:
+            # One design per process at a time: when the pool breaks, these are the suspects.
+            while pending and len(in_flight) < workers:
+                task = pending.pop()
+                in_flight[executor.submit(run_design, task, simulate)] = task
+            done, _ = wait(in_flight, return_when=FIRST_COMPLETED)
+            for future in done:
+                try:
+                    row = future.result()
+                except BrokenProcessPool:
+                    broken = True
+                    continue
+                del in_flight[future]
+                yield row
+            if broken:
+                break
         if broken:
+            pool.discard()
             for future in [f for f in in_flight if f.done() and f.exception() is None]:
                 yield future.result()  # finished before the pool broke: not a suspect
                 del in_flight[future]
@@ -258,6 +305,7 @@ def run_designs(
     simulate: Simulate | None = None,
     progress: bool | None = None,
     temporary: str | os.PathLike[str] | None = None,
+    pool: SolverPool | None = None,
 ) -> Iterator[dict]:
     """Yield a row per task as designs finish (in completion order).
 
@@ -276,7 +324,7 @@ def run_designs(
 
         bar = tqdm(total=len(tasks), unit="design", desc="generate", file=sys.stderr, dynamic_ncols=True)
     if scheduler is None:
-        rows: Iterable[dict] = _run_local(tasks, workers, simulate, str(cache_dir()))
+        rows: Iterable[dict] = _run_local(tasks, workers, simulate, str(cache_dir()), pool)
     else:
         folder = Path(temporary) if temporary is not None else Path.cwd() / ".dask"
         rows = _run_dask(tasks, scheduler, workers, simulate, folder)
@@ -497,9 +545,10 @@ def add_designs(
     simulate: Simulate | None = None,
     prepare: Callable[[Any], None] | None = prepare_tables,
     progress: bool | None = None,
+    pool: SolverPool | None = None,
 ) -> list[dict]:
     """Simulate designs (k, d) [the store's variables, their units] into the existing store ``out``
-    as rows of ``source``; returns their rows in the order given.
+    as rows of ``source``; returns their rows in the order given. ``pool``: see :func:`run_designs`.
 
     The designs run on the store's base case and solver configuration, so their ids are those a
     sample would give them; designs already stored are not run again (a rerun resumes). Their
@@ -535,7 +584,7 @@ def add_designs(
             prepare(base)
         with StoreWriter(out, metadata, flush_rows=1) as writer:
             for row in run_designs(list(tasks.values()), workers=workers, scheduler=scheduler, simulate=simulate,
-                                   progress=progress, temporary=out / ".dask"):  # fmt: skip
+                                   progress=progress, temporary=out / ".dask", pool=pool):  # fmt: skip
                 writer.add(row)
                 rows[row["id"]] = row
     if len(rows) < len(set(ids)):

@@ -3,13 +3,14 @@
 1. `tlocr generate`: a Latin hypercube of 120 designs of the default design space (docs/model.md
    3.11) through the high-fidelity solver, on local processes;
 2. `tlocr train`: the surrogate on it, default hyperparameters (no HPO), registered in MLflow;
-3. `tlocr optimize`: 2000 trials on that model at the default operating point, 6 candidates per
-   round verified by the solver, 2 rounds (retraining in between);
+3. `tlocr optimize`: 20 solver runs at the default operating point, two a round (on any number of
+   workers, so that the answer is the same on any machine), each chosen by Thompson sampling of a
+   bagged ensemble refitted on the grown dataset (pipelines.loop);
 then the verified best designs, and where the plots and MLflow runs are. The steps are the
 commands' own functions, each resumable: a rerun of an interrupted demo continues it. The
-tracking store is ``<out>/mlflow.db`` so that the demo's model is the one its optimisation uses.
+tracking store is ``<out>/mlflow.db``.
 
-Usage: ``python -m pipelines.demo [--out DIR] [--designs N] [--trials N] [--workers N]``.
+Usage: ``python -m pipelines.demo [--out DIR] [--designs N] [--budget N] [--workers N]``.
 """
 
 from __future__ import annotations
@@ -19,12 +20,16 @@ import sys
 import time
 from pathlib import Path
 
+# Designs a round, fixed rather than the worker count: a batch's designs are chosen together, so
+# another batch size is another search.
+BATCH = 2
+
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="results/demo", help="folder of everything the demo makes")
     parser.add_argument("--designs", type=int, default=120, help="designs of the initial Latin hypercube")
-    parser.add_argument("--trials", type=int, default=2000, help="trials per optimisation round")
+    parser.add_argument("--budget", type=int, default=20, help="solver runs of the optimisation")
     parser.add_argument("--workers", type=int, default=None, help="solver processes (default one per core)")
     args = parser.parse_args(argv)
 
@@ -49,9 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     fmep = trained.ensemble["fmep_total"]
     say(f"    {trained.model_uri}: test fmep_total R2 {fmep['r2']:.4f}, median relative error "
         f"{fmep['median_relative_error']:.4f}")  # fmt: skip
-    say(f"3/3 optimising: {args.trials} trials a round, 6 candidates verified, 2 rounds")
-    report = optimize(out / "data", LoopOptions(trials=args.trials, verify=6, rounds=2, workers=args.workers),
-                      out=out / "optimize", model_uri=trained.model_uri, tracking_uri=uri, log=say)  # fmt: skip
+    say(f"3/3 optimising: {args.budget} solver runs, {BATCH} a round")
+    report = optimize(out / "data", LoopOptions(budget=args.budget, batch=BATCH, workers=args.workers),
+                      out=out / "optimize", tracking_uri=uri, log=say)  # fmt: skip
     print((out / "optimize" / "report.md").read_text())
     print(f"plots: {', '.join(str(p) for p in report.plots)}")
     print(f"dataset plots and model evaluation: {out / 'train' / 'plots'}")

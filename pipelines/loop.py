@@ -1,26 +1,41 @@
-"""The closed optimisation loop behind `tlocr optimize`: search the surrogate, prove with the solver, retrain.
+"""The closed optimisation loop behind `tlocr optimize`: learn from every solver run, choose where to run next.
 
-One run of :func:`optimize`:
+A trust-region Bayesian optimisation with Thompson sampling, in the manner of TuRBO and SCBO
+(Eriksson et al. 2019, "Scalable global optimization via local Bayesian optimization"; Eriksson
+and Poloczek 2021, "Scalable constrained Bayesian optimization"), with a bagged MLP ensemble
+(surrogate.bagging) as the posterior. One run of :func:`optimize`:
 
 1. the default design is solved at the operating points (rows of source "reference"): the
-   verified values every comparison and the default constraints use;
-2. per round: a model (the given one, or the champion, in round 0; then one retrained on the
-   grown dataset), a failure classifier from the dataset's failed rows, an NSGA-II study on the
-   surrogate (pipelines.optimize.search; one study per round in one Optuna journal file), K
-   diverse candidates from the predicted front, solved by the high-fidelity solver through the
-   dataset runner into the dataset (source "optimisation"). When no trial is predicted feasible:
-   "no feasible design" (NoFeasibleDesign) if no verified design, the default included, meets
-   the constraints; otherwise the K least violating trials are verified instead;
-3. stop after R rounds or when the verified front's hypervolume stops growing;
+   verified values every comparison and the default constraints use, and the first centre of the
+   trust region;
+2. while the dataset has fewer usable rows than the model needs (``initial``), designs of a
+   scrambled Sobol' sample of the first trust region are solved;
+3. per round, until ``budget`` solver runs are spent: a scalar ensemble of the objectives and the
+   constrained outputs is refitted on every usable row of the dataset (any operating point: the
+   operating variables are inputs), starting from the previous round's weights; a failure
+   classifier is fitted on the dataset's failed rows; ``batch`` designs are chosen, each by one
+   ensemble member (Thompson sampling: a member is a draw of the posterior), as the best of
+   ``candidates`` random designs in the trust region under that member's predictions of the
+   objectives and the constraints (the least violating when the member predicts none feasible);
+   they are solved side by side (source "optimisation"); the trust region moves to the best
+   verified design, doubles after SUCCESS_TOLERANCE rounds that improved it, halves after
+   ``failure_tolerance`` rounds that did not, and starts again at its first size below
+   LENGTH_MIN;
 4. the report: verified against predicted values, the improvement over the default design and
-   over the best initial design at the same operating points, hypervolume and surrogate error per
-   round, PNG plots and Sobol sensitivities. All in the MLflow experiment "tlocr-optimization".
+   over the best initial design at the same operating points, the best value against solver runs,
+   the trust region's size, PNG plots and Sobol sensitivities of the last model. All in the MLflow
+   experiment "tlocr-optimization".
+
+Two objectives are scalarised per chosen design by a random augmented Chebyshev weighting of the
+objectives relative to the default design (ParEGO, Knowles 2006), and the region's "improved" is
+then a growth of the verified front's hypervolume. Objectives are minimised or maximised
+(Objective.direction): every comparison reads ``sign * value``, lower is better. While no verified
+design meets the constraints, the best design is the one of least total relative violation.
 
 The loop record (``loop.json`` in the output folder, written atomically after every step) holds
-the settings, the reference, per finished round the model, study and candidate ids, and the
-model retrained for the open round: a rerun with the same settings skips the finished rounds,
-searches the open round with that model rather than training it again, and resumes its study
-from the journal.
+the settings, the reference, the finished rounds and the trust region; the model of the last fit
+is kept in ``model/``. A round's chosen designs are recorded before they are solved: a rerun with
+the same settings solves the ones missing (the stored ones are not solved again) and goes on.
 """
 
 from __future__ import annotations
@@ -33,49 +48,88 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from pipelines.optimize import DEFAULT_OBJECTIVES, Constraint, Objective
 
-__all__ = ["OPTIMIZATION_EXPERIMENT", "LoopOptions", "optimize", "parse_constraint"]
+__all__ = [
+    "OPTIMIZATION_EXPERIMENT",
+    "LoopOptions",
+    "LoopReport",
+    "TrustRegion",
+    "box",
+    "choose",
+    "failure_tolerance",
+    "judge",
+    "optimize",
+    "parse_constraint",
+]
 
 OPTIMIZATION_EXPERIMENT = "tlocr-optimization"
 RECORD = "loop.json"
-JOURNAL = "studies.journal"
+MODEL = "model"
+
+# The trust region, a box of side ``length`` in the unit cube of the ring variables (log units for
+# a log-scaled one). TuRBO's rules with its tolerances: double after 3 improving rounds in a row,
+# halve after ceil(max(4, d) / batch) rounds without, restart below 2^-7 of the cube. Its first
+# side, 0.4, is half TuRBO's 0.8: TuRBO's lengths are weighted by the GP's length scales, whose
+# geometric mean is then 0.8, while a box of side 0.8 around the default design would span most of
+# a design space whose best designs the direct optimisers find within 0.2 of the default in most
+# variables.
+LENGTH_INIT, LENGTH_MIN, LENGTH_MAX = 0.4, 0.5**7, 1.6
+SUCCESS_TOLERANCE = 3
+# An improvement smaller than this fraction of the best value is no improvement (TuRBO's 1e-3).
+IMPROVEMENT = 1e-3
+# ParEGO's augmentation of the Chebyshev scalarisation, which keeps weakly dominated designs out.
+AUGMENTATION = 0.05
+# Candidates closer than this (unit cube) to a verified design are not chosen again.
+MIN_DISTANCE = 1e-6
+# The polish of a chosen design (_polish): SLSQP iterations at most, and its finite-difference step
+# in the unit cube.
+POLISH_ITERATIONS, POLISH_STEP = 50, 1e-3
 
 
 @dataclass(frozen=True)
 class LoopOptions:
-    """Settings of a loop: ``trials`` per round's study, ``verify`` candidates per round, ``rounds``
-    at most; constraints on mean + ``k_sigma`` std; ``constraints`` None for the defaults (the
-    default design's verified values); ``operating`` as `--operating` items; ``hpo_trials`` and
-    ``max_epochs`` of the retraining."""
+    """Settings of a loop: ``budget`` solver runs of new designs (the reference not counted),
+    ``batch`` designs a round (None: the number of workers), ``initial`` designs of the first trust
+    region solved before the first model (None: as many as the dataset lacks of d + 2 usable rows,
+    d the number of design variables), ``candidates`` random designs each chosen design is the best
+    of; ``constraints`` None for the defaults (the default design's verified values);
+    ``operating`` as `--operating` items; ``max_epochs`` of each fit."""
 
-    trials: int = 2000
-    verify: int = 6
-    rounds: int = 2
-    k_sigma: float = 1.0
+    budget: int = 20
+    batch: int | None = None
+    initial: int | None = None
+    candidates: int = 2048
     seed: int = 0
     objectives: tuple[Objective, ...] = DEFAULT_OBJECTIVES
     constraints: tuple[Constraint, ...] | None = None
     operating: tuple[str, ...] = ()
     workers: int | None = None
-    hpo_trials: int = 0
-    max_epochs: int = 1000
+    max_epochs: int = 2000
 
     def __post_init__(self) -> None:
-        for name, least in (("trials", 1), ("verify", 1), ("rounds", 1), ("hpo_trials", 0), ("max_epochs", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ValueError(f"{name} = {value!r} is not allowed: expected an integer >= {least}")
-        if self.verify < len(self.objectives):
-            raise ValueError(f"verify = {self.verify} is not allowed: expected >= {len(self.objectives)} "
-                             "(the best design of each objective)")  # fmt: skip
+        for name, least in (("budget", 1), ("candidates", 1), ("max_epochs", 1), ("seed", 0)):
+            _check_integer(name, getattr(self, name), least)
+        for name in ("batch", "initial", "workers"):
+            if getattr(self, name) is not None:
+                _check_integer(name, getattr(self, name), 0 if name == "initial" else 1)
+        if not 1 <= len(self.objectives) <= 2:
+            raise ValueError(f"objectives = {[o.name for o in self.objectives]} is not allowed: expected one or two")
+        if len({o.name for o in self.objectives}) != len(self.objectives):
+            raise ValueError(f"objectives repeat an output: {', '.join(o.name for o in self.objectives)}")
 
     def settings(self) -> dict[str, Any]:
         """What a resumed loop must share with the first run (the number of workers may change)."""
         data = asdict(self)
         data.pop("workers")
         return json.loads(json.dumps(data, default=str))
+
+
+def _check_integer(name: str, value: Any, least: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < least:
+        raise ValueError(f"{name} = {value!r} is not allowed: expected an integer >= {least}")
 
 
 def parse_constraint(text: str) -> Constraint:
@@ -88,6 +142,282 @@ def parse_constraint(text: str) -> Constraint:
             except ValueError as error:
                 raise ValueError(f"--constraint {text!r}: {error}") from None
     raise ValueError(f"--constraint {text!r} is not allowed: expected NAME<=VALUE or NAME>=VALUE")
+
+
+# -- the trust region ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TrustRegion:
+    """Side ``length`` of the box (unit cube), the improving and non-improving rounds in a row,
+    and the restarts so far."""
+
+    length: float = LENGTH_INIT
+    successes: int = 0
+    failures: int = 0
+    restarts: int = 0
+
+    def after(self, improved: bool, failure_tolerance: int) -> TrustRegion:
+        """The region after a round that ``improved`` the best design or did not."""
+        successes, failures = (self.successes + 1, 0) if improved else (0, self.failures + 1)
+        length = self.length
+        if successes >= SUCCESS_TOLERANCE:
+            length, successes = min(2.0 * length, LENGTH_MAX), 0
+        elif failures >= failure_tolerance:
+            length, failures = length / 2.0, 0
+        if length < LENGTH_MIN:
+            return TrustRegion(LENGTH_INIT, 0, 0, self.restarts + 1)
+        return TrustRegion(length, successes, failures, self.restarts)
+
+
+def failure_tolerance(dimension: int, batch: int) -> int:
+    """TuRBO's rounds without improvement before the region halves: ceil(max(4, d) / batch)."""
+    return math.ceil(max(4, dimension) / batch)
+
+
+def box(centre: NDArray, length: float) -> tuple[NDArray, NDArray]:
+    """Lower and upper corners (d,) of the trust region: the box of side ``length`` about ``centre``
+    (unit cube), moved (not cut) to lie inside the cube where it fits, so that a centre on a bound
+    keeps a full-sized region."""
+    half = min(length, 1.0) / 2.0
+    low = np.clip(centre - half, 0.0, max(1.0 - 2.0 * half, 0.0))
+    return low, np.minimum(low + 2.0 * half, 1.0)
+
+
+# -- judging verified designs -------------------------------------------------------------------
+
+
+def _verified(rows: Sequence[dict], names: Sequence[str], points: int) -> list[dict[str, Any]]:
+    """Per design, from its solver rows (ordered point-major, as design_matrix stacks them: every
+    design at point 0, then at point 1, ...): each output's values per point (lists), the row ids,
+    and ``ok``, whether every solve succeeded and converged."""
+    designs = len(rows) // points
+    result = []
+    for j in range(designs):
+        at = [rows[k * designs + j] for k in range(points)]
+        ok = all(r["status"] == "ok" and r.get("converged", 0) == 1 for r in at)
+        result.append({"ok": ok, "ids": [r["id"] for r in at],
+                       **{name: [float(r.get(name, math.nan)) for r in at] for name in names}})  # fmt: skip
+    return result
+
+
+def judge(verified: dict[str, Any], objectives: Sequence[Objective], constraints: Sequence[Constraint]
+          ) -> dict[str, Any]:  # fmt: skip
+    """Objectives (mean over points), ``violation`` (the sum of the positive relative violations at
+    the worst point, inf when a solve failed) and ``feasible`` (every solve converged, every
+    constraint met at every point) of a verified design."""
+    summary = {o.name: float(np.mean(verified[o.name])) for o in objectives}
+    violation = 0.0
+    for c in constraints:
+        violation += max(float(np.max(c.violation(np.asarray(verified[c.name])))), 0.0)
+    if not verified["ok"] or not math.isfinite(violation):
+        violation = math.inf
+    return summary | {"feasible": bool(verified["ok"] and violation == 0.0), "ok": verified["ok"],
+                      "violation": violation}  # fmt: skip
+
+
+def _scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray, weights: NDArray,
+               ideal: NDArray) -> NDArray:  # fmt: skip
+    """Lower-is-better score (n,) of objective values (n, m) [their units]: ``sign * value / scale``
+    for one objective; for two, the augmented Chebyshev scalarisation with ``weights`` (m,) of those
+    signed, scaled values about ``ideal`` (m,), the best of each so far."""
+    signed = values * np.array([o.sign for o in objectives]) / scale
+    if len(objectives) == 1:
+        return signed[:, 0]
+    terms = weights * (signed - ideal)
+    return terms.max(axis=1) + AUGMENTATION * terms.sum(axis=1)
+
+
+def _front_volume(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
+    """Hypervolume of the feasible verified designs' two signed objectives, bounded by the
+    reference design's (pipelines.optimize.hypervolume_2d; both minimised after the sign)."""
+    from pipelines.optimize import hypervolume_2d
+
+    signs = np.array([o.sign for o in objectives])
+    points = np.array([[d["verified"][o.name] for o in objectives] for d in history if d["verified"]["feasible"]])
+    return hypervolume_2d(points.reshape(-1, 2) * signs, reference * signs) if len(points) else 0.0
+
+
+def _best(history: Sequence[dict[str, Any]], objective: Objective) -> dict[str, Any] | None:
+    """The feasible verified design of the best ``objective`` (None if none is feasible)."""
+    feasible = [d for d in history if d["verified"]["feasible"]]
+    return min(feasible, key=lambda d: objective.sign * d["verified"][objective.name]) if feasible else None
+
+
+def _progress(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
+    """What a round must lower to count as an improvement: the least total violation while no
+    design is feasible (offset by 1 so that any feasible design is better), else minus the
+    hypervolume (two objectives) or the signed best objective (one)."""
+    if not any(d["verified"]["feasible"] for d in history):
+        return 1.0 + min(d["verified"]["violation"] for d in history)
+    if len(objectives) == 2:
+        return -_front_volume(history, objectives, reference)
+    best = _best(history, objectives[0])
+    return objectives[0].sign * best["verified"][objectives[0].name]
+
+
+def _improved(before: float, after: float) -> bool:
+    return after < before - IMPROVEMENT * abs(before)
+
+
+# -- choosing designs ---------------------------------------------------------------------------
+
+
+def _sobol(dimension: int, n: int, rng: np.random.Generator) -> NDArray:
+    """The first n points (n, dimension) of a scrambled Sobol' sample of the next power of 2 (its
+    balance needs one; its first points are as well spread as any n of them)."""
+    from scipy.stats import qmc
+
+    return qmc.Sobol(dimension, scramble=True, seed=rng).random_base2(max(math.ceil(math.log2(n)), 0))[:n]
+
+
+def choose(
+    model: Any,
+    *,
+    space: Any,
+    operating: Sequence[Any],
+    objectives: Sequence[Objective],
+    constraints: Sequence[Constraint],
+    failure: Any,
+    centres: Callable[[NDArray], NDArray],
+    length: float,
+    count: int,
+    candidates: int,
+    avoid: NDArray,
+    scale: NDArray,
+    ideal: NDArray,
+    rng: np.random.Generator,
+) -> list[dict[str, Any]]:
+    """``count`` ring designs by Thompson sampling in the trust region.
+
+    Design j is chosen by a draw of the posterior, ensemble member j (members in a random order,
+    ``rng``; a batch larger than the ensemble goes round again), except that the first of a batch
+    of two or more is chosen by the ensemble mean (exploitation beside the members' exploration).
+    Each with its own objective weights (two objectives: uniform on the simplex) about the region
+    centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
+    box, the best score (:func:`_scalarise`) among those predicted feasible (every constraint at
+    every point, and a predicted failure probability at most
+    pipelines.optimize.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
+    :func:`_polish` on the same predictions. Designs within MIN_DISTANCE of ``avoid`` (n, r) (unit
+    cube) or of one chosen before are left out. Returns per design: ``unit`` (r,), ``ring`` values
+    [their units], the ``member`` (None: the mean), its ``sampled`` objective values, the
+    ensemble's ``predicted`` mean, and ``predicted_feasible``.
+    """
+    from scipy.spatial import cKDTree
+
+    from pipelines.optimize import MAX_FAILURE_PROBABILITY, design_matrix, ring_variables
+
+    ring = ring_variables(space)
+    points = len(operating)
+    column = {name: k for k, name in enumerate(model.scalar_names)}
+    order = rng.permutation(model.members)
+    chosen: list[dict[str, Any]] = []
+    taken = [np.asarray(avoid, dtype=float).reshape(-1, len(ring))]
+
+    def predict(unit: NDArray, member: int | None) -> tuple[NDArray, NDArray]:
+        """Objective values (n, m) and constraint violations (n, c) [relative; <= 0 met] of the
+        designs ``unit`` (n, r) under ``member`` (None: the ensemble mean)."""
+        values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(ring)])
+        matrix = design_matrix(space, values, operating)
+        members = model.member_means(matrix)
+        sampled = members.mean(axis=0) if member is None else members[member]  # (p n, k)
+        n = len(unit)
+
+        def per_point(name: str) -> NDArray:
+            return sampled[:, column[name]].reshape(points, n)
+
+        objective_values = np.column_stack([per_point(o.name).mean(axis=0) for o in objectives])
+        violations = [c.violation(per_point(c.name)).max(axis=0) for c in constraints]
+        if failure is not None:
+            violations.append(failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)
+        return objective_values, np.column_stack(violations) if violations else np.zeros((n, 0))
+
+    for j in range(count):
+        member = None if count >= 2 and j == 0 else int(order[j % model.members])
+        weights = rng.dirichlet(np.ones(len(objectives)))
+        low, high = box(centres(weights), length)
+        unit = low + (high - low) * _sobol(len(ring), candidates, rng)
+        known = np.concatenate(taken)
+        if len(known):
+            unit = unit[cKDTree(known).query(unit)[0] > MIN_DISTANCE]
+
+        def score(u: NDArray, member: int | None = member, weights: NDArray = weights) -> tuple[NDArray, NDArray]:
+            objective_values, violations = predict(np.atleast_2d(u), member)
+            return _scalarise(objective_values, objectives, scale, weights, ideal), violations
+
+        scores, violations = score(unit)
+        total = np.maximum(violations, 0.0).sum(axis=1)
+        feasible = total <= 0.0
+        pick = int(np.flatnonzero(feasible)[np.argmin(scores[feasible])]) if feasible.any() else int(np.argmin(total))
+        best = _polish(score, unit[pick], low, high)
+        if len(known) and cKDTree(known).query(best)[0] <= MIN_DISTANCE:
+            best = unit[pick]
+        objective_values, violations = predict(best[None, :], member)
+        values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
+        mean = model.predict(design_matrix(space, values[None, :], operating)).mean
+        chosen.append({
+            "unit": best, "ring": values, "member": member,
+            "sampled": {o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
+            "predicted": {o.name: float(np.mean(mean[o.name])) for o in objectives},
+            "predicted_feasible": bool(np.all(violations <= 0.0)),
+        })  # fmt: skip
+        taken.append(best[None, :])
+    return chosen
+
+
+def _polish(score: Callable[[NDArray], tuple[NDArray, NDArray]], start: NDArray, low: NDArray, high: NDArray
+            ) -> NDArray:  # fmt: skip
+    """The design (r,) (unit cube) SLSQP reaches from ``start`` within the box [low, high]:
+    minimising the score with every violation <= 0 (``score(u)`` gives both for u (n, r)); kept
+    only if it is predicted feasible and scores better than ``start`` (or, from an infeasible start,
+    violates less), else ``start``.
+
+    The best of a few thousand random designs in a 9-D box lies a long way from the box's best under
+    a smooth model: the polish takes it there. Finite differences of POLISH_STEP: the network
+    computes in float32 (relative round-off 1e-7), so a step of 1e-8 would difference round-off.
+    """
+    from scipy.optimize import minimize
+
+    cache: dict[bytes, tuple[NDArray, NDArray]] = {}
+
+    def at(u: NDArray) -> tuple[NDArray, NDArray]:
+        """Score and violations at u and at its r forward steps, in one prediction, kept for the
+        objective, the constraints and their gradients of the same point."""
+        key = u.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = score(np.vstack([u, u + POLISH_STEP * np.eye(len(u))]))
+        return cache[key]
+
+    def objective(u: NDArray) -> float:
+        return float(at(u)[0][0])
+
+    def gradient(u: NDArray) -> NDArray:
+        values = at(u)[0]
+        return (values[1:] - values[0]) / POLISH_STEP
+
+    def margins(u: NDArray) -> NDArray:
+        return -at(u)[1][0]
+
+    def margin_gradient(u: NDArray) -> NDArray:
+        violations = at(u)[1]
+        return -(violations[1:] - violations[0]).T / POLISH_STEP
+
+    start_score, start_violations = score(start)
+    start_excess = float(np.maximum(start_violations, 0.0).sum())
+    with np.errstate(all="ignore"):
+        result = minimize(objective, start, jac=gradient, method="SLSQP", bounds=list(zip(low, high, strict=True)),
+                          constraints=[{"type": "ineq", "fun": margins, "jac": margin_gradient}]
+                          if start_violations.shape[1] else [], options={"maxiter": POLISH_ITERATIONS})  # fmt: skip
+    end = np.clip(result.x, low, high)
+    end_score, end_violations = score(end)
+    end_excess = float(np.maximum(end_violations, 0.0).sum())
+    if start_excess > 0:
+        return end if end_excess < start_excess else start
+    return end if end_excess <= 0 and end_score[0] < start_score[0] else start
+
+
+# -- the loop -----------------------------------------------------------------------------------
 
 
 @dataclass
@@ -109,29 +439,17 @@ def _write_record(out: Path, record: dict[str, Any]) -> None:
     write_atomic(out / RECORD, json.dumps(record, indent=1, default=float))
 
 
-def _verified(rows: Sequence[dict], names: Sequence[str], points: int) -> list[dict[str, float]]:
-    """Per design, from its solver rows (ordered point-major, as design_matrix stacks them: every
-    design at point 0, then at point 1, ...): each output's values per point (lists), the row ids,
-    and ``ok``, whether every solve succeeded and converged."""
-    designs = len(rows) // points
-    result = []
-    for j in range(designs):
-        at = [rows[k * designs + j] for k in range(points)]
-        ok = all(r["status"] == "ok" and r.get("converged", 0) == 1 for r in at)
-        result.append({"ok": ok, "ids": [r["id"] for r in at],
-                       **{name: [float(r.get(name, math.nan)) for r in at] for name in names}})  # fmt: skip
-    return result
+def _check_outputs(objectives: Sequence[Objective], constraints: Sequence[Constraint] | None) -> None:
+    """Every objective and constraint names a summary scalar of the solver (before anything runs)."""
+    from hifi_solver.results import SCALARS
 
-
-def _summarise(verified: dict[str, Any], objectives: Sequence[Objective], constraints: Sequence[Constraint]
-               ) -> dict[str, Any]:  # fmt: skip
-    """Objectives (mean over points) and feasibility (every constraint at every point) of a verified design."""
-    summary = {o.name: float(np.mean(verified[o.name])) for o in objectives}
-    feasible = verified["ok"]
-    for c in constraints:
-        values = np.asarray(verified[c.name])
-        feasible = feasible and bool(np.all(values <= c.bound) if c.kind == "max" else np.all(values >= c.bound))
-    return summary | {"feasible": bool(feasible), "ok": verified["ok"]}
+    for kind, names in (
+        ("objective", [o.name for o in objectives]),
+        ("constraint", [c.name for c in constraints or ()]),
+    ):
+        unknown = [name for name in names if name not in SCALARS]
+        if unknown:
+            raise ValueError(f"{kind} {', '.join(unknown)} is not allowed: expected one of {', '.join(SCALARS)}")
 
 
 def optimize(
@@ -139,42 +457,27 @@ def optimize(
     options: LoopOptions,
     *,
     out: str | Path,
-    model_uri: str | None = None,
     tracking_uri: str | None = None,
     log: Callable[[str], None] = print,
     simulate: Any = None,
 ) -> LoopReport:
-    """Run (or resume) the loop on the dataset at ``data_dir``; writes to ``out``."""
-    from optuna.storages import JournalStorage
-    from optuna.storages.journal import JournalFileBackend
-
+    """Run (or resume) the loop on the dataset at ``data_dir`` (it grows); writes to ``out``."""
     from dataset.design_space import DesignSpace
-    from dataset.runner import add_designs
-    from dataset.store import load_dataset, read_metadata
-    from pipelines.optimize import (
-        DEFAULT_CONSTRAINT_KINDS,
-        FailureClassifier,
-        NoFeasibleDesign,
-        default_constraints,
-        design_matrix,
-        hypervolume_2d,
-        least_violating_candidates,
-        parse_operating,
-        ring_variables,
-        search,
-        select_candidates,
-    )
-    from pipelines.query import CHAMPION_URI, load_model
+    from dataset.runner import SolverPool, _check_workers
+    from dataset.store import read_metadata
+    from pipelines.optimize import DEFAULT_CONSTRAINT_KINDS, parse_operating
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
 
+    _check_outputs(options.objectives, options.constraints)
     data_dir, out = Path(data_dir), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     uri = resolve_uri(tracking_uri)
     space = DesignSpace.from_dict(read_metadata(data_dir)["space"])
     operating = parse_operating(list(options.operating), space)
-    ring = ring_variables(space)
-    settings = options.settings() | {"data": str(data_dir.resolve()), "model": model_uri or CHAMPION_URI}
+    workers = _check_workers(options.workers)
+    batch = options.batch or workers
+    settings = options.settings() | {"data": str(data_dir.resolve()), "batch": batch}
+    out.mkdir(parents=True, exist_ok=True)
     record: dict[str, Any] = {"settings": settings, "rounds": []}
     if (out / RECORD).exists():
         record = json.loads((out / RECORD).read_text())
@@ -184,146 +487,220 @@ def optimize(
             raise ValueError(f"{out / RECORD} was made with other settings ({', '.join(changed)}); "
                              "use another --out or the same options")  # fmt: skip
         log(f"resuming {out}: {len(record['rounds'])} round(s) finished")
-    storage = JournalStorage(JournalFileBackend(str(out / JOURNAL)))
-    points = len(operating)
     # The solver outputs kept per verified design: the objectives and whatever a constraint reads.
     names = sorted({o.name for o in options.objectives} | {name for name, _ in DEFAULT_CONSTRAINT_KINDS}
                    | {c.name for c in options.constraints or ()})  # fmt: skip
 
-    def verify(ring_values: np.ndarray, source: str) -> list[dict[str, Any]]:
-        values = design_matrix(space, ring_values, operating)
-        rows = add_designs(data_dir, values, source=source, workers=options.workers, simulate=simulate)
-        return _verified(rows, names, points)
-
     with start_run(OPTIMIZATION_EXPERIMENT, uri=uri, run_name=f"optimize {data_dir.name}",
-                   run_id=record.get("run_id")) as mlflow:  # fmt: skip
+                   run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
         record["run_id"] = mlflow.active_run().info.run_id
         mlflow.set_tags({"data": str(data_dir.resolve()), "operating": "; ".join(map(str, operating))})
-        if "reference" not in record:
-            log("solving the default design at the operating points (the reference)")
-            default = np.array([[v.default for v in ring]])
-            reference = verify(default, "reference")[0]
-            if not reference["ok"]:
-                raise RuntimeError("the default design's solve failed at the operating points; no reference")
-            record["reference"] = reference
-            _write_record(out, record)
-            mlflow.log_params({f"option.{k}": v for k, v in settings.items()})
-        reference = record["reference"]
-        worst = {name: (min if name.startswith("moft") else max)(reference[name]) for name in names}
-        constraints = tuple(options.constraints) if options.constraints is not None else default_constraints(worst)
-        record["constraints"] = [c.describe() for c in constraints]
-        objective_ref = np.array([np.mean(reference[o.name]) for o in options.objectives])
-
-        for round_number in range(len(record["rounds"]), options.rounds):
-            dataset = load_dataset(data_dir)
-            opened = record.get("open_round", {})
-            if round_number == 0:
-                model = model_uri or CHAMPION_URI
-            elif opened.get("round") == round_number:
-                model = opened["model"]
-                log(f"round {round_number}: the model retrained before the interruption, {model}")
-            else:
-                model = _retrain(data_dir, options, out / f"round-{round_number}" / "train", uri, log)
-                record["open_round"] = {"round": round_number, "model": model}
-                _write_record(out, record)
-            surrogate = load_model(model, uri)
-            failure = FailureClassifier.fit(dataset.designs, space)
-            study_name = f"round-{round_number}"
-            log(f"round {round_number}: {options.trials} trials on {model}")
-            try:
-                found = search(surrogate, operating=operating, constraints=constraints, objectives=options.objectives,
-                               k_sigma=options.k_sigma, n_trials=options.trials, seed=options.seed + round_number,
-                               failure=failure, storage=storage, study_name=study_name)  # fmt: skip
-            except NoFeasibleDesign as error:
-                # Only when no verified design meets the constraints may they be impossible: a
-                # model that predicts nothing feasible beside a verified feasible design is wrong,
-                # and the designs it finds least violating are the ones to correct it with.
-                verified_feasible = [d["verified"]["feasible"] for r in record["rounds"] for d in r["designs"]]
-                if not (_summarise(reference, options.objectives, constraints)["feasible"] or any(verified_feasible)):
-                    mlflow.set_tag("outcome", "no feasible design")
-                    raise
-                n_trials, n_feasible, selection = error.n_trials, 0, "least violating"
-                candidates = least_violating_candidates(error.least_violating, options.verify, ring)
-                log(f"round {round_number}: {error}; a verified design meets the constraints, so verifying "
-                    f"the {len(candidates)} least violating designs")  # fmt: skip
-            else:
-                n_trials, n_feasible, selection = found.n_trials, found.n_feasible, "front"
-                candidates = select_candidates(found.front, options.verify, options.objectives, variables=ring)
-                log(f"round {round_number}: {n_feasible} of {n_trials} trials feasible, front of "
-                    f"{len(found.front)}; verifying {len(candidates)} candidates")  # fmt: skip
-            ring_values = candidates[[v.path for v in ring]].to_numpy(dtype=float)
-            verified = verify(ring_values, "optimisation")
-            designs = []
-            for k, v in enumerate(verified):
-                summary = _summarise(v, options.objectives, constraints)
-                predicted = {o.name: float(candidates[f"{o.name}_mean"].iloc[k]) for o in options.objectives}
-                designs.append({"ring": dict(zip([r.path for r in ring], map(float, ring_values[k]), strict=True)),
-                                "ids": v["ids"], "verified": summary, "predicted": predicted,
-                                "solver": {n: v[n] for n in names}})  # fmt: skip
-            errors = {o.name: float(np.median([abs(d["predicted"][o.name] - d["verified"][o.name])
-                                               / abs(d["verified"][o.name]) for d in designs if d["verified"]["ok"]]
-                                              or [math.nan]))
-                      for o in options.objectives}  # fmt: skip
-            history = [d for r in record["rounds"] for d in r["designs"]] + designs
-            front = np.array([[d["verified"][o.name] for o in options.objectives] for d in history
-                              if d["verified"]["feasible"]]).reshape(-1, len(options.objectives))  # fmt: skip
-            volume = hypervolume_2d(front, objective_ref) if len(options.objectives) == 2 and len(front) else math.nan
-            entry = {"round": round_number, "model": model, "study": study_name, "trials": n_trials,
-                     "feasible_trials": n_feasible, "selection": selection,
-                     "candidate_ids": [i for d in designs for i in d["ids"]], "designs": designs,
-                     "median_relative_error": errors, "hypervolume": volume}  # fmt: skip
-            record["rounds"].append(entry)
-            record.pop("open_round", None)
-            _write_record(out, record)
-            mlflow.set_tags({f"round_{round_number}.model": model, f"round_{round_number}.study": study_name,
-                             f"round_{round_number}.candidates": ",".join(entry["candidate_ids"])[:4000]})  # fmt: skip
-            metrics = {f"median_relative_error_{k}": v for k, v in errors.items() if math.isfinite(v)}
-            metrics |= {"hypervolume": volume} if math.isfinite(volume) else {}
-            mlflow.log_metrics(metrics, step=round_number)
-            shown = ", ".join(f"{k} {v:.3g}" for k, v in errors.items())
-            log(f"round {round_number}: median relative error on the candidates: {shown}; hypervolume {volume:.4g}")
-            previous = record["rounds"][-2]["hypervolume"] if len(record["rounds"]) > 1 else None
-            if previous is not None and math.isfinite(volume) and not volume > previous:
-                log(f"round {round_number}: the verified front stopped improving (hypervolume {volume:.4g} <= "
-                    f"{previous:.4g}); stopping")  # fmt: skip
-                record["stopped"] = f"hypervolume did not grow in round {round_number}"
-                _write_record(out, record)
-                break
-
-        report = _report(record, options, constraints, operating, space, data_dir, out, tracking_uri=uri)
+        loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow)
+        loop.run()
+        report = _report(record, options, loop.constraints, operating, space, data_dir, out)
         for path in report.plots:
             mlflow.log_artifact(str(path), "plots")
         mlflow.log_artifact(str(out / RECORD))
         mlflow.log_artifact(str(out / "report.md"))
+        if (out / MODEL).exists():
+            mlflow.log_artifacts(str(out / MODEL), MODEL)
         if report.improvement_over_default is not None:
             mlflow.log_metric("improvement_over_default", report.improvement_over_default)
     return report
 
 
-def _retrain(data_dir: Path, options: LoopOptions, out: Path, uri: str, log: Callable[[str], None]) -> str:
-    """Retrain on the grown dataset (registered; the champion rule applies); returns the new version's URI."""
-    from pipelines.train import TrainOptions, train
+class _Loop:
+    """The state of one run of :func:`optimize` between its steps (the record is the persistent part)."""
 
-    report = train(data_dir, TrainOptions(hpo_trials=options.hpo_trials, max_epochs=options.max_epochs,
-                                          seed=options.seed, baseline=False), out=out, tracking_uri=uri,
-                   log=log)  # fmt: skip
-    return report.model_uri
+    def __init__(self, data_dir: Path, out: Path, options: LoopOptions, space: Any, operating: Sequence[Any],
+                 names: Sequence[str], batch: int, record: dict[str, Any], pool: Any, simulate: Any,
+                 log: Callable[[str], None], mlflow: Any) -> None:  # fmt: skip
+        from pipelines.optimize import ring_variables
+
+        self.data_dir, self.out, self.options, self.space, self.operating = data_dir, out, options, space, operating
+        self.names, self.batch, self.record, self.pool, self.simulate = names, batch, record, pool, simulate
+        self.log, self.mlflow = log, mlflow
+        self.ring = ring_variables(space)
+        self.objectives = options.objectives
+        self.constraints: tuple[Constraint, ...] = ()
+
+    # -- steps --
+
+    def run(self) -> None:
+        from pipelines.optimize import DEFAULT_CONSTRAINT_KINDS, default_constraints
+
+        record, options = self.record, self.options
+        if "reference" not in record:
+            self.log("solving the default design at the operating points (the reference)")
+            default = np.array([[v.default for v in self.ring]])
+            reference = self._verify(default, "reference")[0]
+            if not reference["ok"]:
+                raise RuntimeError("the default design's solve failed at the operating points; no reference")
+            record["reference"] = reference
+            record["region"] = asdict(TrustRegion())
+            _write_record(self.out, record)
+            self.mlflow.log_params({f"option.{k}": v for k, v in record["settings"].items()})
+        reference = record["reference"]
+        kinds = dict(DEFAULT_CONSTRAINT_KINDS)
+        worst = {name: (min if kinds.get(name) == "min" else max)(reference[name]) for name in self.names}
+        self.constraints = options.constraints if options.constraints is not None else default_constraints(worst)
+        record["constraints"] = [c.describe() for c in self.constraints]
+        self.reference_objectives = np.array([np.mean(reference[o.name]) for o in self.objectives])
+        if "open_round" in record:
+            self._finish_round(record["open_round"])
+        while self._runs() < options.budget:
+            self._round()
+
+    def _runs(self) -> int:
+        return sum(1 for r in self.record["rounds"] for d in r["designs"] if d["solved"])
+
+    def _history(self) -> list[dict[str, Any]]:
+        """The reference and every verified design, as round designs."""
+        reference = {"verified": judge(self.record["reference"], self.objectives, self.constraints),
+                     "unit": [float(v.to_unit(np.array([v.default]))[0]) for v in self.ring]}  # fmt: skip
+        return [reference] + [d for r in self.record["rounds"] for d in r["designs"]]
+
+    def _round(self) -> None:
+        from dataset.store import load_dataset
+        from pipelines.optimize import FailureClassifier
+        from surrogate.bagging import ScalarEnsemble, fit_scalar_ensemble, usable_rows
+        from surrogate.train import TrainConfig
+
+        options, number = self.options, len(self.record["rounds"])
+        history = self._history()
+        region = TrustRegion(**self.record["region"])
+        count = min(self.batch, options.budget - self._runs())
+        rng = np.random.default_rng([options.seed, number])
+        designs = load_dataset(self.data_dir).designs
+        needed = options.initial if options.initial is not None else self.space.dimension + 2
+        usable = len(usable_rows(designs, self.names)) if len(designs) else 0
+        missing = needed - usable if number == 0 else 0
+        best_unit = np.asarray(self._centre(history, None), dtype=float)
+        if missing > 0:
+            count = min(missing, options.budget - self._runs())
+            low, high = box(best_unit, region.length)
+            unit = low + (high - low) * _sobol(len(self.ring), count, rng)
+            values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(self.ring)])
+            chosen = [{"unit": u, "ring": x, "member": None, "sampled": {}, "predicted": {}, "predicted_feasible": None}
+                      for u, x in zip(unit, values, strict=True)]  # fmt: skip
+            self.log(f"round {number}: {count} designs of the first trust region before the first model")
+            kind, fit = "initial", {}
+        else:
+            previous = ScalarEnsemble.load(self.out / MODEL) if (self.out / MODEL).exists() else None
+            config = TrainConfig(max_epochs=options.max_epochs, patience=100 if previous is None else 50,
+                                 seed=options.seed * 1000 + number)  # fmt: skip
+            model = fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous)
+            model.save(self.out / MODEL)
+            failure = FailureClassifier.fit(designs, self.space)
+            scale = np.abs(self.reference_objectives)
+            feasible = [d for d in history if d["verified"]["feasible"]]
+            signs = np.array([o.sign for o in self.objectives])
+            verified = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
+            ideal = (verified * signs).min(axis=0) / scale if feasible else signs * self.reference_objectives / scale
+            chosen = choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
+                            constraints=self.constraints, failure=failure,
+                            centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
+                            length=region.length, count=count, candidates=options.candidates,
+                            avoid=np.array([d["unit"] for d in history]), scale=scale, ideal=ideal,
+                            rng=rng)  # fmt: skip
+            kind, fit = "thompson", model.info
+            self.log(f"round {number}: model of {fit['rows']} rows ({fit['epochs']} epochs, out-of-bag RMSE "
+                     f"{fit['out_of_bag_rmse']:.3g}); region {region.length:.3g}; "
+                     f"verifying {len(chosen)} designs")  # fmt: skip
+        opened = {"round": number, "kind": kind, "model": fit, "region": asdict(region),
+                  "designs": [{**c, "unit": [float(u) for u in c["unit"]],
+                               "ring": dict(zip([v.path for v in self.ring], map(float, c["ring"]), strict=True))}
+                              for c in chosen]}  # fmt: skip
+        self.record["open_round"] = opened  # a kill while solving leaves these to the rerun
+        _write_record(self.out, self.record)
+        self._finish_round(opened)
+
+    def _finish_round(self, opened: dict[str, Any]) -> None:
+        """Solve an opened round's designs (those stored already are not solved again), judge them,
+        move the region, record the round."""
+        from dataset.store import stored_ids
+
+        history = self._history()
+        before = _progress(history, self.objectives, self.reference_objectives)
+        known = stored_ids(self.data_dir)
+        ring_values = np.array([[d["ring"][v.path] for v in self.ring] for d in opened["designs"]])
+        verified = self._verify(ring_values, "optimisation")
+        designs = []
+        for design, v in zip(opened["designs"], verified, strict=True):
+            designs.append(design | {"ids": v["ids"], "solved": not set(v["ids"]) <= known,
+                                     "verified": judge(v, self.objectives, self.constraints),
+                                     "solver": {n: v[n] for n in self.names}})  # fmt: skip
+        self.record.pop("open_round", None)
+        after = _progress(history + designs, self.objectives, self.reference_objectives)
+        improved = _improved(before, after)
+        region = TrustRegion(**opened["region"])
+        if opened["kind"] == "thompson":
+            region = region.after(improved, failure_tolerance(len(self.ring), self.batch))
+        entry = opened | {"designs": designs, "improved": improved}
+        self.record["rounds"].append(entry)
+        self.record["region"] = asdict(region)
+        _write_record(self.out, self.record)
+        self._log_round(entry, history + designs, region)
+
+    def _log_round(self, entry: dict[str, Any], history: Sequence[dict[str, Any]], region: TrustRegion) -> None:
+        runs = self._runs()
+        first = self.objectives[0]
+        best = _best(history, first)
+        metrics = {"region_length": region.length, "runs": runs}
+        if best is not None:
+            metrics[f"best_{first.name}"] = best["verified"][first.name]
+        if len(self.objectives) == 2:
+            metrics["hypervolume"] = _front_volume(history, self.objectives, self.reference_objectives)
+        self.mlflow.log_metrics(metrics, step=runs)
+        shown = "none feasible" if best is None else f"{best['verified'][first.name]:.6g}"
+        self.log(f"round {entry['round']}: {runs}/{self.options.budget} runs, best feasible {first.name} {shown}, "
+                 f"{'improved' if entry['improved'] else 'no improvement'}; region {region.length:.3g}")  # fmt: skip
+
+    def _centre(self, history: Sequence[dict[str, Any]], scalarisation: tuple | None) -> list[float]:
+        """The region's centre (unit cube): the feasible verified design of the best score (for
+        ``scalarisation`` (weights, scale, ideal) of two objectives, else the first objective),
+        or the least violating one while none is feasible."""
+        feasible = [d for d in history if d["verified"]["feasible"]]
+        if not feasible:
+            return min(history, key=lambda d: d["verified"]["violation"])["unit"]
+        values = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
+        if scalarisation is None or len(self.objectives) == 1:
+            score = values[:, 0] * self.objectives[0].sign
+        else:
+            weights, scale, ideal = scalarisation
+            score = _scalarise(values, self.objectives, scale, weights, ideal)
+        return feasible[int(np.argmin(score))]["unit"]
+
+    def _verify(self, ring_values: NDArray, source: str) -> list[dict[str, Any]]:
+        from dataset.runner import add_designs
+        from pipelines.optimize import design_matrix
+
+        values = design_matrix(self.space, ring_values, self.operating)
+        rows = add_designs(self.data_dir, values, source=source, simulate=self.simulate, pool=self.pool)
+        return _verified(rows, self.names, len(self.operating))
+
+
+# -- the report ---------------------------------------------------------------------------------
+
+
+def _improvement(objective: Objective, default: float, best: float) -> float:
+    """Relative improvement of ``best`` over ``default`` in the objective's direction (> 0 better)."""
+    return objective.sign * (default - best) / abs(default)
 
 
 def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[Constraint], operating: Sequence[Any],
-            space: Any, data_dir: Path, out: Path, *, tracking_uri: str) -> LoopReport:  # fmt: skip
+            space: Any, data_dir: Path, out: Path) -> LoopReport:  # fmt: skip
     """The best verified design, its improvements, report.md and the PNG plots."""
     from dataset.store import load_dataset
     from hifi_solver._files import write_atomic
-    from pipelines.optimize import ring_variables
 
-    first = options.objectives[0].name
+    first = options.objectives[0]
     reference = record["reference"]
-    default_value = float(np.mean(reference[first]))
+    default_value = float(np.mean(reference[first.name]))
     designs = [d for r in record["rounds"] for d in r["designs"]]
-    feasible = [d for d in designs if d["verified"]["feasible"]]
-    best = min(feasible, key=lambda d: d["verified"][first]) if feasible else None
-    over_default = (default_value - best["verified"][first]) / default_value if best else None
+    best = _best(designs, first)
+    over_default = _improvement(first, default_value, best["verified"][first.name]) if best else None
+    runs = sum(d["solved"] for d in designs)
 
     # The best initial (Latin hypercube) design at the same operating points that meets the same
     # constraints: only rows sampled exactly at the point qualify, so a space that samples the
@@ -337,107 +714,115 @@ def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[
             at &= np.isclose(lhs[path].to_numpy(dtype=float), value, rtol=1e-12, atol=0)
         rows = lhs[at]
         for c in constraints:
-            rows = rows[rows[c.name] <= c.bound] if c.kind == "max" else rows[rows[c.name] >= c.bound]
+            rows = rows[c.violation(rows[c.name].to_numpy(dtype=float)) <= 0]
         if len(rows) and best:
-            initial = float(rows[first].min())
-            over_initial = (initial - best["verified"][first]) / initial
-            comparison = f"best of {int(at.sum())} initial designs at the point meeting the constraints: {initial:.6g}"
+            signed = first.sign * rows[first.name].to_numpy(dtype=float)
+            initial = float(rows[first.name].to_numpy(dtype=float)[np.argmin(signed)])
+            over_initial = _improvement(first, initial, best["verified"][first.name])
+            comparison = (f"best of {int(at.sum())} initial designs at the point meeting the constraints: "
+                          f"{initial:.6g}")  # fmt: skip
         elif at.any():
             comparison = f"{int(at.sum())} initial designs at the point, none meeting the constraints"
 
+    objectives = options.objectives
     lines = ["# Optimisation report", "", f"Operating points: {'; '.join(map(str, operating))}",
+             f"Objectives: {', '.join(o.describe() for o in objectives)}",
              f"Constraints (solver values at every point): {', '.join(record['constraints'])}", "",
-             f"Default design: {first} = {default_value:.6g}", ""]  # fmt: skip
-    lines += ["| round | candidate | " + " | ".join(f"{o.name} predicted | {o.name} solver" for o in options.objectives)
-              + " | feasible |", "|" + " --- |" * (3 + 2 * len(options.objectives))]  # fmt: skip
+             f"Default design: {first.name} = {default_value:.6g}", "",
+             f"Solver runs: {runs} (budget {options.budget}, {record['settings']['batch']} a round), "
+             "the default design's not counted", ""]  # fmt: skip
+    lines += ["| round | design | kind | " + " | ".join(f"{o.name} predicted | {o.name} solver" for o in objectives)
+              + " | feasible |", "|" + " --- |" * (4 + 2 * len(objectives))]  # fmt: skip
     for r in record["rounds"]:
         for k, d in enumerate(r["designs"]):
-            cells = " | ".join(
-                f"{d['predicted'][o.name]:.5g} | {d['verified'][o.name]:.5g}" for o in options.objectives
+            cells = " | ".join(f"{d['predicted'][o.name]:.5g} | {d['verified'][o.name]:.5g}"
+                               if o.name in d["predicted"] else f"- | {d['verified'][o.name]:.5g}"
+                               for o in objectives)  # fmt: skip
+            lines.append(
+                f"| {r['round']} | {k} | {r['kind']} | {cells} | {'yes' if d['verified']['feasible'] else 'no'} |"
             )
-            lines.append(f"| {r['round']} | {k} | {cells} | {'yes' if d['verified']['feasible'] else 'no'} |")
-    lines += ["", "| round | model | trials | feasible trials | candidates from | hypervolume "
-              "| median relative error |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
-    for r in record["rounds"]:
-        errors = ", ".join(f"{k} {v:.3g}" for k, v in r["median_relative_error"].items())
-        lines.append(f"| {r['round']} | {r['model']} | {r['trials']} | {r['feasible_trials']} | "
-                     f"{r.get('selection', 'front')} | {r['hypervolume']:.4g} | {errors} |")  # fmt: skip
     lines.append("")
     if best:
-        lines.append(f"Best verified design: {first} = {best['verified'][first]:.6g}, "
-                     f"{100 * over_default:.2f} % below the default design")  # fmt: skip
+        word = "below" if first.sign > 0 else "above"
+        lines.append(f"Best verified design: {first.name} = {best['verified'][first.name]:.6g}, "
+                     f"{100 * abs(over_default):.2f} % {word if over_default >= 0 else 'worse than'} "
+                     "the default design")  # fmt: skip
         lines += [f"- {path} = {value:.6g}" for path, value in best["ring"].items()]
     else:
         lines.append("No verified design met the constraints.")
-    lines.append(f"Initial dataset: {comparison}" + (f" ({100 * over_initial:.2f} % better)" if over_initial else ""))
+    lines.append(f"Initial dataset: {comparison}"
+                 + (f" ({100 * over_initial:.2f} % better)" if over_initial is not None else ""))  # fmt: skip
     write_atomic(out / "report.md", "\n".join(lines) + "\n")
-    plots = _plots(record, options, out, ring_variables(space), operating, tracking_uri)
+    plots = _plots(record, options, out, operating)
     return LoopReport(out, record, best, over_default, over_initial, comparison, plots)
 
 
-def _plots(record: dict[str, Any], options: LoopOptions, out: Path, ring: Sequence[Any], operating: Sequence[Any],
-           tracking: str) -> list[Path]:  # fmt: skip
-    """Pareto fronts (predicted and verified), the optimisation history, the Sobol sensitivities."""
-    import optuna
-    from optuna.storages import JournalStorage
-    from optuna.storages.journal import JournalFileBackend
-
+def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: Sequence[Any]) -> list[Path]:
+    """The verified designs and front (two objectives), the best value and the region against solver
+    runs, the Sobol sensitivities of the last model."""
     from hifi_solver._files import write_atomic
     from pipelines._figures import figure, save_png
-    from pipelines.optimize import _feasible_front, sobol_sensitivity
-    from pipelines.query import load_model
+    from pipelines.optimize import sobol_sensitivity
+    from surrogate.bagging import ScalarEnsemble
 
     plots = []
-    storage = JournalStorage(JournalFileBackend(str(out / JOURNAL)))
     objectives = options.objectives
     reference = record["reference"]
+    designs = [d for r in record["rounds"] for d in r["designs"]]
     if len(objectives) == 2:
         fig, ax = figure(figsize=(7, 5))
-        for r in record["rounds"]:
-            study = optuna.load_study(study_name=r["study"], storage=storage)
-            front, _ = _feasible_front(study.get_trials(deepcopy=False), ring, objectives)
-            if len(front):
-                ax.plot(front[f"{objectives[0].name}_mean"], front[f"{objectives[1].name}_mean"], ".-", ms=3, lw=0.6,
-                        label=f"predicted front, round {r['round']}")  # fmt: skip
-            verified = np.array(
-                [[d["verified"][o.name] for o in objectives] for d in r["designs"] if d["verified"]["ok"]]
-            )
-            if len(verified):
-                ax.plot(verified[:, 0], verified[:, 1], "o", mfc="none", ms=7, label=f"verified, round {r['round']}")
-        ax.plot(np.mean(reference[objectives[0].name]), np.mean(reference[objectives[1].name]), "k*", ms=12,
-                label="default design (verified)")  # fmt: skip
-        ax.set(xlabel=objectives[0].name, ylabel=objectives[1].name, title="Pareto fronts")
+        a, b = (o.name for o in objectives)
+        for feasible, style, label in ((False, "x", "verified, infeasible"), (True, "o", "verified, feasible")):
+            kept = [d for d in designs if d["verified"]["ok"] and d["verified"]["feasible"] == feasible]
+            points = np.array([[d["verified"][a], d["verified"][b]] for d in kept]).reshape(-1, 2)
+            ax.plot(points[:, 0], points[:, 1], style, mfc="none", ms=6, label=label)
+        ax.plot(np.mean(reference[a]), np.mean(reference[b]), "k*", ms=12, label="default design (verified)")
+        ax.set(xlabel=f"{a} ({objectives[0].direction})", ylabel=f"{b} ({objectives[1].direction})",
+               title="verified designs")  # fmt: skip
         ax.legend(fontsize=7)
         plots.append(save_png(fig, out / "pareto.png"))
 
+    first = objectives[0]
     fig, ax = figure(figsize=(7, 4))
-    first = objectives[0].name
+    runs, best, trace, lengths = 0, None, [], []
     for r in record["rounds"]:
-        study = optuna.load_study(study_name=r["study"], storage=storage)
-        best, trace = math.inf, []
-        for t in study.get_trials(deepcopy=False):
-            if t.values is not None and all(c <= 0 for c in t.constraints.values()):
-                best = min(best, t.values[0])
-            trace.append(best)
-        ax.plot(trace, label=f"round {r['round']}")
-    ax.axhline(np.mean(reference[first]), color="k", ls="--", lw=0.8, label="default design")
-    ax.set(xlabel="trial", ylabel=f"best feasible predicted {first}", title="optimisation history")
-    ax.legend(fontsize=7)
+        for d in r["designs"]:
+            runs += d["solved"]
+            if d["verified"]["feasible"] and (
+                best is None or first.sign * d["verified"][first.name] < first.sign * best
+            ):
+                best = d["verified"][first.name]
+            trace.append((runs, math.nan if best is None else best))
+        lengths.append((runs, r["region"]["length"]))
+    default = float(np.mean(reference[first.name]))
+    if trace:
+        x, y = np.array(trace).T
+        ax.step(x, np.where(np.isnan(y), default, y), where="post", label=f"best feasible verified {first.name}")
+    ax.axhline(default, color="k", ls="--", lw=0.8, label="default design")
+    ax.set(xlabel="solver runs", ylabel=f"{first.name} ({first.direction})", title="optimisation history")
+    twin = ax.twinx()
+    if lengths:
+        twin.step(*np.array(lengths).T, where="post", color="0.6", lw=0.8, label="trust region side")
+    twin.set(ylabel="trust region side (unit cube)")
+    ax.legend(fontsize=7, loc="upper right")
     plots.append(save_png(fig, out / "history.png"))
 
-    surrogate = load_model(record["rounds"][-1]["model"], tracking)
-    fig, axes = figure(1, len(objectives), figsize=(6 * len(objectives), 4.5), squeeze=False)
-    for ax, objective in zip(axes[0], objectives, strict=True):
-        indices = sobol_sensitivity(surrogate, operating=operating, output=objective.name, n=1024, seed=0)
-        position = np.arange(len(indices))
-        for offset, kind in ((-0.2, "first_order"), (0.2, "total_order")):
-            low = indices[kind] - indices[f"{kind}_low"]
-            high = indices[f"{kind}_high"] - indices[kind]
-            ax.bar(position + offset, indices[kind], 0.4, yerr=np.vstack([low, high]), capsize=2,
-                   label=kind.replace("_", " "))  # fmt: skip
-        ax.set_xticks(position, [v.split(".")[-1] for v in indices["variable"]], rotation=45, ha="right", fontsize=7)
-        ax.set(title=f"Sobol indices of {objective.name} (95 % bootstrap)", ylabel="index")
-        ax.legend(fontsize=7)
-        write_atomic(out / f"sobol_{objective.name}.csv", indices.to_csv(index=False))
-    plots.append(save_png(fig, out / "sensitivity.png"))
+    if (out / MODEL).exists():
+        model = ScalarEnsemble.load(out / MODEL)
+        fig, axes = figure(1, len(objectives), figsize=(6 * len(objectives), 4.5), squeeze=False)
+        for ax, objective in zip(axes[0], objectives, strict=True):
+            indices = sobol_sensitivity(model, operating=operating, output=objective.name, n=1024, seed=0)
+            position = np.arange(len(indices))
+            for offset, kind in ((-0.2, "first_order"), (0.2, "total_order")):
+                low = indices[kind] - indices[f"{kind}_low"]
+                high = indices[f"{kind}_high"] - indices[kind]
+                ax.bar(position + offset, indices[kind], 0.4, yerr=np.vstack([low, high]), capsize=2,
+                       label=kind.replace("_", " "))  # fmt: skip
+            ax.set_xticks(
+                position, [v.split(".")[-1] for v in indices["variable"]], rotation=45, ha="right", fontsize=7
+            )
+            ax.set(title=f"Sobol indices of {objective.name} (95 % bootstrap)", ylabel="index")
+            ax.legend(fontsize=7)
+            write_atomic(out / f"sobol_{objective.name}.csv", indices.to_csv(index=False))
+        plots.append(save_png(fig, out / "sensitivity.png"))
     return plots

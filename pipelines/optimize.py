@@ -233,6 +233,24 @@ class Objective:
             raise ValueError(f"objective {self.name} direction = {self.direction!r} is not allowed: "
                              "expected 'minimize' or 'maximize'")  # fmt: skip
 
+    @classmethod
+    def parse(cls, text: str) -> Objective:
+        """``NAME`` (minimised), ``min:NAME`` or ``max:NAME``, as the command line writes them."""
+        direction, sep, name = text.strip().rpartition(":")
+        if not sep:
+            return cls(name)
+        if direction not in ("min", "max"):
+            raise ValueError(f"objective {text!r} is not allowed: expected NAME, min:NAME or max:NAME")
+        return cls(name, "minimize" if direction == "min" else "maximize")
+
+    @property
+    def sign(self) -> float:
+        """+1 to minimise, -1 to maximise: ``sign * value`` is lower when better."""
+        return 1.0 if self.direction == "minimize" else -1.0
+
+    def describe(self) -> str:
+        return f"{'maximise' if self.sign < 0 else 'minimise'} {self.name}"
+
 
 DEFAULT_OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
 
@@ -264,6 +282,12 @@ class Constraint:
 
     def describe(self) -> str:
         return f"{self.name} {'<=' if self.kind == 'max' else '>='} {self.bound:.6g}"
+
+    def violation(self, value: ArrayLike) -> NDArray | float:
+        """Relative violation of ``value`` [the output's unit], (value - bound) / |bound| for "max"
+        and the reverse for "min": <= 0 met. Relative, so that MOFT [m] and pressure [Pa] weigh alike."""
+        excess = np.asarray(value, dtype=float) - self.bound
+        return (excess if self.kind == "max" else -excess) / abs(self.bound)
 
 
 def default_constraints(reference: Mapping[str, float]) -> tuple[Constraint, ...]:

@@ -95,7 +95,15 @@ class EnsembleWeights:
             parts = [self._forward(x[start : start + _BLOCK]) for start in range(0, max(len(x), 1), _BLOCK)]
         return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
 
-    def _forward(self, x: NDArray) -> tuple[NDArray, NDArray]:
+    def member_means(self, x: NDArray) -> NDArray:
+        """Each member's mean (members, n, outputs), standardised units, at scaled inputs x (n, inputs)."""
+        x = np.asarray(x, dtype=np.float32)
+        with one_blas_thread():
+            parts = [self._members(x[start : start + _BLOCK])[0] for start in range(0, max(len(x), 1), _BLOCK)]
+        return np.concatenate(parts, axis=1).astype(np.float64)
+
+    def _members(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        """Per member mean and log-variance (members, n, outputs), float32."""
         h = x[None, :, :]
         last = len(self.weights) - 1
         for k, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
@@ -103,7 +111,10 @@ class EnsembleWeights:
             if k < last:
                 h = h * (0.5 + 0.5 * np.tanh(0.5 * h))  # SiLU, h sigmoid(h), by the cheaper tanh
         mean, raw = h[..., : self.outputs], h[..., self.outputs :]
-        log_var = LOG_VAR_MIN + (LOG_VAR_MAX - LOG_VAR_MIN) * (0.5 + 0.5 * np.tanh(0.5 * raw))
+        return mean, LOG_VAR_MIN + (LOG_VAR_MAX - LOG_VAR_MIN) * (0.5 + 0.5 * np.tanh(0.5 * raw))
+
+    def _forward(self, x: NDArray) -> tuple[NDArray, NDArray]:
+        mean, log_var = self._members(x)
         variance = np.exp(log_var).mean(axis=0) + mean.var(axis=0)
         return mean.mean(axis=0).astype(np.float64), np.sqrt(variance).astype(np.float64)
 

@@ -21,7 +21,15 @@ from numpy.typing import ArrayLike, NDArray
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
 from surrogate.threads import fixed_threads
 
-__all__ = ["TrainConfig", "TrainHistory", "calibrate_sigma", "fit_ensemble", "predict"]
+__all__ = [
+    "BaggedFit",
+    "TrainConfig",
+    "TrainHistory",
+    "calibrate_sigma",
+    "fit_bagged_ensemble",
+    "fit_ensemble",
+    "predict",
+]
 
 
 @dataclass(frozen=True)
@@ -146,6 +154,104 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
                 break
     model.load_state_dict(best_state)
     return model.cpu(), history
+
+
+@dataclass(frozen=True)
+class BaggedFit:
+    """What :func:`fit_bagged_ensemble` measured: the epochs it ran and the best one (lowest
+    out-of-bag RMSE of the member means, standardised units), that RMSE, the out-of-bag calibration
+    ``spread_scale`` (k,) of the members' spread and the rows it was calibrated on."""
+
+    epochs: int
+    best_epoch: int
+    out_of_bag_rmse: float
+    spread_scale: NDArray
+    calibration_rows: int
+
+
+def fit_bagged_ensemble(x: ArrayLike, y: ArrayLike, config: TrainConfig, *, initial: MLPEnsemble | None = None
+                        ) -> tuple[MLPEnsemble, BaggedFit]:  # fmt: skip
+    """Ensemble trained on every row, each member on its own bootstrap resample (bagging), for
+    scaled inputs x (n, d) and standardised outputs y (n, k); returns it on the CPU and its fit.
+
+    For a small, growing set of deterministic solver runs (the optimisation loop): no row is held
+    out, yet each member has rows it never saw (about 37 % of them), and those out-of-bag rows
+    stop the training (the epoch of lowest out-of-bag RMSE of the member means is kept) and
+    calibrate the members' spread. The members fit their means by least squares, full batch; their
+    variance heads are not trained, since a deterministic solver has no noise to learn and the
+    model's uncertainty is the members' disagreement. ``spread_scale`` is the maximum-likelihood
+    factor (:func:`calibrate_sigma`) by which that disagreement, measured over the members that did
+    not see a row, must grow so that it covers the row's error; 1 where fewer than two rows have two
+    or more such members. ``initial``, an ensemble of the same shape (the previous round's), is
+    the starting point instead of fresh weights: a grown set of rows is then fitted in fewer epochs.
+    Deterministic for a seed: the resamples come from ``config.seed``.
+    """
+    arrays = [np.asarray(a, dtype=np.float32) for a in (x, y)]
+    for name, array in zip(("x", "y"), arrays, strict=True):
+        if array.ndim != 2 or not np.all(np.isfinite(array)):
+            raise ValueError(f"{name} must be a finite 2-D array; got shape {array.shape}")
+    if len(arrays[0]) != len(arrays[1]) or len(arrays[0]) < 2:
+        raise ValueError(f"rows: x {len(arrays[0])}, y {len(arrays[1])}; expected equal and >= 2")
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        with fixed_threads():
+            return _fit_bagged(*arrays, config, initial)
+    finally:
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _fit_bagged(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsemble | None
+                ) -> tuple[MLPEnsemble, BaggedFit]:  # fmt: skip
+    rows = len(x)
+    shape = EnsembleConfig(x.shape[1], y.shape[1], config.members, config.width, config.depth)
+    model = MLPEnsemble(shape, seed=config.seed)
+    if initial is not None:
+        if initial.config != shape:
+            raise ValueError(f"initial has the shape {initial.config}; expected {shape}")
+        model.load_state_dict(initial.cpu_state())
+    rng = np.random.default_rng(config.seed)
+    counts = np.stack([np.bincount(rng.integers(0, rows, rows), minlength=rows) for _ in range(config.members)])
+    weight = torch.from_numpy((counts / counts.sum(axis=1, keepdims=True)).astype(np.float32))[:, :, None]
+    out_of_bag = torch.from_numpy((counts == 0).astype(np.float32))[:, :, None]
+    oob_total = float(out_of_bag.sum()) * y.shape[1]
+    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=0.5, patience=max(config.patience // 4, 1))
+    best_loss, best_state, best_epoch, stale, epoch = float("inf"), model.cpu_state(), -1, 0, 0
+    for epoch in range(config.max_epochs):
+        mean, _ = model(xt)
+        squared = (mean - yt) ** 2
+        loss = (weight * squared).sum(dim=1).mean(dim=1).sum()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        # Rows no member left out (a tiny set): the in-bag error is then all there is to watch.
+        watched = (
+            float((out_of_bag * squared.detach()).sum()) / oob_total if oob_total else float(loss) / config.members
+        )
+        schedule.step(watched)
+        if watched < best_loss:
+            best_loss, best_state, best_epoch, stale = watched, model.cpu_state(), epoch, 0
+        else:
+            stale += 1
+            if stale >= config.patience:
+                break
+    model.load_state_dict(best_state)
+    with torch.no_grad():
+        members = model(xt)[0].double().numpy()
+    held = (counts == 0)[:, :, None]
+    n_held = held.sum(axis=0)[:, 0]
+    usable = n_held >= 2
+    scale = np.ones(y.shape[1])
+    if usable.sum() >= 2:
+        masked = np.where(held, members, 0.0)[:, usable]
+        centre = masked.sum(axis=0) / n_held[usable, None]
+        spread = np.sqrt((np.where(held[:, usable], (members[:, usable] - centre) ** 2, 0.0)).sum(axis=0)
+                         / n_held[usable, None])  # fmt: skip
+        scale = calibrate_sigma(centre, np.maximum(spread, 1e-6), y[usable])
+    fit = BaggedFit(epoch + 1, best_epoch, float(np.sqrt(best_loss)), scale, int(usable.sum()))
+    return model, fit
 
 
 def predict(model: MLPEnsemble, x: ArrayLike, device: str = "cpu") -> tuple[NDArray, NDArray]:

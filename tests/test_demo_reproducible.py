@@ -128,8 +128,8 @@ def test_ensemble_training_does_not_depend_on_torch_threads():
 # -- the demo, twice ------------------------------------------------------------------------------
 
 # 30 designs: the fewest of the default Latin hypercube (seed 0) whose splits all have the two
-# rows a fit needs (24 leave one calibration row). 200 trials: four NSGA-II generations a round.
-DEMO = ["--designs", "30", "--trials", "200"]
+# rows a fit needs (24 leave one calibration row). 6 solver runs: three rounds of the loop.
+DEMO = ["--designs", "30", "--budget", "6"]
 # Two threads first: its two solver processes build the section models in the (session's) cache
 # in half the time; the one-thread run then loads them.
 SETTINGS = {
@@ -196,7 +196,7 @@ def test_small_demo_is_the_same_on_one_and_two_threads(tmp_path, report):
         assert _bitwise_equal(values, other_curves[name]), name
 
     models = sorted(path.relative_to(first) for path in first.glob("**/train/surrogate"))
-    assert len(models) == 2  # the demo's model and round 1's retrained one
+    assert len(models) == 1  # the demo's model
     for model in models:
         for name in ("ensembles.npz", "surrogate.json"):
             assert (first / model / name).read_bytes() == (second / model / name).read_bytes(), model / name
@@ -209,5 +209,7 @@ def test_small_demo_is_the_same_on_one_and_two_threads(tmp_path, report):
         a, b = (json.loads((run / evaluation).read_text()) for run in (first, second))
         assert _without(a, (*RUN_DEPENDENT, "dataset")) == _without(b, (*RUN_DEPENDENT, "dataset")), evaluation
         assert a["dataset"]["digest"] == b["dataset"]["digest"]
+    for name in ("scalar_ensemble.npz", "scalar_ensemble.json"):  # the loop's last model
+        assert (first / "optimize" / "model" / name).read_bytes() == (second / "optimize" / "model" / name).read_bytes()
     for table in ("sobol_fmep_total.csv", "sobol_oil_left_downstroke.csv"):
         assert (first / "optimize" / table).read_bytes() == (second / "optimize" / table).read_bytes(), table

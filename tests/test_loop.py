@@ -1,96 +1,97 @@
-"""The closed optimisation loop (pipelines.loop) on a synthetic store with a synthetic "solver"."""
+"""The closed optimisation loop (pipelines.loop) on synthetic stores with the synthetic "solver"."""
 
 from __future__ import annotations
 
 import json
+import math
 
+import numpy as np
 import pytest
 
-from dataset.store import load_dataset
+from dataset.store import StoreWriter, load_dataset, new_metadata
+from hifi_solver.case import default_case
 from pipelines.cli import main
-from pipelines.loop import LoopOptions, optimize, parse_constraint
-from pipelines.optimize import Constraint, NoFeasibleDesign
-from pipelines.train import TrainOptions, train
+from pipelines.loop import (
+    LENGTH_INIT,
+    LENGTH_MAX,
+    SUCCESS_TOLERANCE,
+    LoopOptions,
+    TrustRegion,
+    box,
+    failure_tolerance,
+    optimize,
+    parse_constraint,
+)
+from pipelines.optimize import Constraint, Objective
+from surrogate.bagging import usable_rows
 from surrogate.synthetic import synthetic_simulate, write_synthetic_store
+
+QUIET = {"simulate": synthetic_simulate, "log": lambda line: None}
+FMEP = (Objective("fmep_total"),)
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("loop")
-    write_synthetic_store(root / "store", 160, seed=6, noise=0.005)
-    uri = f"sqlite:///{root / 'mlflow.db'}"
-    train(root / "store", TrainOptions(hpo_trials=0, baseline=False, seed=0), out=root / "train",
-          tracking_uri=uri, log=lambda line: None)  # fmt: skip
-    return root, uri
+    write_synthetic_store(root / "store", 60, seed=6, noise=0.005)
+    return root, f"sqlite:///{root / 'mlflow.db'}"
+
+
+def _fresh(root, name):
+    """A copy of the module's store (each test grows its own)."""
+    import shutil
+
+    shutil.copytree(root / "store", root / name, ignore=shutil.ignore_patterns(".lock"))
+    return root / name
 
 
 def _constraints() -> tuple[Constraint, ...]:
-    """The upper land's MOFT no thinner than the default design's and 5 % more oil left at most.
-
-    Not the four default constraints at the default's exact values: a model of 160 synthetic rows
-    misses the default design's oil left by a few per cent (its test R2 on that output is ~0.9),
-    which can leave no design predicted to meet all four; the default constraints and the sigma
-    margin are tested on the search itself (tests/test_optimize.py), the loop's mechanics here.
-    """
-    from hifi_solver.case import default_case
-
+    """The upper land's MOFT no thinner than the default design's and 5 % more oil left at most."""
     default = synthetic_simulate(default_case()).scalars
     return (Constraint("moft_min_upper", default["moft_min_upper"], "min"),
             Constraint("oil_left_downstroke", 1.05 * default["oil_left_downstroke"], "max"))  # fmt: skip
 
 
-OPTIONS = LoopOptions(trials=300, verify=3, rounds=2, workers=1)
-
-
-def test_loop_verifies_retrains_and_beats_the_default(setup, report):
+def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     root, uri = setup
-    before = len(load_dataset(root / "store").designs)
-    result = optimize(root / "store", OPTIONS, out=root / "opt", tracking_uri=uri, simulate=synthetic_simulate,
-                      log=lambda line: None)  # fmt: skip
+    store = _fresh(root, "beats")
+    options = LoopOptions(budget=8, batch=2, workers=1, objectives=FMEP, constraints=_constraints())
+    stored = load_dataset(store).designs
+    before, usable = len(stored), len(usable_rows(stored, ("fmep_total", "moft_min_upper", "oil_left_downstroke")))
+    result = optimize(store, options, out=root / "opt", tracking_uri=uri, **QUIET)
     record = json.loads((root / "opt" / "loop.json").read_text())
-    rounds = record["rounds"]
-    assert 1 <= len(rounds) <= 2
-    if len(rounds) == 1:
-        assert "stopped" in record
-    designs = load_dataset(root / "store").designs
-    added = designs[designs["source"] != "lhs"]
-    assert len(designs) == before + len(added)
-    assert (added["source"] == "reference").sum() == 1
-    assert (added["source"] == "optimisation").sum() == 3 * len(rounds)
-    assert rounds[0]["model"] == "models:/tlocr-surrogate@champion"
-    if len(rounds) == 2:
-        assert rounds[1]["model"].startswith("models:/tlocr-surrogate/")  # the retrained version
-    for r in rounds:
-        report(
-            f"loop round {r['round']}: median relative FMEP error on the candidates",
-            r["median_relative_error"]["fmep_total"],
-        )
-    # the synthetic FMEP falls by exp(-0.15) ~ 14 % along ring.land_width_upper with no constraint
-    # in the way; 3 % (the issue's bar) leaves room for a short search
-    report("loop: verified FMEP improvement over the default design", result.improvement_over_default)
+    assert [r["kind"] for r in record["rounds"]] == ["thompson"] * 4  # 60 rows: no initial designs needed
+    assert all(len(r["designs"]) == 2 for r in record["rounds"])
+    designs = load_dataset(store).designs
+    assert len(designs) == before + 1 + 8  # the reference and the budget, every run in the store
+    assert sum(d["solved"] for r in record["rounds"] for d in r["designs"]) == 8
+    # Every round's model learned from every usable row so far: the store's, the reference's, 2 a round.
+    assert [r["model"]["rows"] for r in record["rounds"]] == [usable + 1 + 2 * k for k in range(4)]
+    # The synthetic FMEP falls by exp(-0.15) ~ 14 % along ring.land_width_upper with no constraint
+    # in the way; 3 % leaves room for a short search.
+    report("loop: verified FMEP improvement over the default design in 8 runs", result.improvement_over_default)
     assert result.improvement_over_default >= 0.03
     assert result.best["verified"]["feasible"]
-    for name in ("pareto.png", "history.png", "sensitivity.png", "report.md"):
+    for name in ("history.png", "sensitivity.png", "report.md"):
         assert (root / "opt" / name).stat().st_size > 100
-    # a rerun with the same settings resumes: nothing is solved again
-    again = optimize(root / "store", OPTIONS, out=root / "opt", tracking_uri=uri, simulate=synthetic_simulate,
-                     log=lambda line: None)  # fmt: skip
-    assert len(load_dataset(root / "store").designs) == len(designs)
+    assert "8 (budget 8, 2 a round)" in (root / "opt" / "report.md").read_text()
+    # A rerun with the same settings resumes: nothing is solved again.
+    again = optimize(store, options, out=root / "opt", tracking_uri=uri, **QUIET)
+    assert len(load_dataset(store).designs) == len(designs)
     assert again.best["ids"] == result.best["ids"]
     with pytest.raises(ValueError, match="other settings"):
-        optimize(root / "store", LoopOptions(trials=301, verify=3, rounds=2, workers=1), out=root / "opt",
-                 tracking_uri=uri, simulate=synthetic_simulate, log=lambda line: None)  # fmt: skip
+        optimize(store, LoopOptions(budget=9, batch=2, workers=1, objectives=FMEP, constraints=_constraints()),
+                 out=root / "opt", tracking_uri=uri, **QUIET)  # fmt: skip
 
 
-def test_a_loop_killed_after_retraining_resumes_with_that_model(setup, monkeypatch):
-    """A kill while round 1's candidates are being solved (the third batch: the reference, round
-    0, round 1): the rerun searches round 1 with the model retrained before the kill."""
+def test_a_loop_killed_while_solving_resumes_with_the_designs_it_chose(setup, monkeypatch):
+    """A kill while round 1's designs are being solved (the third batch: the reference, round 0,
+    round 1): the rerun solves the designs recorded for round 1, not new ones."""
     import dataset.runner
-    import pipelines.loop
 
     root, uri = setup
-    add_designs, retrain = dataset.runner.add_designs, pipelines.loop._retrain
-    batches, trainings = [], []
+    store = _fresh(root, "killed-store")
+    add_designs, batches = dataset.runner.add_designs, []
 
     def killed_at_the_third_batch(*args, **kwargs):
         batches.append(1)
@@ -98,66 +99,116 @@ def test_a_loop_killed_after_retraining_resumes_with_that_model(setup, monkeypat
             raise KeyboardInterrupt
         return add_designs(*args, **kwargs)
 
-    def counted(*args, **kwargs):
-        trainings.append(retrain(*args, **kwargs))
-        return trainings[-1]
-
     monkeypatch.setattr(dataset.runner, "add_designs", killed_at_the_third_batch)  # imported at each call
-    monkeypatch.setattr(pipelines.loop, "_retrain", counted)
-    options = LoopOptions(trials=100, verify=2, rounds=2, workers=1, constraints=_constraints())
-    run = {"out": root / "killed", "tracking_uri": uri, "simulate": synthetic_simulate, "log": lambda line: None}
+    options = LoopOptions(budget=6, batch=2, workers=1, objectives=FMEP, constraints=_constraints())
     with pytest.raises(KeyboardInterrupt):
-        optimize(root / "store", options, **run)
+        optimize(store, options, out=root / "killed", tracking_uri=uri, **QUIET)
     record = json.loads((root / "killed" / "loop.json").read_text())
     assert len(record["rounds"]) == 1
-    assert record["open_round"] == {"round": 1, "model": trainings[0]}
-
-    optimize(root / "store", options, **run)
-    assert len(trainings) == 1  # not trained again
+    opened = record["open_round"]
+    assert opened["round"] == 1
+    monkeypatch.setattr(dataset.runner, "add_designs", add_designs)
+    optimize(store, options, out=root / "killed", tracking_uri=uri, **QUIET)
     record = json.loads((root / "killed" / "loop.json").read_text())
-    assert [entry["model"] for entry in record["rounds"]] == ["models:/tlocr-surrogate@champion", trainings[0]]
     assert "open_round" not in record
+    assert [d["ring"] for d in record["rounds"][1]["designs"]] == [d["ring"] for d in opened["designs"]]
+    assert len(record["rounds"]) == 3
 
 
-def test_constraints_no_design_meets_say_so(setup):
+def test_a_maximised_objective_is_maximised_end_to_end(setup):
+    """max:moft_min_upper at no more FMEP than the default's: the best is the thickest film, the
+    improvement and the report read upwards."""
     root, uri = setup
-    impossible = LoopOptions(trials=100, verify=2, rounds=1, workers=1,
-                             constraints=(Constraint("fmep_total", 1.0, "max"),))  # fmt: skip
-    with pytest.raises(NoFeasibleDesign, match="no feasible design in 100 trials"):
-        optimize(root / "store", impossible, out=root / "impossible", tracking_uri=uri, simulate=synthetic_simulate,
-                 log=lambda line: None)  # fmt: skip
+    default = synthetic_simulate(default_case()).scalars
+    options = LoopOptions(budget=6, batch=2, workers=1, objectives=(Objective.parse("max:moft_min_upper"),),
+                          constraints=(Constraint("fmep_total", default["fmep_total"], "max"),))  # fmt: skip
+    result = optimize(_fresh(root, "maximise"), options, out=root / "maximised", tracking_uri=uri, **QUIET)
+    designs = [d for r in result.record["rounds"] for d in r["designs"] if d["verified"]["feasible"]]
+    assert result.best["verified"]["moft_min_upper"] == max(d["verified"]["moft_min_upper"] for d in designs)
+    assert result.best["verified"]["moft_min_upper"] > default["moft_min_upper"]
+    assert result.improvement_over_default > 0
+    text = (root / "maximised" / "report.md").read_text()
+    assert "Objectives: maximise moft_min_upper" in text
+    assert "above the default design" in text
 
 
-def test_a_model_that_predicts_nothing_feasible_is_corrected_not_obeyed(setup):
-    """The default design meets _constraints() (it sets their bounds), so when no trial is
-    predicted to meet them, 1000 std below the mean, the loop verifies the least violating
-    designs rather than stopping."""
+def test_two_objectives_grow_the_verified_front(setup):
     root, uri = setup
-    pessimistic = LoopOptions(trials=100, verify=2, rounds=1, workers=1, k_sigma=1000.0, constraints=_constraints())
-    lines = []
-    optimize(root / "store", pessimistic, out=root / "pessimistic", tracking_uri=uri, simulate=synthetic_simulate,
-             log=lines.append)  # fmt: skip
-    (entry,) = json.loads((root / "pessimistic" / "loop.json").read_text())["rounds"]
-    assert entry["selection"] == "least violating"
-    assert entry["feasible_trials"] == 0
-    assert len(entry["designs"]) == 2
-    assert any("verifying the 2 least violating designs" in line for line in lines)
+    options = LoopOptions(budget=4, batch=2, workers=1)  # fmep_total and oil_left_downstroke
+    result = optimize(_fresh(root, "two"), options, out=root / "two", tracking_uri=uri, **QUIET)
+    assert (root / "two" / "pareto.png").stat().st_size > 100
+    assert result.best is not None
 
 
-def test_cli_no_feasible_design_is_exit_1_with_one_line(setup, capsys, monkeypatch):
-    """The CLI's side of "no feasible design" (the loop raising it is tested above)."""
-    import pipelines.loop
-
+def test_impossible_constraints_search_for_the_least_violation(setup):
+    """No design meets fmep_total <= 1 Pa: the loop spends its budget towards less violation, and
+    the report says that none met the constraints."""
     root, uri = setup
+    options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP,
+                          constraints=(Constraint("fmep_total", 1.0, "max"),))  # fmt: skip
+    result = optimize(_fresh(root, "impossible"), options, out=root / "impossible", tracking_uri=uri, **QUIET)
+    assert result.best is None
+    assert "No verified design met the constraints." in (root / "impossible" / "report.md").read_text()
+    violations = [d["verified"]["violation"] for r in result.record["rounds"] for d in r["designs"]]
+    assert all(math.isfinite(v) and v > 0 for v in violations)
 
-    def no_design(*args, **kwargs):
-        raise NoFeasibleDesign(100, {"fmep_total_max": 100})
 
-    monkeypatch.setattr(pipelines.loop, "optimize", no_design)
-    assert main(["optimize", "--data", str(root / "store"), "--tracking-uri", uri]) == 1
-    (line,) = capsys.readouterr().err.strip().splitlines()
-    expected = "no feasible design in 100 trials; constraints violated most often: fmep_total_max in 100 of 100 trials"
-    assert line == f"tlocr: {expected}"
+def test_an_empty_store_starts_with_designs_of_the_first_trust_region(tmp_path):
+    """From nothing: the reference, then d + 2 - 1 Sobol' designs in the box about the default
+    design, then the model's choices."""
+    from dataset.design_space import DesignSpace, default_design_space
+    from pipelines.optimize import ring_variables
+
+    space = DesignSpace(ring_variables(default_design_space()))
+    with StoreWriter(tmp_path / "store", new_metadata(space, default_case(), 0, [])):
+        pass
+    options = LoopOptions(budget=12, batch=2, workers=1, objectives=FMEP, constraints=_constraints())
+    result = optimize(tmp_path / "store", options, out=tmp_path / "opt", tracking_uri=f"sqlite:///{tmp_path}/m.db",
+                      **QUIET)  # fmt: skip
+    rounds = result.record["rounds"]
+    assert rounds[0]["kind"] == "initial"
+    assert len(rounds[0]["designs"]) == space.dimension + 2 - 1
+    low, high = box(np.array([v.to_unit(np.array([v.default]))[0] for v in space.variables]), LENGTH_INIT)
+    for design in rounds[0]["designs"]:
+        assert np.all((low <= np.array(design["unit"])) & (np.array(design["unit"]) <= high))
+    assert [r["kind"] for r in rounds[1:]] == ["thompson"]
+    assert sum(d["solved"] for r in rounds for d in r["designs"]) == 12
+
+
+def test_trust_region_grows_on_success_shrinks_on_failure_and_restarts():
+    tolerance = failure_tolerance(9, 2)
+    assert tolerance == 5  # ceil(max(4, 9) / 2)
+    region = TrustRegion()
+    for _ in range(SUCCESS_TOLERANCE):
+        region = region.after(True, tolerance)
+    assert region.length == 2 * LENGTH_INIT
+    for _ in range(tolerance):
+        region = region.after(False, tolerance)
+    assert region.length == LENGTH_INIT
+    region = TrustRegion(length=2 * LENGTH_MAX).after(True, tolerance)
+    assert region.length == 2 * LENGTH_MAX  # a success alone does not grow it
+    shrinking = TrustRegion()
+    while shrinking.restarts == 0:
+        shrinking = shrinking.after(False, tolerance)
+    assert shrinking == TrustRegion(LENGTH_INIT, 0, 0, 1)
+
+
+def test_the_box_keeps_its_size_inside_the_cube():
+    low, high = box(np.array([0.0, 0.5, 1.0]), 0.4)
+    assert np.allclose(low, [0.0, 0.3, 0.6])
+    assert np.allclose(high, [0.4, 0.7, 1.0])
+    low, high = box(np.array([0.5]), 1.6)
+    assert low.tolist() == [0.0]
+    assert high.tolist() == [1.0]
+
+
+def test_objective_parsing():
+    assert Objective.parse("fmep_total") == Objective("fmep_total")
+    assert Objective.parse("min:fmep_total") == Objective("fmep_total")
+    assert Objective.parse("max:moft_min_upper") == Objective("moft_min_upper", "maximize")
+    assert Objective("moft_min_upper", "maximize").sign == -1.0
+    with pytest.raises(ValueError, match="min:NAME or max:NAME"):
+        Objective.parse("up:moft_min_upper")
 
 
 def test_constraint_parsing():
@@ -167,12 +218,21 @@ def test_constraint_parsing():
         parse_constraint("fmep_total=5")
 
 
-def test_cli_bad_input_is_exit_2(setup, capsys):
+def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     root, uri = setup
+    store = _fresh(root, "cli")
+    rows = len(load_dataset(store).designs)
+    out = root / "cli-out"
+    base = ["optimize", "--data", str(store), "--tracking-uri", uri, "--out", str(out)]
     assert main(["optimize", "--data", str(root / "nowhere"), "--tracking-uri", uri]) == 2
     assert "not a dataset directory" in capsys.readouterr().err
-    assert main(["optimize", "--data", str(root / "store"), "--verify", "1", "--tracking-uri", uri]) == 2
-    assert "verify = 1 is not allowed" in capsys.readouterr().err
-    assert main(["optimize", "--data", str(root / "store"), "--operating", "engine.speed_rpm=99999",
-                 "--tracking-uri", uri]) == 2  # fmt: skip
+    assert main([*base, "--budget", "0"]) == 2
+    assert "budget = 0 is not allowed" in capsys.readouterr().err
+    assert main([*base, "--objectives", "max:friction"]) == 2
+    assert "objective friction is not allowed" in capsys.readouterr().err
+    assert main([*base, "--constraint", "fmep<=3"]) == 2
+    assert "constraint fmep is not allowed" in capsys.readouterr().err
+    assert main([*base, "--operating", "engine.speed_rpm=99999"]) == 2
     assert "engine.speed_rpm" in capsys.readouterr().err
+    assert not out.exists()  # refused before any record, study or solve
+    assert len(load_dataset(store).designs) == rows

@@ -261,3 +261,36 @@ def test_add_designs_appends_optimisation_rows_once(tmp_path):
     assert len(load_dataset(tmp_path / "store").designs) == 6
     with pytest.raises(ValueError, match="source"):
         add_designs(tmp_path / "store", candidates, source="guess", **options)
+
+
+def test_a_solver_pool_serves_many_batches_and_recovers_from_a_crash(tmp_path, monkeypatch):
+    """One pool for several add_designs calls (the loop's rounds): the same rows as a pool per call,
+    its processes reused, and a crash in one batch replaces the pool for the next."""
+    from dataset.runner import SolverPool, add_designs
+
+    options = {"simulate": standin_simulate, "prepare": None, "progress": False}
+    for name in ("own", "shared"):
+        generate(tmp_path / name, n=4, seed=1, workers=1, **options)
+    sampled = load_dataset(tmp_path / "own").designs
+    paths = list(default_design_space().paths)
+    batches = [sampled[paths].to_numpy()[:2] * (1.0 + 0.01 * k) for k in (1, 2)]
+    own = [add_designs(tmp_path / "own", batch, workers=2, **options) for batch in batches]
+    # One design of the third batch crashes its process: a load above any other batch's.
+    load = paths.index("ring.expander_load")
+    doomed = batches[1].copy()
+    doomed[0, load] = 1.2 * max(b[:, load].max() for b in batches)
+    monkeypatch.setenv("STANDIN_CRASH_ABOVE", str(1.1 * float(max(b[:, load].max() for b in batches))))
+    with SolverPool(2) as pool:  # its processes inherit the variable
+        shared = [add_designs(tmp_path / "shared", batches[0], pool=pool, **options)]
+        executor = pool.executor(pool._cache_dir)
+        shared.append(add_designs(tmp_path / "shared", batches[1], pool=pool, **options))
+        assert pool.executor(pool._cache_dir) is executor  # the same processes served both batches
+        crashed = add_designs(tmp_path / "shared", doomed, pool=pool, simulate=crashing_simulate, prepare=None,
+                              progress=False)  # fmt: skip
+        assert crashed[0]["status"] == "crashed"
+        assert crashed[1]["status"] != "crashed"  # the stand-in's own verdict on the other design
+        after = add_designs(tmp_path / "shared", batches[0] * 1.03, pool=pool, **options)
+        assert all(r["status"] != "crashed" for r in after)  # the new pool ran them
+    for mine, theirs in zip(own, shared, strict=True):
+        assert [r["id"] for r in mine] == [r["id"] for r in theirs]
+        assert [r["fmep_total"] for r in mine] == [r["fmep_total"] for r in theirs]
