@@ -148,7 +148,11 @@ def make_sampler(arm: str, seed: int) -> Any:
     if arm == "tpe":
         return optuna.samplers.TPESampler(seed=seed, multivariate=True, constant_liar=True)
     if arm == "gp":
-        return optuna.samplers.GPSampler(seed=seed, deterministic_objective=True)
+        import warnings
+
+        with warnings.catch_warnings():  # deterministic_objective is "experimental" in Optuna 5.1, and wanted
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.samplers.GPSampler(seed=seed, deterministic_objective=True)
     raise ValueError(f"arm = {arm!r} is not allowed: expected one of {', '.join(SAMPLER_ARMS)}")
 
 
@@ -321,6 +325,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS[:-1]), metavar="ARM",
                         help=f"arms to run: {', '.join(ARMS)} (default all but loop_warm)")  # fmt: skip
     parser.add_argument("--warm-data", type=Path, help="the dataset loop_warm starts from")
+    parser.add_argument("--gp-seeds", type=int, help="seeds of the gp arm, 0 .. GP_SEEDS-1 (default --seeds): its "
+                        "own model fitting, not its solver runs, makes it the slowest arm")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="solver processes, and designs per batch")
     parser.add_argument("--cache", type=Path, help="folder keeping each finished arm of a seed")
     parser.add_argument("--resolve", action="store_true", help="solve each arm's best designs again")
@@ -335,6 +341,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if ("loop_warm" in args.arms) != (args.warm_data is not None):
         raise ValueError("--warm-data DIR and the arm loop_warm go together: give both or neither")
     simulate = synthetic_solver if args.simulate == "synthetic" else None
+    gp_seeds = args.seeds if args.gp_seeds is None else args.gp_seeds
+    if not 1 <= gp_seeds <= args.seeds:
+        raise ValueError(f"--gp-seeds {gp_seeds} is not allowed: expected 1 .. --seeds ({args.seeds})")
 
     import optuna
 
@@ -354,6 +363,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         settings = {"simulate": args.simulate, "solver_version": SOLVER_VERSION, "budget": largest, "seed": seed,
                     "workers": args.workers}  # fmt: skip
         for arm in args.arms:
+            if arm == "gp" and args.only_seed is None and seed >= gp_seeds:
+                continue
             if arm in SAMPLER_ARMS:
 
                 def work(arm: str = arm, seed: int = seed) -> dict[str, Any]:
@@ -370,7 +381,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             results[arm].append(_cached(args.cache, arm, settings | extra, work))
     constraints = [c.describe() for c in next(iter(results.values()))[0]["constraints"]]
     for arm, per_seed in results.items():
-        for seed, result in zip(seeds, per_seed, strict=True):
+        for seed, result in zip(seeds, per_seed, strict=False):
             if [c.describe() for c in result["constraints"]] != constraints:
                 raise RuntimeError(f"{arm} seed {seed}: other constraints than the first arm's {constraints}")
 
@@ -384,6 +395,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         reached = [runs_to_target(r["runs"], target) for r in per_seed] if strongest else []
         bests = [best_within(r["runs"], largest) for r in per_seed]
         arms[arm] = {
+            "seeds": list(seeds)[: len(per_seed)],
             "best": table[arm],
             "runs_to_target": {"per_seed": reached, **_spread(reached)},
             "wall_seconds": {

@@ -1,7 +1,7 @@
 """`tlocr optimize`: ring designs with less friction and no more oil left, proven by the solver.
 
 A trust-region Bayesian optimisation over the ring variables at fixed operating points
-(--operating, default the design space's defaults): after every batch of solver runs a bagged
+(--operating, default the design space's defaults): after every batch of solver runs a cross-validated
 ensemble is refitted on every run in the dataset, and each design of the next batch is the best,
 under one ensemble member's predictions, of --candidates random designs in a region about the best
 verified design (Thompson sampling), until --budget solver runs. Default objectives: fmep_total and

@@ -2,8 +2,8 @@
 
 A trust-region Bayesian optimisation with Thompson sampling, in the manner of TuRBO and SCBO
 (Eriksson et al. 2019, "Scalable global optimization via local Bayesian optimization"; Eriksson
-and Poloczek 2021, "Scalable constrained Bayesian optimization"), with a bagged MLP ensemble
-(surrogate.bagging) as the posterior. One run of :func:`optimize`:
+and Poloczek 2021, "Scalable constrained Bayesian optimization"), with a cross-validated MLP ensemble
+(surrogate.scalar_ensemble) as the posterior. One run of :func:`optimize`:
 
 1. the default design is solved at the operating points (rows of source "reference"): the
    verified values every comparison and the default constraints use, and the first centre of the
@@ -84,6 +84,10 @@ IMPROVEMENT = 1e-3
 AUGMENTATION = 0.05
 # Candidates closer than this (unit cube) to a verified design are not chosen again.
 MIN_DISTANCE = 1e-6
+# The fit's learning rate: full batches of a few hundred rows at most take a larger step than the
+# surrogate's minibatches; on 20 and 40 solver runs it reached the same held-out error as 3e-3 in
+# half the epochs.
+LEARNING_RATE = 1e-2
 # The polish of a chosen design (_polish): SLSQP iterations at most, and its finite-difference step
 # in the unit cube.
 POLISH_ITERATIONS, POLISH_STEP = 50, 1e-3
@@ -256,6 +260,26 @@ def _progress(history: Sequence[dict[str, Any]], objectives: Sequence[Objective]
     return objectives[0].sign * best["verified"][objectives[0].name]
 
 
+def _spread_scale(history: Sequence[dict[str, Any]], names: Sequence[str]) -> NDArray:
+    """The calibration (k,) of the members' spread for ``names``, from every design the loop chose
+    with a model and then solved: each one's prediction was made before its solve, by an ensemble
+    like the one to calibrate (surrogate.scalar_ensemble.calibrated_scale)."""
+    from surrogate.scalar_ensemble import calibrated_scale
+
+    predicted = [d for d in history if d.get("prediction") and d["verified"]["ok"]]
+    if not predicted:
+        return np.ones(len(names))
+
+    def stacked(value: Callable[[dict[str, Any], str], list[float]]) -> NDArray:
+        """(designs * points, k): a row per design and operating point."""
+        return np.vstack([np.column_stack([value(d, name) for name in names]) for d in predicted])
+
+    mean = stacked(lambda d, name: d["prediction"][name]["mean"])
+    spread = stacked(lambda d, name: d["prediction"][name]["raw_std"])
+    truth = stacked(lambda d, name: d["solver"][name])
+    return calibrated_scale(mean, spread, truth)
+
+
 def _improved(before: float, after: float) -> bool:
     return after < before - IMPROVEMENT * abs(before)
 
@@ -354,12 +378,15 @@ def choose(
             best = unit[pick]
         objective_values, violations = predict(best[None, :], member)
         values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
-        mean = model.predict(design_matrix(space, values[None, :], operating)).mean
+        prediction = model.predict(design_matrix(space, values[None, :], operating))
+        raw = {name: (prediction.std[name] / model.spread_scale[k]).tolist() for k, name in enumerate(model.scalar_names)}
         chosen.append({
             "unit": best, "ring": values, "member": member,
             "sampled": {o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
-            "predicted": {o.name: float(np.mean(mean[o.name])) for o in objectives},
+            "predicted": {o.name: float(np.mean(prediction.mean[o.name])) for o in objectives},
             "predicted_feasible": bool(np.all(violations <= 0.0)),
+            "prediction": {name: {"mean": prediction.mean[name].tolist(), "raw_std": raw[name]}
+                           for name in model.scalar_names},
         })  # fmt: skip
         taken.append(best[None, :])
     return chosen
@@ -523,6 +550,7 @@ class _Loop:
         self.ring = ring_variables(space)
         self.objectives = options.objectives
         self.constraints: tuple[Constraint, ...] = ()
+        self.prepared = False
 
     # -- steps --
 
@@ -563,7 +591,7 @@ class _Loop:
     def _round(self) -> None:
         from dataset.store import load_dataset
         from pipelines.optimize import FailureClassifier
-        from surrogate.bagging import ScalarEnsemble, fit_scalar_ensemble, usable_rows
+        from surrogate.scalar_ensemble import ScalarEnsemble, fit_scalar_ensemble, usable_rows
         from surrogate.train import TrainConfig
 
         options, number = self.options, len(self.record["rounds"])
@@ -588,8 +616,10 @@ class _Loop:
         else:
             previous = ScalarEnsemble.load(self.out / MODEL) if (self.out / MODEL).exists() else None
             config = TrainConfig(max_epochs=options.max_epochs, patience=100 if previous is None else 50,
-                                 seed=options.seed * 1000 + number)  # fmt: skip
-            model = fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous)
+                                 learning_rate=LEARNING_RATE, seed=options.seed * 1000 + number)  # fmt: skip
+            scale = _spread_scale(history, self.names)
+            model = fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous,
+                                        spread_scale=scale)  # fmt: skip
             model.save(self.out / MODEL)
             failure = FailureClassifier.fit(designs, self.space)
             scale = np.abs(self.reference_objectives)
@@ -604,8 +634,8 @@ class _Loop:
                             avoid=np.array([d["unit"] for d in history]), scale=scale, ideal=ideal,
                             rng=rng)  # fmt: skip
             kind, fit = "thompson", model.info
-            self.log(f"round {number}: model of {fit['rows']} rows ({fit['epochs']} epochs, out-of-bag RMSE "
-                     f"{fit['out_of_bag_rmse']:.3g}); region {region.length:.3g}; "
+            self.log(f"round {number}: model of {fit['rows']} rows ({fit['epochs']} epochs, held-out RMSE "
+                     f"{fit['held_out_rmse']:.3g}); region {region.length:.3g}; "
                      f"verifying {len(chosen)} designs")  # fmt: skip
         opened = {"round": number, "kind": kind, "model": fit, "region": asdict(region),
                   "designs": [{**c, "unit": [float(u) for u in c["unit"]],
@@ -676,7 +706,11 @@ class _Loop:
         from pipelines.optimize import design_matrix
 
         values = design_matrix(self.space, ring_values, self.operating)
-        rows = add_designs(self.data_dir, values, source=source, simulate=self.simulate, pool=self.pool)
+        # The surface tables are built (or loaded) before the first batch; every later batch finds
+        # them in the cache, and preparing again would cost a second or more a round.
+        options = {} if not self.prepared else {"prepare": None}
+        rows = add_designs(self.data_dir, values, source=source, simulate=self.simulate, pool=self.pool, **options)
+        self.prepared = True
         return _verified(rows, self.names, len(self.operating))
 
 
@@ -763,7 +797,7 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     from hifi_solver._files import write_atomic
     from pipelines._figures import figure, save_png
     from pipelines.optimize import sobol_sensitivity
-    from surrogate.bagging import ScalarEnsemble
+    from surrogate.scalar_ensemble import ScalarEnsemble
 
     plots = []
     objectives = options.objectives

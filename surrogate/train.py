@@ -22,11 +22,11 @@ from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
 from surrogate.threads import fixed_threads
 
 __all__ = [
-    "BaggedFit",
+    "CVFit",
     "TrainConfig",
     "TrainHistory",
     "calibrate_sigma",
-    "fit_bagged_ensemble",
+    "fit_cv_ensemble",
     "fit_ensemble",
     "predict",
 ]
@@ -156,35 +156,46 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
     return model.cpu(), history
 
 
+# Folds of the cross-validated ensemble: each member leaves one of them out, so each sees 80 % of
+# the rows and each row is left out by members // CV_FOLDS members. Measured on 20 solver runs of
+# the default ring space (a box of side 0.4 about the default design, 60 more runs to test on): a
+# member on 80 % of the rows is more accurate than one on a bootstrap resample (63 % of them,
+# unique), test RMSE 0.32 against 0.42 (standardised) for the peak contact pressure and 0.15
+# against 0.21 for the lower land's MOFT; alike at 40 runs.
+CV_FOLDS = 5
+
+
 @dataclass(frozen=True)
-class BaggedFit:
-    """What :func:`fit_bagged_ensemble` measured: the epochs it ran and the best one (lowest
-    out-of-bag RMSE of the member means, standardised units), that RMSE, the out-of-bag calibration
-    ``spread_scale`` (k,) of the members' spread and the rows it was calibrated on."""
+class CVFit:
+    """What :func:`fit_cv_ensemble` measured: the epochs it ran and the best one (lowest
+    cross-validated RMSE of the member means on the rows they left out, standardised units), and
+    that RMSE."""
 
     epochs: int
     best_epoch: int
-    out_of_bag_rmse: float
-    spread_scale: NDArray
-    calibration_rows: int
+    held_out_rmse: float
 
 
-def fit_bagged_ensemble(x: ArrayLike, y: ArrayLike, config: TrainConfig, *, initial: MLPEnsemble | None = None
-                        ) -> tuple[MLPEnsemble, BaggedFit]:  # fmt: skip
-    """Ensemble trained on every row, each member on its own bootstrap resample (bagging), for
-    scaled inputs x (n, d) and standardised outputs y (n, k); returns it on the CPU and its fit.
+def fit_cv_ensemble(x: ArrayLike, y: ArrayLike, config: TrainConfig, *, initial: MLPEnsemble | None = None,
+                    folds: ArrayLike | None = None) -> tuple[MLPEnsemble, CVFit]:  # fmt: skip
+    """Ensemble trained on every row by cross-validation, for scaled inputs x (n, d) and
+    standardised outputs y (n, k); returns it on the CPU and its fit.
 
     For a small, growing set of deterministic solver runs (the optimisation loop): no row is held
-    out, yet each member has rows it never saw (about 37 % of them), and those out-of-bag rows
-    stop the training (the epoch of lowest out-of-bag RMSE of the member means is kept) and
-    calibrate the members' spread. The members fit their means by least squares, full batch; their
-    variance heads are not trained, since a deterministic solver has no noise to learn and the
-    model's uncertainty is the members' disagreement. ``spread_scale`` is the maximum-likelihood
-    factor (:func:`calibrate_sigma`) by which that disagreement, measured over the members that did
-    not see a row, must grow so that it covers the row's error; 1 where fewer than two rows have two
-    or more such members. ``initial``, an ensemble of the same shape (the previous round's), is
-    the starting point instead of fresh weights: a grown set of rows is then fitted in fewer epochs.
-    Deterministic for a seed: the resamples come from ``config.seed``.
+    out of the ensemble, yet each member leaves out one of CV_FOLDS folds of the rows (member m
+    fold m mod CV_FOLDS; ``folds`` (n,) the fold of each row, in 0 .. CV_FOLDS - 1, default a
+    seeded permutation), and the rows a member left out stop the
+    training (the epoch of lowest held-out RMSE over all members is kept). The members fit their
+    means by least squares, full batch; their variance heads are not trained, since a
+    deterministic solver has no noise to learn and the model's uncertainty is the members'
+    disagreement. Its calibration is the caller's: the members that left a row out share their
+    training rows, so their spread there is not the spread of the whole ensemble at a new design
+    (measured on 60 synthetic rows: it made the whole ensemble's spread 72 times too wide).
+    ``initial``, an ensemble of the
+    same shape (the previous round's), is the starting point instead of fresh weights: a grown set
+    of rows is then fitted in fewer epochs; keep each row's fold from fit to fit then, or a member
+    is stopped on rows its starting weights were fitted to. Deterministic for a seed
+    (``config.seed``).
     """
     arrays = [np.asarray(a, dtype=np.float32) for a in (x, y)]
     for name, array in zip(("x", "y"), arrays, strict=True):
@@ -196,13 +207,13 @@ def fit_bagged_ensemble(x: ArrayLike, y: ArrayLike, config: TrainConfig, *, init
     torch.use_deterministic_algorithms(True)
     try:
         with fixed_threads():
-            return _fit_bagged(*arrays, config, initial)
+            return _fit_cv(*arrays, config, initial, folds)
     finally:
         torch.use_deterministic_algorithms(deterministic)
 
 
-def _fit_bagged(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsemble | None
-                ) -> tuple[MLPEnsemble, BaggedFit]:  # fmt: skip
+def _fit_cv(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsemble | None, folds: ArrayLike | None
+            ) -> tuple[MLPEnsemble, CVFit]:  # fmt: skip
     rows = len(x)
     shape = EnsembleConfig(x.shape[1], y.shape[1], config.members, config.width, config.depth)
     model = MLPEnsemble(shape, seed=config.seed)
@@ -210,11 +221,21 @@ def _fit_bagged(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsembl
         if initial.config != shape:
             raise ValueError(f"initial has the shape {initial.config}; expected {shape}")
         model.load_state_dict(initial.cpu_state())
-    rng = np.random.default_rng(config.seed)
-    counts = np.stack([np.bincount(rng.integers(0, rows, rows), minlength=rows) for _ in range(config.members)])
-    weight = torch.from_numpy((counts / counts.sum(axis=1, keepdims=True)).astype(np.float32))[:, :, None]
-    out_of_bag = torch.from_numpy((counts == 0).astype(np.float32))[:, :, None]
-    oob_total = float(out_of_bag.sum()) * y.shape[1]
+    if folds is None:
+        fold = np.empty(rows, int)
+        fold[np.random.default_rng(config.seed).permutation(rows)] = np.arange(rows) % CV_FOLDS
+    else:
+        fold = np.asarray(folds)
+        if fold.shape != (rows,) or not np.all((fold >= 0) & (fold < CV_FOLDS)):
+            raise ValueError(f"folds must be {rows} integers in 0 .. {CV_FOLDS - 1}")
+    held = np.stack([fold == m % CV_FOLDS for m in range(config.members)])  # (members, rows)
+    # A fold of every row (a handful of rows) would leave its members nothing to learn: they then
+    # hold nothing out.
+    held[held.all(axis=1)] = False
+    seen = ~held
+    weight = torch.from_numpy((seen / seen.sum(axis=1, keepdims=True)).astype(np.float32))[:, :, None]
+    left_out = torch.from_numpy(held.astype(np.float32))[:, :, None]
+    held_total = float(left_out.sum()) * y.shape[1]
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=0.5, patience=max(config.patience // 4, 1))
@@ -226,10 +247,8 @@ def _fit_bagged(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsembl
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-        # Rows no member left out (a tiny set): the in-bag error is then all there is to watch.
-        watched = (
-            float((out_of_bag * squared.detach()).sum()) / oob_total if oob_total else float(loss) / config.members
-        )
+        # With nothing held out (a handful of rows in one fold), the training loss is all there is.
+        watched = float((left_out * squared.detach()).sum()) / held_total if held_total else float(loss)
         schedule.step(watched)
         if watched < best_loss:
             best_loss, best_state, best_epoch, stale = watched, model.cpu_state(), epoch, 0
@@ -238,20 +257,7 @@ def _fit_bagged(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsembl
             if stale >= config.patience:
                 break
     model.load_state_dict(best_state)
-    with torch.no_grad():
-        members = model(xt)[0].double().numpy()
-    held = (counts == 0)[:, :, None]
-    n_held = held.sum(axis=0)[:, 0]
-    usable = n_held >= 2
-    scale = np.ones(y.shape[1])
-    if usable.sum() >= 2:
-        masked = np.where(held, members, 0.0)[:, usable]
-        centre = masked.sum(axis=0) / n_held[usable, None]
-        spread = np.sqrt((np.where(held[:, usable], (members[:, usable] - centre) ** 2, 0.0)).sum(axis=0)
-                         / n_held[usable, None])  # fmt: skip
-        scale = calibrate_sigma(centre, np.maximum(spread, 1e-6), y[usable])
-    fit = BaggedFit(epoch + 1, best_epoch, float(np.sqrt(best_loss)), scale, int(usable.sum()))
-    return model, fit
+    return model, CVFit(epoch + 1, best_epoch, float(np.sqrt(best_loss)))
 
 
 def predict(model: MLPEnsemble, x: ArrayLike, device: str = "cpu") -> tuple[NDArray, NDArray]:

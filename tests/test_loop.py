@@ -23,7 +23,7 @@ from pipelines.loop import (
     parse_constraint,
 )
 from pipelines.optimize import Constraint, Objective
-from surrogate.bagging import usable_rows
+from surrogate.scalar_ensemble import usable_rows
 from surrogate.synthetic import synthetic_simulate, write_synthetic_store
 
 QUIET = {"simulate": synthetic_simulate, "log": lambda line: None}

@@ -1,14 +1,15 @@
-"""A scalar ensemble trained on every solver run by bagging: the optimisation loop's model.
+"""A scalar ensemble trained on every solver run by cross-validation: the optimisation loop's model.
 
 The loop (pipelines.loop) refits its model after every batch of a few solver runs. The full
 :class:`surrogate.core.Surrogate` is the wrong tool there: it holds rows out for early stopping,
 calibration and test (60 % of a few dozen runs would train it), learns curves the loop never reads,
 and is trained from scratch under MLflow. A :class:`ScalarEnsemble` learns only the scalars the
-loop asks for, from every usable row, each member on a bootstrap resample whose out-of-bag rows
-stop and calibrate it (surrogate.train.fit_bagged_ensemble), and each refit starts from the
-previous weights. Its members are what Thompson sampling draws from: ``member_means`` gives each
-member's prediction with the members' spread around their mean scaled by the out-of-bag
-calibration.
+loop asks for, from every usable row, each member on four fifths of them, the rows it left out
+stopping it (surrogate.train.fit_cv_ensemble), and each refit starts from the previous weights.
+Its members are what Thompson sampling draws from: ``member_means`` gives each member's
+prediction with the members' spread around their mean scaled by ``spread_scale``, which the loop
+calibrates on its own record: the previous models' predictions of the designs it then solved
+(:func:`calibrated_scale`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from dataset.design_space import DesignSpace
 from surrogate.core import EnsembleWeights, Prediction
 from surrogate.features import InputScaler, OutputTransform
 
-__all__ = ["ScalarEnsemble", "fit_scalar_ensemble", "usable_rows"]
+__all__ = ["ScalarEnsemble", "calibrated_scale", "fit_scalar_ensemble", "usable_rows"]
 
 _WEIGHTS, _META = "scalar_ensemble.npz", "scalar_ensemble.json"
 
@@ -36,7 +37,7 @@ _WEIGHTS, _META = "scalar_ensemble.npz", "scalar_ensemble.json"
 class ScalarEnsemble:
     """Scalars ``transform.names`` predicted at designs of ``space`` [the variables' units] by the
     members of ``ensemble``; ``spread_scale`` (k,) widens (or narrows) the members' spread about
-    their mean to its out-of-bag calibration; ``info`` what the fit measured."""
+    their mean to its calibration (:func:`calibrated_scale`); ``info`` what the fit measured."""
 
     space: DesignSpace
     transform: OutputTransform
@@ -110,17 +111,35 @@ def usable_rows(designs: Any, names: Sequence[str]) -> Any:
     return designs[ok]
 
 
+def calibrated_scale(mean: ArrayLike, spread: ArrayLike, truth: ArrayLike) -> NDArray:
+    """Spread scale (k,) from predictions made before the truth was known: ``mean`` and the
+    members' raw (unscaled) ``spread`` (n, k) [the outputs' units] of n designs, and their solver
+    values ``truth`` (n, k). The maximum-likelihood factor (surrogate.train.calibrate_sigma) per
+    output over its finite rows, 1 for an output with fewer than two."""
+    from surrogate.train import calibrate_sigma
+
+    mean, spread, truth = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (mean, spread, truth))
+    scale = np.ones(mean.shape[1])
+    for k in range(mean.shape[1]):
+        ok = np.isfinite(mean[:, k]) & np.isfinite(truth[:, k]) & (spread[:, k] > 0)
+        if ok.sum() >= 2:
+            scale[k] = calibrate_sigma(mean[ok, k : k + 1], spread[ok, k : k + 1], truth[ok, k : k + 1])[0]
+    return scale
+
+
 def fit_scalar_ensemble(designs: Any, space: DesignSpace, names: Sequence[str], *, config: Any = None,
-                        previous: ScalarEnsemble | None = None) -> ScalarEnsemble:  # fmt: skip
+                        previous: ScalarEnsemble | None = None, spread_scale: ArrayLike | None = None
+                        ) -> ScalarEnsemble:  # fmt: skip
     """Fit on every usable row of ``designs`` (a loaded dataset's designs) the outputs ``names``.
 
     ``config`` a surrogate.train.TrainConfig (default: its defaults); ``previous`` an ensemble of the
-    same space, outputs and shape whose weights start the fit. The output transform (log or identity,
+    same space, outputs and shape whose weights start the fit; ``spread_scale`` (k,) its
+    calibration (default 1: the members' raw spread). The output transform (log or identity,
     standardisation) is refitted on the rows each time, so that a refit sees the outputs' current
     range; the previous weights then start from a slightly shifted target, which a few epochs absorb.
     """
     from surrogate.model import EnsembleConfig, MLPEnsemble
-    from surrogate.train import TrainConfig, fit_bagged_ensemble
+    from surrogate.train import CV_FOLDS, TrainConfig, fit_cv_ensemble
 
     config = config or TrainConfig()
     rows = usable_rows(designs, names)
@@ -140,8 +159,13 @@ def fit_scalar_ensemble(designs: Any, space: DesignSpace, names: Sequence[str], 
         import torch
 
         initial.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in state.items()})
-    model, fit = fit_bagged_ensemble(InputScaler(space).transform(values), transform.transform(outputs), config,
-                                     initial=initial)  # fmt: skip
-    info = {"rows": len(rows), "epochs": fit.epochs, "best_epoch": fit.best_epoch,
-            "out_of_bag_rmse": fit.out_of_bag_rmse, "calibration_rows": fit.calibration_rows}  # fmt: skip
-    return ScalarEnsemble(space, transform, EnsembleWeights.from_module(model), fit.spread_scale, info)
+    # A row's fold follows from its id, so that it stays in its fold from one refit to the next.
+    folds = np.array([int(key[:8], 16) % CV_FOLDS for key in rows["id"]])
+    model, fit = fit_cv_ensemble(InputScaler(space).transform(values), transform.transform(outputs), config,
+                                 initial=initial, folds=folds)  # fmt: skip
+    scale = np.ones(len(names)) if spread_scale is None else np.asarray(spread_scale, dtype=float)
+    if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise ValueError(f"spread_scale = {scale.tolist()} is not allowed: expected {len(names)} positive numbers")
+    info = {"rows": len(rows), "epochs": fit.epochs, "best_epoch": fit.best_epoch, "held_out_rmse": fit.held_out_rmse,
+            "spread_scale": scale.tolist()}  # fmt: skip
+    return ScalarEnsemble(space, transform, EnsembleWeights.from_module(model), scale, info)
