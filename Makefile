@@ -29,8 +29,8 @@ validate: install
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
 # Each benchmark prints one JSON object. The robustness run (200 cycle simulations, most of an
-# hour on 2 cores) and the optimisation efficiency run (TPE on the solver against the surrogate
-# loop, 3 seeds x 200 solver runs each: hours) have their own targets.
+# hour on 2 cores) and the optimisation efficiency run (five arms, 200 solver runs a seed each,
+# and a 300-design warm-start dataset: hours) have their own targets.
 LONG_BENCHMARKS := benchmarks/bench_robustness.py benchmarks/bench_optimize_efficiency.py
 bench: install
 	@for script in $(filter-out $(LONG_BENCHMARKS),$(wildcard benchmarks/bench_*.py)); do \
@@ -39,8 +39,13 @@ bench: install
 robustness: install
 	$(BIN)/python benchmarks/bench_robustness.py --n 200 --workers 2
 
+# The warm arm's dataset: 300 designs of the full default space (resumable; about 12 minutes on 2 cores).
+EFFICIENCY_WARM ?= data/efficiency-warm
 efficiency: install
-	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 50 100 200 --seeds 3 --workers 2 --initial 40 --verify 10 --k-sigma 0 --cache results/efficiency
+	$(BIN)/tlocr generate --n 300 --seed 1 --out $(EFFICIENCY_WARM) --workers 2 --no-track
+	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 25 50 100 200 --seeds 5 --gp-seeds 3 \
+		--workers 2 --arms tpe_independent tpe gp loop loop_warm --warm-data $(EFFICIENCY_WARM) --warm-budget 100 \
+		--cache results/efficiency --resolve
 
 # The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
 # default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20

@@ -325,6 +325,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS[:-1]), metavar="ARM",
                         help=f"arms to run: {', '.join(ARMS)} (default all but loop_warm)")  # fmt: skip
     parser.add_argument("--warm-data", type=Path, help="the dataset loop_warm starts from")
+    parser.add_argument("--warm-budget", type=int, help="loop_warm's solver runs (default the largest budget)")
     parser.add_argument("--gp-seeds", type=int, help="seeds of the gp arm, 0 .. GP_SEEDS-1 (default --seeds): its "
                         "own model fitting, not its solver runs, makes it the slowest arm")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="solver processes, and designs per batch")
@@ -342,6 +343,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         raise ValueError("--warm-data DIR and the arm loop_warm go together: give both or neither")
     simulate = synthetic_solver if args.simulate == "synthetic" else None
     gp_seeds = args.seeds if args.gp_seeds is None else args.gp_seeds
+    warm_budget = budgets[-1] if args.warm_budget is None else args.warm_budget
+    if not 2 <= warm_budget <= budgets[-1]:
+        raise ValueError(f"--warm-budget {warm_budget} is not allowed: expected 2 .. the largest budget")
     if not 1 <= gp_seeds <= args.seeds:
         raise ValueError(f"--gp-seeds {gp_seeds} is not allowed: expected 1 .. --seeds ({args.seeds})")
 
@@ -371,13 +375,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     return run_sampler(arm, seed, largest, workers=args.workers, simulate=simulate)
             else:
                 warm = args.warm_data if arm == "loop_warm" else None
+                runs = warm_budget if arm == "loop_warm" else largest
 
-                def work(seed: int = seed, warm: Path | None = warm) -> dict[str, Any]:
+                def work(seed: int = seed, warm: Path | None = warm, runs: int = runs) -> dict[str, Any]:
                     with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
-                        return run_loop(seed, largest, workers=args.workers, simulate=simulate, folder=Path(folder),
+                        return run_loop(seed, runs, workers=args.workers, simulate=simulate, folder=Path(folder),
                                         warm_data=warm)  # fmt: skip
 
-            extra = {"warm_data": str(args.warm_data.resolve())} if arm == "loop_warm" else {}
+            extra = {"warm_data": str(args.warm_data.resolve()), "budget": warm_budget} if arm == "loop_warm" else {}
             results[arm].append(_cached(args.cache, arm, settings | extra, work))
     constraints = [c.describe() for c in next(iter(results.values()))[0]["constraints"]]
     for arm, per_seed in results.items():
@@ -385,15 +390,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             if [c.describe() for c in result["constraints"]] != constraints:
                 raise RuntimeError(f"{arm} seed {seed}: other constraints than the first arm's {constraints}")
 
-    table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") for r in per_seed])
-                   for b in budgets} for arm, per_seed in results.items()}  # fmt: skip
+    # A budget beyond an arm's runs (loop_warm's with --warm-budget) has no figure (NaN).
+    table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") if b <= len(r["runs"])
+                                    else None for r in per_seed]) for b in budgets}
+             for arm, per_seed in results.items()}  # fmt: skip
     direct = [arm for arm in results if arm in SAMPLER_ARMS]
     strongest = min(direct, key=lambda arm: table[arm][str(largest)]["median"]) if direct else None
     target = table[strongest][str(largest)]["median"] if strongest else math.nan
     arms: dict[str, Any] = {}
     for arm, per_seed in results.items():
         reached = [runs_to_target(r["runs"], target) for r in per_seed] if strongest else []
-        bests = [best_within(r["runs"], largest) for r in per_seed]
+        bests = [best_within(r["runs"], len(r["runs"])) for r in per_seed]
         arms[arm] = {
             "seeds": list(seeds)[: len(per_seed)],
             "best": table[arm],

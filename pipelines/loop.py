@@ -379,7 +379,8 @@ def choose(
         objective_values, violations = predict(best[None, :], member)
         values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
         prediction = model.predict(design_matrix(space, values[None, :], operating))
-        raw = {name: (prediction.std[name] / model.spread_scale[k]).tolist() for k, name in enumerate(model.scalar_names)}
+        names = model.scalar_names
+        raw = {name: (prediction.std[name] / model.spread_scale[k]).tolist() for k, name in enumerate(names)}
         chosen.append({
             "unit": best, "ring": values, "member": member,
             "sampled": {o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},

@@ -65,7 +65,9 @@ def test_an_optuna_arm_counts_the_default_design_and_judges_every_run(bench, rep
     bests = [bench.best_within(result["runs"], budget)["fmep_total"] for budget in range(1, runs + 1)]
     assert bests == sorted(bests, reverse=True)
     assert bests[0] == default["fmep_total"]
-    report(f"synthetic {arm}: best feasible fmep_total after {runs} runs over the default design's", bests[-1] / bests[0])
+    report(
+        f"synthetic {arm}: best feasible fmep_total after {runs} runs over the default design's", bests[-1] / bests[0]
+    )
     assert bench.best_within([dict(first, feasible=False)], 1) is None
     assert bench.runs_to_target(result["runs"], bests[-1]) <= runs
     assert bench.runs_to_target(result["runs"], 0.0) is None

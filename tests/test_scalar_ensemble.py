@@ -66,8 +66,8 @@ def test_the_spread_scale_is_the_maximum_likelihood_factor(designs):
     model = fit_scalar_ensemble(train, space, NAMES, config=TrainConfig(max_epochs=50), spread_scale=[2.0, 3.0])
     raw = ScalarEnsemble(model.space, model.transform, model.ensemble, np.ones(2), model.info)
     values = test[list(space.paths)].to_numpy(dtype=float)
-    np.testing.assert_allclose(model.predict(values).std["moft_min_upper"], 3.0 * raw.predict(values).std["moft_min_upper"],
-                               rtol=1e-12)  # fmt: skip
+    scaled, unscaled = model.predict(values).std["moft_min_upper"], raw.predict(values).std["moft_min_upper"]
+    np.testing.assert_allclose(scaled, 3.0 * unscaled, rtol=1e-12)
     with pytest.raises(ValueError, match="spread_scale"):
         fit_scalar_ensemble(train, space, NAMES, config=TrainConfig(max_epochs=1), spread_scale=[1.0, -1.0])
 
