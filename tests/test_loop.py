@@ -243,11 +243,14 @@ def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsy
     second objective maximised, the outcome as JSON."""
     root, uri = setup
     store = _fresh(root, "cli-run")
-    argv = ["optimize", "--data", str(store), "--tracking-uri", uri, "--out", str(root / "cli-run-out"), "--budget",
-            "2", "--batch", "2", "--workers", "1", "--objectives", "fmep_total,max:moft_min_upper", "--json"]  # fmt: skip
+    argv = ["optimize", "--data", str(store), "--tracking-uri", uri, "--out", str(root / "cli-run-out"),
+            "--budget", "2", "--batch", "2", "--workers", "1", "--objectives", "fmep_total,max:moft_min_upper",
+            "--json"]  # fmt: skip
     assert main(argv) == 0
     printed = json.loads(capsys.readouterr().out)
     (entry,) = printed["rounds"]
     assert len(entry["designs"]) == 2
     assert all(d["solved"] for d in entry["designs"])
-    assert "Objectives: minimise fmep_total, maximise moft_min_upper" in (root / "cli-run-out" / "report.md").read_text()
+    assert (
+        "Objectives: minimise fmep_total, maximise moft_min_upper" in (root / "cli-run-out" / "report.md").read_text()
+    )
