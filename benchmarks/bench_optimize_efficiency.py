@@ -293,9 +293,14 @@ def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callab
     path = folder / f"{arm}-seed{settings['seed']}.json"
     if path.exists():
         kept = json.loads(path.read_text())
-        if kept["settings"] == settings:
+        # Runs kept from a larger budget serve a smaller one: an arm's first runs do not depend on
+        # how many follow (each method chooses its next runs from the ones before).
+        same = {k: v for k, v in kept["settings"].items() if k != "budget"} == {
+            k: v for k, v in settings.items() if k != "budget"}  # fmt: skip
+        if same and kept["settings"]["budget"] >= settings["budget"]:
             _log(f"{arm} seed {settings['seed']}: read from {path}")
-            return kept["result"] | {"constraints": tuple(Constraint(**c) for c in kept["result"]["constraints"])}
+            result = kept["result"] | {"runs": kept["result"]["runs"][: settings["budget"]]}
+            return result | {"constraints": tuple(Constraint(**c) for c in kept["result"]["constraints"])}
     result = run()
     folder.mkdir(parents=True, exist_ok=True)
     stored = result | {"constraints": [dataclasses.asdict(c) for c in result["constraints"]]}
@@ -325,7 +330,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS[:-1]), metavar="ARM",
                         help=f"arms to run: {', '.join(ARMS)} (default all but loop_warm)")  # fmt: skip
     parser.add_argument("--warm-data", type=Path, help="the dataset loop_warm starts from")
-    parser.add_argument("--warm-budget", type=int, help="loop_warm's solver runs (default the largest budget)")
+    parser.add_argument("--loop-budget", type=int, help="solver runs of the loop arms (default the largest budget)")
     parser.add_argument("--gp-seeds", type=int, help="seeds of the gp arm, 0 .. GP_SEEDS-1 (default --seeds): its "
                         "own model fitting, not its solver runs, makes it the slowest arm")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="solver processes, and designs per batch")
@@ -343,9 +348,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         raise ValueError("--warm-data DIR and the arm loop_warm go together: give both or neither")
     simulate = synthetic_solver if args.simulate == "synthetic" else None
     gp_seeds = args.seeds if args.gp_seeds is None else args.gp_seeds
-    warm_budget = budgets[-1] if args.warm_budget is None else args.warm_budget
-    if not 2 <= warm_budget <= budgets[-1]:
-        raise ValueError(f"--warm-budget {warm_budget} is not allowed: expected 2 .. the largest budget")
+    loop_budget = budgets[-1] if args.loop_budget is None else args.loop_budget
+    if not 2 <= loop_budget <= budgets[-1]:
+        raise ValueError(f"--loop-budget {loop_budget} is not allowed: expected 2 .. the largest budget")
     if not 1 <= gp_seeds <= args.seeds:
         raise ValueError(f"--gp-seeds {gp_seeds} is not allowed: expected 1 .. --seeds ({args.seeds})")
 
@@ -375,14 +380,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     return run_sampler(arm, seed, largest, workers=args.workers, simulate=simulate)
             else:
                 warm = args.warm_data if arm == "loop_warm" else None
-                runs = warm_budget if arm == "loop_warm" else largest
+                runs = loop_budget
 
                 def work(seed: int = seed, warm: Path | None = warm, runs: int = runs) -> dict[str, Any]:
                     with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
                         return run_loop(seed, runs, workers=args.workers, simulate=simulate, folder=Path(folder),
                                         warm_data=warm)  # fmt: skip
 
-            extra = {"warm_data": str(args.warm_data.resolve()), "budget": warm_budget} if arm == "loop_warm" else {}
+            extra = {"budget": loop_budget} if arm in LOOP_ARMS else {}
+            extra |= {"warm_data": str(args.warm_data.resolve())} if arm == "loop_warm" else {}
             results[arm].append(_cached(args.cache, arm, settings | extra, work))
     constraints = [c.describe() for c in next(iter(results.values()))[0]["constraints"]]
     for arm, per_seed in results.items():
@@ -390,7 +396,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             if [c.describe() for c in result["constraints"]] != constraints:
                 raise RuntimeError(f"{arm} seed {seed}: other constraints than the first arm's {constraints}")
 
-    # A budget beyond an arm's runs (loop_warm's with --warm-budget) has no figure (NaN).
+    # A budget beyond an arm's runs (the loop arms' with --loop-budget) has no figure (NaN).
     table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") if b <= len(r["runs"])
                                     else None for r in per_seed]) for b in budgets}
              for arm, per_seed in results.items()}  # fmt: skip

@@ -306,6 +306,7 @@ def choose(
     centres: Callable[[NDArray], NDArray],
     length: float,
     count: int,
+    exploit_first: bool,
     candidates: int,
     avoid: NDArray,
     scale: NDArray,
@@ -315,8 +316,10 @@ def choose(
     """``count`` ring designs by Thompson sampling in the trust region.
 
     Design j is chosen by a draw of the posterior, ensemble member j (members in a random order,
-    ``rng``; a batch larger than the ensemble goes round again), except that the first of a batch
-    of two or more is chosen by the ensemble mean (exploitation beside the members' exploration).
+    ``rng``; a batch larger than the ensemble goes round again), except that the first is chosen by
+    the ensemble mean when ``exploit_first`` (exploitation beside the members' exploration; the
+    loop's rule for batches of two or more, also when the budget's last batch is smaller, so that
+    a loop's first runs do not depend on its budget).
     Each with its own objective weights (two objectives: uniform on the simplex) about the region
     centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
     box, the best score (:func:`_scalarise`) among those predicted feasible (every constraint at
@@ -357,7 +360,7 @@ def choose(
         return objective_values, np.column_stack(violations) if violations else np.zeros((n, 0))
 
     for j in range(count):
-        member = None if count >= 2 and j == 0 else int(order[j % model.members])
+        member = None if exploit_first and j == 0 else int(order[j % model.members])
         weights = rng.dirichlet(np.ones(len(objectives)))
         low, high = box(centres(weights), length)
         unit = low + (high - low) * _sobol(len(ring), candidates, rng)
@@ -631,7 +634,8 @@ class _Loop:
             chosen = choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
                             constraints=self.constraints, failure=failure,
                             centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
-                            length=region.length, count=count, candidates=options.candidates,
+                            length=region.length, count=count, exploit_first=self.batch >= 2,
+                            candidates=options.candidates,
                             avoid=np.array([d["unit"] for d in history]), scale=scale, ideal=ideal,
                             rng=rng)  # fmt: skip
             kind, fit = "thompson", model.info
