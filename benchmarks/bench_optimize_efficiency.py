@@ -25,22 +25,29 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
   tasks: runs per task = incremental + dataset / T; the break-even T is the least T for which
   that is no more than the cold loop's runs to the same target.
 
-The target is the best feasible fmep_total the strongest solver-direct arm (the lowest median at
-the largest budget) reaches in max(budgets) runs, the median over the seeds; runs to target: the
-runs an arm needs for a feasible design at or below it (None where it never gets there).
+The targets: the best feasible fmep_total each solver-direct arm reaches in max(budgets) runs, the
+median over its seeds; the strongest arm's (the lowest) is *the* target. Runs to a target: the runs
+an arm needs for a feasible design at or below it, per seed (None where a seed never gets there
+within its runs), and their median, min and max, a seed that never got there counting as more
+than any. The loop arms may run fewer runs than the largest budget (``--loop-budget``); the
+budgets beyond have no figure. ``--gp-seeds`` runs the gp arm on fewer seeds: its own model
+fitting, not its solver runs, makes it the slowest arm (16 to 18 minutes a seed here, beside the
+other arms).
 
 With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
-read back by a rerun with the same settings, so a killed run loses at most the arm in progress;
+read back by a rerun with the same settings (for a budget no larger than the kept runs: an arm's
+first runs do not depend on how many follow), so a killed run loses at most the arm in progress;
 ``--only-seed S`` runs one seed into the cache.
 
 Printed: per arm and budget the median, min and max over the seeds of its best [Pa], the runs to
-target per seed with their median and range, wall times per arm [s], and the warm arm's
-amortised cost. Each arm's best design at the largest budget is kept under ``per_seed`` with its
-ring values, so that it can be solved again (``--resolve`` does: simulate_cycle from the printed
-values, every constraint checked, the result under ``resolved``).
+each target, wall times per arm [s], and the warm arm's amortised cost. Each arm's best design is
+kept under ``per_seed`` with its ring values, so that it can be solved again (``--resolve`` does:
+simulate_cycle of the default case with the printed values, every constraint checked, the result
+under ``resolved``).
 
 Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 25 50 100 200] [--seeds 5]
-[--workers 2] [--arms ...] [--warm-data DIR] [--cache DIR] [--resolve] [--simulate solver|synthetic]``.
+[--gp-seeds N] [--workers 2] [--arms ...] [--warm-data DIR] [--loop-budget N] [--cache DIR]
+[--resolve] [--simulate solver|synthetic]`` (`make efficiency` gives the settings of the README).
 ``synthetic`` is :func:`synthetic_solver`, a noise-free function of the design that costs nothing:
 it exercises the script, its numbers say nothing about the solver.
 """
@@ -281,6 +288,16 @@ def _spread(values: Sequence[float | None]) -> dict[str, Any]:
     return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
 
+def _reach(counts: Sequence[int | None]) -> dict[str, Any]:
+    """Runs to a target over the seeds (None: not within the seed's runs): each seed's, how many
+    reached it, and the median, min and max counting a seed that did not as more than any (None
+    where that is the figure)."""
+    ranked = sorted(math.inf if c is None else c for c in counts)
+    figure = {"median": statistics.median(ranked), "min": ranked[0], "max": ranked[-1]} if ranked else {}
+    return {"per_seed": list(counts), "reached": sum(c is not None for c in counts),
+            **{k: None if math.isinf(v) else v for k, v in figure.items()}}  # fmt: skip
+
+
 def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callable[[], dict[str, Any]]
             ) -> dict[str, Any]:  # fmt: skip
     """The result of ``run()`` for one arm and seed, kept in ``folder`` (None: not kept) as JSON;
@@ -402,15 +419,19 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
              for arm, per_seed in results.items()}  # fmt: skip
     direct = [arm for arm in results if arm in SAMPLER_ARMS]
     strongest = min(direct, key=lambda arm: table[arm][str(largest)]["median"]) if direct else None
-    target = table[strongest][str(largest)]["median"] if strongest else math.nan
+    # Each solver-direct arm's result in max(budgets) runs is a target; the strongest's is the one.
+    targets = {arm: table[arm][str(largest)]["median"] for arm in direct}
     arms: dict[str, Any] = {}
     for arm, per_seed in results.items():
-        reached = [runs_to_target(r["runs"], target) for r in per_seed] if strongest else []
         bests = [best_within(r["runs"], len(r["runs"])) for r in per_seed]
         arms[arm] = {
             "seeds": list(seeds)[: len(per_seed)],
             "best": table[arm],
-            "runs_to_target": {"per_seed": reached, **_spread(reached)},
+            "runs_to_target": {
+                target_arm: {"target": value, **_reach([runs_to_target(r["runs"], value) for r in per_seed])}
+                for target_arm, value in targets.items()
+            },
+            "runs": [len(r["runs"]) for r in per_seed],
             "wall_seconds": {
                 "per_seed": [r["seconds"] for r in per_seed],
                 "total": sum(r["seconds"] for r in per_seed),
@@ -424,20 +445,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "benchmark": "optimize_efficiency", "simulate": args.simulate, "solver_version": SOLVER_VERSION,
         "seeds": list(seeds), "workers": args.workers, "budgets": budgets, "constraints": constraints, "unit": "Pa",
         "default_fmep_total": next(iter(results.values()))[0]["runs"][0]["fmep_total"],
-        "strongest_direct_arm": strongest, "target_fmep_total": target, "arms": arms,
+        "strongest_direct_arm": strongest, "target_fmep_total": targets.get(strongest, math.nan), "arms": arms,
     }  # fmt: skip
     if "loop_warm" in results and "loop" in results:
-        warm, cold = arms["loop_warm"]["runs_to_target"], arms["loop"]["runs_to_target"]
         dataset = results["loop_warm"][0]["dataset_runs"]
-        saved = cold["median"] - warm["median"]
-        figures["warm_start"] = {
-            "dataset_runs": dataset,
-            "incremental_runs_to_target": warm["median"],
-            "cold_runs_to_target": cold["median"],
-            "amortised_runs_per_task": {str(t): warm["median"] + dataset / t for t in (1, 10, 100, 1000)},
-            # The least number of tasks T with incremental + dataset / T <= cold.
-            "break_even_tasks": math.ceil(dataset / saved) if saved > 0 else None,
-        }
+        figures["warm_start"] = {"dataset_runs": dataset}
+        for target_arm in targets:
+            warm = arms["loop_warm"]["runs_to_target"][target_arm]["median"]
+            cold = arms["loop"]["runs_to_target"][target_arm]["median"]
+            saved = None if warm is None or cold is None else cold - warm
+            figures["warm_start"][target_arm] = {
+                "incremental_runs_to_target": warm,
+                "cold_runs_to_target": cold,
+                "amortised_runs_per_task": None if warm is None else {str(t): warm + dataset / t for t in (1, 10, 100)},
+                # The least number of tasks T with incremental + dataset / T <= cold.
+                "break_even_tasks": math.ceil(dataset / saved) if saved else None,
+            }
     figures["wall_seconds_total"] = time.perf_counter() - started
     print(json.dumps(figures))
     return figures
