@@ -332,7 +332,7 @@ def resolve(ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any
     from hifi_solver.case import default_case
 
     result = simulate_cycle(default_case().replace(**ring))
-    checks = {c.describe(): {"value": result.scalars[c.name], "met": c.violation(result.scalars[c.name]) <= 0}
+    checks = {c.describe(): {"value": result.scalars[c.name], "met": bool(c.violation(result.scalars[c.name]) <= 0)}
               for c in constraints}  # fmt: skip
     return {"fmep_total": result.scalars["fmep_total"], "converged": bool(result.converged), "constraints": checks,
             "feasible": bool(result.converged) and all(check["met"] for check in checks.values())}  # fmt: skip
