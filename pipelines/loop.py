@@ -73,9 +73,8 @@ MODEL = "model"
 # a log-scaled one). TuRBO's rules with its tolerances: double after 3 improving rounds in a row,
 # halve after ceil(max(4, d) / batch) rounds without, restart below 2^-7 of the cube. Its first
 # side, 0.4, is half TuRBO's 0.8: TuRBO's lengths are weighted by the GP's length scales, whose
-# geometric mean is then 0.8, while a box of side 0.8 around the default design would span most of
-# a design space whose best designs the direct optimisers find within 0.2 of the default in most
-# variables.
+# geometric mean is then 0.8, while an unweighted box of side 0.8 about the default design would
+# span most of the cube, and the region is to start local.
 LENGTH_INIT, LENGTH_MIN, LENGTH_MAX = 0.4, 0.5**7, 1.6
 SUCCESS_TOLERANCE = 3
 # An improvement smaller than this fraction of the best value is no improvement (TuRBO's 1e-3).
@@ -84,9 +83,8 @@ IMPROVEMENT = 1e-3
 AUGMENTATION = 0.05
 # Candidates closer than this (unit cube) to a verified design are not chosen again.
 MIN_DISTANCE = 1e-6
-# The fit's learning rate: full batches of a few hundred rows at most take a larger step than the
-# surrogate's minibatches; on 20 and 40 solver runs it reached the same held-out error as 3e-3 in
-# half the epochs.
+# The fit's learning rate: full batches of at most a few hundred rows take a larger step than the
+# surrogate's minibatches of 64 (surrogate.train.TrainConfig's 3e-3).
 LEARNING_RATE = 1e-2
 # The polish of a chosen design (_polish): SLSQP iterations at most, and its finite-difference step
 # in the unit cube.
@@ -596,6 +594,7 @@ class _Loop:
         from dataset.store import load_dataset
         from pipelines.optimize import FailureClassifier
         from surrogate.scalar_ensemble import ScalarEnsemble, fit_scalar_ensemble, usable_rows
+        from surrogate.threads import fixed_threads
         from surrogate.train import TrainConfig
 
         options, number = self.options, len(self.record["rounds"])
@@ -621,23 +620,14 @@ class _Loop:
             previous = ScalarEnsemble.load(self.out / MODEL) if (self.out / MODEL).exists() else None
             config = TrainConfig(max_epochs=options.max_epochs, patience=100 if previous is None else 50,
                                  learning_rate=LEARNING_RATE, seed=options.seed * 1000 + number)  # fmt: skip
-            scale = _spread_scale(history, self.names)
             model = fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous,
-                                        spread_scale=scale)  # fmt: skip
+                                        spread_scale=_spread_scale(history, self.names))  # fmt: skip
             model.save(self.out / MODEL)
             failure = FailureClassifier.fit(designs, self.space)
-            scale = np.abs(self.reference_objectives)
-            feasible = [d for d in history if d["verified"]["feasible"]]
-            signs = np.array([o.sign for o in self.objectives])
-            verified = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
-            ideal = (verified * signs).min(axis=0) / scale if feasible else signs * self.reference_objectives / scale
-            chosen = choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
-                            constraints=self.constraints, failure=failure,
-                            centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
-                            length=region.length, count=count, exploit_first=self.batch >= 2,
-                            candidates=options.candidates,
-                            avoid=np.array([d["unit"] for d in history]), scale=scale, ideal=ideal,
-                            rng=rng)  # fmt: skip
+            # One thread for everything a choice computes: SLSQP's linear algebra runs on scipy's
+            # own BLAS, whose results on two threads differ in their last bits (issue 17).
+            with fixed_threads():
+                chosen = self._choose(model, failure, history, region, count, rng)
             kind, fit = "thompson", model.info
             self.log(f"round {number}: model of {fit['rows']} rows ({fit['epochs']} epochs, held-out RMSE "
                      f"{fit['held_out_rmse']:.3g}); region {region.length:.3g}; "
@@ -649,6 +639,21 @@ class _Loop:
         self.record["open_round"] = opened  # a kill while solving leaves these to the rerun
         _write_record(self.out, self.record)
         self._finish_round(opened)
+
+    def _choose(self, model: Any, failure: Any, history: Sequence[dict[str, Any]], region: TrustRegion, count: int,
+                rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
+        """The round's designs (:func:`choose`) about the best verified design(s) so far."""
+        scale = np.abs(self.reference_objectives)
+        feasible = [d for d in history if d["verified"]["feasible"]]
+        signs = np.array([o.sign for o in self.objectives])
+        verified = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
+        ideal = (verified * signs).min(axis=0) / scale if feasible else signs * self.reference_objectives / scale
+        return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
+                      constraints=self.constraints, failure=failure,
+                      centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
+                      length=region.length, count=count, exploit_first=self.batch >= 2,
+                      candidates=self.options.candidates, avoid=np.array([d["unit"] for d in history]),
+                      scale=scale, ideal=ideal, rng=rng)  # fmt: skip
 
     def _finish_round(self, opened: dict[str, Any]) -> None:
         """Solve an opened round's designs (those stored already are not solved again), judge them,

@@ -156,12 +156,9 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
     return model.cpu(), history
 
 
-# Folds of the cross-validated ensemble: each member leaves one of them out, so each sees 80 % of
-# the rows and each row is left out by members // CV_FOLDS members. Measured on 20 solver runs of
-# the default ring space (a box of side 0.4 about the default design, 60 more runs to test on): a
-# member on 80 % of the rows is more accurate than one on a bootstrap resample (63 % of them,
-# unique), test RMSE 0.32 against 0.42 (standardised) for the peak contact pressure and 0.15
-# against 0.21 for the lower land's MOFT; alike at 40 runs.
+# Folds of the cross-validated ensemble: each member leaves one of them out, so each learns from
+# 80 % of the rows (a bootstrap resample holds 63 % of them, unique) and each row is left out by
+# members // CV_FOLDS members.
 CV_FOLDS = 5
 
 
