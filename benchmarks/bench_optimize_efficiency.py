@@ -31,8 +31,8 @@ an arm needs for a feasible design at or below it, per seed (None where a seed n
 within its runs), and their median, min and max, a seed that never got there counting as more
 than any. The loop arms may run fewer runs than the largest budget (``--loop-budget``); the
 budgets beyond have no figure. ``--gp-seeds`` runs the gp arm on fewer seeds: its own model
-fitting, not its solver runs, makes it the slowest arm (16 to 18 minutes a seed here, beside the
-other arms).
+fitting, not its solver runs, makes it the slowest arm (958 to 1251 s a seed here against 183 to
+276 s for the multivariate TPE's 200 solves, both beside other arms).
 
 With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
 read back by a rerun with the same settings (for a budget no larger than the kept runs: an arm's

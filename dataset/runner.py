@@ -157,7 +157,7 @@ def _pool(workers: int, cache_dir: str | None) -> Any:
 class SolverPool:
     """Solver processes kept open between calls of :func:`add_designs`, for a caller that solves
     many small batches (the optimisation loop): starting the processes and importing the solver
-    costs about 3 s a batch on this 2-core machine, several times the solves of a batch of two.
+    costs seconds a batch, more than the solves of a batch of two.
     A context manager; ``workers`` processes (default one per core), started at the first batch.
     A pool that breaks (a process died) is replaced at the next batch."""
 

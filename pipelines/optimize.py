@@ -428,8 +428,7 @@ def _evaluate(
         at_worst = (worst, np.arange(n))
         columns[f"{constraint.label}_mean"] = mean[at_worst]
         columns[f"{constraint.label}_std"] = std[at_worst]
-        excess = pessimistic[at_worst] - constraint.bound
-        violations[constraint.label] = (excess if constraint.kind == "max" else -excess) / abs(constraint.bound)
+        violations[constraint.label] = constraint.violation(pessimistic[at_worst])
     if failure is not None:
         probability = failure.probability(values).reshape(p, n).max(axis=0)
         columns[_FAILURE_KEY] = probability
