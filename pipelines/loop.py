@@ -246,16 +246,17 @@ def _best(history: Sequence[dict[str, Any]], objective: Objective) -> dict[str, 
     return min(feasible, key=lambda d: objective.sign * d["verified"][objective.name]) if feasible else None
 
 
-def _progress(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
-    """What a round must lower to count as an improvement: the least total violation while no
-    design is feasible (offset by 1 so that any feasible design is better), else minus the
-    hypervolume (two objectives) or the signed best objective (one)."""
+def _progress(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray
+              ) -> tuple[bool, float]:  # fmt: skip
+    """How far the verified designs have come, as (any feasible, a score to lower): while none is
+    feasible, the least total violation; then minus the hypervolume (two objectives) or the
+    signed best objective (one)."""
     if not any(d["verified"]["feasible"] for d in history):
-        return 1.0 + min(d["verified"]["violation"] for d in history)
+        return False, min(d["verified"]["violation"] for d in history)
     if len(objectives) == 2:
-        return -_front_volume(history, objectives, reference)
+        return True, -_front_volume(history, objectives, reference)
     best = _best(history, objectives[0])
-    return objectives[0].sign * best["verified"][objectives[0].name]
+    return True, objectives[0].sign * best["verified"][objectives[0].name]
 
 
 def _spread_scale(history: Sequence[dict[str, Any]], names: Sequence[str]) -> NDArray:
@@ -278,8 +279,12 @@ def _spread_scale(history: Sequence[dict[str, Any]], names: Sequence[str]) -> ND
     return calibrated_scale(mean, spread, truth)
 
 
-def _improved(before: float, after: float) -> bool:
-    return after < before - IMPROVEMENT * abs(before)
+def _improved(before: tuple[bool, float], after: tuple[bool, float]) -> bool:
+    """Whether ``after`` (:func:`_progress`) improves on ``before``: the first feasible design
+    does; otherwise a score lower by more than IMPROVEMENT of it."""
+    if after[0] != before[0]:
+        return after[0]
+    return after[1] < before[1] - IMPROVEMENT * abs(before[1])
 
 
 # -- choosing designs ---------------------------------------------------------------------------

@@ -132,7 +132,7 @@ def test_a_maximised_objective_is_maximised_end_to_end(setup):
     assert "above the default design" in text
 
 
-def test_two_objectives_grow_the_verified_front(setup):
+def test_two_objectives_run_end_to_end_and_plot_their_designs(setup):
     root, uri = setup
     options = LoopOptions(budget=4, batch=2, workers=1)  # fmep_total and oil_left_downstroke
     result = optimize(_fresh(root, "two"), options, out=root / "two", tracking_uri=uri, **QUIET)
@@ -254,3 +254,18 @@ def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsy
     assert (
         "Objectives: minimise fmep_total, maximise moft_min_upper" in (root / "cli-run-out" / "report.md").read_text()
     )
+
+
+def test_the_first_feasible_design_is_an_improvement_whatever_its_objective():
+    from pipelines.loop import _improved, _progress
+
+    infeasible = {"verified": {"feasible": False, "violation": 0.2, "fmep_total": 5000.0}}
+    feasible = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 5000.0}}
+    reference = np.array([4000.0])
+    before = _progress([infeasible], FMEP, reference)
+    assert _improved(before, _progress([infeasible, feasible], FMEP, reference))
+    less = {"verified": {"feasible": False, "violation": 0.1, "fmep_total": 9000.0}}
+    assert _improved(before, _progress([infeasible, less], FMEP, reference))
+    better = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 4000.0}}
+    assert not _improved(_progress([feasible], FMEP, reference), _progress([feasible, less], FMEP, reference))
+    assert _improved(_progress([feasible], FMEP, reference), _progress([feasible, better], FMEP, reference))
