@@ -11,6 +11,7 @@ corners of the space by :meth:`DesignSpace.check_corners`).
 
 from __future__ import annotations
 
+import enum
 import itertools
 import math
 import tomllib
@@ -24,12 +25,28 @@ from numpy.typing import ArrayLike, NDArray
 
 from hifi_solver.case import SimulationCase, default_case
 
-__all__ = ["DesignSpace", "DesignVariable", "default_design_space"]
+__all__ = ["DesignSpace", "DesignVariable", "Role", "default_design_space"]
+
+
+class Role(enum.Enum):
+    """What a design variable is to an optimisation: a ring designer's ``LEVER``, which it varies,
+    or an ``OPERATING`` condition, held at operating points so that a design never "wins" by
+    running slower or on thinner oil (docs/model.md 3.11)."""
+
+    LEVER = "lever"
+    OPERATING = "operating"
+
+    @classmethod
+    def of(cls, path: str) -> Role:
+        """The role a field has unless a space says otherwise: a lever for the ring's own fields,
+        an operating condition for the rest (hifi_solver.case: ``ring_design`` of its section)."""
+        return cls.LEVER if SimulationCase.is_ring_design(path) else cls.OPERATING
 
 
 @dataclass(frozen=True)
 class DesignVariable:
-    """One design lever: a case field (dotted path) between ``low`` and ``high`` [its unit]."""
+    """One design variable: a case field (dotted path) between ``low`` and ``high`` [its unit],
+    with its ``role`` (None: :meth:`Role.of` its path; a Role or its value)."""
 
     path: str
     low: float
@@ -37,9 +54,15 @@ class DesignVariable:
     default: float
     unit: str = ""
     log_scale: bool = False
+    role: Role = None  # type: ignore[assignment]  # resolved in __post_init__
 
     def __post_init__(self) -> None:
         info = SimulationCase.field_info(self.path)  # raises for an unknown path
+        try:
+            object.__setattr__(self, "role", Role.of(self.path) if self.role is None else Role(self.role))
+        except ValueError:
+            raise ValueError(f"{self.path}.role = {self.role!r} is not allowed: expected "
+                             f"{' or '.join(repr(r.value) for r in Role)}") from None  # fmt: skip
         if info["kind"] not in (float, int):
             raise ValueError(f"{self.path}: a design variable must be a numeric case field")
         for name in ("low", "high", "default"):
@@ -123,8 +146,20 @@ class DesignSpace:
                 raise ValueError(f"the design space corner {corner} is not a valid case: {error}") from None
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain values; a role is written only where it differs from its path's own (Role.of), so
+        that the spaces of earlier versions, which had no roles, read and compare the same."""
         fields = ("path", "unit", "low", "high", "default", "log_scale")
-        return {"variable": [{name: getattr(v, name) for name in fields} for v in self.variables]}
+        entries = []
+        for v in self.variables:
+            entry = {name: getattr(v, name) for name in fields}
+            if v.role is not Role.of(v.path):
+                entry["role"] = v.role.value
+            entries.append(entry)
+        return {"variable": entries}
+
+    def with_role(self, role: Role) -> tuple[DesignVariable, ...]:
+        """The variables of that role, in the space's order."""
+        return tuple(v for v in self.variables if v.role is role)
 
     def to_toml(self) -> str:
         """TOML text that :meth:`from_toml` reads back to an equal space."""
@@ -148,7 +183,7 @@ class DesignSpace:
         unknown = set(data) - {"variable"}
         if unknown:
             raise ValueError(f"design space: unknown key(s) {', '.join(sorted(unknown))}; expected [[variable]] tables")
-        allowed = {"path", "unit", "low", "high", "default", "log_scale"}
+        allowed = {"path", "unit", "low", "high", "default", "log_scale", "role"}
         variables = []
         for entry in data.get("variable", []):
             extra = set(entry) - allowed

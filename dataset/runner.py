@@ -112,7 +112,7 @@ def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
         return _failure_row(task, "failed", f"{type(error).__name__}: {error}", time.perf_counter() - started)
     if result.converged:
         status = "ok"
-    elif "wall-clock limit" in result.reason:  # the message of simulate_cycle's limit
+    elif result.timed_out:
         status = "timeout"
     else:
         status = "failed"

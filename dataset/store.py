@@ -15,7 +15,7 @@ Each row is one design: ``id`` (hash of the design values, the solver configurat
 SOLVER_VERSION), ``block`` and ``index`` (its place in the sample), ``status`` (one of
 STATUSES) and ``reason`` (why it failed; empty when ok), the design values (a column per
 variable path, in the variable's unit), the solver's summary scalars, the curves of
-:data:`hifi_solver.results.CURVES` (NaN for failed rows), and TIMING_COLUMNS (where and how
+hifi_solver.outputs (the curves) (NaN for failed rows), and TIMING_COLUMNS (where and how
 long it ran; they differ between runs of the same design and are left out of comparisons).
 """
 
@@ -127,7 +127,7 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
     """The metadata of a store drawn from ``space`` around the case ``base``."""
     from dataset.sampling import SAMPLER
     from hifi_solver import SOLVER_VERSION, __version__
-    from hifi_solver.results import CURVES
+    from hifi_solver.outputs import curve_names
 
     config = solver_config(base, space)
     return {
@@ -141,7 +141,7 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
         "solver_config": base.to_toml(comments=False),
         "solver_config_digest": _config_digest(config),
         "output_points": int(base.numerics.output_points),
-        "curves": list(CURVES),
+        "curves": list(curve_names()),
         "package_version": __version__,
         "git_commit": _git_commit(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

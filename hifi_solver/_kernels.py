@@ -23,13 +23,13 @@ import math
 import numpy as np
 from numba import njit
 
-from hifi_solver.reynolds import Haggstrom, HalfSommerfeld, LinearComplementarity
+from hifi_solver.cavitation import Haggstrom, HalfSommerfeld, LinearComplementarity
 
 # error_model="numpy": a division by zero gives inf/nan (caught by the callers' finiteness
 # checks) rather than raising, and saves the zero tests in the inner loops.
 _jit = njit(cache=True, error_model="numpy")
 
-# Cavitation models, as the kernels know them (defined by hifi_solver.reynolds.Cavitation.kernel_code).
+# Cavitation models, as the kernels know them (defined by hifi_solver.cavitation.Cavitation.kernel_code).
 HAGGSTROM, LCP, HALF_SOMMERFELD = Haggstrom.kernel_code, LinearComplementarity.kernel_code, HalfSommerfeld.kernel_code
 
 

@@ -21,12 +21,13 @@ import dataclasses
 import math
 import os
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
 from hifi_solver._files import write_atomic
+from hifi_solver.cavitation import CAVITATION_MODELS
 
 __all__ = [
     "Engine",
@@ -45,18 +46,16 @@ __all__ = [
 
 ZERO_CELSIUS = 273.15  # [K]
 
-CAVITATION_MODELS = ("haggstrom", "lcp", "half_sommerfeld")
-
 
 @dataclass(frozen=True)
 class Allowed:
-    """The allowed values of one field: an interval, a set of choices, or anything."""
+    """The allowed values of one field: an interval, a collection of choices, or anything."""
 
     low: float = -math.inf
     high: float = math.inf
     low_open: bool = False
     high_open: bool = False
-    choices: tuple[str, ...] = ()
+    choices: Collection[str] = ()
 
     def admits(self, value: Any) -> bool:
         if self.choices:
@@ -95,7 +94,7 @@ def parameter(
     ge: float | None = None,
     lt: float | None = None,
     le: float | None = None,
-    choices: tuple[str, ...] = (),
+    choices: Collection[str] = (),
 ) -> Any:
     """A dataclass field with its unit, source, description and allowed range.
 
@@ -168,6 +167,10 @@ class _Section:
     """Base of the case sections: field validation at construction and dotted field paths."""
 
     section: ClassVar[str]
+    # The ring's own sections hold a ring designer's levers; every other section holds the
+    # conditions the ring runs in (engine, oil, liner, gas, ...), which an optimisation holds at
+    # operating points (dataset.design_space.Role).
+    ring_design: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -317,6 +320,7 @@ class Ring(_Section):
     """
 
     section: ClassVar[str] = "ring"
+    ring_design: ClassVar[bool] = True
     height: float = parameter(4.0e-3, unit="m", source="assumed", doc="axial height of the ring body", gt=0.0)
     radial_width: float = parameter(
         2.8e-3, unit="m", source="assumed", doc="radial width from the land faces to the inner side", gt=0.0
@@ -472,7 +476,7 @@ class Interface(_Section):
         "haggstrom",
         unit="-",
         source="paper",
-        choices=CAVITATION_MODELS,
+        choices=CAVITATION_MODELS.keys(),  # a live view: a model registered later is a choice too
         doc="cavitation model: Häggström density/viscosity scaling (the paper's), LCP, or half-Sommerfeld",
     )
     beta: float = parameter(2e5, unit="Pa", source="paper", doc="Häggström transition width", gt=0.0)
@@ -499,6 +503,9 @@ class Interface(_Section):
                 self.u_lim,
                 "must be at least 1e-3 m/s when interface.friction_speed = 'ring' (stick-slip defeats Newton)",
             )
+        if CAVITATION_MODELS[self.cavitation].kernel_code is None:
+            raise _fail(self.path("cavitation"), self.cavitation,
+                        "the model has no compiled kernel, so the cycle solver cannot run it")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -654,6 +661,12 @@ class SimulationCase:
         """Unit, source, doc, allowed range and kind of the field at a dotted path."""
         section, name = _split(path)
         return next(f for f in dataclasses.fields(section) if f.name == name).metadata
+
+    @staticmethod
+    def is_ring_design(path: str) -> bool:
+        """Whether the field at a dotted path is part of the ring's design (a lever) rather than
+        of the conditions it runs in."""
+        return _split(path)[0].ring_design
 
     def get(self, path: str) -> Any:
         section, name = _split(path)

@@ -34,9 +34,10 @@ from numpy.typing import NDArray
 from hifi_solver import _kernels as kernels
 from hifi_solver._kernels import _jit
 from hifi_solver.case import SimulationCase
+from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, cavitation_model
 from hifi_solver.kinematics import CYCLE_DEG, angular_speed
 from hifi_solver.mixed import ContactInterpolation, MixedLubrication
-from hifi_solver.reynolds import FilmGrid, Haggstrom, HalfSommerfeld, LinearComplementarity, cavitation_model
+from hifi_solver.reynolds import FilmGrid
 from hifi_solver.ring import RingGeometry
 
 __all__ = [
@@ -773,7 +774,7 @@ class CoupledSystem:
         self.case = case
         self.geometry = geometry
         interface = case.interface
-        model = cavitation_model(interface.cavitation, beta=interface.beta, alpha=interface.alpha)
+        model_class = CAVITATION_MODELS[interface.cavitation]
         self.land_grid = {"upper": FilmGrid(geometry.zeta_upper), "lower": FilmGrid(geometry.zeta_lower)}
         self.flank_grid = FilmGrid(geometry.flank_radius)
         section = geometry.section
@@ -781,7 +782,7 @@ class CoupledSystem:
             land_interior=geometry.zeta_upper.size - 2,
             flank_interior=geometry.flank_radius.size - 2,
             modes=section.modes,
-            lcp=model.complementarity,
+            lcp=model_class.complementarity,
         )
         n = geometry.zeta_upper.size
         self.zeta = {"upper": geometry.zeta_upper, "lower": geometry.zeta_lower}
@@ -790,9 +791,7 @@ class CoupledSystem:
         self.groove_contact = groove_contact
         self.engine = _engine_data(case, geometry)
         self.scales = self._scales()
-        if model.complementarity:
-            model = LinearComplementarity(pressure_scale=self.scales.pressure)
-        self.model = model
+        self.model = model = cavitation_model(interface.cavitation, interface, pressure_scale=self.scales.pressure)
         shapes = section.mode_shapes if section.modes else np.zeros((2 * n, 0))
         ring = case.ring
         mean_radius = case.engine.bore / 2 - ring.radial_width / 2
@@ -805,7 +804,7 @@ class CoupledSystem:
             beta=float(interface.beta),
             alpha=float(interface.alpha),
             flank_model=FLANK_MODELS[case.groove.flank_film].kernel_code,
-            pressure_scale=float(getattr(model, "pressure_scale", 1.0)),
+            pressure_scale=float(self.scales.pressure),  # read by complementarity models only
             land_spacing=_stack(grid.spacing for grid in self.land_grid.values()),
             land_volumes=_stack(grid.volumes for grid in self.land_grid.values()),
             zeta=_stack(self.zeta.values()),

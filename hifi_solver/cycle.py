@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from hifi_solver import outputs
 from hifi_solver.case import SimulationCase
 from hifi_solver.coupled import RIGID, CoupledSystem, History, Solution, StepFailure, StepInputs
 from hifi_solver.integration import MAX_STEP_RATIO, bdf_weights
@@ -46,6 +47,10 @@ class SolverFailure(RuntimeError):
     """The run cannot go on (step size below its minimum, wall-clock limit, a closed gap)."""
 
 
+class WallClockLimit(SolverFailure):
+    """The run reached numerics.wall_time_limit."""
+
+
 def simulate_cycle(case: SimulationCase, *, progress: Callable[[float], None] | None = None) -> CycleResult:
     """Simulate the ring over engine cycles until periodic; the result is the last cycle.
 
@@ -66,9 +71,9 @@ def simulate_cycle(case: SimulationCase, *, progress: Callable[[float], None] | 
             system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
             return _integrate(system, started, progress)
         except SolverFailure as failure:
-            return CycleResult.failed(
-                case.numerics.output_points, str(failure), {"wall_time": time.perf_counter() - started}
-            )
+            return CycleResult.failed(case.numerics.output_points, str(failure),
+                                      {"wall_time": time.perf_counter() - started},
+                                      timed_out=isinstance(failure, WallClockLimit))  # fmt: skip
 
 
 # -- the section and surfaces of a case ---------------------------------------------------------------
@@ -182,7 +187,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
                 step_deg = min(step_deg, MAX_STEP_RATIO * (history[-1].angle - history[-2].angle))
             target = angle + step_deg
         if time.perf_counter() > deadline:
-            raise SolverFailure(f"wall-clock limit of {numerics.wall_time_limit:g} s reached at {angle:.2f} deg")
+            raise WallClockLimit(f"wall-clock limit of {numerics.wall_time_limit:g} s reached at {angle:.2f} deg")
         previous = history[-1].angle - history[-2].angle if len(history) >= 2 else None
         weights = bdf_weights(step_deg * seconds_per_degree, previous * seconds_per_degree if previous else None)
         try:
@@ -269,7 +274,7 @@ class _Periods:
 
     The change is the largest of: the ring's state at the period boundary (rigid unknowns and
     stored land film volumes, each relative to its scale), and the relative changes of the
-    friction work and both oil-left figures.
+    periodic scalars of hifi_solver.outputs (the friction work and both oil-left figures).
     """
 
     def __init__(self, per_cycle: int, state_scale: NDArray, initial_state: NDArray) -> None:
@@ -292,7 +297,7 @@ class _Periods:
             return math.inf
         last, before = self.metrics[-1], self.metrics[-2]
         state = float(np.max(np.abs(self.states[-1] - self.states[-2]) / self.state_scale))
-        keys = ("friction_work", "oil_left_downstroke", "oil_left_upstroke")
+        keys = [output.name for output in outputs.scalars(periodic=True)]
         return max(state, *(abs(last[k] - before[k]) / max(abs(last[k]), 1e-300) for k in keys))
 
 

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from hifi_solver import outputs
 from hifi_solver.case import SimulationCase
 from hifi_solver.coupled import OUTPUTS
 from hifi_solver.kinematics import CYCLE_DEG, piston_speed
@@ -89,7 +90,8 @@ def trailing_outflow(steps: StepRecord) -> NDArray:
 
 
 def cycle_metrics(case: SimulationCase, steps: StepRecord, plateau_height: float) -> dict[str, float]:
-    """Friction work [J], FMEP [Pa], MOFT [m], oil left [m] and mass balance of consecutive steps.
+    """Friction work [J], FMEP [Pa], MOFT [m], oil left [m] and mass balance of consecutive steps:
+    every scalar of hifi_solver.outputs, and the diagnostics of the mass balance.
 
     MOFT is the mean separation: the land's distance to the liner's mean plane. The film above
     the plateau subtracts ``plateau_height`` [m], the core profile's upper limit above that plane
@@ -166,8 +168,10 @@ def cycle_result(case: SimulationCase, steps: StepRecord, metrics: dict[str, flo
         "groove_position": on_grid(steps.z_g),
         "oil_left": oil_on_grid,
     }
-    hidden = ("work_", "mass_balance_error_", "step_balance_error_")
-    scalars = {key: value for key, value in metrics.items() if not key.startswith(hidden)}
+    missing = [name for name in outputs.scalar_names() if name not in metrics]
+    if missing:
+        raise KeyError(f"registered output(s) {', '.join(missing)} not computed by cycle_metrics")
+    scalars = {name: metrics[name] for name in outputs.scalar_names()}
     result = CycleResult(curves=curves, scalars=scalars, diagnostics=diagnostics, converged=converged, reason=reason)
     result.extra["steps"] = steps  # the reported cycle at the solver's own steps
     return result

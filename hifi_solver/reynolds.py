@@ -28,12 +28,9 @@ coefficient ``rate`` and the history of the stored mass.
 Couette coefficient. A smooth gap has b = h. For a rough liner moving under a smooth ring face
 the homogenised coefficient is 2 h_T - b12 (docs/model.md 3.6); the gap object passed in gives b.
 
-Cavitation models, behind one interface (:class:`Cavitation`):
-- ``haggstrom``: the paper's density/viscosity scaling, one unknown (p) per node;
-- ``lcp``: mass-conserving complementarity (Giacopini et al. 2010, Almqvist et al. 2014):
-  unknowns p and theta, p >= 0, 1 - theta >= 0, p (1 - theta) = 0, as the Fischer-Burmeister
-  equation phi(p / p_scale, 1 - theta) = 0 solved by semismooth Newton;
-- ``half_sommerfeld``: the full-film (linear) equation, negative pressures dropped from loads.
+Cavitation models (``haggstrom``, ``lcp``, ``half_sommerfeld``) live behind one contract in
+:mod:`hifi_solver.cavitation`; this module asks them for the fill, its derivative, the
+complementarity rows and a continuation, never which model it holds.
 """
 
 from __future__ import annotations
@@ -42,7 +39,8 @@ import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar, Protocol
+from types import SimpleNamespace
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,32 +48,25 @@ from scipy.linalg import solve_banded
 from scipy.sparse import csc_matrix, diags_array, hstack, vstack
 from scipy.sparse.linalg import splu
 
+from hifi_solver.cavitation import Cavitation, HalfSommerfeld, cavitation_model
+
 __all__ = [
-    "CAVITATION_MODELS",
     "ROUNDOFF_FACTOR",
-    "Cavitation",
     "FilmGrid",
     "FilmSystem",
     "GapCoefficients",
     "GivenCoefficients",
-    "Haggstrom",
-    "HalfSommerfeld",
-    "LinearComplementarity",
     "SmoothGap",
     "StationaryFilm",
     "TransientFilm",
     "assemble",
     "balance_magnitude",
-    "cavitation_model",
     "flank_system",
     "load_pressure",
     "solve_stationary",
     "solve_transient",
     "tridiagonal_matrix",
 ]
-
-CAVITATION_MODELS = ("haggstrom", "lcp", "half_sommerfeld")
-
 
 # -- the gap: homogenised coefficients as functions of the local separation ---------------------
 
@@ -128,110 +119,6 @@ class GivenCoefficients:
 
     def mean_gap(self, h: NDArray) -> tuple[NDArray, NDArray]:
         return self.h, np.zeros_like(self.h)
-
-
-# -- cavitation models --------------------------------------------------------------------------
-
-
-class Cavitation(Protocol):
-    """What a cavitation model tells the film operator."""
-
-    name: ClassVar[str]
-    complementarity: ClassVar[bool]  # True: fill is a second unknown with a complementarity equation
-    kernel_code: ClassVar[int]  # the model in the compiled coupled system (hifi_solver._kernels)
-
-    def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
-        """rho / rho0 and its derivative d/dp [1/Pa] (models whose fill follows the pressure)."""
-        ...
-
-    def viscosity_factor(self, pressure: NDArray, fill: NDArray) -> NDArray:
-        """eta / eta0 at the nodes (for the friction of docs/model.md 3.7)."""
-        ...
-
-
-@dataclass(frozen=True)
-class Haggstrom:
-    """Häggström: rho and eta both scaled by (f(p) + alpha) / (1 + alpha) (paper eq. 2-4)."""
-
-    beta: float = 2e5
-    alpha: float = 0.01
-    name: ClassVar[str] = "haggstrom"
-    complementarity: ClassVar[bool] = False
-    kernel_code: ClassVar[int] = 0
-
-    def __post_init__(self) -> None:
-        _require(self.beta > 0 and math.isfinite(self.beta), "beta", self.beta, "a positive pressure [Pa]")
-        _require(0 < self.alpha < 1, "alpha", self.alpha, "in (0, 1)")
-
-    def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
-        from hifi_solver._kernels import pressure_fill
-
-        pressure = np.asarray(pressure, dtype=float)
-        fill, derivative = pressure_fill(
-            self.kernel_code, np.ascontiguousarray(pressure.ravel()), self.beta, self.alpha
-        )
-        return fill.reshape(pressure.shape), derivative.reshape(pressure.shape)
-
-    def viscosity_factor(self, pressure: NDArray, fill: NDArray) -> NDArray:
-        return fill
-
-
-@dataclass(frozen=True)
-class HalfSommerfeld:
-    """Full-film (linear) Reynolds; negative pressures are dropped from loads only. Not mass conserving."""
-
-    name: ClassVar[str] = "half_sommerfeld"
-    complementarity: ClassVar[bool] = False
-    kernel_code: ClassVar[int] = 2
-
-    def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
-        return np.ones_like(pressure), np.zeros_like(pressure)
-
-    def viscosity_factor(self, pressure: NDArray, fill: NDArray) -> NDArray:
-        return np.ones_like(pressure)
-
-
-@dataclass(frozen=True)
-class LinearComplementarity:
-    """Mass-conserving complementarity (JFO): p >= 0, theta <= 1, p (1 - theta) = 0.
-
-    ``pressure_scale`` [Pa] makes the Fischer-Burmeister arguments p / p_scale and 1 - theta
-    of the same size; it changes the iterations, not the solution.
-    """
-
-    pressure_scale: float = 1e6
-    name: ClassVar[str] = "lcp"
-    complementarity: ClassVar[bool] = True
-    kernel_code: ClassVar[int] = 1
-
-    def fill(self, pressure: NDArray) -> tuple[NDArray, NDArray]:
-        raise TypeError("the LCP fill is an unknown of its own, not a function of the pressure")
-
-    def viscosity_factor(self, pressure: NDArray, fill: NDArray) -> NDArray:
-        return fill
-
-    def fischer_burmeister(self, pressure: NDArray, fill: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        """phi(a, b) = a + b - sqrt(a^2 + b^2), a = p / p_scale, b = 1 - theta, and d phi/dp, d phi/dtheta.
-
-        At a = b = 0, where phi is not differentiable, the element (1 - 1/sqrt2) of the
-        generalised Jacobian is taken for both arguments.
-        """
-        from hifi_solver._kernels import fischer_burmeister
-
-        pressure, fill = np.broadcast_arrays(np.asarray(pressure, dtype=float), np.asarray(fill, dtype=float))
-        phi, d_pressure, d_fill = fischer_burmeister(pressure.ravel(), fill.ravel(), self.pressure_scale)
-        return phi.reshape(pressure.shape), d_pressure.reshape(pressure.shape), d_fill.reshape(pressure.shape)
-
-
-def cavitation_model(name: str, *, beta: float = 2e5, alpha: float = 0.01, pressure_scale: float = 1e6) -> Cavitation:
-    """The model called ``name`` (one of CAVITATION_MODELS) with its parameters."""
-    if name == "haggstrom":
-        return Haggstrom(beta=beta, alpha=alpha)
-    if name == "lcp":
-        return LinearComplementarity(pressure_scale=pressure_scale)
-    if name == "half_sommerfeld":
-        return HalfSommerfeld()
-    raise ValueError(f"cavitation = {name!r} is not allowed: expected one of {', '.join(CAVITATION_MODELS)}")
 
 
 def load_pressure(pressure: ArrayLike) -> NDArray:
@@ -458,9 +345,8 @@ class _FilmProblem:
         flux_rows = ROUNDOFF_FACTOR * _EPS * magnitude / self.scales.flux
         if system.complementarity is None:
             return flux_rows
-        a = pressure[1:-1] / self.model.pressure_scale
-        b = 1.0 - fill[1:-1]
-        return np.concatenate([flux_rows, ROUNDOFF_FACTOR * _EPS * (np.abs(a) + np.abs(b) + np.hypot(a, b))])
+        magnitude = self.model.complementarity_magnitude(pressure[1:-1], fill[1:-1])
+        return np.concatenate([flux_rows, ROUNDOFF_FACTOR * _EPS * magnitude])
 
     def newton_step(self, system: FilmSystem) -> NDArray:
         """The Newton update of the interior unknowns ([p] or [p; theta]) for the scaled residual."""
@@ -531,27 +417,22 @@ class _FilmProblem:
 
 
 def _solve_with_continuation(problem: _FilmProblem, pressure, fill, tolerance, max_iterations):
-    """Newton; for Häggström, if it fails, continuation in beta from a wide transition.
-
-    Small beta makes the density front steep and Newton slow or divergent (docs/model.md 3.9): beta
-    is then lowered geometrically (factor 3) from a transition as wide as the pressures, each
-    step starting from the previous solution. Returns (pressure, fill, iterations, steps), the
-    iterations including those of a failed first attempt.
-    """
+    """Newton; if it fails, the model's continuation (Cavitation.continuation), each step starting
+    from the previous solution. Returns (pressure, fill, iterations, steps), the iterations
+    including those of a failed first attempt."""
     try:
         return (*problem.solve(pressure, fill, tolerance, max_iterations), 0)
     except _NotConverged:
-        if not isinstance(problem.model, Haggstrom):
+        steps = problem.model.continuation(problem.scales.pressure)
+        if not steps:
             raise
-    target = problem.model
-    start = max(4.0 * problem.scales.pressure, 10.0 * target.beta)
-    count = max(2, math.ceil(math.log(start / target.beta) / math.log(3.0)) + 1)
     total = max_iterations  # the failed attempt counts
-    for beta in np.geomspace(start, target.beta, count):
-        step_problem = dataclasses.replace(problem, model=Haggstrom(beta=float(beta), alpha=target.alpha))
-        pressure, fill, iterations = step_problem.solve(pressure, fill, tolerance, max_iterations)
+    for model in steps:
+        pressure, fill, iterations = dataclasses.replace(problem, model=model).solve(
+            pressure, fill, tolerance, max_iterations
+        )
         total += iterations
-    return pressure, fill, total, count
+    return pressure, fill, total, len(steps)
 
 
 def _solve_tridiagonal(bands: tuple[NDArray, NDArray, NDArray], rhs: NDArray) -> NDArray:
@@ -629,13 +510,12 @@ def solve_stationary(
         _require(min(p_start, p_end) >= 0, "p_start/p_end", (p_start, p_end), "non-negative pressures for LCP")
     full_film = _full_film(grid, h, speed, viscosity, gap, p_start, p_end)
     scales = _FilmScales.of(grid, h, speed, viscosity, float(np.max(np.abs(full_film))))
-    if model.complementarity:
-        model = LinearComplementarity(pressure_scale=scales.pressure)
+    model = cavitation_model(cavitation, SimpleNamespace(beta=beta, alpha=alpha), pressure_scale=scales.pressure)
     problem = _FilmProblem(grid, h, speed, viscosity, gap, model, scales)
     ambient = np.interp(grid.nodes, grid.nodes[[0, -1]], [p_start, p_end])
     # Ambient pressure is a better start than the full-film solution, whose sub-ambient
     # pressures lie far below -beta, where the Häggström fill is alpha and flat in p.
-    start = full_film if isinstance(model, HalfSommerfeld) else ambient
+    start = full_film if model.starts_full_film else ambient
     try:
         pressure, fill, iterations, steps = _solve_with_continuation(
             problem, start, np.ones(grid.size), tolerance, max_iterations
@@ -665,7 +545,7 @@ def _checked_film(x, h, speed, viscosity, cavitation, beta, alpha, a11, b12):
     viscosity = _node_array("viscosity", viscosity, n)
     _require(bool(np.all(viscosity > 0)), "viscosity", f"min {viscosity.min():g}", "positive values")
     _require(isinstance(speed, (int, float)) and math.isfinite(speed), "speed", speed, "a finite speed [m/s]")
-    model = cavitation_model(cavitation, beta=beta, alpha=alpha)
+    model = cavitation_model(cavitation, SimpleNamespace(beta=beta, alpha=alpha))  # checks the name and parameters
     if a11 is None and b12 is None:
         return grid, h, viscosity, SmoothGap(), model
     a11 = h**3 if a11 is None else _node_array("a11", a11, n)
@@ -732,9 +612,8 @@ def solve_transient(
                              max_iterations=max_iterations)  # fmt: skip
     grid = FilmGrid(np.asarray(x, dtype=float))
     viscosity = _node_array("viscosity", viscosity, grid.size)
-    model = cavitation_model(cavitation, beta=beta, alpha=alpha)
-    if model.complementarity:
-        model = LinearComplementarity(pressure_scale=max(float(np.max(first.pressure)), 1.0))
+    model = cavitation_model(cavitation, SimpleNamespace(beta=beta, alpha=alpha),
+                             pressure_scale=max(float(np.max(first.pressure)), 1.0))  # fmt: skip
     gap = SmoothGap()
     pressures, fills = [first.pressure], [first.fill]
     interior = slice(1, -1)

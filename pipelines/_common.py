@@ -13,30 +13,24 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_OK",
     "EXIT_USAGE",
-    "SCALAR_DISPLAY",
     "Parser",
     "UsageError",
     "add_case_options",
     "dataset_dir",
     "handler",
+    "headline_scalars",
     "load_case",
 ]
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
-# How the commands show a design's headline scalars: (summary key, label, scale, unit shown).
-SCALAR_DISPLAY = (
-    ("fmep_total", "FMEP total", 1e-3, "kPa"),
-    ("fmep_viscous", "FMEP viscous", 1e-3, "kPa"),
-    ("fmep_boundary", "FMEP boundary", 1e-3, "kPa"),
-    ("moft_min_upper", "minimum MOFT upper land", 1e6, "um"),
-    ("moft_min_lower", "minimum MOFT lower land", 1e6, "um"),
-    ("moft_plateau_min_upper", "minimum plateau MOFT upper", 1e6, "um"),
-    ("moft_plateau_min_lower", "minimum plateau MOFT lower", 1e6, "um"),
-    ("oil_left_downstroke", "oil left, down-strokes", 1e6, "um"),
-    ("oil_left_upstroke", "oil left, up-strokes", 1e6, "um"),
-    ("contact_pressure_max", "peak asperity pressure", 1e-6, "MPa"),
-)
+
+def headline_scalars() -> tuple[tuple[str, str, float, str], ...]:
+    """How the commands show a design's headline scalars (hifi_solver.outputs): (summary key,
+    label, display scale, display unit) each."""
+    from hifi_solver import outputs
+
+    return tuple((s.name, s.label, s.display_scale, s.display_unit) for s in outputs.scalars(headline=True))
 
 
 class Parser(argparse.ArgumentParser):

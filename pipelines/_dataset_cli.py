@@ -15,17 +15,21 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, SCALAR_DISPLAY, Parser, UsageError, handler, load_case
+from pipelines._common import EXIT_OK, Parser, UsageError, handler, headline_scalars, load_case
 
-# Summary scalars shown by `dataset info` and plotted by `dataset plot`: (column, label, scale, unit shown).
-OUTPUTS = (*SCALAR_DISPLAY, ("wall_time", "wall time per design", 1.0, "s"))
-# Curves drawn by `dataset plot` for a sample of designs: (curve, label, scale, unit shown).
-PLOTTED_CURVES = (
-    ("friction_total", "friction force", 1.0, "N"),
-    ("moft_upper", "MOFT upper land", 1e6, "um"),
-    ("moft_lower", "MOFT lower land", 1e6, "um"),
-    ("oil_left", "oil left", 1e6, "um"),
-)
+
+def shown_outputs() -> tuple[tuple[str, str, float, str], ...]:
+    """Summary scalars shown by `dataset info` and plotted by `dataset plot`: (column, label, scale, unit shown)."""
+    return (*headline_scalars(), ("wall_time", "wall time per design", 1.0, "s"))
+
+
+def plotted_curves() -> tuple[tuple[str, str, float, str], ...]:
+    """Curves drawn by `dataset plot` for a sample of designs, the surrogate's: (curve, label, scale, unit shown)."""
+    from hifi_solver import outputs
+
+    return tuple((c.name, c.label, c.display_scale, c.display_unit or c.unit) for c in outputs.curves(learned=True))
+
+
 CURVE_SAMPLE = 20  # designs drawn in the curve plot: enough to show the spread, few enough to read
 
 
@@ -53,7 +57,7 @@ def dataset_summary(data: Any) -> dict[str, Any]:
             "sampled_max": float(np.max(column)),
         }
     outputs = {}
-    for name, _label, _scale, _unit in OUTPUTS:
+    for name, _label, _scale, _unit in shown_outputs():
         values = ok[name].to_numpy(dtype=float) if name in ok else np.array([])
         values = values[np.isfinite(values)]
         stats = ("mean", "std", "min", "median", "max")
@@ -122,9 +126,10 @@ def write_plots(data: Any, out: Path) -> list[Path]:
     written.append(save_png(fig, out / "pairwise.png", dpi=100))
 
     columns = 3
-    rows = -(-len(OUTPUTS) // columns)
+    shown = shown_outputs()
+    rows = -(-len(shown) // columns)
     fig, axes = figure(rows, columns, figsize=(11, 3 * rows), squeeze=False)
-    for ax, (name, label, scale, unit_shown) in zip(axes.flat, OUTPUTS, strict=False):
+    for ax, (name, label, scale, unit_shown) in zip(axes.flat, shown, strict=False):
         values = designs.loc[ok, name].to_numpy(dtype=float) * scale if name in designs else np.array([])
         values = values[np.isfinite(values)]
         if values.size:
@@ -132,7 +137,7 @@ def write_plots(data: Any, out: Path) -> list[Path]:
         else:
             ax.text(0.5, 0.5, "no converged design", ha="center", transform=ax.transAxes)
         ax.set(xlabel=f"{label} [{unit_shown}]", ylabel="designs")
-    for ax in list(axes.flat)[len(OUTPUTS) :]:
+    for ax in list(axes.flat)[len(shown) :]:
         ax.set_visible(False)
     fig.suptitle(f"outputs of the {int(ok.sum())} converged designs")
     written.append(save_png(fig, out / "outputs.png"))
@@ -141,9 +146,10 @@ def write_plots(data: Any, out: Path) -> list[Path]:
     chosen = np.flatnonzero(ok)
     if chosen.size > CURVE_SAMPLE:
         chosen = np.sort(np.random.default_rng(0).choice(chosen, CURVE_SAMPLE, replace=False))
-    fig, axes = figure(len(PLOTTED_CURVES), 1, figsize=(9, 2.4 * len(PLOTTED_CURVES)), sharex=True, squeeze=False)
+    plotted = plotted_curves()
+    fig, axes = figure(len(plotted), 1, figsize=(9, 2.4 * len(plotted)), sharex=True, squeeze=False)
     angle = data.curves["crank_angle_deg"]
-    for ax, (name, label, scale, unit_shown) in zip(axes[:, 0], PLOTTED_CURVES, strict=True):
+    for ax, (name, label, scale, unit_shown) in zip(axes[:, 0], plotted, strict=True):
         for row in chosen:
             ax.plot(angle[row], data.curves[name][row] * scale, lw=0.8, alpha=0.7)
         ax.set_ylabel(f"{label} [{unit_shown}]")
@@ -312,7 +318,7 @@ def _info(args: argparse.Namespace) -> int:
         print(f"  {path:28s} [{r['low']:.4g}, {r['high']:.4g}] | [{r['sampled_min']:.4g}, {r['sampled_max']:.4g}] "
               f"{r['unit']}")  # fmt: skip
     print("outputs of the converged designs (mean, std, min, median, max):")
-    for name, label, scale, unit in OUTPUTS:
+    for name, label, scale, unit in shown_outputs():
         s = summary["outputs"][name]
         shown = "  ".join(f"{s[k] * scale:10.4g}" for k in ("mean", "std", "min", "median", "max"))
         print(f"  {label:26s} {shown}  {unit}")

@@ -9,11 +9,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_FAILURE, EXIT_OK, SCALAR_DISPLAY, add_case_options, handler, load_case
+from pipelines._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, headline_scalars, load_case
 
-# What `tlocr simulate` prints: (summary key, label, scale, unit).
-HEADLINE = (
-    *SCALAR_DISPLAY,
+# What `tlocr simulate` prints after the headline scalars: (summary key, label, scale, unit).
+DIAGNOSTICS_SHOWN = (
     ("cycles", "cycles", 1, ""),
     ("steps", "time steps (all cycles)", 1, ""),
     ("wall_time", "wall time", 1, "s"),
@@ -118,7 +117,7 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(json_safe({**summary, "reason": result.reason}), allow_nan=False))
     else:
-        for key, label, scale, unit in HEADLINE:
+        for key, label, scale, unit in (*headline_scalars(), *DIAGNOSTICS_SHOWN):
             print(f"{label:28s} {summary.get(key, float('nan')) * scale:10.4g} {unit}")
         print(f"{'converged':28s} {'yes' if result.converged else 'no: ' + result.reason}")
         print(f"results in {out}")

@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from pipelines._common import EXIT_OK, EXIT_USAGE, SCALAR_DISPLAY, UsageError, dataset_dir, handler
+from pipelines._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler
 
 DEFAULT_HPO_TRIALS = 10
 
@@ -135,13 +135,15 @@ def _query(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result.records))
         return EXIT_OK
-    shown = {key: (label, scale, unit) for key, label, scale, unit in SCALAR_DISPLAY}
+    from hifi_solver import outputs
+
     for record in result.records:
         print(f"design {record['id']}:")
         for name, value in record.items():
             if name == "id":
                 continue
-            label, scale, unit = shown.get(name, (name, 1.0, ""))
+            shown = outputs.SCALAR_REGISTRY.get(name)
+            label, scale, unit = (shown.label, shown.display_scale, shown.display_unit) if shown else (name, 1.0, "")
             print(f"  {label:28s} {value['mean'] * scale:10.4g} +- {value['std'] * scale:.2g} {unit}")
     return EXIT_OK
 

@@ -126,7 +126,7 @@ class LoopOptions:
         """What a resumed loop must share with the first run (the number of workers may change)."""
         data = asdict(self)
         data.pop("workers")
-        return json.loads(json.dumps(data, default=str))
+        return json.loads(json.dumps(data, default=lambda value: getattr(value, "value", str(value))))
 
 
 def _check_integer(name: str, value: Any, least: int) -> None:
@@ -475,15 +475,16 @@ def _write_record(out: Path, record: dict[str, Any]) -> None:
 
 def _check_outputs(objectives: Sequence[Objective], constraints: Sequence[Constraint] | None) -> None:
     """Every objective and constraint names a summary scalar of the solver (before anything runs)."""
-    from hifi_solver.results import SCALARS
+    from hifi_solver import outputs
 
+    known = outputs.scalar_names()
     for kind, names in (
         ("objective", [o.name for o in objectives]),
         ("constraint", [c.name for c in constraints or ()]),
     ):
-        unknown = [name for name in names if name not in SCALARS]
+        unknown = [name for name in names if name not in known]
         if unknown:
-            raise ValueError(f"{kind} {', '.join(unknown)} is not allowed: expected one of {', '.join(SCALARS)}")
+            raise ValueError(f"{kind} {', '.join(unknown)} is not allowed: expected one of {', '.join(known)}")
 
 
 def optimize(
@@ -826,7 +827,7 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
             points = np.array([[d["verified"][a], d["verified"][b]] for d in kept]).reshape(-1, 2)
             ax.plot(points[:, 0], points[:, 1], style, mfc="none", ms=6, label=label)
         ax.plot(np.mean(reference[a]), np.mean(reference[b]), "k*", ms=12, label="default design (verified)")
-        ax.set(xlabel=f"{a} ({objectives[0].direction})", ylabel=f"{b} ({objectives[1].direction})",
+        ax.set(xlabel=f"{a} ({objectives[0].direction.value})", ylabel=f"{b} ({objectives[1].direction.value})",
                title="verified designs")  # fmt: skip
         ax.legend(fontsize=7)
         plots.append(save_png(fig, out / "pareto.png"))
@@ -848,7 +849,7 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
         x, y = np.array(trace).T
         ax.step(x, np.where(np.isnan(y), default, y), where="post", label=f"best feasible verified {first.name}")
     ax.axhline(default, color="k", ls="--", lw=0.8, label="default design")
-    ax.set(xlabel="solver runs", ylabel=f"{first.name} ({first.direction})", title="optimisation history")
+    ax.set(xlabel="solver runs", ylabel=f"{first.name} ({first.direction.value})", title="optimisation history")
     twin = ax.twinx()
     if lengths:
         twin.step(*np.array(lengths).T, where="post", color="0.6", lw=0.8, label="trust region side")

@@ -1,8 +1,8 @@
 """Design search on the surrogate: objectives, constraints, failure risk, the Optuna study, the
 candidates for verification, hypervolume and global sensitivity.
 
-Only the ring variables of the design space are searched (:func:`ring_variables`); the operating
-variables (``engine.*``, ``oil.*``) are held at one or more operating points
+Only the ring variables of the design space are searched (:func:`ring_variables`, the levers of
+dataset.design_space.Role); the operating variables are held at one or more operating points
 (:func:`parse_operating`), the same for every design, so that a design never "wins" by running
 slower or on thinner oil (docs/model.md 3.11, issue 9).
 
@@ -37,6 +37,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hifi_solver import outputs
+from hifi_solver.outputs import Direction
+
 if TYPE_CHECKING:
     import optuna
     import pandas as pd
@@ -67,10 +70,6 @@ __all__ = [
     "sobol_sensitivity",
 ]
 
-# The operating conditions of docs/model.md 3.11 are the variables under these case sections; every
-# other variable of a space is a ring designer's lever.
-OPERATING_PREFIXES = ("engine.", "oil.")
-
 # Issue 9: a design whose solve is predicted to fail more often than this is not a candidate.
 MAX_FAILURE_PROBABILITY = 0.1
 # Least distance between two single-objective candidates in the unit cube of the ring variables:
@@ -78,13 +77,12 @@ MAX_FAILURE_PROBABILITY = 0.1
 # neighbourhoods of the predicted optimum instead of K copies of it.
 MIN_SEPARATION = 0.1
 
-# The default constraints of issue 9, each against the default design's value: the thinnest film
-# of each land no thinner, the peak asperity pressure and the oil left on the down-strokes no larger.
-DEFAULT_CONSTRAINT_KINDS = (
-    ("moft_min_upper", "min"),
-    ("moft_min_lower", "min"),
-    ("contact_pressure_max", "max"),
-    ("oil_left_downstroke", "max"),
+# The default constraints of issue 9, each against the default design's value in the direction
+# its output is better: the thinnest film of each land no thinner, the peak asperity pressure and
+# the oil left on the down-strokes no larger.
+DEFAULT_CONSTRAINED = ("moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
+DEFAULT_CONSTRAINT_KINDS = tuple(
+    (name, "min" if outputs.scalar(name).better is Direction.MAXIMIZE else "max") for name in DEFAULT_CONSTRAINED
 )
 
 # NSGA-II's population, which is also the batch asked and told at once: one generation per batch
@@ -106,14 +104,17 @@ _FAILURE_KEY = "failure_probability"
 
 
 def ring_variables(space: DesignSpace) -> tuple[DesignVariable, ...]:
-    """The variables optimisation may vary: every variable whose path does not start with
-    ``engine.`` or ``oil.``, in the space's order."""
-    return tuple(v for v in space.variables if not v.path.startswith(OPERATING_PREFIXES))
+    """The variables optimisation may vary, the levers (dataset.design_space.Role), in the space's order."""
+    from dataset.design_space import Role
+
+    return space.with_role(Role.LEVER)
 
 
 def operating_variables(space: DesignSpace) -> tuple[DesignVariable, ...]:
-    """The operating variables (``engine.*``, ``oil.*``) of the space, in its order."""
-    return tuple(v for v in space.variables if v.path.startswith(OPERATING_PREFIXES))
+    """The operating conditions of the space (dataset.design_space.Role), in its order."""
+    from dataset.design_space import Role
+
+    return space.with_role(Role.OPERATING)
 
 
 @dataclass(frozen=True)
@@ -223,33 +224,40 @@ def design_matrix(space: DesignSpace, ring_values: ArrayLike, operating: Sequenc
 
 @dataclass(frozen=True)
 class Objective:
-    """A surrogate scalar output to ``direction`` "minimize" or "maximize"."""
+    """A scalar output pushed in ``direction`` (a Direction, or its value "minimize"/"maximize");
+    None takes the way the output is better (hifi_solver.outputs)."""
 
     name: str
-    direction: str = "minimize"
+    direction: Direction = None  # type: ignore[assignment]  # resolved in __post_init__
 
     def __post_init__(self) -> None:
-        if self.direction not in ("minimize", "maximize"):
-            raise ValueError(f"objective {self.name} direction = {self.direction!r} is not allowed: "
-                             "expected 'minimize' or 'maximize'")  # fmt: skip
+        if self.direction is None:
+            direction = outputs.scalar(self.name).better
+        else:
+            try:
+                direction = Direction(self.direction)
+            except ValueError:
+                raise ValueError(f"objective {self.name} direction = {self.direction!r} is not allowed: "
+                                 "expected 'minimize' or 'maximize'") from None  # fmt: skip
+        object.__setattr__(self, "direction", direction)
 
     @classmethod
     def parse(cls, text: str) -> Objective:
-        """``NAME`` (minimised), ``min:NAME`` or ``max:NAME``, as the command line writes them."""
+        """``NAME`` (the way the output is better), ``min:NAME`` or ``max:NAME``, as the command line writes them."""
         direction, sep, name = text.strip().rpartition(":")
         if not sep:
             return cls(name)
         if direction not in ("min", "max"):
             raise ValueError(f"objective {text!r} is not allowed: expected NAME, min:NAME or max:NAME")
-        return cls(name, "minimize" if direction == "min" else "maximize")
+        return cls(name, Direction.MINIMIZE if direction == "min" else Direction.MAXIMIZE)
 
     @property
     def sign(self) -> float:
         """+1 to minimise, -1 to maximise: ``sign * value`` is lower when better."""
-        return 1.0 if self.direction == "minimize" else -1.0
+        return self.direction.sign
 
     def describe(self) -> str:
-        return f"{'maximise' if self.sign < 0 else 'minimise'} {self.name}"
+        return f"{self.direction.verb} {self.name}"
 
 
 DEFAULT_OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
@@ -585,9 +593,9 @@ def search(
 
     ring = ring_variables(surrogate.space)
     distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in ring}
-    directions = [o.direction for o in objectives]
+    directions = [o.direction.value for o in objectives]
     settings = {
-        "objectives": [[o.name, o.direction] for o in objectives],
+        "objectives": [[o.name, o.direction.value] for o in objectives],
         "constraints": [[c.name, c.bound, c.kind] for c in constraints],
         "failure": None if failure is None else max_failure_probability,
         "operating": [list(map(list, p.values)) for p in operating],
@@ -655,7 +663,7 @@ def _feasible_front(
     feasible = [t for t in trials if all(value <= 0 for value in t.constraints.values())]
     if not feasible:
         return pd.DataFrame(), 0
-    sign = np.array([1.0 if o.direction == "minimize" else -1.0 for o in objectives])
+    sign = np.array([o.sign for o in objectives])
     values = np.array([t.values for t in feasible]) * sign
     # One objective has a one-point front; its "front" is then every feasible trial, best first,
     # so that K candidates (the K best, select_candidates) can be verified, not one.
@@ -726,7 +734,7 @@ def select_candidates(front: pd.DataFrame, k: int, objectives: Sequence[Objectiv
     values = unique[names].to_numpy(dtype=float)
     span = values.max(axis=0) - values.min(axis=0)
     normalised = (values - values.min(axis=0)) / np.where(span > 0, span, 1.0)
-    sign = np.array([1.0 if o.direction == "minimize" else -1.0 for o in objectives])
+    sign = np.array([o.sign for o in objectives])
     extremes = {int(np.argmin(values[:, j] * sign[j])) for j in range(len(objectives))}
     remaining = list(range(len(unique)))
     while len(remaining) > k:

@@ -27,23 +27,12 @@ from surrogate.features import CurveCompression, InputScaler, OutputTransform
 from surrogate.threads import one_blas_thread
 
 __all__ = [
-    "CURVE_OUTPUTS",
-    "SCALAR_OUTPUTS",
     "DirectCurves",
     "DomainCheck",
     "EnsembleWeights",
     "Prediction",
     "Surrogate",
 ]
-
-# The summary scalars the surrogate predicts: every scalar of a CycleResult except friction_work,
-# which is fmep_total times the (fixed) swept volume and would only be learned twice.
-SCALAR_OUTPUTS = (
-    "fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "moft_plateau_min_upper",
-    "moft_plateau_min_lower", "moft_mean_upper", "moft_mean_lower", "oil_left_downstroke", "oil_left_upstroke",
-    "contact_pressure_max",
-)  # fmt: skip
-CURVE_OUTPUTS = ("friction_total", "moft_upper", "moft_lower", "oil_left")
 
 # A query is "far from the training data" when its nearest training design is farther (in scaled
 # inputs, [-1, 1] per variable) than this quantile of the training designs' own nearest-neighbour

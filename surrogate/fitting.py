@@ -20,9 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dataset.design_space import DesignSpace
+from hifi_solver import outputs
 from surrogate.core import (
-    CURVE_OUTPUTS,
-    SCALAR_OUTPUTS,
     DirectCurves,
     EnsembleWeights,
     Surrogate,
@@ -85,12 +84,14 @@ class SurrogateData:
         return self.values[:, self.space.paths.index(path)]
 
 
-def prepare_data(
-    dataset: Any, scalars: Sequence[str] = SCALAR_OUTPUTS, curves: Sequence[str] = CURVE_OUTPUTS
-) -> SurrogateData:
-    """The usable rows of a loaded store (``dataset.store.load_dataset``) for these outputs."""
+def prepare_data(dataset: Any, scalars: Sequence[str] | None = None, curves: Sequence[str] | None = None
+                 ) -> SurrogateData:  # fmt: skip
+    """The usable rows of a loaded store (``dataset.store.load_dataset``) for these outputs (None:
+    the learned scalars and curves of hifi_solver.outputs)."""
     from dataset.store import dataset_digest
 
+    scalars = outputs.scalar_names(learned=True) if scalars is None else tuple(scalars)
+    curves = outputs.curve_names(learned=True) if curves is None else tuple(curves)
     designs, stored_curves, metadata = dataset
     space = DesignSpace.from_dict(metadata["space"])
     missing = [name for name in curves if name not in stored_curves]
@@ -99,7 +100,7 @@ def prepare_data(
     keep, report = usable_rows(designs, scalars)
     for name in curves:
         core = stored_curves[name][keep]
-        if name != "oil_left" and not np.all(np.isfinite(core)):
+        if not outputs.CURVE_REGISTRY[name].may_be_nan and not np.all(np.isfinite(core)):
             raise ValueError(f"curve {name} has non-finite points on usable rows; the store is damaged")
     if keep.sum() < 20:
         raise ValueError(f"the dataset has {int(keep.sum())} usable rows; at least 20 are needed to train")

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from dataset.design_space import DesignSpace, default_design_space
 from dataset.store import Dataset
+from hifi_solver import outputs
 
 __all__ = [
     "SYNTHETIC_OUTPUTS",
@@ -111,8 +112,8 @@ _PLATEAU_HEIGHT = 0.23e-6
 
 
 def _further_scalars(x: NDArray, fmep: NDArray, moft: NDArray, oil: NDArray) -> dict[str, NDArray]:
-    """The rest of the surrogate's scalars as fixed smooth functions of the synthetic ones (n,)."""
-    return {
+    """The rest of the solver's scalars as fixed smooth functions of the synthetic ones (n,)."""
+    further = {
         "fmep_viscous": 0.8 * fmep,
         "fmep_boundary": 0.2 * fmep * np.exp(0.2 * x[:, 6]),
         "friction_work": fmep * 2.1e-3,
@@ -124,13 +125,20 @@ def _further_scalars(x: NDArray, fmep: NDArray, moft: NDArray, oil: NDArray) -> 
         "oil_left_upstroke": 0.9 * oil * (1.0 + 0.1 * x[:, 5]),
         "contact_pressure_max": 1.0e7 * np.exp(0.3 * x[:, 6] - 0.2 * x[:, 10]),
     }
+    # Any other registered output (a plug-in's, a test's) as a smooth function too, so that a
+    # synthetic store has every column a solver's has.
+    for k, name in enumerate(outputs.scalar_names()):
+        if name not in further and name not in SYNTHETIC_OUTPUTS:
+            further[name] = fmep * (1.0 + 0.1 * x[:, k % x.shape[1]])
+    return further
 
 
 def synthetic_simulate(case: Any) -> Any:
     """A stand-in for hifi_solver.simulate_cycle: the noise-free synthetic outputs of the case's
     design values (default space), as a converged CycleResult. Picklable, so the
     dataset runner's processes can run it; tests of the optimisation loop use it as "the solver"."""
-    from hifi_solver.results import CURVES, CycleResult
+    from hifi_solver.outputs import curve_names
+    from hifi_solver.results import CycleResult
     from surrogate.features import InputScaler
 
     space = default_design_space()
@@ -143,7 +151,7 @@ def synthetic_simulate(case: Any) -> Any:
     angle = np.linspace(0.0, 720.0, case.numerics.output_points)
     phase = np.radians(angle)
     speed = 10.0 * case.engine.speed_rpm / 1200.0 * np.sin(phase)
-    curves = {name: np.zeros_like(angle) for name in CURVES} | {
+    curves = {name: np.zeros_like(angle) for name in curve_names()} | {
         "crank_angle_deg": angle,
         "piston_speed": speed,
         "sliding_speed": speed,
@@ -167,7 +175,7 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
 
     from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
-    from hifi_solver.results import CURVES
+    from hifi_solver.outputs import curve_names
     from surrogate.features import InputScaler
 
     data = synthetic_dataset(n, seed=seed, noise=noise, points=points)
@@ -194,6 +202,6 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
         for row in range(n):
             record = frame.iloc[row].to_dict() | {name: values[row] for name, values in scalars.items()}
             record |= {"block": 0, "index": row, "reason": ""}
-            record |= {name: curves.get(name, np.zeros_like(angle))[row] for name in CURVES}
+            record |= {name: curves.get(name, np.zeros_like(angle))[row] for name in curve_names()}
             writer.add(record)
     return load_dataset(path)

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from hifi_solver.case import default_case
+from hifi_solver.outputs import curve_names, scalar_names
 from pipelines.optimize import default_constraints
-from surrogate.core import CURVE_OUTPUTS, SCALAR_OUTPUTS
 from surrogate.synthetic import synthetic_simulate
 
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
@@ -39,9 +39,9 @@ def test_synthetic_solver_keeps_the_scalars_and_varies_the_curves(bench):
     results = [bench.synthetic_solver(case) for case in (default_case(), narrow)]
     for case, result in zip((default_case(), narrow), results, strict=True):
         assert result.scalars == synthetic_simulate(case).scalars
-        assert set(SCALAR_OUTPUTS) <= set(result.scalars)
+        assert set(scalar_names(learned=True)) <= set(result.scalars)
         assert result.converged
-    for name in CURVE_OUTPUTS:
+    for name in curve_names(learned=True):
         assert results[0].curves[name].std() > 0, name
         assert not (results[0].curves[name] == results[1].curves[name]).all(), name
 

@@ -210,6 +210,7 @@ def test_a_run_out_of_time_says_why():
     result = simulate_cycle(small_case(**{"numerics.wall_time_limit": 0.01}))
     assert not result.converged
     assert "wall-clock limit" in result.reason
+    assert result.timed_out
     assert result.summary()["converged"] == 0.0
 
 

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, LinearComplementarity
 from hifi_solver.integration import bdf_weights
 from hifi_solver.reference import (
     double_parabolic_slider,
@@ -14,12 +15,8 @@ from hifi_solver.reference import (
     parallel_squeeze_pressure,
 )
 from hifi_solver.reynolds import (
-    CAVITATION_MODELS,
     ROUNDOFF_FACTOR,
     FilmGrid,
-    Haggstrom,
-    HalfSommerfeld,
-    LinearComplementarity,
     SmoothGap,
     assemble,
     balance_magnitude,

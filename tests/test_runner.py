@@ -27,7 +27,8 @@ from dataset.design_space import DesignSpace, DesignVariable, default_design_spa
 from dataset.runner import DesignTask, generate, run_design, run_designs
 from dataset.store import TIMING_COLUMNS, load_dataset
 from hifi_solver import SOLVER_VERSION, default_case
-from hifi_solver.results import CURVES, CycleResult
+from hifi_solver.outputs import curve_names
+from hifi_solver.results import CycleResult
 
 # The small, fast case of tests/test_cycle.py (a few seconds a design), six cycles at most: a
 # heavily loaded slow design needs more than the default's 1.5 (seed 1's first, 1324 N/m at
@@ -54,7 +55,7 @@ def standin_simulate(case) -> CycleResult:
         raise FloatingPointError("stand-in: diverged")
     angle = np.linspace(0.0, 720.0, case.numerics.output_points)
     scale = ring.land_width_upper * ring.expander_load * case.oil.viscosity_scale
-    curves = {name: np.cos(np.deg2rad(angle) * (k + 1)) * scale for k, name in enumerate(CURVES)}
+    curves = {name: np.cos(np.deg2rad(angle) * (k + 1)) * scale for k, name in enumerate(curve_names())}
     curves["crank_angle_deg"] = angle
     scalars = {"fmep_total": 1e5 * scale, "moft_min_upper": ring.land_opening_upper * case.engine.speed_rpm}
     converged = ring.expander_load <= FAIL_ABOVE
@@ -131,8 +132,8 @@ def test_wall_clock_limit_is_a_timeout_row():
     space = DesignSpace((DesignVariable("ring.expander_load", 400.0, 1400.0, 750.0),))
 
     def limited(case):
-        # simulate_cycle's own message for its limit (hifi_solver/cycle.py).
-        return CycleResult.failed(case.numerics.output_points, "wall-clock limit of 1 s reached at 3.00 deg", {})
+        # The status comes from the result's flag, not from the words of its reason.
+        return CycleResult.failed(case.numerics.output_points, "stopped", {}, timed_out=True)
 
     row = run_design(DesignTask("x", 0, 0, (700.0,), space, default_case()), limited)
     assert row["status"] == "timeout"

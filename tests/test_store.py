@@ -33,7 +33,7 @@ from dataset.store import (
     stored_ids,
 )
 from hifi_solver import SOLVER_VERSION, default_case
-from hifi_solver.results import CURVES
+from hifi_solver.outputs import curve_names
 
 FAST = {"simulate": standin_simulate, "prepare": None, "progress": False}
 TESTS = Path(__file__).resolve().parent
@@ -86,7 +86,7 @@ def test_load_dataset_sorted_one_row_per_design_with_curves(tmp_path):
     assert ids == sorted(ids)
     assert len(set(ids)) == 9
     points = default_case().numerics.output_points
-    assert set(data.curves) == set(CURVES)
+    assert set(data.curves) == set(curve_names())
     assert all(curve.shape == (9, points) for curve in data.curves.values())
     # Curves follow the rows' order: the stand-in's first curve is cos(angle) * its scale.
     scale = data.designs["ring.land_width_upper"] * data.designs["ring.expander_load"]

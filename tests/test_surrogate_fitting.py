@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from surrogate.core import SCALAR_OUTPUTS, DirectCurves, Surrogate
+from hifi_solver.outputs import scalar_names
+from surrogate.core import DirectCurves, Surrogate
 from surrogate.features import CurveCompression
 from surrogate.fitting import (
     SurrogateConfig,
@@ -49,7 +50,7 @@ def test_prepare_data_reports_the_rows_it_leaves_out(data):
     assert data.filter_report.left_out == 2
     assert data.filter_report.reasons == {"status not ok": 1, "not converged": 1, "non-finite output": 0}
     assert data.values.shape == (298, 11)
-    assert data.scalars.shape == (298, len(SCALAR_OUTPUTS))
+    assert data.scalars.shape == (298, len(scalar_names(learned=True)))
     assert set(data.curves) == {"friction_total", "moft_upper", "moft_lower", "oil_left"}
     assert sum(mask.sum() for mask in data.splits.values()) == 298
 
