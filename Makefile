@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 DEMO_OUT ?= results/demo
 
-.PHONY: install test validate validate-surrogate bench robustness efficiency demo lint format constraints clean
+.PHONY: install test test-fast validate validate-surrogate bench robustness efficiency demo lint format constraints clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,10 @@ install: $(STAMP)
 
 test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The inner loop of a developer: the default tests less the end-to-end workflows (integration).
+test-fast: install
+	$(BIN)/python -m pytest -m "not slow and not integration" $(PYTEST_ARGS)
 
 validate: install
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)

@@ -3,7 +3,7 @@
 The problem: minimise fmep_total [Pa] over the nine ring variables of the default design space at
 the default operating point (engine.speed_rpm = 1200, oil.viscosity_scale = 1.0), subject to the
 default constraints against the default design's solver values
-(pipelines.optimize.default_constraints: each land's minimum MOFT at least, the peak contact
+(pipelines.workflows.search.default_constraints: each land's minimum MOFT at least, the peak contact
 pressure and the oil left on the down-strokes at most the default design's). The default design
 is feasible and sits on every bound. Every solver run is counted, the default design's included.
 
@@ -16,9 +16,9 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
   ``Trial.set_constraint`` as relative violations, start from the default design (enqueued: its
   solve sets the bounds) and ask ``--workers`` trials at a time, solved side by side. A failed
   solve is a FAIL trial and still a run.
-- ``loop``: pipelines.loop.optimize from an empty store: the default design (the reference), the
+- ``loop``: pipelines.workflows.loop.optimize from an empty store: the default design (the reference), the
   loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen by
-  Thompson sampling of the ensemble in the trust region (pipelines.loop's docstring).
+  Thompson sampling of the ensemble in the trust region (pipelines.workflows.loop's docstring).
 - ``loop_warm``: the same loop started from an existing dataset of the full design space
   (``--warm-data``, which also varies speed and viscosity); its dataset is not counted in its runs
   (the "incremental" runs), and is reported apart with its cost amortised over T optimisation
@@ -88,7 +88,7 @@ def synthetic_solver(case: Any) -> Any:
 
     import numpy as np
 
-    from surrogate.synthetic import synthetic_simulate
+    from surrogate.testing import synthetic_simulate
 
     result = synthetic_simulate(case)
     phase = np.radians(result.curves["crank_angle_deg"])
@@ -104,7 +104,7 @@ def synthetic_solver(case: Any) -> Any:
 
 def _ring_space() -> Any:
     from dataset.design_space import DesignSpace, default_design_space
-    from pipelines.optimize import ring_variables
+    from pipelines.workflows.search import ring_variables
 
     return DesignSpace(ring_variables(default_design_space()))
 
@@ -112,9 +112,9 @@ def _ring_space() -> Any:
 def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any]:
     """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
     ``summary``: {"fmep_total" [Pa], "feasible", "ring"}, feasibility by the loop's own rule
-    (pipelines.loop.judge), so that every arm is judged alike."""
-    from pipelines.loop import judge
-    from pipelines.optimize import Objective
+    (pipelines.workflows.loop.judge), so that every arm is judged alike."""
+    from pipelines.workflows.loop import judge
+    from pipelines.workflows.search import Objective
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
     verified = {"ok": ok} | {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}
@@ -124,7 +124,7 @@ def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequenc
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
     """The default constraints against the default design's solver values (one operating point)."""
-    from pipelines.optimize import default_constraints
+    from pipelines.workflows.search import default_constraints
 
     return default_constraints({name: float(reference[name]) for name in OUTPUTS})
 
@@ -232,7 +232,7 @@ def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Calla
 
 def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None, folder: Path,
              warm_data: Path | None = None) -> dict[str, Any]:  # fmt: skip
-    """pipelines.loop.optimize for ``budget`` solver runs, the reference included, working in
+    """pipelines.workflows.loop.optimize for ``budget`` solver runs, the reference included, working in
     ``folder``: from an empty store of the ring variables, or from a copy of ``warm_data``.
     {"runs": its runs in order (reference, initial designs, candidates; see :func:`_judge`),
     "constraints", "dataset_runs": the warm dataset's rows (0 cold), "seconds": wall time [s]}."""
@@ -240,8 +240,8 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
 
     from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
-    from pipelines.loop import RECORD, LoopOptions, optimize
-    from pipelines.optimize import Objective
+    from pipelines.workflows.loop import RECORD, LoopOptions, optimize
+    from pipelines.workflows.search import Objective
 
     started = time.perf_counter()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
@@ -302,8 +302,8 @@ def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callab
             ) -> dict[str, Any]:  # fmt: skip
     """The result of ``run()`` for one arm and seed, kept in ``folder`` (None: not kept) as JSON;
     read back instead of run when kept with equal ``settings``. Constraints come back as such."""
-    from hifi_solver._files import write_atomic
-    from pipelines.optimize import Constraint
+    from hifi_solver.files import write_atomic
+    from pipelines.workflows.search import Constraint
 
     if folder is None:
         return run()

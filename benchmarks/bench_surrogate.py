@@ -43,7 +43,7 @@ def main() -> None:
     threadpool_limits(1)
 
     from dataset.design_space import default_design_space
-    from surrogate.core import Surrogate
+    from surrogate.predictor import Surrogate
 
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
@@ -52,7 +52,7 @@ def main() -> None:
             tracking = None
         else:
             from pipelines.cli import main as tlocr
-            from surrogate.synthetic import write_synthetic_store
+            from surrogate.testing import write_synthetic_store
 
             write_synthetic_store(scratch / "store", 300, seed=0)
             tracking = f"sqlite:///{scratch / 'mlflow.db'}"
@@ -66,8 +66,8 @@ def main() -> None:
         if args.shape:
             from dataclasses import replace
 
-            from surrogate.core import EnsembleWeights
             from surrogate.model import EnsembleConfig, MLPEnsemble
+            from surrogate.predictor import EnsembleWeights
 
             members, width, depth = args.shape
             shape = EnsembleConfig(surrogate.space.dimension, len(surrogate.scalar_names), members, width, depth)

@@ -162,7 +162,7 @@ class SolverPool:
     A pool that breaks (a process died) is replaced at the next batch."""
 
     def __init__(self, workers: int | None = None) -> None:
-        self.workers = _check_workers(workers)
+        self.workers = check_workers(workers)
         self._executor: Any = None
         self._cache_dir: str | None = None
 
@@ -317,7 +317,7 @@ def run_designs(
     """
     from hifi_solver._cache import cache_dir
 
-    workers = _check_workers(workers)
+    workers = check_workers(workers)
     bar = None
     if progress if progress is not None else sys.stderr.isatty():
         from tqdm import tqdm
@@ -338,7 +338,8 @@ def run_designs(
             bar.close()
 
 
-def _check_workers(workers: int | None) -> int:
+def check_workers(workers: int | None) -> int:
+    """The number of worker processes: ``workers``, or the CPUs this process may use for None."""
     if workers is None:
         return max(1, len(os.sched_getaffinity(0)))
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -413,7 +414,7 @@ def plan_generation(
     for name, value, least in (("n", n, 1), ("seed", seed, 0), ("extend", extend, 0)):
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"{name} = {value!r} is not allowed: expected an integer >= {least}")
-    workers = _check_workers(workers)
+    workers = check_workers(workers)
     space.check_corners(base)
     out = Path(out)
     wanted = new_metadata(space, base, seed, [n])

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from dataset.design_space import DesignSpace
-from hifi_solver._files import write_atomic
+from hifi_solver.files import write_atomic
 
 __all__ = [
     "FORMAT",

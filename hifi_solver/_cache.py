@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from hifi_solver._files import write_atomic
 from hifi_solver._version import SOLVER_VERSION
+from hifi_solver.files import write_atomic
 
 __all__ = ["cache_dir", "cache_key", "load_arrays", "store_arrays"]
 

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
-from hifi_solver._files import write_atomic
 from hifi_solver.cavitation import CAVITATION_MODELS
+from hifi_solver.files import write_atomic
 
 __all__ = [
     "Engine",

@@ -6,7 +6,7 @@ import io
 from pathlib import Path
 from typing import Any
 
-from hifi_solver._files import write_atomic
+from hifi_solver.files import write_atomic
 
 __all__ = ["figure", "save_png"]
 

@@ -15,7 +15,10 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from surrogate.core import LOG_VAR_MAX, LOG_VAR_MIN  # the squashing of the log-variance head, shared with inference
+from surrogate.predictor import (  # the squashing of the log-variance head, shared with inference
+    LOG_VAR_MAX,
+    LOG_VAR_MIN,
+)
 
 __all__ = ["EnsembleConfig", "MLPEnsemble", "resolve_device"]
 

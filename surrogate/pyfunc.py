@@ -1,6 +1,6 @@
 """The surrogate as an MLflow pyfunc model: a DataFrame of designs in, means and stds out.
 
-The model's artifact is a saved :class:`~surrogate.core.Surrogate` directory (scalers, curve
+The model's artifact is a saved :class:`~surrogate.predictor.Surrogate` directory (scalers, curve
 codecs and both ensembles) with its model card. ``predict`` takes one row per design with a
 column per design variable (dotted paths, physical units) and returns, per scalar output,
 ``<name>_mean`` and ``<name>_std`` columns in physical units; the signature makes MLflow (and
@@ -23,7 +23,7 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=r".*Any type hint is inferred as AnyType", category=UserWarning)
     import mlflow.pyfunc
 
-from surrogate.core import Surrogate
+from surrogate.predictor import Surrogate
 
 __all__ = ["MODEL_CARD", "MODEL_CODE", "SurrogateModel", "model_card", "pip_requirements", "signature"]
 
@@ -114,7 +114,7 @@ def model_card(surrogate: Surrogate, metrics: Mapping[str, Mapping[str, float]])
 
 
 def save_card(directory: Path, text: str) -> Path:
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
 
     path = Path(directory) / MODEL_CARD
     write_atomic(path, text)

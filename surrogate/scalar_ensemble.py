@@ -1,11 +1,11 @@
 """A scalar ensemble trained on every solver run by cross-validation: the optimisation loop's model.
 
-The loop (pipelines.loop) refits its model after every batch of a few solver runs. The full
-:class:`surrogate.core.Surrogate` is the wrong tool there: it holds rows out for early stopping,
+The loop (pipelines.workflows.loop) refits its model after every batch of a few solver runs. The full
+:class:`surrogate.predictor.Surrogate` is the wrong tool there: it holds rows out for early stopping,
 calibration and test (60 % of a few dozen runs would train it), learns curves the loop never reads,
 and is trained from scratch under MLflow. A :class:`ScalarEnsemble` learns only the scalars the
 loop asks for, from every usable row, each member on four fifths of them, the rows it left out
-stopping it (surrogate.train.fit_cv_ensemble), and each refit starts from the previous weights.
+stopping it (surrogate.ensemble_training.fit_cv_ensemble), and each refit starts from the previous weights.
 Its members are what Thompson sampling draws from: ``member_means`` gives each member's
 prediction with the members' spread around their mean scaled by ``spread_scale``, which the loop
 calibrates on its own record: the previous models' predictions of the designs it then solved
@@ -25,8 +25,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dataset.design_space import DesignSpace
-from surrogate.core import EnsembleWeights, Prediction
 from surrogate.features import InputScaler, OutputTransform
+from surrogate.predictor import EnsembleWeights, Prediction
 
 __all__ = ["ScalarEnsemble", "calibrated_scale", "fit_scalar_ensemble", "usable_rows"]
 
@@ -74,7 +74,7 @@ class ScalarEnsemble:
 
     def save(self, directory: str | Path) -> Path:
         """Write into ``directory`` (created), each file atomically: weights .npz, the rest JSON."""
-        from hifi_solver._files import write_atomic
+        from hifi_solver.files import write_atomic
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
@@ -114,9 +114,9 @@ def usable_rows(designs: Any, names: Sequence[str]) -> Any:
 def calibrated_scale(mean: ArrayLike, spread: ArrayLike, truth: ArrayLike) -> NDArray:
     """Spread scale (k,) from predictions made before the truth was known: ``mean`` and the
     members' raw (unscaled) ``spread`` (n, k) [the outputs' units] of n designs, and their solver
-    values ``truth`` (n, k). The maximum-likelihood factor (surrogate.train.calibrate_sigma) per
+    values ``truth`` (n, k). The maximum-likelihood factor (surrogate.ensemble_training.calibrate_sigma) per
     output over its finite rows, 1 for an output with fewer than two."""
-    from surrogate.train import calibrate_sigma
+    from surrogate.ensemble_training import calibrate_sigma
 
     mean, spread, truth = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (mean, spread, truth))
     scale = np.ones(mean.shape[1])
@@ -132,14 +132,14 @@ def fit_scalar_ensemble(designs: Any, space: DesignSpace, names: Sequence[str], 
                         ) -> ScalarEnsemble:  # fmt: skip
     """Fit on every usable row of ``designs`` (a loaded dataset's designs) the outputs ``names``.
 
-    ``config`` a surrogate.train.TrainConfig (default: its defaults); ``previous`` an ensemble of the
+    ``config`` a surrogate.ensemble_training.TrainConfig (default: its defaults); ``previous`` an ensemble of the
     same space, outputs and shape whose weights start the fit; ``spread_scale`` (k,) its
     calibration (default 1: the members' raw spread). The output transform (log or identity,
     standardisation) is refitted on the rows each time, so that a refit sees the outputs' current
     range; the previous weights then start from a slightly shifted target, which a few epochs absorb.
     """
+    from surrogate.ensemble_training import CV_FOLDS, TrainConfig, fit_cv_ensemble
     from surrogate.model import EnsembleConfig, MLPEnsemble
-    from surrogate.train import CV_FOLDS, TrainConfig, fit_cv_ensemble
 
     config = config or TrainConfig()
     rows = usable_rows(designs, names)

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from surrogate.building import SurrogateData
+from surrogate.ensemble_training import TrainConfig, fit_ensemble
 from surrogate.features import InputScaler, OutputTransform
-from surrogate.fitting import SurrogateData
-from surrogate.train import TrainConfig, fit_ensemble
 
 __all__ = ["SEARCH_SPACE", "best_config", "tune_hyperparameters"]
 

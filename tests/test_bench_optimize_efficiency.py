@@ -15,8 +15,8 @@ import pytest
 
 from hifi_solver.case import default_case
 from hifi_solver.outputs import curve_names, scalar_names
-from pipelines.optimize import default_constraints
-from surrogate.synthetic import synthetic_simulate
+from pipelines.workflows.search import default_constraints
+from surrogate.testing import synthetic_simulate
 
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
 BUDGETS = (12, 16)

@@ -40,12 +40,13 @@ def _error_line(capsys) -> str:
 
 def test_the_command_module_imports_nothing_heavy():
     code = (
-        "import sys, pipelines._dataset_cli; print(sorted(m for m in ('numpy', 'mlflow', 'dask') if m in sys.modules))"
+        "import sys, pipelines.cli.dataset; print(sorted(m for m in ('numpy', 'mlflow', 'dask') if m in sys.modules))"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]"
 
 
+@pytest.mark.integration
 def test_generate_real_solver_tracks_and_resumes(tmp_path, capsys, monkeypatch, report):
     """Two small designs through `tlocr generate` on 2 processes, one MLflow run, then a resume."""
     import mlflow

@@ -26,7 +26,7 @@ import pytest
 import torch
 from threadpoolctl import threadpool_limits
 
-from surrogate.core import EnsembleWeights
+from surrogate.predictor import EnsembleWeights
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -77,8 +77,8 @@ def test_ensemble_predictions_do_not_depend_on_blas_threads():
 
 @pytest.fixture(scope="module")
 def synthetic_data(tmp_path_factory):
-    from surrogate.fitting import prepare_data
-    from surrogate.synthetic import write_synthetic_store
+    from surrogate.building import prepare_data
+    from surrogate.testing import write_synthetic_store
 
     # 120 designs, as `make demo` has, and 361-point curves: the PCA's SVD of the 70-odd train
     # rows gave other bits on 2 BLAS threads than on 1 (as that of the demo's 721-point curves does).
@@ -89,8 +89,8 @@ def synthetic_data(tmp_path_factory):
 @needs_two_cores
 def test_surrogate_fit_does_not_depend_on_threads(synthetic_data, tmp_path):
     """The saved surrogate (weights, PCA bases, transforms, sigma scales) byte for byte, and the histories."""
-    from surrogate.fitting import SurrogateConfig, fit_surrogate
-    from surrogate.train import TrainConfig
+    from surrogate.building import SurrogateConfig, fit_surrogate
+    from surrogate.ensemble_training import TrainConfig
 
     short = TrainConfig(max_epochs=3, device="cpu")  # the bases and the first epochs are what differed
     fits = {}
@@ -108,7 +108,7 @@ def test_surrogate_fit_does_not_depend_on_threads(synthetic_data, tmp_path):
 def test_ensemble_training_does_not_depend_on_torch_threads():
     """Many outputs (as with ``--curves direct``): torch's reductions of the validation losses run
     in parallel above 32768 elements and added in another order on 2 threads."""
-    from surrogate.train import TrainConfig, fit_ensemble
+    from surrogate.ensemble_training import TrainConfig, fit_ensemble
 
     rng = np.random.default_rng(2)
     x, xv = rng.uniform(-1, 1, (64, 9)), rng.uniform(-1, 1, (100, 9))

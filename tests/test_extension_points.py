@@ -18,11 +18,11 @@ from hifi_solver.cavitation import CAVITATION_MODELS
 from hifi_solver.outputs import Direction, Scalar
 from hifi_solver.results import CycleResult
 from hifi_solver.reynolds import solve_stationary
-from pipelines._common import headline_scalars
-from pipelines.loop import _check_outputs
-from pipelines.optimize import Objective, operating_variables, ring_variables
-from surrogate.fitting import prepare_data
-from surrogate.synthetic import synthetic_simulate, write_synthetic_store
+from pipelines.cli._common import headline_scalars
+from pipelines.workflows.loop import _check_outputs
+from pipelines.workflows.search import Objective, operating_variables, ring_variables
+from surrogate.building import prepare_data
+from surrogate.testing import synthetic_simulate, write_synthetic_store
 
 TOY_OUTPUT = Scalar("moft_min_both", "m", "minimum MOFT of both lands", Direction.MAXIMIZE, 1e6, "um")
 

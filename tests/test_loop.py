@@ -1,4 +1,4 @@
-"""The closed optimisation loop (pipelines.loop) on synthetic stores with the synthetic "solver"."""
+"""The closed optimisation loop (pipelines.workflows.loop) on synthetic stores with the synthetic "solver"."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from dataset.store import StoreWriter, load_dataset, new_metadata
 from hifi_solver.case import default_case
 from pipelines.cli import main
-from pipelines.loop import (
+from pipelines.workflows.loop import (
     LENGTH_INIT,
     LENGTH_MAX,
     SUCCESS_TOLERANCE,
@@ -22,9 +22,9 @@ from pipelines.loop import (
     optimize,
     parse_constraint,
 )
-from pipelines.optimize import Constraint, Objective
+from pipelines.workflows.search import Constraint, Objective
 from surrogate.scalar_ensemble import usable_rows
-from surrogate.synthetic import synthetic_simulate, write_synthetic_store
+from surrogate.testing import synthetic_simulate, write_synthetic_store
 
 QUIET = {"simulate": synthetic_simulate, "log": lambda line: None}
 FMEP = (Objective("fmep_total"),)
@@ -52,6 +52,7 @@ def _constraints() -> tuple[Constraint, ...]:
             Constraint("oil_left_downstroke", 1.05 * default["oil_left_downstroke"], "max"))  # fmt: skip
 
 
+@pytest.mark.integration
 def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     root, uri = setup
     store = _fresh(root, "beats")
@@ -84,6 +85,7 @@ def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
                  out=root / "opt", tracking_uri=uri, **QUIET)  # fmt: skip
 
 
+@pytest.mark.integration
 def test_a_loop_killed_while_solving_resumes_with_the_designs_it_chose(setup, monkeypatch):
     """A kill while round 1's designs are being solved (the third batch: the reference, round 0,
     round 1): the rerun solves the designs recorded for round 1, not new ones."""
@@ -115,6 +117,7 @@ def test_a_loop_killed_while_solving_resumes_with_the_designs_it_chose(setup, mo
     assert len(record["rounds"]) == 3
 
 
+@pytest.mark.integration
 def test_a_maximised_objective_is_maximised_end_to_end(setup):
     """max:moft_min_upper at no more FMEP than the default's: the best is the thickest film, the
     improvement and the report read upwards."""
@@ -132,6 +135,7 @@ def test_a_maximised_objective_is_maximised_end_to_end(setup):
     assert "above the default design" in text
 
 
+@pytest.mark.integration
 def test_two_objectives_run_end_to_end_and_plot_their_designs(setup):
     root, uri = setup
     options = LoopOptions(budget=4, batch=2, workers=1)  # fmep_total and oil_left_downstroke
@@ -140,6 +144,7 @@ def test_two_objectives_run_end_to_end_and_plot_their_designs(setup):
     assert result.best is not None
 
 
+@pytest.mark.integration
 def test_impossible_constraints_search_for_the_least_violation(setup):
     """No design meets fmep_total <= 1 Pa: the loop spends its budget towards less violation, and
     the report says that none met the constraints."""
@@ -157,7 +162,7 @@ def test_an_empty_store_starts_with_designs_of_the_first_trust_region(tmp_path):
     """From nothing: the reference, then d + 2 - 1 Sobol' designs in the box about the default
     design, then the model's choices."""
     from dataset.design_space import DesignSpace, default_design_space
-    from pipelines.optimize import ring_variables
+    from pipelines.workflows.search import ring_variables
 
     space = DesignSpace(ring_variables(default_design_space()))
     with StoreWriter(tmp_path / "store", new_metadata(space, default_case(), 0, [])):
@@ -218,6 +223,7 @@ def test_constraint_parsing():
         parse_constraint("fmep_total=5")
 
 
+@pytest.mark.integration
 def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     root, uri = setup
     store = _fresh(root, "cli")
@@ -238,6 +244,7 @@ def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     assert len(load_dataset(store).designs) == rows
 
 
+@pytest.mark.integration
 def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsys):
     """`tlocr optimize` end to end on the real solver (the store's base case): two designs, the
     second objective maximised, the outcome as JSON."""
@@ -257,7 +264,7 @@ def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsy
 
 
 def test_the_first_feasible_design_is_an_improvement_whatever_its_objective():
-    from pipelines.loop import _improved, _progress
+    from pipelines.workflows.loop import _improved, _progress
 
     infeasible = {"verified": {"feasible": False, "violation": 0.2, "fmep_total": 5000.0}}
     feasible = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 5000.0}}

@@ -1,4 +1,4 @@
-"""The search core of issue 9 (pipelines.optimize) on fake surrogates whose outputs are analytic
+"""The search core of issue 9 (pipelines.workflows.search) on fake surrogates whose outputs are analytic
 functions of the design, so that optima, fronts and sensitivities are known exactly."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 
 from dataset.design_space import default_design_space
 from hifi_solver.reference import ishigami_sobol_indices, zdt1_hypervolume
-from pipelines.optimize import (
+from pipelines.workflows.search import (
     DEFAULT_CONSTRAINT_KINDS,
     Constraint,
     FailureClassifier,
@@ -550,9 +550,9 @@ def test_sobol_sensitivity_of_the_ishigami_function(report):
 
 
 def test_search_on_a_surrogate_trained_on_synthetic_data():
-    from surrogate.fitting import SurrogateConfig, fit_surrogate, prepare_data
-    from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset
-    from surrogate.train import TrainConfig
+    from surrogate.building import SurrogateConfig, fit_surrogate, prepare_data
+    from surrogate.ensemble_training import TrainConfig
+    from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_dataset
 
     dataset = synthetic_dataset(300, seed=0)
     data = prepare_data(dataset, scalars=SYNTHETIC_OUTPUTS, curves=("friction_total",))

@@ -1,4 +1,5 @@
-"""The loop's cross-validated scalar ensemble (surrogate.scalar_ensemble, surrogate.train.fit_cv_ensemble)."""
+"""The loop's cross-validated scalar ensemble (surrogate.scalar_ensemble and
+surrogate.ensemble_training.fit_cv_ensemble)."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import pytest
 
 from dataset.design_space import default_design_space
 from dataset.store import load_dataset
+from surrogate.ensemble_training import TrainConfig, fit_cv_ensemble
 from surrogate.scalar_ensemble import ScalarEnsemble, calibrated_scale, fit_scalar_ensemble, usable_rows
-from surrogate.synthetic import write_synthetic_store
-from surrogate.train import TrainConfig, fit_cv_ensemble
+from surrogate.testing import write_synthetic_store
 
 NAMES = ("fmep_total", "moft_min_upper")
 

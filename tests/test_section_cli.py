@@ -69,7 +69,7 @@ def test_section_needs_an_output_directory(capsys, monkeypatch):
 def test_section_command_module_imports_nothing_heavy():
     code = (
         "import sys\n"
-        "import pipelines._section_cli\n"
+        "import pipelines.cli.section\n"
         "print([m for m in ('numpy', 'scipy', 'skfem', 'matplotlib') if m in sys.modules])\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

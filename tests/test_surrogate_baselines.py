@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from surrogate.baselines import LENGTH_SCALE_BOUNDS, fit_gp_baseline
-from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
+from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
 
 
 def test_gp_baseline_learns_the_smooth_function_on_the_same_splits(report):

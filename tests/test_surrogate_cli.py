@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 from pipelines.cli import main
-from pipelines.train import champion_decision
-from surrogate.fitting import SurrogateConfig
-from surrogate.synthetic import write_synthetic_store
+from pipelines.workflows.train import champion_decision
+from surrogate.building import SurrogateConfig
+from surrogate.testing import write_synthetic_store
 
 
 @pytest.fixture(scope="module")
@@ -46,6 +46,7 @@ def _items(design: dict[str, float]) -> list[str]:
     return [f"{path}={value!r}" for path, value in design.items()]
 
 
+@pytest.mark.integration
 def test_train_registers_a_champion_with_its_lineage(trained, report):
     import mlflow
 
@@ -100,6 +101,7 @@ def test_champion_rule():
     assert not champion_decision(old, old)[0]  # a tie is not a win
 
 
+@pytest.mark.integration
 def test_a_second_training_follows_the_champion_rule(trained, capsys):
     capsys.readouterr()
     # The full evaluation: the GP on every scalar, the learning curve and the held-out corner.
@@ -123,8 +125,9 @@ def test_a_second_training_follows_the_champion_rule(trained, capsys):
     )
 
 
+@pytest.mark.integration
 def test_query_answers_in_the_design_json_format(trained, capsys):
-    from surrogate.core import Surrogate
+    from surrogate.predictor import Surrogate
 
     design = _design(trained["store"])
     capsys.readouterr()
@@ -151,6 +154,7 @@ def test_query_answers_in_the_design_json_format(trained, capsys):
     assert answer["fmep_total"]["mean"] == pytest.approx(float(first.mean["fmep_total"][0]), rel=1e-12)
 
 
+@pytest.mark.integration
 def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
     design = _design(trained["store"])
     paths = list(design)
@@ -167,6 +171,7 @@ def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
     assert "--strict" in capsys.readouterr().err
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     ("change", "message"),
     [
@@ -190,6 +195,7 @@ def test_query_bad_input_is_one_line_and_exit_2(trained, capsys, change, message
     assert len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.integration
 def test_query_without_a_champion_says_so(tmp_path, capsys):
     uri = f"sqlite:///{tmp_path / 'empty.db'}"
     assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", uri]) == 1
@@ -217,6 +223,7 @@ def _serve(mlflow_cli: Path, port: int, env: dict, cwd: Path, stderr) -> subproc
     return subprocess.Popen(command, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=stderr, start_new_session=True)
 
 
+@pytest.mark.integration
 def test_mlflow_serves_the_champion(trained, tmp_path):
     port = _free_port()
     mlflow_cli = Path(sys.executable).with_name("mlflow")

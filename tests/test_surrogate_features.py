@@ -19,7 +19,7 @@ from surrogate.features import (
     split_of,
     usable_rows,
 )
-from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_dataset
+from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_dataset
 
 # Round trips are exact up to a few ulps of float64 (log/exp and affine maps each lose ~1 ulp).
 ROUND_TRIP_RTOL = 1e-12

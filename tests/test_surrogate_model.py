@@ -1,4 +1,4 @@
-"""The batched MLP ensemble (surrogate.model) and its training and sigma calibration (surrogate.train)."""
+"""The batched MLP ensemble (surrogate.model) and its training and sigma calibration (surrogate.ensemble_training)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from surrogate.evaluate import accuracy, calibration
+from surrogate.ensemble_training import TrainConfig, calibrate_sigma, fit_ensemble, predict
+from surrogate.evaluation import accuracy, calibration
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
-from surrogate.synthetic import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
-from surrogate.train import TrainConfig, calibrate_sigma, fit_ensemble, predict
+from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
 
 
 @pytest.fixture(autouse=True)

@@ -7,8 +7,8 @@ import importlib.util
 import json
 from pathlib import Path
 
-from surrogate.fitting import HEADLINE_OUTPUTS
-from surrogate.synthetic import write_synthetic_store
+from surrogate.evaluation import HEADLINE_OUTPUTS
+from surrogate.testing import write_synthetic_store
 
 VALIDATION = Path(__file__).resolve().parents[1] / "validation"
 

@@ -47,7 +47,8 @@ def seed_figures(
     """Calibration figures (physical units, as `tlocr train` reports them) per headline output of
     one trained model, and the sigma and error ratios of its held-out-corner model; the designs on
     each side of the corner."""
-    from surrogate.fitting import HEADLINE_OUTPUTS, evaluate_surrogate, fit_surrogate, held_out_corner
+    from surrogate.building import fit_surrogate
+    from surrogate.evaluation import HEADLINE_OUTPUTS, evaluate_surrogate, held_out_corner
 
     model = fit_surrogate(data, config, curves=False).surrogate
     evaluation = evaluate_surrogate(model, data, test)
@@ -79,10 +80,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from dataset.store import load_dataset
-    from hifi_solver._files import write_atomic
-    from pipelines.train import TrainOptions
-    from surrogate.fitting import HEADLINE_OUTPUTS, SurrogateConfig, prepare_data
-    from surrogate.train import TrainConfig
+    from hifi_solver.files import write_atomic
+    from pipelines.workflows.train import TrainOptions
+    from surrogate.building import SurrogateConfig, prepare_data
+    from surrogate.ensemble_training import TrainConfig
+    from surrogate.evaluation import HEADLINE_OUTPUTS
 
     torch.set_num_threads(1)  # deterministic and comparable timings across seeds
     if args.train is not None:

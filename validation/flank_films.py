@@ -63,9 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from hifi_solver import simulate_cycle
-    from hifi_solver._files import write_atomic
-    from pipelines._common import load_case
+    from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
+    from pipelines.cli._common import load_case
 
     base = load_case(None, args.set)
     runs, table = {}, {}

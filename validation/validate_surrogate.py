@@ -30,7 +30,7 @@ def ranking(model_dir: Path, ranking_dir: Path) -> dict[str, float]:
     from scipy.stats import spearmanr
 
     from dataset.store import load_dataset
-    from surrogate.core import Surrogate
+    from surrogate.predictor import Surrogate
 
     surrogate = Surrogate.load(model_dir)
     data = load_dataset(ranking_dir)

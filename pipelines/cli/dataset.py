@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, Parser, UsageError, handler, headline_scalars, load_case
+from pipelines.cli._common import EXIT_OK, Parser, UsageError, handler, headline_scalars, load_case
 
 
 def shown_outputs() -> tuple[tuple[str, str, float, str], ...]:

@@ -47,6 +47,7 @@ if TYPE_CHECKING:
     from dataset.design_space import DesignSpace, DesignVariable
 
 __all__ = [
+    "DEFAULT_CONSTRAINED",
     "DEFAULT_CONSTRAINT_KINDS",
     "DEFAULT_OBJECTIVES",
     "MAX_FAILURE_PROBABILITY",

@@ -50,7 +50,7 @@ class TrainOptions:
     hpo_trials: int = 10
     max_epochs: int = 1000
     seed: int = 0
-    device: str = "cpu"  # not "auto": a GPU would train another model from the same seed (surrogate.train)
+    device: str = "cpu"  # not "auto": a GPU would train another model from the same seed (surrogate.ensemble_training)
     curve_mode: str = "pca"
     baseline: bool = True
     baseline_every_scalar: bool = False
@@ -127,43 +127,29 @@ def train(
     tracking_uri: str | None = None,
     log: Callable[[str], None] = print,
 ) -> TrainReport:
-    """Train, evaluate and (with ``options.register``) register a surrogate on the dataset at ``data_dir``."""
+    """Train, evaluate and (with ``options.register``) register a surrogate on the dataset at ``data_dir``.
+
+    The stages: read the usable rows and the test split, tune the scalar ensemble's
+    hyperparameters (with ``options.hpo_trials``), fit both ensembles, evaluate on the test rows
+    (and the optional baseline, learning curve and held-out corner), save the model, its card and
+    plots, register it; everything logged to one MLflow run."""
     import torch
 
-    from dataset.store import load_dataset
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import json_safe, write_atomic
     from pipelines.tracking import start_run
-    from surrogate.fitting import (
-        HEADLINE_OUTPUTS,
-        SurrogateConfig,
-        evaluate_surrogate,
-        fit_surrogate,
-        headline_nrmse,
-        held_out_corner,
-        prepare_data,
-    )
-    from surrogate.train import TrainConfig
+    from surrogate.building import SurrogateConfig
+    from surrogate.ensemble_training import TrainConfig
+    from surrogate.evaluation import evaluate_surrogate
 
     data_dir, out = Path(data_dir), Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    data = prepare_data(load_dataset(data_dir))
-    left = ", ".join(f"{k} {v}" for k, v in data.filter_report.reasons.items() if v) or "none"
-    log(f"{data_dir}: {data.filter_report.kept} usable rows, {data.filter_report.left_out} left out ({left})")
-    test = data.splits["test"] & data.lhs
-    if test.sum() < 2:
-        raise ValueError(f"the test split has {int(test.sum())} Latin hypercube rows; at least 2 are needed")
+    data, test, rows = _training_rows(data_dir, log)
     base = TrainConfig(seed=options.seed, device=options.device, max_epochs=options.max_epochs)
     timings: dict[str, float] = {}
-    rows = {name: int(mask.sum()) for name, mask in data.splits.items()} | {
-        "usable": data.filter_report.kept,
-        "left_out": data.filter_report.left_out,
-        "left_out_reasons": dict(data.filter_report.reasons),
-        "test_lhs": int(test.sum()),
-    }
     torch.manual_seed(options.seed)
 
     with start_run(SURROGATE_EXPERIMENT, uri=tracking_uri, run_name=f"train {data_dir.name}") as mlflow:
-        run_id, experiment_id = mlflow.active_run().info.run_id, mlflow.active_run().info.experiment_id
+        run_id = mlflow.active_run().info.run_id
         mlflow.log_params(
             {f"option.{k}": v for k, v in asdict(options).items()}
             | {"data": str(data_dir.resolve()), "dataset_digest": data.info["dataset_digest"]}
@@ -172,87 +158,134 @@ def train(
         mlflow.log_metrics({f"rows_{k}": v for k, v in rows.items() if isinstance(v, int)})
         _log_dataset(mlflow, data_dir)
 
-        hyperparameters: dict[str, Any] = {}
-        scalar_config = base
-        if options.hpo_trials > 0:
-            from surrogate.tuning import best_config, tune_hyperparameters
-
-            started = time.perf_counter()
-            with _progress(options.hpo_trials, "hyperparameter trials") as bar:
-
-                def log_trial(study: Any, trial: Any) -> None:
-                    with mlflow.start_run(run_name=f"trial {trial.number}", nested=True, experiment_id=experiment_id):
-                        mlflow.log_params(trial.params)
-                        mlflow.log_metric("validation_rmse", trial.value)
-                        mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
-                    bar.update()
-
-                study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed,
-                                             callbacks=[log_trial])  # fmt: skip
-            timings["hpo"] = time.perf_counter() - started
-            scalar_config = best_config(study, base)
-            hyperparameters = dict(study.best_params) | {"best_validation_rmse": study.best_value}
-            log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
+        scalar_config, hyperparameters = _tuned_config(mlflow, data, options, base, timings, log)
         mlflow.log_params({f"scalar.{k}": v for k, v in asdict(scalar_config).items()})
         config = SurrogateConfig(scalar=scalar_config, curve=base, curve_mode=options.curve_mode)
-
-        started = time.perf_counter()
-        fit = fit_surrogate(data, config)
-        timings["ensemble"] = time.perf_counter() - started
-        timings |= {f"fit_{k}": v for k, v in fit.timings.items()}
-        log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
-            f"curve best epoch {fit.curve_history.best_epoch})")  # fmt: skip
-        for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
-            for epoch, values in enumerate(zip(history.train_nll, history.validation_nll, history.validation_rmse,
-                                               strict=True)):  # fmt: skip
-                keys = (f"{name}_train_nll", f"{name}_validation_nll", f"{name}_validation_rmse")
-                mlflow.log_metrics(dict(zip(keys, values, strict=True)), step=epoch)
+        fit = _fit(mlflow, data, config, timings, log)
         surrogate = fit.surrogate
         evaluation = evaluate_surrogate(surrogate, data, test)
         dataset = {"path": str(data_dir), "digest": data.info["dataset_digest"],
                    "solver_version": data.info["solver_version"]}  # fmt: skip
         report = TrainReport(out, dataset, rows, hyperparameters, evaluation.scalars, evaluation.curves,
                              evaluation.derived, _curve_compression(surrogate.info))  # fmt: skip
-
-        if options.baseline:
-            started = time.perf_counter()
-            names = tuple(data.scalar_names) if options.baseline_every_scalar else HEADLINE_OUTPUTS
-            report.baseline = _gp_baseline(data, test, names, options.seed)
-            timings["gp_baseline"] = time.perf_counter() - started
-        if options.learning_curve:
-            started = time.perf_counter()
-            for fraction in LEARNING_FRACTIONS:
-                model = fit_surrogate(data, replace(config), train_fraction=fraction, curves=False).surrogate
-                figures = evaluate_surrogate(model, data, test)
-                report.learning_curve[f"{fraction:g}"] = {
-                    "train_rows": model.info["train_rows"],
-                    **{f"nrmse_{k}": v for k, v in headline_nrmse(figures).items()},
-                }
-            timings["learning_curve"] = time.perf_counter() - started
-        if options.corner:
-            started = time.perf_counter()
-            report.corner = held_out_corner(data, config, test, options.corner_path, options.corner_above)
-            timings["corner"] = time.perf_counter() - started
+        _further_evaluations(report, data, config, test, options, timings)
         report.timings = timings
 
-        model_dir = surrogate.save(out / "surrogate")
-        from surrogate.pyfunc import model_card, save_card
-
-        card = model_card(surrogate, evaluation.scalars)
-        save_card(model_dir, card)
-        plots = _plots(surrogate, data, test, report, fit, out / "plots")
-        for path in plots:
-            mlflow.log_artifact(str(path), "plots")
-        mlflow.log_text(card, "model_card.md")
-        mlflow.log_metrics(_flat_metrics(report))
-        mlflow.set_tag("mlflow.note.content", card)
-
+        model_dir = _save(mlflow, fit, evaluation, report, data, test, out)
         if options.register:
             _register(mlflow, surrogate, model_dir, data, test, report, log)
         report.run_id = run_id
-        write_atomic(out / "evaluation.json", json.dumps(_json_safe(report.to_json()), indent=1))
+        write_atomic(out / "evaluation.json", json.dumps(json_safe(report.to_json()), indent=1))
         mlflow.log_artifact(str(out / "evaluation.json"))
     return report
+
+
+def _training_rows(data_dir: Path, log: Callable[[str], None]) -> tuple[Any, np.ndarray, dict[str, Any]]:
+    """The usable rows of the dataset, the test rows (test split, Latin hypercube rows only) and
+    the row counts the report and the run record."""
+    from dataset.store import load_dataset
+    from surrogate.building import prepare_data
+
+    data = prepare_data(load_dataset(data_dir))
+    left = ", ".join(f"{k} {v}" for k, v in data.filter_report.reasons.items() if v) or "none"
+    log(f"{data_dir}: {data.filter_report.kept} usable rows, {data.filter_report.left_out} left out ({left})")
+    test = data.splits["test"] & data.lhs
+    if test.sum() < 2:
+        raise ValueError(f"the test split has {int(test.sum())} Latin hypercube rows; at least 2 are needed")
+    rows = {name: int(mask.sum()) for name, mask in data.splits.items()} | {
+        "usable": data.filter_report.kept,
+        "left_out": data.filter_report.left_out,
+        "left_out_reasons": dict(data.filter_report.reasons),
+        "test_lhs": int(test.sum()),
+    }
+    return data, test, rows
+
+
+def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timings: dict[str, float],
+                  log: Callable[[str], None]) -> tuple[Any, dict[str, Any]]:  # fmt: skip
+    """The scalar ensemble's settings (``base``, or the best of ``options.hpo_trials`` Optuna trials,
+    each a nested run) and the hyperparameters found."""
+    if options.hpo_trials <= 0:
+        return base, {}
+    from surrogate.tuning import best_config, tune_hyperparameters
+
+    experiment_id = mlflow.active_run().info.experiment_id
+    started = time.perf_counter()
+    with _progress(options.hpo_trials, "hyperparameter trials") as bar:
+
+        def log_trial(study: Any, trial: Any) -> None:
+            with mlflow.start_run(run_name=f"trial {trial.number}", nested=True, experiment_id=experiment_id):
+                mlflow.log_params(trial.params)
+                mlflow.log_metric("validation_rmse", trial.value)
+                mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
+            bar.update()
+
+        study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed, callbacks=[log_trial])
+    timings["hpo"] = time.perf_counter() - started
+    log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
+    return best_config(study, base), dict(study.best_params) | {"best_validation_rmse": study.best_value}
+
+
+def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Callable[[str], None]) -> Any:
+    """Both ensembles fitted (surrogate.building.fit_surrogate), their learning histories logged per epoch."""
+    from surrogate.building import fit_surrogate
+
+    started = time.perf_counter()
+    fit = fit_surrogate(data, config)
+    timings["ensemble"] = time.perf_counter() - started
+    timings |= {f"fit_{k}": v for k, v in fit.timings.items()}
+    log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
+        f"curve best epoch {fit.curve_history.best_epoch})")  # fmt: skip
+    for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
+        for epoch, values in enumerate(zip(history.train_nll, history.validation_nll, history.validation_rmse,
+                                           strict=True)):  # fmt: skip
+            keys = (f"{name}_train_nll", f"{name}_validation_nll", f"{name}_validation_rmse")
+            mlflow.log_metrics(dict(zip(keys, values, strict=True)), step=epoch)
+    return fit
+
+
+def _further_evaluations(report: TrainReport, data: Any, config: Any, test: np.ndarray, options: TrainOptions,
+                         timings: dict[str, float]) -> None:  # fmt: skip
+    """The optional figures of ``options`` into ``report``: the Gaussian process baseline, the
+    learning curve and the held-out corner."""
+    from surrogate.building import fit_surrogate
+    from surrogate.evaluation import HEADLINE_OUTPUTS, evaluate_surrogate, headline_nrmse, held_out_corner
+
+    if options.baseline:
+        started = time.perf_counter()
+        names = tuple(data.scalar_names) if options.baseline_every_scalar else HEADLINE_OUTPUTS
+        report.baseline = _gp_baseline(data, test, names, options.seed)
+        timings["gp_baseline"] = time.perf_counter() - started
+    if options.learning_curve:
+        started = time.perf_counter()
+        for fraction in LEARNING_FRACTIONS:
+            model = fit_surrogate(data, replace(config), train_fraction=fraction, curves=False).surrogate
+            figures = evaluate_surrogate(model, data, test)
+            report.learning_curve[f"{fraction:g}"] = {
+                "train_rows": model.info["train_rows"],
+                **{f"nrmse_{k}": v for k, v in headline_nrmse(figures).items()},
+            }
+        timings["learning_curve"] = time.perf_counter() - started
+    if options.corner:
+        started = time.perf_counter()
+        report.corner = held_out_corner(data, config, test, options.corner_path, options.corner_above)
+        timings["corner"] = time.perf_counter() - started
+
+
+def _save(mlflow: Any, fit: Any, evaluation: Any, report: TrainReport, data: Any, test: np.ndarray, out: Path) -> Path:
+    """The surrogate and its model card saved under ``out``, the plots drawn; all logged. Returns the model folder."""
+    from surrogate.pyfunc import model_card, save_card
+
+    surrogate = fit.surrogate
+    model_dir = surrogate.save(out / "surrogate")
+    card = model_card(surrogate, evaluation.scalars)
+    save_card(model_dir, card)
+    for path in _plots(surrogate, data, test, report, fit, out / "plots"):
+        mlflow.log_artifact(str(path), "plots")
+    mlflow.log_text(card, "model_card.md")
+    mlflow.log_metrics(_flat_metrics(report))
+    mlflow.set_tag("mlflow.note.content", card)
+    return model_dir
 
 
 def _curve_compression(info: Mapping[str, Any]) -> dict[str, dict[str, float]]:
@@ -269,8 +302,8 @@ def _gp_baseline(data: Any, test: np.ndarray, names: Sequence[str], seed: int) -
     by the delta method). One GP per output costs minutes at 600 rows (O(n^3) per likelihood
     evaluation, with restarts), so a plain training fits the headline outputs only."""
     from surrogate.baselines import fit_gp_baseline
+    from surrogate.evaluation import scalar_figures
     from surrogate.features import InputScaler, OutputTransform
-    from surrogate.fitting import scalar_figures
 
     train = data.splits["train"]
     columns = [data.scalar_names.index(name) for name in names]
@@ -291,8 +324,8 @@ def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.
 
     import pandas as pd
 
-    from pipelines.query import load_surrogate
-    from surrogate.fitting import evaluate_surrogate, headline_nrmse
+    from pipelines.workflows.query import load_surrogate
+    from surrogate.evaluation import evaluate_surrogate, headline_nrmse
     from surrogate.pyfunc import MODEL_CODE, pip_requirements, signature
 
     example = pd.DataFrame([{v.path: v.default for v in surrogate.space.variables}])
@@ -363,18 +396,6 @@ def _flat_metrics(report: TrainReport) -> dict[str, float]:
         metrics[f"curve_reconstruction_rmse_{name}"] = figures["reconstruction_rmse"]
     metrics |= {f"seconds_{k}": v for k, v in report.timings.items()}
     return metrics
-
-
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float | np.floating):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
 
 
 def _plots(surrogate: Any, data: Any, test: np.ndarray, report: TrainReport, fit: Any, out: Path) -> list[Path]:

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipelines.optimize import DEFAULT_OBJECTIVES, Constraint, Objective
+from pipelines.workflows.search import DEFAULT_OBJECTIVES, Constraint, Objective
 
 __all__ = [
     "OPTIMIZATION_EXPERIMENT",
@@ -84,7 +84,7 @@ AUGMENTATION = 0.05
 # Candidates closer than this (unit cube) to a verified design are not chosen again.
 MIN_DISTANCE = 1e-6
 # The fit's learning rate: full batches of at most a few hundred rows take a larger step than the
-# surrogate's minibatches of 64 (surrogate.train.TrainConfig's 3e-3).
+# surrogate's minibatches of 64 (surrogate.ensemble_training.TrainConfig's 3e-3).
 LEARNING_RATE = 1e-2
 # The polish of a chosen design (_polish): SLSQP iterations at most, and its finite-difference step
 # in the unit cube.
@@ -232,8 +232,8 @@ def _scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray,
 
 def _front_volume(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
     """Hypervolume of the feasible verified designs' two signed objectives, bounded by the
-    reference design's (pipelines.optimize.hypervolume_2d; both minimised after the sign)."""
-    from pipelines.optimize import hypervolume_2d
+    reference design's (pipelines.workflows.search.hypervolume_2d; both minimised after the sign)."""
+    from pipelines.workflows.search import hypervolume_2d
 
     signs = np.array([o.sign for o in objectives])
     points = np.array([[d["verified"][o.name] for o in objectives] for d in history if d["verified"]["feasible"]])
@@ -327,7 +327,7 @@ def choose(
     centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
     box, the best score (:func:`_scalarise`) among those predicted feasible (every constraint at
     every point, and a predicted failure probability at most
-    pipelines.optimize.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
+    pipelines.workflows.search.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
     :func:`_polish` on the same predictions. Designs within MIN_DISTANCE of ``avoid`` (n, r) (unit
     cube) or of one chosen before are left out. Returns per design: ``unit`` (r,), ``ring`` values
     [their units], the ``member`` (None: the mean), its ``sampled`` objective values, the
@@ -335,7 +335,7 @@ def choose(
     """
     from scipy.spatial import cKDTree
 
-    from pipelines.optimize import MAX_FAILURE_PROBABILITY, design_matrix, ring_variables
+    from pipelines.workflows.search import MAX_FAILURE_PROBABILITY, design_matrix, ring_variables
 
     ring = ring_variables(space)
     points = len(operating)
@@ -468,7 +468,7 @@ class LoopReport:
 
 
 def _write_record(out: Path, record: dict[str, Any]) -> None:
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
 
     write_atomic(out / RECORD, json.dumps(record, indent=1, default=float))
 
@@ -496,34 +496,28 @@ def optimize(
     log: Callable[[str], None] = print,
     simulate: Any = None,
 ) -> LoopReport:
-    """Run (or resume) the loop on the dataset at ``data_dir`` (it grows); writes to ``out``."""
+    """Run (or resume) the loop on the dataset at ``data_dir`` (it grows); writes to ``out``.
+
+    The stages: check the options against the dataset, open (or resume) the record, run the
+    rounds (:class:`_Loop`), write the report and log it to MLflow."""
     from dataset.design_space import DesignSpace
-    from dataset.runner import SolverPool, _check_workers
+    from dataset.runner import SolverPool, check_workers
     from dataset.store import read_metadata
-    from pipelines.optimize import DEFAULT_CONSTRAINT_KINDS, parse_operating
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
+    from pipelines.workflows.search import DEFAULT_CONSTRAINED, parse_operating
 
     _check_outputs(options.objectives, options.constraints)
     data_dir, out = Path(data_dir), Path(out)
     uri = resolve_uri(tracking_uri)
     space = DesignSpace.from_dict(read_metadata(data_dir)["space"])
     operating = parse_operating(list(options.operating), space)
-    workers = _check_workers(options.workers)
+    workers = check_workers(options.workers)
     batch = options.batch or workers
     settings = options.settings() | {"data": str(data_dir.resolve()), "batch": batch}
-    out.mkdir(parents=True, exist_ok=True)
-    record: dict[str, Any] = {"settings": settings, "rounds": []}
-    if (out / RECORD).exists():
-        record = json.loads((out / RECORD).read_text())
-        if record["settings"] != settings:
-            changed = sorted(k for k in set(settings) | set(record["settings"])
-                             if settings.get(k) != record["settings"].get(k))  # fmt: skip
-            raise ValueError(f"{out / RECORD} was made with other settings ({', '.join(changed)}); "
-                             "use another --out or the same options")  # fmt: skip
-        log(f"resuming {out}: {len(record['rounds'])} round(s) finished")
+    record = _open_record(out, settings, log)
     # The solver outputs kept per verified design: the objectives and whatever a constraint reads.
-    names = sorted({o.name for o in options.objectives} | {name for name, _ in DEFAULT_CONSTRAINT_KINDS}
+    names = sorted({o.name for o in options.objectives} | set(DEFAULT_CONSTRAINED)
                    | {c.name for c in options.constraints or ()})  # fmt: skip
 
     with start_run(OPTIMIZATION_EXPERIMENT, uri=uri, run_name=f"optimize {data_dir.name}",
@@ -533,15 +527,35 @@ def optimize(
         loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow)
         loop.run()
         report = _report(record, options, loop.constraints, operating, space, data_dir, out)
-        for path in report.plots:
-            mlflow.log_artifact(str(path), "plots")
-        mlflow.log_artifact(str(out / RECORD))
-        mlflow.log_artifact(str(out / "report.md"))
-        if (out / MODEL).exists():
-            mlflow.log_artifacts(str(out / MODEL), MODEL)
-        if report.improvement_over_default is not None:
-            mlflow.log_metric("improvement_over_default", report.improvement_over_default)
+        _log_outcome(mlflow, report, out)
     return report
+
+
+def _open_record(out: Path, settings: dict[str, Any], log: Callable[[str], None]) -> dict[str, Any]:
+    """A new record in ``out``, or the one a run with the same ``settings`` left there."""
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / RECORD).exists():
+        return {"settings": settings, "rounds": []}
+    record = json.loads((out / RECORD).read_text())
+    if record["settings"] != settings:
+        changed = sorted(k for k in set(settings) | set(record["settings"])
+                         if settings.get(k) != record["settings"].get(k))  # fmt: skip
+        raise ValueError(f"{out / RECORD} was made with other settings ({', '.join(changed)}); "
+                         "use another --out or the same options")  # fmt: skip
+    log(f"resuming {out}: {len(record['rounds'])} round(s) finished")
+    return record
+
+
+def _log_outcome(mlflow: Any, report: LoopReport, out: Path) -> None:
+    """The report, its plots, the record and the loop's model as artifacts of the run."""
+    for path in report.plots:
+        mlflow.log_artifact(str(path), "plots")
+    mlflow.log_artifact(str(out / RECORD))
+    mlflow.log_artifact(str(out / "report.md"))
+    if (out / MODEL).exists():
+        mlflow.log_artifacts(str(out / MODEL), MODEL)
+    if report.improvement_over_default is not None:
+        mlflow.log_metric("improvement_over_default", report.improvement_over_default)
 
 
 class _Loop:
@@ -550,7 +564,7 @@ class _Loop:
     def __init__(self, data_dir: Path, out: Path, options: LoopOptions, space: Any, operating: Sequence[Any],
                  names: Sequence[str], batch: int, record: dict[str, Any], pool: Any, simulate: Any,
                  log: Callable[[str], None], mlflow: Any) -> None:  # fmt: skip
-        from pipelines.optimize import ring_variables
+        from pipelines.workflows.search import ring_variables
 
         self.data_dir, self.out, self.options, self.space, self.operating = data_dir, out, options, space, operating
         self.names, self.batch, self.record, self.pool, self.simulate = names, batch, record, pool, simulate
@@ -563,7 +577,8 @@ class _Loop:
     # -- steps --
 
     def run(self) -> None:
-        from pipelines.optimize import DEFAULT_CONSTRAINT_KINDS, default_constraints
+        from hifi_solver import outputs
+        from pipelines.workflows.search import default_constraints
 
         record, options = self.record, self.options
         if "reference" not in record:
@@ -577,8 +592,8 @@ class _Loop:
             _write_record(self.out, record)
             self.mlflow.log_params({f"option.{k}": v for k, v in record["settings"].items()})
         reference = record["reference"]
-        kinds = dict(DEFAULT_CONSTRAINT_KINDS)
-        worst = {name: (min if kinds.get(name) == "min" else max)(reference[name]) for name in self.names}
+        # Each output's worst value over the operating points, the way it is worse.
+        worst = {name: (min if outputs.scalar(name).better.sign < 0 else max)(reference[name]) for name in self.names}
         self.constraints = options.constraints if options.constraints is not None else default_constraints(worst)
         record["constraints"] = [c.describe() for c in self.constraints]
         self.reference_objectives = np.array([np.mean(reference[o.name]) for o in self.objectives])
@@ -598,10 +613,10 @@ class _Loop:
 
     def _round(self) -> None:
         from dataset.store import load_dataset
-        from pipelines.optimize import FailureClassifier
+        from pipelines.workflows.search import FailureClassifier
+        from surrogate.ensemble_training import TrainConfig
         from surrogate.scalar_ensemble import ScalarEnsemble, fit_scalar_ensemble, usable_rows
         from surrogate.threads import fixed_threads
-        from surrogate.train import TrainConfig
 
         options, number = self.options, len(self.record["rounds"])
         history = self._history()
@@ -719,7 +734,7 @@ class _Loop:
 
     def _verify(self, ring_values: NDArray, source: str) -> list[dict[str, Any]]:
         from dataset.runner import add_designs
-        from pipelines.optimize import design_matrix
+        from pipelines.workflows.search import design_matrix
 
         values = design_matrix(self.space, ring_values, self.operating)
         # The surface tables are built (or loaded) before the first batch; every later batch finds
@@ -742,7 +757,7 @@ def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[
             space: Any, data_dir: Path, out: Path) -> LoopReport:  # fmt: skip
     """The best verified design, its improvements, report.md and the PNG plots."""
     from dataset.store import load_dataset
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
 
     first = options.objectives[0]
     reference = record["reference"]
@@ -810,9 +825,9 @@ def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[
 def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: Sequence[Any]) -> list[Path]:
     """The verified designs and front (two objectives), the best value and the region against solver
     runs, the Sobol sensitivities of the last model."""
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
-    from pipelines.optimize import sobol_sensitivity
+    from pipelines.workflows.search import sobol_sensitivity
     from surrogate.scalar_ensemble import ScalarEnsemble
 
     plots = []

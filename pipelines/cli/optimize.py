@@ -19,12 +19,12 @@ import json
 import sys
 from pathlib import Path
 
-from pipelines._common import EXIT_OK, UsageError, dataset_dir, handler
+from pipelines.cli._common import EXIT_OK, UsageError, dataset_dir, handler
 
 
 def _optimize(args: argparse.Namespace) -> int:
-    from pipelines.loop import LoopOptions, optimize, parse_constraint
-    from pipelines.optimize import Objective
+    from pipelines.workflows.loop import LoopOptions, optimize, parse_constraint
+    from pipelines.workflows.search import Objective
 
     options = args.options
     data = dataset_dir(options["data"])
@@ -77,8 +77,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--candidates", type=int, metavar="N", help="random designs each chosen design is the "
                                                                     "best of (default 2048)")  # fmt: skip
     parser.add_argument("--objectives", metavar="A,B",
-                        help="one or two outputs, NAME or min:NAME to minimise, max:NAME to maximise "
-                             "(default fmep_total,oil_left_downstroke)")  # fmt: skip
+                        help="one or two outputs: min:NAME to minimise, max:NAME to maximise, NAME the way the "
+                             "output is better (lower FMEP and oil left, thicker films; "
+                             "default fmep_total,oil_left_downstroke)")  # fmt: skip
     parser.add_argument(
         "--constraint",
         action="append",

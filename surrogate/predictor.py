@@ -7,7 +7,7 @@ dataset at hand. Scalars and curves have separate ensembles: the scalars are wha
 queries by the hundred thousand, and a curve head would multiply the cost of every such query.
 
 Inference is numpy (:class:`EnsembleWeights`): a query then needs no torch, whose import alone
-costs a command-line query seconds; training stays in torch (surrogate.train), and a test holds
+costs a command-line query seconds; training stays in torch (surrogate.ensemble_training), and a test holds
 the two forward passes equal.
 """
 
@@ -280,7 +280,7 @@ class Surrogate:
         """Write the surrogate into ``directory`` (created): weights as .npz, the rest as JSON."""
         import io
 
-        from hifi_solver._files import write_atomic
+        from hifi_solver.files import write_atomic
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)

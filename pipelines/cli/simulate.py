@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, headline_scalars, load_case
+from hifi_solver.files import json_safe
+from pipelines.cli._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, headline_scalars, load_case
 
 # What `tlocr simulate` prints after the headline scalars: (summary key, label, scale, unit).
 DIAGNOSTICS_SHOWN = (
@@ -20,16 +20,11 @@ DIAGNOSTICS_SHOWN = (
 FRICTION_PARTS = (("friction_total", "total"), ("friction_viscous", "viscous"), ("friction_boundary", "boundary"))
 
 
-def json_safe(values: dict[str, Any]) -> dict[str, Any]:
-    """Non-finite numbers (a failed run's scalars) become null: strict JSON has no NaN."""
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in values.items()}
-
-
 def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     """Write curves (Parquet), summary (JSON), the case (TOML) and the PNG plots into ``out``."""
     import numpy as np
 
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, UsageError, add_case_options, handler, load_case
+from pipelines.cli._common import EXIT_OK, UsageError, add_case_options, handler, load_case
 
 
 def _case_for(args: argparse.Namespace) -> Any:
@@ -35,7 +35,7 @@ def write_surface_report(case: Any, out: Path) -> dict[str, Any]:
     """Compute (or load) the tables of the case's liner surface; write CSV and PNGs into ``out``; return a summary."""
     import numpy as np
 
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
     from hifi_solver.mixed import case_surface, liner_composite_modulus, surface_tables, table_separations
     from hifi_solver.topography import material_ratio_curve, roughness_parameters
     from pipelines._figures import figure, save_png

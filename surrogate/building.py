@@ -1,17 +1,15 @@
-"""From a dataset to a trained :class:`~surrogate.core.Surrogate`, and its evaluation on held-out rows.
+"""Building the surrogate: from a dataset to a trained :class:`~surrogate.predictor.Surrogate`.
 
 :func:`prepare_data` filters a loaded store to usable rows (status ok, converged, finite
 outputs), reporting what it left out, and splits them by design id. :func:`fit_surrogate`
 trains the scalar and curve ensembles on the train split with early stopping on the
-validation split, and calibrates their sigma on the calibration split. :func:`evaluate_surrogate`
-measures a surrogate on any rows in physical units. No mlflow here: tracking is the pipeline's.
+validation split, and calibrates their sigma on the calibration split (surrogate.evaluation
+measures the result). No mlflow here: tracking is the pipeline's.
 """
 
 from __future__ import annotations
 
-import math
 import time
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -21,14 +19,7 @@ from numpy.typing import NDArray
 
 from dataset.design_space import DesignSpace
 from hifi_solver import outputs
-from surrogate.core import (
-    DirectCurves,
-    EnsembleWeights,
-    Surrogate,
-    far_threshold,
-    stack_codes,
-)
-from surrogate.evaluate import accuracy, calibration
+from surrogate.ensemble_training import TrainConfig, TrainHistory, calibrate_sigma, fit_ensemble
 from surrogate.features import (
     CurveCompression,
     InputScaler,
@@ -38,25 +29,23 @@ from surrogate.features import (
     split_masks,
     usable_rows,
 )
+from surrogate.predictor import (
+    DirectCurves,
+    EnsembleWeights,
+    Surrogate,
+    far_threshold,
+    stack_codes,
+)
 from surrogate.threads import fixed_threads
-from surrogate.train import TrainConfig, TrainHistory, calibrate_sigma, fit_ensemble
 
 __all__ = [
-    "HEADLINE_OUTPUTS",
     "FitResult",
     "SurrogateConfig",
     "SurrogateData",
-    "SurrogateEvaluation",
     "corner_model",
-    "evaluate_surrogate",
     "fit_surrogate",
-    "held_out_corner",
     "prepare_data",
 ]
-
-# The outputs a model must predict well to be champion (issue 8): friction, both MOFT minima and
-# the oil left on the down-stroke (what reaches the combustion chamber).
-HEADLINE_OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "oil_left_downstroke")
 
 
 @dataclass(frozen=True)
@@ -265,147 +254,6 @@ def _sigma_scale(model: Any, x: NDArray, target: NDArray) -> NDArray:
     return calibrate_sigma(mean, std, target)
 
 
-@dataclass(frozen=True)
-class SurrogateEvaluation:
-    """A surrogate measured on ``rows`` designs: per scalar output the accuracy and calibration
-    figures (physical units; sigma by the delta method), the median relative error, and the
-    median sigma in standardised units; per curve the NRMSE (RMSE over the truth's range on the
-    evaluated rows, finite points only); and the error of scalars derived from predicted curves."""
-
-    rows: int
-    scalars: dict[str, dict[str, float]]
-    curves: dict[str, dict[str, float]]
-    derived: dict[str, dict[str, float]]
-
-    def table(self) -> Any:
-        """The scalar figures as a DataFrame, one row per output."""
-        import pandas as pd
-
-        return pd.DataFrame(self.scalars).T
-
-
-def scalar_figures(truth: NDArray, mean: NDArray, std: NDArray) -> dict[str, float]:
-    """Accuracy and calibration figures of one output's predictions (n,), physical units."""
-    figures = vars(accuracy(truth, mean)) | vars(calibration(truth, mean, std))
-    relative = np.abs(mean - truth) / np.abs(truth)
-    figures["median_relative_error"] = float(np.median(relative[np.isfinite(relative)]))
-    return figures
-
-
-def fmep_from_friction(
-    friction: NDArray, piston_speed: NDArray, crank_angle_deg: NDArray, speed_rpm: NDArray, swept_volume: float
-) -> NDArray:
-    """FMEP [Pa] (n,) of friction curves [N] (n, p) against the piston speed [m/s] (n, p).
-
-    The ring's power against the piston is -F U_p; over one cycle at ``speed_rpm`` (n,) the
-    time of crank angle theta is theta / (6 n). The ring's groove motion (the solver integrates
-    against the sliding speed) is left out, so this is a derived estimate, compared to the truth's
-    own derived value as well as to the solver's FMEP.
-    """
-    time = np.radians(crank_angle_deg)[None, :] / (2 * math.pi * np.asarray(speed_rpm)[:, None] / 60.0)
-    power = -friction * piston_speed
-    work = np.sum(0.5 * (power[:, 1:] + power[:, :-1]) * np.diff(time, axis=1), axis=1)
-    return work / swept_volume
-
-
-def evaluate_surrogate(surrogate: Surrogate, data: SurrogateData, rows: NDArray) -> SurrogateEvaluation:
-    """Figures of ``surrogate`` on the rows (n,) bool of ``data``."""
-    rows = np.asarray(rows, bool)
-    if rows.sum() < 2:
-        raise ValueError(f"{int(rows.sum())} rows to evaluate; at least 2 are needed")
-    prediction = surrogate.predict(data.values[rows], curves=True)
-    z_std = standardised_std(surrogate, data.values[rows])
-    scalars = {}
-    for k, name in enumerate(data.scalar_names):
-        if name not in prediction.mean:
-            continue
-        truth = data.scalars[rows, k]
-        scalars[name] = scalar_figures(truth, prediction.mean[name], prediction.std[name])
-        scalars[name]["median_sigma_standardised"] = float(np.median(z_std[:, surrogate.scalar_names.index(name)]))
-    curves = {}
-    for name in surrogate.curve_names:
-        truth = data.curves[name][rows]
-        finite = np.isfinite(truth)
-        error = prediction.curve_mean[name][finite] - truth[finite]
-        rmse = float(np.sqrt(np.mean(error**2)))
-        curves[name] = {"rmse": rmse, "nrmse": rmse / float(np.ptp(truth[finite]))}
-    derived = {}
-    for curve, scalar in (("moft_upper", "moft_min_upper"), ("moft_lower", "moft_min_lower")):
-        if curve in prediction.curve_mean and scalar in data.scalar_names:
-            truth = data.scalars[rows, data.scalar_names.index(scalar)]
-            predicted = prediction.curve_mean[curve].min(axis=1)
-            from_truth = data.curves[curve][rows].min(axis=1)
-            derived[f"{scalar} (min of curve)"] = _derived(truth, predicted, from_truth)
-    base = data.info.get("base_case")
-    if "friction_total" in prediction.curve_mean and data.piston_speed is not None and base:
-        engine = tomllib.loads(base)["engine"]
-        swept = math.pi / 4 * engine["bore"] ** 2 * engine["stroke"]
-        speed = data.column("engine.speed_rpm")[rows] if "engine.speed_rpm" in data.space.paths else None
-        speed = np.full(int(rows.sum()), engine["speed_rpm"]) if speed is None else speed
-        piston, angle = data.piston_speed[rows], data.crank_angle_deg
-        truth = data.scalars[rows, data.scalar_names.index("fmep_total")]
-        predicted = fmep_from_friction(prediction.curve_mean["friction_total"], piston, angle, speed, swept)
-        from_truth = fmep_from_friction(data.curves["friction_total"][rows], piston, angle, speed, swept)
-        derived["fmep_total (from friction curve)"] = _derived(truth, predicted, from_truth)
-    return SurrogateEvaluation(int(rows.sum()), scalars, curves, derived)
-
-
-def _derived(truth: NDArray, predicted: NDArray, from_truth: NDArray) -> dict[str, float]:
-    """Median relative error of a scalar derived from predicted curves, and of the same derivation
-    applied to the true curves (the derivation's own error on the output grid)."""
-    return {
-        "median_relative_error": float(np.median(np.abs(predicted - truth) / np.abs(truth))),
-        "median_relative_error_true_curves": float(np.median(np.abs(from_truth - truth) / np.abs(truth))),
-    }
-
-
-def standardised_std(surrogate: Surrogate, values: NDArray) -> NDArray:
-    """Calibrated sigma (n, k) of the scalars in standardised units (scale-free across designs)."""
-    _, std = surrogate.scalar_ensemble.predict(InputScaler(surrogate.space).transform(values))
-    return std * surrogate.scalar_sigma_scale
-
-
 def corner_model(data: SurrogateData, config: SurrogateConfig, path: str, above: float) -> Surrogate:
     """The scalar model trained, stopped and calibrated without the rows of the corner ``path`` > ``above``."""
     return fit_surrogate(data, config, exclude=data.column(path) > above, curves=False).surrogate
-
-
-def held_out_corner(
-    data: SurrogateData, config: SurrogateConfig, rows: NDArray, path: str, above: float
-) -> dict[str, Any]:
-    """A model trained, stopped and calibrated without the corner ``path`` > ``above``
-    (:func:`corner_model`), measured per scalar by the median calibrated sigma and the median
-    absolute error, both in standardised units (scale-free across designs), on three sides
-    (``rows_<side>`` designs each):
-
-    - ``inside``: the rows of ``rows`` (n,) bool outside the corner;
-    - ``corner``: every Latin hypercube row in the corner, whatever its split, since the model has
-      seen none of them (the largest sample of its extrapolation);
-    - ``corner_of_rows``: the rows of ``rows`` in the corner.
-
-    The errors say whether sigma should grow there: the corner is where the model extrapolates,
-    not necessarily where it errs more."""
-    corner = data.column(path) > above
-    sides = {"inside": rows & ~corner, "corner": data.lhs & corner, "corner_of_rows": rows & corner}
-    if not sides["inside"].any() or not sides["corner_of_rows"].any():
-        raise ValueError(f"the rows need designs on both sides of {path} = {above:g}")
-    model = corner_model(data, config, path, above)
-    result: dict[str, Any] = {"path": path, "above": above} | {f"rows_{side}": int(mask.sum())
-                                                                for side, mask in sides.items()}  # fmt: skip
-    columns = [data.scalar_names.index(name) for name in model.scalar_names]
-    figures = {}
-    for side, mask in sides.items():
-        prediction = model.predict(data.values[mask])
-        mean = np.column_stack([prediction.mean[name] for name in model.scalar_names])
-        truth = data.scalars[mask][:, columns]
-        error = np.abs(model.scalar_transform.transform(mean) - model.scalar_transform.transform(truth))
-        figures[side] = {"sigma": standardised_std(model, data.values[mask]), "error": error}
-    for k, name in enumerate(model.scalar_names):
-        result[name] = {f"median_{figure}_{side}": float(np.median(values[:, k]))
-                        for side, by_figure in figures.items() for figure, values in by_figure.items()}  # fmt: skip
-    return result
-
-
-def headline_nrmse(evaluation: SurrogateEvaluation) -> dict[str, float]:
-    """NRMSE of each headline output."""
-    return {name: evaluation.scalars[name]["nrmse"] for name in HEADLINE_OUTPUTS if name in evaluation.scalars}

@@ -84,7 +84,7 @@ def load_surrogate(uri: str) -> Any:
     """
     import mlflow.artifacts
 
-    from surrogate.core import Surrogate
+    from surrogate.predictor import Surrogate
 
     local = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri))
     return Surrogate.load(local / "artifacts" / "surrogate")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pipelines._common import EXIT_OK, Parser, handler
+from pipelines.cli._common import EXIT_OK, Parser, handler
 
 # Fig. 6 of the paper: a smooth 0.25 mm land with a 1 um minimum gap, at mid-stroke and close to
 # reversal; the error in load is relative to the smallest beta.
@@ -20,7 +20,7 @@ def cavitation_figures(out: Path) -> list[Path]:
     import numpy as np
     import pandas as pd
 
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
     from hifi_solver.reference import double_parabolic_slider
     from hifi_solver.reynolds import solve_stationary
     from pipelines._figures import figure, save_png
@@ -94,9 +94,9 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
     import numpy as np
 
     from hifi_solver import default_case, simulate_cycle
-    from hifi_solver._files import write_atomic
+    from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
-    from pipelines._simulate_cli import FRICTION_PARTS
+    from pipelines.cli.simulate import FRICTION_PARTS
 
     out.mkdir(parents=True, exist_ok=True)
     base = default_case()

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines._common import EXIT_OK, UsageError, add_case_options, handler, load_case
+from pipelines.cli._common import EXIT_OK, UsageError, add_case_options, handler, load_case
 
 # Printed properties: SectionModel field, label, unit.
 PROPERTIES = (

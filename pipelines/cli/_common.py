@@ -6,7 +6,7 @@ import argparse
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
-from pipelines.config import UsageError
+from pipelines.cli.config import UsageError
 
 __all__ = [
     "EXIT_FAILURE",

@@ -17,8 +17,8 @@ import sys
 from collections.abc import Sequence
 
 from hifi_solver import SOLVER_VERSION, __version__
-from pipelines._common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Parser, UsageError
-from pipelines.config import load_config, resolve
+from pipelines.cli._common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Parser, UsageError
+from pipelines.cli.config import load_config, resolve
 
 __all__ = ["build_parser", "main"]
 
@@ -27,14 +27,14 @@ log = logging.getLogger("tlocr")
 # Each module adds its commands with `register(commands)`; they import heavy libraries only
 # inside the command functions.
 COMMAND_MODULES = (
-    "pipelines._case_cli",
-    "pipelines._simulate_cli",
-    "pipelines._surface_cli",
-    "pipelines._section_cli",
-    "pipelines._figures_cli",
-    "pipelines._dataset_cli",
-    "pipelines._surrogate_cli",
-    "pipelines._optimize_cli",
+    "pipelines.cli.case",
+    "pipelines.cli.simulate",
+    "pipelines.cli.surface",
+    "pipelines.cli.section",
+    "pipelines.cli.figures",
+    "pipelines.cli.dataset",
+    "pipelines.cli.surrogate",
+    "pipelines.cli.optimize",
 )
 
 
@@ -99,7 +99,3 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"tlocr: failed: {type(error).__name__}: {error} (rerun with --debug for the traceback)", file=sys.stderr)
         return EXIT_FAILURE
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -18,13 +18,13 @@ import json
 import sys
 from pathlib import Path
 
-from pipelines._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler
+from pipelines.cli._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler
 
 DEFAULT_HPO_TRIALS = 10
 
 
 def _train(args: argparse.Namespace) -> int:
-    from pipelines.train import TrainOptions, train
+    from pipelines.workflows.train import TrainOptions, train
 
     options = args.options
     data = dataset_dir(options["data"])
@@ -60,9 +60,9 @@ def _train(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     if args.json:
-        from pipelines.train import _json_safe
+        from hifi_solver.files import json_safe
 
-        print(json.dumps(_json_safe(report.to_json())))
+        print(json.dumps(json_safe(report.to_json())))
         return EXIT_OK
     print(evaluation_table(report))
     print(f"model: {report.model_uri} (champion: {report.champion.get('promoted')}, {report.champion.get('reason')})")
@@ -113,8 +113,8 @@ def evaluation_table(report: object) -> str:
 
 
 def _query(args: argparse.Namespace) -> int:
-    from pipelines.query import answer, load_model, parse_designs
     from pipelines.tracking import tracking_uri
+    from pipelines.workflows.query import answer, load_model, parse_designs
 
     options = args.options
     try:

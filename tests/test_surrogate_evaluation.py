@@ -1,4 +1,4 @@
-"""Metrics of surrogate.evaluate against values computed by hand on tiny arrays."""
+"""Metrics of surrogate.evaluation against values computed by hand on tiny arrays."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from surrogate.evaluate import accuracy, calibration, miscalibration_area
+from surrogate.evaluation import accuracy, calibration, miscalibration_area
 
 # hand-computed values are exact rationals or short closed forms: only float64 rounding separates them
 EXACT = 1e-12

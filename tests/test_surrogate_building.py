@@ -1,4 +1,5 @@
-"""The trained surrogate (surrogate.core) and its fitting and evaluation (surrogate.fitting) on a synthetic store."""
+"""The trained surrogate (surrogate.predictor), building it (surrogate.building) and its evaluation
+(surrogate.evaluation) on a synthetic store."""
 
 from __future__ import annotations
 
@@ -7,20 +8,12 @@ import pytest
 import torch
 
 from hifi_solver.outputs import scalar_names
-from surrogate.core import DirectCurves, Surrogate
+from surrogate.building import SurrogateConfig, corner_model, fit_surrogate, prepare_data
+from surrogate.ensemble_training import TrainConfig
+from surrogate.evaluation import evaluate_surrogate, fmep_from_friction, held_out_corner, standardised_std
 from surrogate.features import CurveCompression
-from surrogate.fitting import (
-    SurrogateConfig,
-    corner_model,
-    evaluate_surrogate,
-    fit_surrogate,
-    fmep_from_friction,
-    held_out_corner,
-    prepare_data,
-    standardised_std,
-)
-from surrogate.synthetic import write_synthetic_store
-from surrogate.train import TrainConfig
+from surrogate.predictor import DirectCurves, Surrogate
+from surrogate.testing import write_synthetic_store
 
 FAST = TrainConfig(max_epochs=150, patience=30, device="cpu", learning_rate=1e-2, batch_size=32)
 
@@ -177,8 +170,8 @@ def test_held_out_corner_measures_sigma_and_error_of_a_model_without_the_corner(
 
 
 def test_numpy_inference_is_the_torch_forward_pass():
-    from surrogate.core import EnsembleWeights
     from surrogate.model import EnsembleConfig, MLPEnsemble
+    from surrogate.predictor import EnsembleWeights
 
     module = MLPEnsemble(EnsembleConfig(inputs=4, outputs=3, members=5, width=16, depth=3), seed=3)
     x = np.random.default_rng(1).uniform(-1, 1, size=(50, 4)).astype(np.float32)
