@@ -31,11 +31,11 @@ import numpy as np
 
 def _sample(space, designs: int) -> np.ndarray:
     """Ring values (designs, 9) of the loop's first trust region [their units]."""
-    from pipelines.workflows.loop import LENGTH_INIT, _sobol, box
+    from pipelines.workflows.loop import LENGTH_INIT, box, sobol_points
 
     centre = np.array([v.to_unit(np.array([v.default]))[0] for v in space.variables])
     low, high = box(centre, LENGTH_INIT)
-    unit = low + (high - low) * _sobol(space.dimension, designs, np.random.default_rng(7))
+    unit = low + (high - low) * sobol_points(space.dimension, designs, np.random.default_rng(7))
     return np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(space.variables)])
 
 

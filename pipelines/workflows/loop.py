@@ -63,6 +63,7 @@ __all__ = [
     "judge",
     "optimize",
     "parse_constraint",
+    "sobol_points",
 ]
 
 OPTIMIZATION_EXPERIMENT = "tlocr-optimization"
@@ -290,7 +291,7 @@ def _improved(before: tuple[bool, float], after: tuple[bool, float]) -> bool:
 # -- choosing designs ---------------------------------------------------------------------------
 
 
-def _sobol(dimension: int, n: int, rng: np.random.Generator) -> NDArray:
+def sobol_points(dimension: int, n: int, rng: np.random.Generator) -> NDArray:
     """The first n points (n, dimension) of a scrambled Sobol' sample of the next power of 2 (its
     balance needs one; its first points are as well spread as any n of them)."""
     from scipy.stats import qmc
@@ -366,7 +367,7 @@ def choose(
         member = None if exploit_first and j == 0 else int(order[j % model.members])
         weights = rng.dirichlet(np.ones(len(objectives)))
         low, high = box(centres(weights), length)
-        unit = low + (high - low) * _sobol(len(ring), candidates, rng)
+        unit = low + (high - low) * sobol_points(len(ring), candidates, rng)
         known = np.concatenate(taken)
         if len(known):
             unit = unit[cKDTree(known).query(unit)[0] > MIN_DISTANCE]
@@ -631,7 +632,7 @@ class _Loop:
         if missing > 0:
             count = min(missing, options.budget - self._runs())
             low, high = box(best_unit, region.length)
-            unit = low + (high - low) * _sobol(len(self.ring), count, rng)
+            unit = low + (high - low) * sobol_points(len(self.ring), count, rng)
             values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(self.ring)])
             chosen = [{"unit": u, "ring": x, "member": None, "sampled": {}, "predicted": {}, "predicted_feasible": None}
                       for u, x in zip(unit, values, strict=True)]  # fmt: skip
