@@ -203,6 +203,7 @@ def test_bad_input_writes_nothing(tmp_path):
     assert _snapshot(tmp_path / "c") == {"notes.txt": b"mine"}
 
 
+@pytest.mark.integration
 def test_killed_midway_and_rerun_gives_every_design_once_as_if_never_killed(tmp_path, report):
     """The issue's kill test: 40 designs, SIGKILL to the whole process group midway, rerun.
 
