@@ -106,12 +106,12 @@ def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report, tm
         scalars = bench.synthetic_solver(default_case().replace(**best["ring"])).scalars
         assert scalars["fmep_total"] == best["fmep_total"]
         assert _meets(scalars, constraints)
-        (reached,) = entry["runs_to_target"]["per_seed"]
+        (reached,) = entry["runs_to_target"]["tpe"]["per_seed"]  # to the strongest direct arm's result
         assert reached is None or 1 <= reached <= BUDGETS[-1]
         report(f"synthetic efficiency: best feasible fmep_total, {arm}, {BUDGETS[-1]} runs", best["fmep_total"], "Pa")
         bests = [entry["best"][str(b)]["median"] for b in BUDGETS]
         assert bests == sorted(bests, reverse=True), arm
-    assert printed["arms"]["tpe"]["runs_to_target"]["per_seed"][0] <= BUDGETS[-1]
+    assert printed["arms"]["tpe"]["runs_to_target"]["tpe"]["per_seed"][0] <= BUDGETS[-1]
 
 
 def test_bad_arguments_are_refused(bench):
