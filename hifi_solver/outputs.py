@@ -67,6 +67,10 @@ class Scalar:
     periodic: bool = False
     headline: bool = True
 
+    def __post_init__(self) -> None:
+        if not self.display_unit:  # shown in its SI unit
+            object.__setattr__(self, "display_unit", self.unit)
+
 
 @dataclass(frozen=True)
 class Curve:
@@ -82,35 +86,38 @@ class Curve:
     learned: bool = False
     may_be_nan: bool = False
 
+    def __post_init__(self) -> None:
+        if not self.display_unit:  # shown in its SI unit
+            object.__setattr__(self, "display_unit", self.unit)
 
-LOWER, HIGHER = Direction.MINIMIZE, Direction.MAXIMIZE
+
+_LOWER, _HIGHER = Direction.MINIMIZE, Direction.MAXIMIZE
 _KPA, _UM, _MPA = (1e-3, "kPa"), (1e6, "um"), (1e-6, "MPa")
 
 
 def _scalar(name: str, unit: str, label: str, better: Direction, display: tuple[float, str] = (1.0, ""),
             **flags: bool) -> tuple[str, Scalar]:  # fmt: skip
-    scale, shown_unit = display if display[1] else (1.0, unit)
-    return name, Scalar(name, unit, label, better, scale, shown_unit, **flags)
+    return name, Scalar(name, unit, label, better, *display, **flags)
 
 
 # MOFT is measured from the liner's mean plane, the plateau MOFT from its plateau (the core
 # profile's upper limit, ISO 13565-2): how close the ring runs to the asperity tops. More film is
 # better (less boundary friction and wear), less oil left is better (oil consumption).
 SCALAR_REGISTRY: dict[str, Scalar] = dict([
-    _scalar("fmep_total", "Pa", "FMEP total", LOWER, _KPA),
-    _scalar("fmep_viscous", "Pa", "FMEP viscous", LOWER, _KPA),
-    _scalar("fmep_boundary", "Pa", "FMEP boundary", LOWER, _KPA),
+    _scalar("fmep_total", "Pa", "FMEP total", _LOWER, _KPA),
+    _scalar("fmep_viscous", "Pa", "FMEP viscous", _LOWER, _KPA),
+    _scalar("fmep_boundary", "Pa", "FMEP boundary", _LOWER, _KPA),
     # fmep_total times the (fixed) swept volume: the surrogate would only learn it twice.
-    _scalar("friction_work", "J", "friction work per cycle", LOWER, learned=False, periodic=True, headline=False),
-    _scalar("moft_min_upper", "m", "minimum MOFT upper land", HIGHER, _UM),
-    _scalar("moft_min_lower", "m", "minimum MOFT lower land", HIGHER, _UM),
-    _scalar("moft_plateau_min_upper", "m", "minimum plateau MOFT upper", HIGHER, _UM),
-    _scalar("moft_plateau_min_lower", "m", "minimum plateau MOFT lower", HIGHER, _UM),
-    _scalar("moft_mean_upper", "m", "mean MOFT upper land", HIGHER, _UM, headline=False),
-    _scalar("moft_mean_lower", "m", "mean MOFT lower land", HIGHER, _UM, headline=False),
-    _scalar("oil_left_downstroke", "m", "oil left, down-strokes", LOWER, _UM, periodic=True),
-    _scalar("oil_left_upstroke", "m", "oil left, up-strokes", LOWER, _UM, periodic=True),
-    _scalar("contact_pressure_max", "Pa", "peak asperity pressure", LOWER, _MPA),
+    _scalar("friction_work", "J", "friction work per cycle", _LOWER, learned=False, periodic=True, headline=False),
+    _scalar("moft_min_upper", "m", "minimum MOFT upper land", _HIGHER, _UM),
+    _scalar("moft_min_lower", "m", "minimum MOFT lower land", _HIGHER, _UM),
+    _scalar("moft_plateau_min_upper", "m", "minimum plateau MOFT upper", _HIGHER, _UM),
+    _scalar("moft_plateau_min_lower", "m", "minimum plateau MOFT lower", _HIGHER, _UM),
+    _scalar("moft_mean_upper", "m", "mean MOFT upper land", _HIGHER, _UM, headline=False),
+    _scalar("moft_mean_lower", "m", "mean MOFT lower land", _HIGHER, _UM, headline=False),
+    _scalar("oil_left_downstroke", "m", "oil left, down-strokes", _LOWER, _UM, periodic=True),
+    _scalar("oil_left_upstroke", "m", "oil left, up-strokes", _LOWER, _UM, periodic=True),
+    _scalar("contact_pressure_max", "Pa", "peak asperity pressure", _LOWER, _MPA),
 ])  # fmt: skip
 
 # The learned curves in this order are the blocks of the surrogate's curve ensemble.

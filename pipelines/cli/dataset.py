@@ -27,7 +27,7 @@ def plotted_curves() -> tuple[tuple[str, str, float, str], ...]:
     """Curves drawn by `dataset plot` for a sample of designs, the surrogate's: (curve, label, scale, unit shown)."""
     from hifi_solver import outputs
 
-    return tuple((c.name, c.label, c.display_scale, c.display_unit or c.unit) for c in outputs.curves(learned=True))
+    return tuple((c.name, c.label, c.display_scale, c.display_unit) for c in outputs.curves(learned=True))
 
 
 CURVE_SAMPLE = 20  # designs drawn in the curve plot: enough to show the spread, few enough to read
