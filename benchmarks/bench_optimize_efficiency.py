@@ -78,7 +78,7 @@ def _log(message: str) -> None:
 
 
 def synthetic_solver(case: Any) -> Any:
-    """tests/synthetic's synthetic_simulate with curves that vary with the design.
+    """surrogate.testing's synthetic_simulate with curves that vary with the design.
 
     synthetic_simulate returns flat (zero) curves; its scalars are kept, and the four curves the
     surrogate learns become shapes scaled by the design's scalars [their units]. Picklable (module

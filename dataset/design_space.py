@@ -54,7 +54,7 @@ class DesignVariable:
     default: float
     unit: str = ""
     log_scale: bool = False
-    role: Role = None  # type: ignore[assignment]  # resolved in __post_init__
+    role: Role | str | None = None  # a Role after __post_init__
 
     def __post_init__(self) -> None:
         info = SimulationCase.field_info(self.path)  # raises for an unknown path

@@ -15,6 +15,10 @@ asks which model it holds.
   equation phi(p / p_scale, 1 - theta) = 0 solved by semismooth Newton;
 - ``half_sommerfeld``: the full-film (linear) equation, negative pressures dropped from loads.
 
+The compiled cycle solver takes the viscosity factor equal to the fill, which holds for all three
+(Häggström scales both alike; LCP's eta / eta0 is theta; half-Sommerfeld's are 1); the contract's
+``viscosity_factor`` states it and the contract tests check its derivative.
+
 A new model is its class here, registered with :func:`register`, and its parameters as fields of
 the case's ``interface`` section; to run in the compiled cycle solver it also needs a branch in
 the kernels' ``pressure_fill`` (its ``kernel_code``). numpy is imported inside the methods: the
@@ -34,6 +38,7 @@ if TYPE_CHECKING:
 __all__ = [
     "CAVITATION_MODELS",
     "Cavitation",
+    "ComplementarityCavitation",
     "Haggstrom",
     "HalfSommerfeld",
     "LinearComplementarity",
@@ -74,8 +79,18 @@ class Cavitation(Protocol):
         film whose Newton fails from the start; empty when there is none."""
         ...
 
-    # A complementarity model also has fischer_burmeister(pressure, fill) -> (phi, dphi/dp,
-    # dphi/dfill) and complementarity_magnitude(pressure, fill), over the interior nodes.
+
+class ComplementarityCavitation(Cavitation, Protocol):
+    """A model whose fill is an unknown of its own (``complementarity`` True): its complementarity
+    rows over the interior nodes."""
+
+    def fischer_burmeister(self, pressure: NDArray, fill: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+        """The rows phi (n,) and their derivatives d phi/dp [1/Pa] and d phi/dfill."""
+        ...
+
+    def complementarity_magnitude(self, pressure: NDArray, fill: NDArray) -> NDArray:
+        """The size of the terms that cancel in each row (n,), which bounds its round-off."""
+        ...
 
 
 CAVITATION_MODELS: dict[str, type[Cavitation]] = {}

@@ -55,7 +55,7 @@ class Scalar:
     (SI), ``label`` and ``display_scale``/``display_unit`` for people (value * display_scale in
     display_unit), ``better``, ``learned`` (the surrogate predicts it), ``periodic`` (the change of
     its value from one period to the next is part of the solver's periodicity check) and
-    ``headline`` (`tlocr simulate` and `dataset info` show it)."""
+    ``shown`` (`tlocr simulate` and `dataset info` show it)."""
 
     name: str
     unit: str
@@ -65,7 +65,7 @@ class Scalar:
     display_unit: str = ""
     learned: bool = True
     periodic: bool = False
-    headline: bool = True
+    shown: bool = True
 
     def __post_init__(self) -> None:
         if not self.display_unit:  # shown in its SI unit
@@ -108,13 +108,13 @@ SCALAR_REGISTRY: dict[str, Scalar] = dict([
     _scalar("fmep_viscous", "Pa", "FMEP viscous", _LOWER, _KPA),
     _scalar("fmep_boundary", "Pa", "FMEP boundary", _LOWER, _KPA),
     # fmep_total times the (fixed) swept volume: the surrogate would only learn it twice.
-    _scalar("friction_work", "J", "friction work per cycle", _LOWER, learned=False, periodic=True, headline=False),
+    _scalar("friction_work", "J", "friction work per cycle", _LOWER, learned=False, periodic=True, shown=False),
     _scalar("moft_min_upper", "m", "minimum MOFT upper land", _HIGHER, _UM),
     _scalar("moft_min_lower", "m", "minimum MOFT lower land", _HIGHER, _UM),
     _scalar("moft_plateau_min_upper", "m", "minimum plateau MOFT upper", _HIGHER, _UM),
     _scalar("moft_plateau_min_lower", "m", "minimum plateau MOFT lower", _HIGHER, _UM),
-    _scalar("moft_mean_upper", "m", "mean MOFT upper land", _HIGHER, _UM, headline=False),
-    _scalar("moft_mean_lower", "m", "mean MOFT lower land", _HIGHER, _UM, headline=False),
+    _scalar("moft_mean_upper", "m", "mean MOFT upper land", _HIGHER, _UM, shown=False),
+    _scalar("moft_mean_lower", "m", "mean MOFT lower land", _HIGHER, _UM, shown=False),
     _scalar("oil_left_downstroke", "m", "oil left, down-strokes", _LOWER, _UM, periodic=True),
     _scalar("oil_left_upstroke", "m", "oil left, up-strokes", _LOWER, _UM, periodic=True),
     _scalar("contact_pressure_max", "Pa", "peak asperity pressure", _LOWER, _MPA),
@@ -144,9 +144,9 @@ CURVE_REGISTRY: dict[str, Curve] = {
 
 
 def scalars(*, learned: bool | None = None, periodic: bool | None = None,
-            headline: bool | None = None) -> tuple[Scalar, ...]:  # fmt: skip
+            shown: bool | None = None) -> tuple[Scalar, ...]:  # fmt: skip
     """The registered scalars in order; a flag given keeps those with that value of it."""
-    wanted = {"learned": learned, "periodic": periodic, "headline": headline}
+    wanted = {"learned": learned, "periodic": periodic, "shown": shown}
     return tuple(s for s in SCALAR_REGISTRY.values()
                  if all(value is None or getattr(s, flag) is value for flag, value in wanted.items()))  # fmt: skip
 

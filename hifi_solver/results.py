@@ -28,8 +28,8 @@ class CycleResult:
     diagnostics: dict[str, float]
     converged: bool
     reason: str = ""
-    timed_out: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    timed_out: bool = False
 
     def __getattr__(self, name: str) -> NDArray:
         curves = self.__dict__.get("curves", {})

@@ -510,7 +510,7 @@ def solve_stationary(
         _require(min(p_start, p_end) >= 0, "p_start/p_end", (p_start, p_end), "non-negative pressures for LCP")
     full_film = _full_film(grid, h, speed, viscosity, gap, p_start, p_end)
     scales = _FilmScales.of(grid, h, speed, viscosity, float(np.max(np.abs(full_film))))
-    model = cavitation_model(cavitation, SimpleNamespace(beta=beta, alpha=alpha), pressure_scale=scales.pressure)
+    model = cavitation_model(cavitation, _film_parameters(beta, alpha), pressure_scale=scales.pressure)
     problem = _FilmProblem(grid, h, speed, viscosity, gap, model, scales)
     ambient = np.interp(grid.nodes, grid.nodes[[0, -1]], [p_start, p_end])
     # Ambient pressure is a better start than the full-film solution, whose sub-ambient
@@ -536,6 +536,16 @@ def solve_stationary(
     )
 
 
+def _film_parameters(beta: float, alpha: float) -> SimpleNamespace:
+    """What a model's ``from_parameters`` reads: the case's interface fields at their defaults,
+    with the film solvers' ``beta`` and ``alpha`` (a model with fields of its own finds them too)."""
+    from hifi_solver.case import Interface
+
+    defaults = Interface()
+    fields = {f.name: getattr(defaults, f.name) for f in dataclasses.fields(defaults)}
+    return SimpleNamespace(**(fields | {"beta": beta, "alpha": alpha}))
+
+
 def _checked_film(x, h, speed, viscosity, cavitation, beta, alpha, a11, b12):
     """Validated grid, gap, viscosity, coefficients and model of a film (ValueError naming the argument)."""
     grid = FilmGrid(np.asarray(x, dtype=float))
@@ -545,7 +555,7 @@ def _checked_film(x, h, speed, viscosity, cavitation, beta, alpha, a11, b12):
     viscosity = _node_array("viscosity", viscosity, n)
     _require(bool(np.all(viscosity > 0)), "viscosity", f"min {viscosity.min():g}", "positive values")
     _require(isinstance(speed, (int, float)) and math.isfinite(speed), "speed", speed, "a finite speed [m/s]")
-    model = cavitation_model(cavitation, SimpleNamespace(beta=beta, alpha=alpha))  # checks the name and parameters
+    model = cavitation_model(cavitation, _film_parameters(beta, alpha))  # checks the name and parameters
     if a11 is None and b12 is None:
         return grid, h, viscosity, SmoothGap(), model
     a11 = h**3 if a11 is None else _node_array("a11", a11, n)
@@ -612,7 +622,7 @@ def solve_transient(
                              max_iterations=max_iterations)  # fmt: skip
     grid = FilmGrid(np.asarray(x, dtype=float))
     viscosity = _node_array("viscosity", viscosity, grid.size)
-    model = cavitation_model(cavitation, SimpleNamespace(beta=beta, alpha=alpha),
+    model = cavitation_model(cavitation, _film_parameters(beta, alpha),
                              pressure_scale=max(float(np.max(first.pressure)), 1.0))  # fmt: skip
     gap = SmoothGap()
     pressures, fills = [first.pressure], [first.fill]

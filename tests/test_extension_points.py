@@ -18,7 +18,7 @@ from hifi_solver.cavitation import CAVITATION_MODELS
 from hifi_solver.outputs import Direction, Scalar
 from hifi_solver.results import CycleResult
 from hifi_solver.reynolds import solve_stationary
-from pipelines.cli._common import headline_scalars
+from pipelines.cli._common import shown_scalars
 from pipelines.workflows.loop import _check_outputs
 from pipelines.workflows.search import Objective, operating_variables, ring_variables
 from surrogate.building import prepare_data
@@ -56,7 +56,7 @@ def test_a_new_output_reaches_the_summary_the_store_the_surrogate_the_displays_a
     assert TOY_OUTPUT.name in data.scalar_names
 
     # The commands show it with its label and unit; the optimiser pushes it the way it is better.
-    assert (TOY_OUTPUT.name, TOY_OUTPUT.label, 1e6, "um") in headline_scalars()
+    assert (TOY_OUTPUT.name, TOY_OUTPUT.label, 1e6, "um") in shown_scalars()
     assert Objective.parse(TOY_OUTPUT.name).direction is Direction.MAXIMIZE
     _check_outputs((Objective(TOY_OUTPUT.name),), None)  # the loop accepts it before anything runs
 

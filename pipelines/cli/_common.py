@@ -18,19 +18,19 @@ __all__ = [
     "add_case_options",
     "dataset_dir",
     "handler",
-    "headline_scalars",
     "load_case",
+    "shown_scalars",
 ]
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
-def headline_scalars() -> tuple[tuple[str, str, float, str], ...]:
-    """How the commands show a design's headline scalars (hifi_solver.outputs): (summary key,
+def shown_scalars() -> tuple[tuple[str, str, float, str], ...]:
+    """The scalars the commands show for a design (hifi_solver.outputs): (summary key,
     label, display scale, display unit) each."""
     from hifi_solver import outputs
 
-    return tuple((s.name, s.label, s.display_scale, s.display_unit) for s in outputs.scalars(headline=True))
+    return tuple((s.name, s.label, s.display_scale, s.display_unit) for s in outputs.scalars(shown=True))
 
 
 class Parser(argparse.ArgumentParser):

@@ -15,12 +15,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import EXIT_OK, Parser, UsageError, handler, headline_scalars, load_case
+from pipelines.cli._common import EXIT_OK, Parser, UsageError, handler, load_case, shown_scalars
 
 
 def shown_outputs() -> tuple[tuple[str, str, float, str], ...]:
     """Summary scalars shown by `dataset info` and plotted by `dataset plot`: (column, label, scale, unit shown)."""
-    return (*headline_scalars(), ("wall_time", "wall time per design", 1.0, "s"))
+    return (*shown_scalars(), ("wall_time", "wall time per design", 1.0, "s"))
 
 
 def plotted_curves() -> tuple[tuple[str, str, float, str], ...]:

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hifi_solver.files import json_safe
-from pipelines.cli._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, headline_scalars, load_case
+from pipelines.cli._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, load_case, shown_scalars
 
 # What `tlocr simulate` prints after the headline scalars: (summary key, label, scale, unit).
 DIAGNOSTICS_SHOWN = (
@@ -51,11 +51,7 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     written.append(save_png(fig, out / "moft.png"))
 
     fig, ax = figure(figsize=(9, 4))
-    for name, label in (
-        ("friction_total", "total"),
-        ("friction_viscous", "viscous"),
-        ("friction_boundary", "boundary"),
-    ):
+    for name, label in FRICTION_PARTS:
         ax.plot(angle, frame[name], label=label)
     ax.set(xlabel="crank angle [deg]", ylabel="friction force on the ring [N]", title="Friction (cf. paper Fig. 11)")
     ax.legend()
@@ -65,11 +61,7 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     swept = np.pi / 4 * case.engine.bore**2 * case.engine.stroke
     seconds = angle / (6.0 * case.engine.speed_rpm)
     fig, ax = figure(figsize=(9, 4))
-    for name, label in (
-        ("friction_total", "total"),
-        ("friction_viscous", "viscous"),
-        ("friction_boundary", "boundary"),
-    ):
+    for name, label in FRICTION_PARTS:
         power = -frame[name].to_numpy() * frame.sliding_speed.to_numpy()
         cumulative = np.concatenate([[0.0], np.cumsum(0.5 * (power[1:] + power[:-1]) * np.diff(seconds))])
         ax.plot(angle, cumulative / swept / 1e3, label=label)
@@ -112,7 +104,7 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(json_safe({**summary, "reason": result.reason}), allow_nan=False))
     else:
-        for key, label, scale, unit in (*headline_scalars(), *DIAGNOSTICS_SHOWN):
+        for key, label, scale, unit in (*shown_scalars(), *DIAGNOSTICS_SHOWN):
             print(f"{label:28s} {summary.get(key, float('nan')) * scale:10.4g} {unit}")
         print(f"{'converged':28s} {'yes' if result.converged else 'no: ' + result.reason}")
         print(f"results in {out}")

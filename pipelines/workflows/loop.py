@@ -578,8 +578,7 @@ class _Loop:
     # -- steps --
 
     def run(self) -> None:
-        from hifi_solver import outputs
-        from pipelines.workflows.search import default_constraints
+        from pipelines.workflows.search import default_constraints, worst
 
         record, options = self.record, self.options
         if "reference" not in record:
@@ -593,9 +592,9 @@ class _Loop:
             _write_record(self.out, record)
             self.mlflow.log_params({f"option.{k}": v for k, v in record["settings"].items()})
         reference = record["reference"]
-        # Each output's worst value over the operating points, the way it is worse.
-        worst = {name: (min if outputs.scalar(name).better.sign < 0 else max)(reference[name]) for name in self.names}
-        self.constraints = options.constraints if options.constraints is not None else default_constraints(worst)
+        worst_values = {name: worst(name, reference[name]) for name in self.names}  # over the operating points
+        self.constraints = (options.constraints if options.constraints is not None
+                            else default_constraints(worst_values))  # fmt: skip
         record["constraints"] = [c.describe() for c in self.constraints]
         self.reference_objectives = np.array([np.mean(reference[o.name]) for o in self.objectives])
         if "open_round" in record:

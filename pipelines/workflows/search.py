@@ -69,6 +69,7 @@ __all__ = [
     "search",
     "select_candidates",
     "sobol_sensitivity",
+    "worst",
 ]
 
 # Issue 9: a design whose solve is predicted to fail more often than this is not a candidate.
@@ -229,7 +230,7 @@ class Objective:
     None takes the way the output is better (hifi_solver.outputs)."""
 
     name: str
-    direction: Direction = None  # type: ignore[assignment]  # resolved in __post_init__
+    direction: Direction | str | None = None  # a Direction after __post_init__
 
     def __post_init__(self) -> None:
         if self.direction is None:
@@ -309,17 +310,21 @@ def default_constraints(reference: Mapping[str, float]) -> tuple[Constraint, ...
     return tuple(Constraint(name, float(reference[name]), kind) for name, kind in DEFAULT_CONSTRAINT_KINDS)
 
 
+def worst(name: str, values: ArrayLike) -> float:
+    """The worst of an output's values (over operating points, say) [its unit]: the smallest of an
+    output better high, the largest of one better low (hifi_solver.outputs)."""
+    values = np.asarray(values, dtype=float)
+    return float(values.min() if outputs.scalar(name).better is Direction.MAXIMIZE else values.max())
+
+
 def default_reference(surrogate: Any, *, operating: Sequence[OperatingPoint]) -> dict[str, float]:
     """The default design's predicted means for :func:`default_constraints`: per output of
-    DEFAULT_CONSTRAINT_KINDS the worst over the points (smallest for "min", largest for "max")."""
+    DEFAULT_CONSTRAINED its :func:`worst` over the points."""
     space = surrogate.space
     default = np.array([[v.default for v in ring_variables(space)]])
     prediction = surrogate.predict(design_matrix(space, default, operating))
-    _check_outputs(surrogate, [name for name, _ in DEFAULT_CONSTRAINT_KINDS])
-    return {
-        name: float(np.min(prediction.mean[name]) if kind == "min" else np.max(prediction.mean[name]))
-        for name, kind in DEFAULT_CONSTRAINT_KINDS
-    }
+    _check_outputs(surrogate, list(DEFAULT_CONSTRAINED))
+    return {name: worst(name, prediction.mean[name]) for name in DEFAULT_CONSTRAINED}
 
 
 # -- failure risk -------------------------------------------------------------------------------
@@ -846,7 +851,9 @@ def sobol_sensitivity(
         raise ValueError(f"bootstrap = {bootstrap!r} is not allowed: expected an integer >= 2")
     if not 0 < confidence < 1:
         raise ValueError(f"confidence = {confidence!r} is not allowed: expected in (0, 1)")
-    _check_search_inputs(surrogate, operating, [Objective(output)], (), 0.0, MAX_FAILURE_PROBABILITY)
+    # The direction plays no part in the indices: any output the surrogate predicts may be analysed.
+    _check_search_inputs(surrogate, operating, [Objective(output, Direction.MINIMIZE)], (), 0.0,
+                         MAX_FAILURE_PROBABILITY)  # fmt: skip
     ring = ring_variables(surrogate.space)
     r = len(ring)
     unit = qmc.Sobol(d=2 * r, scramble=True, rng=np.random.default_rng(seed)).random(n)
@@ -858,10 +865,10 @@ def sobol_sensitivity(
     stacked = np.vstack([a_unit, b_unit, ab_unit])
     ring_values = np.column_stack([v.from_unit(stacked[:, i]) for i, v in enumerate(ring)])
     prediction = surrogate.predict(design_matrix(surrogate.space, ring_values, operating))
-    outputs = np.asarray(prediction.mean[output], dtype=float).reshape(len(operating), -1).mean(axis=0)
-    if not np.all(np.isfinite(outputs)):
+    values = np.asarray(prediction.mean[output], dtype=float).reshape(len(operating), -1).mean(axis=0)
+    if not np.all(np.isfinite(values)):
         raise RuntimeError(f"the surrogate predicted a non-finite mean of {output}")
-    f_a, f_b, f_ab = outputs[:n], outputs[n : 2 * n], outputs[2 * n :].reshape(r, 1, n)
+    f_a, f_b, f_ab = values[:n], values[n : 2 * n], values[2 * n :].reshape(r, 1, n)
 
     def indices(rows: NDArray) -> NDArray:
         result = sobol_indices(func={"f_A": f_a[None, rows], "f_B": f_b[None, rows], "f_AB": f_ab[..., rows]}, n=n)
