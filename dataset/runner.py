@@ -135,7 +135,28 @@ def prepare_tables(base: Any) -> None:
 # -- local processes ----------------------------------------------------------------------------
 
 
-def _init_worker(cache_dir: str | None) -> None:
+# How often a worker looks for its parent. A worker whose parent was killed (kill -9 of the
+# command) would otherwise wait for tasks forever on a pipe that no one writes to; it ends within
+# this time instead, and the resource tracker with it (its pipe then has no writer left).
+PARENT_POLL_SECONDS = 0.5
+
+
+def end_with_parent(parent: int) -> None:
+    """End this process (exit status 1) as soon as ``parent`` [pid] is no longer its parent, from
+    a daemon thread that looks every PARENT_POLL_SECONDS. Polling rather than the kernel's
+    parent-death signal, which fires when the parent's spawning *thread* ends."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_SECONDS)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="tlocr-parent-watch", daemon=True).start()
+
+
+def _init_worker(cache_dir: str | None, parent: int) -> None:
+    end_with_parent(parent)
     # Thread counts are set per design by threadpoolctl (run_design): environment variables
     # would come too late here, numpy is loaded by the time an initializer runs.
     if cache_dir is not None:
@@ -150,7 +171,7 @@ def _pool(workers: int, cache_dir: str | None) -> Any:
         max_workers=workers,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_worker,
-        initargs=(cache_dir,),
+        initargs=(cache_dir, os.getpid()),
     )
 
 

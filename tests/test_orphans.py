@@ -1,0 +1,98 @@
+"""No process outlives its command: after kill -9 of `tlocr generate` or `tlocr optimize` (the
+command's own process, not its process group), none of its workers, nor the resource tracker,
+is alive within 5 s (dataset.runner.end_with_parent).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_dataset_cli import SMALL_SET
+
+from pipelines.cli import main
+
+# The issue's bound; the workers look for their parent every 0.5 s (PARENT_POLL_SECONDS).
+ENDED_WITHIN_SECONDS = 5.0
+
+
+def _processes() -> dict[int, tuple[int, str]]:
+    """pid -> (parent pid, state letter) of every process, from /proc."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:  # it ended while we looked
+                continue
+            fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (name) "
+            table[int(entry.name)] = (int(fields[1]), fields[0])
+    return table
+
+
+def _descendants(pid: int) -> set[int]:
+    table = _processes()
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, (parent, _) in table.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pids: set[int]) -> set[int]:
+    """Those of ``pids`` still running (a zombie has ended; whoever adopted it may reap it late)."""
+    table = _processes()
+    return {pid for pid in pids if pid in table and table[pid][1] != "Z"}
+
+
+def _kill_parent_while_its_workers_solve(argv: list[str], workers: int) -> tuple[set[int], set[int]]:
+    """Start the command, wait until ``workers`` worker processes run under it, kill -9 the command
+    alone; returns its descendants then and those still alive ENDED_WITHIN_SECONDS later."""
+    command = subprocess.Popen([sys.executable, "-m", "pipelines.cli", *argv], start_new_session=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    descendants: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while len(descendants) < workers + 1:  # the workers and the resource tracker
+            assert command.poll() is None, "the command ended before its workers started"
+            assert time.monotonic() < deadline, "the workers did not start"
+            time.sleep(0.2)
+            descendants = _descendants(command.pid)
+        time.sleep(1.0)  # the workers are past their start-up, solving
+        descendants = _descendants(command.pid)
+        os.kill(command.pid, signal.SIGKILL)
+        command.wait()
+        ended_by = time.monotonic() + ENDED_WITHIN_SECONDS
+        while _alive(descendants) and time.monotonic() < ended_by:
+            time.sleep(0.1)
+        return descendants, _alive(descendants)
+    finally:
+        for pid in _alive(descendants):  # a failing test leaves nothing behind either
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("engine", [[], ["--scheduler", "local"]], ids=["processes", "dask-local"])
+def test_killing_generate_ends_its_workers(tmp_path, engine):
+    argv = ["generate", "--n", "8", "--seed", "3", "--workers", "2", "--no-track", "--out", str(tmp_path / "d"),
+            *engine, *SMALL_SET]  # fmt: skip
+    descendants, alive = _kill_parent_while_its_workers_solve(argv, workers=2)
+    assert len(descendants) >= 3
+    assert not alive, f"alive {ENDED_WITHIN_SECONDS:g} s after the kill: {sorted(alive)} of {sorted(descendants)}"
+
+
+@pytest.mark.integration
+def test_killing_optimize_ends_its_workers(tmp_path):
+    data = tmp_path / "d"
+    assert main(["generate", "--n", "4", "--seed", "3", "--workers", "2", "--no-track", "--out", str(data),
+                 *SMALL_SET]) == 0  # fmt: skip
+    argv = ["optimize", "--data", str(data), "--budget", "6", "--batch", "2", "--workers", "2",
+            "--out", str(tmp_path / "out"), "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}"]  # fmt: skip
+    descendants, alive = _kill_parent_while_its_workers_solve(argv, workers=2)
+    assert len(descendants) >= 3
+    assert not alive, f"alive {ENDED_WITHIN_SECONDS:g} s after the kill: {sorted(alive)} of {sorted(descendants)}"
