@@ -80,6 +80,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         given = {name: getattr(args, name, None) for name in args.resolvable}
         resolved = resolve(_command_path(args), given, args.resolvable, config)
         args.options = resolved.values
+        args.sources = resolved.sources  # where each option came from ("default": not given)
         log.debug("options: %s", {k: (v, resolved.sources[k]) for k, v in resolved.values.items()})
         return args.run(args)
     except KeyboardInterrupt:

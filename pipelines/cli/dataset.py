@@ -186,7 +186,7 @@ def _generate(args: argparse.Namespace) -> int:
     options = args.options
     if not options["out"]:
         raise UsageError("--out DIR is required: the dataset directory (new, or one to resume)")
-    if not options["n"]:
+    if args.sources["n"] == "default":
         raise UsageError("--n N is required: the number of designs of the first block (>= 1)")
     n = _positive("n", options["n"])
     seed = _positive("seed", options["seed"], zero=True)
@@ -194,6 +194,11 @@ def _generate(args: argparse.Namespace) -> int:
     workers = _positive("workers", options["workers"], zero=True) or None  # 0: one per core
     scheduler = options["scheduler"] or None
     space = _space(options["space"])
+    # A value given for a design variable would be silently replaced by the sampled ones.
+    sampled = sorted({item.partition("=")[0].strip() for item in args.set} & set(space.paths))
+    if sampled:
+        raise UsageError(f"--set {', '.join(sampled)}: a design variable of the space, which the sample sets; "
+                         "to hold it fixed, leave it out of the space (--space FILE)")  # fmt: skip
     base = load_case(options["case"] or None, args.set)
     out = Path(options["out"])
     try:
