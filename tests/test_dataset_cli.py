@@ -159,8 +159,10 @@ def test_a_directory_made_with_another_space_is_refused(tmp_path, capsys):
         (["--n", "3", "--out", "x", "--workers", "-1"], "--workers = -1"),
         (["--n", "3", "--out", "x", "--set", "engine.bore=-5"], "engine.bore"),
         (["--n", "0", "--out", "x"], "--n = 0 is not allowed: expected an integer >= 1"),
-        (["--n", "3", "--out", "x", "--set", "ring.expander_load=900"],
-         "--set ring.expander_load: a design variable of the space, which the sample sets"),
+        (
+            ["--n", "3", "--out", "x", "--set", "ring.expander_load=900"],
+            "--set ring.expander_load: a design variable of the space, which the sample sets",
+        ),
     ],
 )
 def test_bad_options_are_one_line(tmp_path, capsys, monkeypatch, arguments, message):

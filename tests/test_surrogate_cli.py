@@ -170,6 +170,16 @@ def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
     assert main(["query", "--csv", str(csv), "--strict", "--tracking-uri", trained["uri"]]) == 2
     assert "--strict" in capsys.readouterr().err
 
+    # A spreadsheet's byte-order mark is not part of the first name; a row with a value too many is refused.
+    text = csv.read_text()
+    csv.write_text("\ufeff" + text)
+    assert main(["query", "--csv", str(csv), "--json", "--tracking-uri", trained["uri"]]) == 0
+    assert [r["id"] for r in json.loads(capsys.readouterr().out)] == ["d0", "d1"]
+    lines = text.splitlines()
+    csv.write_text("\n".join([*lines[:2], lines[2] + ",1.0"]) + "\n")
+    assert main(["query", "--csv", str(csv), "--json", "--tracking-uri", trained["uri"]]) == 2
+    assert "row 1 has more values than the header has names" in capsys.readouterr().err
+
 
 @pytest.mark.integration
 @pytest.mark.parametrize(
@@ -179,6 +189,8 @@ def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
         ({"ring.expander_load": None}, "missing design variable(s) ring.expander_load"),
         ({"ring.expander_load": "heavy"}, "ring.expander_load = 'heavy' is not allowed: expected a number"),
         ({"ring.expander_load": "nan"}, "ring.expander_load = 'nan' is not allowed: expected a finite number"),
+        ({"ring.expander_load": "-750"}, "ring.expander_load = '-750' is not allowed: outside the case's range > 0"),
+        ({"ring.expander_load": "1e300"}, "design 0: the surrogate's prediction of fmep_total is not finite"),
     ],
 )
 def test_query_bad_input_is_one_line_and_exit_2(trained, capsys, change, message):

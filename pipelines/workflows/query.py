@@ -36,12 +36,17 @@ def parse_designs(items: Sequence[str], csv_path: str | None) -> tuple[list[str]
         raise ValueError("give designs either as PATH=VALUE items or with --csv FILE, not both")
     if csv_path:
         try:
-            with Path(csv_path).open(newline="") as stream:
+            # utf-8-sig: spreadsheets write a byte-order mark that would otherwise join the first header.
+            with Path(csv_path).open(newline="", encoding="utf-8-sig") as stream:
                 rows = list(csv.DictReader(stream))
         except FileNotFoundError:
             raise ValueError(f"--csv {csv_path}: no such file") from None
         if not rows:
             raise ValueError(f"--csv {csv_path}: no design rows (expected a header of variable paths, then rows)")
+        for number, row in enumerate(rows):
+            if None in row or None in row.values():  # DictReader's marks of too many or too few values
+                raise ValueError(f"--csv {csv_path}: row {number} has {'more' if None in row else 'fewer'} values "
+                                 "than the header has names")  # fmt: skip
         ids = [row.pop("id", None) or str(k) for k, row in enumerate(rows)]
         return ids, {name: [row[name] for row in rows] for name in rows[0]}
     if not items:
@@ -58,7 +63,10 @@ def parse_designs(items: Sequence[str], csv_path: str | None) -> tuple[list[str]
 
 
 def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
+    """The values as floats, each finite and inside its case field's allowed range."""
     import math
+
+    from hifi_solver.case import SimulationCase
 
     numbers = {}
     for path, texts in raw.items():
@@ -71,6 +79,13 @@ def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
                 raise ValueError(f"{path} = {text!r}{where} is not allowed: expected a number") from None
             if not math.isfinite(value):
                 raise ValueError(f"{path} = {text!r} is not allowed: expected a finite number")
+            try:
+                info = SimulationCase.field_info(path)
+            except ValueError:
+                info = None  # not a case field: the model's own check names it
+            if info is not None and not info["allowed"].admits(value):
+                raise ValueError(f"{path} = {text!r} is not allowed: outside the case's range "
+                                 f"{info['allowed'].describe(info['unit'])}")  # fmt: skip
             column.append(value)
         numbers[path] = column
     return numbers
@@ -105,8 +120,16 @@ def load_model(uri: str, tracking_uri: str) -> Any:
 
 def answer(surrogate: Any, ids: Sequence[str], raw: dict[str, list[str]]) -> QueryAnswer:
     """Predictions of the designs with their domain warnings."""
+    import numpy as np
+
     values = surrogate.design_matrix(_numbers(raw))
-    prediction = surrogate.predict(values)
+    with np.errstate(over="ignore", invalid="ignore"):  # a design far outside: refused below, by name
+        prediction = surrogate.predict(values)
+    for name in surrogate.scalar_names:
+        broken = np.flatnonzero(~(np.isfinite(prediction.mean[name]) & np.isfinite(prediction.std[name])))
+        if broken.size:
+            raise ValueError(f"design {ids[broken[0]]}: the surrogate's prediction of {name} is not finite; the "
+                             "design lies too far outside the training data to be answered")  # fmt: skip
     check = surrogate.check_domain(values)
     warnings = list(check.violations)
     for row in range(len(values)):
