@@ -45,6 +45,7 @@ __all__ = [
     "corner_model",
     "fit_surrogate",
     "prepare_data",
+    "require_split_rows",
 ]
 
 
@@ -121,6 +122,17 @@ def prepare_data(dataset: Any, scalars: Sequence[str] | None = None, curves: Seq
     )
 
 
+# Rows each split needs: two, so that early stopping and the sigma calibration have a spread.
+MIN_SPLIT_ROWS = 2
+
+
+def require_split_rows(splits: dict[str, NDArray]) -> None:
+    """ValueError naming the first split (name -> (n,) bool) with fewer than MIN_SPLIT_ROWS rows."""
+    for name, mask in splits.items():
+        if mask.sum() < MIN_SPLIT_ROWS:
+            raise ValueError(f"the {name} split has {int(mask.sum())} rows; at least {MIN_SPLIT_ROWS} are needed")
+
+
 @dataclass(frozen=True)
 class SurrogateConfig:
     """How to train: the optimiser settings of the scalar and the curve ensembles, and how curves
@@ -193,9 +205,7 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
         subset = np.zeros_like(train)
         subset[order[: max(2, round(train_fraction * len(order)))]] = True
         train = subset
-    for name, mask in (("train", train), ("validation", validation), ("calibration", calibrating)):
-        if mask.sum() < 2:
-            raise ValueError(f"the {name} split has {int(mask.sum())} rows; at least 2 are needed")
+    require_split_rows({"train": train, "validation": validation, "calibration": calibrating})
     timings = {}
     x = InputScaler(data.space).transform(data.values)
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)

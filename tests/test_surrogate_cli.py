@@ -86,6 +86,16 @@ def test_train_registers_a_champion_with_its_lineage(trained, report):
     assert len(history) > 10  # per-epoch metrics
 
 
+def test_train_refuses_a_split_too_small_before_any_work(tmp_path, capsys):
+    store = tmp_path / "store"
+    write_synthetic_store(store, 30, seed=1)  # its ids put a single row in the calibration split
+    argv = ["train", "--data", str(store), "--hpo-trials", "2", "--out", str(tmp_path / "train"),
+            "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}"]  # fmt: skip
+    assert main(argv) == 2
+    assert "the calibration split has 1 rows; at least 2 are needed" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]  # no output folder, no tracking store
+
+
 def test_champion_rule():
     old = {"fmep_total": 0.02, "moft_min_upper": 0.03, "moft_min_lower": 0.03, "oil_left_downstroke": 0.04}
     assert champion_decision(old, None) == (True, "no champion yet")

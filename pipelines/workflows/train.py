@@ -142,8 +142,8 @@ def train(
     from surrogate.evaluation import evaluate_surrogate
 
     data_dir, out = Path(data_dir), Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     data, test, rows = _training_rows(data_dir, log)
+    out.mkdir(parents=True, exist_ok=True)
     base = TrainConfig(seed=options.seed, device=options.device, max_epochs=options.max_epochs)
     timings: dict[str, float] = {}
     torch.manual_seed(options.seed)
@@ -184,9 +184,11 @@ def _training_rows(data_dir: Path, log: Callable[[str], None]) -> tuple[Any, np.
     """The usable rows of the dataset, the test rows (test split, Latin hypercube rows only) and
     the row counts the report and the run record."""
     from dataset.store import load_dataset
-    from surrogate.building import prepare_data
+    from surrogate.building import prepare_data, require_split_rows
 
     data = prepare_data(load_dataset(data_dir))
+    # Before any tuning: a split too small to stop or calibrate on would fail only after it.
+    require_split_rows({name: data.splits[name] for name in ("train", "validation", "calibration")})
     left = ", ".join(f"{k} {v}" for k, v in data.filter_report.reasons.items() if v) or "none"
     log(f"{data_dir}: {data.filter_report.kept} usable rows, {data.filter_report.left_out} left out ({left})")
     test = data.splits["test"] & data.lhs
