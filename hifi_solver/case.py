@@ -158,6 +158,24 @@ def _coerce(path: str, value: Any, meta: Mapping[str, Any]) -> Any:
     return value
 
 
+# Folders (os.pathsep-separated) whose files any case file may reference, besides its own folder.
+SURFACE_PATH_VARIABLE = "TLOCR_SURFACE_PATH"
+
+
+def _referenced_file(case_file: Path, name: str) -> Path:
+    """The surface file a case file names, resolved; ValueError unless it exists in an allowed place
+    (SimulationCase.from_toml)."""
+    target = (case_file.parent / name).resolve()
+    allowed = [case_file.parent.resolve()]
+    allowed += [Path(p).resolve() for p in os.environ.get(SURFACE_PATH_VARIABLE, "").split(os.pathsep) if p]
+    if not any(target.is_relative_to(folder) for folder in allowed):
+        raise _fail("surface.file", name, f"a case file may name files in its own folder or below it, or below a "
+                    f"folder of ${SURFACE_PATH_VARIABLE}")  # fmt: skip
+    if not target.is_file():
+        raise _fail("surface.file", name, f"no such file ({target})")
+    return target
+
+
 def _fail(path: str, value: Any, what: str) -> ValueError:
     return ValueError(f"{path} = {value!r} is not allowed: {what}")
 
@@ -713,7 +731,13 @@ class SimulationCase:
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike[str]) -> Self:
-        """Read a case file; a relative surface file is taken relative to the case file."""
+        """Read a case file; a relative surface file is taken relative to the case file.
+
+        A case file may come from someone else, so the surface file it names must exist and lie
+        in the case file's folder or below it, or below a folder of ``$TLOCR_SURFACE_PATH``
+        (folders separated by ``os.pathsep``): a case file cannot make the solver read anything
+        else. Symbolic links are followed before the check.
+        """
         path = Path(path)
         try:
             with path.open("rb") as stream:
@@ -724,7 +748,7 @@ class SimulationCase:
             raise ValueError(f"case file {str(path)!r} cannot be read: {error}") from None
         surface = data.get("surface")
         if isinstance(surface, dict) and isinstance(surface.get("file"), str) and surface["file"]:
-            surface["file"] = str((path.parent / surface["file"]).resolve())
+            surface["file"] = str(_referenced_file(path, surface["file"]))
         return cls.from_dict(data, origin=str(path))
 
     def to_toml(self, path: str | os.PathLike[str] | None = None, *, comments: bool = True) -> str:

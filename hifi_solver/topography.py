@@ -194,7 +194,9 @@ def read_height_map(
     try:
         topography = SurfaceTopography.read_topography(str(path), **options)
     except Exception as error:  # the readers raise many kinds; all mean "not a readable scan"
-        raise ValueError(f"surface file {str(path)!r} cannot be read as a topography: {error}") from None
+        # The reader's own message is left out: it may quote the file's contents.
+        raise ValueError(f"surface file {str(path)!r} cannot be read as a topography ({type(error).__name__}); "
+                         "expected a scan format SurfaceTopography reads") from None  # fmt: skip
     if topography.dim != 2:
         raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
     if topography.has_undefined_data:

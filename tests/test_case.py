@@ -1,6 +1,7 @@
 import dataclasses
 import math
 import re
+from pathlib import Path
 
 import pytest
 
@@ -173,3 +174,42 @@ def test_default_values_sit_inside_their_own_ranges():
             if isinstance(value, float):
                 assert math.isfinite(value)
                 assert f.metadata["allowed"].admits(value), f"{cls.section}.{f.name}"
+
+
+def test_a_case_file_names_surface_files_only_in_allowed_places(tmp_path, monkeypatch):
+    """Someone else's case file cannot make the solver read a file outside its own folder (or a
+    folder the user allows in $TLOCR_SURFACE_PATH); symbolic links are followed before the check."""
+    monkeypatch.delenv("TLOCR_SURFACE_PATH", raising=False)
+    outside = tmp_path / "private" / "notes.txt"
+    outside.parent.mkdir()
+    outside.write_text("SECRET-LINE-1\nSECRET-LINE-2\n")
+    folder = tmp_path / "cases"
+    (folder / "scans").mkdir(parents=True)
+    (folder / "scans" / "liner.txt").write_text("0 1\n1 0\n")
+    (folder / "scans" / "link.txt").symlink_to(outside)
+
+    def case_file(name: str) -> Path:
+        path = folder / "case.toml"
+        path.write_text(f'[surface]\nkind = "file"\nfile = "{name}"\n')
+        return path
+
+    assert SimulationCase.from_toml(case_file("scans/liner.txt")).surface.file == str(folder / "scans" / "liner.txt")
+    for name in ("../private/notes.txt", str(outside), "scans/link.txt", "/etc/passwd"):
+        with pytest.raises(
+            ValueError, match=r"surface\.file = .* is not allowed: a case file may name files in its own"
+        ):
+            SimulationCase.from_toml(case_file(name))
+    with pytest.raises(ValueError, match=r"surface\.file = 'scans/none\.txt' is not allowed: no such file"):
+        SimulationCase.from_toml(case_file("scans/none.txt"))
+    monkeypatch.setenv("TLOCR_SURFACE_PATH", str(outside.parent))
+    assert SimulationCase.from_toml(case_file("../private/notes.txt")).surface.file == str(outside)
+
+
+def test_an_unreadable_surface_file_is_named_without_its_contents(tmp_path):
+    from hifi_solver.topography import read_height_map
+
+    scan = tmp_path / "scan.plu"
+    scan.write_text("SECRET-LINE-1\nSECRET-LINE-2\n")
+    with pytest.raises(ValueError, match="cannot be read as a topography") as caught:
+        read_height_map(scan)
+    assert "SECRET" not in str(caught.value)
