@@ -186,9 +186,21 @@ class DesignSpace:
         allowed = {"path", "unit", "low", "high", "default", "log_scale", "role"}
         variables = []
         for entry in data.get("variable", []):
+            name = entry.get("path", "?")
             extra = set(entry) - allowed
             if extra:
-                raise ValueError(f"design variable {entry.get('path', '?')}: unknown key(s) {', '.join(sorted(extra))}")
+                raise ValueError(f"design variable {name}: unknown key(s) {', '.join(sorted(extra))}")
+            missing = [key for key in ("path", "low", "high", "default") if key not in entry]
+            if missing:
+                raise ValueError(f"design variable {name}: missing key(s) {', '.join(missing)}; each [[variable]] "
+                                 "needs path, low, high and default")  # fmt: skip
+            for key in ("low", "high", "default"):
+                value = entry[key]
+                if isinstance(value, bool) or not isinstance(value, int | float):
+                    raise ValueError(f"{name}.{key} = {value!r} is not allowed: expected a number")
+            for key, kind in (("path", str), ("unit", str), ("log_scale", bool)):
+                if key in entry and not isinstance(entry[key], kind):
+                    raise ValueError(f"{name}.{key} = {entry[key]!r} is not allowed: expected a {kind.__name__}")
             variables.append(DesignVariable(**entry))
         return cls(tuple(variables))
 

@@ -118,6 +118,11 @@ def test_info_of_a_directory_that_is_no_store(tmp_path, capsys):
         ('path = "ring.no_such_field"\nlow = 1.0\nhigh = 2.0\ndefault = 1.5\n', "ring.no_such_field"),
         ('path = "ring.expander_load"\nlow = 900.0\nhigh = 500.0\ndefault = 700.0\n', "must be below high"),
         ('path = "ring.land_width_upper"\nlow = -1e-4\nhigh = 2e-4\ndefault = 1e-4\n', "outside the field's range"),
+        ('path = "ring.expander_load"\nlow = 500.0\n', "ring.expander_load: missing key(s) high, default"),
+        (
+            'path = "ring.expander_load"\nlow = "a"\nhigh = 900.0\ndefault = 700.0\n',
+            "ring.expander_load.low = 'a' is not allowed: expected a number",
+        ),
     ],
 )
 def test_a_bad_space_file_is_one_line_and_writes_nothing(tmp_path, capsys, space, message):
@@ -169,6 +174,14 @@ def test_bad_options_are_one_line(tmp_path, capsys, monkeypatch, arguments, mess
     monkeypatch.chdir(tmp_path)
     assert main(["generate", "--no-track", *arguments]) == 2
     assert message in _error_line(capsys)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_option_from_the_environment_is_checked_like_one_given(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("TLOCR_N", "abc")
+    assert main(["generate", "--no-track", "--out", "x"]) == 2
+    assert "TLOCR_N = 'abc': expected an integer" in _error_line(capsys)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -102,5 +102,6 @@ def _from_text(name: str, text: str, default: Any) -> Any:
         try:
             return type(default)(text)
         except ValueError:
-            raise UsageError(f"{name} = {text!r}: expected a {type(default).__name__}") from None
+            kind = "an integer" if isinstance(default, int) else "a number"
+            raise UsageError(f"{name} = {text!r}: expected {kind}") from None
     return text
