@@ -114,6 +114,13 @@ def test_config_file_with_an_unknown_option_is_refused(tmp_path):
     result = _run("--config", str(config), "case", "show")
     assert result.returncode == 2
     assert "unknown option 'csae'" in result.stderr
+    config.write_text("[generat]\nn = 4\n")  # a misspelt command would be ignored
+    result = _run("--config", str(config), "case", "show")
+    assert result.returncode == 2
+    assert result.stderr.strip() == (
+        "tlocr: error: config: unknown section [generat]; the sections are the commands: case, dataset, figures, "
+        "generate, optimize, query, section, simulate, surface, train"
+    )
 
 
 def test_case_fields_lists_every_path():

@@ -222,6 +222,11 @@ def test_query_without_a_champion_says_so(tmp_path, capsys):
     uri = f"sqlite:///{tmp_path / 'empty.db'}"
     assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", uri]) == 1
     assert f"no champion in {uri}: run tlocr train" in capsys.readouterr().err
+    # A store that cannot be opened is not a store without a champion.
+    assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", "bogus://x"]) == 1
+    error = capsys.readouterr().err
+    assert "cannot load the model models:/tlocr-surrogate@champion from bogus://x" in error
+    assert "no champion" not in error
 
 
 def _free_port() -> int:

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 from hifi_solver import SOLVER_VERSION, __version__
 from pipelines.cli._common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Parser, UsageError
-from pipelines.cli.config import load_config, resolve
+from pipelines.cli.config import check_sections, load_config, resolve
 
 __all__ = ["build_parser", "main"]
 
@@ -77,6 +77,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         config = load_config(args.config or os.environ.get("TLOCR_CONFIG"))
+        commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+        check_sections(config, list(commands))
         given = {name: getattr(args, name, None) for name in args.resolvable}
         resolved = resolve(_command_path(args), given, args.resolvable, config)
         args.options = resolved.values

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import os
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ENV_PREFIX", "Resolved", "UsageError", "load_config", "resolve"]
+__all__ = ["ENV_PREFIX", "Resolved", "UsageError", "check_sections", "load_config", "resolve"]
 
 ENV_PREFIX = "TLOCR_"
 
@@ -44,6 +44,14 @@ def load_config(path: str | os.PathLike[str] | None) -> dict[str, Any]:
         raise UsageError(f"config file {str(path)!r} does not exist") from None
     except (OSError, tomllib.TOMLDecodeError) as error:
         raise UsageError(f"config file {str(path)!r} cannot be read: {error}") from None
+
+
+def check_sections(config: Mapping[str, Any], commands: Sequence[str]) -> None:
+    """UsageError for a table of the config file that names no command (a typo would be ignored)."""
+    unknown = sorted(name for name, value in config.items() if isinstance(value, Mapping) and name not in commands)
+    if unknown:
+        raise UsageError(f"config: unknown section [{unknown[0]}]; the sections are the commands: "
+                         f"{', '.join(sorted(commands))}")  # fmt: skip
 
 
 def resolve(

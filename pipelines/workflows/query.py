@@ -113,9 +113,10 @@ def load_model(uri: str, tracking_uri: str) -> Any:
     try:
         return load_surrogate(uri)
     except mlflow.exceptions.MlflowException as error:
-        if uri == CHAMPION_URI:
+        if uri == CHAMPION_URI and error.error_code == "RESOURCE_DOES_NOT_EXIST":
             raise RuntimeError(f"no champion in {tracking_uri}: run tlocr train") from None
-        raise RuntimeError(f"cannot load the model {uri}: {error.message.splitlines()[0]}") from None
+        reason = error.message.strip().splitlines()[0]
+        raise RuntimeError(f"cannot load the model {uri} from {tracking_uri}: {reason}") from None
 
 
 def answer(surrogate: Any, ids: Sequence[str], raw: dict[str, list[str]]) -> QueryAnswer:
