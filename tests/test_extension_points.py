@@ -108,9 +108,10 @@ def test_a_new_cavitation_model_is_its_class(monkeypatch):
     h = 1e-6 * (1.0 + 4.0 * (x / x[-1] - 0.5) ** 2)  # a converging-diverging (parabolic) slider
     toy = solve_stationary(x, h, speed=10.0, viscosity=0.01, cavitation="toy_ramp", beta=2e5)
     haggstrom = solve_stationary(x, h, speed=10.0, viscosity=0.01, cavitation="haggstrom", beta=2e5)
-    # Two mass-conserving density ramps of the same width carry nearly the same load.
+    # The two density ramps differ only within their width beta below ambient, where pressures are
+    # of the order of beta = 0.2 MPa, against a peak of about 17 MPa: loads within ~beta / peak ~ 1 %.
     assert toy.cavitation == "toy_ramp"
-    assert toy.load == pytest.approx(haggstrom.load, rel=0.1)
+    assert toy.load == pytest.approx(haggstrom.load, rel=0.01)
     assert np.ptp(toy.face_flux) <= 1e-9 * abs(toy.flow)  # the flux is one number along the film
 
     # The case knows the new name, and refuses it at once because the cycle solver has no kernel for it.

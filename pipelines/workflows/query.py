@@ -70,6 +70,10 @@ def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
 
     numbers = {}
     for path, texts in raw.items():
+        try:
+            info = SimulationCase.field_info(path)
+        except ValueError:
+            info = None  # not a case field: the model's own check names it
         column = []
         for row, text in enumerate(texts):
             try:
@@ -79,10 +83,6 @@ def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
                 raise ValueError(f"{path} = {text!r}{where} is not allowed: expected a number") from None
             if not math.isfinite(value):
                 raise ValueError(f"{path} = {text!r} is not allowed: expected a finite number")
-            try:
-                info = SimulationCase.field_info(path)
-            except ValueError:
-                info = None  # not a case field: the model's own check names it
             if info is not None and not info["allowed"].admits(value):
                 raise ValueError(f"{path} = {text!r} is not allowed: outside the case's range "
                                  f"{info['allowed'].describe(info['unit'])}")  # fmt: skip
