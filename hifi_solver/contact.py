@@ -27,6 +27,8 @@ contact than the liner's.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -50,6 +52,35 @@ __all__ = [
 # this share of E* (about 80 kPa at the defaults, far below the GPa pixel pressures in contact).
 PENETRATION_TOLERANCE = 1e-5
 PRESSURE_TOLERANCE = 1e-6
+
+# The constrained conjugate gradient can stall from a warm start far from the answer (seen on
+# measured scans after a large secant step of the offset): its rms penetration stays above the
+# tolerance and stops moving (1e-15 relative per 250 iterations) until maxiter, 5000 iterations
+# later. A solve whose rms penetration has moved by less than STALL_CHANGE (relative) over
+# STALL_ITERATIONS iterations is abandoned and restarted cold at the same offset, which
+# converges in tens of iterations. A converging solve moves it by far more than that.
+STALL_ITERATIONS = 100
+STALL_CHANGE = 1e-9
+
+
+class _Stalled(Exception):
+    """Raised from the solver's callback when the iteration has stopped moving."""
+
+
+def _stall_watch(tolerance: float) -> Any:
+    """A callback for constrained_conjugate_gradients that raises _Stalled (see STALL_ITERATIONS)."""
+    history: list[float] = []
+
+    def watch(iteration: int, forces: Any, scalars: dict[str, float]) -> None:
+        rms = scalars["rms_penetration"]
+        history.append(rms)
+        if rms <= tolerance or len(history) <= STALL_ITERATIONS:
+            return
+        before = history[-1 - STALL_ITERATIONS]
+        if abs(rms - before) <= STALL_CHANGE * before:
+            raise _Stalled
+
+    return watch
 
 
 def composite_modulus(e1: float, nu1: float, e2: float, nu2: float) -> float:
@@ -144,16 +175,28 @@ def solve_contact(
     tolerance = PENETRATION_TOLERANCE * relief if relief > 0 else None
 
     def solve(offset: float, start: NDArray | None) -> tuple[Any, float]:
-        result = constrained_conjugate_gradients(
-            substrate,
-            h,
-            hardness=None if hardness is None else hardness * area,
-            offset=offset,
-            initial_displacements=start,
-            pentol=tolerance,
-            forcetol=PRESSURE_TOLERANCE * e_star * area,
-            maxiter=5000,
-        )
+        def run(initial: NDArray | None) -> Any:
+            return constrained_conjugate_gradients(
+                substrate,
+                h,
+                hardness=None if hardness is None else hardness * area,
+                offset=offset,
+                initial_displacements=initial,
+                pentol=tolerance,
+                forcetol=PRESSURE_TOLERANCE * e_star * area,
+                maxiter=5000,
+                callback=None if tolerance is None else _stall_watch(tolerance),
+            )
+
+        try:
+            result = run(start)
+        except _Stalled:
+            result = None
+        if result is None and start is not None:
+            with contextlib.suppress(_Stalled):  # a stalled warm start (STALL_ITERATIONS): again, cold
+                result = run(None)
+        if result is None:
+            raise RuntimeError(f"contact solver stalled at separation {separation:g} m, also from a cold start")
         if not result.success:
             raise RuntimeError(
                 f"contact solver did not converge at separation {separation:g} m: {result.message} (max "
@@ -242,6 +285,7 @@ def contact_curve(
     *,
     e_star: float,
     hardness: float | None,
+    progress: Callable[[int], None] | None = None,
 ) -> ContactCurve:
     """Mean contact pressure, contact area and deformed gaps of a periodic rough surface versus separation.
 
@@ -250,6 +294,7 @@ def contact_curve(
     ``hardness`` [Pa] the pressure cap (None: purely elastic). Separations are solved from the
     largest down, each warm-started from the previous one (the answer does not depend on it).
     Above the highest asperity the pressure is exactly zero and the gap is ``d - heights``.
+    ``progress``, if given, is called with 1 after each separation.
     """
     h, pixel = validate_heights(heights, pixel_size)
     h = h - h.mean()
@@ -270,4 +315,6 @@ def contact_curve(
         peak[k] = float(solution.pressure.max())
         gaps[k] = solution.gap
         mean_gap[k] = float(solution.gap.mean())
+        if progress is not None:
+            progress(1)
     return ContactCurve(d, pressure, area, plastic, peak, mean_gap, gaps, pixel)

@@ -28,6 +28,7 @@ films, and 1/g would otherwise be set by the pixels next to the contact edges.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -173,6 +174,7 @@ def compute_flow_factors(
     *,
     contact: ContactCurve | None = None,
     min_film: float = MIN_FILM,
+    progress: Callable[[int], None] | None = None,
 ) -> FlowFactors:
     """Flow and shear factors of a periodic rough surface at rest versus mean separation.
 
@@ -180,7 +182,8 @@ def compute_flow_factors(
     ``separations`` [m] strictly increasing. The gap at separation d is the deformed gap of
     ``contact`` (a :class:`ContactCurve` on these heights and separations), or without it the
     rigid gap max(d - heights, 0). The Couette coefficient is for the rough surface at rest; the
-    film model turns it into 2 h_T - b12 for the moving liner (docs/model.md 3.6).
+    film model turns it into 2 h_T - b12 for the moving liner (docs/model.md 3.6). ``progress``,
+    if given, is called with 1 after each separation.
     """
     h, pixel = validate_heights(heights, pixel_size)
     h = h - h.mean()
@@ -194,6 +197,10 @@ def compute_flow_factors(
         gaps = contact.gaps
     else:
         gaps = np.clip(d[:, None, None] - h[None], 0.0, None)
-    rows = [cell_flow_factors(gaps[k], pixel, min_film=min_film) for k in range(d.size)]
+    rows = []
+    for k in range(d.size):
+        rows.append(cell_flow_factors(gaps[k], pixel, min_film=min_film))
+        if progress is not None:
+            progress(1)
     columns = {name: np.array([row[name] for row in rows]) for name in rows[0]}
     return FlowFactors(separation=d, **columns)
