@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "MeasuredSurface",
     "RoughnessParameters",
+    "ScanMetadataMissing",
     "SyntheticSurface",
     "material_ratio_curve",
     "periodic_mirror",
@@ -160,22 +161,34 @@ def periodic_mirror(heights: ArrayLike) -> NDArray:
     return np.concatenate([top, top[::-1, :]], axis=0)
 
 
+class ScanMetadataMissing(ValueError):
+    """A scan file lacks what its format does not store (``field``: "pixel_size" or "unit")."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
 def read_height_map(
     path: str | os.PathLike[str],
     *,
     sliding_axis: int = 0,
     detrend: str = "height",
     physical_sizes: tuple[float, float] | None = None,
+    pixel_size: float | None = None,
     unit: str | None = None,
 ) -> MeasuredSurface:
-    """Read a height map in any format SurfaceTopography reads (x3p, sur, opd, di, plux, ...).
+    """Read a height map in any format SurfaceTopography reads (x3p, sur, opd, di, plux, ASCII matrix, ...).
 
     Heights and sizes are converted to metres, detrended (``detrend``: SurfaceTopography's
     "height" removes the mean plane, "curvature" also a quadratic form of the liner bore),
     oriented so that the sliding direction (the scan's ``sliding_axis``) is axis 0, and made
-    periodic by mirroring (module docstring). ``physical_sizes`` and ``unit`` are needed only for
-    formats that do not store them. Raises ValueError for a missing or unreadable file, a file
-    without 2D data or with undefined (NaN) pixels.
+    periodic by mirroring (module docstring). Formats that do not store the lateral size or the
+    height unit (a plain ASCII matrix of heights, read by SurfaceTopography with its columns along
+    x) need ``pixel_size`` [m] (square pixels; or ``physical_sizes`` [m] of the whole scan) and
+    ``unit`` (of the heights, e.g. "um"). Raises ScanMetadataMissing (a ValueError) naming what
+    such a file lacks, ValueError for a missing or unreadable file, a file without 2D data or
+    with undefined (NaN) pixels, or a size or unit given for a file that stores its own.
     """
     import SurfaceTopography
 
@@ -186,23 +199,58 @@ def read_height_map(
         raise ValueError(f"sliding_axis = {sliding_axis!r} is not allowed: 0 or 1")
     if detrend not in ("center", "height", "curvature"):
         raise ValueError(f"detrend = {detrend!r} is not allowed: one of 'center', 'height', 'curvature'")
-    options: dict[str, Any] = {}
-    if physical_sizes is not None:
-        options["physical_sizes"] = physical_sizes
-    if unit is not None:
-        options["unit"] = unit
+    if pixel_size is not None and not (isinstance(pixel_size, (int, float)) and math.isfinite(pixel_size)
+                                       and pixel_size > 0):  # fmt: skip
+        raise ValueError(f"pixel_size = {pixel_size!r} is not allowed: a positive length [m]")
+    if pixel_size is not None and physical_sizes is not None:
+        raise ValueError("give pixel_size or physical_sizes, not both")
+    unreadable = (f"surface file {str(path)!r} cannot be read as a topography ({{}}); "
+                  "expected a scan format SurfaceTopography reads")  # fmt: skip
     try:
-        topography = SurfaceTopography.read_topography(str(path), **options)
+        channel = SurfaceTopography.open_topography(str(path)).default_channel
     except Exception as error:  # the readers raise many kinds; all mean "not a readable scan"
         # The reader's own message is left out: it may quote the file's contents.
-        raise ValueError(f"surface file {str(path)!r} cannot be read as a topography ({type(error).__name__}); "
-                         "expected a scan format SurfaceTopography reads") from None  # fmt: skip
+        raise ValueError(unreadable.format(type(error).__name__)) from None
+    if channel.dim != 2:
+        raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
+    stored_sizes = channel.physical_sizes is not None and all(s is not None for s in channel.physical_sizes)
+    if pixel_size is not None:
+        physical_sizes = tuple(float(n) * pixel_size for n in channel.nb_grid_pts)
+    if stored_sizes and physical_sizes is not None:
+        raise ValueError(f"surface file {str(path)!r} stores its own size ({channel.physical_sizes[0]:g} x "
+                         f"{channel.physical_sizes[1]:g} {channel.unit}): leave the pixel size out")  # fmt: skip
+    if not stored_sizes and physical_sizes is None:
+        raise ScanMetadataMissing("pixel_size", f"surface file {str(path)!r} does not store its pixel size "
+                                  "(e.g. a plain matrix of heights): give pixel_size [m]")  # fmt: skip
+    if channel.unit is not None and unit is not None:
+        raise ValueError(f"surface file {str(path)!r} stores its own unit ({channel.unit!r}): leave the unit out")
+    if channel.unit is None and unit is None:
+        raise ScanMetadataMissing("unit", f"surface file {str(path)!r} does not say the unit of its heights: "
+                                  "give unit (e.g. 'um')")  # fmt: skip
+    from SurfaceTopography.Support.UnitConversion import get_unit_conversion_factor
+
+    options: dict[str, Any] = {}
+    if unit is not None:
+        try:
+            per_metre = get_unit_conversion_factor("m", unit)
+        except Exception:  # an unknown unit name
+            raise ValueError(f"unit = {unit!r} is not allowed: a length unit such as 'm', 'mm', 'um', 'nm'") from None
+        options["unit"] = unit
+    if physical_sizes is not None:
+        # SurfaceTopography takes the lateral sizes in the unit of the heights (or the file's).
+        scale = per_metre if unit is not None else get_unit_conversion_factor("m", channel.unit)
+        options["physical_sizes"] = tuple(float(s) * scale for s in physical_sizes)
+    try:
+        topography = SurfaceTopography.read_topography(str(path), **options)
+    except Exception as error:
+        raise ValueError(unreadable.format(type(error).__name__)) from None
     if topography.dim != 2:
         raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
     if topography.has_undefined_data:
         raise ValueError(f"surface file {str(path)!r} has undefined (NaN) pixels: fill or crop them first")
     if topography.unit is None:
-        raise ValueError(f"surface file {str(path)!r} does not say its unit: pass unit='um' (or the right one)")
+        raise ScanMetadataMissing("unit", f"surface file {str(path)!r} does not say the unit of its heights: "
+                                  "give unit (e.g. 'um')")  # fmt: skip
     topography = topography.to_unit("m").detrend(detrend)
     heights = np.asarray(topography.heights(), dtype=float)
     pixel = tuple(float(s) for s in topography.pixel_size)

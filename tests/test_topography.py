@@ -108,3 +108,40 @@ def test_bad_files_and_heights_are_refused(tmp_path):
         synthetic_liner(patch_size=0.5e-3, pixels=32, rk=-1e-6, rpk=0.2e-6, rvk=1.5e-6, honing_angle_deg=40, seed=0)
     with pytest.raises(ValueError, match="flat"):
         roughness_parameters(np.zeros((4, 4)))
+
+
+def test_ascii_matrix_takes_its_pixel_size_and_unit(tmp_path):
+    from hifi_solver.topography import ScanMetadataMissing
+
+    heights_um = np.random.default_rng(2).standard_normal((6, 7)) * 0.5  # 6 lines of 7 heights [um]
+    path = tmp_path / "matrix.txt"
+    np.savetxt(path, heights_um, fmt="%.6f")
+    with pytest.raises(ScanMetadataMissing, match="pixel size") as missing:
+        read_height_map(path)
+    assert missing.value.field == "pixel_size"
+    with pytest.raises(ScanMetadataMissing, match="unit") as missing:
+        read_height_map(path, pixel_size=2e-6)
+    assert missing.value.field == "unit"
+    surface = read_height_map(path, pixel_size=2e-6, unit="um")
+    # SurfaceTopography reads a matrix with its columns along x: 7 x 6 pixels, mirrored to 14 x 12.
+    assert surface.scan_shape == (7, 6)
+    assert surface.pixel_size == pytest.approx((2e-6, 2e-6), rel=1e-12)  # metres, not the height unit
+    detrended = np.asarray(surface.heights[:7, :6])
+    assert np.sqrt(np.mean(detrended**2)) == pytest.approx(0.5e-6, rel=0.5)  # heights in metres
+    with pytest.raises(ValueError, match=r"unit = 'furlong' is not allowed"):
+        read_height_map(path, pixel_size=2e-6, unit="furlong")
+    with pytest.raises(ValueError, match=r"pixel_size = -1\.0 is not allowed"):
+        read_height_map(path, pixel_size=-1.0, unit="um")
+
+
+def test_a_size_for_a_scan_that_stores_its_own_is_refused(tmp_path):
+    from SurfaceTopography import Topography
+
+    path = tmp_path / "scan.x3p"
+    Topography(np.random.default_rng(1).standard_normal((8, 8)), physical_sizes=(16.0, 16.0), unit="um").to_x3p(
+        str(path)
+    )
+    with pytest.raises(ValueError, match="stores its own size"):
+        read_height_map(path, pixel_size=1e-6)
+    with pytest.raises(ValueError, match="stores its own unit"):
+        read_height_map(path, unit="nm")
