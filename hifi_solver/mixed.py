@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 from hifi_solver._cache import cache_key, load_arrays, store_arrays
 from hifi_solver.contact import check_separations, composite_modulus, contact_curve, upside_down
 from hifi_solver.flow_factors import MIN_FILM, compute_flow_factors
+from hifi_solver.patches import PatchedTables, PatchLayout, patch_layout, patched_surface_tables
 from hifi_solver.topography import roughness_parameters, validate_heights
 
 __all__ = [
@@ -53,12 +55,18 @@ __all__ = [
     "ContactInterpolation",
     "MixedLubrication",
     "SurfaceTables",
+    "build_tables",
     "case_surface",
     "groove_contact",
     "liner_composite_modulus",
+    "liner_tables",
     "mixed_lubrication",
+    "scan_of",
     "surface_tables",
+    "table_layout",
     "table_separations",
+    "table_steps",
+    "table_work",
 ]
 
 # The flow curves in the order the compiled film model reads them (hifi_solver.coupled).
@@ -145,6 +153,11 @@ def table_separations(heights: ArrayLike, count: int) -> NDArray:
     return np.concatenate([contact, np.geomspace(top, high, count - below)])
 
 
+def table_steps(separations: int, flow: bool = True) -> int:
+    """The solves of one surface's tables that ``progress`` counts: a contact solve per separation, and a flow one."""
+    return separations * (2 if flow else 1)
+
+
 def surface_tables(
     heights: ArrayLike,
     pixel_size: float | tuple[float, float],
@@ -154,10 +167,14 @@ def surface_tables(
     hardness: float,
     flow: bool = True,
     use_cache: bool = True,
+    progress: Callable[[int], None] | None = None,
 ) -> SurfaceTables:
     """Contact curve and (if ``flow``) flow factors of a surface at ``separations`` [m], from the disk cache if there.
 
     Without ``flow`` the flow-factor columns are NaN (the groove contact needs only P_c).
+    ``progress``, if given, is called with the number of solves done as they are done (one per
+    separation for the contact, one more for the flow factors; all of them at once from the
+    cache): :func:`table_steps` in all.
     """
     h, pixel = validate_heights(heights, pixel_size)
     h = h - h.mean()
@@ -175,10 +192,12 @@ def surface_tables(
         version=_TABLE_VERSION,
     )
     if use_cache and (stored := load_arrays("surface-tables", key)) is not None:
+        if progress is not None:
+            progress(table_steps(d.size, flow))
         return SurfaceTables(**stored)
-    contact = contact_curve(h, pixel, d, e_star=e_star, hardness=hardness)
+    contact = contact_curve(h, pixel, d, e_star=e_star, hardness=hardness, progress=progress)
     if flow:
-        factors = compute_flow_factors(h, pixel, d, contact=contact)
+        factors = compute_flow_factors(h, pixel, d, contact=contact, progress=progress)
         columns = {name: getattr(factors, name) for name in ("a11", "a22", "b12", "mean_gap", "shear_p", "shear_c")}
     else:
         columns = dict.fromkeys(("a11", "a22", "b12", "shear_p", "shear_c"), np.full(d.size, np.nan))
@@ -460,12 +479,16 @@ def _file_digest(path: Path) -> str:
     return digest.hexdigest()
 
 
-def case_surface(case: Any, *, use_cache: bool = True) -> tuple[NDArray, tuple[float, float]]:
+def case_surface(
+    case: Any, *, use_cache: bool = True, pixel_size: float | None = None, unit: str | None = None
+) -> tuple[NDArray, tuple[float, float]]:
     """The liner heights [m] (periodic, mean zero, [i_x, i_y]) and pixel size [m] of a rough case surface.
 
     Synthetic surfaces are generated from ``case.surface``; files are read with
-    :func:`hifi_solver.topography.read_height_map`. Both are cached, keyed by the generator's
-    inputs or the file's bytes. Raises ValueError for kind "smooth" (no heights).
+    :func:`hifi_solver.topography.read_height_map` (``pixel_size`` [m] and ``unit`` for a format
+    that does not store them, such as a plain matrix of heights). Both are cached, keyed by the
+    generator's inputs or the file's bytes (and those two). Raises ValueError for kind "smooth"
+    (no heights).
     """
     from hifi_solver.topography import read_height_map, synthetic_liner
 
@@ -482,18 +505,91 @@ def case_surface(case: Any, *, use_cache: bool = True) -> tuple[NDArray, tuple[f
         path = Path(surface.file)
         if not path.is_file():
             raise ValueError(f"surface.file = {surface.file!r} does not exist")
-        key = cache_key("surface-heights", [], source="file", digest=_file_digest(path))
+        # A size or unit from the command line is part of what the heights are (absent: the key as before).
+        given = {name: value for name, value in (("pixel_size", pixel_size), ("unit", unit)) if value is not None}
+        key = cache_key("surface-heights", [], source="file", digest=_file_digest(path), **given)
     if use_cache and (stored := load_arrays("surface-heights", key)) is not None:
         return stored["heights"], (float(stored["pixel_size"][0]), float(stored["pixel_size"][1]))
     if surface.kind == "synthetic":
         made = synthetic_liner(**inputs)
         heights, pixel = made.heights, made.pixel_size
     else:
-        measured = read_height_map(surface.file)
+        measured = read_height_map(surface.file, pixel_size=pixel_size, unit=unit)
         heights, pixel = measured.heights, measured.pixel_size
     if use_cache:
         store_arrays("surface-heights", key, {"heights": heights, "pixel_size": np.array(pixel)})
     return heights, pixel
+
+
+def scan_of(case: Any, heights: NDArray) -> NDArray | None:
+    """The measured scan inside the mirrored ``heights`` of a file surface (their first quarter), else None."""
+    if case.surface.kind != "file":
+        return None
+    return heights[: heights.shape[0] // 2, : heights.shape[1] // 2]
+
+
+def table_layout(case: Any, heights: NDArray) -> PatchLayout:
+    """The patches the tables of a case's surface are built on: a scan's (:mod:`hifi_solver.patches`), or
+    the whole periodic patch of a synthetic surface."""
+    scan = scan_of(case, heights)
+    if scan is None:
+        return PatchLayout(heights.shape, heights.shape, ((0, 0),), 1)
+    return patch_layout(scan.shape)
+
+
+def _case_tables(
+    case: Any,
+    heights: NDArray,
+    pixel: tuple[float, float],
+    *,
+    e_star: float,
+    hardness: float,
+    flow: bool,
+    use_cache: bool,
+    progress: Callable[[int], None] | None,
+) -> PatchedTables:
+    """The tables of ``heights`` (the liner's or the groove's counterface) of a case, on :func:`table_layout`."""
+    separations = table_separations(heights, case.surface.separations)
+    scan = scan_of(case, heights)
+    if scan is None:
+        tables = surface_tables(heights, pixel, separations, e_star=e_star, hardness=hardness, flow=flow,
+                                use_cache=use_cache, progress=progress)  # fmt: skip
+        return PatchedTables(tables, None, table_layout(case, heights))
+    return patched_surface_tables(scan, pixel, separations, e_star=e_star, hardness=hardness, flow=flow,
+                                  use_cache=use_cache, progress=progress)  # fmt: skip
+
+
+def liner_tables(
+    case: Any,
+    *,
+    use_cache: bool = True,
+    progress: Callable[[int], None] | None = None,
+    surface: tuple[NDArray, tuple[float, float]] | None = None,
+) -> PatchedTables:
+    """The contact and flow tables of a case's liner against the ring, with their error over patches.
+
+    ``surface`` (heights [m], pixel size [m]) if already read (:func:`case_surface`);
+    ``progress`` as in :func:`surface_tables`, :func:`table_work` steps in all.
+    """
+    heights, pixel = surface if surface is not None else case_surface(case, use_cache=use_cache)
+    return _case_tables(case, heights, pixel, e_star=liner_composite_modulus(case), hardness=case.liner.hardness,
+                        flow=True, use_cache=use_cache, progress=progress)  # fmt: skip
+
+
+def _groove_material(case: Any) -> tuple[float, float]:
+    """E* [Pa] and hardness [Pa] of the groove flank against the ring (docs/model.md 3.5)."""
+    modulus = case.groove.elastic_modulus if case.groove.elastic_modulus is not None else case.liner.elastic_modulus
+    hardness = case.groove.hardness if case.groove.hardness is not None else case.liner.hardness
+    e_star = composite_modulus(modulus, case.liner.poisson_ratio, case.ring.elastic_modulus, case.ring.poisson_ratio)
+    return e_star, hardness
+
+
+def table_work(case: Any, heights: NDArray, *, groove: bool = True) -> int:
+    """The solves ``progress`` counts while the case's liner tables (and, with ``groove``, the groove
+    contact's) are built: contact and flow solves at every separation of every patch."""
+    patches = table_layout(case, heights).count
+    steps = patches * table_steps(case.surface.separations, flow=True)
+    return steps + (patches * table_steps(case.surface.separations, flow=False) if groove else 0)
 
 
 def liner_composite_modulus(case: Any) -> float:
@@ -503,11 +599,14 @@ def liner_composite_modulus(case: Any) -> float:
     )
 
 
-def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
+def mixed_lubrication(
+    case: Any, *, use_cache: bool = True, progress: Callable[[int], None] | None = None
+) -> MixedLubrication:
     """The liner/land interface of a case: smooth for surface.kind = 'smooth', else from the cached tables.
 
     Composite modulus of liner and ring, the liner's hardness, ``case.surface.separations``
-    table entries (:func:`table_separations`).
+    table entries (:func:`table_separations`); a scan's tables are the mean over its patches
+    (:mod:`hifi_solver.patches`). ``progress`` as in :func:`surface_tables`.
     """
     if case.surface.kind == "smooth":
         return MixedLubrication.smooth()
@@ -516,24 +615,19 @@ def mixed_lubrication(case: Any, *, use_cache: bool = True) -> MixedLubrication:
     if use_cache and (built := _built(key)) is not None:
         return built
     heights, pixel = case_surface(case, use_cache=use_cache)
-    separations = table_separations(heights, case.surface.separations)
-    tables = surface_tables(
-        heights,
-        pixel,
-        separations,
-        e_star=liner_composite_modulus(case),
-        hardness=case.liner.hardness,
-        use_cache=use_cache,
-    )
+    tables = liner_tables(case, use_cache=use_cache, progress=progress, surface=(heights, pixel)).tables
     plateau_height = roughness_parameters(heights).core_upper_limit
     return _remember(key, MixedLubrication.from_tables(tables, plateau_height=plateau_height), use_cache)
 
 
-def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation:
+def groove_contact(
+    case: Any, *, use_cache: bool = True, progress: Callable[[int], None] | None = None
+) -> ContactInterpolation:
     """The groove flank contact P_c(h) of a case, from the liner surface turned upside down (docs/model.md 3.5).
 
     Modulus and hardness are the liner's unless ``case.groove`` sets others (the Poisson ratio
-    is the liner's), composed with the ring's; zero pressure for a smooth surface.
+    is the liner's), composed with the ring's; zero pressure for a smooth surface. ``progress``
+    as in :func:`surface_tables`.
     """
     if case.surface.kind == "smooth":
         return ContactInterpolation(None)
@@ -542,15 +636,25 @@ def groove_contact(case: Any, *, use_cache: bool = True) -> ContactInterpolation
     if use_cache and (built := _built(key)) is not None:
         return built
     heights, pixel = case_surface(case, use_cache=use_cache)
-    flipped = upside_down(heights)
-    modulus = case.groove.elastic_modulus if case.groove.elastic_modulus is not None else case.liner.elastic_modulus
-    hardness = case.groove.hardness if case.groove.hardness is not None else case.liner.hardness
-    e_star = composite_modulus(modulus, case.liner.poisson_ratio, case.ring.elastic_modulus, case.ring.poisson_ratio)
-    separations = table_separations(flipped, case.surface.separations)
-    tables = surface_tables(
-        flipped, pixel, separations, e_star=e_star, hardness=hardness, flow=False, use_cache=use_cache
-    )
+    e_star, hardness = _groove_material(case)
+    tables = _case_tables(case, upside_down(heights), pixel, e_star=e_star, hardness=hardness, flow=False,
+                          use_cache=use_cache, progress=progress).tables  # fmt: skip
     return _remember(key, ContactInterpolation.from_table(tables.separation, tables.pressure), use_cache)
+
+
+def build_tables(case: Any, *, progress: Callable[[int], None] | None = None) -> None:
+    """Build (or load) the liner and groove tables of a case into this process, as simulate_cycle would.
+
+    Under one BLAS thread, as in :func:`hifi_solver.cycle.simulate_cycle`, so the tables do not
+    depend on who built them; ``progress`` counts :func:`table_work` steps.
+    """
+    from threadpoolctl import threadpool_limits
+
+    if case.surface.kind == "smooth":
+        return
+    with threadpool_limits(limits=1):
+        mixed_lubrication(case, progress=progress)
+        groove_contact(case, progress=progress)
 
 
 # The interpolations built in this process, by the case sections that determine them: the designs

@@ -9,7 +9,15 @@ from pathlib import Path
 from typing import Any
 
 from hifi_solver.files import json_safe
-from pipelines.cli._common import EXIT_FAILURE, EXIT_OK, add_case_options, handler, load_case, shown_scalars
+from pipelines.cli._common import (
+    EXIT_FAILURE,
+    EXIT_OK,
+    UsageError,
+    add_case_options,
+    handler,
+    load_case,
+    shown_scalars,
+)
 
 # What `tlocr simulate` prints after the headline scalars: (summary key, label, scale, unit).
 DIAGNOSTICS_SHOWN = (
@@ -82,11 +90,38 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     return written
 
 
+def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
+    """The surface tables before the cycle: a size refused before anything is computed, progress while built."""
+    if case.surface.kind == "smooth":
+        return
+    from hifi_solver.mixed import build_tables, case_surface, scan_of, table_work
+    from hifi_solver.table_cost import table_cost
+    from pipelines.cli._progress import progress_reporter
+
+    def check(cost: Any) -> None:
+        if cost.too_large() and not allow_large:
+            raise UsageError(f"the surface tables would take {cost.describe()}: over an hour or half this "
+                             "machine's memory; reduce surface.pixels, surface.patch_size or "
+                             "surface.separations, or give --allow-large")  # fmt: skip
+
+    if case.surface.kind == "synthetic":
+        check(table_cost(case))
+    try:
+        heights, _ = case_surface(case)
+    except ValueError as error:  # a missing or unreadable scan is the user's input
+        raise UsageError(str(error)) from None
+    if (scan := scan_of(case, heights)) is not None:
+        check(table_cost(case, scan_shape=scan.shape))
+    with progress_reporter(table_work(case, heights), "surface tables") as advance:
+        build_tables(case, progress=advance)
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from hifi_solver import simulate_cycle
 
     case = load_case(args.options["case"], args.set)
     out = Path(args.options["out"])
+    _build_surface_tables(case, allow_large=args.allow_large)
     show_bar = sys.stderr.isatty()
     if show_bar:
         from tqdm import tqdm
@@ -119,4 +154,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     add_case_options(simulate, what="the design")
     simulate.add_argument("--out", help="output directory (env TLOCR_OUT; default results/simulate)")
     simulate.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    simulate.add_argument(
+        "--allow-large",
+        dest="allow_large",
+        action="store_true",
+        help="build surface tables estimated at over an hour or half this machine's memory",
+    )
     handler(simulate, _simulate, case=None, out="results/simulate")

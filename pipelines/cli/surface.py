@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -31,22 +33,80 @@ def _case_for(args: argparse.Namespace) -> Any:
         raise UsageError(str(error)) from None
 
 
-def write_surface_report(case: Any, out: Path) -> dict[str, Any]:
-    """Compute (or load) the tables of the case's liner surface; write CSV and PNGs into ``out``; return a summary."""
+# Options that only a scan file takes: (option, case_surface argument).
+_SCAN_OPTIONS = (("--pixel-size", "pixel_size"), ("--unit", "unit"))
+
+
+def _log(line: str) -> None:
+    print(f"tlocr surface: {line}", file=sys.stderr, flush=True)
+
+
+def _read_surface(case: Any, read_options: dict[str, Any]) -> tuple[Any, tuple[float, float]]:
+    """The case's heights and pixel size, a scan's missing size or unit named by its option."""
+    from hifi_solver.mixed import case_surface
+    from hifi_solver.topography import ScanMetadataMissing
+
+    try:
+        return case_surface(case, **read_options)
+    except ScanMetadataMissing as error:
+        option = {name: flag for flag, name in _SCAN_OPTIONS}[error.field]
+        example = "1.66e-6 (metres per pixel)" if error.field == "pixel_size" else "um (of the heights)"
+        raise UsageError(f"--file {case.surface.file}: the file does not store its {error.field.replace('_', ' ')}; "
+                         f"give {option}, e.g. {option} {example}") from None  # fmt: skip
+    except ValueError as error:  # a missing or unreadable scan is the user's input
+        raise UsageError(str(error)) from None
+
+
+def _check_cost(cost: Any, allow_large: bool) -> None:
+    """Refuse (UsageError) a build estimated at over an hour or half the memory, unless allowed; log a long one."""
+    if cost.too_large() and not allow_large:
+        raise UsageError(f"the surface tables would take {cost.describe()}: over an hour or half this machine's "
+                         "memory; reduce --pixels, --patch-size or --separations, or give --allow-large "
+                         "to build them anyway")  # fmt: skip
+    if cost.seconds > 10:
+        _log(f"building the tables may take {cost.describe()} (unless cached)")
+
+
+def write_surface_report(
+    case: Any, out: Path, *, read_options: dict[str, Any] | None = None, allow_large: bool = False
+) -> dict[str, Any]:
+    """Compute (or load) the tables of the case's liner surface; write CSV and PNGs into ``out``; return a summary.
+
+    ``read_options`` (pixel_size [m], unit) for a scan format that does not store them. The cost
+    is estimated before anything is computed (the scan itself is read first) and a build over an
+    hour or half the memory is refused unless ``allow_large``; progress and warnings go to stderr.
+    """
     import numpy as np
 
     from hifi_solver.files import write_atomic
-    from hifi_solver.mixed import case_surface, liner_composite_modulus, surface_tables, table_separations
+    from hifi_solver.mixed import liner_tables, scan_of, table_layout, table_work
+    from hifi_solver.patches import correlation_length, scan_warnings
+    from hifi_solver.table_cost import table_cost
     from hifi_solver.topography import material_ratio_curve, roughness_parameters
     from pipelines._figures import figure, save_png
+    from pipelines.cli._progress import progress_reporter
 
-    try:
-        heights, pixel = case_surface(case)
-    except ValueError as error:  # a missing or unreadable scan is the user's input
-        raise UsageError(str(error)) from None
-    separations = table_separations(heights, case.surface.separations)
-    e_star = liner_composite_modulus(case)
-    tables = surface_tables(heights, pixel, separations, e_star=e_star, hardness=case.liner.hardness)
+    if case.surface.kind == "synthetic":  # generating the surface is work too: estimate first
+        _check_cost(table_cost(case, groove=False), allow_large)
+    heights, pixel = _read_surface(case, read_options or {})
+    scan = scan_of(case, heights)
+    if scan is not None:
+        _check_cost(table_cost(case, scan_shape=scan.shape, groove=False), allow_large)
+    sample = heights if scan is None else scan
+    sal = correlation_length(sample, pixel)
+    layout = table_layout(case, heights)
+    warnings = scan_warnings(sample.shape, pixel, sal, layout)
+    for line in warnings:
+        _log(f"warning: {line}")
+    with progress_reporter(table_work(case, heights, groove=False), "surface tables") as advance:
+        patched = liner_tables(case, progress=advance, surface=(heights, pixel))
+    tables = patched.tables
+    errors = patched.error_summary()
+    if patched.standard_error is not None:
+        stated = "; ".join(f"d {row['separation'] * 1e6:.4g} um: P_c {_relative(row, 'pressure')}, "
+                           f"a11 {_relative(row, 'a11')}" for row in errors)  # fmt: skip
+        _log(f"tables are the mean of {layout.count} patches of {layout.tiles} in the scan; "
+             f"standard error of the mean: {stated}")  # fmt: skip
     roughness = roughness_parameters(heights)
     out.mkdir(parents=True, exist_ok=True)
     columns = tables.as_arrays()
@@ -102,14 +162,40 @@ def write_surface_report(case: Any, out: Path) -> dict[str, Any]:
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
     written.append(str(save_png(fig, out / "flow_factors.png")))
-    return {"roughness": roughness.as_dict(), "separations": int(d.size), "files": written}
+    return {
+        "roughness": roughness.as_dict(),
+        "separations": int(d.size),
+        "correlation_length": sal,
+        "patches": {
+            "count": layout.count,
+            "tiles": layout.tiles,
+            "patch_pixels": list(layout.patch_shape),
+            "origins": [list(origin) for origin in layout.origins],
+        },
+        "standard_error": errors if patched.standard_error is not None else None,
+        "warnings": warnings,
+        "files": written,
+    }
+
+
+def _relative(row: dict[str, float], name: str) -> str:
+    """A column's standard error as a share of its mean, e.g. '3.1 %'."""
+    value, error = row[name], row[f"{name}_standard_error"]
+    return f"{100 * error / value:.2g} %" if value else f"{error:.3g}"
 
 
 def _surface(args: argparse.Namespace) -> int:
     if (args.file is None) == (not args.synthetic):
         raise UsageError("give exactly one of --file SCAN and --synthetic")
+    read_options = {name: getattr(args, name) for _, name in _SCAN_OPTIONS if getattr(args, name) is not None}
+    if args.synthetic and read_options:
+        flags = ", ".join(flag for flag, name in _SCAN_OPTIONS if name in read_options)
+        raise UsageError(f"{flags}: only for --file SCAN (a synthetic liner has its --pixels and --patch-size)")
+    if args.pixel_size is not None and not (math.isfinite(args.pixel_size) and args.pixel_size > 0):
+        raise UsageError(f"--pixel-size {args.pixel_size!r} is not allowed: a positive length in metres, e.g. 1.66e-6")
     case = _case_for(args)
-    summary = write_surface_report(case, Path(args.options["out"]))
+    summary = write_surface_report(case, Path(args.options["out"]), read_options=read_options,
+                                   allow_large=args.allow_large)  # fmt: skip
     print(json.dumps(summary, indent=2))
     return EXIT_OK
 
@@ -133,6 +219,16 @@ def register(commands: argparse._SubParsersAction) -> None:
     surface.add_argument("--rvk", type=float, help="target reduced valley depth Rvk [m]")
     surface.add_argument("--honing-angle", dest="honing_angle", type=float, help="included cross-hatch angle [deg]")
     surface.add_argument("--separations", type=int, help="table entries (default the case's)")
+    surface.add_argument(
+        "--pixel-size",
+        dest="pixel_size",
+        type=float,
+        metavar="METRES",
+        help="pixel size of a scan whose format does not store it (a plain matrix of heights) [m]",
+    )
+    surface.add_argument("--unit", help="unit of the heights of a scan whose format does not store it, e.g. um or nm")
+    surface.add_argument("--allow-large", dest="allow_large", action="store_true",
+                         help="build tables estimated at over an hour or half this machine's memory")  # fmt: skip
     add_case_options(surface, what="the materials")
     surface.add_argument("--out", help="output directory (env TLOCR_OUT; default results/surface)")
     handler(surface, _surface, case=None, out="results/surface")
