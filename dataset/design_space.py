@@ -14,7 +14,6 @@ from __future__ import annotations
 import enum
 import itertools
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -206,13 +205,9 @@ class DesignSpace:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> DesignSpace:
-        try:
-            with Path(path).open("rb") as stream:
-                return cls.from_dict(tomllib.load(stream))
-        except FileNotFoundError:
-            raise ValueError(f"design space file {str(path)!r} does not exist") from None
-        except tomllib.TOMLDecodeError as error:
-            raise ValueError(f"design space file {str(path)!r} cannot be read: {error}") from None
+        from hifi_solver.files import read_toml
+
+        return cls.from_dict(read_toml(path, "design space file"))
 
 
 def default_design_space() -> DesignSpace:

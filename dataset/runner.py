@@ -368,6 +368,30 @@ def check_workers(workers: int | None) -> int:
     return workers
 
 
+# -- what a generation will cost -----------------------------------------------------------------
+
+# Measured on the 2-core development machine: benchmarks/bench_dataset.py solves 5 204 designs an
+# hour on 2 processes when each builds its section model (1.4 s a design and process); the plan
+# holds 21 kB a design (tracemalloc of plan_generation, 2 000 designs); the space-filling Latin
+# hypercube (scipy's random-cd) grows as n^2: 9.5 s for 4 000 designs of the default space, 38.5 s
+# for 8 000.
+DESIGN_SECONDS = 1.4
+PLAN_BYTES_PER_DESIGN = 21e3
+SAMPLE_SECONDS_PER_DESIGN_SQUARED = 6.0e-7
+# A dataset is long by nature (it shows progress and resumes), so only a week of solving is too
+# long to start without --allow-large; a larger one is better grown in blocks with --extend.
+GENERATION_MAX_SECONDS = 7 * 86400.0
+
+
+def generation_cost(designs: int, workers: int) -> Any:
+    """The estimated :class:`hifi_solver.cost.Cost` of sampling, planning and solving ``designs`` on ``workers``."""
+    from hifi_solver.cost import Cost
+
+    seconds = SAMPLE_SECONDS_PER_DESIGN_SQUARED * designs**2 + DESIGN_SECONDS * designs / workers
+    return Cost(seconds, designs * PLAN_BYTES_PER_DESIGN, f"{designs} designs on {workers} processes",
+                max_seconds=GENERATION_MAX_SECONDS)  # fmt: skip
+
+
 # -- a whole generation -------------------------------------------------------------------------
 
 
@@ -418,15 +442,17 @@ def plan_generation(
     extend: int = 0,
     workers: int | None = None,
     scheduler: str | None = None,
+    allow_large: bool = False,
 ) -> Plan:
     """Check a generation's inputs against each other and against the store ``out``; writes nothing.
 
     Raises ValueError naming the argument for a bad ``n``, ``seed``, ``extend``, ``workers``, a
-    space corner that is not a valid case, an ``out`` that exists but is not a store, or a store
-    made with another space, seed, n, solver version or base case.
+    space corner that is not a valid case, an ``out`` that exists but is not a store, a store
+    with a damaged part or made with another space, seed, n, solver version or base case, and a
+    generation whose :func:`generation_cost` is too large (unless ``allow_large``).
     """
     from dataset.sampling import sample_blocks
-    from dataset.store import METADATA, check_compatible, design_id, new_metadata, read_metadata
+    from dataset.store import METADATA, check_compatible, check_parts, design_id, new_metadata, read_metadata
     from hifi_solver import __version__
     from hifi_solver.case import default_case
 
@@ -441,6 +467,7 @@ def plan_generation(
     wanted = new_metadata(space, base, seed, [n])
     if (out / METADATA).exists():
         metadata = read_metadata(out)
+        check_parts(out)
         check_compatible(metadata, wanted, out)
         metadata["blocks"] = [*metadata["blocks"], *([extend] if extend else [])]
     else:
@@ -450,6 +477,10 @@ def plan_generation(
             raise ValueError(f"out = {str(out)!r} is not allowed: it exists and is not a dataset store")
         metadata = wanted
     metadata["n"] = sum(metadata["blocks"])
+    cost = generation_cost(metadata["n"], workers)
+    if cost.too_large() and not allow_large:
+        raise ValueError(f"n = {metadata['n']}: {cost.describe()}, over the limit (a week, or half this "
+                         "machine's memory); grow it with --extend, or give --allow-large to go ahead")  # fmt: skip
     metadata.setdefault("generations", []).append(
         {
             "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -309,13 +309,39 @@ def _part_files(path: Path) -> list[Path]:
     return sorted(p for p in parts.iterdir() if _PART.match(p.name))
 
 
-def stored_ids(path: str | os.PathLike[str]) -> set[str]:
-    """The ids of every row stored at ``path`` (reads only the id column)."""
+def _read_part(part: Path, columns: Sequence[str] | None = None) -> Any:
+    """The Arrow table of one part; ValueError naming it when it is not whole Parquet."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
+    try:
+        return pq.read_table(part, columns=columns)
+    except (pa.ArrowInvalid, OSError) as error:
+        raise _damaged(part, error) from None
+
+
+def _damaged(part: Path, error: Exception) -> ValueError:
+    return ValueError(f"{str(part)!r} is damaged ({type(error).__name__}: not whole Parquet, e.g. cut short): "
+                      "move it out of the store; its designs are solved again when the generation resumes")  # fmt: skip
+
+
+def check_parts(path: str | os.PathLike[str]) -> None:
+    """ValueError naming the first part of the store at ``path`` whose Parquet footer cannot be read."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for part in _part_files(Path(path)):
+        try:
+            pq.read_metadata(part)
+        except (pa.ArrowInvalid, OSError) as error:
+            raise _damaged(part, error) from None
+
+
+def stored_ids(path: str | os.PathLike[str]) -> set[str]:
+    """The ids of every row stored at ``path`` (reads only the id column)."""
     ids: set[str] = set()
     for part in _part_files(Path(path)):
-        ids.update(pq.read_table(part, columns=["id"]).column("id").to_pylist())
+        ids.update(_read_part(part, columns=["id"]).column("id").to_pylist())
     return ids
 
 
@@ -328,12 +354,11 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
     import numpy as np
     import pandas as pd
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     path = Path(path)
     metadata = read_metadata(path)
     curve_names = metadata["curves"]
-    tables = [pq.read_table(part) for part in _part_files(path)]
+    tables = [_read_part(part) for part in _part_files(path)]
     paths = [v["path"] for v in metadata["space"]["variable"]]
     if not tables:
         text = ("id", "status", "reason", "source", "host")

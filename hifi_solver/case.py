@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tomllib
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -738,14 +737,10 @@ class SimulationCase:
         (folders separated by ``os.pathsep``): a case file cannot make the solver read anything
         else. Symbolic links are followed before the check.
         """
+        from hifi_solver.files import read_toml
+
         path = Path(path)
-        try:
-            with path.open("rb") as stream:
-                data = tomllib.load(stream)
-        except FileNotFoundError:
-            raise ValueError(f"case file {str(path)!r} does not exist") from None
-        except (OSError, tomllib.TOMLDecodeError) as error:
-            raise ValueError(f"case file {str(path)!r} cannot be read: {error}") from None
+        data = read_toml(path, "case file")
         surface = data.get("surface")
         if isinstance(surface, dict) and isinstance(surface.get("file"), str) and surface["file"]:
             surface["file"] = str(_referenced_file(path, surface["file"]))

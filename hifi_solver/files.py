@@ -3,14 +3,15 @@ and values made fit for strict JSON."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["json_safe", "write_atomic"]
+__all__ = ["json_safe", "output_folder", "read_toml", "unwritable_reason", "write_atomic"]
 
 
 def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> Path:
@@ -31,6 +32,69 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> Path:
     finally:
         temporary.unlink(missing_ok=True)
     return path
+
+
+def unwritable_reason(path: str | os.PathLike[str]) -> str | None:
+    """Why a folder could not be made or written at ``path`` (None if it can), found by creating and
+    removing an unnamed file in its nearest existing folder: permissions, read-only and pseudo file
+    systems alike, for root too. Nothing is left behind."""
+    import tempfile
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        return f"{str(path)!r} is a file, not a folder"
+    existing = path
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{str(existing)!r} is a file, not a folder"
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as error:
+        return f"cannot write in {str(existing)!r} ({error.strerror or type(error).__name__})"
+    return None
+
+
+@contextlib.contextmanager
+def output_folder(path: str | os.PathLike[str]) -> Iterator[Path]:
+    """The folder ``path``, made (with its parents) for the block; should the block fail, the
+    folders it made are removed again if it left them empty, so a failed run leaves no husk."""
+    path = Path(path)
+    made = [folder for folder in (path, *path.parents) if not folder.exists()]
+    path.mkdir(parents=True, exist_ok=True)
+    try:
+        yield path
+    except BaseException:
+        for folder in made:  # deepest first; stops at the first that holds something
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
+
+
+def read_toml(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
+    """The table of the TOML file ``path``; ValueError naming ``what`` and the file when it is missing,
+    a folder, not UTF-8 text or not TOML. The parser's message is kept only for a TOML syntax error
+    (it gives the line and column, never the file's text)."""
+    import tomllib
+
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {str(path)!r} is a folder, not a TOML file")
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise ValueError(f"{what} {str(path)!r} does not exist") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{what} {str(path)!r} is not UTF-8 text: expected a TOML file") from None
+    except OSError as error:
+        raise ValueError(f"{what} {str(path)!r} cannot be read: {error.strerror}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ValueError(f"{what} {str(path)!r} is not valid TOML: {error}") from None
 
 
 def json_safe(value: Any) -> Any:

@@ -59,12 +59,33 @@ __all__ = [
     "face_openings",
     "rigid_mode_stiffness",
     "ring_profile",
+    "section_cost",
     "section_model",
 ]
 
 # Element size [m] at the lands of the default mesh: 10 P2 elements across a default 0.25 mm
 # land, and the default ring's SectionModel in about a second (benchmarks/bench_section.py).
 DEFAULT_MESH_SIZE = 25e-6
+
+# What a mesh costs (section_cost), measured with build_section on the default ring (2-core
+# development machine, /usr/bin/time): 3 827, 13 671 and 52 249 P2 triangles at 1, 1/2 and 1/4 of
+# DEFAULT_MESH_SIZE, in 1.0, 3.2 and 20.1 s and 0.17, 0.77 and 5.5 GB. The triangles grow as
+# (DEFAULT_MESH_SIZE / size)^2; time and memory are fitted on the two finer meshes as powers of them.
+_COST_ELEMENTS = 3827
+_COST_REFERENCE = (52249, 20.1, 5.5e9)  # elements, seconds, bytes
+_COST_EXPONENTS = (1.4, 1.5)  # of seconds and bytes in the elements
+
+
+def section_cost(mesh_size: float) -> Any:
+    """The estimated :class:`hifi_solver.cost.Cost` of meshing and solving a ring's section at ``mesh_size`` [m]."""
+    from hifi_solver.cost import Cost
+
+    elements = _COST_ELEMENTS * (DEFAULT_MESH_SIZE / mesh_size) ** 2
+    reference, seconds, memory = _COST_REFERENCE
+    ratio = elements / reference
+    return Cost(seconds * ratio ** _COST_EXPONENTS[0], memory * ratio ** _COST_EXPONENTS[1],
+                f"a section mesh of about {elements:.2g} triangles (size {mesh_size:g} m)")  # fmt: skip
+
 
 # Away from the lands the element size doubles up to this many times.
 MAX_COARSENING = 2

@@ -23,11 +23,11 @@ measurements it was fitted to), not to time a run.
 from __future__ import annotations
 
 import math
-import os
-from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["TableCost", "machine_memory", "table_cost"]
+from hifi_solver.cost import Cost, duration
+
+__all__ = ["table_cost"]
 
 CELL = 256 * 256
 CONTACT_SECONDS = 0.20  # per separation at 256^2: 0.159 on plu crops, 0.25 on the default synthetic liner
@@ -37,45 +37,6 @@ LU_BYTES = 104.0
 LATTICE_SECONDS = 0.8e-6
 VALLEY_SECONDS = 5e-8
 SPACING = 100e-6  # [m] valley_spacing of hifi_solver.topography.synthetic_liner
-
-# Beyond these a run is refused without --allow-large: an hour, or half the machine's memory.
-MAX_SECONDS = 3600.0
-MAX_MEMORY_SHARE = 0.5
-
-
-def machine_memory() -> float:
-    """Physical memory of this machine [bytes] (inf where the system does not say)."""
-    try:
-        return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return math.inf
-
-
-@dataclass(frozen=True)
-class TableCost:
-    """Estimated ``seconds`` and peak ``memory`` [bytes] of a case's first table build; ``what`` in words."""
-
-    seconds: float
-    memory: float
-    what: str
-
-    def too_large(self, memory_limit: float | None = None) -> bool:
-        """Whether the build would take over an hour or over half of ``memory_limit`` (default this machine's)."""
-        limit = machine_memory() if memory_limit is None else memory_limit
-        return self.seconds > MAX_SECONDS or self.memory > MAX_MEMORY_SHARE * limit
-
-    def describe(self) -> str:
-        return f"about {_duration(self.seconds)} and {self.memory / 1e9:.2g} GB for {self.what}"
-
-
-def _duration(seconds: float) -> str:
-    if seconds < 90:
-        return f"{seconds:.0f} s"
-    if seconds < 5400:
-        return f"{seconds / 60:.0f} min"
-    if seconds < 48 * 3600:
-        return f"{seconds / 3600:.1f} h"
-    return f"{seconds / 86400:.3g} days"
 
 
 def _cell_seconds(pixels: int, separations: int, flow: bool) -> float:
@@ -88,7 +49,7 @@ def _cell_bytes(pixels: int, separations: int) -> float:
     return 16.0 * separations * pixels + LU_BYTES * pixels * math.log2(max(pixels, 2))
 
 
-def table_cost(case: Any, *, scan_shape: tuple[int, int] | None = None, groove: bool = True) -> TableCost:
+def table_cost(case: Any, *, scan_shape: tuple[int, int] | None = None, groove: bool = True) -> Cost:
     """The cost of generating a case's surface and building its liner tables (and, with ``groove``, the
     groove contact's), for a file surface from its ``scan_shape`` (pixels, before mirroring)."""
     from hifi_solver.patches import patch_layout
@@ -96,7 +57,7 @@ def table_cost(case: Any, *, scan_shape: tuple[int, int] | None = None, groove: 
     surface = case.surface
     n = surface.separations
     if surface.kind == "smooth":
-        return TableCost(0.0, 0.0, "a smooth liner")
+        return Cost(0.0, 0.0, "a smooth liner")
     seconds = 0.0
     if surface.kind == "synthetic":
         cells, pixels = 1, surface.pixels**2
@@ -104,7 +65,7 @@ def table_cost(case: Any, *, scan_shape: tuple[int, int] | None = None, groove: 
         seconds += LATTICE_SECONDS * max(ratio, 1.0) ** 2 + VALLEY_SECONDS * pixels * 2 * max(ratio, 1.0)
         what = f"a {surface.pixels} x {surface.pixels} synthetic liner of {surface.patch_size:g} m"
         if seconds > 60:  # the generator's cost grows with the patch over the valley spacing, not with the pixels
-            what += f" (its ~{2 * ratio:.2g} honing valleys alone {_duration(seconds)})"
+            what += f" (its ~{2 * ratio:.2g} honing valleys alone {duration(seconds)})"
     else:
         if scan_shape is None:
             raise ValueError("scan_shape is needed for a file surface")
@@ -116,4 +77,4 @@ def table_cost(case: Any, *, scan_shape: tuple[int, int] | None = None, groove: 
         )
     seconds += cells * (_cell_seconds(pixels, n, flow=True) + (_cell_seconds(pixels, n, flow=False) if groove else 0))
     memory = BASE_BYTES + _cell_bytes(pixels, n)
-    return TableCost(seconds, memory, f"{what}, {n} separations")
+    return Cost(seconds, memory, f"{what}, {n} separations")

@@ -15,7 +15,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DATASETS_EXPERIMENT", "artifact_location", "log_dataset", "start_run", "tracking_uri"]
+__all__ = ["DATASETS_EXPERIMENT", "artifact_location", "check_store", "log_dataset", "start_run", "tracking_uri"]
 
 DATASETS_EXPERIMENT = "tlocr-datasets"
 
@@ -27,6 +27,48 @@ def tracking_uri(option: str | None = None) -> str:
     if environment := os.environ.get("MLFLOW_TRACKING_URI"):
         return environment
     return f"sqlite:///{Path.cwd() / 'mlflow.db'}"
+
+
+# The stores MLflow 3 opens; any other scheme it refuses only after seconds of imports.
+STORE_SCHEMES = ("sqlite", "http", "https", "postgresql", "mysql", "mssql", "databricks", "databricks-uc", "uc")
+_SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def check_store(uri: str, *, write: bool) -> None:
+    """ValueError, in one line, when the tracking store at ``uri`` cannot be used; touches nothing.
+
+    A sqlite store must be an SQLite file, or (``write``: a command that logs) a file that can
+    be created with its artifact folder beside it. Without ``write`` (a query) a missing database
+    is an error: opening it would create an empty store. Other stores are checked for their
+    scheme only; a server is reached when the command runs.
+    """
+    from hifi_solver.files import unwritable_reason
+
+    scheme = uri.partition("://")[0] if "://" in uri else ""
+    if scheme not in STORE_SCHEMES:
+        raise ValueError(f"tracking URI {uri!r} is not allowed: expected sqlite:///FILE or a server "
+                         f"({', '.join(STORE_SCHEMES[1:])})")  # fmt: skip
+    if scheme != "sqlite":
+        return
+    database = Path(uri[len("sqlite:///") :])
+    if database.is_dir():
+        raise ValueError(f"tracking store {str(database)!r} is a folder, not an SQLite file")
+    if database.exists():
+        try:
+            with database.open("rb") as stream:
+                header = stream.read(len(_SQLITE_HEADER))
+        except OSError as error:
+            raise ValueError(f"tracking store {str(database)!r} cannot be read ({error.strerror})") from None
+        if header and header != _SQLITE_HEADER:  # an empty file is an empty database to SQLite
+            raise ValueError(f"tracking store {str(database)!r} is not an SQLite database (damaged, or another "
+                             "kind of file); move it aside or give --tracking-uri")  # fmt: skip
+    elif not write:
+        raise ValueError(f"no tracking store at {str(database)!r}: train a model first (tlocr train), or give "
+                         "--tracking-uri URI or --model DIR")  # fmt: skip
+    if write and database.exists() and not os.access(database, os.W_OK):
+        raise ValueError(f"cannot write the tracking store {str(database)!r}: the file is read-only")
+    if write and (reason := unwritable_reason(database.parent)):
+        raise ValueError(f"cannot write the tracking store {str(database)!r}: {reason}")
 
 
 def artifact_location(uri: str, experiment: str) -> str | None:

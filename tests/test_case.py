@@ -110,7 +110,7 @@ def test_missing_and_unparsable_files(tmp_path):
         SimulationCase.from_toml(tmp_path / "nope.toml")
     path = tmp_path / "broken.toml"
     path.write_text("[ring\n")
-    with pytest.raises(ValueError, match="cannot be read"):
+    with pytest.raises(ValueError, match="is not valid TOML"):
         SimulationCase.from_toml(path)
 
 

@@ -57,7 +57,7 @@ def test_section_bad_input_is_one_line_and_exit_2(argv, named, tmp_path, capsys)
 def test_section_mesh_size_from_the_environment_is_checked(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("TLOCR_MESH_SIZE", "fine")
     assert main(["section", "--out", str(tmp_path)]) == 2
-    assert "--mesh-size 'fine'" in capsys.readouterr().err
+    assert "TLOCR_MESH_SIZE = 'fine': expected a number" in capsys.readouterr().err
 
 
 def test_section_needs_an_output_directory(capsys, monkeypatch):

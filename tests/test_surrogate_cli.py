@@ -219,13 +219,21 @@ def test_query_bad_input_is_one_line_and_exit_2(trained, capsys, change, message
 
 @pytest.mark.integration
 def test_query_without_a_champion_says_so(tmp_path, capsys):
+    from pipelines.tracking import start_run
+
     uri = f"sqlite:///{tmp_path / 'empty.db'}"
+    # No store at all: said at once, and the query creates none (opening it would make an empty one).
+    assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", uri]) == 2
+    assert f"no tracking store at {str(tmp_path / 'empty.db')!r}" in capsys.readouterr().err
+    assert not (tmp_path / "empty.db").exists()
+    with start_run("tlocr-datasets", uri=uri):  # a store with runs but no model
+        pass
     assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", uri]) == 1
     assert f"no champion in {uri}: run tlocr train" in capsys.readouterr().err
     # A store that cannot be opened is not a store without a champion.
-    assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", "bogus://x"]) == 1
+    assert main(["query", *_items(_design(tmp_path)), "--tracking-uri", "bogus://x"]) == 2
     error = capsys.readouterr().err
-    assert "cannot load the model models:/tlocr-surrogate@champion from bogus://x" in error
+    assert "tracking URI 'bogus://x' is not allowed" in error
     assert "no champion" not in error
 
 

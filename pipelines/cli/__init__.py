@@ -65,6 +65,13 @@ def _command_path(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(path)
 
 
+def _option_types(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, type]:
+    """The command-line type of each resolvable option of the command ``args`` ran (str if untyped)."""
+    for name in _command_path(args):
+        parser = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+    return {a.dest: a.type if callable(a.type) else str for a in parser._actions if a.dest in args.resolvable}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
@@ -80,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
         check_sections(config, list(commands))
         given = {name: getattr(args, name, None) for name in args.resolvable}
-        resolved = resolve(_command_path(args), given, args.resolvable, config)
+        resolved = resolve(_command_path(args), given, args.resolvable, config, types=_option_types(parser, args))
         args.options = resolved.values
         args.sources = resolved.sources  # where each option came from ("default": not given)
         log.debug("options: %s", {k: (v, resolved.sources[k]) for k, v in resolved.values.items()})

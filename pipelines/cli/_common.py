@@ -15,10 +15,13 @@ __all__ = [
     "EXIT_USAGE",
     "Parser",
     "UsageError",
+    "add_allow_large",
     "add_case_options",
     "dataset_dir",
     "handler",
     "load_case",
+    "output_dir",
+    "refuse_large",
     "shown_scalars",
 ]
 
@@ -50,6 +53,32 @@ def dataset_dir(value: str) -> Any:
     if not (path / "metadata.json").is_file():
         raise UsageError(f"--data {path}: not a dataset directory (no metadata.json); make one with tlocr generate")
     return path
+
+
+def output_dir(value: Any, option: str = "--out") -> Any:
+    """An output folder option as a Path once it is known that the folder can be made and written
+    (nothing is created), or a UsageError saying why not."""
+    from pathlib import Path
+
+    from hifi_solver.files import unwritable_reason
+
+    if not isinstance(value, str) or not value:
+        raise UsageError(f"{option} DIR is required: a folder for the results")
+    if reason := unwritable_reason(value):
+        raise UsageError(f"{option} {value}: {reason}")
+    return Path(value)
+
+
+def add_allow_large(parser: argparse.ArgumentParser, what: str) -> None:
+    """The --allow-large flag: go ahead with ``what`` though its estimate is over the limits."""
+    parser.add_argument("--allow-large", dest="allow_large", action="store_true",
+                        help=f"{what} even when estimated at over an hour or half this machine's memory")  # fmt: skip
+
+
+def refuse_large(cost: Any, allow_large: bool, advice: str) -> None:
+    """UsageError with the estimate when ``cost`` (hifi_solver.cost.Cost) is too large and not allowed."""
+    if cost.too_large() and not allow_large:
+        raise UsageError(f"{cost.describe()}: over the limit; {advice}, or give --allow-large to go ahead")
 
 
 def handler(parser: argparse.ArgumentParser, run: Callable[[argparse.Namespace], int], **defaults: Any) -> None:

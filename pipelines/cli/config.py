@@ -9,10 +9,8 @@ each came from are kept, so that every run can log its configuration.
 from __future__ import annotations
 
 import os
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 __all__ = ["ENV_PREFIX", "Resolved", "UsageError", "check_sections", "load_config", "resolve"]
@@ -36,14 +34,12 @@ def load_config(path: str | os.PathLike[str] | None) -> dict[str, Any]:
     """The parsed ``--config`` file, or an empty table when there is none."""
     if path is None:
         return {}
-    path = Path(path)
+    from hifi_solver.files import read_toml
+
     try:
-        with path.open("rb") as stream:
-            return tomllib.load(stream)
-    except FileNotFoundError:
-        raise UsageError(f"config file {str(path)!r} does not exist") from None
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise UsageError(f"config file {str(path)!r} cannot be read: {error}") from None
+        return read_toml(path, "config file")
+    except ValueError as error:
+        raise UsageError(str(error)) from None
 
 
 def check_sections(config: Mapping[str, Any], commands: Sequence[str]) -> None:
@@ -60,12 +56,15 @@ def resolve(
     defaults: Mapping[str, Any],
     config: Mapping[str, Any],
     environ: Mapping[str, str] | None = None,
+    types: Mapping[str, type] | None = None,
 ) -> Resolved:
     """Resolve the options named in ``defaults`` for ``command`` (e.g. ``("case", "show")``).
 
-    ``given`` holds the command-line values, None where the option was not given. Environment
-    values are strings, converted to the type of the default. Keys of the command's config
-    table that name no option are refused (they are typos).
+    ``given`` holds the command-line values, None where the option was not given. ``types``
+    gives each option's type (its command-line type; by default the type of its default, str
+    where that is None): environment values, which are strings, are converted to it, and a
+    config value of another type is refused. Keys of the command's config table that name no
+    option are refused (they are typos).
     """
     environ = os.environ if environ is None else environ
     table: Any = config
@@ -82,14 +81,15 @@ def resolve(
     sources: dict[str, str] = {}
     for name, default in defaults.items():
         env_name = ENV_PREFIX + name.upper()
+        kind = (types or {}).get(name) or (str if default is None else type(default))
         if given.get(name) is not None:
             values[name], sources[name] = given[name], "command line"
         elif env_name in environ:
-            values[name], sources[name] = _from_text(env_name, environ[env_name], default), "environment"
-        elif name in table:
-            values[name], sources[name] = table[name], "config"
-        elif name in shared:
-            values[name], sources[name] = shared[name], "config"
+            values[name], sources[name] = _from_text(env_name, environ[env_name], kind), "environment"
+        elif name in table or name in shared:
+            value = table[name] if name in table else shared[name]
+            where = f"[{'.'.join(command)}] " if name in table else ""
+            values[name], sources[name] = _checked(f"config {where}{name}", value, kind), "config"
         else:
             values[name], sources[name] = default, "default"
     return Resolved(values, sources)
@@ -99,17 +99,32 @@ def _subtables(table: Mapping[str, Any]) -> set[str]:
     return {k for k, v in table.items() if isinstance(v, Mapping)}
 
 
-def _from_text(name: str, text: str, default: Any) -> Any:
-    if isinstance(default, bool):
+_KIND_WORDS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def _checked(name: str, value: Any, kind: type) -> Any:
+    """A config file's value if it is of the option's type (an integer also does for a number)."""
+    if kind is bool:
+        fits = isinstance(value, bool)
+    elif isinstance(value, bool):  # TOML's true is no number
+        fits = False
+    else:
+        fits = isinstance(value, (int, float) if kind is float else kind)
+    if not fits:
+        raise UsageError(f"{name} = {value!r} is not allowed: expected {_KIND_WORDS.get(kind, kind.__name__)}")
+    return float(value) if kind is float else value
+
+
+def _from_text(name: str, text: str, kind: type) -> Any:
+    if kind is bool:
         if text.lower() in ("1", "true", "yes", "on"):
             return True
         if text.lower() in ("0", "false", "no", "off", ""):
             return False
         raise UsageError(f"{name} = {text!r}: expected true or false")
-    if isinstance(default, (int, float)):
+    if kind in (int, float):
         try:
-            return type(default)(text)
+            return kind(text)
         except ValueError:
-            kind = "an integer" if isinstance(default, int) else "a number"
-            raise UsageError(f"{name} = {text!r}: expected {kind}") from None
+            raise UsageError(f"{name} = {text!r}: expected {_KIND_WORDS[kind]}") from None
     return text

@@ -15,7 +15,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import EXIT_OK, Parser, UsageError, handler, load_case, shown_scalars
+from pipelines.cli._common import (
+    EXIT_OK,
+    Parser,
+    UsageError,
+    add_allow_large,
+    handler,
+    load_case,
+    output_dir,
+    shown_scalars,
+)
 
 
 def shown_outputs() -> tuple[tuple[str, str, float, str], ...]:
@@ -200,11 +209,14 @@ def _generate(args: argparse.Namespace) -> int:
         raise UsageError(f"--set {', '.join(sampled)}: a design variable of the space, which the sample sets; "
                          "to hold it fixed, leave it out of the space (--space FILE)")  # fmt: skip
     base = load_case(options["case"] or None, args.set)
-    out = Path(options["out"])
+    out = output_dir(options["out"])
     try:
-        plan = plan_generation(
-            out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers, scheduler=scheduler
-        )
+        plan = plan_generation(out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers,
+                               scheduler=scheduler, allow_large=args.allow_large)  # fmt: skip
+        if not args.no_track:
+            from pipelines.tracking import check_store, tracking_uri
+
+            check_store(tracking_uri(options["tracking_uri"] or None), write=True)
     except ValueError as error:
         raise UsageError(str(error)) from None
 
@@ -337,7 +349,7 @@ def _plot(args: argparse.Namespace) -> int:
         data = load_dataset(args.dir)
     except ValueError as error:
         raise UsageError(str(error)) from None
-    out = Path(args.options["out"]) if args.options["out"] else Path(args.dir) / "plots"
+    out = output_dir(args.options["out"]) if args.options["out"] else Path(args.dir) / "plots"
     for path in write_plots(data, out):
         print(path)
     return EXIT_OK
@@ -375,6 +387,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--tracking-uri", metavar="URI", help="MLflow tracking URI (then MLFLOW_TRACKING_URI, then sqlite:///mlflow.db)"
     )
     generate.add_argument("--no-track", action="store_true", help="do not log the generation to MLflow")
+    add_allow_large(generate, "start the generation")
     generate.add_argument("--json", action="store_true", help="print the generation's figures as JSON on stdout")
     handler(generate, _generate, space="", n=0, seed=0, out="", workers=0, scheduler="", case="", tracking_uri="")
 

@@ -17,9 +17,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-from pipelines.cli._common import EXIT_OK, UsageError, dataset_dir, handler
+from pipelines.cli._common import EXIT_OK, UsageError, dataset_dir, handler, output_dir
 
 
 def _optimize(args: argparse.Namespace) -> int:
@@ -38,11 +37,13 @@ def _optimize(args: argparse.Namespace) -> int:
         )  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None
-    from pipelines.tracking import tracking_uri
+    from pipelines.tracking import check_store, tracking_uri
 
+    out = output_dir(options["out"])
     uri = tracking_uri(options["tracking_uri"] or None)
     try:
-        report = optimize(data, loop, out=Path(options["out"]), tracking_uri=uri,
+        check_store(uri, write=True)
+        report = optimize(data, loop, out=out, tracking_uri=uri,
                           log=lambda line: print(line, file=sys.stderr))  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None

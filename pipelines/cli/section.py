@@ -7,7 +7,16 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import EXIT_OK, UsageError, add_case_options, handler, load_case
+from pipelines.cli._common import (
+    EXIT_OK,
+    UsageError,
+    add_allow_large,
+    add_case_options,
+    handler,
+    load_case,
+    output_dir,
+    refuse_large,
+)
 
 # Printed properties: SectionModel field, label, unit.
 PROPERTIES = (
@@ -96,19 +105,17 @@ def write_plots(fe_section: Any, u: Any, out: Path) -> list[Path]:
 
 def _section(args: argparse.Namespace) -> int:
     options = args.options
-    if not options["out"]:
-        raise UsageError("--out DIR is required (or env TLOCR_OUT)")
-    mesh_size = options["mesh_size"]
-    if mesh_size is not None:  # from the command line a float, from TLOCR_MESH_SIZE or a config text
-        try:
-            mesh_size = float(mesh_size)
-        except ValueError:
-            raise UsageError(f"--mesh-size {mesh_size!r}: expected a size in m") from None
-        if not mesh_size > 0:
-            raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
+    mesh_size = options["mesh_size"]  # a float: from TLOCR_MESH_SIZE or a config file converted or refused
+    if mesh_size is not None and not mesh_size > 0:
+        raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
+    out = output_dir(options["out"])
+    if mesh_size is not None:
+        from hifi_solver.section import section_cost
+
+        refuse_large(section_cost(mesh_size), args.allow_large, "give a larger --mesh-size")
     case = load_case(options["case"], args.set)
     values, fe_section, u = section_report(case, mesh_size)
-    paths = write_plots(fe_section, u, Path(options["out"]))
+    paths = write_plots(fe_section, u, out)
     if args.json:
         print(json.dumps({**values, "plots": [str(p) for p in paths]}))
         return EXIT_OK
@@ -141,4 +148,5 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--mesh-size", type=float, metavar="M", help="element size at the lands [m] (default: the section model's)"
     )
     section.add_argument("--json", action="store_true", help="print the properties as one JSON object")
+    add_allow_large(section, "mesh the section")
     handler(section, _section, case=None, out=None, mesh_size=None)

@@ -13,9 +13,12 @@ from pipelines.cli._common import (
     EXIT_FAILURE,
     EXIT_OK,
     UsageError,
+    add_allow_large,
     add_case_options,
     handler,
     load_case,
+    output_dir,
+    refuse_large,
     shown_scalars,
 )
 
@@ -99,10 +102,7 @@ def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
     from pipelines.cli._progress import progress_reporter
 
     def check(cost: Any) -> None:
-        if cost.too_large() and not allow_large:
-            raise UsageError(f"the surface tables would take {cost.describe()}: over an hour or half this "
-                             "machine's memory; reduce surface.pixels, surface.patch_size or "
-                             "surface.separations, or give --allow-large")  # fmt: skip
+        refuse_large(cost, allow_large, "reduce surface.pixels, surface.patch_size or surface.separations")
 
     if case.surface.kind == "synthetic":
         check(table_cost(case))
@@ -120,7 +120,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from hifi_solver import simulate_cycle
 
     case = load_case(args.options["case"], args.set)
-    out = Path(args.options["out"])
+    out = output_dir(args.options["out"])  # before the solve, whose result would be lost
     _build_surface_tables(case, allow_large=args.allow_large)
     show_bar = sys.stderr.isatty()
     if show_bar:
@@ -132,7 +132,9 @@ def _simulate(args: argparse.Namespace) -> int:
             bar.update(round(fraction * case.numerics.max_cycles) - bar.n)
 
     result = simulate_cycle(case, progress=progress if show_bar else None)
-    if show_bar:
+    if show_bar:  # periodic before the largest number of cycles: the bar ends full, at the cycles run
+        bar.total = bar.n = int(result.summary().get("cycles", bar.n)) or bar.n
+        bar.refresh()
         bar.close()
     write_result(result, case, out)
     summary = result.summary()
@@ -154,10 +156,5 @@ def register(commands: argparse._SubParsersAction) -> None:
     add_case_options(simulate, what="the design")
     simulate.add_argument("--out", help="output directory (env TLOCR_OUT; default results/simulate)")
     simulate.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    simulate.add_argument(
-        "--allow-large",
-        dest="allow_large",
-        action="store_true",
-        help="build surface tables estimated at over an hour or half this machine's memory",
-    )
+    add_allow_large(simulate, "build the surface tables")
     handler(simulate, _simulate, case=None, out="results/simulate")

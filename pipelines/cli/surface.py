@@ -9,7 +9,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import EXIT_OK, UsageError, add_case_options, handler, load_case
+from pipelines.cli._common import (
+    EXIT_OK,
+    UsageError,
+    add_allow_large,
+    add_case_options,
+    handler,
+    load_case,
+    output_dir,
+    refuse_large,
+)
 
 
 def _case_for(args: argparse.Namespace) -> Any:
@@ -59,10 +68,7 @@ def _read_surface(case: Any, read_options: dict[str, Any]) -> tuple[Any, tuple[f
 
 def _check_cost(cost: Any, allow_large: bool) -> None:
     """Refuse (UsageError) a build estimated at over an hour or half the memory, unless allowed; log a long one."""
-    if cost.too_large() and not allow_large:
-        raise UsageError(f"the surface tables would take {cost.describe()}: over an hour or half this machine's "
-                         "memory; reduce --pixels, --patch-size or --separations, or give --allow-large "
-                         "to build them anyway")  # fmt: skip
+    refuse_large(cost, allow_large, "reduce --pixels, --patch-size or --separations")
     if cost.seconds > 10:
         _log(f"building the tables may take {cost.describe()} (unless cached)")
 
@@ -194,7 +200,7 @@ def _surface(args: argparse.Namespace) -> int:
     if args.pixel_size is not None and not (math.isfinite(args.pixel_size) and args.pixel_size > 0):
         raise UsageError(f"--pixel-size {args.pixel_size!r} is not allowed: a positive length in metres, e.g. 1.66e-6")
     case = _case_for(args)
-    summary = write_surface_report(case, Path(args.options["out"]), read_options=read_options,
+    summary = write_surface_report(case, output_dir(args.options["out"]), read_options=read_options,
                                    allow_large=args.allow_large)  # fmt: skip
     print(json.dumps(summary, indent=2))
     return EXIT_OK
@@ -227,8 +233,7 @@ def register(commands: argparse._SubParsersAction) -> None:
         help="pixel size of a scan whose format does not store it (a plain matrix of heights) [m]",
     )
     surface.add_argument("--unit", help="unit of the heights of a scan whose format does not store it, e.g. um or nm")
-    surface.add_argument("--allow-large", dest="allow_large", action="store_true",
-                         help="build tables estimated at over an hour or half this machine's memory")  # fmt: skip
+    add_allow_large(surface, "build the tables")
     add_case_options(surface, what="the materials")
     surface.add_argument("--out", help="output directory (env TLOCR_OUT; default results/surface)")
     handler(surface, _surface, case=None, out="results/surface")

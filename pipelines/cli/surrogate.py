@@ -16,9 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
-from pipelines.cli._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler
+from pipelines.cli._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler, output_dir
 
 DEFAULT_HPO_TRIALS = 10
 
@@ -51,11 +50,13 @@ def _train(args: argparse.Namespace) -> int:
         corner=args.full_evaluation,
         register=True,
     )
-    from pipelines.tracking import tracking_uri
+    from pipelines.tracking import check_store, tracking_uri
 
+    out = output_dir(options["out"])
     uri = tracking_uri(options["tracking_uri"] or None)
     try:
-        report = train(data, train_options, out=Path(options["out"]), tracking_uri=uri,
+        check_store(uri, write=True)
+        report = train(data, train_options, out=out, tracking_uri=uri,
                        log=lambda line: print(line, file=sys.stderr))  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -114,16 +115,14 @@ def evaluation_table(report: object) -> str:
 
 def _query(args: argparse.Namespace) -> int:
     from pipelines.tracking import tracking_uri
-    from pipelines.workflows.query import answer, load_model, parse_designs
+    from pipelines.workflows.query import answer, check_values, load_model, parse_designs
 
     options = args.options
     try:
         ids, raw = parse_designs(args.designs, args.csv)
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    surrogate = load_model(options["model"], tracking_uri(options["tracking_uri"] or None))
-    try:
-        result = answer(surrogate, ids, raw)
+        numbers = check_values(raw)
+        surrogate = load_model(options["model"], tracking_uri(options["tracking_uri"] or None))
+        result = answer(surrogate, ids, numbers)
     except ValueError as error:
         raise UsageError(str(error)) from None
     for line in result.warnings:

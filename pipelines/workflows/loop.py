@@ -504,6 +504,7 @@ def optimize(
     from dataset.design_space import DesignSpace
     from dataset.runner import SolverPool, check_workers
     from dataset.store import read_metadata
+    from hifi_solver.files import output_folder
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
     from pipelines.workflows.search import DEFAULT_CONSTRAINED, parse_operating
@@ -521,8 +522,8 @@ def optimize(
     names = sorted({o.name for o in options.objectives} | set(DEFAULT_CONSTRAINED)
                    | {c.name for c in options.constraints or ()})  # fmt: skip
 
-    with start_run(OPTIMIZATION_EXPERIMENT, uri=uri, run_name=f"optimize {data_dir.name}",
-                   run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
+    with output_folder(out), start_run(OPTIMIZATION_EXPERIMENT, uri=uri, run_name=f"optimize {data_dir.name}",
+                                       run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
         record["run_id"] = mlflow.active_run().info.run_id
         mlflow.set_tags({"data": str(data_dir.resolve()), "operating": "; ".join(map(str, operating))})
         loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow)
@@ -533,8 +534,7 @@ def optimize(
 
 
 def _open_record(out: Path, settings: dict[str, Any], log: Callable[[str], None]) -> dict[str, Any]:
-    """A new record in ``out``, or the one a run with the same ``settings`` left there."""
-    out.mkdir(parents=True, exist_ok=True)
+    """A new record for ``out``, or the one a run with the same ``settings`` left there."""
     if not (out / RECORD).exists():
         return {"settings": settings, "rounds": []}
     record = json.loads((out / RECORD).read_text())

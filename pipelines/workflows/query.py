@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CHAMPION_URI", "QueryAnswer", "answer", "load_model", "load_surrogate", "parse_designs"]
+__all__ = ["CHAMPION_URI", "QueryAnswer", "answer", "check_values", "load_model", "load_surrogate", "parse_designs"]
 
 CHAMPION_URI = "models:/tlocr-surrogate@champion"
 
@@ -35,12 +35,18 @@ def parse_designs(items: Sequence[str], csv_path: str | None) -> tuple[list[str]
     if items and csv_path:
         raise ValueError("give designs either as PATH=VALUE items or with --csv FILE, not both")
     if csv_path:
+        if Path(csv_path).is_dir():
+            raise ValueError(f"--csv {csv_path}: a folder, not a CSV file")
         try:
             # utf-8-sig: spreadsheets write a byte-order mark that would otherwise join the first header.
             with Path(csv_path).open(newline="", encoding="utf-8-sig") as stream:
                 rows = list(csv.DictReader(stream))
         except FileNotFoundError:
             raise ValueError(f"--csv {csv_path}: no such file") from None
+        except UnicodeDecodeError:
+            raise ValueError(f"--csv {csv_path}: not UTF-8 text; expected a CSV file") from None
+        except (OSError, csv.Error) as error:
+            raise ValueError(f"--csv {csv_path}: cannot be read as CSV ({type(error).__name__})") from None
         if not rows:
             raise ValueError(f"--csv {csv_path}: no design rows (expected a header of variable paths, then rows)")
         for number, row in enumerate(rows):
@@ -62,8 +68,9 @@ def parse_designs(items: Sequence[str], csv_path: str | None) -> tuple[list[str]
     return ["0"], values
 
 
-def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
-    """The values as floats, each finite and inside its case field's allowed range."""
+def check_values(raw: dict[str, list[str]]) -> dict[str, list[float]]:
+    """The values as floats, each finite and inside its case field's allowed range (ValueError
+    naming the first that is not); needs no model, so a query checks them before loading one."""
     import math
 
     from hifi_solver.case import SimulationCase
@@ -91,22 +98,45 @@ def _numbers(raw: dict[str, list[str]]) -> dict[str, list[float]]:
     return numbers
 
 
+def _is_uri(text: str) -> bool:
+    """Whether ``text`` names a model by URI (models:/..., runs:/..., s3://...) rather than a folder."""
+    scheme, sep, _ = text.partition(":")
+    return bool(sep) and len(scheme) > 1 and scheme.isalnum()
+
+
 def load_surrogate(uri: str) -> Any:
-    """The Surrogate inside the pyfunc model at ``uri`` (models:/, runs:/ or a path).
+    """The Surrogate saved at ``uri``: a folder (a saved surrogate, or a pyfunc model folder holding
+    one), or an MLflow URI (models:/, runs:/) of a pyfunc model.
 
     Reads the saved surrogate from the model's files rather than through mlflow.pyfunc, whose
-    loader costs seconds that a command-line query should not pay; the answers are the same.
+    loader costs seconds that a command-line query should not pay; the answers are the same. A
+    folder needs no mlflow at all.
     """
-    import mlflow.artifacts
-
     from surrogate.predictor import Surrogate
+
+    local = Path(uri)
+    if not _is_uri(uri) and local.is_dir():
+        for folder in (local, local / "artifacts" / "surrogate"):
+            if (folder / "surrogate.json").is_file():
+                return Surrogate.load(folder)
+        raise ValueError(f"--model {uri}: holds no surrogate (expected the surrogate folder tlocr train writes, "
+                         "or an MLflow model folder)")  # fmt: skip
+    import mlflow.artifacts
 
     local = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri))
     return Surrogate.load(local / "artifacts" / "surrogate")
 
 
 def load_model(uri: str, tracking_uri: str) -> Any:
-    """The Surrogate of the pyfunc model at ``uri``; no champion gives a RuntimeError saying so."""
+    """The Surrogate of the model at ``uri``; ValueError for a store that is missing or cannot be
+    opened, RuntimeError for a store without a champion (each saying so)."""
+    if not _is_uri(uri):
+        if not Path(uri).exists():
+            raise ValueError(f"--model {uri}: no such folder, and not a model URI (models:/NAME@ALIAS, runs:/ID/PATH)")
+        return load_surrogate(uri)
+    from pipelines.tracking import check_store
+
+    check_store(tracking_uri, write=False)
     import mlflow
 
     mlflow.set_tracking_uri(tracking_uri)
@@ -119,11 +149,11 @@ def load_model(uri: str, tracking_uri: str) -> Any:
         raise RuntimeError(f"cannot load the model {uri} from {tracking_uri}: {reason}") from None
 
 
-def answer(surrogate: Any, ids: Sequence[str], raw: dict[str, list[str]]) -> QueryAnswer:
-    """Predictions of the designs with their domain warnings."""
+def answer(surrogate: Any, ids: Sequence[str], numbers: dict[str, list[float]]) -> QueryAnswer:
+    """Predictions of the designs (values from :func:`check_values`) with their domain warnings."""
     import numpy as np
 
-    values = surrogate.design_matrix(_numbers(raw))
+    values = surrogate.design_matrix(numbers)
     with np.errstate(over="ignore", invalid="ignore"):  # a design far outside: refused below, by name
         prediction = surrogate.predict(values)
     for name in surrogate.scalar_names:

@@ -135,7 +135,7 @@ def train(
     plots, register it; everything logged to one MLflow run."""
     import torch
 
-    from hifi_solver.files import json_safe, write_atomic
+    from hifi_solver.files import json_safe, output_folder, write_atomic
     from pipelines.tracking import start_run
     from surrogate.building import SurrogateConfig
     from surrogate.ensemble_training import TrainConfig
@@ -143,12 +143,12 @@ def train(
 
     data_dir, out = Path(data_dir), Path(out)
     data, test, rows = _training_rows(data_dir, log)
-    out.mkdir(parents=True, exist_ok=True)
     base = TrainConfig(seed=options.seed, device=options.device, max_epochs=options.max_epochs)
     timings: dict[str, float] = {}
     torch.manual_seed(options.seed)
 
-    with start_run(SURROGATE_EXPERIMENT, uri=tracking_uri, run_name=f"train {data_dir.name}") as mlflow:
+    with output_folder(out), start_run(SURROGATE_EXPERIMENT, uri=tracking_uri,
+                                       run_name=f"train {data_dir.name}") as mlflow:  # fmt: skip
         run_id = mlflow.active_run().info.run_id
         mlflow.log_params(
             {f"option.{k}": v for k, v in asdict(options).items()}
@@ -189,11 +189,11 @@ def _training_rows(data_dir: Path, log: Callable[[str], None]) -> tuple[Any, np.
     data = prepare_data(load_dataset(data_dir))
     # Before any tuning: a split too small to stop or calibrate on would fail only after it.
     require_split_rows({name: data.splits[name] for name in ("train", "validation", "calibration")})
-    left = ", ".join(f"{k} {v}" for k, v in data.filter_report.reasons.items() if v) or "none"
-    log(f"{data_dir}: {data.filter_report.kept} usable rows, {data.filter_report.left_out} left out ({left})")
     test = data.splits["test"] & data.lhs
     if test.sum() < 2:
         raise ValueError(f"the test split has {int(test.sum())} Latin hypercube rows; at least 2 are needed")
+    left = ", ".join(f"{k} {v}" for k, v in data.filter_report.reasons.items() if v) or "none"
+    log(f"{data_dir}: {data.filter_report.kept} usable rows, {data.filter_report.left_out} left out ({left})")
     rows = {name: int(mask.sum()) for name, mask in data.splits.items()} | {
         "usable": data.filter_report.kept,
         "left_out": data.filter_report.left_out,
