@@ -90,7 +90,7 @@ def write_surface_report(
     from hifi_solver.table_cost import table_cost
     from hifi_solver.topography import material_ratio_curve, roughness_parameters
     from pipelines._figures import figure, save_png
-    from pipelines.cli._progress import progress_reporter
+    from pipelines.progress import progress_reporter
 
     if case.surface.kind == "synthetic":  # generating the surface is work too: estimate first
         _check_cost(table_cost(case, groove=False), allow_large)
