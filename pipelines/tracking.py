@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import socket
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -95,10 +96,13 @@ def start_run(
 
     ``run_id`` reopens that run (a resumed job logs into its first run). Started while another
     run is active (a retraining inside an optimisation), it is that run's child. The run ends
-    FAILED if the block raises, FINISHED otherwise.
+    FAILED if the block raises, FINISHED otherwise. Each run is tagged with its host and process,
+    so that a run whose process was killed (``kill -9`` leaves it RUNNING) is marked KILLED when
+    the next run of the experiment starts on that host (:func:`_end_orphaned_runs`).
     """
     import warnings
 
+    quiet_artifact_progress()
     import mlflow
 
     uri = tracking_uri(uri)
@@ -114,15 +118,55 @@ def start_run(
         experiment_id = client.create_experiment(experiment, artifact_location=artifact_location(uri, experiment))
     else:
         experiment_id = found.experiment_id
+        _end_orphaned_runs(client, experiment_id)
     previous = mlflow.get_tracking_uri()
     mlflow.set_tracking_uri(uri)
+    owner = {HOST_TAG: socket.gethostname(), PID_TAG: str(os.getpid())}
     try:
         with mlflow.start_run(run_id=run_id, experiment_id=None if run_id else experiment_id,
-                              run_name=None if run_id else run_name, tags=dict(tags or {}),
+                              run_name=None if run_id else run_name, tags=dict(tags or {}) | owner,
                               nested=mlflow.active_run() is not None):  # fmt: skip
             yield mlflow
     finally:
         mlflow.set_tracking_uri(previous)
+
+
+def quiet_artifact_progress() -> None:
+    """No MLflow artifact progress bar off a terminal: its carriage returns would fill a log."""
+    import sys
+
+    if not sys.stderr.isatty():
+        os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+
+
+HOST_TAG, PID_TAG = "tlocr.host", "tlocr.pid"
+
+
+def _end_orphaned_runs(client: Any, experiment_id: str) -> None:
+    """Mark KILLED the RUNNING runs of ``experiment_id`` started on this host by a process that is
+    gone, and their RUNNING children (the tuning trials of a killed training)."""
+    host = socket.gethostname()
+    running = client.search_runs([experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
+    orphans = [run.info.run_id for run in running if run.data.tags.get(HOST_TAG) == host
+               and not _alive(int(run.data.tags.get(PID_TAG, "0") or 0))]  # fmt: skip
+    for run in running:
+        if run.data.tags.get("mlflow.parentRunId") in orphans:
+            orphans.append(run.info.run_id)
+    for run_id in orphans:
+        client.set_terminated(run_id, status="KILLED")
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists on this host (0: unknown, taken as gone)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
 
 
 def log_dataset(mlflow: Any, data: Any, path: Path, *, context: str) -> None:

@@ -96,3 +96,31 @@ def test_killing_optimize_ends_its_workers(tmp_path):
     descendants, alive = _kill_parent_while_its_workers_solve(argv, workers=2)
     assert len(descendants) >= 3
     assert not alive, f"alive {ENDED_WITHIN_SECONDS:g} s after the kill: {sorted(alive)} of {sorted(descendants)}"
+
+
+def test_a_killed_commands_run_is_marked_killed_by_the_next(tmp_path):
+    """A run whose process died with it RUNNING (kill -9 leaves no chance to end it) and its
+    RUNNING child are marked KILLED when the next run of the experiment starts on this host; a
+    live process's run is left alone."""
+    import socket
+
+    import mlflow
+
+    from pipelines.tracking import HOST_TAG, PID_TAG, start_run
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    with start_run("tlocr-surrogate", uri=uri):
+        pass  # the experiment, with its artifact location
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("tlocr-surrogate").experiment_id
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_pid = gone.stdout.strip()
+    host = socket.gethostname()
+    killed = client.create_run(experiment, tags={HOST_TAG: host, PID_TAG: dead_pid}).info.run_id
+    trial = client.create_run(experiment, tags={"mlflow.parentRunId": killed}).info.run_id
+    alive = client.create_run(experiment, tags={HOST_TAG: host, PID_TAG: str(os.getpid())}).info.run_id
+    with start_run("tlocr-surrogate", uri=uri) as active:
+        mine = active.active_run().info.run_id
+        assert client.get_run(mine).data.tags[PID_TAG] == str(os.getpid())
+    assert [client.get_run(r).info.status for r in (killed, trial, alive, mine)] == [
+        "KILLED", "KILLED", "RUNNING", "FINISHED"]  # fmt: skip

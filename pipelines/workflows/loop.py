@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -574,6 +575,7 @@ class _Loop:
         self.objectives = options.objectives
         self.constraints: tuple[Constraint, ...] = ()
         self.prepared = False
+        self.started, self.runs_at_start = time.perf_counter(), None  # for the rate and ETA of the log
 
     # -- steps --
 
@@ -715,7 +717,19 @@ class _Loop:
         self.mlflow.log_metrics(metrics, step=runs)
         shown = "none feasible" if best is None else f"{best['verified'][first.name]:.6g}"
         self.log(f"round {entry['round']}: {runs}/{self.options.budget} runs, best feasible {first.name} {shown}, "
-                 f"{'improved' if entry['improved'] else 'no improvement'}; region {region.length:.3g}")  # fmt: skip
+                 f"{'improved' if entry['improved'] else 'no improvement'}; region {region.length:.3g}"
+                 f"{self._pace(runs)}")  # fmt: skip
+
+    def _pace(self, runs: int) -> str:
+        """The rate of this session's solver runs and the time left to the budget at that rate."""
+        if self.runs_at_start is None:  # the first round of this session sets the origin
+            self.runs_at_start, self.started = runs, time.perf_counter()
+            return ""
+        elapsed, done = time.perf_counter() - self.started, runs - self.runs_at_start
+        if done <= 0 or elapsed <= 0:
+            return ""
+        left = max(self.options.budget - runs, 0) * elapsed / done
+        return f"; {3600 * done / elapsed:.0f} runs/hour, about {left:.0f} s left"
 
     def _centre(self, history: Sequence[dict[str, Any]], scalarisation: tuple | None) -> list[float]:
         """The region's centre (unit cube): the feasible verified design of the best score (for

@@ -134,9 +134,10 @@ def load_model(uri: str, tracking_uri: str) -> Any:
         if not Path(uri).exists():
             raise ValueError(f"--model {uri}: no such folder, and not a model URI (models:/NAME@ALIAS, runs:/ID/PATH)")
         return load_surrogate(uri)
-    from pipelines.tracking import check_store
+    from pipelines.tracking import check_store, quiet_artifact_progress
 
     check_store(tracking_uri, write=False)
+    quiet_artifact_progress()
     import mlflow
 
     mlflow.set_tracking_uri(tracking_uri)

@@ -111,14 +111,6 @@ def champion_decision(
     return True, f"mean NRMSE {new:.4g} below the champion's {old:.4g}"
 
 
-def _progress(total: int, description: str) -> Any:
-    import sys
-
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=description, unit="trial", disable=not sys.stderr.isatty(), file=sys.stderr)
-
-
 def train(
     data_dir: str | Path,
     options: TrainOptions,
@@ -209,18 +201,19 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
     each a nested run) and the hyperparameters found."""
     if options.hpo_trials <= 0:
         return base, {}
+    from pipelines.progress import progress_reporter
     from surrogate.tuning import best_config, tune_hyperparameters
 
     experiment_id = mlflow.active_run().info.experiment_id
     started = time.perf_counter()
-    with _progress(options.hpo_trials, "hyperparameter trials") as bar:
+    with progress_reporter(options.hpo_trials, "hyperparameter trials", unit="trial") as advance:
 
         def log_trial(study: Any, trial: Any) -> None:
             with mlflow.start_run(run_name=f"trial {trial.number}", nested=True, experiment_id=experiment_id):
                 mlflow.log_params(trial.params)
                 mlflow.log_metric("validation_rmse", trial.value)
                 mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
-            bar.update()
+            advance(1)
 
         study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed, callbacks=[log_trial])
     timings["hpo"] = time.perf_counter() - started
@@ -230,10 +223,13 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
 
 def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Callable[[str], None]) -> Any:
     """Both ensembles fitted (surrogate.building.fit_surrogate), their learning histories logged per epoch."""
+    from pipelines.progress import progress_reporter
     from surrogate.building import fit_surrogate
 
     started = time.perf_counter()
-    fit = fit_surrogate(data, config)
+    epochs = config.scalar.max_epochs + config.curve.max_epochs
+    with progress_reporter(epochs, "ensemble training (at most)", unit="epoch") as advance:
+        fit = fit_surrogate(data, config, progress=advance)
     timings["ensemble"] = time.perf_counter() - started
     timings |= {f"fit_{k}": v for k, v in fit.timings.items()}
     log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
