@@ -10,7 +10,7 @@ measures the result). No mlflow here: tracking is the pipeline's.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -179,6 +179,7 @@ def fit_surrogate(
     exclude: NDArray | None = None,
     train_fraction: float = 1.0,
     curves: bool = True,
+    progress: Callable[[int], None] | None = None,
 ) -> FitResult:
     """Train on ``data``'s train split (less the rows ``exclude`` (n,) marks, and keeping the first
     ``train_fraction`` of the train ids), stop early on the validation split, calibrate on the
@@ -186,13 +187,16 @@ def fit_surrogate(
     placeholder trained for one epoch (for learning curves and HPO, which measure scalars).
 
     Runs on one thread (surrogate.threads): the PCA's SVD and the calibration's products, like
-    the training, give other bits on more, so that the model would depend on the machine."""
+    the training, give other bits on more, so that the model would depend on the machine.
+    ``progress(epochs)`` counts the epochs of both ensembles (see :func:`fit_ensemble`); all told,
+    ``config.scalar.max_epochs`` plus the curve ensemble's."""
     with fixed_threads():
-        return _fit_surrogate(data, config, exclude, train_fraction, curves)
+        return _fit_surrogate(data, config, exclude, train_fraction, curves, progress)
 
 
 def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude: NDArray | None,
-                   train_fraction: float, curves: bool) -> FitResult:  # fmt: skip
+                   train_fraction: float, curves: bool,
+                   progress: Callable[[int], None] | None) -> FitResult:  # fmt: skip
     config = SurrogateConfig() if config is None else config
     if not 0 < train_fraction <= 1:
         raise ValueError(f"train_fraction = {train_fraction!r} is not allowed: expected in (0, 1]")
@@ -211,7 +215,8 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
     z = transform.transform(data.scalars)
     started = time.perf_counter()
-    scalar_model, scalar_history = fit_ensemble(x[train], z[train], x[validation], z[validation], config.scalar)
+    scalar_model, scalar_history = fit_ensemble(x[train], z[train], x[validation], z[validation], config.scalar,
+                                                progress=progress)  # fmt: skip
     timings["scalar_ensemble"] = time.perf_counter() - started
     scalar_scale = _sigma_scale(scalar_model, x[calibrating], z[calibrating])
 
@@ -228,7 +233,8 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
     curve_transform = _standardiser(codes[train], code_names)
     c = curve_transform.transform(codes)
     curve_config = config.curve if curves else replace(config.curve, max_epochs=1)
-    curve_model, curve_history = fit_ensemble(x[train], c[train], x[validation], c[validation], curve_config)
+    curve_model, curve_history = fit_ensemble(x[train], c[train], x[validation], c[validation], curve_config,
+                                              progress=progress)  # fmt: skip
     curve_scale = _sigma_scale(curve_model, x[calibrating], c[calibrating])
     timings["curve_ensemble"] = time.perf_counter() - started
 

@@ -12,6 +12,7 @@ Imports no mlflow: tracking is the pipeline's, which reads the returned history.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -82,10 +83,18 @@ def _member_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor)
 
 
 def fit_ensemble(
-    x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_validation: ArrayLike, config: TrainConfig
+    x_train: ArrayLike,
+    y_train: ArrayLike,
+    x_validation: ArrayLike,
+    y_validation: ArrayLike,
+    config: TrainConfig,
+    *,
+    progress: Callable[[int], None] | None = None,
 ) -> tuple[MLPEnsemble, TrainHistory]:
     """Ensemble trained on scaled inputs (n, d) and standardised outputs (n, k); returns it on the CPU
-    with the weights of the epoch of lowest validation RMSE, and the history.
+    with the weights of the epoch of lowest validation RMSE, and the history. ``progress(epochs)``
+    is told of each epoch, and at an early stop of the epochs it no longer needs, so that its
+    count ends at ``config.max_epochs``.
 
     Deterministic for a seed on one device: the weights, the shuffles and nothing else are random.
     On the CPU it runs on one thread whatever the machine, since torch's reductions add in another
@@ -94,18 +103,19 @@ def fit_ensemble(
     """
     device = resolve_device(config.device)
     if device.type != "cpu":
-        return _fit(x_train, y_train, x_validation, y_validation, config, device)
+        return _fit(x_train, y_train, x_validation, y_validation, config, device, progress)
     deterministic = torch.are_deterministic_algorithms_enabled()
     torch.use_deterministic_algorithms(True)
     try:
         with fixed_threads():
-            return _fit(x_train, y_train, x_validation, y_validation, config, device)
+            return _fit(x_train, y_train, x_validation, y_validation, config, device, progress)
     finally:
         torch.use_deterministic_algorithms(deterministic)
 
 
 def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_validation: ArrayLike,
-         config: TrainConfig, device: torch.device) -> tuple[MLPEnsemble, TrainHistory]:  # fmt: skip
+         config: TrainConfig, device: torch.device,
+         progress: Callable[[int], None] | None) -> tuple[MLPEnsemble, TrainHistory]:  # fmt: skip
     """fit_ensemble's training on ``device``, under the thread settings its caller chose."""
     arrays = [np.asarray(a, dtype=np.float32) for a in (x_train, y_train, x_validation, y_validation)]
     for name, array in zip(("x_train", "y_train", "x_validation", "y_validation"), arrays, strict=True):
@@ -145,12 +155,16 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
             validation = float(torch.sqrt(torch.mean((mean.mean(dim=0) - yv) ** 2)))
         history.validation_rmse.append(validation)
         schedule.step(validation)
+        if progress is not None:
+            progress(1)
         if validation < best_loss:
             best_loss, best_state, stale = validation, copy.deepcopy(model.state_dict()), 0
             history.best_epoch = epoch
         else:
             stale += 1
             if stale >= config.patience:
+                if progress is not None:
+                    progress(config.max_epochs - epoch - 1)
                 break
     model.load_state_dict(best_state)
     return model.cpu(), history

@@ -9,6 +9,7 @@ as nested MLflow runs); no mlflow here.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
@@ -64,9 +65,26 @@ def tune_hyperparameters(
         return float(np.min(history.validation_rmse))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    _drop_tracebacks(optuna)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
     study.optimize(objective, n_trials=n_trials, callbacks=list(callbacks))
     return study
+
+
+class _NoTraceback(logging.Filter):
+    """Keeps a record's message, drops its traceback: a failed trial's error reaches the caller,
+    which reports it (the command line in one line, with its traceback under --debug)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.exc_info, record.exc_text = None, None
+        return True
+
+
+def _drop_tracebacks(optuna: Any) -> None:
+    root = logging.getLogger(optuna.logging.__name__.split(".")[0])
+    for handler in root.handlers:
+        if not any(isinstance(f, _NoTraceback) for f in handler.filters):
+            handler.addFilter(_NoTraceback())
 
 
 def best_config(study: Any, base: TrainConfig | None = None) -> TrainConfig:
