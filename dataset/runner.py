@@ -28,7 +28,6 @@ from __future__ import annotations
 import logging
 import os
 import socket
-import sys
 import time
 import tomllib
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -333,30 +332,28 @@ def run_designs(
     ``workers``: local processes (default one per core), or LocalCluster workers with
     ``scheduler="local"``; ``scheduler``: None (local processes), "local" or a Dask scheduler
     address (``tcp://host:port``); ``simulate``: case -> CycleResult (default
-    ``simulate_cycle``; must be picklable); ``progress``: a tqdm bar with rate and ETA on
-    stderr (default: only when stderr is a terminal); ``temporary``: Dask's temporary folder.
+    ``simulate_cycle``; must be picklable); ``progress``: False for none, else
+    (:func:`hifi_solver.progress.progress_reporter`) a tqdm bar with rate and ETA on a terminal
+    and plain lines in a log, once the runs have taken a few seconds; ``temporary``: Dask's
+    temporary folder.
     """
+    import contextlib
+
     from hifi_solver._cache import cache_dir
+    from hifi_solver.progress import progress_reporter
 
     workers = check_workers(workers)
-    bar = None
-    if progress if progress is not None else sys.stderr.isatty():
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), unit="design", desc="generate", file=sys.stderr, dynamic_ncols=True)
     if scheduler is None:
         rows: Iterable[dict] = _run_local(tasks, workers, simulate, str(cache_dir()), pool)
     else:
         folder = Path(temporary) if temporary is not None else Path.cwd() / ".dask"
         rows = _run_dask(tasks, scheduler, workers, simulate, folder)
-    try:
+    shown = (contextlib.nullcontext(lambda steps: None) if progress is False
+             else progress_reporter(len(tasks), "solver runs", unit="design"))  # fmt: skip
+    with shown as advance:
         for row in rows:
-            if bar is not None:
-                bar.update(1)
+            advance(1)
             yield row
-    finally:
-        if bar is not None:
-            bar.close()
 
 
 def check_workers(workers: int | None) -> int:

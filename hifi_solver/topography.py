@@ -256,7 +256,10 @@ def read_height_map(
     pixel = tuple(float(s) for s in topography.pixel_size)
     if sliding_axis == 1:
         heights, pixel = heights.T, pixel[::-1]
-    heights, pixel = validate_heights(heights, pixel)
+    try:
+        heights, pixel = validate_heights(heights, pixel)
+    except ValueError as error:
+        raise ValueError(f"surface file {str(path)!r}: {error}") from None
     periodic = periodic_mirror(heights)
     return MeasuredSurface(
         heights=periodic - periodic.mean(),

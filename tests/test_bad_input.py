@@ -22,6 +22,8 @@ from surrogate.testing import write_synthetic_store
 
 # A folder no process can create files in, root included: the read-only case of every writer.
 UNWRITABLE = "/proc/tlocr-no-such-folder"
+# Written into every broken file: no message may quote what it could not parse.
+SECRET = "SECRET-7431"
 
 
 @dataclass(frozen=True)
@@ -48,16 +50,18 @@ def world(tmp_path_factory) -> Path:
     default_case().to_toml(root / "case.toml")
     (root / "a-file").write_text("not a folder\n")
     (root / "a-folder").mkdir()
-    (root / "binary.toml").write_bytes(b"\xff\xfe\x00garbage\x81\n")
+    (root / "binary.toml").write_bytes(b"\xff\xfe\x00" + SECRET.encode() + b"\x81\n")
+    (root / "not-toml.toml").write_text(f"password = {SECRET} ???\n[ring\n")
     (root / "missing-scan.toml").write_text('[surface]\nkind = "file"\nfile = "scan.x3p"\n')
     (root / "outside.toml").write_text('[surface]\nkind = "file"\nfile = "../../../../etc/passwd"\n')
     (root / "no-high.toml").write_text('[[variable]]\npath = "ring.expander_load"\nlow = 500.0\n')
     (root / "low-text.toml").write_text('[[variable]]\npath = "ring.expander_load"\nlow = "a"\nhigh = 900.0\n'
                                         "default = 700.0\n")  # fmt: skip
     header = "ring.expander_load,ring.land_width_upper"
-    (root / "twelve.csv").write_text(f"{header}\n700,1e-4,5\n")
-    (root / "binary.csv").write_bytes(b"\xff\xfe\x00\x81\x82\n")
-    (root / "mlflow-corrupt.db").write_bytes(b"this is not a database\n" * 20)
+    (root / "twelve.csv").write_text(f"{header}\n700,1e-4,{SECRET}\n")
+    (root / "binary.csv").write_bytes(b"\xff\xfe\x00\x81\x82" + SECRET.encode() + b"\n")
+    (root / "mlflow-corrupt.db").write_bytes(f"this is not a database {SECRET}\n".encode() * 20)
+    (root / "scan.txt").write_text(f"{SECRET}\n1 2 3\n")
     # A store whose newest part was cut short (a disk filled up under another tool, say).
     shutil.copytree(root / "store", root / "truncated", ignore=shutil.ignore_patterns(".lock"))
     part = sorted((root / "truncated" / "parts").glob("part-*.parquet"))[-1]
@@ -88,6 +92,7 @@ CASES = (
         "a case file may name files in its own folder",
     ),
     Case("undecodable case file", ("case", "validate", "binary.toml"), "binary.toml"),
+    Case("case file that is not TOML", ("case", "validate", "not-toml.toml"), "'not-toml.toml' is not valid TOML"),
     Case(
         "a land far wider than the ring",
         ("case", "validate", "case.toml", "--set", "ring.land_width_upper=1e300"),
@@ -205,6 +210,11 @@ CASES = (
     Case("dataset info of a truncated part", ("dataset", "info", "truncated"), "part-"),
     # -- surface ----------------------------------------------------------------------------------
     Case("surface of a missing scan", ("surface", "--file", "none.x3p", "--out", "s"), "none.x3p"),
+    Case("surface of a scan no reader reads", ("surface", "--file", "scan.txt", "--pixel-size", "1e-6", "--unit", "um",
+                                               "--out", "s"), "scan.txt"),
+    Case("surface of a patch far too large", ("surface", "--synthetic", "--patch-size", "1e3", "--out", "s"),
+         "--allow-large"),
+    Case("surface --out naming a file", ("surface", "--synthetic", "--out", "a-file"), "a-file"),
 )
 # fmt: on
 
@@ -233,7 +243,26 @@ def test_bad_input_is_refused_in_one_line_before_any_work(case, world, monkeypat
     assert len(lines) == 1, error
     assert case.message in lines[0], lines[0]
     assert "Traceback" not in error
+    assert SECRET not in error
     assert _snapshot(world) == before, "the refused command wrote, changed or added files"
+
+
+def test_a_failed_run_removes_the_folders_it_made(tmp_path):
+    from hifi_solver.files import output_folder
+
+    def run(folder, writes):
+        with output_folder(folder) as made:
+            if writes:
+                (made / "partial.json").write_text("{}")
+            raise RuntimeError("the run failed")
+
+    with pytest.raises(RuntimeError):
+        run(tmp_path / "a" / "b", writes=False)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(RuntimeError):
+        run(tmp_path / "kept" / "c", writes=True)
+    assert (tmp_path / "kept" / "c" / "partial.json").exists()  # what a run wrote is never removed
 
 
 def test_the_suite_counts_its_cases(report):

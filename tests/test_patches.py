@@ -125,7 +125,7 @@ def test_cost_estimate_tells_minutes_from_hours():
 
 
 def test_progress_off_a_terminal_is_plain_lines(monkeypatch):
-    from pipelines.cli import _progress
+    from hifi_solver import progress as _progress
 
     monkeypatch.setattr(_progress, "QUIET_SECONDS", 0.0)
     stream = io.StringIO()

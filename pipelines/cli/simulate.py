@@ -98,8 +98,8 @@ def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
     if case.surface.kind == "smooth":
         return
     from hifi_solver.mixed import build_tables, case_surface, scan_of, table_work
+    from hifi_solver.progress import progress_reporter
     from hifi_solver.table_cost import table_cost
-    from pipelines.progress import progress_reporter
 
     def check(cost: Any) -> None:
         refuse_large(cost, allow_large, "reduce surface.pixels, surface.patch_size or surface.separations")

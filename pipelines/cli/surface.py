@@ -87,10 +87,10 @@ def write_surface_report(
     from hifi_solver.files import write_atomic
     from hifi_solver.mixed import liner_tables, scan_of, table_layout, table_work
     from hifi_solver.patches import correlation_length, scan_warnings
+    from hifi_solver.progress import progress_reporter
     from hifi_solver.table_cost import table_cost
     from hifi_solver.topography import material_ratio_curve, roughness_parameters
     from pipelines._figures import figure, save_png
-    from pipelines.progress import progress_reporter
 
     if case.surface.kind == "synthetic":  # generating the surface is work too: estimate first
         _check_cost(table_cost(case, groove=False), allow_large)

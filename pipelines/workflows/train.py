@@ -201,7 +201,7 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
     each a nested run) and the hyperparameters found."""
     if options.hpo_trials <= 0:
         return base, {}
-    from pipelines.progress import progress_reporter
+    from hifi_solver.progress import progress_reporter
     from surrogate.tuning import best_config, tune_hyperparameters
 
     experiment_id = mlflow.active_run().info.experiment_id
@@ -223,7 +223,7 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
 
 def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Callable[[str], None]) -> Any:
     """Both ensembles fitted (surrogate.building.fit_surrogate), their learning histories logged per epoch."""
-    from pipelines.progress import progress_reporter
+    from hifi_solver.progress import progress_reporter
     from surrogate.building import fit_surrogate
 
     started = time.perf_counter()
