@@ -1,17 +1,22 @@
 """Surrogate query speed: one design in process, batched designs per second, `tlocr query` end to end.
 
-Targets (issue 8): one design under 5 ms in process, at least 1e5 designs per second in
-batches, `tlocr query` under 5 s from the shell. The model is `--model DIR` (a saved surrogate,
-e.g. results/train/surrogate from `tlocr train`), else one trained here on a synthetic store of
-the default space with the default hyperparameters (the query cost depends on the ensemble's
-shape, not on what it learned). ``--shape MEMBERS WIDTH DEPTH`` gives the scalar ensemble that
-shape (untrained weights) to time the largest one the HPO space allows. Prints one JSON object.
+Targets: one design under 5 ms in process and at least 1e5 designs per second in batches (issue
+8); `tlocr query` of one design in at most 0.3 s end to end, median of 5 runs, through the
+registry's champion and through a local folder (issue 21), with the import profile of a query.
+The model is `--model DIR` (a saved surrogate, e.g. results/train/surrogate from `tlocr train`),
+else one trained here on a synthetic store of the default space with the default
+hyperparameters (the query cost depends on the ensemble's shape, not on what it learned); the
+end-to-end figures need the latter (a registry). ``--shape MEMBERS WIDTH DEPTH`` gives the scalar
+ensemble that shape (untrained weights) to time the largest one the HPO space allows. Prints one
+JSON object.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -28,6 +33,39 @@ def _median_seconds(function, repeats: int) -> float:
         function()
         times.append(time.perf_counter() - started)
     return float(np.median(times))
+
+
+REPEATS = 5  # end-to-end runs of `tlocr query` a median is taken of (issue 21)
+# Libraries the query path must not import (issue 21): each costs a large share of the budget.
+HEAVY = ("mlflow", "pandas", "scipy", "torch", "sqlalchemy", "sklearn")
+
+
+def _command_seconds(command: list[str], env: dict[str, str]) -> float:
+    started = time.perf_counter()
+    result = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
+    seconds = time.perf_counter() - started
+    if result.returncode != 0:
+        raise SystemExit(f"tlocr query failed: {result.stderr.strip()}")
+    return seconds
+
+
+def _import_profile(command: list[str], env: dict[str, str]) -> dict[str, object]:
+    """Python's -X importtime of one query: the slowest top-level imports [ms] and the heavy
+    libraries among all imports (none expected)."""
+    result = subprocess.run([sys.executable, "-X", "importtime", "-m", "pipelines.cli", *command[1:]],
+                            capture_output=True, text=True, check=True, env=env)  # fmt: skip
+    top, imported = {}, set()
+    for line in result.stderr.splitlines():
+        if not line.startswith("import time:") or "|" not in line:
+            continue
+        _, cumulative, name = line[len("import time:") :].split("|")
+        if not cumulative.strip().isdigit():
+            continue  # the header
+        imported.add(name.strip().split(".")[0])
+        if not name.startswith("  "):  # a top-level import of the command itself
+            top[name.strip()] = int(cumulative) / 1e3
+    slowest = dict(sorted(top.items(), key=lambda item: -item[1])[:6])
+    return {"slowest_top_level_ms": slowest, "heavy_imported": sorted(imported & set(HEAVY))}
 
 
 def main() -> None:
@@ -56,9 +94,10 @@ def main() -> None:
 
             write_synthetic_store(scratch / "store", 300, seed=0)
             tracking = f"sqlite:///{scratch / 'mlflow.db'}"
-            code = tlocr(["train", "--data", str(scratch / "store"), "--hpo-trials", "0", "--no-baseline",
-                          "--device", "cpu", "--max-epochs", "30", "--out", str(scratch / "train"),
-                          "--tracking-uri", tracking, "--json"])  # fmt: skip
+            with contextlib.redirect_stdout(sys.stderr):  # stdout holds this benchmark's one JSON object
+                code = tlocr(["train", "--data", str(scratch / "store"), "--hpo-trials", "0", "--no-baseline",
+                              "--device", "cpu", "--max-epochs", "30", "--out", str(scratch / "train"),
+                              "--tracking-uri", tracking, "--json"])  # fmt: skip
             if code != 0:
                 raise SystemExit(f"training the benchmark model failed with exit {code}")
             model_dir = scratch / "train" / "surrogate"
@@ -84,13 +123,17 @@ def main() -> None:
         end_to_end = None
         if tracking is not None:
             design = [f"{v.path}={v.default!r}" for v in space.variables]
-            command = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json", "--tracking-uri",
-                       tracking]  # fmt: skip
-            started = time.perf_counter()
-            result = subprocess.run(command, capture_output=True, text=True, check=False)
-            end_to_end = time.perf_counter() - started
-            if result.returncode != 0:
-                raise SystemExit(f"tlocr query failed: {result.stderr.strip()}")
+            tlocr_command = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json"]
+            champion = [*tlocr_command, "--tracking-uri", tracking]
+            folder = [*tlocr_command, "--model", str(model_dir)]
+            env = {**os.environ, "TLOCR_CACHE_DIR": str(scratch / "cache")}
+            end_to_end = {
+                "champion_first_seconds": _command_seconds(champion, env),  # resolves and caches the weights
+                "champion_median_seconds": _median_seconds(lambda: _command_seconds(champion, env), REPEATS),
+                "folder_median_seconds": _median_seconds(lambda: _command_seconds(folder, env), REPEATS),
+                "repeats": REPEATS,
+                "import_profile": _import_profile(champion, env),
+            }
     weights = surrogate.scalar_ensemble.weights
     print(json.dumps({
         "benchmark": "surrogate_query",
@@ -100,8 +143,8 @@ def main() -> None:
         "single_design_with_curves_ms": 1e3 * single_curves,
         "batch": args.batch,
         "designs_per_second": args.batch / batched,
-        "tlocr_query_seconds": end_to_end,
-        "targets": {"single_design_ms": 5.0, "designs_per_second": 1e5, "tlocr_query_seconds": 5.0},
+        "tlocr_query": end_to_end,
+        "targets": {"single_design_ms": 5.0, "designs_per_second": 1e5, "tlocr_query_seconds": 0.3},
         "threads": 1,
     }))  # fmt: skip
 

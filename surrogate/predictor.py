@@ -32,6 +32,7 @@ __all__ = [
     "EnsembleWeights",
     "Prediction",
     "Surrogate",
+    "nearest_distance",
 ]
 
 # A query is "far from the training data" when its nearest training design is farther (in scaled
@@ -258,8 +259,6 @@ class Surrogate:
 
     def check_domain(self, values: ArrayLike) -> DomainCheck:
         """Box check against the space's bounds and nearest-neighbour distance to the training designs."""
-        from scipy.spatial import cKDTree
-
         values = np.atleast_2d(np.asarray(values, dtype=float))
         violations = []
         outside = np.zeros(len(values), bool)
@@ -271,7 +270,7 @@ class Surrogate:
                     f"design {row}: {variable.path} = {values[row, k]:.6g} is outside the design space "
                     f"[{variable.low:.6g}, {variable.high:.6g}] {variable.unit}"
                 )
-        distance, _ = cKDTree(self.training_inputs).query(InputScaler(self.space).transform(values))
+        distance = nearest_distance(InputScaler(self.space).transform(values), self.training_inputs)
         return DomainCheck(outside, tuple(violations), distance, distance > self.far_threshold, self.far_threshold)
 
     # -- persistence -----------------------------------------------------------------------------
@@ -342,6 +341,27 @@ class Surrogate:
             far_threshold=float(meta["far_threshold"]),
             info=meta["info"],
         )
+
+
+# Rows of queries a brute-force distance block takes at once: blocks of at most ~4e6 numbers.
+_DISTANCE_BLOCK_VALUES = 4_000_000
+
+
+def nearest_distance(points: ArrayLike, training_inputs: ArrayLike) -> NDArray:
+    """The Euclidean distance (m,) of each of ``points`` (m, d) to its nearest of ``training_inputs`` (n, d).
+
+    Brute force in blocks, not a KD-tree: a query holds a few designs against about a thousand
+    training designs, and scipy.spatial alone would cost a command-line query a third of a second
+    to import (issue 21).
+    """
+    points, training = np.atleast_2d(np.asarray(points, float)), np.asarray(training_inputs, float)
+    rows = max(1, _DISTANCE_BLOCK_VALUES // max(training.size, 1))
+    nearest = np.empty(len(points))
+    for start in range(0, len(points), rows):
+        block = points[start : start + rows]
+        squared = ((block[:, None, :] - training[None, :, :]) ** 2).sum(axis=2)
+        nearest[start : start + rows] = np.sqrt(squared.min(axis=1))
+    return nearest
 
 
 def far_threshold(training_inputs: NDArray) -> float:

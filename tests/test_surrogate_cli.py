@@ -165,6 +165,60 @@ def test_query_answers_in_the_design_json_format(trained, capsys):
 
 
 @pytest.mark.integration
+def test_the_champion_is_queried_without_mlflow_and_a_new_one_seen_at_once(trained, tmp_path):
+    """The registry's champion is resolved by sqlite3 and read from the local content-addressed copy:
+    no mlflow, pandas, scipy or torch on that path; moving the alias changes the answer at once."""
+    import mlflow
+
+    design = _design(trained["store"])
+    argv = ["query", *_items(design), "--json", "--tracking-uri", trained["uri"]]
+    code = ("import contextlib, io, json, sys\n"
+            "from pipelines.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
+            f"    code = main({argv!r})\n"
+            "heavy = sorted(m for m in ('mlflow', 'pandas', 'scipy', 'torch', 'sqlalchemy') if m in sys.modules)\n"
+            "print(json.dumps({'code': code, 'heavy': heavy, 'answer': json.loads(out.getvalue())}))\n")  # fmt: skip
+    env = {**os.environ, "TLOCR_CACHE_DIR": str(tmp_path / "cache")}
+
+    def query() -> dict:
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+        return json.loads(result.stdout)
+
+    client = mlflow.MlflowClient(tracking_uri=trained["uri"])
+    champion = client.get_model_version_by_alias("tlocr-surrogate", "champion")
+    versions = client.search_model_versions("name = 'tlocr-surrogate'")
+    other = next((v for v in versions if v.version != champion.version), None)
+    if other is None:  # this test alone: a second version of the same files
+        other = client.create_model_version("tlocr-surrogate", source=champion.source, run_id=champion.run_id)
+    first = query()  # copies the champion's weights into the cache
+    again = query()  # from the copy
+    assert (first["code"], first["heavy"]) == (0, [])
+    assert (again["code"], again["heavy"]) == (0, [])
+    assert again["answer"] == first["answer"]
+    index = json.loads((tmp_path / "cache" / "models" / "index.json").read_text())
+    assert [key.split("|")[2] for key in index] == [str(champion.version)]
+    try:
+        client.set_registered_model_alias("tlocr-surrogate", "champion", other.version)
+        moved = query()
+        assert moved["heavy"] == []
+        # the new champion's own files, as MLflow hands them out
+        from surrogate.predictor import Surrogate
+
+        mlflow.set_tracking_uri(trained["uri"])
+        files = Path(mlflow.artifacts.download_artifacts(f"models:/tlocr-surrogate/{other.version}"))
+        expected = Surrogate.load(files / "artifacts" / "surrogate").predict(np.array([list(design.values())]))
+        for name, value in moved["answer"][0].items():
+            if name != "id":
+                assert value["mean"] == pytest.approx(float(expected.mean[name][0]), rel=1e-12)
+        if other.source != champion.source:  # another training's weights: another answer
+            assert moved["answer"] != first["answer"]
+    finally:
+        client.set_registered_model_alias("tlocr-surrogate", "champion", champion.version)
+    index = json.loads((tmp_path / "cache" / "models" / "index.json").read_text())
+    assert sorted(key.split("|")[2] for key in index) == sorted([str(champion.version), str(other.version)])
+
+
+@pytest.mark.integration
 def test_query_csv_and_domain_warnings(trained, tmp_path, capsys):
     design = _design(trained["store"])
     paths = list(design)

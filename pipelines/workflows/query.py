@@ -129,20 +129,37 @@ def load_surrogate(uri: str) -> Any:
 
 def load_model(uri: str, tracking_uri: str) -> Any:
     """The Surrogate of the model at ``uri``; ValueError for a store that is missing or cannot be
-    opened, RuntimeError for a store without a champion (each saying so)."""
+    opened, RuntimeError for a store without a champion (each saying so).
+
+    A registered model of a sqlite store is resolved and read without MLflow
+    (:mod:`pipelines.model_cache`); anything else goes through MLflow."""
     if not _is_uri(uri):
         if not Path(uri).exists():
             raise ValueError(f"--model {uri}: no such folder, and not a model URI (models:/NAME@ALIAS, runs:/ID/PATH)")
         return load_surrogate(uri)
+    from pipelines import model_cache
     from pipelines.tracking import check_store, quiet_artifact_progress
+    from surrogate.predictor import Surrogate
 
     check_store(tracking_uri, write=False)
+    try:
+        version = model_cache.lookup(tracking_uri, uri)
+    except LookupError:
+        if uri == CHAMPION_URI:
+            raise RuntimeError(f"no champion in {tracking_uri}: run tlocr train") from None
+        raise RuntimeError(f"cannot load the model {uri} from {tracking_uri}: no such model version") from None
+    if version is not None and (folder := model_cache.cached_surrogate(version)) is not None:
+        return Surrogate.load(folder)
     quiet_artifact_progress()
     import mlflow
 
     mlflow.set_tracking_uri(tracking_uri)
     try:
-        return load_surrogate(uri)
+        if version is None:
+            return load_surrogate(uri)
+        # A registered version whose files are not local: MLflow fetches them once, the cache keeps them.
+        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=uri))
+        return Surrogate.load(model_cache.remember(version, local / "artifacts" / "surrogate"))
     except mlflow.exceptions.MlflowException as error:
         if uri == CHAMPION_URI and error.error_code == "RESOURCE_DOES_NOT_EXIST":
             raise RuntimeError(f"no champion in {tracking_uri}: run tlocr train") from None

@@ -1,0 +1,147 @@
+"""Registered surrogates without MLflow on the query path: the alias read from the store, the
+weights from a local content-addressed copy.
+
+Importing mlflow costs seconds (its SQLAlchemy store, pandas, alembic), more than the few
+milliseconds a query takes. So for a sqlite tracking store (the default) a ``models:/NAME@ALIAS``
+or ``models:/NAME/VERSION`` URI is resolved with the standard library's sqlite3, read-only, on
+every query: a change of champion is seen at once. The version found is identified by the store's
+file, the model's name, its version and the version's creation time (a store made again from
+scratch reuses version numbers, not creation times). Its surrogate folder is copied once into
+``<cache>/models/<digest>/``, named by the SHA-256 of its files, and checked against that digest
+whenever it is read. ``index.json`` beside the copies maps each version to its digest.
+
+The copy comes from the version's artifact folder when that is a local ``file://`` folder, which
+is what a sqlite store's default artifact location is. Any other store or artifact location takes
+MLflow's own path once (:func:`remember` then keeps the copy).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+__all__ = ["RegisteredVersion", "cached_surrogate", "lookup", "parse_model_uri", "remember"]
+
+_SQLITE = "sqlite:///"
+
+
+@dataclass(frozen=True)
+class RegisteredVersion:
+    """One registered model version of a sqlite tracking store ``database``."""
+
+    database: Path
+    name: str
+    version: int
+    created_ms: int
+    storage_location: str
+
+    @property
+    def key(self) -> str:
+        return f"{self.database}|{self.name}|{self.version}|{self.created_ms}"
+
+
+def parse_model_uri(uri: str) -> tuple[str, str | None, int | None] | None:
+    """(name, alias, version) of ``models:/NAME@ALIAS`` or ``models:/NAME/VERSION``; None for other URIs."""
+    if not uri.startswith("models:/"):
+        return None
+    rest = uri[len("models:/") :]
+    name, at, alias = rest.partition("@")
+    if at and name and alias and "/" not in alias:
+        return name, alias, None
+    name, slash, version = rest.partition("/")
+    if slash and name and version.isdigit():
+        return name, None, int(version)
+    return None
+
+
+def lookup(tracking_uri: str, model_uri: str) -> RegisteredVersion | None:
+    """The version ``model_uri`` names in the sqlite store at ``tracking_uri``, read without MLflow.
+
+    None where this module cannot answer (another store, another kind of URI, a store whose
+    tables are not MLflow's); LookupError when the store answers that there is no such alias or
+    version.
+    """
+    parsed = parse_model_uri(model_uri)
+    if parsed is None or not tracking_uri.startswith(_SQLITE):
+        return None
+    name, alias, version = parsed
+    database = Path(tracking_uri[len(_SQLITE) :]).resolve()
+    try:
+        with sqlite3.connect(f"{database.as_uri()}?mode=ro", uri=True) as connection:
+            if alias is not None:
+                row = connection.execute("SELECT version FROM registered_model_aliases WHERE name = ? AND alias = ?",
+                                         (name, alias)).fetchone()  # fmt: skip
+                if row is None:
+                    raise LookupError(f"{model_uri}: no such alias in {tracking_uri}")
+                version = int(row[0])
+            row = connection.execute("SELECT creation_time, storage_location FROM model_versions "
+                                     "WHERE name = ? AND version = ? AND status = 'READY'",
+                                     (name, version)).fetchone()  # fmt: skip
+    except sqlite3.Error:  # not MLflow's tables (a store never written), or a schema of another MLflow
+        return None
+    if row is None:
+        raise LookupError(f"{model_uri}: no such version in {tracking_uri}")
+    return RegisteredVersion(database, name, int(version), int(row[0]), str(row[1] or ""))
+
+
+def _cache() -> Path:
+    from hifi_solver._cache import cache_dir
+
+    return cache_dir() / "models"
+
+
+def _digest(folder: Path) -> str:
+    """SHA-256 of the names and bytes of the files of ``folder`` (sorted, recursively)."""
+    digest = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        digest.update(path.relative_to(folder).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def _index() -> dict[str, str]:
+    try:
+        return json.loads((_cache() / "index.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return {}
+
+
+def cached_surrogate(version: RegisteredVersion) -> Path | None:
+    """The local copy of ``version``'s surrogate folder, made now from a local artifact folder if
+    there is none yet; None when it has to come through MLflow. A copy whose files no longer
+    match its digest is dropped."""
+    digest = _index().get(version.key)
+    if digest is not None:
+        folder = _cache() / digest
+        if folder.is_dir() and _digest(folder) == digest:
+            return folder
+        shutil.rmtree(folder, ignore_errors=True)
+    location = urlparse(version.storage_location)
+    source = Path(unquote(location.path)) / "artifacts" / "surrogate"
+    if location.scheme != "file" or not (source / "surrogate.json").is_file():
+        return None
+    return remember(version, source)
+
+
+def remember(version: RegisteredVersion, surrogate_folder: Path) -> Path:
+    """Copy a version's surrogate folder into the cache under its digest and index it; returns the copy."""
+    from hifi_solver.files import write_atomic
+
+    digest = _digest(surrogate_folder)
+    target = _cache() / digest
+    if not target.is_dir():
+        staging = _cache() / f".{digest}.partial"
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.copytree(surrogate_folder, staging)
+        try:
+            staging.replace(target)  # atomic: a reader sees the whole copy or none
+        except OSError:  # another query copied it first: the same bytes, by their name
+            shutil.rmtree(staging, ignore_errors=True)
+    index = _index() | {version.key: digest}
+    write_atomic(_cache() / "index.json", json.dumps(index, indent=1) + "\n")
+    return target
