@@ -179,6 +179,11 @@ CASES = (
     Case(
         "query a model folder that is none", ("query", "ring.expander_load=700", "--model", "a-folder"), "a-folder"
     ),
+    # -- explore ----------------------------------------------------------------------------------
+    Case("explore on a port that is none", ("explore", "--port", "70000"), "--port = 70000"),
+    Case("explore an optimisation folder without a record", ("explore", "--optimization", "a-folder"),
+         "no loop.json"),
+    Case("explore with no tracking store here", ("explore", "--port", "0"), "no tracking store"),
     # -- optimize ---------------------------------------------------------------------------------
     Case(
         "optimize an unknown objective",

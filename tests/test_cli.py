@@ -118,8 +118,8 @@ def test_config_file_with_an_unknown_option_is_refused(tmp_path):
     result = _run("--config", str(config), "case", "show")
     assert result.returncode == 2
     assert result.stderr.strip() == (
-        "tlocr: error: config: unknown section [generat]; the sections are the commands: case, dataset, figures, "
-        "generate, optimize, query, section, simulate, surface, train"
+        "tlocr: error: config: unknown section [generat]; the sections are the commands: case, dataset, explore, "
+        "figures, generate, optimize, query, section, simulate, surface, train"
     )
 
 

@@ -35,6 +35,7 @@ COMMAND_MODULES = (
     "pipelines.cli.dataset",
     "pipelines.cli.surrogate",
     "pipelines.cli.optimize",
+    "pipelines.cli.explore",
 )
 
 

@@ -62,6 +62,7 @@ __all__ = [
     "design_matrix",
     "hypervolume_2d",
     "least_violating_candidates",
+    "non_dominated",
     "operating_variables",
     "parse_operating",
     "predict_designs",
@@ -673,7 +674,7 @@ def _feasible_front(
     values = np.array([t.values for t in feasible]) * sign
     # One objective has a one-point front; its "front" is then every feasible trial, best first,
     # so that K candidates (the K best, select_candidates) can be verified, not one.
-    keep = _non_dominated(values) if len(objectives) > 1 else np.ones(len(feasible), bool)
+    keep = non_dominated(values) if len(objectives) > 1 else np.ones(len(feasible), bool)
     front = _trial_rows([feasible[k] for k in np.flatnonzero(keep)], ring)
     front = front.sort_values([f"{objectives[0].name}_mean", "trial"], ascending=[bool(sign[0] > 0), True])
     return front.reset_index(drop=True), len(feasible)
@@ -692,7 +693,7 @@ def _trial_rows(trials: Sequence[optuna.trial.FrozenTrial], ring: Sequence[Desig
     return pd.DataFrame(rows)
 
 
-def _non_dominated(values: NDArray) -> NDArray:
+def non_dominated(values: NDArray) -> NDArray:
     """Mask (n,) of the rows of ``values`` (n, m), all minimised, that no other row dominates
     (no worse in every objective and better in one); equal rows are all kept."""
     keep = np.ones(len(values), bool)
