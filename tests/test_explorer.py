@@ -174,6 +174,7 @@ def test_the_page_in_a_browser(server, model, tmp_path, capsys, report):
 
         result = simulate_cycle(default_case().replace(**design))
         assert solver_text == shown_text("fmep_total", result.scalars["fmep_total"])
+        assert browser.evaluate("state.solver.scalars.fmep_total.value") == result.scalars["fmep_total"]
         assert browser.evaluate("document.getElementById('status').textContent").startswith("solver: converged")
         browser.screenshot(tmp_path / "explorer.png")
     finally:
