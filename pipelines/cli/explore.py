@@ -12,6 +12,17 @@ from pipelines.cli._common import EXIT_OK, UsageError, add_case_options, handler
 DEFAULT_PORT = 8765
 
 
+def _record(folder: Path) -> dict:
+    """The loop record of a `tlocr optimize` folder, or a UsageError saying why there is none."""
+    path = folder / "loop.json"
+    if not path.is_file():
+        raise UsageError(f"--optimization {folder}: no loop.json (a folder tlocr optimize wrote)")
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise UsageError(f"--optimization {folder}: loop.json is not JSON") from None
+
+
 def _explore(args: argparse.Namespace) -> int:
     from pipelines.explorer import Explorer, serve
     from pipelines.tracking import tracking_uri
@@ -21,17 +32,8 @@ def _explore(args: argparse.Namespace) -> int:
     port = options["port"]
     if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
         raise UsageError(f"--port = {port!r} is not allowed: expected an integer from 0 (any free port) to 65535")
-    record = None
-    if options["optimization"]:
-        path = Path(options["optimization"]) / "loop.json"
-        if not path.is_file():
-            raise UsageError(f"--optimization {options['optimization']}: no loop.json (a folder tlocr optimize wrote)")
-        try:
-            record = json.loads(path.read_text())
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            raise UsageError(f"--optimization {options['optimization']}: loop.json is not JSON") from None
-    elif Path("results/optimize/loop.json").is_file():  # the optimisation's default folder
-        record = json.loads(Path("results/optimize/loop.json").read_text())
+    folder = options["optimization"] or ("results/optimize" if Path("results/optimize/loop.json").is_file() else "")
+    record = _record(Path(folder)) if folder else None
     case = load_case(options["case"], args.set)
     try:
         surrogate = load_model(options["model"], tracking_uri(options["tracking_uri"] or None))
