@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from _browser import Browser, find_chromium
+from test_cycle import SMALL, small_case
 
 from dataset.design_space import default_design_space
 from pipelines.cli import main
@@ -21,6 +22,9 @@ from surrogate.testing import synthetic_simulate, write_synthetic_store
 
 # The page must answer a slider move within this (issue 21), measured by the server.
 SLIDER_MS = 100.0
+# The server's base case for verification: the cycle tests' small one, whose tables they build
+# (the default liner's would cost the suite their 80 s first build).
+SMALL_SET = [item for path, value in SMALL.items() for item in ("--set", f"{path}={value}")]
 
 
 @pytest.fixture(scope="module")
@@ -115,8 +119,9 @@ def _listening_addresses(port: int) -> set[str]:
 def server(model, tmp_path):
     """`tlocr explore` as a user starts it (any free port, every request logged with its time)."""
     log = (tmp_path / "server.log").open("w")
-    process = subprocess.Popen([sys.executable, "-m", "pipelines.cli", "explore", "--model", str(model),
-                                "--port", "0", "--log-requests"], stderr=log, stdout=subprocess.DEVNULL)  # fmt: skip
+    command = [sys.executable, "-m", "pipelines.cli", "explore", "--model", str(model), "--port", "0",
+               "--log-requests", *SMALL_SET]  # fmt: skip
+    process = subprocess.Popen(command, stderr=log, stdout=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     address = None
     while address is None and time.monotonic() < deadline:
@@ -170,9 +175,8 @@ def test_the_page_in_a_browser(server, model, tmp_path, capsys, report):
         browser.mouse("mouseReleased", *button)
         solver_text = browser.wait_for("document.getElementById('solver-fmep_total').textContent", timeout=300)
         from hifi_solver import simulate_cycle
-        from hifi_solver.case import default_case
 
-        result = simulate_cycle(default_case().replace(**design))
+        result = simulate_cycle(small_case(**design))
         assert solver_text == shown_text("fmep_total", result.scalars["fmep_total"])
         assert browser.evaluate("state.solver.scalars.fmep_total.value") == result.scalars["fmep_total"]
         assert browser.evaluate("document.getElementById('status').textContent").startswith("solver: converged")
