@@ -11,8 +11,9 @@ scratch reuses version numbers, not creation times). Its surrogate folder is cop
 whenever it is read. ``index.json`` beside the copies maps each version to its digest.
 
 The copy comes from the version's artifact folder when that is a local ``file://`` folder, which
-is what a sqlite store's default artifact location is. Any other store or artifact location takes
-MLflow's own path once (:func:`remember` then keeps the copy).
+is what a sqlite store's default artifact location is; another artifact location takes MLflow's
+own path once (:func:`remember` then keeps the copy). Another kind of store (an MLflow server)
+is not resolved here: its queries go through MLflow.
 """
 
 from __future__ import annotations
