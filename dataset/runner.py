@@ -370,11 +370,11 @@ def check_workers(workers: int | None) -> int:
 # Measured on the 2-core development machine: benchmarks/bench_dataset.py solves 5 204 designs an
 # hour on 2 processes when each builds its section model (1.4 s a design and process); the plan
 # holds 21 kB a design (tracemalloc of plan_generation, 2 000 designs); the space-filling Latin
-# hypercube (scipy's random-cd) grows as n^2: 9.5 s for 4 000 designs of the default space, 38.5 s
+# hypercube (scipy's random-cd) grows as n^2: 12.4 s for 4 000 designs of the default space, 43.4 s
 # for 8 000.
 DESIGN_SECONDS = 1.4
 PLAN_BYTES_PER_DESIGN = 21e3
-SAMPLE_SECONDS_PER_DESIGN_SQUARED = 6.0e-7
+SAMPLE_SECONDS_PER_DESIGN_SQUARED = 6.8e-7
 # A dataset is long by nature (it shows progress and resumes), so only a week of solving is too
 # long to start without --allow-large; a larger one is better grown in blocks with --extend.
 GENERATION_MAX_SECONDS = 7 * 86400.0

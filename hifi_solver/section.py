@@ -69,10 +69,10 @@ DEFAULT_MESH_SIZE = 25e-6
 
 # What a mesh costs (section_cost), measured with build_section on the default ring (2-core
 # development machine, /usr/bin/time): 3 827, 13 671 and 52 249 P2 triangles at 1, 1/2 and 1/4 of
-# DEFAULT_MESH_SIZE, in 1.0, 3.2 and 20.1 s and 0.17, 0.77 and 5.5 GB. The triangles grow as
+# DEFAULT_MESH_SIZE, in 0.91, 3.28 and 22.7 s and 0.17, 0.77 and 5.5 GB. The triangles grow as
 # (DEFAULT_MESH_SIZE / size)^2; time and memory are fitted on the two finer meshes as powers of them.
 _COST_ELEMENTS = 3827
-_COST_REFERENCE = (52249, 20.1, 5.5e9)  # elements, seconds, bytes
+_COST_REFERENCE = (52249, 22.7, 5.5e9)  # elements, seconds, bytes
 _COST_EXPONENTS = (1.4, 1.5)  # of seconds and bytes in the elements
 
 
