@@ -27,6 +27,7 @@ __all__ = [
     "Scalar",
     "curve_names",
     "curves",
+    "display",
     "scalar",
     "scalar_names",
     "scalars",
@@ -162,6 +163,13 @@ def scalar(name: str) -> Scalar:
         return SCALAR_REGISTRY[name]
     except KeyError:
         raise ValueError(f"{name!r} is not a summary output: expected one of {', '.join(SCALAR_REGISTRY)}") from None
+
+
+def display(name: str, *, curve: bool = False) -> tuple[str, float, str]:
+    """(label, display scale, display unit) of output ``name``; for an output that is not
+    registered (a model trained with another), its name, 1 and no unit."""
+    entry = (CURVE_REGISTRY if curve else SCALAR_REGISTRY).get(name)
+    return (entry.label, entry.display_scale, entry.display_unit) if entry else (name, 1.0, "")
 
 
 def curves(*, learned: bool | None = None) -> tuple[Curve, ...]:

@@ -16,7 +16,8 @@ from test_cycle import SMALL, small_case
 
 from dataset.design_space import default_design_space
 from pipelines.cli import main
-from pipelines.explorer import Explorer, pareto_payload, predict_payload, shown_text, verify_payload
+from pipelines.explorer import Explorer, pareto_payload, predict_payload, verify_payload
+from pipelines.workflows.query import shown_text
 from surrogate.predictor import Surrogate
 from surrogate.testing import synthetic_simulate, write_synthetic_store
 

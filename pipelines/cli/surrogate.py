@@ -135,15 +135,15 @@ def _query(args: argparse.Namespace) -> int:
         print(json.dumps(result.records))
         return EXIT_OK
     from hifi_solver import outputs
+    from pipelines.workflows.query import shown_text
 
     for record in result.records:
         print(f"design {record['id']}:")
         for name, value in record.items():
             if name == "id":
                 continue
-            shown = outputs.SCALAR_REGISTRY.get(name)
-            label, scale, unit = (shown.label, shown.display_scale, shown.display_unit) if shown else (name, 1.0, "")
-            print(f"  {label:28s} {value['mean'] * scale:10.4g} +- {value['std'] * scale:.2g} {unit}")
+            label, scale, unit = outputs.display(name)
+            print(f"  {label:28s} {shown_text(name, value['mean']):>10s} +- {value['std'] * scale:.2g} {unit}")
     return EXIT_OK
 
 

@@ -31,7 +31,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-__all__ = ["HOST", "Explorer", "pareto_payload", "predict_payload", "serve", "shown_text", "verify_payload"]
+__all__ = ["HOST", "Explorer", "pareto_payload", "predict_payload", "serve", "verify_payload"]
 
 # Loopback only: the page runs the solver on request, which no one else should be able to ask.
 HOST = "127.0.0.1"
@@ -51,19 +51,6 @@ class Explorer:
     model: str
 
 
-def _display(name: str, *, curve: bool = False) -> tuple[str, str, float]:
-    """(label, display unit, display scale) of a registered output; its name, no unit and 1 otherwise."""
-    from hifi_solver import outputs
-
-    entry = (outputs.CURVE_REGISTRY if curve else outputs.SCALAR_REGISTRY).get(name)
-    return (entry.label, entry.display_unit, entry.display_scale) if entry else (name, "", 1.0)
-
-
-def shown_text(name: str, value: float) -> str:
-    """``value`` of output ``name`` [SI] in its display unit as `tlocr query` prints it (4 digits)."""
-    return f"{value * _display(name)[2]:.4g}"
-
-
 def _design(explorer: Explorer, payload: Mapping[str, Any]) -> dict[str, list[float]]:
     """The design of a request as query values (every variable, each a finite number in its case range)."""
     from pipelines.workflows.query import check_values
@@ -76,25 +63,22 @@ def _design(explorer: Explorer, payload: Mapping[str, Any]) -> dict[str, list[fl
 
 def predict_payload(explorer: Explorer, payload: Mapping[str, Any]) -> dict[str, Any]:
     """The surrogate's answer for one design (module docstring), as JSON-ready values."""
-    import numpy as np
+    from hifi_solver import outputs
+    from pipelines.workflows.query import predict_finite, shown_text
 
     started = time.perf_counter()
     surrogate = explorer.surrogate
     values = surrogate.design_matrix(_design(explorer, payload))
-    with np.errstate(over="ignore", invalid="ignore"):  # a design far outside: refused below
-        prediction = surrogate.predict(values, curves=True)
+    prediction = predict_finite(surrogate, values, curves=True)
     scalars = {}
     for name in surrogate.scalar_names:
         mean, std = float(prediction.mean[name][0]), float(prediction.std[name][0])
-        if not (math.isfinite(mean) and math.isfinite(std)):
-            raise ValueError(f"the surrogate's prediction of {name} is not finite: the design lies too far "
-                             "outside the training data")  # fmt: skip
-        label, unit, _ = _display(name)
+        label, _, unit = outputs.display(name)
         scalars[name] = {"mean": mean, "std": std, "text": shown_text(name, mean), "std_text": shown_text(name, std),
                          "label": label, "unit": unit}  # fmt: skip
     curves = {}
     for name in surrogate.curve_names:
-        label, unit, scale = _display(name, curve=True)
+        label, scale, unit = outputs.display(name, curve=True)
         mean, std = prediction.curve_mean[name][0] * scale, prediction.curve_std[name][0] * scale
         curves[name] = {"mean": mean.tolist(), "std": std.tolist(), "label": label, "unit": unit}
     check = surrogate.check_domain(values)
@@ -109,6 +93,9 @@ def verify_payload(explorer: Explorer, payload: Mapping[str, Any],
     """The solver's answer for one design: ``simulate`` (default simulate_cycle) of the base case with it."""
     import numpy as np
 
+    from hifi_solver import outputs
+    from pipelines.workflows.query import shown_text
+
     design = {path: values[0] for path, values in _design(explorer, payload).items()}
     explorer.surrogate.design_matrix({path: [value] for path, value in design.items()})  # the model's variables
     case = explorer.base_case.replace(**design)
@@ -120,7 +107,7 @@ def verify_payload(explorer: Explorer, payload: Mapping[str, Any],
                for name in explorer.surrogate.scalar_names if name in result.scalars}  # fmt: skip
     curves = {}
     for name in explorer.surrogate.curve_names:
-        values = np.asarray(result.curves[name], float) * _display(name, curve=True)[2]
+        values = np.asarray(result.curves[name], float) * outputs.display(name, curve=True)[1]
         curves[name] = [v if math.isfinite(v) else None for v in values.tolist()]
     return {"converged": bool(result.converged), "reason": result.reason, "scalars": scalars, "curves": curves,
             "crank_angle_deg": np.asarray(result.curves["crank_angle_deg"], float).tolist(),

@@ -15,7 +15,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CHAMPION_URI", "QueryAnswer", "answer", "check_values", "load_model", "load_surrogate", "parse_designs"]
+__all__ = [
+    "CHAMPION_URI",
+    "QueryAnswer",
+    "answer",
+    "check_values",
+    "load_model",
+    "load_surrogate",
+    "parse_designs",
+    "predict_finite",
+    "shown_text",
+]
 
 CHAMPION_URI = "models:/tlocr-surrogate@champion"
 
@@ -167,18 +177,33 @@ def load_model(uri: str, tracking_uri: str) -> Any:
         raise RuntimeError(f"cannot load the model {uri} from {tracking_uri}: {reason}") from None
 
 
-def answer(surrogate: Any, ids: Sequence[str], numbers: dict[str, list[float]]) -> QueryAnswer:
-    """Predictions of the designs (values from :func:`check_values`) with their domain warnings."""
+def shown_text(name: str, value: float) -> str:
+    """``value`` [SI] of output ``name`` in its display unit, in the 4 digits a query shows it with."""
+    from hifi_solver import outputs
+
+    return f"{value * outputs.display(name)[1]:.4g}"
+
+
+def predict_finite(surrogate: Any, values: Any, ids: Sequence[str] | None = None, *, curves: bool = False) -> Any:
+    """The surrogate's prediction at design values (n, d); ValueError naming the first design
+    (of ``ids``, if given) and output whose mean or std is not finite, rather than an answer of NaN."""
     import numpy as np
 
-    values = surrogate.design_matrix(numbers)
     with np.errstate(over="ignore", invalid="ignore"):  # a design far outside: refused below, by name
-        prediction = surrogate.predict(values)
+        prediction = surrogate.predict(values, curves=curves)
     for name in surrogate.scalar_names:
         broken = np.flatnonzero(~(np.isfinite(prediction.mean[name]) & np.isfinite(prediction.std[name])))
         if broken.size:
-            raise ValueError(f"design {ids[broken[0]]}: the surrogate's prediction of {name} is not finite; the "
-                             "design lies too far outside the training data to be answered")  # fmt: skip
+            which = f"design {ids[broken[0]]}: " if ids is not None else ""
+            raise ValueError(f"{which}the surrogate's prediction of {name} is not finite; the design lies too far "
+                             "outside the training data to be answered")  # fmt: skip
+    return prediction
+
+
+def answer(surrogate: Any, ids: Sequence[str], numbers: dict[str, list[float]]) -> QueryAnswer:
+    """Predictions of the designs (values from :func:`check_values`) with their domain warnings."""
+    values = surrogate.design_matrix(numbers)
+    prediction = predict_finite(surrogate, values, ids)
     check = surrogate.check_domain(values)
     warnings = list(check.violations)
     for row in range(len(values)):
