@@ -66,10 +66,15 @@ def _command_path(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(path)
 
 
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The parsers of a parser's commands, by name."""
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
 def _option_types(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, type]:
     """The command-line type of each resolvable option of the command ``args`` ran (str if untyped)."""
     for name in _command_path(args):
-        parser = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[name]
+        parser = _subcommands(parser)[name]
     return {a.dest: a.type if callable(a.type) else str for a in parser._actions if a.dest in args.resolvable}
 
 
@@ -85,8 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         config = load_config(args.config or os.environ.get("TLOCR_CONFIG"))
-        commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
-        check_sections(config, list(commands))
+        check_sections(config, list(_subcommands(parser)))
         given = {name: getattr(args, name, None) for name in args.resolvable}
         resolved = resolve(_command_path(args), given, args.resolvable, config, types=_option_types(parser, args))
         args.options = resolved.values

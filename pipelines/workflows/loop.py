@@ -575,7 +575,7 @@ class _Loop:
         self.objectives = options.objectives
         self.constraints: tuple[Constraint, ...] = ()
         self.prepared = False
-        self.started, self.runs_at_start = time.perf_counter(), None  # for the rate and ETA of the log
+        self.pace_origin: tuple[float, int] | None = None  # (time, runs) at this session's first round
 
     # -- steps --
 
@@ -722,10 +722,10 @@ class _Loop:
 
     def _pace(self, runs: int) -> str:
         """The rate of this session's solver runs and the time left to the budget at that rate."""
-        if self.runs_at_start is None:  # the first round of this session sets the origin
-            self.runs_at_start, self.started = runs, time.perf_counter()
+        if self.pace_origin is None:  # the first round of this session sets the origin
+            self.pace_origin = (time.perf_counter(), runs)
             return ""
-        elapsed, done = time.perf_counter() - self.started, runs - self.runs_at_start
+        elapsed, done = time.perf_counter() - self.pace_origin[0], runs - self.pace_origin[1]
         if done <= 0 or elapsed <= 0:
             return ""
         left = max(self.options.budget - runs, 0) * elapsed / done
