@@ -122,14 +122,26 @@ def _discretise(segment: Segment, spacing) -> np.ndarray:
 
 
 def _inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Even-odd point-in-polygon test; points (n, 2), polygon vertices (m, 2) in order."""
-    x, y = points[:, 0:1], points[:, 1:2]
+    """Even-odd point-in-polygon test; points (n, 2), polygon vertices (m, 2) in order.
+
+    A point's horizontal ray crosses edge k when y0_k <= y < y1_k (or the other way round), so
+    with the points sorted by y each edge's candidates are one contiguous run, found by binary
+    search: the work grows with the crossings, not with points times edges.
+    """
+    x, y = points[:, 0], points[:, 1]
+    order = np.argsort(y, kind="stable")
+    sorted_y = y[order]
     x0, y0 = polygon[:, 0], polygon[:, 1]
     x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
-    straddles = (y0 > y) != (y1 > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        crossing = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
-    return (np.count_nonzero(straddles & (x < crossing), axis=1) % 2) == 1
+    first = np.searchsorted(sorted_y, np.minimum(y0, y1), side="left")
+    stop = np.searchsorted(sorted_y, np.maximum(y0, y1), side="left")
+    runs = stop - first
+    edge = np.repeat(np.arange(len(polygon)), runs)
+    position = np.arange(runs.sum()) - np.repeat(np.cumsum(runs) - runs, runs) + np.repeat(first, runs)
+    point = order[position]
+    crossing = x0[edge] + (y[point] - y0[edge]) * (x1[edge] - x0[edge]) / (y1[edge] - y0[edge])
+    crossings = np.bincount(point[x[point] < crossing], minlength=len(points))
+    return crossings % 2 == 1
 
 
 def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -201,7 +213,8 @@ def mesh_profile(
         cols = np.arange(lo[0] - h, hi[0] + h, h)
         shift = 0.5 * h * (np.arange(len(rows)) % 2)
         points = np.column_stack(((cols[None, :] + shift[:, None]).ravel(), np.repeat(rows, len(cols))))
-        points = points[(level(points) == k) & _inside(points, polygon)]
+        points = points[level(points) == k]
+        points = points[_inside(points, polygon)]
         if len(lattice) and len(points):
             # Where a coarser lattice meets a finer one, points closer than 0.7 of the coarse
             # spacing to a finer point would make slivers.
@@ -294,16 +307,21 @@ def strains(u, x) -> tuple:
     return (u.grad[0][0], u.grad[1][1], u[0] / x[0], u.grad[0][1] + u.grad[1][0])
 
 
-@skfem.BilinearForm
-def _stiffness(u, v, w):
-    eu, ev = strains(u, w.x), strains(v, w.x)
-    total = 0.0
-    for a in range(4):
-        for b in range(4):
-            name = f"d{a}{b}"
-            if name in w:
-                total = total + w[name] * eu[a] * ev[b]
-    return total * w.x[0]
+def _stiffness(basis, elasticity: np.ndarray) -> sparse.csr_matrix:
+    """The stiffness int eps(v)^T D eps(u) r dA [N/m per radian] of a vector basis, (N, N) CSR.
+
+    ``elasticity`` (n_triangles, 4, 4): D of each element. The element matrices are contracted
+    in one pass over all elements and quadrature points (skfem's generic assembly calls a form
+    once per pair of local basis functions: 144 calls for P2 vectors, five times slower).
+    """
+    r = basis.mapping.F(basis.X)[0]  # (n_triangles, n_quadrature)
+    strain = np.array([strains(phi, (r,)) for (phi,) in basis.basis])  # (12, 4, n_triangles, n_quadrature)
+    stressed = np.einsum("jaeq,eab->jbeq", strain, elasticity, optimize=True)
+    element = np.einsum("jbeq,ibeq,eq->jie", stressed, strain, basis.dx * r, optimize=True)
+    dofs = basis.element_dofs  # (12, n_triangles)
+    rows = np.broadcast_to(dofs[None, :, :], element.shape)
+    cols = np.broadcast_to(dofs[:, None, :], element.shape)
+    return sparse.coo_matrix((element.ravel(), (rows.ravel(), cols.ravel())), shape=(basis.N, basis.N)).tocsr()
 
 
 @skfem.LinearForm
@@ -388,13 +406,6 @@ def build_fe(
     # Order 4 integrates the P2 stiffness (degree 2 times r) exactly and the 1/r hoop term to
     # far below the discretisation error at any r / h of interest here.
     basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTriP2()), intorder=4)
-    nqp = basis.X.shape[1]
     tables = np.array([m.elasticity for m in materials])  # (n_materials, 4, 4)
-    entries = {}
-    for a in range(4):
-        for b in range(4):
-            values = tables[:, a, b][material]
-            if np.any(values != 0.0):
-                entries[f"d{a}{b}"] = np.repeat(values[:, None], nqp, axis=1)
-    stiffness = _stiffness.assemble(basis, **entries)
-    return ElasticFE(mesh, basis, sparse.csr_matrix(stiffness), np.asarray(material), tuple(materials))
+    stiffness = _stiffness(basis, tables[np.asarray(material)])
+    return ElasticFE(mesh, basis, stiffness, np.asarray(material), tuple(materials))

@@ -280,34 +280,56 @@ class SectionFE:
 
 
 class _Constrained:
-    """The factorised bordered system K u + B^T lam = f, B u = g (B: the rigid-mode rows)."""
+    """The system K u + B^T lam = f, B u = g (B: the rigid-mode rows), by one sparse Cholesky-like factorisation.
 
-    def __init__(self, stiffness: Any, rows: np.ndarray) -> None:
+    K is singular only in the axial translation m_z (u_z = 1), so K with one u_z DOF pinned, P, is
+    symmetric positive definite: SuperLU factorises it in symmetric mode without pivoting, with a
+    minimum degree ordering of its pattern, which fills half as much as the unsymmetric factorisation
+    of the bordered matrix [[K, B^T], [B, 0]] and takes a third of its time. Writing u = v + alpha m_z
+    with v zero at the pinned DOF j, the rows of K other than j give v = P^-1 Z (f - B^T lam) (Z: row
+    j set to zero), and row j is the solvability condition b . lam = m_z . f with b = B m_z (m_z^T K = 0).
+    With B u = g this leaves a 4 x 4 system in (lam, alpha) per right-hand side.
+    """
+
+    def __init__(self, stiffness: Any, rows: np.ndarray, axial: np.ndarray, pinned: int) -> None:
         from scipy import sparse
         from scipy.sparse.linalg import splu
 
-        # Multipliers are scaled to the stiffness so that the pivoting sees comparable entries.
-        self.scale = float(np.sqrt(abs(stiffness).max() / np.max(np.abs(rows))))
-        border = sparse.csr_matrix(rows * self.scale)
-        system = sparse.bmat([[stiffness, border.T], [border, None]], format="csc")
-        self.lu = splu(system)
-        self.n, self.k = stiffness.shape[0], rows.shape[0]
+        n = stiffness.shape[0]
+        free = np.ones(n)
+        free[pinned] = 0.0
+        keep = sparse.diags(free)
+        diagonal = np.zeros(n)
+        diagonal[pinned] = stiffness[pinned, pinned]
+        pinned_matrix = (keep @ stiffness @ keep + sparse.diags(diagonal)).tocsc()
+        self.lu = splu(pinned_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})  # fmt: skip
+        self.n, self.k, self.pinned = n, rows.shape[0], pinned
+        self.rows, self.axial = rows, axial
+        self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k): one BLAS-free solve of 3 columns
+        b = rows @ axial
+        self.schur = np.block([[-rows @ self.border, b[:, None]], [b[None, :], np.zeros((1, 1))]])
+
+    def _pinned_solve(self, rhs: np.ndarray) -> np.ndarray:
+        rhs = np.array(rhs, dtype=float, order="F")
+        rhs[self.pinned] = 0.0
+        return self.lu.solve(rhs)
 
     def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""
-        f = loads.reshape(self.n, -1)
-        g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
-        rhs = np.vstack((f, self.scale * g))
-        # All columns in one solve (2.5 times faster than column by column at the default mesh),
-        # with one BLAS thread: SuperLU's many-column solve calls BLAS, whose threads on a busy
-        # machine (other solver processes) run 30 times slower, and whose thread count would
-        # otherwise change the last bits of the result.
+        # One BLAS thread: SuperLU's many-column solve and the products below call BLAS, whose
+        # threads on a busy machine (other solver processes) run many times slower, and whose
+        # thread count would otherwise change the last bits of the result.
         from threadpoolctl import threadpool_limits
 
+        f = np.asarray(loads, dtype=float).reshape(self.n, -1)
+        g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
         with threadpool_limits(limits=1):
-            solution = self.lu.solve(rhs)
-        u, lam = solution[: self.n], solution[self.n :] * self.scale
-        return u.reshape(loads.shape), lam.reshape((self.k, *loads.shape[1:]))
+            loaded = self._pinned_solve(f)  # P^-1 Z f
+            small = np.linalg.solve(self.schur, np.vstack((g - self.rows @ loaded, self.axial @ f)))
+            lam, alpha = small[: self.k], small[self.k :]
+            u = loaded - self.border @ lam + self.axial[:, None] * alpha
+        return u.reshape(np.shape(loads)), lam.reshape((self.k, *np.shape(loads)[1:]))
 
 
 def build_section(
@@ -380,9 +402,9 @@ def assemble_section(
     rows = np.array([fe.load(fr, fz) for fr, fz in modes])
     masses = np.array([rows[k] @ fe.interpolate(*modes[k]) for k in range(3)])
     trace, moments = _face_trace(fe, faces, (rc, zc)) if faces else (None, np.zeros(0))
-    return SectionFE(
-        fe, profile, face_radius, (rc, zc), rows, masses, faces, trace, moments, _Constrained(fe.stiffness, rows)
-    )
+    axial = fe.interpolate(*modes[1])
+    constrained = _Constrained(fe.stiffness, rows, axial, pinned=int(fe.basis.nodal_dofs[1, 0]))
+    return SectionFE(fe, profile, face_radius, (rc, zc), rows, masses, faces, trace, moments, constrained)
 
 
 def _face_trace(fe: Any, faces: tuple[InterfaceFace, ...], centroid: tuple[float, float]) -> tuple[Any, np.ndarray]:
@@ -531,9 +553,10 @@ class SectionModel:
     weights times r_j / (bore/2), with the two end nodes' r_j a third of the spacing further
     onto the flank), ``twist_arm`` [m] (film opening per unit twist = moment about the centroid
     per unit load: zeta on lands, -(r - r_c) on the upper flank, r - r_c on the lower).
-    ``compliance`` (n, n) [m per N/m]: C[i, j] is the opening at node i (mean of the opening over
-    node i's hat function) under a unit load [N/m] at node j (spread as node j's hat function);
-    symmetric, local deformation only.
+    ``compliance`` (n_land, n_land) [m per N/m], over the land nodes (upper then lower; the
+    cycle solver takes the flank faces rigid): C[i, j] is the opening at node i (mean of the
+    opening over node i's hat function) under a unit load [N/m] at node j (spread as node j's hat
+    function); symmetric, local deformation only.
     """
 
     mesh_size: float
@@ -596,8 +619,18 @@ def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
     hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()  # int phi_j r ds [m^2]
     # A unit load [N/m] at node j is the pressure phi_j / w_j with w_j = int phi_j r ds / rb.
     weights = hat_masses / rb
-    responses = section.solve_free(trace.toarray())
-    compliance = rb * (trace.T @ responses) / np.outer(hat_masses, hat_masses)
+    # The land loads act only through the few FE DOFs on the land faces (the normal component
+    # of the P2 nodes there: 2 x 21 at the default mesh, for 2 x 81 film nodes), so
+    # S^T K^-1 S = S_D^T (K^-1)_DD S_D needs one solve per face DOF, not one per film node.
+    lands = sum(len(face.nodes) for face in section.faces if face.coordinate == "z")
+    land_trace = trace[:, :lands].tocsc()
+    face_dofs = np.unique(land_trace.indices)
+    unit_loads = np.zeros((fe.basis.N, len(face_dofs)))
+    unit_loads[face_dofs, np.arange(len(face_dofs))] = 1.0
+    inverse = section.solve_free(unit_loads)[face_dofs]  # (K^-1)_DD under the rigid-mean constraints
+    face_trace = land_trace[face_dofs].toarray()
+    land_masses = hat_masses[:lands]
+    compliance = rb * (face_trace.T @ inverse @ face_trace) / np.outer(land_masses, land_masses)
     faces = {face.name: face for face in section.faces}
     return SectionModel(
         mesh_size=float(mesh_size),
@@ -643,6 +676,7 @@ def section_model(case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, use_cache:
         flank_overlap_reduction=case.groove.flank_overlap_reduction,
         mesh_size=mesh_size,
         hoop_factor=WEB_HOOP_FACTOR,
+        compliance="lands",  # entries before the land-only compliance held the flank blocks too
     )
     if use_cache:
         stored = _cache.load_arrays("section", key)

@@ -225,11 +225,11 @@ def test_compliance_is_symmetric_and_positive(default_model, report):
 
 
 def test_mirror_symmetric_ring_has_mirror_symmetric_compliance(default_model, report):
-    # z -> -z maps the upper land (increasing z) onto the lower land reversed and swaps the flanks.
+    # z -> -z maps the upper land (increasing z) onto the lower land reversed (the compliance
+    # covers the land nodes only).
     index = np.arange(len(default_model.node_weights))
     upper, lower = index[default_model.block("upper_land")], index[default_model.block("lower_land")]
-    top, bottom = index[default_model.block("upper_flank")], index[default_model.block("lower_flank")]
-    mirror = np.concatenate((lower[::-1], upper[::-1], bottom, top))
+    mirror = np.concatenate((lower[::-1], upper[::-1]))
     c = default_model.compliance
     asymmetry = np.max(np.abs(c - c[np.ix_(mirror, mirror)])) / np.max(np.abs(c))
     report("compliance mirror asymmetry (the mesh is not mirror symmetric)", asymmetry)
@@ -262,9 +262,8 @@ def test_twist_arm_is_the_opening_of_the_rigid_twist(default_section, default_mo
 
 def test_compliance_keeps_the_net_radial_load_off_the_hoop(default_section, default_model, report):
     lands = np.r_[default_model.block("upper_land"), default_model.block("lower_land")]
-    load = np.zeros(len(default_model.node_weights))
-    load[lands] = default_model.node_weights[lands] * 750.0 / (2 * 0.25e-3)  # R_t over both lands
-    mean_opening = np.mean((default_model.compliance @ load)[lands])
+    load = default_model.node_weights[lands] * 750.0 / (2 * 0.25e-3)  # R_t over both lands
+    mean_opening = np.mean(default_model.compliance @ load)
     hoop = 750.0 / sec.rigid_mode_stiffness(default_section, 0)  # what a closed ring would add
     report("local land opening under R_t / closed-ring hoop displacement", mean_opening / hoop)
     # Without the radial constraint the mean opening would equal the hoop displacement (ratio 1).
