@@ -41,6 +41,7 @@ __all__ = [
     "slotted_web",
     "strains",
     "traction_load",
+    "triangle_estimate",
 ]
 
 # Lattice points closer to a segment piece than this many times the larger of the piece length
@@ -153,6 +154,39 @@ def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.min(np.hypot(dr, dz), axis=1)
 
 
+def _level(points: np.ndarray, boxes: np.ndarray, size: float, levels: int) -> np.ndarray:
+    """The coarsening level (0 in the refine boxes, up to ``levels``) of a graded mesh at points (n, 2)."""
+    if levels == 0:
+        return np.zeros(len(points), dtype=int)
+    far = _box_distance(points, boxes) / (_LEVEL_WIDTH * size)
+    return np.minimum(np.floor(np.log2(1 + far)).astype(int), levels)
+
+
+def triangle_estimate(
+    boundary: Sequence[Segment],
+    size: float,
+    *,
+    refine: Sequence[tuple[float, float, float, float]] = (),
+    levels: int = 0,
+    samples: int = 200,
+) -> float:
+    """About how many triangles :func:`mesh_profile` makes of a profile, without meshing it.
+
+    The integral of dA / a(h) over the profile, a(h) = sqrt(3)/4 h^2 the area of a lattice
+    triangle of the local spacing h, by the midpoint rule on a ``samples``-square grid over its
+    bounding box: a few milliseconds for any size, where meshing grows as size^-2.
+    """
+    polygon = np.concatenate([segment.at(np.linspace(0.0, 1.0, 33))[:-1] for segment in boundary])
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    cell = (hi - lo) / samples
+    axes = [lo[k] + cell[k] * (np.arange(samples) + 0.5) for k in range(2)]
+    points = np.column_stack([grid.ravel() for grid in np.meshgrid(*axes, indexing="ij")])
+    points = points[_inside(points, polygon)]
+    boxes = np.asarray(refine, dtype=float).reshape(-1, 4)
+    spacing = size * 2.0 ** _level(points, boxes, size, levels)
+    return float(np.sum(cell[0] * cell[1] / (math.sqrt(3) / 4 * spacing**2)))
+
+
 def mesh_profile(
     boundary: Sequence[Segment],
     interfaces: Sequence[Segment],
@@ -179,10 +213,7 @@ def mesh_profile(
     boxes = np.asarray(refine, dtype=float).reshape(-1, 4)
 
     def level(points: np.ndarray) -> np.ndarray:
-        if levels == 0:
-            return np.zeros(len(points), dtype=int)
-        far = _box_distance(points, boxes) / (_LEVEL_WIDTH * size)
-        return np.minimum(np.floor(np.log2(1 + far)).astype(int), levels)
+        return _level(points, boxes, size, levels)
 
     def spacing(points: np.ndarray) -> np.ndarray:
         return size * 2.0 ** level(points)

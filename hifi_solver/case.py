@@ -638,6 +638,10 @@ class Numerics(_Section):
 SECTIONS: tuple[type[_Section], ...] = (Engine, Oil, Liner, Surface, Ring, Groove, Interface, Gas, Numerics)
 
 
+# The largest ring radial width and height, as a fraction 1 / RING_SIZE_PER_BORE of the bore.
+RING_SIZE_PER_BORE = 10.0
+
+
 @dataclass(frozen=True)
 class SimulationCase:
     """All inputs of one simulation; build with :func:`default_case` and :meth:`replace`."""
@@ -657,6 +661,17 @@ class SimulationCase:
             if not isinstance(getattr(self, cls.section), cls):
                 raise ValueError(
                     f"{cls.section} must be a {cls.__name__}, got {type(getattr(self, cls.section)).__name__}"
+                )
+        # An oil control ring's radial wall and height are a few percent of the bore (2.8 and 4 mm on
+        # the default 130 mm); a tenth of the bore for either is several times any real ring, and
+        # keeps the cross section (and so its mesh) within what a solve can hold (section_cost).
+        for name in ("radial_width", "height"):
+            if getattr(self.ring, name) > self.engine.bore / RING_SIZE_PER_BORE:
+                raise _fail(
+                    f"ring.{name}",
+                    getattr(self.ring, name),
+                    f"must be at most engine.bore / {RING_SIZE_PER_BORE:g} = "
+                    f"{self.engine.bore / RING_SIZE_PER_BORE:g} m (a ring that bore can hold)",
                 )
         coldest = min(self.liner.temperature_tdc, self.liner.temperature_mid, self.liner.temperature_bdc)
         if coldest + self.oil.vogel_c <= 0 and self.oil.constant_viscosity is None:

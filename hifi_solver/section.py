@@ -61,30 +61,46 @@ __all__ = [
     "ring_profile",
     "section_cost",
     "section_model",
+    "section_triangles",
 ]
 
 # Element size [m] at the lands of the default mesh: 10 P2 elements across a default 0.25 mm
-# land, and the default ring's SectionModel in about a second (benchmarks/bench_section.py).
+# land, and the default ring's SectionModel in about a quarter of a second of CPU (benchmarks/bench_section.py).
 DEFAULT_MESH_SIZE = 25e-6
 
-# What a mesh costs (section_cost), measured with build_section on the default ring (2-core
-# development machine, /usr/bin/time): 3 827, 13 671 and 52 249 P2 triangles at 1, 1/2 and 1/4 of
-# DEFAULT_MESH_SIZE, in 0.91, 3.28 and 22.7 s and 0.17, 0.77 and 5.5 GB. The triangles grow as
-# (DEFAULT_MESH_SIZE / size)^2; time and memory are fitted on the two finer meshes as powers of them.
-_COST_ELEMENTS = 3827
-_COST_REFERENCE = (52249, 22.7, 5.5e9)  # elements, seconds, bytes
-_COST_EXPONENTS = (1.4, 1.5)  # of seconds and bytes in the elements
+# What a section model costs (section_cost), measured with build_section and model_from_section
+# on the default ring in a fresh process (2-core development machine, CPU time and /usr/bin/time's
+# peak memory): 3 827, 13 671 and 52 249 P2 triangles at 1, 1/2 and 1/4 of DEFAULT_MESH_SIZE in
+# 0.74, 2.2 and 11.8 s and 0.14, 0.42 and 1.62 GB (0.065 GB of it the imports). Time and memory
+# above the imports are fitted on the two finer meshes as powers of the triangles.
+_COST_REFERENCE = (52249, 11.8, 1.62e9)  # triangles, seconds, bytes
+_COST_IMPORTS = 0.065e9  # bytes
+_COST_EXPONENTS = (1.25, 1.09)  # of seconds and of bytes above the imports, in the triangles
 
 
-def section_cost(mesh_size: float) -> Any:
-    """The estimated :class:`hifi_solver.cost.Cost` of meshing and solving a ring's section at ``mesh_size`` [m]."""
+def section_triangles(case: Any, mesh_size: float | None = None) -> float:
+    """About how many P2 triangles the mesh of a case's section has at ``mesh_size`` [m] (default
+    DEFAULT_MESH_SIZE), from its geometry alone (:func:`hifi_solver._axisymmetric.triangle_estimate`)."""
+    from hifi_solver import _axisymmetric as axi
+
+    size = DEFAULT_MESH_SIZE if mesh_size is None else mesh_size
+    profile = ring_profile(case)
+    return axi.triangle_estimate(profile.boundary(), size, refine=profile.land_boxes(),
+                                 levels=_coarsening_levels(profile, size))  # fmt: skip
+
+
+def section_cost(case: Any, mesh_size: float | None = None) -> Any:
+    """The estimated :class:`hifi_solver.cost.Cost` of a case's section model at ``mesh_size`` [m]
+    (default DEFAULT_MESH_SIZE), from the triangles its mesh would have (:func:`section_triangles`)."""
     from hifi_solver.cost import Cost
 
-    elements = _COST_ELEMENTS * (DEFAULT_MESH_SIZE / mesh_size) ** 2
+    size = DEFAULT_MESH_SIZE if mesh_size is None else mesh_size
+    triangles = section_triangles(case, size)
     reference, seconds, memory = _COST_REFERENCE
-    ratio = elements / reference
-    return Cost(seconds * ratio ** _COST_EXPONENTS[0], memory * ratio ** _COST_EXPONENTS[1],
-                f"a section mesh of about {elements:.2g} triangles (size {mesh_size:g} m)")  # fmt: skip
+    ratio = triangles / reference
+    return Cost(seconds * ratio ** _COST_EXPONENTS[0],
+                _COST_IMPORTS + (memory - _COST_IMPORTS) * ratio ** _COST_EXPONENTS[1],
+                f"a section mesh of about {triangles:.2g} triangles (size {size:g} m)")  # fmt: skip
 
 
 # Away from the lands the element size doubles up to this many times.
@@ -325,11 +341,18 @@ class _Constrained:
         f = np.asarray(loads, dtype=float).reshape(self.n, -1)
         g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
         with threadpool_limits(limits=1):
-            loaded = self._pinned_solve(f)  # P^-1 Z f
+            loaded = self._pinned_solve(f) if f.any() else np.zeros_like(f)  # P^-1 Z f (none for no load)
             small = np.linalg.solve(self.schur, np.vstack((g - self.rows @ loaded, self.axial @ f)))
             lam, alpha = small[: self.k], small[self.k :]
             u = loaded - self.border @ lam + self.axial[:, None] * alpha
         return u.reshape(np.shape(loads)), lam.reshape((self.k, *np.shape(loads)[1:]))
+
+
+def _coarsening_levels(profile: RingProfile, mesh_size: float) -> int:
+    """How often the mesh doubles its size away from the lands: up to MAX_COARSENING, as far as the
+    other features (the gap between the lands, the web behind the seat) keep two elements across."""
+    _, elsewhere = profile.smallest_feature(near_lands=False)
+    return max(0, min(MAX_COARSENING, math.floor(math.log2(elsewhere / 2 / mesh_size))))
 
 
 def build_section(
@@ -353,10 +376,7 @@ def build_section(
         raise ValueError(
             f"mesh_size = {mesh_size!r} is not allowed: expected > 0 m and at most half the {name} ({smallest / 2:g} m)"
         )
-    # Away from the lands the mesh coarsens by up to 2^MAX_COARSENING, as far as the other
-    # features (the gap between the lands, the web behind the seat) keep two elements across.
-    _, elsewhere = profile.smallest_feature(near_lands=False)
-    levels = max(0, min(MAX_COARSENING, math.floor(math.log2(elsewhere / 2 / mesh_size))))
+    levels = _coarsening_levels(profile, mesh_size)
     if not (isinstance(refinements, int) and 0 <= refinements <= 4):
         raise ValueError(f"refinements = {refinements!r} is not allowed: expected an integer in [0, 4]")
     if not 0 < hoop_factor <= 1:

@@ -373,6 +373,9 @@ def test_section_model_is_cached_by_design(tmp_path, monkeypatch):
         ({"ring.inter_land_depth": 2.8e-3}, "ring.inter_land_depth"),  # web of zero width
         ({"ring.land_width_upper": -1e-4}, "ring.land_width_upper"),
         ({"ring.radial_width": -2e-3}, "ring.radial_width"),
+        ({"ring.radial_width": 0.2}, "ring.radial_width"),  # wider than the bore's radius
+        ({"ring.radial_width": 0.014}, "engine.bore / 10"),  # more than any ring of that bore
+        ({"ring.height": 0.05}, "ring.height"),
         ({"ring.web_solid_fraction": 0.0}, "ring.web_solid_fraction"),
         ({"ring.web_solid_fraction": 1.2}, "ring.web_solid_fraction"),
     ],
@@ -509,3 +512,27 @@ def test_chamfers_cut_two_right_isosceles_corners(report):
     report("area removed by the chamfers / chamfer^2", (area(plain) - area(cut)) / chamfer**2)
     # Two 45 deg corners of legs c: c^2 in all, exact for straight triangles up to round-off.
     assert abs((area(plain) - area(cut)) / chamfer**2 - 1) < 1e-9
+
+
+@pytest.mark.parametrize(
+    ("changes", "mesh_size"),
+    [({}, sec.DEFAULT_MESH_SIZE), ({}, 50e-6), ({"ring.radial_width": 6e-3, "ring.height": 8e-3}, 50e-6)],
+)
+def test_section_cost_counts_the_triangles_from_the_geometry(changes, mesh_size, report):
+    case = default_case().replace(**changes)
+    estimate = sec.section_triangles(case, mesh_size)
+    actual = sec.build_section(case, mesh_size=mesh_size).fe.mesh.t.shape[1]
+    report(f"section mesh triangles / estimate ({changes or 'default'}, size {mesh_size:g} m)", actual / estimate)
+    # The lattice density counts every triangle of the graded lattice; the clearance at the
+    # boundary and the coarse-fine seams drop a few percent (seen: 3 to 11 %), never add.
+    assert 0.85 < actual / estimate < 1.0
+
+
+def test_section_cost_grows_with_the_ring_and_the_refinement():
+    default = sec.section_cost(default_case())
+    large = sec.section_cost(default_case().replace(**{"ring.radial_width": 0.013, "ring.height": 0.013}))
+    fine = sec.section_cost(default_case(), 2e-6)
+    assert default.seconds < large.seconds < fine.seconds
+    assert not default.too_large()
+    assert not large.too_large(memory_limit=24e9)  # the largest ring a bore holds
+    assert fine.too_large(memory_limit=24e9)

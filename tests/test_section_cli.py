@@ -44,6 +44,9 @@ def test_section_json_is_one_object_with_the_properties(tmp_path, capsys):
         (["--set", "ring.land_spacing=0.2e-3"], "ring.land_spacing"),
         (["--mesh-size", "1e-3"], "mesh_size"),
         (["--mesh-size", "-1"], "--mesh-size"),
+        (["--set", "ring.radial_width=0.2"], "ring.radial_width"),
+        # the largest ring the bore holds, on a fine mesh: refused on the estimate before meshing
+        (["--set", "ring.radial_width=0.013", "--set", "ring.height=0.013", "--mesh-size", "3e-6"], "--allow-large"),
     ],
 )
 def test_section_bad_input_is_one_line_and_exit_2(argv, named, tmp_path, capsys):

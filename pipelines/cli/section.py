@@ -109,11 +109,10 @@ def _section(args: argparse.Namespace) -> int:
     if mesh_size is not None and not mesh_size > 0:
         raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
     out = output_dir(options["out"])
-    if mesh_size is not None:
-        from hifi_solver.section import section_cost
-
-        refuse_large(section_cost(mesh_size), args.allow_large, "give a larger --mesh-size")
     case = load_case(options["case"], args.set)
+    from hifi_solver.section import section_cost
+
+    refuse_large(section_cost(case, mesh_size), args.allow_large, "give a larger --mesh-size or a smaller ring")
     values, fe_section, u = section_report(case, mesh_size)
     paths = write_plots(fe_section, u, out)
     if args.json:

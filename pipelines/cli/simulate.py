@@ -121,6 +121,9 @@ def _simulate(args: argparse.Namespace) -> int:
 
     case = load_case(args.options["case"], args.set)
     out = output_dir(args.options["out"])  # before the solve, whose result would be lost
+    from hifi_solver.section import section_cost
+
+    refuse_large(section_cost(case), args.allow_large, "give a smaller ring")
     _build_surface_tables(case, allow_large=args.allow_large)
     show_bar = sys.stderr.isatty()
     if show_bar:
@@ -156,5 +159,5 @@ def register(commands: argparse._SubParsersAction) -> None:
     add_case_options(simulate, what="the design")
     simulate.add_argument("--out", help="output directory (env TLOCR_OUT; default results/simulate)")
     simulate.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
-    add_allow_large(simulate, "build the surface tables")
+    add_allow_large(simulate, "build the surface tables and the section model")
     handler(simulate, _simulate, case=None, out="results/simulate")
