@@ -1,34 +1,181 @@
-"""Wall time of the default ring's SectionModel, computed afresh (target: under 2 s); prints JSON."""
+"""The section model of a new design: its cost and its figures, against an earlier revision; prints JSON.
+
+    python benchmarks/bench_section.py [--against REV] [--designs 20] [--repeats 5]
+
+What the cycle solver reads of a section model (hifi_solver.cycle.section_properties) is K_phi,
+the mass, inertia and centroid, and the ``numerics.elastic_modes`` largest eigenpairs of the
+land compliance. Each revision runs in a child process on one core with one BLAS thread:
+
+- the CPU time of ``section_model(case, use_cache=False)`` for the default ring (the median of
+  ``--repeats``, after an untimed first build that pays the imports' first calls), the peak
+  memory the build adds to the process (resident set, kernel's high-water mark), and the FE size;
+- the figures of the default ring and of ``--designs`` Latin hypercube designs (seed 0).
+
+Compared: this code against REV on every design at the default mesh (the relative change of
+K_phi, of the largest land-compliance entry, of the kept eigenvalues and of the compliance
+rebuilt from the kept modes, each relative to its largest value), and the default mesh against
+its uniform refinement (this code, default ring): how far the discretisation is from a finer
+one, the scale any speed-up's change should be compared with. Target: the default build in at
+most 0.05 s of CPU.
+"""
 
 from __future__ import annotations
 
+import argparse
 import json
+import os
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-from hifi_solver import default_case
-from hifi_solver import section as sec
+import numpy as np
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+TARGET_SECONDS = 0.05
 
 
-def main(repeats: int = 3) -> None:
-    case = default_case()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        model = sec.section_model(case, use_cache=False)
-        times.append(time.perf_counter() - start)
-    fe_section = sec.build_section(case)
-    figures = {
-        "benchmark": "section",
-        "section_model_seconds": statistics.median(times),
-        "target_seconds": 2.0,
-        "mesh_size": model.mesh_size,
-        "elements": int(fe_section.fe.mesh.t.shape[1]),
-        "dofs": int(fe_section.fe.basis.N),
-        "interface_nodes": len(model.node_weights),
-        "twist_stiffness": model.twist_stiffness,
+def _figures(model, modes: int) -> dict[str, np.ndarray]:
+    lands = len(model.land_upper_z) + len(model.land_lower_z)
+    compliance = np.asarray(model.compliance)[:lands, :lands]  # earlier revisions held the flanks too
+    values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
+    keep = np.argsort(values)[::-1][:modes]
+    return {
+        "twist_stiffness": np.array(model.twist_stiffness),
+        "mass_per_length": np.array(model.mass_per_length),
+        "polar_inertia_per_length": np.array(model.polar_inertia_per_length),
+        "centroid_radius": np.array(model.centroid_radius),
+        "land_compliance": compliance,
+        "mode_compliance": values[keep],
+        "compliance_of_the_modes": (vectors[:, keep] * values[keep]) @ vectors[:, keep].T,
     }
-    print(json.dumps(figures))
+
+
+def _child(job: dict) -> None:
+    """Measure with whichever hifi_solver is on the path; figures to job["out"] (npz), timings to stdout."""
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    from threadpoolctl import threadpool_limits
+
+    import hifi_solver
+    from hifi_solver import default_case
+    from hifi_solver import section as sec
+
+    cases = [default_case().replace(**assignments) for assignments in job["designs"]]
+    modes = cases[0].numerics.elastic_modes
+    arrays = {}
+    with threadpool_limits(limits=1):
+        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        first = sec.section_model(cases[0], use_cache=False)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 - before
+        times = []
+        for _ in range(job["repeats"]):
+            start = time.process_time()
+            sec.section_model(cases[0], use_cache=False)
+            times.append(time.process_time() - start)
+        fe = sec.build_section(cases[0])
+        for index, case in enumerate(cases):
+            model = first if index == 0 else sec.section_model(case, use_cache=False)
+            for name, value in _figures(model, modes).items():
+                arrays[f"{index}/{name}"] = value
+        if job["refined"]:
+            refined = sec.model_from_section(sec.build_section(cases[0], refinements=1), sec.DEFAULT_MESH_SIZE / 2)
+            for name, value in _figures(refined, modes).items():
+                arrays[f"refined/{name}"] = value
+    np.savez(job["out"], **arrays)
+    print(json.dumps({
+        "solver": hifi_solver.__file__,
+        "section_model_cpu_seconds": statistics.median(times),
+        "section_model_cpu_seconds_min": min(times),
+        "first_build_peak_memory_bytes": peak,
+        "elements": int(fe.fe.mesh.t.shape[1]),
+        "dofs": int(fe.fe.basis.N),
+        "film_nodes": len(first.node_weights),
+    }))  # fmt: skip
+
+
+def _measure(job: dict, python_path: Path | None) -> tuple[dict, dict[str, np.ndarray]]:
+    environment = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    if python_path is not None:
+        environment["PYTHONPATH"] = str(python_path)
+    with tempfile.TemporaryDirectory() as folder:
+        out = str(Path(folder) / "figures.npz")
+        completed = subprocess.run([sys.executable, __file__, "--child"], input=json.dumps({**job, "out": out}),
+                                   capture_output=True, text=True, env=environment, check=False)  # fmt: skip
+        if completed.returncode != 0:
+            raise SystemExit(f"the measurement failed ({python_path or 'this revision'}):\n{completed.stderr[-3000:]}")
+        with np.load(out) as data:
+            arrays = {name: data[name] for name in data.files}
+    return json.loads(completed.stdout.strip().splitlines()[-1]), arrays
+
+
+def _relative(this: np.ndarray, other: np.ndarray) -> float:
+    return float(np.max(np.abs(this - other)) / np.max(np.abs(other)))
+
+
+def _changes(this: dict[str, np.ndarray], other: dict[str, np.ndarray], prefixes: list[tuple[str, str]]) -> dict:
+    """The largest relative change of each figure over the pairs of prefixes (this, other)."""
+    names = sorted({key.split("/", 1)[1] for key in this})
+    worst = {}
+    for name in names:
+        changes = [_relative(this[f"{a}/{name}"], other[f"{b}/{name}"]) for a, b in prefixes]
+        worst[name] = max(changes)
+    return worst
+
+
+def _designs(count: int) -> list[dict[str, float]]:
+    from dataset.design_space import default_design_space
+    from dataset.sampling import latin_hypercube
+
+    space = default_design_space()
+    designs = [{}]
+    for values in space.values(latin_hypercube(space.dimension, count, seed=0)):
+        designs.append({path: float(value) for path, value in zip(space.paths, values, strict=True)})
+    return designs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--against", metavar="REV", help="a git revision to measure in the same run")
+    parser.add_argument("--designs", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        _child(json.loads(sys.stdin.read()))
+        return
+    started = time.perf_counter()
+    designs = _designs(args.designs)
+    job = {"designs": designs, "repeats": args.repeats}
+    this, this_figures = _measure({**job, "refined": True}, None)
+    report = {"benchmark": "section", "this": this, "target_seconds": TARGET_SECONDS}
+    report["default_mesh_against_its_refinement"] = _changes(
+        {k: v for k, v in this_figures.items() if k.startswith("0/")}, this_figures, [("0", "refined")]
+    )
+    if args.against:
+        commit = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.against], capture_output=True,
+                                text=True, check=True).stdout.strip()  # fmt: skip
+        with tempfile.TemporaryDirectory() as folder:
+            worktree = Path(folder) / "against"
+            subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "add", "--detach", str(worktree), commit],
+                           capture_output=True, check=True)  # fmt: skip
+            try:
+                other, other_figures = _measure({**job, "refined": False}, worktree)
+            finally:
+                subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "remove", "--force", str(worktree)],
+                               capture_output=True, check=False)  # fmt: skip
+        report["against"] = {"revision": commit, **other}
+        report["speedup"] = other["section_model_cpu_seconds"] / this["section_model_cpu_seconds"]
+        report["memory_ratio"] = this["first_build_peak_memory_bytes"] / other["first_build_peak_memory_bytes"]
+        pairs = [(str(index), str(index)) for index in range(len(designs))]
+        report["largest_changes_against_revision"] = _changes(
+            {k: v for k, v in this_figures.items() if not k.startswith("refined/")}, other_figures, pairs
+        )
+        report["designs"] = len(designs)
+    report["benchmark_seconds"] = time.perf_counter() - started
+    print(json.dumps(report))
 
 
 if __name__ == "__main__":
