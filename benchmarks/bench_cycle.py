@@ -27,11 +27,11 @@ import math
 import os
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
-REPOSITORY = Path(__file__).resolve().parent.parent
+from _revision import REPOSITORY, revision_worktree
+
 FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "oil_left_downstroke",
            "oil_left_upstroke")  # fmt: skip
 TARGET_SECONDS, STRETCH_SECONDS, TARGET_RATIO = 0.25, 0.1, 16.0
@@ -180,17 +180,8 @@ def main() -> None:
         low, high = str(min(args.nodes)), str(max(args.nodes))
         report["cost_growth"] = {"nodes_ratio": int(high) / int(low), "cost_ratio": costs[high] / costs[low]}
     if args.against:
-        commit = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.against], capture_output=True,
-                                text=True, check=True).stdout.strip()  # fmt: skip
-        with tempfile.TemporaryDirectory() as folder:
-            worktree = Path(folder) / "against"
-            subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "add", "--detach", str(worktree), commit],
-                           capture_output=True, check=True)  # fmt: skip
-            try:
-                other = _summary(_measure(_runs(args.designs, args.nodes, args.deep, 3), worktree))
-            finally:
-                subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "remove", "--force", str(worktree)],
-                               capture_output=True, check=False)  # fmt: skip
+        with revision_worktree(args.against) as (commit, worktree):
+            other = _summary(_measure(_runs(args.designs, args.nodes, args.deep, 3), worktree))
         report["against"] = {"revision": commit, **other}
         report["speedup_default"] = other["default_cpu_seconds"] / this["default_cpu_seconds"]
         if this["designs_median_cpu_seconds"]:

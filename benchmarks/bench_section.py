@@ -33,8 +33,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _revision import revision_worktree
 
-REPOSITORY = Path(__file__).resolve().parent.parent
 TARGET_SECONDS = 0.05
 
 
@@ -155,17 +155,8 @@ def main() -> None:
         {k: v for k, v in this_figures.items() if k.startswith("0/")}, this_figures, [("0", "refined")]
     )
     if args.against:
-        commit = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.against], capture_output=True,
-                                text=True, check=True).stdout.strip()  # fmt: skip
-        with tempfile.TemporaryDirectory() as folder:
-            worktree = Path(folder) / "against"
-            subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "add", "--detach", str(worktree), commit],
-                           capture_output=True, check=True)  # fmt: skip
-            try:
-                other, other_figures = _measure({**job, "refined": False}, worktree)
-            finally:
-                subprocess.run(["git", "-C", str(REPOSITORY), "worktree", "remove", "--force", str(worktree)],
-                               capture_output=True, check=False)  # fmt: skip
+        with revision_worktree(args.against) as (commit, worktree):
+            other, other_figures = _measure({**job, "refined": False}, worktree)
         report["against"] = {"revision": commit, **other}
         report["speedup"] = other["section_model_cpu_seconds"] / this["section_model_cpu_seconds"]
         report["memory_ratio"] = this["first_build_peak_memory_bytes"] / other["first_build_peak_memory_bytes"]
