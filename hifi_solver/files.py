@@ -7,6 +7,7 @@ import contextlib
 import math
 import numbers
 import os
+import threading
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -18,10 +19,12 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> Path:
     """Write ``data`` to ``path`` through a hidden temporary file, fsync and rename.
 
     The temporary file lives in the target directory (a rename is atomic only within one file
-    system) and is removed if the write fails.
+    system) and is removed if the write fails. Its name holds the process and the thread, so that
+    two threads (the explorer's, say) writing the same entry each write their own file and the
+    last rename wins, rather than one renaming or removing the other's half-written file.
     """
     path = Path(path)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     payload = data.encode("utf-8") if isinstance(data, str) else data
     try:
         with temporary.open("wb") as stream:

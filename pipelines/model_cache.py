@@ -14,21 +14,33 @@ The copy comes from the version's artifact folder when that is a local ``file://
 is what a sqlite store's default artifact location is; another artifact location takes MLflow's
 own path once (:func:`remember` then keeps the copy). Another kind of store (an MLflow server)
 is not resolved here: its queries go through MLflow.
+
+The index is input like any other file: only entries whose digest is 64 hexadecimal digits are
+read (anything else, a path included, is no digest), so that nothing but a folder directly below
+``<cache>/models`` is ever removed; an index that is not a JSON object is an empty one. A cache
+that cannot be made or written (a read-only disk, say) is passed by: the model is read from its
+artifact folder, with one line on stderr saying so.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import re
 import shutil
 import sqlite3
+import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
-__all__ = ["RegisteredVersion", "cached_surrogate", "lookup", "parse_model_uri", "remember"]
+__all__ = ["RegisteredVersion", "artifact_folder", "cached_surrogate", "lookup", "parse_model_uri", "remember"]
 
 _SQLITE = "sqlite:///"
+# What a digest in the index may be: a SHA-256 in hex, which can never name a path elsewhere.
+_DIGEST = re.compile(r"[0-9a-f]{64}")
 
 
 @dataclass(frozen=True)
@@ -106,10 +118,24 @@ def _digest(folder: Path) -> str:
 
 
 def _index() -> dict[str, str]:
+    """The index's entries whose key is text and whose digest is a digest; {} for an index that is
+    missing, unreadable, not JSON or not a JSON object."""
     try:
-        return json.loads((_cache() / "index.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+        index = json.loads((_cache() / "index.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return {}
+    if not isinstance(index, dict):
+        return {}
+    return {key: digest for key, digest in index.items() if isinstance(digest, str) and _DIGEST.fullmatch(digest)}
+
+
+def artifact_folder(version: RegisteredVersion) -> Path | None:
+    """Where ``version``'s surrogate folder is among its artifacts, when they are a local folder
+    (``file://``); None for another artifact store. The folder may be gone."""
+    location = urlparse(version.storage_location)
+    if location.scheme != "file":
+        return None
+    return Path(unquote(location.path)) / "artifacts" / "surrogate"
 
 
 def cached_surrogate(version: RegisteredVersion) -> Path | None:
@@ -118,31 +144,45 @@ def cached_surrogate(version: RegisteredVersion) -> Path | None:
     match its digest is dropped."""
     digest = _index().get(version.key)
     if digest is not None:
-        folder = _cache() / digest
-        if folder.is_dir() and _digest(folder) == digest:
-            return folder
+        folder = _cache() / digest  # a digest, checked by _index: a folder directly below the cache
+        try:
+            if folder.is_dir() and _digest(folder) == digest:
+                return folder
+        except OSError:  # a copy that cannot be read: made again below, or passed by
+            pass
         shutil.rmtree(folder, ignore_errors=True)
-    location = urlparse(version.storage_location)
-    source = Path(unquote(location.path)) / "artifacts" / "surrogate"
-    if location.scheme != "file" or not (source / "surrogate.json").is_file():
+    source = artifact_folder(version)
+    if source is None or not (source / "surrogate.json").is_file():
         return None
     return remember(version, source)
 
 
 def remember(version: RegisteredVersion, surrogate_folder: Path) -> Path:
-    """Copy a version's surrogate folder into the cache under its digest and index it; returns the copy."""
+    """Copy a version's surrogate folder into the cache under its digest and index it; returns the
+    copy, or ``surrogate_folder`` itself (one line on stderr) when the cache cannot be written."""
     from hifi_solver.files import write_atomic
 
     digest = _digest(surrogate_folder)
-    target = _cache() / digest
-    if not target.is_dir():
-        staging = _cache() / f".{digest}.partial"
-        shutil.rmtree(staging, ignore_errors=True)
-        shutil.copytree(surrogate_folder, staging)
-        try:
-            staging.replace(target)  # atomic: a reader sees the whole copy or none
-        except OSError:  # another query copied it first: the same bytes, by their name
-            shutil.rmtree(staging, ignore_errors=True)
-    index = _index() | {version.key: digest}
-    write_atomic(_cache() / "index.json", json.dumps(index, indent=1) + "\n")
+    cache = None
+    try:
+        cache = _cache()
+        target = cache / digest
+        if not target.is_dir():
+            # Named by process and thread: two first queries at once each copy into their own.
+            staging = cache / f".{digest}.{os.getpid()}.{threading.get_ident()}.partial"
+            shutil.rmtree(staging, ignore_errors=True)  # a crashed earlier process's, of this name
+            try:
+                shutil.copytree(surrogate_folder, staging)
+                staging.replace(target)  # atomic: a reader sees the whole copy or none
+            except OSError:
+                shutil.rmtree(staging, ignore_errors=True)
+                if not target.is_dir():  # not another query's copy of the same bytes: a cache we cannot write
+                    raise
+        index = _index() | {version.key: digest}
+        write_atomic(cache / "index.json", json.dumps(index, indent=1) + "\n")
+    except OSError as error:
+        where = error.filename or cache or "TLOCR_CACHE_DIR"
+        print(f"tlocr: the model cache {where} cannot be written ({error.strerror or type(error).__name__}); "
+              f"reading the model from its artifacts {surrogate_folder}", file=sys.stderr)  # fmt: skip
+        return surrogate_folder
     return target

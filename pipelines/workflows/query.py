@@ -160,6 +160,12 @@ def load_model(uri: str, tracking_uri: str) -> Any:
         raise RuntimeError(f"cannot load the model {uri} from {tracking_uri}: no such model version") from None
     if version is not None and (folder := model_cache.cached_surrogate(version)) is not None:
         return Surrogate.load(folder)
+    if version is not None and (source := model_cache.artifact_folder(version)) is not None:
+        # The store names the version, but its local files are gone: MLflow would only answer
+        # "not found", which reads as "no champion" when there is one.
+        raise RuntimeError(f"{uri} is version {version.version} of {version.name} in {tracking_uri}, but its files "
+                           f"are gone (no {source / 'surrogate.json'}: the artifact folder was moved or deleted); "
+                           "restore that folder, or run tlocr train")  # fmt: skip
     quiet_artifact_progress()
     import mlflow
 
