@@ -5,6 +5,11 @@ in the working directory (MLflow 3 refuses the old ./mlruns file store). Artifac
 sqlite database, in ``mlartifacts/<experiment>``, set explicitly when the experiment is
 created so that nothing lands wherever the MLflow default points; a tracking server chooses
 its own. mlflow is imported inside these functions, never when `tlocr --help` runs.
+
+MLflow's defaults are changed, before it is imported, where the user has not set them
+(:func:`mlflow_defaults`): its usage telemetry is off (MLflow 3 otherwise reports usage and
+writes an installation id under ~/.config/mlflow), and a tracking server that does not answer
+fails a command in seconds rather than after minutes of retries.
 """
 
 from __future__ import annotations
@@ -12,13 +17,45 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, MutableMapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DATASETS_EXPERIMENT", "artifact_location", "check_store", "log_dataset", "start_run", "tracking_uri"]
+__all__ = [
+    "DATASETS_EXPERIMENT",
+    "MLFLOW_DEFAULTS",
+    "artifact_location",
+    "check_store",
+    "log_dataset",
+    "mlflow_defaults",
+    "start_run",
+    "tracking_uri",
+]
 
 DATASETS_EXPERIMENT = "tlocr-datasets"
+
+# A design tool for proprietary engines reports nothing by default: MLFLOW_DISABLE_TELEMETRY=false
+# turns MLflow's telemetry back on. MLflow's own HTTP defaults (7 retries with a backoff factor of 2,
+# 120 s a request) keep a command waiting for minutes on a server that is down; these give up
+# after two retries (about 3 s of waiting) and 30 s a request.
+MLFLOW_DEFAULTS = {
+    "MLFLOW_DISABLE_TELEMETRY": "true",
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "2",
+    "MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR": "1",
+    "MLFLOW_HTTP_REQUEST_TIMEOUT": "30",
+}
+# How long a tracking server may take to accept a connection before a command calls it unreachable [s].
+CONNECT_TIMEOUT = 5.0
+
+
+def mlflow_defaults(environ: MutableMapping[str, str] = os.environ) -> None:
+    """Set MLFLOW_DEFAULTS in ``environ`` where they are not set; must run before mlflow is imported
+    (it starts its telemetry client on import)."""
+    for name, value in MLFLOW_DEFAULTS.items():
+        environ.setdefault(name, value)
+
+
+mlflow_defaults()  # at import; the command line imports this module before it runs any command
 
 
 def tracking_uri(option: str | None = None) -> str:
@@ -40,8 +77,8 @@ def check_store(uri: str, *, write: bool) -> None:
 
     A sqlite store must be an SQLite file, or (``write``: a command that logs) a file that can
     be created with its artifact folder beside it. Without ``write`` (a query) a missing database
-    is an error: opening it would create an empty store. Other stores are checked for their
-    scheme only; a server is reached when the command runs.
+    is an error: opening it would create an empty store. A server (http, https) must accept a
+    connection within CONNECT_TIMEOUT; other stores are checked for their scheme only.
     """
     from hifi_solver.files import unwritable_reason
 
@@ -49,6 +86,8 @@ def check_store(uri: str, *, write: bool) -> None:
     if scheme not in STORE_SCHEMES:
         raise ValueError(f"tracking URI {uri!r} is not allowed: expected sqlite:///FILE or a server "
                          f"({', '.join(STORE_SCHEMES[1:])})")  # fmt: skip
+    if scheme in ("http", "https"):
+        _check_reachable(uri)
     if scheme != "sqlite":
         return
     database = Path(uri[len("sqlite:///") :])
@@ -70,6 +109,26 @@ def check_store(uri: str, *, write: bool) -> None:
         raise ValueError(f"cannot write the tracking store {str(database)!r}: the file is read-only")
     if write and (reason := unwritable_reason(database.parent)):
         raise ValueError(f"cannot write the tracking store {str(database)!r}: {reason}")
+
+
+def _check_reachable(uri: str) -> None:
+    """ValueError when the tracking server at ``uri`` does not accept a connection: said at once,
+    where MLflow would retry first."""
+    from urllib.parse import urlsplit
+
+    try:
+        parts = urlsplit(uri)
+        host, port = parts.hostname, parts.port or (443 if parts.scheme == "https" else 80)
+    except ValueError:  # a port that is not a number
+        raise ValueError(f"tracking URI {uri!r} is not allowed: expected http(s)://HOST[:PORT]") from None
+    if not host:
+        raise ValueError(f"tracking URI {uri!r} is not allowed: expected http(s)://HOST[:PORT]")
+    try:
+        socket.create_connection((host, port), timeout=CONNECT_TIMEOUT).close()
+    except OSError as error:
+        reason = error.strerror or ("no answer" if isinstance(error, TimeoutError) else type(error).__name__)
+        raise ValueError(f"the tracking server {uri} cannot be reached ({reason}): start it, or give another "
+                         "--tracking-uri") from None  # fmt: skip
 
 
 def artifact_location(uri: str, experiment: str) -> str | None:

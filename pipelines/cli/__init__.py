@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from hifi_solver import SOLVER_VERSION, __version__
 from pipelines.cli._common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Parser, UsageError
 from pipelines.cli.config import check_sections, load_config, resolve
+from pipelines.tracking import mlflow_defaults
 
 __all__ = ["build_parser", "main"]
 
@@ -78,9 +79,30 @@ def _option_types(parser: argparse.ArgumentParser, args: argparse.Namespace) -> 
     return {a.dest: a.type if callable(a.type) else str for a in parser._actions if a.dest in args.resolvable}
 
 
+def _interrupted(error: BaseException | None) -> bool:
+    """Whether ``error`` is a Ctrl-C or was raised while handling one (SQLAlchemy's error for the
+    transaction a Ctrl-C cut short, say)."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return False
+
+
+class _NoInterruptTracebacks(logging.Filter):
+    """Drops a library's log record of an error a Ctrl-C caused (SQLAlchemy logs the query it
+    stopped with a traceback): the interrupt is said once, in one line, by :func:`main`."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.exc_info and _interrupted(record.exc_info[1]))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     import os
 
+    mlflow_defaults()  # before any command imports mlflow: no telemetry, bounded retries (pipelines.tracking)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -88,6 +110,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    for log_handler in logging.getLogger().handlers:
+        if not any(isinstance(f, _NoInterruptTracebacks) for f in log_handler.filters):
+            log_handler.addFilter(_NoInterruptTracebacks())
     try:
         config = load_config(args.config or os.environ.get("TLOCR_CONFIG"))
         check_sections(config, list(_subcommands(parser)))
@@ -112,5 +137,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as error:
         if args.debug:
             raise
+        if _interrupted(error):  # a library's cleanup failing after the Ctrl-C: still the interrupt
+            print("tlocr: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
         print(f"tlocr: failed: {type(error).__name__}: {error} (rerun with --debug for the traceback)", file=sys.stderr)
         return EXIT_FAILURE
