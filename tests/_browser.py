@@ -17,6 +17,7 @@ import struct
 import subprocess
 import time
 import urllib.request
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -96,11 +97,12 @@ class Browser:
     """A headless Chromium with one page, driven by DevTools protocol calls."""
 
     def __init__(self, executable: str, profile: Path, *, size: tuple[int, int] = (1400, 1000),
-                 timeout: float = 60.0) -> None:  # fmt: skip
+                 timeout: float = 60.0, arguments: Sequence[str] = ()) -> None:  # fmt: skip
+        """``arguments``: more command-line switches, e.g. ``--host-resolver-rules=MAP name 127.0.0.1``."""
         self.process = subprocess.Popen(
             [executable, "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
              f"--user-data-dir={profile}", "--remote-debugging-port=0", f"--window-size={size[0]},{size[1]}",
-             "about:blank"],
+             *arguments, "about:blank"],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         port = None

@@ -4,23 +4,32 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
-from pipelines.cli._common import EXIT_OK, UsageError, add_case_options, handler, load_case
+from pipelines.cli._common import EXIT_INTERRUPTED, EXIT_OK, UsageError, add_case_options, handler, load_case
 
 DEFAULT_PORT = 8765
 
 
 def _record(folder: Path) -> dict:
-    """The loop record of a `tlocr optimize` folder, or a UsageError saying why there is none."""
+    """The loop record of a `tlocr optimize` folder, or a UsageError saying why there is none or
+    why the Pareto chart cannot draw it (pipelines.explorer.check_record)."""
+    from pipelines.explorer import check_record
+
     path = folder / "loop.json"
     if not path.is_file():
         raise UsageError(f"--optimization {folder}: no loop.json (a folder tlocr optimize wrote)")
     try:
-        return json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError):
+        record = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         raise UsageError(f"--optimization {folder}: loop.json is not JSON") from None
+    try:
+        check_record(record)
+    except ValueError as error:
+        raise UsageError(f"--optimization {folder}: {error}") from None
+    return record
 
 
 def _explore(args: argparse.Namespace) -> int:
@@ -32,8 +41,8 @@ def _explore(args: argparse.Namespace) -> int:
     port = options["port"]
     if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
         raise UsageError(f"--port = {port!r} is not allowed: expected an integer from 0 (any free port) to 65535")
-    folder = options["optimization"] or ("results/optimize" if Path("results/optimize/loop.json").is_file() else "")
-    record = _record(Path(folder)) if folder else None
+    # Only the folder asked for: a loop.json that happens to lie in the working folder is not read.
+    record = _record(Path(options["optimization"])) if options["optimization"] else None
     case = load_case(options["case"], args.set)
     try:
         surrogate = load_model(options["model"], tracking_uri(options["tracking_uri"] or None))
@@ -42,13 +51,22 @@ def _explore(args: argparse.Namespace) -> int:
     explorer = Explorer(surrogate, case, record, options["model"])
 
     def ready(address: str) -> None:
-        print(f"tlocr explore: {address} (loopback only; Ctrl-C stops it)", file=sys.stderr, flush=True)
+        print(f"tlocr explore: {address} (loopback only; open this address, its token included; Ctrl-C stops it)",
+              file=sys.stderr, flush=True)  # fmt: skip
 
     try:
         serve(explorer, port, ready=ready, log=(lambda line: print(line, file=sys.stderr, flush=True))
               if args.log_requests else (lambda line: None))  # fmt: skip
     except OSError as error:
         raise UsageError(f"--port {port}: cannot listen on 127.0.0.1 ({error.strerror})") from None
+    except KeyboardInterrupt:
+        # A verify's solve may still run in its thread, and nothing stops a solve but the end of
+        # the process: end it now, rather than wait for the solve or have the interpreter's
+        # shutdown pull modules from under it. The solver's caches are written atomically: a write cut
+        # short leaves a hidden temporary file, never a broken entry.
+        print("tlocr: interrupted", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(EXIT_INTERRUPTED)
     return EXIT_OK
 
 
@@ -67,7 +85,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     explore.add_argument("--port", type=int, metavar="N", help=f"port on 127.0.0.1, 0 for any free one "
                                                                f"(default {DEFAULT_PORT})")  # fmt: skip
     explore.add_argument("--optimization", metavar="DIR", help="folder of a tlocr optimize run, for its Pareto "
-                                                               "front (default results/optimize if there)")  # fmt: skip
+                                                               "front (default: none)")  # fmt: skip
     explore.add_argument("--log-requests", action="store_true", help="log every request with its server time")
     add_case_options(explore, what="the solver's verification runs")
     handler(explore, _explore, model="models:/tlocr-surrogate@champion", tracking_uri="", port=DEFAULT_PORT,

@@ -1,8 +1,8 @@
 """`tlocr explore`: a local web page to explore designs with the surrogate and verify them with the solver.
 
-The server is the standard library's ``http.server``: no web framework, nothing fetched from the
-internet, and the page (``page.html`` beside this module, shipped as package data) draws its
-charts itself in SVG. It binds to 127.0.0.1 only. Its JSON API:
+The server is Starlette on uvicorn (both come with MLflow): nothing is fetched from the internet,
+and the page (``page.html``, ``page.js`` and ``page.css`` beside this module, shipped as package
+data) draws its charts itself in SVG. It binds to 127.0.0.1 only. Its JSON API:
 
 - ``GET /api/space``: the model's design variables (path, unit, low, high, default) and outputs;
 - ``POST /api/predict`` ``{"design": {path: value}}``: every scalar's mean and standard deviation
@@ -14,30 +14,84 @@ charts itself in SVG. It binds to 127.0.0.1 only. Its JSON API:
 - ``GET /api/pareto``: the verified designs of the last optimisation (``loop.json`` of
   ``--optimization DIR``) on the plane of its two objectives, with its front.
 
+The solver runs on request, so the server answers no one but the page it served
+(:class:`_Guard`): a request whose ``Host`` is not ``127.0.0.1:PORT`` or ``localhost:PORT`` (a
+page of another site whose name was rebound to 127.0.0.1) is refused, as is one whose ``Origin``
+is another site's, an API request without the run's random token (``?token=`` of the address the
+command prints, sent by the page in a header no other site's page can set) and a POST that is not
+``application/json``. Starlette's TrustedHostMiddleware is not used: it ignores the port and
+answers 400. One verify runs at a time (429 "busy" for the others): a solve takes a few hundred
+MB. A connection must send a whole request within ``request_timeout``. Every failure is an answer
+with one line, ``{"error": "..."}``. The page is served with a content security policy that
+allows only its own script and style files, and may not be framed.
+
 The functions behind the routes (:func:`predict_payload`, :func:`verify_payload`,
-:func:`pareto_payload`) are pure and tested on their own; :func:`serve` only routes.
+:func:`pareto_payload`) are pure and tested on their own; :func:`make_server` routes and guards.
 """
 
 from __future__ import annotations
 
+import asyncio
+import concurrent.futures
+import hmac
 import json
+import logging
 import math
+import secrets
+import socket
 import sys
+import threading
 import time
+import traceback
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from http import HTTPStatus
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-__all__ = ["HOST", "Explorer", "pareto_payload", "predict_payload", "serve", "verify_payload"]
+__all__ = [
+    "HOST",
+    "TOKEN_HEADER",
+    "Explorer",
+    "Served",
+    "check_record",
+    "make_server",
+    "pareto_payload",
+    "predict_payload",
+    "serve",
+    "verify_payload",
+]
 
 # Loopback only: the page runs the solver on request, which no one else should be able to ask.
 HOST = "127.0.0.1"
-PAGE = Path(__file__).with_name("page.html")
+# The page's files, by route: (file beside this module, content type).
+FILES = {
+    "/": ("page.html", "text/html; charset=utf-8"),
+    "/page.js": ("page.js", "text/javascript; charset=utf-8"),
+    "/page.css": ("page.css", "text/css; charset=utf-8"),
+}
 # The most a request body may hold [bytes]: a design is a few hundred.
 MAX_BODY = 1 << 16
+# The header the page sends the run's token in: a page of another site cannot set it without
+# asking first (a CORS preflight, which is refused).
+TOKEN_HEADER = "X-Tlocr-Token"
+# How long a connection may take to send a whole request, headers and body [s].
+REQUEST_TIMEOUT = 10.0
+# The most connections served at once; more are answered 503 by uvicorn.
+MAX_CONNECTIONS = 64
+# How long a Ctrl-C waits for answers in progress before it stops the server [s].
+SHUTDOWN_GRACE = 1
+# The most characters of a user's value quoted back in an error.
+QUOTED = 80
+CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; "
+       "base-uri 'none'; form-action 'none'; frame-ancestors 'none'")  # fmt: skip
+SECURITY_HEADERS = [
+    (b"content-security-policy", CSP.encode()),
+    (b"x-frame-options", b"DENY"),
+    (b"x-content-type-options", b"nosniff"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"cross-origin-resource-policy", b"same-origin"),
+    (b"cache-control", b"no-store"),
+]
 
 
 @dataclass(frozen=True)
@@ -51,14 +105,37 @@ class Explorer:
     model: str
 
 
-def _design(explorer: Explorer, payload: Mapping[str, Any]) -> dict[str, list[float]]:
+class Refusal(Exception):
+    """A request answered ``status`` with the one line ``text``."""
+
+    def __init__(self, status: int, text: str) -> None:
+        super().__init__(text)
+        self.status, self.text = status, text
+
+
+def _quoted(value: Any) -> str:
+    """``value`` as an error quotes it: its repr, cut to QUOTED characters."""
+    text = repr(value)
+    return text if len(text) <= QUOTED else text[: QUOTED - 3] + "..."
+
+
+def _one_line(error: BaseException) -> str:
+    """An error's message as one line (its first), or its kind when it has none."""
+    lines = str(error).strip().splitlines()
+    return lines[0][:300] if lines else type(error).__name__
+
+
+def _design(explorer: Explorer, payload: Any) -> dict[str, list[float]]:
     """The design of a request as query values (every variable, each a finite number in its case range)."""
     from pipelines.workflows.query import check_values
 
-    design = payload.get("design")
+    design = payload.get("design") if isinstance(payload, Mapping) else None
     if not isinstance(design, Mapping):
-        raise ValueError('expected {"design": {path: value, ...}}')
-    return check_values({str(path): [str(value)] for path, value in design.items()})
+        raise ValueError('expected a JSON object {"design": {path: value, ...}}')
+    for path, value in design.items():
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{_quoted(path)} = {_quoted(value)} is not allowed: expected a number")
+    return check_values({str(path): [repr(value)] for path, value in design.items()})
 
 
 def predict_payload(explorer: Explorer, payload: Mapping[str, Any]) -> dict[str, Any]:
@@ -88,17 +165,21 @@ def predict_payload(explorer: Explorer, payload: Mapping[str, Any]) -> dict[str,
             "coverage": coverage, "server_ms": 1e3 * (time.perf_counter() - started)}  # fmt: skip
 
 
-def verify_payload(explorer: Explorer, payload: Mapping[str, Any],
-                   simulate: Callable[[Any], Any] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The solver's answer for one design: ``simulate`` (default simulate_cycle) of the base case with it."""
+def verify_case(explorer: Explorer, payload: Any) -> Any:
+    """The base case with the request's design (ValueError naming what is wrong with it): checked
+    before a solve is started."""
+    design = {path: values[0] for path, values in _design(explorer, payload).items()}
+    explorer.surrogate.design_matrix({path: [value] for path, value in design.items()})  # the model's variables
+    return explorer.base_case.replace(**design)
+
+
+def solved_payload(explorer: Explorer, case: Any, simulate: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+    """``simulate`` (default simulate_cycle) of ``case``: its scalars and curves, JSON-ready."""
     import numpy as np
 
     from hifi_solver import outputs
     from pipelines.workflows.query import shown_text
 
-    design = {path: values[0] for path, values in _design(explorer, payload).items()}
-    explorer.surrogate.design_matrix({path: [value] for path, value in design.items()})  # the model's variables
-    case = explorer.base_case.replace(**design)
     if simulate is None:
         from hifi_solver import simulate_cycle as simulate
     started = time.perf_counter()
@@ -114,96 +195,356 @@ def verify_payload(explorer: Explorer, payload: Mapping[str, Any],
             "seconds": time.perf_counter() - started}  # fmt: skip
 
 
+def verify_payload(explorer: Explorer, payload: Mapping[str, Any],
+                   simulate: Callable[[Any], Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The solver's answer for one design: ``simulate`` (default simulate_cycle) of the base case with it."""
+    return solved_payload(explorer, verify_case(explorer, payload), simulate)
+
+
+def _json_kind(value: Any) -> str:
+    """What a JSON value is, in JSON's words (an array, a number, null)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true/false"
+    if isinstance(value, int | float):
+        return "a number"
+    return {str: "a string", list: "an array"}.get(type(value), "an object")
+
+
+def _finite(value: Any) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int | float) and math.isfinite(value)
+
+
+def check_record(record: Any) -> list[Any]:
+    """The objectives (pipelines.workflows.search.Objective) of an optimisation record (the
+    content of a loop.json), once it is known that the Pareto chart can draw it; ValueError in one
+    line saying what it lacks. Every objective must be a registered output (hifi_solver.outputs)
+    and every feasible verified design must have a finite value of each."""
+    from hifi_solver import outputs
+    from pipelines.workflows.search import Objective
+
+    if not isinstance(record, Mapping):
+        raise ValueError(f"loop.json holds {_json_kind(record)}, not an optimisation record (expected an object "
+                         "with settings and rounds, as tlocr optimize writes)")  # fmt: skip
+    settings, rounds = record.get("settings"), record.get("rounds")
+    entries = settings.get("objectives") if isinstance(settings, Mapping) else None
+    if not isinstance(entries, list) or not entries:
+        raise ValueError("loop.json has no settings.objectives list: not a record tlocr optimize wrote")
+    if not isinstance(rounds, list):
+        raise ValueError("loop.json has no rounds list: not a record tlocr optimize wrote")
+    objectives = []
+    for entry in entries:
+        name = entry.get("name") if isinstance(entry, Mapping) else entry
+        direction = entry.get("direction") if isinstance(entry, Mapping) else None
+        if not isinstance(name, str) or not (direction is None or isinstance(direction, str)):
+            raise ValueError(f"loop.json objective {_quoted(entry)} is not allowed: expected an output's name")
+        if name not in outputs.SCALAR_REGISTRY:
+            raise ValueError(f"loop.json objective {_quoted(name)} is not allowed: expected one of "
+                             f"{', '.join(outputs.SCALAR_REGISTRY)}")  # fmt: skip
+        objectives.append(Objective(name, direction) if isinstance(entry, Mapping) else Objective.parse(name))
+    for number, entry in enumerate(rounds):
+        designs = entry.get("designs") if isinstance(entry, Mapping) else None
+        if not isinstance(designs, list):
+            raise ValueError(f"loop.json round {number} has no designs list")
+        for index, design in enumerate(designs):
+            verified = design.get("verified") if isinstance(design, Mapping) else None
+            if not isinstance(verified, Mapping):
+                raise ValueError(f"loop.json round {number} design {index} has no verified outputs")
+            missing = [o.name for o in objectives if verified.get("feasible") and not _finite(verified.get(o.name))]
+            if missing:
+                raise ValueError(f"loop.json round {number} design {index} is feasible but lacks a finite "
+                                 f"{', '.join(missing)}")  # fmt: skip
+    return objectives
+
+
 def pareto_payload(explorer: Explorer) -> dict[str, Any]:
     """The last optimisation's verified designs on its first two objectives, and which are on the front."""
     import numpy as np
 
-    from pipelines.workflows.search import Objective, non_dominated
+    from pipelines.workflows.search import non_dominated
 
     record = explorer.record
-    if not record:
+    if record is None:
         return {"available": False, "reason": "no optimisation record (tlocr explore --optimization DIR)"}
-    objectives = [Objective(**o) if isinstance(o, Mapping) else Objective.parse(str(o))
-                  for o in record["settings"]["objectives"]]  # fmt: skip
+    try:
+        objectives = check_record(record)
+    except ValueError as error:
+        return {"available": False, "reason": str(error)}
     if len(objectives) < 2:
         return {"available": False, "reason": "the optimisation had one objective"}
     first, second = objectives[:2]
     designs = [d for r in record["rounds"] for d in r["designs"] if d["verified"].get("feasible")]
-    points = np.array([[d["verified"][first.name], d["verified"][second.name]] for d in designs]).reshape(-1, 2)
+    points = np.array([[d["verified"][first.name], d["verified"][second.name]] for d in designs], float)
+    points = points.reshape(-1, 2)
     on_front = non_dominated(points * [first.sign, second.sign]) if len(points) else np.zeros(0, bool)
     return {"available": True, "x": first.name, "y": second.name,
             "points": [{"x": float(x), "y": float(y), "front": bool(f)}
                        for (x, y), f in zip(points, on_front, strict=True)]}  # fmt: skip
 
 
-def _json_body(handler: BaseHTTPRequestHandler) -> dict[str, Any]:
-    length = int(handler.headers.get("Content-Length") or 0)
-    if not 0 < length <= MAX_BODY:
-        raise ValueError(f"a request body of {length} bytes is not allowed: 1 to {MAX_BODY}")
-    body = json.loads(handler.rfile.read(length))
-    if not isinstance(body, dict):
-        raise ValueError("expected a JSON object")
-    return body
+# -- the server ---------------------------------------------------------------------------------
 
 
-def _handler(explorer: Explorer, log: Callable[[str], None]) -> type[BaseHTTPRequestHandler]:
-    space = explorer.surrogate.space
+def _answer(status: int, payload: Any) -> Any:
+    """A JSON answer; a value that is not finite (a failed solve's scalar, a curve's gap) is null."""
+    from starlette.responses import JSONResponse
+
+    from hifi_solver.files import json_safe
+
+    return JSONResponse(json_safe(payload), status_code=status)
+
+
+class _Guard:
+    """ASGI middleware in front of every route: refuses what only another site's page, a rebound
+    name or a tool other than the page would send (module docstring), adds the security headers
+    to every answer and logs each request with its status and server time."""
+
+    def __init__(self, app: Any, *, port: int, token: str, log: Callable[[str], None]) -> None:
+        self.app, self.token, self.log = app, token, log
+        self.hosts = (f"127.0.0.1:{port}", f"localhost:{port}")
+
+    def refusal(self, scope: Mapping[str, Any]) -> Refusal | None:
+        from starlette.datastructures import Headers
+
+        headers = Headers(scope=scope)
+        hosts = headers.getlist("host")
+        if len(hosts) != 1 or hosts[0] not in self.hosts:
+            return Refusal(403, f"Host {_quoted(', '.join(hosts))} is not allowed: expected {' or '.join(self.hosts)} "
+                                "(the explorer answers its own address only)")  # fmt: skip
+        origin = headers.get("origin")
+        if origin is not None and origin != f"http://{hosts[0]}":
+            return Refusal(403, f"Origin {_quoted(origin)} is not allowed: expected http://{hosts[0]} "
+                                "(the explorer answers its own page only)")  # fmt: skip
+        if not scope["path"].startswith("/api/"):
+            return None
+        site = headers.get("sec-fetch-site")
+        if site is not None and site not in ("same-origin", "none"):
+            return Refusal(403, f"Sec-Fetch-Site {_quoted(site)} is not allowed: the explorer answers its own page "
+                                "only")  # fmt: skip
+        if not hmac.compare_digest(headers.get(TOKEN_HEADER, "").encode(), self.token.encode()):
+            return Refusal(403, "missing or wrong token: open the address tlocr explore printed (it ends in "
+                                "?token=...)")  # fmt: skip
+        if scope["method"] == "POST":
+            kind = headers.get("content-type", "")
+            if kind.split(";")[0].strip().lower() != "application/json":
+                return Refusal(415, f"Content-Type {_quoted(kind)} is not allowed: expected application/json")
+        return None
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":  # lifespan is off and websockets are none: nothing else comes
+            await self.app(scope, receive, send)
+            return
+        started, status = time.perf_counter(), [0]
+
+        async def secured(message: Any) -> None:
+            if message["type"] == "http.response.start":
+                status[0] = message["status"]
+                message = {**message, "headers": [*message.get("headers", []), *SECURITY_HEADERS]}
+            await send(message)
+
+        refusal = self.refusal(scope)
+        if refusal is not None:
+            await _answer(refusal.status, {"error": refusal.text})(scope, receive, secured)
+        else:
+            await self.app(scope, receive, secured)
+        self.log(f"{scope['method']} {scope['path']}: {status[0]} in {1e3 * (time.perf_counter() - started):.1f} ms")
+
+
+async def _body(request: Any) -> Any:
+    """The request's JSON body (a Refusal saying why not: too large, too slow, not JSON, too deep)."""
+    too_large = Refusal(413, f"a request body over {MAX_BODY} bytes is not allowed")
+    length = request.headers.get("content-length", "0")
+    if not length.isdigit() or int(length) > MAX_BODY:
+        raise too_large
+    chunks, size = [], 0
+    try:
+        async with asyncio.timeout(REQUEST_TIMEOUT):
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > MAX_BODY:  # a chunked body, which states no length
+                    raise too_large
+                chunks.append(chunk)
+    except TimeoutError:
+        raise Refusal(408, f"the request body did not arrive within {REQUEST_TIMEOUT:g} s") from None
+    try:
+        return json.loads(b"".join(chunks))
+    except RecursionError:
+        raise Refusal(400, "the request body is not allowed: JSON nested too deeply") from None
+    except ValueError:  # not JSON, or not UTF-8
+        raise Refusal(400, 'the request body is not JSON: expected {"design": {path: value, ...}}') from None
+
+
+def _routes(explorer: Explorer, log: Callable[[str], None]) -> list[Any]:
+    """The page's files and the API's routes, each answering every failure in one line."""
+    from starlette.requests import ClientDisconnect
+    from starlette.responses import Response
+    from starlette.routing import Route
+
+    files = {route: (Path(__file__).with_name(name).read_bytes(), kind) for route, (name, kind) in FILES.items()}
     space_payload = {"model": explorer.model,
                      "variables": [{"path": v.path, "unit": v.unit, "low": v.low, "high": v.high, "default": v.default}
-                                   for v in space.variables],
+                                   for v in explorer.surrogate.space.variables],
                      "scalars": list(explorer.surrogate.scalar_names),
                      "curves": list(explorer.surrogate.curve_names)}  # fmt: skip
+    busy = threading.Lock()  # held while a verify's solve runs: one at a time
 
-    class Handler(BaseHTTPRequestHandler):
-        server_version = "tlocr-explore"
+    async def predict(request: Any) -> Any:
+        from starlette.concurrency import run_in_threadpool
 
-        def log_message(self, format: str, *args: Any) -> None:
-            pass  # one line per answered request is logged below instead
+        return await run_in_threadpool(predict_payload, explorer, await _body(request))
 
-        def _send(self, status: HTTPStatus, body: bytes, kind: str) -> None:
-            self.send_response(status)
-            self.send_header("Content-Type", kind)
-            self.send_header("Content-Length", str(len(body)))
-            self.send_header("Cache-Control", "no-store")
-            self.end_headers()
-            self.wfile.write(body)
+    async def verify(request: Any) -> Any:
+        case = verify_case(explorer, await _body(request))
+        if not busy.acquire(blocking=False):
+            raise Refusal(429, "busy: the solver is verifying another design; try again when it is done")
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        done.set_running_or_notify_cancel()  # so that a cancelled request leaves the solve's answer to it alone
 
-        def _answer(self, make: Callable[[], Any]) -> None:
-            started = time.perf_counter()
+        def solve() -> None:
             try:
-                status, payload = HTTPStatus.OK, make()
-            except (ValueError, KeyError) as error:  # the request's design: the user's input
-                status, payload = HTTPStatus.BAD_REQUEST, {"error": str(error).strip("'\"")}
-            body = json.dumps(payload, allow_nan=False).encode()
-            self._send(status, body, "application/json")
-            log(f"{self.command} {self.path}: {status.value} in {1e3 * (time.perf_counter() - started):.1f} ms")
-
-        def do_GET(self) -> None:
-            if self.path in ("/", "/index.html"):
-                self._send(HTTPStatus.OK, PAGE.read_bytes(), "text/html; charset=utf-8")
-            elif self.path == "/api/space":
-                self._answer(lambda: space_payload)
-            elif self.path == "/api/pareto":
-                self._answer(lambda: pareto_payload(explorer))
+                result, error = solved_payload(explorer, case), None
+            except BaseException as failure:
+                result, error = None, failure
+            busy.release()  # before the answer: a page that asks again at once is not told "busy"
+            if error is None:
+                done.set_result(result)
             else:
-                self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
+                done.set_exception(error)
 
-        def do_POST(self) -> None:
-            routes = {"/api/predict": predict_payload, "/api/verify": verify_payload}
-            if self.path not in routes:
-                self._send(HTTPStatus.NOT_FOUND, b"not found", "text/plain")
-                return
-            self._answer(lambda: routes[self.path](explorer, _json_body(self)))
+        # A daemon thread: nothing interrupts a solve, and a Ctrl-C must not wait for one to end.
+        threading.Thread(target=solve, name="tlocr-verify", daemon=True).start()
+        return await asyncio.wrap_future(done)
 
-    return Handler
+    async def space(request: Any) -> Any:
+        return space_payload
+
+    async def pareto(request: Any) -> Any:
+        return pareto_payload(explorer)
+
+    def endpoint(make: Callable[[Any], Any], failure: str) -> Callable[[Any], Any]:
+        async def answer(request: Any) -> Any:
+            try:
+                return _answer(200, await make(request))
+            except Refusal as refusal:
+                return _answer(refusal.status, {"error": refusal.text})
+            except ClientDisconnect:  # no one to answer; uvicorn drops what is sent
+                return Response(status_code=400)
+            except ValueError as error:  # the design, or the case it makes: the user's input
+                return _answer(400, {"error": _one_line(error)})
+            except Exception as error:
+                log(f"{request.method} {request.url.path}: {failure}: {type(error).__name__}: {_one_line(error)}\n"
+                    + "".join(traceback.format_exception(error)).rstrip())  # fmt: skip
+                return _answer(500, {"error": f"{failure} ({type(error).__name__}); tlocr explore --log-requests "
+                                              "logs what went wrong"})  # fmt: skip
+
+        return answer
+
+    def page(route: str) -> Callable[[Any], Any]:
+        body, kind = files[route]
+
+        async def answer(request: Any) -> Any:
+            return Response(body, headers={"content-type": kind})
+
+        return answer
+
+    return [
+        *(Route(route, page(route), methods=["GET"]) for route in files),
+        Route("/api/space", endpoint(space, "the model's space could not be given"), methods=["GET"]),
+        Route("/api/pareto", endpoint(pareto, "the optimisation record could not be drawn"), methods=["GET"]),
+        Route("/api/predict", endpoint(predict, "the surrogate failed on this design"), methods=["POST"]),
+        Route("/api/verify", endpoint(verify, "the solver failed on this design"), methods=["POST"]),
+    ]
+
+
+def _protocol(request_timeout: float) -> type:
+    """uvicorn's HTTP/1.1 protocol, closing a connection that has not sent a whole request within
+    ``request_timeout`` [s] of opening or of its last answer. uvicorn's own keep-alive timer stops
+    at the first byte received, so a client that sends half a request and then nothing would hold
+    its connection for ever."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class TimedH11Protocol(H11Protocol):
+        request_timer: asyncio.TimerHandle | None = None
+
+        def _arm(self) -> None:
+            if self.request_timer is not None:
+                self.request_timer.cancel()
+            self.request_timer = self.loop.call_later(request_timeout, self._expire)
+
+        def _expire(self) -> None:
+            waiting = self.cycle is None or self.cycle.response_complete  # no request in progress
+            if waiting and not self.transport.is_closing():
+                self.transport.close()
+
+        def connection_made(self, transport: Any) -> None:
+            super().connection_made(transport)
+            self._arm()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._arm()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self.request_timer is not None:
+                self.request_timer.cancel()
+            super().connection_lost(exc)
+
+    return TimedH11Protocol
+
+
+class _Forward(logging.Handler):
+    """uvicorn's warnings and errors, as one line each, to the explorer's log."""
+
+    def __init__(self, log: Callable[[str], None]) -> None:
+        super().__init__(logging.WARNING)
+        self.forward = log
+
+    def emit(self, record: logging.LogRecord) -> None:
+        error = record.exc_info[1] if record.exc_info else None
+        self.forward(f"server: {record.getMessage().strip()}" + (f" ({type(error).__name__})" if error else ""))
+
+
+@dataclass(frozen=True)
+class Served:
+    """A server made by :func:`make_server`: run it with ``server.run(sockets=[socket])``; the page
+    is at ``address`` (with the run's ``token``)."""
+
+    server: Any
+    socket: socket.socket
+    address: str
+    token: str
+
+
+def make_server(explorer: Explorer, port: int = 0, *, log: Callable[[str], None] | None = None,
+                token: str | None = None, request_timeout: float = REQUEST_TIMEOUT) -> Served:  # fmt: skip
+    """The explorer's server, listening on 127.0.0.1:``port`` (0: a free port) with a random token
+    (or ``token``); OSError when the port cannot be had. ``log`` gets one line per request."""
+    import uvicorn
+    from starlette.applications import Starlette
+    from starlette.middleware import Middleware
+
+    log = log or (lambda line: None)
+    listening = socket.create_server((HOST, port))  # listening already: a client never finds it closed
+    port = listening.getsockname()[1]
+    token = token or secrets.token_urlsafe(24)
+    app = Starlette(routes=_routes(explorer, log), middleware=[Middleware(_Guard, port=port, token=token, log=log)])
+    for name in ("uvicorn.error", "uvicorn.asgi"):
+        logger = logging.getLogger(name)
+        logger.handlers, logger.propagate = [_Forward(log)], False
+    config = uvicorn.Config(app, http=_protocol(request_timeout), ws="none", lifespan="off", loop="asyncio",
+                            log_config=None, access_log=False, server_header=False, proxy_headers=False,
+                            timeout_keep_alive=5, limit_concurrency=MAX_CONNECTIONS,
+                            timeout_graceful_shutdown=SHUTDOWN_GRACE)  # fmt: skip
+    return Served(uvicorn.Server(config), listening, f"http://{HOST}:{port}/?token={token}", token)
 
 
 def serve(explorer: Explorer, port: int = 0, *, log: Callable[[str], None] | None = None,
           ready: Callable[[str], None] | None = None) -> None:  # fmt: skip
     """Serve the page on http://127.0.0.1:``port``/ (0: a free port) until interrupted; ``ready``
-    is told the address once the server listens."""
+    is told the page's address (with its token) once the server listens. A Ctrl-C ends it with
+    KeyboardInterrupt once the answers in progress are given (at most SHUTDOWN_GRACE seconds)."""
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
-    with ThreadingHTTPServer((HOST, port), _handler(explorer, log)) as server:
-        address = f"http://{HOST}:{server.server_address[1]}/"
-        (ready or log)(address)
-        server.serve_forever()
+    served = make_server(explorer, port, log=log)
+    (ready or log)(served.address)
+    served.server.run(sockets=[served.socket])
