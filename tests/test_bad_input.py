@@ -9,6 +9,7 @@ before it has checked its inputs fails here even when it would refuse them later
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -62,6 +63,18 @@ def world(tmp_path_factory) -> Path:
     (root / "binary.csv").write_bytes(b"\xff\xfe\x00\x81\x82" + SECRET.encode() + b"\n")
     (root / "mlflow-corrupt.db").write_bytes(f"this is not a database {SECRET}\n".encode() * 20)
     (root / "scan.txt").write_text(f"{SECRET}\n1 2 3\n")
+    # Optimisation records the explorer's Pareto chart cannot draw (issue 29).
+    objectives = [{"name": "fmep_total", "direction": "minimize"}, {"name": "oil_left_downstroke"}]
+    records = {
+        "loop-array": [SECRET],
+        "loop-injected": {"settings": {"objectives": [{"name": "<img src=x onerror=alert(1)>", "direction": "minimize"},
+                                                      objectives[1]]}, "rounds": []},
+        "loop-lacking": {"settings": {"objectives": objectives},
+                         "rounds": [{"designs": [{"verified": {"feasible": True, "fmep_total": 4.0e3}}]}]},
+    }  # fmt: skip
+    for name, record in records.items():
+        (root / name).mkdir()
+        (root / name / "loop.json").write_text(json.dumps(record))
     # A store whose newest part was cut short (a disk filled up under another tool, say).
     shutil.copytree(root / "store", root / "truncated", ignore=shutil.ignore_patterns(".lock"))
     part = sorted((root / "truncated" / "parts").glob("part-*.parquet"))[-1]
@@ -156,6 +169,11 @@ CASES = (
         "a-file",
     ),
     Case(
+        "train with a tracking server that does not answer",
+        ("train", "--data", "store", "--out", "t", "--tracking-uri", "http://127.0.0.1:1"),
+        "cannot be reached",
+    ),
+    Case(
         "train into an unwritable tracking store",
         ("train", "--data", "store", "--out", "t", "--tracking-uri", f"sqlite:///{UNWRITABLE}/mlflow.db"),
         "cannot write",
@@ -179,11 +197,23 @@ CASES = (
     Case(
         "query a model folder that is none", ("query", "ring.expander_load=700", "--model", "a-folder"), "a-folder"
     ),
+    Case(
+        "query a tracking server that does not answer",
+        ("query", "ring.expander_load=700", "--tracking-uri", "http://127.0.0.1:1"),
+        "the tracking server http://127.0.0.1:1 cannot be reached",
+    ),
     # -- explore ----------------------------------------------------------------------------------
     Case("explore on a port that is none", ("explore", "--port", "70000"), "--port = 70000"),
     Case("explore an optimisation folder without a record", ("explore", "--optimization", "a-folder"),
          "no loop.json"),
     Case("explore with no tracking store here", ("explore", "--port", "0"), "no tracking store"),
+    Case("explore a loop.json that is no object", ("explore", "--optimization", "loop-array"),
+         "loop.json holds an array, not an optimisation record"),
+    Case("explore a loop.json naming an objective that is no output",
+         ("explore", "--optimization", "loop-injected"), "loop.json objective '<img src=x onerror=alert(1)>' is not "
+                                                         "allowed: expected one of fmep_total"),
+    Case("explore a loop.json whose feasible design lacks an objective",
+         ("explore", "--optimization", "loop-lacking"), "lacks a finite oil_left_downstroke"),
     # -- optimize ---------------------------------------------------------------------------------
     Case(
         "optimize an unknown objective",
