@@ -1,5 +1,6 @@
 """MLflow as the `tlocr` commands set it up (issue 29): it reports nothing unless the user turns its
-telemetry on, and a tracking server that does not answer fails a command in seconds, in one line."""
+telemetry on, a tracking server that does not answer fails a command in seconds, in one line, and
+a Ctrl-C that its store's cleanup trips over is still one line, "interrupted"."""
 
 from __future__ import annotations
 
@@ -89,3 +90,29 @@ def test_a_tracking_server_that_fails_every_request_fails_a_query_in_seconds(cap
     assert "503" in lines[0]
     report("query against a tracking server answering 503: failed after", seconds, "s")
     assert seconds < 30  # MLflow's own defaults retry for about 4 minutes
+
+
+def test_an_error_of_the_store_after_a_ctrl_c_is_reported_as_the_interrupt(monkeypatch, capsys):
+    """What MLflow's SQLAlchemy store does when a Ctrl-C cuts a query short: its pool logs the
+    error with a traceback, and the cleanup raises an error of its own chained to the interrupt.
+    The command says "interrupted", in one line, and exits 130."""
+    import logging
+
+    import pipelines.cli
+
+    def interrupted_in_the_store(path):
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            try:
+                raise OSError("the connection was cut short")  # the pool's reset of the cut connection
+            except OSError:
+                logging.getLogger("sqlalchemy.pool.impl.QueuePool").error("Exception during reset", exc_info=True)
+            raise RuntimeError("This Session's transaction has been rolled back") from None
+
+    monkeypatch.setattr(pipelines.cli, "load_config", interrupted_in_the_store)
+    root = logging.getLogger()
+    handler = logging.StreamHandler(sys.stderr)  # the handler basicConfig would add, in this test's stderr
+    monkeypatch.setattr(root, "handlers", [handler])
+    assert main(["case", "show"]) == 130
+    assert capsys.readouterr().err.strip().splitlines() == ["tlocr: interrupted"]
