@@ -277,10 +277,11 @@ def mesh_profile(
     triangles[signed < 0] = triangles[signed < 0][:, [0, 2, 1]]
 
     edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
-    edge_set = set(map(tuple, edges.tolist()))
-    missing = [tuple(p) for p in np.sort(pieces, axis=1).tolist() if tuple(p) not in edge_set]
-    if missing:
-        raise RuntimeError(f"mesh does not conform: {len(missing)} boundary/interface pieces are not mesh edges")
+    sorted_pieces = np.sort(pieces, axis=1)
+    count = len(nodes)  # an edge (a, b), a < b, as the one integer a * count + b
+    missing = ~np.isin(sorted_pieces[:, 0] * count + sorted_pieces[:, 1], edges[:, 0] * count + edges[:, 1])
+    if np.any(missing):
+        raise RuntimeError(f"mesh does not conform: {missing.sum()} boundary/interface pieces are not mesh edges")
     return nodes.T.copy(), triangles.T.copy()
 
 
