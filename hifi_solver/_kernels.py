@@ -200,7 +200,7 @@ def curves_at(knots, origins, coefficients, h):
     count = coefficients.shape[0]
     values = np.empty((count, h.size))
     slopes = np.empty((count, h.size))
-    segment = -1
+    segment = np.int64(-1)  # not the literal -1, for which numba would compile _hunt a second time
     for i in range(h.size):
         segment = _hunt(knots, h[i], segment)
         t = h[i] - origins[segment]
@@ -213,6 +213,91 @@ def curves_at(knots, origins, coefficients, h):
             values[c, i] = value
             slopes[c, i] = value * (c1 + t * (2.0 * c2 + t * (3.0 * c3)))
     return values, slopes
+
+
+# -- reductions and interpolation by explicit loops -------------------------------------------------
+# numba's own array min/max, np.interp and assignments between array slices each compile library
+# code on a cold start (an assignment of one slice to another about 2 s, for its shape-error
+# message; np.interp 1.4 s; min 0.6 s): these loops (and plain loops for the copies) give the
+# same bits, as numba's reductions also run in order, and compile in a fraction of that.
+# Integers are passed as variables, never literals: numba compiles a callee again for each
+# literal value it is called with (a literal is a type of its own).
+
+
+@_jit
+def smallest(values):
+    """min of values (n,), n >= 1; NaN if any value is NaN (as numpy.min)."""
+    result = values[0]
+    for value in values:
+        if math.isnan(value):
+            return value
+        if value < result:
+            result = value
+    return result
+
+
+@_jit
+def largest(values):
+    """max of values (n,), n >= 1; NaN if any value is NaN (as numpy.max)."""
+    result = values[0]
+    for value in values:
+        if math.isnan(value):
+            return value
+        if value > result:
+            result = value
+    return result
+
+
+@_jit
+def largest_magnitude(values):
+    """max |values| of values (n,), n >= 1; NaN if any value is NaN (as numpy.max(numpy.abs(values)))."""
+    result = abs(values[0])
+    for value in values:
+        if math.isnan(value):
+            return value
+        if abs(value) > result:
+            result = abs(value)
+    return result
+
+
+@_jit
+def all_finite(values):
+    """numpy.all(numpy.isfinite(values)) of values (n,)."""
+    for value in values:  # noqa: SIM110 (numba compiles no generator expressions)
+        if not math.isfinite(value):
+            return False
+    return True
+
+
+@_jit
+def interp(x, xp, fp):
+    """numpy.interp(x, xp, fp) at a scalar x, xp (n,) increasing, n >= 2: numpy's arithmetic and edge
+    cases (as numba's facsimile of numpy's C code: fp[0] below, fp[-1] above and at xp[-1], fp[j] at
+    a knot, the other end of the interval if the first gives NaN)."""
+    n = xp.size
+    if math.isnan(x):
+        return x
+    if x > xp[n - 1]:
+        return fp[n - 1]
+    if x < xp[0]:
+        return fp[0]
+    low, high = 0, n  # the largest j with xp[j] <= x (numpy's search returns that interval)
+    while low < high:
+        middle = (low + high) >> 1
+        if xp[middle] <= x:
+            low = middle + 1
+        else:
+            high = middle
+    j = low - 1
+    if j == n - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    result = slope * (x - xp[j]) + fp[j]
+    if math.isnan(result):
+        result = slope * (x - xp[j + 1]) + fp[j + 1]
+        if math.isnan(result) and fp[j] == fp[j + 1]:
+            result = fp[j]
+    return result
 
 
 # -- one film -------------------------------------------------------------------------------------------
@@ -468,8 +553,10 @@ def bordered_solve(window, lower, upper, border_columns, border_rows, corner, rh
     if not ok:
         return rhs.copy(), False
     solved = np.empty((size, border + 1))
-    solved[:, 0] = rhs[:size]
-    solved[:, 1:] = border_columns
+    for c in range(size):  # loops, not slice assignments (see smallest)
+        solved[c, 0] = rhs[c]
+        for j in range(border):
+            solved[c, j + 1] = border_columns[c, j]
     band_solve(window, lower, upper, pivots, multipliers, solved)
     schur = corner.copy()
     reduced = rhs[size:].copy()
@@ -482,7 +569,8 @@ def bordered_solve(window, lower, upper, border_columns, border_rows, corner, rh
                     schur[i, j] -= weight * solved[c, j + 1]
     tail, ok = dense_solve(schur, reduced)
     x = np.empty(size + border)
-    x[size:] = tail
+    for j in range(border):  # a loop, not a slice assignment (see smallest)
+        x[size + j] = tail[j]
     for c in range(size):
         total = solved[c, 0]
         for j in range(border):

@@ -265,7 +265,8 @@ def _smooth_coefficients(h):
 def _nodal(interior):
     """Values of the interior nodes padded with zeros at the two end nodes."""
     nodal = np.zeros(interior.size + 2)
-    nodal[1:-1] = interior
+    for i in range(interior.size):  # a loop, not a slice assignment (kernels.smallest says why)
+        nodal[i + 1] = interior[i]
     return nodal
 
 
@@ -323,8 +324,9 @@ def _evaluate(data, step, y, with_jacobian):
         for q in range(n):
             pressure[q + 1] = y[start + stride * q]
         h = kernels.land_gap(h_r, phi, zeta, data.profile[land], shapes, amplitudes)
-        if h.min() <= 0.0:
-            return (UPPER_LAND_CLOSED + land, h.min(), residual, window, columns, rows, corner, outputs, stored)
+        h_min = kernels.smallest(h)
+        if h_min <= 0.0:
+            return (UPPER_LAND_CLOSED + land, h_min, residual, window, columns, rows, corner, outputs, stored)
         if lcp:
             fill = np.ones(nodes)
             for q in range(n):
@@ -400,13 +402,13 @@ def _evaluate(data, step, y, with_jacobian):
                 if with_jacobian:
                     window[row, lower - 1] += d_fb_pressure[q]
                     window[row, lower] += d_fb_fill[q]
-        outputs[MOFT + land] = h.min()
+        outputs[MOFT + land] = h_min
         outputs[VISCOUS_LAND + land] = viscous
         outputs[FLUX_FIRST + land] = flux[0]
         outputs[FLUX_LAST + land] = flux[-1]
         outputs[STORED + land] = stored_nodes[1:-1].sum()
         outputs[BALANCE + land] = balance  # d/dt(stored) + outflow - inflow with the BDF weights
-        outputs[CONTACT_MAX + land] = contact[0].max()
+        outputs[CONTACT_MAX + land] = kernels.largest(contact[0])
         outputs[HYDRODYNAMIC_LOAD + land] = hydrodynamic
         outputs[CONTACT_LOAD_LAND + land] = contact_on_land
 
@@ -432,8 +434,9 @@ def _evaluate(data, step, y, with_jacobian):
         gap_sign = -1.0 if flank == 0 else 1.0  # d gap / d z_g; d gap / d phi is gap_sign * arm
         axial_sign = -1.0 if flank == 0 else 1.0  # the upper flank pushes the ring down
         gap = kernels.flank_gap(z_g, phi, arm, data.clearance, flank == 0)
-        if gap.min() <= 0.0:
-            return (UPPER_FLANK_CLOSED + flank, gap.min(), residual, window, columns, rows, corner, outputs, stored)
+        gap_min = kernels.smallest(gap)
+        if gap_min <= 0.0:
+            return (UPPER_FLANK_CLOSED + flank, gap_min, residual, window, columns, rows, corner, outputs, stored)
         start = lands + flank * m
         pressure = np.zeros(flank_nodes)
         for q in range(m):
@@ -460,7 +463,7 @@ def _evaluate(data, step, y, with_jacobian):
             moment += weight[i] * arm[i] * load
         flank_force[flank], flank_moment[flank] = force, moment
         outputs[FLANK_FORCE + flank] = force
-        outputs[FLANK_GAP_MIN + flank] = gap.min()
+        outputs[FLANK_GAP_MIN + flank] = gap_min
         if with_jacobian:
             for q in range(m):
                 row = start + q
@@ -565,7 +568,8 @@ def _evaluate(data, step, y, with_jacobian):
     outputs[MOMENT] = moment
     outputs[SLIDING_SPEED] = sliding
     outputs[FRICTION] = friction
-    outputs[RIGID_STATE : RIGID_STATE + 6] = rigid
+    for i in range(6):
+        outputs[RIGID_STATE + i] = rigid[i]
     return (OK, 0.0, residual, window, columns, rows, corner, outputs, stored)
 
 
@@ -582,7 +586,11 @@ def _newton(data, step, y, tolerance, max_iterations):
     unknown_scale = data.unknown_scale
     inverse = 1.0 / data.residual_scale
     lower, upper = (2, 3) if data.lcp else (1, 1)
-    status, detail, residual, window, columns, rows, corner, outputs, stored = _evaluate(data, step, y, True)
+    # A plain bool, not the literal True: numba compiles a callee once per argument type, and a
+    # literal is a type of its own, so `_evaluate(..., True)` beside `_evaluate(..., with_jacobian)`
+    # compiled the largest function twice (7 s of a cold start's 49 s).
+    build = np.bool_(True)
+    status, detail, residual, window, columns, rows, corner, outputs, stored = _evaluate(data, step, y, build)
     if status != OK:
         return status, detail, y, 0, outputs, stored
     films = window.shape[0]
@@ -605,14 +613,14 @@ def _newton(data, step, y, tolerance, max_iterations):
         update, solved = kernels.bordered_solve(window, lower, upper, columns, rows, corner, scaled)
         if not solved:
             return SINGULAR, 0.0, y, iteration, outputs, stored
-        if not np.all(np.isfinite(update)):
+        if not kernels.all_finite(update):
             return NOT_FINITE, 0.0, y, iteration, outputs, stored
         length = 1.0
         trial_scaled, trial_merit = scaled, merit
         # An update of 1e-2 of the scales or more cannot end the iteration (the convergence test
         # below), so a full step then builds the Jacobian that the next iteration needs with its
         # residual; it goes unused only when the line search shortens the step.
-        needs_jacobian = np.max(np.abs(update)) >= 1e-2 and iteration < max_iterations
+        needs_jacobian = kernels.largest_magnitude(update) >= 1e-2 and iteration < max_iterations
         while True:
             trial = y - length * update * unknown_scale
             with_jacobian = needs_jacobian and length == 1.0
@@ -631,13 +639,13 @@ def _newton(data, step, y, tolerance, max_iterations):
         y, scaled, merit, outputs, stored = trial, trial_scaled, trial_merit, trial_outputs, trial_stored
         # Converged: the residual after a full, small update is below tolerance (in Newton's
         # quadratic range an update of 1e-2 of the scales leaves an error of ~1e-4 of that).
-        if np.max(np.abs(scaled)) < tolerance and length == 1.0 and np.max(np.abs(update)) < 1e-2:
+        if kernels.largest_magnitude(scaled) < tolerance and length == 1.0 and kernels.largest_magnitude(update) < 1e-2:
             return OK, 0.0, y, iteration, outputs, stored
         if with_jacobian:
             window, columns, rows, corner = trial_window, trial_columns, trial_rows, trial_corner
         elif iteration < max_iterations:
-            _, _, _, window, columns, rows, corner, _, _ = _evaluate(data, step, y, True)
-    return NOT_CONVERGED, np.max(np.abs(scaled)), y, max_iterations, outputs, stored
+            _, _, _, window, columns, rows, corner, _, _ = _evaluate(data, step, y, build)
+    return NOT_CONVERGED, kernels.largest_magnitude(scaled), y, max_iterations, outputs, stored
 
 
 @_jit
@@ -669,11 +677,12 @@ def _forcing(engine, flank_nodes, crank_angle_deg):
     above, below = 0.0, 0.0
     if engine.gas:
         angle = crank_angle_deg % CYCLE_DEG
-        above = np.interp(angle, engine.gas_angles, engine.gas_above)
-        below = np.interp(angle, engine.gas_angles, engine.gas_below)
+        above = kernels.interp(angle, engine.gas_angles, engine.gas_above)
+        below = kernels.interp(angle, engine.gas_angles, engine.gas_below)
     land_viscosity = np.empty((2, nodes))
-    land_viscosity[0] = viscosity[:nodes]
-    land_viscosity[1] = viscosity[nodes : 2 * nodes]
+    for i in range(nodes):  # loops, not slice assignments (kernels.smallest says why)
+        land_viscosity[0, i] = viscosity[i]
+        land_viscosity[1, i] = viscosity[nodes + i]
     return Forcing(speed[0], acceleration[0], land_viscosity, np.full(flank_nodes, groove), above, below)
 
 
@@ -700,8 +709,11 @@ def _step(data, engine, weights, angles, states, stored, totals, target, toleran
     status, detail, y, iterations, outputs, solved = _newton(data, step, predicted, tolerance, max_iterations)
     new_totals = np.array([solved[:n].sum(), solved[n : 2 * n].sum()])
     estimate = np.empty(8)
-    estimate[:6] = y[rigid_start:] - predicted[rigid_start:]
-    estimate[6:] = new_totals - _lagrange(angles, totals, target)
+    predicted_totals = _lagrange(angles, totals, target)
+    for i in range(6):
+        estimate[i] = y[rigid_start + i] - predicted[rigid_start + i]
+    for i in range(2):
+        estimate[6 + i] = new_totals[i] - predicted_totals[i]
     return status, detail, y, iterations, outputs, solved, new_totals, estimate, forcing.piston_speed
 
 

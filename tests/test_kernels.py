@@ -93,3 +93,25 @@ def test_the_command_line_and_case_checks_never_load_numba(tmp_path):
     )
     completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
     assert completed.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_the_loop_reductions_and_interp_give_numpys_values_bit_for_bit():
+    """The kernels that replace numba's min, max and np.interp (to compile faster) return the same bits."""
+    rng = np.random.default_rng(3)
+    values = rng.normal(size=41)
+    assert kernels.smallest(values) == values.min()
+    assert kernels.largest(values) == values.max()
+    assert kernels.largest_magnitude(values) == np.abs(values).max()
+    assert kernels.all_finite(values)
+    for bad in (np.nan, np.inf):
+        spoiled = values.copy()
+        spoiled[17] = bad
+        assert not kernels.all_finite(spoiled)
+    spoiled[17] = np.nan
+    assert all(np.isnan(f(spoiled)) for f in (kernels.smallest, kernels.largest, kernels.largest_magnitude))
+    # A wrapped periodic table as coupled._engine_data builds it, with a repeated angle and a flat piece.
+    xp = np.array([-20.0, 0.0, 90.0, 90.0, 180.0, 360.0, 540.0, 700.0, 720.0])
+    fp = np.array([1e5, 2e5, 3e5, 3.5e5, 3.5e5, 60e5, 1e5, 1e5, 2e5])
+    at = np.concatenate([xp, rng.uniform(-40.0, 760.0, 400), [np.nan, -np.inf, np.inf]])
+    got = np.array([kernels.interp(x, xp, fp) for x in at])
+    np.testing.assert_array_equal(got, np.interp(at, xp, fp))
