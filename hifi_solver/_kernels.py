@@ -11,9 +11,9 @@ cache when that is read-only), so only the first solve in a fresh environment co
 module is imported only when a solve needs it, so that ``tlocr --help`` never loads numba.
 Nothing here uses threads or BLAS: results do not depend on the machine's thread count.
 
-numba's cache checks only the stamp of the file that defines a function: the compiled code of
-hifi_solver/coupled.py, which inlines these kernels, is not rebuilt when only this file changes.
-After editing a kernel, remove hifi_solver/__pycache__ (or touch coupled.py).
+The cache entries of every compiled function are stamped with the contents of this file, of
+coupled.py (which compiles these kernels into its own code) and of the modules whose constants
+they read (:mod:`hifi_solver._numba_cache`): an edit of any of them rebuilds all of them.
 """
 
 from __future__ import annotations
@@ -21,13 +21,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from hifi_solver._numba_cache import cached_njit
 from hifi_solver.cavitation import Haggstrom, HalfSommerfeld, LinearComplementarity
 
 # error_model="numpy": a division by zero gives inf/nan (caught by the callers' finiteness
 # checks) rather than raising, and saves the zero tests in the inner loops.
-_jit = njit(cache=True, error_model="numpy")
+_jit = cached_njit(error_model="numpy")
 
 # Cavitation models, as the kernels know them (defined by hifi_solver.cavitation.Cavitation.kernel_code).
 HAGGSTROM, LCP, HALF_SOMMERFELD = Haggstrom.kernel_code, LinearComplementarity.kernel_code, HalfSommerfeld.kernel_code

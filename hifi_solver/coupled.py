@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from hifi_solver import _kernels as kernels
 from hifi_solver._kernels import _jit
+from hifi_solver._numba_cache import compile_notice
 from hifi_solver.case import SimulationCase
 from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, cavitation_model
 from hifi_solver.kinematics import CYCLE_DEG, angular_speed
@@ -802,6 +803,7 @@ class CoupledSystem:
         self.mixed = mixed
         self.groove_contact = groove_contact
         self.engine = _engine_data(case, geometry)
+        self._compiled = False  # the compiled step for these argument types is loaded (compile())
         self.scales = self._scales()
         self.model = model = cavitation_model(interface.cavitation, interface, pressure_scale=self.scales.pressure)
         shapes = section.mode_shapes if section.modes else np.zeros((2 * n, 0))
@@ -876,10 +878,35 @@ class CoupledSystem:
         residuals[s["omega"]] = ring.expander_load * spacing
         return Scales(unknowns, residuals, pressure, gap)
 
+    # -- the compiled code -------------------------------------------------------------------
+
+    def compile(self) -> None:
+        """Compile (or load from numba's cache) the compiled step for this system's argument types.
+
+        :func:`_step` calls :func:`_forcing` and :func:`_newton` with the types that :meth:`forcing`
+        and :meth:`solve` pass from Python, so compiling it first compiles a whole solve in one go:
+        a cold cache then shows one notice on stderr (``compile_notice``) instead of three silent
+        pauses. Called by forcing, solve and step before their compiled call; a no-op once done.
+        """
+        if self._compiled:
+            return
+        from numba import typeof
+
+        layout = self.layout
+        stored = 2 * layout.land_interior + 2 * layout.flank_interior
+        # The types of what step() passes: the BDF weights, the history's angles, states, stored
+        # volumes and land totals (as cycle._history stacks them), target, tolerance, iterations.
+        arguments = (self.data, self.engine, np.zeros(3), np.zeros(3), np.zeros((3, layout.size)),
+                     np.zeros((3, stored)), np.zeros((3, 2)), 0.0, 1e-8, 1)  # fmt: skip
+        with compile_notice(_step._cache.cache_path):
+            _step.compile(tuple(typeof(argument) for argument in arguments))
+        self._compiled = True
+
     # -- inputs at an instant ----------------------------------------------------------------
 
     def forcing(self, crank_angle_deg: float) -> Forcing:
         """Piston motion, film viscosities and gas pressures at a crank angle [deg] (compiled)."""
+        self.compile()
         return _forcing(self.engine, self.layout.flank_interior + 2, float(crank_angle_deg))
 
     def inputs(self, crank_angle_deg: float, weights, rigid_history, stored_history) -> StepInputs:
@@ -950,6 +977,7 @@ class CoupledSystem:
 
     def solve(self, y: NDArray, step: StepData, tolerance: float, max_iterations: int) -> Solution:
         """Damped Newton from y (the compiled :func:`_newton`); raises StepFailure if it fails."""
+        self.compile()
         status, detail, y, iterations, outputs, stored = _newton(self.data, step, y, tolerance, max_iterations)
         _raise_failure(status, detail, iterations)
         return Solution(y, outputs, stored, iterations)
@@ -960,6 +988,7 @@ class CoupledSystem:
         :func:`_step`): the solution, its stored land totals (2,), the local error estimate (8,:
         solution minus predictor, rigid unknowns then stored land totals) and the piston speed
         [m/s] at the target. Raises StepFailure."""
+        self.compile()
         status, detail, y, iterations, outputs, stored, totals, estimate, speed = _step(
             self.data, self.engine, weights, history.angles, history.states, history.stored, history.totals, target,
             tolerance, max_iterations,
