@@ -20,7 +20,15 @@ $(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check $(PIP_INDEX) -c constraints.txt -e ".[dev,dask]"
 	touch $(STAMP)
 
-install: $(STAMP)
+# Like byte-compiling at install: the solver's kernels compiled once into numba's cache (about
+# 30 s on 2 cores; hifi_solver/precompile.py), so that the first solve loads them; again when a
+# compiled source changes (a later solve would compile it anyway, with a line on stderr).
+COMPILED := $(VENV)/.compiled
+$(COMPILED): $(STAMP) $(addprefix hifi_solver/,_kernels.py coupled.py cavitation.py kinematics.py _numba_cache.py)
+	$(BIN)/python -m hifi_solver.precompile
+	touch $(COMPILED)
+
+install: $(STAMP) $(COMPILED)
 
 test: install
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

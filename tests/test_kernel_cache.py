@@ -229,3 +229,10 @@ def test_a_solve_compiles_one_signature_of_each_function(tmp_path):
     counts = _one_signature_each({**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}, tmp_path)
     assert {"hifi_solver._kernels.film_balance", "hifi_solver._kernels.curves_at"} <= set(counts)
 
+
+def test_make_install_recompiles_when_a_compiled_source_changes():
+    """The Makefile's prerequisites of the compile step are the sources of the stamp."""
+    makefile = (REPOSITORY / "Makefile").read_text()
+    (line,) = [line for line in makefile.splitlines() if line.startswith("$(COMPILED):")]
+    listed = line.split("$(addprefix hifi_solver/,", 1)[1].split(")", 1)[0].split()
+    assert sorted(listed) == sorted([*_numba_cache.COMPILED_SOURCES, "_numba_cache.py"])
