@@ -571,7 +571,10 @@ def test_half_open_connections_are_closed_and_a_slow_body_is_answered(live, monk
                       f"{server.served.token}\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{{"
                       ).encode())  # fmt: skip
         slow.settimeout(10)
-        answer = slow.recv(4096).decode()
+        received = b""
+        while chunk := slow.recv(4096):  # headers and body may come in separate segments; then it closes
+            received += chunk
+        answer = received.decode()
     assert answer.startswith("HTTP/1.1 408")
     assert "did not arrive within 0.5 s" in answer
 
