@@ -117,8 +117,16 @@ def pressure_fill(code, pressure, beta, alpha):
     """rho / rho0 and d/dp of a model whose fill follows the pressure (Häggström, half-Sommerfeld)."""
     if code == HALF_SOMMERFELD:
         return np.ones_like(pressure), np.zeros_like(pressure)
-    fraction, derivative = haggstrom_fraction(pressure, beta)
-    return cavitation_scale(fraction, alpha), derivative / (1.0 + alpha)
+    # haggstrom_fraction then cavitation_scale, fused into one loop (two arrays allocated, not
+    # four: this runs for each film at every residual); the same operations in the same order.
+    both = np.empty((2, pressure.size))
+    fill, d_fill = both[0], both[1]
+    scale = 1.0 + alpha
+    for i in range(pressure.size):
+        s = min(max((pressure[i] + beta) / beta, 0.0), 1.0)
+        fill[i] = (s * s * (3.0 - 2.0 * s) + alpha) / scale
+        d_fill[i] = 6.0 * s * (1.0 - s) / beta / scale
+    return fill, d_fill
 
 
 @_jit
@@ -198,8 +206,8 @@ def curves_at(knots, origins, coefficients, h):
     one search per h serves all C curves. Returns values and slopes, both (C, N).
     """
     count = coefficients.shape[0]
-    values = np.empty((count, h.size))
-    slopes = np.empty((count, h.size))
+    both = np.empty((2, count, h.size))  # values and slopes in one allocation
+    values, slopes = both[0], both[1]
     segment = np.int64(-1)  # not the literal -1, for which numba would compile _hunt a second time
     for i in range(h.size):
         segment = _hunt(knots, h[i], segment)
@@ -317,13 +325,19 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
     faces = nodes - 1
     n = nodes - 2
     forward = speed >= 0.0
-    flux = np.empty(faces)
-    dq_dp_left = np.empty(faces)
-    dq_dfill_left = np.empty(faces)
-    dq_dfill_right = np.empty(faces)
-    dq_dh_left = np.empty(faces)
-    dq_dh_right = np.empty(faces)
-    dq_dspeed = np.empty(faces)
+    # The returned arrays are rows of two blocks: two heap allocations per call, not seven.
+    nodal = np.empty((2, nodes))
+    flux = nodal[0, :faces]
+    stored = nodal[1]
+    for i in range(nodes):  # volumes * fill * h_t, in numpy's order
+        stored[i] = volumes[i] * fill[i] * h_t[i]
+    rows = np.empty((11, n))
+    d_pressure, d_fill, d_gap = rows[0:3], rows[3:6], rows[6:9]
+    residual, d_speed = rows[9], rows[10]
+    # One pass over the faces: row k = j - 1 needs its left face j - 1 (kept from the previous
+    # pass) and its right face j, so no per-face arrays are stored (each a heap allocation per
+    # call); every entry is the same expression, in the same order, as face by face then row by row.
+    left_dq_dp = left_dq_dfill_left = left_dq_dfill_right = left_dq_dh_left = left_dq_dh_right = left_dq_dspeed = 0.0
     for j in range(faces):
         conductance_left = a11[j] / (12.0 * viscosity[j])
         conductance_right = a11[j + 1] / (12.0 * viscosity[j + 1])
@@ -333,35 +347,38 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
         upwind = fill[j] if forward else fill[j + 1]
         couette = 0.5 * speed * face_b
         flux[j] = -face_conductance * gradient + couette * upwind
-        dq_dp_left[j] = face_conductance / spacing[j]
-        dq_dfill_left[j] = couette if forward else 0.0
-        dq_dfill_right[j] = 0.0 if forward else couette
-        dq_dh_left[j] = -0.5 * (da11[j] / (12.0 * viscosity[j])) * gradient + 0.25 * speed * db[j] * upwind
-        dq_dh_right[j] = -0.5 * (da11[j + 1] / (12.0 * viscosity[j + 1])) * gradient + 0.25 * speed * db[j + 1] * upwind
-        dq_dspeed[j] = 0.5 * face_b * upwind
-    stored = volumes * fill * h_t
-    residual = np.empty(n)
-    d_pressure = np.empty((3, n))
-    d_fill = np.empty((3, n))
-    d_gap = np.empty((3, n))
-    d_speed = np.empty(n)
-    for k in range(n):
-        i = k + 1  # the node of interior row k; faces i - 1 (left) and i (right)
-        residual[k] = rate * stored[i] + history[i] + flux[i] - flux[i - 1]
-        # Row k gets +dq_i from its right face and -dq_{i-1} from its left face.
-        fill_lower = -dq_dfill_left[k]
-        fill_diag = dq_dfill_left[k + 1] - dq_dfill_right[k] + rate * volumes[i] * h_t[i]
-        fill_upper = dq_dfill_right[k + 1]
-        d_fill[0, k], d_fill[1, k], d_fill[2, k] = fill_lower, fill_diag, fill_upper
-        # dq/dp_right = -dq/dp_left on every face.
-        d_pressure[0, k] = -dq_dp_left[k] + fill_lower * d_fill_dp[k]
-        d_pressure[1, k] = dq_dp_left[k + 1] + dq_dp_left[k] + fill_diag * d_fill_dp[k + 1]
-        d_pressure[2, k] = -dq_dp_left[k + 1] + fill_upper * d_fill_dp[k + 2]
-        d_gap[0, k] = -dq_dh_left[k]
-        d_gap[1, k] = dq_dh_left[k + 1] - dq_dh_right[k] + rate * volumes[i] * fill[i] * dh_t[i]
-        d_gap[2, k] = dq_dh_right[k + 1]
-        d_speed[k] = dq_dspeed[k + 1] - dq_dspeed[k]
+        dq_dp = face_conductance / spacing[j]
+        dq_dfill_left = couette if forward else 0.0
+        dq_dfill_right = 0.0 if forward else couette
+        dq_dh_left = -0.5 * (da11[j] / (12.0 * viscosity[j])) * gradient + 0.25 * speed * db[j] * upwind
+        dq_dh_right = -0.5 * (da11[j + 1] / (12.0 * viscosity[j + 1])) * gradient + 0.25 * speed * db[j + 1] * upwind
+        dq_dspeed = 0.5 * face_b * upwind
+        if j > 0:
+            k = j - 1
+            i = j  # the node of interior row k; faces i - 1 (left) and i (right)
+            residual[k] = rate * stored[i] + history[i] + flux[i] - flux[i - 1]
+            # Row k gets +dq_i from its right face and -dq_{i-1} from its left face.
+            fill_lower = -left_dq_dfill_left
+            fill_diag = dq_dfill_left - left_dq_dfill_right + rate * volumes[i] * h_t[i]
+            fill_upper = dq_dfill_right
+            d_fill[0, k], d_fill[1, k], d_fill[2, k] = fill_lower, fill_diag, fill_upper
+            # dq/dp_right = -dq/dp_left on every face.
+            d_pressure[0, k] = -left_dq_dp + fill_lower * d_fill_dp[k]
+            d_pressure[1, k] = dq_dp + left_dq_dp + fill_diag * d_fill_dp[k + 1]
+            d_pressure[2, k] = -dq_dp + fill_upper * d_fill_dp[k + 2]
+            d_gap[0, k] = -left_dq_dh_left
+            d_gap[1, k] = dq_dh_left - left_dq_dh_right + rate * volumes[i] * fill[i] * dh_t[i]
+            d_gap[2, k] = dq_dh_right
+            d_speed[k] = dq_dspeed - left_dq_dspeed
+        left_dq_dp, left_dq_dfill_left, left_dq_dfill_right = dq_dp, dq_dfill_left, dq_dfill_right
+        left_dq_dh_left, left_dq_dh_right, left_dq_dspeed = dq_dh_left, dq_dh_right, dq_dspeed
     return residual, d_pressure, d_fill, d_gap, d_speed, flux, stored
+
+
+@_jit
+def _positive_part(value):
+    """numpy.maximum(value, 0.0) of a float, NaN kept (as numba's ufunc: -0.0 stays -0.0)."""
+    return value if (math.isnan(value) or value >= 0.0) else 0.0
 
 
 @_jit
@@ -371,16 +388,18 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
     Returns poiseuille, couette, pressure_push, d_pressure (N,), d_factor (N,), d_gap (N,), d_speed.
     """
     nodes = pressure.size
-    p_load = np.maximum(pressure, 0.0)
     poiseuille = 0.0
     pressure_push = 0.0
-    d_pressure = np.zeros(nodes)
-    d_gap = np.zeros(nodes)
+    derivatives = np.zeros((3, nodes))  # the three returned arrays in one allocation
+    d_pressure, d_gap, d_factor = derivatives[0], derivatives[1], derivatives[2]
+    p_left = _positive_part(pressure[0])
     for j in range(nodes - 1):
-        dp_load = p_load[j + 1] - p_load[j]
+        p_right = _positive_part(pressure[j + 1])
+        dp_load = p_right - p_left
         dh = h[j + 1] - h[j]
         face_s_p = 0.5 * (s_p[j] + s_p[j + 1])
-        face_p_load = 0.5 * (p_load[j] + p_load[j + 1])
+        face_p_load = 0.5 * (p_left + p_right)
+        p_left = p_right
         poiseuille -= face_s_p * dp_load
         pressure_push -= face_p_load * dh
         # Face j: node j is its left node, node j + 1 its right one.
@@ -389,7 +408,6 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
         d_gap[j] += -0.5 * dp_load * ds_p[j] + face_p_load
         d_gap[j + 1] += -0.5 * dp_load * ds_p[j + 1] - face_p_load
     density_sum = 0.0
-    d_factor = np.empty(nodes)
     for i in range(nodes):
         shear = volumes[i] * viscosity[i] * s_c[i]
         density_sum += shear * factor[i]

@@ -250,8 +250,8 @@ class StepData(NamedTuple):
 @_jit
 def _smooth_coefficients(h):
     """a11, couette b, h_T, s_p, s_c of a smooth gap (5, N) and their h-derivatives."""
-    values = np.empty((5, h.size))
-    slopes = np.empty((5, h.size))
+    both = np.empty((2, 5, h.size))  # values and slopes in one allocation
+    values, slopes = both[0], both[1]
     for i in range(h.size):
         g = h[i]
         values[0, i], slopes[0, i] = g * g * g, 3.0 * g * g
@@ -260,15 +260,6 @@ def _smooth_coefficients(h):
         values[3, i], slopes[3, i] = 0.5 * g, 0.5
         values[4, i], slopes[4, i] = 1.0 / g, -1.0 / (g * g)
     return values, slopes
-
-
-@_jit
-def _nodal(interior):
-    """Values of the interior nodes padded with zeros at the two end nodes."""
-    nodal = np.zeros(interior.size + 2)
-    for i in range(interior.size):  # a loop, not a slice assignment (kernels.smallest says why)
-        nodal[i + 1] = interior[i]
-    return nodal
 
 
 @_jit
@@ -315,15 +306,19 @@ def _evaluate(data, step, y, with_jacobian):
     viscous_total = 0.0
     contact_load = 0.0
     no_fill_derivative = np.zeros(nodes)
+    # Nodal pressures and BDF histories of a film, refilled for each land (and each flank):
+    # every kernel below returns new arrays, so nothing keeps these past its own film.
+    pressure = np.empty(nodes)
+    history = np.zeros(nodes)  # zero at the end nodes, which store nothing
 
     for land in range(2):
         zeta, shapes, volumes = data.zeta[land], data.mode_shapes[land], data.land_volumes[land]
         start = land * stride * n
-        pressure = np.empty(nodes)
         pressure[0] = step.forcing.pressure_below if land == 1 else 0.0
         pressure[-1] = step.forcing.pressure_above if land == 0 else 0.0
         for q in range(n):
             pressure[q + 1] = y[start + stride * q]
+            history[q + 1] = step.stored_history[land * n + q]
         h = kernels.land_gap(h_r, phi, zeta, data.profile[land], shapes, amplitudes)
         h_min = kernels.smallest(h)
         if h_min <= 0.0:
@@ -339,8 +334,7 @@ def _evaluate(data, step, y, with_jacobian):
         values, slopes = _smooth_coefficients(h) if data.smooth else _curves(data.flow, h)
         film_residual, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
             data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1], slopes[1],
-            values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate,
-            _nodal(step.stored_history[land * n : (land + 1) * n]),
+            values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
         )  # fmt: skip
         balance = 0.0
         for q in range(n):
@@ -431,6 +425,8 @@ def _evaluate(data, step, y, with_jacobian):
     arm, weight = data.flank_arm, data.flank_weight
     flank_force = np.zeros(2)
     flank_moment = np.zeros(2)
+    pressure = np.zeros(flank_nodes)  # ambient at both ends
+    history = np.zeros(flank_nodes)
     for flank in range(2):
         gap_sign = -1.0 if flank == 0 else 1.0  # d gap / d z_g; d gap / d phi is gap_sign * arm
         axial_sign = -1.0 if flank == 0 else 1.0  # the upper flank pushes the ring down
@@ -439,9 +435,9 @@ def _evaluate(data, step, y, with_jacobian):
         if gap_min <= 0.0:
             return (UPPER_FLANK_CLOSED + flank, gap_min, residual, window, columns, rows, corner, outputs, stored)
         start = lands + flank * m
-        pressure = np.zeros(flank_nodes)
         for q in range(m):
             pressure[q + 1] = y[start + q]
+            history[q + 1] = step.stored_history[2 * n + flank * m + q]
         # Smooth and squeeze only (reynolds.flank_system), oil at ambient pressure at both ends;
         # flooded (fill 1, the paper's) or with the Häggström fill, so that a film drawn apart
         # cavitates instead of sucking in oil, and must refill before it carries load again.
@@ -449,8 +445,7 @@ def _evaluate(data, step, y, with_jacobian):
         values, slopes = _smooth_coefficients(gap)
         film_residual, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
             data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
-            slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate,
-            _nodal(step.stored_history[2 * n + flank * m : 2 * n + (flank + 1) * m]),
+            slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate, history,
         )  # fmt: skip
         for q in range(m):
             residual[start + q] = film_residual[q]
@@ -623,7 +618,9 @@ def _newton(data, step, y, tolerance, max_iterations):
         # residual; it goes unused only when the line search shortens the step.
         needs_jacobian = kernels.largest_magnitude(update) >= 1e-2 and iteration < max_iterations
         while True:
-            trial = y - length * update * unknown_scale
+            trial = np.empty(y.size)
+            for i in range(y.size):  # y - length * update * unknown_scale, without its two temporaries
+                trial[i] = y[i] - length * update[i] * unknown_scale[i]
             with_jacobian = needs_jacobian and length == 1.0
             status, detail, residual, trial_window, trial_columns, trial_rows, trial_corner, trial_outputs, \
                 trial_stored = _evaluate(data, step, trial, with_jacobian)  # fmt: skip
