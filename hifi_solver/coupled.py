@@ -801,6 +801,7 @@ class CoupledSystem:
         self.groove_contact = groove_contact
         self.engine = _engine_data(case, geometry)
         self._compiled = False  # the compiled step for these argument types is loaded (compile())
+        self._step_entry = None  # its machine code's entry point (compile() says why)
         self.scales = self._scales()
         self.model = model = cavitation_model(interface.cavitation, interface, pressure_scale=self.scales.pressure)
         shapes = section.mode_shapes if section.modes else np.zeros((2 * n, 0))
@@ -895,8 +896,15 @@ class CoupledSystem:
         # volumes and land totals (as cycle._history stacks them), target, tolerance, iterations.
         arguments = (self.data, self.engine, np.zeros(3), np.zeros(3), np.zeros((3, layout.size)),
                      np.zeros((3, stored)), np.zeros((3, 2)), 0.0, 1e-8, 1)  # fmt: skip
+        signature = tuple(typeof(argument) for argument in arguments)
         with compile_notice(_step._cache.cache_path):
-            _step.compile(tuple(typeof(argument) for argument in arguments))
+            _step.compile(signature)
+        # step() calls this signature's entry point, not the dispatcher: the dispatcher types
+        # every argument on every call, and typing the ~50 fields of ``data`` and ``engine``
+        # cost 9 of the 12 us that a call of _step spent outside its machine code (one call per
+        # step, about 1150 per default cycle). The arguments' types are fixed by step() itself
+        # (float64 C arrays of History, Python floats and an int), as compiled here.
+        self._step_entry = _step.overloads[signature].entry_point
         self._compiled = True
 
     # -- inputs at an instant ----------------------------------------------------------------
@@ -984,11 +992,15 @@ class CoupledSystem:
         """One BDF step to ``target`` [deg] from the accepted states of ``history`` (the compiled
         :func:`_step`): the solution, its stored land totals (2,), the local error estimate (8,:
         solution minus predictor, rigid unknowns then stored land totals) and the piston speed
-        [m/s] at the target. Raises StepFailure."""
-        self.compile()
-        status, detail, y, iterations, outputs, stored, totals, estimate, speed = _step(
-            self.data, self.engine, weights, history.angles, history.states, history.stored, history.totals, target,
-            tolerance, max_iterations,
+        [m/s] at the target. Raises StepFailure.
+
+        ``weights`` and the arrays of ``history`` are float64 and C-contiguous (rows of a C array
+        qualify): the compiled entry point is called without numba's conversion of its arguments."""
+        if not self._compiled:
+            self.compile()
+        status, detail, y, iterations, outputs, stored, totals, estimate, speed = self._step_entry(
+            self.data, self.engine, weights, history.angles, history.states, history.stored, history.totals,
+            float(target), float(tolerance), int(max_iterations),
         )  # fmt: skip
         _raise_failure(status, detail, iterations)
         return Solution(y, outputs, stored, iterations), totals, estimate, speed

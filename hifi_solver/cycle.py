@@ -115,13 +115,68 @@ def prepare(case: SimulationCase) -> None:
 # -- time integration -------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _State:
-    """An accepted step: crank angle [deg], unknowns, the interior stored volumes and their land totals."""
+class _History:
+    """The last accepted states (at most three, most recent last), in preallocated buffers.
 
-    angle: float
-    solution: Solution
-    stored_totals: NDArray
+    :meth:`CoupledSystem.step` reads them as one :class:`History` of consecutive rows: C-contiguous
+    slices, so the compiled step's argument types stay those of ``CoupledSystem.compile``. The
+    rows are a window that moves down the buffers, one row per accepted step, and moves back to
+    the top when it reaches the bottom: a step writes its solution into one row instead of
+    stacking four new arrays (or shifting three rows up). Buffers: angles (R,) [deg], unknowns
+    (R, size), the interior stored volumes (R, 2n + 2m) and their land totals (R, 2).
+    """
+
+    ROWS = 64  # a copy back to the top every ROWS - 2 steps
+
+    def __init__(self, size: int, stored: int) -> None:
+        self.angles = np.zeros(self.ROWS)
+        self.states = np.zeros((self.ROWS, size))
+        self.stored = np.zeros((self.ROWS, stored))
+        self.totals = np.zeros((self.ROWS, 2))
+        self.first = 0  # the window's rows: first, ..., first + count - 1
+        self.count = 0
+        self.angle_list: list[float] = []  # the window's angles again, as floats for the step control
+        self.view = self._window()
+
+    def push(self, angle: float, solution: Solution, totals: NDArray) -> None:
+        """Append an accepted state, dropping the oldest of three."""
+        if self.count == 3:
+            self.first += 1
+            del self.angle_list[0]
+        else:
+            self.count += 1
+        if self.first + self.count > self.ROWS:  # back to the top, with the two states kept
+            self._move_to_top(self.count - 1)
+        row = self.first + self.count - 1
+        self.angles[row] = angle
+        self.states[row] = solution.y
+        self.stored[row] = solution.stored
+        self.totals[row] = totals
+        self.angle_list.append(angle)
+        self.view = self._window()
+
+    def keep_last(self) -> None:
+        """Keep only the most recent state (a period's start)."""
+        self.first += self.count - 1
+        self.count = 1
+        self.angle_list = self.angle_list[-1:]
+        self.view = self._window()
+
+    def _move_to_top(self, kept: int) -> None:
+        """Copy the window's last ``kept`` rows to the top of the buffers, where the window restarts."""
+        last = self.first + kept
+        for buffer in (self.angles, self.states, self.stored, self.totals):
+            buffer[:kept] = buffer[self.first : last]
+        self.first = 0
+
+    def _window(self) -> History:
+        rows = slice(self.first, self.first + self.count)
+        return History(self.angles[rows], self.states[rows], self.stored[rows], self.totals[rows])
+
+    def boundary_state(self, rigid_index: NDArray) -> NDArray:
+        """The rigid unknowns and the stored land volumes of the most recent state."""
+        row = self.first + self.count - 1
+        return np.concatenate([self.states[row, rigid_index], self.totals[row]])
 
 
 @dataclass
@@ -153,12 +208,14 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     except StepFailure as failure:
         raise SolverFailure(f"no steady state at TDC: {failure}") from None
     run.newton += solution.iterations
-    history = [_State(0.0, solution, _stored_totals(system, solution))]  # accepted states, most recent last
-    states = _history(history)
+    stored_size = 2 * layout.land_interior + 2 * layout.flank_interior
+    history = _History(layout.size, stored_size)
+    history.push(0.0, solution, _stored_totals(system, solution))
     run.records.append(_record(0.0, 0.0, steady.piston_speed, solution))
 
     stored_scale = np.array([case.ring.land_width_upper, case.ring.land_width_lower]) * scales.gap
     error_scale = np.concatenate([scales.unknowns[rigid_index], stored_scale])
+    error_scale_list = error_scale.tolist()
     step_deg = FIRST_STEP_DEG
     angle = 0.0
     # Without gas pressures the forcing (kinematics, liner temperature) repeats every revolution,
@@ -166,7 +223,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     period = CYCLE_DEG / 2 if not case.gas.crank_angle_deg else CYCLE_DEG
     per_cycle = round(CYCLE_DEG / period)
     max_periods = 1 + numerics.max_cycles * per_cycle  # the start-up period, then the cycles
-    periods = _Periods(per_cycle, error_scale, _boundary_state(history[-1], rigid_index))
+    periods = _Periods(per_cycle, error_scale, history.boundary_state(rigid_index))
     # The step angles of the last period (offsets from its start), replayed by the next periods.
     template: list[float] = []
     offsets = [0.0]
@@ -183,16 +240,16 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             remaining = period_end - angle
             # Land on the period's end without a sliver of a step: split what is left in two.
             step_deg = remaining if remaining <= step_deg else min(step_deg, max(remaining / 2, remaining - step_deg))
-            if len(history) >= 2:
-                step_deg = min(step_deg, MAX_STEP_RATIO * (history[-1].angle - history[-2].angle))
+            if history.count >= 2:
+                step_deg = min(step_deg, MAX_STEP_RATIO * (history.angle_list[-1] - history.angle_list[-2]))
             target = angle + step_deg
         if time.perf_counter() > deadline:
             raise WallClockLimit(f"wall-clock limit of {numerics.wall_time_limit:g} s reached at {angle:.2f} deg")
-        previous = history[-1].angle - history[-2].angle if len(history) >= 2 else None
+        previous = history.angle_list[-1] - history.angle_list[-2] if history.count >= 2 else None
         weights = bdf_weights(step_deg * seconds_per_degree, previous * seconds_per_degree if previous else None)
         try:
             solution, totals, estimate, speed = system.step(
-                np.array(weights), states, target, numerics.newton_tolerance, numerics.newton_max_iterations
+                np.array(weights), history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations
             )
         except StepFailure as failure:
             run.rejected += 1
@@ -206,7 +263,13 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         # Local error ~ C |solution - predictor| with Milne's C = 2/11 for BDF2 and a quadratic
         # predictor (exact for constant steps; the step ratio stays within [0.2, 2]). The first
         # step of a period (backward Euler, FIRST_STEP_DEG) has no predictor to compare with.
-        error = float(np.max(np.abs(estimate) / error_scale)) * MILNE_BDF2 if len(history) >= 2 else 0.0
+        # In Python floats: numpy's dispatch cost more than the 8 divisions, and the bits are the same
+        # (the estimate of a converged step is finite, so numpy's NaN rule never applied).
+        error = (
+            max(abs(e) / scale for e, scale in zip(estimate.tolist(), error_scale_list, strict=True)) * MILNE_BDF2
+            if history.count >= 2
+            else 0.0
+        )
         factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
         if error > numerics.step_tolerance * (REPLAY_SLACK if replay else 1.0):
             if step_deg <= numerics.min_step_deg:
@@ -219,8 +282,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             continue
         run.steps += 1
         angle = target
-        history = [*history[-2:], _State(angle, solution, totals)]
-        states = _history(history)
+        history.push(angle, solution, totals)
         offsets.append(angle - period_start)
         run.records.append(_record(angle * seconds_per_degree, angle, speed, solution))
         # No growth right after a rejection: the controller would otherwise oscillate.
@@ -229,15 +291,14 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         if angle >= period_end - 1e-9:
             angle = period_end
             periods.close(cycle_metrics(case, columns(run.records[periods.starts[-1] :]), plateau),
-                          _boundary_state(history[-1], rigid_index), len(run.records) - 1)  # fmt: skip
+                          history.boundary_state(rigid_index), len(run.records) - 1)  # fmt: skip
             # Each period starts afresh from its boundary state (backward Euler, the first step)
             # and, once the start-up period is over, on the step angles of the period before:
             # the discrete map over a period is then one smooth function of the boundary state,
             # whose fixed point the periods approach geometrically, rather than a new draw of
             # step-control decisions each period (a step accepted at 0.999 of the tolerance in
             # one period and rejected at 1.001 in the next makes periods differ by the local error).
-            history = history[-1:]
-            states = _history(history)
+            history.keep_last()
             step_deg = FIRST_STEP_DEG
             template, offsets = offsets, [0.0]
             template[-1] = period
@@ -301,23 +362,9 @@ class _Periods:
         return max(state, *(abs(last[k] - before[k]) / max(abs(last[k]), 1e-300) for k in keys))
 
 
-def _boundary_state(state: _State, rigid_index: NDArray) -> NDArray:
-    """The rigid unknowns and the stored land volumes of an accepted step."""
-    return np.concatenate([state.solution.y[rigid_index], state.stored_totals])
-
-
 def _stored_totals(system: CoupledSystem, solution: Solution) -> NDArray:
     n = system.layout.land_interior
     return np.array([solution.stored[:n].sum(), solution.stored[n : 2 * n].sum()])
-
-
-def _history(history: list[_State]) -> History:
-    return History(
-        np.array([state.angle for state in history]),
-        np.array([state.solution.y for state in history]),
-        np.array([state.solution.stored for state in history]),
-        np.array([state.stored_totals for state in history]),
-    )
 
 
 def _record(time_s: float, crank_angle_deg: float, piston_speed: float, solution: Solution) -> StepRecord:
