@@ -685,14 +685,15 @@ def _forcing(engine, flank_nodes, crank_angle_deg):
 
 
 @_jit
-def _step(data, engine, weights, angles, states, stored, totals, target, tolerance, max_iterations):
+def _step(data, engine, weights, angles, states, stored, totals, target, tolerance, max_iterations, error_scale):
     """One BDF step to ``target`` [deg] from the accepted states (most recent last).
 
     angles (c,) [deg], states (c, size), stored (c, 2n + 2m) and their land totals (c, 2);
     weights (w_0, w_1[, w_2]) [1/s] of the newest states. Newton starts from the polynomial
     predictor through the states. Returns (status, detail, y, iterations, outputs, stored,
-    stored totals (2,), estimate (8,), piston speed): the estimate is the solution minus the
-    predictor on the rigid unknowns and the stored land totals, the measure of the local error.
+    stored totals (2,), error, piston speed): the error is max |estimate| / error_scale, where
+    the estimate (8,) is the solution minus the predictor on the rigid unknowns and the stored
+    land totals, the measure of the local error (numpy.max's value, NaN included).
     """
     forcing = _forcing(engine, data.flank_interior + 2, target)
     n, size = data.land_interior, states.shape[1]
@@ -712,7 +713,10 @@ def _step(data, engine, weights, angles, states, stored, totals, target, toleran
         estimate[i] = y[rigid_start + i] - predicted[rigid_start + i]
     for i in range(2):
         estimate[6 + i] = new_totals[i] - predicted_totals[i]
-    return status, detail, y, iterations, outputs, solved, new_totals, estimate, forcing.piston_speed
+    for i in range(8):
+        estimate[i] = abs(estimate[i]) / error_scale[i]
+    error = kernels.largest(estimate)
+    return status, detail, y, iterations, outputs, solved, new_totals, error, forcing.piston_speed
 
 
 # -- the system of one design ---------------------------------------------------------------------
@@ -893,9 +897,10 @@ class CoupledSystem:
         layout = self.layout
         stored = 2 * layout.land_interior + 2 * layout.flank_interior
         # The types of what step() passes: the BDF weights, the history's angles, states, stored
-        # volumes and land totals (as cycle._history stacks them), target, tolerance, iterations.
+        # volumes and land totals (rows of cycle._History's buffers), target, tolerance,
+        # iterations, the error scales.
         arguments = (self.data, self.engine, np.zeros(3), np.zeros(3), np.zeros((3, layout.size)),
-                     np.zeros((3, stored)), np.zeros((3, 2)), 0.0, 1e-8, 1)  # fmt: skip
+                     np.zeros((3, stored)), np.zeros((3, 2)), 0.0, 1e-8, 1, np.ones(8))  # fmt: skip
         signature = tuple(typeof(argument) for argument in arguments)
         with compile_notice(_step._cache.cache_path):
             _step.compile(signature)
@@ -987,23 +992,24 @@ class CoupledSystem:
         _raise_failure(status, detail, iterations)
         return Solution(y, outputs, stored, iterations)
 
-    def step(self, weights: NDArray, history: History, target: float, tolerance: float,
-             max_iterations: int) -> tuple[Solution, NDArray, NDArray, float]:  # fmt: skip
+    def step(self, weights: NDArray, history: History, target: float, tolerance: float, max_iterations: int,
+             error_scale: NDArray) -> tuple[Solution, NDArray, float, float]:  # fmt: skip
         """One BDF step to ``target`` [deg] from the accepted states of ``history`` (the compiled
-        :func:`_step`): the solution, its stored land totals (2,), the local error estimate (8,:
-        solution minus predictor, rigid unknowns then stored land totals) and the piston speed
-        [m/s] at the target. Raises StepFailure.
+        :func:`_step`): the solution, its stored land totals (2,), the local error norm
+        max |estimate| / error_scale (the estimate (8,): solution minus predictor, rigid unknowns
+        then stored land totals) and the piston speed [m/s] at the target. Raises StepFailure.
 
-        ``weights`` and the arrays of ``history`` are float64 and C-contiguous (rows of a C array
-        qualify): the compiled entry point is called without numba's conversion of its arguments."""
+        ``weights``, ``error_scale`` and the arrays of ``history`` are float64 and C-contiguous
+        (rows of a C array qualify): the compiled entry point is called without numba's
+        conversion of its arguments."""
         if not self._compiled:
             self.compile()
-        status, detail, y, iterations, outputs, stored, totals, estimate, speed = self._step_entry(
+        status, detail, y, iterations, outputs, stored, totals, error, speed = self._step_entry(
             self.data, self.engine, weights, history.angles, history.states, history.stored, history.totals,
-            float(target), float(tolerance), int(max_iterations),
+            float(target), float(tolerance), int(max_iterations), error_scale,
         )  # fmt: skip
         _raise_failure(status, detail, iterations)
-        return Solution(y, outputs, stored, iterations), totals, estimate, speed
+        return Solution(y, outputs, stored, iterations), totals, error, speed
 
 
 class History(NamedTuple):

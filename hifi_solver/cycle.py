@@ -215,7 +215,6 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
 
     stored_scale = np.array([case.ring.land_width_upper, case.ring.land_width_lower]) * scales.gap
     error_scale = np.concatenate([scales.unknowns[rigid_index], stored_scale])
-    error_scale_list = error_scale.tolist()
     step_deg = FIRST_STEP_DEG
     angle = 0.0
     # Without gas pressures the forcing (kinematics, liner temperature) repeats every revolution,
@@ -248,9 +247,10 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         previous = history.angle_list[-1] - history.angle_list[-2] if history.count >= 2 else None
         weights = bdf_weights(step_deg * seconds_per_degree, previous * seconds_per_degree if previous else None)
         try:
-            solution, totals, estimate, speed = system.step(
-                np.array(weights), history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations
-            )
+            solution, totals, error, speed = system.step(
+                np.array(weights), history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations,
+                error_scale,
+            )  # fmt: skip
         except StepFailure as failure:
             run.rejected += 1
             run.failed_newton += 1
@@ -263,13 +263,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         # Local error ~ C |solution - predictor| with Milne's C = 2/11 for BDF2 and a quadratic
         # predictor (exact for constant steps; the step ratio stays within [0.2, 2]). The first
         # step of a period (backward Euler, FIRST_STEP_DEG) has no predictor to compare with.
-        # In Python floats: numpy's dispatch cost more than the 8 divisions, and the bits are the same
-        # (the estimate of a converged step is finite, so numpy's NaN rule never applied).
-        error = (
-            max(abs(e) / scale for e, scale in zip(estimate.tolist(), error_scale_list, strict=True)) * MILNE_BDF2
-            if history.count >= 2
-            else 0.0
-        )
+        error = error * MILNE_BDF2 if history.count >= 2 else 0.0
         factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
         if error > numerics.step_tolerance * (REPLAY_SLACK if replay else 1.0):
             if step_deg <= numerics.min_step_deg:
