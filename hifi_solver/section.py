@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +49,7 @@ import numpy as np
 
 __all__ = [
     "DEFAULT_MESH_SIZE",
+    "FACE_NAMES",
     "MAX_COARSENING",
     "WEB_HOOP_FACTOR",
     "InterfaceFace",
@@ -56,6 +58,7 @@ __all__ = [
     "SectionModel",
     "build_section",
     "default_loads",
+    "face_compliance",
     "face_openings",
     "rigid_mode_stiffness",
     "ring_profile",
@@ -242,6 +245,10 @@ def ring_profile(case: Any) -> RingProfile:
         chamfer=ring.chamfer,
         flank_outer_radius=flank_outer,
     )
+
+
+# The film faces, in the SectionModel's node order.
+FACE_NAMES = ("upper_land", "lower_land", "upper_flank", "lower_flank")
 
 
 def interface_faces(profile: RingProfile, land_nodes: int, flank_nodes: int) -> tuple[InterfaceFace, ...]:
@@ -639,18 +646,7 @@ def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
     hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()  # int phi_j r ds [m^2]
     # A unit load [N/m] at node j is the pressure phi_j / w_j with w_j = int phi_j r ds / rb.
     weights = hat_masses / rb
-    # The land loads act only through the few FE DOFs on the land faces (the normal component
-    # of the P2 nodes there: 2 x 21 at the default mesh, for 2 x 81 film nodes), so
-    # S^T K^-1 S = S_D^T (K^-1)_DD S_D needs one solve per face DOF, not one per film node.
-    lands = sum(len(face.nodes) for face in section.faces if face.coordinate == "z")
-    land_trace = trace[:, :lands].tocsc()
-    face_dofs = np.unique(land_trace.indices)
-    unit_loads = np.zeros((fe.basis.N, len(face_dofs)))
-    unit_loads[face_dofs, np.arange(len(face_dofs))] = 1.0
-    inverse = section.solve_free(unit_loads)[face_dofs]  # (K^-1)_DD under the rigid-mean constraints
-    face_trace = land_trace[face_dofs].toarray()
-    land_masses = hat_masses[:lands]
-    compliance = rb * (face_trace.T @ inverse @ face_trace) / np.outer(land_masses, land_masses)
+    compliance = face_compliance(section, ("upper_land", "lower_land"))
     faces = {face.name: face for face in section.faces}
     return SectionModel(
         mesh_size=float(mesh_size),
@@ -667,6 +663,33 @@ def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
         twist_arm=section.face_moments,
         compliance=np.asarray(compliance),
     )
+
+
+def face_compliance(section: SectionFE, names: Sequence[str] = FACE_NAMES) -> np.ndarray:
+    """The compliance [m per N/m] among the film nodes of the named faces, in the order given.
+
+    C[i, j] is the opening at node i (the mean over its hat function) under a unit load [N/m] at
+    node j (spread as its hat), the rigid means held at zero (see :class:`SectionModel`, whose
+    ``compliance`` is that of the two lands; the flanks' blocks are here for whoever needs them,
+    the cycle solver taking the flank faces rigid). The loads act only through the FE DOFs on
+    the faces (on a land, the normal component of its P2 nodes: 21 at the default mesh, for 81
+    film nodes), so S^T K^-1 S = S_D^T (K^-1)_DD S_D needs one solve per face DOF, not one per
+    film node.
+    """
+    offsets = np.cumsum([0] + [len(face.nodes) for face in section.faces])
+    index = {face.name: k for k, face in enumerate(section.faces)}
+    unknown = [name for name in names if name not in index]
+    if unknown or not names:
+        raise ValueError(f"names = {tuple(names)!r} is not allowed: expected faces among {', '.join(index)}")
+    columns = np.concatenate([np.arange(offsets[index[name]], offsets[index[name] + 1]) for name in names])
+    hat_masses = np.asarray(section.face_trace.T @ _unit_opening(section)).ravel()[columns]  # int phi_j r ds
+    trace = section.face_trace[:, columns].tocsc()
+    face_dofs = np.unique(trace.indices)
+    unit_loads = np.zeros((section.fe.basis.N, len(face_dofs)))
+    unit_loads[face_dofs, np.arange(len(face_dofs))] = 1.0
+    inverse = section.solve_free(unit_loads)[face_dofs]  # (K^-1)_DD under the rigid-mean constraints
+    face_trace = trace[face_dofs].toarray()
+    return section.face_radius * (face_trace.T @ inverse @ face_trace) / np.outer(hat_masses, hat_masses)
 
 
 def _unit_opening(section: SectionFE) -> np.ndarray:

@@ -536,3 +536,23 @@ def test_section_cost_grows_with_the_ring_and_the_refinement():
     assert not default.too_large()
     assert not large.too_large(memory_limit=24e9)  # the largest ring a bore holds
     assert fine.too_large(memory_limit=24e9)
+
+
+def test_the_flank_compliance_is_there_on_request(default_section, default_model, report):
+    everything = sec.face_compliance(default_section)  # the four faces, the SectionModel's node order
+    lands = len(default_model.land_upper_z) + len(default_model.land_lower_z)
+    # The land block is the SectionModel's: the same factorisation, equal to round-off.
+    np.testing.assert_allclose(everything[:lands, :lands], default_model.compliance, rtol=1e-9, atol=0)
+    asymmetry = np.max(np.abs(everything - everything.T)) / np.max(np.abs(everything))
+    eigenvalues = np.linalg.eigvalsh((everything + everything.T) / 2)
+    report("four-face compliance asymmetry max|C - C^T| / max|C|", asymmetry)
+    assert asymmetry < 1e-10  # reciprocity, as for the lands
+    assert eigenvalues[0] > -1e-12 * eigenvalues[-1]
+    # z -> -z swaps the flanks (both ordered by r): their blocks agree to the mesh's asymmetry.
+    top, bottom = default_model.block("upper_flank"), default_model.block("lower_flank")
+    upper, lower = everything[top, top], everything[bottom, bottom]
+    mirror = np.max(np.abs(upper - lower)) / np.max(np.abs(upper))
+    report("flank compliance mirror asymmetry (the mesh is not mirror symmetric)", mirror)
+    assert mirror < 0.02  # as the lands' (test_mirror_symmetric_ring_has_mirror_symmetric_compliance)
+    with pytest.raises(ValueError, match="upper_land"):
+        sec.face_compliance(default_section, ("upper_groove",))
