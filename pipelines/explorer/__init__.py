@@ -392,7 +392,9 @@ def _routes(explorer: Explorer, log: Callable[[str], None]) -> list[Any]:
     async def predict(request: Any) -> Any:
         from starlette.concurrency import run_in_threadpool
 
-        return await run_in_threadpool(predict_payload, explorer, await _body(request))
+        answer = await run_in_threadpool(predict_payload, explorer, await _body(request))
+        log(f"POST /api/predict: computed in {answer['server_ms']:.1f} ms")
+        return answer
 
     async def verify(request: Any) -> Any:
         case = verify_case(explorer, await _body(request))
@@ -525,6 +527,10 @@ def make_server(explorer: Explorer, port: int = 0, *, log: Callable[[str], None]
     from starlette.middleware import Middleware
 
     log = log or (lambda line: None)
+    # The first prediction of a process pays the query path's imports and the model's first pass
+    # (up to a few tens of ms): paid here, before the address is told, so that the first slider
+    # move is answered as fast as the next.
+    predict_payload(explorer, {"design": {v.path: v.default for v in explorer.surrogate.space.variables}})
     listening = socket.create_server((HOST, port))  # listening already: a client never finds it closed
     port = listening.getsockname()[1]
     token = token or secrets.token_urlsafe(24)
