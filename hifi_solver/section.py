@@ -329,7 +329,10 @@ class _Constrained:
                        options={"SymmetricMode": True})  # fmt: skip
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
         self.rows, self.axial = rows, axial
-        self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k): one BLAS-free solve of 3 columns
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1):  # as in solve(): the bits must not depend on the thread count
+            self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
         b = rows @ axial
         self.schur = np.block([[-rows @ self.border, b[:, None]], [b[None, :], np.zeros((1, 1))]])
 
