@@ -123,6 +123,10 @@ def _check_reachable(uri: str) -> None:
         raise ValueError(f"tracking URI {uri!r} is not allowed: expected http(s)://HOST[:PORT]") from None
     if not host:
         raise ValueError(f"tracking URI {uri!r} is not allowed: expected http(s)://HOST[:PORT]")
+    from urllib.request import getproxies, proxy_bypass
+
+    if getproxies().get(parts.scheme) and not proxy_bypass(host):
+        return  # reached through a proxy, as MLflow's requests will be: its bounded retries decide
     try:
         socket.create_connection((host, port), timeout=CONNECT_TIMEOUT).close()
     except OSError as error:

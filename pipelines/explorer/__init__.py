@@ -351,22 +351,23 @@ class _Guard:
         self.log(f"{scope['method']} {scope['path']}: {status[0]} in {1e3 * (time.perf_counter() - started):.1f} ms")
 
 
-async def _body(request: Any) -> Any:
-    """The request's JSON body (a Refusal saying why not: too large, too slow, not JSON, too deep)."""
+async def _body(request: Any, timeout: float) -> Any:
+    """The request's JSON body, within ``timeout`` [s] (a Refusal saying why not: too large, too slow,
+    not JSON, too deep)."""
     too_large = Refusal(413, f"a request body over {MAX_BODY} bytes is not allowed")
     length = request.headers.get("content-length", "0")
     if not length.isdigit() or int(length) > MAX_BODY:
         raise too_large
     chunks, size = [], 0
     try:
-        async with asyncio.timeout(REQUEST_TIMEOUT):
+        async with asyncio.timeout(timeout):
             async for chunk in request.stream():
                 size += len(chunk)
                 if size > MAX_BODY:  # a chunked body, which states no length
                     raise too_large
                 chunks.append(chunk)
     except TimeoutError:
-        raise Refusal(408, f"the request body did not arrive within {REQUEST_TIMEOUT:g} s") from None
+        raise Refusal(408, f"the request body did not arrive within {timeout:g} s") from None
     try:
         return json.loads(b"".join(chunks))
     except RecursionError:
@@ -375,7 +376,7 @@ async def _body(request: Any) -> Any:
         raise Refusal(400, 'the request body is not JSON: expected {"design": {path: value, ...}}') from None
 
 
-def _routes(explorer: Explorer, log: Callable[[str], None]) -> list[Any]:
+def _routes(explorer: Explorer, log: Callable[[str], None], request_timeout: float) -> list[Any]:
     """The page's files and the API's routes, each answering every failure in one line."""
     from starlette.requests import ClientDisconnect
     from starlette.responses import Response
@@ -392,12 +393,12 @@ def _routes(explorer: Explorer, log: Callable[[str], None]) -> list[Any]:
     async def predict(request: Any) -> Any:
         from starlette.concurrency import run_in_threadpool
 
-        answer = await run_in_threadpool(predict_payload, explorer, await _body(request))
+        answer = await run_in_threadpool(predict_payload, explorer, await _body(request, request_timeout))
         log(f"POST /api/predict: computed in {answer['server_ms']:.1f} ms")
         return answer
 
     async def verify(request: Any) -> Any:
-        case = verify_case(explorer, await _body(request))
+        case = verify_case(explorer, await _body(request, request_timeout))
         if not busy.acquire(blocking=False):
             raise Refusal(429, "busy: the solver is verifying another design; try again when it is done")
         done: concurrent.futures.Future = concurrent.futures.Future()
@@ -415,7 +416,11 @@ def _routes(explorer: Explorer, log: Callable[[str], None]) -> list[Any]:
                 done.set_exception(error)
 
         # A daemon thread: nothing interrupts a solve, and a Ctrl-C must not wait for one to end.
-        threading.Thread(target=solve, name="tlocr-verify", daemon=True).start()
+        try:
+            threading.Thread(target=solve, name="tlocr-verify", daemon=True).start()
+        except BaseException:  # no thread to be had: the solver is not left busy for good
+            busy.release()
+            raise
         return await asyncio.wrap_future(done)
 
     async def space(request: Any) -> Any:
@@ -534,7 +539,8 @@ def make_server(explorer: Explorer, port: int = 0, *, log: Callable[[str], None]
     listening = socket.create_server((HOST, port))  # listening already: a client never finds it closed
     port = listening.getsockname()[1]
     token = token or secrets.token_urlsafe(24)
-    app = Starlette(routes=_routes(explorer, log), middleware=[Middleware(_Guard, port=port, token=token, log=log)])
+    guard = Middleware(_Guard, port=port, token=token, log=log)
+    app = Starlette(routes=_routes(explorer, log, request_timeout), middleware=[guard])
     for name in ("uvicorn.error", "uvicorn.asgi"):
         logger = logging.getLogger(name)
         logger.handlers, logger.propagate = [_Forward(log)], False
