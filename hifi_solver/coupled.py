@@ -1001,9 +1001,15 @@ class CoupledSystem:
 
         ``weights``, ``error_scale`` and the arrays of ``history`` are float64 and C-contiguous
         (rows of a C array qualify): the compiled entry point is called without numba's
-        conversion of its arguments."""
+        conversion of its arguments, which checks only their item size: an array of another
+        dtype, rank or layout would be misread, so it is refused here (TypeError)."""
         if not self._compiled:
             self.compile()
+        arrays = (weights, history.angles, history.states, history.stored, history.totals, error_scale)
+        for array, rank in zip(arrays, (1, 1, 2, 2, 2, 1), strict=True):
+            if not (isinstance(array, np.ndarray) and array.dtype == np.float64 and array.ndim == rank
+                    and array.flags.c_contiguous):  # fmt: skip
+                raise TypeError(f"step() takes float64 C-contiguous arrays of rank {rank}, got {array!r:.80}")
         status, detail, y, iterations, outputs, stored, totals, error, speed = self._step_entry(
             self.data, self.engine, weights, history.angles, history.states, history.stored, history.totals,
             float(target), float(tolerance), int(max_iterations), error_scale,

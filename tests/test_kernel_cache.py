@@ -19,6 +19,7 @@ import sys
 import types
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import hifi_solver
@@ -236,3 +237,27 @@ def test_make_install_recompiles_when_a_compiled_source_changes():
     (line,) = [line for line in makefile.splitlines() if line.startswith("$(COMPILED):")]
     listed = line.split("$(addprefix hifi_solver/,", 1)[1].split(")", 1)[0].split()
     assert sorted(listed) == sorted([*_numba_cache.COMPILED_SOURCES, "_numba_cache.py"])
+
+
+def test_the_compiled_step_refuses_arrays_it_would_misread():
+    """step() calls the compiled entry point, which checks only item sizes: an int64, a
+    Fortran-ordered or a wrongly ranked array is refused rather than read as other numbers."""
+    from hifi_solver import default_case
+    from hifi_solver.coupled import CoupledSystem, History
+    from hifi_solver.cycle import section_properties
+    from hifi_solver.mixed import groove_contact, mixed_lubrication
+    from hifi_solver.ring import RingGeometry
+
+    case = default_case()
+    system = CoupledSystem(case, RingGeometry.from_case(case, section_properties(case)), mixed_lubrication(case),
+                           groove_contact(case))  # fmt: skip
+    size, stored = system.layout.size, 2 * system.layout.land_interior + 2 * system.layout.flank_interior
+    good = History(np.zeros(1), np.zeros((1, size)), np.zeros((1, stored)), np.zeros((1, 2)))
+    bad = [
+        good._replace(angles=np.zeros(1, dtype=np.int64)),
+        good._replace(states=np.asfortranarray(np.zeros((2, size)))),
+        good._replace(totals=np.zeros(2)),
+    ]
+    for history in bad:
+        with pytest.raises(TypeError, match="float64 C-contiguous"):
+            system.step(np.ones(2), history, 0.01, 1e-6, 30, np.ones(8))
