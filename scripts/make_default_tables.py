@@ -38,7 +38,7 @@ def build(out: Path) -> list[Path]:
         build_tables(default_case())
         built = sorted(path for path in Path(folder).iterdir() if path.name.startswith(KINDS))
         out.mkdir(parents=True, exist_ok=True)
-        for stale in out.glob("*.npz"):
+        for stale in (path for kind in KINDS for path in out.glob(f"{kind}-*.npz")):  # its own entries only
             stale.unlink()
         return [Path(shutil.copy2(path, out / path.name)) for path in built]
 
