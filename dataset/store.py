@@ -83,10 +83,19 @@ class StoreLocked(RuntimeError):
 
 
 def solver_config(base: Any, space: DesignSpace) -> dict[str, Any]:
-    """Every field of the base case that the design does not set: path -> value."""
+    """Every field of the base case that the design does not set: path -> value; a field that came
+    with a later solver (its ``since``) is left out while it holds its default, which keeps the
+    earlier solver's results, so that the stores made before it still resume."""
     from hifi_solver.case import SimulationCase
 
-    return {path: base.get(path) for path in SimulationCase.field_paths() if path not in space.paths}
+    config = {}
+    for path in SimulationCase.field_paths():
+        info = SimulationCase.field_info(path)
+        value = base.get(path)
+        if path in space.paths or (info["since"] is not None and value == info["default"]):
+            continue
+        config[path] = value
+    return config
 
 
 def _config_digest(config: Mapping[str, Any]) -> str:

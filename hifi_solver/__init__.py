@@ -8,7 +8,9 @@ elastic cross section, coupled in one implicit solve. See docs/model.md for the 
 from hifi_solver._version import SOLVER_VERSION, __version__
 from hifi_solver.case import SimulationCase, default_case
 
-__all__ = ["SOLVER_VERSION", "CycleResult", "SimulationCase", "__version__", "default_case", "simulate_cycle"]
+__all__ = [
+    "SOLVER_VERSION", "CycleResult", "SimulationCase", "__version__", "default_case", "preset_case", "simulate_cycle",
+]  # fmt: skip
 
 
 def __getattr__(name: str):
@@ -18,6 +20,10 @@ def __getattr__(name: str):
         from hifi_solver.cycle import simulate_cycle
 
         return simulate_cycle
+    if name == "preset_case":
+        from hifi_solver.presets import preset_case
+
+        return preset_case
     if name == "CycleResult":
         from hifi_solver.results import CycleResult
 

@@ -439,15 +439,22 @@ def _ramp(speed, width):
 
 
 @_jit
-def boundary_scaling(piston_speed, sliding_speed, u_lim, ring_speed):
+def boundary_scaling(piston_speed, sliding_speed, u_lim, ring_speed, piston_sign):
     """g of the boundary friction F_c = -mu_b W_c g, and dg/d sliding_speed [s/m] (docs/model.md 3.7).
 
     The magnitude ramps over u_lim, clip(|u| / u_lim, 0, 1) (1 for u_lim = 0), of the piston's
     speed (as the paper) or, with ``ring_speed``, of the ring's sliding speed on the liner. The
-    sign is always the sliding speed's, so that the asperity force opposes sliding and never
-    does positive work; while the ring crosses its groove near a dead centre the two speeds can
-    have opposite signs.
+    sign is the sliding speed's, so that the asperity force opposes sliding and never does
+    positive work (while the ring crosses its groove near a dead centre the two speeds can have
+    opposite signs), or, with ``piston_sign``, the piston speed's: the paper's eq. 8, which does
+    positive work while they differ.
     """
+    if piston_sign:
+        if not ring_speed:
+            return _ramp(piston_speed, u_lim)[0], 0.0
+        ramp, d_ramp = _ramp(sliding_speed, u_lim)
+        direction = float(np.sign(piston_speed))
+        return abs(ramp) * direction, float(np.sign(ramp)) * d_ramp * direction
     if ring_speed:
         return _ramp(sliding_speed, u_lim)
     magnitude = abs(_ramp(piston_speed, u_lim)[0])

@@ -94,12 +94,16 @@ def parameter(
     lt: float | None = None,
     le: float | None = None,
     choices: Collection[str] = (),
+    since: str | None = None,
 ) -> Any:
     """A dataclass field with its unit, source, description and allowed range.
 
     ``kind`` is the value type (float, int, str or tuple for an array of floats); it defaults
     to the type of ``default``. A field whose default is None is optional: None means "not
-    set" (see its doc for what is used instead) and it is left out of TOML files.
+    set" (see its doc for what is used instead) and it is left out of TOML files. ``since``: the
+    SOLVER_VERSION a field came with, for fields whose default keeps the results of the solver
+    before them: a dataset's configuration digest leaves such a field out while it holds its
+    default, so stores made before it still resume (dataset.store.solver_config).
     """
     if source not in ("paper", "assumed", "paper, fitted", "numerics"):
         raise ValueError(f"unknown source {source!r}")
@@ -116,6 +120,8 @@ def parameter(
             "allowed": allowed,
             "kind": value_kind,
             "optional": default is None,
+            "default": default,
+            "since": since,
         },
     )
 
@@ -392,6 +398,17 @@ class Ring(_Section):
     expander_mass: float = parameter(
         0.012, unit="kg/m", source="assumed", doc="expander mass per unit circumference, moving with the ring", ge=0.0
     )
+    # Overrides of what the section model gives the twist (docs/model.md 3.8.4, 6.6): for studies of
+    # the twist's own dynamics, e.g. the paper's reversal bump (hifi_solver.presets).
+    twist_stiffness: float | None = parameter(
+        None, since="0.3.0", unit="N m/m per rad", source="assumed", kind=float, gt=0.0,
+        doc="twist stiffness K_phi per unit bore circumference; default the section model's",
+    )  # fmt: skip
+    twist_inertia: float | None = parameter(
+        None, since="0.3.0", unit="kg m", source="assumed", kind=float, ge=0.0,
+        doc="polar inertia of the section per unit bore circumference about its centroid; default the section "
+        "model's; 0 is a quasi-static twist (the moment balance holds at every instant)",
+    )  # fmt: skip
 
     def land_centre(self, land: str) -> float:
         """Axial position [m] of a land's centre ("upper" or "lower") above mid-height."""
@@ -474,6 +491,15 @@ class Groove(_Section):
         gt=0.0,
         doc="groove oil viscosity; default the local liner value",
     )
+    contact_offset: float = parameter(
+        0.0, since="0.3.0", unit="m", source="assumed", ge=-20e-6, le=20e-6,
+        doc="shift of the flank contact curve: P_c(g - offset), so that contact starts this much earlier "
+        "(negative: later) than the upside-down liner's curve says",
+    )  # fmt: skip
+    contact_scale: float = parameter(
+        1.0, since="0.3.0", unit="-", source="assumed", gt=0.0, le=1e3,
+        doc="factor on the flank contact pressure of the upside-down liner's curve",
+    )  # fmt: skip
     flank_film: str = parameter(
         "flooded",
         unit="-",
@@ -510,7 +536,17 @@ class Interface(_Section):
         source="paper",
         choices=("piston", "ring"),
         doc="speed whose ramp over u_lim scales the boundary friction: the piston's (as the paper) or the ring's "
-        "on the liner; the force always opposes the ring's sliding",
+        "on the liner",
+    )
+    friction_sign: str = parameter(
+        "sliding",
+        since="0.3.0",
+        unit="-",
+        source="assumed",
+        choices=("sliding", "piston"),
+        doc="direction of the boundary friction: against the ring's sliding on the liner (never does positive "
+        "work), or against the piston's motion (the paper's eq. 8: does positive work while the ring crosses "
+        "its groove against the piston near a dead centre)",
     )
 
     def _check(self) -> None:

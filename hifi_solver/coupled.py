@@ -194,6 +194,7 @@ class SystemData(NamedTuple):
     mu_boundary: float
     u_lim: float
     ring_speed_friction: bool  # g of the boundary friction from the ring's sliding speed, not the piston's
+    piston_sign_friction: bool  # the boundary friction opposes the piston's motion (eq. 8), not the ring's sliding
     unknown_scale: NDArray  # (size,)
     residual_scale: NDArray  # (size,)
 
@@ -408,7 +409,9 @@ def _evaluate(data, step, y, with_jacobian):
         outputs[CONTACT_LOAD_LAND + land] = contact_on_land
 
     # Boundary friction F_c = -mu_b W_c g.
-    g, dg = kernels.boundary_scaling(step.forcing.piston_speed, sliding, data.u_lim, data.ring_speed_friction)
+    g, dg = kernels.boundary_scaling(
+        step.forcing.piston_speed, sliding, data.u_lim, data.ring_speed_friction, data.piston_sign_friction
+    )
     boundary = -data.mu_boundary * contact_load * g
     if with_jacobian:
         for land in range(2):
@@ -846,6 +849,7 @@ class CoupledSystem:
             mu_boundary=float(interface.mu_boundary),
             u_lim=float(interface.u_lim),
             ring_speed_friction=interface.friction_speed == "ring",
+            piston_sign_friction=interface.friction_sign == "piston",
             unknown_scale=self.scales.unknowns,
             residual_scale=self.scales.residuals,
         )

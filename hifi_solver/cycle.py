@@ -84,7 +84,8 @@ def section_properties(case: SimulationCase) -> SectionProperties:
 
     The land-face compliance C (symmetric) is reduced to its ``numerics.elastic_modes`` largest
     eigenpairs, C ~ V diag(lambda) V^T; the flank compliance is not used (flank faces are taken
-    rigid: the flank films are 2-100 um thick, against sub-micron deformation).
+    rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
+    and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
     """
     from hifi_solver.section import section_model
 
@@ -93,10 +94,11 @@ def section_properties(case: SimulationCase) -> SectionProperties:
     compliance = model.compliance[lands, lands]
     values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
     keep = np.argsort(values)[::-1][: case.numerics.elastic_modes]
+    ring = case.ring
     return SectionProperties(
         mass=model.mass_per_length,
-        polar_inertia=model.polar_inertia_per_length,
-        twist_stiffness=model.twist_stiffness,
+        polar_inertia=model.polar_inertia_per_length if ring.twist_inertia is None else ring.twist_inertia,
+        twist_stiffness=model.twist_stiffness if ring.twist_stiffness is None else ring.twist_stiffness,
         centroid_axial=model.centroid_axial,
         centroid_radius=model.centroid_radius,
         face_radius=case.engine.bore / 2,
@@ -215,6 +217,8 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
 
     stored_scale = np.array([case.ring.land_width_upper, case.ring.land_width_lower]) * scales.gap
     error_scale = np.concatenate([scales.unknowns[rigid_index], stored_scale])
+    if system.data.inertia == 0.0:  # a quasi-static twist: omega is phi's rate, not a state, and may jump
+        error_scale[RIGID.index("omega")] = math.inf
     step_deg = FIRST_STEP_DEG
     angle = 0.0
     # Without gas pressures the forcing (kinematics, liner temperature) repeats every revolution,

@@ -3,12 +3,13 @@
 :class:`StepRecord` holds one step (floats) or, built from a run's records with
 :func:`columns`, the same fields as arrays over the steps. :func:`cycle_metrics` computes friction
 work, FMEP, MOFT, oil left and the mass balance of one period on the solver's own steps
-(docs/model.md 3.7, 4); :func:`cycle_result` puts a cycle on the fixed output grid.
+(docs/model.md 3.7, 4); :func:`cycle_result` puts a cycle on the fixed output grid and on the steps.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -137,41 +138,49 @@ def cycle_metrics(case: SimulationCase, steps: StepRecord, plateau_height: float
 
 def cycle_result(case: SimulationCase, steps: StepRecord, metrics: dict[str, float], diagnostics: dict[str, float],
                  converged: bool, reason: str, plateau_height: float) -> CycleResult:  # fmt: skip
-    """The cycle of ``steps`` (720 deg) on the fixed output grid, with its scalars and the run's diagnostics.
+    """The cycle of ``steps`` (720 deg) on the fixed output grid and on the solver's own steps, with
+    its scalars and the run's diagnostics.
 
-    ``plateau_height`` [m] as for :func:`cycle_metrics`.
+    The fixed grid (``numerics.output_points`` angles) is what datasets and the surrogate learn: a
+    linear interpolation of the steps, which can step over the fast dynamics after a reversal
+    (ring bounce, flank strike) that the steps resolve. The step curves keep them, and their
+    minima are the summary's. ``plateau_height`` [m] as for :func:`cycle_metrics`.
     """
-    points = case.numerics.output_points
     angles = steps.crank_angle_deg - steps.crank_angle_deg[0]
-    grid = np.linspace(0.0, CYCLE_DEG, points)
-    circumference = math.pi * case.engine.bore
-
-    def on_grid(values: NDArray) -> NDArray:
-        return np.interp(grid, angles, values)
-
-    sliding = steps.sliding_speed
-    speed_floor = 0.01 * float(np.max(np.abs(steps.piston_speed)))
-    oil_on_grid = on_grid(trailing_outflow(steps) / np.maximum(np.abs(sliding), 1e-300))
-    oil_on_grid[np.abs(on_grid(sliding)) < speed_floor] = math.nan
-    curves = {
-        "crank_angle_deg": grid,
-        "piston_speed": np.asarray(piston_speed(grid, case.engine)),
-        "sliding_speed": on_grid(sliding),
-        "moft_upper": on_grid(steps.moft_upper),
-        "moft_lower": on_grid(steps.moft_lower),
-        "moft_plateau_upper": on_grid(steps.moft_upper) - plateau_height,
-        "moft_plateau_lower": on_grid(steps.moft_lower) - plateau_height,
-        "friction_total": on_grid(steps.friction) * circumference,
-        "friction_viscous": on_grid(steps.viscous) * circumference,
-        "friction_boundary": on_grid(steps.boundary) * circumference,
-        "twist": on_grid(steps.phi),
-        "groove_position": on_grid(steps.z_g),
-        "oil_left": oil_on_grid,
-    }
+    grid = np.linspace(0.0, CYCLE_DEG, case.numerics.output_points)
+    curves = _curves(case, steps, plateau_height, grid, lambda values: np.interp(grid, angles, values))
+    on_steps = _curves(case, steps, plateau_height, angles, lambda values: np.asarray(values, dtype=float))
     missing = [name for name in outputs.scalar_names() if name not in metrics]
     if missing:
         raise KeyError(f"registered output(s) {', '.join(missing)} not computed by cycle_metrics")
     scalars = {name: metrics[name] for name in outputs.scalar_names()}
-    result = CycleResult(curves=curves, scalars=scalars, diagnostics=diagnostics, converged=converged, reason=reason)
+    result = CycleResult(curves=curves, scalars=scalars, diagnostics=diagnostics, converged=converged, reason=reason,
+                         step_curves=on_steps)  # fmt: skip
     result.extra["steps"] = steps  # the reported cycle at the solver's own steps
     return result
+
+
+def _curves(case: SimulationCase, steps: StepRecord, plateau_height: float, angles: NDArray,
+            sample: Callable[[NDArray], NDArray]) -> dict[str, NDArray]:  # fmt: skip
+    """The curves of hifi_solver.outputs at ``angles`` [deg from the cycle's start], ``sample`` taking
+    an array over the steps there."""
+    circumference = math.pi * case.engine.bore
+    sliding = steps.sliding_speed
+    speed_floor = 0.01 * float(np.max(np.abs(steps.piston_speed)))
+    oil = sample(trailing_outflow(steps) / np.maximum(np.abs(sliding), 1e-300))
+    oil[np.abs(sample(sliding)) < speed_floor] = math.nan
+    return {
+        "crank_angle_deg": angles,
+        "piston_speed": np.asarray(piston_speed(angles, case.engine)),
+        "sliding_speed": sample(sliding),
+        "moft_upper": sample(steps.moft_upper),
+        "moft_lower": sample(steps.moft_lower),
+        "moft_plateau_upper": sample(steps.moft_upper) - plateau_height,
+        "moft_plateau_lower": sample(steps.moft_lower) - plateau_height,
+        "friction_total": sample(steps.friction) * circumference,
+        "friction_viscous": sample(steps.viscous) * circumference,
+        "friction_boundary": sample(steps.boundary) * circumference,
+        "twist": sample(steps.phi),
+        "groove_position": sample(steps.z_g),
+        "oil_left": oil,
+    }

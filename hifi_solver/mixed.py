@@ -291,6 +291,15 @@ class _Curve:
         values, slopes = _evaluate(self.knots, self.origins, self.coefficients[None], h)
         return values[0], slopes[0]
 
+    def shifted(self, offset: float, scale: float) -> _Curve:
+        """The curve scale * Q(h - offset) [offset in m, scale > 0], exactly: the knots move by the
+        offset and log Q gains log(scale)."""
+        if self.limit is not None:  # its tail samples f h^n, which a shift does not keep
+            raise ValueError("a curve with a smooth-limit tail cannot be shifted")
+        coefficients = self.coefficients.copy()
+        coefficients[:, 0] += math.log(scale)
+        return _Curve(self.knots + offset, self.origins + offset, coefficients, self.table_end + offset)
+
     def expansion(self, h: ArrayLike) -> tuple[NDArray, NDArray]:
         """The smooth-limit expansion the tail samples, and its derivative, at h > table_end."""
         return _expansion(self.limit, self.table_end, np.asarray(h, dtype=float))
@@ -374,6 +383,12 @@ class ContactInterpolation:
             zero = np.zeros(np.shape(h))
             return zero, zero.copy()
         return self.curve(h)
+
+    def shifted(self, offset: float, scale: float) -> ContactInterpolation:
+        """scale * P_c(h - offset): contact starting ``offset`` [m] earlier, ``scale`` [-] times as hard."""
+        if offset == 0.0 and scale == 1.0:
+            return self
+        return ContactInterpolation(None if self.curve is None else self.curve.shifted(offset, scale))
 
 
 @dataclass(frozen=True, eq=False)
@@ -626,8 +641,9 @@ def groove_contact(
     """The groove flank contact P_c(h) of a case, from the liner surface turned upside down (docs/model.md 3.5).
 
     Modulus and hardness are the liner's unless ``case.groove`` sets others (the Poisson ratio
-    is the liner's), composed with the ring's; zero pressure for a smooth surface. ``progress``
-    as in :func:`surface_tables`.
+    is the liner's), composed with the ring's; zero pressure for a smooth surface. The curve is
+    shifted by ``groove.contact_offset`` and scaled by ``groove.contact_scale``. ``progress`` as
+    in :func:`surface_tables`.
     """
     if case.surface.kind == "smooth":
         return ContactInterpolation(None)
@@ -639,7 +655,8 @@ def groove_contact(
     e_star, hardness = _groove_material(case)
     tables = _case_tables(case, upside_down(heights), pixel, e_star=e_star, hardness=hardness, flow=False,
                           use_cache=use_cache, progress=progress).tables  # fmt: skip
-    return _remember(key, ContactInterpolation.from_table(tables.separation, tables.pressure), use_cache)
+    curve = ContactInterpolation.from_table(tables.separation, tables.pressure)
+    return _remember(key, curve.shifted(case.groove.contact_offset, case.groove.contact_scale), use_cache)
 
 
 def build_tables(case: Any, *, progress: Callable[[int], None] | None = None) -> None:

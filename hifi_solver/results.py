@@ -19,6 +19,10 @@ class CycleResult:
     """Arrays on the output grid (the curves of hifi_solver.outputs), the scalars of :meth:`summary`
     (its scalars) and the solver's diagnostics.
 
+    ``step_curves``: the same curves on the solver's own steps of the reported cycle (nonuniform
+    ``crank_angle_deg`` from 0 to 720), which keep the fast dynamics that the fixed grid can step
+    over (hifi_solver.metrics.cycle_result); empty for a run that failed.
+
     ``converged`` is False when the run failed or did not become periodic; ``reason`` says why
     (for people) and ``timed_out`` whether it stopped at numerics.wall_time_limit.
     """
@@ -30,6 +34,7 @@ class CycleResult:
     reason: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     timed_out: bool = False
+    step_curves: dict[str, NDArray] = field(default_factory=dict)
 
     def __getattr__(self, name: str) -> NDArray:
         curves = self.__dict__.get("curves", {})
@@ -43,11 +48,15 @@ class CycleResult:
         contact_pressure_max [Pa], converged (1/0), wall_time [s], and more."""
         return {**self.scalars, **self.diagnostics, "converged": float(self.converged)}
 
-    def to_frame(self) -> Any:
-        """The curves as a pandas DataFrame, one row per output crank angle."""
+    def to_frame(self, *, on_steps: bool = False) -> Any:
+        """The curves as a pandas DataFrame, one row per output crank angle, or with ``on_steps`` one
+        per solver step (ValueError for a run without steps)."""
         import pandas as pd
 
-        return pd.DataFrame({name: self.curves[name] for name in outputs.curve_names()})
+        if on_steps and not self.step_curves:
+            raise ValueError("on_steps = True is not allowed: this run has no steps (it failed)")
+        curves = self.step_curves if on_steps else self.curves
+        return pd.DataFrame({name: curves[name] for name in outputs.curve_names()})
 
     @classmethod
     def failed(cls, points: int, reason: str, diagnostics: dict[str, float], *, timed_out: bool = False

@@ -704,6 +704,11 @@ def _unit_opening(section: SectionFE) -> np.ndarray:
     return section.fe.interpolate(lambda r, z: -np.ones_like(r), lambda r, z: -np.sign(z))
 
 
+# Ring fields that the cycle solver reads in place of the section model's (cycle.section_properties):
+# not part of a section model's cache key.
+_NOT_SECTION = ("twist_stiffness", "twist_inertia")
+
+
 def section_model(case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, use_cache: bool = True) -> SectionModel:
     """The SectionModel of a case's ring, computed once per design and cached on disk.
 
@@ -717,7 +722,7 @@ def section_model(case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, use_cache:
     key = _cache.cache_key(
         "section",
         [face.nodes for face in faces],
-        ring=dataclasses.asdict(case.ring),
+        ring={name: value for name, value in dataclasses.asdict(case.ring).items() if name not in _NOT_SECTION},
         bore=case.engine.bore,
         flank_overlap_reduction=case.groove.flank_overlap_reduction,
         mesh_size=mesh_size,

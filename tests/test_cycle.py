@@ -71,9 +71,12 @@ def test_coupled_jacobian_matches_finite_differences(model, where):
     """Every entry of the coupled Jacobian against central differences of the residual."""
     friction_speed = "ring" if where == "near TDC" else "piston"  # exercise the ring-speed ramp too
     flank_film = "cavitating" if where in ("mid-stroke", "near BDC") else "flooded"  # and both flank films
+    friction_sign = "piston" if where in ("near TDC", "near BDC") else "sliding"  # and both friction signs
+    flank_contact = {"groove.contact_offset": 0.5e-6, "groove.contact_scale": 3.0} if where == "in contact" else {}
     case = small_case(**{"interface.cavitation": model, "interface.friction_speed": friction_speed,
-                         "groove.flank_film": flank_film, "numerics.land_nodes": 9, "numerics.flank_nodes": 5,
-                         "numerics.elastic_modes": 3})  # fmt: skip
+                         "interface.friction_sign": friction_sign, "groove.flank_film": flank_film,
+                         "numerics.land_nodes": 9, "numerics.flank_nodes": 5, "numerics.elastic_modes": 3,
+                         **flank_contact})  # fmt: skip
     system = _system(case)
     y, inputs = _state(system, **STATES[where])
     analytic = system.evaluate(y, inputs).jacobian

@@ -255,3 +255,22 @@ def test_killed_midway_and_rerun_gives_every_design_once_as_if_never_killed(tmp_
     never_killed = generate(tmp_path / "whole", n=40, seed=6, workers=2, **FAST)
     assert never_killed.simulated == 40
     assert_same_rows(killed, load_dataset(tmp_path / "whole"))
+
+
+# The default case's configuration digest on the default space, as the stores made before the
+# reversal study's case fields (commit 0320db3, solver 0.3.0) hold it in their metadata.
+DIGEST_BEFORE_THE_REVERSAL_FIELDS = "3ba75e14eab7651b3371e9965102f7a77dbe489a28ddf7752d55158d774b6f25"
+
+
+def test_fields_added_with_since_keep_older_stores_resumable():
+    """A case field added with a default that keeps the earlier results carries ``since``: at its
+    default it stays out of the configuration digest, so an older store's ids still match (a
+    field added without it changes this digest and every older store refuses to resume)."""
+    from dataset.store import _config_digest, solver_config
+
+    space = default_design_space()
+    assert _config_digest(solver_config(default_case(), space)) == DIGEST_BEFORE_THE_REVERSAL_FIELDS
+    changed = default_case().replace(**{"interface.friction_sign": "piston", "ring.twist_inertia": 0.0})
+    config = solver_config(changed, space)
+    assert config["interface.friction_sign"] == "piston"
+    assert config["ring.twist_inertia"] == 0.0

@@ -98,14 +98,24 @@ def add_case_options(parser: argparse.ArgumentParser, *, what: str = "the case")
         metavar="PATH=VALUE",
         help="change one case field by its dotted path, e.g. ring.land_width_upper=2e-4 (repeatable)",
     )
+    from hifi_solver.presets import PRESETS
+
+    parser.add_argument(
+        "--preset",
+        choices=tuple(PRESETS),
+        help="a named study's changes to the case, before the --set ones (hifi_solver.presets)",
+    )
 
 
-def load_case(case_file: str | None, assignments: Sequence[str] = ()) -> Any:
-    """The default case or a case file, with ``path=value`` assignments applied."""
+def load_case(case_file: str | None, assignments: Sequence[str] = (), *, preset: str | None = None) -> Any:
+    """The default case or a case file, with a preset's changes and then ``path=value`` assignments applied."""
     from hifi_solver.case import SimulationCase, default_case, parse_field_value
+    from hifi_solver.presets import preset_case
 
     try:
         case = SimulationCase.from_toml(case_file) if case_file else default_case()
+        if preset is not None:
+            case = preset_case(preset, case)
         changes = {}
         for assignment in assignments:
             path, sep, text = assignment.partition("=")

@@ -9,7 +9,7 @@ from pipelines.cli._common import EXIT_OK, Parser, add_case_options, handler, lo
 
 
 def _case_show(args: argparse.Namespace) -> int:
-    case = load_case(args.options["case"], args.set)
+    case = load_case(args.options["case"], args.set, preset=args.preset)
     sys.stdout.write(case.to_toml())
     return EXIT_OK
 

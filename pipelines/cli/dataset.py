@@ -208,7 +208,13 @@ def _generate(args: argparse.Namespace) -> int:
     if sampled:
         raise UsageError(f"--set {', '.join(sampled)}: a design variable of the space, which the sample sets; "
                          "to hold it fixed, leave it out of the space (--space FILE)")  # fmt: skip
-    base = load_case(options["case"] or None, args.set)
+    if args.preset is not None:
+        from hifi_solver.presets import PRESETS
+
+        if sampled := sorted(set(PRESETS[args.preset].changes) & set(space.paths)):
+            raise UsageError(f"--preset {args.preset} sets {', '.join(sampled)}, a design variable of the space, "
+                             "which the sample sets; leave it out of the space (--space FILE)")  # fmt: skip
+    base = load_case(options["case"] or None, args.set, preset=args.preset)
     out = output_dir(options["out"])
     try:
         plan = plan_generation(out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers,
@@ -383,6 +389,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     )
     generate.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                           help="change one base case field by its dotted path (repeatable)")  # fmt: skip
+    from hifi_solver.presets import PRESETS
+
+    generate.add_argument("--preset", choices=tuple(PRESETS),
+                          help="a named study's changes to the base case, before the --set ones")  # fmt: skip
     generate.add_argument(
         "--tracking-uri", metavar="URI", help="MLflow tracking URI (then MLFLOW_TRACKING_URI, then sqlite:///mlflow.db)"
     )

@@ -43,7 +43,7 @@ def _explore(args: argparse.Namespace) -> int:
         raise UsageError(f"--port = {port!r} is not allowed: expected an integer from 0 (any free port) to 65535")
     # Only the folder asked for: a loop.json that happens to lie in the working folder is not read.
     record = _record(Path(options["optimization"])) if options["optimization"] else None
-    case = load_case(options["case"], args.set)
+    case = load_case(options["case"], args.set, preset=args.preset)
     try:
         surrogate = load_model(options["model"], tracking_uri(options["tracking_uri"] or None))
     except ValueError as error:

@@ -85,16 +85,23 @@ def cavitation_figures(out: Path) -> list[Path]:
 
 
 U_LIM_VALUES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5)  # [m/s], the paper's Fig. 7 and 9 study
+REVERSAL_COLUMNS = ("u_lim", "dead_centre", "spike_nm", "spike_deg", "hump_nm", "hump_deg", "dip_nm", "dip_deg",
+                    "strike_force", "strike_deg", "ramp_end_deg")  # fmt: skip
 
 
 def paper_figures(out: Path, *, log=print) -> list[Path]:
-    """The paper's cycle studies: Fig. 7 (u_lim with half-Sommerfeld), Fig. 9 (the same at a constant
-    0.03 Pa s), Figs. 10 and 11 (the default case: land opening 1.2 um, u_lim 0.4 m/s, beta 2e5 Pa,
-    1200 rpm). Writes the PNGs and, per run, the curves as CSV; returns the PNG paths."""
+    """The paper's cycle studies: Figs. 7 and 9 (u_lim varied, at the preset's oil and at a constant
+    0.03 Pa s) on the ``paper-reversal`` preset (hifi_solver.presets: the paper's friction sign and
+    half-Sommerfeld, a ring that strikes the other flank after each reversal), plotted and
+    measured (hifi_solver.reversal) on the solver's own steps; Figs. 10 and 11 on the default case.
+    Writes the PNGs, per run the step curves as CSV and per study its reversal measures
+    (``<fig>_reversals.csv``); returns the PNG paths."""
     import numpy as np
+    import pandas as pd
 
-    from hifi_solver import default_case, simulate_cycle
+    from hifi_solver import default_case, preset_case, simulate_cycle
     from hifi_solver.files import write_atomic
+    from hifi_solver.reversal import reversals
     from pipelines._figures import figure, save_png
     from pipelines.cli.simulate import FRICTION_PARTS
 
@@ -106,39 +113,57 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
         result = simulate_cycle(case)
         status = "converged" if result.converged else f"NOT converged ({result.reason})"
         log(f"{name}: {status}, FMEP {result.summary().get('fmep_total', float('nan')) / 1e3:.3f} kPa")
-        write_atomic(out / f"{name}.csv", result.to_frame().to_csv(index=False))
+        write_atomic(out / f"{name}.csv", result.to_frame(on_steps=result.converged).to_csv(index=False))
         return result
 
+    reversal = preset_case("paper-reversal")
     studies = {
-        "fig7": ("Fig. 7: MOFT, half-Sommerfeld, u_lim varied", {"interface.cavitation": "half_sommerfeld"}),
-        "fig9": ("Fig. 9: MOFT at a constant 0.03 Pa s, u_lim varied",
-                 {"interface.cavitation": "half_sommerfeld", "oil.constant_viscosity": 0.03}),
+        "fig7": ("Fig. 7: MOFT, u_lim varied (preset paper-reversal)", {}),
+        "fig9": ("Fig. 9: MOFT at a constant 0.03 Pa s, u_lim varied (preset paper-reversal)",
+                 {"oil.constant_viscosity": 0.03}),
     }  # fmt: skip
     for key, (title, changes) in studies.items():
-        results = {
-            u: run(f"{key}_u_lim_{u:.1f}", base.replace(**{**changes, "interface.u_lim": u})) for u in U_LIM_VALUES
-        }
-        windows = (("full cycle", (0, 720)), ("BDC", (170, 200)), ("TDC", (350, 380)))
+        cases = {u: reversal.replace(**{**changes, "interface.u_lim": u}) for u in U_LIM_VALUES}
+        results = {u: run(f"{key}_u_lim_{u:.1f}", case) for u, case in cases.items()}
+        rows = []
+        for u, result in results.items():
+            if not result.converged:
+                continue
+            for name, m in reversals(result, cases[u]).items():
+                rows.append((u, name, m.spike.amplitude * 1e9, m.spike.angle_deg, m.hump.amplitude * 1e9,
+                             m.hump.angle_deg, m.dip.amplitude * 1e9, m.dip.angle_deg, m.strike_force, m.strike_deg,
+                             m.ramp_end_deg))  # fmt: skip
+                log(
+                    f"  u_lim {u:.1f} {name}: trailing hump {m.hump.amplitude * 1e9:.2f} nm at {m.hump.angle_deg:.2f} "
+                    f"deg, leading dip {m.dip.amplitude * 1e9:.2f} nm, spike {m.spike.amplitude * 1e9:.2f} nm"
+                )
+        write_atomic(out / f"{key}_reversals.csv", pd.DataFrame(rows, columns=REVERSAL_COLUMNS).to_csv(index=False))
+        windows = (("full cycle", (0, 720)), ("BDC", (179, 186)), ("TDC", (359, 366)))
         fig, axes = figure(1, 3, figsize=(15, 4.5), width_ratios=(2.2, 1, 1))
         for ax, (label, (low, high)) in zip(axes, windows, strict=True):
             for index, (u, result) in enumerate(results.items()):
-                angle = result.crank_angle_deg
+                if not result.converged:
+                    continue
+                curves = result.step_curves
+                angle = curves["crank_angle_deg"]
                 inside = (angle >= low) & (angle <= high)
                 color = f"C{index}"
-                ax.plot(angle[inside], result.moft_upper[inside] * 1e6, "-", color=color, label=f"u_lim = {u:.1f} m/s")
-                ax.plot(angle[inside], result.moft_lower[inside] * 1e6, "--", color=color)
+                label = f"u_lim = {u:.1f} m/s"
+                ax.plot(angle[inside], curves["moft_upper"][inside] * 1e6, "-", color=color, label=label)
+                ax.plot(angle[inside], curves["moft_lower"][inside] * 1e6, "--", color=color)
             ax.set(title=label, xlabel="crank angle [deg]", ylabel="MOFT [um] (solid upper, dashed lower)")
         axes[0].legend(fontsize=8)
-        fig.suptitle(title)
+        fig.suptitle(title + ", on the solver's steps")
         written.append(save_png(fig, out / f"{key}_moft.png"))
 
     result = run("fig10_11_default", base)
-    angle = result.crank_angle_deg
+    curves = result.step_curves if result.converged else result.curves
+    angle = curves["crank_angle_deg"]
     seconds = angle / (6.0 * base.engine.speed_rpm)
     swept = np.pi / 4 * base.engine.bore**2 * base.engine.stroke
     fig, ax = figure(figsize=(9, 4))
     for name, label in FRICTION_PARTS:
-        power = -result.curves[name] * result.sliding_speed
+        power = -curves[name] * curves["sliding_speed"]
         cumulative = np.concatenate([[0.0], np.cumsum(0.5 * (power[1:] + power[:-1]) * np.diff(seconds))])
         ax.plot(angle, cumulative / swept / 1e3, label=label)
     ax.set(xlabel="crank angle [deg]", ylabel="cumulative FMEP [kPa]", title="Fig. 10: FMEP over the cycle")
@@ -146,7 +171,7 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
     written.append(save_png(fig, out / "fig10_fmep.png"))
     fig, ax = figure(figsize=(9, 4))
     for name, label in FRICTION_PARTS:
-        ax.plot(angle, result.curves[name], label=label)
+        ax.plot(angle, curves[name], label=label)
     ax.set(xlabel="crank angle [deg]", ylabel="friction force [N]", title="Fig. 11: friction force")
     ax.legend()
     written.append(save_png(fig, out / "fig11_friction.png"))
@@ -179,7 +204,8 @@ def register(commands: argparse._SubParsersAction) -> None:
     cavitation.add_argument("--out", help="output directory (env TLOCR_OUT; default results/figures)")
     handler(cavitation, _figures_cavitation, out="results/figures")
     paper = sub.add_parser(
-        "paper", help="Figs. 7, 9, 10 and 11: u_lim studies (half-Sommerfeld) and the default friction (13 cycle runs)"
+        "paper",
+        help="Figs. 7, 9, 10 and 11: u_lim studies (preset paper-reversal) and the default friction (13 cycle runs)",
     )
     paper.add_argument("--out", help="output directory (env TLOCR_OUT; default results/figures)")
     handler(paper, _figures_paper, out="results/figures")

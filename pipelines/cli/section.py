@@ -109,7 +109,7 @@ def _section(args: argparse.Namespace) -> int:
     if mesh_size is not None and not mesh_size > 0:
         raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
     out = output_dir(options["out"])
-    case = load_case(options["case"], args.set)
+    case = load_case(options["case"], args.set, preset=args.preset)
     from hifi_solver.section import section_cost
 
     refuse_large(section_cost(case, mesh_size), args.allow_large, "give a larger --mesh-size or a smaller ring")

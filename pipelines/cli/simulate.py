@@ -32,14 +32,19 @@ FRICTION_PARTS = (("friction_total", "total"), ("friction_viscous", "viscous"), 
 
 
 def write_result(result: Any, case: Any, out: Path) -> list[Path]:
-    """Write curves (Parquet), summary (JSON), the case (TOML) and the PNG plots into ``out``."""
+    """Write curves (Parquet), summary (JSON), the case (TOML) and the PNG plots into ``out``.
+
+    The curves and plots are on the solver's own steps (``result.step_curves``: the fast dynamics
+    after a reversal that the fixed output grid can step over, and the summary's minima); a run
+    that failed has none and writes its NaN curves on the fixed grid.
+    """
     import numpy as np
 
     from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
-    frame = result.to_frame()
+    frame = result.to_frame(on_steps=bool(result.step_curves))
     temporary = out / ".cycle.parquet.tmp"
     frame.to_parquet(temporary, index=False)
     temporary.replace(out / "cycle.parquet")
@@ -68,7 +73,7 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     ax.legend()
     written.append(save_png(fig, out / "friction.png"))
 
-    # Cumulative FMEP on the output grid: -integral of F U dt / swept volume.
+    # Cumulative FMEP on the curves' angles: -integral of F U dt / swept volume.
     swept = np.pi / 4 * case.engine.bore**2 * case.engine.stroke
     seconds = angle / (6.0 * case.engine.speed_rpm)
     fig, ax = figure(figsize=(9, 4))
@@ -119,7 +124,7 @@ def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
 def _simulate(args: argparse.Namespace) -> int:
     from hifi_solver import simulate_cycle
 
-    case = load_case(args.options["case"], args.set)
+    case = load_case(args.options["case"], args.set, preset=args.preset)
     out = output_dir(args.options["out"])  # before the solve, whose result would be lost
     from hifi_solver.section import section_cost
 

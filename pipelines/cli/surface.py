@@ -23,7 +23,7 @@ from pipelines.cli._common import (
 
 def _case_for(args: argparse.Namespace) -> Any:
     """The case with the command's surface options applied."""
-    case = load_case(args.options["case"], args.set)
+    case = load_case(args.options["case"], args.set, preset=args.preset)
     changes: dict[str, Any] = {}
     if args.file is not None:
         changes.update({"surface.kind": "file", "surface.file": str(Path(args.file).resolve())})
