@@ -112,6 +112,17 @@ CASES = (
         "ring.land_width_upper",
     ),
     Case("--set without a value", ("case", "show", "--set", "ring.land_width_upper"), "expected path=value"),
+    Case("a preset that is none", ("case", "show", "--preset", "paper"), "paper-reversal"),
+    Case(
+        "a flank contact offset beyond its range",
+        ("case", "validate", "case.toml", "--set", "groove.contact_offset=1e-3"),
+        "groove.contact_offset",
+    ),
+    Case(
+        "a negative twist inertia",
+        ("case", "validate", "case.toml", "--set", "ring.twist_inertia=-1e-7"),
+        "ring.twist_inertia",
+    ),
     # -- options and the config file -------------------------------------------------------------
     Case("unknown config section", ("case", "show"), "unknown section [generat]", config="[generat]\nn = 4\n"),
     Case("out of the wrong type in the config", ("simulate",), "out = 5", config="[simulate]\nout = 5\n"),
@@ -131,6 +142,11 @@ CASES = (
         "generate --set of a design variable",
         ("generate", "--out", "new", "--n", "4", "--set", "ring.expander_load=900"),
         "a design variable",
+    ),
+    Case(
+        "generate with a preset that sets a design variable",
+        ("generate", "--out", "new", "--n", "4", "--preset", "paper-reversal"),
+        "ring.expander_load",
     ),
     Case("space file missing high", ("generate", "--out", "new", "--n", "4", "--space", "no-high.toml"), "high"),
     Case(
