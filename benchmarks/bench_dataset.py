@@ -37,7 +37,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         out = Path(args.out) if args.out else Path(folder) / "dataset"
         run = generate(out, n=args.n, seed=args.seed, workers=args.workers, prepare=None, progress=False)
-        designs = load_dataset(out).designs
+        designs = load_dataset(out, curves=False).designs
     seconds = np.array(run.design_seconds)
     failures = designs[designs["status"] != "ok"]
     print(json.dumps({

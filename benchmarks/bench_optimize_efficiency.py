@@ -251,7 +251,7 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
         dataset_runs = 0
     else:
         shutil.copytree(warm_data, store, ignore=shutil.ignore_patterns(".lock", ".dask"))
-        dataset_runs = len(load_dataset(store).designs)
+        dataset_runs = len(load_dataset(store, curves=False).designs)
     options = LoopOptions(budget=budget - 1, batch=workers, seed=seed, objectives=(Objective("fmep_total"),),
                           workers=workers)  # fmt: skip
     arm = "loop" if warm_data is None else "loop_warm"

@@ -618,7 +618,7 @@ def add_designs(
     if values.shape[1] != space.dimension:
         raise ValueError(f"values has {values.shape[1]} columns; the store's space has {space.dimension}")
     base = SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{out} metadata")
-    stored = load_dataset(out).designs
+    stored = load_dataset(out, curves=False).designs
     start = int((stored["block"] == OPTIMISATION_BLOCK).sum())
     ids = [design_id(tuple(map(float, row)), space, metadata["solver_config_digest"], metadata["solver_version"])
            for row in values]  # fmt: skip
@@ -638,6 +638,6 @@ def add_designs(
                 writer.add(row)
                 rows[row["id"]] = row
     if len(rows) < len(set(ids)):
-        frame = load_dataset(out).designs.set_index("id")
+        frame = load_dataset(out, curves=False).designs.set_index("id")
         rows |= {key: frame.loc[key].to_dict() | {"id": key} for key in ids if key not in rows}
     return [rows[key] for key in ids]

@@ -28,7 +28,7 @@ import os
 import re
 import subprocess
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -63,6 +63,9 @@ SOURCES = ("lhs", "optimisation", "reference")
 METADATA = "metadata.json"
 PARTS = "parts"
 _PART = re.compile(r"^part-(\d{6})\.parquet$")
+# Parts are merged into parts of COMPACT_ROWS rows when a writer ends with COMPACT_AT or more
+# smaller ones (StoreWriter.compact): 1024 rows hold about 80 MB of curves.
+COMPACT_ROWS, COMPACT_AT = 1024, 16
 
 
 class Dataset(NamedTuple):
@@ -83,16 +86,16 @@ class StoreLocked(RuntimeError):
 
 
 def solver_config(base: Any, space: DesignSpace) -> dict[str, Any]:
-    """Every field of the base case that the design does not set: path -> value; a field that came
-    with a later solver (its ``since``) is left out while it holds its default, which keeps the
-    earlier solver's results, so that the stores made before it still resume."""
+    """Every field of the base case that the design does not set: path -> value; a field added
+    after stores were made (its ``since``, hifi_solver.case.parameter) is left out while it holds
+    its neutral value, which keeps the earlier solver's results, so those stores still resume."""
     from hifi_solver.case import SimulationCase
 
     config = {}
     for path in SimulationCase.field_paths():
-        info = SimulationCase.field_info(path)
+        since = SimulationCase.field_info(path)["since"]
         value = base.get(path)
-        if path in space.paths or (info["since"] is not None and value == info["default"]):
+        if path in space.paths or (since is not None and value == since[1]):
             continue
         config[path] = value
     return config
@@ -213,6 +216,7 @@ class StoreWriter:
         self.metadata = dict(metadata)
         self.flush_rows, self.flush_seconds = flush_rows, flush_seconds
         self._rows: list[dict[str, Any]] = []
+        self._unmerged_rows = self._flushed_rows = 0  # rows in the small parts this writer wrote since its last merge
         self._last_flush = time.monotonic()
         self._lock_file: Any = None
 
@@ -242,6 +246,8 @@ class StoreWriter:
     def __exit__(self, *exc_info: Any) -> None:
         try:
             self.flush()
+            if exc_info[0] is None:  # a clean end; after a crash the small parts wait for the next one
+                self.compact()
         finally:
             fcntl.flock(self._lock_file, fcntl.LOCK_UN)
             self._lock_file.close()
@@ -253,12 +259,19 @@ class StoreWriter:
 
     def flush(self) -> Path | None:
         """Write the buffered rows as one part (atomically); returns its path, None if there were none."""
-        import pyarrow.parquet as pq
-
         self._last_flush = time.monotonic()
         if not self._rows:
             return None
-        table = _rows_table(self._rows, self.metadata)
+        target = self._write_part(_rows_table(self._rows, self.metadata))
+        self._flushed_rows = len(self._rows)
+        self._rows = []
+        self._merge_as_it_goes()
+        return target
+
+    def _write_part(self, table: Any) -> Path:
+        """Write an Arrow table as the next part: a hidden file, fsynced, renamed, the rename synced."""
+        import pyarrow.parquet as pq
+
         target = self.path / PARTS / f"part-{self._next_part:06d}.parquet"
         temporary = target.with_name(f".{target.name}.{os.getpid()}.tmp")
         try:
@@ -269,15 +282,81 @@ class StoreWriter:
             os.replace(temporary, target)
         finally:
             temporary.unlink(missing_ok=True)
-        # The rename is durable only once the directory entry is on disk.
-        directory = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(directory)
-        finally:
-            os.close(directory)
+        _sync_directory(target.parent)  # the rename is durable only once the directory entry is on disk
         self._next_part += 1
-        self._rows = []
         return target
+
+    def compact(self, *, least: int | None = None) -> int:
+        """Merge the parts of fewer than COMPACT_ROWS rows, in order, into parts of at least
+        COMPACT_ROWS rows (the rest, fewer rows, into one part), once there are ``least`` (default
+        COMPACT_AT) of them; returns how many parts it removed.
+
+        A store read part by part pays about 2 ms a part: a 10 000-design generation flushing every
+        4 designs leaves 2500 parts (benchmarks/bench_store.py prints the reads before and after).
+        The writer merges as it goes (every COMPACT_ROWS rows, so that a merge holds about 80 MB)
+        and at a clean end. The merged part is written like any part, and only then are the small
+        ones removed: a kill in between leaves rows twice, and load_dataset keeps the first of the
+        same bytes; a merge keeps each id once and leaves out those that a full part holds.
+        """
+        import pyarrow as pa
+
+        parts = _part_files(self.path)
+        rows = {part: _part_rows(part) for part in parts}
+        small = [part for part in parts if rows[part] < COMPACT_ROWS]
+        if len(small) < (COMPACT_AT if least is None else least):
+            return 0
+        done = set().union(*(_read_part(part, columns=["id"]).column("id").to_pylist()
+                             for part in parts if rows[part] >= COMPACT_ROWS))  # fmt: skip
+        removed, group = 0, []
+        for part in small:
+            group.append(part)
+            if sum(rows[p] for p in group) < COMPACT_ROWS and part is not small[-1]:
+                continue
+            if sum(rows[p] for p in group) < COMPACT_ROWS and len(group) < 2:
+                break  # the rest is one part already
+            merged = pa.concat_tables([_read_part(p) for p in group], promote_options="default")
+            first: dict[str, int] = {}
+            for position, key in enumerate(merged.column("id").to_pylist()):
+                if key not in done:
+                    first.setdefault(key, position)
+            done.update(first)
+            self._write_part(merged.take(pa.array(sorted(first.values()), pa.int64())))
+            _remove_parts(group)
+            removed, group = removed + len(group), []
+        return removed
+
+    def _merge_as_it_goes(self) -> None:
+        """After a flush: merge once the small parts written since the last merge hold COMPACT_ROWS rows."""
+        self._unmerged_rows += self._flushed_rows
+        if self._unmerged_rows >= COMPACT_ROWS:
+            self.compact(least=2)
+            self._unmerged_rows = 0
+
+
+def _remove_parts(parts: Sequence[Path]) -> None:
+    for part in parts:
+        part.unlink()
+    if parts:
+        _sync_directory(parts[0].parent)
+
+
+def _part_rows(part: Path) -> int:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_metadata(part).num_rows
+    except (pa.ArrowInvalid, OSError) as error:
+        raise _damaged(part, error) from None
+
+
+def _sync_directory(directory: Path) -> None:
+    """Make the renames and removals in ``directory`` durable."""
+    descriptor = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
 
 
 def _rows_table(rows: list[dict[str, Any]], metadata: Mapping[str, Any]) -> Any:
@@ -318,13 +397,19 @@ def _part_files(path: Path) -> list[Path]:
     return sorted(p for p in parts.iterdir() if _PART.match(p.name))
 
 
-def _read_part(part: Path, columns: Sequence[str] | None = None) -> Any:
-    """The Arrow table of one part; ValueError naming it when it is not whole Parquet."""
+def _read_part(part: Path, columns: Sequence[str] | None = None, *, skip: Collection[str] = ()) -> Any:
+    """The Arrow table of one part (``columns`` only, or every column but ``skip``); ValueError naming it
+    when it is not whole Parquet."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     try:
-        return pq.read_table(part, columns=columns)
+        if not skip:
+            return pq.read_table(part, columns=columns)
+        with pq.ParquetFile(part) as file:
+            return file.read(columns=[name for name in file.schema_arrow.names if name not in skip])
+    except FileNotFoundError:
+        raise
     except (pa.ArrowInvalid, OSError) as error:
         raise _damaged(part, error) from None
 
@@ -349,14 +434,30 @@ def check_parts(path: str | os.PathLike[str]) -> None:
 def stored_ids(path: str | os.PathLike[str]) -> set[str]:
     """The ids of every row stored at ``path`` (reads only the id column)."""
     ids: set[str] = set()
-    for part in _part_files(Path(path)):
-        ids.update(_read_part(part, columns=["id"]).column("id").to_pylist())
+    for table in _read_parts(Path(path), columns=["id"]):
+        ids.update(table.column("id").to_pylist())
     return ids
 
 
-def load_dataset(path: str | os.PathLike[str]) -> Dataset:
+def _read_parts(path: Path, columns: Sequence[str] | None = None, *, skip: Collection[str] = ()) -> list[Any]:
+    """The Arrow tables of every part, as :func:`_read_part` reads one. A part removed while they are
+    read (a writer's compaction merged it into a later part) starts the reading over: the listing
+    is then the merged one."""
+    for _ in range(3):
+        try:
+            return [_read_part(part, columns, skip=skip) for part in _part_files(path)]
+        except FileNotFoundError:
+            continue
+    raise ValueError(f"{str(path)!r}: its parts kept changing while they were read; try again")
+
+
+def load_dataset(path: str | os.PathLike[str], *, curves: bool | Sequence[str] = True) -> Dataset:
     """The store at ``path``: designs sorted by ``id``, one row per design, and their curves.
 
+    ``curves``: True for every stored curve, False for none (the designs' table alone, which the
+    loop and the resume of a generation need), or the names of those to read; the others are not
+    read from the parts. A curve comes out as one (rows, output points) array, copied once from
+    the Parquet column's values (a 10 000-row store holds 12 curves of 721 points: 0.7 GB).
     Safe while a writer is running (it sees the parts renamed so far). Should an id appear in
     two parts (only if two writers ever raced past the lock), the row of the earlier part is kept.
     """
@@ -366,22 +467,40 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
 
     path = Path(path)
     metadata = read_metadata(path)
-    curve_names = metadata["curves"]
-    tables = [_read_part(part) for part in _part_files(path)]
+    stored = metadata["curves"]
+    wanted = list(stored) if curves is True else [] if curves is False else list(curves)
+    if unknown := [name for name in wanted if name not in stored]:
+        raise ValueError(f"curves = {unknown!r} is not allowed: the store holds the curves {', '.join(stored)}")
+    skipped = set(stored) - set(wanted)
+    tables = _read_parts(path, skip=skipped)
     paths = [v["path"] for v in metadata["space"]["variable"]]
+    points = metadata["output_points"]
     if not tables:
         text = ("id", "status", "reason", "source", "host")
         empty = pd.DataFrame({name: pd.Series(dtype=object if name in text else float)
                               for name in (*HEAD_COLUMNS, *paths, *TIMING_COLUMNS)})  # fmt: skip
-        points = metadata["output_points"]
-        return Dataset(empty, {name: np.empty((0, points)) for name in curve_names}, metadata)
-    frame = pa.concat_tables(tables, promote_options="default").to_pandas()
+        return Dataset(empty, {name: np.empty((0, points)) for name in wanted}, metadata)
+    table = pa.concat_tables(tables, promote_options="default")
+    frame = table.drop_columns(wanted).to_pandas()
     frame["source"] = frame["source"].fillna("lhs") if "source" in frame else "lhs"
-    frame = frame.drop_duplicates("id", keep="first").sort_values("id", kind="stable").reset_index(drop=True)
-    curves = {name: np.stack([np.asarray(value, dtype=np.float64) for value in frame[name]]) for name in curve_names}
-    scalars = sorted(set(frame.columns) - set(HEAD_COLUMNS) - set(paths) - set(curve_names) - set(TIMING_COLUMNS))
+    frame = frame.drop_duplicates("id", keep="first").sort_values("id", kind="stable")
+    order = frame.index.to_numpy()  # the kept rows' positions in the table, in id order
+    frame = frame.reset_index(drop=True)
+    arrays = {name: _curve_array(table.column(name), points, name)[order] for name in wanted}
+    scalars = sorted(set(frame.columns) - set(HEAD_COLUMNS) - set(paths) - set(stored) - set(TIMING_COLUMNS))
     designs = frame[[*HEAD_COLUMNS, *paths, *scalars, *TIMING_COLUMNS]]
-    return Dataset(designs, curves, metadata)
+    return Dataset(designs, arrays, metadata)
+
+
+def _curve_array(column: Any, points: int, name: str) -> Any:
+    """A list<float64> column of Arrow chunks as a (rows, points) float64 array."""
+    import numpy as np
+    import pyarrow.compute as pc
+
+    lists = column.combine_chunks()
+    if lists.null_count or pc.any(pc.not_equal(pc.list_value_length(lists), points)).as_py():
+        raise ValueError(f"curve {name} has rows without {points} values; the store is damaged")
+    return np.asarray(lists.flatten().to_numpy(zero_copy_only=False), dtype=np.float64).reshape(len(lists), points)
 
 
 def dataset_digest(designs: Any) -> str:

@@ -94,16 +94,18 @@ def parameter(
     lt: float | None = None,
     le: float | None = None,
     choices: Collection[str] = (),
-    since: str | None = None,
+    since: tuple[str, Any] | None = None,
 ) -> Any:
     """A dataclass field with its unit, source, description and allowed range.
 
     ``kind`` is the value type (float, int, str or tuple for an array of floats); it defaults
     to the type of ``default``. A field whose default is None is optional: None means "not
-    set" (see its doc for what is used instead) and it is left out of TOML files. ``since``: the
-    SOLVER_VERSION a field came with, for fields whose default keeps the results of the solver
-    before them: a dataset's configuration digest leaves such a field out while it holds its
-    default, so stores made before it still resume (dataset.store.solver_config).
+    set" (see its doc for what is used instead) and it is left out of TOML files. ``since``, for a
+    field added after datasets were made: (the SOLVER_VERSION current when it was added, its
+    neutral value, the one that keeps the results of the solver before it). A dataset's
+    configuration digest leaves the field out while it holds that value, so the stores made
+    before it still resume (dataset.store.solver_config); any other value, a later default
+    included, enters the digest.
     """
     if source not in ("paper", "assumed", "paper, fitted", "numerics"):
         raise ValueError(f"unknown source {source!r}")
@@ -120,7 +122,6 @@ def parameter(
             "allowed": allowed,
             "kind": value_kind,
             "optional": default is None,
-            "default": default,
             "since": since,
         },
     )
@@ -401,11 +402,11 @@ class Ring(_Section):
     # Overrides of what the section model gives the twist (docs/model.md 3.8.4, 6.6): for studies of
     # the twist's own dynamics, e.g. the paper's reversal bump (hifi_solver.presets).
     twist_stiffness: float | None = parameter(
-        None, since="0.3.0", unit="N m/m per rad", source="assumed", kind=float, gt=0.0,
+        None, since=("0.3.0", None), unit="N m/m per rad", source="assumed", kind=float, gt=0.0,
         doc="twist stiffness K_phi per unit bore circumference; default the section model's",
     )  # fmt: skip
     twist_inertia: float | None = parameter(
-        None, since="0.3.0", unit="kg m", source="assumed", kind=float, ge=0.0,
+        None, since=("0.3.0", None), unit="kg m", source="assumed", kind=float, ge=0.0,
         doc="polar inertia of the section per unit bore circumference about its centroid; default the section "
         "model's; 0 is a quasi-static twist (the moment balance holds at every instant)",
     )  # fmt: skip
@@ -492,12 +493,12 @@ class Groove(_Section):
         doc="groove oil viscosity; default the local liner value",
     )
     contact_offset: float = parameter(
-        0.0, since="0.3.0", unit="m", source="assumed", ge=-20e-6, le=20e-6,
+        0.0, since=("0.3.0", 0.0), unit="m", source="assumed", ge=-20e-6, le=20e-6,
         doc="shift of the flank contact curve: P_c(g - offset), so that contact starts this much earlier "
         "(negative: later) than the upside-down liner's curve says",
     )  # fmt: skip
     contact_scale: float = parameter(
-        1.0, since="0.3.0", unit="-", source="assumed", gt=0.0, le=1e3,
+        1.0, since=("0.3.0", 1.0), unit="-", source="assumed", gt=0.0, le=1e3,
         doc="factor on the flank contact pressure of the upside-down liner's curve",
     )  # fmt: skip
     flank_film: str = parameter(
@@ -540,7 +541,7 @@ class Interface(_Section):
     )
     friction_sign: str = parameter(
         "sliding",
-        since="0.3.0",
+        since=("0.3.0", "sliding"),
         unit="-",
         source="assumed",
         choices=("sliding", "piston"),
@@ -726,7 +727,8 @@ class SimulationCase:
 
     @staticmethod
     def field_info(path: str) -> Mapping[str, Any]:
-        """Unit, source, doc, allowed range and kind of the field at a dotted path."""
+        """Unit, source, doc, allowed range, kind, whether optional and ``since`` (see :func:`parameter`)
+        of the field at a dotted path."""
         section, name = _split(path)
         return next(f for f in dataclasses.fields(section) if f.name == name).metadata
 

@@ -149,7 +149,7 @@ def cycle_result(case: SimulationCase, steps: StepRecord, metrics: dict[str, flo
     angles = steps.crank_angle_deg - steps.crank_angle_deg[0]
     grid = np.linspace(0.0, CYCLE_DEG, case.numerics.output_points)
     curves = _curves(case, steps, plateau_height, grid, lambda values: np.interp(grid, angles, values))
-    on_steps = _curves(case, steps, plateau_height, angles, lambda values: np.asarray(values, dtype=float))
+    on_steps = _curves(case, steps, plateau_height, angles, lambda values: np.array(values, dtype=float))  # copies
     missing = [name for name in outputs.scalar_names() if name not in metrics]
     if missing:
         raise KeyError(f"registered output(s) {', '.join(missing)} not computed by cycle_metrics")

@@ -26,7 +26,7 @@ class Preset:
     changes: Mapping[str, Any]
 
 
-_PAPER_MODEL = {"interface.friction_sign": "piston", "interface.cavitation": "half_sommerfeld"}
+_PAPER_MODEL = MappingProxyType({"interface.friction_sign": "piston", "interface.cavitation": "half_sommerfeld"})
 
 PRESETS: Mapping[str, Preset] = MappingProxyType({
     preset.name: preset
@@ -46,8 +46,8 @@ PRESETS: Mapping[str, Preset] = MappingProxyType({
             "(validation/reversal_bump.py)",
             "assumed: the paper gives neither the expander load nor the groove oil; 1400 N/m and "
             "1e-4 Pa s are ours, chosen so that the flank strike happens (docs/model.md 6.6)",
-            {**_PAPER_MODEL, "ring.expander_load": 1400.0, "groove.oil_viscosity": 1e-4,
-             "numerics.step_tolerance": 2.5e-3},
+            MappingProxyType({**_PAPER_MODEL, "ring.expander_load": 1400.0, "groove.oil_viscosity": 1e-4,
+                              "numerics.step_tolerance": 2.5e-3}),
         ),
     )
 })  # fmt: skip

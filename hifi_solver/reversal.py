@@ -2,15 +2,15 @@
 
 After each dead centre the boundary friction turns and the ring's moment with it; the paper's
 Figs. 7 to 9 show the trailing land's film jumping up there (the MOFT "bump"). This module
-measures, on a :class:`hifi_solver.results.CycleResult`'s step curves (the fixed output grid
-steps over them: 20 to 54 nm spikes there read 0 to 3 nm):
+measures, on a :class:`hifi_solver.results.CycleResult`'s step curves (the 1 deg fixed output
+grid steps over them: humps of 8 to 56 nm on the steps read 0 to 15 nm there, docs/model.md 6.6):
 
 - the **spike**: the trailing land's largest MOFT peak within ``SPIKE_WINDOW_DEG`` after the dead
   centre (the twist's answer to a sudden friction change, u_lim = 0 with the piston's sign);
 - the **hump** and the **dip**: the trailing land's largest peak and the leading land's deepest
   trough in ``HUMP_WINDOW_DEG`` after it (the ring bouncing when it strikes a flank);
-- the **flank strike**: the largest flank force in that window, its angle and the groove travel
-  before it, and where the friction ramp over u_lim ends (|U_p| = u_lim).
+- the **flank strike**: the largest flank force in the 5 deg after the dead centre, its angle and
+  the groove travel before it, and where the friction ramp over u_lim ends (|U_p| = u_lim).
 
 A peak's amplitude is its prominence (scipy.signal.peak_prominences) over the steps within
 ``PROMINENCE_REACH_DEG`` of it: its height above the higher of the lowest points on either side
@@ -56,9 +56,9 @@ class Reversal:
     spike: Peak
     hump: Peak
     dip: Peak
-    strike_force: float  # largest flank force in the hump window
+    strike_force: float  # largest flank force in the 5 deg after the dead centre
     strike_deg: float  # its angle
-    groove_travel: float  # range of z_g over the hump window up to the strike, over the clearance [-]
+    groove_travel: float  # range of z_g from the dead centre to the strike, over the clearance [-]
     ramp_end_deg: float  # first angle after the dead centre with |U_p| >= u_lim
 
 

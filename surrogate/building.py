@@ -46,6 +46,7 @@ __all__ = [
     "fit_surrogate",
     "prepare_data",
     "require_split_rows",
+    "stored_curves_needed",
 ]
 
 
@@ -72,6 +73,13 @@ class SurrogateData:
     def column(self, path: str) -> NDArray:
         """Values (n,) of one design variable."""
         return self.values[:, self.space.paths.index(path)]
+
+
+def stored_curves_needed(curves: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The stored curves :func:`prepare_data` reads for these learned ``curves`` (None: the learned
+    curves of hifi_solver.outputs): them, the crank angle and the piston speed."""
+    curves = outputs.curve_names(learned=True) if curves is None else tuple(curves)
+    return tuple(dict.fromkeys(("crank_angle_deg", "piston_speed", *curves)))
 
 
 def prepare_data(dataset: Any, scalars: Sequence[str] | None = None, curves: Sequence[str] | None = None

@@ -1,5 +1,5 @@
 """The reversal study's parts: the paper's friction sign, flank contact controls, twist overrides,
-the curves on the solver's steps, the presets and the reversal measures (docs/model.md 7.1)."""
+the curves on the solver's steps, the presets and the reversal measures (docs/model.md 6.6)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from hifi_solver import preset_case, simulate_cycle
 from hifi_solver.cycle import section_properties
 from hifi_solver.mixed import groove_contact
 from hifi_solver.presets import PRESETS
-from hifi_solver.reversal import PROMINENCE_REACH_DEG, largest_peak, reversals
+from hifi_solver.reversal import largest_peak, reversals
 from hifi_solver.section import section_model
 
 
@@ -40,11 +40,6 @@ def test_the_paper_sign_opposes_the_piston_and_can_do_positive_work(paper_sign_r
     assert on_sliding.max() > 0.0
 
 
-def test_the_default_sign_is_unchanged_by_the_new_field():
-    assert small_case().interface.friction_sign == "sliding"
-    assert small_case().replace(**{"interface.friction_sign": "sliding"}) == small_case()
-
-
 def test_flank_contact_offset_and_scale_shift_the_curve_exactly():
     """P_c(g) becomes scale * P_c(g - offset): the spline's knots move and log P gains log(scale), so
     the shifted curve equals the original at the shifted separations to round-off."""
@@ -58,7 +53,7 @@ def test_flank_contact_offset_and_scale_shift_the_curve_exactly():
     np.testing.assert_allclose(slope, scale * expected_slope, rtol=1e-9)  # the local coordinate's round-off
 
 
-def test_twist_overrides_replace_the_section_model_and_keep_its_cache_key(tmp_path, monkeypatch):
+def test_twist_overrides_replace_the_section_model_and_keep_its_cache_key(monkeypatch):
     case = small_case()
     model = section_model(case)
     changed = case.replace(**{"ring.twist_stiffness": 12.5, "ring.twist_inertia": 3e-7})
@@ -162,7 +157,6 @@ def test_largest_peak_measures_a_bump_above_the_trend():
     assert abs(peak.angle_deg - 361.5) < 0.01
     assert 29.1e-9 < peak.amplitude < 29.35e-9
     assert largest_peak(angles, trend, 360.3, 365.0).amplitude == 0.0  # no peak, no amplitude
-    assert PROMINENCE_REACH_DEG > 0.5  # the bases are found beyond the bump's width
 
 
 def test_reversals_refuse_a_failed_run():

@@ -16,12 +16,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from test_runner import assert_same_rows, standin_simulate
 
 from dataset.design_space import DesignSpace, DesignVariable, default_design_space
 from dataset.runner import generate
 from dataset.store import (
+    Dataset,
     StoreLocked,
     StoreWriter,
     dataset_digest,
@@ -263,14 +265,93 @@ DIGEST_BEFORE_THE_REVERSAL_FIELDS = "3ba75e14eab7651b3371e9965102f7a77dbe489a28d
 
 
 def test_fields_added_with_since_keep_older_stores_resumable():
-    """A case field added with a default that keeps the earlier results carries ``since``: at its
-    default it stays out of the configuration digest, so an older store's ids still match (a
-    field added without it changes this digest and every older store refuses to resume)."""
+    """A case field added after stores were made carries ``since`` with its neutral value: at that
+    value it stays out of the configuration digest, so an older store's ids still match (a field
+    added without it, or a neutral value that is not the default, changes this digest and every
+    older store refuses to resume)."""
     from dataset.store import _config_digest, solver_config
 
     space = default_design_space()
     assert _config_digest(solver_config(default_case(), space)) == DIGEST_BEFORE_THE_REVERSAL_FIELDS
     changed = default_case().replace(**{"interface.friction_sign": "piston", "ring.twist_inertia": 0.0})
-    config = solver_config(changed, space)
+    config = solver_config(changed, space)  # away from their neutral values, they enter
     assert config["interface.friction_sign"] == "piston"
     assert config["ring.twist_inertia"] == 0.0
+
+
+def test_a_store_reads_only_the_curves_asked_for(tmp_path):
+    generate(tmp_path / "d", n=9, seed=2, workers=1, **FAST)
+    full = load_dataset(tmp_path / "d")
+    table = load_dataset(tmp_path / "d", curves=False)
+    pd.testing.assert_frame_equal(table.designs, full.designs)
+    assert table.curves == {}
+    some = load_dataset(tmp_path / "d", curves=["moft_upper", "crank_angle_deg"])
+    assert set(some.curves) == {"moft_upper", "crank_angle_deg"}
+    for name, curve in some.curves.items():
+        np.testing.assert_array_equal(curve, full.curves[name])
+    with pytest.raises(ValueError, match="no_such_curve"):
+        load_dataset(tmp_path / "d", curves=["no_such_curve"])
+
+
+def _small_parts_store(path: Path, rows: int, monkeypatch) -> Dataset:
+    """A store of ``rows`` stand-in designs in parts of one row each (compaction held off)."""
+    import dataset.store as store
+
+    generate(path, n=rows, seed=4, workers=1, **FAST)
+    data = load_dataset(path)
+    with monkeypatch.context() as patch:
+        patch.setattr(store, "COMPACT_AT", 10**9)
+        for part in store._part_files(path):
+            part.unlink()
+        with StoreWriter(path, read_metadata(path), flush_rows=1) as writer:
+            for row in range(rows):
+                record = data.designs.iloc[row].to_dict()
+                writer.add({**record, **{name: data.curves[name][row] for name in data.curves}})
+    assert len(store._part_files(path)) == rows
+    return load_dataset(path)
+
+
+def test_compaction_merges_small_parts_and_keeps_every_row(tmp_path, monkeypatch):
+    import dataset.store as store
+
+    before = _small_parts_store(tmp_path / "d", 20, monkeypatch)
+    with StoreWriter(tmp_path / "d", read_metadata(tmp_path / "d")):
+        pass  # a writer that ends cleanly merges the small parts
+    assert len(store._part_files(tmp_path / "d")) == 1
+    after = load_dataset(tmp_path / "d")
+    pd.testing.assert_frame_equal(after.designs, before.designs)
+    for name in before.curves:
+        np.testing.assert_array_equal(after.curves[name], before.curves[name])
+
+
+def test_a_kill_during_compaction_loses_nothing_and_the_next_one_cleans_up(tmp_path, monkeypatch):
+    import dataset.store as store
+
+    before = _small_parts_store(tmp_path / "d", 20, monkeypatch)
+
+    def killed(parts):  # the merged part is written, then the kill comes
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(store, "_remove_parts", killed)
+        with pytest.raises(KeyboardInterrupt), StoreWriter(tmp_path / "d", read_metadata(tmp_path / "d")):
+            pass
+    assert len(store._part_files(tmp_path / "d")) == 21  # every row twice: in its part and in the merge
+    pd.testing.assert_frame_equal(load_dataset(tmp_path / "d").designs, before.designs)
+    with StoreWriter(tmp_path / "d", read_metadata(tmp_path / "d")):
+        pass
+    parts = store._part_files(tmp_path / "d")
+    assert len(parts) == 1
+    assert store._part_rows(parts[0]) == 20  # each row once
+    pd.testing.assert_frame_equal(load_dataset(tmp_path / "d").designs, before.designs)
+
+
+def test_a_reader_starts_over_when_a_compaction_removes_a_part(tmp_path, monkeypatch):
+    import dataset.store as store
+
+    generate(tmp_path / "d", n=5, seed=3, workers=1, **FAST)
+    expected = load_dataset(tmp_path / "d")
+    listing = store._part_files
+    stale = [listing(tmp_path / "d") + [tmp_path / "d" / "parts" / "part-000999.parquet"]]
+    monkeypatch.setattr(store, "_part_files", lambda path: stale.pop() if stale else listing(path))
+    pd.testing.assert_frame_equal(load_dataset(tmp_path / "d").designs, expected.designs)

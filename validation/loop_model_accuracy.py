@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> dict:
             pass
     values = _sample(space, args.designs)
     rows = add_designs(store, values, workers=args.workers, progress=sys.stderr.isatty())
-    designs = load_dataset(store).designs.set_index("id").loc[[r["id"] for r in rows]].reset_index()
+    designs = load_dataset(store, curves=False).designs.set_index("id").loc[[r["id"] for r in rows]].reset_index()
     names = sorted({"fmep_total"} | {name for name, _ in DEFAULT_CONSTRAINT_KINDS})
     figures: dict = {"designs": args.designs, "outputs": names, "rows": {}}
     for n in args.rows:

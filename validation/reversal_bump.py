@@ -3,6 +3,7 @@
 Measured on the solver's own steps with :mod:`hifi_solver.reversal` (spike, hump, dip, flank
 strike), for the paper's u_lim set (0 to 0.5 m/s):
 
+0. the default case (this project's friction sign, Häggström): what the default model does;
 1. ``paper-fig7`` (the paper's friction sign and half-Sommerfeld, the default ring): the spike of
    u_lim = 0, none for u_lim > 0;
 2. ``paper-reversal`` (the ring strikes the other flank): the hump and the dip at every u_lim,
@@ -17,7 +18,7 @@ measured fact that is no check); the script exits 1 if any fails. Writes ``rever
 around both dead centres, steps against the fixed grid) into ``--out``.
 
 Usage: ``python validation/reversal_bump.py [--out results/reversal-bump] [--tolerance-cut 8]``
-(about 40 cycle runs, 2 minutes on one core).
+(42 cycle runs, about 40 s on one core).
 """
 
 from __future__ import annotations
@@ -40,24 +41,26 @@ FIG9_AT_MOST = 0.6  # of the preset oil's amplitude
 TOLERANCE_AGREEMENT = 0.05  # relative, hump amplitude at the tolerance cut
 
 
-def _measure(case, *, on_grid: bool = False) -> dict:
+def _measure(case) -> tuple[dict, dict]:
+    """The reversal measures of one run on its steps and on the fixed output grid."""
     from hifi_solver import simulate_cycle
     from hifi_solver.reversal import reversals
 
     result = simulate_cycle(case)
     if not result.converged:
         raise RuntimeError(f"a run failed ({result.reason}): {case.interface.u_lim} m/s")
-    measured = {name: asdict(reversal) for name, reversal in reversals(result, case, on_grid=on_grid).items()}
-    return {
-        "steps": result.diagnostics["steps"],
-        "fmep_total": result.scalars["fmep_total"],
-        **measured,
-        "_result": result,
-    }
+    head = {"steps": result.diagnostics["steps"], "fmep_total": result.scalars["fmep_total"], "_result": result}
+    on_steps, on_grid = (
+        {**head, **{name: asdict(m) for name, m in reversals(result, case, on_grid=grid).items()}}
+        for grid in (False, True)
+    )
+    return on_steps, on_grid
 
 
-def _study(base, changes: dict, **options) -> dict[float, dict]:
-    return {u: _measure(base.replace(**{**changes, "interface.u_lim": u}), **options) for u in U_LIM_VALUES}
+def _study(base, changes: dict) -> tuple[dict[float, dict], dict[float, dict]]:
+    """The u_lim set on ``base`` with ``changes``: (measures on the steps, on the fixed grid) by u_lim."""
+    runs = {u: _measure(base.replace(**{**changes, "interface.u_lim": u})) for u in U_LIM_VALUES}
+    return {u: run[0] for u, run in runs.items()}, {u: run[1] for u, run in runs.items()}
 
 
 def _amplitudes(study: dict, feature: str, centre: str) -> list[float]:
@@ -160,20 +163,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tolerance-cut", type=int, default=8, help="factor on the step tolerance for the check")
     args = parser.parse_args(argv)
 
-    from hifi_solver import SOLVER_VERSION
+    from hifi_solver import SOLVER_VERSION, default_case
     from hifi_solver.files import write_atomic
     from hifi_solver.presets import preset_case
 
     fig7, reversal = preset_case("paper-fig7"), preset_case("paper-reversal")
     tolerance = reversal.numerics.step_tolerance / args.tolerance_cut
+    reversal_steps, reversal_grid = _study(reversal, {})
     studies = {
-        "paper-fig7": _study(fig7, {}),
-        "paper-reversal": _study(reversal, {}),
-        "paper-reversal, fig9": _study(reversal, {"oil.constant_viscosity": FIG9_VISCOSITY}),
-        "paper-reversal, tolerance cut": _study(reversal, {"numerics.step_tolerance": tolerance}),
-        "paper-reversal, fixed output grid": _study(reversal, {}, on_grid=True),
-        "paper-reversal, friction against the sliding": _study(reversal, {"interface.friction_sign": "sliding"}),
-        "paper-reversal, quasi-static twist": _study(reversal, {"ring.twist_inertia": 0.0}),
+        "default": _study(default_case(), {})[0],
+        "paper-fig7": _study(fig7, {})[0],
+        "paper-reversal": reversal_steps,
+        "paper-reversal, fig9": _study(reversal, {"oil.constant_viscosity": FIG9_VISCOSITY})[0],
+        "paper-reversal, tolerance cut": _study(reversal, {"numerics.step_tolerance": tolerance})[0],
+        "paper-reversal, fixed output grid": reversal_grid,
+        "paper-reversal, friction against the sliding": _study(reversal, {"interface.friction_sign": "sliding"})[0],
+        "paper-reversal, quasi-static twist": _study(reversal, {"ring.twist_inertia": 0.0})[0],
     }
     checks = _checks(studies, args.tolerance_cut)
     out = Path(args.out)

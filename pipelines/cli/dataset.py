@@ -39,6 +39,11 @@ def plotted_curves() -> tuple[tuple[str, str, float, str], ...]:
     return tuple((c.name, c.label, c.display_scale, c.display_unit) for c in outputs.curves(learned=True))
 
 
+def plot_curves() -> tuple[str, ...]:
+    """The curves :func:`write_plots` reads of a store (load_dataset's ``curves``)."""
+    return ("crank_angle_deg", *(name for name, *_ in plotted_curves()))
+
+
 CURVE_SAMPLE = 20  # designs drawn in the curve plot: enough to show the spread, few enough to read
 
 
@@ -234,7 +239,7 @@ def _generate(args: argparse.Namespace) -> int:
 
     if args.no_track:
         generation = run()
-        data = load_dataset(out)
+        data = load_dataset(out, curves=plot_curves())
     else:
         from pipelines.tracking import DATASETS_EXPERIMENT, start_run
 
@@ -259,7 +264,7 @@ def _generate(args: argparse.Namespace) -> int:
             )
             mlflow.log_dict(dict(options), "options.json")  # the resolved configuration (docs/model.md 5)
             generation = run()
-            data = load_dataset(out)
+            data = load_dataset(out, curves=plot_curves())
             _log_generation(mlflow, generation, data, out)
             mlflow.log_text(space.to_toml(), "space.toml")
     seconds = np.array(generation.design_seconds, dtype=float)
@@ -321,7 +326,7 @@ def _info(args: argparse.Namespace) -> int:
     from dataset.store import load_dataset
 
     try:
-        data = load_dataset(args.dir)
+        data = load_dataset(args.dir, curves=False)
     except ValueError as error:
         raise UsageError(str(error)) from None
     summary = {**dataset_summary(data), "path": args.dir}
@@ -352,7 +357,7 @@ def _plot(args: argparse.Namespace) -> int:
     from dataset.store import load_dataset
 
     try:
-        data = load_dataset(args.dir)
+        data = load_dataset(args.dir, curves=plot_curves())
     except ValueError as error:
         raise UsageError(str(error)) from None
     out = output_dir(args.options["out"]) if args.options["out"] else Path(args.dir) / "plots"

@@ -113,7 +113,7 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
         result = simulate_cycle(case)
         status = "converged" if result.converged else f"NOT converged ({result.reason})"
         log(f"{name}: {status}, FMEP {result.summary().get('fmep_total', float('nan')) / 1e3:.3f} kPa")
-        write_atomic(out / f"{name}.csv", result.to_frame(on_steps=result.converged).to_csv(index=False))
+        write_atomic(out / f"{name}.csv", result.to_frame(on_steps=bool(result.step_curves)).to_csv(index=False))
         return result
 
     reversal = preset_case("paper-reversal")
@@ -142,7 +142,7 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
         fig, axes = figure(1, 3, figsize=(15, 4.5), width_ratios=(2.2, 1, 1))
         for ax, (label, (low, high)) in zip(axes, windows, strict=True):
             for index, (u, result) in enumerate(results.items()):
-                if not result.converged:
+                if not result.step_curves:
                     continue
                 curves = result.step_curves
                 angle = curves["crank_angle_deg"]
@@ -157,7 +157,7 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
         written.append(save_png(fig, out / f"{key}_moft.png"))
 
     result = run("fig10_11_default", base)
-    curves = result.step_curves if result.converged else result.curves
+    curves = result.step_curves or result.curves  # none for a run that failed
     angle = curves["crank_angle_deg"]
     seconds = angle / (6.0 * base.engine.speed_rpm)
     swept = np.pi / 4 * base.engine.bore**2 * base.engine.stroke

@@ -625,7 +625,7 @@ class _Loop:
         region = TrustRegion(**self.record["region"])
         count = min(self.batch, options.budget - self._runs())
         rng = np.random.default_rng([options.seed, number])
-        designs = load_dataset(self.data_dir).designs
+        designs = load_dataset(self.data_dir, curves=False).designs
         needed = options.initial if options.initial is not None else self.space.dimension + 2
         usable = len(usable_rows(designs, self.names)) if len(designs) else 0
         missing = needed - usable if number == 0 else 0
@@ -784,7 +784,7 @@ def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[
     # The best initial (Latin hypercube) design at the same operating points that meets the same
     # constraints: only rows sampled exactly at the point qualify, so a space that samples the
     # operating variables rarely has one.
-    data = load_dataset(data_dir).designs
+    data = load_dataset(data_dir, curves=False).designs
     lhs = data[(data["source"] == "lhs") & (data["status"] == "ok") & (data["converged"] == 1)]
     comparison, over_initial = "no Latin hypercube design at these operating points", None
     if len(operating) == 1:

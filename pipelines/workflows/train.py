@@ -176,9 +176,9 @@ def _training_rows(data_dir: Path, log: Callable[[str], None]) -> tuple[Any, np.
     """The usable rows of the dataset, the test rows (test split, Latin hypercube rows only) and
     the row counts the report and the run record."""
     from dataset.store import load_dataset
-    from surrogate.building import prepare_data, require_split_rows
+    from surrogate.building import prepare_data, require_split_rows, stored_curves_needed
 
-    data = prepare_data(load_dataset(data_dir))
+    data = prepare_data(load_dataset(data_dir, curves=stored_curves_needed()))
     # Before any tuning: a split too small to stop or calibrate on would fail only after it.
     require_split_rows({name: data.splits[name] for name in ("train", "validation", "calibration")})
     test = data.splits["test"] & data.lhs
@@ -375,7 +375,7 @@ def _log_dataset(mlflow: Any, data_dir: Path) -> None:
     from dataset.store import load_dataset
     from pipelines.tracking import log_dataset
 
-    log_dataset(mlflow, load_dataset(data_dir), data_dir, context="training")
+    log_dataset(mlflow, load_dataset(data_dir, curves=False), data_dir, context="training")
 
 
 def _flat_metrics(report: TrainReport) -> dict[str, float]:
