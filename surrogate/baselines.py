@@ -9,7 +9,7 @@ as the ensemble, so the two are compared on the same splits and in the same unit
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,8 +42,10 @@ class GPBaseline:
         return np.array([r.kernel_.k1.k2.length_scale for r in self.regressors])
 
 
-def fit_gp_baseline(x: ArrayLike, y: ArrayLike, names: Sequence[str], n_restarts: int = 3, seed: int = 0) -> GPBaseline:
-    """One GP per column of y (n, k) on scaled inputs x (n, d); deterministic for a seed."""
+def fit_gp_baseline(x: ArrayLike, y: ArrayLike, names: Sequence[str], n_restarts: int = 3, seed: int = 0,
+                    progress: Callable[[int], None] | None = None) -> GPBaseline:  # fmt: skip
+    """One GP per column of y (n, k) on scaled inputs x (n, d); deterministic for a seed.
+    ``progress`` is called with 1 after each output's fit."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import ConstantKernel, Matern, WhiteKernel
@@ -76,4 +78,6 @@ def fit_gp_baseline(x: ArrayLike, y: ArrayLike, names: Sequence[str], n_restarts
                 "ignore", message=r".*noise_level is close to the specified lower bound", category=ConvergenceWarning
             )
             regressors.append(regressor.fit(x, y[:, k]))
+        if progress is not None:
+            progress(1)
     return GPBaseline(tuple(names), tuple(regressors))

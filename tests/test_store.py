@@ -352,6 +352,6 @@ def test_a_reader_starts_over_when_a_compaction_removes_a_part(tmp_path, monkeyp
     generate(tmp_path / "d", n=5, seed=3, workers=1, **FAST)
     expected = load_dataset(tmp_path / "d")
     listing = store._part_files
-    stale = [listing(tmp_path / "d") + [tmp_path / "d" / "parts" / "part-000999.parquet"]]
+    stale = [[*listing(tmp_path / "d"), tmp_path / "d" / "parts" / "part-000999.parquet"]]
     monkeypatch.setattr(store, "_part_files", lambda path: stale.pop() if stale else listing(path))
     pd.testing.assert_frame_equal(load_dataset(tmp_path / "d").designs, expected.designs)

@@ -83,7 +83,8 @@ def test_train_registers_a_champion_with_its_lineage(trained, report):
     assert all("validation_rmse" in t.data.metrics for t in trials)
     assert run.data.metrics["curve_retained_variance_oil_left"] == compression["oil_left"]["retained_variance"]
     history = client.get_metric_history(run.info.run_id, "scalar_validation_nll")
-    assert len(history) > 10  # per-epoch metrics
+    assert len(history) > 10  # per-epoch metrics, logged in batches
+    assert sorted(m.step for m in history) == list(range(len(history)))
 
 
 def test_train_refuses_a_split_too_small_before_any_work(tmp_path, capsys):

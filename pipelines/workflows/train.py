@@ -234,12 +234,29 @@ def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Ca
     timings |= {f"fit_{k}": v for k, v in fit.timings.items()}
     log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
         f"curve best epoch {fit.curve_history.best_epoch})")  # fmt: skip
-    for name, history in (("scalar", fit.scalar_history), ("curve", fit.curve_history)):
-        for epoch, values in enumerate(zip(history.train_nll, history.validation_nll, history.validation_rmse,
-                                           strict=True)):  # fmt: skip
-            keys = (f"{name}_train_nll", f"{name}_validation_nll", f"{name}_validation_rmse")
-            mlflow.log_metrics(dict(zip(keys, values, strict=True)), step=epoch)
+    _log_histories(mlflow, {"scalar": fit.scalar_history, "curve": fit.curve_history})
     return fit
+
+
+# MLflow's largest batch (mlflow.utils.validation.MAX_METRICS_PER_BATCH).
+METRICS_PER_BATCH = 1000
+
+
+def _log_histories(mlflow: Any, histories: Mapping[str, Any]) -> None:
+    """The learning histories (name -> ensemble_training history) as metrics by epoch, in batches:
+    a call per epoch was a store transaction per epoch, 7.4 s of a 27.6 s training (issue 32)."""
+    from mlflow.entities import Metric
+
+    stamp = int(time.time() * 1000)
+    metrics = [
+        Metric(f"{name}_{field}", float(value), stamp, epoch)
+        for name, history in histories.items()
+        for field in ("train_nll", "validation_nll", "validation_rmse")
+        for epoch, value in enumerate(getattr(history, field))
+    ]
+    client, run_id = mlflow.MlflowClient(), mlflow.active_run().info.run_id
+    for start in range(0, len(metrics), METRICS_PER_BATCH):
+        client.log_batch(run_id, metrics=metrics[start : start + METRICS_PER_BATCH])
 
 
 def _further_evaluations(report: TrainReport, data: Any, config: Any, test: np.ndarray, options: TrainOptions,
@@ -295,24 +312,35 @@ def _curve_compression(info: Mapping[str, Any]) -> dict[str, dict[str, float]]:
             for name, components in info["curve_components"].items()}  # fmt: skip
 
 
+# The GP baseline's train rows at most: exact GP likelihoods cost O(n^3) each, minutes at 600 rows
+# (with restarts), hours at 10 000; beyond it, a seeded sample of the train split (the figures say
+# how many, ``gp_baseline_rows``).
+GP_BASELINE_ROWS = 1500
+
+
 def _gp_baseline(data: Any, test: np.ndarray, names: Sequence[str], seed: int) -> dict[str, dict[str, float]]:
     """The GP baseline's figures on the test rows for the scalars ``names``, physical units (sigma
-    by the delta method). One GP per output costs minutes at 600 rows (O(n^3) per likelihood
-    evaluation, with restarts), so a plain training fits the headline outputs only."""
+    by the delta method), each with the train rows it was fitted on. One GP per output costs
+    minutes at 600 rows, so a plain training fits the headline outputs only."""
+    from hifi_solver.progress import progress_reporter
     from surrogate.baselines import fit_gp_baseline
     from surrogate.evaluation import scalar_figures
     from surrogate.features import InputScaler, OutputTransform
 
-    train = data.splits["train"]
+    train = np.flatnonzero(data.splits["train"])
+    if train.size > GP_BASELINE_ROWS:
+        train = np.sort(np.random.default_rng(seed).choice(train, GP_BASELINE_ROWS, replace=False))
     columns = [data.scalar_names.index(name) for name in names]
     x = InputScaler(data.space).transform(data.values)
     transform = OutputTransform.fit(data.scalars[train][:, columns], names)
     z = transform.transform(data.scalars[:, columns])
-    gp = fit_gp_baseline(x[train], z[train], names, seed=seed)
+    with progress_reporter(len(names), f"GP baseline on {train.size} rows", unit="output") as advance:
+        gp = fit_gp_baseline(x[train], z[train], names, seed=seed, progress=advance)
     z_mean, z_std = gp.predict(x[test])
     mean, std = transform.inverse(z_mean), transform.inverse_std(z_mean, z_std)
     truth = data.scalars[test][:, columns]
-    return {name: scalar_figures(truth[:, k], mean[:, k], std[:, k]) for k, name in enumerate(names)}
+    return {name: {**scalar_figures(truth[:, k], mean[:, k], std[:, k]), "gp_baseline_rows": int(train.size)}
+            for k, name in enumerate(names)}  # fmt: skip
 
 
 def _register(mlflow: Any, surrogate: Any, model_dir: Path, data: Any, test: np.ndarray, report: TrainReport,
