@@ -103,10 +103,9 @@ def synthetic_solver(case: Any) -> Any:
 
 
 def _ring_space() -> Any:
-    from dataset.design_space import DesignSpace, default_design_space
-    from pipelines.workflows.search import ring_variables
+    from pipelines.workflows.search import ring_space
 
-    return DesignSpace(ring_variables(default_design_space()))
+    return ring_space()
 
 
 def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any]:

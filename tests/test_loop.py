@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
 import numpy as np
 import pytest
 
-from dataset.store import StoreWriter, load_dataset, new_metadata
+from dataset.store import StoreWriter, load_dataset, new_metadata, read_metadata
 from hifi_solver.case import default_case
 from pipelines.cli import main
 from pipelines.workflows.loop import (
@@ -180,6 +181,47 @@ def test_an_empty_store_starts_with_designs_of_the_first_trust_region(tmp_path):
     assert sum(d["solved"] for r in rounds for d in r["designs"]) == 12
 
 
+def test_a_new_folder_begins_a_ring_dataset_at_the_conditions_given(tmp_path):
+    """`--data NEW --operating engine.speed_rpm=1600`: the ring variables' store on the default case
+    at 1600 rpm, every run at that speed; the same condition resumes it, another is refused."""
+    import tomllib
+
+    from hifi_solver.case import SimulationCase
+    from pipelines.workflows.search import ring_space
+
+    options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP, constraints=_constraints(),
+                          operating=("engine.speed_rpm=1600",))  # fmt: skip
+    uri = f"sqlite:///{tmp_path}/m.db"
+    optimize(tmp_path / "new", options, out=tmp_path / "opt", tracking_uri=uri, **QUIET)
+    metadata = read_metadata(tmp_path / "new")
+    assert metadata["space"] == ring_space().to_dict()
+    assert SimulationCase.from_dict(tomllib.loads(metadata["solver_config"])).engine.speed_rpm == 1600
+    assert len(load_dataset(tmp_path / "new", curves=False).designs) == 4 + 1  # and the reference
+    optimize(tmp_path / "new", options, out=tmp_path / "opt", tracking_uri=uri, **QUIET)  # resumes: nothing new
+    assert len(load_dataset(tmp_path / "new", curves=False).designs) == 5
+    other = dataclasses.replace(options, operating=("engine.speed_rpm=1800",))
+    with pytest.raises(ValueError, match=r"ran at engine\.speed_rpm = 1600"):
+        optimize(tmp_path / "new", other, out=tmp_path / "opt-1800", tracking_uri=uri, **QUIET)
+
+
+def test_conditions_are_split_from_the_operating_points():
+    from dataset.design_space import default_design_space
+    from pipelines.workflows.search import parse_operating, ring_space, split_conditions
+
+    points, conditions = split_conditions(["engine.speed_rpm=1600 ring.land_width_upper=1e-4; oil.viscosity_scale=1.1"],
+                                          default_design_space())  # fmt: skip
+    assert conditions == {}  # every one is a variable of the full space: parse_operating judges them
+    points, conditions = split_conditions(["engine.speed_rpm=1600, oil.viscosity_scale=1.1 ; engine.speed_rpm=1600"],
+                                          ring_space())  # fmt: skip
+    assert conditions == {"engine.speed_rpm": 1600.0, "oil.viscosity_scale": 1.1}
+    assert points == [";"]
+    assert parse_operating(points, ring_space()) == parse_operating([], ring_space())  # the default point
+    with pytest.raises(ValueError, match="already 1600"):
+        split_conditions(["engine.speed_rpm=1600; engine.speed_rpm=1800"], ring_space())
+    with pytest.raises(ValueError, match=r"engine\.speed_rpm"):
+        split_conditions(["engine.speed_rpm=-5"], ring_space())
+
+
 def test_trust_region_grows_on_success_shrinks_on_failure_and_restarts():
     tolerance = failure_tolerance(9, 2)
     assert tolerance == 5  # ceil(max(4, 9) / 2)
@@ -230,8 +272,12 @@ def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     rows = len(load_dataset(store).designs)
     out = root / "cli-out"
     base = ["optimize", "--data", str(store), "--tracking-uri", uri, "--out", str(out)]
-    assert main(["optimize", "--data", str(root / "nowhere"), "--tracking-uri", uri]) == 2
+    (root / "not-a-store").mkdir(exist_ok=True)
+    (root / "not-a-store" / "notes.txt").write_text("a folder of something else")
+    assert main(["optimize", "--data", str(root / "not-a-store"), "--tracking-uri", uri]) == 2
     assert "not a dataset directory" in capsys.readouterr().err
+    assert main(["optimize", "--data", str(root / "nowhere"), "--tracking-uri", uri, "--budget", "0"]) == 2
+    assert not (root / "nowhere").exists()  # a new dataset is begun only once every option is checked
     assert main([*base, "--budget", "0"]) == 2
     assert "budget = 0 is not allowed" in capsys.readouterr().err
     assert main([*base, "--objectives", "max:friction"]) == 2

@@ -43,16 +43,21 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
-def dataset_dir(value: str) -> Any:
-    """The --data option as a Path to an existing dataset store, or a UsageError saying what is wrong."""
+def dataset_dir(value: str, *, may_begin: bool = False) -> Any:
+    """The --data option as a Path to an existing dataset store, or a UsageError saying what is wrong.
+    With ``may_begin``, a folder that does not exist yet or is empty is one too: the command begins
+    a store there (checked writable, nothing created)."""
     from pathlib import Path
 
     if not value:
         raise UsageError("--data DIR is required: a dataset directory made by tlocr generate")
     path = Path(value)
-    if not (path / "metadata.json").is_file():
-        raise UsageError(f"--data {path}: not a dataset directory (no metadata.json); make one with tlocr generate")
-    return path
+    if (path / "metadata.json").is_file():
+        return path
+    if may_begin and not (path.is_dir() and any(path.iterdir())):
+        return output_dir(value, "--data")
+    begin = " or a new or empty folder to begin one" if may_begin else ""
+    raise UsageError(f"--data {path}: not a dataset directory (no metadata.json); make one with tlocr generate{begin}")
 
 
 def output_dir(value: Any, option: str = "--out") -> Any:

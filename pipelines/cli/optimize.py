@@ -26,7 +26,7 @@ def _optimize(args: argparse.Namespace) -> int:
     from pipelines.workflows.search import Objective
 
     options = args.options
-    data = dataset_dir(options["data"])
+    data = dataset_dir(options["data"], may_begin=True)
     try:
         objectives = tuple(Objective.parse(text) for text in options["objectives"].split(",") if text.strip())
         constraints = tuple(parse_constraint(text) for text in args.constraint) if args.constraint else None
@@ -63,14 +63,16 @@ def register(commands: argparse._SubParsersAction) -> None:
     doc = sys.modules[__name__].__doc__.split("\n\n")[1]
     parser = commands.add_parser("optimize", help="optimise ring designs by the solver, guided by a model of its runs",
                                  description=doc)  # fmt: skip
-    parser.add_argument("--data", metavar="DIR", help="dataset directory (env TLOCR_DATA; required); grows")
+    parser.add_argument("--data", metavar="DIR", help="dataset directory (env TLOCR_DATA; required); grows; a new "
+                        "or empty folder begins a dataset of the ring variables")  # fmt: skip
     parser.add_argument(
         "--operating",
         action="append",
         default=[],
         metavar="PATH=VALUE",
         help="operating point(s): engine.speed_rpm=1200 oil.viscosity_scale=1.0; ';' separates "
-        "points, objectives averaged over them (repeatable; default the space's defaults)",
+        "points, objectives averaged over them (repeatable; default the space's defaults); a case field the "
+        "dataset's space does not vary holds for every point (a new dataset takes it, an existing one must hold it)",
     )
     parser.add_argument("--budget", type=int, metavar="N", help="solver runs of new designs (default 20)")
     parser.add_argument("--batch", type=int, metavar="K", help="designs solved side by side a round "

@@ -502,9 +502,7 @@ def optimize(
 
     The stages: check the options against the dataset, open (or resume) the record, run the
     rounds (:class:`_Loop`), write the report and log it to MLflow."""
-    from dataset.design_space import DesignSpace
     from dataset.runner import SolverPool, check_workers
-    from dataset.store import read_metadata
     from hifi_solver.files import output_folder
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
@@ -513,8 +511,8 @@ def optimize(
     _check_outputs(options.objectives, options.constraints)
     data_dir, out = Path(data_dir), Path(out)
     uri = resolve_uri(tracking_uri)
-    space = DesignSpace.from_dict(read_metadata(data_dir)["space"])
-    operating = parse_operating(list(options.operating), space)
+    space, points = _open_store(data_dir, list(options.operating), log)
+    operating = parse_operating(points, space)
     workers = check_workers(options.workers)
     batch = options.batch or workers
     settings = options.settings() | {"data": str(data_dir.resolve()), "batch": batch}
@@ -532,6 +530,40 @@ def optimize(
         report = _report(record, options, loop.constraints, operating, space, data_dir, out)
         _log_outcome(mlflow, report, out)
     return report
+
+
+def _open_store(data_dir: Path, operating: list[str], log: Callable[[str], None]) -> tuple[Any, list[str]]:
+    """The dataset's space and the operating points' assignments (``--operating``) without the
+    conditions that the space does not vary (search.split_conditions). Where ``data_dir`` holds no
+    store yet, it begins one: the default space's ring variables, on the default case with those
+    conditions set, and no rows (the loop's runs are all it will hold). A condition that differs
+    from an existing store's base case is refused (its rows were all run at the store's value)."""
+    import tomllib
+
+    from dataset.design_space import DesignSpace
+    from dataset.store import METADATA, StoreWriter, new_metadata, read_metadata
+    from hifi_solver.case import SimulationCase, default_case
+    from pipelines.workflows.search import parse_operating, ring_space, split_conditions
+
+    if (data_dir / METADATA).is_file():
+        metadata = read_metadata(data_dir)
+        space = DesignSpace.from_dict(metadata["space"])
+        points, conditions = split_conditions(operating, space)
+        base = SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{data_dir} metadata")
+        for path, value in conditions.items():
+            if base.get(path) != value:
+                raise ValueError(f"operating {path} = {value!r} is not allowed: every design of the dataset {data_dir} "
+                                 f"ran at {path} = {base.get(path)!r} (its space does not vary it); give a new --data "
+                                 "folder to optimise at another value")  # fmt: skip
+        return space, points
+    space = ring_space()
+    points, conditions = split_conditions(operating, space)
+    parse_operating(points, space)  # refused before the store is begun
+    with StoreWriter(data_dir, new_metadata(space, default_case().replace(**conditions), 0, [])):
+        pass
+    held = ", ".join(f"{path} = {value!r}" for path, value in conditions.items()) or "the default case"
+    log(f"a new dataset of the {space.dimension} ring variables in {data_dir}, at {held}")
+    return space, points
 
 
 def _open_record(out: Path, settings: dict[str, Any], log: Callable[[str], None]) -> dict[str, Any]:

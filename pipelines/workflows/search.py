@@ -66,10 +66,12 @@ __all__ = [
     "operating_variables",
     "parse_operating",
     "predict_designs",
+    "ring_space",
     "ring_variables",
     "search",
     "select_candidates",
     "sobol_sensitivity",
+    "split_conditions",
     "worst",
 ]
 
@@ -113,6 +115,13 @@ def ring_variables(space: DesignSpace) -> tuple[DesignVariable, ...]:
     return space.with_role(Role.LEVER)
 
 
+def ring_space(space: DesignSpace | None = None) -> DesignSpace:
+    """The ring variables of ``space`` (default: the default design space) as a space of their own."""
+    from dataset.design_space import DesignSpace, default_design_space
+
+    return DesignSpace(ring_variables(default_design_space() if space is None else space))
+
+
 def operating_variables(space: DesignSpace) -> tuple[DesignVariable, ...]:
     """The operating conditions of the space (dataset.design_space.Role), in its order."""
     from dataset.design_space import Role
@@ -132,6 +141,38 @@ class OperatingPoint:
 
     def __str__(self) -> str:
         return " ".join(f"{path}={value:g}" for path, value in self.values)
+
+
+def split_conditions(items: Sequence[str], space: DesignSpace) -> tuple[list[str], dict[str, Any]]:
+    """The ``items`` of :func:`parse_operating` less the assignments of case fields that are no
+    variable of ``space`` (conditions the dataset holds fixed, e.g. engine.speed_rpm in a ring-only
+    space): (the rest, in order and with their ``;`` points, {path: value} of those conditions).
+
+    A condition holds for every point, so it must have one value wherever it is given; its value
+    is read and checked as ``--set`` reads it (hifi_solver.case.parse_field_value). Raises
+    ValueError naming the path otherwise.
+    """
+    from hifi_solver.case import SimulationCase, default_case, parse_field_value
+
+    variables, fields = set(space.paths), set(SimulationCase.field_paths())
+    rest: list[str] = []
+    conditions: dict[str, Any] = {}
+    for item in items:
+        kept = []
+        for token in item.replace(";", " ; ").replace(",", " ").split():
+            path, sep, text = token.partition("=")
+            if not sep or path in variables or path not in fields:
+                kept.append(token)  # parse_operating's to judge
+                continue
+            value = parse_field_value(path, text)
+            if conditions.get(path, value) != value:
+                raise ValueError(f"operating {path} = {text!r} is not allowed: {path} is no variable of the dataset's "
+                                 f"space, a condition of every point, and is already {conditions[path]!r}")  # fmt: skip
+            conditions[path] = value
+        rest.append(" ".join(kept))
+    if conditions:
+        default_case().replace(**conditions)  # ValueError naming a field whose value the case refuses
+    return rest, conditions
 
 
 def parse_operating(items: Sequence[str], space: DesignSpace) -> tuple[OperatingPoint, ...]:
