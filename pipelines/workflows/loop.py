@@ -794,6 +794,21 @@ class _Loop:
 # -- the report ---------------------------------------------------------------------------------
 
 
+def _held(data_dir: Path, space: Any) -> str:
+    """The operating conditions of the default space (engine speed, oil viscosity) that the dataset's
+    base case holds fixed, with their values."""
+    import tomllib
+
+    from dataset.design_space import default_design_space
+    from dataset.store import read_metadata
+    from hifi_solver.case import SimulationCase
+    from pipelines.workflows.search import operating_variables
+
+    base = SimulationCase.from_dict(tomllib.loads(read_metadata(data_dir)["solver_config"]))
+    fixed = [v.path for v in operating_variables(default_design_space()) if v.path not in space.paths]
+    return ", ".join(f"{path} = {base.get(path):g}" for path in fixed) or "no operating condition fixed"
+
+
 def _improvement(objective: Objective, default: float, best: float) -> float:
     """Relative improvement of ``best`` over ``default`` in the objective's direction (> 0 better)."""
     return objective.sign * (default - best) / abs(default)
@@ -836,7 +851,9 @@ def _report(record: dict[str, Any], options: LoopOptions, constraints: Sequence[
             comparison = f"{int(at.sum())} initial designs at the point, none meeting the constraints"
 
     objectives = options.objectives
-    lines = ["# Optimisation report", "", f"Operating points: {'; '.join(map(str, operating))}",
+    points = "; ".join(str(point) for point in operating if point.values) or "none varied by the dataset's space"
+    lines = ["# Optimisation report", "", f"Operating points: {points} (the dataset's base case holds "
+             f"{_held(data_dir, space)})",
              f"Objectives: {', '.join(o.describe() for o in objectives)}",
              f"Constraints (solver values at every point): {', '.join(record['constraints'])}", "",
              f"Default design: {first.name} = {default_value:.6g}", "",
