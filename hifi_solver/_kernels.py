@@ -95,14 +95,20 @@ def flank_gap(z_g, phi, arm, clearance, upper):
 
 
 @_jit
+def _haggstrom_step(pressure, beta):
+    """The Häggström step f(p) and df/dp [1/Pa] at one pressure [Pa] (paper eq. 2): a cubic
+    smoothstep from f = 0 at p = -beta to f = 1 at p = 0."""
+    s = min(max((pressure + beta) / beta, 0.0), 1.0)
+    return s * s * (3.0 - 2.0 * s), 6.0 * s * (1.0 - s) / beta
+
+
+@_jit
 def haggstrom_fraction(pressure, beta):
     """The Häggström step f(p) and df/dp [1/Pa] at pressures (n,) [Pa] (lubricant.haggstrom_fraction)."""
     fraction = np.empty_like(pressure)
     derivative = np.empty_like(pressure)
     for i in range(pressure.size):
-        s = min(max((pressure[i] + beta) / beta, 0.0), 1.0)
-        fraction[i] = s * s * (3.0 - 2.0 * s)
-        derivative[i] = 6.0 * s * (1.0 - s) / beta
+        fraction[i], derivative[i] = _haggstrom_step(pressure[i], beta)
     return fraction, derivative
 
 
@@ -117,15 +123,15 @@ def pressure_fill(code, pressure, beta, alpha):
     """rho / rho0 and d/dp of a model whose fill follows the pressure (Häggström, half-Sommerfeld)."""
     if code == HALF_SOMMERFELD:
         return np.ones_like(pressure), np.zeros_like(pressure)
-    # haggstrom_fraction then cavitation_scale, fused into one loop (two arrays allocated, not
-    # four: this runs for each film at every residual); the same operations in the same order.
+    # haggstrom_fraction then cavitation_scale in one loop (two arrays allocated, not four: this
+    # runs for each film at every residual); the same operations in the same order.
     both = np.empty((2, pressure.size))
     fill, d_fill = both[0], both[1]
     scale = 1.0 + alpha
     for i in range(pressure.size):
-        s = min(max((pressure[i] + beta) / beta, 0.0), 1.0)
-        fill[i] = (s * s * (3.0 - 2.0 * s) + alpha) / scale
-        d_fill[i] = 6.0 * s * (1.0 - s) / beta / scale
+        fraction, derivative = _haggstrom_step(pressure[i], beta)
+        fill[i] = (fraction + alpha) / scale
+        d_fill[i] = derivative / scale
     return fill, d_fill
 
 

@@ -157,6 +157,25 @@ def cached_surrogate(version: RegisteredVersion) -> Path | None:
     return remember(version, source)
 
 
+def _remove_dead_stagings(cache: Path) -> None:
+    """Remove the staging copies (``.<digest>.<pid>.<thread>.partial``) of processes no longer alive:
+    a query killed while copying leaves its staging folder, which nothing else would remove."""
+    for staging in cache.glob(".*.partial"):
+        pid = staging.name.split(".")[2] if staging.name.count(".") == 4 else ""
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process: alive
+        return True
+    return True
+
+
 def remember(version: RegisteredVersion, surrogate_folder: Path) -> Path:
     """Copy a version's surrogate folder into the cache under its digest and index it; returns the
     copy, or ``surrogate_folder`` itself (one line on stderr) when the cache cannot be written."""
@@ -167,6 +186,7 @@ def remember(version: RegisteredVersion, surrogate_folder: Path) -> Path:
     try:
         cache = _cache()
         target = cache / digest
+        _remove_dead_stagings(cache)
         if not target.is_dir():
             # Named by process and thread: two first queries at once each copy into their own.
             staging = cache / f".{digest}.{os.getpid()}.{threading.get_ident()}.partial"

@@ -165,3 +165,22 @@ def test_a_champion_whose_files_are_gone_is_said_to_be_so(tmp_path, cache, capsy
     assert "is version 1 of tlocr-surrogate" in lines[0]
     assert f"its files are gone (no {gone / 'artifacts' / 'surrogate' / 'surrogate.json'}" in lines[0]
     assert "no champion" not in lines[0]
+
+
+def test_a_killed_query_s_staging_copy_is_removed_and_a_live_one_is_kept(tmp_path, cache):
+    """A query killed while copying leaves ``.<digest>.<pid>.<thread>.partial``; the next copy into
+    the cache removes those of processes no longer alive, and leaves a live process's alone."""
+    import os
+    import subprocess
+    import sys
+
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(ended.stdout)  # a process that has exited (its pid is not reused within this test)
+    cache.mkdir(parents=True)
+    killed = cache / f".{'a' * 64}.{dead}.7.partial"
+    live = cache / f".{'b' * 64}.{os.getpid()}.{threading.get_ident() + 1}.partial"
+    for staging in (killed, live):
+        (staging / "half").mkdir(parents=True)
+    model_cache.cached_surrogate(_version(tmp_path))
+    assert not killed.exists()
+    assert live.exists()
