@@ -276,6 +276,15 @@ def test_a_good_record_passes_its_check():
     ]
 
 
+def test_objectives_in_the_command_line_s_form_pass_their_check():
+    """A record may name its objectives as --objectives does (``max:NAME``): the check reads them so."""
+    feasible = {"feasible": True, "fmep_total": 1.0, "moft_min_upper": 2.0}
+    objectives = check_record(_record(["fmep_total", "max:moft_min_upper"], [feasible]))
+    assert [(o.name, o.sign) for o in objectives] == [("fmep_total", 1.0), ("moft_min_upper", -1.0)]
+    with pytest.raises(ValueError, match="expected NAME, min:NAME or max:NAME"):
+        check_record(_record(["up:fmep_total"], [feasible]))
+
+
 def test_the_record_in_the_working_folder_is_read_only_when_asked_for(model, tmp_path, monkeypatch):
     served = []
     monkeypatch.setattr(pipelines.explorer, "serve", lambda explorer, port, **options: served.append(explorer))

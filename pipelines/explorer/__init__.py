@@ -239,10 +239,16 @@ def check_record(record: Any) -> list[Any]:
         direction = entry.get("direction") if isinstance(entry, Mapping) else None
         if not isinstance(name, str) or not (direction is None or isinstance(direction, str)):
             raise ValueError(f"loop.json objective {_quoted(entry)} is not allowed: expected an output's name")
+        if not isinstance(entry, Mapping):  # the command line's form, NAME, min:NAME or max:NAME
+            try:
+                name = Objective.parse(name).name
+            except ValueError:
+                raise ValueError(f"loop.json objective {_quoted(entry)} is not allowed: expected NAME, min:NAME "
+                                 "or max:NAME") from None  # fmt: skip
         if name not in outputs.SCALAR_REGISTRY:
             raise ValueError(f"loop.json objective {_quoted(name)} is not allowed: expected one of "
                              f"{', '.join(outputs.SCALAR_REGISTRY)}")  # fmt: skip
-        objectives.append(Objective(name, direction) if isinstance(entry, Mapping) else Objective.parse(name))
+        objectives.append(Objective(name, direction) if isinstance(entry, Mapping) else Objective.parse(entry))
     for number, entry in enumerate(rounds):
         designs = entry.get("designs") if isinstance(entry, Mapping) else None
         if not isinstance(designs, list):
