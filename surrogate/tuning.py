@@ -42,10 +42,13 @@ def tune_hyperparameters(
     base: TrainConfig | None = None,
     seed: int = 0,
     callbacks: Sequence[Callable[[Any, Any], None]] = (),
+    progress: Callable[[int], None] | None = None,
 ) -> Any:
     """An Optuna study (TPE, seeded) of ``n_trials`` trainings; returns the study.
 
-    Each trial's user attributes hold its best epoch and the epochs it ran.
+    Each trial's user attributes hold its best epoch and the epochs it ran. ``progress(epochs)``
+    counts the trials' epochs as :func:`fit_ensemble` does, ``n_trials * base.max_epochs`` in all
+    (the search space leaves max_epochs alone), so that a long first trial shows its pace.
     """
     import optuna
 
@@ -58,7 +61,8 @@ def tune_hyperparameters(
 
     def objective(trial: Any) -> float:
         options = {name: getattr(trial, method)(name, **kwargs) for name, (method, kwargs) in SEARCH_SPACE.items()}
-        _, history = fit_ensemble(x[train], z[train], x[validation], z[validation], replace(base, **options))
+        _, history = fit_ensemble(x[train], z[train], x[validation], z[validation], replace(base, **options),
+                                  progress=progress)  # fmt: skip
         trial.set_user_attr("best_epoch", history.best_epoch)
         trial.set_user_attr("epochs", len(history.validation_nll))
         trial.set_user_attr("validation_nll", history.validation_nll[history.best_epoch])

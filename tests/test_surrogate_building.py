@@ -181,3 +181,16 @@ def test_numpy_inference_is_the_torch_forward_pass():
     # the same float32 arithmetic in another library: agreement to a few float32 ulps
     np.testing.assert_allclose(numpy_mean, mean.numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(numpy_std, std.numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_hyperparameter_trials_count_their_epochs_to_the_total(data):
+    """tune_hyperparameters' progress counts every trial's epochs, early stops included, to
+    n_trials * max_epochs: the bar of `tlocr train --hpo-trials` moves within a trial and ends full."""
+    from surrogate.tuning import tune_hyperparameters
+
+    counted = []
+    config = TrainConfig(members=5, max_epochs=12, patience=3)
+    study = tune_hyperparameters(data, 2, base=config, seed=0, progress=counted.append)
+    assert len(study.trials) == 2
+    assert sum(counted) == 2 * config.max_epochs
+    assert len(counted) > 2  # epoch by epoch, not a trial at a time

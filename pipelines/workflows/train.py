@@ -206,16 +206,18 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
 
     experiment_id = mlflow.active_run().info.experiment_id
     started = time.perf_counter()
-    with progress_reporter(options.hpo_trials, "hyperparameter trials", unit="trial") as advance:
+    epochs = options.hpo_trials * base.max_epochs
+    with progress_reporter(epochs, f"hyperparameter trials ({options.hpo_trials}, epochs at most)",
+                           unit="epoch") as advance:  # fmt: skip
 
         def log_trial(study: Any, trial: Any) -> None:
             with mlflow.start_run(run_name=f"trial {trial.number}", nested=True, experiment_id=experiment_id):
                 mlflow.log_params(trial.params)
                 mlflow.log_metric("validation_rmse", trial.value)
                 mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
-            advance(1)
 
-        study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed, callbacks=[log_trial])
+        study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed,
+                                     callbacks=[log_trial], progress=advance)  # fmt: skip
     timings["hpo"] = time.perf_counter() - started
     log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
     return best_config(study, base), dict(study.best_params) | {"best_validation_rmse": study.best_value}
