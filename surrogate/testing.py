@@ -198,10 +198,13 @@ def write_synthetic_store(path: Any, n: int, seed: int, noise: float = 0.02, poi
     }
     curves |= {f"moft_plateau_{land}": curves[f"moft_{land}"] - _PLATEAU_HEIGHT for land in ("upper", "lower")}
     metadata = new_metadata(space, default_case().replace(**{"numerics.output_points": points}), seed, [n])
+    # One array for the curves the synthetic rows leave at zero: a fresh one per row and curve, each
+    # kept alive by its row's view until the flush, made the memory grow as n^2 (24 GB at 10 000 rows).
+    zeros = np.zeros_like(angle)
     with StoreWriter(Path(path), metadata, flush_rows=max(n, 1)) as writer:
         for row in range(n):
             record = frame.iloc[row].to_dict() | {name: values[row] for name, values in scalars.items()}
             record |= {"block": 0, "index": row, "reason": ""}
-            record |= {name: curves.get(name, np.zeros_like(angle))[row] for name in curve_names()}
+            record |= {name: curves.get(name, zeros)[row] for name in curve_names()}
             writer.add(record)
     return load_dataset(path)
