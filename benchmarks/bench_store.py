@@ -37,7 +37,7 @@ def _write(path: Path, rows: int) -> float:
     started = time.perf_counter()
     # The parts as a writer without compaction leaves them (or one killed before its merges).
     store.COMPACT_AT = 10**9
-    store.StoreWriter._merge_as_it_goes = lambda writer: None
+    store.StoreWriter._merge_as_it_goes = lambda writer, written: None
     with store.StoreWriter(path, store.new_metadata(space, base, 0, [rows]), flush_rows=4) as writer:
         for index in range(rows):
             writer.add({"id": f"{index:032x}", "block": 0, "index": index, "status": "ok", "reason": "",

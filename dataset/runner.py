@@ -29,7 +29,6 @@ import logging
 import os
 import socket
 import time
-import tomllib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -606,8 +605,7 @@ def add_designs(
     """
     import numpy as np
 
-    from dataset.store import SOURCES, StoreWriter, design_id, load_dataset, read_metadata
-    from hifi_solver.case import SimulationCase
+    from dataset.store import SOURCES, StoreWriter, base_case, design_id, load_dataset, read_metadata
 
     if source not in SOURCES:
         raise ValueError(f"source = {source!r} is not allowed: expected one of {', '.join(SOURCES)}")
@@ -617,7 +615,7 @@ def add_designs(
     values = np.atleast_2d(np.asarray(values, dtype=float))
     if values.shape[1] != space.dimension:
         raise ValueError(f"values has {values.shape[1]} columns; the store's space has {space.dimension}")
-    base = SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{out} metadata")
+    base = base_case(metadata, str(out))
     stored = load_dataset(out, curves=False).designs
     start = int((stored["block"] == OPTIMISATION_BLOCK).sum())
     ids = [design_id(tuple(map(float, row)), space, metadata["solver_config_digest"], metadata["solver_version"])

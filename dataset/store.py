@@ -42,6 +42,7 @@ __all__ = [
     "Dataset",
     "StoreLocked",
     "StoreWriter",
+    "base_case",
     "check_compatible",
     "dataset_digest",
     "design_id",
@@ -63,8 +64,9 @@ SOURCES = ("lhs", "optimisation", "reference")
 METADATA = "metadata.json"
 PARTS = "parts"
 _PART = re.compile(r"^part-(\d{6})\.parquet$")
-# Parts are merged into parts of COMPACT_ROWS rows when a writer ends with COMPACT_AT or more
-# smaller ones (StoreWriter.compact): 1024 rows hold about 80 MB of curves.
+# A writer merges its small parts into parts of at least COMPACT_ROWS rows each time it has
+# written that many rows, and at a clean end once COMPACT_AT small parts are there
+# (StoreWriter.compact): 1024 rows hold about 80 MB of curves.
 COMPACT_ROWS, COMPACT_AT = 1024, 16
 
 
@@ -133,6 +135,16 @@ def _git_commit() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout.strip() or None if done.returncode == 0 else None
+
+
+def base_case(metadata: Mapping[str, Any], origin: str) -> Any:
+    """The case a store's rows ran on (its metadata's ``solver_config``); ``origin`` names the store
+    in the error of a configuration that is no valid case."""
+    import tomllib
+
+    from hifi_solver.case import SimulationCase
+
+    return SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{origin} metadata")
 
 
 def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence[int]) -> dict[str, Any]:
@@ -216,7 +228,7 @@ class StoreWriter:
         self.metadata = dict(metadata)
         self.flush_rows, self.flush_seconds = flush_rows, flush_seconds
         self._rows: list[dict[str, Any]] = []
-        self._unmerged_rows = self._flushed_rows = 0  # rows in the small parts this writer wrote since its last merge
+        self._unmerged_rows = 0  # rows in the small parts this writer wrote since its last merge
         self._last_flush = time.monotonic()
         self._lock_file: Any = None
 
@@ -263,9 +275,8 @@ class StoreWriter:
         if not self._rows:
             return None
         target = self._write_part(_rows_table(self._rows, self.metadata))
-        self._flushed_rows = len(self._rows)
-        self._rows = []
-        self._merge_as_it_goes()
+        written, self._rows = len(self._rows), []
+        self._merge_as_it_goes(written)
         return target
 
     def _write_part(self, table: Any) -> Path:
@@ -307,13 +318,12 @@ class StoreWriter:
             return 0
         done = set().union(*(_read_part(part, columns=["id"]).column("id").to_pylist()
                              for part in parts if rows[part] >= COMPACT_ROWS))  # fmt: skip
-        removed, group = 0, []
+        removed, group, count = 0, [], 0
         for part in small:
             group.append(part)
-            if sum(rows[p] for p in group) < COMPACT_ROWS and part is not small[-1]:
-                continue
-            if sum(rows[p] for p in group) < COMPACT_ROWS and len(group) < 2:
-                break  # the rest is one part already
+            count += rows[part]
+            if count < COMPACT_ROWS and (part is not small[-1] or len(group) < 2):
+                continue  # a group still short of COMPACT_ROWS, or a rest that is one part already
             merged = pa.concat_tables([_read_part(p) for p in group], promote_options="default")
             first: dict[str, int] = {}
             for position, key in enumerate(merged.column("id").to_pylist()):
@@ -322,12 +332,13 @@ class StoreWriter:
             done.update(first)
             self._write_part(merged.take(pa.array(sorted(first.values()), pa.int64())))
             _remove_parts(group)
-            removed, group = removed + len(group), []
+            removed, group, count = removed + len(group), [], 0
         return removed
 
-    def _merge_as_it_goes(self) -> None:
-        """After a flush: merge once the small parts written since the last merge hold COMPACT_ROWS rows."""
-        self._unmerged_rows += self._flushed_rows
+    def _merge_as_it_goes(self, written: int) -> None:
+        """After a flush of ``written`` rows: merge once the small parts written since the last merge
+        hold COMPACT_ROWS rows."""
+        self._unmerged_rows += written
         if self._unmerged_rows >= COMPACT_ROWS:
             self.compact(least=2)
             self._unmerged_rows = 0
@@ -468,6 +479,8 @@ def load_dataset(path: str | os.PathLike[str], *, curves: bool | Sequence[str] =
     path = Path(path)
     metadata = read_metadata(path)
     stored = metadata["curves"]
+    if isinstance(curves, str):  # a name alone would be read as its letters
+        raise ValueError(f"curves = {curves!r} is not allowed: expected True, False or a sequence of curve names")
     wanted = list(stored) if curves is True else [] if curves is False else list(curves)
     if unknown := [name for name in wanted if name not in stored]:
         raise ValueError(f"curves = {unknown!r} is not allowed: the store holds the curves {', '.join(stored)}")

@@ -127,11 +127,10 @@ def pressure_fill(code, pressure, beta, alpha):
     # runs for each film at every residual); the same operations in the same order.
     both = np.empty((2, pressure.size))
     fill, d_fill = both[0], both[1]
-    scale = 1.0 + alpha
     for i in range(pressure.size):
         fraction, derivative = _haggstrom_step(pressure[i], beta)
-        fill[i] = (fraction + alpha) / scale
-        d_fill[i] = derivative / scale
+        fill[i] = cavitation_scale(fraction, alpha)
+        d_fill[i] = derivative / (1.0 + alpha)
     return fill, d_fill
 
 

@@ -12,7 +12,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["json_safe", "output_folder", "read_toml", "unwritable_reason", "write_atomic"]
+__all__ = ["json_safe", "output_folder", "process_alive", "read_toml", "unwritable_reason", "write_atomic"]
 
 
 def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> Path:
@@ -114,3 +114,17 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, numbers.Real):
         return float(value) if math.isfinite(value) else None
     return value
+
+
+def process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists on this host (0 or less: unknown, taken as gone): the owner
+    test of what a process leaves behind it (staging copies, MLflow runs)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True

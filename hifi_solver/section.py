@@ -558,8 +558,7 @@ def default_loads(section: SectionFE, expander_load: float) -> np.ndarray:
 
 def face_openings(section: SectionFE, u: np.ndarray) -> np.ndarray:
     """Film openings [m] at every face node (hat-weighted means), node order of the SectionModel."""
-    unit = np.asarray(section.face_trace.T @ _unit_opening(section)).ravel()
-    return np.asarray(section.face_trace.T @ u).ravel() / unit
+    return np.asarray(section.face_trace.T @ u).ravel() / _hat_masses(section)
 
 
 # -- the model the cycle solver uses ---------------------------------------------------------
@@ -645,8 +644,7 @@ def model_from_section(section: SectionFE, mesh_size: float) -> SectionModel:
     """Compute a SectionModel from an assembled section (the work behind :func:`section_model`)."""
     fe = section.fe
     rb = section.face_radius
-    trace = section.face_trace
-    hat_masses = np.asarray(trace.T @ _unit_opening(section)).ravel()  # int phi_j r ds [m^2]
+    hat_masses = _hat_masses(section)
     # A unit load [N/m] at node j is the pressure phi_j / w_j with w_j = int phi_j r ds / rb.
     weights = hat_masses / rb
     compliance = face_compliance(section, ("upper_land", "lower_land"))
@@ -685,7 +683,7 @@ def face_compliance(section: SectionFE, names: Sequence[str] = FACE_NAMES) -> np
     if unknown or not names:
         raise ValueError(f"names = {tuple(names)!r} is not allowed: expected faces among {', '.join(index)}")
     columns = np.concatenate([np.arange(offsets[index[name]], offsets[index[name] + 1]) for name in names])
-    hat_masses = np.asarray(section.face_trace.T @ _unit_opening(section)).ravel()[columns]  # int phi_j r ds
+    hat_masses = _hat_masses(section)[columns]
     trace = section.face_trace[:, columns].tocsc()
     face_dofs = np.unique(trace.indices)
     unit_loads = np.zeros((section.fe.basis.N, len(face_dofs)))
@@ -693,6 +691,12 @@ def face_compliance(section: SectionFE, names: Sequence[str] = FACE_NAMES) -> np
     inverse = section.solve_free(unit_loads)[face_dofs]  # (K^-1)_DD under the rigid-mean constraints
     face_trace = trace[face_dofs].toarray()
     return section.face_radius * (face_trace.T @ inverse @ face_trace) / np.outer(hat_masses, hat_masses)
+
+
+def _hat_masses(section: SectionFE) -> np.ndarray:
+    """int phi_j r ds [m^2] of every film node's hat function (n_nodes,), SectionModel's node order:
+    the openings S^T u of a unit opening on every face."""
+    return np.asarray(section.face_trace.T @ _unit_opening(section)).ravel()
 
 
 def _unit_opening(section: SectionFE) -> np.ndarray:

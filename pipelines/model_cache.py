@@ -160,20 +160,12 @@ def cached_surrogate(version: RegisteredVersion) -> Path | None:
 def _remove_dead_stagings(cache: Path) -> None:
     """Remove the staging copies (``.<digest>.<pid>.<thread>.partial``) of processes no longer alive:
     a query killed while copying leaves its staging folder, which nothing else would remove."""
+    from hifi_solver.files import process_alive
+
     for staging in cache.glob(".*.partial"):
         pid = staging.name.split(".")[2] if staging.name.count(".") == 4 else ""
-        if pid.isdigit() and not _alive(int(pid)):
+        if pid.isdigit() and not process_alive(int(pid)):
             shutil.rmtree(staging, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process: alive
-        return True
-    return True
 
 
 def remember(version: RegisteredVersion, surrogate_folder: Path) -> Path:

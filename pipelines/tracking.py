@@ -208,28 +208,17 @@ HOST_TAG, PID_TAG = "tlocr.host", "tlocr.pid"
 def _end_orphaned_runs(client: Any, experiment_id: str) -> None:
     """Mark KILLED the RUNNING runs of ``experiment_id`` started on this host by a process that is
     gone, and their RUNNING children (the tuning trials of a killed training)."""
+    from hifi_solver.files import process_alive
+
     host = socket.gethostname()
     running = client.search_runs([experiment_id], filter_string="attributes.status = 'RUNNING'", max_results=1000)
     orphans = [run.info.run_id for run in running if run.data.tags.get(HOST_TAG) == host
-               and not _alive(int(run.data.tags.get(PID_TAG, "0") or 0))]  # fmt: skip
+               and not process_alive(int(run.data.tags.get(PID_TAG, "0") or 0))]  # fmt: skip
     for run in running:
         if run.data.tags.get("mlflow.parentRunId") in orphans:
             orphans.append(run.info.run_id)
     for run_id in orphans:
         client.set_terminated(run_id, status="KILLED")
-
-
-def _alive(pid: int) -> bool:
-    """Whether a process ``pid`` exists on this host (0: unknown, taken as gone)."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: alive
-        return True
-    return True
 
 
 def log_dataset(mlflow: Any, data: Any, path: Path, *, context: str) -> None:

@@ -538,18 +538,16 @@ def _open_store(data_dir: Path, operating: list[str], log: Callable[[str], None]
     store yet, it begins one: the default space's ring variables, on the default case with those
     conditions set, and no rows (the loop's runs are all it will hold). A condition that differs
     from an existing store's base case is refused (its rows were all run at the store's value)."""
-    import tomllib
-
     from dataset.design_space import DesignSpace
-    from dataset.store import METADATA, StoreWriter, new_metadata, read_metadata
-    from hifi_solver.case import SimulationCase, default_case
+    from dataset.store import METADATA, StoreWriter, base_case, new_metadata, read_metadata
+    from hifi_solver.case import default_case
     from pipelines.workflows.search import parse_operating, ring_space, split_conditions
 
     if (data_dir / METADATA).is_file():
         metadata = read_metadata(data_dir)
         space = DesignSpace.from_dict(metadata["space"])
         points, conditions = split_conditions(operating, space)
-        base = SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{data_dir} metadata")
+        base = base_case(metadata, str(data_dir))
         for path, value in conditions.items():
             if base.get(path) != value:
                 raise ValueError(f"operating {path} = {value!r} is not allowed: every design of the dataset {data_dir} "
@@ -797,14 +795,11 @@ class _Loop:
 def _held(data_dir: Path, space: Any) -> str:
     """The operating conditions of the default space (engine speed, oil viscosity) that the dataset's
     base case holds fixed, with their values."""
-    import tomllib
-
     from dataset.design_space import default_design_space
-    from dataset.store import read_metadata
-    from hifi_solver.case import SimulationCase
+    from dataset.store import base_case, read_metadata
     from pipelines.workflows.search import operating_variables
 
-    base = SimulationCase.from_dict(tomllib.loads(read_metadata(data_dir)["solver_config"]))
+    base = base_case(read_metadata(data_dir), str(data_dir))
     fixed = [v.path for v in operating_variables(default_design_space()) if v.path not in space.paths]
     return ", ".join(f"{path} = {base.get(path):g}" for path in fixed) or "no operating condition fixed"
 
