@@ -59,10 +59,13 @@ class ScalarEnsemble:
         centre = z.mean(axis=0)
         return centre + self.spread_scale * (z - centre), centre
 
-    def member_means(self, values: ArrayLike) -> NDArray:
-        """Each member's prediction (members, n, k) [the outputs' units] at designs (n, d)."""
+    def member_means(self, values: ArrayLike, member: int | None = None) -> NDArray:
+        """Each member's prediction (members, n, k) [the outputs' units] at designs (n, d), or
+        member ``member``'s alone (n, k)."""
         z, _ = self._standardised(values)
-        return np.stack([self.transform.inverse(member) for member in z])
+        if member is not None:
+            return self.transform.inverse(z[member])
+        return np.stack([self.transform.inverse(m) for m in z])
 
     def predict(self, values: ArrayLike) -> Prediction:
         """Mean and standard deviation of the members' predictions (calibrated), name -> (n,)."""
@@ -88,6 +91,11 @@ class ScalarEnsemble:
                 "spread_scale": self.spread_scale.tolist(), "info": self.info}  # fmt: skip
         write_atomic(directory / _META, json.dumps(meta))
         return directory
+
+    @staticmethod
+    def saved_in(directory: str | Path) -> bool:
+        """Whether ``directory`` holds a model of this kind (:meth:`save`)."""
+        return (Path(directory) / _META).is_file()
 
     @classmethod
     def load(cls, directory: str | Path) -> ScalarEnsemble:

@@ -1,10 +1,12 @@
 """`tlocr optimize`: ring designs with less friction and no more oil left, proven by the solver.
 
 A trust-region Bayesian optimisation over the ring variables at fixed operating points
-(--operating, default the design space's defaults): after every batch of solver runs a cross-validated
-ensemble is refitted on every run in the dataset, and each design of the next batch is the best,
-under one ensemble member's predictions, of --candidates random designs in a region about the best
-verified design (Thompson sampling), until --budget solver runs. Default objectives: fmep_total and
+(--operating, default the design space's defaults): after every batch of solver runs a model
+(--model: Gaussian processes, or a cross-validated ensemble) is refitted on every run in the
+dataset, and each design of the next batch is the best, under one posterior draw (Thompson
+sampling) or the mean with the constraints backed off by a standard deviation, of --candidates
+random designs in a region about the best verified design, polished on the model, until --budget
+solver runs. Default objectives: fmep_total and
 oil_left_downstroke, minimised (max:NAME maximises); default constraints: the default design's
 solver values (each land's MOFT minimum at least, peak asperity pressure and oil left at most),
 and a predicted failure probability at most 0.1. Everything goes to --out (loop.json, report.md,
@@ -33,7 +35,7 @@ def _optimize(args: argparse.Namespace) -> int:
         loop = LoopOptions(
             budget=options["budget"], batch=options["batch"] or None, candidates=options["candidates"],
             seed=options["seed"], objectives=objectives, constraints=constraints, operating=tuple(args.operating),
-            workers=options["workers"] or None,
+            workers=options["workers"] or None, model=options["model"],
         )  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -79,6 +81,8 @@ def register(commands: argparse._SubParsersAction) -> None:
                                                                "(default the number of workers)")  # fmt: skip
     parser.add_argument("--candidates", type=int, metavar="N", help="random designs each chosen design is the "
                                                                     "best of (default 2048)")  # fmt: skip
+    parser.add_argument("--model", choices=("gp", "ensemble"), help="the model of the region: Gaussian processes "
+                        "(default) or the cross-validated ensemble")  # fmt: skip
     parser.add_argument("--objectives", metavar="A,B",
                         help="one or two outputs: min:NAME to minimise, max:NAME to maximise, NAME the way the "
                              "output is better (lower FMEP and oil left, thicker films; "
@@ -96,6 +100,6 @@ def register(commands: argparse._SubParsersAction) -> None:
                                                      "(env TLOCR_OUT; default results/optimize)")  # fmt: skip
     parser.add_argument("--tracking-uri", metavar="URI", help="MLflow tracking URI")
     parser.add_argument("--json", action="store_true", help="print the outcome as JSON on stdout")
-    handler(parser, _optimize, data="", budget=20, batch=0, candidates=2048,
+    handler(parser, _optimize, data="", budget=20, batch=0, candidates=2048, model="gp",
             objectives="fmep_total,oil_left_downstroke",
             workers=0, seed=0, out="results/optimize", tracking_uri="")  # fmt: skip

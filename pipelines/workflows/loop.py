@@ -91,6 +91,13 @@ LEARNING_RATE = 1e-2
 # The polish of a chosen design (_polish): SLSQP iterations at most, and its finite-difference step
 # in the unit cube.
 POLISH_ITERATIONS, POLISH_STEP = 50, 1e-3
+# The design chosen by the model's mean meets each constraint by this many of the model's standard
+# deviations: the exploiting step stays feasible where the model is sure and stays near the
+# verified designs where it is not (the sample paths explore beyond).
+BACKOFF = 1.0
+# The models of the region (LoopOptions.model): Gaussian processes (surrogate.region_gp) or the
+# cross-validated MLP ensemble (surrogate.scalar_ensemble).
+MODELS = ("gp", "ensemble")
 
 
 @dataclass(frozen=True)
@@ -100,7 +107,8 @@ class LoopOptions:
     region solved before the first model (None: as many as the dataset lacks of d + 2 usable rows,
     d the number of design variables), ``candidates`` random designs each chosen design is the best
     of; ``constraints`` None for the defaults (the default design's verified values);
-    ``operating`` as `--operating` items; ``max_epochs`` of each fit."""
+    ``operating`` as `--operating` items; ``model`` of the region (MODELS); ``max_epochs`` of each
+    fit of the ensemble."""
 
     budget: int = 20
     batch: int | None = None
@@ -112,6 +120,7 @@ class LoopOptions:
     operating: tuple[str, ...] = ()
     workers: int | None = None
     max_epochs: int = 2000
+    model: str = "gp"
 
     def __post_init__(self) -> None:
         for name, least in (("budget", 1), ("candidates", 1), ("max_epochs", 1), ("seed", 0)):
@@ -119,6 +128,8 @@ class LoopOptions:
         for name in ("batch", "initial", "workers"):
             if getattr(self, name) is not None:
                 _check_integer(name, getattr(self, name), 0 if name == "initial" else 1)
+        if self.model not in MODELS:
+            raise ValueError(f"model = {self.model!r} is not allowed: expected one of {', '.join(MODELS)}")
         if not 1 <= len(self.objectives) <= 2:
             raise ValueError(f"objectives = {[o.name for o in self.objectives]} is not allowed: expected one or two")
         if len({o.name for o in self.objectives}) != len(self.objectives):
@@ -348,18 +359,24 @@ def choose(
 
     def predict(unit: NDArray, member: int | None) -> tuple[NDArray, NDArray]:
         """Objective values (n, m) and constraint violations (n, c) [relative; <= 0 met] of the
-        designs ``unit`` (n, r) under ``member`` (None: the ensemble mean)."""
+        designs ``unit`` (n, r) under ``member`` (None: the model's mean, each constraint backed off
+        by BACKOFF of its spread)."""
         values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(ring)])
         matrix = design_matrix(space, values, operating)
-        members = model.member_means(matrix)
-        sampled = members.mean(axis=0) if member is None else members[member]  # (p n, k)
         n = len(unit)
+        if member is None:
+            prediction = model.predict(matrix)
+            sampled = np.column_stack([prediction.mean[name] for name in model.scalar_names])  # (p n, k)
+            margin = BACKOFF * np.column_stack([prediction.std[name] for name in model.scalar_names])
+        else:
+            sampled, margin = model.member_means(matrix, member), np.zeros((points * n, len(column)))
 
-        def per_point(name: str) -> NDArray:
-            return sampled[:, column[name]].reshape(points, n)
+        def per_point(name: str, array: NDArray) -> NDArray:
+            return array[:, column[name]].reshape(points, n)
 
-        objective_values = np.column_stack([per_point(o.name).mean(axis=0) for o in objectives])
-        violations = [c.violation(per_point(c.name)).max(axis=0) for c in constraints]
+        objective_values = np.column_stack([per_point(o.name, sampled).mean(axis=0) for o in objectives])
+        violations = [(c.violation(per_point(c.name, sampled)) + per_point(c.name, margin) / abs(c.bound)).max(axis=0)
+                      for c in constraints]  # fmt: skip
         if failure is not None:
             violations.append(failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)
         return objective_values, np.column_stack(violations) if violations else np.zeros((n, 0))
@@ -645,9 +662,8 @@ class _Loop:
 
     def _round(self) -> None:
         from dataset.store import load_dataset
-        from pipelines.workflows.search import FailureClassifier
-        from surrogate.ensemble_training import TrainConfig
-        from surrogate.scalar_ensemble import ScalarEnsemble, fit_scalar_ensemble, usable_rows
+        from pipelines.workflows.search import FailureClassifier, design_matrix
+        from surrogate.scalar_ensemble import usable_rows
         from surrogate.threads import fixed_threads
 
         options, number = self.options, len(self.record["rounds"])
@@ -670,20 +686,18 @@ class _Loop:
             self.log(f"round {number}: {count} designs of the first trust region before the first model")
             kind, fit = "initial", {}
         else:
-            previous = ScalarEnsemble.load(self.out / MODEL) if (self.out / MODEL).exists() else None
-            config = TrainConfig(max_epochs=options.max_epochs, patience=100 if previous is None else 50,
-                                 learning_rate=LEARNING_RATE, seed=options.seed * 1000 + number)  # fmt: skip
-            model = fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous,
-                                        spread_scale=_spread_scale(history, self.names))  # fmt: skip
-            model.save(self.out / MODEL)
-            failure = FailureClassifier.fit(designs, self.space)
-            # One thread for everything a choice computes: SLSQP's linear algebra runs on scipy's
-            # own BLAS, whose results on two threads differ in their last bits (issue 17).
+            best_values = np.array([[v.from_unit(best_unit[k : k + 1])[0] for k, v in enumerate(self.ring)]])
+            # Fitted with one thread, as everything a choice computes: SLSQP's linear algebra runs
+            # on scipy's own BLAS, whose results on two threads differ in their last bits (issue
+            # 17), and a small GP's fit is faster on one thread than on two.
             with fixed_threads():
+                model = self._fit(designs, history, design_matrix(self.space, best_values, self.operating[:1])[0],
+                                  number)  # fmt: skip
+                model.save(self.out / MODEL)
+                failure = FailureClassifier.fit(designs, self.space)
                 chosen = self._choose(model, failure, history, region, count, rng)
             kind, fit = "thompson", model.info
-            self.log(f"round {number}: model of {fit['rows']} rows ({fit['epochs']} epochs, held-out RMSE "
-                     f"{fit['held_out_rmse']:.3g}); region {region.length:.3g}; "
+            self.log(f"round {number}: {_describe_fit(self.options.model, fit)}; region {region.length:.3g}; "
                      f"verifying {len(chosen)} designs")  # fmt: skip
         opened = {"round": number, "kind": kind, "model": fit, "region": asdict(region),
                   "designs": [{**c, "unit": [float(u) for u in c["unit"]],
@@ -692,6 +706,25 @@ class _Loop:
         self.record["open_round"] = opened  # a kill while solving leaves these to the rerun
         _write_record(self.out, self.record)
         self._finish_round(opened)
+
+    def _fit(self, designs: Any, history: Sequence[dict[str, Any]], centre: NDArray, number: int) -> Any:
+        """The round's model of the dataset's usable rows (LoopOptions.model), started from the
+        previous round's where the output folder holds one; ``centre`` (d,) [the space's units]
+        the region's centre, about which a Gaussian process keeps its rows."""
+        seed = self.options.seed * 1000 + number
+        if self.options.model == "gp":
+            from surrogate.region_gp import fit_region_gp
+
+            previous = _load_model(self.out / MODEL, "gp")
+            return fit_region_gp(designs, self.space, self.names, seed=seed, centre=centre, previous=previous)
+        from surrogate.ensemble_training import TrainConfig
+        from surrogate.scalar_ensemble import fit_scalar_ensemble
+
+        previous = _load_model(self.out / MODEL, "ensemble")
+        config = TrainConfig(max_epochs=self.options.max_epochs, patience=100 if previous is None else 50,
+                             learning_rate=LEARNING_RATE, seed=seed)  # fmt: skip
+        return fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous,
+                                   spread_scale=_spread_scale(history, self.names))  # fmt: skip
 
     def _choose(self, model: Any, failure: Any, history: Sequence[dict[str, Any]], region: TrustRegion, count: int,
                 rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
@@ -787,6 +820,23 @@ class _Loop:
         rows = add_designs(self.data_dir, values, source=source, simulate=self.simulate, pool=self.pool, **options)
         self.prepared = True
         return _verified(rows, self.names, len(self.operating))
+
+
+def _load_model(directory: Path, kind: str) -> Any:
+    """The loop's model of ``kind`` (MODELS) saved in ``directory``, or None where there is none."""
+    if kind == "gp":
+        from surrogate.region_gp import RegionGP as Model
+    else:
+        from surrogate.scalar_ensemble import ScalarEnsemble as Model
+    return Model.load(directory) if Model.saved_in(directory) else None
+
+
+def _describe_fit(model: str, fit: dict[str, Any]) -> str:
+    """A round's model in a few words, from its ``info``."""
+    if model == "gp":
+        noisy = [f"{name} {noise:.2g}" for name, noise in fit["noise"].items() if noise > 1e-4]
+        return f"Gaussian processes of {fit['rows']} rows (noise above 1e-4: {', '.join(noisy) or 'none'})"
+    return f"model of {fit['rows']} rows ({fit['epochs']} epochs, held-out RMSE {fit['held_out_rmse']:.3g})"
 
 
 # -- the report ---------------------------------------------------------------------------------
@@ -886,7 +936,6 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
     from pipelines.workflows.search import sobol_sensitivity
-    from surrogate.scalar_ensemble import ScalarEnsemble
 
     plots = []
     objectives = options.objectives
@@ -931,7 +980,7 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     plots.append(save_png(fig, out / "history.png"))
 
     if (out / MODEL).exists():
-        model = ScalarEnsemble.load(out / MODEL)
+        model = _load_model(out / MODEL, options.model)
         fig, axes = figure(1, len(objectives), figsize=(6 * len(objectives), 4.5), squeeze=False)
         for ax, objective in zip(axes[0], objectives, strict=True):
             indices = sobol_sensitivity(model, operating=operating, output=objective.name, n=1024, seed=0)
