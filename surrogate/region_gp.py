@@ -66,14 +66,17 @@ class RegionGP:
     """Scalars ``transform.names`` at designs of ``space`` [the variables' units] by the fitted
     ``model`` (a BoTorch SingleTaskGP) of the rows ``inputs`` (n, d) [unit cube] and ``targets``
     (n, k) [standardised by ``transform``], with the sample ``paths`` drawn so far (member ->
-    path). ``spread_scale`` (k,) is 1: a posterior needs no calibration (the loop's record of its
-    predictions shows how well it holds). ``info`` what the fit found."""
+    path). ``spread_scale`` (k,) widens (or narrows) the posterior's spread about its mean, the
+    standard deviation and the paths' deviations alike, to the calibration of the loop's own
+    record (surrogate.scalar_ensemble.calibrated_scale): a posterior whose hyperparameters were
+    fitted to a few dozen rows is often overconfident. ``info`` what the fit found."""
 
     space: DesignSpace
     transform: OutputTransform
     inputs: NDArray
     targets: NDArray
     model: Any
+    spread_scale: NDArray
     info: dict[str, Any] = field(default_factory=dict)
     paths: dict[int, Any] = field(default_factory=dict, repr=False)
 
@@ -86,10 +89,6 @@ class RegionGP:
         return MEMBERS
 
     @property
-    def spread_scale(self) -> NDArray:
-        return np.ones(len(self.scalar_names))
-
-    @property
     def length_scales(self) -> NDArray:
         """Each output's fitted length scale per variable (k, d) [unit cube]."""
         return self.model.covar_module.lengthscale.detach().numpy().reshape(len(self.scalar_names), -1)
@@ -99,12 +98,13 @@ class RegionGP:
         ``member``'s alone (n, k)."""
         import torch
 
-        x = torch.as_tensor(_unit(self.space, values), dtype=torch.float64)
         if member is None:
             return np.stack([self.member_means(values, j) for j in range(self.members)])
+        x = torch.as_tensor(_unit(self.space, values), dtype=torch.float64)
+        centre, _ = self._posterior(x)
         with torch.no_grad():
-            z = self._path(member)(x).numpy()[0]  # (k, n)
-        return self.transform.inverse(z.T)
+            z = self._path(member)(x).numpy()[0].T  # (n, k)
+        return self.transform.inverse(centre + self.spread_scale * (z - centre))
 
     def _path(self, member: int) -> Any:
         """Sample path ``member``, drawn when first asked for from the seed (info's seed, member):
@@ -120,17 +120,22 @@ class RegionGP:
         deviation of a log output by the delta method, OutputTransform.inverse_std)."""
         import torch
 
-        x = torch.as_tensor(_unit(self.space, values), dtype=torch.float64)
+        z, spread = self._posterior(torch.as_tensor(_unit(self.space, values), dtype=torch.float64))
+        mean, std = self.transform.inverse(z), self.transform.inverse_std(z, self.spread_scale * spread)
+        names = self.scalar_names
+        return Prediction({n: mean[:, k] for k, n in enumerate(names)}, {n: std[:, k] for k, n in enumerate(names)})
+
+    def _posterior(self, x: Any) -> tuple[NDArray, NDArray]:
+        """The posterior's mean and standard deviation (n, k) [standardised] at ``x`` (n, d) [unit cube]."""
+        import torch
+
         means, variances = [], []
         with torch.no_grad():
             for start in range(0, len(x), _CHUNK):
                 posterior = self.model.posterior(x[start : start + _CHUNK])
                 means.append(posterior.mean.numpy())
                 variances.append(posterior.variance.numpy())
-        z, spread = np.concatenate(means), np.sqrt(np.maximum(np.concatenate(variances), 0.0))
-        mean, std = self.transform.inverse(z), self.transform.inverse_std(z, spread)
-        names = self.scalar_names
-        return Prediction({n: mean[:, k] for k, n in enumerate(names)}, {n: std[:, k] for k, n in enumerate(names)})
+        return np.concatenate(means), np.sqrt(np.maximum(np.concatenate(variances), 0.0))
 
     def save(self, directory: str | Path) -> Path:
         """Write into ``directory`` (created), each file atomically: the model's state (its training
@@ -147,8 +152,9 @@ class RegionGP:
         write_atomic(directory / _STATE, buffer.getvalue())
         transform = {"names": list(self.transform.names), "log": list(self.transform.log),
                      "mean": list(self.transform.mean), "std": list(self.transform.std)}  # fmt: skip
-        write_atomic(directory / _META, json.dumps({"space": self.space.to_dict(), "transform": transform,
-                                                    "info": self.info}))  # fmt: skip
+        meta = {"space": self.space.to_dict(), "transform": transform, "spread_scale": self.spread_scale.tolist(),
+                "info": self.info}  # fmt: skip
+        write_atomic(directory / _META, json.dumps(meta))
         return directory
 
     @staticmethod
@@ -168,7 +174,7 @@ class RegionGP:
         model.load_state_dict(saved["state"])
         model.eval()
         return cls(DesignSpace.from_dict(meta["space"]), transform, saved["inputs"], saved["targets"], model,
-                   meta["info"])  # fmt: skip
+                   np.asarray(meta["spread_scale"]), meta["info"])  # fmt: skip
 
 
 def _model(inputs: NDArray, targets: NDArray) -> Any:
@@ -198,12 +204,14 @@ def _draw_path(model: Any, seed: Sequence[int]) -> Any:
 
 
 def fit_region_gp(designs: Any, space: DesignSpace, names: Sequence[str], *, seed: int = 0,
-                  centre: ArrayLike | None = None, previous: RegionGP | None = None) -> RegionGP:  # fmt: skip
+                  centre: ArrayLike | None = None, previous: RegionGP | None = None,
+                  spread_scale: ArrayLike | None = None) -> RegionGP:  # fmt: skip
     """Fit the outputs ``names`` on the usable rows of ``designs`` (a loaded dataset's designs;
     surrogate.scalar_ensemble.usable_rows): at most MAX_ROWS of them, the nearest in the unit cube
     to the design ``centre`` (d,) [the variables' units] where there are more. ``previous`` (a
     RegionGP of the same space and outputs) starts the hyperparameters' search from its answer;
-    ``seed`` seeds the search's restarts and the paths."""
+    ``seed`` seeds the search's restarts and the paths; ``spread_scale`` (k,) the calibration
+    (default 1: the posterior's own spread)."""
     import torch
     from botorch.fit import fit_gpytorch_mll
     from gpytorch.mlls import ExactMarginalLogLikelihood
@@ -233,6 +241,10 @@ def fit_region_gp(designs: Any, space: DesignSpace, names: Sequence[str], *, see
         torch.manual_seed(seed)
         fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
     model.eval()
+    scale = np.ones(len(names)) if spread_scale is None else np.asarray(spread_scale, dtype=float)
+    if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise ValueError(f"spread_scale = {scale.tolist()} is not allowed: expected {len(names)} positive numbers")
     noise = model.likelihood.noise.detach().numpy().reshape(-1)
-    info = {"rows": len(unit), "seed": seed, "noise": dict(zip(names, noise.tolist(), strict=True))}
-    return RegionGP(space, transform, unit, targets, model, info)
+    info = {"rows": len(unit), "seed": seed, "noise": dict(zip(names, noise.tolist(), strict=True)),
+            "spread_scale": scale.tolist()}  # fmt: skip
+    return RegionGP(space, transform, unit, targets, model, scale, info)

@@ -79,6 +79,10 @@ MODEL = "model"
 # span most of the cube, and the region is to start local.
 LENGTH_INIT, LENGTH_MIN, LENGTH_MAX = 0.4, 0.5**7, 1.6
 SUCCESS_TOLERANCE = 3
+# The box of the model mean's design (TrustRegion.step): its first side, and the ratios of the
+# verified to the predicted decrease above which it doubles and below which it halves.
+STEP_INIT = 0.1
+RATIO_GOOD, RATIO_POOR = 0.75, 0.25
 # An improvement smaller than this fraction of the best value is no improvement (TuRBO's 1e-3).
 IMPROVEMENT = 1e-3
 # ParEGO's augmentation of the Chebyshev scalarisation, which keeps weakly dominated designs out.
@@ -98,6 +102,8 @@ BACKOFF = 1.0
 # The models of the region (LoopOptions.model): Gaussian processes (surrogate.region_gp) or the
 # cross-validated MLP ensemble (surrogate.scalar_ensemble).
 MODELS = ("gp", "ensemble")
+# The member code of a design chosen by constrained expected improvement (choose).
+EXPECTED_IMPROVEMENT = "ei"
 
 
 @dataclass(frozen=True)
@@ -165,15 +171,18 @@ def parse_constraint(text: str) -> Constraint:
 @dataclass(frozen=True)
 class TrustRegion:
     """Side ``length`` of the box (unit cube), the improving and non-improving rounds in a row,
-    and the restarts so far."""
+    the restarts so far, and the side ``step`` of the smaller box about the same centre in which
+    the model's mean chooses its design (:func:`step_after`)."""
 
     length: float = LENGTH_INIT
     successes: int = 0
     failures: int = 0
     restarts: int = 0
+    step: float = STEP_INIT
 
-    def after(self, improved: bool, failure_tolerance: int) -> TrustRegion:
-        """The region after a round that ``improved`` the best design or did not."""
+    def after(self, improved: bool, failure_tolerance: int, ratio: float | None = None) -> TrustRegion:
+        """The region after a round that ``improved`` the best design or did not, whose design of
+        the model's mean reached ``ratio`` of its predicted decrease (None: no such design)."""
         successes, failures = (self.successes + 1, 0) if improved else (0, self.failures + 1)
         length = self.length
         if successes >= SUCCESS_TOLERANCE:
@@ -182,7 +191,18 @@ class TrustRegion:
             length, failures = length / 2.0, 0
         if length < LENGTH_MIN:
             return TrustRegion(LENGTH_INIT, 0, 0, self.restarts + 1)
-        return TrustRegion(length, successes, failures, self.restarts)
+        step = self.step if ratio is None else step_after(self.step, ratio)
+        return TrustRegion(length, successes, failures, self.restarts, min(step, length))
+
+
+def step_after(step: float, ratio: float) -> float:
+    """The mean's box after its design reached ``ratio`` of the decrease the mean predicted (the
+    trust-region ratio test of TREGO, Diouane et al. 2023, and of SQP): twice the side at
+    RATIO_GOOD or more, half below RATIO_POOR (an infeasible or failed design's ratio is -inf),
+    never below LENGTH_MIN."""
+    if ratio >= RATIO_GOOD:
+        return 2.0 * step
+    return max(step / 2.0, LENGTH_MIN) if ratio < RATIO_POOR else step
 
 
 def failure_tolerance(dimension: int, batch: int) -> int:
@@ -321,6 +341,7 @@ def choose(
     failure: Any,
     centres: Callable[[NDArray], NDArray],
     length: float,
+    step: float,
     count: int,
     exploit_first: bool,
     candidates: int,
@@ -331,19 +352,24 @@ def choose(
 ) -> list[dict[str, Any]]:
     """``count`` ring designs by Thompson sampling in the trust region.
 
-    Design j is chosen by a draw of the posterior, ensemble member j (members in a random order,
-    ``rng``; a batch larger than the ensemble goes round again), except that the first is chosen by
-    the ensemble mean when ``exploit_first`` (exploitation beside the members' exploration; the
-    loop's rule for batches of two or more, also when the budget's last batch is smaller, so that
-    a loop's first runs do not depend on its budget).
-    Each with its own objective weights (two objectives: uniform on the simplex) about the region
+    Design j is chosen by a draw of the posterior, the model's member j (members in a random order,
+    ``rng``; a batch larger than the model's members goes round again), in the box of side
+    ``length``. When ``exploit_first`` (the loop's rule for batches of two or more, also when the
+    budget's last batch is smaller, so that a loop's first runs do not depend on its budget), the
+    first is chosen by the model's mean in the box of side ``step``, each constraint backed off by
+    BACKOFF standard deviations (exploitation: a trust-region step on the model), and with one
+    objective the second by the constrained expected improvement of the model (member
+    EXPECTED_IMPROVEMENT; :func:`_log_expected_improvement` plus the log probability that each
+    constraint is met, as Optuna's GPSampler and Gardner et al. 2014) in the box of side ``length``.
+    Each with its own objective ``weights`` (two objectives: uniform on the simplex) about the box
     centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
     box, the best score (:func:`_scalarise`) among those predicted feasible (every constraint at
     every point, and a predicted failure probability at most
     pipelines.workflows.search.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
     :func:`_polish` on the same predictions. Designs within MIN_DISTANCE of ``avoid`` (n, r) (unit
     cube) or of one chosen before are left out. Returns per design: ``unit`` (r,), ``ring`` values
-    [their units], the ``member`` (None: the mean), its ``sampled`` objective values, the
+    [their units], the ``member`` (None: the mean), the ``weights``, its ``sampled`` objective values (the
+    mean's for EXPECTED_IMPROVEMENT), the
     ensemble's ``predicted`` mean, and ``predicted_feasible``.
     """
     from scipy.spatial import cKDTree
@@ -381,16 +407,46 @@ def choose(
             violations.append(failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)
         return objective_values, np.column_stack(violations) if violations else np.zeros((n, 0))
 
+    def acquisition(unit: NDArray) -> tuple[NDArray, NDArray]:
+        """Minus the log of the first objective's expected improvement on the best feasible verified
+        value times the probability that every constraint is met at every point (n,), and the
+        failure probability's excess (n, 1 or 0), of the designs ``unit`` (n, r)."""
+        from scipy.stats import norm
+
+        values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(ring)])
+        matrix = design_matrix(space, values, operating)
+        n = len(unit)
+        prediction = model.predict(matrix)
+        first = objectives[0]
+        mean = first.sign * prediction.mean[first.name].reshape(points, n).mean(axis=0)
+        spread = np.sqrt((prediction.std[first.name].reshape(points, n) ** 2).sum(axis=0)) / points
+        spread = np.maximum(spread, 1e-12 * np.abs(mean))
+        log_score = _log_expected_improvement((ideal[0] * scale[0] - mean) / spread) + np.log(spread)
+        for c in constraints:
+            margin = -c.violation(prediction.mean[c.name]) * abs(c.bound) / np.maximum(prediction.std[c.name], 1e-300)
+            log_score += norm.logcdf(margin).reshape(points, n).sum(axis=0)
+        violations = np.zeros((n, 0))
+        if failure is not None:
+            violations = (failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)[:, None]
+        return -log_score, violations
+
     for j in range(count):
-        member = None if exploit_first and j == 0 else int(order[j % model.members])
+        member: int | str | None = int(order[j % model.members])
+        if exploit_first and j == 0:
+            member = None
+        elif exploit_first and j == 1 and len(objectives) == 1:
+            member = EXPECTED_IMPROVEMENT
         weights = rng.dirichlet(np.ones(len(objectives)))
-        low, high = box(centres(weights), length)
+        low, high = box(centres(weights), step if member is None else length)
         unit = low + (high - low) * sobol_points(len(ring), candidates, rng)
         known = np.concatenate(taken)
         if len(known):
             unit = unit[cKDTree(known).query(unit)[0] > MIN_DISTANCE]
 
-        def score(u: NDArray, member: int | None = member, weights: NDArray = weights) -> tuple[NDArray, NDArray]:
+        def score(u: NDArray, member: int | str | None = member, weights: NDArray = weights
+                  ) -> tuple[NDArray, NDArray]:  # fmt: skip
+            if member == EXPECTED_IMPROVEMENT:
+                return acquisition(np.atleast_2d(u))
             objective_values, violations = predict(np.atleast_2d(u), member)
             return _scalarise(objective_values, objectives, scale, weights, ideal), violations
 
@@ -401,13 +457,13 @@ def choose(
         best = _polish(score, unit[pick], low, high)
         if len(known) and cKDTree(known).query(best)[0] <= MIN_DISTANCE:
             best = unit[pick]
-        objective_values, violations = predict(best[None, :], member)
+        objective_values, violations = predict(best[None, :], None if member == EXPECTED_IMPROVEMENT else member)
         values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
         prediction = model.predict(design_matrix(space, values[None, :], operating))
         names = model.scalar_names
         raw = {name: (prediction.std[name] / model.spread_scale[k]).tolist() for k, name in enumerate(names)}
         chosen.append({
-            "unit": best, "ring": values, "member": member,
+            "unit": best, "ring": values, "member": member, "weights": weights.tolist(),
             "sampled": {o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
             "predicted": {o.name: float(np.mean(prediction.mean[o.name])) for o in objectives},
             "predicted_feasible": bool(np.all(violations <= 0.0)),
@@ -418,6 +474,23 @@ def choose(
     return chosen
 
 
+def _log_expected_improvement(z: NDArray) -> NDArray:
+    """log(phi(z) + z Phi(z)) (n,), the log of the expected improvement of a unit normal beyond -z,
+    without underflow far below the incumbent (Ament et al. 2023, "Unexpected improvements to
+    expected improvement"): for z < -1 as log phi(z) + log1p(z Phi(z) / phi(z)), the ratio by the
+    scaled complementary error function."""
+    from scipy.special import erfcx
+    from scipy.stats import norm
+
+    z = np.asarray(z, dtype=float)
+    near = z > -1.0
+    result = np.empty_like(z)
+    result[near] = np.log(norm.pdf(z[near]) + z[near] * norm.cdf(z[near]))
+    far = z[~near]
+    result[~near] = norm.logpdf(far) + np.log1p(far * erfcx(-far / math.sqrt(2.0)) * math.sqrt(math.pi / 2.0))
+    return result
+
+
 def _polish(score: Callable[[NDArray], tuple[NDArray, NDArray]], start: NDArray, low: NDArray, high: NDArray
             ) -> NDArray:  # fmt: skip
     """The design (r,) (unit cube) SLSQP reaches from ``start`` within the box [low, high]:
@@ -426,12 +499,14 @@ def _polish(score: Callable[[NDArray], tuple[NDArray, NDArray]], start: NDArray,
     violates less), else ``start``.
 
     The best of a few thousand random designs in a 9-D box lies a long way from the box's best under
-    a smooth model: the polish takes it there. Finite differences of POLISH_STEP: the network
-    computes in float32 (relative round-off 1e-7), so a step of 1e-8 would difference round-off.
+    a smooth model: the polish takes it there. Finite differences of POLISH_STEP, or of 1 % of the
+    box's side where that is less: the network computes in float32 (relative round-off 1e-7), so a
+    step of 1e-8 would difference round-off.
     """
     from scipy.optimize import minimize
 
     cache: dict[bytes, tuple[NDArray, NDArray]] = {}
+    h = min(POLISH_STEP, 1e-2 * float(np.min(high - low)))  # a small box's differences stay inside it
 
     def at(u: NDArray) -> tuple[NDArray, NDArray]:
         """Score and violations at u and at its r forward steps, in one prediction, kept for the
@@ -439,7 +514,7 @@ def _polish(score: Callable[[NDArray], tuple[NDArray, NDArray]], start: NDArray,
         key = u.tobytes()
         if key not in cache:
             cache.clear()
-            cache[key] = score(np.vstack([u, u + POLISH_STEP * np.eye(len(u))]))
+            cache[key] = score(np.vstack([u, u + h * np.eye(len(u))]))
         return cache[key]
 
     def objective(u: NDArray) -> float:
@@ -447,14 +522,14 @@ def _polish(score: Callable[[NDArray], tuple[NDArray, NDArray]], start: NDArray,
 
     def gradient(u: NDArray) -> NDArray:
         values = at(u)[0]
-        return (values[1:] - values[0]) / POLISH_STEP
+        return (values[1:] - values[0]) / h
 
     def margins(u: NDArray) -> NDArray:
         return -at(u)[1][0]
 
     def margin_gradient(u: NDArray) -> NDArray:
         violations = at(u)[1]
-        return -(violations[1:] - violations[0]).T / POLISH_STEP
+        return -(violations[1:] - violations[0]).T / h
 
     start_score, start_violations = score(start)
     start_excess = float(np.maximum(start_violations, 0.0).sum())
@@ -716,7 +791,8 @@ class _Loop:
             from surrogate.region_gp import fit_region_gp
 
             previous = _load_model(self.out / MODEL, "gp")
-            return fit_region_gp(designs, self.space, self.names, seed=seed, centre=centre, previous=previous)
+            return fit_region_gp(designs, self.space, self.names, seed=seed, centre=centre, previous=previous,
+                                 spread_scale=_spread_scale(history, self.names))  # fmt: skip
         from surrogate.ensemble_training import TrainConfig
         from surrogate.scalar_ensemble import fit_scalar_ensemble
 
@@ -729,17 +805,48 @@ class _Loop:
     def _choose(self, model: Any, failure: Any, history: Sequence[dict[str, Any]], region: TrustRegion, count: int,
                 rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
         """The round's designs (:func:`choose`) about the best verified design(s) so far."""
+        scale, ideal = self._scalarisation(history)
+        return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
+                      constraints=self.constraints, failure=failure,
+                      centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
+                      length=region.length, step=region.step, count=count, exploit_first=self.batch >= 2,
+                      candidates=self.options.candidates, avoid=np.array([d["unit"] for d in history]),
+                      scale=scale, ideal=ideal, rng=rng)  # fmt: skip
+
+    def _scalarisation(self, history: Sequence[dict[str, Any]]) -> tuple[NDArray, NDArray]:
+        """The scale (m,) [the objectives' units] and the ideal point (m,) [scaled] of
+        :func:`_scalarise` for a round after ``history``: the default design's objectives, and the
+        best of each over the feasible verified designs (the default's while none is feasible)."""
         scale = np.abs(self.reference_objectives)
         feasible = [d for d in history if d["verified"]["feasible"]]
         signs = np.array([o.sign for o in self.objectives])
         verified = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
         ideal = (verified * signs).min(axis=0) / scale if feasible else signs * self.reference_objectives / scale
-        return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
-                      constraints=self.constraints, failure=failure,
-                      centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
-                      length=region.length, count=count, exploit_first=self.batch >= 2,
-                      candidates=self.options.candidates, avoid=np.array([d["unit"] for d in history]),
-                      scale=scale, ideal=ideal, rng=rng)  # fmt: skip
+        return scale, ideal
+
+    def _mean_ratio(self, history: Sequence[dict[str, Any]], designs: Sequence[dict[str, Any]]) -> float | None:
+        """The ratio of the verified to the predicted decrease of the round's design of the model's
+        mean, in its scalarised score below the best feasible verified design's under the same
+        weights (-inf when it is infeasible or its solve failed; -inf too when the mean predicted
+        no decrease: the box is too large for the model to see one, or the centre is optimal in
+        it). None without such a design, or while no verified design is feasible."""
+        mean = [d for d in designs if d["member"] is None and d.get("weights") is not None]
+        feasible = [d for d in history if d["verified"]["feasible"]]
+        if not mean or not feasible:
+            return None
+        design = mean[0]
+        scale, ideal = self._scalarisation(history)
+        weights = np.asarray(design["weights"])
+
+        def score(values: Sequence[dict[str, float]]) -> NDArray:
+            matrix = np.array([[v[o.name] for o in self.objectives] for v in values])
+            return _scalarise(matrix, self.objectives, scale, weights, ideal)
+
+        best = float(score([d["verified"] for d in feasible]).min())
+        predicted = best - float(score([design["sampled"]])[0])
+        if not design["verified"]["feasible"] or predicted <= 0:
+            return -math.inf
+        return (best - float(score([design["verified"]])[0])) / predicted
 
     def _finish_round(self, opened: dict[str, Any]) -> None:
         """Solve an opened round's designs (those stored already are not solved again), judge them,
@@ -760,9 +867,11 @@ class _Loop:
         after = _progress(history + designs, self.objectives, self.reference_objectives)
         improved = _improved(before, after)
         region = TrustRegion(**opened["region"])
+        ratio = None
         if opened["kind"] == "thompson":
-            region = region.after(improved, failure_tolerance(len(self.ring), self.batch))
-        entry = opened | {"designs": designs, "improved": improved}
+            ratio = self._mean_ratio(history, designs)
+            region = region.after(improved, failure_tolerance(len(self.ring), self.batch), ratio)
+        entry = opened | {"designs": designs, "improved": improved, "mean_ratio": ratio}
         self.record["rounds"].append(entry)
         self.record["region"] = asdict(region)
         _write_record(self.out, self.record)
