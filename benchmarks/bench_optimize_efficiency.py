@@ -69,8 +69,15 @@ from typing import Any
 # Outputs a run needs for the objective and the default constraints.
 OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
 SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
+LOCAL_ARMS = ("slsqp", "cobyqa")
 LOOP_ARMS = ("loop", "loop_warm")
-ARMS = SAMPLER_ARMS + LOOP_ARMS
+ARMS = SAMPLER_ARMS + LOCAL_ARMS + LOOP_ARMS
+# The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: the
+# solver's FMEP is smooth to 1e-5 of its value (its noise 0.01-0.03 Pa) and changes by about 2.5 Pa
+# over 1e-3 of the cube, so differences of 1e-3 carry about 1 % error from noise and curvature alike.
+LOCAL_STEP, LOCAL_RADIUS = 1e-3, 0.1
+# Runs to within these fractions of the reference optimum f* (issue 31).
+REFERENCE_TOLERANCES = (1e-2, 1e-3, 3e-4)
 
 
 def _log(message: str) -> None:
@@ -189,7 +196,7 @@ def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Calla
     }
     study = optuna.create_study(direction="minimize", sampler=make_sampler(arm, seed))
     study.enqueue_trial({v.path: v.default for v in space.variables})
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
     constraints: tuple[Any, ...] = ()
     pool = None
@@ -223,7 +230,115 @@ def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Calla
     finally:
         if pool is not None:
             pool.shutdown()
-    return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started}
+    return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started,
+            "cpu_seconds": time.process_time() - cpu}  # fmt: skip
+
+
+# -- local optimisers on the solver --------------------------------------------------------------
+
+
+class _Spent(Exception):
+    """The arm's solver runs are spent."""
+
+
+def run_local(arm: str, runs: int, *, workers: int, simulate: Callable | None,
+              start_ring: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip
+    """scipy.optimize.minimize (``arm``: "slsqp" or "cobyqa") from the default design (or from
+    ``start_ring``, ring values [their units], the default solved first all the same) on the solver,
+    in the unit cube of the ring variables (log units where log-scaled), until ``runs`` solver runs:
+    minimise fmep_total over the default's (a scale of 1) subject to every constraint's relative
+    violation <= 0 (the loop's rule). SLSQP's gradients are forward differences of LOCAL_STEP
+    (backward at an upper bound), the d + 1 solves of a point run side by side; COBYQA needs none
+    and asks for one solve at a time (its initial trust radius LOCAL_RADIUS, a tenth of the cube as
+    its documentation advises). A failed solve scores 10 and violates by 1. Deterministic: the
+    start and the methods are, so one run stands for every seed. Same result shape as
+    :func:`run_sampler`."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import numpy as np
+    from scipy.optimize import minimize
+
+    from dataset.runner import DesignTask
+    from hifi_solver.case import default_case
+
+    space, base = _ring_space(), default_case()
+    variables = space.variables
+    started, cpu = time.perf_counter(), time.process_time()
+    history: list[dict[str, Any]] = []
+    solved: dict[bytes, tuple[float, Any]] = {}  # unit point -> (objective, margins (c,))
+    state: dict[str, Any] = {"constraints": (), "scale": 1.0}
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def evaluate(points: Sequence[Any]) -> None:
+        """Solve the points (unit cube) not solved yet, side by side, each counted as a run."""
+        missing = list({u.tobytes(): u for u in points if u.tobytes() not in solved}.values())
+        if len(history) + len(missing) > runs:
+            missing = missing[: runs - len(history)]
+        rings = [{v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)} for u in missing]
+        tasks = [DesignTask(f"{arm}-{len(history) + i}", 0, len(history) + i, tuple(r[p] for p in space.paths),
+                            space, base, "optimisation") for i, r in enumerate(rings)]  # fmt: skip
+        for u, ring, row in zip(missing, rings, _solve(tasks, simulate, pool), strict=True):
+            ok = row["status"] == "ok" and row.get("converged") == 1
+            if not state["constraints"]:
+                if not ok:
+                    raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
+                state["constraints"], state["scale"] = _constraints_from(row), float(row["fmep_total"])
+            constraints = state["constraints"]
+            history.append(_judge(row, ring, constraints))
+            margins = np.array([-c.violation(row[c.name]) if ok else -1.0 for c in constraints])
+            solved[u.tobytes()] = (float(row["fmep_total"]) / state["scale"] if ok else 10.0, margins)
+        if len(history) % 20 < len(missing) or len(history) >= runs:
+            _log(f"{arm}: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa")
+        if any(u.tobytes() not in solved for u in points):
+            raise _Spent
+
+    def steps(u: Any) -> Any:
+        """The difference steps (d,): forward, backward where a forward one leaves the cube."""
+        return np.where(u + LOCAL_STEP <= 1.0, LOCAL_STEP, -LOCAL_STEP)
+
+    def at(u: Any, gradient: bool) -> tuple[Any, Any]:
+        u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+        points = [u] + ([u + h * e for h, e in zip(steps(u), np.eye(len(u)), strict=True)] if gradient else [])
+        evaluate(points)
+        return solved[u.tobytes()], [solved[p.tobytes()] for p in points[1:]]
+
+    def objective(u: Any) -> float:
+        return at(u, False)[0][0]
+
+    def margins(u: Any) -> Any:
+        return at(u, False)[0][1]
+
+    def objective_gradient(u: Any) -> Any:
+        (value, _), shifted = at(u, True)
+        return (np.array([f for f, _ in shifted]) - value) / steps(np.clip(u, 0.0, 1.0))
+
+    def margin_gradient(u: Any) -> Any:
+        (_, value), shifted = at(u, True)
+        return (np.array([m for _, m in shifted]) - value).T / steps(np.clip(u, 0.0, 1.0))
+
+    default = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])
+    start = default if start_ring is None else np.array([float(v.to_unit(np.array([start_ring[v.path]]))[0])
+                                                         for v in variables])  # fmt: skip
+    bounds = [(0.0, 1.0)] * len(start)
+    try:
+        evaluate([default])
+        if arm == "slsqp":
+            constraint = {"type": "ineq", "fun": margins, "jac": margin_gradient}
+            minimize(objective, start, jac=objective_gradient, method="SLSQP", bounds=bounds,
+                     constraints=[constraint], options={"maxiter": runs, "ftol": 1e-9})  # fmt: skip
+        else:
+            minimize(objective, start, method="COBYQA", bounds=bounds, constraints=[{"type": "ineq", "fun": margins}],
+                     options={"maxfev": runs, "initial_tr_radius": LOCAL_RADIUS})  # fmt: skip
+    except _Spent:
+        pass
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return {"runs": history, "constraints": state["constraints"], "seconds": time.perf_counter() - started,
+            "cpu_seconds": time.process_time() - cpu}  # fmt: skip
 
 
 # -- the surrogate loop -------------------------------------------------------------------------
@@ -242,7 +357,7 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
     from pipelines.workflows.loop import RECORD, LoopOptions, optimize
     from pipelines.workflows.search import Objective
 
-    started = time.perf_counter()
+    started, cpu = time.perf_counter(), time.process_time()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
     if warm_data is None:
         with StoreWriter(store, new_metadata(_ring_space(), default_case(), seed, [])):
@@ -270,7 +385,7 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
                 history.append({"fmep_total": design["verified"]["fmep_total"],
                                 "feasible": design["verified"]["feasible"], "ring": design["ring"]})  # fmt: skip
     return {"runs": history[:budget], "constraints": constraints, "dataset_runs": dataset_runs,
-            "seconds": time.perf_counter() - started}  # fmt: skip
+            "seconds": time.perf_counter() - started, "cpu_seconds": time.process_time() - cpu}  # fmt: skip
 
 
 # -- the comparison -----------------------------------------------------------------------------
@@ -353,6 +468,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--cache", type=Path, help="folder keeping each finished arm of a seed")
     parser.add_argument("--resolve", action="store_true", help="solve each arm's best designs again")
     parser.add_argument("--simulate", choices=("solver", "synthetic"), default="solver")
+    parser.add_argument(
+        "--polish",
+        type=int,
+        default=0,
+        metavar="RUNS",
+        help="solver runs of SLSQP from the best design of every arm, for the reference optimum f*",
+    )
+    parser.add_argument("--report", type=Path, metavar="DIR", help="write the figures there as JSON and Markdown "
+                        "(e.g. docs/benchmarks/optimize-efficiency)")  # fmt: skip
     args = parser.parse_args(argv)
     budgets = sorted(set(args.budgets))
     for name, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1), ("--budgets", budgets[0], 2)):
@@ -390,10 +514,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         for arm in args.arms:
             if arm == "gp" and args.only_seed is None and seed >= gp_seeds:
                 continue
+            if arm in LOCAL_ARMS and seed > 0:
+                continue  # deterministic (run_local)
             if arm in SAMPLER_ARMS:
 
                 def work(arm: str = arm, seed: int = seed) -> dict[str, Any]:
                     return run_sampler(arm, seed, largest, workers=args.workers, simulate=simulate)
+            elif arm in LOCAL_ARMS:
+
+                def work(arm: str = arm) -> dict[str, Any]:
+                    return run_local(arm, largest, workers=args.workers, simulate=simulate)
             else:
                 warm = args.warm_data if arm == "loop_warm" else None
                 runs = loop_budget
@@ -416,7 +546,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") if b <= len(r["runs"])
                                     else None for r in per_seed]) for b in budgets}
              for arm, per_seed in results.items()}  # fmt: skip
-    direct = [arm for arm in results if arm in SAMPLER_ARMS]
+    direct = [arm for arm in results if arm in SAMPLER_ARMS + LOCAL_ARMS]
     strongest = min(direct, key=lambda arm: table[arm][str(largest)]["median"]) if direct else None
     # Each solver-direct arm's result in max(budgets) runs is a target; the strongest's is the one.
     targets = {arm: table[arm][str(largest)]["median"] for arm in direct}
@@ -435,13 +565,28 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 "per_seed": [r["seconds"] for r in per_seed],
                 "total": sum(r["seconds"] for r in per_seed),
             },
+            # The arm's own process: the optimiser (and the runs' dispatch), not the solver's workers.
+            "optimizer_cpu_seconds_per_run": _spread(
+                [r.get("cpu_seconds", math.nan) / len(r["runs"]) for r in per_seed]
+            ),
             "per_seed": bests,
         }
         if args.resolve:
             arms[arm]["resolved"] = [None if b is None else resolve(b["ring"], per_seed[0]["constraints"])
                                      for b in bests]  # fmt: skip
+    reference = None
+    if args.polish:
+        reference = _reference_optimum(results, seeds, args, simulate, settings)
+        for arm, per_seed in results.items():
+            arms[arm]["runs_to_reference"] = {
+                f"{tolerance:g}": {"target": reference["fmep_total"] * (1 + tolerance),
+                                   **_reach([runs_to_target(r["runs"], reference["fmep_total"] * (1 + tolerance))
+                                             for r in per_seed])}
+                for tolerance in REFERENCE_TOLERANCES
+            }  # fmt: skip
     figures: dict[str, Any] = {
-        "benchmark": "optimize_efficiency", "simulate": args.simulate, "solver_version": SOLVER_VERSION,
+        "benchmark": "optimize_efficiency", "commit": _commit(), "reference_optimum": reference,
+        "simulate": args.simulate, "solver_version": SOLVER_VERSION,
         "seeds": list(seeds), "workers": args.workers, "budgets": budgets, "constraints": constraints, "unit": "Pa",
         "default_fmep_total": next(iter(results.values()))[0]["runs"][0]["fmep_total"],
         "strongest_direct_arm": strongest, "target_fmep_total": targets.get(strongest, math.nan), "arms": arms,
@@ -461,8 +606,85 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 "break_even_tasks": math.ceil(dataset / saved) if saved else None,
             }
     figures["wall_seconds_total"] = time.perf_counter() - started
+    if args.report is not None:
+        from hifi_solver.files import write_atomic
+
+        args.report.mkdir(parents=True, exist_ok=True)
+        write_atomic(args.report / "optimize_efficiency.json", json.dumps(figures, indent=1) + "\n")
+        write_atomic(args.report / "optimize_efficiency.md", markdown(figures))
     print(json.dumps(figures))
     return figures
+
+
+def _commit() -> str | None:
+    from dataset.store import _git_commit
+
+    return _git_commit()
+
+
+def _reference_optimum(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int], args: argparse.Namespace,
+                       simulate: Callable | None, settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+    """f*: the best feasible run of every arm and seed, polished by ``args.polish`` runs of SLSQP on
+    the solver (:func:`run_local` from it), the better of the two; with where it came from."""
+    known = [(best_within(r["runs"], len(r["runs"])), arm, seed) for arm, per_seed in results.items()
+             for seed, r in zip(seeds, per_seed, strict=False)]  # fmt: skip
+    known = [k for k in known if k[0] is not None]
+    if not known:
+        raise RuntimeError("no arm found a feasible design: no reference optimum")
+    best, arm, seed = min(known, key=lambda k: k[0]["fmep_total"])
+
+    def work() -> dict[str, Any]:
+        return run_local("slsqp", args.polish, workers=args.workers, simulate=simulate, start_ring=best["ring"])
+
+    start = {"polish_from": best["ring"], "budget": args.polish, "seed": 0}
+    polished = _cached(args.cache, "polish", settings | start, work)
+    end = best_within(polished["runs"], len(polished["runs"]))
+    final = end if end is not None and end["fmep_total"] < best["fmep_total"] else best
+    return {"fmep_total": final["fmep_total"], "ring": final["ring"], "best_known": best["fmep_total"],
+            "best_known_from": {"arm": arm, "seed": seed}, "polish_runs": len(polished["runs"]),
+            "polish_gain": best["fmep_total"] - final["fmep_total"]}  # fmt: skip
+
+
+def markdown(figures: dict[str, Any]) -> str:
+    """The figures as a Markdown page: per arm the best at each budget and the runs to f*."""
+    budgets = figures["budgets"]
+    reference = figures.get("reference_optimum")
+
+    def spread(figure: dict[str, Any], digits: int = 0) -> str:
+        if not math.isfinite(figure.get("median", math.nan)):
+            return "-"
+        return f"{figure['median']:.{digits}f} ({figure['min']:.{digits}f} - {figure['max']:.{digits}f})"
+
+    def reach(figure: dict[str, Any]) -> str:
+        seeds = len(figure["per_seed"])
+        median = "never" if figure["median"] is None else f"{figure['median']:g}"
+        return f"{median} ({figure['reached']}/{seeds})"
+
+    lines = [f"# Solver runs to a good ring (written by benchmarks/bench_optimize_efficiency.py, solver "
+             f"{figures['solver_version']}, commit {(figures.get('commit') or 'unknown')[:12]})", "",
+             "Minimise fmep_total at 1200 rpm over the 9 ring variables, subject to "
+             f"{'; '.join(figures['constraints'])} "
+             f"(the default design's values; its fmep_total {figures['default_fmep_total']:.1f} Pa). "
+             f"{figures['workers']} solver runs side by side; seeds {figures['seeds']}.", ""]  # fmt: skip
+    if reference:
+        lines += [f"Reference optimum f* = {reference['fmep_total']:.2f} Pa: the best design of every arm "
+                  f"({reference['best_known']:.2f} Pa, {reference['best_known_from']['arm']} seed "
+                  f"{reference['best_known_from']['seed']}) polished by {reference['polish_runs']} solver runs of "
+                  f"SLSQP (gain {reference['polish_gain']:.2f} Pa).", ""]  # fmt: skip
+    tolerances = [f"{t:g}" for t in REFERENCE_TOLERANCES] if reference else []
+    header = ["arm", *[f"best in {b} runs [Pa]" for b in budgets],
+              *[f"runs to f* + {float(t):.2%}" for t in tolerances], "optimiser CPU per run [s]"]  # fmt: skip
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for arm, figure in figures["arms"].items():
+        row = [arm, *[spread(figure["best"][str(b)], 1) for b in budgets]]
+        row += [reach(figure["runs_to_reference"][t]) for t in tolerances]
+        row.append(spread(figure["optimizer_cpu_seconds_per_run"], 2))
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Median (min - max) over the seeds; runs to a target: median (seeds that reached it / seeds), "
+              "a seed that never did counting as more than any. slsqp and cobyqa start from the default design and "
+              "are deterministic: one run. The optimiser's CPU is its own process's, the solver's workers "
+              "apart."]  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -209,7 +209,9 @@ def test_small_demo_is_the_same_on_one_and_two_threads(tmp_path, report):
         a, b = (json.loads((run / evaluation).read_text()) for run in (first, second))
         assert _without(a, (*RUN_DEPENDENT, "dataset")) == _without(b, (*RUN_DEPENDENT, "dataset")), evaluation
         assert a["dataset"]["digest"] == b["dataset"]["digest"]
-    for name in ("scalar_ensemble.npz", "scalar_ensemble.json"):  # the loop's last model
+    saved = sorted(path.name for path in (first / "optimize" / "model").iterdir())  # the loop's last model
+    assert saved == ["region_gp.json", "region_gp.pt"]
+    for name in saved:
         assert (first / "optimize" / "model" / name).read_bytes() == (second / "optimize" / "model" / name).read_bytes()
     for table in ("sobol_fmep_total.csv", "sobol_oil_left_downstroke.csv"):
         assert (first / "optimize" / table).read_bytes() == (second / "optimize" / table).read_bytes(), table

@@ -13,15 +13,22 @@ from dataset.store import StoreWriter, load_dataset, new_metadata, read_metadata
 from hifi_solver.case import default_case
 from pipelines.cli import main
 from pipelines.workflows.loop import (
+    EXPECTED_IMPROVEMENT,
     LENGTH_INIT,
     LENGTH_MAX,
+    LENGTH_MIN,
+    RATIO_GOOD,
+    RATIO_POOR,
+    STEP_INIT,
     SUCCESS_TOLERANCE,
     LoopOptions,
     TrustRegion,
+    _log_expected_improvement,
     box,
     failure_tolerance,
     optimize,
     parse_constraint,
+    step_after,
 )
 from pipelines.workflows.search import Constraint, Objective
 from surrogate.scalar_ensemble import usable_rows
@@ -69,6 +76,9 @@ def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     assert sum(d["solved"] for r in record["rounds"] for d in r["designs"]) == 8
     # Every round's model learned from every usable row so far: the store's, the reference's, 2 a round.
     assert [r["model"]["rows"] for r in record["rounds"]] == [usable + 1 + 2 * k for k in range(4)]
+    # Each batch: the mean's trust-region step, then constrained expected improvement (one objective).
+    assert all([d["member"] for d in r["designs"]] == [None, EXPECTED_IMPROVEMENT] for r in record["rounds"])
+    assert all(r["mean_ratio"] is None or isinstance(r["mean_ratio"], float) for r in record["rounds"])
     # The synthetic FMEP falls by exp(-0.15) ~ 14 % along ring.land_width_upper with no constraint
     # in the way; 3 % leaves room for a short search.
     report("loop: verified FMEP improvement over the default design in 8 runs", result.improvement_over_default)
@@ -143,6 +153,20 @@ def test_two_objectives_run_end_to_end_and_plot_their_designs(setup):
     result = optimize(_fresh(root, "two"), options, out=root / "two", tracking_uri=uri, **QUIET)
     assert (root / "two" / "pareto.png").stat().st_size > 100
     assert result.best is not None
+
+
+@pytest.mark.integration
+def test_the_ensemble_remains_a_model_of_the_region(setup):
+    """--model ensemble: the same loop on the cross-validated ensemble; another name is refused."""
+    root, uri = setup
+    options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP, constraints=_constraints(), model="ensemble")
+    result = optimize(_fresh(root, "ensemble"), options, out=root / "ensemble", tracking_uri=uri, **QUIET)
+    assert all("epochs" in r["model"] for r in result.record["rounds"])
+    assert (root / "ensemble" / "model" / "scalar_ensemble.json").is_file()
+    assert result.improvement_over_default is not None
+    assert result.improvement_over_default > 0
+    with pytest.raises(ValueError, match="model = 'forest' is not allowed"):
+        LoopOptions(model="forest")
 
 
 @pytest.mark.integration
@@ -238,6 +262,33 @@ def test_trust_region_grows_on_success_shrinks_on_failure_and_restarts():
     while shrinking.restarts == 0:
         shrinking = shrinking.after(False, tolerance)
     assert shrinking == TrustRegion(LENGTH_INIT, 0, 0, 1)
+
+
+def test_the_mean_s_step_follows_the_ratio_of_verified_to_predicted_decrease():
+    assert step_after(0.1, RATIO_GOOD) == 0.2
+    assert step_after(0.1, 0.5 * (RATIO_GOOD + RATIO_POOR)) == 0.1
+    assert step_after(0.1, RATIO_POOR - 1e-9) == 0.05
+    assert step_after(0.1, -math.inf) == 0.05  # infeasible, failed, or no decrease predicted
+    assert step_after(LENGTH_MIN, -math.inf) == LENGTH_MIN
+    tolerance = failure_tolerance(9, 2)
+    region = TrustRegion()
+    assert region.step == STEP_INIT
+    assert region.after(False, tolerance, None).step == STEP_INIT  # no mean's design: unchanged
+    for _ in range(5):
+        region = region.after(False, tolerance, 2.0)
+    assert region.step == region.length  # never beyond the region
+
+
+def test_the_log_expected_improvement_is_exact_near_and_finite_far_below_the_incumbent():
+    from scipy.stats import norm
+
+    z = np.array([-5.0, -1.5, -1.0, -0.5, 0.0, 2.0])
+    assert np.allclose(_log_expected_improvement(z), np.log(norm.pdf(z) + z * norm.cdf(z)), rtol=1e-12, atol=0)
+    # Far below, phi(z) + z Phi(z) ~ phi(z) / z^2 (the Mills ratio's expansion); it underflows to
+    # 0 in double precision beyond z = -38, where the log stays finite.
+    far = np.array([-40.0, -1e3])
+    assert np.allclose(_log_expected_improvement(far), norm.logpdf(far) - 2 * np.log(-far), rtol=1e-3)
+    assert np.all(np.diff(_log_expected_improvement(np.linspace(-50, 5, 200))) > 0)
 
 
 def test_the_box_keeps_its_size_inside_the_cube():

@@ -1,26 +1,32 @@
 """The closed optimisation loop behind `tlocr optimize`: learn from every solver run, choose where to run next.
 
-A trust-region Bayesian optimisation with Thompson sampling, in the manner of TuRBO and SCBO
-(Eriksson et al. 2019, "Scalable global optimization via local Bayesian optimization"; Eriksson
-and Poloczek 2021, "Scalable constrained Bayesian optimization"), with a cross-validated MLP ensemble
-(surrogate.scalar_ensemble) as the posterior. One run of :func:`optimize`:
+A trust-region Bayesian optimisation in the manner of TuRBO and SCBO (Eriksson et al. 2019,
+"Scalable global optimization via local Bayesian optimization"; Eriksson and Poloczek 2021,
+"Scalable constrained Bayesian optimization"), with a trust-region step on the model's mean whose
+size follows the ratio of verified to predicted decrease (TREGO, Diouane et al. 2023). The model of
+the region (``LoopOptions.model``) is a Gaussian process per output (surrogate.region_gp, the
+default) or a cross-validated MLP ensemble (surrogate.scalar_ensemble); both give a mean, a spread
+and members that are draws of the posterior. One run of :func:`optimize`:
 
 1. the default design is solved at the operating points (rows of source "reference"): the
    verified values every comparison and the default constraints use, and the first centre of the
    trust region;
 2. while the dataset has fewer usable rows than the model needs (``initial``), designs of a
    scrambled Sobol' sample of the first trust region are solved;
-3. per round, until ``budget`` solver runs are spent: a scalar ensemble of the objectives and the
+3. per round, until ``budget`` solver runs are spent: the model of the objectives and the
    constrained outputs is refitted on every usable row of the dataset (any operating point: the
-   operating variables are inputs), starting from the previous round's weights; a failure
-   classifier is fitted on the dataset's failed rows; ``batch`` designs are chosen, each by one
-   ensemble member (Thompson sampling: a member is a draw of the posterior), as the best of
-   ``candidates`` random designs in the trust region under that member's predictions of the
-   objectives and the constraints (the least violating when the member predicts none feasible);
-   they are solved side by side (source "optimisation"); the trust region moves to the best
-   verified design, doubles after SUCCESS_TOLERANCE rounds that improved it, halves after
-   ``failure_tolerance`` rounds that did not, and starts again at its first size below
-   LENGTH_MIN;
+   operating variables are inputs), starting from the previous round's fit, its spread calibrated
+   on the loop's own record of predictions made before their solves; a failure classifier is
+   fitted on the dataset's failed rows; ``batch`` designs are chosen (:func:`choose`): with two or
+   more, the first by the model's mean in the step's box with each constraint backed off by
+   BACKOFF standard deviations, with one objective the second by constrained expected
+   improvement over the whole cube, the others each by one member (Thompson sampling), each as the best of
+   ``candidates`` random designs in its box (the least violating when none is predicted
+   feasible), polished by SLSQP on the same predictions; they are solved side by side (source
+   "optimisation"); the trust region moves to the best verified design, doubles after
+   SUCCESS_TOLERANCE rounds that improved it, halves after ``failure_tolerance`` rounds that did
+   not, and starts again at its first size below LENGTH_MIN; the step's box doubles when the mean's
+   design reached RATIO_GOOD of its predicted decrease and halves below RATIO_POOR;
 4. the report: verified against predicted values, the improvement over the default design and
    over the best initial design at the same operating points, the best value against solver runs,
    the trust region's size, PNG plots and Sobol sensitivities of the last model. All in the MLflow
@@ -360,7 +366,7 @@ def choose(
     BACKOFF standard deviations (exploitation: a trust-region step on the model), and with one
     objective the second by the constrained expected improvement of the model (member
     EXPECTED_IMPROVEMENT; :func:`_log_expected_improvement` plus the log probability that each
-    constraint is met, as Optuna's GPSampler and Gardner et al. 2014) in the box of side ``length``.
+    constraint is met, as Optuna's GPSampler and Gardner et al. 2014) in the whole cube.
     Each with its own objective ``weights`` (two objectives: uniform on the simplex) about the box
     centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
     box, the best score (:func:`_scalarise`) among those predicted feasible (every constraint at
@@ -437,7 +443,10 @@ def choose(
         elif exploit_first and j == 1 and len(objectives) == 1:
             member = EXPECTED_IMPROVEMENT
         weights = rng.dirichlet(np.ones(len(objectives)))
-        low, high = box(centres(weights), step if member is None else length)
+        # The expected improvement searches the whole cube: the global half of the batch, beside
+        # the mean's local step (on the benchmark problem it found lower FMEP by 25 and by 50 runs
+        # than the same criterion in the trust region, on each of the three seeds compared).
+        low, high = box(centres(weights), {None: step, EXPECTED_IMPROVEMENT: 1.0}.get(member, length))
         unit = low + (high - low) * sobol_points(len(ring), candidates, rng)
         known = np.concatenate(taken)
         if len(known):
