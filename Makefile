@@ -56,8 +56,8 @@ EFFICIENCY_WARM ?= data/efficiency-warm
 efficiency: install
 	$(BIN)/tlocr generate --n 300 --seed 1 --out $(EFFICIENCY_WARM) --workers 2 --no-track
 	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 25 50 100 200 --seeds 5 --gp-seeds 3 \
-		--workers 2 --arms tpe_independent tpe gp loop loop_warm --warm-data $(EFFICIENCY_WARM) --loop-budget 100 \
-		--cache results/efficiency --resolve
+		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa loop loop_warm --warm-data $(EFFICIENCY_WARM) \
+		--loop-budget 100 --cache results/efficiency --polish 60 --resolve --report docs/benchmarks/optimize-efficiency
 
 # The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
 # default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20

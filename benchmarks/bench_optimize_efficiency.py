@@ -16,9 +16,12 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
   ``Trial.set_constraint`` as relative violations, start from the default design (enqueued: its
   solve sets the bounds) and ask ``--workers`` trials at a time, solved side by side. A failed
   solve is a FAIL trial and still a run.
+- ``slsqp`` and ``cobyqa``: scipy's local methods from the default design on the solver
+  (:func:`run_local`: SLSQP with forward differences whose d + 1 solves run side by side, COBYQA
+  derivative-free one solve at a time); deterministic, so one run stands for every seed.
 - ``loop``: pipelines.workflows.loop.optimize from an empty store: the default design (the reference), the
-  loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen by
-  Thompson sampling of the ensemble in the trust region (pipelines.workflows.loop's docstring).
+  loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen on
+  its Gaussian processes (pipelines.workflows.loop's docstring).
 - ``loop_warm``: the same loop started from an existing dataset of the full design space
   (``--warm-data``, which also varies speed and viscosity); its dataset is not counted in its runs
   (the "incremental" runs), and is reported apart with its cost amortised over T optimisation
@@ -39,15 +42,23 @@ read back by a rerun with the same settings (for a budget no larger than the kep
 first runs do not depend on how many follow), so a killed run loses at most the arm in progress;
 ``--only-seed S`` runs one seed into the cache.
 
+``--polish RUNS`` sets the reference optimum f*: the best feasible design of every arm and seed,
+polished by RUNS solver runs of SLSQP from it (the better of the two), and reports each arm's runs
+to within REFERENCE_TOLERANCES of f* (issue 31's measure).
+
 Printed: per arm and budget the median, min and max over the seeds of its best [Pa], the runs to
-each target, wall times per arm [s], and the warm arm's amortised cost. Each arm's best design is
+each target (and to f*), wall times per arm [s], the optimiser's own CPU per solver run [s] (its
+process's, the solver's workers apart), and the warm arm's amortised cost; ``--report DIR`` writes
+the same as ``optimize_efficiency.json`` and a Markdown table, ``optimize_efficiency.md``, stamped
+with the solver version and the commit. Each arm's best design is
 kept under ``per_seed`` with its ring values, so that it can be solved again (``--resolve`` does:
 simulate_cycle of the default case with the printed values, every constraint checked, the result
 under ``resolved``).
 
 Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 25 50 100 200] [--seeds 5]
 [--gp-seeds N] [--workers 2] [--arms ...] [--warm-data DIR] [--loop-budget N] [--cache DIR]
-[--resolve] [--simulate solver|synthetic]`` (`make efficiency` gives the settings of the README).
+[--resolve] [--polish RUNS] [--report DIR] [--simulate solver|synthetic]`` (`make efficiency` gives
+the settings of docs/benchmarks/optimize-efficiency).
 ``synthetic`` is :func:`synthetic_solver`, a noise-free function of the design that costs nothing:
 it exercises the script, its numbers say nothing about the solver.
 """

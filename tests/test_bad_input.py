@@ -247,6 +247,11 @@ CASES = (
         "budget",
     ),
     Case(
+        "optimize on an unknown model",
+        ("optimize", "--data", "store", "--model", "forest", "--out", "o", "--tracking-uri", "sqlite:///o.db"),
+        "forest",
+    ),
+    Case(
         "optimize --out naming a file",
         ("optimize", "--data", "store", "--out", "a-file", "--tracking-uri", "sqlite:///o.db"),
         "a-file",

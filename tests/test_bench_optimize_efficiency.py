@@ -73,16 +73,39 @@ def test_an_optuna_arm_counts_the_default_design_and_judges_every_run(bench, rep
     assert bench.runs_to_target(result["runs"], 0.0) is None
 
 
+@pytest.mark.parametrize("arm", ["slsqp", "cobyqa"])
+def test_a_local_arm_starts_at_the_default_design_and_keeps_to_its_runs(bench, report, arm):
+    runs = 16
+    result = bench.run_local(arm, runs, workers=1, simulate=bench.synthetic_solver)
+    default = bench.synthetic_solver(default_case()).scalars
+    constraints = default_constraints(default)
+    assert result["constraints"] == constraints
+    assert 2 <= len(result["runs"]) <= runs
+    assert result["runs"][0]["ring"] == {v.path: v.default for v in bench._ring_space().variables}
+    for run in result["runs"]:
+        scalars = bench.synthetic_solver(default_case().replace(**run["ring"])).scalars
+        assert run["fmep_total"] == scalars["fmep_total"]
+        assert run["feasible"] == _meets(scalars, constraints)
+    best = bench.best_within(result["runs"], runs)
+    report(f"synthetic {arm}: best feasible fmep_total after {runs} runs over the default design's",
+           best["fmep_total"] / default["fmep_total"])  # fmt: skip
+    assert best["fmep_total"] < default["fmep_total"]
+    polished = bench.run_local(arm, 4, workers=1, simulate=bench.synthetic_solver, start_ring=best["ring"])
+    assert [run["ring"] for run in polished["runs"][:2]] == [result["runs"][0]["ring"], best["ring"]]
+    assert len(polished["runs"]) <= 4
+
+
 @pytest.mark.slow
 def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report, tmp_path):
     arguments = ["--simulate", "synthetic", "--budgets", *map(str, BUDGETS), "--seeds", "1", "--workers", "1",
-                 "--arms", "tpe", "loop", "--cache", str(tmp_path / "cache")]  # fmt: skip
+                 "--arms", "tpe", "loop", "--cache", str(tmp_path / "cache"), "--polish", "12",
+                 "--report", str(tmp_path / "report")]  # fmt: skip
     figures = bench.main(arguments)
     printed = json.loads(capsys.readouterr().out)  # stdout is the one JSON object and nothing else
     assert printed == json.loads(json.dumps(figures))
     # A rerun reads both arms back from the cache (nothing solved again) and reports the same.
     kept = {path.name: path.stat().st_mtime_ns for path in (tmp_path / "cache").iterdir()}
-    assert set(kept) == {"tpe-seed0.json", "loop-seed0.json"}
+    assert set(kept) == {"tpe-seed0.json", "loop-seed0.json", "polish-seed0.json"}
     again = bench.main(arguments)
     capsys.readouterr()
     assert {path.name: path.stat().st_mtime_ns for path in (tmp_path / "cache").iterdir()} == kept
@@ -112,6 +135,20 @@ def test_synthetic_run_reports_feasible_verified_bests(bench, capsys, report, tm
         bests = [entry["best"][str(b)]["median"] for b in BUDGETS]
         assert bests == sorted(bests, reverse=True), arm
     assert printed["arms"]["tpe"]["runs_to_target"]["tpe"]["per_seed"][0] <= BUDGETS[-1]
+    # f*: no worse than any arm's best, reached by the arm it came from within its runs.
+    reference = printed["reference_optimum"]
+    assert reference["fmep_total"] <= min(printed["arms"][arm]["per_seed"][0]["fmep_total"] for arm in ("tpe", "loop"))
+    assert reference["polish_gain"] >= 0
+    scalars = bench.synthetic_solver(default_case().replace(**reference["ring"])).scalars
+    assert scalars["fmep_total"] == reference["fmep_total"]
+    assert _meets(scalars, constraints)
+    source = printed["arms"][reference["best_known_from"]["arm"]]["runs_to_reference"]["0.01"]
+    assert source["reached"] == 1 or reference["polish_gain"] > 0.01 * reference["fmep_total"]
+    page = (tmp_path / "report" / "optimize_efficiency.md").read_text()
+    assert f"f* = {reference['fmep_total']:.2f} Pa" in page
+    assert all(f"| {arm} |" in page for arm in ("tpe", "loop"))
+    # The rerun's (from the cache) is the report left there.
+    assert json.loads((tmp_path / "report" / "optimize_efficiency.json").read_text()) == json.loads(json.dumps(again))
 
 
 def test_bad_arguments_are_refused(bench):
