@@ -588,6 +588,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     reference = None
     if args.polish:
         reference = _reference_optimum(results, seeds, args, simulate, settings)
+        if args.resolve:
+            reference["resolved"] = resolve(reference["ring"], next(iter(results.values()))[0]["constraints"])
         for arm, per_seed in results.items():
             arms[arm]["runs_to_reference"] = {
                 f"{tolerance:g}": {"target": reference["fmep_total"] * (1 + tolerance),
@@ -681,7 +683,10 @@ def markdown(figures: dict[str, Any]) -> str:
         lines += [f"Reference optimum f* = {reference['fmep_total']:.2f} Pa: the best design of every arm "
                   f"({reference['best_known']:.2f} Pa, {reference['best_known_from']['arm']} seed "
                   f"{reference['best_known_from']['seed']}) polished by {reference['polish_runs']} solver runs of "
-                  f"SLSQP (gain {reference['polish_gain']:.2f} Pa).", ""]  # fmt: skip
+                  f"SLSQP (gain {reference['polish_gain']:.2f} Pa)"
+                  + (f"; solved again from its printed values: {reference['resolved']['fmep_total']:.2f} Pa, every "
+                     f"constraint {'met' if reference['resolved']['feasible'] else 'NOT met'}"
+                     if "resolved" in reference else "") + ".", ""]  # fmt: skip
     tolerances = [f"{t:g}" for t in REFERENCE_TOLERANCES] if reference else []
     header = ["arm", *[f"best in {b} runs [Pa]" for b in budgets],
               *[f"runs to f* + {float(t):.2%}" for t in tolerances], "optimiser CPU per run [s]"]  # fmt: skip
