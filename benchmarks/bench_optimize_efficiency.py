@@ -83,9 +83,9 @@ SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
 LOCAL_ARMS = ("slsqp", "cobyqa")
 LOOP_ARMS = ("loop", "loop_warm")
 ARMS = SAMPLER_ARMS + LOCAL_ARMS + LOOP_ARMS
-# The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: the
-# solver's FMEP is smooth to 1e-5 of its value (its noise 0.01-0.03 Pa) and changes by about 2.5 Pa
-# over 1e-3 of the cube, so differences of 1e-3 carry about 1 % error from noise and curvature alike.
+# The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: as
+# the loop's polish takes (POLISH_STEP), large beside the solver's FMEP noise (0.01-0.03 Pa, issue
+# 31) and small beside the design space, so that noise and curvature both stay small in a difference.
 LOCAL_STEP, LOCAL_RADIUS = 1e-3, 0.1
 # Runs to within these fractions of the reference optimum f* (issue 31).
 REFERENCE_TOLERANCES = (1e-2, 1e-3, 3e-4)
@@ -507,6 +507,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     import optuna
 
+    from dataset.store import git_commit
     from hifi_solver import SOLVER_VERSION
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -598,7 +599,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 for tolerance in REFERENCE_TOLERANCES
             }  # fmt: skip
     figures: dict[str, Any] = {
-        "benchmark": "optimize_efficiency", "commit": _commit(), "reference_optimum": reference,
+        "benchmark": "optimize_efficiency", "commit": git_commit(), "reference_optimum": reference,
         "simulate": args.simulate, "solver_version": SOLVER_VERSION,
         "seeds": list(seeds), "workers": args.workers, "budgets": budgets, "constraints": constraints, "unit": "Pa",
         "default_fmep_total": next(iter(results.values()))[0]["runs"][0]["fmep_total"],
@@ -627,12 +628,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         write_atomic(args.report / "optimize_efficiency.md", markdown(figures))
     print(json.dumps(figures))
     return figures
-
-
-def _commit() -> str | None:
-    from dataset.store import _git_commit
-
-    return _git_commit()
 
 
 def _reference_optimum(results: dict[str, list[dict[str, Any]]], seeds: Sequence[int], args: argparse.Namespace,

@@ -46,6 +46,7 @@ __all__ = [
     "check_compatible",
     "dataset_digest",
     "design_id",
+    "git_commit",
     "load_dataset",
     "new_metadata",
     "read_metadata",
@@ -121,7 +122,7 @@ def design_id(values: Sequence[float], space: DesignSpace, config_digest: str, s
 # -- metadata ---------------------------------------------------------------------------------------
 
 
-def _git_commit() -> str | None:
+def git_commit() -> str | None:
     """The commit of the source tree this package runs from, or None without git."""
     try:
         done = subprocess.run(
@@ -167,7 +168,7 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
         "output_points": int(base.numerics.output_points),
         "curves": list(curve_names()),
         "package_version": __version__,
-        "git_commit": _git_commit(),
+        "git_commit": git_commit(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
 

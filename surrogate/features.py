@@ -48,12 +48,16 @@ class InputScaler:
     space: DesignSpace
 
     def transform(self, values: ArrayLike) -> NDArray:
+        return 2.0 * self.unit(values) - 1.0
+
+    def unit(self, values: ArrayLike) -> NDArray:
+        """Design values [their units] (n, d) -> the space's unit cube (n, d) (log units where log-scaled)."""
         values = np.atleast_2d(np.asarray(values, dtype=float))
         if values.shape[1] != self.space.dimension:
             raise ValueError(
                 f"values has {values.shape[1]} columns; expected {self.space.dimension} ({', '.join(self.space.paths)})"
             )
-        return np.column_stack([2.0 * v.to_unit(values[:, k]) - 1.0 for k, v in enumerate(self.space.variables)])
+        return np.column_stack([v.to_unit(values[:, k]) for k, v in enumerate(self.space.variables)])
 
     def inverse(self, scaled: ArrayLike) -> NDArray:
         scaled = np.atleast_2d(np.asarray(scaled, dtype=float))
@@ -109,6 +113,14 @@ class OutputTransform:
         log = np.asarray(self.log)
         g[:, log] = np.exp(g[:, log])  # only there: an identity output's value would overflow exp
         return g
+
+    def to_dict(self) -> dict[str, list]:
+        """Its fields as JSON lists (:meth:`from_dict` reads them back)."""
+        return {"names": list(self.names), "log": list(self.log), "mean": list(self.mean), "std": list(self.std)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, list]) -> OutputTransform:
+        return cls(**{k: tuple(v) for k, v in data.items()})
 
     def inverse_std(self, z_mean: ArrayLike, z_std: ArrayLike) -> NDArray:
         """Physical standard deviation (n, k) of a prediction with mean and std (n, k) in z.

@@ -294,12 +294,12 @@ class Surrogate:
         meta = {
             "format": 2,
             "space": self.space.to_dict(),
-            "scalar_transform": _transform_dict(self.scalar_transform),
+            "scalar_transform": self.scalar_transform.to_dict(),
             "scalar_layers": len(self.scalar_ensemble.weights),
             "scalar_sigma_scale": self.scalar_sigma_scale.tolist(),
             "curve_names": list(self.curve_names),
             "curve_codecs": [_codec_dict(c) for c in self.curve_codecs],
-            "curve_transform": _transform_dict(self.curve_transform),
+            "curve_transform": self.curve_transform.to_dict(),
             "curve_layers": len(self.curve_ensemble.weights),
             "curve_sigma_scale": self.curve_sigma_scale.tolist(),
             "crank_angle_deg": self.crank_angle_deg.tolist(),
@@ -328,12 +328,12 @@ class Surrogate:
                                                   tuple(arrays[f"{name}.biases.{k}"] for k in layers))  # fmt: skip
         return cls(
             space=DesignSpace.from_dict(meta["space"]),
-            scalar_transform=OutputTransform(**{k: tuple(v) for k, v in meta["scalar_transform"].items()}),
+            scalar_transform=OutputTransform.from_dict(meta["scalar_transform"]),
             scalar_ensemble=ensembles["scalar_ensemble"],
             scalar_sigma_scale=np.asarray(meta["scalar_sigma_scale"]),
             curve_names=tuple(meta["curve_names"]),
             curve_codecs=tuple(_codec_from_dict(c) for c in meta["curve_codecs"]),
-            curve_transform=OutputTransform(**{k: tuple(v) for k, v in meta["curve_transform"].items()}),
+            curve_transform=OutputTransform.from_dict(meta["curve_transform"]),
             curve_ensemble=ensembles["curve_ensemble"],
             curve_sigma_scale=np.asarray(meta["curve_sigma_scale"]),
             crank_angle_deg=np.asarray(meta["crank_angle_deg"]),
@@ -370,11 +370,6 @@ def far_threshold(training_inputs: NDArray) -> float:
 
     distance, _ = cKDTree(training_inputs).query(training_inputs, k=2)
     return float(np.quantile(distance[:, 1], FAR_QUANTILE))
-
-
-def _transform_dict(transform: OutputTransform) -> dict[str, list]:
-    return {"names": list(transform.names), "log": list(transform.log), "mean": list(transform.mean),
-            "std": list(transform.std)}  # fmt: skip
 
 
 def _codec_dict(codec: Any) -> dict[str, Any]:

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dataset.design_space import DesignSpace
-from surrogate.features import OutputTransform
+from surrogate.features import InputScaler, OutputTransform
 from surrogate.predictor import Prediction
 
 __all__ = ["MEMBERS", "NOISE_FLOOR", "RegionGP", "fit_region_gp"]
@@ -51,14 +51,6 @@ NOISE_FLOOR = 1e-6
 MAX_ROWS = 800
 # Designs per posterior evaluation: the posterior of n designs at once forms their n x n covariance.
 _CHUNK = 256
-
-
-def _unit(space: DesignSpace, values: ArrayLike) -> NDArray:
-    """Design values [their units] (n, d) -> the space's unit cube (n, d) (log units where log-scaled)."""
-    values = np.atleast_2d(np.asarray(values, dtype=float))
-    if values.shape[1] != space.dimension:
-        raise ValueError(f"values has {values.shape[1]} columns; expected {space.dimension} ({', '.join(space.paths)})")
-    return np.column_stack([v.to_unit(values[:, k]) for k, v in enumerate(space.variables)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +92,7 @@ class RegionGP:
 
         if member is None:
             return np.stack([self.member_means(values, j) for j in range(self.members)])
-        x = torch.as_tensor(_unit(self.space, values), dtype=torch.float64)
+        x = torch.as_tensor(InputScaler(self.space).unit(values), dtype=torch.float64)
         centre, _ = self._posterior(x)
         with torch.no_grad():
             z = self._path(member)(x).numpy()[0].T  # (n, k)
@@ -120,7 +112,7 @@ class RegionGP:
         deviation of a log output by the delta method, OutputTransform.inverse_std)."""
         import torch
 
-        z, spread = self._posterior(torch.as_tensor(_unit(self.space, values), dtype=torch.float64))
+        z, spread = self._posterior(torch.as_tensor(InputScaler(self.space).unit(values), dtype=torch.float64))
         mean, std = self.transform.inverse(z), self.transform.inverse_std(z, self.spread_scale * spread)
         names = self.scalar_names
         return Prediction({n: mean[:, k] for k, n in enumerate(names)}, {n: std[:, k] for k, n in enumerate(names)})
@@ -148,12 +140,11 @@ class RegionGP:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         buffer = io.BytesIO()
-        torch.save({"state": self.model.state_dict(), "inputs": self.inputs, "targets": self.targets}, buffer)
+        rows = {"inputs": torch.from_numpy(self.inputs), "targets": torch.from_numpy(self.targets)}
+        torch.save({"state": self.model.state_dict(), **rows}, buffer)
         write_atomic(directory / _STATE, buffer.getvalue())
-        transform = {"names": list(self.transform.names), "log": list(self.transform.log),
-                     "mean": list(self.transform.mean), "std": list(self.transform.std)}  # fmt: skip
-        meta = {"space": self.space.to_dict(), "transform": transform, "spread_scale": self.spread_scale.tolist(),
-                "info": self.info}  # fmt: skip
+        meta = {"space": self.space.to_dict(), "transform": self.transform.to_dict(),
+                "spread_scale": self.spread_scale.tolist(), "info": self.info}  # fmt: skip
         write_atomic(directory / _META, json.dumps(meta))
         return directory
 
@@ -168,12 +159,14 @@ class RegionGP:
 
         directory = Path(directory)
         meta = json.loads((directory / _META).read_text())
-        saved = torch.load(directory / _STATE, weights_only=False)
-        transform = OutputTransform(**{k: tuple(v) for k, v in meta["transform"].items()})
-        model = _model(saved["inputs"], saved["targets"])
+        # Tensors only: a model folder is read without unpickling arbitrary objects.
+        saved = torch.load(directory / _STATE, weights_only=True)
+        transform = OutputTransform.from_dict(meta["transform"])
+        inputs, targets = saved["inputs"].numpy(), saved["targets"].numpy()
+        model = _model(inputs, targets)
         model.load_state_dict(saved["state"])
         model.eval()
-        return cls(DesignSpace.from_dict(meta["space"]), transform, saved["inputs"], saved["targets"], model,
+        return cls(DesignSpace.from_dict(meta["space"]), transform, inputs, targets, model,
                    np.asarray(meta["spread_scale"]), meta["info"])  # fmt: skip
 
 
@@ -216,17 +209,17 @@ def fit_region_gp(designs: Any, space: DesignSpace, names: Sequence[str], *, see
     from botorch.fit import fit_gpytorch_mll
     from gpytorch.mlls import ExactMarginalLogLikelihood
 
-    from surrogate.scalar_ensemble import usable_rows
+    from surrogate.scalar_ensemble import checked_spread_scale, usable_rows
 
     rows = usable_rows(designs, names)
     if len(rows) < 2:
         raise ValueError(f"{len(rows)} usable row(s) for {', '.join(names)}: the Gaussian process needs at least 2")
-    unit = _unit(space, rows[list(space.paths)].to_numpy(dtype=float))
+    unit = InputScaler(space).unit(rows[list(space.paths)].to_numpy(dtype=float))
     outputs = rows[list(names)].to_numpy(dtype=float)
     if len(rows) > MAX_ROWS:
         if centre is None:
             raise ValueError(f"{len(rows)} usable rows: above MAX_ROWS = {MAX_ROWS} a centre must choose them")
-        distance = np.linalg.norm(unit - _unit(space, np.asarray(centre, dtype=float)[None, :]), axis=1)
+        distance = np.linalg.norm(unit - InputScaler(space).unit(np.asarray(centre, dtype=float)[None, :]), axis=1)
         keep = np.argsort(distance, kind="stable")[:MAX_ROWS]
         unit, outputs = unit[keep], outputs[keep]
     transform = OutputTransform.fit(outputs, names)
@@ -241,9 +234,7 @@ def fit_region_gp(designs: Any, space: DesignSpace, names: Sequence[str], *, see
         torch.manual_seed(seed)
         fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
     model.eval()
-    scale = np.ones(len(names)) if spread_scale is None else np.asarray(spread_scale, dtype=float)
-    if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
-        raise ValueError(f"spread_scale = {scale.tolist()} is not allowed: expected {len(names)} positive numbers")
+    scale = checked_spread_scale(spread_scale, len(names))
     noise = model.likelihood.noise.detach().numpy().reshape(-1)
     info = {"rows": len(unit), "seed": seed, "noise": dict(zip(names, noise.tolist(), strict=True)),
             "spread_scale": scale.tolist()}  # fmt: skip

@@ -28,7 +28,7 @@ from dataset.design_space import DesignSpace
 from surrogate.features import InputScaler, OutputTransform
 from surrogate.predictor import EnsembleWeights, Prediction
 
-__all__ = ["ScalarEnsemble", "calibrated_scale", "fit_scalar_ensemble", "usable_rows"]
+__all__ = ["ScalarEnsemble", "calibrated_scale", "checked_spread_scale", "fit_scalar_ensemble", "usable_rows"]
 
 _WEIGHTS, _META = "scalar_ensemble.npz", "scalar_ensemble.json"
 
@@ -85,10 +85,9 @@ class ScalarEnsemble:
         np.savez(buffer, **{f"weights.{k}": w for k, w in enumerate(self.ensemble.weights)},
                  **{f"biases.{k}": b for k, b in enumerate(self.ensemble.biases)})  # fmt: skip
         write_atomic(directory / _WEIGHTS, buffer.getvalue())
-        transform = {"names": list(self.transform.names), "log": list(self.transform.log),
-                     "mean": list(self.transform.mean), "std": list(self.transform.std)}  # fmt: skip
-        meta = {"space": self.space.to_dict(), "transform": transform, "layers": len(self.ensemble.weights),
-                "spread_scale": self.spread_scale.tolist(), "info": self.info}  # fmt: skip
+        meta = {"space": self.space.to_dict(), "transform": self.transform.to_dict(),
+                "layers": len(self.ensemble.weights), "spread_scale": self.spread_scale.tolist(),
+                "info": self.info}  # fmt: skip
         write_atomic(directory / _META, json.dumps(meta))
         return directory
 
@@ -105,7 +104,7 @@ class ScalarEnsemble:
             layers = range(meta["layers"])
             weights = EnsembleWeights(tuple(arrays[f"weights.{k}"] for k in layers),
                                       tuple(arrays[f"biases.{k}"] for k in layers))  # fmt: skip
-        transform = OutputTransform(**{k: tuple(v) for k, v in meta["transform"].items()})
+        transform = OutputTransform.from_dict(meta["transform"])
         return cls(DesignSpace.from_dict(meta["space"]), transform, weights, np.asarray(meta["spread_scale"]),
                    meta["info"])  # fmt: skip
 
@@ -117,6 +116,14 @@ def usable_rows(designs: Any, names: Sequence[str]) -> Any:
     for name in names:
         ok &= np.isfinite(designs[name].to_numpy(dtype=float))
     return designs[ok]
+
+
+def checked_spread_scale(spread_scale: ArrayLike | None, outputs: int) -> NDArray:
+    """A model's ``spread_scale`` (outputs,): 1 where None, else positive finite numbers or a ValueError."""
+    scale = np.ones(outputs) if spread_scale is None else np.asarray(spread_scale, dtype=float)
+    if scale.shape != (outputs,) or not np.all(np.isfinite(scale) & (scale > 0)):
+        raise ValueError(f"spread_scale = {scale.tolist()} is not allowed: expected {outputs} positive numbers")
+    return scale
 
 
 def calibrated_scale(mean: ArrayLike, spread: ArrayLike, truth: ArrayLike) -> NDArray:
@@ -171,9 +178,7 @@ def fit_scalar_ensemble(designs: Any, space: DesignSpace, names: Sequence[str], 
     folds = np.array([int(key[:8], 16) % CV_FOLDS for key in rows["id"]])
     model, fit = fit_cv_ensemble(InputScaler(space).transform(values), transform.transform(outputs), config,
                                  initial=initial, folds=folds)  # fmt: skip
-    scale = np.ones(len(names)) if spread_scale is None else np.asarray(spread_scale, dtype=float)
-    if scale.shape != (len(names),) or not np.all(np.isfinite(scale) & (scale > 0)):
-        raise ValueError(f"spread_scale = {scale.tolist()} is not allowed: expected {len(names)} positive numbers")
+    scale = checked_spread_scale(spread_scale, len(names))
     info = {"rows": len(rows), "epochs": fit.epochs, "best_epoch": fit.best_epoch, "held_out_rmse": fit.held_out_rmse,
             "spread_scale": scale.tolist()}  # fmt: skip
     return ScalarEnsemble(space, transform, EnsembleWeights.from_module(model), scale, info)
