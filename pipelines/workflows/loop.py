@@ -444,8 +444,7 @@ def choose(
             member = EXPECTED_IMPROVEMENT
         weights = rng.dirichlet(np.ones(len(objectives)))
         # The expected improvement searches the whole cube: the global half of the batch, beside
-        # the mean's local step (on the benchmark problem it found lower FMEP by 25 and by 50 runs
-        # than the same criterion in the trust region, on each of the three seeds compared).
+        # the mean's local step, so that a better basin outside the region can still be found.
         low, high = box(centres(weights), {None: step, EXPECTED_IMPROVEMENT: 1.0}.get(member, length))
         unit = low + (high - low) * sobol_points(len(ring), candidates, rng)
         known = np.concatenate(taken)
