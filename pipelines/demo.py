@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"plots: {', '.join(str(p) for p in report.plots)}")
     print(f"dataset plots and model evaluation: {out / 'train' / 'plots'}")
     print(f"MLflow: {uri} (experiments tlocr-surrogate and tlocr-optimization; `mlflow ui --backend-store-uri {uri}`)")
+    print(f"Optuna study of the verified designs: {report.study} (for optuna.load_study or optuna-dashboard)")
     print(f"explore the designs: tlocr explore --tracking-uri {uri} --optimization {out / 'optimize'}")
     print(f"demo finished in {time.perf_counter() - started:.0f} s")
     return 0

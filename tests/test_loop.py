@@ -36,6 +36,10 @@ from surrogate.testing import synthetic_simulate, write_synthetic_store
 
 QUIET = {"simulate": synthetic_simulate, "log": lambda line: None}
 FMEP = (Objective("fmep_total"),)
+# Tests of the loop's logic (resumes, directions, violations) run on the ensemble, whose fits on
+# the synthetic store take a third of the Gaussian processes' time; the default model runs in the
+# end-to-end tests (the budget and the resume, two objectives, the CLI on the solver).
+LOGIC = {"model": "ensemble"}
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +55,15 @@ def _fresh(root, name):
 
     shutil.copytree(root / "store", root / name, ignore=shutil.ignore_patterns(".lock"))
     return root / name
+
+
+def _study(out):
+    """The Optuna study a loop wrote to its output folder."""
+    import optuna
+
+    from pipelines.workflows.study import study_storage
+
+    return optuna.load_study(study_name=out.resolve().name, storage=study_storage(out / "study.log"))
 
 
 def _constraints() -> tuple[Constraint, ...]:
@@ -87,10 +100,20 @@ def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     for name in ("history.png", "sensitivity.png", "report.md"):
         assert (root / "opt" / name).stat().st_size > 100
     assert "8 (budget 8, 2 a round)" in (root / "opt" / "report.md").read_text()
-    # A rerun with the same settings resumes: nothing is solved again.
+    # Every verified design is a trial of the study beside the record; Optuna's own best feasible
+    # trial is the loop's best design.
+    study = _study(root / "opt")
+    assert [t.user_attrs["design"] for t in study.trials] == ["reference"] + [f"{r}/{k}" for r in range(4) for k in (0, 1)]
+    assert [t.user_attrs["source"] for t in study.trials[:3]] == ["reference", "mean", "ei"]
+    assert study.best_trial.user_attrs["dataset_ids"] == result.best["ids"]
+    assert study.best_trial.value == pytest.approx(result.best["verified"]["fmep_total"], rel=1e-12)
+    assert set(study.best_trial.constraints) == {c.label for c in _constraints()}
+    assert max(study.best_trial.constraints.values()) <= 0.0
+    # A rerun with the same settings resumes: nothing is solved again, no trial added twice.
     again = optimize(store, options, out=root / "opt", tracking_uri=uri, **QUIET)
     assert len(load_dataset(store).designs) == len(designs)
     assert again.best["ids"] == result.best["ids"]
+    assert len(_study(root / "opt").trials) == 9
     with pytest.raises(ValueError, match="other settings"):
         optimize(store, LoopOptions(budget=9, batch=2, workers=1, objectives=FMEP, constraints=_constraints()),
                  out=root / "opt", tracking_uri=uri, **QUIET)  # fmt: skip
@@ -113,7 +136,7 @@ def test_a_loop_killed_while_solving_resumes_with_the_designs_it_chose(setup, mo
         return add_designs(*args, **kwargs)
 
     monkeypatch.setattr(dataset.runner, "add_designs", killed_at_the_third_batch)  # imported at each call
-    options = LoopOptions(budget=6, batch=2, workers=1, objectives=FMEP, constraints=_constraints())
+    options = LoopOptions(budget=6, batch=2, workers=1, objectives=FMEP, constraints=_constraints(), **LOGIC)
     with pytest.raises(KeyboardInterrupt):
         optimize(store, options, out=root / "killed", tracking_uri=uri, **QUIET)
     record = json.loads((root / "killed" / "loop.json").read_text())
@@ -126,6 +149,7 @@ def test_a_loop_killed_while_solving_resumes_with_the_designs_it_chose(setup, mo
     assert "open_round" not in record
     assert [d["ring"] for d in record["rounds"][1]["designs"]] == [d["ring"] for d in opened["designs"]]
     assert len(record["rounds"]) == 3
+    assert len(_study(root / "killed").trials) == 1 + 6  # the reference and the budget, once each
 
 
 @pytest.mark.integration
@@ -135,7 +159,7 @@ def test_a_maximised_objective_is_maximised_end_to_end(setup):
     root, uri = setup
     default = synthetic_simulate(default_case()).scalars
     options = LoopOptions(budget=6, batch=2, workers=1, objectives=(Objective.parse("max:moft_min_upper"),),
-                          constraints=(Constraint("fmep_total", default["fmep_total"], "max"),))  # fmt: skip
+                          constraints=(Constraint("fmep_total", default["fmep_total"], "max"),), **LOGIC)  # fmt: skip
     result = optimize(_fresh(root, "maximise"), options, out=root / "maximised", tracking_uri=uri, **QUIET)
     designs = [d for r in result.record["rounds"] for d in r["designs"] if d["verified"]["feasible"]]
     assert result.best["verified"]["moft_min_upper"] == max(d["verified"]["moft_min_upper"] for d in designs)
@@ -153,6 +177,16 @@ def test_two_objectives_run_end_to_end_and_plot_their_designs(setup):
     result = optimize(_fresh(root, "two"), options, out=root / "two", tracking_uri=uri, **QUIET)
     assert (root / "two" / "pareto.png").stat().st_size > 100
     assert result.best is not None
+    # Optuna's Pareto front of the study is the front of the feasible verified designs.
+    names = ("fmep_total", "oil_left_downstroke")
+    # The default constraints are the reference's own values: the reference meets them exactly.
+    feasible = {"reference": np.array([np.mean(result.record["reference"][n]) for n in names])}
+    feasible |= {f"{r['round']}/{k}": np.array([d["verified"][n] for n in names])
+                 for r in result.record["rounds"] for k, d in enumerate(r["designs"]) if d["verified"]["feasible"]}  # fmt: skip
+    front = {key for key, a in feasible.items()
+             if not any(np.all(b <= a) and np.any(b < a) for b in feasible.values())}  # fmt: skip
+    assert front
+    assert {t.user_attrs["design"] for t in _study(root / "two").best_trials} == front
 
 
 @pytest.mark.integration
@@ -175,7 +209,7 @@ def test_impossible_constraints_search_for_the_least_violation(setup):
     the report says that none met the constraints."""
     root, uri = setup
     options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP,
-                          constraints=(Constraint("fmep_total", 1.0, "max"),))  # fmt: skip
+                          constraints=(Constraint("fmep_total", 1.0, "max"),), **LOGIC)  # fmt: skip
     result = optimize(_fresh(root, "impossible"), options, out=root / "impossible", tracking_uri=uri, **QUIET)
     assert result.best is None
     assert "No verified design met the constraints." in (root / "impossible" / "report.md").read_text()

@@ -10,8 +10,9 @@ solver runs. Default objectives: fmep_total and
 oil_left_downstroke, minimised (max:NAME maximises); default constraints: the default design's
 solver values (each land's MOFT minimum at least, peak asperity pressure and oil left at most),
 and a predicted failure probability at most 0.1. Everything goes to --out (loop.json, report.md,
-PNGs, the last model) and to the MLflow experiment "tlocr-optimization"; the same command resumes
-an interrupted run.
+PNGs, the last model), to an Optuna study (every verified design a trial, for optuna-dashboard
+and Optuna's own tools; --study-storage) and to the MLflow experiment "tlocr-optimization"; the
+same command resumes an interrupted run.
 """
 
 from __future__ import annotations
@@ -45,18 +46,19 @@ def _optimize(args: argparse.Namespace) -> int:
     uri = tracking_uri(options["tracking_uri"] or None)
     try:
         check_store(uri, write=True)
-        report = optimize(data, loop, out=out, tracking_uri=uri,
-                          log=lambda line: print(line, file=sys.stderr))  # fmt: skip
+        report = optimize(data, loop, out=out, tracking_uri=uri, log=lambda line: print(line, file=sys.stderr),
+                          study_storage=options["study_storage"] or None, study_name=options["study_name"] or None)  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None
     if args.json:
         print(json.dumps({"best": report.best, "improvement_over_default": report.improvement_over_default,
                           "improvement_over_initial": report.improvement_over_initial,
-                          "initial": report.initial_comparison, "out": str(report.out),
+                          "initial": report.initial_comparison, "out": str(report.out), "study": report.study,
                           "rounds": report.record["rounds"]}, default=float))  # fmt: skip
         return EXIT_OK
     print((report.out / "report.md").read_text())
-    print(f"plots: {', '.join(str(p) for p in report.plots)}; MLflow: {uri} (experiment tlocr-optimization)")
+    print(f"plots: {', '.join(str(p) for p in report.plots)}; MLflow: {uri} (experiment tlocr-optimization); "
+          f"Optuna study {report.study}")  # fmt: skip
     return EXIT_OK
 
 
@@ -99,7 +101,10 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", metavar="DIR", help="folder of the loop record, report and plots "
                                                      "(env TLOCR_OUT; default results/optimize)")  # fmt: skip
     parser.add_argument("--tracking-uri", metavar="URI", help="MLflow tracking URI")
+    parser.add_argument("--study-storage", metavar="URL|FILE", help="Optuna storage of the study that holds every "
+                        "verified design as a trial: a database URL or a journal file (default OUT/study.log)")  # fmt: skip
+    parser.add_argument("--study-name", metavar="NAME", help="the study's name (default the name of --out)")
     parser.add_argument("--json", action="store_true", help="print the outcome as JSON on stdout")
     handler(parser, _optimize, data="", budget=20, batch=0, candidates=2048, model="gp",
             objectives="fmep_total,oil_left_downstroke",
-            workers=0, seed=0, out="results/optimize", tracking_uri="")  # fmt: skip
+            workers=0, seed=0, out="results/optimize", tracking_uri="", study_storage="", study_name="")  # fmt: skip

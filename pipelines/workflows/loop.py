@@ -40,7 +40,8 @@ design meets the constraints, the best design is the one of least total relative
 
 The loop record (``loop.json`` in the output folder, written atomically after every step) holds
 the settings, the reference, the finished rounds and the trust region; the model of the last fit
-is kept in ``model/``. A round's chosen designs are recorded before they are solved: a rerun with
+is kept in ``model/``. Every verified design is also a trial of an Optuna study (``study.log`` in
+the output folder, or the user's storage: pipelines.workflows.study), for Optuna's own tools. A round's chosen designs are recorded before they are solved: a rerun with
 the same settings solves the ones missing (the stored ones are not solved again) and goes on.
 """
 
@@ -76,6 +77,7 @@ __all__ = [
 OPTIMIZATION_EXPERIMENT = "tlocr-optimization"
 RECORD = "loop.json"
 MODEL = "model"
+STUDY = "study.log"
 
 # The trust region, a box of side ``length`` in the unit cube of the ring variables (log units for
 # a log-scaled one). TuRBO's rules with its tolerances: double after 3 improving rounds in a row,
@@ -567,6 +569,7 @@ class LoopReport:
     improvement_over_initial: float | None
     initial_comparison: str
     plots: list[Path] = field(default_factory=list)
+    study: str = ""  # the Optuna study of its verified designs: "NAME in STORAGE"
 
 
 def _write_record(out: Path, record: dict[str, Any]) -> None:
@@ -597,11 +600,16 @@ def optimize(
     tracking_uri: str | None = None,
     log: Callable[[str], None] = print,
     simulate: Any = None,
+    study_storage: str | Path | None = None,
+    study_name: str | None = None,
 ) -> LoopReport:
     """Run (or resume) the loop on the dataset at ``data_dir`` (it grows); writes to ``out``.
 
-    The stages: check the options against the dataset, open (or resume) the record, run the
-    rounds (:class:`_Loop`), write the report and log it to MLflow."""
+    Every verified design is also a trial of the Optuna study ``study_name`` (default the name
+    of ``out``) in ``study_storage`` (pipelines.workflows.study: a database URL or a journal file;
+    default ``out``/study.log). The stages: check the options against the dataset, open (or
+    resume) the record and the study, run the rounds (:class:`_Loop`), write the report and log
+    it to MLflow."""
     from dataset.runner import SolverPool, check_workers
     from hifi_solver.files import output_folder
     from pipelines.tracking import start_run
@@ -617,6 +625,10 @@ def optimize(
     batch = options.batch or workers
     settings = options.settings() | {"data": str(data_dir.resolve()), "batch": batch}
     record = _open_record(out, settings, log)
+    from pipelines.workflows import study as studies
+
+    storage = studies.study_storage(out / STUDY if study_storage is None else study_storage)
+    study = studies.open_study(storage, study_name or out.resolve().name, options.objectives, settings)
     # The solver outputs kept per verified design: the objectives and whatever a constraint reads.
     names = sorted({o.name for o in options.objectives} | set(DEFAULT_CONSTRAINED)
                    | {c.name for c in options.constraints or ()})  # fmt: skip
@@ -625,9 +637,11 @@ def optimize(
                                        run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
         record["run_id"] = mlflow.active_run().info.run_id
         mlflow.set_tags({"data": str(data_dir.resolve()), "operating": "; ".join(map(str, operating))})
-        loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow)
+        loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow,
+                     study)  # fmt: skip
         loop.run()
         report = _report(record, options, loop.constraints, operating, space, data_dir, out)
+        report.study = f"{study.study_name!r} in {out / STUDY if study_storage is None else study_storage}"
         _log_outcome(mlflow, report, out)
     return report
 
@@ -684,6 +698,8 @@ def _log_outcome(mlflow: Any, report: LoopReport, out: Path) -> None:
         mlflow.log_artifact(str(path), "plots")
     mlflow.log_artifact(str(out / RECORD))
     mlflow.log_artifact(str(out / "report.md"))
+    if (out / STUDY).exists():
+        mlflow.log_artifact(str(out / STUDY))
     if (out / MODEL).exists():
         mlflow.log_artifacts(str(out / MODEL), MODEL)
     if report.improvement_over_default is not None:
@@ -695,12 +711,12 @@ class _Loop:
 
     def __init__(self, data_dir: Path, out: Path, options: LoopOptions, space: Any, operating: Sequence[Any],
                  names: Sequence[str], batch: int, record: dict[str, Any], pool: Any, simulate: Any,
-                 log: Callable[[str], None], mlflow: Any) -> None:  # fmt: skip
+                 log: Callable[[str], None], mlflow: Any, study: Any) -> None:  # fmt: skip
         from pipelines.workflows.search import ring_variables
 
         self.data_dir, self.out, self.options, self.space, self.operating = data_dir, out, options, space, operating
         self.names, self.batch, self.record, self.pool, self.simulate = names, batch, record, pool, simulate
-        self.log, self.mlflow = log, mlflow
+        self.log, self.mlflow, self.study = log, mlflow, study
         self.ring = ring_variables(space)
         self.objectives = options.objectives
         self.constraints: tuple[Constraint, ...] = ()
@@ -728,6 +744,7 @@ class _Loop:
         self.constraints = (options.constraints if options.constraints is not None
                             else default_constraints(worst_values))  # fmt: skip
         record["constraints"] = [c.describe() for c in self.constraints]
+        self._sync_study()  # a kill after a record's write left its designs out of the study
         self.reference_objectives = np.array([np.mean(reference[o.name]) for o in self.objectives])
         if "open_round" in record:
             self._finish_round(record["open_round"])
@@ -883,7 +900,13 @@ class _Loop:
         self.record["rounds"].append(entry)
         self.record["region"] = asdict(region)
         _write_record(self.out, self.record)
+        self._sync_study()
         self._log_round(entry, history + designs, region)
+
+    def _sync_study(self) -> None:
+        from pipelines.workflows.study import sync_study
+
+        sync_study(self.study, self.record, self.ring, self.objectives, self.constraints)
 
     def _log_round(self, entry: dict[str, Any], history: Sequence[dict[str, Any]], region: TrustRegion) -> None:
         runs = self._runs()

@@ -1,0 +1,135 @@
+"""The loop's solver checks as an Optuna study: one trial per verified design, in the user's storage.
+
+`tlocr optimize` keeps its own record (loop.json: the trust region, the predictions, the open
+round) and, beside it, every design the solver checked as a trial of an Optuna study, so that
+any Optuna tool reads the optimisation: ``optuna.load_study`` (``study.best_trials`` honours the
+constraints), ``optuna-dashboard`` on the storage, a user's own analysis or a warm start of
+another sampler. Trial by trial, in the order the loop verified them:
+
+- ``params``: the ring variables (the space's bounds, log-scaled where the space is), the values
+  the solver ran (clipped into the bounds by at most rounding: a log-scaled variable's unit-cube
+  map can overshoot its bound in the last bit);
+- ``values``: the objectives, the mean over the operating points, in the study's directions
+  (Objective.direction); a design whose solve failed or did not converge at any point is a FAIL
+  trial;
+- ``constraints`` (Optuna's, <= 0 met): each constraint's relative violation at its worst operating
+  point (Constraint.violation), keyed by Constraint.label;
+- user attributes: ``design`` (the record's key, "reference" or "ROUND/INDEX"), ``round``,
+  ``source`` (reference, initial, mean, ei or thompson: what chose it), ``outputs`` (every solver
+  output the loop keeps, per operating point), ``dataset_ids`` (its rows in the dataset) and
+  ``predicted`` (the model's mean per operating point before the solve, where a model chose it).
+
+The study's user attribute ``tlocr_loop`` holds the loop's settings: a study is continued only by
+the loop that made it (a rerun adds the trials it lacks), and another loop is refused by name.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipelines.workflows.search import Constraint, Objective
+
+__all__ = ["SETTINGS_ATTR", "open_study", "study_storage", "sync_study"]
+
+SETTINGS_ATTR = "tlocr_loop"
+DESIGN_ATTR = "design"
+REFERENCE = "reference"
+
+
+def study_storage(spec: str | Path) -> Any:
+    """An Optuna storage from ``spec``: a database URL (``sqlite:///opt.db``, ``postgresql://...``),
+    or a file path, for Optuna's journal file (no database, readable by ``optuna-dashboard FILE``).
+    Raises ValueError for a URL Optuna cannot open, naming it."""
+    import optuna
+    from optuna.storages.journal import JournalFileBackend
+
+    text = str(spec)
+    if "://" not in text:
+        Path(text).parent.mkdir(parents=True, exist_ok=True)
+        return optuna.storages.JournalStorage(JournalFileBackend(text))
+    try:
+        return optuna.storages.RDBStorage(text)
+    except Exception as error:  # sqlalchemy's errors (no driver, bad URL) name nothing a user gave
+        raise ValueError(f"study storage {text!r} is not allowed: Optuna cannot open it ({error})") from None
+
+
+def open_study(storage: Any, name: str, objectives: Sequence[Objective], settings: dict[str, Any]) -> Any:
+    """The study ``name`` in ``storage`` for a loop of ``settings`` (its record's), created where
+    absent. Raises ValueError, naming the study, where it holds trials of something else or of a
+    loop with other settings."""
+    import optuna
+
+    directions = [o.direction.value for o in objectives]
+    study = optuna.create_study(storage=storage, study_name=name, directions=directions, load_if_exists=True)
+    previous = study.user_attrs.get(SETTINGS_ATTR)
+    if previous is None and study.get_trials(deepcopy=False):
+        raise ValueError(f"study name {name!r} names a study that no optimisation loop made; choose another name")
+    if previous is not None and previous != settings:
+        changed = sorted(k for k in set(settings) | set(previous) if settings.get(k) != previous.get(k))
+        raise ValueError(f"study name {name!r} was made by a loop with other settings ({', '.join(changed)}); "
+                         "choose another study name")  # fmt: skip
+    if [d.name.lower() for d in study.directions] != directions:
+        raise ValueError(f"study name {name!r} has other directions than {directions}; choose another study name")
+    if previous is None:
+        study.set_user_attr(SETTINGS_ATTR, settings)
+    return study
+
+
+def sync_study(study: Any, record: dict[str, Any], ring: Sequence[Any], objectives: Sequence[Objective],
+               constraints: Sequence[Constraint]) -> int:  # fmt: skip
+    """Add to ``study`` every verified design of the loop ``record`` that it lacks (by its key), in
+    the record's order; returns how many were added. ``ring``: the space's ring variables."""
+    known = {t.user_attrs.get(DESIGN_ATTR) for t in study.get_trials(deepcopy=False)}
+    new = [_trial(key, design, ring, objectives, constraints)
+           for key, design in _verified_designs(record, ring) if key not in known]  # fmt: skip
+    study.add_trials(new)
+    return len(new)
+
+
+def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[tuple[str, dict[str, Any]]]:
+    """(key, design) of the reference and of every finished round's designs, as the trials read them."""
+    if "reference" in record:
+        reference = record["reference"]
+        names = [k for k in reference if k not in ("ok", "ids")]
+        yield REFERENCE, {"round": None, "source": REFERENCE, "ring": {v.path: v.default for v in ring},
+                          "ok": reference["ok"], "ids": reference["ids"],
+                          "solver": {n: reference[n] for n in names}}  # fmt: skip
+    for entry in record.get("rounds", []):
+        for index, design in enumerate(entry["designs"]):
+            source = "initial" if entry["kind"] == "initial" else _source(design["member"])
+            yield f"{entry['round']}/{index}", {"round": entry["round"], "source": source, "ring": design["ring"],
+                                                "ok": design["verified"]["ok"], "ids": design["ids"],
+                                                "solver": design["solver"], "prediction": design.get("prediction")}  # fmt: skip
+
+
+def _source(member: Any) -> str:
+    from pipelines.workflows.loop import EXPECTED_IMPROVEMENT
+
+    if member is None:
+        return "mean"
+    return "ei" if member == EXPECTED_IMPROVEMENT else "thompson"
+
+
+def _trial(key: str, design: dict[str, Any], ring: Sequence[Any], objectives: Sequence[Objective],
+           constraints: Sequence[Constraint]) -> Any:  # fmt: skip
+    import optuna
+
+    distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in ring}
+    params = {v.path: float(np.clip(design["ring"][v.path], v.low, v.high)) for v in ring}
+    solver = design["solver"]
+    attrs = {DESIGN_ATTR: key, "round": design["round"], "source": design["source"], "outputs": solver,
+             "dataset_ids": design["ids"]}  # fmt: skip
+    if design.get("prediction"):
+        attrs["predicted"] = {name: p["mean"] for name, p in design["prediction"].items()}
+    values = [float(np.mean(solver[o.name])) for o in objectives]
+    if not design["ok"] or not all(math.isfinite(v) for v in values):
+        return optuna.trial.create_trial(state=optuna.trial.TrialState.FAIL, params=params,
+                                         distributions=distributions, user_attrs=attrs)  # fmt: skip
+    violations = {c.label: float(np.max(c.violation(np.asarray(solver[c.name], dtype=float)))) for c in constraints}
+    return optuna.trial.create_trial(values=values, params=params, distributions=distributions, user_attrs=attrs,
+                                     constraints=violations)  # fmt: skip
