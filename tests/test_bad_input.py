@@ -252,6 +252,12 @@ CASES = (
         "forest",
     ),
     Case(
+        "optimize into a study storage Optuna cannot open",
+        ("optimize", "--data", "store", "--study-storage", "nosuchdb://x", "--out", "o", "--tracking-uri",
+         "sqlite:///o.db"),
+        "nosuchdb://x",
+    ),
+    Case(
         "optimize --out naming a file",
         ("optimize", "--data", "store", "--out", "a-file", "--tracking-uri", "sqlite:///o.db"),
         "a-file",

@@ -103,7 +103,8 @@ def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     # Every verified design is a trial of the study beside the record; Optuna's own best feasible
     # trial is the loop's best design.
     study = _study(root / "opt")
-    assert [t.user_attrs["design"] for t in study.trials] == ["reference"] + [f"{r}/{k}" for r in range(4) for k in (0, 1)]
+    keys = ["reference"] + [f"{r}/{k}" for r in range(4) for k in (0, 1)]
+    assert [t.user_attrs["design"] for t in study.trials] == keys
     assert [t.user_attrs["source"] for t in study.trials[:3]] == ["reference", "mean", "ei"]
     assert study.best_trial.user_attrs["dataset_ids"] == result.best["ids"]
     assert study.best_trial.value == pytest.approx(result.best["verified"]["fmep_total"], rel=1e-12)
@@ -181,8 +182,10 @@ def test_two_objectives_run_end_to_end_and_plot_their_designs(setup):
     names = ("fmep_total", "oil_left_downstroke")
     # The default constraints are the reference's own values: the reference meets them exactly.
     feasible = {"reference": np.array([np.mean(result.record["reference"][n]) for n in names])}
-    feasible |= {f"{r['round']}/{k}": np.array([d["verified"][n] for n in names])
-                 for r in result.record["rounds"] for k, d in enumerate(r["designs"]) if d["verified"]["feasible"]}  # fmt: skip
+    for r in result.record["rounds"]:
+        for k, d in enumerate(r["designs"]):
+            if d["verified"]["feasible"]:
+                feasible[f"{r['round']}/{k}"] = np.array([d["verified"][n] for n in names])
     front = {key for key, a in feasible.items()
              if not any(np.all(b <= a) and np.any(b < a) for b in feasible.values())}  # fmt: skip
     assert front

@@ -21,8 +21,8 @@ def _record(rounds: int) -> dict:
     """A record of the reference and ``rounds`` rounds of two designs at two operating points:
     the first design of each round meets the constraint, the second fails to solve."""
     default = {v.path: v.default for v in RING}
-    record = {"settings": SETTINGS, "rounds": [],
-              "reference": {"ok": True, "ids": ["a", "b"], "fmep_total": [3.0, 5.0], "moft_min_upper": [2e-6, 1e-6]}}  # fmt: skip
+    reference = {"ok": True, "ids": ["a", "b"], "fmep_total": [3.0, 5.0], "moft_min_upper": [2e-6, 1e-6]}
+    record = {"settings": SETTINGS, "rounds": [], "reference": reference}
     for r in range(rounds):
         top = RING[0]
         ring = default | {top.path: top.high * (1 + 1e-15)}  # a unit-cube map's last-bit overshoot
@@ -45,15 +45,18 @@ def test_every_verified_design_is_a_trial_once_in_the_record_s_order(tmp_path):
     assert [t.state for t in trials[:3]] == [optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.COMPLETE,
                                              optuna.trial.TrialState.FAIL]  # fmt: skip
     reference, met = trials[0], trials[1]
-    assert reference.value == 4.0 and reference.params == {v.path: v.default for v in RING}
+    assert reference.value == 4.0
+    assert reference.params == {v.path: v.default for v in RING}
     # the worst point's relative violation: (1e-6 - 0.5e-6) / 1e-6 at the second point
-    assert met.value == 3.0 and met.constraints == {"moft_min_upper_min": pytest.approx(0.5, rel=1e-12)}
+    assert met.value == 3.0
+    assert met.constraints == {"moft_min_upper_min": pytest.approx(0.5, rel=1e-12)}
     assert met.params[RING[0].path] == RING[0].high
     assert met.user_attrs["predicted"] == {"fmep_total": [2.1, 3.9]}
     assert met.user_attrs["outputs"]["moft_min_upper"] == [3e-6, 0.5e-6]
     assert study.best_trial.user_attrs["design"] == "reference"  # the only feasible one
     again = optuna.load_study(study_name="loop", storage=study_storage(tmp_path / "study.log"))
-    assert again.user_attrs[SETTINGS_ATTR] == SETTINGS and len(again.trials) == 5
+    assert again.user_attrs[SETTINGS_ATTR] == SETTINGS
+    assert len(again.trials) == 5
 
 
 def test_a_study_of_another_loop_or_of_something_else_is_refused(tmp_path):

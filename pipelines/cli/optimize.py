@@ -47,7 +47,8 @@ def _optimize(args: argparse.Namespace) -> int:
     try:
         check_store(uri, write=True)
         report = optimize(data, loop, out=out, tracking_uri=uri, log=lambda line: print(line, file=sys.stderr),
-                          study_storage=options["study_storage"] or None, study_name=options["study_name"] or None)  # fmt: skip
+                          study_storage=options["study_storage"] or None,
+                          study_name=options["study_name"] or None)  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None
     if args.json:
@@ -101,8 +102,9 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", metavar="DIR", help="folder of the loop record, report and plots "
                                                      "(env TLOCR_OUT; default results/optimize)")  # fmt: skip
     parser.add_argument("--tracking-uri", metavar="URI", help="MLflow tracking URI")
-    parser.add_argument("--study-storage", metavar="URL|FILE", help="Optuna storage of the study that holds every "
-                        "verified design as a trial: a database URL or a journal file (default OUT/study.log)")  # fmt: skip
+    parser.add_argument("--study-storage", metavar="URL|FILE", help="Optuna storage of the study that holds "
+                        "every verified design as a trial: a database URL or a journal file "
+                        "(default OUT/study.log)")  # fmt: skip
     parser.add_argument("--study-name", metavar="NAME", help="the study's name (default the name of --out)")
     parser.add_argument("--json", action="store_true", help="print the outcome as JSON on stdout")
     handler(parser, _optimize, data="", budget=20, batch=0, candidates=2048, model="gp",

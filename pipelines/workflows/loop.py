@@ -41,8 +41,9 @@ design meets the constraints, the best design is the one of least total relative
 The loop record (``loop.json`` in the output folder, written atomically after every step) holds
 the settings, the reference, the finished rounds and the trust region; the model of the last fit
 is kept in ``model/``. Every verified design is also a trial of an Optuna study (``study.log`` in
-the output folder, or the user's storage: pipelines.workflows.study), for Optuna's own tools. A round's chosen designs are recorded before they are solved: a rerun with
-the same settings solves the ones missing (the stored ones are not solved again) and goes on.
+the output folder, or the user's storage: pipelines.workflows.study), for Optuna's own tools. A
+round's chosen designs are recorded before they are solved: a rerun with the same settings solves
+the ones missing (the stored ones are not solved again) and goes on.
 """
 
 from __future__ import annotations
@@ -614,10 +615,13 @@ def optimize(
     from hifi_solver.files import output_folder
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
+    from pipelines.workflows import study as studies
     from pipelines.workflows.search import DEFAULT_CONSTRAINED, parse_operating
 
     _check_outputs(options.objectives, options.constraints)
     data_dir, out = Path(data_dir), Path(out)
+    if study_storage is not None:
+        studies.check_study_storage(study_storage)  # before anything is written
     uri = resolve_uri(tracking_uri)
     space, points = _open_store(data_dir, list(options.operating), log)
     operating = parse_operating(points, space)
@@ -625,24 +629,24 @@ def optimize(
     batch = options.batch or workers
     settings = options.settings() | {"data": str(data_dir.resolve()), "batch": batch}
     record = _open_record(out, settings, log)
-    from pipelines.workflows import study as studies
-
-    storage = studies.study_storage(out / STUDY if study_storage is None else study_storage)
-    study = studies.open_study(storage, study_name or out.resolve().name, options.objectives, settings)
     # The solver outputs kept per verified design: the objectives and whatever a constraint reads.
     names = sorted({o.name for o in options.objectives} | set(DEFAULT_CONSTRAINED)
                    | {c.name for c in options.constraints or ()})  # fmt: skip
 
-    with output_folder(out), start_run(OPTIMIZATION_EXPERIMENT, uri=uri, run_name=f"optimize {data_dir.name}",
-                                       run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
-        record["run_id"] = mlflow.active_run().info.run_id
-        mlflow.set_tags({"data": str(data_dir.resolve()), "operating": "; ".join(map(str, operating))})
-        loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow,
-                     study)  # fmt: skip
-        loop.run()
-        report = _report(record, options, loop.constraints, operating, space, data_dir, out)
-        report.study = f"{study.study_name!r} in {out / STUDY if study_storage is None else study_storage}"
-        _log_outcome(mlflow, report, out)
+    where = out / STUDY if study_storage is None else study_storage
+    with output_folder(out):
+        study = studies.open_study(studies.study_storage(where), study_name or out.resolve().name, options.objectives,
+                                   settings)  # fmt: skip
+        with start_run(OPTIMIZATION_EXPERIMENT, uri=uri, run_name=f"optimize {data_dir.name}",
+                       run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
+            record["run_id"] = mlflow.active_run().info.run_id
+            mlflow.set_tags({"data": str(data_dir.resolve()), "operating": "; ".join(map(str, operating))})
+            loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow,
+                         study)  # fmt: skip
+            loop.run()
+            report = _report(record, options, loop.constraints, operating, space, data_dir, out)
+            report.study = f"{study.study_name!r} in {where}"
+            _log_outcome(mlflow, report, out)
     return report
 
 

@@ -34,28 +34,40 @@ import numpy as np
 
 from pipelines.workflows.search import Constraint, Objective
 
-__all__ = ["SETTINGS_ATTR", "open_study", "study_storage", "sync_study"]
+__all__ = ["SETTINGS_ATTR", "check_study_storage", "open_study", "study_storage", "sync_study"]
 
 SETTINGS_ATTR = "tlocr_loop"
 DESIGN_ATTR = "design"
 REFERENCE = "reference"
 
 
+def check_study_storage(spec: str | Path) -> None:
+    """Raise ValueError, naming ``spec``, for a database URL whose form or driver is unknown (a file
+    path is always allowed), before anything is written."""
+    text = str(spec)
+    if "://" not in text:
+        return
+    import sqlalchemy
+
+    try:
+        sqlalchemy.create_engine(text)  # parses the URL and loads its dialect; connects to nothing
+    except Exception as error:  # sqlalchemy's errors (ArgumentError, NoSuchModuleError, ImportError) name no field
+        raise ValueError(f"study storage {text!r} is not allowed: expected a database URL Optuna can open, "
+                         f"or a file path ({error})") from None  # fmt: skip
+
+
 def study_storage(spec: str | Path) -> Any:
     """An Optuna storage from ``spec``: a database URL (``sqlite:///opt.db``, ``postgresql://...``),
-    or a file path, for Optuna's journal file (no database, readable by ``optuna-dashboard FILE``).
-    Raises ValueError for a URL Optuna cannot open, naming it."""
+    or a file path, for Optuna's journal file (no database, readable by ``optuna-dashboard FILE``;
+    its folder must exist). Raises ValueError as :func:`check_study_storage` does."""
     import optuna
     from optuna.storages.journal import JournalFileBackend
 
+    check_study_storage(spec)
     text = str(spec)
     if "://" not in text:
-        Path(text).parent.mkdir(parents=True, exist_ok=True)
         return optuna.storages.JournalStorage(JournalFileBackend(text))
-    try:
-        return optuna.storages.RDBStorage(text)
-    except Exception as error:  # sqlalchemy's errors (no driver, bad URL) name nothing a user gave
-        raise ValueError(f"study storage {text!r} is not allowed: Optuna cannot open it ({error})") from None
+    return optuna.storages.RDBStorage(text)
 
 
 def open_study(storage: Any, name: str, objectives: Sequence[Objective], settings: dict[str, Any]) -> Any:
@@ -102,9 +114,10 @@ def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[t
     for entry in record.get("rounds", []):
         for index, design in enumerate(entry["designs"]):
             source = "initial" if entry["kind"] == "initial" else _source(design["member"])
-            yield f"{entry['round']}/{index}", {"round": entry["round"], "source": source, "ring": design["ring"],
-                                                "ok": design["verified"]["ok"], "ids": design["ids"],
-                                                "solver": design["solver"], "prediction": design.get("prediction")}  # fmt: skip
+            yield f"{entry['round']}/{index}", {
+                "round": entry["round"], "source": source, "ring": design["ring"], "ok": design["verified"]["ok"],
+                "ids": design["ids"], "solver": design["solver"], "prediction": design.get("prediction"),
+            }  # fmt: skip
 
 
 def _source(member: Any) -> str:
