@@ -579,6 +579,14 @@ def _write_record(out: Path, record: dict[str, Any]) -> None:
     write_atomic(out / RECORD, json.dumps(record, indent=1, default=float))
 
 
+def loop_outputs(objectives: Sequence[Objective], constraints: Sequence[Constraint] | None) -> list[str]:
+    """The solver outputs the loop keeps per verified design and models: the objectives, the
+    default constraints' outputs (the defaults may be chosen) and whatever a given constraint reads."""
+    from pipelines.workflows.search import DEFAULT_CONSTRAINED
+
+    return sorted({o.name for o in objectives} | set(DEFAULT_CONSTRAINED) | {c.name for c in constraints or ()})
+
+
 def _check_outputs(objectives: Sequence[Objective], constraints: Sequence[Constraint] | None) -> None:
     """Every objective and constraint names a summary scalar of the solver (before anything runs)."""
     from hifi_solver import outputs
@@ -616,7 +624,7 @@ def optimize(
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
     from pipelines.workflows import study as studies
-    from pipelines.workflows.search import DEFAULT_CONSTRAINED, parse_operating
+    from pipelines.workflows.search import parse_operating
 
     _check_outputs(options.objectives, options.constraints)
     data_dir, out = Path(data_dir), Path(out)
@@ -629,9 +637,7 @@ def optimize(
     batch = options.batch or workers
     settings = options.settings() | {"data": str(data_dir.resolve()), "batch": batch}
     record = _open_record(out, settings, log)
-    # The solver outputs kept per verified design: the objectives and whatever a constraint reads.
-    names = sorted({o.name for o in options.objectives} | set(DEFAULT_CONSTRAINED)
-                   | {c.name for c in options.constraints or ()})  # fmt: skip
+    names = loop_outputs(options.objectives, options.constraints)
 
     where = out / STUDY if study_storage is None else study_storage
     with output_folder(out):
@@ -730,30 +736,38 @@ class _Loop:
     # -- steps --
 
     def run(self) -> None:
-        from pipelines.workflows.search import default_constraints, worst
-
-        record, options = self.record, self.options
-        if "reference" not in record:
+        """Solve the reference where the record lacks it, finish an open round, then the rounds up to the budget."""
+        if "reference" not in self.record:
             self.log("solving the default design at the operating points (the reference)")
             default = np.array([[v.default for v in self.ring]])
-            reference = self._verify(default, "reference")[0]
-            if not reference["ok"]:
-                raise RuntimeError("the default design's solve failed at the operating points; no reference")
-            record["reference"] = reference
-            record["region"] = asdict(TrustRegion())
-            _write_record(self.out, record)
-            self.mlflow.log_params({f"option.{k}": v for k, v in record["settings"].items()})
-        reference = record["reference"]
+            self.set_reference(self._verify(default, "reference")[0])
+            self.mlflow.log_params({f"option.{k}": v for k, v in self.record["settings"].items()})
+        self.prepare()
+        if "open_round" in self.record:
+            self._finish_round(self.record["open_round"])
+        while self._runs() < self.options.budget:
+            self._finish_round(self.open_round())
+
+    def set_reference(self, reference: dict[str, Any]) -> None:
+        """Record the default design's verified values (:func:`_verified`) and the first region."""
+        if not reference["ok"]:
+            raise RuntimeError("the default design's solve failed at the operating points; no reference")
+        self.record["reference"] = reference
+        self.record["region"] = asdict(TrustRegion())
+        self._save()
+
+    def prepare(self) -> None:
+        """The constraints (given, or the default ones from the reference) and the reference's
+        objectives, for the steps after the reference."""
+        from pipelines.workflows.search import default_constraints, worst
+
+        reference = self.record["reference"]
         worst_values = {name: worst(name, reference[name]) for name in self.names}  # over the operating points
-        self.constraints = (options.constraints if options.constraints is not None
+        self.constraints = (self.options.constraints if self.options.constraints is not None
                             else default_constraints(worst_values))  # fmt: skip
-        record["constraints"] = [c.describe() for c in self.constraints]
+        self.record["constraints"] = [c.describe() for c in self.constraints]
         self._sync_study()  # a kill after a record's write left its designs out of the study
         self.reference_objectives = np.array([np.mean(reference[o.name]) for o in self.objectives])
-        if "open_round" in record:
-            self._finish_round(record["open_round"])
-        while self._runs() < options.budget:
-            self._round()
 
     def _runs(self) -> int:
         return sum(1 for r in self.record["rounds"] for d in r["designs"] if d["solved"])
@@ -764,8 +778,8 @@ class _Loop:
                      "unit": [float(v.to_unit(np.array([v.default]))[0]) for v in self.ring]}  # fmt: skip
         return [reference] + [d for r in self.record["rounds"] for d in r["designs"]]
 
-    def _round(self) -> None:
-        from dataset.store import load_dataset
+    def open_round(self) -> dict[str, Any]:
+        """Choose the next round's designs and record them as the open round (not yet solved)."""
         from pipelines.workflows.search import FailureClassifier, design_matrix
         from surrogate.scalar_ensemble import usable_rows
         from surrogate.threads import fixed_threads
@@ -775,7 +789,7 @@ class _Loop:
         region = TrustRegion(**self.record["region"])
         count = min(self.batch, options.budget - self._runs())
         rng = np.random.default_rng([options.seed, number])
-        designs = load_dataset(self.data_dir, curves=False).designs
+        designs = self._designs()
         needed = options.initial if options.initial is not None else self.space.dimension + 2
         usable = len(usable_rows(designs, self.names)) if len(designs) else 0
         missing = needed - usable if number == 0 else 0
@@ -808,8 +822,8 @@ class _Loop:
                                "ring": dict(zip([v.path for v in self.ring], map(float, c["ring"]), strict=True))}
                               for c in chosen]}  # fmt: skip
         self.record["open_round"] = opened  # a kill while solving leaves these to the rerun
-        _write_record(self.out, self.record)
-        self._finish_round(opened)
+        self._save()
+        return opened
 
     def _fit(self, designs: Any, history: Sequence[dict[str, Any]], centre: NDArray, number: int) -> Any:
         """The round's model of the dataset's usable rows (LoopOptions.model), started from the
@@ -878,18 +892,22 @@ class _Loop:
         return (best - float(score([design["verified"]])[0])) / predicted
 
     def _finish_round(self, opened: dict[str, Any]) -> None:
-        """Solve an opened round's designs (those stored already are not solved again), judge them,
-        move the region, record the round."""
+        """Solve an opened round's designs (those stored already are not solved again) and close it."""
         from dataset.store import stored_ids
 
-        history = self._history()
-        before = _progress(history, self.objectives, self.reference_objectives)
         known = stored_ids(self.data_dir)
         ring_values = np.array([[d["ring"][v.path] for v in self.ring] for d in opened["designs"]])
         verified = self._verify(ring_values, "optimisation")
+        self.close_round(opened, verified, [not set(v["ids"]) <= known for v in verified])
+
+    def close_round(self, opened: dict[str, Any], verified: Sequence[dict[str, Any]], solved: Sequence[bool]) -> None:
+        """Judge an opened round's ``verified`` designs (:func:`_verified`; ``solved``: whether each
+        was a new solver run), move the region, record the round."""
+        history = self._history()
+        before = _progress(history, self.objectives, self.reference_objectives)
         designs = []
-        for design, v in zip(opened["designs"], verified, strict=True):
-            designs.append(design | {"ids": v["ids"], "solved": not set(v["ids"]) <= known,
+        for design, v, new in zip(opened["designs"], verified, solved, strict=True):
+            designs.append(design | {"ids": v["ids"], "solved": bool(new),
                                      "verified": judge(v, self.objectives, self.constraints),
                                      "solver": {n: v[n] for n in self.names}})  # fmt: skip
         self.record.pop("open_round", None)
@@ -903,9 +921,20 @@ class _Loop:
         entry = opened | {"designs": designs, "improved": improved, "mean_ratio": ratio}
         self.record["rounds"].append(entry)
         self.record["region"] = asdict(region)
-        _write_record(self.out, self.record)
+        self._save()
         self._sync_study()
         self._log_round(entry, history + designs, region)
+
+    # -- where the loop keeps its state and reads its runs (a study sampler keeps them elsewhere) --
+
+    def _designs(self) -> Any:
+        """The dataset's designs (a loaded dataset's, no curves): the rows the model learns from."""
+        from dataset.store import load_dataset
+
+        return load_dataset(self.data_dir, curves=False).designs
+
+    def _save(self) -> None:
+        _write_record(self.out, self.record)
 
     def _sync_study(self) -> None:
         from pipelines.workflows.study import sync_study
