@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     say(f"3/3 optimising: {args.budget} solver runs, {BATCH} a round")
     report = optimize(out / "data", LoopOptions(budget=args.budget, batch=BATCH, workers=args.workers),
                       out=out / "optimize", tracking_uri=uri, log=say)  # fmt: skip
+    default = _default_design_check(out / "train" / "surrogate", report.record["reference"])
+    say(f"    the surrogate at the default design: fmep_total {default[0]:.2f} Pa against the solver's "
+        f"{default[1]:.2f} Pa ({default[0] / default[1] - 1:+.2%})")  # fmt: skip
     print((out / "optimize" / "report.md").read_text())
     print(f"plots: {', '.join(str(p) for p in report.plots)}")
     print(f"dataset plots and model evaluation: {out / 'train' / 'plots'}")
@@ -65,6 +68,18 @@ def main(argv: list[str] | None = None) -> int:
     print(f"explore the designs: tlocr explore --tracking-uri {uri} --optimization {out / 'optimize'}")
     print(f"demo finished in {time.perf_counter() - started:.0f} s")
     return 0
+
+
+def _default_design_check(model_dir: Path, reference: dict) -> tuple[float, float]:
+    """The trained surrogate's fmep_total [Pa] at the default design against the solver's, which
+    the loop solved as its reference (the space's defaults, its one operating point)."""
+    import numpy as np
+
+    from surrogate.predictor import Surrogate
+
+    surrogate = Surrogate.load(model_dir)
+    default = np.array([[v.default for v in surrogate.space.variables]])
+    return float(surrogate.predict(default).mean["fmep_total"][0]), float(np.mean(reference["fmep_total"]))
 
 
 if __name__ == "__main__":

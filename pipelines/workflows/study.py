@@ -77,7 +77,12 @@ def open_study(storage: Any, name: str, objectives: Sequence[Objective], setting
     import optuna
 
     directions = [o.direction.value for o in objectives]
-    study = optuna.create_study(storage=storage, study_name=name, directions=directions, load_if_exists=True)
+    verbosity = optuna.logging.get_verbosity()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # the loop says where its study is, once
+    try:
+        study = optuna.create_study(storage=storage, study_name=name, directions=directions, load_if_exists=True)
+    finally:
+        optuna.logging.set_verbosity(verbosity)
     previous = study.user_attrs.get(SETTINGS_ATTR)
     if previous is None and study.get_trials(deepcopy=False):
         raise ValueError(f"study name {name!r} names a study that no optimisation loop made; choose another name")
