@@ -216,6 +216,11 @@ def fit_region_gp(designs: Any, space: DesignSpace, names: Sequence[str], *, see
         raise ValueError(f"{len(rows)} usable row(s) for {', '.join(names)}: the Gaussian process needs at least 2")
     unit = InputScaler(space).unit(rows[list(space.paths)].to_numpy(dtype=float))
     outputs = rows[list(names)].to_numpy(dtype=float)
+    # In the order of their coordinates: the fit is one of the set of rows, whichever order a
+    # store or a study keeps them in (the factorisations' last bits, and so the designs a polish
+    # finds, follow the order).
+    order = np.lexsort(unit.T[::-1])
+    unit, outputs = unit[order], outputs[order]
     if len(rows) > MAX_ROWS:
         if centre is None:
             raise ValueError(f"{len(rows)} usable rows: above MAX_ROWS = {MAX_ROWS} a centre must choose them")

@@ -106,6 +106,17 @@ def test_the_gp_s_paths_are_functions_drawn_from_the_seed(gp, designs):
             NAMES.index(name)], rtol=1e-6)  # fmt: skip
 
 
+def test_the_fit_is_one_of_the_set_of_rows_not_of_their_order(gp, designs):
+    """The rows shuffled: the same model to the last bit (a store and a study keep them in other orders)."""
+    shuffled = designs.iloc[:50].sample(frac=1.0, random_state=3)
+    with fixed_threads():
+        again = fit_region_gp(shuffled, default_design_space(), NAMES, seed=2)
+    values = _values(designs.iloc[50:])
+    for name in NAMES:
+        assert np.array_equal(again.predict(values).mean[name], gp.predict(values).mean[name]), name
+    assert np.array_equal(again.member_means(values, 3), gp.member_means(values, 3))
+
+
 def test_a_large_dataset_keeps_the_rows_nearest_the_centre(designs, monkeypatch):
     import surrogate.region_gp
 

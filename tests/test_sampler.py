@@ -34,21 +34,24 @@ def _study(sampler, storage=None, name=None):
 
 
 @pytest.mark.integration
-def test_a_study_s_first_trials_are_the_designs_the_loop_solves_first(tmp_path):
-    """The reference and the initial designs of the first region, value for value: the loop's own
-    steps choose them for the study as for `tlocr optimize` (a new dataset folder)."""
-    options = LoopOptions(budget=10, batch=2, workers=1, objectives=FMEP)  # d + 1 = 10 initial designs
+def test_a_study_s_trials_are_the_designs_the_loop_solves(tmp_path):
+    """The reference, the initial designs of the first region and the first round of the model,
+    value for value: the loop's own steps choose them for the study as for `tlocr optimize` (a new
+    dataset folder), the model learning from the same rows in another order."""
+    options = LoopOptions(budget=12, batch=2, workers=1, objectives=FMEP)  # d + 1 = 10 initial designs, 1 round
     optimize(tmp_path / "data", options, out=tmp_path / "opt", tracking_uri=f"sqlite:///{tmp_path / 'mlflow.db'}",
              simulate=synthetic_simulate, log=lambda line: None)  # fmt: skip
     record = json.loads((tmp_path / "opt" / "loop.json").read_text())
     study = _study(TrustRegionSampler(OPTIONS))
-    study.optimize(solver_objective(OPTIONS, simulate=synthetic_simulate), n_trials=11)
-    assert [r["kind"] for r in record["rounds"]] == ["initial"]
+    study.optimize(solver_objective(OPTIONS, simulate=synthetic_simulate), n_trials=13)
+    assert [r["kind"] for r in record["rounds"]] == ["initial", "thompson"]
     loop_designs = [{v.path: v.default for v in ring_variables(ring_space())}]
-    loop_designs += [d["ring"] for d in record["rounds"][0]["designs"]]
+    loop_designs += [d["ring"] for r in record["rounds"] for d in r["designs"]]
     assert [t.params for t in study.trials] == loop_designs
     assert study.trials[0].user_attrs["outputs"]["fmep_total"] == record["reference"]["fmep_total"]
-    assert study.user_attrs[RECORD_ATTR]["open_round"]["kind"] == "initial"  # closed when the next trial asks
+    kept = study.user_attrs[RECORD_ATTR]
+    assert kept["rounds"][0]["region"] == record["rounds"][0]["region"]
+    assert kept["open_round"]["kind"] == "thompson"  # closed when the next trial asks
 
 
 @pytest.mark.integration
