@@ -81,12 +81,16 @@ from typing import Any
 OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
 SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
 LOCAL_ARMS = ("slsqp", "cobyqa")
+BOTORCH_ARMS = ("qlognei",)
 LOOP_ARMS = ("loop", "loop_warm")
-ARMS = SAMPLER_ARMS + LOCAL_ARMS + LOOP_ARMS
+ARMS = SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS + LOOP_ARMS
 # The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: as
 # the loop's polish takes (POLISH_STEP), large beside the solver's FMEP noise (0.01-0.03 Pa, issue
 # 31) and small beside the design space, so that noise and curvature both stay small in a difference.
 LOCAL_STEP, LOCAL_RADIUS = 1e-3, 0.1
+# The qlognei arm: Sobol' designs of the whole cube after the default design (GPSampler's 10
+# startup trials), and optimize_acqf's restarts and raw samples (the BoTorch tutorials' 10 and 512).
+BOTORCH_INITIAL, BOTORCH_RESTARTS, BOTORCH_RAW_SAMPLES = 10, 10, 512
 # Runs to within these fractions of the reference optimum f* (issue 31).
 REFERENCE_TOLERANCES = (1e-2, 1e-3, 3e-4)
 
@@ -352,6 +356,109 @@ def run_local(arm: str, runs: int, *, workers: int, simulate: Callable | None,
             "cpu_seconds": time.process_time() - cpu}  # fmt: skip
 
 
+# -- BoTorch's constrained qLogNEI on the solver ---------------------------------------------------
+
+
+def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
+    """BoTorch's constrained closed loop (its tutorial's form) on the solver for ``runs`` solver
+    runs: the default design, BOTORCH_INITIAL designs of a scrambled Sobol' sample of the whole
+    unit cube (seeded by ``seed``), then batches of ``workers`` designs maximising
+    qLogNoisyExpectedImprovement of -fmep_total with each constraint's relative violation as an
+    outcome constraint (<= 0 met, BoTorch's sigmoid of every posterior sample), on a SingleTaskGP
+    of fmep_total and the constrained outputs (Matern-5/2 ARD, BoTorch's dimension-scaled priors and
+    its Standardize outcome transform) refitted each round on every converged run, in the unit cube
+    of the ring variables (log units where log-scaled); optimize_acqf with BOTORCH_RESTARTS
+    restarts from BOTORCH_RAW_SAMPLES raw samples. A failed solve is a run the model does not see.
+    One torch thread, seeded per round. Same result shape as :func:`run_sampler`."""
+    import multiprocessing
+    import warnings
+    from concurrent.futures import ProcessPoolExecutor
+
+    import numpy as np
+    import torch
+    from botorch.acquisition.logei import qLogNoisyExpectedImprovement
+    from botorch.acquisition.objective import GenericMCObjective
+    from botorch.exceptions.warnings import BotorchWarning
+    from botorch.fit import fit_gpytorch_mll
+    from botorch.models import SingleTaskGP
+    from botorch.models.transforms.outcome import Standardize
+    from botorch.optim import optimize_acqf
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+    from linear_operator.utils.warnings import NumericalWarning
+
+    from dataset.runner import DesignTask
+    from hifi_solver.case import default_case
+    from pipelines.workflows.loop import sobol_points
+    from surrogate.threads import fixed_threads
+
+    space, base = _ring_space(), default_case()
+    variables = space.variables
+    started, cpu = time.perf_counter(), time.process_time()
+    history: list[dict[str, Any]] = []
+    inputs: list[Any] = []  # unit points of the converged runs
+    outputs: list[list[float]] = []  # their fmep_total and constrained outputs
+    constraints: tuple[Any, ...] = ()
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def solve(unit: Any) -> None:
+        nonlocal constraints
+        rings = [{v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)} for u in unit]
+        tasks = [DesignTask(f"qlognei-{seed}-{len(history) + i}", 0, len(history) + i, tuple(r[p] for p in space.paths),
+                            space, base, "optimisation") for i, r in enumerate(rings)]  # fmt: skip
+        for u, ring, row in zip(unit, rings, _solve(tasks, simulate, pool), strict=True):
+            ok = row["status"] == "ok" and row.get("converged") == 1
+            if not constraints:
+                if not ok:
+                    raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
+                constraints = _constraints_from(row)
+            history.append(_judge(row, ring, constraints))
+            if ok:
+                inputs.append(np.asarray(u, dtype=float))
+                outputs.append([float(row["fmep_total"])] + [float(row[c.name]) for c in constraints])
+        if len(history) % 20 < len(unit) or len(history) >= runs:
+            best = _fmep(best_within(history, runs))
+            _log(f"qlognei seed {seed}: {len(history)}/{runs} runs, best feasible {best} Pa")
+
+    def violation(k: int) -> Callable[..., Any]:
+        c = constraints[k]
+        sign = 1.0 if c.kind == "max" else -1.0
+        return lambda samples, c=c, sign=sign, k=k: sign * (samples[..., k + 1] - c.bound) / abs(c.bound)
+
+    try:
+        solve(np.array([[float(v.to_unit(np.array([v.default]))[0]) for v in variables]]))
+        initial = min(BOTORCH_INITIAL, runs - len(history))
+        if initial > 0:
+            solve(sobol_points(len(variables), initial, np.random.default_rng(seed)))
+        bounds = torch.stack([torch.zeros(len(variables)), torch.ones(len(variables))]).double()
+        while len(history) < runs:
+            batch = min(workers, runs - len(history))
+            with fixed_threads(), torch.random.fork_rng(), warnings.catch_warnings():
+                # The default design sits on every bound, so its sampled violations straddle zero and
+                # BoTorch may call every baseline point infeasible: its advice (probability of
+                # feasibility alone) is not the tutorial's arm; qLogNEI then weighs feasibility itself.
+                warnings.filterwarnings("ignore", "When all training points are infeasible", BotorchWarning)
+                # gpytorch's own clamp of round-off negative variances to 1e-10, as BoTorch runs it
+                warnings.filterwarnings("ignore", "Negative variance values detected", NumericalWarning)
+                torch.manual_seed(seed * 1000 + len(history))
+                x, y = (torch.tensor(np.array(a), dtype=torch.float64) for a in (inputs, outputs))
+                model = SingleTaskGP(x, y, outcome_transform=Standardize(m=y.shape[1]))
+                fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+                acquisition = qLogNoisyExpectedImprovement(
+                    model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
+                    constraints=[violation(k) for k in range(len(constraints))],
+                )  # fmt: skip
+                chosen, _ = optimize_acqf(acquisition, bounds=bounds, q=batch, num_restarts=BOTORCH_RESTARTS,
+                                          raw_samples=BOTORCH_RAW_SAMPLES)  # fmt: skip
+            solve(chosen.detach().numpy())
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started,
+            "cpu_seconds": time.process_time() - cpu}  # fmt: skip
+
+
 # -- the surrogate loop -------------------------------------------------------------------------
 
 
@@ -473,8 +580,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         help=f"arms to run: {', '.join(ARMS)} (default all but loop_warm)")  # fmt: skip
     parser.add_argument("--warm-data", type=Path, help="the dataset loop_warm starts from")
     parser.add_argument("--loop-budget", type=int, help="solver runs of the loop arms (default the largest budget)")
-    parser.add_argument("--gp-seeds", type=int, help="seeds of the gp arm, 0 .. GP_SEEDS-1 (default --seeds): its "
-                        "own model fitting, not its solver runs, makes it the slowest arm")  # fmt: skip
+    parser.add_argument("--gp-seeds", type=int, help="seeds of the gp and qlognei arms, 0 .. GP_SEEDS-1 (default "
+                        "--seeds): their own model fitting, not their solver runs, makes them the slowest")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="solver processes, and designs per batch")
     parser.add_argument("--cache", type=Path, help="folder keeping each finished arm of a seed")
     parser.add_argument("--resolve", action="store_true", help="solve each arm's best designs again")
@@ -524,7 +631,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         settings = {"simulate": args.simulate, "solver_version": SOLVER_VERSION, "budget": largest, "seed": seed,
                     "workers": args.workers}  # fmt: skip
         for arm in args.arms:
-            if arm == "gp" and args.only_seed is None and seed >= gp_seeds:
+            if arm in ("gp", *BOTORCH_ARMS) and args.only_seed is None and seed >= gp_seeds:
                 continue
             if arm in LOCAL_ARMS and seed > 0:
                 continue  # deterministic (run_local)
@@ -536,6 +643,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
                 def work(arm: str = arm) -> dict[str, Any]:
                     return run_local(arm, largest, workers=args.workers, simulate=simulate)
+            elif arm in BOTORCH_ARMS:
+
+                def work(seed: int = seed) -> dict[str, Any]:
+                    return run_botorch(seed, largest, workers=args.workers, simulate=simulate)
             else:
                 warm = args.warm_data if arm == "loop_warm" else None
                 runs = loop_budget
@@ -558,7 +669,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") if b <= len(r["runs"])
                                     else None for r in per_seed]) for b in budgets}
              for arm, per_seed in results.items()}  # fmt: skip
-    direct = [arm for arm in results if arm in SAMPLER_ARMS + LOCAL_ARMS]
+    direct = [arm for arm in results if arm in SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS]
     strongest = min(direct, key=lambda arm: table[arm][str(largest)]["median"]) if direct else None
     # Each solver-direct arm's result in max(budgets) runs is a target; the strongest's is the one.
     targets = {arm: table[arm][str(largest)]["median"] for arm in direct}

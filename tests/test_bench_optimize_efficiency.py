@@ -46,10 +46,15 @@ def test_synthetic_solver_keeps_the_scalars_and_varies_the_curves(bench):
         assert not (results[0].curves[name] == results[1].curves[name]).all(), name
 
 
-@pytest.mark.parametrize("arm", ["tpe", "gp"])
-def test_an_optuna_arm_counts_the_default_design_and_judges_every_run(bench, report, arm):
-    runs = 16
-    result = bench.run_sampler(arm, 0, runs, workers=1, simulate=bench.synthetic_solver)
+@pytest.mark.parametrize("arm", ["tpe", "gp", "qlognei"])
+def test_a_model_based_arm_counts_the_default_design_and_judges_every_run(bench, report, arm):
+    """Optuna's samplers and BoTorch's qLogNEI (13 runs: the default, 10 Sobol' designs, 2 of its own)."""
+    if arm == "qlognei":
+        runs = 13
+        result = bench.run_botorch(0, runs, workers=1, simulate=bench.synthetic_solver)
+    else:
+        runs = 16
+        result = bench.run_sampler(arm, 0, runs, workers=1, simulate=bench.synthetic_solver)
     default = bench.synthetic_solver(default_case()).scalars
     constraints = default_constraints(default)
     assert result["constraints"] == constraints
