@@ -79,6 +79,8 @@ from typing import Any
 
 # Outputs a run needs for the objective and the default constraints.
 OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
+# The objective of this benchmark; bench_optimize_pareto.py gives the arms two (each minimised).
+OBJECTIVE = ("fmep_total",)
 SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
 LOCAL_ARMS = ("slsqp", "cobyqa")
 BOTORCH_ARMS = ("qlognei",)
@@ -130,17 +132,19 @@ def _ring_space() -> Any:
     return ring_space()
 
 
-def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any]:
+def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any],
+           objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
     """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
-    ``summary``: {"fmep_total" [Pa], "feasible", "ring"}, feasibility by the loop's own rule
-    (pipelines.workflows.loop.judge), so that every arm is judged alike."""
+    ``summary``: each objective's value (fmep_total [Pa] alone by default), "feasible" and "ring",
+    feasibility by the loop's own rule (pipelines.workflows.loop.judge), so that every arm is
+    judged alike."""
     from pipelines.workflows.loop import judge
     from pipelines.workflows.search import Objective
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
     verified = {"ok": ok} | {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}
-    judged = judge(verified, (Objective("fmep_total"),), constraints)
-    return {"fmep_total": judged["fmep_total"], "feasible": judged["feasible"], "ring": dict(ring)}
+    judged = judge(verified, tuple(Objective(name) for name in objectives), constraints)
+    return {name: judged[name] for name in objectives} | {"feasible": judged["feasible"], "ring": dict(ring)}
 
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
@@ -193,10 +197,11 @@ def _solve(tasks: Sequence[Any], simulate: Callable | None, pool: Any) -> list[d
     return [future.result() for future in [pool.submit(run_design, task, simulate) for task in tasks]]
 
 
-def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
+def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Callable | None,
+                objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
     """The Optuna arm ``arm`` on the solver for ``runs`` solver runs (``simulate`` None:
-    hifi_solver.simulate_cycle): {"runs": its runs in order (see :func:`_judge`), "constraints",
-    "seconds": wall time [s]}."""
+    hifi_solver.simulate_cycle), minimising ``objectives``: {"runs": its runs in order (see
+    :func:`_judge`), "constraints", "seconds": wall time [s]}."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -209,7 +214,7 @@ def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Calla
     distributions = {
         v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in space.variables
     }
-    study = optuna.create_study(direction="minimize", sampler=make_sampler(arm, seed))
+    study = optuna.create_study(directions=["minimize"] * len(objectives), sampler=make_sampler(arm, seed))
     study.enqueue_trial({v.path: v.default for v in space.variables})
     started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
@@ -229,19 +234,19 @@ def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Calla
                     if row["status"] != "ok" or row.get("converged") != 1:
                         raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
                     constraints = _constraints_from(row)
-                run = _judge(row, trial.params, constraints)
+                run = _judge(row, trial.params, constraints, objectives)
                 history.append(run)
                 if row["status"] == "ok" and row.get("converged") == 1:
                     for c in constraints:
                         # Relative violations (<= 0 feasible), as the loop measures them, so that
                         # MOFT [m] and pressure [Pa] weigh alike.
                         trial.set_constraint(c.label, c.violation(row[c.name]))
-                    study.tell(trial, run["fmep_total"])
+                    study.tell(trial, [run[name] for name in objectives])
                 else:
                     study.tell(trial, state=optuna.trial.TrialState.FAIL)
             if len(history) % 20 < batch or len(history) == runs:
                 _log(f"{arm} seed {seed}: {len(history)}/{runs} runs, best feasible "
-                     f"{_fmep(best_within(history, runs))} Pa")  # fmt: skip
+                     f"{_fmep(best_within(history, runs))} Pa fmep_total")  # fmt: skip
     finally:
         if pool is not None:
             pool.shutdown()
@@ -359,17 +364,20 @@ def run_local(arm: str, runs: int, *, workers: int, simulate: Callable | None,
 # -- BoTorch's constrained qLogNEI on the solver ---------------------------------------------------
 
 
-def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None) -> dict[str, Any]:
+def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None,
+                objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
     """BoTorch's constrained closed loop (its tutorial's form) on the solver for ``runs`` solver
     runs: the default design, BOTORCH_INITIAL designs of a scrambled Sobol' sample of the whole
     unit cube (seeded by ``seed``), then batches of ``workers`` designs maximising
-    qLogNoisyExpectedImprovement of -fmep_total with each constraint's relative violation as an
-    outcome constraint (<= 0 met, BoTorch's sigmoid of every posterior sample), on a SingleTaskGP
-    of fmep_total and the constrained outputs (Matern-5/2 ARD, BoTorch's dimension-scaled priors and
-    its Standardize outcome transform) refitted each round on every converged run, in the unit cube
-    of the ring variables (log units where log-scaled); optimize_acqf with BOTORCH_RESTARTS
-    restarts from BOTORCH_RAW_SAMPLES raw samples. A failed solve is a run the model does not see.
-    One torch thread, seeded per round. Same result shape as :func:`run_sampler`."""
+    qLogNoisyExpectedImprovement of -fmep_total (with two ``objectives``,
+    qLogNoisyExpectedHypervolumeImprovement of both negated, about the default design's values)
+    with each constraint's relative violation as an outcome constraint (<= 0 met, BoTorch's
+    sigmoid of every posterior sample), on a SingleTaskGP of the objectives and the constrained
+    outputs (Matern-5/2 ARD, BoTorch's dimension-scaled priors and its Standardize outcome
+    transform) refitted each round on every converged run, in the unit cube of the ring variables
+    (log units where log-scaled); optimize_acqf with BOTORCH_RESTARTS restarts from
+    BOTORCH_RAW_SAMPLES raw samples. A failed solve is a run the model does not see. One torch
+    thread, seeded per round. Same result shape as :func:`run_sampler`."""
     import multiprocessing
     import warnings
     from concurrent.futures import ProcessPoolExecutor
@@ -377,6 +385,8 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
     import numpy as np
     import torch
     from botorch.acquisition.logei import qLogNoisyExpectedImprovement
+    from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolumeImprovement
+    from botorch.acquisition.multi_objective.objective import WeightedMCMultiOutputObjective
     from botorch.acquisition.objective import GenericMCObjective
     from botorch.exceptions.warnings import BotorchWarning
     from botorch.fit import fit_gpytorch_mll
@@ -393,6 +403,7 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
 
     space, base = _ring_space(), default_case()
     variables = space.variables
+    arm = "qlognei" if len(objectives) == 1 else "qnehvi"
     started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
     inputs: list[Any] = []  # unit points of the converged runs
@@ -405,7 +416,7 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
     def solve(unit: Any) -> None:
         nonlocal constraints
         rings = [{v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)} for u in unit]
-        tasks = [DesignTask(f"qlognei-{seed}-{len(history) + i}", 0, len(history) + i, tuple(r[p] for p in space.paths),
+        tasks = [DesignTask(f"{arm}-{seed}-{len(history) + i}", 0, len(history) + i, tuple(r[p] for p in space.paths),
                             space, base, "optimisation") for i, r in enumerate(rings)]  # fmt: skip
         for u, ring, row in zip(unit, rings, _solve(tasks, simulate, pool), strict=True):
             ok = row["status"] == "ok" and row.get("converged") == 1
@@ -413,18 +424,19 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
                 if not ok:
                     raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
                 constraints = _constraints_from(row)
-            history.append(_judge(row, ring, constraints))
+            history.append(_judge(row, ring, constraints, objectives))
             if ok:
                 inputs.append(np.asarray(u, dtype=float))
-                outputs.append([float(row["fmep_total"])] + [float(row[c.name]) for c in constraints])
+                outputs.append([float(row[name]) for name in objectives] + [float(row[c.name]) for c in constraints])
         if len(history) % 20 < len(unit) or len(history) >= runs:
             best = _fmep(best_within(history, runs))
-            _log(f"qlognei seed {seed}: {len(history)}/{runs} runs, best feasible {best} Pa")
+            _log(f"{arm} seed {seed}: {len(history)}/{runs} runs, best feasible {best} Pa fmep_total")
 
     def violation(k: int) -> Callable[..., Any]:
         c = constraints[k]
         sign = 1.0 if c.kind == "max" else -1.0
-        return lambda samples, c=c, sign=sign, k=k: sign * (samples[..., k + 1] - c.bound) / abs(c.bound)
+        column = len(objectives) + k
+        return lambda samples, c=c, sign=sign: sign * (samples[..., column] - c.bound) / abs(c.bound)
 
     try:
         solve(np.array([[float(v.to_unit(np.array([v.default]))[0]) for v in variables]]))
@@ -445,10 +457,19 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
                 x, y = (torch.tensor(np.array(a), dtype=torch.float64) for a in (inputs, outputs))
                 model = SingleTaskGP(x, y, outcome_transform=Standardize(m=y.shape[1]))
                 fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
-                acquisition = qLogNoisyExpectedImprovement(
-                    model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
-                    constraints=[violation(k) for k in range(len(constraints))],
-                )  # fmt: skip
+                limits = [violation(k) for k in range(len(constraints))]
+                if len(objectives) == 1:
+                    acquisition = qLogNoisyExpectedImprovement(
+                        model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
+                        constraints=limits)  # fmt: skip
+                else:
+                    # Maximised: the negated objectives, about the default design's (the first run's).
+                    reference = [-v for v in outputs[0][: len(objectives)]]
+                    acquisition = qLogNoisyExpectedHypervolumeImprovement(
+                        model, reference, x, constraints=limits, prune_baseline=True,
+                        objective=WeightedMCMultiOutputObjective(-torch.ones(len(objectives), dtype=torch.float64),
+                                                                 outcomes=list(range(len(objectives)))),
+                    )  # fmt: skip
                 chosen, _ = optimize_acqf(acquisition, bounds=bounds, q=batch, num_restarts=BOTORCH_RESTARTS,
                                           raw_samples=BOTORCH_RAW_SAMPLES)  # fmt: skip
             solve(chosen.detach().numpy())
@@ -463,7 +484,7 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
 
 
 def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None, folder: Path,
-             warm_data: Path | None = None) -> dict[str, Any]:  # fmt: skip
+             warm_data: Path | None = None, objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
     """pipelines.workflows.loop.optimize for ``budget`` solver runs, the reference included, working in
     ``folder``: from an empty store of the ring variables, or from a copy of ``warm_data``.
     {"runs": its runs in order (reference, initial designs, candidates; see :func:`_judge`),
@@ -484,8 +505,8 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
     else:
         shutil.copytree(warm_data, store, ignore=shutil.ignore_patterns(".lock", ".dask"))
         dataset_runs = len(load_dataset(store, curves=False).designs)
-    options = LoopOptions(budget=budget - 1, batch=workers, seed=seed, objectives=(Objective("fmep_total"),),
-                          workers=workers)  # fmt: skip
+    options = LoopOptions(budget=budget - 1, batch=workers, seed=seed,
+                          objectives=tuple(Objective(name) for name in objectives), workers=workers)  # fmt: skip
     arm = "loop" if warm_data is None else "loop_warm"
     optimize(store, options, out=folder / "loop", tracking_uri=uri, simulate=simulate,
              log=lambda line: _log(f"{arm} seed {seed}: {line}"))  # fmt: skip
@@ -496,11 +517,11 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
         raise RuntimeError(f"the constraints rebuilt from the reference {constraints} differ from the loop's "
                            f"{record['constraints']}")  # fmt: skip
     default = {v.path: v.default for v in _ring_space().variables}
-    history = [_judge({"status": "ok", "converged": 1} | reference, default, constraints)]
+    history = [_judge({"status": "ok", "converged": 1} | reference, default, constraints, objectives)]
     for entry in record["rounds"]:
         for design in entry["designs"]:
             if design.get("solved", True):
-                history.append({"fmep_total": design["verified"]["fmep_total"],
+                history.append({**{name: design["verified"][name] for name in objectives},
                                 "feasible": design["verified"]["feasible"], "ring": design["ring"]})  # fmt: skip
     return {"runs": history[:budget], "constraints": constraints, "dataset_runs": dataset_runs,
             "seconds": time.perf_counter() - started, "cpu_seconds": time.process_time() - cpu}  # fmt: skip

@@ -7,8 +7,9 @@ then rounds of ``LoopOptions.batch`` trials, each round chosen by the loop's own
 (``_Loop.open_round``: initial designs of the first region, then the model of the region, the
 mean's trust-region step, expected improvement and Thompson draws) and judged, when its trials
 have all finished, by the loop's own rules (``_Loop.close_round``: the region moves, grows or
-shrinks). One definition of the search serves both; what differs is where the runs come from and
-where the state is kept:
+shrinks). One definition of the search serves both: on the same solver and settings, a study's
+trials are the designs `tlocr optimize` solves in a new dataset folder, value for value
+(tests/test_sampler.py). What differs is where the runs come from and where the state is kept:
 
 - the runs are the study's finished trials: their parameters (the ring variables of the space,
   default the default design space's) and the user attribute ``outputs``, the solver outputs the
