@@ -41,9 +41,11 @@ validate: install
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
 # Each benchmark prints one JSON object. The robustness run (200 cycle simulations, most of an
-# hour on 2 cores) and the optimisation efficiency run (five arms, 200 solver runs a seed each,
-# and a 300-design warm-start dataset: hours) have their own targets.
-LONG_BENCHMARKS := benchmarks/bench_robustness.py benchmarks/bench_optimize_efficiency.py
+# hour on 2 cores) and the optimisation runs (the efficiency run's eight arms, 200 solver runs a
+# seed each, and a 300-design warm-start dataset; the two-objective run's three arms: hours) have
+# their own targets.
+LONG_BENCHMARKS := benchmarks/bench_robustness.py benchmarks/bench_optimize_efficiency.py \
+	benchmarks/bench_optimize_pareto.py
 bench: install
 	@for script in $(filter-out $(LONG_BENCHMARKS),$(wildcard benchmarks/bench_*.py)); do \
 		echo "== $$script" >&2; $(BIN)/python $$script || exit 1; done
@@ -56,8 +58,10 @@ EFFICIENCY_WARM ?= data/efficiency-warm
 efficiency: install
 	$(BIN)/tlocr generate --n 300 --seed 1 --out $(EFFICIENCY_WARM) --workers 2 --no-track
 	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 25 50 100 200 --seeds 5 --gp-seeds 3 \
-		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa loop loop_warm --warm-data $(EFFICIENCY_WARM) \
+		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa qlognei loop loop_warm --warm-data $(EFFICIENCY_WARM) \
 		--loop-budget 100 --cache results/efficiency --polish 60 --resolve --report docs/benchmarks/optimize-efficiency
+	$(BIN)/python benchmarks/bench_optimize_pareto.py --budgets 25 50 100 --seeds 3 --workers 2 \
+		--cache results/pareto --report docs/benchmarks/optimize-pareto
 
 # The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
 # default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20
