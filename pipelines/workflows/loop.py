@@ -647,8 +647,8 @@ def optimize(
                        run_id=record.get("run_id")) as mlflow, SolverPool(workers) as pool:  # fmt: skip
             record["run_id"] = mlflow.active_run().info.run_id
             mlflow.set_tags({"data": str(data_dir.resolve()), "operating": "; ".join(map(str, operating))})
-            loop = _Loop(data_dir, out, options, space, operating, names, batch, record, pool, simulate, log, mlflow,
-                         study)  # fmt: skip
+            loop = _Loop(out, options, space, operating, names, batch, record, log=log, mlflow=mlflow,
+                         data_dir=data_dir, pool=pool, simulate=simulate, study=study)  # fmt: skip
             loop.run()
             report = _report(record, options, loop.constraints, operating, space, data_dir, out)
             report.study = f"{study.study_name!r} in {where}"
@@ -719,9 +719,15 @@ def _log_outcome(mlflow: Any, report: LoopReport, out: Path) -> None:
 class _Loop:
     """The state of one run of :func:`optimize` between its steps (the record is the persistent part)."""
 
-    def __init__(self, data_dir: Path, out: Path, options: LoopOptions, space: Any, operating: Sequence[Any],
-                 names: Sequence[str], batch: int, record: dict[str, Any], pool: Any, simulate: Any,
-                 log: Callable[[str], None], mlflow: Any, study: Any) -> None:  # fmt: skip
+    def __init__(self, out: Path, options: LoopOptions, space: Any, operating: Sequence[Any], names: Sequence[str],
+                 batch: int, record: dict[str, Any], *, log: Callable[[str], None], mlflow: Any,
+                 data_dir: Path | None = None, pool: Any = None, simulate: Any = None,
+                 study: Any = None) -> None:  # fmt: skip
+        """``out``: the folder of the model of the last fit; ``record``: the loop's record (changed in
+        place); ``mlflow``: where rounds log their metrics. The driver (:meth:`run`) solves into the
+        dataset at ``data_dir`` on ``pool`` (``simulate``: the solver, None the real one) and keeps
+        the Optuna ``study`` of its verified designs; a study sampler drives the steps itself
+        (pipelines.workflows.sampler)."""
         from pipelines.workflows.search import ring_variables
 
         self.data_dir, self.out, self.options, self.space, self.operating = data_dir, out, options, space, operating

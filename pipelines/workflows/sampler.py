@@ -129,8 +129,8 @@ class _StudyLoop(_Loop):
 
     def __init__(self, sampler: TrustRegionSampler, study: optuna.Study, record: dict[str, Any]) -> None:
         logger = optuna.logging.get_logger(__name__)
-        super().__init__(None, sampler._out, sampler._options, sampler._space, sampler._operating, sampler._names,
-                         sampler._options.batch, record, None, None, logger.debug, _NoTracking(), None)  # fmt: skip
+        super().__init__(sampler._out, sampler._options, sampler._space, sampler._operating, sampler._names,
+                         sampler._options.batch, record, log=logger.debug, mlflow=_NoTracking())  # fmt: skip
         self.handle = study
         self.trials: dict[int, optuna.trial.FrozenTrial] = {}
         if "reference" in record:
