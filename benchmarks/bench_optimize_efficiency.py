@@ -19,6 +19,9 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
 - ``slsqp`` and ``cobyqa``: scipy's local methods from the default design on the solver
   (:func:`run_local`: SLSQP with forward differences whose d + 1 solves run side by side, COBYQA
   derivative-free one solve at a time); deterministic, so one run stands for every seed.
+- ``qlognei``: BoTorch's constrained qLogNoisyExpectedImprovement in its tutorial's closed loop
+  (:func:`run_botorch`): the default design, 10 Sobol' designs of the whole cube, then batches of
+  ``--workers`` designs on a GP of the objective and the constrained outputs.
 - ``loop``: pipelines.workflows.loop.optimize from an empty store: the default design (the reference), the
   loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen on
   its Gaussian processes (pipelines.workflows.loop's docstring).
@@ -56,7 +59,7 @@ simulate_cycle of the default case with the printed values, every constraint che
 under ``resolved``).
 
 Usage: ``python benchmarks/bench_optimize_efficiency.py [--budgets 25 50 100 200] [--seeds 5]
-[--gp-seeds N] [--workers 2] [--arms ...] [--warm-data DIR] [--loop-budget N] [--cache DIR]
+[--gp-seeds N] [--botorch-seeds N] [--workers 2] [--arms ...] [--warm-data DIR] [--loop-budget N] [--cache DIR]
 [--resolve] [--polish RUNS] [--report DIR] [--simulate solver|synthetic]`` (`make efficiency` gives
 the settings of docs/benchmarks/optimize-efficiency).
 ``synthetic`` is :func:`synthetic_solver`, a noise-free function of the design that costs nothing:
@@ -601,8 +604,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         help=f"arms to run: {', '.join(ARMS)} (default all but loop_warm)")  # fmt: skip
     parser.add_argument("--warm-data", type=Path, help="the dataset loop_warm starts from")
     parser.add_argument("--loop-budget", type=int, help="solver runs of the loop arms (default the largest budget)")
-    parser.add_argument("--gp-seeds", type=int, help="seeds of the gp and qlognei arms, 0 .. GP_SEEDS-1 (default "
-                        "--seeds): their own model fitting, not their solver runs, makes them the slowest")  # fmt: skip
+    parser.add_argument("--gp-seeds", type=int, help="seeds of the gp arm, 0 .. GP_SEEDS-1 (default --seeds): its "
+                        "own model fitting, not its solver runs, makes it one of the slowest arms")  # fmt: skip
+    parser.add_argument("--botorch-seeds", type=int, help="seeds of the qlognei arm, 0 .. BOTORCH_SEEDS-1 (default "
+                        "--gp-seeds): as slow as gp")  # fmt: skip
     parser.add_argument("--workers", type=int, default=2, help="solver processes, and designs per batch")
     parser.add_argument("--cache", type=Path, help="folder keeping each finished arm of a seed")
     parser.add_argument("--resolve", action="store_true", help="solve each arm's best designs again")
@@ -630,8 +635,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     loop_budget = budgets[-1] if args.loop_budget is None else args.loop_budget
     if not 2 <= loop_budget <= budgets[-1]:
         raise ValueError(f"--loop-budget {loop_budget} is not allowed: expected 2 .. the largest budget")
-    if not 1 <= gp_seeds <= args.seeds:
-        raise ValueError(f"--gp-seeds {gp_seeds} is not allowed: expected 1 .. --seeds ({args.seeds})")
+    botorch_seeds = gp_seeds if args.botorch_seeds is None else args.botorch_seeds
+    for name, value in (("--gp-seeds", gp_seeds), ("--botorch-seeds", botorch_seeds)):
+        if not 1 <= value <= args.seeds:
+            raise ValueError(f"{name} {value} is not allowed: expected 1 .. --seeds ({args.seeds})")
 
     import optuna
 
@@ -652,7 +659,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         settings = {"simulate": args.simulate, "solver_version": SOLVER_VERSION, "budget": largest, "seed": seed,
                     "workers": args.workers}  # fmt: skip
         for arm in args.arms:
-            if arm in ("gp", *BOTORCH_ARMS) and args.only_seed is None and seed >= gp_seeds:
+            if arm == "gp" and args.only_seed is None and seed >= gp_seeds:
+                continue
+            if arm in BOTORCH_ARMS and args.only_seed is None and seed >= botorch_seeds:
                 continue
             if arm in LOCAL_ARMS and seed > 0:
                 continue  # deterministic (run_local)
