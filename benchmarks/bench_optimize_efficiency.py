@@ -45,9 +45,10 @@ read back by a rerun with the same settings (for a budget no larger than the kep
 first runs do not depend on how many follow), so a killed run loses at most the arm in progress;
 ``--only-seed S`` runs one seed into the cache.
 
-``--polish RUNS`` sets the reference optimum f*: the best feasible design of every arm and seed,
-polished by RUNS solver runs of SLSQP from it (the better of the two), and reports each arm's runs
-to within REFERENCE_TOLERANCES of f* (issue 31's measure).
+``--polish RUNS`` sets the reference optimum f*: the best feasible design of every arm and seed
+(and, with ``--known JSON``, an earlier run's f* design, solved again), polished by RUNS solver runs
+of SLSQP from it (the better of the two), and reports each arm's runs to within
+REFERENCE_TOLERANCES of f* (issue 31's measure).
 
 Printed: per arm and budget the median, min and max over the seeds of its best [Pa], the runs to
 each target (and to f*), wall times per arm [s], the optimiser's own CPU per solver run [s] (its
@@ -621,6 +622,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--report", type=Path, metavar="DIR", help="write the figures there as JSON and Markdown "
                         "(e.g. docs/benchmarks/optimize-efficiency)")  # fmt: skip
+    parser.add_argument("--known", type=Path, metavar="JSON", help="an earlier optimize_efficiency.json whose f* "
+                        "design, solved again, is a candidate for this run's f* (with --polish)")  # fmt: skip
     args = parser.parse_args(argv)
     budgets = sorted(set(args.budgets))
     for name, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1), ("--budgets", budgets[0], 2)):
@@ -778,6 +781,15 @@ def _reference_optimum(results: dict[str, list[dict[str, Any]]], seeds: Sequence
     known = [(best_within(r["runs"], len(r["runs"])), arm, seed) for arm, per_seed in results.items()
              for seed, r in zip(seeds, per_seed, strict=False)]  # fmt: skip
     known = [k for k in known if k[0] is not None]
+    if args.known is not None:
+        # An earlier run's f* stays a candidate (an arm's best depends on which arms and seeds ran).
+        earlier = json.loads(args.known.read_text())["reference_optimum"]["ring"]
+        constraints = next(iter(results.values()))[0]["constraints"]
+        again = resolve(earlier, constraints) if simulate is None else _judge_synthetic(earlier, constraints, simulate)
+        if again["feasible"]:
+            known.append(({"fmep_total": again["fmep_total"], "feasible": True, "ring": earlier}, "known", None))
+        else:
+            _log(f"the f* design of {args.known} does not meet the constraints when solved again; not a candidate")
     if not known:
         raise RuntimeError("no arm found a feasible design: no reference optimum")
     best, arm, seed = min(known, key=lambda k: k[0]["fmep_total"])
@@ -789,9 +801,19 @@ def _reference_optimum(results: dict[str, list[dict[str, Any]]], seeds: Sequence
     polished = _cached(args.cache, "polish", settings | start, work)
     end = best_within(polished["runs"], len(polished["runs"]))
     final = end if end is not None and end["fmep_total"] < best["fmep_total"] else best
+    origin = {"arm": arm, "seed": seed} | ({"file": str(args.known)} if args.known is not None else {})
     return {"fmep_total": final["fmep_total"], "ring": final["ring"], "best_known": best["fmep_total"],
-            "best_known_from": {"arm": arm, "seed": seed}, "polish_runs": len(polished["runs"]),
+            "best_known_from": origin, "polish_runs": len(polished["runs"]),
             "polish_gain": best["fmep_total"] - final["fmep_total"]}  # fmt: skip
+
+
+def _judge_synthetic(ring: dict[str, float], constraints: Sequence[Any], simulate: Callable) -> dict[str, Any]:
+    """:func:`resolve`'s verdict with the stand-in solver: fmep_total and whether every constraint is met."""
+    from hifi_solver.case import default_case
+
+    result = simulate(default_case().replace(**ring))
+    run = _judge({"status": "ok", "converged": int(result.converged)} | result.scalars, ring, constraints)
+    return {"fmep_total": run["fmep_total"], "feasible": run["feasible"]}
 
 
 def markdown(figures: dict[str, Any]) -> str:
@@ -816,9 +838,11 @@ def markdown(figures: dict[str, Any]) -> str:
              f"(the default design's values; its fmep_total {figures['default_fmep_total']:.1f} Pa). "
              f"{figures['workers']} solver runs side by side; seeds {figures['seeds']}.", ""]  # fmt: skip
     if reference:
+        origin = reference["best_known_from"]
+        where = "the earlier f*, solved again" if origin["arm"] == "known" else f"{origin['arm']} seed {origin['seed']}"
         lines += [f"Reference optimum f* = {reference['fmep_total']:.2f} Pa: the best design of every arm "
-                  f"({reference['best_known']:.2f} Pa, {reference['best_known_from']['arm']} seed "
-                  f"{reference['best_known_from']['seed']}) polished by {reference['polish_runs']} solver runs of "
+                  f"{'and the f* design of ' + origin['file'] + ' ' if 'file' in origin else ''}"
+                  f"({reference['best_known']:.2f} Pa, {where}) polished by {reference['polish_runs']} solver runs of "
                   f"SLSQP (gain {reference['polish_gain']:.2f} Pa)"
                   + (f"; solved again from its printed values: {reference['resolved']['fmep_total']:.2f} Pa, every "
                      f"constraint {'met' if reference['resolved']['feasible'] else 'NOT met'}"
