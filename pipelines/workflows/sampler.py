@@ -20,7 +20,8 @@ trials are the designs `tlocr optimize` solves in a new dataset folder, value fo
   so that a new process with a new sampler continues the same search; the model of the last fit
   is kept in ``out`` (default a temporary folder, then a resumed search refits from scratch).
 
-Only one operating point (the study's objective holds the conditions). A trial that asks while
+Only one operating point (the study's objective holds the conditions), and one process driving a
+study at a time (the record is rewritten whole by each step). A trial that asks while
 every design of the open round is out with an unfinished trial (parallel workers beyond the
 batch) gets a random design from Optuna's RandomSampler, with a warning: the round's choice needs
 the results it waits for.
@@ -29,6 +30,7 @@ the results it waits for.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import sys
@@ -129,7 +131,9 @@ class _StudyLoop(_Loop):
 
     def __init__(self, sampler: TrustRegionSampler, study: optuna.Study, record: dict[str, Any]) -> None:
         logger = optuna.logging.get_logger(__name__)
-        super().__init__(sampler._out, sampler._options, sampler._space, sampler._operating, sampler._names,
+        # A folder a study: one sampler may serve several, each with its own last model.
+        out = sampler._out / f"study-{hashlib.sha256(study.study_name.encode()).hexdigest()[:16]}"
+        super().__init__(out, sampler._options, sampler._space, sampler._operating, sampler._names,
                          sampler._options.batch, record, log=logger.debug, mlflow=_NoTracking())  # fmt: skip
         self.handle = study
         self.trials: dict[int, optuna.trial.FrozenTrial] = {}
