@@ -381,17 +381,24 @@ def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
 @pytest.mark.integration
 def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsys):
     """`tlocr optimize` end to end on the real solver (the store's base case): two designs, the
-    second objective maximised, the outcome as JSON."""
+    second objective maximised, the outcome as JSON, the study in the user's database."""
+    import optuna
+
     root, uri = setup
     store = _fresh(root, "cli-run")
+    studies = f"sqlite:///{root / 'studies.db'}"
     argv = ["optimize", "--data", str(store), "--tracking-uri", uri, "--out", str(root / "cli-run-out"),
             "--budget", "2", "--batch", "2", "--workers", "1", "--objectives", "fmep_total,max:moft_min_upper",
-            "--json"]  # fmt: skip
+            "--study-storage", studies, "--study-name", "rings", "--json"]  # fmt: skip
     assert main(argv) == 0
     printed = json.loads(capsys.readouterr().out)
     (entry,) = printed["rounds"]
     assert len(entry["designs"]) == 2
     assert all(d["solved"] for d in entry["designs"])
+    assert printed["study"] == f"'rings' in {studies}"
+    study = optuna.load_study(study_name="rings", storage=studies)
+    assert [d.name for d in study.directions] == ["MINIMIZE", "MAXIMIZE"]
+    assert [t.user_attrs["dataset_ids"] for t in study.trials[1:]] == [d["ids"] for d in entry["designs"]]
     assert (
         "Objectives: minimise fmep_total, maximise moft_min_upper" in (root / "cli-run-out" / "report.md").read_text()
     )
