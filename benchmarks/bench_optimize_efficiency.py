@@ -595,6 +595,15 @@ def resolve(ring: dict[str, float], constraints: Sequence[Any]) -> dict[str, Any
             "feasible": bool(result.converged) and all(check["met"] for check in checks.values())}  # fmt: skip
 
 
+def checked_budgets(args: argparse.Namespace) -> list[int]:
+    """The sorted budgets of parsed ``args``, once --seeds, --workers and --budgets are checked."""
+    budgets = sorted(set(args.budgets))
+    for name, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1), ("--budgets", budgets[0], 2)):
+        if value < low:
+            raise ValueError(f"{name} {value} is not allowed: expected >= {low}")
+    return budgets
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the comparison; prints the JSON object on stdout and returns it."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -625,10 +634,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--known", type=Path, metavar="JSON", help="an earlier optimize_efficiency.json whose f* "
                         "design, solved again, is a candidate for this run's f* (with --polish)")  # fmt: skip
     args = parser.parse_args(argv)
-    budgets = sorted(set(args.budgets))
-    for name, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1), ("--budgets", budgets[0], 2)):
-        if value < low:
-            raise ValueError(f"{name} {value} is not allowed: expected >= {low}")
+    budgets = checked_budgets(args)
     if args.only_seed is not None and args.cache is None:
         raise ValueError("--only-seed needs --cache: its arms are kept there for a run of all the seeds")
     if ("loop_warm" in args.arms) != (args.warm_data is not None):

@@ -87,10 +87,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--report", type=Path, metavar="DIR", help="write the figures there as JSON and Markdown "
                         "(e.g. docs/benchmarks/optimize-pareto)")  # fmt: skip
     args = parser.parse_args(argv)
-    budgets = sorted(set(args.budgets))
-    for name, value, low in (("--seeds", args.seeds, 1), ("--workers", args.workers, 1), ("--budgets", budgets[0], 2)):
-        if value < low:
-            raise ValueError(f"{name} {value} is not allowed: expected >= {low}")
+    budgets = efficiency.checked_budgets(args)
     simulate = efficiency.synthetic_solver if args.simulate == "synthetic" else None
 
     import optuna
