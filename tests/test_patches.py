@@ -59,6 +59,7 @@ def test_a_scan_that_is_one_patch_gives_the_tables_of_the_whole_mirrored_scan():
         assert np.asarray(getattr(patched.tables, name)).tobytes() == values.tobytes(), name
 
 
+@pytest.mark.slow  # a statistical validation: 20 patch solves of a 64^2 scan, about 21 s
 def test_patch_mean_and_its_standard_error(report):
     # A homogeneous rough surface (Gaussian, correlation length 6 um = 3 pixels): 16-pixel patches are
     # 5 correlation lengths across, large against the roughness as the patches must be (a honed liner's

@@ -215,6 +215,7 @@ def test_bad_workers_are_refused():
         list(run_designs([], workers=0))
 
 
+@pytest.mark.slow  # about 25 s; the stand-in's rows across workers and Dask stay in the default tier (above)
 @pytest.mark.integration
 def test_real_solver_rows_do_not_depend_on_threads_workers_dask_or_load(tmp_path, monkeypatch):
     """simulate_cycle's rows bitwise equal for workers 1 and 2, a local Dask cluster, and worker
