@@ -258,6 +258,12 @@ CASES = (
         "nosuchdb://x",
     ),
     Case(
+        "optimize into a study journal in a folder that does not exist",
+        ("optimize", "--data", "store", "--study-storage", "nowhere/study.log", "--out", "o", "--tracking-uri",
+         "sqlite:///o.db"),
+        "nowhere/study.log",
+    ),
+    Case(
         "optimize --out naming a file",
         ("optimize", "--data", "store", "--out", "a-file", "--tracking-uri", "sqlite:///o.db"),
         "a-file",

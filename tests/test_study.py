@@ -72,6 +72,14 @@ def test_a_study_of_another_loop_or_of_something_else_is_refused(tmp_path):
         open_study(storage, "loop", (Objective.parse("max:fmep_total"),), SETTINGS)
 
 
-def test_a_storage_optuna_cannot_open_is_refused_by_its_url():
+def test_a_storage_optuna_cannot_open_is_refused_by_its_url_or_path(tmp_path):
     with pytest.raises(ValueError, match="study storage 'nosuchdb://x' is not allowed"):
         study_storage("nosuchdb://x")
+    for path in (tmp_path, tmp_path / "nowhere" / "study.log"):
+        with pytest.raises(ValueError, match="expected a database URL, or a journal file in an existing folder"):
+            study_storage(path)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a journal\n")
+    with pytest.raises(ValueError, match="the file holds no Optuna journal"):
+        study_storage(notes)
+    assert notes.read_text() == "not a journal\n"  # refused, not rewritten

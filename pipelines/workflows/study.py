@@ -25,6 +25,7 @@ the loop that made it (a rerun adds the trials it lacks), and another loop is re
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -42,10 +43,17 @@ REFERENCE = "reference"
 
 
 def check_study_storage(spec: str | Path) -> None:
-    """Raise ValueError, naming ``spec``, for a database URL whose form or driver is unknown (a file
-    path is always allowed), before anything is written."""
+    """Raise ValueError, naming ``spec``, for a database URL whose form or driver is unknown, or a
+    file path that is a folder or lies in none, before anything is written."""
     text = str(spec)
     if "://" not in text:
+        path = Path(text)
+        if path.is_dir() or not path.parent.is_dir():
+            raise ValueError(f"study storage {text!r} is not allowed: expected a database URL, or a journal file "
+                             "in an existing folder")  # fmt: skip
+        if path.is_file() and path.stat().st_size and not _is_journal(path):
+            # Optuna would append its log to any file and only then fail to read it.
+            raise ValueError(f"study storage {text!r} is not allowed: the file holds no Optuna journal")
         return
     import sqlalchemy
 
@@ -65,9 +73,20 @@ def study_storage(spec: str | Path) -> Any:
 
     check_study_storage(spec)
     text = str(spec)
-    if "://" not in text:
-        return optuna.storages.JournalStorage(JournalFileBackend(text))
-    return optuna.storages.RDBStorage(text)
+    if "://" in text:
+        return optuna.storages.RDBStorage(text)
+    return optuna.storages.JournalStorage(JournalFileBackend(text))
+
+
+def _is_journal(path: Path) -> bool:
+    """Whether the file's first line is an Optuna journal record (a JSON object with an op_code)."""
+    with path.open("rb") as file:
+        first = file.readline()
+    try:
+        record = json.loads(first)
+    except ValueError:  # not JSON, or not UTF-8
+        return False
+    return isinstance(record, dict) and "op_code" in record
 
 
 def open_study(storage: Any, name: str, objectives: Sequence[Objective], settings: dict[str, Any]) -> Any:
