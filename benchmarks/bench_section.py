@@ -17,6 +17,13 @@ rebuilt from the kept modes, each relative to its largest value), and the defaul
 its uniform refinement (this code, default ring): how far the discretisation is from a finer
 one, the scale any speed-up's change should be compared with. Target: the default build in at
 most 0.05 s of CPU.
+
+``--cycle`` also runs the cycle (this code, fixed periods: periodicity tolerance 1e-9 and two
+periods after the start-up, as bench_cycle.py --deep) on the default ring and the designs with
+four section models each: the default mesh's; its uniform refinement's; the mesh of half the
+element size; and the default's with its compliance scaled by 1 + 1e-9. The largest relative
+change of each cycle figure against the first tells what the mesh costs the answers: the last is
+the solver's own noise, the change of a figure under a perturbation that changes no physics.
 """
 
 from __future__ import annotations
@@ -84,6 +91,8 @@ def _child(job: dict) -> None:
             refined = sec.model_from_section(sec.build_section(cases[0], refinements=1), sec.DEFAULT_MESH_SIZE / 2)
             for name, value in _figures(refined, modes).items():
                 arrays[f"refined/{name}"] = value
+        if job["cycle"]:
+            arrays.update(_cycle_figures(cases))
     np.savez(job["out"], **arrays)
     print(json.dumps({
         "solver": hifi_solver.__file__,
@@ -94,6 +103,47 @@ def _child(job: dict) -> None:
         "dofs": int(fe.fe.basis.N),
         "film_nodes": len(first.node_weights),
     }))  # fmt: skip
+
+
+CYCLE_FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower",
+                 "oil_left_downstroke", "oil_left_upstroke")  # fmt: skip
+CYCLE_MODELS = ("default mesh", "refined", "half size", "noise")
+FIXED_PERIODS = {"numerics.periodicity_tolerance": 1e-9, "numerics.max_cycles": 2}
+
+
+def _cycle_figures(cases: list) -> dict[str, np.ndarray]:
+    """The cycle figures (len(CYCLE_FIGURES),) of every case with each of CYCLE_MODELS' section models."""
+    import dataclasses
+
+    from hifi_solver import simulate_cycle
+    from hifi_solver import section as sec
+
+    arrays = {}
+    for index, case in enumerate(cases):
+        size = sec.default_mesh_size(sec.ring_profile(case))
+        default = sec.section_model(case, use_cache=False)
+        models = {
+            "default mesh": default,
+            "refined": sec.model_from_section(sec.build_section(case, refinements=1), size / 2),
+            "half size": sec.section_model(case, mesh_size=size / 2, use_cache=False),
+            "noise": dataclasses.replace(default, compliance=default.compliance * (1 + 1e-9)),
+        }
+        for name, model in models.items():
+            result = simulate_cycle(case.replace(**FIXED_PERIODS), section=model)
+            summary = result.summary()
+            arrays[f"cycle {index}/{name}"] = np.array([summary[figure] for figure in CYCLE_FIGURES])
+    return arrays
+
+
+def _cycle_changes(figures: dict[str, np.ndarray], designs: int) -> dict[str, dict[str, dict]]:
+    """Per section model and cycle figure: the largest relative change against the default mesh's, and where."""
+    changes: dict[str, dict[str, dict]] = {}
+    for name in CYCLE_MODELS[1:]:
+        relative = np.array([np.abs(figures[f"cycle {index}/{name}"] / figures[f"cycle {index}/default mesh"] - 1)
+                             for index in range(designs)])  # fmt: skip
+        changes[name] = {figure: {"relative": float(relative[:, k].max()), "design": int(relative[:, k].argmax())}
+                         for k, figure in enumerate(CYCLE_FIGURES)}  # fmt: skip
+    return changes
 
 
 def _measure(job: dict, python_path: Path | None) -> tuple[dict, dict[str, np.ndarray]]:
@@ -141,6 +191,7 @@ def main() -> None:
     parser.add_argument("--against", metavar="REV", help="a git revision to measure in the same run")
     parser.add_argument("--designs", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--cycle", action="store_true", help="the cycle figures with finer and perturbed sections")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -149,22 +200,26 @@ def main() -> None:
     started = time.perf_counter()
     designs = _designs(args.designs)
     job = {"designs": designs, "repeats": args.repeats}
-    this, this_figures = _measure({**job, "refined": True}, None)
+    this, this_figures = _measure({**job, "refined": True, "cycle": args.cycle}, None)
     report = {"benchmark": "section", "this": this, "target_seconds": TARGET_SECONDS}
     report["default_mesh_against_its_refinement"] = _changes(
         {k: v for k, v in this_figures.items() if k.startswith("0/")}, this_figures, [("0", "refined")]
     )
     if args.against:
         with revision_worktree(args.against) as (commit, worktree):
-            other, other_figures = _measure({**job, "refined": False}, worktree)
+            other, other_figures = _measure({**job, "refined": False, "cycle": False}, worktree)
         report["against"] = {"revision": commit, **other}
         report["speedup"] = other["section_model_cpu_seconds"] / this["section_model_cpu_seconds"]
-        report["memory_ratio"] = this["first_build_peak_memory_bytes"] / other["first_build_peak_memory_bytes"]
+        # 0: the build stayed below the high-water mark of the imports
+        peak = other["first_build_peak_memory_bytes"]
+        report["memory_ratio"] = this["first_build_peak_memory_bytes"] / peak if peak else None
         pairs = [(str(index), str(index)) for index in range(len(designs))]
         report["largest_changes_against_revision"] = _changes(
-            {k: v for k, v in this_figures.items() if not k.startswith("refined/")}, other_figures, pairs
+            {k: v for k, v in this_figures.items() if k.split("/")[0].isdigit()}, other_figures, pairs
         )
         report["designs"] = len(designs)
+    if args.cycle:
+        report["cycle_figures_against_the_default_mesh"] = _cycle_changes(this_figures, len(designs))
     report["benchmark_seconds"] = time.perf_counter() - started
     print(json.dumps(report))
 

@@ -154,12 +154,42 @@ def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.min(np.hypot(dr, dz), axis=1)
 
 
-def _level(points: np.ndarray, boxes: np.ndarray, size: float, levels: int) -> np.ndarray:
-    """The coarsening level (0 in the refine boxes, up to ``levels``) of a graded mesh at points (n, 2)."""
-    if levels == 0:
-        return np.zeros(len(points), dtype=int)
-    far = _box_distance(points, boxes) / (_LEVEL_WIDTH * size)
-    return np.minimum(np.floor(np.log2(1 + far)).astype(int), levels)
+class _Grading:
+    """Where a graded mesh coarsens: level 0 (spacing ``size``) in the refine boxes (k, 4), up to
+    ``levels`` away from them, each level ``_LEVEL_WIDTH`` of its spacings wide; and at most
+    ``arc_level`` on and near the boundary's arcs, growing from there the same way. The arcs'
+    level bounds their chords: a chord h on a circle of radius R cuts off about h^3 / (12 R) of
+    area, so chords on the coarsest level would cost a section its mass."""
+
+    def __init__(self, boundary: Sequence[Segment], size: float, refine: Sequence[tuple[float, float, float, float]],
+                 levels: int, arc_level: int | None) -> None:  # fmt: skip
+        from scipy.spatial import cKDTree
+
+        self.boxes = np.asarray(refine, dtype=float).reshape(-1, 4)
+        self.size, self.levels, self.arc_level = size, levels, arc_level
+        arcs = [segment for segment in boundary if isinstance(segment, Arc)] if arc_level is not None else []
+        # the arcs sampled at the finest spacing: their distance to within half of it
+        samples = [arc.at(np.linspace(0.0, 1.0, math.ceil(arc.length() / size) + 1)) for arc in arcs]
+        self.arcs = cKDTree(np.concatenate(samples)) if samples else None
+
+    def level(self, points: np.ndarray) -> np.ndarray:
+        """The coarsening level at points (n, 2): integers in [0, levels]."""
+        if self.levels == 0:
+            return np.zeros(len(points), dtype=int)
+        far = _box_distance(points, self.boxes) / (_LEVEL_WIDTH * self.size)
+        level = np.floor(np.log2(1 + far)).astype(int)
+        if self.arcs is not None:
+            base = self.arc_level
+            reach = _LEVEL_WIDTH * self.size * 2.0**base * (2.0 ** (self.levels - base) - 1)  # beyond: no effect
+            distance, _ = self.arcs.query(points, distance_upper_bound=reach)
+            distance = np.minimum(distance, reach)  # inf where no sample is within reach
+            near_arcs = base + np.floor(np.log2(1 + distance / (_LEVEL_WIDTH * self.size * 2.0**base))).astype(int)
+            level = np.minimum(level, near_arcs)
+        return np.minimum(level, self.levels)
+
+    def spacing(self, points: np.ndarray) -> np.ndarray:
+        """The element size [m] at points (n, 2)."""
+        return self.size * 2.0 ** self.level(points)
 
 
 def triangle_estimate(
@@ -168,6 +198,7 @@ def triangle_estimate(
     *,
     refine: Sequence[tuple[float, float, float, float]] = (),
     levels: int = 0,
+    arc_level: int | None = None,
     samples: int = 200,
 ) -> float:
     """About how many triangles :func:`mesh_profile` makes of a profile, without meshing it.
@@ -182,8 +213,7 @@ def triangle_estimate(
     axes = [lo[k] + cell[k] * (np.arange(samples) + 0.5) for k in range(2)]
     points = np.column_stack([grid.ravel() for grid in np.meshgrid(*axes, indexing="ij")])
     points = points[_inside(points, polygon)]
-    boxes = np.asarray(refine, dtype=float).reshape(-1, 4)
-    spacing = size * 2.0 ** _level(points, boxes, size, levels)
+    spacing = _Grading(boundary, size, refine, levels, arc_level).spacing(points)
     return float(np.sum(cell[0] * cell[1] / (math.sqrt(3) / 4 * spacing**2)))
 
 
@@ -194,6 +224,7 @@ def mesh_profile(
     *,
     refine: Sequence[tuple[float, float, float, float]] = (),
     levels: int = 0,
+    arc_level: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A conforming triangle mesh of a profile: nodes (2, n_nodes) [m] and triangles (3, n_triangles).
 
@@ -201,7 +232,8 @@ def mesh_profile(
     one ended; ``interfaces`` are segments inside the profile (material boundaries) whose ends lie
     on boundary points. ``size`` [m] is the element size; with ``refine`` boxes
     (r_lo, z_lo, r_hi, z_hi) [m] it holds in the boxes and doubles ``levels`` times away from
-    them, each level ``_LEVEL_WIDTH`` of its spacings wide. Raises ValueError for a non-positive
+    them, each level ``_LEVEL_WIDTH`` of its spacings wide; ``arc_level``, if given, is the
+    coarsest level on the boundary's arcs (see :class:`_Grading`). Raises ValueError for a non-positive
     size or negative levels, RuntimeError if a segment piece is not a mesh edge.
     """
     from scipy.spatial import cKDTree
@@ -210,14 +242,8 @@ def mesh_profile(
         raise ValueError(f"size = {size!r} is not allowed: expected a mesh size > 0 m")
     if levels < 0 or (levels > 0 and not refine):
         raise ValueError(f"levels = {levels!r} is not allowed: expected >= 0, and refine boxes when > 0")
-    boxes = np.asarray(refine, dtype=float).reshape(-1, 4)
-
-    def level(points: np.ndarray) -> np.ndarray:
-        return _level(points, boxes, size, levels)
-
-    def spacing(points: np.ndarray) -> np.ndarray:
-        return size * 2.0 ** level(points)
-
+    grading = _Grading(boundary, size, refine, levels, arc_level)
+    level, spacing = grading.level, grading.spacing
     outline = [_discretise(segment, spacing) for segment in boundary]
     polygon = np.concatenate([pts[:-1] for pts in outline])
     chains = outline + [_discretise(segment, spacing) for segment in interfaces]
@@ -356,12 +382,6 @@ def _stiffness(basis, elasticity: np.ndarray) -> sparse.csr_matrix:
     return sparse.coo_matrix((element.ravel(), (rows.ravel(), cols.ravel())), shape=(basis.N, basis.N)).tocsr()
 
 
-@skfem.LinearForm
-def _weighted_field(v, w):
-    # int rho (f . v) r dA for a vector field f = (w.fr, w.fz) given at the quadrature points
-    return w.rho * (w.fr * v[0] + w.fz * v[1]) * w.x[0]
-
-
 @dataclass(frozen=True, eq=False)
 class ElasticFE:
     """A P2 axisymmetric elasticity model on one mesh, per radian of circumference.
@@ -392,11 +412,12 @@ class ElasticFE:
     def load(self, fr, fz) -> np.ndarray:
         """Load vector [N per radian] of the body force rho * (fr, fz) [N/kg]; fr, fz map (r, z) to values."""
         basis = self.basis
-        r, z = basis.mapping.F(basis.X)
-        rho = np.broadcast_to(self.density[:, None], r.shape)
-        fr_q = np.broadcast_to(fr(r, z), r.shape)
-        fz_q = np.broadcast_to(fz(r, z), r.shape)
-        return _weighted_field.assemble(basis, rho=rho, fr=fr_q, fz=fz_q)
+        r, z = basis.mapping.F(basis.X)  # (n_triangles, n_quadrature)
+        weight = self.density[:, None] * r * basis.dx
+        field = np.array([np.broadcast_to(fr(r, z), r.shape), np.broadcast_to(fz(r, z), r.shape)]) * weight
+        # int rho (f . phi_i) r dA per element and local function, in one pass (as _stiffness)
+        values = np.array([np.einsum("ceq,ceq->e", np.asarray(phi), field) for (phi,) in basis.basis])  # (12, n_triangles)
+        return np.bincount(basis.element_dofs.ravel(), values.ravel(), minlength=basis.N)
 
     def component_dofs(self) -> tuple[np.ndarray, np.ndarray]:
         """Global DOF indices of u_r and u_z, in the order of ``basis.doflocs`` columns of each."""

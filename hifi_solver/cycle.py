@@ -19,6 +19,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,6 +32,9 @@ from hifi_solver.kinematics import CYCLE_DEG
 from hifi_solver.metrics import StepRecord, columns, cycle_metrics, cycle_result
 from hifi_solver.results import CycleResult
 from hifi_solver.ring import RingGeometry, SectionProperties
+
+if TYPE_CHECKING:
+    from hifi_solver.section import SectionModel
 
 __all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "section_properties", "simulate_cycle"]
 
@@ -51,10 +55,14 @@ class WallClockLimit(SolverFailure):
     """The run reached numerics.wall_time_limit."""
 
 
-def simulate_cycle(case: SimulationCase, *, progress: Callable[[float], None] | None = None) -> CycleResult:
+def simulate_cycle(
+    case: SimulationCase, *, progress: Callable[[float], None] | None = None, section: SectionModel | None = None
+) -> CycleResult:
     """Simulate the ring over engine cycles until periodic; the result is the last cycle.
 
-    ``progress``, if given, is called with the fraction of the largest number of periods done. A
+    ``progress``, if given, is called with the fraction of the largest number of periods done.
+    ``section``: the ring's structural model, in place of the finite element model of the case's
+    cross section (:func:`hifi_solver.section.section_model`), e.g. one from another FE code. A
     run that fails (a step below numerics.min_step_deg, the wall-clock limit, a gap that closes
     on a smooth surface) or does not become periodic returns ``converged = False`` with the reason.
     """
@@ -67,7 +75,7 @@ def simulate_cycle(case: SimulationCase, *, progress: Callable[[float], None] | 
     # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
     with threadpool_limits(limits=1):
         try:
-            geometry = RingGeometry.from_case(case, section_properties(case))
+            geometry = RingGeometry.from_case(case, section_properties(case, section))
             system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
             return _integrate(system, started, progress)
         except SolverFailure as failure:
@@ -79,17 +87,19 @@ def simulate_cycle(case: SimulationCase, *, progress: Callable[[float], None] | 
 # -- the section and surfaces of a case ---------------------------------------------------------------
 
 
-def section_properties(case: SimulationCase) -> SectionProperties:
-    """The cycle solver's view of the FE section model: rigid properties and the largest land modes.
+def section_properties(case: SimulationCase, model: SectionModel | None = None) -> SectionProperties:
+    """The cycle solver's view of the section model (default: the case's FE model): rigid
+    properties and the largest land modes.
 
     The land-face compliance C (symmetric) is reduced to its ``numerics.elastic_modes`` largest
     eigenpairs, C ~ V diag(lambda) V^T; the flank compliance is not used (flank faces are taken
     rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
     and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
     """
-    from hifi_solver.section import section_model
+    if model is None:
+        from hifi_solver.section import section_model
 
-    model = section_model(case)
+        model = section_model(case)
     lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
     compliance = model.compliance[lands, lands]
     values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))

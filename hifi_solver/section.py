@@ -39,6 +39,7 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -51,6 +52,7 @@ __all__ = [
     "DEFAULT_MESH_SIZE",
     "FACE_NAMES",
     "MAX_COARSENING",
+    "SEAT_LEVEL",
     "WEB_HOOP_FACTOR",
     "InterfaceFace",
     "RingProfile",
@@ -58,6 +60,7 @@ __all__ = [
     "SectionModel",
     "build_section",
     "default_loads",
+    "default_mesh_size",
     "face_compliance",
     "face_openings",
     "rigid_mode_stiffness",
@@ -67,13 +70,15 @@ __all__ = [
     "section_triangles",
 ]
 
-# Element size [m] at the lands of the default mesh: 10 P2 elements across a default 0.25 mm
-# land, and the default ring's SectionModel in about a quarter of a second of CPU (benchmarks/bench_section.py).
-DEFAULT_MESH_SIZE = 25e-6
+# Element size [m] at the lands of the default mesh: 5 P2 elements across a default 0.25 mm land.
+# Half of it (10 across, the default until solver 0.3.0) or a uniform refinement moves the cycle's
+# figures by no more than the solver's own noise does (a 1e-9 change of the compliance; see
+# benchmarks/bench_section.py's cycle figures), at three times the cost.
+DEFAULT_MESH_SIZE = 50e-6
 
 # What a section model costs (section_cost), measured with build_section and model_from_section
 # on the default ring in a fresh process (2-core development machine, CPU time and /usr/bin/time's
-# peak memory): 3 827, 13 671 and 52 249 P2 triangles at 1, 1/2 and 1/4 of DEFAULT_MESH_SIZE in
+# peak memory): 3 827, 13 671 and 52 249 P2 triangles at 25, 12.5 and 6.25 um in
 # 0.74, 2.2 and 11.8 s and 0.14, 0.42 and 1.62 GB (0.065 GB of it the imports). Time and memory
 # above the imports are fitted on the two finer meshes as powers of the triangles.
 _COST_REFERENCE = (52249, 11.8, 1.62e9)  # triangles, seconds, bytes
@@ -83,21 +88,21 @@ _COST_EXPONENTS = (1.25, 1.09)  # of seconds and of bytes above the imports, in 
 
 def section_triangles(case: Any, mesh_size: float | None = None) -> float:
     """About how many P2 triangles the mesh of a case's section has at ``mesh_size`` [m] (default
-    DEFAULT_MESH_SIZE), from its geometry alone (:func:`hifi_solver._axisymmetric.triangle_estimate`)."""
+    :func:`default_mesh_size`), from its geometry alone (:func:`hifi_solver._axisymmetric.triangle_estimate`)."""
     from hifi_solver import _axisymmetric as axi
 
-    size = DEFAULT_MESH_SIZE if mesh_size is None else mesh_size
     profile = ring_profile(case)
+    size = default_mesh_size(profile) if mesh_size is None else mesh_size
     return axi.triangle_estimate(profile.boundary(), size, refine=profile.land_boxes(),
-                                 levels=_coarsening_levels(profile, size))  # fmt: skip
+                                 levels=_coarsening_levels(profile, size), arc_level=SEAT_LEVEL)  # fmt: skip
 
 
 def section_cost(case: Any, mesh_size: float | None = None) -> Any:
     """The estimated :class:`hifi_solver.cost.Cost` of a case's section model at ``mesh_size`` [m]
-    (default DEFAULT_MESH_SIZE), from the triangles its mesh would have (:func:`section_triangles`)."""
+    (default :func:`default_mesh_size`), from the triangles its mesh would have (:func:`section_triangles`)."""
     from hifi_solver.cost import Cost
 
-    size = DEFAULT_MESH_SIZE if mesh_size is None else mesh_size
+    size = default_mesh_size(ring_profile(case)) if mesh_size is None else mesh_size
     triangles = section_triangles(case, size)
     reference, seconds, memory = _COST_REFERENCE
     ratio = triangles / reference
@@ -108,6 +113,10 @@ def section_cost(case: Any, mesh_size: float | None = None) -> Any:
 
 # Away from the lands the element size doubles up to this many times.
 MAX_COARSENING = 2
+
+# ... but at most this many times on the expander seat, whose chords cut off area: at the default
+# mesh, 1.1e-3 of the default section's with the seat on the coarsest level, 3.2e-4 on the first.
+SEAT_LEVEL = 1
 
 # Hoop modulus of the slotted web as a fraction of s * E. The slots cut the hoop: what is left
 # of the hoop path is bending of the bridges between the slots, a small fraction of the solid's
@@ -247,6 +256,19 @@ def ring_profile(case: Any) -> RingProfile:
     )
 
 
+def default_mesh_size(profile: RingProfile) -> float:
+    """The element size [m] at the lands when none is given: DEFAULT_MESH_SIZE, or half the
+    profile's smallest feature where that is smaller (two elements across it, the least a mesh
+    may have), so that a ring with a land narrower than 0.1 mm still has a section model."""
+    return min(DEFAULT_MESH_SIZE, _smallest_feature(profile)[1] / 2)
+
+
+def _smallest_feature(profile: RingProfile) -> tuple[str, float]:
+    """The smallest dimension of the profile anywhere [m], with its name."""
+    return min(profile.smallest_feature(near_lands=True), profile.smallest_feature(near_lands=False),
+               key=lambda feature: feature[1])  # fmt: skip
+
+
 # The film faces, in the SectionModel's node order.
 FACE_NAMES = ("upper_land", "lower_land", "upper_flank", "lower_flank")
 
@@ -329,9 +351,7 @@ class _Constrained:
                        options={"SymmetricMode": True})  # fmt: skip
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
         self.rows, self.axial = rows, axial
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(limits=1):  # as in solve(): the bits must not depend on the thread count
+        with _one_blas_thread():  # as in solve(): the bits must not depend on the thread count
             self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
         b = rows @ axial
         self.schur = np.block([[-rows @ self.border, b[:, None]], [b[None, :], np.zeros((1, 1))]])
@@ -346,16 +366,30 @@ class _Constrained:
         # One BLAS thread: SuperLU's many-column solve and the products below call BLAS, whose
         # threads on a busy machine (other solver processes) run many times slower, and whose
         # thread count would otherwise change the last bits of the result.
-        from threadpoolctl import threadpool_limits
-
         f = np.asarray(loads, dtype=float).reshape(self.n, -1)
         g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
-        with threadpool_limits(limits=1):
+        with _one_blas_thread():
             loaded = self._pinned_solve(f) if f.any() else np.zeros_like(f)  # P^-1 Z f (none for no load)
             small = np.linalg.solve(self.schur, np.vstack((g - self.rows @ loaded, self.axial @ f)))
             lam, alpha = small[: self.k], small[self.k :]
             u = loaded - self.border @ lam + self.axial[:, None] * alpha
         return u.reshape(np.shape(loads)), lam.reshape((self.k, *np.shape(loads)[1:]))
+
+
+@functools.cache
+def _blas_controller() -> Any:
+    """threadpoolctl's view of the BLAS libraries of this process, found once: a limit through it
+    costs 20 us, against a millisecond for threadpool_limits (which looks them up each time), four
+    times per section model. numpy's and scipy's BLAS are both loaded when it is made."""
+    import scipy.sparse.linalg  # noqa: F401
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def _one_blas_thread() -> Any:
+    """A context manager holding BLAS (and OpenMP) to one thread."""
+    return _blas_controller().limit(limits=1)
 
 
 def _coarsening_levels(profile: RingProfile, mesh_size: float) -> int:
@@ -366,21 +400,22 @@ def _coarsening_levels(profile: RingProfile, mesh_size: float) -> int:
 
 
 def build_section(
-    case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, hoop_factor: float = WEB_HOOP_FACTOR, refinements: int = 0
+    case: Any, *, mesh_size: float | None = None, hoop_factor: float = WEB_HOOP_FACTOR, refinements: int = 0
 ) -> SectionFE:
     """Mesh and assemble the cross section of a case's ring (see the module docstring).
 
     ``mesh_size`` [m]: the element size at the lands (up to 2^MAX_COARSENING times larger away
-    from them); at least two elements must fit across every feature. ``hoop_factor`` [-]: the
+    from them), default :func:`default_mesh_size`; at least two elements must fit across every
+    feature. ``hoop_factor`` [-]: the
     slotted web's hoop modulus over s * E.
     ``refinements``: uniform refinements of that mesh, each halving every element, for
     convergence studies on one fixed discrete geometry (the seat keeps the first mesh's chords).
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
     """
     profile = ring_profile(case)
-    name, smallest = min(
-        profile.smallest_feature(near_lands=True), profile.smallest_feature(near_lands=False), key=lambda f: f[1]
-    )
+    name, smallest = _smallest_feature(profile)
+    if mesh_size is None:
+        mesh_size = default_mesh_size(profile)
     # 1e-9: a land of exactly twice the mesh size, computed from its edges, is admitted
     if not (isinstance(mesh_size, (int, float)) and 0 < mesh_size <= smallest / 2 * (1 + 1e-9)):
         raise ValueError(
@@ -394,9 +429,8 @@ def build_section(
     from hifi_solver import _axisymmetric as axi
 
     ring = case.ring
-    nodes, triangles = axi.mesh_profile(
-        profile.boundary(), profile.interfaces(), mesh_size, refine=profile.land_boxes(), levels=levels
-    )
+    nodes, triangles = axi.mesh_profile(profile.boundary(), profile.interfaces(), mesh_size,
+                                        refine=profile.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
     if refinements:
         nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
     steel = axi.isotropic(ring.elastic_modulus, ring.poisson_ratio, ring.density)
@@ -713,15 +747,18 @@ def _unit_opening(section: SectionFE) -> np.ndarray:
 _NOT_SECTION = ("twist_stiffness", "twist_inertia")
 
 
-def section_model(case: Any, *, mesh_size: float = DEFAULT_MESH_SIZE, use_cache: bool = True) -> SectionModel:
+def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool = True) -> SectionModel:
     """The SectionModel of a case's ring, computed once per design and cached on disk.
 
-    The cache key holds the ring's fields, the bore, the flank overlap, the film node positions,
-    the mesh size, the web's hoop factor and the solver version (hifi_solver/_cache.py).
+    ``mesh_size`` [m]: the element size at the lands, default :func:`default_mesh_size`. The
+    cache key holds the ring's fields, the bore, the flank overlap, the film node positions, the
+    mesh size, the web's hoop factor and the solver version (hifi_solver/_cache.py).
     """
     from hifi_solver import _cache
 
     profile = ring_profile(case)
+    if mesh_size is None:
+        mesh_size = default_mesh_size(profile)
     faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
     key = _cache.cache_key(
         "section",

@@ -516,7 +516,7 @@ def test_chamfers_cut_two_right_isosceles_corners(report):
 
 @pytest.mark.parametrize(
     ("changes", "mesh_size"),
-    [({}, sec.DEFAULT_MESH_SIZE), ({}, 50e-6), ({"ring.radial_width": 6e-3, "ring.height": 8e-3}, 50e-6)],
+    [({}, sec.DEFAULT_MESH_SIZE), ({}, 25e-6), ({"ring.radial_width": 6e-3, "ring.height": 8e-3}, 50e-6)],
 )
 def test_section_cost_counts_the_triangles_from_the_geometry(changes, mesh_size, report):
     case = default_case().replace(**changes)
