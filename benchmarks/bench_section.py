@@ -115,8 +115,8 @@ def _cycle_figures(cases: list) -> dict[str, np.ndarray]:
     """The cycle figures (len(CYCLE_FIGURES),) of every case with each of CYCLE_MODELS' section models."""
     import dataclasses
 
-    from hifi_solver import simulate_cycle
     from hifi_solver import section as sec
+    from hifi_solver import simulate_cycle
 
     arrays = {}
     for index, case in enumerate(cases):

@@ -415,8 +415,8 @@ class ElasticFE:
         r, z = basis.mapping.F(basis.X)  # (n_triangles, n_quadrature)
         weight = self.density[:, None] * r * basis.dx
         field = np.array([np.broadcast_to(fr(r, z), r.shape), np.broadcast_to(fz(r, z), r.shape)]) * weight
-        # int rho (f . phi_i) r dA per element and local function, in one pass (as _stiffness)
-        values = np.array([np.einsum("ceq,ceq->e", np.asarray(phi), field) for (phi,) in basis.basis])  # (12, n_triangles)
+        # int rho (f . phi_i) r dA per element and local function, in one pass (as _stiffness): (12, n_triangles)
+        values = np.array([np.einsum("ceq,ceq->e", np.asarray(phi), field) for (phi,) in basis.basis])
         return np.bincount(basis.element_dofs.ravel(), values.ravel(), minlength=basis.N)
 
     def component_dofs(self) -> tuple[np.ndarray, np.ndarray]:

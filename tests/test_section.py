@@ -305,6 +305,11 @@ def test_area_mass_and_centroid_of_the_default_ring(default_section, default_mod
     report("area / (analytic + chord sag) - 1", default_model.area / (area + sag) - 1)
     # Straight triangles integrate the area exactly: round-off only.
     assert abs(default_model.area / (area + sag) - 1) < 1e-12
+    # The seat stays on the first coarsening level (SEAT_LEVEL): chords of 100 um on its 1 mm
+    # radius cut off pi h^2 / 12 = 2.6e-9 m^2, 3.2e-4 of the area; on the coarsest level (200 um)
+    # four times that.
+    assert np.max(np.hypot(*np.diff(seat, axis=1))) <= 2**sec.SEAT_LEVEL * sec.DEFAULT_MESH_SIZE * (1 + 1e-9)
+    assert -sag / area < 4e-4
     report("centroid above mid-height (symmetric default)", default_model.centroid_axial, "m")
     report("centroid radius", default_model.centroid_radius, "m")
     report("mass per length", default_model.mass_per_length, "kg/m")
@@ -556,3 +561,29 @@ def test_the_flank_compliance_is_there_on_request(default_section, default_model
     assert mirror < 0.02  # as the lands' (test_mirror_symmetric_ring_has_mirror_symmetric_compliance)
     with pytest.raises(ValueError, match="upper_land"):
         sec.face_compliance(default_section, ("upper_groove",))
+
+
+def test_a_ring_finer_than_the_default_mesh_gets_two_elements_across_its_smallest_feature():
+    narrow = default_case().replace(**{"ring.land_width_upper": 0.08e-3})
+    profile = sec.ring_profile(narrow)
+    assert sec.default_mesh_size(profile) == pytest.approx(0.04e-3, rel=1e-12)
+    assert sec.default_mesh_size(sec.ring_profile(default_case())) == sec.DEFAULT_MESH_SIZE
+    model = sec.section_model(narrow, use_cache=False)
+    assert model.mesh_size == pytest.approx(0.04e-3, rel=1e-12)
+    with pytest.raises(ValueError, match="mesh_size"):  # an explicit size is checked, not adjusted
+        sec.build_section(narrow, mesh_size=sec.DEFAULT_MESH_SIZE)
+
+
+def test_simulate_cycle_runs_on_the_section_model_it_is_given():
+    import dataclasses
+
+    from hifi_solver import simulate_cycle
+
+    case = default_case().replace(**{"numerics.land_nodes": 21, "numerics.max_cycles": 1})
+    own = sec.section_model(case)
+    plain = simulate_cycle(case).summary()
+    given = simulate_cycle(case, section=own).summary()
+    assert {k: v for k, v in given.items() if k != "wall_time"} == {k: v for k, v in plain.items() if k != "wall_time"}
+    # Twice the K_phi: the twist is the film's dominant elastic freedom, so the answer moves.
+    stiffer = dataclasses.replace(own, twist_stiffness=2 * own.twist_stiffness)
+    assert simulate_cycle(case, section=stiffer).summary()["fmep_total"] != plain["fmep_total"]
