@@ -958,9 +958,12 @@ class _Loop:
             metrics["hypervolume"] = _front_volume(history, self.objectives, self.reference_objectives)
         self.mlflow.log_metrics(metrics, step=runs)
         shown = "none feasible" if best is None else f"{best['verified'][first.name]:.6g}"
+        if len(self.objectives) == 2:  # the region's verdict is the front's, not the first objective's
+            verdict = f"front hypervolume {metrics['hypervolume']:.4g}, {'grew' if entry['improved'] else 'did not grow'}"
+        else:
+            verdict = "improved" if entry["improved"] else "no improvement"
         self.log(f"round {entry['round']}: {runs}/{self.options.budget} runs, best feasible {first.name} {shown}, "
-                 f"{'improved' if entry['improved'] else 'no improvement'}; region {region.length:.3g}"
-                 f"{self._pace(runs)}")  # fmt: skip
+                 f"{verdict}; region {region.length:.3g}{self._pace(runs)}")  # fmt: skip
 
     def _pace(self, runs: int) -> str:
         """The rate of this session's solver runs and the time left to the budget at that rate."""
