@@ -49,8 +49,10 @@ __all__ = [
 # Gabriel edge, so it is in the Delaunay triangulation); 0.6 leaves margin and avoids slivers.
 _LATTICE_CLEARANCE = 0.6
 
-# Each coarsening level of a graded mesh spans this many of its own lattice spacings.
-_LEVEL_WIDTH = 4.0
+# Each coarsening level of a graded mesh spans this many of its own lattice spacings. 3 since solver
+# 0.4.0 (4 before): 16 % fewer DOFs on the default section for the same cycle figures
+# (docs/model.md 3.8.1) and a smallest angle of 18.5 deg instead of 19.1; 2 makes slivers.
+_LEVEL_WIDTH = 3.0
 
 
 # -- geometry ------------------------------------------------------------------------------
@@ -107,18 +109,22 @@ class Arc:
 Segment = Line | Arc
 
 
-def _discretise(segment: Segment, spacing) -> np.ndarray:
-    """Points along a segment, ends included, pieces at most the local ``spacing(points)`` [m] long.
+def _discretise(segments: Sequence[Segment], spacing) -> list[np.ndarray]:
+    """Points along each segment, ends included, pieces at most the local ``spacing(points)`` [m] long.
 
     The pieces are equal steps of the integral of ds / spacing, so a graded size varies smoothly.
+    The spacing is evaluated once for the samples of all segments (it is a tree query).
     """
     samples = np.linspace(0.0, 1.0, 201)
-    local = spacing(segment.at(samples))
-    density = np.concatenate(([0.0], np.cumsum(0.5 * (1 / local[1:] + 1 / local[:-1]) * np.diff(samples))))
-    density *= segment.length()
-    n = max(1, math.ceil(density[-1] - 1e-9))
-    out = segment.at(np.interp(np.linspace(0.0, density[-1], n + 1), density, samples))
-    out[0], out[-1] = segment.start, segment.end  # ends exactly as given: neighbours share them
+    local = spacing(np.concatenate([segment.at(samples) for segment in segments])).reshape(len(segments), -1)
+    out = []
+    for segment, size in zip(segments, local, strict=True):
+        density = np.concatenate(([0.0], np.cumsum(0.5 * (1 / size[1:] + 1 / size[:-1]) * np.diff(samples))))
+        density *= segment.length()
+        n = max(1, math.ceil(density[-1] - 1e-9))
+        points = segment.at(np.interp(np.linspace(0.0, density[-1], n + 1), density, samples))
+        points[0], points[-1] = segment.start, segment.end  # ends exactly as given: neighbours share them
+        out.append(points)
     return out
 
 
@@ -244,9 +250,9 @@ def mesh_profile(
         raise ValueError(f"levels = {levels!r} is not allowed: expected >= 0, and refine boxes when > 0")
     grading = _Grading(boundary, size, refine, levels, arc_level)
     level, spacing = grading.level, grading.spacing
-    outline = [_discretise(segment, spacing) for segment in boundary]
+    chains = _discretise([*boundary, *interfaces], spacing)
+    outline = chains[: len(boundary)]
     polygon = np.concatenate([pts[:-1] for pts in outline])
-    chains = outline + [_discretise(segment, spacing) for segment in interfaces]
     scale = float(np.max(np.ptp(polygon, axis=0)))
     # Shared segment ends are given with the same coordinates; rounding merges them robustly.
     key = np.round(np.concatenate(chains) / (1e-9 * scale)).astype(np.int64)

@@ -959,7 +959,8 @@ class _Loop:
         self.mlflow.log_metrics(metrics, step=runs)
         shown = "none feasible" if best is None else f"{best['verified'][first.name]:.6g}"
         if len(self.objectives) == 2:  # the region's verdict is the front's, not the first objective's
-            verdict = f"front hypervolume {metrics['hypervolume']:.4g}, {'grew' if entry['improved'] else 'did not grow'}"
+            grew = "grew" if entry["improved"] else "did not grow"
+            verdict = f"front hypervolume {metrics['hypervolume']:.4g}, {grew}"
         else:
             verdict = "improved" if entry["improved"] else "no improvement"
         self.log(f"round {entry['round']}: {runs}/{self.options.budget} runs, best feasible {first.name} {shown}, "
