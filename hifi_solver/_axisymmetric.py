@@ -30,6 +30,7 @@ from scipy import sparse
 from scipy.spatial import Delaunay
 
 __all__ = [
+    "LEVEL_WIDTH",
     "Arc",
     "ElasticFE",
     "Line",
@@ -52,7 +53,7 @@ _LATTICE_CLEARANCE = 0.6
 # Each coarsening level of a graded mesh spans this many of its own lattice spacings. 3 since solver
 # 0.4.0 (4 before): 16 % fewer DOFs on the default section for the same cycle figures
 # (docs/model.md 3.8.1) and a smallest angle of 18.5 deg instead of 19.1; 2 makes slivers.
-_LEVEL_WIDTH = 3.0
+LEVEL_WIDTH = 3.0
 
 
 # -- geometry ------------------------------------------------------------------------------
@@ -162,7 +163,7 @@ def _box_distance(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 
 class _Grading:
     """Where a graded mesh coarsens: level 0 (spacing ``size``) in the refine boxes (k, 4), up to
-    ``levels`` away from them, each level ``_LEVEL_WIDTH`` of its spacings wide; and at most
+    ``levels`` away from them, each level ``LEVEL_WIDTH`` of its spacings wide; and at most
     ``arc_level`` on and near the boundary's arcs, growing from there the same way. The arcs'
     level bounds their chords: a chord h on a circle of radius R cuts off about h^3 / (12 R) of
     area, so chords on the coarsest level would cost a section its mass."""
@@ -182,14 +183,14 @@ class _Grading:
         """The coarsening level at points (n, 2): integers in [0, levels]."""
         if self.levels == 0:
             return np.zeros(len(points), dtype=int)
-        far = _box_distance(points, self.boxes) / (_LEVEL_WIDTH * self.size)
+        far = _box_distance(points, self.boxes) / (LEVEL_WIDTH * self.size)
         level = np.floor(np.log2(1 + far)).astype(int)
         if self.arcs is not None:
             base = self.arc_level
-            reach = _LEVEL_WIDTH * self.size * 2.0**base * (2.0 ** (self.levels - base) - 1)  # beyond: no effect
+            reach = LEVEL_WIDTH * self.size * 2.0**base * (2.0 ** (self.levels - base) - 1)  # beyond: no effect
             distance, _ = self.arcs.query(points, distance_upper_bound=reach)
             distance = np.minimum(distance, reach)  # inf where no sample is within reach
-            near_arcs = base + np.floor(np.log2(1 + distance / (_LEVEL_WIDTH * self.size * 2.0**base))).astype(int)
+            near_arcs = base + np.floor(np.log2(1 + distance / (LEVEL_WIDTH * self.size * 2.0**base))).astype(int)
             level = np.minimum(level, near_arcs)
         return np.minimum(level, self.levels)
 
@@ -238,7 +239,7 @@ def mesh_profile(
     one ended; ``interfaces`` are segments inside the profile (material boundaries) whose ends lie
     on boundary points. ``size`` [m] is the element size; with ``refine`` boxes
     (r_lo, z_lo, r_hi, z_hi) [m] it holds in the boxes and doubles ``levels`` times away from
-    them, each level ``_LEVEL_WIDTH`` of its spacings wide; ``arc_level``, if given, is the
+    them, each level ``LEVEL_WIDTH`` of its spacings wide; ``arc_level``, if given, is the
     coarsest level on the boundary's arcs (see :class:`_Grading`). Raises ValueError for a non-positive
     size or negative levels, RuntimeError if a segment piece is not a mesh edge.
     """

@@ -752,8 +752,9 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
 
     ``mesh_size`` [m]: the element size at the lands, default :func:`default_mesh_size`. The
     cache key holds the ring's fields, the bore, the flank overlap, the film node positions, the
-    mesh size, the web's hoop factor and the solver version (hifi_solver/_cache.py).
+    mesh size and grading, the web's hoop factor and the solver version (hifi_solver/_cache.py).
     """
+    from hifi_solver import _axisymmetric as axi
     from hifi_solver import _cache
 
     profile = ring_profile(case)
@@ -767,6 +768,7 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
         bore=case.engine.bore,
         flank_overlap_reduction=case.groove.flank_overlap_reduction,
         mesh_size=mesh_size,
+        grading=[MAX_COARSENING, SEAT_LEVEL, axi.LEVEL_WIDTH],  # the mesh's, beside its size
         hoop_factor=WEB_HOOP_FACTOR,
         compliance="lands",  # entries before the land-only compliance held the flank blocks too
     )

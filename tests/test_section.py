@@ -370,6 +370,20 @@ def test_section_model_is_cached_by_design(tmp_path, monkeypatch):
     assert calls == [1]
 
 
+@pytest.mark.parametrize("constant", ["MAX_COARSENING", "SEAT_LEVEL", "LEVEL_WIDTH"])
+def test_a_change_of_the_mesh_grading_is_a_cache_miss(constant, tmp_path, monkeypatch):
+    # Otherwise a cached model of the old grading would survive a change of the mesher's constants.
+    from hifi_solver import _axisymmetric as axi
+
+    monkeypatch.setenv("TLOCR_CACHE_DIR", str(tmp_path))
+    case = default_case().replace(**{"numerics.land_nodes": 11, "numerics.flank_nodes": 5})
+    sec.section_model(case, mesh_size=80e-6)
+    module = axi if constant == "LEVEL_WIDTH" else sec
+    monkeypatch.setattr(module, constant, getattr(module, constant) + 1)
+    sec.section_model(case, mesh_size=80e-6)
+    assert len(list(tmp_path.glob("section-*.npz"))) == 2
+
+
 @pytest.mark.parametrize(
     ("changes", "named"),
     [
