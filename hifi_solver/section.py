@@ -742,9 +742,12 @@ def _unit_opening(section: SectionFE) -> np.ndarray:
     return section.fe.interpolate(lambda r, z: -np.ones_like(r), lambda r, z: -np.sign(z))
 
 
-# Ring fields that the cycle solver reads in place of the section model's (cycle.section_properties):
-# not part of a section model's cache key.
-_NOT_SECTION = ("twist_stiffness", "twist_inertia")
+# Ring fields that no section model reads, so not part of its cache key: those the cycle solver
+# reads in place of the section model's (cycle.section_properties), the lands' film profile and
+# the expander's load and mass. A sweep of the expander load or of the land openings builds one
+# section model (tests/test_section.py checks that a change of each leaves the model as it is).
+_NOT_SECTION = ("twist_stiffness", "twist_inertia", "land_opening_upper", "land_opening_lower", "expander_load",
+                "expander_mass")  # fmt: skip
 
 
 def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool = True) -> SectionModel:

@@ -370,6 +370,20 @@ def test_section_model_is_cached_by_design(tmp_path, monkeypatch):
     assert calls == [1]
 
 
+@pytest.mark.parametrize("field", sec._NOT_SECTION)
+def test_the_fields_left_out_of_the_cache_key_leave_the_section_model_as_it_is(field, tmp_path, monkeypatch):
+    monkeypatch.setenv("TLOCR_CACHE_DIR", str(tmp_path))
+    case = default_case().replace(**{"numerics.land_nodes": 11, "numerics.flank_nodes": 5})
+    value = getattr(case.ring, field)
+    changed = case.replace(**{f"ring.{field}": 1.5 * value if value else 123.0})
+    first = sec.section_model(case, mesh_size=80e-6)
+    built = sec.section_model(changed, mesh_size=80e-6, use_cache=False)
+    for name, array in first.to_arrays().items():
+        np.testing.assert_array_equal(built.to_arrays()[name], array, err_msg=name)
+    sec.section_model(changed, mesh_size=80e-6)
+    assert len(list(tmp_path.glob("section-*.npz"))) == 1  # one entry serves both
+
+
 @pytest.mark.parametrize("constant", ["MAX_COARSENING", "SEAT_LEVEL", "LEVEL_WIDTH"])
 def test_a_change_of_the_mesh_grading_is_a_cache_miss(constant, tmp_path, monkeypatch):
     # Otherwise a cached model of the old grading would survive a change of the mesher's constants.
