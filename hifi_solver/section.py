@@ -51,6 +51,7 @@ import numpy as np
 __all__ = [
     "DEFAULT_MESH_SIZE",
     "FACE_NAMES",
+    "LAND_BOX_MARGIN",
     "MAX_COARSENING",
     "SEAT_LEVEL",
     "WEB_HOOP_FACTOR",
@@ -110,6 +111,10 @@ def section_cost(case: Any, mesh_size: float | None = None) -> Any:
                 _COST_IMPORTS + (memory - _COST_IMPORTS) * ratio ** _COST_EXPONENTS[1],
                 f"a section mesh of about {triangles:.2g} triangles (size {size:g} m)")  # fmt: skip
 
+
+# The finest mesh reaches this fraction of a land's size (the larger of its width and height)
+# beyond the land and its foot (RingProfile.land_boxes).
+LAND_BOX_MARGIN = 0.5
 
 # Away from the lands the element size doubles up to this many times.
 MAX_COARSENING = 2
@@ -198,10 +203,11 @@ class RingProfile:
         return (self.inner_radius + math.sqrt(a * a - z * z), z) if abs(z) < a else (self.inner_radius, z)
 
     def land_boxes(self) -> list[tuple[float, float, float, float]]:
-        """Boxes (r_lo, z_lo, r_hi, z_hi) [m] around each land and its foot, where the mesh is finest."""
+        """Boxes (r_lo, z_lo, r_hi, z_hi) [m] around each land and its foot, where the mesh is finest:
+        LAND_BOX_MARGIN of the larger of the land's width and height beyond the land on each side."""
         boxes = []
         for bottom, top in (self.lower_land, self.upper_land):
-            margin = max(top - bottom, self.face_radius - self.outer_face_radius)
+            margin = LAND_BOX_MARGIN * max(top - bottom, self.face_radius - self.outer_face_radius)
             boxes.append((self.outer_face_radius - margin, bottom - margin, self.face_radius, top + margin))
         return boxes
 
@@ -771,7 +777,7 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
         bore=case.engine.bore,
         flank_overlap_reduction=case.groove.flank_overlap_reduction,
         mesh_size=mesh_size,
-        grading=[MAX_COARSENING, SEAT_LEVEL, axi.LEVEL_WIDTH],  # the mesh's, beside its size
+        grading=[MAX_COARSENING, SEAT_LEVEL, axi.LEVEL_WIDTH, LAND_BOX_MARGIN],  # the mesh's, beside its size
         hoop_factor=WEB_HOOP_FACTOR,
         compliance="lands",  # entries before the land-only compliance held the flank blocks too
     )

@@ -384,7 +384,7 @@ def test_the_fields_left_out_of_the_cache_key_leave_the_section_model_as_it_is(f
     assert len(list(tmp_path.glob("section-*.npz"))) == 1  # one entry serves both
 
 
-@pytest.mark.parametrize("constant", ["MAX_COARSENING", "SEAT_LEVEL", "LEVEL_WIDTH"])
+@pytest.mark.parametrize("constant", ["MAX_COARSENING", "SEAT_LEVEL", "LEVEL_WIDTH", "LAND_BOX_MARGIN"])
 def test_a_change_of_the_mesh_grading_is_a_cache_miss(constant, tmp_path, monkeypatch):
     # Otherwise a cached model of the old grading would survive a change of the mesher's constants.
     from hifi_solver import _axisymmetric as axi
