@@ -5,7 +5,7 @@ at the default resolution, ``--workers`` (default 2) solver processes, no MLflow
 tables are built (or loaded from the cache) once before the designs fan out and timed apart.
 Reports designs per hour (target at least 15 000 on 2 cores, with the compiled solver), the
 median and 95th percentile of the time per design, and the failure rate with the reasons. Each
-design's finite-element section model (about a third of a cycle) comes from the cache when an earlier run
+design's finite-element section model (about a fifth of a cycle) comes from the cache when an earlier run
 built it: a fresh ``TLOCR_CACHE_DIR`` measures those builds too.
 """
 

@@ -51,8 +51,8 @@ __all__ = [
 _LATTICE_CLEARANCE = 0.6
 
 # Each coarsening level of a graded mesh spans this many of its own lattice spacings. 3 since solver
-# 0.4.0 (4 before): 16 % fewer DOFs on the default section for the same cycle figures
-# (docs/model.md 3.8.1) and a smallest angle of 18.5 deg instead of 19.1; 2 makes slivers.
+# 0.4.0 (4 before): 16 % fewer DOFs on the default section when it changed, for the same cycle
+# figures (docs/model.md 3.8.1); 2 makes slivers (tests/test_section.py's angle bound).
 LEVEL_WIDTH = 3.0
 
 
@@ -185,7 +185,7 @@ class _Grading:
             return np.zeros(len(points), dtype=int)
         far = _box_distance(points, self.boxes) / (LEVEL_WIDTH * self.size)
         level = np.floor(np.log2(1 + far)).astype(int)
-        if self.arcs is not None:
+        if self.arcs is not None and self.arc_level < self.levels:  # else the arcs change no level
             base = self.arc_level
             reach = LEVEL_WIDTH * self.size * 2.0**base * (2.0 ** (self.levels - base) - 1)  # beyond: no effect
             distance, _ = self.arcs.query(points, distance_upper_bound=reach)

@@ -72,9 +72,9 @@ __all__ = [
 ]
 
 # Element size [m] at the lands of the default mesh: 5 P2 elements across a default 0.25 mm land.
-# Half of it (10 across, the default until solver 0.3.0) or a uniform refinement moves the cycle's
-# figures by no more than the solver's own noise does (a 1e-9 change of the compliance; see
-# benchmarks/bench_section.py's cycle figures), at three times the cost.
+# Half of it (10 across, the default until solver 0.3.0) moves the cycle's FMEP by at most 1.5e-4
+# and its other figures by about as much as a uniform refinement or a 1e-9 change of the
+# compliance does (benchmarks/bench_section.py --cycle; docs/model.md 3.8.1).
 DEFAULT_MESH_SIZE = 50e-6
 
 # What a section model costs (section_cost), measured with build_section and model_from_section
@@ -412,8 +412,7 @@ def build_section(
 
     ``mesh_size`` [m]: the element size at the lands (up to 2^MAX_COARSENING times larger away
     from them), default :func:`default_mesh_size`; at least two elements must fit across every
-    feature. ``hoop_factor`` [-]: the
-    slotted web's hoop modulus over s * E.
+    feature. ``hoop_factor`` [-]: the slotted web's hoop modulus over s * E.
     ``refinements``: uniform refinements of that mesh, each halving every element, for
     convergence studies on one fixed discrete geometry (the seat keeps the first mesh's chords).
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
