@@ -96,10 +96,12 @@ def section_properties(case: SimulationCase, model: SectionModel | None = None) 
     rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
     and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
     """
-    if model is None:
-        from hifi_solver.section import section_model
+    from hifi_solver.section import check_model_fits, section_model
 
+    if model is None:
         model = section_model(case)
+    else:
+        check_model_fits(case, model)
     lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
     compliance = model.compliance[lands, lands]
     values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))

@@ -60,6 +60,7 @@ __all__ = [
     "SectionFE",
     "SectionModel",
     "build_section",
+    "check_model_fits",
     "default_loads",
     "default_mesh_size",
     "face_compliance",
@@ -745,6 +746,31 @@ def _unit_opening(section: SectionFE) -> np.ndarray:
     u_z = -sign(z) (the flanks are at z = +-half height).
     """
     return section.fe.interpolate(lambda r, z: -np.ones_like(r), lambda r, z: -np.sign(z))
+
+
+def check_model_fits(case: Any, model: Any) -> None:
+    """Raise ValueError unless ``model`` is a SectionModel on the case's film grids: the same land
+    and flank node positions (1e-9 relative: both are linspaces of the same edges, equal to
+    round-off) and arrays of their sizes. A model of another ring or node count would be read
+    node for node against the wrong film."""
+    if not isinstance(model, SectionModel):
+        raise ValueError(
+            f"section = {type(model).__name__} is not allowed: expected a SectionModel (hifi_solver.section)"
+        )
+    faces = interface_faces(ring_profile(case), case.numerics.land_nodes, case.numerics.flank_nodes)
+    for face, nodes in zip(faces, (model.land_upper_z, model.land_lower_z, model.flank_radius, model.flank_radius),
+                           strict=True):  # fmt: skip
+        if nodes.shape != face.nodes.shape or not np.allclose(nodes, face.nodes, rtol=1e-9, atol=0.0):
+            raise ValueError(f"section: its {face.name} nodes ({nodes.size} from {nodes[0]:g} to {nodes[-1]:g} m) "
+                             f"are not the case's ({face.nodes.size} from {face.nodes[0]:g} to {face.nodes[-1]:g} m); "
+                             "expected a section model of this ring, numerics.land_nodes and flank_nodes")  # fmt: skip
+    lands = model.land_upper_z.size + model.land_lower_z.size
+    total = lands + 2 * model.flank_radius.size
+    if model.compliance.shape != (lands, lands) or model.node_weights.shape != (total,) or \
+            model.twist_arm.shape != (total,):  # fmt: skip
+        raise ValueError(f"section: compliance {model.compliance.shape}, node_weights {model.node_weights.shape} and "
+                         f"twist_arm {model.twist_arm.shape} are not allowed: expected ({lands}, {lands}), ({total},) "
+                         f"and ({total},)")  # fmt: skip
 
 
 # Ring fields that no section model reads, so not part of its cache key: those the cycle solver

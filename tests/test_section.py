@@ -612,6 +612,25 @@ def test_simulate_cycle_runs_on_the_section_model_it_is_given():
     plain = simulate_cycle(case).summary()
     given = simulate_cycle(case, section=own).summary()
     assert {k: v for k, v in given.items() if k != "wall_time"} == {k: v for k, v in plain.items() if k != "wall_time"}
-    # Twice the K_phi: the twist is the film's dominant elastic freedom, so the answer moves.
+    # The given model is the one the cycle reads: twice its K_phi moves the answer.
     stiffer = dataclasses.replace(own, twist_stiffness=2 * own.twist_stiffness)
     assert simulate_cycle(case, section=stiffer).summary()["fmep_total"] != plain["fmep_total"]
+
+
+@pytest.mark.parametrize(
+    ("other", "named"),
+    [
+        ({"numerics.land_nodes": 41}, "upper_land nodes"),  # another film grid
+        ({"ring.land_width_upper": 0.2e-3}, "upper_land nodes"),  # another ring
+        ({"numerics.flank_nodes": 11}, "upper_flank nodes"),
+    ],
+)
+def test_simulate_cycle_refuses_a_section_model_of_another_case(other, named):
+    from hifi_solver import simulate_cycle
+
+    case = default_case().replace(**{"numerics.land_nodes": 21, "numerics.max_cycles": 1})
+    foreign = sec.section_model(case.replace(**other))
+    with pytest.raises(ValueError, match=named):
+        simulate_cycle(case, section=foreign)
+    with pytest.raises(ValueError, match="SectionModel"):
+        simulate_cycle(case, section=foreign.to_arrays())

@@ -81,7 +81,7 @@ def study_storage(spec: str | Path) -> Any:
 def _is_journal(path: Path) -> bool:
     """Whether the file's first line is an Optuna journal record (a JSON object with an op_code)."""
     with path.open("rb") as file:
-        first = file.readline()
+        first = file.readline(1 << 16)  # a journal's first record is short; a file with no line ends is not one
     try:
         record = json.loads(first)
     except ValueError:  # not JSON, or not UTF-8
