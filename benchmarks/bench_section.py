@@ -1,6 +1,6 @@
 """The section model of a new design: its cost and its figures, against an earlier revision; prints JSON.
 
-    python benchmarks/bench_section.py [--against REV] [--designs 20] [--repeats 5]
+    python benchmarks/bench_section.py [--against REV] [--designs 20] [--repeats 5] [--rounds 3]
 
 What the cycle solver reads of a section model (hifi_solver.cycle.section_properties) is K_phi,
 the mass, inertia and centroid, and the ``numerics.elastic_modes`` largest eigenpairs of the
@@ -10,6 +10,10 @@ land compliance. Each revision runs in a child process on one core with one BLAS
   ``--repeats``, after an untimed first build that pays the imports' first calls), the peak
   memory the build adds to the process (resident set, kernel's high-water mark), and the FE size;
 - the figures of the default ring and of ``--designs`` Latin hypercube designs (seed 0).
+
+With ``--against``, the times are those of ``--rounds`` more children per revision, the two
+revisions taking turns (each the median of all their builds): this VM has slow spells in which
+everything runs up to twice slower, and one child after the other would compare the spells.
 
 Compared: this code against REV on every design at the default mesh (the relative change of
 K_phi, of the largest land-compliance entry, of the kept eigenvalues and of the compliance
@@ -82,6 +86,9 @@ def _child(job: dict) -> None:
             start = time.process_time()
             sec.section_model(cases[0], use_cache=False)
             times.append(time.process_time() - start)
+        if job.get("timing_only"):
+            print(json.dumps({"times": times}))
+            return
         fe = sec.build_section(cases[0])
         for index, case in enumerate(cases):
             model = first if index == 0 else sec.section_model(case, use_cache=False)
@@ -156,9 +163,22 @@ def _measure(job: dict, python_path: Path | None) -> tuple[dict, dict[str, np.nd
                                    capture_output=True, text=True, env=environment, check=False)  # fmt: skip
         if completed.returncode != 0:
             raise SystemExit(f"the measurement failed ({python_path or 'this revision'}):\n{completed.stderr[-3000:]}")
-        with np.load(out) as data:
-            arrays = {name: data[name] for name in data.files}
+        arrays = {}
+        if not job.get("timing_only"):
+            with np.load(out) as data:
+                arrays = {name: data[name] for name in data.files}
     return json.loads(completed.stdout.strip().splitlines()[-1]), arrays
+
+
+def _interleaved_times(job: dict, paths: list[Path | None], rounds: int) -> list[list[float]]:
+    """The default build's CPU times of each revision (path None: this code), ``rounds`` child
+    processes each, taking turns: a slow spell of the machine falls on both revisions alike."""
+    times: list[list[float]] = [[] for _ in paths]
+    for _ in range(rounds):
+        for index, path in enumerate(paths):
+            measured, _ = _measure({**job, "timing_only": True}, path)
+            times[index].extend(measured["times"])
+    return times
 
 
 def _relative(this: np.ndarray, other: np.ndarray) -> float:
@@ -191,6 +211,7 @@ def main() -> None:
     parser.add_argument("--against", metavar="REV", help="a git revision to measure in the same run")
     parser.add_argument("--designs", type=int, default=20)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--rounds", type=int, default=3, help="timing children per revision, taking turns")
     parser.add_argument("--cycle", action="store_true", help="the cycle figures with finer and perturbed sections")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -208,6 +229,11 @@ def main() -> None:
     if args.against:
         with revision_worktree(args.against) as (commit, worktree):
             other, other_figures = _measure({**job, "refined": False, "cycle": False}, worktree)
+            this_times, other_times = _interleaved_times(job, [None, worktree], args.rounds)
+        for measured, times in ((this, this_times), (other, other_times)):
+            measured["section_model_cpu_seconds"] = statistics.median(times)
+            measured["section_model_cpu_seconds_min"] = min(times)
+            measured["timed_builds"] = len(times)
         report["against"] = {"revision": commit, **other}
         report["speedup"] = other["section_model_cpu_seconds"] / this["section_model_cpu_seconds"]
         # 0: the build stayed below the high-water mark of the imports

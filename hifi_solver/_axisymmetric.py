@@ -198,6 +198,20 @@ class _Grading:
         """The element size [m] at points (n, 2)."""
         return self.size * 2.0 ** self.level(points)
 
+    def may_be_on(self, points: np.ndarray, level: int) -> np.ndarray:
+        """False where points (n, 2) are certainly not on ``level``, by a bounding box test (a
+        superset of ``self.level(points) == level``, for a lattice before :meth:`level`).
+
+        Below the coarsest level and the arcs' level, a point's level is that of its distance d
+        to the refine boxes, floor(log2(1 + d / (LEVEL_WIDTH size))), which is ``level`` only for
+        d < LEVEL_WIDTH size (2^(level + 1) - 1).
+        """
+        if self.levels == 0 or level >= self.levels or (self.arcs is not None and level >= self.arc_level):
+            return np.ones(len(points), dtype=bool)
+        reach = LEVEL_WIDTH * self.size * (2.0 ** (level + 1) - 1) * (1 + 1e-9)  # 1e-9: log2's round-off
+        lo, hi = self.boxes[:, :2].min(axis=0) - reach, self.boxes[:, 2:].max(axis=0) + reach
+        return np.all((points >= lo) & (points <= hi), axis=1)
+
 
 def triangle_estimate(
     boundary: Sequence[Segment],
@@ -277,6 +291,7 @@ def mesh_profile(
         cols = np.arange(lo[0] - h, hi[0] + h, h)
         shift = 0.5 * h * (np.arange(len(rows)) % 2)
         points = np.column_stack(((cols[None, :] + shift[:, None]).ravel(), np.repeat(rows, len(cols))))
+        points = points[grading.may_be_on(points, k)]
         points = points[level(points) == k]
         points = points[_inside(points, polygon)]
         if len(lattice) and len(points):
@@ -372,20 +387,29 @@ def strains(u, x) -> tuple:
     return (u.grad[0][0], u.grad[1][1], u[0] / x[0], u.grad[0][1] + u.grad[1][0])
 
 
-def _stiffness(basis, elasticity: np.ndarray) -> sparse.csr_matrix:
+def _stiffness(basis, tables: np.ndarray, material: np.ndarray) -> sparse.csr_matrix:
     """The stiffness int eps(v)^T D eps(u) r dA [N/m per radian] of a vector basis, (N, N) CSR.
 
-    ``elasticity`` (n_triangles, 4, 4): D of each element. The element matrices are contracted
-    in one pass over all elements and quadrature points (skfem's generic assembly calls a form
-    once per pair of local basis functions: 144 calls for P2 vectors, five times slower).
+    ``tables`` (n_materials, 4, 4): the elasticity D of each material; ``material``
+    (n_triangles,): each element's index into them. The element matrices are batched matrix
+    products over all elements and quadrature points, one BLAS product per material for the
+    stresses (skfem's generic assembly calls a form once per pair of local basis functions: 144
+    calls for P2 vectors, five times slower; a batched 4 x 4 product per element, twice slower).
     """
     r = basis.mapping.F(basis.X)[0]  # (n_triangles, n_quadrature)
     strain = np.array([strains(phi, (r,)) for (phi,) in basis.basis])  # (12, 4, n_triangles, n_quadrature)
-    stressed = np.einsum("jaeq,eab->jbeq", strain, elasticity, optimize=True)
-    element = np.einsum("jbeq,ibeq,eq->jie", stressed, strain, basis.dx * r, optimize=True)
-    dofs = basis.element_dofs  # (12, n_triangles)
-    rows = np.broadcast_to(dofs[None, :, :], element.shape)
-    cols = np.broadcast_to(dofs[:, None, :], element.shape)
+    count, functions = r.shape[0], strain.shape[0]
+    local = np.ascontiguousarray(strain.transpose(2, 0, 3, 1))  # (n_triangles, 12, n_quadrature, 4)
+    stressed = np.empty_like(local)
+    for index, table in enumerate(tables):
+        inside = material == index
+        stressed[inside] = local[inside] @ table  # D symmetric: the rows eps^T D
+    stressed *= (basis.dx * r)[:, None, :, None]
+    # element[e, j, i] = sum over quadrature points and strains of (D eps_j) . eps_i r dA
+    element = stressed.reshape(count, functions, -1) @ local.reshape(count, functions, -1).transpose(0, 2, 1)
+    dofs = basis.element_dofs.T  # (n_triangles, 12)
+    rows = np.broadcast_to(dofs[:, None, :], element.shape)
+    cols = np.broadcast_to(dofs[:, :, None], element.shape)
     return sparse.coo_matrix((element.ravel(), (rows.ravel(), cols.ravel())), shape=(basis.N, basis.N)).tocsr()
 
 
@@ -467,5 +491,5 @@ def build_fe(
     # far below the discretisation error at any r / h of interest here.
     basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTriP2()), intorder=4)
     tables = np.array([m.elasticity for m in materials])  # (n_materials, 4, 4)
-    stiffness = _stiffness(basis, tables[np.asarray(material)])
+    stiffness = _stiffness(basis, tables, np.asarray(material))
     return ElasticFE(mesh, basis, stiffness, np.asarray(material), tuple(materials))

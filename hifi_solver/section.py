@@ -348,12 +348,11 @@ class _Constrained:
         from scipy.sparse.linalg import splu
 
         n = stiffness.shape[0]
-        free = np.ones(n)
-        free[pinned] = 0.0
-        keep = sparse.diags(free)
-        diagonal = np.zeros(n)
-        diagonal[pinned] = stiffness[pinned, pinned]
-        pinned_matrix = (keep @ stiffness @ keep + sparse.diags(diagonal)).tocsc()
+        pinned_matrix = sparse.csc_matrix(stiffness, copy=True)  # row and column ``pinned`` cleared but the diagonal
+        entry_column = np.repeat(np.arange(n), np.diff(pinned_matrix.indptr))
+        entry_row = pinned_matrix.indices
+        pinned_matrix.data[((entry_row == pinned) | (entry_column == pinned)) & (entry_row != entry_column)] = 0.0
+        pinned_matrix.eliminate_zeros()
         self.lu = splu(pinned_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})  # fmt: skip
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
