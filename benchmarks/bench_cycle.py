@@ -1,6 +1,6 @@
 """CPU time of `simulate_cycle` on one core, against an earlier revision in the same run; prints JSON.
 
-    python benchmarks/bench_cycle.py [--against REV] [--designs 20] [--nodes 41 81 161 321] [--deep]
+    python benchmarks/bench_cycle.py [--against REV] [--designs 20] [--nodes 41 81 161 321] [--deep] [--rounds 3]
 
 Each measurement runs in a child process pinned to one core with one BLAS thread, and is the
 process time of one `simulate_cycle` (the fastest of three for the default case) after an
@@ -10,12 +10,15 @@ stretch 0.1 s), ``--designs`` Latin hypercube designs of the
 default space (seed 0; the median, and each design's figures), and the CPU time per revolution
 at ``--nodes`` land nodes (linear growth: 8 times the nodes at most 9 times the cost).
 
-``--against REV`` builds REV in a temporary git worktree and measures it the same way in the
-same run, with the ratios and the largest relative differences of the reported figures over
-the designs. ``--deep`` also runs every design for a fixed number of periods far past the
-start-up (tolerance 1e-9, so the count is numerics.max_cycles): REV for 6 revolutions, this
-code for 5 (its start-up revolution is not counted in max_cycles), both reporting their last
-two. Their difference separates what the kernels change from what the periodicity rules change.
+``--against REV`` builds REV in a temporary git worktree and measures it the same way in the same
+run (the default case's time then the fastest of its runs there and in ``--rounds`` more children
+per revision, the two revisions taking turns: this VM has slow spells in which everything runs up
+to twice slower, which one child after the other would compare), with the ratios and the largest
+relative differences of the reported figures over the designs. ``--deep`` also runs every design
+for a fixed number of periods far past the start-up (tolerance 1e-9, so the count is
+numerics.max_cycles): REV for 6 revolutions, this code for 5 (its start-up revolution is not
+counted in max_cycles), both reporting their last two. Their difference separates what the
+kernels change from what the periodicity rules change.
 """
 
 from __future__ import annotations
@@ -128,6 +131,18 @@ def _summary(measured: dict) -> dict:
     }
 
 
+def _fastest_default(paths: list[Path | None], rounds: int) -> list[float]:
+    """The default case's fastest CPU time [s] of each revision (path None: this code) over
+    ``rounds`` children each (three solves a child), the revisions taking turns."""
+    fastest = [math.inf for _ in paths]
+    default = [{"label": "default", "assignments": {}, "repeats": 3}]
+    for _ in range(rounds):
+        for index, path in enumerate(paths):
+            measured = _measure(default, path)
+            fastest[index] = min(fastest[index], measured["results"][0]["cpu_seconds"])
+    return fastest
+
+
 def _design_labels(runs: dict, deep: bool) -> list[str]:
     """The labels of the Latin hypercube designs' runs: the default protocol's, or the deep ones."""
     return [label for label in runs if label.startswith("design") and label.endswith(" deep") == deep]
@@ -167,6 +182,7 @@ def main() -> None:
     parser.add_argument("--designs", type=int, default=20)
     parser.add_argument("--nodes", type=int, nargs="*", default=[41, 81, 161, 321])
     parser.add_argument("--deep", action="store_true", help="also compare a fixed number of periods")
+    parser.add_argument("--rounds", type=int, default=3, help="default-case children per revision, taking turns")
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -182,6 +198,9 @@ def main() -> None:
     if args.against:
         with revision_worktree(args.against) as (commit, worktree):
             other = _summary(_measure(_runs(args.designs, args.nodes, args.deep, 3), worktree))
+            fastest = _fastest_default([None, worktree], args.rounds)
+        for summary, seconds in zip((this, other), fastest, strict=True):
+            summary["default_cpu_seconds"] = min(summary["default_cpu_seconds"], seconds)
         report["against"] = {"revision": commit, **other}
         report["speedup_default"] = other["default_cpu_seconds"] / this["default_cpu_seconds"]
         if this["designs_median_cpu_seconds"]:
