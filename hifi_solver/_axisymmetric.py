@@ -28,6 +28,7 @@ import numpy as np
 import skfem
 from scipy import sparse
 from scipy.spatial import Delaunay
+from skfem.element.discrete_field import DiscreteField
 
 __all__ = [
     "LEVEL_WIDTH",
@@ -382,6 +383,32 @@ def slotted_web(
 # -- finite elements -----------------------------------------------------------------------
 
 
+class _VectorElement(skfem.ElementVector):
+    """skfem's vector element, evaluating each scalar shape function once for all its components.
+
+    skfem's evaluates the scalar function again for every component (twice for P2 vectors in the
+    plane, a third of the basis's cost). The last evaluation is kept with the mapping and points
+    it was made on, and reused only for those same objects; the fields are those of skfem's.
+    """
+
+    _last: tuple | None = None
+
+    def gbasis(self, mapping, X, i, tind=None):
+        scalar, component = divmod(i, self.dim)
+        last = self._last
+        if last is None or not (last[0] is mapping and last[1] is X and last[2] == scalar and last[3] is tind):
+            last = self._last = (mapping, X, scalar, tind, self.elem.gbasis(mapping, X, scalar, tind)[0].astuple)
+        fields = []
+        for field in last[4]:
+            if field is None:
+                fields.append(None)
+            else:
+                vector = np.zeros((self.dim, *field.shape))
+                vector[component] = field
+                fields.append(vector)
+        return (DiscreteField(*fields),)
+
+
 def strains(u, x) -> tuple:
     """The axisymmetric strains [eps_rr, eps_zz, eps_tt, gamma_rz] of a vector field u at points x = (r, z)."""
     return (u.grad[0][0], u.grad[1][1], u[0] / x[0], u.grad[0][1] + u.grad[1][0])
@@ -489,7 +516,7 @@ def build_fe(
     mesh = skfem.MeshTri(nodes, triangles)
     # Order 4 integrates the P2 stiffness (degree 2 times r) exactly and the 1/r hoop term to
     # far below the discretisation error at any r / h of interest here.
-    basis = skfem.Basis(mesh, skfem.ElementVector(skfem.ElementTriP2()), intorder=4)
+    basis = skfem.Basis(mesh, _VectorElement(skfem.ElementTriP2()), intorder=4)
     tables = np.array([m.elasticity for m in materials])  # (n_materials, 4, 4)
     stiffness = _stiffness(basis, tables, np.asarray(material))
     return ElasticFE(mesh, basis, stiffness, np.asarray(material), tuple(materials))
