@@ -39,6 +39,7 @@ __all__ = [
     "build_fe",
     "isotropic",
     "mesh_profile",
+    "morph_mesh",
     "refine_mesh",
     "slotted_web",
     "strains",
@@ -338,6 +339,71 @@ def refine_mesh(nodes: np.ndarray, triangles: np.ndarray, times: int) -> tuple[n
     """Split every triangle into four, ``times`` times: nested meshes of one discrete geometry."""
     mesh = skfem.MeshTri(nodes, triangles).refined(times)
     return mesh.p, mesh.t
+
+
+def _locate(points: np.ndarray, segment: Segment, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which points (n, 2) lie on a segment (within ``tolerance`` [m]), and their fractions along
+    it (a Line's length, an Arc's angle): (n,) bool and (n,) float."""
+    if isinstance(segment, Line):
+        a, b = np.asarray(segment.start), np.asarray(segment.end)
+        fraction = (points - a) @ (b - a) / ((b - a) @ (b - a))
+        distance = np.hypot(*(points - a - fraction[:, None] * (b - a)).T)
+    else:
+        radius, t0, t1 = segment._angles()
+        relative = points - np.asarray(segment.centre)
+        sweep = t1 - t0
+        # the angle from the start in the sense of travel, in [0, 2 pi)
+        turned = np.mod((np.arctan2(relative[:, 1], relative[:, 0]) - t0) * np.sign(sweep), 2 * math.pi)
+        turned[turned > 2 * math.pi - tolerance / radius] = 0.0  # the start, seen from just behind it
+        fraction = turned / abs(sweep)
+        distance = np.abs(np.hypot(*relative.T) - radius)
+    slack = tolerance / segment.length()
+    return (distance <= tolerance) & (fraction >= -slack) & (fraction <= 1 + slack), np.clip(fraction, 0.0, 1.0)
+
+
+def morph_mesh(nodes: np.ndarray, triangles: np.ndarray, segments: Sequence[Segment],
+               moved_segments: Sequence[Segment]) -> np.ndarray:  # fmt: skip
+    """The nodes (2, n) [m] of a mesh of ``segments`` (the outline and interfaces it was made for)
+    moved onto ``moved_segments``, the same segments of another profile; the triangles stay.
+
+    A node on a segment keeps its fraction along it (of a Line's length, of an Arc's angle), so the
+    moved boundary lies on the moved outline; the other nodes follow the harmonic extension of
+    those moves (P1 Laplace on the mesh, a node on a refined arc's chord among them). The moved
+    nodes are a smooth function of the segments' ends: sections of neighbouring designs on one
+    mesh, whose differences have none of a new mesh's jumps. Raises ValueError if the segments
+    differ in number or kind, or if the move turns a triangle inside out.
+    """
+    kinds = [type(segment).__name__ for segment in segments]
+    moved_kinds = [type(segment).__name__ for segment in moved_segments]
+    if kinds != moved_kinds:
+        raise ValueError(f"the moved profile's segments ({', '.join(moved_kinds)}) are not the mesh's "
+                         f"({', '.join(kinds)}): a mesh moves only onto a profile of the same outline")  # fmt: skip
+    points = nodes.T
+    scale = float(np.max(np.ptp(points, axis=0)))
+    placed = np.zeros(len(points), dtype=bool)
+    target = points.copy()
+    for segment, moved in zip(segments, moved_segments, strict=True):
+        on, fraction = _locate(points, segment, 1e-9 * scale)
+        on &= ~placed  # a corner keeps its first segment's place, the next one's start
+        target[on] = moved.at(fraction[on])
+        placed |= on
+    move = target - points
+    basis = skfem.Basis(skfem.MeshTri(nodes, triangles), skfem.ElementTriP1())
+    from skfem.models.poisson import laplace
+
+    laplacian = laplace.assemble(basis)
+    fixed = np.flatnonzero(placed)
+    for k in range(2):
+        move[:, k] = skfem.solve(*skfem.condense(laplacian, np.zeros(len(points)), x=move[:, k].copy(), D=fixed))
+    moved_nodes = (points + move).T
+
+    def signed_areas(p: np.ndarray) -> np.ndarray:
+        a, b, c = (p[:, triangles[k]] for k in range(3))
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    if np.any(np.sign(signed_areas(moved_nodes)) != np.sign(signed_areas(nodes))):
+        raise ValueError("the move turns a triangle of the mesh inside out: the profiles are too far apart")
+    return moved_nodes
 
 
 # -- materials -----------------------------------------------------------------------------

@@ -65,10 +65,12 @@ __all__ = [
     "default_mesh_size",
     "face_compliance",
     "face_openings",
+    "reads_field",
     "rigid_mode_stiffness",
     "ring_profile",
     "section_cost",
     "section_model",
+    "section_model_derivative",
     "section_triangles",
 ]
 
@@ -406,7 +408,12 @@ def _coarsening_levels(profile: RingProfile, mesh_size: float) -> int:
 
 
 def build_section(
-    case: Any, *, mesh_size: float | None = None, hoop_factor: float = WEB_HOOP_FACTOR, refinements: int = 0
+    case: Any,
+    *,
+    mesh_size: float | None = None,
+    hoop_factor: float = WEB_HOOP_FACTOR,
+    refinements: int = 0,
+    mesh_of: Any = None,
 ) -> SectionFE:
     """Mesh and assemble the cross section of a case's ring (see the module docstring).
 
@@ -415,18 +422,23 @@ def build_section(
     feature. ``hoop_factor`` [-]: the slotted web's hoop modulus over s * E.
     ``refinements``: uniform refinements of that mesh, each halving every element, for
     convergence studies on one fixed discrete geometry (the seat keeps the first mesh's chords).
+    ``mesh_of``: another case whose ring's mesh (its size and refinements as given) is moved onto
+    this case's profile (:func:`hifi_solver._axisymmetric.morph_mesh`) instead of a mesh of its
+    own: the sections of neighbouring designs on one mesh, smooth in the design where a new mesh
+    each would jump by its discretisation error (:func:`section_model_derivative`).
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
     """
     profile = ring_profile(case)
-    name, smallest = _smallest_feature(profile)
+    source = profile if mesh_of is None else ring_profile(mesh_of)
+    name, smallest = _smallest_feature(source)
     if mesh_size is None:
-        mesh_size = default_mesh_size(profile)
+        mesh_size = default_mesh_size(source)
     # 1e-9: a land of exactly twice the mesh size, computed from its edges, is admitted
     if not (isinstance(mesh_size, (int, float)) and 0 < mesh_size <= smallest / 2 * (1 + 1e-9)):
         raise ValueError(
             f"mesh_size = {mesh_size!r} is not allowed: expected > 0 m and at most half the {name} ({smallest / 2:g} m)"
         )
-    levels = _coarsening_levels(profile, mesh_size)
+    levels = _coarsening_levels(source, mesh_size)
     if not (isinstance(refinements, int) and 0 <= refinements <= 4):
         raise ValueError(f"refinements = {refinements!r} is not allowed: expected an integer in [0, 4]")
     if not 0 < hoop_factor <= 1:
@@ -434,10 +446,13 @@ def build_section(
     from hifi_solver import _axisymmetric as axi
 
     ring = case.ring
-    nodes, triangles = axi.mesh_profile(profile.boundary(), profile.interfaces(), mesh_size,
-                                        refine=profile.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
+    nodes, triangles = axi.mesh_profile(source.boundary(), source.interfaces(), mesh_size,
+                                        refine=source.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
     if refinements:
         nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
+    if mesh_of is not None:
+        nodes = axi.morph_mesh(nodes, triangles, [*source.boundary(), *source.interfaces()],
+                               [*profile.boundary(), *profile.interfaces()])  # fmt: skip
     steel = axi.isotropic(ring.elastic_modulus, ring.poisson_ratio, ring.density)
     materials = [steel]
     centroids = nodes[:, triangles].mean(axis=1)
@@ -778,6 +793,45 @@ def check_model_fits(case: Any, model: Any) -> None:
 # section model (tests/test_section.py checks that a change of each leaves the model as it is).
 _NOT_SECTION = ("twist_stiffness", "twist_inertia", "land_opening_upper", "land_opening_lower", "expander_load",
                 "expander_mass")  # fmt: skip
+
+
+def reads_field(path: str) -> bool:
+    """Whether a section model depends on the case field at ``path`` (the fields of its cache key)."""
+    section, _, name = path.partition(".")
+    return (section == "ring" and name not in _NOT_SECTION) or path in ("engine.bore", "groove.flank_overlap_reduction")
+
+
+def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-3,
+                             mesh_size: float | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+    """The derivative of every array of the case's SectionModel (:meth:`SectionModel.to_arrays`'s
+    names but ``mesh_size``) with respect to the case field ``path`` [array unit per field unit].
+
+    Central differences of the sections at x +- h (x the field's value, h = ``relative_step``
+    times |x|, or times the ring height for a length at 0, such as a centred land offset), both
+    on the case's own mesh moved onto their profiles (:func:`build_section`'s ``mesh_of``): the
+    models are then smooth in x and the error is O(h^2) (tests/test_section.py fits the order),
+    where a new mesh per design would add jumps of the discretisation error (1e-5 of K_phi, 6 %
+    of the land compliance) divided by 2h. A field no section model reads has a zero derivative
+    (the case's own section model, from the cache, gives its shapes). Raises ValueError for an unknown or non-numeric field, a step
+    outside (0, 0.1] or a move the mesh cannot follow (:func:`hifi_solver._axisymmetric.morph_mesh`).
+    """
+    value = case.get(path)  # raises for an unknown path
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"path = {path!r} is not allowed: expected a numeric field, got {value!r}")
+    if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 0.1):
+        raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.1]")
+    names = [f.name for f in dataclasses.fields(SectionModel) if f.name != "mesh_size"]
+    if not reads_field(path):
+        arrays = section_model(case, mesh_size=mesh_size).to_arrays()
+        return {name: np.zeros_like(arrays[name]) for name in names}
+    if value == 0 and case.field_info(path).get("unit") != "m":
+        raise ValueError(f"{path} = 0: a relative step needs a scale; expected a nonzero value or a length")
+    step = relative_step * (abs(value) if value != 0 else case.ring.height)
+    if mesh_size is None:
+        mesh_size = default_mesh_size(ring_profile(case))
+    sides = [model_from_section(build_section(case.replace(**{path: value + sign * step}), mesh_size=mesh_size,
+                                              mesh_of=case), mesh_size).to_arrays() for sign in (1, -1)]  # fmt: skip
+    return {name: (sides[0][name] - sides[1][name]) / (2 * step) for name in names}
 
 
 def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool = True) -> SectionModel:

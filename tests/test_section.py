@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -634,3 +635,102 @@ def test_simulate_cycle_refuses_a_section_model_of_another_case(other, named):
         simulate_cycle(case, section=foreign)
     with pytest.raises(ValueError, match="SectionModel"):
         simulate_cycle(case, section=foreign.to_arrays())
+
+
+# -- sections of neighbouring designs on one mesh (build_section's mesh_of) -----------------------
+
+
+def test_a_mesh_moved_onto_its_own_profile_gives_the_section_of_a_new_mesh():
+    case = default_case()
+    size = sec.default_mesh_size(sec.ring_profile(case))
+    plain = sec.model_from_section(sec.build_section(case), size).to_arrays()
+    moved = sec.model_from_section(sec.build_section(case, mesh_of=case), size).to_arrays()
+    # The boundary nodes are placed again from their fractions along the segments (round-off of
+    # 1e-16 of the section's size), which the factorisation amplifies to about 1e-11 (K_phi);
+    # 1e-15 m absolute for the axial centroid, zero by symmetry to round-off.
+    for name, value in plain.items():
+        assert np.allclose(moved[name], value, rtol=1e-9, atol=max(1e-12 * np.max(np.abs(value)), 1e-15)), name
+    for name in ("twist_stiffness", "compliance", "mass_per_length"):
+        change = np.max(np.abs(moved[name] - plain[name])) / np.max(np.abs(plain[name]))
+        print(f"the default mesh moved onto its own profile: {name} changes by {change:.2g}")
+
+
+@pytest.mark.parametrize(
+    ("path", "spacing", "exact"),
+    [
+        # the inner side with the seat moves rigidly inwards: a strip of the ring's height
+        ("ring.radial_width", 0.0018, lambda ring: ring.height),
+        # each edge of the upper land moves by half the change, into the groove below it and
+        # into the body's flat above it; lands 2.4 mm apart, whose edges cut the inner side's
+        # straight part, not the seat (a cut that slides along the seat reshapes its chords)
+        ("ring.land_width_upper", 0.0024, lambda ring: (ring.inter_land_depth + ring.land_height) / 2),
+    ],
+)
+def test_the_area_derivative_is_that_of_the_moved_outline(path, spacing, exact):
+    # The moved mesh's area is linear in the field here (the outline's pieces translate or
+    # stretch), so central differences are exact to the area's round-off (1e-16) over the step.
+    case = default_case().replace(**{"ring.land_spacing": spacing})
+    derivative = sec.section_model_derivative(case, path, relative_step=1e-3)["area"]
+    print(f"d area / d {path}: {derivative:.12g} m, the outline's {exact(case.ring):.12g} m")
+    assert derivative == pytest.approx(exact(case.ring), rel=1e-9)
+
+
+@pytest.mark.parametrize("path", ["ring.radial_width", "ring.land_spacing", "ring.land_width_lower"])
+def test_section_derivatives_converge_at_the_order_of_central_differences(path):
+    # The moved sections are smooth in the field, so the central differences' error is c h^2:
+    # the change between estimates at halved steps falls as h^2 (fitted order 2; 1.7 to 2.3
+    # leaves room for the next term at the largest step). A new mesh per design would instead
+    # add its discretisation jumps divided by h. Steps from 4 % down: below 0.5 % the change of
+    # the K_phi estimate meets its round-off floor (K_phi to 1e-11 over the step, about 3e-8
+    # of the derivative at 1e-3), where no order can be fitted.
+    case = default_case()
+    steps = [4e-2, 2e-2, 1e-2, 5e-3]
+    estimates = [sec.section_model_derivative(case, path, relative_step=step) for step in steps]
+    for name in ("compliance", "twist_stiffness", "polar_inertia_per_length"):
+        changes = [np.max(np.abs(a[name] - b[name])) for a, b in itertools.pairwise(estimates)]
+        order = np.polyfit(np.log(steps[:-1]), np.log(changes), 1)[0]
+        print(f"{path} d {name}: fitted order {order:.3f}, changes {', '.join(f'{c:.3g}' for c in changes)}")
+        assert 1.7 < order < 2.3, (name, changes)
+
+
+def test_a_moved_mesh_is_as_good_a_discretisation_as_a_new_one():
+    # Both meshes are about as far from the converged section as the default mesh is from its
+    # refinement (K_phi 9.5e-6, the largest land-compliance entry 6.1e-2, docs/model.md 3.8.1),
+    # so they may differ by a few times that; mass and inertia by the seat chords' 3e-4 at most.
+    case = default_case()
+    for path, factor in (("ring.radial_width", 1.05), ("ring.land_width_upper", 1.2), ("ring.land_spacing", 1.1)):
+        other = case.replace(**{path: case.get(path) * factor})
+        moved = sec.model_from_section(sec.build_section(other, mesh_of=case), 5e-5)
+        new = sec.model_from_section(sec.build_section(other), 5e-5)
+        changes = {name: abs(getattr(moved, name) / getattr(new, name) - 1)
+                   for name in ("twist_stiffness", "mass_per_length", "polar_inertia_per_length")}  # fmt: skip
+        changes["compliance"] = np.max(np.abs(moved.compliance - new.compliance)) / np.max(np.abs(new.compliance))
+        print(f"{path} x {factor}: moved against new mesh", {name: f"{value:.2g}" for name, value in changes.items()})
+        assert moved.twist_stiffness == pytest.approx(new.twist_stiffness, rel=5e-5), path
+        assert moved.mass_per_length == pytest.approx(new.mass_per_length, rel=3e-4), path
+        assert moved.polar_inertia_per_length == pytest.approx(new.polar_inertia_per_length, rel=3e-4), path
+        assert np.max(np.abs(moved.compliance - new.compliance)) < 0.1 * np.max(np.abs(new.compliance)), path
+        assert np.array_equal(moved.land_upper_z, new.land_upper_z)
+        assert np.allclose(moved.node_weights, new.node_weights)
+
+
+def test_a_mesh_refuses_a_move_it_cannot_follow():
+    case = default_case()
+    # The lands 2.6 mm apart leave the seat's range: the outline has other segments.
+    with pytest.raises(ValueError, match="same outline"):
+        sec.build_section(case.replace(**{"ring.land_spacing": 0.0026}), mesh_of=case)
+    # The inner side 0.8 mm further out than the mesh's: triangles turn inside out.
+    with pytest.raises(ValueError, match="inside out"):
+        sec.build_section(case.replace(**{"ring.radial_width": 0.002}), mesh_of=case)
+
+
+def test_a_field_no_section_reads_has_a_zero_derivative():
+    case = default_case()
+    for path in ("ring.expander_load", "ring.land_opening_upper", "engine.speed_rpm", "oil.viscosity_scale"):
+        assert not sec.reads_field(path)
+        derivative = sec.section_model_derivative(case, path)
+        assert all(not np.any(value) for value in derivative.values()), path
+    assert sec.reads_field("ring.land_width_upper")
+    assert sec.reads_field("engine.bore")
+    with pytest.raises(ValueError, match="relative_step"):
+        sec.section_model_derivative(case, "ring.radial_width", relative_step=0.5)
