@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -77,7 +77,7 @@ def simulate_cycle(
         try:
             geometry = RingGeometry.from_case(case, section_properties(case, section))
             system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
-            return _integrate(system, started, progress)
+            return _integrate(system, started, progress)[0]
         except SolverFailure as failure:
             return CycleResult.failed(case.numerics.output_points, str(failure),
                                       {"wall_time": time.perf_counter() - started},
@@ -204,7 +204,15 @@ class _Run:
     records: list[StepRecord] = field(default_factory=list)
 
 
-def _integrate(system: CoupledSystem, started: float, progress: Callable[[float], None] | None) -> CycleResult:
+def _integrate(system: CoupledSystem, started: float, progress: Callable[[float], None] | None,
+               grid: Sequence[float] | None = None) -> tuple[CycleResult, list[float]]:  # fmt: skip
+    """The run and its accepted step angles [deg] (all periods', the start-up's included).
+
+    ``grid``: the accepted angles of an earlier run of the same periods, taken as they are
+    (no step control, no rejection; a Newton failure ends the run) and ending where they end:
+    the discrete solution on one fixed grid, smooth in the case's fields (the sensitivities'
+    finite differences, hifi_solver.sensitivity).
+    """
     case = system.case
     numerics = case.numerics
     layout, scales = system.layout, system.scales
@@ -244,10 +252,16 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     offsets = [0.0]
     replay = False
     rejected_last = False
+    taken: list[float] = []
     while True:
         period_start = len(periods.metrics) * period
         period_end = period_start + period
-        if replay:
+        if grid is not None:
+            if len(taken) == len(grid):
+                raise SolverFailure(f"the step grid ends at {angle:.4f} deg, inside a period")
+            target = grid[len(taken)]
+            step_deg = target - angle
+        elif replay:
             target = period_start + template[len(offsets)]
             step_deg = target - angle
         else:
@@ -268,6 +282,8 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
                 error_scale,
             )  # fmt: skip
         except StepFailure as failure:
+            if grid is not None:
+                raise SolverFailure(f"a step of the given grid failed at {angle:.4f} deg: {failure}") from None
             run.rejected += 1
             run.failed_newton += 1
             rejected_last, replay = True, False
@@ -281,7 +297,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         # step of a period (backward Euler, FIRST_STEP_DEG) has no predictor to compare with.
         error = error * MILNE_BDF2 if history.count >= 2 else 0.0
         factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
-        if error > numerics.step_tolerance * (REPLAY_SLACK if replay else 1.0):
+        if grid is None and error > numerics.step_tolerance * (REPLAY_SLACK if replay else 1.0):
             if step_deg <= numerics.min_step_deg:
                 raise SolverFailure(
                     f"local error {error:.2g} above numerics.step_tolerance at the minimum step, at {angle:.4f} deg"
@@ -292,6 +308,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             continue
         run.steps += 1
         angle = target
+        taken.append(angle)
         history.push(angle, solution, totals)
         offsets.append(angle - period_start)
         run.records.append(_record(angle * seconds_per_degree, angle, speed, solution))
@@ -315,7 +332,10 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             replay = len(periods.metrics) >= 2
             if progress is not None:
                 progress(len(periods.metrics) / max_periods)
-            if periods.change < numerics.periodicity_tolerance or len(periods.metrics) >= max_periods:
+            if grid is not None:
+                if len(taken) == len(grid):
+                    break
+            elif periods.change < numerics.periodicity_tolerance or len(periods.metrics) >= max_periods:
                 break
     steps = columns(run.records[periods.starts[-1 - per_cycle] :])
     metrics = cycle_metrics(case, steps, plateau)
@@ -337,7 +357,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         },
     }
     reason = "" if periodic else f"not periodic after {cycles:g} cycles (change {change:.2g})"
-    return cycle_result(case, steps, metrics, diagnostics, periodic, reason, plateau)
+    return cycle_result(case, steps, metrics, diagnostics, periodic, reason, plateau), taken
 
 
 class _Periods:

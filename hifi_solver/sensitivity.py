@@ -1,0 +1,121 @@
+"""Design sensitivities of the cycle's summary scalars: central differences on one step grid.
+
+The reference the tangent-linear sensitivities of issue 30 are to be measured against, and a
+first answer to "what does 0.05 mm more land width cost in FMEP": for each case field, the
+derivative of every summary scalar (:func:`hifi_solver.outputs.scalars`) by central differences
+of two cycles at the field's value x +- h. Plain differences of two :func:`simulate_cycle` runs
+are noise: each run draws its own step grid (step control, periodicity), and a perturbation of
+1e-9 already moves the upper MOFT minimum by 7e-4 (docs/model.md 3.8.1). Here both runs take
+the step grid of the base run (every accepted angle of every period, the start-up's included,
+no step control), Newton is converged far below its default tolerance, and a field the
+section model reads moves the base design's mesh onto the new profile instead of meshing it
+anew (:func:`hifi_solver.section.build_section`'s ``mesh_of``): the discrete solution is then a
+smooth function of the field and its differences converge as h^2 (tests/test_sensitivity.py).
+A minimum over the cycle is differentiated at its step, which holds while the step of the
+minimum does not change between x - h and x + h.
+
+Cost: two cycles per field (22 for the default space's 11 variables), each at the tighter
+Newton tolerance; a tangent-linear solve would reuse each step's factorisation instead.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "finite_difference_sensitivities"]
+
+# Relative step of a field: the differences' truncation error is c h^2 and their round-off the
+# solution's error over h; Newton converged to 1e-10 (scaled) puts that at about 1e-6 at 1e-4.
+DEFAULT_RELATIVE_STEP = 1e-4
+DEFAULT_NEWTON_TOLERANCE = 1e-10
+
+
+@dataclass(frozen=True)
+class Sensitivities:
+    """The base run's summary scalars ``values`` {name: value} and their derivatives
+    ``derivatives`` {path: {name: d value / d field}} [output unit per field unit], with the
+    absolute ``steps`` {path: h} of each field and the base run's step count ``grid_steps``."""
+
+    values: dict[str, float]
+    derivatives: dict[str, dict[str, float]]
+    steps: dict[str, float]
+    grid_steps: int
+
+
+def _run(case: Any, section: Any, grid: Sequence[float] | None) -> tuple[Any, list[float]]:
+    """A cycle of ``case`` (section model ``section``, default the case's own) on ``grid`` (None:
+    its own step control); the result and its accepted angles. Raises SolverFailure."""
+    from threadpoolctl import threadpool_limits
+
+    from hifi_solver.coupled import CoupledSystem
+    from hifi_solver.cycle import _integrate, section_properties
+    from hifi_solver.mixed import groove_contact, mixed_lubrication
+    from hifi_solver.ring import RingGeometry
+
+    with threadpool_limits(limits=1):
+        geometry = RingGeometry.from_case(case, section_properties(case, section))
+        system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
+        return _integrate(system, time.perf_counter(), None, grid)
+
+
+def _step(case: Any, path: str, relative_step: float) -> float:
+    value = case.get(path)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"paths: {path} = {value!r} is not allowed: expected a numeric field")
+    if value != 0:
+        return relative_step * abs(value)
+    if case.field_info(path).get("unit") == "m":
+        return relative_step * case.ring.height  # a length at 0, such as a centred land offset
+    raise ValueError(f"paths: {path} = 0 is not allowed: a relative step needs a nonzero value or a length")
+
+
+def finite_difference_sensitivities(
+    case: Any,
+    paths: Sequence[str],
+    *,
+    relative_step: float = DEFAULT_RELATIVE_STEP,
+    newton_tolerance: float = DEFAULT_NEWTON_TOLERANCE,
+) -> Sensitivities:
+    """The derivatives of the case's summary scalars with respect to the case fields ``paths``
+    (dotted, e.g. a design space's ``paths``) by central differences on the base run's step grid
+    (see the module docstring).
+
+    ``relative_step``: h over |x| (over the ring height for a length at 0), in (0, 0.01].
+    ``newton_tolerance``: the scaled Newton tolerance of all three runs, in (0, 1e-6].
+    Raises ValueError for a bad argument and SolverFailure when the base run does not converge
+    or a perturbed run fails on the grid.
+    """
+    from hifi_solver import outputs
+    from hifi_solver.cycle import SolverFailure
+    from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
+
+    paths = list(paths)
+    if not paths or len(set(paths)) != len(paths):
+        raise ValueError(f"paths = {paths!r} is not allowed: expected distinct case fields, at least one")
+    if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 1e-2):
+        raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.01]")
+    if not (isinstance(newton_tolerance, (int, float)) and 0 < newton_tolerance <= 1e-6):
+        raise ValueError(f"newton_tolerance = {newton_tolerance!r} is not allowed: expected in (0, 1e-6]")
+    base = case.replace(**{"numerics.newton_tolerance": float(newton_tolerance)})
+    steps = {path: _step(base, path, relative_step) for path in paths}
+    names = [scalar.name for scalar in outputs.scalars()]
+    result, grid = _run(base, None, None)
+    if not result.converged:
+        raise SolverFailure(f"the base run did not converge: {result.reason}")
+    mesh_size = default_mesh_size(ring_profile(base))
+    derivatives = {}
+    for path, step in steps.items():
+        sides = []
+        for sign in (1.0, -1.0):
+            other = base.replace(**{path: base.get(path) + sign * step})
+            section = None
+            if reads_field(path):
+                section = model_from_section(build_section(other, mesh_size=mesh_size, mesh_of=base), mesh_size)
+            sides.append(_run(other, section, grid)[0].summary())
+        derivatives[path] = {name: (sides[0][name] - sides[1][name]) / (2 * step) for name in names}
+    summary = result.summary()
+    return Sensitivities({name: summary[name] for name in names}, derivatives, steps, len(grid))

@@ -1,0 +1,76 @@
+"""Design sensitivities by central differences on one step grid: the plateau of a step study,
+linearity, the fixed grid itself and bad input."""
+
+from __future__ import annotations
+
+import pytest
+
+from hifi_solver import default_case, simulate_cycle
+from hifi_solver.cycle import SolverFailure
+from hifi_solver.sensitivity import finite_difference_sensitivities
+
+FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "oil_left_downstroke",
+           "oil_left_upstroke")  # fmt: skip
+# A field of the section (moved mesh), one of the ring's dynamics and one of the operating point.
+PATHS = ("ring.land_width_upper", "ring.expander_load", "engine.speed_rpm")
+
+
+@pytest.fixture(scope="module")
+def study():
+    case = default_case()
+    return case, {step: finite_difference_sensitivities(case, PATHS, relative_step=step) for step in (1e-3, 1e-4, 1e-5)}
+
+
+def test_the_derivatives_stand_on_a_plateau_of_the_step(study):
+    # On one step grid the differences converge: the truncation error c h^2 is about 1e-6 of a
+    # derivative at h = 1e-4 (the change from 1e-3 to 1e-4 was at most 1.5e-4 on the default
+    # case, a hundredth of that at 1e-4), and Newton's 1e-10 over 1e-5 is about 1e-5 of it.
+    # 1e-4 is ten times that: a plain pair of runs, each with its own step grid, differs by
+    # the step control's noise (7e-4 of the upper MOFT minimum under a 1e-9 change) over h.
+    case, by_step = study
+    for path in PATHS:
+        for name in FIGURES:
+            coarse, fine = by_step[1e-4].derivatives[path][name], by_step[1e-5].derivatives[path][name]
+            scale = abs(by_step[1e-4].values[name]) / abs(case.get(path))  # the derivative of an elasticity of 1
+            truncation = abs(by_step[1e-3].derivatives[path][name] / coarse - 1)
+            print(f"d {name} / d {path}: {coarse:.7g} at 1e-4, {fine:.7g} at 1e-5 (elasticity {coarse / scale:+.4f}); "
+                  f"at 1e-3 {truncation:.2g} off")  # fmt: skip
+            assert coarse == pytest.approx(fine, rel=1e-4, abs=1e-6 * scale), (path, name)
+
+
+def test_the_derivatives_keep_the_outputs_linear_relations(study):
+    # fmep_total = fmep_viscous + fmep_boundary at every step, and differences are linear.
+    _, by_step = study
+    for path in PATHS:
+        d = by_step[1e-4].derivatives[path]
+        assert d["fmep_total"] == pytest.approx(d["fmep_viscous"] + d["fmep_boundary"], rel=1e-9, abs=1e-9)
+
+
+def test_the_base_run_is_a_converged_run_of_the_case(study):
+    # The base run is simulate_cycle's at the tighter Newton tolerance: its figures are the
+    # case's within the default Newton tolerance's effect (1e-6 of the figures, docs/model.md).
+    case, by_step = study
+    plain = simulate_cycle(case).summary()
+    for name in FIGURES:
+        assert by_step[1e-4].values[name] == pytest.approx(plain[name], rel=2e-4), name
+    assert by_step[1e-4].grid_steps > 500
+
+
+def test_bad_input_is_refused_naming_the_argument():
+    case = default_case()
+    with pytest.raises(ValueError, match="paths"):
+        finite_difference_sensitivities(case, [])
+    with pytest.raises(ValueError, match="paths: interface.cavitation"):
+        finite_difference_sensitivities(case, ["interface.cavitation"])
+    with pytest.raises(ValueError, match="relative_step"):
+        finite_difference_sensitivities(case, ["ring.expander_load"], relative_step=0.1)
+    with pytest.raises(ValueError, match="newton_tolerance"):
+        finite_difference_sensitivities(case, ["ring.expander_load"], newton_tolerance=1e-3)
+    with pytest.raises(ValueError):
+        finite_difference_sensitivities(case, ["ring.no_such_field"])
+
+
+def test_a_failed_base_run_is_an_error_not_a_zero():
+    case = default_case().replace(**{"numerics.max_cycles": 1, "numerics.periodicity_tolerance": 1e-12})
+    with pytest.raises(SolverFailure, match="did not converge"):
+        finite_difference_sensitivities(case, ["ring.expander_load"])
