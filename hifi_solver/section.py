@@ -812,8 +812,9 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     models are then smooth in x and the error is O(h^2) (tests/test_section.py fits the order),
     where a new mesh per design would add jumps of the discretisation error (1e-5 of K_phi, 6 %
     of the land compliance) divided by 2h. A field no section model reads has a zero derivative
-    (the case's own section model, from the cache, gives its shapes). Raises ValueError for an unknown or non-numeric field, a step
-    outside (0, 0.1] or a move the mesh cannot follow (:func:`hifi_solver._axisymmetric.morph_mesh`).
+    (the case's own section model, from the cache, gives its shapes). Raises ValueError for an
+    unknown or non-numeric field, a step outside (0, 0.1] or a move the mesh cannot follow
+    (:func:`hifi_solver._axisymmetric.morph_mesh`).
     """
     value = case.get(path)  # raises for an unknown path
     if isinstance(value, bool) or not isinstance(value, (int, float)):

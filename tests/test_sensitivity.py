@@ -60,13 +60,13 @@ def test_bad_input_is_refused_naming_the_argument():
     case = default_case()
     with pytest.raises(ValueError, match="paths"):
         finite_difference_sensitivities(case, [])
-    with pytest.raises(ValueError, match="paths: interface.cavitation"):
+    with pytest.raises(ValueError, match=r"paths: interface\.cavitation"):
         finite_difference_sensitivities(case, ["interface.cavitation"])
     with pytest.raises(ValueError, match="relative_step"):
         finite_difference_sensitivities(case, ["ring.expander_load"], relative_step=0.1)
     with pytest.raises(ValueError, match="newton_tolerance"):
         finite_difference_sensitivities(case, ["ring.expander_load"], newton_tolerance=1e-3)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"unknown case field 'ring\.no_such_field'"):
         finite_difference_sensitivities(case, ["ring.no_such_field"])
 
 
