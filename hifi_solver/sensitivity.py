@@ -26,7 +26,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "finite_difference_sensitivities"]
+__all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "check_paths",
+           "finite_difference_sensitivities"]  # fmt: skip
 
 # Relative step of a field: the differences' truncation error is c h^2 and their round-off the
 # solution's error over h; Newton converged to 1e-10 (scaled) puts that at about 1e-6 at 1e-4.
@@ -73,6 +74,17 @@ def _step(case: Any, path: str, relative_step: float) -> float:
     raise ValueError(f"paths: {path} = 0 is not allowed: a relative step needs a nonzero value or a length")
 
 
+def check_paths(case: Any, paths: Sequence[str], relative_step: float = DEFAULT_RELATIVE_STEP) -> dict[str, float]:
+    """The absolute step h of each field of ``paths``; raises ValueError (naming the argument) for
+    no paths, a repeated one, an unknown or non-numeric field or a step outside (0, 0.01]."""
+    paths = list(paths)
+    if not paths or len(set(paths)) != len(paths):
+        raise ValueError(f"paths = {paths!r} is not allowed: expected distinct case fields, at least one")
+    if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 1e-2):
+        raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.01]")
+    return {path: _step(case, path, relative_step) for path in paths}
+
+
 def finite_difference_sensitivities(
     case: Any,
     paths: Sequence[str],
@@ -93,15 +105,10 @@ def finite_difference_sensitivities(
     from hifi_solver.cycle import SolverFailure
     from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
 
-    paths = list(paths)
-    if not paths or len(set(paths)) != len(paths):
-        raise ValueError(f"paths = {paths!r} is not allowed: expected distinct case fields, at least one")
-    if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 1e-2):
-        raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.01]")
+    steps = check_paths(case, paths, relative_step)
     if not (isinstance(newton_tolerance, (int, float)) and 0 < newton_tolerance <= 1e-6):
         raise ValueError(f"newton_tolerance = {newton_tolerance!r} is not allowed: expected in (0, 1e-6]")
     base = case.replace(**{"numerics.newton_tolerance": float(newton_tolerance)})
-    steps = {path: _step(base, path, relative_step) for path in paths}
     names = [scalar.name for scalar in outputs.scalars()]
     result, grid = _run(base, None, None)
     if not result.converged:

@@ -3,6 +3,10 @@ linearity, the fixed grid itself and bad input."""
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+
 import pytest
 
 from hifi_solver import default_case, simulate_cycle
@@ -74,3 +78,29 @@ def test_a_failed_base_run_is_an_error_not_a_zero():
     case = default_case().replace(**{"numerics.max_cycles": 1, "numerics.periodicity_tolerance": 1e-12})
     with pytest.raises(SolverFailure, match="did not converge"):
         finite_difference_sensitivities(case, ["ring.expander_load"])
+
+
+def test_tlocr_simulate_prints_and_writes_the_sensitivities(study, tmp_path, capsys):
+    from pipelines.cli import main
+
+    _case, by_step = study
+    code = main(["simulate", "--sensitivities", "ring.expander_load", "ring.land_width_upper", "--out", str(tmp_path)])
+    assert code == 0
+    shown = capsys.readouterr().out
+    assert "ring.expander_load (1 % (7.5 N/m))" in shown
+    assert "ring.land_width_upper (0.01 mm)" in shown
+    record = json.loads((tmp_path / "sensitivities.json").read_text())
+    for path in ("ring.expander_load", "ring.land_width_upper"):  # the same computation as the study's
+        for name in FIGURES:
+            assert record["derivatives"][path][name] == pytest.approx(by_step[1e-4].derivatives[path][name], rel=1e-12)
+    assert record["display_steps"]["ring.land_width_upper"] == {"step": 1e-5, "label": "0.01 mm"}
+    assert (tmp_path / "sensitivities.png").stat().st_size > 0
+
+
+def test_tlocr_simulate_refuses_a_bad_sensitivity_path_before_solving(tmp_path):
+    command = [sys.executable, "-m", "pipelines.cli", "simulate", "--sensitivities", "interface.cavitation"]
+    result = subprocess.run([*command, "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert result.returncode != 0
+    assert result.stderr.strip().count("\n") == 0
+    assert "--sensitivities: paths: interface.cavitation" in result.stderr
+    assert not (tmp_path / "o" / "summary.json").exists()

@@ -98,6 +98,68 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     return written
 
 
+# The figures whose sensitivities `tlocr simulate --sensitivities` shows, in this order.
+SENSITIVITY_FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower",
+                       "oil_left_downstroke", "oil_left_upstroke")  # fmt: skip
+
+
+def display_step(case: Any, path: str) -> tuple[float, str]:
+    """The change of a case field that its sensitivities are shown per, [field unit] and in words:
+    0.01 mm of a length (0.1 um of one below 0.1 mm, such as a land opening), else 1 % of its value."""
+    from hifi_solver.case import SimulationCase
+
+    value = case.get(path)
+    if SimulationCase.field_info(path)["unit"] == "m":
+        return (1e-5, "0.01 mm") if value == 0 or abs(value) >= 1e-4 else (1e-7, "0.1 um")
+    return 0.01 * abs(value), f"1 % ({0.01 * abs(value):.4g} {SimulationCase.field_info(path)['unit']})"
+
+
+def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
+    """``sensitivities.json`` (values, derivatives, steps and the display steps) and
+    ``sensitivities.png`` (a tornado chart: each field's change of FMEP and of the down-stroke oil
+    left, in % of their values, per its display step) in ``out``."""
+    import numpy as np
+
+    from hifi_solver.files import write_atomic
+    from pipelines._figures import figure, save_png
+
+    shown = {path: display_step(case, path) for path in sensitivities.derivatives}
+    record = {
+        "values": sensitivities.values,
+        "derivatives": sensitivities.derivatives,
+        "steps": sensitivities.steps,
+        "grid_steps": sensitivities.grid_steps,
+        "display_steps": {path: {"step": step, "label": label} for path, (step, label) in shown.items()},
+        "method": "central differences on the base run's step grid (hifi_solver.sensitivity)",
+    }
+    write_atomic(out / "sensitivities.json", json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
+    paths = sorted(shown, key=lambda path: abs(sensitivities.derivatives[path]["fmep_total"] * shown[path][0]))
+    fig, axes = figure(1, 2, figsize=(11, 0.45 * len(paths) + 1.5), sharey=True)
+    for ax, name in zip(axes, ("fmep_total", "oil_left_downstroke"), strict=True):
+        change = np.array([100 * sensitivities.derivatives[path][name] * shown[path][0] / sensitivities.values[name]
+                           for path in paths])  # fmt: skip
+        ax.barh(np.arange(len(paths)), change, color=np.where(change < 0, "tab:blue", "tab:red"))
+        ax.axvline(0.0, color="0.3", linewidth=0.8)
+        ax.set(xlabel=f"change of {name} [%]", title=name)
+    axes[0].set_yticks(np.arange(len(paths)), [f"{path} (per {shown[path][1]})" for path in paths])
+    fig.suptitle("Design sensitivities at this design (central differences on one step grid)")
+    return [out / "sensitivities.json", save_png(fig, out / "sensitivities.png")]
+
+
+def _print_sensitivities(sensitivities: Any, case: Any) -> None:
+    from hifi_solver import outputs
+
+    units = {name: outputs.display(name) for name in SENSITIVITY_FIGURES}
+    print("sensitivities: the change of each figure per the step of each field")
+    header = "".join(f"{units[name][0][:14]:>16s}" for name in SENSITIVITY_FIGURES)
+    print(f"{'field (step)':44s}{header}")
+    print(f"{'':44s}" + "".join(f"{'[' + units[name][2] + ']':>16s}" for name in SENSITIVITY_FIGURES))
+    for path, derivative in sensitivities.derivatives.items():
+        step, label = display_step(case, path)
+        row = "".join(f"{derivative[name] * step * units[name][1]:16.4g}" for name in SENSITIVITY_FIGURES)
+        print(f"{path + ' (' + label + ')':44s}{row}")
+
+
 def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
     """The surface tables before the cycle: a size refused before anything is computed, progress while built."""
     if case.surface.kind == "smooth":
@@ -129,6 +191,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from hifi_solver.section import section_cost
 
     refuse_large(section_cost(case), args.allow_large, "give a smaller ring")
+    paths = _sensitivity_paths(case, args.sensitivities)  # refused before the solve
     _build_surface_tables(case, allow_large=args.allow_large)
     show_bar = sys.stderr.isatty()
     if show_bar:
@@ -146,14 +209,45 @@ def _simulate(args: argparse.Namespace) -> int:
         bar.close()
     write_result(result, case, out)
     summary = result.summary()
+    sensitivities = None
+    if paths and result.converged:
+        from hifi_solver.sensitivity import finite_difference_sensitivities
+
+        print(f"sensitivities: {len(paths)} fields, two cycles each on the design's step grid", file=sys.stderr)
+        sensitivities = finite_difference_sensitivities(case, paths)
+        write_sensitivities(sensitivities, case, out)
     if args.json:
-        print(json.dumps(json_safe({**summary, "reason": result.reason}), allow_nan=False))
+        record = {**summary, "reason": result.reason}
+        if sensitivities is not None:
+            record["sensitivities"] = sensitivities.derivatives
+        print(json.dumps(json_safe(record), allow_nan=False))
     else:
         for key, label, scale, unit in (*shown_scalars(), *DIAGNOSTICS_SHOWN):
             print(f"{label:28s} {summary.get(key, float('nan')) * scale:10.4g} {unit}")
         print(f"{'converged':28s} {'yes' if result.converged else 'no: ' + result.reason}")
+        if sensitivities is not None:
+            _print_sensitivities(sensitivities, case)
         print(f"results in {out}")
     return EXIT_OK if result.converged else EXIT_FAILURE
+
+
+def _sensitivity_paths(case: Any, given: list[str] | None) -> list[str]:
+    """The fields of ``--sensitivities`` (given without any: the default design space's
+    variables; not given: none), checked; a bad one is the user's input."""
+    if given is None:
+        return []
+    from hifi_solver.sensitivity import check_paths
+
+    paths = list(given)
+    if not paths:
+        from dataset.design_space import default_design_space
+
+        paths = list(default_design_space().paths)
+    try:
+        check_paths(case, paths)
+    except ValueError as error:
+        raise UsageError(f"--sensitivities: {error}") from None
+    return paths
 
 
 def register(commands: argparse._SubParsersAction) -> None:
@@ -164,5 +258,11 @@ def register(commands: argparse._SubParsersAction) -> None:
     add_case_options(simulate, what="the design")
     simulate.add_argument("--out", help="output directory (env TLOCR_OUT; default results/simulate)")
     simulate.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    simulate.add_argument(
+        "--sensitivities", nargs="*", metavar="PATH",
+        help="also the derivatives of the figures with respect to these case fields (none given: the default design "
+             "space's variables), by central differences on the run's step grid, two cycles per field; a table, "
+             "sensitivities.json and a tornado chart sensitivities.png",
+    )  # fmt: skip
     add_allow_large(simulate, "build the surface tables and the section model")
     handler(simulate, _simulate, case=None, out="results/simulate")
