@@ -15,7 +15,8 @@ A minimum over the cycle is differentiated at its step, which holds while the st
 minimum does not change between x - h and x + h.
 
 Cost: two cycles per field (22 for the default space's 11 variables), each at the tighter
-Newton tolerance; a tangent-linear solve would reuse each step's factorisation instead.
+Newton tolerance, or one with forward differences; a tangent-linear solve would reuse each
+step's factorisation instead.
 """
 
 from __future__ import annotations
@@ -91,13 +92,17 @@ def finite_difference_sensitivities(
     *,
     relative_step: float = DEFAULT_RELATIVE_STEP,
     newton_tolerance: float = DEFAULT_NEWTON_TOLERANCE,
+    scheme: str = "central",
 ) -> Sensitivities:
     """The derivatives of the case's summary scalars with respect to the case fields ``paths``
     (dotted, e.g. a design space's ``paths``) by central differences on the base run's step grid
     (see the module docstring).
 
     ``relative_step``: h over |x| (over the ring height for a length at 0), in (0, 0.01].
-    ``newton_tolerance``: the scaled Newton tolerance of all three runs, in (0, 1e-6].
+    ``newton_tolerance``: the scaled Newton tolerance of every run, in (0, 1e-6].
+    ``scheme``: "central" (x +- h, two runs a field, error O(h^2)) or "forward" (x + h, one run a
+    field, error O(h): about 1e-4 of a derivative at the default step, for an optimiser's
+    gradient at half the cost).
     Raises ValueError for a bad argument and SolverFailure when the base run does not converge
     or a perturbed run fails on the grid.
     """
@@ -106,6 +111,8 @@ def finite_difference_sensitivities(
     from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
 
     steps = check_paths(case, paths, relative_step)
+    if scheme not in ("central", "forward"):
+        raise ValueError(f"scheme = {scheme!r} is not allowed: expected 'central' or 'forward'")
     if not (isinstance(newton_tolerance, (int, float)) and 0 < newton_tolerance <= 1e-6):
         raise ValueError(f"newton_tolerance = {newton_tolerance!r} is not allowed: expected in (0, 1e-6]")
     base = case.replace(**{"numerics.newton_tolerance": float(newton_tolerance)})
@@ -114,15 +121,16 @@ def finite_difference_sensitivities(
     if not result.converged:
         raise SolverFailure(f"the base run did not converge: {result.reason}")
     mesh_size = default_mesh_size(ring_profile(base))
+    summary = result.summary()
     derivatives = {}
     for path, step in steps.items():
         sides = []
-        for sign in (1.0, -1.0):
+        for sign in (1.0, -1.0) if scheme == "central" else (1.0,):
             other = base.replace(**{path: base.get(path) + sign * step})
             section = None
             if reads_field(path):
                 section = model_from_section(build_section(other, mesh_size=mesh_size, mesh_of=base), mesh_size)
             sides.append(_run(other, section, grid)[0].summary())
-        derivatives[path] = {name: (sides[0][name] - sides[1][name]) / (2 * step) for name in names}
-    summary = result.summary()
+        low, width = (sides[1], 2 * step) if scheme == "central" else (summary, step)
+        derivatives[path] = {name: (sides[0][name] - low[name]) / width for name in names}
     return Sensitivities({name: summary[name] for name in names}, derivatives, steps, len(grid))

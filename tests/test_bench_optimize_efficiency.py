@@ -164,3 +164,19 @@ def test_bad_arguments_are_refused(bench):
     with pytest.raises(ValueError, match="--gp-seeds 4 is not allowed"):
         bench.main(["--simulate", "synthetic", "--seeds", "3", "--gp-seeds", "4"])
     assert math.isnan(bench._spread([])["median"])
+
+
+def test_slsqp_with_sensitivities_counts_every_run_and_needs_the_real_solver(bench):
+    # 12 runs: the default design's plain solve (the constraints), SLSQP's first point (the
+    # default again, Newton to 1e-10), then its gradient there (the point and one forward run per
+    # ring variable: 10); then no room for more.
+    result = bench.run_local_sensitivities(12, workers=1, simulate=None)
+    runs = result["runs"]
+    assert len(runs) == 12
+    assert runs[0]["feasible"]
+    assert runs[1]["fmep_total"] == pytest.approx(runs[0]["fmep_total"], rel=1e-4)
+    assert runs[2]["ring"] == runs[1]["ring"]
+    shifted = [next(path for path in run["ring"] if run["ring"][path] != runs[2]["ring"][path]) for run in runs[3:]]
+    assert shifted == list(bench._ring_space().paths)  # one forward run per variable, in order
+    with pytest.raises(ValueError, match="real solver"):
+        bench.run_local_sensitivities(12, workers=1, simulate=synthetic_simulate)
