@@ -104,3 +104,24 @@ def test_tlocr_simulate_refuses_a_bad_sensitivity_path_before_solving(tmp_path):
     assert result.stderr.strip().count("\n") == 0
     assert "--sensitivities: paths: interface.cavitation" in result.stderr
     assert not (tmp_path / "o" / "summary.json").exists()
+
+
+def test_forward_differences_are_first_order_close_to_the_central_ones(study):
+    # Forward differences err by O(h): h = 1e-4 of the field times the ratio of the second to the
+    # first derivative. Bound: 1e-3 of the derivative or 1e-4 of an elasticity (a derivative near
+    # zero, the lower MOFT minimum's in engine speed, has no relative error to speak of), what an
+    # optimiser's gradient needs.
+    case, by_step = study
+    forward = finite_difference_sensitivities(case, PATHS, scheme="forward")
+    worst_relative, worst_elasticity = 0.0, 0.0
+    for path in PATHS:
+        for name in FIGURES:
+            central, ahead = by_step[1e-4].derivatives[path][name], forward.derivatives[path][name]
+            scale = abs(by_step[1e-4].values[name]) / abs(case.get(path))
+            worst_relative = max(worst_relative, abs(ahead / central - 1))
+            worst_elasticity = max(worst_elasticity, abs(ahead - central) / scale)
+            assert ahead == pytest.approx(central, rel=1e-3, abs=1e-4 * scale), (path, name)
+    print(f"forward against central differences at 1e-4: {worst_relative:.2g} of a derivative, "
+          f"{worst_elasticity:.2g} of an elasticity at most")  # fmt: skip
+    with pytest.raises(ValueError, match="scheme"):
+        finite_difference_sensitivities(case, PATHS, scheme="backward")
