@@ -26,6 +26,7 @@ its failures come back as ``failed`` or ``timeout`` rows with the solver's reaso
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import time
@@ -65,6 +66,7 @@ class DesignTask:
     space: DesignSpace
     base: Any
     source: str = "lhs"
+    sensitivities: tuple[str, ...] = ()  # fields whose derivatives the row also holds (forward differences)
 
 
 def _default_simulate(case: Any) -> Any:
@@ -114,7 +116,33 @@ def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
         status = "timeout"
     else:
         status = "failed"
-    return _row(task, status, result.reason, result.summary(), result.curves)
+    summary, reason = result.summary(), result.reason
+    if task.sensitivities and result.converged:
+        columns = _sensitivity_columns(task)
+        summary = {**summary, **columns}
+        if not all(math.isfinite(value) for value in columns.values()):
+            reason = "sensitivities: a run failed on the design's step grid (the derivatives are NaN)"
+    return _row(task, status, reason, summary, result.curves)
+
+
+def _sensitivity_columns(task: DesignTask) -> dict[str, float]:
+    """d(learned scalar)/d(field) of the task's design for its ``sensitivities`` fields (NaN where
+    they could not be computed: the design's own result stands)."""
+    from threadpoolctl import threadpool_limits
+
+    from hifi_solver import outputs
+    from hifi_solver.cycle import SolverFailure
+    from hifi_solver.sensitivity import column_name, finite_difference_sensitivities
+
+    names = [scalar.name for scalar in outputs.scalars(learned=True)]
+    try:
+        with threadpool_limits(limits=1):
+            found = finite_difference_sensitivities(task.space.case(task.values, task.base), task.sensitivities,
+                                                    scheme="forward")  # fmt: skip
+    except SolverFailure:
+        return {column_name(name, path): math.nan for path in task.sensitivities for name in names}
+    return {column_name(name, path): float(found.derivatives[path][name]) for path in task.sensitivities
+            for name in names}  # fmt: skip
 
 
 def prepare_tables(base: Any) -> None:
@@ -379,11 +407,12 @@ SAMPLE_SECONDS_PER_DESIGN_SQUARED = 6.8e-7
 GENERATION_MAX_SECONDS = 7 * 86400.0
 
 
-def generation_cost(designs: int, workers: int) -> Any:
-    """The estimated :class:`hifi_solver.cost.Cost` of sampling, planning and solving ``designs`` on ``workers``."""
+def generation_cost(designs: int, workers: int, *, runs_per_design: int = 1) -> Any:
+    """The estimated :class:`hifi_solver.cost.Cost` of sampling, planning and solving ``designs`` on
+    ``workers``, ``runs_per_design`` cycles each (more with sensitivities)."""
     from hifi_solver.cost import Cost
 
-    seconds = SAMPLE_SECONDS_PER_DESIGN_SQUARED * designs**2 + DESIGN_SECONDS * designs / workers
+    seconds = SAMPLE_SECONDS_PER_DESIGN_SQUARED * designs**2 + DESIGN_SECONDS * runs_per_design * designs / workers
     return Cost(seconds, designs * PLAN_BYTES_PER_DESIGN, f"{designs} designs on {workers} processes",
                 max_seconds=GENERATION_MAX_SECONDS)  # fmt: skip
 
@@ -439,13 +468,17 @@ def plan_generation(
     workers: int | None = None,
     scheduler: str | None = None,
     allow_large: bool = False,
+    sensitivities: bool = False,
 ) -> Plan:
     """Check a generation's inputs against each other and against the store ``out``; writes nothing.
 
+    ``sensitivities``: every row also holds the learned scalars' derivatives with respect to the
+    space's variables (dataset.store.sensitivity_metadata; forward differences on the design's own
+    step grid, one more cycle per variable and one at a tighter Newton tolerance).
     Raises ValueError naming the argument for a bad ``n``, ``seed``, ``extend``, ``workers``, a
     space corner that is not a valid case, an ``out`` that exists but is not a store, a store
-    with a damaged part or made with another space, seed, n, solver version or base case, and a
-    generation whose :func:`generation_cost` is too large (unless ``allow_large``).
+    with a damaged part or made with another space, seed, n, solver version, base case or choice
+    of sensitivities, and a generation whose :func:`generation_cost` is too large (unless ``allow_large``).
     """
     from dataset.sampling import sample_blocks
     from dataset.store import METADATA, check_compatible, check_parts, design_id, new_metadata, read_metadata
@@ -460,7 +493,7 @@ def plan_generation(
     workers = check_workers(workers)
     space.check_corners(base)
     out = Path(out)
-    wanted = new_metadata(space, base, seed, [n])
+    wanted = new_metadata(space, base, seed, [n], sensitivities=sensitivities)
     if (out / METADATA).exists():
         metadata = read_metadata(out)
         check_parts(out)
@@ -473,7 +506,8 @@ def plan_generation(
             raise ValueError(f"out = {str(out)!r} is not allowed: it exists and is not a dataset store")
         metadata = wanted
     metadata["n"] = sum(metadata["blocks"])
-    cost = generation_cost(metadata["n"], workers)
+    derivative_paths = tuple((metadata.get("sensitivities") or {}).get("paths", ()))
+    cost = generation_cost(metadata["n"], workers, runs_per_design=2 + len(derivative_paths) if derivative_paths else 1)
     if cost.too_large() and not allow_large:
         raise ValueError(f"n = {metadata['n']}: {cost.describe()}, over the limit (a week, or half this "
                          "machine's memory); grow it with --extend, or give --allow-large to go ahead")  # fmt: skip
@@ -491,7 +525,8 @@ def plan_generation(
     for values, block, index in zip(sample.values, sample.block, sample.index, strict=True):
         values = tuple(float(v) for v in values)
         key = design_id(values, space, metadata["solver_config_digest"], metadata["solver_version"])
-        tasks.setdefault(key, DesignTask(key, int(block), int(index), values, space, base))
+        tasks.setdefault(key, DesignTask(key, int(block), int(index), values, space, base,
+                                         sensitivities=derivative_paths))  # fmt: skip
     return Plan(out, metadata, tuple(tasks.values()), base, workers, scheduler, sample.discrepancy)
 
 
@@ -512,6 +547,9 @@ def run_generation(
     """
     from dataset.store import StoreWriter, stored_ids
 
+    if plan.metadata.get("sensitivities") and simulate is not None:
+        raise ValueError("simulate: a store with sensitivities needs the real solver (its differences run on the "
+                         "solver's step grid), not a stand-in")  # fmt: skip
     started = time.perf_counter()
     counts: dict[str, int] = {}
     design_seconds = []
@@ -562,6 +600,7 @@ def generate(
     flush_rows: int = 4,
     flush_seconds: float = 30.0,
     progress: bool | None = None,
+    sensitivities: bool = False,
 ) -> Generation:
     """Generate (or resume, or extend) the dataset store ``out``: :func:`plan_generation` then
     :func:`run_generation`; see those for the arguments.
@@ -571,9 +610,8 @@ def generate(
     adds a block of that many designs first (rerun without ``extend`` to resume an interrupted
     extension).
     """
-    plan = plan_generation(
-        out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers, scheduler=scheduler
-    )
+    plan = plan_generation(out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers,
+                           scheduler=scheduler, sensitivities=sensitivities)  # fmt: skip
     return run_generation(
         plan, simulate=simulate, prepare=prepare, flush_rows=flush_rows, flush_seconds=flush_seconds, progress=progress
     )

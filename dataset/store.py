@@ -148,8 +148,11 @@ def base_case(metadata: Mapping[str, Any], origin: str) -> Any:
     return SimulationCase.from_dict(tomllib.loads(metadata["solver_config"]), origin=f"{origin} metadata")
 
 
-def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence[int]) -> dict[str, Any]:
-    """The metadata of a store drawn from ``space`` around the case ``base``."""
+def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence[int], *,
+                 sensitivities: bool = False) -> dict[str, Any]:  # fmt: skip
+    """The metadata of a store drawn from ``space`` around the case ``base``; with
+    ``sensitivities``, its rows also hold the learned scalars' derivatives with respect to the
+    space's variables (``sensitivities`` names them, hifi_solver.sensitivity.column_name)."""
     from dataset.sampling import SAMPLER
     from hifi_solver import SOLVER_VERSION, __version__
     from hifi_solver.outputs import curve_names
@@ -170,6 +173,23 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
         "package_version": __version__,
         "git_commit": git_commit(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "sensitivities": sensitivity_metadata(space) if sensitivities else None,
+    }
+
+
+def sensitivity_metadata(space: DesignSpace) -> dict[str, Any]:
+    """What a store's sensitivity columns hold: the fields, the outputs, how they were computed."""
+    from hifi_solver import outputs
+    from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, DEFAULT_RELATIVE_STEP, column_name
+
+    names = [scalar.name for scalar in outputs.scalars(learned=True)]
+    return {
+        "paths": list(space.paths),
+        "outputs": names,
+        "columns": [column_name(name, path) for path in space.paths for name in names],
+        "method": "forward differences on the design's own step grid (hifi_solver.sensitivity)",
+        "relative_step": DEFAULT_RELATIVE_STEP,
+        "newton_tolerance": DEFAULT_NEWTON_TOLERANCE,
     }
 
 
@@ -187,6 +207,10 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     return metadata
 
 
+def _holds(metadata: Mapping[str, Any]) -> str:
+    return "yes" if metadata.get("sensitivities") else "no"
+
+
 def check_compatible(stored: Mapping[str, Any], wanted: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
     """Refuse to write ``wanted``'s designs into the store made with metadata ``stored``.
 
@@ -199,6 +223,8 @@ def check_compatible(stored: Mapping[str, Any], wanted: Mapping[str, Any], path:
         ("n (the first block)", stored["blocks"][0], wanted["blocks"][0]),
         ("solver version", stored["solver_version"], wanted["solver_version"]),
         ("solver configuration (base case)", stored["solver_config_digest"], wanted["solver_config_digest"]),
+        # stores made before sensitivities existed have no entry: they hold none
+        ("sensitivities", _holds(stored), _holds(wanted)),
     )
     for what, old, new in checks:
         if old != new:
@@ -379,7 +405,9 @@ def _rows_table(rows: list[dict[str, Any]], metadata: Mapping[str, Any]) -> Any:
     paths = [v["path"] for v in metadata["space"]["variable"]]
     curves = metadata["curves"]
     known = set(HEAD_COLUMNS) | set(paths) | set(curves) | set(TIMING_COLUMNS)
-    scalars = sorted({key for row in rows for key in row} - known)
+    # the sensitivity columns in every part of a store that has them, a failed design's NaN
+    declared = set((metadata.get("sensitivities") or {}).get("columns", ()))
+    scalars = sorted(({key for row in rows for key in row} - known) | declared)
     columns: dict[str, Any] = {
         "id": pa.array([row["id"] for row in rows], pa.string()),
         "block": pa.array([row["block"] for row in rows], pa.int64()),

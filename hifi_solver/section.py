@@ -830,8 +830,11 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     step = relative_step * (abs(value) if value != 0 else case.ring.height)
     if mesh_size is None:
         mesh_size = default_mesh_size(ring_profile(case))
-    sides = [model_from_section(build_section(case.replace(**{path: value + sign * step}), mesh_size=mesh_size,
-                                              mesh_of=case), mesh_size).to_arrays() for sign in (1, -1)]  # fmt: skip
+    sides = []
+    with _one_blas_thread():  # the bits must not depend on the thread count (the dense products)
+        for sign in (1, -1):
+            moved = build_section(case.replace(**{path: value + sign * step}), mesh_size=mesh_size, mesh_of=case)
+            sides.append(model_from_section(moved, mesh_size).to_arrays())
     return {name: (sides[0][name] - sides[1][name]) / (2 * step) for name in names}
 
 

@@ -28,12 +28,17 @@ from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "check_paths",
-           "finite_difference_sensitivities"]  # fmt: skip
+           "column_name", "finite_difference_sensitivities"]  # fmt: skip
 
 # Relative step of a field: the differences' truncation error is c h^2 and their round-off the
 # solution's error over h; Newton converged to 1e-10 (scaled) puts that at about 1e-6 at 1e-4.
 DEFAULT_RELATIVE_STEP = 1e-4
 DEFAULT_NEWTON_TOLERANCE = 1e-10
+
+
+def column_name(output: str, path: str) -> str:
+    """The dataset column of d ``output`` / d ``path`` [output unit per field unit]."""
+    return f"d({output})/d({path})"
 
 
 @dataclass(frozen=True)
@@ -106,16 +111,24 @@ def finite_difference_sensitivities(
     Raises ValueError for a bad argument and SolverFailure when the base run does not converge
     or a perturbed run fails on the grid.
     """
-    from hifi_solver import outputs
-    from hifi_solver.cycle import SolverFailure
-    from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
+    from threadpoolctl import threadpool_limits
 
     steps = check_paths(case, paths, relative_step)
     if scheme not in ("central", "forward"):
         raise ValueError(f"scheme = {scheme!r} is not allowed: expected 'central' or 'forward'")
     if not (isinstance(newton_tolerance, (int, float)) and 0 < newton_tolerance <= 1e-6):
         raise ValueError(f"newton_tolerance = {newton_tolerance!r} is not allowed: expected in (0, 1e-6]")
-    base = case.replace(**{"numerics.newton_tolerance": float(newton_tolerance)})
+    # One BLAS thread for all of it, the moved sections' products included: as simulate_cycle,
+    # the bits must not depend on where it ran.
+    with threadpool_limits(limits=1):
+        return _differences(case.replace(**{"numerics.newton_tolerance": float(newton_tolerance)}), steps, scheme)
+
+
+def _differences(base: Any, steps: dict[str, float], scheme: str) -> Sensitivities:
+    from hifi_solver import outputs
+    from hifi_solver.cycle import SolverFailure
+    from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
+
     names = [scalar.name for scalar in outputs.scalars()]
     result, grid = _run(base, None, None)
     if not result.converged:

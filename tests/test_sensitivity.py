@@ -125,3 +125,34 @@ def test_forward_differences_are_first_order_close_to_the_central_ones(study):
           f"{worst_elasticity:.2g} of an elasticity at most")  # fmt: skip
     with pytest.raises(ValueError, match="scheme"):
         finite_difference_sensitivities(case, PATHS, scheme="backward")
+
+
+def test_a_store_with_sensitivities_holds_the_derivatives_of_its_designs(tmp_path):
+    from dataset.design_space import DesignSpace, default_design_space
+    from dataset.runner import generate, plan_generation, run_generation
+    from dataset.store import load_dataset, read_metadata
+    from hifi_solver.sensitivity import column_name
+    from surrogate.testing import synthetic_simulate
+
+    space = DesignSpace(tuple(v for v in default_design_space().variables
+                              if v.path in ("ring.expander_load", "ring.land_width_upper")))  # fmt: skip
+    paths = space.paths
+    out = tmp_path / "store"
+    generate(out, n=2, seed=0, space=space, workers=1, prepare=None, progress=False, sensitivities=True)
+    metadata = read_metadata(out)
+    assert metadata["sensitivities"]["paths"] == list(paths)
+    designs = load_dataset(out, curves=False).designs
+    assert set(metadata["sensitivities"]["columns"]) <= set(designs.columns)
+    assert (designs["status"] == "ok").all()
+    # A row's derivatives are those of its design, computed again here (the same computation).
+    row = designs.iloc[0]
+    found = finite_difference_sensitivities(space.case([row[path] for path in paths]), list(paths), scheme="forward")
+    for path in paths:
+        for name in FIGURES:
+            assert row[column_name(name, path)] == pytest.approx(found.derivatives[path][name], rel=1e-12)
+    # The store is resumed with the same choice, and never with a stand-in solver.
+    with pytest.raises(ValueError, match="sensitivities"):
+        plan_generation(out, n=2, seed=0, space=space)
+    plan = plan_generation(out, n=2, seed=0, space=space, extend=1, sensitivities=True)
+    with pytest.raises(ValueError, match="real solver"):
+        run_generation(plan, simulate=synthetic_simulate, prepare=None, progress=False)

@@ -223,7 +223,8 @@ def _generate(args: argparse.Namespace) -> int:
     out = output_dir(options["out"])
     try:
         plan = plan_generation(out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers,
-                               scheduler=scheduler, allow_large=args.allow_large)  # fmt: skip
+                               scheduler=scheduler, allow_large=args.allow_large,
+                               sensitivities=args.sensitivities)  # fmt: skip
         if not args.no_track:
             from pipelines.tracking import check_store, tracking_uri
 
@@ -401,6 +402,12 @@ def register(commands: argparse._SubParsersAction) -> None:
     generate.add_argument(
         "--tracking-uri", metavar="URI", help="MLflow tracking URI (then MLFLOW_TRACKING_URI, then sqlite:///mlflow.db)"
     )
+    generate.add_argument(
+        "--sensitivities", action="store_true",
+        help="every row also holds the learned scalars' derivatives with respect to the space's variables, columns "
+             "'d(OUTPUT)/d(PATH)' (forward differences on each design's step grid: one more cycle per variable; a "
+             "store is resumed with the same choice)",
+    )  # fmt: skip
     generate.add_argument("--no-track", action="store_true", help="do not log the generation to MLflow")
     add_allow_large(generate, "start the generation")
     generate.add_argument("--json", action="store_true", help="print the generation's figures as JSON on stdout")
