@@ -141,6 +141,7 @@ def _sensitivity_columns(task: DesignTask) -> dict[str, float]:
                                                     scheme="forward")  # fmt: skip
     except SolverFailure:
         return {column_name(name, path): math.nan for path in task.sensitivities for name in names}
+    # a field whose perturbed run failed is NaN already (Sensitivities.failures)
     return {column_name(name, path): float(found.derivatives[path][name]) for path in task.sensitivities
             for name in names}  # fmt: skip
 

@@ -45,12 +45,15 @@ def column_name(output: str, path: str) -> str:
 class Sensitivities:
     """The base run's summary scalars ``values`` {name: value} and their derivatives
     ``derivatives`` {path: {name: d value / d field}} [output unit per field unit], with the
-    absolute ``steps`` {path: h} of each field and the base run's step count ``grid_steps``."""
+    absolute ``steps`` {path: h} of each field and the base run's step count ``grid_steps``.
+    ``failures`` {path: reason}: the fields whose perturbed runs failed on the grid (a Newton
+    that does not reach its tolerance at a step the base run took), their derivatives NaN."""
 
     values: dict[str, float]
     derivatives: dict[str, dict[str, float]]
     steps: dict[str, float]
     grid_steps: int
+    failures: dict[str, str]
 
 
 def _run(case: Any, section: Any, grid: Sequence[float] | None) -> tuple[Any, list[float]]:
@@ -108,8 +111,9 @@ def finite_difference_sensitivities(
     ``scheme``: "central" (x +- h, two runs a field, error O(h^2)) or "forward" (x + h, one run a
     field, error O(h): about 1e-4 of a derivative at the default step, for an optimiser's
     gradient at half the cost).
-    Raises ValueError for a bad argument and SolverFailure when the base run does not converge
-    or a perturbed run fails on the grid.
+    Raises ValueError for a bad argument and SolverFailure when the base run does not converge;
+    a field whose perturbed run fails on the grid has NaN derivatives and its reason in
+    ``failures``.
     """
     from threadpoolctl import threadpool_limits
 
@@ -135,15 +139,20 @@ def _differences(base: Any, steps: dict[str, float], scheme: str) -> Sensitiviti
         raise SolverFailure(f"the base run did not converge: {result.reason}")
     mesh_size = default_mesh_size(ring_profile(base))
     summary = result.summary()
-    derivatives = {}
+    derivatives, failures = {}, {}
     for path, step in steps.items():
         sides = []
-        for sign in (1.0, -1.0) if scheme == "central" else (1.0,):
-            other = base.replace(**{path: base.get(path) + sign * step})
-            section = None
-            if reads_field(path):
-                section = model_from_section(build_section(other, mesh_size=mesh_size, mesh_of=base), mesh_size)
-            sides.append(_run(other, section, grid)[0].summary())
+        try:
+            for sign in (1.0, -1.0) if scheme == "central" else (1.0,):
+                other = base.replace(**{path: base.get(path) + sign * step})
+                section = None
+                if reads_field(path):
+                    section = model_from_section(build_section(other, mesh_size=mesh_size, mesh_of=base), mesh_size)
+                sides.append(_run(other, section, grid)[0].summary())
+        except SolverFailure as failure:
+            failures[path] = str(failure)
+            derivatives[path] = dict.fromkeys(names, math.nan)
+            continue
         low, width = (sides[1], 2 * step) if scheme == "central" else (summary, step)
         derivatives[path] = {name: (sides[0][name] - low[name]) / width for name in names}
-    return Sensitivities({name: summary[name] for name in names}, derivatives, steps, len(grid))
+    return Sensitivities({name: summary[name] for name in names}, derivatives, steps, len(grid), failures)

@@ -4,6 +4,7 @@ linearity, the fixed grid itself and bad input."""
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -156,3 +157,25 @@ def test_a_store_with_sensitivities_holds_the_derivatives_of_its_designs(tmp_pat
     plan = plan_generation(out, n=2, seed=0, space=space, extend=1, sensitivities=True)
     with pytest.raises(ValueError, match="real solver"):
         run_generation(plan, simulate=synthetic_simulate, prepare=None, progress=False)
+
+
+def test_a_field_whose_run_fails_on_the_grid_is_nan_and_named(monkeypatch):
+    # A perturbed run can fail on the base run's grid (a Newton that does not reach 1e-10 at a step
+    # the base run took, no step control to shrink it): that field's derivatives are NaN with the
+    # reason, the others stand.
+    import hifi_solver.sensitivity as sensitivity
+
+    case = default_case()
+    real = sensitivity._run
+
+    def failing(other, section, grid):
+        if grid is not None and other.ring.expander_load != case.ring.expander_load:
+            raise SolverFailure("a step of the given grid failed at 112.5 deg: Newton did not converge")
+        return real(other, section, grid)
+
+    monkeypatch.setattr(sensitivity, "_run", failing)
+    found = finite_difference_sensitivities(case, ["ring.expander_load", "engine.speed_rpm"], scheme="forward")
+    assert list(found.failures) == ["ring.expander_load"]
+    assert "Newton did not converge" in found.failures["ring.expander_load"]
+    assert all(math.isnan(value) for value in found.derivatives["ring.expander_load"].values())
+    assert all(math.isfinite(found.derivatives["engine.speed_rpm"][name]) for name in FIGURES)

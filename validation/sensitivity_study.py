@@ -9,7 +9,9 @@ oil-left figures) with respect to each of the space's eleven variables, by
 - ``plateau``: the largest change from the default step to the one ten times smaller, relative to
   the larger of the derivative and the output's spread over the space per variable range (the
   scale of a derivative "near zero", as issue 30 words it);
-- ``truncation``: the same from the step ten times larger to the default one.
+- ``truncation``: the same from the step ten times larger to the default one;
+- the (design, variable, step) differences that failed (a perturbed run whose Newton did not reach
+  its tolerance on the base run's grid), left out of the two.
 
 On a plateau both are small and the first is smaller still. Writes JSON and a Markdown table
 (``--out DIR``, stamped with the solver version and commit); the run's processes (``--workers``)
@@ -44,7 +46,8 @@ def _study(assignments: dict[str, float]) -> dict[str, Any]:
     paths = list(default_design_space().paths)
     found = {str(step): finite_difference_sensitivities(case, paths, relative_step=step) for step in STEPS}
     return {"values": found[str(STEPS[1])].values,
-            "derivatives": {step: result.derivatives for step, result in found.items()}}  # fmt: skip
+            "derivatives": {step: result.derivatives for step, result in found.items()},
+            "failures": {step: result.failures for step, result in found.items() if result.failures}}  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -86,9 +89,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     if change > worst[key][0]:
                         worst[key] = (change, f"design {index} ({'default' if index == 0 else 'LHS'}), {path}")
         report[name] = {key: {"change": value, "where": where} for key, (value, where) in worst.items()}
+    failures = [{"design": index, "step": step, "path": path, "reason": reason}
+                for index, study in enumerate(studies) for step, failed in study["failures"].items()
+                for path, reason in failed.items()]  # fmt: skip
+    pairs = len(studies) * len(space.paths)
     figures = {"benchmark": "sensitivity_study", "solver_version": SOLVER_VERSION, "commit": git_commit(),
                "designs": len(designs), "steps": list(STEPS), "paths": list(space.paths), "figures": report,
-               "seconds": time.perf_counter() - started}  # fmt: skip
+               "failures": failures, "seconds": time.perf_counter() - started}  # fmt: skip
     print(json.dumps(figures))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -104,6 +111,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         for name, entry in report.items():
             lines.append(f"| {name} | {entry['plateau']['change']:.2g} | {entry['plateau']['where']} | "
                          f"{entry['truncation']['change']:.2g} | {entry['truncation']['where']} |")  # fmt: skip
+        lines += ["", f"Failed: {len(failures)} of {pairs * len(STEPS)} (design, variable, step) differences, whose "
+                  "perturbed run's Newton did not reach its tolerance (1e-10) at a step of the base run's grid; "
+                  "they are left out above:" if failures else f"Failed: none of {pairs * len(STEPS)}."]  # fmt: skip
+        lines += [f"- design {f['design']}, {f['path']}, step {f['step']}: {f['reason']}" for f in failures]
         write_atomic(args.out / "sensitivity_study.md", "\n".join(lines) + "\n")
     return figures
 

@@ -130,10 +130,12 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
         "steps": sensitivities.steps,
         "grid_steps": sensitivities.grid_steps,
         "display_steps": {path: {"step": step, "label": label} for path, (step, label) in shown.items()},
+        "failures": sensitivities.failures,
         "method": "central differences on the base run's step grid (hifi_solver.sensitivity)",
     }
     write_atomic(out / "sensitivities.json", json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
-    paths = sorted(shown, key=lambda path: abs(sensitivities.derivatives[path]["fmep_total"] * shown[path][0]))
+    paths = sorted(shown, key=lambda path: np.nan_to_num(abs(sensitivities.derivatives[path]["fmep_total"]
+                                                              * shown[path][0])))  # fmt: skip
     fig, axes = figure(1, 2, figsize=(11, 0.45 * len(paths) + 1.5), sharey=True)
     for ax, name in zip(axes, ("fmep_total", "oil_left_downstroke"), strict=True):
         change = np.array([100 * sensitivities.derivatives[path][name] * shown[path][0] / sensitivities.values[name]
@@ -158,6 +160,8 @@ def _print_sensitivities(sensitivities: Any, case: Any) -> None:
         step, label = display_step(case, path)
         row = "".join(f"{derivative[name] * step * units[name][1]:16.4g}" for name in SENSITIVITY_FIGURES)
         print(f"{path + ' (' + label + ')':44s}{row}")
+    for path, reason in sensitivities.failures.items():
+        print(f"  {path}: no derivatives ({reason})")
 
 
 def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
