@@ -319,8 +319,7 @@ def mesh_profile(
     triangles = Delaunay(nodes).simplices
     centroids = nodes[triangles].mean(axis=1)
     triangles = triangles[_inside(centroids, polygon)]
-    a, b, c = (nodes[triangles[:, k]] for k in range(3))
-    signed = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    signed = _signed_areas(nodes, triangles)
     if np.any(np.abs(signed) <= 1e-12 * size**2) or len(np.unique(triangles)) < len(nodes):
         # A flat triangle or a point Qhull left out (collinear input) would leave a hanging node.
         raise RuntimeError("mesh has a degenerate triangle or an unused point; change the mesh size slightly")
@@ -333,6 +332,12 @@ def mesh_profile(
     if np.any(missing):
         raise RuntimeError(f"mesh does not conform: {missing.sum()} boundary/interface pieces are not mesh edges")
     return nodes.T.copy(), triangles.T.copy()
+
+
+def _signed_areas(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Twice the signed area [m^2] of triangles (m, 3) of points (n, 2): > 0 counter-clockwise."""
+    a, b, c = (points[triangles[:, k]] for k in range(3))
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
 
 
 def refine_mesh(nodes: np.ndarray, triangles: np.ndarray, times: int) -> tuple[np.ndarray, np.ndarray]:
@@ -395,15 +400,10 @@ def morph_mesh(nodes: np.ndarray, triangles: np.ndarray, segments: Sequence[Segm
     fixed = np.flatnonzero(placed)
     for k in range(2):
         move[:, k] = skfem.solve(*skfem.condense(laplacian, np.zeros(len(points)), x=move[:, k].copy(), D=fixed))
-    moved_nodes = (points + move).T
-
-    def signed_areas(p: np.ndarray) -> np.ndarray:
-        a, b, c = (p[:, triangles[k]] for k in range(3))
-        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-
-    if np.any(np.sign(signed_areas(moved_nodes)) != np.sign(signed_areas(nodes))):
+    moved = points + move
+    if np.any(np.sign(_signed_areas(moved, triangles.T)) != np.sign(_signed_areas(points, triangles.T))):
         raise ValueError("the move turns a triangle of the mesh inside out: the profiles are too far apart")
-    return moved_nodes
+    return moved.T
 
 
 # -- materials -----------------------------------------------------------------------------
