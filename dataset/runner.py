@@ -127,23 +127,21 @@ def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
 
 def _sensitivity_columns(task: DesignTask) -> dict[str, float]:
     """d(learned scalar)/d(field) of the task's design for its ``sensitivities`` fields (NaN where
-    they could not be computed: the design's own result stands)."""
+    they could not be computed, Sensitivities.failures among them: the design's own result stands)."""
     from threadpoolctl import threadpool_limits
 
-    from hifi_solver import outputs
+    from dataset.store import sensitivity_columns
     from hifi_solver.cycle import SolverFailure
-    from hifi_solver.sensitivity import column_name, finite_difference_sensitivities
+    from hifi_solver.sensitivity import finite_difference_sensitivities
 
-    names = [scalar.name for scalar in outputs.scalars(learned=True)]
+    columns = sensitivity_columns(task.sensitivities)
     try:
         with threadpool_limits(limits=1):
             found = finite_difference_sensitivities(task.space.case(task.values, task.base), task.sensitivities,
                                                     scheme="forward")  # fmt: skip
-    except SolverFailure:
-        return {column_name(name, path): math.nan for path in task.sensitivities for name in names}
-    # a field whose perturbed run failed is NaN already (Sensitivities.failures)
-    return {column_name(name, path): float(found.derivatives[path][name]) for path in task.sensitivities
-            for name in names}  # fmt: skip
+    except (SolverFailure, ValueError):  # the base run failed; a design's field at 0 that is not a length
+        return {column: math.nan for column, _, _ in columns}
+    return {column: float(found.derivatives[path][name]) for column, path, name in columns}
 
 
 def prepare_tables(base: Any) -> None:
@@ -508,6 +506,10 @@ def plan_generation(
         metadata = wanted
     metadata["n"] = sum(metadata["blocks"])
     derivative_paths = tuple((metadata.get("sensitivities") or {}).get("paths", ()))
+    if derivative_paths:
+        from hifi_solver.sensitivity import check_paths
+
+        check_paths(base, derivative_paths)  # before any design runs: a count, a table's field, ...
     cost = generation_cost(metadata["n"], workers, runs_per_design=2 + len(derivative_paths) if derivative_paths else 1)
     if cost.too_large() and not allow_large:
         raise ValueError(f"n = {metadata['n']}: {cost.describe()}, over the limit (a week, or half this "

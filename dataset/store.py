@@ -177,16 +177,24 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
     }
 
 
+def sensitivity_columns(paths: Sequence[str]) -> list[tuple[str, str, str]]:
+    """(column, path, output) of a store's sensitivity columns: every learned scalar for each path."""
+    from hifi_solver import outputs
+    from hifi_solver.sensitivity import column_name
+
+    names = [scalar.name for scalar in outputs.scalars(learned=True)]
+    return [(column_name(name, path), path, name) for path in paths for name in names]
+
+
 def sensitivity_metadata(space: DesignSpace) -> dict[str, Any]:
     """What a store's sensitivity columns hold: the fields, the outputs, how they were computed."""
     from hifi_solver import outputs
-    from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, DEFAULT_RELATIVE_STEP, column_name
+    from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, DEFAULT_RELATIVE_STEP
 
-    names = [scalar.name for scalar in outputs.scalars(learned=True)]
     return {
         "paths": list(space.paths),
-        "outputs": names,
-        "columns": [column_name(name, path) for path in space.paths for name in names],
+        "outputs": [scalar.name for scalar in outputs.scalars(learned=True)],
+        "columns": [column for column, _, _ in sensitivity_columns(space.paths)],
         "method": "forward differences on the design's own step grid (hifi_solver.sensitivity)",
         "relative_step": DEFAULT_RELATIVE_STEP,
         "newton_tolerance": DEFAULT_NEWTON_TOLERANCE,

@@ -36,7 +36,7 @@ from hifi_solver.ring import RingGeometry, SectionProperties
 if TYPE_CHECKING:
     from hifi_solver.section import SectionModel
 
-__all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "section_properties", "simulate_cycle"]
+__all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "run_cycle", "section_properties", "simulate_cycle"]
 
 MILNE_BDF2 = 2.0 / 11.0  # local error of BDF2 over its difference from a quadratic predictor
 FIRST_STEP_DEG = 0.01  # [deg] backward Euler from a period's start state: its error is negligible
@@ -66,6 +66,29 @@ def simulate_cycle(
     run that fails (a step below numerics.min_step_deg, the wall-clock limit, a gap that closes
     on a smooth surface) or does not become periodic returns ``converged = False`` with the reason.
     """
+    started = time.perf_counter()
+    try:
+        return run_cycle(case, section=section, progress=progress)[0]
+    except SolverFailure as failure:
+        return CycleResult.failed(case.numerics.output_points, str(failure),
+                                  {"wall_time": time.perf_counter() - started},
+                                  timed_out=isinstance(failure, WallClockLimit))  # fmt: skip
+
+
+def run_cycle(
+    case: SimulationCase,
+    *,
+    section: SectionModel | None = None,
+    grid: Sequence[float] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> tuple[CycleResult, list[float]]:
+    """:func:`simulate_cycle`'s run, and its accepted step angles [deg] (every period's, the
+    start-up's included); raises SolverFailure where simulate_cycle returns a failed result.
+
+    ``grid``: the accepted angles of an earlier run of the case's periods, taken as they are (no
+    step control; a Newton failure at one of them ends the run) and ending where they end: the
+    discrete solution on one fixed grid, smooth in the case's fields (hifi_solver.sensitivity).
+    """
     from threadpoolctl import threadpool_limits
 
     from hifi_solver.mixed import groove_contact, mixed_lubrication
@@ -74,14 +97,9 @@ def simulate_cycle(
     # One BLAS thread for everything a solve computes, the section's eigenvectors included:
     # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
     with threadpool_limits(limits=1):
-        try:
-            geometry = RingGeometry.from_case(case, section_properties(case, section))
-            system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
-            return _integrate(system, started, progress)[0]
-        except SolverFailure as failure:
-            return CycleResult.failed(case.numerics.output_points, str(failure),
-                                      {"wall_time": time.perf_counter() - started},
-                                      timed_out=isinstance(failure, WallClockLimit))  # fmt: skip
+        geometry = RingGeometry.from_case(case, section_properties(case, section))
+        system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
+        return _integrate(system, started, progress, grid)
 
 
 # -- the section and surfaces of a case ---------------------------------------------------------------
@@ -206,13 +224,7 @@ class _Run:
 
 def _integrate(system: CoupledSystem, started: float, progress: Callable[[float], None] | None,
                grid: Sequence[float] | None = None) -> tuple[CycleResult, list[float]]:  # fmt: skip
-    """The run and its accepted step angles [deg] (all periods', the start-up's included).
-
-    ``grid``: the accepted angles of an earlier run of the same periods, taken as they are
-    (no step control, no rejection; a Newton failure ends the run) and ending where they end:
-    the discrete solution on one fixed grid, smooth in the case's fields (the sensitivities'
-    finite differences, hifi_solver.sensitivity).
-    """
+    """The run and its accepted step angles [deg], on ``grid`` if given (see :func:`run_cycle`)."""
     case = system.case
     numerics = case.numerics
     layout, scales = system.layout, system.scales

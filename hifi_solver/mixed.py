@@ -614,6 +614,18 @@ def liner_composite_modulus(case: Any) -> float:
     )
 
 
+# The case fields the surface tables are built from, beside the surface itself (the materials of
+# liner_tables and _groove_material); a change of any of them builds new tables (minutes), where a
+# change of any other field reuses the cached ones.
+_TABLE_MATERIALS = ("liner.elastic_modulus", "liner.poisson_ratio", "liner.hardness", "ring.elastic_modulus",
+                    "ring.poisson_ratio", "groove.elastic_modulus", "groove.hardness")  # fmt: skip
+
+
+def reads_tables(path: str) -> bool:
+    """Whether the surface tables of a case depend on its field at ``path``."""
+    return path.startswith("surface.") or path in _TABLE_MATERIALS
+
+
 def mixed_lubrication(
     case: Any, *, use_cache: bool = True, progress: Callable[[int], None] | None = None
 ) -> MixedLubrication:

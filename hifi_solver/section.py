@@ -812,22 +812,19 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     models are then smooth in x and the error is O(h^2) (tests/test_section.py fits the order),
     where a new mesh per design would add jumps of the discretisation error (1e-5 of K_phi, 6 %
     of the land compliance) divided by 2h. A field no section model reads has a zero derivative
-    (the case's own section model, from the cache, gives its shapes). Raises ValueError for an
-    unknown or non-numeric field, a step outside (0, 0.1] or a move the mesh cannot follow
-    (:func:`hifi_solver._axisymmetric.morph_mesh`).
+    (the case's own section model, from the cache, gives its shapes). Raises ValueError for a
+    field :func:`hifi_solver.sensitivity.field_step` refuses, a step outside (0, 0.1] or a move
+    the mesh cannot follow (:func:`hifi_solver._axisymmetric.morph_mesh`).
     """
-    value = case.get(path)  # raises for an unknown path
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"path = {path!r} is not allowed: expected a numeric field, got {value!r}")
+    from hifi_solver.sensitivity import field_step
+
     if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 0.1):
         raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.1]")
+    step, value = field_step(case, path, relative_step), case.get(path)
     names = [f.name for f in dataclasses.fields(SectionModel) if f.name != "mesh_size"]
     if not reads_field(path):
         arrays = section_model(case, mesh_size=mesh_size).to_arrays()
         return {name: np.zeros_like(arrays[name]) for name in names}
-    if value == 0 and case.field_info(path).get("unit") != "m":
-        raise ValueError(f"{path} = 0: a relative step needs a scale; expected a nonzero value or a length")
-    step = relative_step * (abs(value) if value != 0 else case.ring.height)
     if mesh_size is None:
         mesh_size = default_mesh_size(ring_profile(case))
     sides = []

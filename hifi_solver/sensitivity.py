@@ -10,7 +10,8 @@ the step grid of the base run (every accepted angle of every period, the start-u
 no step control), Newton is converged far below its default tolerance, and a field the
 section model reads moves the base design's mesh onto the new profile instead of meshing it
 anew (:func:`hifi_solver.section.build_section`'s ``mesh_of``): the discrete solution is then a
-smooth function of the field and its differences converge as h^2 (tests/test_sensitivity.py).
+smooth function of the field and its differences reach a plateau in h (tests/test_sensitivity.py,
+validation/sensitivity_study.py).
 A minimum over the cycle is differentiated at its step, which holds while the step of the
 minimum does not change between x - h and x + h.
 
@@ -22,13 +23,12 @@ step's factorisation instead.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 __all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "check_paths",
-           "column_name", "finite_difference_sensitivities"]  # fmt: skip
+           "column_name", "field_step", "finite_difference_sensitivities"]  # fmt: skip
 
 # Relative step of a field: the differences' truncation error is c h^2 and their round-off the
 # solution's error over h; Newton converged to 1e-10 (scaled) puts that at about 1e-6 at 1e-4.
@@ -56,42 +56,42 @@ class Sensitivities:
     failures: dict[str, str]
 
 
-def _run(case: Any, section: Any, grid: Sequence[float] | None) -> tuple[Any, list[float]]:
-    """A cycle of ``case`` (section model ``section``, default the case's own) on ``grid`` (None:
-    its own step control); the result and its accepted angles. Raises SolverFailure."""
-    from threadpoolctl import threadpool_limits
-
-    from hifi_solver.coupled import CoupledSystem
-    from hifi_solver.cycle import _integrate, section_properties
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
-    from hifi_solver.ring import RingGeometry
-
-    with threadpool_limits(limits=1):
-        geometry = RingGeometry.from_case(case, section_properties(case, section))
-        system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
-        return _integrate(system, time.perf_counter(), None, grid)
-
-
-def _step(case: Any, path: str, relative_step: float) -> float:
-    value = case.get(path)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"paths: {path} = {value!r} is not allowed: expected a numeric field")
+def field_step(case: Any, path: str, relative_step: float) -> float:
+    """The absolute step h [field unit] of a case field: ``relative_step`` times |x|, or times
+    the ring height for a length at 0 (a centred land offset). Raises ValueError, naming the
+    field, for one that is not real-valued (an integer count, a string, a table) or 0 in a field
+    that is not a length."""
+    value = case.get(path)  # raises for an unknown path
+    if case.field_info(path)["kind"] is not float or isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value):  # fmt: skip
+        raise ValueError(f"paths: {path} = {value!r} is not allowed: expected a real-valued field")
     if value != 0:
         return relative_step * abs(value)
     if case.field_info(path).get("unit") == "m":
-        return relative_step * case.ring.height  # a length at 0, such as a centred land offset
+        return relative_step * case.ring.height
     raise ValueError(f"paths: {path} = 0 is not allowed: a relative step needs a nonzero value or a length")
 
 
 def check_paths(case: Any, paths: Sequence[str], relative_step: float = DEFAULT_RELATIVE_STEP) -> dict[str, float]:
-    """The absolute step h of each field of ``paths``; raises ValueError (naming the argument) for
-    no paths, a repeated one, an unknown or non-numeric field or a step outside (0, 0.01]."""
+    """The absolute step h of each field of ``paths`` (:func:`field_step`); raises ValueError
+    (naming the argument) for no paths, a repeated one, a field :func:`field_step` refuses, a
+    numerical setting (``numerics``), a field the surface tables are built from (every perturbed
+    run would build new tables, minutes each) or a step outside (0, 0.01]."""
+    from hifi_solver.mixed import reads_tables
+
     paths = list(paths)
     if not paths or len(set(paths)) != len(paths):
         raise ValueError(f"paths = {paths!r} is not allowed: expected distinct case fields, at least one")
     if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 1e-2):
         raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.01]")
-    return {path: _step(case, path, relative_step) for path in paths}
+    for path in paths:
+        if path.startswith("numerics."):
+            raise ValueError(f"paths: {path} is not allowed: a numerical setting, not a field of the design or its "
+                             "running")  # fmt: skip
+        if reads_tables(path):
+            raise ValueError(f"paths: {path} is not allowed: the surface tables are built from it, and every "
+                             "perturbed run would build new ones")  # fmt: skip
+    return {path: field_step(case, path, relative_step) for path in paths}
 
 
 def finite_difference_sensitivities(
@@ -109,8 +109,8 @@ def finite_difference_sensitivities(
     ``relative_step``: h over |x| (over the ring height for a length at 0), in (0, 0.01].
     ``newton_tolerance``: the scaled Newton tolerance of every run, in (0, 1e-6].
     ``scheme``: "central" (x +- h, two runs a field, error O(h^2)) or "forward" (x + h, one run a
-    field, error O(h): about 1e-4 of a derivative at the default step, for an optimiser's
-    gradient at half the cost).
+    field, error O(h): within 1.4e-3 of a central derivative on the default case,
+    tests/test_sensitivity.py, an optimiser's gradient at half the cost).
     Raises ValueError for a bad argument and SolverFailure when the base run does not converge;
     a field whose perturbed run fails on the grid has NaN derivatives and its reason in
     ``failures``.
@@ -130,11 +130,11 @@ def finite_difference_sensitivities(
 
 def _differences(base: Any, steps: dict[str, float], scheme: str) -> Sensitivities:
     from hifi_solver import outputs
-    from hifi_solver.cycle import SolverFailure
+    from hifi_solver.cycle import SolverFailure, run_cycle
     from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
 
     names = [scalar.name for scalar in outputs.scalars()]
-    result, grid = _run(base, None, None)
+    result, grid = run_cycle(base)
     if not result.converged:
         raise SolverFailure(f"the base run did not converge: {result.reason}")
     mesh_size = default_mesh_size(ring_profile(base))
@@ -148,7 +148,7 @@ def _differences(base: Any, steps: dict[str, float], scheme: str) -> Sensitiviti
                 section = None
                 if reads_field(path):
                     section = model_from_section(build_section(other, mesh_size=mesh_size, mesh_of=base), mesh_size)
-                sides.append(_run(other, section, grid)[0].summary())
+                sides.append(run_cycle(other, section=section, grid=grid)[0].summary())
         except SolverFailure as failure:
             failures[path] = str(failure)
             derivatives[path] = dict.fromkeys(names, math.nan)

@@ -52,8 +52,9 @@ def test_the_derivatives_keep_the_outputs_linear_relations(study):
 
 
 def test_the_base_run_is_a_converged_run_of_the_case(study):
-    # The base run is simulate_cycle's at the tighter Newton tolerance: its figures are the
-    # case's within the default Newton tolerance's effect (1e-6 of the figures, docs/model.md).
+    # The base run is simulate_cycle's at the tighter Newton tolerance, which draws another step
+    # grid (961 steps against 973 on the default case): its figures differ from the plain run's
+    # by the step control's noise, 1.2e-4 at most here (moft_min_lower), within 2e-4.
     case, by_step = study
     plain = simulate_cycle(case).summary()
     for name in FIGURES:
@@ -73,6 +74,16 @@ def test_bad_input_is_refused_naming_the_argument():
         finite_difference_sensitivities(case, ["ring.expander_load"], newton_tolerance=1e-3)
     with pytest.raises(ValueError, match=r"unknown case field 'ring\.no_such_field'"):
         finite_difference_sensitivities(case, ["ring.no_such_field"])
+    for setting in ("numerics.land_nodes", "numerics.step_tolerance"):
+        with pytest.raises(ValueError, match=f"paths: {setting} .*numerical setting"):
+            finite_difference_sensitivities(case, [setting])
+    from hifi_solver.sensitivity import field_step
+
+    with pytest.raises(ValueError, match=r"paths: surface\.pixels = 256 .*real-valued"):  # a count
+        field_step(case, "surface.pixels", 1e-4)
+    for tables_field in ("surface.rpk", "ring.elastic_modulus", "liner.hardness"):  # would rebuild the tables
+        with pytest.raises(ValueError, match=f"paths: {tables_field} .*surface tables"):
+            finite_difference_sensitivities(case, [tables_field])
 
 
 def test_a_failed_base_run_is_an_error_not_a_zero():
@@ -151,6 +162,12 @@ def test_a_store_with_sensitivities_holds_the_derivatives_of_its_designs(tmp_pat
     for path in paths:
         for name in FIGURES:
             assert row[column_name(name, path)] == pytest.approx(found.derivatives[path][name], rel=1e-12)
+    # A space variable the differences cannot take is refused before any design runs.
+    from dataset.design_space import DesignVariable
+
+    counted = DesignSpace((DesignVariable("surface.pixels", 64, 128, 128),))
+    with pytest.raises(ValueError, match=r"paths: surface\.pixels"):
+        plan_generation(tmp_path / "other", n=2, seed=0, space=counted, sensitivities=True)
     # The store is resumed with the same choice, and never with a stand-in solver.
     with pytest.raises(ValueError, match="sensitivities"):
         plan_generation(out, n=2, seed=0, space=space)
@@ -163,17 +180,17 @@ def test_a_field_whose_run_fails_on_the_grid_is_nan_and_named(monkeypatch):
     # A perturbed run can fail on the base run's grid (a Newton that does not reach 1e-10 at a step
     # the base run took, no step control to shrink it): that field's derivatives are NaN with the
     # reason, the others stand.
-    import hifi_solver.sensitivity as sensitivity
+    from hifi_solver import cycle
 
     case = default_case()
-    real = sensitivity._run
+    real = cycle.run_cycle
 
-    def failing(other, section, grid):
+    def failing(other, *, section=None, grid=None, progress=None):
         if grid is not None and other.ring.expander_load != case.ring.expander_load:
             raise SolverFailure("a step of the given grid failed at 112.5 deg: Newton did not converge")
-        return real(other, section, grid)
+        return real(other, section=section, grid=grid, progress=progress)
 
-    monkeypatch.setattr(sensitivity, "_run", failing)
+    monkeypatch.setattr(cycle, "run_cycle", failing)
     found = finite_difference_sensitivities(case, ["ring.expander_load", "engine.speed_rpm"], scheme="forward")
     assert list(found.failures) == ["ring.expander_load"]
     assert "Newton did not converge" in found.failures["ring.expander_load"]
