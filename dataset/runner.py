@@ -100,14 +100,24 @@ def _failure_row(task: DesignTask, status: str, reason: str, wall_time: float = 
 
 
 def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
-    """Run one design; a row, whatever happens inside (an exception becomes a ``failed`` row)."""
+    """Run one design; a row, whatever happens inside (an exception becomes a ``failed`` row).
+
+    With the task's ``sensitivities`` the design runs with its tangent (simulate_cycle's
+    ``sensitivities``): the row also holds the derivatives (dataset.store.sensitivity_columns),
+    NaN with the reason where they could not be computed; the design's own result stands."""
     from threadpoolctl import threadpool_limits
 
     simulate = _default_simulate if simulate is None else simulate
     started = time.perf_counter()
+    derivatives: dict[str, float] = {}
+    why_not = ""
     try:
         with threadpool_limits(limits=1):
-            result = simulate(task.space.case(task.values, task.base))
+            case = task.space.case(task.values, task.base)
+            if task.sensitivities:
+                result, derivatives, why_not = _with_sensitivities(case, task.sensitivities)
+            else:
+                result = simulate(case)
     except Exception as error:  # a design's failure is data, never the batch's end
         return _failure_row(task, "failed", f"{type(error).__name__}: {error}", time.perf_counter() - started)
     if result.converged:
@@ -118,30 +128,31 @@ def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
         status = "failed"
     summary, reason = result.summary(), result.reason
     if task.sensitivities and result.converged:
-        columns = _sensitivity_columns(task)
-        summary = {**summary, **columns}
-        if not all(math.isfinite(value) for value in columns.values()):
-            reason = "sensitivities: a run failed on the design's step grid (the derivatives are NaN)"
+        summary = {**summary, **derivatives}
+        reason = why_not
     return _row(task, status, reason, summary, result.curves)
 
 
-def _sensitivity_columns(task: DesignTask) -> dict[str, float]:
-    """d(learned scalar)/d(field) of the task's design for its ``sensitivities`` fields (NaN where
-    they could not be computed, Sensitivities.failures among them: the design's own result stands)."""
-    from threadpoolctl import threadpool_limits
-
+def _with_sensitivities(case: Any, paths: tuple[str, ...]) -> tuple[Any, dict[str, float], str]:
+    """The design's result, d(learned scalar)/d(field) for ``paths`` (dataset.store's columns) and
+    why some are NaN ("" if none is): a field the tangent refuses for this design (a field at 0
+    that is not a length) runs the design plainly with NaN derivatives."""
     from dataset.store import sensitivity_columns
-    from hifi_solver.cycle import SolverFailure
-    from hifi_solver.sensitivity import finite_difference_sensitivities
+    from hifi_solver import simulate_cycle
 
-    columns = sensitivity_columns(task.sensitivities)
+    columns = sensitivity_columns(paths)
     try:
-        with threadpool_limits(limits=1):
-            found = finite_difference_sensitivities(task.space.case(task.values, task.base), task.sensitivities,
-                                                    scheme="forward")  # fmt: skip
-    except (SolverFailure, ValueError):  # the base run failed; a design's field at 0 that is not a length
-        return {column: math.nan for column, _, _ in columns}
-    return {column: float(found.derivatives[path][name]) for column, path, name in columns}
+        result = simulate_cycle(case, sensitivities=paths)
+    except ValueError as refused:
+        return simulate_cycle(case), {column: math.nan for column, _, _ in columns}, f"sensitivities: {refused}"
+    found = result.sensitivities
+    if found is None:  # the run failed: no derivatives to hold
+        return result, {column: math.nan for column, _, _ in columns}, ""
+    derivatives = {column: float(found.derivatives[path][name]) for column, path, name in columns}
+    why_not = ""
+    if found.failures:
+        why_not = "sensitivities: " + "; ".join(f"{path}: {reason}" for path, reason in found.failures.items())
+    return result, derivatives, why_not
 
 
 def prepare_tables(base: Any) -> None:
@@ -401,12 +412,15 @@ def check_workers(workers: int | None) -> int:
 DESIGN_SECONDS = 1.4
 PLAN_BYTES_PER_DESIGN = 21e3
 SAMPLE_SECONDS_PER_DESIGN_SQUARED = 6.8e-7
+# A design with its tangent costs 1 + this times the fields plain runs: 5.1 for the default
+# space's 11 (benchmarks/bench_sensitivities.py).
+TANGENT_RUNS_PER_FIELD = 0.37
 # A dataset is long by nature (it shows progress and resumes), so only a week of solving is too
 # long to start without --allow-large; a larger one is better grown in blocks with --extend.
 GENERATION_MAX_SECONDS = 7 * 86400.0
 
 
-def generation_cost(designs: int, workers: int, *, runs_per_design: int = 1) -> Any:
+def generation_cost(designs: int, workers: int, *, runs_per_design: float = 1.0) -> Any:
     """The estimated :class:`hifi_solver.cost.Cost` of sampling, planning and solving ``designs`` on
     ``workers``, ``runs_per_design`` cycles each (more with sensitivities)."""
     from hifi_solver.cost import Cost
@@ -510,7 +524,8 @@ def plan_generation(
         from hifi_solver.sensitivity import check_paths
 
         check_paths(base, derivative_paths)  # before any design runs: a count, a table's field, ...
-    cost = generation_cost(metadata["n"], workers, runs_per_design=2 + len(derivative_paths) if derivative_paths else 1)
+    runs_per_design = 1 + TANGENT_RUNS_PER_FIELD * len(derivative_paths)
+    cost = generation_cost(metadata["n"], workers, runs_per_design=runs_per_design)
     if cost.too_large() and not allow_large:
         raise ValueError(f"n = {metadata['n']}: {cost.describe()}, over the limit (a week, or half this "
                          "machine's memory); grow it with --extend, or give --allow-large to go ahead")  # fmt: skip
@@ -551,8 +566,8 @@ def run_generation(
     from dataset.store import StoreWriter, stored_ids
 
     if plan.metadata.get("sensitivities") and simulate is not None:
-        raise ValueError("simulate: a store with sensitivities needs the real solver (its differences run on the "
-                         "solver's step grid), not a stand-in")  # fmt: skip
+        raise ValueError("simulate: a store with sensitivities needs the real solver (its tangent runs with the "
+                         "solver's steps), not a stand-in")  # fmt: skip
     started = time.perf_counter()
     counts: dict[str, int] = {}
     design_seconds = []

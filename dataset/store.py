@@ -189,15 +189,15 @@ def sensitivity_columns(paths: Sequence[str]) -> list[tuple[str, str, str]]:
 def sensitivity_metadata(space: DesignSpace) -> dict[str, Any]:
     """What a store's sensitivity columns hold: the fields, the outputs, how they were computed."""
     from hifi_solver import outputs
-    from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, DEFAULT_RELATIVE_STEP
+    from hifi_solver.tangent import SECTION_RELATIVE_STEP, TANGENT_RELATIVE_STEP
 
     return {
         "paths": list(space.paths),
         "outputs": [scalar.name for scalar in outputs.scalars(learned=True)],
         "columns": [column for column, _, _ in sensitivity_columns(space.paths)],
-        "method": "forward differences on the design's own step grid (hifi_solver.sensitivity)",
-        "relative_step": DEFAULT_RELATIVE_STEP,
-        "newton_tolerance": DEFAULT_NEWTON_TOLERANCE,
+        "method": "the run's tangent, carried through its steps (hifi_solver.tangent)",
+        "relative_step": TANGENT_RELATIVE_STEP,
+        "section_relative_step": SECTION_RELATIVE_STEP,
     }
 
 

@@ -573,6 +573,25 @@ def _evaluate(data, step, y, with_jacobian):
 
 
 @_jit
+def _scale_jacobian(window, columns, rows, corner, lower, unknown_scale, inverse):
+    """The scaled Jacobian, in place: entry (r, c) times unknown_scale[c] / residual_scale[r]
+    (``inverse`` = 1 / residual_scale)."""
+    films = window.shape[0]
+    for r in range(films):
+        for offset in range(window.shape[1]):
+            c = r + offset - lower
+            if 0 <= c < films:
+                window[r, offset] *= unknown_scale[c] * inverse[r]
+        for b in range(columns.shape[1]):
+            columns[r, b] *= unknown_scale[films + b] * inverse[r]
+    for b in range(rows.shape[0]):
+        for c in range(films):
+            rows[b, c] *= unknown_scale[c] * inverse[films + b]
+        for c in range(corner.shape[1]):
+            corner[b, c] *= unknown_scale[films + c] * inverse[films + b]
+
+
+@_jit
 def _newton(data, step, y, tolerance, max_iterations):
     """Damped Newton on the scaled system from y.
 
@@ -592,23 +611,10 @@ def _newton(data, step, y, tolerance, max_iterations):
     status, detail, residual, window, columns, rows, corner, outputs, stored = _evaluate(data, step, y, build)
     if status != OK:
         return status, detail, y, 0, outputs, stored
-    films = window.shape[0]
     scaled = residual * inverse
     merit = scaled @ scaled
     for iteration in range(1, max_iterations + 1):
-        # The scaled Jacobian: entry (r, c) times unknown_scale[c] / residual_scale[r].
-        for r in range(films):
-            for offset in range(window.shape[1]):
-                c = r + offset - lower
-                if 0 <= c < films:
-                    window[r, offset] *= unknown_scale[c] * inverse[r]
-            for b in range(columns.shape[1]):
-                columns[r, b] *= unknown_scale[films + b] * inverse[r]
-        for b in range(rows.shape[0]):
-            for c in range(films):
-                rows[b, c] *= unknown_scale[c] * inverse[films + b]
-            for c in range(corner.shape[1]):
-                corner[b, c] *= unknown_scale[films + c] * inverse[films + b]
+        _scale_jacobian(window, columns, rows, corner, lower, unknown_scale, inverse)
         update, solved = kernels.bordered_solve(window, lower, upper, columns, rows, corner, scaled)
         if not solved:
             return SINGULAR, 0.0, y, iteration, outputs, stored
@@ -688,6 +694,19 @@ def _forcing(engine, flank_nodes, crank_angle_deg):
 
 
 @_jit
+def _step_data(engine, flank_nodes, weights, states, stored, target):
+    """The :class:`StepData` of a BDF step to ``target`` [deg] from accepted states (as :func:`_step`)."""
+    forcing = _forcing(engine, flank_nodes, target)
+    rigid_start = states.shape[1] - 6
+    rigid_history = np.zeros(6)
+    stored_history = np.zeros(stored.shape[1])
+    for k in range(1, weights.size):
+        rigid_history += weights[k] * states[-k, rigid_start:]
+        stored_history += weights[k] * stored[-k]
+    return StepData(forcing, weights[0], rigid_history, stored_history)
+
+
+@_jit
 def _step(data, engine, weights, angles, states, stored, totals, target, tolerance, max_iterations, error_scale):
     """One BDF step to ``target`` [deg] from the accepted states (most recent last).
 
@@ -698,15 +717,10 @@ def _step(data, engine, weights, angles, states, stored, totals, target, toleran
     the estimate (8,) is the solution minus the predictor on the rigid unknowns and the stored
     land totals, the measure of the local error (numpy.max's value, NaN included).
     """
-    forcing = _forcing(engine, data.flank_interior + 2, target)
+    step = _step_data(engine, data.flank_interior + 2, weights, states, stored, target)
+    forcing = step.forcing
     n, size = data.land_interior, states.shape[1]
     rigid_start = size - 6
-    rigid_history = np.zeros(6)
-    stored_history = np.zeros(stored.shape[1])
-    for k in range(1, weights.size):
-        rigid_history += weights[k] * states[-k, rigid_start:]
-        stored_history += weights[k] * stored[-k]
-    step = StepData(forcing, weights[0], rigid_history, stored_history)
     predicted = _lagrange(angles, states, target)
     status, detail, y, iterations, outputs, solved = _newton(data, step, predicted, tolerance, max_iterations)
     new_totals = np.array([solved[:n].sum(), solved[n : 2 * n].sum()])
@@ -720,6 +734,97 @@ def _step(data, engine, weights, angles, states, stored, totals, target, toleran
         estimate[i] = abs(estimate[i]) / error_scale[i]
     error = kernels.largest(estimate)
     return status, detail, y, iterations, outputs, solved, new_totals, error, forcing.piston_speed
+
+
+# -- the tangent of a step (hifi_solver.tangent) ------------------------------------------------------
+
+
+class Linearisation(NamedTuple):
+    """A step's residual at its solution y and the factors of its scaled Jacobian there
+    (kernels.bordered_factor), with the scales they were built with."""
+
+    status: int
+    residual: NDArray  # (size,) [physical units]
+    window: NDArray
+    pivots: NDArray
+    multipliers: NDArray
+    solved_columns: NDArray
+    rows: NDArray
+    schur: NDArray
+    unknown_scale: NDArray
+    inverse_scale: NDArray  # 1 / residual_scale
+
+
+@_jit
+def _linearisation(data, step, y):
+    """The :class:`Linearisation` of ``data``'s system at y for the step inputs ``step``."""
+    lower, upper = (2, 3) if data.lcp else (1, 1)
+    inverse = 1.0 / data.residual_scale
+    status, _, residual, window, columns, rows, corner, _, _ = _evaluate(data, step, y, np.bool_(True))
+    if status == OK:
+        _scale_jacobian(window, columns, rows, corner, lower, data.unknown_scale, inverse)
+    pivots, multipliers, solved_columns, schur, ok = kernels.bordered_factor(window, lower, upper, columns, rows,
+                                                                             corner)  # fmt: skip
+    if status == OK and not ok:
+        status = SINGULAR
+    return Linearisation(status, residual, window, pivots, multipliers, solved_columns, rows, schur,
+                         data.unknown_scale, inverse)  # fmt: skip
+
+
+@_jit
+def _linearisation_step(data, engine, weights, states, stored, target, y):
+    """:func:`_linearisation` at the solution y of the BDF step of :func:`_step`'s arguments."""
+    return _linearisation(data, _step_data(engine, data.flank_interior + 2, weights, states, stored, target), y)
+
+
+@_jit
+def _shadow(data, step, y, linear):
+    """The solution y of a step, moved to first order by the change from the system and step
+    inputs it was solved with (``linear``) to ``data`` and ``step``: one Newton update from y with
+    the Jacobian at y, on the change of the residual there, so y's own Newton residual cancels.
+
+    Returns (status, moved y (size,), its outputs (OUTPUT_COUNT,), stored volumes (2n + 2m,),
+    their land totals (2,)).
+    """
+    n = data.land_interior
+    status, _, residual, _, _, _, _, outputs, stored = _evaluate(data, step, y, np.bool_(False))
+    if status != OK:
+        return status, y, outputs, stored, np.zeros(2)
+    lower, upper = (2, 3) if data.lcp else (1, 1)
+    change = (residual - linear.residual) * linear.inverse_scale
+    update, ok = kernels.bordered_back(linear.window, lower, upper, linear.pivots, linear.multipliers,
+                                       linear.solved_columns, linear.rows, linear.schur, change)  # fmt: skip
+    if not ok:
+        return SINGULAR, y, outputs, stored, np.zeros(2)
+    moved = np.empty(y.size)
+    for i in range(y.size):
+        moved[i] = y[i] - update[i] * linear.unknown_scale[i]
+    status, _, _, _, _, _, _, outputs, stored = _evaluate(data, step, moved, np.bool_(False))
+    return status, moved, outputs, stored, np.array([stored[:n].sum(), stored[n : 2 * n].sum()])
+
+
+@_jit
+def _shadow_steps(datas, engines, weights, speed_ratios, states, stored, target, y, linear):
+    """:func:`_shadow` of the BDF step to ``target`` [deg] for each system of ``datas`` (a typed
+    list, with its ``engines``) from its own accepted states ``states`` (p, c, size) and stored
+    volumes ``stored`` (p, c, 2n + 2m); the BDF weights are ``weights`` times each system's
+    ``speed_ratios`` (p,) (its time runs at its own speed).
+
+    Returns (status (p,), moved y (p, size), outputs (p, OUTPUT_COUNT), stored volumes
+    (p, 2n + 2m), piston speeds (p,) [m/s]).
+    """
+    count = len(datas)
+    status = np.zeros(count, dtype=np.int64)
+    moved = np.empty((count, y.size))
+    outputs = np.empty((count, OUTPUT_COUNT))
+    moved_stored = np.empty((count, stored.shape[2]))
+    speeds = np.empty(count)
+    for k in range(count):
+        data = datas[k]
+        step = _step_data(engines[k], data.flank_interior + 2, weights * speed_ratios[k], states[k], stored[k], target)
+        status[k], moved[k], outputs[k], moved_stored[k], _ = _shadow(data, step, y, linear)
+        speeds[k] = step.forcing.piston_speed
+    return status, moved, outputs, moved_stored, speeds
 
 
 # -- the system of one design ---------------------------------------------------------------------

@@ -15,6 +15,7 @@ the result is the last 720 deg.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -35,6 +36,7 @@ from hifi_solver.ring import RingGeometry, SectionProperties
 
 if TYPE_CHECKING:
     from hifi_solver.section import SectionModel
+    from hifi_solver.tangent import Shadows
 
 __all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "run_cycle", "section_properties", "simulate_cycle"]
 
@@ -56,7 +58,11 @@ class WallClockLimit(SolverFailure):
 
 
 def simulate_cycle(
-    case: SimulationCase, *, progress: Callable[[float], None] | None = None, section: SectionModel | None = None
+    case: SimulationCase,
+    *,
+    progress: Callable[[float], None] | None = None,
+    section: SectionModel | None = None,
+    sensitivities: Sequence[str] | None = None,
 ) -> CycleResult:
     """Simulate the ring over engine cycles until periodic; the result is the last cycle.
 
@@ -65,10 +71,14 @@ def simulate_cycle(
     cross section (:func:`hifi_solver.section.section_model`), e.g. one from another FE code. A
     run that fails (a step below numerics.min_step_deg, the wall-clock limit, a gap that closes
     on a smooth surface) or does not become periodic returns ``converged = False`` with the reason.
+    ``sensitivities``: case fields (dotted paths, e.g. a design space's ``paths``) whose
+    derivatives of every summary scalar the result carries (``result.sensitivities``), by the
+    run's tangent (:mod:`hifi_solver.tangent`); the run itself is the same to the bit. Raises
+    ValueError for a field that cannot be differentiated (:func:`hifi_solver.sensitivity.check_paths`).
     """
     started = time.perf_counter()
     try:
-        return run_cycle(case, section=section, progress=progress)[0]
+        return run_cycle(case, section=section, progress=progress, sensitivities=sensitivities)[0]
     except SolverFailure as failure:
         return CycleResult.failed(case.numerics.output_points, str(failure),
                                   {"wall_time": time.perf_counter() - started},
@@ -81,6 +91,8 @@ def run_cycle(
     section: SectionModel | None = None,
     grid: Sequence[float] | None = None,
     progress: Callable[[float], None] | None = None,
+    sensitivities: Sequence[str] | None = None,
+    sensitivity_step: float | None = None,
 ) -> tuple[CycleResult, list[float]]:
     """:func:`simulate_cycle`'s run, and its accepted step angles [deg] (every period's, the
     start-up's included); raises SolverFailure where simulate_cycle returns a failed result.
@@ -88,6 +100,8 @@ def run_cycle(
     ``grid``: the accepted angles of an earlier run of the case's periods, taken as they are (no
     step control; a Newton failure at one of them ends the run) and ending where they end: the
     discrete solution on one fixed grid, smooth in the case's fields (hifi_solver.sensitivity).
+    ``sensitivities`` as for simulate_cycle, ``sensitivity_step`` the tangent's relative step
+    (default hifi_solver.tangent.TANGENT_RELATIVE_STEP).
     """
     from threadpoolctl import threadpool_limits
 
@@ -97,9 +111,19 @@ def run_cycle(
     # One BLAS thread for everything a solve computes, the section's eigenvectors included:
     # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
     with threadpool_limits(limits=1):
-        geometry = RingGeometry.from_case(case, section_properties(case, section))
-        system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
-        return _integrate(system, started, progress, grid)
+        shadows = None
+        if sensitivities is None:
+            geometry = RingGeometry.from_case(case, section_properties(case, section))
+            system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
+        else:
+            from hifi_solver.section import section_model
+            from hifi_solver.tangent import shadows_of
+
+            model = section if section is not None else section_model(case)
+            geometry = RingGeometry.from_case(case, section_properties(case, model))
+            system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
+            shadows = shadows_of(case, system, sensitivities, model, relative_step=sensitivity_step)
+        return _integrate(system, started, progress, grid, shadows)
 
 
 # -- the section and surfaces of a case ---------------------------------------------------------------
@@ -223,8 +247,10 @@ class _Run:
 
 
 def _integrate(system: CoupledSystem, started: float, progress: Callable[[float], None] | None,
-               grid: Sequence[float] | None = None) -> tuple[CycleResult, list[float]]:  # fmt: skip
-    """The run and its accepted step angles [deg], on ``grid`` if given (see :func:`run_cycle`)."""
+               grid: Sequence[float] | None = None, shadows: Shadows | None = None
+               ) -> tuple[CycleResult, list[float]]:  # fmt: skip
+    """The run and its accepted step angles [deg], on ``grid`` if given (see :func:`run_cycle`),
+    with the ``shadows`` of the tangent carried along if given (hifi_solver.tangent)."""
     case = system.case
     numerics = case.numerics
     layout, scales = system.layout, system.scales
@@ -242,6 +268,8 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     except StepFailure as failure:
         raise SolverFailure(f"no steady state at TDC: {failure}") from None
     run.newton += solution.iterations
+    if shadows is not None:
+        shadows.start(system.step_data(steady), solution.y)
     stored_size = 2 * layout.land_interior + 2 * layout.flank_interior
     history = _History(layout.size, stored_size)
     history.push(0.0, solution, _stored_totals(system, solution))
@@ -287,10 +315,11 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         if time.perf_counter() > deadline:
             raise WallClockLimit(f"wall-clock limit of {numerics.wall_time_limit:g} s reached at {angle:.2f} deg")
         previous = history.angle_list[-1] - history.angle_list[-2] if history.count >= 2 else None
-        weights = bdf_weights(step_deg * seconds_per_degree, previous * seconds_per_degree if previous else None)
+        dt_previous = previous * seconds_per_degree if previous else None
+        weights = np.array(bdf_weights(step_deg * seconds_per_degree, dt_previous))
         try:
             solution, totals, error, speed = system.step(
-                np.array(weights), history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations,
+                weights, history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations,
                 error_scale,
             )  # fmt: skip
         except StepFailure as failure:
@@ -321,6 +350,8 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         run.steps += 1
         angle = target
         taken.append(angle)
+        if shadows is not None:
+            shadows.advance(weights, history.view, target, solution.y)
         history.push(angle, solution, totals)
         offsets.append(angle - period_start)
         run.records.append(_record(angle * seconds_per_degree, angle, speed, solution))
@@ -338,6 +369,8 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
             # step-control decisions each period (a step accepted at 0.999 of the tolerance in
             # one period and rejected at 1.001 in the next makes periods differ by the local error).
             history.keep_last()
+            if shadows is not None:
+                shadows.new_period()
             step_deg = FIRST_STEP_DEG
             template, offsets = offsets, [0.0]
             template[-1] = period
@@ -369,7 +402,12 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         },
     }
     reason = "" if periodic else f"not periodic after {cycles:g} cycles (change {change:.2g})"
-    return cycle_result(case, steps, metrics, diagnostics, periodic, reason, plateau), taken
+    result = cycle_result(case, steps, metrics, diagnostics, periodic, reason, plateau)
+    if shadows is not None:
+        sensitivities = shadows.sensitivities(metrics, periods.starts[-1 - per_cycle], len(run.records),
+                                              periods.metrics, periods.starts, plateau)  # fmt: skip
+        result = dataclasses.replace(result, sensitivities=sensitivities)
+    return result, taken
 
 
 class _Periods:

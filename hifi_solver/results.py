@@ -11,7 +11,28 @@ from numpy.typing import NDArray
 
 from hifi_solver import outputs
 
-__all__ = ["CycleResult"]
+__all__ = ["CycleResult", "Sensitivities"]
+
+
+@dataclass(frozen=True)
+class Sensitivities:
+    """The derivatives of a run's summary scalars with respect to case fields.
+
+    ``values`` {name: value} the run's scalars; ``derivatives`` {path: {name: d value / d field}}
+    [output unit per field unit]; ``steps`` {path: h} the absolute step of each field [field
+    unit]; ``grid_steps`` the run's accepted steps; ``failures`` {path: reason} the fields whose
+    derivatives could not be computed (NaN); ``periodicity`` {path: the largest change, between
+    the last two periods, of the derivatives of the periodic scalars times |x| over the scalar}
+    (how far the tangent is from periodic; empty where not measured); ``method`` in words.
+    """
+
+    values: dict[str, float]
+    derivatives: dict[str, dict[str, float]]
+    steps: dict[str, float]
+    grid_steps: int
+    failures: dict[str, str]
+    periodicity: dict[str, float] = field(default_factory=dict)
+    method: str = ""
 
 
 @dataclass(frozen=True)
@@ -25,6 +46,8 @@ class CycleResult:
 
     ``converged`` is False when the run failed or did not become periodic; ``reason`` says why
     (for people) and ``timed_out`` whether it stopped at numerics.wall_time_limit.
+    ``sensitivities``: the scalars' derivatives where the run was asked for them
+    (:func:`hifi_solver.cycle.simulate_cycle`'s ``sensitivities``), else None.
     """
 
     curves: dict[str, NDArray]
@@ -35,6 +58,7 @@ class CycleResult:
     extra: dict[str, Any] = field(default_factory=dict)
     timed_out: bool = False
     step_curves: dict[str, NDArray] = field(default_factory=dict)
+    sensitivities: Sensitivities | None = None
 
     def __getattr__(self, name: str) -> NDArray:
         curves = self.__dict__.get("curves", {})

@@ -1,7 +1,9 @@
-"""Design sensitivities of the cycle's summary scalars: central differences on one step grid.
+"""Design sensitivities of the cycle's summary scalars: the run's tangent, and its reference,
+central differences on one step grid.
 
-The reference the tangent-linear sensitivities of issue 30 are to be measured against, and a
-first answer to "what does 0.05 mm more land width cost in FMEP": for each case field, the
+:func:`tangent_sensitivities` (simulate_cycle's ``sensitivities``, :mod:`hifi_solver.tangent`) is
+what the product computes: about five plain runs for eleven fields. :func:`finite_difference_sensitivities`
+is the reference it is measured against (docs/model.md 3.9.7, 3.9.8): for each case field, the
 derivative of every summary scalar (:func:`hifi_solver.outputs.scalars`) by central differences
 of two cycles at the field's value x +- h. Plain differences of two :func:`simulate_cycle` runs
 are noise: each run draws its own step grid (step control, periodicity), and a perturbation of
@@ -15,20 +17,20 @@ validation/sensitivity_study.py).
 A minimum over the cycle is differentiated at its step, which holds while the step of the
 minimum does not change between x - h and x + h.
 
-Cost: two cycles per field (22 for the default space's 11 variables), each at the tighter
-Newton tolerance, or one with forward differences; a tangent-linear solve would reuse each
-step's factorisation instead.
+Cost of the differences: two cycles per field (22 for the default space's 11 variables), each at
+the tighter Newton tolerance, or one with forward differences.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "check_paths",
-           "column_name", "field_step", "finite_difference_sensitivities"]  # fmt: skip
+from hifi_solver.results import Sensitivities
+
+__all__ = ["DEFAULT_NEWTON_TOLERANCE", "DEFAULT_RELATIVE_STEP", "Sensitivities", "check_paths", "column_name",
+           "display_step", "field_step", "finite_difference_sensitivities", "tangent_sensitivities"]  # fmt: skip
 
 # Relative step of a field: the differences' truncation error is c h^2 and their round-off the
 # solution's error over h; Newton converged to 1e-10 (scaled) puts that at about 1e-6 at 1e-4.
@@ -41,19 +43,15 @@ def column_name(output: str, path: str) -> str:
     return f"d({output})/d({path})"
 
 
-@dataclass(frozen=True)
-class Sensitivities:
-    """The base run's summary scalars ``values`` {name: value} and their derivatives
-    ``derivatives`` {path: {name: d value / d field}} [output unit per field unit], with the
-    absolute ``steps`` {path: h} of each field and the base run's step count ``grid_steps``.
-    ``failures`` {path: reason}: the fields whose perturbed runs failed on the grid (a Newton
-    that does not reach its tolerance at a step the base run took), their derivatives NaN."""
+def display_step(case: Any, path: str) -> tuple[float, str]:
+    """The change of a case field that its sensitivities are shown per, [field unit] and in words:
+    0.01 mm of a length (0.1 um of one below 0.1 mm, such as a land opening), else 1 % of its value."""
+    from hifi_solver.case import SimulationCase
 
-    values: dict[str, float]
-    derivatives: dict[str, dict[str, float]]
-    steps: dict[str, float]
-    grid_steps: int
-    failures: dict[str, str]
+    value = case.get(path)
+    if SimulationCase.field_info(path)["unit"] == "m":
+        return (1e-5, "0.01 mm") if value == 0 or abs(value) >= 1e-4 else (1e-7, "0.1 um")
+    return 0.01 * abs(value), f"1 % ({0.01 * abs(value):.4g} {SimulationCase.field_info(path)['unit']})"
 
 
 def field_step(case: Any, path: str, relative_step: float) -> float:
@@ -92,6 +90,20 @@ def check_paths(case: Any, paths: Sequence[str], relative_step: float = DEFAULT_
             raise ValueError(f"paths: {path} is not allowed: the surface tables are built from it, and every "
                              "perturbed run would build new ones")  # fmt: skip
     return {path: field_step(case, path, relative_step) for path in paths}
+
+
+def tangent_sensitivities(case: Any, paths: Sequence[str], *, relative_step: float | None = None) -> Sensitivities:
+    """The derivatives of the case's summary scalars with respect to the case fields ``paths`` by
+    the run's tangent (:mod:`hifi_solver.tangent`): :func:`hifi_solver.cycle.simulate_cycle`'s
+    ``sensitivities``, with the tangent's relative step ``relative_step`` in (0, 0.01] (default
+    hifi_solver.tangent.TANGENT_RELATIVE_STEP). Raises ValueError for a bad argument and
+    SolverFailure when the run fails or does not become periodic."""
+    from hifi_solver.cycle import SolverFailure, run_cycle
+
+    result = run_cycle(case, sensitivities=paths, sensitivity_step=relative_step)[0]
+    if not result.converged:
+        raise SolverFailure(f"the run did not converge: {result.reason}")
+    return result.sensitivities
 
 
 def finite_difference_sensitivities(

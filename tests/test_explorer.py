@@ -112,6 +112,33 @@ def test_verify_runs_the_solver_on_the_design(model):
     assert answer["scalars"]["fmep_total"] == {"value": expected, "text": shown_text("fmep_total", expected)}
 
 
+def test_verify_with_sensitivities_shows_the_solvers_derivatives(model):
+    # The page's table: each scalar's change per the display step of each variable, from the
+    # verified run's tangent (the same computation as simulate_cycle's sensitivities).
+    from hifi_solver.sensitivity import display_step, tangent_sensitivities
+
+    explorer = Explorer(Surrogate.load(model), small_case(), None, str(model))
+    design = _defaults() | {"ring.land_width_upper": 0.3e-3}
+    answer = verify_payload(explorer, {"design": design, "sensitivities": True})
+    assert answer["converged"]
+    table = answer["sensitivities"]
+    assert [row["path"] for row in table["rows"]] == list(explorer.surrogate.space.paths)
+    assert "tangent" in table["method"]
+    assert not table["failures"]
+    case = small_case(**design)
+    found = tangent_sensitivities(case, list(explorer.surrogate.space.paths))
+    for row in table["rows"]:
+        step, label = display_step(case, row["path"])
+        assert (row["step"], row["label"]) == (step, label)
+        change = found.derivatives[row["path"]]["fmep_total"] * step
+        assert row["changes"]["fmep_total"] == {"value": change, "text": shown_text("fmep_total", change)}
+    plain = verify_payload(explorer, {"design": design})
+    assert "sensitivities" not in plain
+    assert plain["scalars"] == answer["scalars"]  # the run itself is the same
+    with pytest.raises(ValueError, match=r"sensitivities = 'yes' is not allowed: expected true or false"):
+        verify_payload(explorer, {"design": design, "sensitivities": "yes"})
+
+
 def test_the_pareto_front_of_an_optimisation_record(model):
     verified = [
         {"feasible": True, "fmep_total": x, "oil_left_downstroke": y} for x, y in ((1, 3), (2, 2), (3, 1), (3, 3))
@@ -204,6 +231,24 @@ def test_the_page_in_a_browser(server, model, tmp_path, capsys, report):
         assert solver_text == shown_text("fmep_total", result.scalars["fmep_total"])
         assert browser.evaluate("state.solver.scalars.fmep_total.value") == result.scalars["fmep_total"]
         assert browser.evaluate("document.getElementById('status').textContent").startswith("solver: converged")
+        assert browser.evaluate("document.getElementById('sensitivities').hidden")
+
+        # With its sensitivities: the table of the solver's derivatives, one row per variable.
+        browser.evaluate("document.getElementById('with-sensitivities').click()")
+        browser.mouse("mousePressed", *button)
+        browser.mouse("mouseReleased", *button)
+        shown_rows = (
+            "!document.getElementById('sensitivities').hidden && "
+            "document.querySelectorAll('#sensitivity-table tbody tr').length"
+        )
+        rows = browser.wait_for(shown_rows, timeout=300)
+        assert rows == len(design)
+        column = browser.evaluate("state.solver.sensitivities.scalars.indexOf('fmep_total')") + 1
+        shown_change = browser.evaluate(f"document.getElementById('sensitivity-ring.expander_load').cells[{column}]"
+                                        ".textContent")  # fmt: skip
+        assert shown_change == browser.evaluate(
+            "state.solver.sensitivities.rows.find(r => r.path === 'ring.expander_load').changes.fmep_total.text"
+        )
         browser.screenshot(tmp_path / "explorer.png")
     finally:
         browser.close()

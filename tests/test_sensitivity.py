@@ -1,5 +1,5 @@
-"""Design sensitivities by central differences on one step grid: the plateau of a step study,
-linearity, the fixed grid itself and bad input."""
+"""Design sensitivities: central differences on one step grid (the plateau of a step study,
+linearity, the fixed grid itself, bad input) and the run's tangent against them."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import math
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from hifi_solver import default_case, simulate_cycle
 from hifi_solver.cycle import SolverFailure
-from hifi_solver.sensitivity import finite_difference_sensitivities
+from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, finite_difference_sensitivities, tangent_sensitivities
 
 FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "oil_left_downstroke",
            "oil_left_upstroke")  # fmt: skip
@@ -92,20 +93,83 @@ def test_a_failed_base_run_is_an_error_not_a_zero():
         finite_difference_sensitivities(case, ["ring.expander_load"])
 
 
-def test_tlocr_simulate_prints_and_writes_the_sensitivities(study, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def tangent(study):
+    """The tangent of the study's base run (the differences' Newton tolerance: the same step grid)."""
+    case, _ = study
+    tight = case.replace(**{"numerics.newton_tolerance": DEFAULT_NEWTON_TOLERANCE})
+    return simulate_cycle(tight, sensitivities=PATHS)
+
+
+def test_the_tangent_agrees_with_the_central_differences(study, tangent):
+    # On the same step grid the tangent and the differences differentiate the same discrete
+    # solution: they agree to the differences' own plateau (1e-4 of a derivative at most, and 1e-6
+    # of an elasticity, as above) plus the tangent's step error (its forward difference of the
+    # residual at 1e-8: 1.4e-4 of a derivative at most over the step study's 13 designs,
+    # docs/benchmarks/sensitivities). Bound: issue 30's 1e-3, or 1e-5 of an elasticity.
+    case, by_step = study
+    found = tangent.sensitivities
+    assert not found.failures
+    assert found.grid_steps == by_step[1e-4].grid_steps
+    worst = 0.0
+    for path in PATHS:
+        scale = 1.0 / abs(case.get(path))
+        for name in FIGURES:
+            central, ahead = by_step[1e-4].derivatives[path][name], found.derivatives[path][name]
+            size = abs(by_step[1e-4].values[name]) * scale
+            worst = max(worst, abs(ahead - central) / max(abs(central), size))
+            assert ahead == pytest.approx(central, rel=1e-3, abs=1e-5 * size), (path, name)
+    print(f"the tangent against central differences at 1e-4: {worst:.2g} of a derivative (or elasticity) at most")
+    # the tangent of the periodic orbit has converged with the state
+    print(f"the tangent's periodicity: {max(found.periodicity.values()):.2g}")
+    assert max(found.periodicity.values()) < 1e-4
+
+
+def test_the_tangent_leaves_the_run_unchanged_to_the_bit(study, tangent):
+    case, _ = study
+    tight = case.replace(**{"numerics.newton_tolerance": DEFAULT_NEWTON_TOLERANCE})
+    plain = simulate_cycle(tight)
+    assert plain.sensitivities is None
+    assert tangent.scalars == plain.scalars
+    for name, curve in plain.step_curves.items():
+        assert np.array_equal(tangent.step_curves[name], curve, equal_nan=True), name
+    assert tangent.sensitivities.values == {name: plain.scalars[name] for name in tangent.sensitivities.values}
+    d = tangent.sensitivities.derivatives["ring.expander_load"]  # the outputs' linear relation holds
+    assert d["fmep_total"] == pytest.approx(d["fmep_viscous"] + d["fmep_boundary"], rel=1e-6)
+
+
+def test_the_tangent_refuses_what_it_cannot_differentiate():
+    case = default_case()
+    with pytest.raises(ValueError, match=r"paths: interface\.cavitation"):
+        simulate_cycle(case, sensitivities=["interface.cavitation"])
+    with pytest.raises(ValueError, match=r"paths: numerics\.step_tolerance .*numerical setting"):
+        tangent_sensitivities(case, ["numerics.step_tolerance"])
+    with pytest.raises(ValueError, match="relative_step"):
+        tangent_sensitivities(case, ["ring.expander_load"], relative_step=0.5)
+    from hifi_solver.section import section_model
+
+    coarse = section_model(case, mesh_size=2 * section_model(case).mesh_size)
+    with pytest.raises(ValueError, match=r"ring\.land_width_upper is not allowed with a given section model"):
+        simulate_cycle(case, section=coarse, sensitivities=["ring.land_width_upper"])
+    found = simulate_cycle(case, section=coarse, sensitivities=["ring.expander_load"]).sensitivities
+    assert math.isfinite(found.derivatives["ring.expander_load"]["fmep_total"])
+
+
+def test_tlocr_simulate_prints_and_writes_the_sensitivities(tmp_path, capsys):
     from pipelines.cli import main
 
-    _case, by_step = study
     code = main(["simulate", "--sensitivities", "ring.expander_load", "ring.land_width_upper", "--out", str(tmp_path)])
     assert code == 0
     shown = capsys.readouterr().out
     assert "ring.expander_load (1 % (7.5 N/m))" in shown
     assert "ring.land_width_upper (0.01 mm)" in shown
     record = json.loads((tmp_path / "sensitivities.json").read_text())
-    for path in ("ring.expander_load", "ring.land_width_upper"):  # the same computation as the study's
+    found = tangent_sensitivities(default_case(), ["ring.expander_load", "ring.land_width_upper"])
+    for path in ("ring.expander_load", "ring.land_width_upper"):  # the same computation
         for name in FIGURES:
-            assert record["derivatives"][path][name] == pytest.approx(by_step[1e-4].derivatives[path][name], rel=1e-12)
+            assert record["derivatives"][path][name] == pytest.approx(found.derivatives[path][name], rel=1e-12)
     assert record["display_steps"]["ring.land_width_upper"] == {"step": 1e-5, "label": "0.01 mm"}
+    assert "tangent" in record["method"]
     assert (tmp_path / "sensitivities.png").stat().st_size > 0
 
 
@@ -158,7 +222,7 @@ def test_a_store_with_sensitivities_holds_the_derivatives_of_its_designs(tmp_pat
     assert (designs["status"] == "ok").all()
     # A row's derivatives are those of its design, computed again here (the same computation).
     row = designs.iloc[0]
-    found = finite_difference_sensitivities(space.case([row[path] for path in paths]), list(paths), scheme="forward")
+    found = tangent_sensitivities(space.case([row[path] for path in paths]), list(paths))
     for path in paths:
         for name in FIGURES:
             assert row[column_name(name, path)] == pytest.approx(found.derivatives[path][name], rel=1e-12)
@@ -196,3 +260,25 @@ def test_a_field_whose_run_fails_on_the_grid_is_nan_and_named(monkeypatch):
     assert "Newton did not converge" in found.failures["ring.expander_load"]
     assert all(math.isnan(value) for value in found.derivatives["ring.expander_load"].values())
     assert all(math.isfinite(found.derivatives["engine.speed_rpm"][name]) for name in FIGURES)
+
+
+def test_tlocr_simulate_logs_the_sensitivities_to_mlflow(tmp_path):
+    import mlflow
+
+    from pipelines.cli import main
+
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    argv = ["simulate", "--sensitivities", "ring.expander_load", "--track", "--tracking-uri", uri,
+            "--out", str(tmp_path / "run")]  # fmt: skip
+    assert main(argv) == 0
+    client = mlflow.MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("tlocr-simulations")
+    (run,) = client.search_runs([experiment.experiment_id])
+    record = json.loads((tmp_path / "run" / "sensitivities.json").read_text())
+    logged = run.data.metrics["d_fmep_total_per_d_ring.expander_load"]
+    assert logged == pytest.approx(record["derivatives"]["ring.expander_load"]["fmep_total"], rel=1e-12)
+    assert run.data.metrics["fmep_total"] == pytest.approx(record["values"]["fmep_total"], rel=1e-12)
+    names = {artifact.path for artifact in client.list_artifacts(run.info.run_id)}
+    assert {"sensitivities.png", "sensitivities.json", "summary.json", "cycle.parquet"} <= names
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["sensitivities"] == record["derivatives"]

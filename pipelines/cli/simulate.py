@@ -49,6 +49,8 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     frame.to_parquet(temporary, index=False)
     temporary.replace(out / "cycle.parquet")
     summary = json_safe({**result.summary(), "reason": result.reason})
+    if result.sensitivities is not None:  # d(scalar)/d(field), also in sensitivities.json with their steps
+        summary["sensitivities"] = json_safe(result.sensitivities.derivatives)
     write_atomic(out / "summary.json", json.dumps(summary, indent=2, allow_nan=False) + "\n")
     case.to_toml(out / "case.toml")
     written = [out / "cycle.parquet", out / "summary.json", out / "case.toml"]
@@ -103,17 +105,6 @@ SENSITIVITY_FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_
                        "oil_left_downstroke", "oil_left_upstroke")  # fmt: skip
 
 
-def display_step(case: Any, path: str) -> tuple[float, str]:
-    """The change of a case field that its sensitivities are shown per, [field unit] and in words:
-    0.01 mm of a length (0.1 um of one below 0.1 mm, such as a land opening), else 1 % of its value."""
-    from hifi_solver.case import SimulationCase
-
-    value = case.get(path)
-    if SimulationCase.field_info(path)["unit"] == "m":
-        return (1e-5, "0.01 mm") if value == 0 or abs(value) >= 1e-4 else (1e-7, "0.1 um")
-    return 0.01 * abs(value), f"1 % ({0.01 * abs(value):.4g} {SimulationCase.field_info(path)['unit']})"
-
-
 def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
     """``sensitivities.json`` (values, derivatives, steps and the display steps) and
     ``sensitivities.png`` (a tornado chart: each field's change of FMEP and of the down-stroke oil
@@ -121,6 +112,7 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
     import numpy as np
 
     from hifi_solver.files import write_atomic
+    from hifi_solver.sensitivity import display_step
     from pipelines._figures import figure, save_png
 
     shown = {path: display_step(case, path) for path in sensitivities.derivatives}
@@ -131,7 +123,8 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
         "grid_steps": sensitivities.grid_steps,
         "display_steps": {path: {"step": step, "label": label} for path, (step, label) in shown.items()},
         "failures": sensitivities.failures,
-        "method": "central differences on the base run's step grid (hifi_solver.sensitivity)",
+        "periodicity": sensitivities.periodicity,
+        "method": sensitivities.method,
     }
     write_atomic(out / "sensitivities.json", json.dumps(json_safe(record), indent=2, allow_nan=False) + "\n")
     paths = sorted(shown, key=lambda path: np.nan_to_num(abs(sensitivities.derivatives[path]["fmep_total"]
@@ -144,12 +137,13 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
         ax.axvline(0.0, color="0.3", linewidth=0.8)
         ax.set(xlabel=f"change of {name} [%]", title=name)
     axes[0].set_yticks(np.arange(len(paths)), [f"{path} (per {shown[path][1]})" for path in paths])
-    fig.suptitle("Design sensitivities at this design (central differences on one step grid)")
+    fig.suptitle(f"Design sensitivities at this design ({sensitivities.method.split(' (')[0]})")
     return [out / "sensitivities.json", save_png(fig, out / "sensitivities.png")]
 
 
 def _print_sensitivities(sensitivities: Any, case: Any) -> None:
     from hifi_solver import outputs
+    from hifi_solver.sensitivity import display_step
 
     units = {name: outputs.display(name) for name in SENSITIVITY_FIGURES}
     print("sensitivities: the change of each figure per the step of each field")
@@ -206,20 +200,20 @@ def _simulate(args: argparse.Namespace) -> int:
         def progress(fraction: float) -> None:
             bar.update(round(fraction * case.numerics.max_cycles) - bar.n)
 
-    result = simulate_cycle(case, progress=progress if show_bar else None)
+    if paths:
+        print(f"sensitivities: {len(paths)} fields, by the run's tangent", file=sys.stderr)
+    result = simulate_cycle(case, progress=progress if show_bar else None, sensitivities=paths or None)
     if show_bar:  # periodic before the largest number of cycles: the bar ends full, at the cycles run
         bar.total = bar.n = int(result.summary().get("cycles", bar.n)) or bar.n
         bar.refresh()
         bar.close()
-    write_result(result, case, out)
+    written = write_result(result, case, out)
     summary = result.summary()
-    sensitivities = None
-    if paths and result.converged:
-        from hifi_solver.sensitivity import finite_difference_sensitivities
-
-        print(f"sensitivities: {len(paths)} fields, two cycles each on the design's step grid", file=sys.stderr)
-        sensitivities = finite_difference_sensitivities(case, paths)
-        write_sensitivities(sensitivities, case, out)
+    sensitivities = result.sensitivities if result.converged else None
+    if sensitivities is not None:
+        written += write_sensitivities(sensitivities, case, out)
+    if args.track:
+        _track(args, case, result, out, written)
     if args.json:
         record = {**summary, "reason": result.reason}
         if sensitivities is not None:
@@ -233,6 +227,34 @@ def _simulate(args: argparse.Namespace) -> int:
             _print_sensitivities(sensitivities, case)
         print(f"results in {out}")
     return EXIT_OK if result.converged else EXIT_FAILURE
+
+
+SIMULATIONS_EXPERIMENT = "tlocr-simulations"
+
+
+def _track(args: argparse.Namespace, case: Any, result: Any, out: Path, written: list[Path]) -> None:
+    """Log the run to MLflow (``--track``): the case's changed fields, the summary's finite figures,
+    the derivatives (``d(OUTPUT)/d(PATH)``) and every file written, the plots among them."""
+    import math
+
+    from hifi_solver import SOLVER_VERSION, default_case
+    from hifi_solver.sensitivity import column_name
+    from pipelines.tracking import start_run
+
+    default = default_case()
+    changed = {path: case.get(path) for path in case.field_paths() if case.get(path) != default.get(path)}
+    metrics = {key: value for key, value in result.summary().items() if math.isfinite(value)}
+    if result.sensitivities is not None:
+        metrics |= {column_name(name, path).replace("(", "_").replace(")", "").replace("/", "_per_"): value
+                    for path, derivatives in result.sensitivities.derivatives.items()
+                    for name, value in derivatives.items() if math.isfinite(value)}  # fmt: skip
+    with start_run(SIMULATIONS_EXPERIMENT, uri=args.options["tracking_uri"] or None,
+                   run_name=f"simulate {out.name}") as mlflow:  # fmt: skip
+        mlflow.log_params({"solver_version": SOLVER_VERSION, "out": str(out.resolve()),
+                           "changed_fields": json.dumps(changed, default=str)[:6000]})  # fmt: skip
+        mlflow.log_metrics(metrics)
+        for path in written:
+            mlflow.log_artifact(str(path))
 
 
 def _sensitivity_paths(case: Any, given: list[str] | None) -> list[str]:
@@ -265,8 +287,16 @@ def register(commands: argparse._SubParsersAction) -> None:
     simulate.add_argument(
         "--sensitivities", nargs="*", metavar="PATH",
         help="also the derivatives of the figures with respect to these case fields (none given: the default design "
-             "space's variables), by central differences on the run's step grid, two cycles per field; a table, "
+             "space's variables), by the run's tangent (about 5 times a plain run for 11 fields); a table, "
              "sensitivities.json and a tornado chart sensitivities.png",
     )  # fmt: skip
+    simulate.add_argument(
+        "--track",
+        action="store_true",
+        help="log the run to MLflow (experiment tlocr-simulations): figures, derivatives and plots",
+    )
+    simulate.add_argument(
+        "--tracking-uri", metavar="URI", help="MLflow tracking URI (then MLFLOW_TRACKING_URI, then sqlite:///mlflow.db)"
+    )  # fmt: skip
     add_allow_large(simulate, "build the surface tables and the section model")
-    handler(simulate, _simulate, case=None, out="results/simulate")
+    handler(simulate, _simulate, case=None, out="results/simulate", tracking_uri="")

@@ -9,8 +9,11 @@ data) draws its charts itself in SVG. It binds to 127.0.0.1 only. Its JSON API:
   (with the text `tlocr query` prints for it), the learned curves over crank angle with their
   standard deviations, the coverage check (outside the space, far from the training designs) and
   the server's time [ms];
-- ``POST /api/verify`` ``{"design": ...}``: :func:`hifi_solver.simulate_cycle` of the base case
-  with the design, its scalars and curves;
+- ``POST /api/verify`` ``{"design": ..., "sensitivities": false}``: :func:`hifi_solver.simulate_cycle`
+  of the base case with the design, its scalars and curves; with ``"sensitivities": true`` also
+  the solver's derivatives of the scalars with respect to the model's variables (the run's
+  tangent, about five times the solve), as the change of each scalar per a display step of each
+  variable (hifi_solver.sensitivity.display_step);
 - ``GET /api/pareto``: the verified designs of the last optimisation (``loop.json`` of
   ``--optimization DIR``) on the plane of its two objectives, with its front.
 
@@ -170,11 +173,23 @@ def verify_case(explorer: Explorer, payload: Any) -> Any:
     before a solve is started."""
     design = {path: values[0] for path, values in _design(explorer, payload).items()}
     explorer.surrogate.design_matrix({path: [value] for path, value in design.items()})  # the model's variables
+    wants_sensitivities(payload)
     return explorer.base_case.replace(**design)
 
 
-def solved_payload(explorer: Explorer, case: Any, simulate: Callable[[Any], Any] | None = None) -> dict[str, Any]:
-    """``simulate`` (default simulate_cycle) of ``case``: its scalars and curves, JSON-ready."""
+def wants_sensitivities(payload: Mapping[str, Any]) -> bool:
+    """Whether a verify request asks for the sensitivities (its optional ``"sensitivities"``: true or false)."""
+    wanted = payload.get("sensitivities", False)
+    if not isinstance(wanted, bool):
+        raise ValueError(f"sensitivities = {_quoted(wanted)} is not allowed: expected true or false")
+    return wanted
+
+
+def solved_payload(explorer: Explorer, case: Any, simulate: Callable[..., Any] | None = None, *,
+                   sensitivities: bool = False) -> dict[str, Any]:  # fmt: skip
+    """``simulate`` (default simulate_cycle) of ``case``: its scalars and curves, JSON-ready; with
+    ``sensitivities`` (``simulate`` then called with the model's variables as its
+    ``sensitivities``) also each scalar's change per the display step of each variable."""
     import numpy as np
 
     from hifi_solver import outputs
@@ -183,22 +198,46 @@ def solved_payload(explorer: Explorer, case: Any, simulate: Callable[[Any], Any]
     if simulate is None:
         from hifi_solver import simulate_cycle as simulate
     started = time.perf_counter()
-    result = simulate(case)
+    paths = list(explorer.surrogate.space.paths)
+    result = simulate(case, sensitivities=paths) if sensitivities else simulate(case)
+    names = [name for name in explorer.surrogate.scalar_names if name in result.scalars]
     scalars = {name: {"value": float(result.scalars[name]), "text": shown_text(name, float(result.scalars[name]))}
-               for name in explorer.surrogate.scalar_names if name in result.scalars}  # fmt: skip
+               for name in names}  # fmt: skip
     curves = {}
     for name in explorer.surrogate.curve_names:
         values = np.asarray(result.curves[name], float) * outputs.display(name, curve=True)[1]
         curves[name] = [v if math.isfinite(v) else None for v in values.tolist()]
-    return {"converged": bool(result.converged), "reason": result.reason, "scalars": scalars, "curves": curves,
-            "crank_angle_deg": np.asarray(result.curves["crank_angle_deg"], float).tolist(),
-            "seconds": time.perf_counter() - started}  # fmt: skip
+    answer = {"converged": bool(result.converged), "reason": result.reason, "scalars": scalars, "curves": curves,
+              "crank_angle_deg": np.asarray(result.curves["crank_angle_deg"], float).tolist(),
+              "seconds": time.perf_counter() - started}  # fmt: skip
+    if sensitivities and result.sensitivities is not None:
+        answer["sensitivities"] = _sensitivity_rows(case, result.sensitivities, paths, names)
+    return answer
+
+
+def _sensitivity_rows(case: Any, found: Any, paths: list[str], names: list[str]) -> dict[str, Any]:
+    """The page's table of the derivatives ``found`` (hifi_solver.results.Sensitivities): for each
+    variable its display step and each scalar's change per that step (value [SI] and text, or None)."""
+    from hifi_solver.sensitivity import display_step
+    from pipelines.workflows.query import shown_text
+
+    rows = []
+    for path in paths:
+        step, label = display_step(case, path)
+        changes = {}
+        for name in names:
+            change = found.derivatives[path][name] * step
+            changes[name] = {"value": change, "text": shown_text(name, change)} if math.isfinite(change) else None
+        rows.append({"path": path, "step": step, "label": label, "changes": changes})
+    return {"rows": rows, "scalars": names, "failures": dict(found.failures), "method": found.method}
 
 
 def verify_payload(explorer: Explorer, payload: Mapping[str, Any],
-                   simulate: Callable[[Any], Any] | None = None) -> dict[str, Any]:  # fmt: skip
-    """The solver's answer for one design: ``simulate`` (default simulate_cycle) of the base case with it."""
-    return solved_payload(explorer, verify_case(explorer, payload), simulate)
+                   simulate: Callable[..., Any] | None = None) -> dict[str, Any]:  # fmt: skip
+    """The solver's answer for one design: ``simulate`` (default simulate_cycle) of the base case
+    with it, with the sensitivities if the request asks for them."""
+    return solved_payload(explorer, verify_case(explorer, payload), simulate,
+                          sensitivities=wants_sensitivities(payload))  # fmt: skip
 
 
 def _json_kind(value: Any) -> str:
@@ -404,7 +443,9 @@ def _routes(explorer: Explorer, log: Callable[[str], None], request_timeout: flo
         return answer
 
     async def verify(request: Any) -> Any:
-        case = verify_case(explorer, await _body(request, request_timeout))
+        body = await _body(request, request_timeout)
+        case = verify_case(explorer, body)
+        with_sensitivities = wants_sensitivities(body)
         if not busy.acquire(blocking=False):
             raise Refusal(429, "busy: the solver is verifying another design; try again when it is done")
         done: concurrent.futures.Future = concurrent.futures.Future()
@@ -412,7 +453,7 @@ def _routes(explorer: Explorer, log: Callable[[str], None], request_timeout: flo
 
         def solve() -> None:
             try:
-                result, error = solved_payload(explorer, case), None
+                result, error = solved_payload(explorer, case, sensitivities=with_sensitivities), None
             except BaseException as failure:
                 result, error = None, failure
             busy.release()  # before the answer: a page that asks again at once is not told "busy"

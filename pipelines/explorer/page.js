@@ -202,19 +202,45 @@ function drawPareto() {
 
 async function verify() {
   const status = document.getElementById("status");
-  status.textContent = "solving the engine cycle...";
+  const sensitivities = document.getElementById("with-sensitivities").checked;
+  status.textContent = sensitivities ? "solving the engine cycle and its tangent..." : "solving the engine cycle...";
   try {
     const design = currentDesign();
-    const result = await api("/api/verify", { design });
+    const result = await api("/api/verify", { design, sensitivities });
     if (JSON.stringify(design) !== JSON.stringify(currentDesign())) return;  // moved on meanwhile
     state.solver = result;
     for (const [name, s] of Object.entries(result.scalars)) document.getElementById("solver-" + name).textContent = s.text;
     status.textContent = (result.converged ? "solver: converged" : "solver: " + result.reason) +
                          ` in ${result.seconds.toFixed(1)} s`;
     for (const name of state.space.curves) drawCurve(name);
+    drawSensitivities(result.sensitivities);
   } catch (error) {
     status.textContent = "verify failed: " + error.message;
   }
+}
+
+// The table of the verified run's sensitivities: a row per variable (per its display step), a
+// column per output; hidden when the verify did not ask for them.
+function drawSensitivities(found) {
+  const box = document.getElementById("sensitivities");
+  box.hidden = !found;
+  if (!found) return;
+  document.getElementById("sensitivity-method").textContent = found.method;
+  const table = document.getElementById("sensitivity-table");
+  const head = element("tr");
+  head.append(element("th", {}, "variable (step)"), ...found.scalars.map(name => element("th", {}, name)));
+  table.tHead.replaceChildren(head);
+  const rows = found.rows.map(row => {
+    const line = element("tr", { id: "sensitivity-" + row.path });
+    line.append(element("td", {}, `${row.path} (${row.label})`));
+    for (const name of found.scalars) {
+      const change = row.changes[name];
+      line.append(element("td", { className: change && change.value < 0 ? "down" : "up" },
+                          change ? change.text : "failed"));
+    }
+    return line;
+  });
+  table.tBodies[0].replaceChildren(...rows);
 }
 
 async function start() {
