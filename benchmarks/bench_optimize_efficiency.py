@@ -20,8 +20,8 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
   (:func:`run_local`: SLSQP with forward differences whose d + 1 solves run side by side, COBYQA
   derivative-free one solve at a time); deterministic, so one run stands for every seed.
   ``slsqp_sensitivities``: SLSQP with the solver's design sensitivities for its gradients
-  (:func:`run_local_sensitivities`: forward differences on each point's own step grid, every
-  run counted).
+  (:func:`run_local_sensitivities`: each point one run with its tangent, counted once, its CPU
+  in the arm's).
 - ``qlognei``: BoTorch's constrained qLogNoisyExpectedImprovement in its tutorial's closed loop
   (:func:`run_botorch`): the default design, 10 Sobol' designs of the whole cube, then batches of
   ``--workers`` designs on a GP of the objective and the constrained outputs.
@@ -98,10 +98,6 @@ ARMS = SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS + LOOP_ARMS
 # the loop's polish takes (POLISH_STEP), large beside the solver's FMEP noise (0.01-0.03 Pa, issue
 # 31) and small beside the design space, so that noise and curvature both stay small in a difference.
 LOCAL_STEP, LOCAL_RADIUS = 1e-3, 0.1
-# slsqp_sensitivities keeps its designs this far (relative) inside every constraint: its figures
-# are those of its own step grids at a tight Newton tolerance, and a plain solve of the same design
-# (another step grid) moves the upper MOFT minimum by up to 6.8e-4 (docs/model.md 3.8.1).
-SENSITIVITY_MARGIN = 1e-3
 # The qlognei arm: Sobol' designs of the whole cube after the default design (GPSampler's 10
 # startup trials), and optimize_acqf's restarts and raw samples (the BoTorch tutorials' 10 and 512).
 BOTORCH_INITIAL, BOTORCH_RESTARTS, BOTORCH_RAW_SAMPLES = 10, 10, 512
@@ -376,29 +372,27 @@ def run_local(arm: str, runs: int, *, workers: int, simulate: Callable | None,
 def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | None,
                             start_ring: dict[str, float] | None = None) -> dict[str, Any]:  # fmt: skip
     """SLSQP from the default design (or ``start_ring``) as :func:`run_local`'s, but with the
-    solver's design sensitivities for its gradients (hifi_solver.sensitivity: forward differences
-    on the point's own step grid, its mesh moved, Newton to 1e-10), where run_local's differences
-    of separate solves carry the step control's noise over their step. A gradient costs the point
-    and one run per variable, every one counted; a point without a gradient is one run at the same
-    Newton tolerance. The constraints are those of the default design's plain solve (the first
-    run, as for every arm). Runs one solve at a time (``workers`` unused: the differences share
-    the point's grid); ``simulate`` must be None (the real solver). Same result shape as
-    :func:`run_sampler`."""
+    solver's design sensitivities for its gradients: every point is one run of ``simulate_cycle``
+    with its tangent (``sensitivities``, docs/model.md 3.9.8), whose values and derivatives are
+    those of the same run, where run_local's differences of separate solves carry the step
+    control's noise over their step. Each run is counted once; its CPU (about four plain runs for
+    the nine ring variables, in this process) is in the arm's CPU. The constraints are those of
+    the default design's run (the first, as for every arm). Runs one solve at a time (``workers``
+    unused); ``simulate`` must be None (the real solver). Same result shape as :func:`run_sampler`."""
     import numpy as np
     from scipy.optimize import minimize
 
-    from dataset.runner import DesignTask
     from hifi_solver import simulate_cycle
     from hifi_solver.case import default_case
-    from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, finite_difference_sensitivities
 
     if simulate is not None:
-        raise ValueError("slsqp_sensitivities needs the real solver (its differences run on the solver's step grid)")
+        raise ValueError("slsqp_sensitivities needs the real solver (its gradients are the solver's tangent)")
     space, base = _ring_space(), default_case()
     variables, paths = space.variables, list(space.paths)
     started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
-    solved: dict[bytes, dict[str, Any]] = {}  # unit point -> {"value", "margins"[, "gradient", "jacobian"]}
+    solved: dict[bytes, dict[str, Any]] = {}  # unit point -> {"value", "margins", "gradient", "jacobian"}
+    state: dict[str, Any] = {}  # the default run's constraints, their scale and signs
 
     def ring_of(u: Any) -> dict[str, float]:
         return {v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)}
@@ -408,70 +402,56 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
         return np.array([x * math.log(v.high / v.low) if v.log_scale else v.high - v.low
                          for v, x in zip(variables, ring_of(u).values(), strict=True)])  # fmt: skip
 
-    default_row = _solve([DesignTask("slsqp_sensitivities-0", 0, 0, tuple(ring_of(
-        np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])).values()), space, base,
-        "optimisation")], None, None)[0]  # fmt: skip
-    if not (default_row["status"] == "ok" and default_row.get("converged") == 1):
-        raise RuntimeError(f"the default design's solve failed ({default_row['reason']}); no constraints")
-    constraints, scale = _constraints_from(default_row), float(default_row["fmep_total"])
-    history.append(_judge(default_row, {p: float(default_row[p]) for p in paths}, constraints))
-    # d violation / d value of each constraint: +-1 / |bound| (Constraint.violation is linear)
-    signs = np.array([(1.0 if c.kind == "max" else -1.0) / abs(c.bound) for c in constraints])
-
-    def record(summary: dict[str, Any], ring: dict[str, float]) -> None:
-        history.append(_judge({**summary, "converged": 1}, ring, constraints))
-
-    def at(u: Any, gradient: bool) -> dict[str, Any]:
+    def at(u: Any) -> dict[str, Any]:
         u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
         entry = solved.get(u.tobytes())
-        if entry is not None and (not gradient or "gradient" in entry):
+        if entry is not None:
             return entry
+        if len(history) + 1 > runs:
+            raise _Spent
         ring = ring_of(u)
-        case = base.replace(**ring)
-        if gradient:
-            if len(history) + 1 + len(paths) > runs:
-                raise _Spent
-            found = finite_difference_sensitivities(case, paths, scheme="forward")
-            values = found.values
-            record(values, ring)
-            for k, path in enumerate(paths):  # each forward run's figures, recovered exactly from its difference
-                step = found.steps[path]
-                shifted = {**ring, path: ring[path] + step}
-                record({name: values[name] + step * found.derivatives[path][name] for name in values}, shifted)
-                if shifted[path] > variables[k].high:  # a run, but no design of the space
-                    history[-1]["feasible"] = False
+        result = simulate_cycle(base.replace(**ring), sensitivities=paths)
+        values = {**result.summary(), "converged": int(result.converged)}
+        if not state:
+            if not result.converged:
+                raise RuntimeError(f"the default design's solve failed ({result.reason}); no constraints")
+            constraints = _constraints_from(values)
+            state.update(
+                constraints=constraints,
+                scale=float(values["fmep_total"]),
+                signs=np.array([(1.0 if c.kind == "max" else -1.0) / abs(c.bound) for c in constraints]),
+            )
+        constraints, scale, signs = state["constraints"], state["scale"], state["signs"]
+        history.append(_judge(values, ring, constraints))
+        found = result.sensitivities
+        if result.converged and found is not None and not found.failures:
             slopes = unit_slopes(u)
             derivative = {name: np.array([found.derivatives[path][name] for path in paths]) * slopes
                           for name in OUTPUTS}  # fmt: skip
-            entry = {"gradient": derivative["fmep_total"] / scale,
+            # d margin / du: the margin is -violation, linear in the value with slope -sign
+            entry = {"value": float(values["fmep_total"]) / scale, "gradient": derivative["fmep_total"] / scale,
+                     "margins": np.array([-c.violation(values[c.name]) for c in constraints]),
                      "jacobian": -signs[:, None] * np.array([derivative[c.name] for c in constraints])}  # fmt: skip
-        else:
-            if len(history) + 1 > runs:
-                raise _Spent
-            result = simulate_cycle(case.replace(**{"numerics.newton_tolerance": DEFAULT_NEWTON_TOLERANCE}))
-            values = result.summary()
-            if result.converged:
-                record(values, ring)
-            else:
-                history.append(_judge({**values, "converged": 0}, ring, constraints))
-            entry = {}
-        ok = bool(values.get("converged", 1)) if not gradient else True
-        entry["value"] = float(values["fmep_total"]) / scale if ok else 10.0
-        entry["margins"] = np.array([-c.violation(values[c.name]) if ok else -1.0 for c in constraints])
+        else:  # a failed run: a poor, flat point that SLSQP steps back from
+            entry = {"value": 10.0, "gradient": np.zeros(len(u)), "margins": -np.ones(len(constraints)),
+                     "jacobian": np.zeros((len(constraints), len(u)))}  # fmt: skip
         solved[u.tobytes()] = entry
-        if len(history) % 20 <= len(paths) or len(history) >= runs:
-            best = _fmep(best_within(history, runs))
-            _log(f"slsqp_sensitivities: {len(history)}/{runs} runs, best feasible {best} Pa")
+        if len(history) % 10 == 0 or len(history) >= runs:
+            _log(
+                f"slsqp_sensitivities: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa"
+            )
         return entry
 
-    start = np.array([float(v.to_unit(np.array([(start_ring or {}).get(v.path, v.default)]))[0]) for v in variables])
+    default = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])
+    start = default if start_ring is None else np.array([float(v.to_unit(np.array([start_ring[v.path]]))[0])
+                                                         for v in variables])  # fmt: skip
     with contextlib.suppress(_Spent):
-        minimize(lambda u: at(u, False)["value"], start, jac=lambda u: at(u, True)["gradient"], method="SLSQP",
+        at(default)  # the reference: its values set the constraints
+        minimize(lambda u: at(u)["value"], start, jac=lambda u: at(u)["gradient"], method="SLSQP",
                  bounds=[(0.0, 1.0)] * len(start),
-                 constraints=[{"type": "ineq", "fun": lambda u: at(u, False)["margins"] - SENSITIVITY_MARGIN,
-                               "jac": lambda u: at(u, True)["jacobian"]}],
+                 constraints=[{"type": "ineq", "fun": lambda u: at(u)["margins"], "jac": lambda u: at(u)["jacobian"]}],
                  options={"maxiter": runs, "ftol": 1e-9})  # fmt: skip
-    return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started,
+    return {"runs": history, "constraints": state.get("constraints", ()), "seconds": time.perf_counter() - started,
             "cpu_seconds": time.process_time() - cpu}  # fmt: skip
 
 

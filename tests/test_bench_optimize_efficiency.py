@@ -167,16 +167,16 @@ def test_bad_arguments_are_refused(bench):
 
 
 def test_slsqp_with_sensitivities_counts_every_run_and_needs_the_real_solver(bench):
-    # 12 runs: the default design's plain solve (the constraints), SLSQP's first point (the
-    # default again, Newton to 1e-10), then its gradient there (the point and one forward run per
-    # ring variable: 10); then no room for more.
-    result = bench.run_local_sensitivities(12, workers=1, simulate=None)
+    # Every point is one run with its tangent: the default design (its values set the
+    # constraints, and are a plain run's to the bit), then SLSQP's points, none solved twice.
+    from hifi_solver import default_case, simulate_cycle
+
+    result = bench.run_local_sensitivities(3, workers=1, simulate=None)
     runs = result["runs"]
-    assert len(runs) == 12
+    assert len(runs) == 3
     assert runs[0]["feasible"]
-    assert runs[1]["fmep_total"] == pytest.approx(runs[0]["fmep_total"], rel=1e-4)
-    assert runs[2]["ring"] == runs[1]["ring"]
-    shifted = [next(path for path in run["ring"] if run["ring"][path] != runs[2]["ring"][path]) for run in runs[3:]]
-    assert shifted == list(bench._ring_space().paths)  # one forward run per variable, in order
+    assert runs[0]["fmep_total"] == simulate_cycle(default_case()).scalars["fmep_total"]
+    assert len({json.dumps(run["ring"], sort_keys=True) for run in runs}) == 3
+    assert runs[1]["ring"] != runs[0]["ring"]
     with pytest.raises(ValueError, match="real solver"):
-        bench.run_local_sensitivities(12, workers=1, simulate=synthetic_simulate)
+        bench.run_local_sensitivities(3, workers=1, simulate=synthetic_simulate)
