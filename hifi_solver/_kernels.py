@@ -642,7 +642,10 @@ def bordered_factor(window, lower, upper, border_columns, border_rows, corner):
 
 @_jit
 def bordered_back(window, lower, upper, pivots, multipliers, solved_columns, border_rows, schur, rhs):
-    """x of :func:`bordered_solve` from the factors of :func:`bordered_factor`; rhs (F + b,). Returns (x, ok)."""
+    """x of :func:`bordered_solve` from the factors of :func:`bordered_factor`; rhs (F + b,). Returns (x, ok).
+
+    Its last steps are bordered_solve's, on the right-hand side's own column: bordered_solve keeps
+    that column beside B's in one array for its single pass, which a shared helper would split."""
     size = window.shape[0]
     border = schur.shape[0]
     solved = np.empty((size, 1))
