@@ -66,7 +66,7 @@ class DesignTask:
     space: DesignSpace
     base: Any
     source: str = "lhs"
-    sensitivities: tuple[str, ...] = ()  # fields whose derivatives the row also holds (forward differences)
+    sensitivities: tuple[str, ...] = ()  # fields whose derivatives the row also holds (the run's tangent)
 
 
 def _default_simulate(case: Any) -> Any:
@@ -565,9 +565,7 @@ def run_generation(
     """
     from dataset.store import StoreWriter, stored_ids
 
-    if plan.metadata.get("sensitivities") and simulate is not None:
-        raise ValueError("simulate: a store with sensitivities needs the real solver (its tangent runs with the "
-                         "solver's steps), not a stand-in")  # fmt: skip
+    _check_real_solver(plan.metadata, simulate)
     started = time.perf_counter()
     counts: dict[str, int] = {}
     design_seconds = []
@@ -640,6 +638,13 @@ def generate(
 OPTIMISATION_BLOCK = -1  # the block of rows that were not sampled from the space
 
 
+def _check_real_solver(metadata: dict[str, Any], simulate: Simulate | None) -> None:
+    """Refuse a stand-in ``simulate`` for a store with sensitivities (ValueError)."""
+    if metadata.get("sensitivities") and simulate is not None:
+        raise ValueError("simulate: a store with sensitivities needs the real solver (its tangent runs with the "
+                         "solver's steps), not a stand-in")  # fmt: skip
+
+
 def add_designs(
     out: str | os.PathLike[str],
     values: Any,
@@ -657,7 +662,8 @@ def add_designs(
 
     The designs run on the store's base case and solver configuration, so their ids are those a
     sample would give them; designs already stored are not run again (a rerun resumes). Their
-    block is OPTIMISATION_BLOCK and their index counts the store's rows of that block.
+    block is OPTIMISATION_BLOCK and their index counts the store's rows of that block. A store
+    with sensitivities gets them in these rows too (the real solver only).
     """
     import numpy as np
 
@@ -672,6 +678,8 @@ def add_designs(
     if values.shape[1] != space.dimension:
         raise ValueError(f"values has {values.shape[1]} columns; the store's space has {space.dimension}")
     base = base_case(metadata, str(out))
+    derivative_paths = tuple((metadata.get("sensitivities") or {}).get("paths", ()))
+    _check_real_solver(metadata, simulate)
     stored = load_dataset(out, curves=False).designs
     start = int((stored["block"] == OPTIMISATION_BLOCK).sum())
     ids = [design_id(tuple(map(float, row)), space, metadata["solver_config_digest"], metadata["solver_version"])
@@ -681,7 +689,8 @@ def add_designs(
     for row, key in zip(values, ids, strict=True):
         if key not in known and key not in tasks:
             index = start + len(tasks)
-            tasks[key] = DesignTask(key, OPTIMISATION_BLOCK, index, tuple(map(float, row)), space, base, source)
+            tasks[key] = DesignTask(key, OPTIMISATION_BLOCK, index, tuple(map(float, row)), space, base, source,
+                                    sensitivities=derivative_paths)  # fmt: skip
     rows = {}
     if tasks:
         if prepare is not None:

@@ -226,6 +226,16 @@ def test_a_store_with_sensitivities_holds_the_derivatives_of_its_designs(tmp_pat
     for path in paths:
         for name in FIGURES:
             assert row[column_name(name, path)] == pytest.approx(found.derivatives[path][name], rel=1e-12)
+    # A design added to the store (as the optimisation loop adds its runs) holds them too.
+    from dataset.runner import add_designs
+
+    added = add_designs(out, [[row[path] * 1.01 for path in paths]], source="optimisation", prepare=None,
+                        progress=False)[0]  # fmt: skip
+    again = tangent_sensitivities(space.case([row[path] * 1.01 for path in paths]), list(paths))
+    assert added[column_name("fmep_total", paths[0])] == pytest.approx(again.derivatives[paths[0]]["fmep_total"],
+                                                                      rel=1e-12)  # fmt: skip
+    with pytest.raises(ValueError, match="real solver"):
+        add_designs(out, [[row[path] * 1.02 for path in paths]], simulate=synthetic_simulate, prepare=None)
     # A space variable the differences cannot take is refused before any design runs.
     from dataset.design_space import DesignVariable
 
