@@ -28,6 +28,10 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
 - ``loop``: pipelines.workflows.loop.optimize from an empty store: the default design (the reference), the
   loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen on
   its Gaussian processes (pipelines.workflows.loop's docstring).
+- ``loop_gradients``: the loop with ``--gradients`` from an empty store: every run with its
+  tangent, each round's first design the next step of SLSQP on the solver's values and gradients
+  (pipelines.workflows.sqp), the second by expected improvement (its CPU, four plain runs a run,
+  is the solver workers', not the arm's).
 - ``loop_warm``: the same loop started from an existing dataset of the full design space
   (``--warm-data``, which also varies speed and viscosity); its dataset is not counted in its runs
   (the "incremental" runs), and is reported apart with its cost amortised over T optimisation
@@ -92,7 +96,7 @@ OBJECTIVE = ("fmep_total",)
 SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
 LOCAL_ARMS = ("slsqp", "cobyqa", "slsqp_sensitivities")
 BOTORCH_ARMS = ("qlognei",)
-LOOP_ARMS = ("loop", "loop_warm")
+LOOP_ARMS = ("loop", "loop_warm", "loop_gradients")
 ARMS = SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS + LOOP_ARMS
 # The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: as
 # the loop's polish takes (POLISH_STEP), large beside the solver's FMEP noise (0.01-0.03 Pa, issue
@@ -578,9 +582,12 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
 
 
 def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None, folder: Path,
-             warm_data: Path | None = None, objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
+             warm_data: Path | None = None, objectives: Sequence[str] = OBJECTIVE,
+             gradients: bool = False) -> dict[str, Any]:  # fmt: skip
     """pipelines.workflows.loop.optimize for ``budget`` solver runs, the reference included, working in
-    ``folder``: from an empty store of the ring variables, or from a copy of ``warm_data``.
+    ``folder``: from an empty store of the ring variables, or from a copy of ``warm_data``; with
+    ``gradients`` the loop's --gradients (an empty store with sensitivities: its SQP on the
+    solver's tangent, pipelines.workflows.sqp).
     {"runs": its runs in order (reference, initial designs, candidates; see :func:`_judge`),
     "constraints", "dataset_runs": the warm dataset's rows (0 cold), "seconds": wall time [s]}."""
     import shutil
@@ -593,15 +600,15 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
     started, cpu = time.perf_counter(), time.process_time()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
     if warm_data is None:
-        with StoreWriter(store, new_metadata(_ring_space(), default_case(), seed, [])):
+        with StoreWriter(store, new_metadata(_ring_space(), default_case(), seed, [], sensitivities=gradients)):
             pass  # an empty store: the loop's runs are all there is
         dataset_runs = 0
     else:
         shutil.copytree(warm_data, store, ignore=shutil.ignore_patterns(".lock", ".dask"))
         dataset_runs = len(load_dataset(store, curves=False).designs)
-    options = LoopOptions(budget=budget - 1, batch=workers, seed=seed,
+    options = LoopOptions(budget=budget - 1, batch=workers, seed=seed, gradients=gradients,
                           objectives=tuple(Objective(name) for name in objectives), workers=workers)  # fmt: skip
-    arm = "loop" if warm_data is None else "loop_warm"
+    arm = "loop_gradients" if gradients else "loop" if warm_data is None else "loop_warm"
     optimize(store, options, out=folder / "loop", tracking_uri=uri, simulate=simulate,
              log=lambda line: _log(f"{arm} seed {seed}: {line}"))  # fmt: skip
     record = json.loads((folder / "loop" / RECORD).read_text())
@@ -782,10 +789,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 warm = args.warm_data if arm == "loop_warm" else None
                 runs = loop_budget
 
-                def work(seed: int = seed, warm: Path | None = warm, runs: int = runs) -> dict[str, Any]:
+                def work(seed: int = seed, warm: Path | None = warm, runs: int = runs,
+                         arm: str = arm) -> dict[str, Any]:  # fmt: skip
                     with tempfile.TemporaryDirectory(prefix="bench-efficiency-") as folder:
                         return run_loop(seed, runs, workers=args.workers, simulate=simulate, folder=Path(folder),
-                                        warm_data=warm)  # fmt: skip
+                                        warm_data=warm, gradients=arm == "loop_gradients")  # fmt: skip
 
             extra = {"budget": loop_budget} if arm in LOOP_ARMS else {}
             extra |= {"warm_data": str(args.warm_data.resolve())} if arm == "loop_warm" else {}

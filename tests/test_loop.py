@@ -417,3 +417,60 @@ def test_the_first_feasible_design_is_an_improvement_whatever_its_objective():
     better = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 4000.0}}
     assert not _improved(_progress([feasible], FMEP, reference), _progress([feasible, less], FMEP, reference))
     assert _improved(_progress([feasible], FMEP, reference), _progress([feasible, better], FMEP, reference))
+
+
+def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_path):
+    """`--gradients` on the real solver from a new folder: a store with sensitivities, and each
+    round's first design the next point SLSQP asks for, which a replay of SLSQP on the record's
+    designs before it gives again (the state a resumed loop rebuilds)."""
+    import optuna
+
+    from pipelines.workflows.search import default_constraints, worst
+    from pipelines.workflows.sqp import SQP, next_point
+    from pipelines.workflows.study import study_storage
+    from surrogate.threads import fixed_threads
+
+    options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP, gradients=True)
+    uri = f"sqlite:///{tmp_path}/m.db"
+    optimize(tmp_path / "new", options, out=tmp_path / "opt", tracking_uri=uri, log=lambda line: None)
+    assert read_metadata(tmp_path / "new")["sensitivities"]["paths"] == [v.path for v in _ring()]
+    record = json.loads((tmp_path / "opt" / "loop.json").read_text())
+    designs = [d for entry in record["rounds"] for d in entry["designs"]]
+    # 2 rows (the reference and the SQP's first step), then rounds of the SQP's step and EI's design
+    assert [d["member"] for d in designs] == [SQP, SQP, EXPECTED_IMPROVEMENT, SQP]
+    assert all(len(d["gradients"]["fmep_total"][0]) == len(_ring()) for d in designs)
+    reference = record["reference"]
+    start = [float(v.to_unit(np.array([v.default]))[0]) for v in _ring()]
+    history = [{"unit": start, "verified": {"ok": reference["ok"]}, "solver": reference,
+                "gradients": reference["gradients"]}]  # fmt: skip
+    constraints = default_constraints({name: worst(name, reference[name]) for name in reference
+                                       if name not in ("ok", "ids", "gradients")})  # fmt: skip
+    for design in designs:
+        if design["member"] == SQP:
+            scale = abs(reference["fmep_total"][0])
+            with fixed_threads():  # as the loop asks
+                asked = next_point(history, np.array(start), FMEP[0], constraints, _ring(), scale)
+            assert asked.tolist() == design["unit"]
+        history.append(design)
+    assert designs[1]["verified"]["fmep_total"] < reference["fmep_total"][0]  # SLSQP's steps go down
+    study = optuna.load_study(study_name="opt", storage=study_storage(tmp_path / "opt" / "study.log"))
+    assert [t.user_attrs["source"] for t in study.trials] == ["reference", "initial", SQP, "ei", SQP]
+
+
+def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
+    from pipelines.workflows.sampler import TrustRegionSampler
+
+    root, uri = setup
+    options = LoopOptions(budget=2, batch=2, workers=1, objectives=FMEP, gradients=True)
+    with pytest.raises(ValueError, match=r"gradients: the dataset .* holds no sensitivities"):
+        optimize(_fresh(root, "no-gradients"), options, out=root / "no-gradients-out", tracking_uri=uri, **QUIET)
+    with pytest.raises(ValueError, match="gradients = 'yes' is not allowed"):
+        LoopOptions(gradients="yes")
+    with pytest.raises(ValueError, match="gradients = True is not allowed here"):
+        TrustRegionSampler(options)
+
+
+def _ring():
+    from pipelines.workflows.search import ring_space, ring_variables
+
+    return ring_variables(ring_space())

@@ -12,7 +12,9 @@ solver values (each land's MOFT minimum at least, peak asperity pressure and oil
 and a predicted failure probability at most 0.1. Everything goes to --out (loop.json, report.md,
 PNGs, the last model), to an Optuna study (every verified design a trial, for optuna-dashboard
 and Optuna's own tools; --study-storage) and to the MLflow experiment "tlocr-optimization"; the
-same command resumes an interrupted run.
+same command resumes an interrupted run. With --gradients every run also computes the solver's
+derivatives, and with one objective each round's first design is the next step of scipy's SLSQP
+on the solver's values and gradients (the others chosen as before).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def _optimize(args: argparse.Namespace) -> int:
         loop = LoopOptions(
             budget=options["budget"], batch=options["batch"] or None, candidates=options["candidates"],
             seed=options["seed"], objectives=objectives, constraints=constraints, operating=tuple(args.operating),
-            workers=options["workers"] or None, model=options["model"],
+            workers=options["workers"] or None, model=options["model"], gradients=args.gradients,
         )  # fmt: skip
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -96,6 +98,13 @@ def register(commands: argparse._SubParsersAction) -> None:
         default=[],
         metavar="NAME<=VALUE",
         help="replace the default constraints (repeatable; SI units, e.g. moft_min_upper>=6e-7)",
+    )
+    parser.add_argument(
+        "--gradients",
+        action="store_true",
+        help="every run also computes the solver's derivatives (its tangent: about four plain runs "
+        "of CPU for the nine ring variables); with one objective each round's first design is "
+        "the next step of an SQP on them (a new --data folder, or one with sensitivities)",
     )
     parser.add_argument("--workers", type=int, metavar="N", help="solver processes (default one per core)")
     parser.add_argument("--seed", type=int, metavar="S", help="search seed (default 0)")

@@ -123,7 +123,10 @@ class LoopOptions:
     d the number of design variables), ``candidates`` random designs each chosen design is the best
     of; ``constraints`` None for the defaults (the default design's verified values);
     ``operating`` as `--operating` items; ``model`` of the region (MODELS); ``max_epochs`` of each
-    fit of the ensemble."""
+    fit of the ensemble; ``gradients``: every run also computes the solver's derivatives (its
+    tangent, docs/model.md 3.9.8, in a dataset with sensitivities), and with one objective each
+    round's first design is the next point of an SQP on the solver's values and gradients
+    (pipelines.workflows.sqp), the others as without."""
 
     budget: int = 20
     batch: int | None = None
@@ -136,6 +139,7 @@ class LoopOptions:
     workers: int | None = None
     max_epochs: int = 2000
     model: str = "gp"
+    gradients: bool = False
 
     def __post_init__(self) -> None:
         for name, least in (("budget", 1), ("candidates", 1), ("max_epochs", 1), ("seed", 0)):
@@ -143,6 +147,8 @@ class LoopOptions:
         for name in ("batch", "initial", "workers"):
             if getattr(self, name) is not None:
                 _check_integer(name, getattr(self, name), 0 if name == "initial" else 1)
+        if not isinstance(self.gradients, bool):
+            raise ValueError(f"gradients = {self.gradients!r} is not allowed: expected True or False")
         if self.model not in MODELS:
             raise ValueError(f"model = {self.model!r} is not allowed: expected one of {', '.join(MODELS)}")
         if not 1 <= len(self.objectives) <= 2:
@@ -231,17 +237,26 @@ def box(centre: NDArray, length: float) -> tuple[NDArray, NDArray]:
 # -- judging verified designs -------------------------------------------------------------------
 
 
-def _verified(rows: Sequence[dict], names: Sequence[str], points: int) -> list[dict[str, Any]]:
+def _verified(rows: Sequence[dict], names: Sequence[str], points: int,
+              gradient_paths: Sequence[str] = ()) -> list[dict[str, Any]]:  # fmt: skip
     """Per design, from its solver rows (ordered point-major, as design_matrix stacks them: every
     design at point 0, then at point 1, ...): each output's values per point (lists), the row ids,
-    and ``ok``, whether every solve succeeded and converged."""
+    and ``ok``, whether every solve succeeded and converged; with ``gradient_paths``, also
+    ``gradients`` {name: per point, d name / d path for each path [its units]} from the rows'
+    sensitivity columns (NaN where a row has none)."""
+    from hifi_solver.sensitivity import column_name
+
     designs = len(rows) // points
     result = []
     for j in range(designs):
         at = [rows[k * designs + j] for k in range(points)]
         ok = all(r["status"] == "ok" and r.get("converged", 0) == 1 for r in at)
-        result.append({"ok": ok, "ids": [r["id"] for r in at],
-                       **{name: [float(r.get(name, math.nan)) for r in at] for name in names}})  # fmt: skip
+        entry = {"ok": ok, "ids": [r["id"] for r in at],
+                 **{name: [float(r.get(name, math.nan)) for r in at] for name in names}}  # fmt: skip
+        if gradient_paths:
+            entry["gradients"] = {name: [[float(r.get(column_name(name, path), math.nan)) for path in gradient_paths]
+                                         for r in at] for name in names}  # fmt: skip
+        result.append(entry)
     return result
 
 
@@ -631,7 +646,7 @@ def optimize(
     if study_storage is not None:
         studies.check_study_storage(study_storage)  # before anything is written
     uri = resolve_uri(tracking_uri)
-    space, points = _open_store(data_dir, list(options.operating), log)
+    space, points = _open_store(data_dir, list(options.operating), log, gradients=options.gradients)
     operating = parse_operating(points, space)
     workers = check_workers(options.workers)
     batch = options.batch or workers
@@ -656,12 +671,14 @@ def optimize(
     return report
 
 
-def _open_store(data_dir: Path, operating: list[str], log: Callable[[str], None]) -> tuple[Any, list[str]]:
+def _open_store(data_dir: Path, operating: list[str], log: Callable[[str], None], *,
+                gradients: bool = False) -> tuple[Any, list[str]]:  # fmt: skip
     """The dataset's space and the operating points' assignments (``--operating``) without the
     conditions that the space does not vary (search.split_conditions). Where ``data_dir`` holds no
     store yet, it begins one: the default space's ring variables, on the default case with those
     conditions set, and no rows (the loop's runs are all it will hold). A condition that differs
-    from an existing store's base case is refused (its rows were all run at the store's value)."""
+    from an existing store's base case is refused (its rows were all run at the store's value). With
+    ``gradients`` a new store holds the sensitivities of its rows, and an existing one must."""
     from dataset.design_space import DesignSpace
     from dataset.store import METADATA, StoreWriter, base_case, new_metadata, read_metadata
     from hifi_solver.case import default_case
@@ -677,11 +694,15 @@ def _open_store(data_dir: Path, operating: list[str], log: Callable[[str], None]
                 raise ValueError(f"operating {path} = {value!r} is not allowed: every design of the dataset {data_dir} "
                                  f"ran at {path} = {base.get(path)!r} (its space does not vary it); give a new --data "
                                  "folder to optimise at another value")  # fmt: skip
+        if gradients and not metadata.get("sensitivities"):
+            raise ValueError(f"gradients: the dataset {data_dir} holds no sensitivities (the solver's derivatives); "
+                             "give a new --data folder, or one made by tlocr generate --sensitivities")  # fmt: skip
         return space, points
     space = ring_space()
     points, conditions = split_conditions(operating, space)
     parse_operating(points, space)  # refused before the store is begun
-    with StoreWriter(data_dir, new_metadata(space, default_case().replace(**conditions), 0, [])):
+    metadata = new_metadata(space, default_case().replace(**conditions), 0, [], sensitivities=gradients)
+    with StoreWriter(data_dir, metadata):
         pass
     held = ", ".join(f"{path} = {value!r}" for path, value in conditions.items()) or "the default case"
     log(f"a new dataset of the {space.dimension} ring variables in {data_dir}, at {held}")
@@ -780,8 +801,11 @@ class _Loop:
 
     def _history(self) -> list[dict[str, Any]]:
         """The reference and every verified design, as round designs."""
-        reference = {"verified": judge(self.record["reference"], self.objectives, self.constraints),
-                     "unit": [float(v.to_unit(np.array([v.default]))[0]) for v in self.ring]}  # fmt: skip
+        verified = self.record["reference"]
+        reference = {"verified": judge(verified, self.objectives, self.constraints),
+                     "unit": [float(v.to_unit(np.array([v.default]))[0]) for v in self.ring],
+                     "solver": {n: verified[n] for n in self.names},
+                     "gradients": verified.get("gradients")}  # fmt: skip
         return [reference] + [d for r in self.record["rounds"] for d in r["designs"]]
 
     def open_round(self) -> dict[str, Any]:
@@ -796,7 +820,9 @@ class _Loop:
         count = min(self.batch, options.budget - self._runs())
         rng = np.random.default_rng([options.seed, number])
         designs = self._designs()
-        needed = options.initial if options.initial is not None else self.space.dimension + 2
+        sqp = options.gradients and len(self.objectives) == 1
+        # With the solver's gradients the SQP takes the steps: the model needs two rows, not d + 2.
+        needed = options.initial if options.initial is not None else 2 if sqp else self.space.dimension + 2
         usable = len(usable_rows(designs, self.names)) if len(designs) else 0
         missing = needed - usable if number == 0 else 0
         best_unit = np.asarray(self._centre(history, None), dtype=float)
@@ -807,7 +833,10 @@ class _Loop:
             values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(self.ring)])
             chosen = [{"unit": u, "ring": x, "member": None, "sampled": {}, "predicted": {}, "predicted_feasible": None}
                       for u, x in zip(unit, values, strict=True)]  # fmt: skip
-            self.log(f"round {number}: {count} designs of the first trust region before the first model")
+            if sqp:
+                chosen[0] = self._sqp_design(history, None) or chosen[0]
+            stepped = " (the first the SQP's step)" if chosen[0]["member"] is not None else ""
+            self.log(f"round {number}: {count} designs of the first trust region before the first model{stepped}")
             kind, fit = "initial", {}
         else:
             best_values = np.array([[v.from_unit(best_unit[k : k + 1])[0] for k, v in enumerate(self.ring)]])
@@ -820,6 +849,8 @@ class _Loop:
                 model.save(self.out / MODEL)
                 failure = FailureClassifier.fit(designs, self.space)
                 chosen = self._choose(model, failure, history, region, count, rng)
+                if sqp:
+                    chosen[0] = self._sqp_design(history, model) or chosen[0]
             kind, fit = "thompson", model.info
             self.log(f"round {number}: {_describe_fit(self.options.model, fit)}; region {region.length:.3g}; "
                      f"verifying {len(chosen)} designs")  # fmt: skip
@@ -830,6 +861,32 @@ class _Loop:
         self.record["open_round"] = opened  # a kill while solving leaves these to the rerun
         self._save()
         return opened
+
+    def _sqp_design(self, history: Sequence[dict[str, Any]], model: Any) -> dict[str, Any] | None:
+        """The round design of the next point of the SQP on the solver (pipelines.workflows.sqp),
+        with ``model``'s prediction there where there is a model; None once the SQP has converged."""
+        from pipelines.workflows.search import design_matrix
+        from pipelines.workflows.sqp import SQP, next_point
+        from surrogate.threads import fixed_threads
+
+        start = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in self.ring])
+        with fixed_threads():  # one thread, as every choice: the same bits in every round and on resume
+            unit = next_point(history, start, self.objectives[0], self.constraints, self.ring,
+                              float(abs(self.reference_objectives[0])))  # fmt: skip
+        if unit is None:
+            return None
+        values = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(self.ring)])
+        design = {"unit": unit, "ring": values, "member": SQP, "sampled": {}, "predicted": {},
+                  "predicted_feasible": None}  # fmt: skip
+        if model is not None:  # the model's prediction before the solve, as for every design it could judge
+            prediction = model.predict(design_matrix(self.space, values[None, :], self.operating))
+            names = model.scalar_names
+            design["predicted"] = {o.name: float(np.mean(prediction.mean[o.name])) for o in self.objectives}
+            design["sampled"] = dict(design["predicted"])
+            design["prediction"] = {name: {"mean": prediction.mean[name].tolist(),
+                                           "raw_std": (prediction.std[name] / model.spread_scale[k]).tolist()}
+                                    for k, name in enumerate(names)}  # fmt: skip
+        return design
 
     def _fit(self, designs: Any, history: Sequence[dict[str, Any]], centre: NDArray, number: int) -> Any:
         """The round's model of the dataset's usable rows (LoopOptions.model), started from the
@@ -855,6 +912,7 @@ class _Loop:
                 rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
         """The round's designs (:func:`choose`) about the best verified design(s) so far."""
         scale, ideal = self._scalarisation(history)
+
         return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
                       constraints=self.constraints, failure=failure,
                       centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
@@ -915,7 +973,8 @@ class _Loop:
         for design, v, new in zip(opened["designs"], verified, solved, strict=True):
             designs.append(design | {"ids": v["ids"], "solved": bool(new),
                                      "verified": judge(v, self.objectives, self.constraints),
-                                     "solver": {n: v[n] for n in self.names}})  # fmt: skip
+                                     "solver": {n: v[n] for n in self.names},
+                                     "gradients": v.get("gradients")})  # fmt: skip
         self.record.pop("open_round", None)
         after = _progress(history + designs, self.objectives, self.reference_objectives)
         improved = _improved(before, after)
@@ -1002,7 +1061,8 @@ class _Loop:
         options = {} if not self.prepared else {"prepare": None}
         rows = add_designs(self.data_dir, values, source=source, simulate=self.simulate, pool=self.pool, **options)
         self.prepared = True
-        return _verified(rows, self.names, len(self.operating))
+        paths = [v.path for v in self.ring] if self.options.gradients else []
+        return _verified(rows, self.names, len(self.operating), paths)
 
 
 def _load_model(directory: Path, kind: str) -> Any:

@@ -70,6 +70,9 @@ class TrustRegionSampler(BaseSampler):
         if options.operating:
             raise ValueError(f"operating = {options.operating!r} is not allowed: a study has one operating point "
                              "(the one its objective solves at); expected ()")  # fmt: skip
+        if options.gradients:
+            raise ValueError("gradients = True is not allowed here: a study's trials carry no solver derivatives "
+                             "(tlocr optimize --gradients keeps them in its dataset)")  # fmt: skip
         self._options = dataclasses.replace(options, budget=sys.maxsize, batch=options.batch or 2)
         self._space = ring_space(space)
         self._operating = parse_operating([], self._space)

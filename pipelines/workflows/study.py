@@ -15,7 +15,7 @@ another sampler. Trial by trial, in the order the loop verified them:
 - ``constraints`` (Optuna's, <= 0 met): each constraint's relative violation at its worst operating
   point (Constraint.violation), keyed by Constraint.label;
 - user attributes: ``design`` (the record's key, "reference" or "ROUND/INDEX"), ``round``,
-  ``source`` (reference, initial, mean, ei or thompson: what chose it), ``outputs`` (every solver
+  ``source`` (reference, initial, mean, ei, thompson or sqp: what chose it), ``outputs`` (every solver
   output the loop keeps, per operating point), ``dataset_ids`` (its rows in the dataset) and
   ``predicted`` (the model's mean per operating point before the solve, where a model chose it).
 
@@ -131,7 +131,7 @@ def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[t
     """(key, design) of the reference and of every finished round's designs, as the trials read them."""
     if "reference" in record:
         reference = record["reference"]
-        names = [k for k in reference if k not in ("ok", "ids")]
+        names = [k for k in reference if k not in ("ok", "ids", "gradients")]
         yield REFERENCE, {"round": None, "source": REFERENCE, "ring": {v.path: v.default for v in ring},
                           "ok": reference["ok"], "ids": reference["ids"],
                           "solver": {n: reference[n] for n in names}}  # fmt: skip
@@ -146,9 +146,12 @@ def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[t
 
 def _source(member: Any) -> str:
     from pipelines.workflows.loop import EXPECTED_IMPROVEMENT
+    from pipelines.workflows.sqp import SQP
 
     if member is None:
         return "mean"
+    if member == SQP:
+        return SQP
     return "ei" if member == EXPECTED_IMPROVEMENT else "thompson"
 
 
