@@ -32,6 +32,12 @@ and members that are draws of the posterior. One run of :func:`optimize`:
    the trust region's size, PNG plots and Sobol sensitivities of the last model. All in the MLflow
    experiment "tlocr-optimization".
 
+With ``LoopOptions.gradients`` every run also computes the solver's derivatives (its tangent,
+docs/model.md 3.9.8; the dataset holds them), the model needs two usable rows instead of d + 2,
+and with one objective each round's first design (the first initial design too) is the next point
+scipy's SLSQP asks for on the solver's values and gradients from the default design
+(pipelines.workflows.sqp), in place of the mean's; once SLSQP has converged, the mean's again.
+
 Two objectives are scalarised per chosen design by a random augmented Chebyshev weighting of the
 objectives relative to the default design (ParEGO, Knowles 2006), and the region's "improved" is
 then a growth of the verified front's hypervolume. Objectives are minimised or maximised
