@@ -60,7 +60,7 @@ EFFICIENCY_PAGE := docs/benchmarks/optimize-efficiency/optimize_efficiency.json
 efficiency: install
 	$(BIN)/tlocr generate --n 300 --seed 1 --out $(EFFICIENCY_WARM) --workers 2 --no-track
 	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 25 50 100 200 --seeds 5 --gp-seeds 3 \
-		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa slsqp_sensitivities qlognei loop loop_warm --warm-data $(EFFICIENCY_WARM) \
+		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa slsqp_sensitivities qlognei loop loop_gradients loop_warm --warm-data $(EFFICIENCY_WARM) \
 		--loop-budget 100 --cache results/efficiency --polish 60 --resolve --report docs/benchmarks/optimize-efficiency \
 		$(if $(wildcard $(EFFICIENCY_PAGE)),--known $(EFFICIENCY_PAGE))
 	$(BIN)/python benchmarks/bench_optimize_pareto.py --budgets 25 50 100 --seeds 3 --workers 2 \

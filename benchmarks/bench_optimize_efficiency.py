@@ -96,7 +96,7 @@ OBJECTIVE = ("fmep_total",)
 SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
 LOCAL_ARMS = ("slsqp", "cobyqa", "slsqp_sensitivities")
 BOTORCH_ARMS = ("qlognei",)
-LOOP_ARMS = ("loop", "loop_warm", "loop_gradients")
+LOOP_ARMS = ("loop", "loop_gradients", "loop_warm")  # loop_warm last: the default arms are all but it
 ARMS = SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS + LOOP_ARMS
 # The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: as
 # the loop's polish takes (POLISH_STEP), large beside the solver's FMEP noise (0.01-0.03 Pa, issue
@@ -388,6 +388,8 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
 
     from hifi_solver import simulate_cycle
     from hifi_solver.case import default_case
+    from pipelines.workflows.search import Objective
+    from pipelines.workflows.sqp import slsqp_view
 
     if simulate is not None:
         raise ValueError("slsqp_sensitivities needs the real solver (its gradients are the solver's tangent)")
@@ -396,15 +398,10 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
     started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
     solved: dict[bytes, dict[str, Any]] = {}  # unit point -> {"value", "margins", "gradient", "jacobian"}
-    state: dict[str, Any] = {}  # the default run's constraints, their scale and signs
+    state: dict[str, Any] = {}  # the default run's constraints and the objective's scale
 
     def ring_of(u: Any) -> dict[str, float]:
         return {v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)}
-
-    def unit_slopes(u: Any) -> Any:
-        """dx/du (d,) of each variable's unit coordinate [its unit]."""
-        return np.array([x * math.log(v.high / v.low) if v.log_scale else v.high - v.low
-                         for v, x in zip(variables, ring_of(u).values(), strict=True)])  # fmt: skip
 
     def at(u: Any) -> dict[str, Any]:
         u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
@@ -420,25 +417,16 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
             if not result.converged:
                 raise RuntimeError(f"the default design's solve failed ({result.reason}); no constraints")
             constraints = _constraints_from(values)
-            state.update(
-                constraints=constraints,
-                scale=float(values["fmep_total"]),
-                signs=np.array([(1.0 if c.kind == "max" else -1.0) / abs(c.bound) for c in constraints]),
-            )
-        constraints, scale, signs = state["constraints"], state["scale"], state["signs"]
+            state.update(constraints=constraints, scale=float(values["fmep_total"]))
+        constraints, scale = state["constraints"], state["scale"]
         history.append(_judge(values, ring, constraints))
         found = result.sensitivities
-        if result.converged and found is not None and not found.failures:
-            slopes = unit_slopes(u)
-            derivative = {name: np.array([found.derivatives[path][name] for path in paths]) * slopes
-                          for name in OUTPUTS}  # fmt: skip
-            # d margin / du: the margin is -violation, linear in the value with slope -sign
-            entry = {"value": float(values["fmep_total"]) / scale, "gradient": derivative["fmep_total"] / scale,
-                     "margins": np.array([-c.violation(values[c.name]) for c in constraints]),
-                     "jacobian": -signs[:, None] * np.array([derivative[c.name] for c in constraints])}  # fmt: skip
-        else:  # a failed run: a poor, flat point that SLSQP steps back from
-            entry = {"value": 10.0, "gradient": np.zeros(len(u)), "margins": -np.ones(len(constraints)),
-                     "jacobian": np.zeros((len(constraints), len(u)))}  # fmt: skip
+        ok = bool(result.converged and found is not None and not found.failures)
+        # SLSQP's view of the run, the loop's own (pipelines.workflows.sqp): one problem for both
+        design = {"unit": u, "verified": {"ok": ok}, "solver": {name: [values[name]] for name in OUTPUTS},
+                  "gradients": {name: [[found.derivatives[path][name] if ok else math.nan for path in paths]]
+                                for name in OUTPUTS}}  # fmt: skip
+        entry = slsqp_view(design, Objective("fmep_total"), constraints, variables, scale)
         solved[u.tobytes()] = entry
         if len(history) % 10 == 0 or len(history) >= runs:
             _log(

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["MATCH", "MAX_ITERATIONS", "SQP", "next_point", "unit_gradients"]
+__all__ = ["MATCH", "MAX_ITERATIONS", "SQP", "next_point", "slsqp_view", "unit_gradients"]
 
 # What the loop's designs chosen by the SQP are recorded as (their ``member``).
 SQP = "sqp"
@@ -83,7 +83,7 @@ def next_point(designs: Sequence[dict[str, Any]], start: NDArray, objective: Any
             raise _Asked(u)
         index = int(np.argmin(distance))
         if index not in answers:
-            answers[index] = _answer(known[index], objective, constraints, ring, scale)
+            answers[index] = slsqp_view(known[index], objective, constraints, ring, scale)
         return answers[index]
 
     try:
@@ -96,10 +96,12 @@ def next_point(designs: Sequence[dict[str, Any]], start: NDArray, objective: Any
     return None
 
 
-def _answer(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
+def slsqp_view(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
             scale: float) -> dict[str, Any]:  # fmt: skip
-    """SLSQP's view of a verified design: the signed, scaled objective, its gradient (r,), the
-    margins (c p,) and their Jacobian (c p, r)."""
+    """SLSQP's view of a verified design (as :func:`next_point` reads one): {"value": the signed
+    objective over ``scale``, "gradient" (r,) of it, "margins" (c p,) -Constraint.violation of each
+    constraint at each point, "jacobian" (c p, r) of them}, in the unit cube; a failed design's is
+    poor and flat (value 10, zero gradients, every margin -1)."""
     unit, solver, gradients = np.asarray(design["unit"], dtype=float), design["solver"], design["gradients"]
     points = len(solver[objective.name])
     value = objective.sign * float(np.mean(solver[objective.name])) / scale
