@@ -374,6 +374,8 @@ def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     assert "constraint fmep is not allowed" in capsys.readouterr().err
     assert main([*base, "--operating", "engine.speed_rpm=99999"]) == 2
     assert "engine.speed_rpm" in capsys.readouterr().err
+    assert main([*base, "--gradients"]) == 2  # a store without the solver's derivatives
+    assert "gradients: the dataset" in capsys.readouterr().err
     assert not out.exists()  # refused before any record, study or solve
     assert len(load_dataset(store).designs) == rows
 
