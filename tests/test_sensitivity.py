@@ -292,3 +292,25 @@ def test_tlocr_simulate_logs_the_sensitivities_to_mlflow(tmp_path):
     assert {"sensitivities.png", "sensitivities.json", "summary.json", "cycle.parquet"} <= names
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["sensitivities"] == record["derivatives"]
+
+
+def test_the_tangent_follows_gas_pressures_and_the_complementarity_model():
+    # A 720 deg period (gas pressures about firing) and the LCP cavitation model's wider band
+    # (pressure and fill unknowns per node): the tangent against central differences on the same
+    # grid, bound 1e-3 as above (printed: within 4e-5 of the differences).
+    case = default_case().replace(**{
+        "gas.crank_angle_deg": (0.0, 340.0, 370.0, 400.0, 720.0), "gas.pressure_above": (0.0, 0.0, 2e5, 0.0, 0.0),
+        "gas.pressure_below": (0.0, 0.0, 0.3e5, 0.0, 0.0), "interface.cavitation": "lcp",
+        "numerics.newton_tolerance": DEFAULT_NEWTON_TOLERANCE,
+    })  # fmt: skip
+    paths = ["ring.land_width_upper", "ring.expander_load"]
+    found = tangent_sensitivities(case, paths)
+    central = finite_difference_sensitivities(case, paths)
+    assert found.grid_steps == central.grid_steps > 1500  # two revolutions a period
+    worst = 0.0
+    for path in paths:
+        for name in FIGURES:
+            a, b = found.derivatives[path][name], central.derivatives[path][name]
+            worst = max(worst, abs(a - b) / abs(b))
+            assert a == pytest.approx(b, rel=1e-3), (path, name)
+    print(f"gas pressures and LCP: the tangent within {worst:.2g} of the central differences")
