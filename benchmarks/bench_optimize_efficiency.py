@@ -30,7 +30,7 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
   its Gaussian processes (pipelines.workflows.loop's docstring).
 - ``loop_gradients``: the loop with ``--gradients`` from an empty store: every run with its
   tangent, each round's first design the next step of SLSQP on the solver's values and gradients
-  (pipelines.workflows.sqp), the second by expected improvement (its CPU, four plain runs a run,
+  (pipelines.workflows.sqp), the second by expected improvement (its CPU, about five plain runs a run,
   is the solver workers', not the arm's).
 - ``loop_warm``: the same loop started from an existing dataset of the full design space
   (``--warm-data``, which also varies speed and viscosity); its dataset is not counted in its runs
@@ -379,7 +379,7 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
     solver's design sensitivities for its gradients: every point is one run of ``simulate_cycle``
     with its tangent (``sensitivities``, docs/model.md 3.9.8), whose values and derivatives are
     those of the same run, where run_local's differences of separate solves carry the step
-    control's noise over their step. Each run is counted once; its CPU (about four plain runs for
+    control's noise over their step. Each run is counted once; its CPU (about five plain runs for
     the nine ring variables, in this process) is in the arm's CPU. The constraints are those of
     the default design's run (the first, as for every arm). Runs one solve at a time (``workers``
     unused); ``simulate`` must be None (the real solver). Same result shape as :func:`run_sampler`."""

@@ -412,9 +412,9 @@ def check_workers(workers: int | None) -> int:
 DESIGN_SECONDS = 1.4
 PLAN_BYTES_PER_DESIGN = 21e3
 SAMPLE_SECONDS_PER_DESIGN_SQUARED = 6.8e-7
-# A design with its tangent costs 1 + this times the fields plain runs: 5.1 for the default
-# space's 11 (benchmarks/bench_sensitivities.py).
-TANGENT_RUNS_PER_FIELD = 0.37
+# A design with its tangent costs 1 + this times the fields plain runs: 5.4 for the default
+# space's 11 (docs/benchmarks/sensitivities/bench_sensitivities.json, 5.43).
+TANGENT_RUNS_PER_FIELD = 0.4
 # A dataset is long by nature (it shows progress and resumes), so only a week of solving is too
 # long to start without --allow-large; a larger one is better grown in blocks with --extend.
 GENERATION_MAX_SECONDS = 7 * 86400.0
@@ -486,8 +486,8 @@ def plan_generation(
     """Check a generation's inputs against each other and against the store ``out``; writes nothing.
 
     ``sensitivities``: every row also holds the learned scalars' derivatives with respect to the
-    space's variables (dataset.store.sensitivity_metadata; forward differences on the design's own
-    step grid, one more cycle per variable and one at a tighter Newton tolerance).
+    space's variables (dataset.store.sensitivity_metadata; the design's run with its tangent,
+    1 + TANGENT_RUNS_PER_FIELD plain runs per variable).
     Raises ValueError naming the argument for a bad ``n``, ``seed``, ``extend``, ``workers``, a
     space corner that is not a valid case, an ``out`` that exists but is not a store, a store
     with a damaged part or made with another space, seed, n, solver version, base case or choice

@@ -579,7 +579,8 @@ def bordered_solve(window, lower, upper, border_columns, border_rows, corner, rh
 
     :func:`bordered_factor` and :func:`bordered_back` do the same in two parts (the factors kept
     for more right-hand sides); this one pass solves A for the right-hand side beside B's columns,
-    which Newton's single solve per factorisation needs: 21 us against 28 us on the default case.
+    which Newton's single solve per factorisation needs: built from the two parts instead, the
+    default cycle took 0.260 s against 0.240 s (bench_cycle.py --against, same run).
     """
     size = window.shape[0]
     border = corner.shape[0]

@@ -783,24 +783,22 @@ def _shadow(data, step, y, linear):
     inputs it was solved with (``linear``) to ``data`` and ``step``: one Newton update from y with
     the Jacobian at y, on the change of the residual there, so y's own Newton residual cancels.
 
-    Returns (status, moved y (size,), its outputs (OUTPUT_COUNT,), stored volumes (2n + 2m,),
-    their land totals (2,)).
+    Returns (status, moved y (size,), its outputs (OUTPUT_COUNT,), stored volumes (2n + 2m,)).
     """
-    n = data.land_interior
     status, _, residual, _, _, _, _, outputs, stored = _evaluate(data, step, y, np.bool_(False))
     if status != OK:
-        return status, y, outputs, stored, np.zeros(2)
+        return status, y, outputs, stored
     lower, upper = (2, 3) if data.lcp else (1, 1)
     change = (residual - linear.residual) * linear.inverse_scale
     update, ok = kernels.bordered_back(linear.window, lower, upper, linear.pivots, linear.multipliers,
                                        linear.solved_columns, linear.rows, linear.schur, change)  # fmt: skip
     if not ok:
-        return SINGULAR, y, outputs, stored, np.zeros(2)
+        return SINGULAR, y, outputs, stored
     moved = np.empty(y.size)
     for i in range(y.size):
         moved[i] = y[i] - update[i] * linear.unknown_scale[i]
     status, _, _, _, _, _, _, outputs, stored = _evaluate(data, step, moved, np.bool_(False))
-    return status, moved, outputs, stored, np.array([stored[:n].sum(), stored[n : 2 * n].sum()])
+    return status, moved, outputs, stored
 
 
 @_jit
@@ -822,7 +820,7 @@ def _shadow_steps(datas, engines, weights, speed_ratios, states, stored, target,
     for k in range(count):
         data = datas[k]
         step = _step_data(engines[k], data.flank_interior + 2, weights * speed_ratios[k], states[k], stored[k], target)
-        status[k], moved[k], outputs[k], moved_stored[k], _ = _shadow(data, step, y, linear)
+        status[k], moved[k], outputs[k], moved_stored[k] = _shadow(data, step, y, linear)
         speeds[k] = step.forcing.piston_speed
     return status, moved, outputs, moved_stored, speeds
 

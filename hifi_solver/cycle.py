@@ -111,17 +111,17 @@ def run_cycle(
     # One BLAS thread for everything a solve computes, the section's eigenvectors included:
     # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
     with threadpool_limits(limits=1):
-        shadows = None
-        if sensitivities is None:
-            geometry = RingGeometry.from_case(case, section_properties(case, section))
-            system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
-        else:
+        model = section
+        if sensitivities is not None and model is None:  # the tangent moves the case's own FE model
             from hifi_solver.section import section_model
+
+            model = section_model(case)
+        geometry = RingGeometry.from_case(case, section_properties(case, model))
+        system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
+        shadows = None
+        if sensitivities is not None:
             from hifi_solver.tangent import shadows_of
 
-            model = section if section is not None else section_model(case)
-            geometry = RingGeometry.from_case(case, section_properties(case, model))
-            system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
             shadows = shadows_of(case, system, sensitivities, model, relative_step=sensitivity_step)
         return _integrate(system, started, progress, grid, shadows)
 

@@ -17,7 +17,7 @@ O(h_k), and a minimum or maximum over the cycle is taken at its step.
 
 The steady state at TDC starts every shadow (its own tangent, by the same update), and each
 period starts from the shadow's last state as the run does from its own: the tangent of the
-periodic orbit converges with the state, period by period (``Shadows.periodicity``).
+periodic orbit converges with the state, period by period (``Sensitivities.periodicity``).
 
 A field the section model reads moves the section by a forward difference of the FE model on the
 base design's mesh moved onto the new profile (hifi_solver.section.build_section's ``mesh_of``,
@@ -27,6 +27,7 @@ fields are refused, hifi_solver.sensitivity.check_paths).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -110,24 +111,23 @@ class Shadows:
         moved, values, stored = np.empty((count, y.size)), [], np.empty((count, self.stored.shape[2]))
         for k, system in enumerate(self.systems):
             steady = system.step_data(system.inputs(0.0, (0.0,), (), ()))
-            status[k], moved[k], outputs_k, stored[k], _ = _shadow(system.data, steady, y, linear)
+            status[k], moved[k], outputs_k, stored[k] = _shadow(system.data, steady, y, linear)
             values.append(outputs_k)
             speeds[k] = steady.forcing.piston_speed
         self._push(status, moved, np.array(values), stored, speeds, 0.0)
 
     def advance(self, weights: NDArray, history: History, target: float, y: NDArray) -> None:
         """The shadows of the solution y of the BDF step to ``target`` [deg] from ``history``."""
-        if not self._stepped:
-            self._stepped = True
-            with compile_notice(_shadow_steps._cache.cache_path):
-                self.advance(weights, history, target, y)
-            return
+        # The first step compiles (or loads) the compiled step of all fields.
+        first = contextlib.nullcontext() if self._stepped else compile_notice(_shadow_steps._cache.cache_path)
+        self._stepped = True
         base = self.base
-        linear = _linearisation_step(base.data, base.engine, weights, history.states, history.stored, target, y)
+        with first:
+            linear = _linearisation_step(base.data, base.engine, weights, history.states, history.stored, target, y)
+            status, moved, values, stored, speeds = _shadow_steps(self._datas, self._engines, weights,
+                                                                  self.speed_ratio, self.states, self.stored,
+                                                                  float(target), y, linear)  # fmt: skip
         self._check(linear.status, f"the step to {target:.4f} deg")
-        status, moved, values, stored, speeds = _shadow_steps(
-            self._datas, self._engines, weights, self.speed_ratio, self.states, self.stored, float(target), y, linear
-        )
         self._push(status, moved, values, stored, speeds, target)
 
     def new_period(self) -> None:

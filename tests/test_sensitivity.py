@@ -120,7 +120,9 @@ def test_the_tangent_agrees_with_the_central_differences(study, tangent):
             worst = max(worst, abs(ahead - central) / max(abs(central), size))
             assert ahead == pytest.approx(central, rel=1e-3, abs=1e-5 * size), (path, name)
     print(f"the tangent against central differences at 1e-4: {worst:.2g} of a derivative (or elasticity) at most")
-    # the tangent of the periodic orbit has converged with the state
+    # The tangent of the periodic orbit has converged with the state: the change of its elasticities
+    # between the last two periods, bound 1e-4, a tenth of the 1e-3 accuracy asked of the
+    # derivatives (printed 6.4e-8).
     print(f"the tangent's periodicity: {max(found.periodicity.values()):.2g}")
     assert max(found.periodicity.values()) < 1e-4
 

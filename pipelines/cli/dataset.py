@@ -405,7 +405,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     generate.add_argument(
         "--sensitivities", action="store_true",
         help="every row also holds the learned scalars' derivatives with respect to the space's variables, columns "
-             "'d(OUTPUT)/d(PATH)' (forward differences on each design's step grid: one more cycle per variable; a "
+             "'d(OUTPUT)/d(PATH)' (each design's run with its tangent: about five plain runs for the default space; a "
              "store is resumed with the same choice)",
     )  # fmt: skip
     generate.add_argument("--no-track", action="store_true", help="do not log the generation to MLflow")

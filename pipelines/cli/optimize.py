@@ -102,7 +102,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--gradients",
         action="store_true",
-        help="every run also computes the solver's derivatives (its tangent: about four plain runs "
+        help="every run also computes the solver's derivatives (its tangent: about five plain runs "
         "of CPU for the nine ring variables); with one objective each round's first design is "
         "the next step of an SQP on them (a new --data folder, or one with sensitivities)",
     )

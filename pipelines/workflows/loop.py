@@ -492,18 +492,23 @@ def choose(
         objective_values, violations = predict(best[None, :], None if member == EXPECTED_IMPROVEMENT else member)
         values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
         prediction = model.predict(design_matrix(space, values[None, :], operating))
-        names = model.scalar_names
-        raw = {name: (prediction.std[name] / model.spread_scale[k]).tolist() for k, name in enumerate(names)}
         chosen.append({
             "unit": best, "ring": values, "member": member, "weights": weights.tolist(),
             "sampled": {o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
             "predicted": {o.name: float(np.mean(prediction.mean[o.name])) for o in objectives},
             "predicted_feasible": bool(np.all(violations <= 0.0)),
-            "prediction": {name: {"mean": prediction.mean[name].tolist(), "raw_std": raw[name]}
-                           for name in model.scalar_names},
+            "prediction": _recorded_prediction(model, prediction),
         })  # fmt: skip
         taken.append(best[None, :])
     return chosen
+
+
+def _recorded_prediction(model: Any, prediction: Any) -> dict[str, dict[str, list[float]]]:
+    """A design's prediction as the record keeps it: per output the mean and the uncalibrated
+    spread (the std over ``model.spread_scale``) at each operating point (_spread_scale reads them)."""
+    return {name: {"mean": prediction.mean[name].tolist(),
+                   "raw_std": (prediction.std[name] / model.spread_scale[k]).tolist()}
+            for k, name in enumerate(model.scalar_names)}  # fmt: skip
 
 
 def _log_expected_improvement(z: NDArray) -> NDArray:
@@ -875,7 +880,7 @@ class _Loop:
         from pipelines.workflows.sqp import SQP, next_point
         from surrogate.threads import fixed_threads
 
-        start = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in self.ring])
+        start = np.asarray(history[0]["unit"], dtype=float)  # the reference's
         with fixed_threads():  # one thread, as every choice: the same bits in every round and on resume
             unit = next_point(history, start, self.objectives[0], self.constraints, self.ring,
                               float(abs(self.reference_objectives[0])))  # fmt: skip
@@ -886,12 +891,9 @@ class _Loop:
                   "predicted_feasible": None}  # fmt: skip
         if model is not None:  # the model's prediction before the solve, as for every design it could judge
             prediction = model.predict(design_matrix(self.space, values[None, :], self.operating))
-            names = model.scalar_names
             design["predicted"] = {o.name: float(np.mean(prediction.mean[o.name])) for o in self.objectives}
             design["sampled"] = dict(design["predicted"])
-            design["prediction"] = {name: {"mean": prediction.mean[name].tolist(),
-                                           "raw_std": (prediction.std[name] / model.spread_scale[k]).tolist()}
-                                    for k, name in enumerate(names)}  # fmt: skip
+            design["prediction"] = _recorded_prediction(model, prediction)
         return design
 
     def _fit(self, designs: Any, history: Sequence[dict[str, Any]], centre: NDArray, number: int) -> Any:
@@ -918,7 +920,6 @@ class _Loop:
                 rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
         """The round's designs (:func:`choose`) about the best verified design(s) so far."""
         scale, ideal = self._scalarisation(history)
-
         return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
                       constraints=self.constraints, failure=failure,
                       centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),

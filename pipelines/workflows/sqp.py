@@ -8,9 +8,9 @@ record, each answered from the record (its values and gradients), until SLSQP as
 the record does not hold: that point is the round's design. SLSQP is deterministic, so the
 replay retraces its path exactly and a resumed loop asks for the same points; its state is the
 record (points within MATCH of a verified design are taken as it, so that round-off in the
-replay cannot fork the path). The other designs of a round are chosen by the region's model as without gradients
-(expected improvement over the whole cube, Thompson draws), and a design of theirs that SLSQP
-asks for later is answered from the record too. Once SLSQP has converged, the first design is the
+replay cannot fork the path). The other designs of a round are chosen by the region's model as
+without gradients (expected improvement over the whole cube, Thompson draws), and a design of
+theirs that SLSQP asks for later is answered from the record too. Once SLSQP has converged, the first design is the
 model mean's again.
 
 The problem SLSQP sees is the one of the arm ``slsqp_sensitivities`` of
