@@ -122,7 +122,8 @@ def run_cycle(
         if sensitivities is not None:
             from hifi_solver.tangent import shadows_of
 
-            shadows = shadows_of(case, system, sensitivities, model, relative_step=sensitivity_step)
+            shadows = shadows_of(case, system, sensitivities, model, given=section is not None,
+                                 relative_step=sensitivity_step)  # fmt: skip
         return _integrate(system, started, progress, grid, shadows)
 
 

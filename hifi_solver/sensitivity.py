@@ -77,6 +77,8 @@ def check_paths(case: Any, paths: Sequence[str], relative_step: float = DEFAULT_
     run would build new tables, minutes each) or a step outside (0, 0.01]."""
     from hifi_solver.mixed import reads_tables
 
+    if isinstance(paths, str):  # list() would take its characters for fields
+        raise ValueError(f"paths = {paths!r} is not allowed: expected a list of case fields, not one string")
     paths = list(paths)
     if not paths or len(set(paths)) != len(paths):
         raise ValueError(f"paths = {paths!r} is not allowed: expected distinct case fields, at least one")

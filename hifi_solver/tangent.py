@@ -211,25 +211,26 @@ class Shadows:
 
 
 def shadows_of(case: Any, system: CoupledSystem, paths: Sequence[str], section_model: Any, *,
-               relative_step: float | None = None) -> Shadows:  # fmt: skip
+               given: bool = False, relative_step: float | None = None) -> Shadows:  # fmt: skip
     """The :class:`Shadows` of a run of ``case`` by ``system``, whose SectionModel is
-    ``section_model``, for the case fields ``paths`` (checked by hifi_solver.sensitivity.check_paths:
-    ValueError), each at ``relative_step`` (default TANGENT_RELATIVE_STEP) of its value
-    (hifi_solver.sensitivity.field_step)."""
+    ``section_model`` (``given``: the user's, not the case's FE model), for the case fields
+    ``paths`` (checked by hifi_solver.sensitivity.check_paths: ValueError), each at
+    ``relative_step`` (default TANGENT_RELATIVE_STEP) of its value (hifi_solver.sensitivity.field_step)."""
     steps = check_paths(case, paths, TANGENT_RELATIVE_STEP if relative_step is None else relative_step)
-    systems = shadow_systems(case, system, list(steps), list(steps.values()), section_model)
+    systems = shadow_systems(case, system, list(steps), list(steps.values()), section_model, given=given)
     return Shadows(system, systems, list(steps), list(steps.values()))
 
 
 def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: Sequence[float],
-                   section_model: Any) -> list[CoupledSystem]:  # fmt: skip
+                   section_model: Any, *, given: bool = False) -> list[CoupledSystem]:  # fmt: skip
     """The system of ``case`` at each field x_k + h_k (``steps``), the base run's ``base`` and its
     SectionModel ``section_model`` given: the section moved by a forward difference (module
-    docstring), its modes' signs kept those of the base."""
+    docstring), its modes' signs kept those of the base. ValueError for a field the section reads
+    when the model is ``given`` (another FE code's cannot be moved here)."""
     from hifi_solver.cycle import section_properties
     from hifi_solver.mixed import groove_contact, mixed_lubrication
     from hifi_solver.ring import RingGeometry
-    from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
+    from hifi_solver.section import build_section, model_from_section, reads_field
 
     mesh_size = section_model.mesh_size
     base_arrays = section_model.to_arrays()
@@ -239,9 +240,9 @@ def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: 
         other = case.replace(**{path: case.get(path) + step})
         model = section_model
         if reads_field(path):
-            if mesh_size != default_mesh_size(ring_profile(case)):
-                raise ValueError(f"sensitivities: {path} is not allowed with a given section model: the section "
-                                 "model is moved with the field only on the case's own mesh")  # fmt: skip
+            if given:
+                raise ValueError(f"sensitivities: {path} is not allowed with a given section model: only the "
+                                 "case's own FE section moves with the field")  # fmt: skip
             section_step = field_step(case, path, SECTION_RELATIVE_STEP)
             far = case.replace(**{path: case.get(path) + section_step})
             moved = model_from_section(build_section(far, mesh_size=mesh_size, mesh_of=case), mesh_size).to_arrays()

@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -137,6 +138,23 @@ def test_verify_with_sensitivities_shows_the_solvers_derivatives(model):
     assert plain["scalars"] == answer["scalars"]  # the run itself is the same
     with pytest.raises(ValueError, match=r"sensitivities = 'yes' is not allowed: expected true or false"):
         verify_payload(explorer, {"design": design, "sensitivities": "yes"})
+
+    # A model with a variable the tangent cannot take (a field the surface tables are built from)
+    # is refused before any solve.
+    class WithTableField:
+        def __init__(self, surrogate):
+            self._surrogate = surrogate
+            self.space = SimpleNamespace(paths=[*surrogate.space.paths, "surface.rpk"])
+
+        def __getattr__(self, name):
+            return getattr(self._surrogate, name)
+
+    def never(*args, **kwargs):
+        raise AssertionError("solved")
+
+    hostile = Explorer(WithTableField(explorer.surrogate), small_case(), None, str(model))
+    with pytest.raises(ValueError, match=r"paths: surface\.rpk is not allowed: the surface tables"):
+        verify_payload(hostile, {"design": design, "sensitivities": True}, simulate=never)
 
 
 def test_the_pareto_front_of_an_optimisation_record(model):

@@ -374,8 +374,10 @@ def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     assert "constraint fmep is not allowed" in capsys.readouterr().err
     assert main([*base, "--operating", "engine.speed_rpm=99999"]) == 2
     assert "engine.speed_rpm" in capsys.readouterr().err
-    assert main([*base, "--gradients"]) == 2  # a store without the solver's derivatives
+    assert main([*base, "--gradients", "--objectives", "fmep_total"]) == 2  # a store without the derivatives
     assert "gradients: the dataset" in capsys.readouterr().err
+    assert main([*base, "--gradients"]) == 2  # the default two objectives
+    assert "gradients = True is not allowed with 2 objectives" in capsys.readouterr().err
     assert not out.exists()  # refused before any record, study or solve
     assert len(load_dataset(store).designs) == rows
 
@@ -468,6 +470,8 @@ def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
         optimize(_fresh(root, "no-gradients"), options, out=root / "no-gradients-out", tracking_uri=uri, **QUIET)
     with pytest.raises(ValueError, match="gradients = 'yes' is not allowed"):
         LoopOptions(gradients="yes")
+    with pytest.raises(ValueError, match="gradients = True is not allowed with 2 objectives"):
+        LoopOptions(gradients=True)  # the default two objectives
     with pytest.raises(ValueError, match="gradients = True is not allowed here"):
         TrustRegionSampler(options)
 

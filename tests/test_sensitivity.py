@@ -155,6 +155,12 @@ def test_the_tangent_refuses_what_it_cannot_differentiate():
         simulate_cycle(case, section=coarse, sensitivities=["ring.land_width_upper"])
     found = simulate_cycle(case, section=coarse, sensitivities=["ring.expander_load"]).sensitivities
     assert math.isfinite(found.derivatives["ring.expander_load"]["fmep_total"])
+    # A given model is never moved by this code's FE, even one on the case's own mesh size.
+    own = section_model(case)
+    with pytest.raises(ValueError, match=r"ring\.land_width_upper is not allowed with a given section model"):
+        simulate_cycle(case, section=own, sensitivities=["ring.land_width_upper"])
+    with pytest.raises(ValueError, match=r"paths = 'ring\.expander_load' is not allowed: expected a list"):
+        simulate_cycle(case, sensitivities="ring.expander_load")
 
 
 def test_tlocr_simulate_prints_and_writes_the_sensitivities(tmp_path, capsys):
@@ -182,6 +188,13 @@ def test_tlocr_simulate_refuses_a_bad_sensitivity_path_before_solving(tmp_path):
     assert result.stderr.strip().count("\n") == 0
     assert "--sensitivities: paths: interface.cavitation" in result.stderr
     assert not (tmp_path / "o" / "summary.json").exists()
+    # --track with a tracking store that cannot be written: refused before the solve, in one line
+    bad = [sys.executable, "-m", "pipelines.cli", "simulate", "--track", "--tracking-uri", "ftp://nowhere"]
+    result = subprocess.run([*bad, "--out", str(tmp_path / "t")], capture_output=True, text=True)
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0
+    assert "tracking URI 'ftp://nowhere' is not allowed" in result.stderr
+    assert not (tmp_path / "t" / "summary.json").exists()
 
 
 def test_forward_differences_are_first_order_close_to_the_central_ones(study):

@@ -190,6 +190,13 @@ def _simulate(args: argparse.Namespace) -> int:
 
     refuse_large(section_cost(case), args.allow_large, "give a smaller ring")
     paths = _sensitivity_paths(case, args.sensitivities)  # refused before the solve
+    if args.track:  # a tracking store that cannot be written is refused before the solve too
+        from pipelines.tracking import check_store, tracking_uri
+
+        try:
+            check_store(tracking_uri(args.options["tracking_uri"] or None), write=True)
+        except ValueError as error:
+            raise UsageError(str(error)) from None
     _build_surface_tables(case, allow_large=args.allow_large)
     show_bar = sys.stderr.isatty()
     if show_bar:

@@ -173,8 +173,12 @@ def verify_case(explorer: Explorer, payload: Any) -> Any:
     before a solve is started."""
     design = {path: values[0] for path, values in _design(explorer, payload).items()}
     explorer.surrogate.design_matrix({path: [value] for path, value in design.items()})  # the model's variables
-    wants_sensitivities(payload)
-    return explorer.base_case.replace(**design)
+    case = explorer.base_case.replace(**design)
+    if wants_sensitivities(payload):  # a variable the tangent cannot take, before the solve
+        from hifi_solver.sensitivity import check_paths
+
+        check_paths(case, list(explorer.surrogate.space.paths))
+    return case
 
 
 def wants_sensitivities(payload: Mapping[str, Any]) -> bool:

@@ -33,8 +33,8 @@ and members that are draws of the posterior. One run of :func:`optimize`:
    experiment "tlocr-optimization".
 
 With ``LoopOptions.gradients`` every run also computes the solver's derivatives (its tangent,
-docs/model.md 3.9.8; the dataset holds them), the model needs two usable rows instead of d + 2,
-and with one objective each round's first design (the first initial design too) is the next point
+docs/model.md 3.9.8; the dataset holds them; one objective), the model needs two usable rows
+instead of d + 2, and each round's first design (the first initial design too) is the next point
 scipy's SLSQP asks for on the solver's values and gradients from the default design
 (pipelines.workflows.sqp), in place of the mean's; once SLSQP has converged, the mean's again.
 
@@ -129,8 +129,8 @@ class LoopOptions:
     d the number of design variables), ``candidates`` random designs each chosen design is the best
     of; ``constraints`` None for the defaults (the default design's verified values);
     ``operating`` as `--operating` items; ``model`` of the region (MODELS); ``max_epochs`` of each
-    fit of the ensemble; ``gradients``: every run also computes the solver's derivatives (its
-    tangent, docs/model.md 3.9.8, in a dataset with sensitivities), and with one objective each
+    fit of the ensemble; ``gradients`` (one objective): every run also computes the solver's
+    derivatives (its tangent, docs/model.md 3.9.8, in a dataset with sensitivities), and each
     round's first design is the next point of an SQP on the solver's values and gradients
     (pipelines.workflows.sqp), the others as without."""
 
@@ -155,6 +155,9 @@ class LoopOptions:
                 _check_integer(name, getattr(self, name), 0 if name == "initial" else 1)
         if not isinstance(self.gradients, bool):
             raise ValueError(f"gradients = {self.gradients!r} is not allowed: expected True or False")
+        if self.gradients and len(self.objectives) != 1:  # the derivatives would cost runs and serve nothing
+            raise ValueError(f"gradients = True is not allowed with {len(self.objectives)} objectives: the SQP on "
+                             "the solver's gradients takes one (e.g. --objectives fmep_total)")  # fmt: skip
         if self.model not in MODELS:
             raise ValueError(f"model = {self.model!r} is not allowed: expected one of {', '.join(MODELS)}")
         if not 1 <= len(self.objectives) <= 2:
@@ -831,7 +834,7 @@ class _Loop:
         count = min(self.batch, options.budget - self._runs())
         rng = np.random.default_rng([options.seed, number])
         designs = self._designs()
-        sqp = options.gradients and len(self.objectives) == 1
+        sqp = options.gradients
         # With the solver's gradients the SQP takes the steps: the model needs two rows, not d + 2.
         needed = options.initial if options.initial is not None else 2 if sqp else self.space.dimension + 2
         usable = len(usable_rows(designs, self.names)) if len(designs) else 0

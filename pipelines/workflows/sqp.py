@@ -1,6 +1,6 @@
 """The loop's SQP on the solver's own values and gradients (``tlocr optimize --gradients``).
 
-With one objective and ``LoopOptions.gradients``, each round's first design is the next point
+With ``LoopOptions.gradients`` (one objective), each round's first design is the next point
 that scipy's SLSQP asks for when it minimises the objective on the solver from the default
 design, with the solver's derivatives (every run's tangent, docs/model.md 3.9.8) for its
 gradients: :func:`next_point` replays SLSQP from its start on the verified designs of the loop's
