@@ -105,14 +105,14 @@ def run_design(task: DesignTask, simulate: Simulate | None = None) -> dict:
     With the task's ``sensitivities`` the design runs with its tangent (simulate_cycle's
     ``sensitivities``): the row also holds the derivatives (dataset.store.sensitivity_columns),
     NaN with the reason where they could not be computed; the design's own result stands."""
-    from threadpoolctl import threadpool_limits
+    from hifi_solver.threads import one_thread
 
     simulate = _default_simulate if simulate is None else simulate
     started = time.perf_counter()
     derivatives: dict[str, float] = {}
     why_not = ""
     try:
-        with threadpool_limits(limits=1):
+        with one_thread():
             case = task.space.case(task.values, task.base)
             if task.sensitivities:
                 result, derivatives, why_not = _with_sensitivities(case, task.sensitivities)
@@ -267,8 +267,9 @@ def _run_pooled(pending: list[DesignTask], pool: SolverPool, simulate: Simulate 
         broken = False
         executor = pool.executor(cache_dir)
         while pending or in_flight:
-            # One design per process at a time: when the pool breaks, these are the suspects.
-            while pending and len(in_flight) < workers:
+            # One design per process and one waiting, so that a process never waits for this one
+            # to store a row; when the pool breaks, these are the suspects (each rerun alone).
+            while pending and len(in_flight) < workers + 1:
                 task = pending.pop()
                 in_flight[executor.submit(run_design, task, simulate)] = task
             done, _ = wait(in_flight, return_when=FIRST_COMPLETED)

@@ -103,14 +103,13 @@ def run_cycle(
     ``sensitivities`` as for simulate_cycle, ``sensitivity_step`` the tangent's relative step
     (default hifi_solver.tangent.TANGENT_RELATIVE_STEP).
     """
-    from threadpoolctl import threadpool_limits
-
     from hifi_solver.mixed import groove_contact, mixed_lubrication
+    from hifi_solver.threads import one_thread
 
     started = time.perf_counter()
     # One BLAS thread for everything a solve computes, the section's eigenvectors included:
     # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
-    with threadpool_limits(limits=1):
+    with one_thread():
         model = section
         if sensitivities is not None and model is None:  # the tangent moves the case's own FE model
             from hifi_solver.section import section_model

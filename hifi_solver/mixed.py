@@ -677,11 +677,11 @@ def build_tables(case: Any, *, progress: Callable[[int], None] | None = None) ->
     Under one BLAS thread, as in :func:`hifi_solver.cycle.simulate_cycle`, so the tables do not
     depend on who built them; ``progress`` counts :func:`table_work` steps.
     """
-    from threadpoolctl import threadpool_limits
+    from hifi_solver.threads import one_thread
 
     if case.surface.kind == "smooth":
         return
-    with threadpool_limits(limits=1):
+    with one_thread():
         mixed_lubrication(case, progress=progress)
         groove_contact(case, progress=progress)
 

@@ -39,7 +39,6 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -47,6 +46,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from hifi_solver.threads import one_thread
 
 __all__ = [
     "DEFAULT_MESH_SIZE",
@@ -359,7 +360,7 @@ class _Constrained:
                        options={"SymmetricMode": True})  # fmt: skip
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
         self.rows, self.axial = rows, axial
-        with _one_blas_thread():  # as in solve(): the bits must not depend on the thread count
+        with one_thread():  # as in solve(): the bits must not depend on the thread count
             self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
         b = rows @ axial
         self.schur = np.block([[-rows @ self.border, b[:, None]], [b[None, :], np.zeros((1, 1))]])
@@ -376,28 +377,12 @@ class _Constrained:
         # thread count would otherwise change the last bits of the result.
         f = np.asarray(loads, dtype=float).reshape(self.n, -1)
         g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
-        with _one_blas_thread():
+        with one_thread():
             loaded = self._pinned_solve(f) if f.any() else np.zeros_like(f)  # P^-1 Z f (none for no load)
             small = np.linalg.solve(self.schur, np.vstack((g - self.rows @ loaded, self.axial @ f)))
             lam, alpha = small[: self.k], small[self.k :]
             u = loaded - self.border @ lam + self.axial[:, None] * alpha
         return u.reshape(np.shape(loads)), lam.reshape((self.k, *np.shape(loads)[1:]))
-
-
-@functools.cache
-def _blas_controller() -> Any:
-    """threadpoolctl's view of the BLAS libraries of this process, found once: a limit through it
-    costs 20 us, against a millisecond for threadpool_limits (which looks them up each time), four
-    times per section model. numpy's and scipy's BLAS are both loaded when it is made."""
-    import scipy.sparse.linalg  # noqa: F401
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
-
-
-def _one_blas_thread() -> Any:
-    """A context manager holding BLAS (and OpenMP) to one thread."""
-    return _blas_controller().limit(limits=1)
 
 
 def _coarsening_levels(profile: RingProfile, mesh_size: float) -> int:
@@ -828,7 +813,7 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     if mesh_size is None:
         mesh_size = default_mesh_size(ring_profile(case))
     sides = []
-    with _one_blas_thread():  # the bits must not depend on the thread count (the dense products)
+    with one_thread():  # the bits must not depend on the thread count (the dense products)
         for sign in (1, -1):
             moved = build_section(case.replace(**{path: value + sign * step}), mesh_size=mesh_size, mesh_of=case)
             sides.append(model_from_section(moved, mesh_size).to_arrays())

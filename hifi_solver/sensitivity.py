@@ -129,7 +129,7 @@ def finite_difference_sensitivities(
     a field whose perturbed run fails on the grid has NaN derivatives and its reason in
     ``failures``.
     """
-    from threadpoolctl import threadpool_limits
+    from hifi_solver.threads import one_thread
 
     steps = check_paths(case, paths, relative_step)
     if scheme not in ("central", "forward"):
@@ -138,7 +138,7 @@ def finite_difference_sensitivities(
         raise ValueError(f"newton_tolerance = {newton_tolerance!r} is not allowed: expected in (0, 1e-6]")
     # One BLAS thread for all of it, the moved sections' products included: as simulate_cycle,
     # the bits must not depend on where it ran.
-    with threadpool_limits(limits=1):
+    with one_thread():
         return _differences(case.replace(**{"numerics.newton_tolerance": float(newton_tolerance)}), steps, scheme)
 
 
