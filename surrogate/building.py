@@ -46,6 +46,7 @@ __all__ = [
     "fit_surrogate",
     "prepare_data",
     "require_split_rows",
+    "scaled_derivatives",
     "stored_curves_needed",
 ]
 
@@ -69,6 +70,9 @@ class SurrogateData:
     filter_report: RowFilterReport
     piston_speed: NDArray | None = None  # (n, p) [m/s], for the FMEP of a predicted friction curve
     info: dict[str, Any] = field(default_factory=dict)
+    # (n, k, d) d(scalar)/d(variable) [scalar unit per variable unit], NaN where the store holds
+    # none; None for a store without sensitivities (dataset.store.sensitivity_metadata)
+    derivatives: NDArray | None = None
 
     def column(self, path: str) -> NDArray:
         """Values (n,) of one design variable."""
@@ -111,6 +115,9 @@ def prepare_data(dataset: Any, scalars: Sequence[str] | None = None, curves: Seq
         "usable_rows": int(keep.sum()),
         "left_out": dict(report.reasons),
     }
+    derivatives = _derivatives(rows, metadata, scalars, space)
+    if derivatives is not None:
+        info["rows_with_derivatives"] = int(np.isfinite(derivatives).all(axis=(1, 2)).sum())
     base_toml = metadata.get("solver_config")
     if isinstance(base_toml, str):
         info["base_case"] = base_toml
@@ -127,7 +134,34 @@ def prepare_data(dataset: Any, scalars: Sequence[str] | None = None, curves: Seq
         filter_report=report,
         piston_speed=np.asarray(stored_curves["piston_speed"])[keep] if "piston_speed" in stored_curves else None,
         info=info,
+        derivatives=derivatives,
     )
+
+
+def _derivatives(rows: Any, metadata: dict[str, Any], scalars: Sequence[str], space: DesignSpace) -> NDArray | None:
+    """The store's sensitivity columns of the learned ``scalars`` for the space's variables as
+    (n, k, d), NaN where a pair is not stored; None when the store holds no sensitivities."""
+    from hifi_solver.sensitivity import column_name
+
+    if not (metadata.get("sensitivities") or {}).get("columns"):
+        return None
+    out = np.full((len(rows), len(scalars), space.dimension), np.nan)
+    for j, name in enumerate(scalars):
+        for i, path in enumerate(space.paths):
+            column = column_name(name, path)
+            if column in rows:
+                out[:, j, i] = rows[column].to_numpy(dtype=float)
+    return out
+
+
+def scaled_derivatives(data: SurrogateData, transform: OutputTransform) -> NDArray | None:
+    """``data.derivatives`` in the network's units, dz/dx (n, k, d): standardised output (``transform``)
+    per network input (:class:`InputScaler`), by the chain rule; None without derivatives."""
+    if data.derivatives is None:
+        return None
+    output_slope = transform.slope(data.scalars)  # dz/dy (n, k)
+    input_slope = InputScaler(data.space).slope(data.values)  # dx/dvalue (n, d)
+    return data.derivatives * output_slope[:, :, None] / input_slope[:, None, :]
 
 
 # Rows each split needs: two, so that early stopping and the sigma calibration have a spread.
@@ -223,7 +257,12 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
     z = transform.transform(data.scalars)
     started = time.perf_counter()
+    gradients = scaled_derivatives(data, transform) if config.scalar.gradient_weight > 0 else None
+    if config.scalar.gradient_weight > 0 and gradients is None:
+        raise ValueError(f"gradient_weight = {config.scalar.gradient_weight!r} needs a dataset with sensitivities "
+                         "(tlocr generate --sensitivities); this one has none")  # fmt: skip
     scalar_model, scalar_history = fit_ensemble(x[train], z[train], x[validation], z[validation], config.scalar,
+                                                g_train=None if gradients is None else gradients[train],
                                                 progress=progress)  # fmt: skip
     timings["scalar_ensemble"] = time.perf_counter() - started
     scalar_scale = _sigma_scale(scalar_model, x[calibrating], z[calibrating])

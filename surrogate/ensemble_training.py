@@ -54,6 +54,10 @@ class TrainConfig:
     max_epochs: int = 1000
     patience: int = 50
     seed: int = 0
+    # The weight of the derivative term of Sobolev training, where the rows carry the solver's
+    # derivatives (fit_ensemble's g_train): the loss adds gradient_weight times each member's mean
+    # squared error of its mean's input gradient, in standardised output per network input.
+    gradient_weight: float = 0.0
     # The CPU, not "auto": a GPU's kernels compute in another order than the CPU's (and than
     # another GPU's), so "auto" would train another model from the same seed wherever a GPU is.
     device: str = "cpu"
@@ -62,8 +66,9 @@ class TrainConfig:
         for name in ("learning_rate", "batch_size", "max_epochs", "patience"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} = {getattr(self, name)!r} is not allowed: expected > 0")
-        if self.weight_decay < 0:
-            raise ValueError(f"weight_decay = {self.weight_decay!r} is not allowed: expected >= 0")
+        for name in ("weight_decay", "gradient_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} = {getattr(self, name)!r} is not allowed: expected >= 0")
 
 
 @dataclass
@@ -82,6 +87,22 @@ def _member_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor)
     return (0.5 * (log_var + (target - mean) ** 2 / log_var.exp())).mean(dim=(1, 2)).sum()
 
 
+def _member_gradient_error(gradient: torch.Tensor, target: torch.Tensor, known: torch.Tensor,
+                           log_var: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    """Half the squared error of the known entries of the input gradients (members, rows, k, d),
+    each over its row's and output's predicted variance (members, rows, k), mean over the known
+    entries, summed over members.
+
+    Weighted by the precision as the values are in the NLL: an unweighted error would fade beside
+    the values' 1/sigma^2 as sigma shrinks (on 12 rows of a test function a weight 1 then cut the
+    error 3 %, 10 no more than 37 %). The variance is held fixed here (detached): the derivatives
+    inform the mean; the variance is the values' to learn.
+    """
+    precision = torch.exp(-log_var.detach()).unsqueeze(-1)
+    squared = torch.where(known, (gradient - target) ** 2 * precision, torch.zeros_like(gradient))
+    return 0.5 * (squared.sum(dim=(1, 2, 3)) / known.sum().clamp(min=1)).sum()
+
+
 def fit_ensemble(
     x_train: ArrayLike,
     y_train: ArrayLike,
@@ -89,12 +110,18 @@ def fit_ensemble(
     y_validation: ArrayLike,
     config: TrainConfig,
     *,
+    g_train: ArrayLike | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> tuple[MLPEnsemble, TrainHistory]:
     """Ensemble trained on scaled inputs (n, d) and standardised outputs (n, k); returns it on the CPU
     with the weights of the epoch of lowest validation RMSE, and the history. ``progress(epochs)``
     is told of each epoch, and at an early stop of the epochs it no longer needs, so that its
     count ends at ``config.max_epochs``.
+
+    ``g_train`` (n, k, d): the outputs' derivatives with respect to the inputs in the same units
+    (NaN where unknown); with ``config.gradient_weight`` > 0 the members also fit them (Sobolev
+    training: the mean squared error of the mean's input gradient over the known entries, times
+    the weight, added to the NLL). Early stopping still measures the values alone.
 
     Deterministic for a seed on one device: the weights, the shuffles and nothing else are random.
     On the CPU it runs on one thread whatever the machine, since torch's reductions add in another
@@ -108,13 +135,13 @@ def fit_ensemble(
     torch.use_deterministic_algorithms(True)
     try:
         with fixed_threads():
-            return _fit(x_train, y_train, x_validation, y_validation, config, device, progress)
+            return _fit(x_train, y_train, x_validation, y_validation, config, device, g_train, progress)
     finally:
         torch.use_deterministic_algorithms(deterministic)
 
 
 def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_validation: ArrayLike,
-         config: TrainConfig, device: torch.device,
+         config: TrainConfig, device: torch.device, g_train: ArrayLike | None,
          progress: Callable[[int], None] | None) -> tuple[MLPEnsemble, TrainHistory]:  # fmt: skip
     """fit_ensemble's training on ``device``, under the thread settings its caller chose."""
     arrays = [np.asarray(a, dtype=np.float32) for a in (x_train, y_train, x_validation, y_validation)]
@@ -124,6 +151,14 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
     xt, yt, xv, yv = (torch.from_numpy(a).to(device) for a in arrays)
     if len(xt) != len(yt) or len(xv) != len(yv) or len(xv) == 0:
         raise ValueError(f"rows: x_train {len(xt)}, y_train {len(yt)}, x_validation {len(xv)}, y_validation {len(yv)}")
+    sobolev = g_train is not None and config.gradient_weight > 0
+    if sobolev:
+        g = np.asarray(g_train, dtype=np.float32)
+        if g.shape != (*arrays[1].shape, arrays[0].shape[1]):
+            raise ValueError(f"g_train has shape {g.shape}; expected (rows, outputs, inputs) = "
+                             f"{(*arrays[1].shape, arrays[0].shape[1])}")  # fmt: skip
+        known = torch.from_numpy(np.isfinite(g)).to(device)
+        gt = torch.from_numpy(np.nan_to_num(g)).to(device)
     shape = EnsembleConfig(xt.shape[1], yt.shape[1], config.members, config.width, config.depth)
     model = MLPEnsemble(shape, seed=config.seed).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
@@ -141,8 +176,14 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
         total = 0.0
         for start in range(0, rows - batch + 1, batch):
             index = order[:, start : start + batch]
-            mean, log_var = model(xt[index])
-            loss = _member_nll(mean, log_var, yt[index])
+            if sobolev:
+                mean, log_var, gradient = model.forward_with_gradient(xt[index])
+                loss = _member_nll(mean, log_var, yt[index]) + config.gradient_weight * _member_gradient_error(
+                    gradient, gt[index], known[index], log_var
+                )
+            else:
+                mean, log_var = model(xt[index])
+                loss = _member_nll(mean, log_var, yt[index])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()

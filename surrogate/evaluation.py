@@ -159,6 +159,7 @@ def scalar_figures(truth: NDArray, mean: NDArray, std: NDArray) -> dict[str, flo
     figures = vars(accuracy(truth, mean)) | vars(calibration(truth, mean, std))
     relative = np.abs(mean - truth) / np.abs(truth)
     figures["median_relative_error"] = float(np.median(relative[np.isfinite(relative)]))
+    figures["p95_relative_error"] = float(np.percentile(relative[np.isfinite(relative)], 95))
     return figures
 
 

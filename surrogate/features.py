@@ -9,6 +9,7 @@ dataset grows.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -59,6 +60,18 @@ class InputScaler:
             )
         return np.column_stack([v.to_unit(values[:, k]) for k, v in enumerate(self.space.variables)])
 
+    def slope(self, values: ArrayLike) -> NDArray:
+        """d(network input)/d(value) (n, d) [1/variable unit] at design values (n, d): the chain
+        rule's factor that takes a derivative per variable unit to one per network input."""
+        values = np.atleast_2d(np.asarray(values, dtype=float))
+        columns = []
+        for k, v in enumerate(self.space.variables):
+            if v.log_scale:
+                columns.append(2.0 / (values[:, k] * math.log(v.high / v.low)))
+            else:
+                columns.append(np.full(len(values), 2.0 / (v.high - v.low)))
+        return np.column_stack(columns)
+
     def inverse(self, scaled: ArrayLike) -> NDArray:
         scaled = np.atleast_2d(np.asarray(scaled, dtype=float))
         unit = 0.5 * (scaled + 1.0)
@@ -107,6 +120,11 @@ class OutputTransform:
             raise ValueError("values of a log-transformed output must be positive")
         g = np.where(log, np.log(np.where(log, values, 1.0)), values)
         return (g - np.asarray(self.mean)) / np.asarray(self.std)
+
+    def slope(self, values: ArrayLike) -> NDArray:
+        """dz/dy (n, k) [1/output unit] at physical outputs (n, k): 1/std, or 1/(y std) where g = log."""
+        values = np.atleast_2d(np.asarray(values, dtype=float))
+        return np.where(np.asarray(self.log), 1.0 / values, 1.0) / np.asarray(self.std)
 
     def inverse(self, z: ArrayLike) -> NDArray:
         g = np.atleast_2d(np.asarray(z, dtype=float) * np.asarray(self.std) + np.asarray(self.mean))

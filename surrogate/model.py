@@ -96,6 +96,34 @@ class MLPEnsemble(nn.Module):
         log_var = LOG_VAR_MIN + (LOG_VAR_MAX - LOG_VAR_MIN) * torch.sigmoid(raw)
         return mean, log_var
 
+    def forward_with_gradient(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`forward`'s mean and log-variance, and the mean's gradient with respect to the
+        inputs (members, n, outputs, inputs), differentiable in the weights (Sobolev training).
+
+        Forward mode: every input direction's tangent is carried through the layers beside the
+        activations (a layer's tangent is the previous one times its weight, scaled by the
+        activation's slope), one batched product per layer for all directions, where reverse mode
+        would need one backward pass per output.
+        """
+        members, inputs = self.config.members, self.config.inputs
+        h = x.unsqueeze(0).expand(members, -1, -1) if x.dim() == 2 else x
+        rows = h.shape[1]
+        # tangent (members, rows * inputs, features): row r's derivative along input i at r * inputs + i
+        tangent = torch.eye(inputs, dtype=h.dtype, device=h.device).repeat(rows, 1).expand(members, -1, -1)
+        last = len(self.weights) - 1
+        for k, (weight, bias) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.baddbmm(bias, h, weight)
+            tangent = torch.bmm(tangent, weight)
+            if k < last:
+                sigmoid = torch.sigmoid(h)
+                slope = sigmoid * (1 + h * (1 - sigmoid))  # d silu(h) / dh
+                tangent = tangent * slope.repeat_interleave(inputs, dim=1)
+                h = h * sigmoid
+        mean, raw = h.split(self.config.outputs, dim=-1)
+        log_var = LOG_VAR_MIN + (LOG_VAR_MAX - LOG_VAR_MIN) * torch.sigmoid(raw)
+        gradient = tangent[..., : self.config.outputs].reshape(members, rows, inputs, -1).transpose(2, 3)
+        return mean, log_var, gradient
+
     @torch.no_grad()
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mixture mean and standard deviation (n, outputs) of the members at scaled inputs (n, inputs).

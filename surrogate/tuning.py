@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from surrogate.building import SurrogateData
+from surrogate.building import SurrogateData, scaled_derivatives
 from surrogate.ensemble_training import TrainConfig, fit_ensemble
 from surrogate.features import InputScaler, OutputTransform
 
@@ -57,12 +57,15 @@ def tune_hyperparameters(
     base = TrainConfig() if base is None else base
     train, validation = data.splits["train"], data.splits["validation"]
     x = InputScaler(data.space).transform(data.values)
-    z = OutputTransform.fit(data.scalars[train], data.scalar_names).transform(data.scalars)
+    transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
+    z = transform.transform(data.scalars)
+    gradients = scaled_derivatives(data, transform) if base.gradient_weight > 0 else None
+    g_train = None if gradients is None else gradients[train]
 
     def objective(trial: Any) -> float:
         options = {name: getattr(trial, method)(name, **kwargs) for name, (method, kwargs) in SEARCH_SPACE.items()}
         _, history = fit_ensemble(x[train], z[train], x[validation], z[validation], replace(base, **options),
-                                  progress=progress)  # fmt: skip
+                                  g_train=g_train, progress=progress)  # fmt: skip
         trial.set_user_attr("best_epoch", history.best_epoch)
         trial.set_user_attr("epochs", len(history.validation_nll))
         trial.set_user_attr("validation_nll", history.validation_nll[history.best_epoch])

@@ -97,6 +97,23 @@ def test_train_refuses_a_split_too_small_before_any_work(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]  # no output folder, no tracking store
 
 
+@pytest.mark.parametrize(("weight", "message"), [
+    ("-1", "--gradient-weight = '-1' is not allowed: expected a number >= 0"),
+    ("heavy", "--gradient-weight = 'heavy' is not allowed: expected a number >= 0"),
+    ("1", "gradient_weight = 1.0 needs a dataset with sensitivities (tlocr generate --sensitivities)"),
+])  # fmt: skip
+def test_train_refuses_a_gradient_weight_it_cannot_use_before_any_work(tmp_path, capsys, weight, message):
+    store = tmp_path / "store"
+    write_synthetic_store(store, 80, seed=4)  # no sensitivities
+    argv = ["train", "--data", str(store), "--gradient-weight", weight, "--out", str(tmp_path / "train"),
+            "--tracking-uri", f"sqlite:///{tmp_path / 'mlflow.db'}"]  # fmt: skip
+    assert main(argv) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]  # after the dataset's row count, if read
+    assert last.startswith("tlocr: error: ")
+    assert message in last
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["store"]
+
+
 def test_champion_rule():
     old = {"fmep_total": 0.02, "moft_min_upper": 0.03, "moft_min_lower": 0.03, "oil_left_downstroke": 0.04}
     assert champion_decision(old, None) == (True, "no champion yet")
@@ -128,7 +145,7 @@ def test_a_second_training_follows_the_champion_rule(trained, capsys):
     for name in ("fmep_total", "oil_left_downstroke"):
         assert set(corner[name]) == {f"median_{f}_{side}" for f in ("sigma", "error")
                                      for side in ("inside", "corner", "corner_of_rows")}  # fmt: skip
-    assert set(printed["learning_curve"]) == {"0.25", "0.5", "1"}
+    assert set(printed["learning_curve"]) == {"100", str(printed["rows"]["usable"])}
     second = printed["champion"]
     assert second["champion_version"] == "1"
     assert (second["promoted"], second["reason"]) == champion_decision(

@@ -15,11 +15,26 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from typing import Any
 
 from pipelines.cli._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler, output_dir
 
 DEFAULT_HPO_TRIALS = 10
+
+
+def _gradient_weight(text: Any) -> float | None:
+    """--gradient-weight: "" (the default: automatic) or a number >= 0."""
+    if text in ("", None):
+        return None
+    try:
+        weight = float(text)
+    except (TypeError, ValueError):
+        weight = math.nan
+    if not weight >= 0 or math.isinf(weight):
+        raise UsageError(f"--gradient-weight = {text!r} is not allowed: expected a number >= 0")
+    return weight
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -49,6 +64,7 @@ def _train(args: argparse.Namespace) -> int:
         learning_curve=args.full_evaluation,
         corner=args.full_evaluation,
         register=True,
+        gradient_weight=_gradient_weight(options["gradient_weight"]),
     )
     from pipelines.tracking import check_store, tracking_uri
 
@@ -94,9 +110,9 @@ def evaluation_table(report: object) -> str:
     for name, d in report.derived.items():
         lines.append(f"derived {name}: median relative error {d['median_relative_error']:.4f} "
                      f"(true curves: {d['median_relative_error_true_curves']:.4f})")  # fmt: skip
-    for fraction, entry in report.learning_curve.items():
+    for rows, entry in report.learning_curve.items():
         shown = ", ".join(f"{k[6:]} {v:.4f}" for k, v in entry.items() if k.startswith("nrmse_"))
-        lines.append(f"learning curve {float(fraction):.0%} ({entry['train_rows']} designs): NRMSE {shown}")
+        lines.append(f"learning curve at {rows} designs ({entry['train_rows']} trained on): NRMSE {shown}")
     if report.corner:
         c = report.corner
         lines.append(f"held-out corner {c['path']} > {c['above']:g}, standardised units: median sigma and median "
@@ -171,15 +187,20 @@ def register(commands: argparse._SubParsersAction) -> None:
                                         "(env TLOCR_DEVICE; default cpu)")  # fmt: skip
     train.add_argument("--curves", dest="curve_mode", metavar="MODE",
                        help="curve coding: pca or direct (env TLOCR_CURVE_MODE; default pca)")  # fmt: skip
+    train.add_argument("--gradient-weight", metavar="W",
+                       help="weight of the solver's derivatives in the scalar ensemble's loss (Sobolev "
+                            "training), 0 for values alone (env TLOCR_GRADIENT_WEIGHT; default: the measured "
+                            "DEFAULT_GRADIENT_WEIGHT of pipelines.workflows.train where the dataset holds "
+                            "sensitivities, else 0)")  # fmt: skip
     train.add_argument("--no-baseline", action="store_true", help="skip the Gaussian process baseline")
     train.add_argument("--full-evaluation", action="store_true",
                        help="also the GP baseline on every summary scalar (not only the headline outputs), "
-                            "the learning curve (25, 50, 100 %% of the train split) and the held-out corner "
-                            "(ring.expander_load > 1300 N/m left out of training)")  # fmt: skip
+                            "the learning curve (100, 300, 1000, 3000, 10000 designs and the whole dataset) "
+                            "and the held-out corner (ring.expander_load > 1300 N/m left out of training)")  # fmt: skip
     train.add_argument("--tracking-uri", metavar="URI", help=tracking)
     train.add_argument("--json", action="store_true", help="print the evaluation as JSON on stdout")
     handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=1000, out="results/train", seed=0,
-            device="cpu", curve_mode="pca", tracking_uri="")  # fmt: skip
+            device="cpu", curve_mode="pca", tracking_uri="", gradient_weight="")  # fmt: skip
 
     query = commands.add_parser("query", help="predict designs with the surrogate, with standard deviations",
                                 description=doc[2])  # fmt: skip

@@ -36,7 +36,11 @@ MODEL_NAME = "tlocr-surrogate"
 CHAMPION_ALIAS = "champion"
 # A challenger may be worse than the champion on one headline output by at most 5 % (issue 8).
 CHAMPION_TOLERANCE = 0.05
-LEARNING_FRACTIONS = (0.25, 0.5, 1.0)
+# The learning curve's dataset sizes (usable rows; each trains on its share of the train split),
+# those below the dataset's own size, and then the whole dataset.
+LEARNING_ROWS = (100, 300, 1000, 3000, 10000)
+# The Sobolev weight where a dataset holds the solver's derivatives: MEASURED_BY_VALIDATION
+DEFAULT_GRADIENT_WEIGHT = 1.0
 
 
 @dataclass(frozen=True)
@@ -59,6 +63,9 @@ class TrainOptions:
     corner_path: str = "ring.expander_load"
     corner_above: float = 1300.0
     register: bool = True
+    # The scalar ensemble's Sobolev weight (surrogate.ensemble_training.TrainConfig.gradient_weight);
+    # None: DEFAULT_GRADIENT_WEIGHT where the dataset holds the solver's derivatives, else 0.
+    gradient_weight: float | None = None
 
 
 @dataclass
@@ -136,6 +143,13 @@ def train(
     data_dir, out = Path(data_dir), Path(out)
     data, test, rows = _training_rows(data_dir, log)
     base = TrainConfig(seed=options.seed, device=options.device, max_epochs=options.max_epochs)
+    weight = options.gradient_weight
+    if weight is None:
+        weight = DEFAULT_GRADIENT_WEIGHT if data.derivatives is not None else 0.0
+    elif weight > 0 and data.derivatives is None:
+        raise ValueError(f"gradient_weight = {weight!r} needs a dataset with sensitivities "
+                         f"(tlocr generate --sensitivities); {str(data_dir)!r} has none")  # fmt: skip
+    scalar_base = replace(base, gradient_weight=float(weight))
     timings: dict[str, float] = {}
     torch.manual_seed(options.seed)
 
@@ -150,7 +164,7 @@ def train(
         mlflow.log_metrics({f"rows_{k}": v for k, v in rows.items() if isinstance(v, int)})
         _log_dataset(mlflow, data_dir)
 
-        scalar_config, hyperparameters = _tuned_config(mlflow, data, options, base, timings, log)
+        scalar_config, hyperparameters = _tuned_config(mlflow, data, options, scalar_base, timings, log)
         mlflow.log_params({f"scalar.{k}": v for k, v in asdict(scalar_config).items()})
         config = SurrogateConfig(scalar=scalar_config, curve=base, curve_mode=options.curve_mode)
         fit = _fit(mlflow, data, config, timings, log)
@@ -275,11 +289,13 @@ def _further_evaluations(report: TrainReport, data: Any, config: Any, test: np.n
         timings["gp_baseline"] = time.perf_counter() - started
     if options.learning_curve:
         started = time.perf_counter()
-        for fraction in LEARNING_FRACTIONS:
-            model = fit_surrogate(data, replace(config), train_fraction=fraction, curves=False).surrogate
+        usable = len(data.ids)
+        for rows in [*(n for n in LEARNING_ROWS if n < usable), usable]:
+            model = fit_surrogate(data, replace(config), train_fraction=rows / usable, curves=False).surrogate
             figures = evaluate_surrogate(model, data, test)
-            report.learning_curve[f"{fraction:g}"] = {
+            report.learning_curve[str(rows)] = {
                 "train_rows": model.info["train_rows"],
+                "fmep_total_median_relative_error": figures.scalars["fmep_total"]["median_relative_error"],
                 **{f"nrmse_{k}": v for k, v in headline_nrmse(figures).items()},
             }
         timings["learning_curve"] = time.perf_counter() - started
