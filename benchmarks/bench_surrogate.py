@@ -121,7 +121,15 @@ def main() -> None:
         batched = _median_seconds(lambda: surrogate.predict(batch), 5)
 
         end_to_end = None
-        if tracking is not None:
+        if tracking is None:  # a given model folder: the folder query alone (no registry here)
+            design = [f"{v.path}={v.default!r}" for v in space.variables]
+            folder = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json", "--model",
+                      str(model_dir)]  # fmt: skip
+            env = {**os.environ, "TLOCR_CACHE_DIR": str(scratch / "cache")}
+            _command_seconds(folder, env)  # the first run pays the page cache
+            end_to_end = {"folder_median_seconds": _median_seconds(lambda: _command_seconds(folder, env), REPEATS),
+                          "repeats": REPEATS}  # fmt: skip
+        else:
             design = [f"{v.path}={v.default!r}" for v in space.variables]
             tlocr_command = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json"]
             champion = [*tlocr_command, "--tracking-uri", tracking]

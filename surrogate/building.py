@@ -44,6 +44,7 @@ __all__ = [
     "SurrogateData",
     "corner_model",
     "fit_surrogate",
+    "nested_subset",
     "prepare_data",
     "require_split_rows",
     "scaled_derivatives",
@@ -136,6 +137,18 @@ def prepare_data(dataset: Any, scalars: Sequence[str] | None = None, curves: Seq
         info=info,
         derivatives=derivatives,
     )
+
+
+def nested_subset(ids: Sequence[str], mask: NDArray, count: int) -> NDArray:
+    """The first ``count`` rows of ``mask`` (n,) by sorted id, as a mask (n,).
+
+    The ids are hashes, so their order is random and independent of the design: a prefix of the
+    sorted ids is a random subset, and the subsets of growing counts are nested.
+    """
+    order = np.flatnonzero(mask)[np.argsort(np.asarray(ids)[mask], kind="stable")]
+    subset = np.zeros_like(mask)
+    subset[order[:count]] = True
+    return subset
 
 
 def _derivatives(rows: Any, metadata: dict[str, Any], scalars: Sequence[str], space: DesignSpace) -> NDArray | None:
@@ -245,12 +258,7 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
     keep = np.ones(len(data.ids), bool) if exclude is None else ~np.asarray(exclude, bool)
     train, validation, calibrating = (data.splits[k] & keep for k in ("train", "validation", "calibration"))
     if train_fraction < 1:
-        # The ids are hashes, so their order is random and independent of the design; a prefix of
-        # the sorted train ids is a random subset that grows with the fraction (nested subsets).
-        order = np.flatnonzero(train)[np.argsort(np.asarray(data.ids)[train], kind="stable")]
-        subset = np.zeros_like(train)
-        subset[order[: max(2, round(train_fraction * len(order)))]] = True
-        train = subset
+        train = nested_subset(data.ids, train, max(2, round(train_fraction * train.sum())))
     require_split_rows({"train": train, "validation": validation, "calibration": calibrating})
     timings = {}
     x = InputScaler(data.space).transform(data.values)

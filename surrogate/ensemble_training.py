@@ -33,10 +33,24 @@ __all__ = [
 ]
 
 
+# The training rows up to which a batch size is itself; beyond, batches grow with the rows so that
+# an epoch keeps the steps it had there. A step costs 3 to 6 ms whatever the batch (16 to 256 rows
+# of the default space's scalars, ten members), so a fit on 6000 rows costs about what one on
+# 1500 does, and early stopping's patience in epochs keeps its meaning. Hyperparameters are tuned
+# at these rows at most (surrogate.tuning.HPO_MAX_TRAIN_ROWS).
+BATCH_REFERENCE_ROWS = 1500
+
+
+def batch_rows(batch_size: int, rows: int) -> int:
+    """The minibatch of a training on ``rows`` rows with TrainConfig.batch_size ``batch_size``."""
+    return min(rows, max(batch_size, round(batch_size * rows / BATCH_REFERENCE_ROWS)))
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimiser settings: Adam with ``learning_rate`` and ``weight_decay``, minibatches of
-    ``batch_size`` rows (each member draws its own), at most ``max_epochs``, stopped when the
+    ``batch_size`` rows (each member draws its own) up to BATCH_REFERENCE_ROWS training rows and
+    in proportion beyond (:func:`batch_rows`), at most ``max_epochs``, stopped when the
     validation RMSE has not improved for ``patience`` epochs; the learning rate halves after
     ``patience // 4`` epochs without improvement; ``device`` "cpu", "auto" (CUDA when available)
     or "cuda"."""
@@ -167,7 +181,7 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=0.5, patience=max(config.patience // 4, 1))
     generator = torch.Generator().manual_seed(config.seed + 1)
     rows = len(xt)
-    batch = min(config.batch_size, rows)
+    batch = batch_rows(config.batch_size, rows)
     history = TrainHistory()
     best_loss, best_state, stale = float("inf"), copy.deepcopy(model.state_dict()), 0
     for epoch in range(config.max_epochs):

@@ -16,11 +16,17 @@ from typing import Any
 
 import numpy as np
 
-from surrogate.building import SurrogateData, scaled_derivatives
-from surrogate.ensemble_training import TrainConfig, fit_ensemble
+from surrogate.building import SurrogateData, nested_subset, scaled_derivatives
+from surrogate.ensemble_training import BATCH_REFERENCE_ROWS, TrainConfig, fit_ensemble
 from surrogate.features import InputScaler, OutputTransform
 
-__all__ = ["SEARCH_SPACE", "best_config", "tune_hyperparameters"]
+__all__ = ["HPO_MAX_TRAIN_ROWS", "SEARCH_SPACE", "best_config", "tune_hyperparameters"]
+
+# Train rows a trial learns from at most: those at which a batch size means itself
+# (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). At 1306 train rows of the default space a
+# scalar fit took 33 s of CPU (batch 64, 641 epochs); ten trials on the 6000 train rows of a
+# 10 000-design dataset would take about 25 min.
+HPO_MAX_TRAIN_ROWS = BATCH_REFERENCE_ROWS
 
 # name -> (suggest method, arguments). Widths stop at 64 and depths at 3, so that the largest
 # ensemble of the default ten members still answers 1e5 designs per second on one core
@@ -43,8 +49,13 @@ def tune_hyperparameters(
     seed: int = 0,
     callbacks: Sequence[Callable[[Any, Any], None]] = (),
     progress: Callable[[int], None] | None = None,
+    max_train_rows: int | None = HPO_MAX_TRAIN_ROWS,
 ) -> Any:
     """An Optuna study (TPE, seeded) of ``n_trials`` trainings; returns the study.
+
+    Each trial trains on at most ``max_train_rows`` of the train split (the first by id, a random
+    subset; None: all of it): the trials rank hyperparameters, and their cost would otherwise grow
+    with the rows while the ranking barely moves.
 
     Each trial's user attributes hold its best epoch and the epochs it ran. ``progress(epochs)``
     counts the trials' epochs as :func:`fit_ensemble` does, ``n_trials * base.max_epochs`` in all
@@ -56,6 +67,8 @@ def tune_hyperparameters(
         raise ValueError(f"n_trials = {n_trials!r} is not allowed: expected >= 1")
     base = TrainConfig() if base is None else base
     train, validation = data.splits["train"], data.splits["validation"]
+    if max_train_rows is not None and train.sum() > max_train_rows:
+        train = nested_subset(data.ids, train, max_train_rows)
     x = InputScaler(data.space).transform(data.values)
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
     z = transform.transform(data.scalars)

@@ -118,3 +118,12 @@ def test_ensemble_learns_a_smooth_function_with_calibrated_uncertainty(report):
         np.testing.assert_allclose(fit.r2, r2[k], rtol=1e-12)  # one R2, two routes: only rounding differs
         # the 0.05 plus the sampling noise of a coverage curve from ~190 values (~0.03)
         assert calibrated.miscalibration_area <= 0.08, (name, calibrated.miscalibration_area)
+
+
+def test_batches_keep_their_size_up_to_the_reference_rows_and_grow_in_proportion_beyond():
+    from surrogate.ensemble_training import BATCH_REFERENCE_ROWS, batch_rows
+
+    assert batch_rows(64, 20) == 20  # never more than the rows
+    assert batch_rows(64, BATCH_REFERENCE_ROWS) == 64  # the tuned size where it was tuned
+    assert batch_rows(64, 4 * BATCH_REFERENCE_ROWS) == 256  # an epoch keeps its steps
+    assert batch_rows(16, 3 * BATCH_REFERENCE_ROWS) == 48

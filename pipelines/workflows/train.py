@@ -216,7 +216,7 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
     if options.hpo_trials <= 0:
         return base, {}
     from hifi_solver.progress import progress_reporter
-    from surrogate.tuning import best_config, tune_hyperparameters
+    from surrogate.tuning import HPO_MAX_TRAIN_ROWS, best_config, tune_hyperparameters
 
     experiment_id = mlflow.active_run().info.experiment_id
     started = time.perf_counter()
@@ -234,7 +234,9 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
                                      callbacks=[log_trial], progress=advance)  # fmt: skip
     timings["hpo"] = time.perf_counter() - started
     log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
-    return best_config(study, base), dict(study.best_params) | {"best_validation_rmse": study.best_value}
+    trial_rows = min(int(data.splits["train"].sum()), HPO_MAX_TRAIN_ROWS)
+    return best_config(study, base), dict(study.best_params) | {"best_validation_rmse": study.best_value,
+                                                                 "trial_train_rows": trial_rows}  # fmt: skip
 
 
 def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Callable[[str], None]) -> Any:
