@@ -66,24 +66,33 @@ efficiency: install
 	$(BIN)/python benchmarks/bench_optimize_pareto.py --budgets 25 50 100 --seeds 3 --workers 2 \
 		--cache results/pareto --report docs/benchmarks/optimize-pareto
 
-# The surrogate's must-show figures (issue 8): builds (or resumes) a 1000-design dataset of the
-# default space (~1 h on 2 cores), 50 ring-only designs at the default operating point, and 20
-# designs twice (default and tenfold tighter solver tolerances: the noise floor); trains with
-# HPO and the full evaluation; prints the table against the targets.
+# The surrogate's must-show figures (issues 8 and 32): builds (or resumes) a 10 000-design dataset
+# of the default space (~40 min on 2 cores), 600 designs with the solver's sensitivities (~15 min),
+# 50 ring-only designs at the default operating point, and 20 designs twice (default and tenfold
+# tighter solver tolerances: the noise floor); trains with HPO and the full evaluation; measures
+# the queries, gradient-enhanced against plain training, and writes docs/benchmarks/surrogate.
 VALIDATION_DATA ?= data
 VALIDATION_OUT ?= results/validate-surrogate
+SURROGATE_PAGE ?= docs/benchmarks/surrogate
 TIGHT := --set numerics.newton_tolerance=1e-7 --set numerics.step_tolerance=5e-3 --set numerics.periodicity_tolerance=1e-4
 validate-surrogate: install
-	$(BIN)/tlocr generate --n 1000 --seed 0 --out $(VALIDATION_DATA)/default-1000
+	$(BIN)/tlocr generate --n 10000 --seed 0 --out $(VALIDATION_DATA)/default-10000
+	$(BIN)/tlocr generate --n 600 --seed 5 --out $(VALIDATION_DATA)/sensitivities-600 --sensitivities
 	$(BIN)/tlocr generate --space validation/ring_only_space.toml --n 50 --seed 1 --out $(VALIDATION_DATA)/ring-only-50
 	$(BIN)/tlocr generate --n 20 --seed 2 --out $(VALIDATION_DATA)/noise-20
 	$(BIN)/tlocr generate --n 20 --seed 2 --out $(VALIDATION_DATA)/noise-20-tight $(TIGHT)
-	$(BIN)/tlocr train --data $(VALIDATION_DATA)/default-1000 --full-evaluation --out $(VALIDATION_OUT)
-# The seed spread first: the table's verdict (exit 1 on a missed target) comes last.
-	$(BIN)/python validation/calibration_seeds.py --data $(VALIDATION_DATA)/default-1000 --train $(VALIDATION_OUT) \
+	$(BIN)/tlocr train --data $(VALIDATION_DATA)/default-10000 --full-evaluation --out $(VALIDATION_OUT)
+	$(BIN)/python benchmarks/bench_surrogate.py --model $(VALIDATION_OUT)/surrogate > $(VALIDATION_OUT)/query.json
+	$(BIN)/python validation/gradient_training.py --plain $(VALIDATION_DATA)/default-10000 \
+		--sensitive $(VALIDATION_DATA)/sensitivities-600 --report $(SURROGATE_PAGE)
+	$(BIN)/python validation/calibration_seeds.py --data $(VALIDATION_DATA)/default-10000 --train $(VALIDATION_OUT) \
 		--json $(VALIDATION_OUT)/calibration_seeds.json
+# The verdicts (exit 1 on a missed target) come last: issue 8's table, then issue 32's page.
 	$(BIN)/python validation/validate_surrogate.py --train $(VALIDATION_OUT) --ranking $(VALIDATION_DATA)/ring-only-50 \
-		--noise $(VALIDATION_DATA)/noise-20 $(VALIDATION_DATA)/noise-20-tight
+		--noise $(VALIDATION_DATA)/noise-20 $(VALIDATION_DATA)/noise-20-tight; \
+	issue8=$$?; $(BIN)/python validation/surrogate_report.py --train $(VALIDATION_OUT) \
+		--gradients $(SURROGATE_PAGE)/gradient_training.json --query $(VALIDATION_OUT)/query.json \
+		--report $(SURROGATE_PAGE) && exit $$issue8
 
 # The main job (pipelines/demo.py): 120 solver designs, the surrogate, a verified 2-round optimisation.
 demo: install

@@ -7,6 +7,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 from surrogate.evaluation import HEADLINE_OUTPUTS
 from surrogate.testing import write_synthetic_store
 
@@ -51,3 +53,47 @@ def test_calibration_seeds_prints_and_writes_every_seed(tmp_path, capsys):
     assert all(line.endswith(" of 2") for line in r2)
     median_error = [line for line in lines if line.startswith("  median relative error")]
     assert ["met by" in line for line in median_error] == [name == "fmep_total" for name in HEADLINE_OUTPUTS]
+
+
+def test_rows_to_reach_interpolates_a_power_law_exactly():
+    rows_to_reach = _script("gradient_training").rows_to_reach
+    curve = [(n, 2.0 * n**-0.5) for n in (100, 400, 1600)]  # error halves as the rows quadruple
+    assert rows_to_reach(curve, 2.0 * 800**-0.5) == pytest.approx(800, rel=1e-12)
+    assert rows_to_reach(curve, 1.0) == 100  # reached at the first point already
+    assert rows_to_reach(curve, 1e-3) is None  # never reached
+
+
+def test_the_surrogate_page_judges_every_target_and_writes_its_files(tmp_path, capsys, monkeypatch):
+    script = _script("surrogate_report")
+    figures = {"median_relative_error": 0.0005, "p95_relative_error": 0.004, "coverage_1": 0.70, "coverage_2": 0.93,
+               "r2": 0.9999}  # fmt: skip
+    evaluation = {
+        "dataset": {"path": "data/x", "digest": "0123456789abcdef", "solver_version": "0.4.1"},
+        "rows": {"usable": 100, "train": 60, "validation": 10, "calibration": 10, "test_lhs": 20},
+        "ensemble": {name: dict(figures) for name in script.SCALAR_TARGETS},
+        "curves": {"friction_total": {"nrmse": 0.002}, "oil_left": {"nrmse": 0.004}},
+        "learning_curve": {"100": {"train_rows": 60, "fmep_total_median_relative_error": 0.0005,
+                                   "nrmse_fmep_total": 0.01}},
+        "timings": {"hpo": 300.0, "ensemble": 100.0, "gp_baseline": 900.0},
+    }  # fmt: skip
+    evaluation["ensemble"]["fmep_total"]["coverage_1"] = 0.60  # 8 points off: missed
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "evaluation.json").write_text(json.dumps(evaluation))
+    gradients = {"reference": {"rows": 1000}, "rows_to_reach_the_reference": {"plain": 1000.0,
+                 "gradient-enhanced, weight 1": 250.0, "gradient-enhanced, weight 3": None}}  # fmt: skip
+    (tmp_path / "gradients.json").write_text(json.dumps(gradients))
+    argv = ["--train", str(tmp_path / "train"), "--gradients", str(tmp_path / "gradients.json"), "--report",
+            str(tmp_path / "page")]  # fmt: skip
+    monkeypatch.setattr("sys.argv", ["surrogate_report.py", *argv])
+    assert script.main() == 1
+    result = json.loads((tmp_path / "page" / "surrogate.json").read_text())
+    verdicts = {label: met for label, _, _, met in result["checks"]}
+    missed = sorted(label for label, met in verdicts.items() if met is False)
+    assert missed == ["curve oil_left NRMSE", "fmep_total 1-sigma coverage",
+                      "gradient-enhanced, weight 3: train rows to the plain 1000-row FMEP error, / 1000"]  # fmt: skip
+    assert verdicts["training seconds (HPO and both ensembles)"] is True  # the GP baseline is not training
+    page = (tmp_path / "page" / "surrogate.md").read_text()
+    assert "digest 0123456789ab" in page
+    assert "| fmep_total 1-sigma coverage | 0.6 | 0.68 +- 0.05 | MISSED |" in page
+    # 5 medians, the p95, 2 curves, 10 coverages, the training time, 2 gradient-enhanced weights
+    assert "18 of 21 targets met" in capsys.readouterr().out

@@ -46,12 +46,12 @@ def _fit_and_measure(data, test_data, rows: int, weight: float) -> dict[str, flo
     started = time.process_time()
     model = fit_surrogate(data, config, train_fraction=rows / usable, curves=False).surrogate
     seconds = time.process_time() - started
-    test = np.flatnonzero(test_data.splits["test"] & test_data.lhs)
+    test = test_data.splits["test"] & test_data.lhs
     figures = evaluate_surrogate(model, test_data, test).scalars
     return {
         "train_rows": int(model.info["train_rows"]),
         "cpu_seconds": seconds,
-        "test_rows": int(test.size),
+        "test_rows": int(test.sum()),
         **{f"{name}_median_relative_error": figures[name]["median_relative_error"] for name in FIGURES},
         **{f"{name}_nrmse": figures[name]["nrmse"] for name in FIGURES},
     }
