@@ -27,6 +27,19 @@ def _session_cache(tmp_path_factory: pytest.TempPathFactory):
 
 
 @pytest.fixture
+def torch_one_thread():
+    """torch on one thread and seeded inside the test, its thread count restored after: training's
+    bits depend on the thread count (surrogate.threads)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
 def report(request: pytest.FixtureRequest):
     def record(name: str, value: float | str, unit: str = "") -> None:
         text = f"{value:.6g}" if isinstance(value, float) else str(value)

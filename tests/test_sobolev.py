@@ -14,14 +14,7 @@ from surrogate.ensemble_training import TrainConfig, fit_ensemble, predict
 from surrogate.features import InputScaler, OutputTransform
 from surrogate.model import EnsembleConfig, MLPEnsemble
 
-
-@pytest.fixture(autouse=True)
-def _torch_determinism():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def test_the_forward_mode_gradient_is_autograd_s_jacobian_and_the_forward_unchanged():

@@ -11,14 +11,7 @@ from surrogate.evaluation import accuracy, calibration
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
 from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
 
-
-@pytest.fixture(autouse=True)
-def _torch_determinism():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_one_thread")
 
 
 def test_batched_forward_is_each_member_mlp_and_one_pass_serves_a_batch():
