@@ -28,8 +28,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 REPOSITORY = Path(__file__).resolve().parents[1]
 FIGURES = ("fmep_total", "moft_min_upper", "moft_min_lower", "oil_left_downstroke")
 
@@ -74,7 +72,7 @@ def main() -> int:
     parser.add_argument("--plain", type=Path, required=True, help="a dataset of the default space (values)")
     parser.add_argument("--sensitive", type=Path, required=True, help="one with sensitivities, same space")
     parser.add_argument("--plain-rows", type=int, nargs="+", default=[100, 200, 300, 600, 1000])
-    parser.add_argument("--sensitive-rows", type=int, nargs="+", default=[50, 100, 200, 300])
+    parser.add_argument("--sensitive-rows", type=int, nargs="+", default=[25, 50, 100, 200, 300])
     parser.add_argument("--weights", type=float, nargs="+", default=[0.3, 1.0, 3.0])
     parser.add_argument("--report", type=Path, help="folder for gradient_training.json and .md")
     args = parser.parse_args()
@@ -82,8 +80,10 @@ def main() -> int:
     from dataset.store import load_dataset
     from surrogate.building import prepare_data
 
-    plain = prepare_data(load_dataset(args.plain, curves=["crank_angle_deg", "piston_speed"]), curves=())
-    sensitive = prepare_data(load_dataset(args.sensitive, curves=["crank_angle_deg", "piston_speed"]), curves=())
+    # One curve: a surrogate has a curve model (a placeholder here, fit_surrogate's curves=False).
+    stored = ["crank_angle_deg", "piston_speed", "oil_left"]
+    plain = prepare_data(load_dataset(args.plain, curves=stored), curves=("oil_left",))
+    sensitive = prepare_data(load_dataset(args.sensitive, curves=stored), curves=("oil_left",))
     if sensitive.derivatives is None:
         raise SystemExit(f"{args.sensitive} holds no sensitivities (tlocr generate --sensitivities)")
     if plain.space != sensitive.space or plain.info["solver_version"] != sensitive.info["solver_version"]:
@@ -162,7 +162,15 @@ def markdown(result: dict) -> str:
         "",
     ]
     for label, rows in result["rows_to_reach_the_reference"].items():
-        lines.append(f"- {label}: {'not reached' if rows is None else f'{rows:.0f}'}")
+        smallest = min(entry["train_rows"] for entry in result["curves"][label].values())
+        shown = (
+            "not reached"
+            if rows is None
+            else f"at most {rows:.0f} (its smallest size)"
+            if rows <= smallest
+            else f"{rows:.0f}"
+        )
+        lines.append(f"- {label}: {shown}")
     return "\n".join(lines) + "\n"
 
 

@@ -39,8 +39,11 @@ CHAMPION_TOLERANCE = 0.05
 # The learning curve's dataset sizes (usable rows; each trains on its share of the train split),
 # those below the dataset's own size, and then the whole dataset.
 LEARNING_ROWS = (100, 300, 1000, 3000, 10000)
-# The Sobolev weight where a dataset holds the solver's derivatives: MEASURED_BY_VALIDATION
-DEFAULT_GRADIENT_WEIGHT = 1.0
+# The Sobolev weight where a dataset holds the solver's derivatives: of 1, 3, 10, 30, 100 and 300,
+# the best at the most train rows measured (361 of the default space: FMEP median error 0.0043,
+# 30 gave 0.0048; at 200 rows 30 was best; validation/gradient_training.py,
+# docs/benchmarks/surrogate/gradient_training.md, on another dataset's test split).
+DEFAULT_GRADIENT_WEIGHT = 100.0
 
 
 @dataclass(frozen=True)
