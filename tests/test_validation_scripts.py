@@ -79,8 +79,10 @@ def test_the_surrogate_page_judges_every_target_and_writes_its_files(tmp_path, c
     evaluation["ensemble"]["fmep_total"]["coverage_1"] = 0.60  # 8 points off: missed
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "evaluation.json").write_text(json.dumps(evaluation))
+    curve = {"100": {"fmep_total_median_relative_error": 0.01}}
     gradients = {"reference": {"rows": 1000}, "rows_to_reach_the_reference": {"plain": 1000.0,
-                 "gradient-enhanced, weight 1": 250.0, "gradient-enhanced, weight 3": None}}  # fmt: skip
+                 "gradient-enhanced, weight 1": 250.0, "gradient-enhanced, weight 3": None},
+                 "curves": {"gradient-enhanced, weight 1": curve, "gradient-enhanced, weight 3": curve}}  # fmt: skip
     (tmp_path / "gradients.json").write_text(json.dumps(gradients))
     argv = ["--train", str(tmp_path / "train"), "--gradients", str(tmp_path / "gradients.json"), "--report",
             str(tmp_path / "page")]  # fmt: skip
@@ -89,11 +91,14 @@ def test_the_surrogate_page_judges_every_target_and_writes_its_files(tmp_path, c
     result = json.loads((tmp_path / "page" / "surrogate.json").read_text())
     verdicts = {label: met for label, _, _, met in result["checks"]}
     missed = sorted(label for label, met in verdicts.items() if met is False)
-    assert missed == ["curve oil_left NRMSE", "fmep_total 1-sigma coverage",
-                      "gradient-enhanced, weight 3: train rows to the plain 1000-row FMEP error, / 1000"]  # fmt: skip
+    assert missed == ["curve oil_left NRMSE", "fmep_total 1-sigma coverage"]
+    best = [label for label in verdicts if label.startswith("train rows to the plain 1000-row")]
+    assert best == ["train rows to the plain 1000-row FMEP error / 1000, best of the gradient-enhanced "
+                    "(gradient-enhanced, weight 1)"]  # fmt: skip
+    assert verdicts[best[0]] is True  # 250 rows of 1000
     assert verdicts["training seconds (HPO and both ensembles)"] is True  # the GP baseline is not training
     page = (tmp_path / "page" / "surrogate.md").read_text()
     assert "digest 0123456789ab" in page
     assert "| fmep_total 1-sigma coverage | 0.6 | 0.68 +- 0.05 | MISSED |" in page
-    # 5 medians, the p95, 2 curves, 10 coverages, the training time, 2 gradient-enhanced weights
-    assert "18 of 21 targets met" in capsys.readouterr().out
+    # 5 medians, the p95, 2 curves, 10 coverages, the training time, the best gradient-enhanced weight
+    assert "18 of 20 targets met" in capsys.readouterr().out

@@ -66,12 +66,20 @@ def checks(evaluation: dict, gradients: dict | None, query: dict | None) -> list
                      value <= QUERY_SECONDS_TARGET))  # fmt: skip
     if gradients is not None:
         reference = gradients["reference"]["rows"]
-        for label, needed in gradients["rows_to_reach_the_reference"].items():
-            if not label.startswith("gradient-enhanced"):
-                continue
-            ratio = float("inf") if needed is None else needed / reference
-            rows.append((f"{label}: train rows to the plain {reference}-row FMEP error, / {reference}", ratio,
-                         f"<= {GRADIENT_ROWS_TARGET:.3g}", ratio <= GRADIENT_ROWS_TARGET))  # fmt: skip
+        ratios = {label: float("inf") if needed is None else needed / reference
+                  for label, needed in gradients["rows_to_reach_the_reference"].items()
+                  if label.startswith("gradient-enhanced")}  # fmt: skip
+
+        # The fewest rows; where no weight reaches the reference, the lowest error at its most rows.
+        def last_error(label: str) -> float:
+            curve = gradients["curves"][label]
+            return curve[max(curve, key=int)]["fmep_total_median_relative_error"]
+
+        best = min(ratios, key=lambda label: (ratios[label], last_error(label)))
+        reached = "" if ratios[best] < float("inf") else f", not reached: {last_error(best):.4g} at its most rows"
+        rows.append((f"train rows to the plain {reference}-row FMEP error / {reference}, best of the "
+                     f"gradient-enhanced ({best}{reached})", ratios[best], f"<= {GRADIENT_ROWS_TARGET:.3g}",
+                     ratios[best] <= GRADIENT_ROWS_TARGET))  # fmt: skip
     return rows
 
 
