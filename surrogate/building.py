@@ -42,8 +42,10 @@ __all__ = [
     "FitResult",
     "SurrogateConfig",
     "SurrogateData",
+    "check_gradient_weight",
     "corner_model",
     "fit_surrogate",
+    "gradient_targets",
     "nested_subset",
     "prepare_data",
     "require_split_rows",
@@ -167,6 +169,21 @@ def _derivatives(rows: Any, metadata: dict[str, Any], scalars: Sequence[str], sp
     return out
 
 
+def check_gradient_weight(data: SurrogateData, weight: float) -> None:
+    """ValueError for a Sobolev ``weight`` > 0 on data without derivatives: it would train on the
+    values alone while saying otherwise."""
+    if weight > 0 and data.derivatives is None:
+        raise ValueError(f"gradient_weight = {weight!r} needs a dataset with sensitivities "
+                         "(tlocr generate --sensitivities); this one has none")  # fmt: skip
+
+
+def gradient_targets(data: SurrogateData, transform: OutputTransform, weight: float) -> NDArray | None:
+    """The Sobolev targets (:func:`scaled_derivatives`) of a training with ``weight`` > 0, None for
+    0 (:func:`check_gradient_weight` first)."""
+    check_gradient_weight(data, weight)
+    return scaled_derivatives(data, transform) if weight > 0 else None
+
+
 def scaled_derivatives(data: SurrogateData, transform: OutputTransform) -> NDArray | None:
     """``data.derivatives`` in the network's units, dz/dx (n, k, d): standardised output (``transform``)
     per network input (:class:`InputScaler`), by the chain rule; None without derivatives."""
@@ -265,10 +282,7 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
     z = transform.transform(data.scalars)
     started = time.perf_counter()
-    gradients = scaled_derivatives(data, transform) if config.scalar.gradient_weight > 0 else None
-    if config.scalar.gradient_weight > 0 and gradients is None:
-        raise ValueError(f"gradient_weight = {config.scalar.gradient_weight!r} needs a dataset with sensitivities "
-                         "(tlocr generate --sensitivities); this one has none")  # fmt: skip
+    gradients = gradient_targets(data, transform, config.scalar.gradient_weight)
     scalar_model, scalar_history = fit_ensemble(x[train], z[train], x[validation], z[validation], config.scalar,
                                                 g_train=None if gradients is None else gradients[train],
                                                 progress=progress)  # fmt: skip

@@ -34,10 +34,11 @@ __all__ = [
 
 
 # The training rows up to which a batch size is itself; beyond, batches grow with the rows so that
-# an epoch keeps the steps it had there. A step costs 3 to 6 ms whatever the batch (16 to 256 rows
-# of the default space's scalars, ten members), so a fit on 6000 rows costs about what one on
-# 1500 does, and early stopping's patience in epochs keeps its meaning. Hyperparameters are tuned
-# at these rows at most (surrogate.tuning.HPO_MAX_TRAIN_ROWS).
+# an epoch keeps the steps it had there: the ensembles' matrices are small, so a step costs little
+# more at a larger batch and a fit's cost grows far slower than its rows, and early stopping's
+# patience in epochs keeps its meaning. The 10 000-design training (docs/benchmarks/surrogate,
+# with another job on the second core) fitted its scalars on 5946 rows in 196 s, against 80 s a
+# trial on 1500. Hyperparameters are tuned at these rows at most (surrogate.tuning.HPO_MAX_TRAIN_ROWS).
 BATCH_REFERENCE_ROWS = 1500
 
 
@@ -107,10 +108,10 @@ def _member_gradient_error(gradient: torch.Tensor, target: torch.Tensor, known: 
     each over its row's and output's predicted variance (members, rows, k), mean over the known
     entries, summed over members.
 
-    Weighted by the precision as the values are in the NLL: an unweighted error would fade beside
-    the values' 1/sigma^2 as sigma shrinks (on 12 rows of a test function a weight 1 then cut the
-    error 3 %, 10 no more than 37 %). The variance is held fixed here (detached): the derivatives
-    inform the mean; the variance is the values' to learn.
+    Weighted by the precision as the values are in the NLL: an unweighted error fades beside the
+    values' 1/sigma^2 as sigma shrinks, and the derivatives then barely move the mean. The variance
+    is held fixed here (detached): the derivatives inform the mean; the variance is the values' to
+    learn.
     """
     precision = torch.exp(-log_var.detach()).unsqueeze(-1)
     squared = torch.where(known, (gradient - target) ** 2 * precision, torch.zeros_like(gradient))

@@ -16,16 +16,16 @@ from typing import Any
 
 import numpy as np
 
-from surrogate.building import SurrogateData, nested_subset, scaled_derivatives
+from surrogate.building import SurrogateData, gradient_targets, nested_subset
 from surrogate.ensemble_training import BATCH_REFERENCE_ROWS, TrainConfig, fit_ensemble
 from surrogate.features import InputScaler, OutputTransform
 
 __all__ = ["HPO_MAX_TRAIN_ROWS", "SEARCH_SPACE", "best_config", "tune_hyperparameters"]
 
 # Train rows a trial learns from at most: those at which a batch size means itself
-# (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). At 1306 train rows of the default space a
-# scalar fit took 33 s of CPU (batch 64, 641 epochs); ten trials on the 6000 train rows of a
-# 10 000-design dataset would take about 25 min.
+# (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). Ten trials on them took 802 s in the
+# 10 000-design training (docs/benchmarks/surrogate, with another job on the second core), above
+# issue 32's 600 s for the whole training: fewer rows would fit it, not yet measured.
 HPO_MAX_TRAIN_ROWS = BATCH_REFERENCE_ROWS
 
 # name -> (suggest method, arguments). Widths stop at 64 and depths at 3, so that the largest
@@ -72,7 +72,7 @@ def tune_hyperparameters(
     x = InputScaler(data.space).transform(data.values)
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
     z = transform.transform(data.scalars)
-    gradients = scaled_derivatives(data, transform) if base.gradient_weight > 0 else None
+    gradients = gradient_targets(data, transform, base.gradient_weight)
     g_train = None if gradients is None else gradients[train]
 
     def objective(trial: Any) -> float:

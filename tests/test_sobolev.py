@@ -93,6 +93,8 @@ def test_fitting_the_derivatives_learns_from_fewer_rows(report):
     model, _ = fit_ensemble(x, y, xv, yv, TrainConfig(**{**config.__dict__, "gradient_weight": 1.0, "max_epochs": 50}),
                             g_train=unknown)  # fmt: skip
     plain, _ = fit_ensemble(x, y, xv, yv, TrainConfig(**{**config.__dict__, "max_epochs": 50}))
+    # Not bit for bit: the Sobolev pass computes silu as h * sigmoid(h), torch's fused silu rounds
+    # otherwise in float32 (1e-7), and 50 epochs of Adam carry that to a few 1e-6 of the outputs.
     torch.testing.assert_close(predict(model, xt)[0], predict(plain, xt)[0], rtol=1e-5, atol=1e-6)
 
 
@@ -119,9 +121,8 @@ def test_scaled_derivatives_follow_the_chain_rule():
     data = SurrogateData(space, tuple(str(i) for i in range(30)), values, ("y",), scalars, {}, np.zeros(1), {},
                          np.ones(30, bool), RowFilterReport(30, 0, {}), derivatives=derivatives)  # fmt: skip
     transform = OutputTransform.fit(scalars, ["y"])
+    assert transform.log == (True,)  # exp of a sum: skewed, so the log scaling and its chain rule
     scaled = scaled_derivatives(data, transform)
-    # z = (log y - mean) / std = (w . u - mean) / std, u = (x_s + 1) / 2: dz/dx_s = w / (2 std), if g = log
-    expected = weights / (2 * transform.std[0]) if transform.log[0] else None
-    if expected is None:  # identity g: dz/dx_s = y w / (2 std)
-        expected = scalars * weights / (2 * transform.std[0])
-    np.testing.assert_allclose(scaled[:, 0, :], np.broadcast_to(expected, (30, space.dimension)), rtol=1e-12)
+    # z = (log y - mean) / std = (w . u - mean) / std, u = (x_s + 1) / 2: dz/dx_s = w / (2 std)
+    expected = np.broadcast_to(weights / (2 * transform.std[0]), (30, space.dimension))
+    np.testing.assert_allclose(scaled[:, 0, :], expected, rtol=1e-12)  # exact up to round-off

@@ -38,8 +38,6 @@ def _fit_and_measure(data, test_data, rows: int, weight: float) -> dict[str, flo
     from surrogate.evaluation import evaluate_surrogate
 
     usable = int(data.splits["train"].sum())
-    if rows > usable:
-        raise ValueError(f"rows = {rows}: the train split holds {usable}")
     config = SurrogateConfig(scalar=TrainConfig(gradient_weight=weight), curve=TrainConfig())
     started = time.process_time()
     model = fit_surrogate(data, config, train_fraction=rows / usable, curves=False).surrogate
@@ -88,6 +86,10 @@ def main() -> int:
         raise SystemExit(f"{args.sensitive} holds no sensitivities (tlocr generate --sensitivities)")
     if plain.space != sensitive.space or plain.info["solver_version"] != sensitive.info["solver_version"]:
         raise SystemExit(f"{args.plain} and {args.sensitive} differ in their space or solver version")
+    for name, data, wanted in (("--plain-rows", plain, args.plain_rows), ("--sensitive-rows", sensitive,
+                                                                            args.sensitive_rows)):  # fmt: skip
+        if not all(0 < rows <= data.splits["train"].sum() for rows in wanted):
+            raise SystemExit(f"{name} {wanted}: each in 1..{int(data.splits['train'].sum())}, its train split's rows")
     # The plain curve on the plain dataset's own rows and on the sensitive dataset's values alone:
     # the second isolates the derivatives from a difference of the designs drawn.
     curves: dict[str, dict[str, dict]] = {"plain": {}, "plain, sensitive dataset's rows": {}}

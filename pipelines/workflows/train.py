@@ -139,7 +139,7 @@ def train(
 
     from hifi_solver.files import json_safe, output_folder, write_atomic
     from pipelines.tracking import start_run
-    from surrogate.building import SurrogateConfig
+    from surrogate.building import SurrogateConfig, check_gradient_weight
     from surrogate.ensemble_training import TrainConfig
     from surrogate.evaluation import evaluate_surrogate
 
@@ -149,10 +149,8 @@ def train(
     weight = options.gradient_weight
     if weight is None:
         weight = DEFAULT_GRADIENT_WEIGHT if data.derivatives is not None else 0.0
-    elif weight > 0 and data.derivatives is None:
-        raise ValueError(f"gradient_weight = {weight!r} needs a dataset with sensitivities "
-                         f"(tlocr generate --sensitivities); {str(data_dir)!r} has none")  # fmt: skip
-    scalar_base = replace(base, gradient_weight=float(weight))
+    scalar_base = replace(base, gradient_weight=float(weight))  # a bad weight is refused here
+    check_gradient_weight(data, scalar_base.gradient_weight)  # before any run or folder
     timings: dict[str, float] = {}
     torch.manual_seed(options.seed)
 
