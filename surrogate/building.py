@@ -9,7 +9,6 @@ measures the result). No mlflow here: tracking is the pipeline's.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -19,7 +18,7 @@ from numpy.typing import NDArray
 
 from dataset.design_space import DesignSpace
 from hifi_solver import outputs
-from surrogate.ensemble_training import TrainConfig, TrainHistory, calibrate_sigma, fit_ensemble
+from surrogate.ensemble_training import TrainConfig, TrainHistory, calibrate_sigma_to_coverage
 from surrogate.features import (
     CurveCompression,
     InputScaler,
@@ -29,6 +28,7 @@ from surrogate.features import (
     split_masks,
     usable_rows,
 )
+from surrogate.parallel_training import FitJob, fit_ensembles
 from surrogate.predictor import (
     DirectCurves,
     EnsembleWeights,
@@ -236,12 +236,22 @@ class FitResult:
     timings: dict[str, float]
 
 
-def _standardiser(codes: NDArray, names: Sequence[str]) -> OutputTransform:
-    """Plain standardisation (no log) of codes (n, m), a floor keeping constant codes finite."""
-    std = codes.std(axis=0)
-    std = np.where(std > 0, std, 1.0)
+def curve_standardiser(codes: NDArray, names: Sequence[str], sizes: Sequence[int]) -> OutputTransform:
+    """The curve ensemble's output scaling (no log) of codes (n, m), consecutive blocks of
+    ``sizes`` codes per curve: each code less its mean, over the largest spread of its curve's
+    codes, so that a code's share of the loss and of early stopping's RMSE is its share of the
+    curve's spread (a PCA code's: its component's), as in the curve's own RMSE. A code on its own
+    unit scale would weigh a last component, a thousandth of its curve's spread, as much as the
+    first, and early stopping would wait on the components that least move the curve. A constant
+    curve keeps the scale 1."""
+    if sum(sizes) != codes.shape[1] or len(names) != codes.shape[1]:
+        raise ValueError(f"sizes {list(sizes)} and {len(names)} names for {codes.shape[1]} codes; expected both "
+                         "to match")  # fmt: skip
+    blocks = np.split(codes.std(axis=0), np.cumsum(sizes)[:-1])
+    scale = np.repeat([block.max() if block.size else 1.0 for block in blocks], sizes)
+    scale = np.where(scale > 0, scale, 1.0)
     return OutputTransform(tuple(names), (False,) * codes.shape[1], tuple(codes.mean(axis=0).tolist()),
-                           tuple(std.tolist()))  # fmt: skip
+                           tuple(scale.tolist()))  # fmt: skip
 
 
 def fit_surrogate(
@@ -252,23 +262,27 @@ def fit_surrogate(
     train_fraction: float = 1.0,
     curves: bool = True,
     progress: Callable[[int], None] | None = None,
+    pool: Any = None,
 ) -> FitResult:
     """Train on ``data``'s train split (less the rows ``exclude`` (n,) marks, and keeping the first
     ``train_fraction`` of the train ids), stop early on the validation split, calibrate on the
     calibration split (both also less ``exclude``). Without ``curves`` the curve ensemble is a
-    placeholder trained for one epoch (for learning curves and HPO, which measure scalars).
+    placeholder trained for one epoch (for learning curves and HPO, which measure scalars). With
+    a ``pool`` (surrogate.parallel_training.training_pool) the curve ensemble trains there while
+    the scalar one trains here: the same model, sooner.
 
     Runs on one thread (surrogate.threads): the PCA's SVD and the calibration's products, like
     the training, give other bits on more, so that the model would depend on the machine.
-    ``progress(epochs)`` counts the epochs of both ensembles (see :func:`fit_ensemble`); all told,
+    ``progress(epochs)`` counts the epochs of both ensembles (see
+    :func:`surrogate.parallel_training.fit_ensembles`); all told,
     ``config.scalar.max_epochs`` plus the curve ensemble's."""
     with fixed_threads():
-        return _fit_surrogate(data, config, exclude, train_fraction, curves, progress)
+        return _fit_surrogate(data, config, exclude, train_fraction, curves, progress, pool)
 
 
 def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude: NDArray | None,
-                   train_fraction: float, curves: bool,
-                   progress: Callable[[int], None] | None) -> FitResult:  # fmt: skip
+                   train_fraction: float, curves: bool, progress: Callable[[int], None] | None,
+                   pool: Any) -> FitResult:  # fmt: skip
     config = SurrogateConfig() if config is None else config
     if not 0 < train_fraction <= 1:
         raise ValueError(f"train_fraction = {train_fraction!r} is not allowed: expected in (0, 1]")
@@ -277,19 +291,10 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
     if train_fraction < 1:
         train = nested_subset(data.ids, train, max(2, round(train_fraction * train.sum())))
     require_split_rows({"train": train, "validation": validation, "calibration": calibrating})
-    timings = {}
     x = InputScaler(data.space).transform(data.values)
     transform = OutputTransform.fit(data.scalars[train], data.scalar_names)
     z = transform.transform(data.scalars)
-    started = time.perf_counter()
     gradients = gradient_targets(data, transform, config.scalar.gradient_weight)
-    scalar_model, scalar_history = fit_ensemble(x[train], z[train], x[validation], z[validation], config.scalar,
-                                                g_train=None if gradients is None else gradients[train],
-                                                progress=progress)  # fmt: skip
-    timings["scalar_ensemble"] = time.perf_counter() - started
-    scalar_scale = _sigma_scale(scalar_model, x[calibrating], z[calibrating])
-
-    started = time.perf_counter()
     names = tuple(data.curves)
     if config.curve_mode == "pca":
         codecs = tuple(
@@ -299,13 +304,20 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
         codecs = tuple(DirectCurves.fit(data.curves[n][train]) for n in names)
     codes = stack_codes(codecs, [data.curves[n] for n in names])
     code_names = [f"{n}[{k}]" for n, codec in zip(names, codecs, strict=True) for k in range(codec.n_components)]
-    curve_transform = _standardiser(codes[train], code_names)
+    curve_transform = curve_standardiser(codes[train], code_names, [codec.n_components for codec in codecs])
     c = curve_transform.transform(codes)
     curve_config = config.curve if curves else replace(config.curve, max_epochs=1)
-    curve_model, curve_history = fit_ensemble(x[train], c[train], x[validation], c[validation], curve_config,
-                                              progress=progress)  # fmt: skip
+    jobs = [
+        FitJob(x[train], z[train], x[validation], z[validation], config.scalar,
+               None if gradients is None else gradients[train]),
+        FitJob(x[train], c[train], x[validation], c[validation], curve_config),
+    ]  # fmt: skip
+    scalar_fit, curve_fit = fit_ensembles(jobs, pool=pool, progress=progress)
+    timings = {"scalar_ensemble": scalar_fit.seconds, "curve_ensemble": curve_fit.seconds}
+    scalar_model, scalar_history = scalar_fit.model, scalar_fit.history
+    curve_model, curve_history = curve_fit.model, curve_fit.history
+    scalar_scale = _sigma_scale(scalar_model, x[calibrating], z[calibrating])
     curve_scale = _sigma_scale(curve_model, x[calibrating], c[calibrating])
-    timings["curve_ensemble"] = time.perf_counter() - started
 
     info = dict(data.info) | {
         "train_rows": int(train.sum()),
@@ -336,7 +348,7 @@ def _fit_surrogate(data: SurrogateData, config: SurrogateConfig | None, exclude:
 
 def _sigma_scale(model: Any, x: NDArray, target: NDArray) -> NDArray:
     mean, std = EnsembleWeights.from_module(model).predict(x)
-    return calibrate_sigma(mean, std, target)
+    return calibrate_sigma_to_coverage(mean, std, target)
 
 
 def corner_model(data: SurrogateData, config: SurrogateConfig, path: str, above: float) -> Surrogate:

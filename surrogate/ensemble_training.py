@@ -4,7 +4,7 @@ Each member minimises its Gaussian NLL; training stops on the validation RMSE of
 mean, not on its NLL: with a few hundred rows the variance heads shrink on the training rows
 long before the means stop improving, and the validation NLL then rises early (measured: best
 NLL epoch 3 against best RMSE epoch ~100 for a 3-layer ensemble on 250 solver designs). The
-variance level is recalibrated on its own split afterwards (:func:`calibrate_sigma`).
+variance level is recalibrated on its own split afterwards (:func:`calibrate_sigma_to_coverage`).
 
 Imports no mlflow: tracking is the pipeline's, which reads the returned history.
 """
@@ -12,6 +12,7 @@ Imports no mlflow: tracking is the pipeline's, which reads the returned history.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -27,8 +28,10 @@ __all__ = [
     "TrainConfig",
     "TrainHistory",
     "calibrate_sigma",
+    "calibrate_sigma_to_coverage",
     "fit_cv_ensemble",
     "fit_ensemble",
+    "interval_coverage",
     "predict",
 ]
 
@@ -95,6 +98,15 @@ class TrainHistory:
     validation_nll: list[float] = field(default_factory=list)
     validation_rmse: list[float] = field(default_factory=list)
     best_epoch: int = -1
+
+
+def _optimiser(model: MLPEnsemble, config: TrainConfig) -> torch.optim.Optimizer:
+    """AdamW over the ensemble's parameters. ``foreach``: one call per update op for all tensors
+    instead of one per tensor; the same elementwise kernels, so the same bits (tested), and a
+    3-layer ensemble's step at batch 16 about a third cheaper (torch's default on the CPU is the
+    per-tensor loop, where its Python overhead dominates these small tensors)."""
+    return torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay,
+                             foreach=True)  # fmt: skip
 
 
 def _member_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -176,7 +188,7 @@ def _fit(x_train: ArrayLike, y_train: ArrayLike, x_validation: ArrayLike, y_vali
         gt = torch.from_numpy(np.nan_to_num(g)).to(device)
     shape = EnsembleConfig(xt.shape[1], yt.shape[1], config.members, config.width, config.depth)
     model = MLPEnsemble(shape, seed=config.seed).to(device)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    optimiser = _optimiser(model, config)
     # Halving the step on a plateau lets the last epochs refine the mean instead of jittering
     # around it (median test error -10 % on the synthetic problem at 1000 rows).
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=0.5, patience=max(config.patience // 4, 1))
@@ -304,7 +316,7 @@ def _fit_cv(x: NDArray, y: NDArray, config: TrainConfig, initial: MLPEnsemble | 
     left_out = torch.from_numpy(held.astype(np.float32))[:, :, None]
     held_total = float(left_out.sum()) * y.shape[1]
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    optimiser = _optimiser(model, config)
     schedule = torch.optim.lr_scheduler.ReduceLROnPlateau(optimiser, factor=0.5, patience=max(config.patience // 4, 1))
     best_loss, best_state, best_epoch, stale, epoch = float("inf"), model.cpu_state(), -1, 0, 0
     for epoch in range(config.max_epochs):
@@ -336,6 +348,51 @@ def predict(model: MLPEnsemble, x: ArrayLike, device: str = "cpu") -> tuple[NDAr
     model = model.to(target)
     mean, std = model.predict(torch.as_tensor(np.asarray(x, dtype=np.float32), device=target))
     return mean.cpu().double().numpy(), std.cpu().double().numpy()
+
+
+def interval_coverage(standardised_error: ArrayLike, levels: int = 101) -> tuple[NDArray, NDArray]:
+    """The expected probabilities (levels,) evenly in [0, 1] and the observed fraction (..., levels)
+    of the absolute standardised errors |y - mu| / sigma (..., n) inside each one's central
+    Gaussian interval, |z| <= sqrt(2) erfinv(p): the coverage curve of a Gaussian prediction."""
+    from scipy.special import erfinv
+
+    error = np.asarray(standardised_error, dtype=float)
+    expected = np.linspace(0.0, 1.0, levels)
+    half_width = math.sqrt(2.0) * erfinv(expected)
+    observed = np.mean(error[..., None, :] <= half_width[:, None], axis=-1)
+    return expected, observed
+
+
+# The factors calibrate_sigma_to_coverage tries, times the maximum-likelihood one: 2^(k/80) from a
+# quarter to twice, 0.87 % apart, 1 among them (so that its pick is never worse on the split than
+# the likelihood's); wider than the shifts measured (0.77 to 1.0 on the 10 000-design dataset).
+COVERAGE_FACTORS = 2.0 ** (np.arange(-160, 81) / 80)
+
+
+def calibrate_sigma_to_coverage(mean: ArrayLike, std: ArrayLike, target: ArrayLike) -> NDArray:
+    """Scale factor (k,) per output for the predicted std: the one whose intervals cover the
+    calibration split's values as a Gaussian's would at every level (the least miscalibration
+    area, the mean |observed - expected| over the coverage curve of :func:`interval_coverage`),
+    among COVERAGE_FACTORS times :func:`calibrate_sigma`'s; the nearest to it where several tie.
+
+    The likelihood's factor is the RMS standardised error, which a few large errors pull up where
+    the errors have heavier tails than a Gaussian: the 10 000-design model's moft_min_lower then
+    covered 0.80 of the test designs at 1 sigma (issue 32). The intervals a user reads are the
+    coverage's. All arrays (n, k), in the same units.
+    """
+    likelihood = calibrate_sigma(mean, std, target)
+    error = np.abs(np.asarray(target, dtype=float) - np.asarray(mean, dtype=float)) / np.asarray(std, dtype=float)
+    scale = np.empty_like(likelihood)
+    for k in range(error.shape[1]):
+        if not likelihood[k] > 0:  # every error zero: nothing to widen or narrow
+            scale[k] = likelihood[k]
+            continue
+        factors = likelihood[k] * COVERAGE_FACTORS
+        expected, observed = interval_coverage(error[None, :, k] / factors[:, None])
+        area = np.trapezoid(np.abs(observed - expected), expected, axis=-1)
+        nearest = np.lexsort((np.abs(np.log(COVERAGE_FACTORS)), area))[0]
+        scale[k] = factors[nearest]
+    return scale
 
 
 def calibrate_sigma(mean: ArrayLike, std: ArrayLike, target: ArrayLike) -> NDArray:

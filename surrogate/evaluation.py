@@ -105,15 +105,12 @@ def miscalibration_area(truth: ArrayLike, mean: ArrayLike, std: ArrayLike, level
     """Mean |observed - expected| fraction of values inside the central Gaussian intervals, over
     ``levels`` expected probabilities evenly in [0, 1] (trapezoidal area between the curve and the
     diagonal); 0 for perfect calibration, at most 0.5."""
-    from scipy.special import erfinv
+    from surrogate.ensemble_training import interval_coverage
 
     truth, mean, std = _vectors(truth=truth, mean=mean, std=std)
     if np.any(std <= 0):
         raise ValueError("std must be positive")
-    z = np.abs(truth - mean) / std
-    expected = np.linspace(0.0, 1.0, levels)
-    half_width = math.sqrt(2.0) * erfinv(expected)  # the central interval holding probability p: |z| <= this
-    observed = np.mean(z[None, :] <= half_width[:, None], axis=1)
+    expected, observed = interval_coverage(np.abs(truth - mean) / std, levels)
     return float(np.trapezoid(np.abs(observed - expected), expected))
 
 

@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 
 from surrogate.building import SurrogateData, gradient_targets, nested_subset
-from surrogate.ensemble_training import BATCH_REFERENCE_ROWS, TrainConfig, fit_ensemble
+from surrogate.ensemble_training import BATCH_REFERENCE_ROWS, TrainConfig
 from surrogate.features import InputScaler, OutputTransform
 
-__all__ = ["HPO_MAX_TRAIN_ROWS", "SEARCH_SPACE", "best_config", "tune_hyperparameters"]
+__all__ = ["HPO_MAX_TRAIN_ROWS", "SEARCH_SPACE", "TRIALS_PER_ROUND", "best_config", "tune_hyperparameters"]
 
 # Train rows a trial learns from at most: those at which a batch size means itself
 # (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). Ten trials on them took 802 s in the
@@ -41,6 +41,12 @@ SEARCH_SPACE: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 
+# Trials asked together and trained side by side (surrogate.parallel_training): fixed rather than
+# the worker count, since the sampler sees the trials told before each round, so another round
+# size would be another search; with one worker a round's trials run one after the other.
+TRIALS_PER_ROUND = 2
+
+
 def tune_hyperparameters(
     data: SurrogateData,
     n_trials: int,
@@ -50,18 +56,25 @@ def tune_hyperparameters(
     callbacks: Sequence[Callable[[Any, Any], None]] = (),
     progress: Callable[[int], None] | None = None,
     max_train_rows: int | None = HPO_MAX_TRAIN_ROWS,
+    pool: Any = None,
 ) -> Any:
     """An Optuna study (TPE, seeded) of ``n_trials`` trainings; returns the study.
 
-    Each trial trains on at most ``max_train_rows`` of the train split (the first by id, a random
+    Trials are asked TRIALS_PER_ROUND at a time and trained side by side on ``pool``
+    (surrogate.parallel_training.training_pool; None: one after the other, the same study).
+    Each trains on at most ``max_train_rows`` of the train split (the first by id, a random
     subset; None: all of it): the trials rank hyperparameters, and their cost would otherwise grow
     with the rows while the ranking barely moves.
 
-    Each trial's user attributes hold its best epoch and the epochs it ran. ``progress(epochs)``
-    counts the trials' epochs as :func:`fit_ensemble` does, ``n_trials * base.max_epochs`` in all
-    (the search space leaves max_epochs alone), so that a long first trial shows its pace.
+    Each trial's user attributes hold its best epoch and the epochs it ran; ``callbacks(study,
+    trial)`` get each finished trial, in order. ``progress(epochs)`` counts the trials' epochs as
+    :func:`surrogate.parallel_training.fit_ensembles` does, ``n_trials * base.max_epochs`` in all
+    (the search space leaves max_epochs alone), so that a long first round shows its pace. A
+    trial's error fails its round's trials and is raised.
     """
     import optuna
+
+    from surrogate.parallel_training import FitJob, fit_ensembles
 
     if n_trials < 1:
         raise ValueError(f"n_trials = {n_trials!r} is not allowed: expected >= 1")
@@ -75,19 +88,29 @@ def tune_hyperparameters(
     gradients = gradient_targets(data, transform, base.gradient_weight)
     g_train = None if gradients is None else gradients[train]
 
-    def objective(trial: Any) -> float:
-        options = {name: getattr(trial, method)(name, **kwargs) for name, (method, kwargs) in SEARCH_SPACE.items()}
-        _, history = fit_ensemble(x[train], z[train], x[validation], z[validation], replace(base, **options),
-                                  g_train=g_train, progress=progress)  # fmt: skip
-        trial.set_user_attr("best_epoch", history.best_epoch)
-        trial.set_user_attr("epochs", len(history.validation_nll))
-        trial.set_user_attr("validation_nll", history.validation_nll[history.best_epoch])
-        return float(np.min(history.validation_rmse))
-
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     _drop_tracebacks(optuna)
     study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
-    study.optimize(objective, n_trials=n_trials, callbacks=list(callbacks))
+    while len(study.trials) < n_trials:
+        trials = [study.ask() for _ in range(min(TRIALS_PER_ROUND, n_trials - len(study.trials)))]
+        jobs = []
+        for trial in trials:
+            options = {name: getattr(trial, method)(name, **kwargs) for name, (method, kwargs) in SEARCH_SPACE.items()}
+            jobs.append(FitJob(x[train], z[train], x[validation], z[validation], replace(base, **options), g_train))
+        try:
+            outcomes = fit_ensembles(jobs, pool=pool, progress=progress)
+        except BaseException:
+            for trial in trials:
+                study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            raise
+        for trial, outcome in zip(trials, outcomes, strict=True):
+            history = outcome.history
+            trial.set_user_attr("best_epoch", history.best_epoch)
+            trial.set_user_attr("epochs", len(history.validation_nll))
+            trial.set_user_attr("validation_nll", history.validation_nll[history.best_epoch])
+            frozen = study.tell(trial, float(np.min(history.validation_rmse)))
+            for callback in callbacks:
+                callback(study, frozen)
     return study
 
 

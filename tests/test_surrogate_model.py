@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from surrogate.ensemble_training import TrainConfig, calibrate_sigma, fit_ensemble, predict
+from surrogate.ensemble_training import TrainConfig, calibrate_sigma, calibrate_sigma_to_coverage, fit_ensemble, predict
 from surrogate.evaluation import accuracy, calibration
 from surrogate.model import EnsembleConfig, MLPEnsemble, resolve_device
 from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_problem, synthetic_truth
@@ -56,6 +56,27 @@ def test_training_is_deterministic_for_a_seed_and_the_saved_state_is_on_the_cpu(
         torch.testing.assert_close(tensor, second.cpu_state()[name], rtol=0, atol=0)
     other, _ = fit_ensemble(x, y, x, y, TrainConfig(max_epochs=3, batch_size=16, device="cpu", seed=8))
     assert not torch.equal(first.weights[0], other.weights[0])
+
+
+def test_the_coverage_scale_finds_a_gaussian_spread_and_covers_heavy_tails_better():
+    from surrogate.evaluation import calibration
+
+    rng = np.random.default_rng(5)
+    n = 20000
+    std = rng.uniform(0.5, 2.0, size=(n, 1))
+    gaussian = 3.0 * std * rng.standard_normal((n, 1))
+    # the empirical coverage curve of 2e4 draws is within ~1/sqrt(n) of the Gaussian's, so the
+    # factor lands within a grid step (0.9 %) or two of the true 3
+    np.testing.assert_allclose(calibrate_sigma_to_coverage(np.zeros((n, 1)), std, gaussian), [3.0], rtol=0.02)
+    heavy = std * rng.standard_t(3, size=(n, 1))  # Student's t: a few large errors
+    mean = np.zeros((n, 1))
+    likelihood, coverage = calibrate_sigma(mean, std, heavy), calibrate_sigma_to_coverage(mean, std, heavy)
+    by_likelihood = calibration(heavy[:, 0], 0.0 * heavy[:, 0], likelihood[0] * std[:, 0])
+    by_coverage = calibration(heavy[:, 0], 0.0 * heavy[:, 0], coverage[0] * std[:, 0])
+    assert coverage[0] < likelihood[0]  # the tails pull the likelihood's factor up
+    assert by_coverage.miscalibration_area <= by_likelihood.miscalibration_area  # 1 is among the factors
+    assert abs(by_coverage.coverage_1 - 0.6827) < abs(by_likelihood.coverage_1 - 0.6827)
+    np.testing.assert_array_equal(calibrate_sigma_to_coverage(mean[:4], std[:4], mean[:4]), [0.0])
 
 
 def test_calibrate_sigma_is_the_maximum_likelihood_scale():

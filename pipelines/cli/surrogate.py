@@ -37,6 +37,13 @@ def _gradient_weight(text: Any) -> float | None:
     return weight
 
 
+def _workers(value: object) -> int | None:
+    """--workers: an integer >= 0, 0 for one per core (None)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise UsageError(f"--workers = {value!r} is not allowed: expected an integer >= 0 (0: one per core)")
+    return value or None
+
+
 def _train(args: argparse.Namespace) -> int:
     from pipelines.workflows.train import TrainOptions, train
 
@@ -65,6 +72,7 @@ def _train(args: argparse.Namespace) -> int:
         corner=args.full_evaluation,
         register=True,
         gradient_weight=_gradient_weight(options["gradient_weight"]),
+        workers=_workers(options["workers"]),
     )
     from pipelines.tracking import check_store, tracking_uri
 
@@ -192,6 +200,13 @@ def register(commands: argparse._SubParsersAction) -> None:
                             "training), 0 for values alone (env TLOCR_GRADIENT_WEIGHT; default: the measured "
                             "DEFAULT_GRADIENT_WEIGHT of pipelines.workflows.train where the dataset holds "
                             "sensitivities, else 0)")  # fmt: skip
+    train.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="processes that train, two fits at once at most (the scalar and curve ensembles, "
+        "two trials); the same model on any number (env TLOCR_WORKERS; default one per core)",
+    )
     train.add_argument("--no-baseline", action="store_true", help="skip the Gaussian process baseline")
     train.add_argument("--full-evaluation", action="store_true",
                        help="also the GP baseline on every summary scalar (not only the headline outputs), "
@@ -200,7 +215,7 @@ def register(commands: argparse._SubParsersAction) -> None:
     train.add_argument("--tracking-uri", metavar="URI", help=tracking)
     train.add_argument("--json", action="store_true", help="print the evaluation as JSON on stdout")
     handler(train, _train, data="", hpo_trials=DEFAULT_HPO_TRIALS, max_epochs=1000, out="results/train", seed=0,
-            device="cpu", curve_mode="pca", tracking_uri="", gradient_weight="")  # fmt: skip
+            device="cpu", curve_mode="pca", tracking_uri="", gradient_weight="", workers=0)  # fmt: skip
 
     query = commands.add_parser("query", help="predict designs with the surrogate, with standard deviations",
                                 description=doc[2])  # fmt: skip

@@ -44,6 +44,10 @@ LEARNING_ROWS = (100, 300, 1000, 3000, 10000)
 # 30 gave 0.0048; at 200 rows 30 was best; validation/gradient_training.py,
 # docs/benchmarks/surrogate/gradient_training.md, on another dataset's test split).
 DEFAULT_GRADIENT_WEIGHT = 100.0
+# The curve ensemble's patience [epochs], above the scalar one's default 50: its validation RMSE
+# (curve_standardiser's units, the curves' own) falls slowly and unevenly, and on the 10 000-design
+# dataset 50 epochs stopped it at epoch 94 of 1000 with curve NRMSE 0.0098-0.0132 (docs/benchmarks/surrogate).
+CURVE_PATIENCE = 200
 
 
 @dataclass(frozen=True)
@@ -69,6 +73,9 @@ class TrainOptions:
     # The scalar ensemble's Sobolev weight (surrogate.ensemble_training.TrainConfig.gradient_weight);
     # None: DEFAULT_GRADIENT_WEIGHT where the dataset holds the solver's derivatives, else 0.
     gradient_weight: float | None = None
+    # Processes that train (surrogate.parallel_training; None: one per core): two fits at once at
+    # most, the same model on any number.
+    workers: int | None = None
 
 
 @dataclass
@@ -142,6 +149,7 @@ def train(
     from surrogate.building import SurrogateConfig, check_gradient_weight
     from surrogate.ensemble_training import TrainConfig
     from surrogate.evaluation import evaluate_surrogate
+    from surrogate.parallel_training import training_pool
 
     data_dir, out = Path(data_dir), Path(out)
     data, test, rows = _training_rows(data_dir, log)
@@ -165,10 +173,12 @@ def train(
         mlflow.log_metrics({f"rows_{k}": v for k, v in rows.items() if isinstance(v, int)})
         _log_dataset(mlflow, data_dir)
 
-        scalar_config, hyperparameters = _tuned_config(mlflow, data, options, scalar_base, timings, log)
-        mlflow.log_params({f"scalar.{k}": v for k, v in asdict(scalar_config).items()})
-        config = SurrogateConfig(scalar=scalar_config, curve=base, curve_mode=options.curve_mode)
-        fit = _fit(mlflow, data, config, timings, log)
+        with training_pool(options.workers) as pool:
+            scalar_config, hyperparameters = _tuned_config(mlflow, data, options, scalar_base, timings, log, pool)
+            mlflow.log_params({f"scalar.{k}": v for k, v in asdict(scalar_config).items()})
+            curve_config = replace(base, patience=CURVE_PATIENCE)
+            config = SurrogateConfig(scalar=scalar_config, curve=curve_config, curve_mode=options.curve_mode)
+            fit = _fit(mlflow, data, config, timings, log, pool)
         surrogate = fit.surrogate
         evaluation = evaluate_surrogate(surrogate, data, test)
         dataset = {"path": str(data_dir), "digest": data.info["dataset_digest"],
@@ -211,7 +221,7 @@ def _training_rows(data_dir: Path, log: Callable[[str], None]) -> tuple[Any, np.
 
 
 def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timings: dict[str, float],
-                  log: Callable[[str], None]) -> tuple[Any, dict[str, Any]]:  # fmt: skip
+                  log: Callable[[str], None], pool: Any) -> tuple[Any, dict[str, Any]]:  # fmt: skip
     """The scalar ensemble's settings (``base``, or the best of ``options.hpo_trials`` Optuna trials,
     each a nested run) and the hyperparameters found."""
     if options.hpo_trials <= 0:
@@ -232,7 +242,7 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
                 mlflow.log_metrics({k: float(v) for k, v in trial.user_attrs.items()})
 
         study = tune_hyperparameters(data, options.hpo_trials, base=base, seed=options.seed,
-                                     callbacks=[log_trial], progress=advance)  # fmt: skip
+                                     callbacks=[log_trial], progress=advance, pool=pool)  # fmt: skip
     timings["hpo"] = time.perf_counter() - started
     log(f"hyperparameters from {options.hpo_trials} trials in {timings['hpo']:.1f} s: {study.best_params}")
     trial_rows = min(int(data.splits["train"].sum()), HPO_MAX_TRAIN_ROWS)
@@ -240,7 +250,8 @@ def _tuned_config(mlflow: Any, data: Any, options: TrainOptions, base: Any, timi
                                                                  "trial_train_rows": trial_rows}  # fmt: skip
 
 
-def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Callable[[str], None]) -> Any:
+def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Callable[[str], None],
+         pool: Any) -> Any:  # fmt: skip
     """Both ensembles fitted (surrogate.building.fit_surrogate), their learning histories logged per epoch."""
     from hifi_solver.progress import progress_reporter
     from surrogate.building import fit_surrogate
@@ -248,7 +259,7 @@ def _fit(mlflow: Any, data: Any, config: Any, timings: dict[str, float], log: Ca
     started = time.perf_counter()
     epochs = config.scalar.max_epochs + config.curve.max_epochs
     with progress_reporter(epochs, "ensemble training (at most)", unit="epoch") as advance:
-        fit = fit_surrogate(data, config, progress=advance)
+        fit = fit_surrogate(data, config, progress=advance, pool=pool)
     timings["ensemble"] = time.perf_counter() - started
     timings |= {f"fit_{k}": v for k, v in fit.timings.items()}
     log(f"ensembles trained in {timings['ensemble']:.1f} s (scalar best epoch {fit.scalar_history.best_epoch}, "
