@@ -116,6 +116,7 @@ def main() -> None:
         one = space.values(rng.uniform(size=(1, space.dimension)))
         batch = space.values(rng.uniform(size=(args.batch, space.dimension)))
         surrogate.predict(one)  # warm-up: first calls allocate
+        load = _median_seconds(lambda: Surrogate.load(model_dir), 15)  # what every `tlocr query` pays
         single = _median_seconds(lambda: surrogate.predict(one), 200)
         single_curves = _median_seconds(lambda: surrogate.predict(one, curves=True), 50)
         batched = _median_seconds(lambda: surrogate.predict(batch), 5)
@@ -147,6 +148,7 @@ def main() -> None:
         "benchmark": "surrogate_query",
         "ensemble": {"members": weights[0].shape[0], "width": weights[0].shape[2], "depth": len(weights) - 1,
                      "outputs": weights[-1].shape[2] // 2},
+        "load_ms": 1e3 * load,
         "single_design_ms": 1e3 * single,
         "single_design_with_curves_ms": 1e3 * single_curves,
         "batch": args.batch,

@@ -39,9 +39,10 @@ __all__ = [
 # The training rows up to which a batch size is itself; beyond, batches grow with the rows so that
 # an epoch keeps the steps it had there: the ensembles' matrices are small, so a step costs little
 # more at a larger batch and a fit's cost grows far slower than its rows, and early stopping's
-# patience in epochs keeps its meaning. The 10 000-design training (docs/benchmarks/surrogate,
-# with another job on the second core) fitted its scalars on 5946 rows in 196 s, against 80 s a
-# trial on 1500. Hyperparameters are tuned at these rows at most (surrogate.tuning.HPO_MAX_TRAIN_ROWS).
+# patience in epochs keeps its meaning. The 10 000-design training (docs/benchmarks/surrogate)
+# fitted its scalars on 5946 rows in 262 s (700 epochs, the curve ensemble on the second core),
+# against 581 s for ten trials on 1500, two at a time. Hyperparameters are tuned at these rows at
+# most (surrogate.tuning.HPO_MAX_TRAIN_ROWS).
 BATCH_REFERENCE_ROWS = 1500
 
 

@@ -43,6 +43,9 @@ FAR_QUANTILE = 0.99
 _STATE = "ensembles.npz"
 _BLOCK = 4096
 _META = "surrogate.json"
+# 3: the training inputs in the binary file (2 kept them in the JSON; still read).
+_FORMAT = 3
+_READABLE_FORMATS = (2, 3)
 
 # The log-variance head is squashed into [LOG_VAR_MIN, LOG_VAR_MAX] (standardised units) so that
 # early, wild predictions cannot drive the NLL to -inf (variance -> 0) or flatten its gradient.
@@ -288,11 +291,14 @@ class Surrogate:
             ensemble = getattr(self, name)
             arrays |= {f"{name}.weights.{k}": w for k, w in enumerate(ensemble.weights)}
             arrays |= {f"{name}.biases.{k}": b for k, b in enumerate(ensemble.biases)}
+        # In the binary file, not the JSON: a 10 000-design model's ~6000 training inputs were 1.3 MB
+        # of JSON text, whose parsing every `tlocr query` paid.
+        arrays["training_inputs"] = self.training_inputs
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         write_atomic(directory / _STATE, buffer.getvalue())
         meta = {
-            "format": 2,
+            "format": _FORMAT,
             "space": self.space.to_dict(),
             "scalar_transform": self.scalar_transform.to_dict(),
             "scalar_layers": len(self.scalar_ensemble.weights),
@@ -303,7 +309,6 @@ class Surrogate:
             "curve_layers": len(self.curve_ensemble.weights),
             "curve_sigma_scale": self.curve_sigma_scale.tolist(),
             "crank_angle_deg": self.crank_angle_deg.tolist(),
-            "training_inputs": self.training_inputs.tolist(),
             "far_threshold": self.far_threshold,
             "info": dict(self.info),
         }
@@ -318,10 +323,13 @@ class Surrogate:
             meta = json.loads((directory / _META).read_text())
         except FileNotFoundError:
             raise ValueError(f"{str(directory)!r} holds no surrogate (no {_META})") from None
-        if meta.get("format") != 2:
-            raise ValueError(f"{str(directory)!r} holds a surrogate of format {meta.get('format')!r}; expected 2")
+        if meta.get("format") not in _READABLE_FORMATS:
+            raise ValueError(f"{str(directory)!r} holds a surrogate of format {meta.get('format')!r}; expected one "
+                             f"of {list(_READABLE_FORMATS)}")  # fmt: skip
         ensembles = {}
         with np.load(directory / _STATE) as arrays:
+            # format 2 kept them in the JSON
+            training_inputs = arrays["training_inputs"] if meta["format"] >= 3 else np.asarray(meta["training_inputs"])
             for name in ("scalar_ensemble", "curve_ensemble"):
                 layers = range(meta[name.replace("ensemble", "layers")])
                 ensembles[name] = EnsembleWeights(tuple(arrays[f"{name}.weights.{k}"] for k in layers),
@@ -337,7 +345,7 @@ class Surrogate:
             curve_ensemble=ensembles["curve_ensemble"],
             curve_sigma_scale=np.asarray(meta["curve_sigma_scale"]),
             crank_angle_deg=np.asarray(meta["crank_angle_deg"]),
-            training_inputs=np.asarray(meta["training_inputs"]),
+            training_inputs=training_inputs,
             far_threshold=float(meta["far_threshold"]),
             info=meta["info"],
         )

@@ -23,9 +23,9 @@ from surrogate.features import InputScaler, OutputTransform
 __all__ = ["HPO_MAX_TRAIN_ROWS", "SEARCH_SPACE", "TRIALS_PER_ROUND", "best_config", "tune_hyperparameters"]
 
 # Train rows a trial learns from at most: those at which a batch size means itself
-# (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). Ten trials on them took 802 s in the
-# 10 000-design training (docs/benchmarks/surrogate, with another job on the second core), above
-# issue 32's 600 s for the whole training: fewer rows would fit it, not yet measured.
+# (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). Ten trials on them, two at a time, took 581 s
+# of the 10 000-design training's 853 s (docs/benchmarks/surrogate), above issue 32's 600 s for the
+# whole training. Fewer rows shorten an epoch but not the epochs a trial runs to its best.
 HPO_MAX_TRAIN_ROWS = BATCH_REFERENCE_ROWS
 
 # name -> (suggest method, arguments). Widths stop at 64 and depths at 3, so that the largest

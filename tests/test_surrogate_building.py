@@ -71,6 +71,30 @@ def test_fit_evaluate_and_round_trip(fitted, data, tmp_path, report):
     for name in surrogate.curve_names:
         np.testing.assert_array_equal(first.curve_mean[name], second.curve_mean[name])
     assert saved.info["curve_mode"] == "pca"
+    np.testing.assert_array_equal(saved.training_inputs, surrogate.training_inputs)
+
+
+def test_a_format_2_model_with_its_training_inputs_in_the_json_still_loads(fitted, tmp_path):
+    import json
+
+    surrogate = fitted.surrogate
+    folder = surrogate.save(tmp_path / "model")
+    meta = json.loads((folder / "surrogate.json").read_text())
+    assert meta["format"] == 3
+    assert "training_inputs" not in meta
+    meta |= {"format": 2, "training_inputs": surrogate.training_inputs.tolist()}
+    (folder / "surrogate.json").write_text(json.dumps(meta))
+    with np.load(folder / "ensembles.npz") as arrays:  # as format 2 wrote it: the weights alone
+        np.savez(folder / "ensembles.npz", **{k: arrays[k] for k in arrays.files if k != "training_inputs"})
+    old = Surrogate.load(folder)
+    np.testing.assert_array_equal(old.training_inputs, surrogate.training_inputs)
+    default = surrogate.design_matrix({v.path: v.default for v in surrogate.space.variables})
+    # the distance check reads the training inputs
+    np.testing.assert_array_equal(old.check_domain(default).distance, surrogate.check_domain(default).distance)
+    meta["format"] = 1
+    (folder / "surrogate.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"format 1; expected one of \[2, 3\]"):
+        Surrogate.load(folder)
 
 
 def test_design_matrix_names_bad_input(fitted):

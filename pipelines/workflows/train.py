@@ -293,6 +293,7 @@ def _further_evaluations(report: TrainReport, data: Any, config: Any, test: np.n
                          timings: dict[str, float]) -> None:  # fmt: skip
     """The optional figures of ``options`` into ``report``: the Gaussian process baseline, the
     learning curve and the held-out corner."""
+    from hifi_solver.progress import progress_reporter
     from surrogate.building import fit_surrogate
     from surrogate.evaluation import HEADLINE_OUTPUTS, evaluate_surrogate, headline_nrmse, held_out_corner
 
@@ -304,14 +305,20 @@ def _further_evaluations(report: TrainReport, data: Any, config: Any, test: np.n
     if options.learning_curve:
         started = time.perf_counter()
         usable = len(data.ids)
-        for rows in [*(n for n in LEARNING_ROWS if n < usable), usable]:
-            model = fit_surrogate(data, replace(config), train_fraction=rows / usable, curves=False).surrogate
-            figures = evaluate_surrogate(model, data, test)
-            report.learning_curve[str(rows)] = {
-                "train_rows": model.info["train_rows"],
-                "fmep_total_median_relative_error": figures.scalars["fmep_total"]["median_relative_error"],
-                **{f"nrmse_{k}": v for k, v in headline_nrmse(figures).items()},
-            }
+        sizes = [*(n for n in LEARNING_ROWS if n < usable), usable]
+        # in epochs (each size's scalar ensemble, its placeholder curve epoch): the large sizes
+        # take the time, so a count of sizes would show no pace
+        with progress_reporter(len(sizes) * (config.scalar.max_epochs + 1), "learning curve (epochs at most)",
+                               unit="epoch") as advance:  # fmt: skip
+            for rows in sizes:
+                model = fit_surrogate(data, replace(config), train_fraction=rows / usable, curves=False,
+                                      progress=advance).surrogate  # fmt: skip
+                figures = evaluate_surrogate(model, data, test)
+                report.learning_curve[str(rows)] = {
+                    "train_rows": model.info["train_rows"],
+                    "fmep_total_median_relative_error": figures.scalars["fmep_total"]["median_relative_error"],
+                    **{f"nrmse_{k}": v for k, v in headline_nrmse(figures).items()},
+                }
         timings["learning_curve"] = time.perf_counter() - started
     if options.corner:
         started = time.perf_counter()
