@@ -26,6 +26,16 @@ from pathlib import Path
 import numpy as np
 
 
+def _command_environment(scratch: Path) -> dict[str, str]:
+    """The environment of the timed `tlocr query` runs: a scratch cache, and bytecode written as
+    an installed command writes it on its first run (the untimed warm-up here). Without
+    PYTHONDONTWRITEBYTECODE dropped, a shell that sets it would time the compilation of the
+    project's modules on every run: 0.37 s against 0.28 s for the 10 000-design model
+    (docs/benchmarks/surrogate before and after), a figure of the shell, not of the command."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    return env | {"TLOCR_CACHE_DIR": str(scratch / "cache")}
+
+
 def _median_seconds(function, repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -126,7 +136,7 @@ def main() -> None:
             design = [f"{v.path}={v.default!r}" for v in space.variables]
             folder = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json", "--model",
                       str(model_dir)]  # fmt: skip
-            env = {**os.environ, "TLOCR_CACHE_DIR": str(scratch / "cache")}
+            env = _command_environment(scratch)
             _command_seconds(folder, env)  # the first run pays the page cache
             end_to_end = {"folder_median_seconds": _median_seconds(lambda: _command_seconds(folder, env), REPEATS),
                           "repeats": REPEATS}  # fmt: skip
@@ -135,7 +145,7 @@ def main() -> None:
             tlocr_command = [str(Path(sys.executable).with_name("tlocr")), "query", *design, "--json"]
             champion = [*tlocr_command, "--tracking-uri", tracking]
             folder = [*tlocr_command, "--model", str(model_dir)]
-            env = {**os.environ, "TLOCR_CACHE_DIR": str(scratch / "cache")}
+            env = _command_environment(scratch)
             end_to_end = {
                 "champion_first_seconds": _command_seconds(champion, env),  # resolves and caches the weights
                 "champion_median_seconds": _median_seconds(lambda: _command_seconds(champion, env), REPEATS),
