@@ -32,6 +32,7 @@ __all__ = [
     "fit_cv_ensemble",
     "fit_ensemble",
     "interval_coverage",
+    "miscalibration_areas",
     "predict",
 ]
 
@@ -354,14 +355,28 @@ def predict(model: MLPEnsemble, x: ArrayLike, device: str = "cpu") -> tuple[NDAr
 def interval_coverage(standardised_error: ArrayLike, levels: int = 101) -> tuple[NDArray, NDArray]:
     """The expected probabilities (levels,) evenly in [0, 1] and the observed fraction (..., levels)
     of the absolute standardised errors |y - mu| / sigma (..., n) inside each one's central
-    Gaussian interval, |z| <= sqrt(2) erfinv(p): the coverage curve of a Gaussian prediction."""
+    Gaussian interval, |z| <= sqrt(2) erfinv(p): the coverage curve of a Gaussian prediction.
+
+    By counting in the sorted errors (NaN sorts last and is inside no interval), not by comparing
+    every error with every level: the calibration searches 241 factors per output, and the
+    comparisons held 241 x 101 x n booleans per output."""
     from scipy.special import erfinv
 
     error = np.asarray(standardised_error, dtype=float)
     expected = np.linspace(0.0, 1.0, levels)
     half_width = math.sqrt(2.0) * erfinv(expected)
-    observed = np.mean(error[..., None, :] <= half_width[:, None], axis=-1)
+    rows = np.sort(error.reshape(-1, error.shape[-1]), axis=-1)
+    inside = np.array([np.searchsorted(row, half_width, side="right") for row in rows])
+    observed = inside.reshape(*error.shape[:-1], levels) / error.shape[-1]
     return expected, observed
+
+
+def miscalibration_areas(standardised_error: ArrayLike, levels: int = 101) -> NDArray:
+    """The miscalibration area (...) of absolute standardised errors (..., n): the mean |observed -
+    expected| over :func:`interval_coverage`'s curve (trapezoidal area between it and the
+    diagonal); 0 for perfect calibration, at most 0.5."""
+    expected, observed = interval_coverage(standardised_error, levels)
+    return np.trapezoid(np.abs(observed - expected), expected, axis=-1)
 
 
 # The factors calibrate_sigma_to_coverage tries, times the maximum-likelihood one: 2^(k/80) from a
@@ -373,7 +388,7 @@ COVERAGE_FACTORS = 2.0 ** (np.arange(-160, 81) / 80)
 def calibrate_sigma_to_coverage(mean: ArrayLike, std: ArrayLike, target: ArrayLike) -> NDArray:
     """Scale factor (k,) per output for the predicted std: the one whose intervals cover the
     calibration split's values as a Gaussian's would at every level (the least miscalibration
-    area, the mean |observed - expected| over the coverage curve of :func:`interval_coverage`),
+    area, :func:`miscalibration_areas`),
     among COVERAGE_FACTORS times :func:`calibrate_sigma`'s; the nearest to it where several tie.
 
     The likelihood's factor is the RMS standardised error, which a few large errors pull up where
@@ -389,8 +404,7 @@ def calibrate_sigma_to_coverage(mean: ArrayLike, std: ArrayLike, target: ArrayLi
             scale[k] = likelihood[k]
             continue
         factors = likelihood[k] * COVERAGE_FACTORS
-        expected, observed = interval_coverage(error[None, :, k] / factors[:, None])
-        area = np.trapezoid(np.abs(observed - expected), expected, axis=-1)
+        area = miscalibration_areas(error[None, :, k] / factors[:, None])
         nearest = np.lexsort((np.abs(np.log(COVERAGE_FACTORS)), area))[0]
         scale[k] = factors[nearest]
     return scale

@@ -102,16 +102,16 @@ def accuracy(truth: ArrayLike, predicted: ArrayLike) -> Accuracy:
 
 
 def miscalibration_area(truth: ArrayLike, mean: ArrayLike, std: ArrayLike, levels: int = 101) -> float:
-    """Mean |observed - expected| fraction of values inside the central Gaussian intervals, over
-    ``levels`` expected probabilities evenly in [0, 1] (trapezoidal area between the curve and the
-    diagonal); 0 for perfect calibration, at most 0.5."""
-    from surrogate.ensemble_training import interval_coverage
+    """The miscalibration area (surrogate.ensemble_training.miscalibration_areas) of Gaussian
+    predictions mean, std (n,) against truth (n,): the mean |observed - expected| fraction of values
+    inside the central intervals of ``levels`` probabilities evenly in [0, 1]; 0 for perfect
+    calibration, at most 0.5."""
+    from surrogate.ensemble_training import miscalibration_areas
 
     truth, mean, std = _vectors(truth=truth, mean=mean, std=std)
     if np.any(std <= 0):
         raise ValueError("std must be positive")
-    expected, observed = interval_coverage(np.abs(truth - mean) / std, levels)
-    return float(np.trapezoid(np.abs(observed - expected), expected))
+    return float(miscalibration_areas(np.abs(truth - mean) / std, levels))
 
 
 def calibration(truth: ArrayLike, mean: ArrayLike, std: ArrayLike) -> Calibration:

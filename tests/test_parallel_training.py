@@ -65,7 +65,7 @@ def test_an_error_on_the_side_is_raised_after_the_fits_end(pool):
         fit_ensembles([FitJob(x, y, x, y, SHORT), bad], pool=pool)
 
 
-def test_the_pool_is_none_for_one_worker_and_refuses_none_below():
+def test_the_pool_is_none_for_one_worker_and_zero_workers_are_refused():
     with training_pool(1) as pool:
         assert pool is None
     with pytest.raises(ValueError, match="workers = 0 is not allowed"), training_pool(0):

@@ -79,6 +79,25 @@ def test_the_coverage_scale_finds_a_gaussian_spread_and_covers_heavy_tails_bette
     np.testing.assert_array_equal(calibrate_sigma_to_coverage(mean[:4], std[:4], mean[:4]), [0.0])
 
 
+def test_the_coverage_curve_counts_what_comparing_every_error_with_every_level_counts():
+    import math
+
+    from scipy.special import erfinv
+
+    from surrogate.ensemble_training import interval_coverage
+
+    rng = np.random.default_rng(2)
+    error = np.abs(rng.standard_normal((4, 3, 200)))
+    error[0, 0, :10] = np.nan  # inside no interval
+    error[1, 1, :40] = 1.0  # ties
+    error[2, 2, :5] = np.inf  # outside every interval but p = 1's
+    error[3] = np.round(error[3], 1)
+    expected, observed = interval_coverage(error)
+    half_width = math.sqrt(2.0) * erfinv(expected)
+    np.testing.assert_array_equal(observed, np.mean(error[..., None, :] <= half_width[:, None], axis=-1))
+    np.testing.assert_array_equal(interval_coverage(error[0, 0])[1], observed[0, 0])
+
+
 def test_calibrate_sigma_is_the_maximum_likelihood_scale():
     mean = np.zeros((4, 1))
     std = np.array([[1.0], [2.0], [1.0], [2.0]])
