@@ -41,7 +41,7 @@ __all__ = [
 # an epoch keeps the steps it had there: the ensembles' matrices are small, so a step costs little
 # more at a larger batch and a fit's cost grows far slower than its rows, and early stopping's
 # patience in epochs keeps its meaning. The 10 000-design training (docs/benchmarks/surrogate)
-# fitted its scalars on 5946 rows in 262 s (700 epochs, the curve ensemble on the second core),
+# fitted its scalars on 5946 rows in 262 s (best epoch 700, the curve ensemble on the second core),
 # against 581 s for ten trials on 1500, two at a time. Hyperparameters are tuned at these rows at
 # most (surrogate.tuning.HPO_MAX_TRAIN_ROWS).
 BATCH_REFERENCE_ROWS = 1500
@@ -104,9 +104,9 @@ class TrainHistory:
 
 def _optimiser(model: MLPEnsemble, config: TrainConfig) -> torch.optim.Optimizer:
     """AdamW over the ensemble's parameters. ``foreach``: one call per update op for all tensors
-    instead of one per tensor; the same elementwise kernels, so the same bits (tested), and a
-    3-layer ensemble's step at batch 16 about a third cheaper (torch's default on the CPU is the
-    per-tensor loop, where its Python overhead dominates these small tensors)."""
+    instead of one per tensor; the same elementwise kernels, so the same bits (tested), with less
+    of the Python overhead that dominates these small tensors' steps (torch's default on the CPU
+    is the per-tensor loop)."""
     return torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay,
                              foreach=True)  # fmt: skip
 

@@ -25,7 +25,8 @@ __all__ = ["HPO_MAX_TRAIN_ROWS", "SEARCH_SPACE", "TRIALS_PER_ROUND", "best_confi
 # Train rows a trial learns from at most: those at which a batch size means itself
 # (surrogate.ensemble_training.BATCH_REFERENCE_ROWS). Ten trials on them, two at a time, took 581 s
 # of the 10 000-design training's 853 s (docs/benchmarks/surrogate), above issue 32's 600 s for the
-# whole training. Fewer rows shorten an epoch but not the epochs a trial runs to its best.
+# whole training. Fewer rows would shorten each epoch, not necessarily the epochs a trial runs to
+# its best: not measured to the end.
 HPO_MAX_TRAIN_ROWS = BATCH_REFERENCE_ROWS
 
 # name -> (suggest method, arguments). Widths stop at 64 and depths at 3, so that the largest

@@ -46,7 +46,9 @@ LEARNING_ROWS = (100, 300, 1000, 3000, 10000)
 DEFAULT_GRADIENT_WEIGHT = 100.0
 # The curve ensemble's patience [epochs], above the scalar one's default 50: its validation RMSE
 # (curve_standardiser's units, the curves' own) falls slowly and unevenly, and on the 10 000-design
-# dataset 50 epochs stopped it at epoch 94 of 1000 with curve NRMSE 0.0098-0.0132 (docs/benchmarks/surrogate).
+# dataset 50 epochs stopped it at epoch 94 of 1000 (as that training printed) with curve NRMSE
+# 0.0098-0.0132 (docs/benchmarks/surrogate as of commit 2b9604f; 0.0050-0.0065 with 200 and the
+# curves' own scale).
 CURVE_PATIENCE = 200
 
 
