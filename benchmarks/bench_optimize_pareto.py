@@ -8,6 +8,8 @@ design's included. The arms (``--arms``), ``max(budgets)`` solver runs a seed:
 
 - ``loop``: pipelines.workflows.loop.optimize from an empty store with its default objectives
   (ParEGO-weighted batches; the region improves when the verified front's hypervolume grows);
+- ``loop_gradients``: the loop with ``--gradients``: every run with its tangent, the round's
+  designs the front walk's SLSQP steps (pipelines.workflows.sqp.front_walk) while it has any;
 - ``gp``: Optuna's GPSampler with both objectives and the constraints (``Trial.set_constraint``),
   from the default design;
 - ``qnehvi``: BoTorch's constrained qLogNoisyExpectedHypervolumeImprovement about the default
@@ -23,7 +25,7 @@ median at the largest budget (issue 31: the loop's at 50 runs is to be at least 
 solver version and the commit.
 
 Usage: ``python benchmarks/bench_optimize_pareto.py [--budgets 25 50 100] [--seeds 3] [--workers 2]
-[--arms loop gp qnehvi] [--cache DIR] [--report DIR] [--simulate solver|synthetic]``.
+[--arms loop loop_gradients gp qnehvi] [--cache DIR] [--report DIR] [--simulate solver|synthetic]``.
 """
 
 from __future__ import annotations
@@ -41,7 +43,8 @@ from typing import Any
 import bench_optimize_efficiency as efficiency
 
 OBJECTIVES = ("fmep_total", "oil_left_downstroke")
-ARMS = ("loop", "gp", "qnehvi")
+ARMS = ("loop", "loop_gradients", "gp", "qnehvi")
+LOOP_ARMS = ("loop", "loop_gradients")
 
 
 def front_fraction(runs: Sequence[dict[str, Any]], budget: int, reference: Sequence[float]) -> float:
@@ -69,9 +72,11 @@ def _run(arm: str, seed: int, runs: int, workers: int, simulate: Any) -> dict[st
         return efficiency.run_sampler("gp", seed, runs, workers=workers, simulate=simulate, objectives=OBJECTIVES)
     if arm == "qnehvi":
         return efficiency.run_botorch(seed, runs, workers=workers, simulate=simulate, objectives=OBJECTIVES)
+    if arm == "loop_gradients" and simulate is not None:
+        raise ValueError("loop_gradients needs the real solver (its gradients are the solver's tangent)")
     with tempfile.TemporaryDirectory(prefix="bench-pareto-") as folder:
         return efficiency.run_loop(seed, runs, workers=workers, simulate=simulate, folder=Path(folder),
-                                   objectives=OBJECTIVES)  # fmt: skip
+                                   objectives=OBJECTIVES, gradients=arm == "loop_gradients")  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -120,7 +125,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                 raise RuntimeError(f"{arm} seed {seed}: its first run is not the default design's {reference}")
     table = {arm: {str(b): efficiency._spread([front_fraction(r["runs"], b, reference) for r in per_seed])
                    for b in budgets} for arm, per_seed in results.items()}  # fmt: skip
-    peers = [arm for arm in results if arm != "loop"]
+    peers = [arm for arm in results if arm not in LOOP_ARMS]
     best_peer = max(peers, key=lambda arm: table[arm][str(largest)]["median"]) if peers else None
     target = table[best_peer][str(largest)]["median"] if best_peer else None
     arms = {}

@@ -45,3 +45,9 @@ def test_botorch_s_qlognehvi_arm_runs_and_reports(pareto, tmp_path, capsys):
     assert printed["arms"]["qnehvi"]["runs_to_best_peer"]["per_seed"][0] <= 13
     assert "| qnehvi |" in (tmp_path / "optimize_pareto.md").read_text()
     assert json.loads((tmp_path / "optimize_pareto.json").read_text())["reference_point"] == printed["reference_point"]
+
+
+def test_the_loop_with_gradients_refuses_the_stand_in_solver(pareto):
+    with pytest.raises(ValueError, match="loop_gradients needs the real solver"):
+        pareto.main(["--simulate", "synthetic", "--seeds", "1", "--budgets", "3", "--workers", "1",
+                     "--arms", "loop_gradients"])  # fmt: skip

@@ -30,7 +30,7 @@ from pipelines.workflows.loop import (
     parse_constraint,
     step_after,
 )
-from pipelines.workflows.search import Constraint, Objective
+from pipelines.workflows.search import DEFAULT_OBJECTIVES, Constraint, Objective
 from surrogate.scalar_ensemble import usable_rows
 from surrogate.testing import synthetic_simulate, write_synthetic_store
 
@@ -376,8 +376,6 @@ def test_cli_bad_input_is_exit_2_before_anything_runs(setup, capsys):
     assert "engine.speed_rpm" in capsys.readouterr().err
     assert main([*base, "--gradients", "--objectives", "fmep_total"]) == 2  # a store without the derivatives
     assert "gradients: the dataset" in capsys.readouterr().err
-    assert main([*base, "--gradients"]) == 2  # the default two objectives
-    assert "gradients = True is not allowed with 2 objectives" in capsys.readouterr().err
     assert not out.exists()  # refused before any record, study or solve
     assert len(load_dataset(store).designs) == rows
 
@@ -423,25 +421,33 @@ def test_the_first_feasible_design_is_an_improvement_whatever_its_objective():
     assert _improved(_progress([feasible], FMEP, reference), _progress([feasible, better], FMEP, reference))
 
 
-def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_path):
-    """`--gradients` on the real solver from a new folder: a store with sensitivities, and each
-    round's first design the next point SLSQP asks for, which a replay of SLSQP on the record's
-    designs before it gives again (the state a resumed loop rebuilds)."""
+@pytest.mark.parametrize("objectives", [pytest.param(FMEP, marks=pytest.mark.slow, id="one"),
+                                        pytest.param(DEFAULT_OBJECTIVES, id="two")])  # fmt: skip
+def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_path, objectives):
+    """`--gradients` on the real solver from a new folder: a store with sensitivities, and the
+    round's first designs the next points SLSQP asks for (one objective: its one problem, then
+    expected improvement; two: the front walk's ends side by side), which a replay of the walk on
+    the record's designs before them gives again (the state a resumed loop rebuilds)."""
     import optuna
 
     from pipelines.workflows.search import default_constraints, worst
-    from pipelines.workflows.sqp import SQP, next_point
+    from pipelines.workflows.sqp import SQP, front_walk
     from pipelines.workflows.study import study_storage
     from surrogate.threads import fixed_threads
 
-    options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP, gradients=True)
+    options = LoopOptions(budget=4, batch=2, workers=1, objectives=objectives, gradients=True)
     uri = f"sqlite:///{tmp_path}/m.db"
     optimize(tmp_path / "new", options, out=tmp_path / "opt", tracking_uri=uri, log=lambda line: None)
     assert read_metadata(tmp_path / "new")["sensitivities"]["paths"] == [v.path for v in _ring()]
     record = json.loads((tmp_path / "opt" / "loop.json").read_text())
     designs = [d for entry in record["rounds"] for d in entry["designs"]]
-    # 2 rows (the reference and the SQP's first step), then rounds of the SQP's step and EI's design
-    assert [d["member"] for d in designs] == [SQP, SQP, EXPECTED_IMPROVEMENT, SQP]
+    if len(objectives) == 1:  # 2 rows (the reference and the SQP's first step), then the SQP's step and EI's
+        assert [d["member"] for d in designs] == [SQP, SQP, EXPECTED_IMPROVEMENT, SQP]
+        assert [d.get("problem") for d in designs] == ["fmep_total", "fmep_total", None, "fmep_total"]
+    else:  # each end's first steps, side by side
+        assert [d["member"] for d in designs] == [SQP] * 4
+        corner = f"oil_left_downstroke | fmep_total <= {record['reference']['fmep_total'][0]:.6g}"
+        assert [d["problem"] for d in designs] == ["fmep_total", corner] * 2
     assert all(len(d["gradients"]["fmep_total"][0]) == len(_ring()) for d in designs)
     reference = record["reference"]
     start = [float(v.to_unit(np.array([v.default]))[0]) for v in _ring()]
@@ -449,16 +455,18 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
                 "gradients": reference["gradients"]}]  # fmt: skip
     constraints = default_constraints({name: worst(name, reference[name]) for name in reference
                                        if name not in ("ok", "ids", "gradients")})  # fmt: skip
-    for design in designs:
-        if design["member"] == SQP:
-            scale = abs(reference["fmep_total"][0])
-            with fixed_threads():  # as the loop asks
-                asked = next_point(history, np.array(start), FMEP[0], constraints, _ring(), scale)
-            assert asked.tolist() == design["unit"]
-        history.append(design)
-    assert designs[1]["verified"]["fmep_total"] < reference["fmep_total"][0]  # SLSQP's steps go down
+    objective_values = [reference[o.name][0] for o in objectives]
+    for entry in record["rounds"]:
+        with fixed_threads():  # as the loop asks
+            asked = front_walk(history, np.array(start), objectives, constraints, _ring(), objective_values, 2)
+        stepped = [d for d in entry["designs"] if d["member"] == SQP]
+        assert [u.tolist() for u, _ in asked] == [d["unit"] for d in stepped]
+        history += entry["designs"]
+    assert designs[1 if len(objectives) == 1 else 0]["verified"]["fmep_total"] < reference["fmep_total"][0]
     study = optuna.load_study(study_name="opt", storage=study_storage(tmp_path / "opt" / "study.log"))
-    assert [t.user_attrs["source"] for t in study.trials] == ["reference", "initial", SQP, "ei", SQP]
+    one, two = ["reference", "initial", SQP, "ei", SQP], ["reference", "initial", "initial", SQP, SQP]
+    sources = one if len(objectives) == 1 else two
+    assert [t.user_attrs["source"] for t in study.trials] == sources
 
 
 def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
@@ -470,8 +478,6 @@ def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
         optimize(_fresh(root, "no-gradients"), options, out=root / "no-gradients-out", tracking_uri=uri, **QUIET)
     with pytest.raises(ValueError, match="gradients = 'yes' is not allowed"):
         LoopOptions(gradients="yes")
-    with pytest.raises(ValueError, match="gradients = True is not allowed with 2 objectives"):
-        LoopOptions(gradients=True)  # the default two objectives
     with pytest.raises(ValueError, match="gradients = True is not allowed here"):
         TrustRegionSampler(options)
 

@@ -12,9 +12,10 @@ solver values (each land's MOFT minimum at least, peak asperity pressure and oil
 and a predicted failure probability at most 0.1. Everything goes to --out (loop.json, report.md,
 PNGs, the last model), to an Optuna study (every verified design a trial, for optuna-dashboard
 and Optuna's own tools; --study-storage) and to the MLflow experiment "tlocr-optimization"; the
-same command resumes an interrupted run. With --gradients (one objective) every run also computes
-the solver's derivatives, and each round's first design is the next step of scipy's SLSQP on the
-solver's values and gradients (the others chosen as before).
+same command resumes an interrupted run. With --gradients every run also computes the solver's
+derivatives, and the round's first designs are the next steps of scipy's SLSQP on the solver's
+values and gradients (two objectives: SLSQPs walking the front, from both its ends to levels
+between them; the others chosen as before).
 """
 
 from __future__ import annotations
@@ -103,8 +104,8 @@ def register(commands: argparse._SubParsersAction) -> None:
         "--gradients",
         action="store_true",
         help="every run also computes the solver's derivatives (its tangent: about five plain runs "
-        "of CPU for the nine ring variables), and each round's first design is the next step of an SQP "
-        "on them; one objective (a new --data folder, or one with sensitivities)",
+        "of CPU for the nine ring variables), and the round's first designs are the next steps of SQPs "
+        "on them (two objectives: along the front); a new --data folder, or one with sensitivities",
     )
     parser.add_argument("--workers", type=int, metavar="N", help="solver processes (default one per core)")
     parser.add_argument("--seed", type=int, metavar="S", help="search seed (default 0)")

@@ -33,10 +33,13 @@ and members that are draws of the posterior. One run of :func:`optimize`:
    experiment "tlocr-optimization".
 
 With ``LoopOptions.gradients`` every run also computes the solver's derivatives (its tangent,
-docs/model.md 3.9.8; the dataset holds them; one objective), the model needs two usable rows
-instead of d + 2, and each round's first design (the first initial design too) is the next point
-scipy's SLSQP asks for on the solver's values and gradients from the default design
-(pipelines.workflows.sqp), in place of the mean's; once SLSQP has converged, the mean's again.
+docs/model.md 3.9.8; the dataset holds them), the model needs two usable rows instead of d + 2,
+and the round's first designs (the initial designs' too) are the next points scipy's SLSQP asks
+for on the solver's values and gradients from the default design (pipelines.workflows.sqp), in
+place of the model's: with one objective, its SLSQP's next point in place of the mean's design;
+with two, the front walk's, one per problem running (both ends of the front side by side, then
+epsilon-constraint levels between them), as many as the batch holds. The model chooses the
+designs the SQP leaves, and all of them once every problem has converged.
 
 Two objectives are scalarised per chosen design by a random augmented Chebyshev weighting of the
 objectives relative to the default design (ParEGO, Knowles 2006), and the region's "improved" is
@@ -129,10 +132,10 @@ class LoopOptions:
     d the number of design variables), ``candidates`` random designs each chosen design is the best
     of; ``constraints`` None for the defaults (the default design's verified values);
     ``operating`` as `--operating` items; ``model`` of the region (MODELS); ``max_epochs`` of each
-    fit of the ensemble; ``gradients`` (one objective): every run also computes the solver's
-    derivatives (its tangent, docs/model.md 3.9.8, in a dataset with sensitivities), and each
-    round's first design is the next point of an SQP on the solver's values and gradients
-    (pipelines.workflows.sqp), the others as without."""
+    fit of the ensemble; ``gradients``: every run also computes the solver's derivatives (its
+    tangent, docs/model.md 3.9.8, in a dataset with sensitivities), and the round's first designs
+    are the next points of SQPs on the solver's values and gradients (pipelines.workflows.sqp:
+    one objective's, or the walk along the front of two), the others as without."""
 
     budget: int = 20
     batch: int | None = None
@@ -155,9 +158,6 @@ class LoopOptions:
                 _check_integer(name, getattr(self, name), 0 if name == "initial" else 1)
         if not isinstance(self.gradients, bool):
             raise ValueError(f"gradients = {self.gradients!r} is not allowed: expected True or False")
-        if self.gradients and len(self.objectives) != 1:  # the derivatives would cost runs and serve nothing
-            raise ValueError(f"gradients = True is not allowed with {len(self.objectives)} objectives: the SQP on "
-                             "the solver's gradients takes one (e.g. --objectives fmep_total)")  # fmt: skip
         if self.model not in MODELS:
             raise ValueError(f"model = {self.model!r} is not allowed: expected one of {', '.join(MODELS)}")
         if not 1 <= len(self.objectives) <= 2:
@@ -840,16 +840,17 @@ class _Loop:
         usable = len(usable_rows(designs, self.names)) if len(designs) else 0
         missing = needed - usable if number == 0 else 0
         best_unit = np.asarray(self._centre(history, None), dtype=float)
+        walk = self._walk(history, count) if sqp else []
         if missing > 0:
-            count = min(missing, options.budget - self._runs())
+            # the walk's first points may outnumber the rows missing (two objectives: both ends at once)
+            count = min(max(missing, len(walk)), options.budget - self._runs())
             low, high = box(best_unit, region.length)
             unit = low + (high - low) * sobol_points(len(self.ring), count, rng)
             values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(self.ring)])
             chosen = [{"unit": u, "ring": x, "member": None, "sampled": {}, "predicted": {}, "predicted_feasible": None}
                       for u, x in zip(unit, values, strict=True)]  # fmt: skip
-            if sqp:
-                chosen[0] = self._sqp_design(history, None) or chosen[0]
-            stepped = " (the first the SQP's step)" if chosen[0]["member"] is not None else ""
+            chosen[: len(walk)] = [self._sqp_design(u, problem, None) for u, problem in walk]
+            stepped = f" ({len(walk)} of them the SQP's steps)" if walk else ""
             self.log(f"round {number}: {count} designs of the first trust region before the first model{stepped}")
             kind, fit = "initial", {}
         else:
@@ -861,10 +862,11 @@ class _Loop:
                 model = self._fit(designs, history, design_matrix(self.space, best_values, self.operating[:1])[0],
                                   number)  # fmt: skip
                 model.save(self.out / MODEL)
-                failure = FailureClassifier.fit(designs, self.space)
-                chosen = self._choose(model, failure, history, region, count, rng)
-                if sqp:
-                    chosen[0] = self._sqp_design(history, model) or chosen[0]
+                chosen = []
+                if len(walk) < count:  # the model chooses what the SQP's steps leave
+                    failure = FailureClassifier.fit(designs, self.space)
+                    chosen = self._choose(model, failure, history, region, count, rng)
+                chosen[: len(walk)] = [self._sqp_design(u, problem, model) for u, problem in walk]
             kind, fit = "thompson", model.info
             self.log(f"round {number}: {_describe_fit(self.options.model, fit)}; region {region.length:.3g}; "
                      f"verifying {len(chosen)} designs")  # fmt: skip
@@ -876,22 +878,26 @@ class _Loop:
         self._save()
         return opened
 
-    def _sqp_design(self, history: Sequence[dict[str, Any]], model: Any) -> dict[str, Any] | None:
-        """The round design of the next point of the SQP on the solver (pipelines.workflows.sqp),
-        with ``model``'s prediction there where there is a model; None once the SQP has converged."""
-        from pipelines.workflows.search import design_matrix
-        from pipelines.workflows.sqp import SQP, next_point
+    def _walk(self, history: Sequence[dict[str, Any]], count: int) -> list[tuple[NDArray, Any]]:
+        """Up to ``count`` next points of the SQP on the solver (pipelines.workflows.sqp.front_walk,
+        from the default design), each with the problem that asks for it."""
+        from pipelines.workflows.sqp import front_walk
         from surrogate.threads import fixed_threads
 
         start = np.asarray(history[0]["unit"], dtype=float)  # the reference's
         with fixed_threads():  # one thread, as every choice: the same bits in every round and on resume
-            unit = next_point(history, start, self.objectives[0], self.constraints, self.ring,
-                              float(abs(self.reference_objectives[0])))  # fmt: skip
-        if unit is None:
-            return None
+            return front_walk(history, start, self.objectives, self.constraints, self.ring,
+                              self.reference_objectives, count)  # fmt: skip
+
+    def _sqp_design(self, unit: NDArray, problem: Any, model: Any) -> dict[str, Any]:
+        """The round design of the SQP's point ``unit`` (r,) of ``problem`` (its label recorded),
+        with ``model``'s prediction there where there is a model."""
+        from pipelines.workflows.search import design_matrix
+        from pipelines.workflows.sqp import SQP
+
         values = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(self.ring)])
         design = {"unit": unit, "ring": values, "member": SQP, "sampled": {}, "predicted": {},
-                  "predicted_feasible": None}  # fmt: skip
+                  "predicted_feasible": None, "problem": problem.label}  # fmt: skip
         if model is not None:  # the model's prediction before the solve, as for every design it could judge
             prediction = model.predict(design_matrix(self.space, values[None, :], self.operating))
             design["predicted"] = {o.name: float(np.mean(prediction.mean[o.name])) for o in self.objectives}

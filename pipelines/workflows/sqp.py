@@ -1,6 +1,6 @@
 """The loop's SQP on the solver's own values and gradients (``tlocr optimize --gradients``).
 
-With ``LoopOptions.gradients`` (one objective), each round's first design is the next point
+With ``LoopOptions.gradients`` and one objective, each round's first design is the next point
 that scipy's SLSQP asks for when it minimises the objective on the solver from the default
 design, with the solver's derivatives (every run's tangent, docs/model.md 3.9.8) for its
 gradients: :func:`next_point` replays SLSQP from its start on the verified designs of the loop's
@@ -19,18 +19,42 @@ log-scaled), the objective over the default design's (its mean over the operatin
 so that lower is better), each constraint at each point as a margin -Constraint.violation >= 0.
 A failed run is a poor, flat point (value 10, zero gradients, every margin -1) that SLSQP steps
 back from.
+
+With two objectives the loop walks the front (:func:`front_walk`): a sequence of such SLSQPs, each
+a :class:`Problem`, whose next points fill the round's designs in order. The first two are the
+front's ends, each from the default design: the first objective at its best (the constraints
+alone), and the second at its best with the first held no worse than the default design's (the
+corner of the hypervolume's box). Between them, the epsilon-constraint problems (Haimes et al.
+1971): the first objective at its best with the second held at most at a level, the levels
+splitting the ends' span of the second in the bisection order 1/2, 1/4, 3/4, 1/8, ... (van der
+Corput), so that the front is covered evenly at every budget; each starts from the solution of the
+end of its interval on the second objective's better side, whose design meets its level, and is
+ready once that one has converged. Every problem's path is a function of the record, as one
+SLSQP's: the walk is replayed from the start each round, and two problems may run side by side.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
+from fractions import Fraction
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["MATCH", "MAX_ITERATIONS", "SQP", "next_point", "slsqp_view", "unit_gradients"]
+__all__ = [
+    "MATCH",
+    "MAX_ITERATIONS",
+    "SQP",
+    "Problem",
+    "front_walk",
+    "next_point",
+    "replay",
+    "slsqp_view",
+    "unit_gradients",
+]
 
 # What the loop's designs chosen by the SQP are recorded as (their ``member``).
 SQP = "sqp"
@@ -39,6 +63,12 @@ MAX_ITERATIONS, TOLERANCE = 100, 1e-9
 # How far (unit cube, largest coordinate) a point SLSQP asks for may be from a verified design to
 # be that design: far above the replay's round-off (1e-15 seen), far below any step it takes.
 MATCH = 1e-10
+# The walk's tolerance on each problem's change of objective (relative to the default's): a point
+# of the front is of use to the hypervolume long before the last 1e-9, and each SLSQP iteration
+# is a solver run.
+WALK_TOLERANCE = 1e-6
+# The walk's levels at most: the bisection to a 64th of the ends' span.
+WALK_LEVELS = 63
 
 
 class _Asked(Exception):
@@ -60,6 +90,57 @@ def unit_gradients(ring: Sequence[Any], unit: NDArray, gradients: Sequence[Seque
     return np.asarray(gradients, dtype=float) * slopes
 
 
+@dataclass(frozen=True)
+class Problem:
+    """One SLSQP on the solver: ``objective`` at its best from ``start`` (unit cube (r,)) subject
+    to ``constraints``; the objective over ``scale`` [its unit] (the default design's), SLSQP's
+    ``tolerance`` on its change; ``label`` names the problem in the loop's record."""
+
+    objective: Any
+    constraints: tuple[Any, ...]
+    start: tuple[float, ...]
+    scale: float
+    tolerance: float = TOLERANCE
+    label: str = ""
+
+
+def replay(designs: Sequence[dict[str, Any]], problem: Problem, ring: Sequence[Any]
+           ) -> tuple[NDArray | None, dict[str, Any] | None]:  # fmt: skip
+    """SLSQP on ``problem`` replayed on the verified ``designs`` (as :func:`next_point` reads
+    them): (the next point it asks for (r,), None), or (None, the verified design of its last
+    point) once it has converged or spent MAX_ITERATIONS."""
+    from scipy.optimize import minimize
+
+    known = [d for d in designs if d.get("gradients")]
+    units = np.array([d["unit"] for d in known], dtype=float).reshape(len(known), len(ring))
+    answers: dict[int, dict[str, NDArray | float]] = {}
+
+    def index_of(u: NDArray) -> int:
+        u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+        # The replay's arithmetic may differ from the first pass's in its last bits (another BLAS
+        # or thread count under SLSQP's least squares): a point within MATCH of a known one is it.
+        distance = np.abs(units - u).max(axis=1) if len(known) else np.zeros(0)
+        if not len(known) or distance.min() > MATCH:
+            raise _Asked(u)
+        return int(np.argmin(distance))
+
+    def at(u: NDArray) -> dict[str, Any]:
+        index = index_of(u)
+        if index not in answers:
+            answers[index] = slsqp_view(known[index], problem.objective, problem.constraints, ring, problem.scale)
+        return answers[index]
+
+    try:
+        result = minimize(lambda u: at(u)["value"], np.asarray(problem.start, dtype=float),
+                          jac=lambda u: at(u)["gradient"], method="SLSQP", bounds=[(0.0, 1.0)] * len(ring),
+                          constraints=[{"type": "ineq", "fun": lambda u: at(u)["margins"],
+                                        "jac": lambda u: at(u)["jacobian"]}],
+                          options={"maxiter": MAX_ITERATIONS, "ftol": problem.tolerance})  # fmt: skip
+        return None, known[index_of(result.x)]  # its last iterate, solved (else it is asked for)
+    except _Asked as asked:
+        return asked.unit, None
+
+
 def next_point(designs: Sequence[dict[str, Any]], start: NDArray, objective: Any, constraints: Sequence[Any],
                ring: Sequence[Any], scale: float) -> NDArray | None:  # fmt: skip
     """The next point (unit cube (r,)) SLSQP asks for from ``start`` (module docstring), or None
@@ -68,32 +149,76 @@ def next_point(designs: Sequence[dict[str, Any]], start: NDArray, objective: Any
     ``designs``: the verified designs (each with ``unit``, ``verified`` (its ``ok``), ``solver``
     {name: per point} and ``gradients`` {name: per point, per variable}); ``scale`` [the
     objective's unit] the objective's scale (the default design's)."""
-    from scipy.optimize import minimize
+    problem = Problem(objective, tuple(constraints), tuple(float(u) for u in start), scale)
+    return replay(designs, problem, ring)[0]
 
-    known = [d for d in designs if d.get("gradients")]
-    units = np.array([d["unit"] for d in known], dtype=float).reshape(len(known), len(ring))
-    answers: dict[int, dict[str, NDArray | float]] = {}
 
-    def at(u: NDArray) -> dict[str, Any]:
-        u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
-        # The replay's arithmetic may differ from the first pass's in its last bits (another BLAS
-        # or thread count under SLSQP's least squares): a point within MATCH of a known one is it.
-        distance = np.abs(units - u).max(axis=1) if len(known) else np.zeros(0)
-        if not len(known) or distance.min() > MATCH:
-            raise _Asked(u)
-        index = int(np.argmin(distance))
-        if index not in answers:
-            answers[index] = slsqp_view(known[index], objective, constraints, ring, scale)
-        return answers[index]
+def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Sequence[Any],
+               constraints: Sequence[Any], ring: Sequence[Any], reference: Sequence[float], count: int
+               ) -> list[tuple[NDArray, Problem]]:  # fmt: skip
+    """The next points of the walk (module docstring) on the verified ``designs``: up to ``count``
+    (unit cube (r,), the problem that asks for it), one per problem, in the walk's order; none once
+    every problem has converged. ``start`` (r,): the default design's point; ``reference`` (m,)
+    [the objectives' units]: its objectives. One objective: its SLSQP alone (:func:`next_point`)."""
+    start, constraints = tuple(float(u) for u in start), tuple(constraints)
+    scales = [abs(float(r)) for r in reference]
+    if len(objectives) == 1:
+        ends = [Problem(objectives[0], constraints, start, scales[0], label=objectives[0].name)]
+    else:
+        first, second = objectives
+        corner = _no_worse(first, reference[0])
+        ends = [Problem(first, constraints, start, scales[0], WALK_TOLERANCE, label=first.name),
+                Problem(second, (*constraints, corner), start, scales[1], WALK_TOLERANCE,
+                        label=f"{second.name} | {corner.describe()}")]  # fmt: skip
+    points: list[tuple[NDArray, Problem]] = []
+    solved: dict[Fraction, dict[str, Any]] = {}  # a problem's converged design, by its place on the span
 
-    try:
-        minimize(lambda u: at(u)["value"], np.asarray(start, dtype=float), jac=lambda u: at(u)["gradient"],
-                 method="SLSQP", bounds=[(0.0, 1.0)] * len(ring),
-                 constraints=[{"type": "ineq", "fun": lambda u: at(u)["margins"], "jac": lambda u: at(u)["jacobian"]}],
-                 options={"maxiter": MAX_ITERATIONS, "ftol": TOLERANCE})  # fmt: skip
-    except _Asked as asked:
-        return asked.unit
-    return None
+    def ask(problem: Problem, place: Fraction) -> None:
+        unit, design = replay(designs, problem, ring)
+        if design is not None:
+            solved[place] = design
+        elif all(np.abs(unit - u).max() > MATCH for u, _ in points):
+            points.append((unit, problem))
+
+    for place, problem in zip((Fraction(0), Fraction(1)), ends, strict=False):  # one end with one objective
+        ask(problem, place)
+    if len(objectives) == 1 or len(solved) < 2:
+        return points[:count]
+    first, second = objectives
+    high, low = (float(np.mean(solved[p]["solver"][second.name])) for p in (Fraction(0), Fraction(1)))
+    if not second.sign * (low - high) < 0:  # the second's end is no better: no span to walk
+        return points[:count]
+    for k in range(1, WALK_LEVELS + 1):
+        if len(points) >= count:
+            break
+        place = _van_der_corput(k)
+        # the end of its interval on the second objective's better side, one bisection up
+        parent = (place * place.denominator // 2 + 1) / Fraction(place.denominator // 2)
+        level = high + float(place) * (low - high)
+        if parent not in solved or level == 0:
+            continue
+        bound = _no_worse(second, level)
+        unit = tuple(float(u) for u in solved[parent]["unit"])
+        ask(Problem(first, (*constraints, bound), unit, scales[0], WALK_TOLERANCE,
+                    label=f"{first.name} | {bound.describe()}"), place)  # fmt: skip
+    return points[:count]
+
+
+def _no_worse(objective: Any, level: float) -> Any:
+    """The constraint that ``objective`` is no worse than ``level`` [its unit] at every operating point."""
+    from pipelines.workflows.search import Constraint
+
+    return Constraint(objective.name, float(level), "max" if objective.sign > 0 else "min")
+
+
+def _van_der_corput(k: int) -> Fraction:
+    """The k-th (k >= 1) point of the base-2 van der Corput sequence: 1/2, 1/4, 3/4, 1/8, 5/8, ..."""
+    value, denominator = Fraction(0), 1
+    while k:
+        denominator *= 2
+        k, bit = divmod(k, 2)
+        value += Fraction(bit, denominator)
+    return value
 
 
 def slsqp_view(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
