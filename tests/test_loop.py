@@ -444,10 +444,9 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
     if len(objectives) == 1:  # 2 rows (the reference and the SQP's first step), then the SQP's step and EI's
         assert [d["member"] for d in designs] == [SQP, SQP, EXPECTED_IMPROVEMENT, SQP]
         assert [d.get("problem") for d in designs] == ["fmep_total", "fmep_total", None, "fmep_total"]
-    else:  # each end's first steps, side by side
+    else:  # the walk's first two rays side by side from the first round
         assert [d["member"] for d in designs] == [SQP] * 4
-        corner = f"oil_left_downstroke | fmep_total <= {record['reference']['fmep_total'][0]:.6g}"
-        assert [d["problem"] for d in designs] == ["fmep_total", corner] * 2
+        assert [d["problem"] for d in designs] == ["ray 1/2", "ray 1/4"] * 2
     assert all(len(d["gradients"]["fmep_total"][0]) == len(_ring()) for d in designs)
     reference = record["reference"]
     start = [float(v.to_unit(np.array([v.default]))[0]) for v in _ring()]
@@ -462,11 +461,10 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
         stepped = [d for d in entry["designs"] if d["member"] == SQP]
         assert [u.tolist() for u, _ in asked] == [d["unit"] for d in stepped]
         history += entry["designs"]
-    assert designs[1 if len(objectives) == 1 else 0]["verified"]["fmep_total"] < reference["fmep_total"][0]
+    assert designs[1]["verified"]["fmep_total"] < reference["fmep_total"][0]  # SLSQP's steps go down
     study = optuna.load_study(study_name="opt", storage=study_storage(tmp_path / "opt" / "study.log"))
     one, two = ["reference", "initial", SQP, "ei", SQP], ["reference", "initial", "initial", SQP, SQP]
-    sources = one if len(objectives) == 1 else two
-    assert [t.user_attrs["source"] for t in study.trials] == sources
+    assert [t.user_attrs["source"] for t in study.trials] == (one if len(objectives) == 1 else two)
 
 
 def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):

@@ -3,17 +3,27 @@
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
 
 from pipelines.workflows.search import Constraint, Objective
-from pipelines.workflows.sqp import Problem, front_walk, replay
+from pipelines.workflows.sqp import WALK_TOLERANCE, Problem, front_walk, replay
 
 OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
 # Two quadratic bowls in the unit cube of the ring variables: the front between their minima is
-# the segment from A to B, where the objectives' gradients are opposite.
-A, B, START = 0.3, 0.45, 0.95
+# the segment from A to B, where the objectives' gradients are opposite. The default design is
+# the third corner of an equilateral triangle on that segment: each objective there is the other
+# end's, so the front spans the default's box, as the ring problem's does.
+A, B = 0.3, 0.45
+
+
+def _start(dimension):
+    start = np.full(dimension, (A + B) / 2)
+    height = math.sqrt(3) / 2 * (B - A) * math.sqrt(dimension)
+    start[:2] += height * np.array([1.0, -1.0]) / math.sqrt(2)
+    return start
 
 
 def _ring():
@@ -52,37 +62,44 @@ def _walk(start, ring, runs, count=2):
     return designs, rounds, objectives
 
 
-def test_the_front_walk_reaches_both_ends_and_levels_between_them_on_the_front():
+def test_the_front_walk_s_rays_end_on_the_front_where_their_direction_meets_it():
     ring = _ring()
-    start = np.full(len(ring), START)
-    designs, rounds, reference = _walk(start, ring, 400)
-    assert len(designs) - 1 < 400  # every problem converged: the walk ends
-    # both ends side by side in the first rounds
-    corner = f"oil_left_downstroke | fmep_total <= {reference[0]:.6g}"
-    assert [p.label for _, p in rounds[0]] == ["fmep_total", corner]
+    start = _start(len(ring))
+    designs, rounds, reference = _walk(start, ring, 600)
+    assert len(designs) - 1 < 600  # every ray converged: the walk ends
+    assert [p.label for _, p in rounds[0]] == ["ray 1/2", "ray 1/4"]  # from the default, side by side
     solved = {}
     for d in designs[1:]:
-        solved[d["problem"]] = d  # the last point of each problem: where it converged
-    levels = [label for label in solved if "oil_left_downstroke <=" in label and label.startswith("fmep_total |")]
-    assert len(levels) == 63  # the bisection to a 64th of the span
-    end = np.array(solved["fmep_total"]["unit"])
-    np.testing.assert_allclose(end, A, atol=1e-4)  # SLSQP's tolerance 1e-6 on f, sqrt of it on u
-    np.testing.assert_allclose(solved[corner]["unit"], B, atol=1e-4)  # f1(B) = 1.2 below the corner's 4.8
-    for label in levels:
-        unit = np.array(solved[label]["unit"])
-        # on the front: the segment from A to B, and the second objective at its level
+        solved[d["problem"]] = d  # the last point of each ray: where it converged
+    places = []
+    for label, design in solved.items():
+        unit = np.array(design["unit"])
+        # on the front: the segment from A to B, to the square root of SLSQP's tolerance on the
+        # step: the objectives are quadratic about the front
         along = np.mean(unit - A) / (B - A)
-        np.testing.assert_allclose(unit, A + along * (B - A), atol=1e-3)
-        level = float(label.rsplit("<= ", 1)[1])
-        assert solved[label]["solver"]["oil_left_downstroke"][0] == pytest.approx(level, rel=1e-4)
-    assert reference[0] > max(d["solver"]["fmep_total"][0] for d in solved.values())
+        np.testing.assert_allclose(unit, A + along * (B - A), atol=math.sqrt(WALK_TOLERANCE))
+        assert -1e-2 <= along <= 1 + 1e-2
+        places.append(along)
+        # where the ray meets it: both objectives lowered by the same step times their weight, to
+        # ten times SLSQP's tolerance on the step
+        weight = float(Fraction(label.split()[1]))
+        lowered = [1 - design["solver"][o.name][0] / r for o, r in zip(OBJECTIVES, reference, strict=True)]
+        assert lowered[0] / weight == pytest.approx(lowered[1] / (1 - weight), abs=10 * WALK_TOLERANCE)
+    # the 63 rays (a ray may end where its parent did) cover the front: no gap over a 32nd, and
+    # the ends within a 16th (the rays' weights stop a 64th short of 0 and 1)
+    places = np.sort(places)
+    assert np.diff(places).max() <= 1 / 32 and places[0] <= 1 / 16 and places[-1] >= 1 - 1 / 16
+    # the rays' order of weight is their order along the front: more weight on the first, lower it
+    ordered = sorted(solved.values(), key=lambda d: Fraction(d["problem"].split()[1]))
+    first = [d["solver"]["fmep_total"][0] for d in ordered]
+    assert all(np.diff(first) <= 1e-6)
 
 
 def test_the_front_walk_is_replayed_from_the_record():
     """A resumed loop asks for the same points: each round's points are what the walk gives again
     on the designs before them, and one point at a time retraces the same problems' paths."""
     ring = _ring()
-    start = np.full(len(ring), START)
+    start = _start(len(ring))
     designs, rounds, reference = _walk(start, ring, 40)
     seen = 1
     for points in rounds:
@@ -100,7 +117,7 @@ def test_the_front_walk_is_replayed_from_the_record():
 
 def test_one_objective_walks_its_slsqp_alone_and_a_failed_run_is_stepped_back_from():
     ring = _ring()
-    start = np.full(len(ring), START)
+    start = _start(len(ring))
     reference = _solve(start, ring)
     designs, scale = [reference], reference["solver"]["fmep_total"][0]
     for _ in range(60):
@@ -119,23 +136,27 @@ def test_one_objective_walks_its_slsqp_alone_and_a_failed_run_is_stepped_back_fr
     assert np.abs(second - first).max() > 1e-6
 
 
-def test_a_constraint_bounds_the_walk():
-    """A constraint of the problem holds at every converged end: the first objective's end on the
-    constraint's boundary where its bowl's minimum violates it."""
+def test_a_constraint_bounds_the_walk_by_its_margin():
+    """Every converged ray meets a constraint of the problem (its margin WALK_MARGIN, SLSQP's
+    tolerance), and the rays whose point on the front lies beyond it end on it."""
+    from pipelines.workflows.sqp import WALK_MARGIN
+
     ring = _ring()
-    start = np.full(len(ring), START)
+    start = _start(len(ring))
     reference = _solve(start, ring)
-    bound = Constraint("oil_left_downstroke", 1.0 + len(ring) * 0.1**2, "max")  # A's, 1 + d 0.15^2, above
+    bound = Constraint("oil_left_downstroke", 1.1, "max")  # mid-way along the front's 1 to 1.2025
     designs = [reference]
     objectives = [reference["solver"][o.name][0] for o in OBJECTIVES]
-    for _ in range(200):
+    for _ in range(300):
         points = front_walk(designs, start, OBJECTIVES, (bound,), ring, objectives, 2)
         if not points:
             break
         designs += [_solve(u, ring) | {"problem": p.label} for u, p in points]
+    assert not points
     finals = {}
     for d in designs[1:]:
         finals[d["problem"]] = d
-    for d in finals.values():
-        assert bound.violation(d["solver"]["oil_left_downstroke"][0]) <= 1e-6
-    assert finals["fmep_total"]["solver"]["oil_left_downstroke"][0] == pytest.approx(bound.bound, rel=1e-5)
+    violations = np.array([bound.violation(d["solver"]["oil_left_downstroke"][0]) for d in finals.values()])
+    assert np.all(violations <= 0)  # SLSQP's converged points lie within its tolerance of the margin's bound
+    # the rays of more weight on the first end on it
+    assert np.any(violations >= -2 * WALK_MARGIN)

@@ -20,17 +20,14 @@ so that lower is better), each constraint at each point as a margin -Constraint.
 A failed run is a poor, flat point (value 10, zero gradients, every margin -1) that SLSQP steps
 back from.
 
-With two objectives the loop walks the front (:func:`front_walk`): a sequence of such SLSQPs, each
-a :class:`Problem`, whose next points fill the round's designs in order. The first two are the
-front's ends, each from the default design: the first objective at its best (the constraints
-alone), and the second at its best with the first held no worse than the default design's (the
-corner of the hypervolume's box). Between them, the epsilon-constraint problems (Haimes et al.
-1971): the first objective at its best with the second held at most at a level, the levels
-splitting the ends' span of the second in the bisection order 1/2, 1/4, 3/4, 1/8, ... (van der
-Corput), so that the front is covered evenly at every budget; each starts from the solution of the
-end of its interval on the second objective's better side, whose design meets its level, and is
-ready once that one has converged. Every problem's path is a function of the record, as one
-SLSQP's: the walk is replayed from the start each round, and two problems may run side by side.
+With two objectives the loop walks the front (:func:`front_walk`): a sequence of SLSQPs, each a
+:class:`Ray` (the Pascoletti-Serafini scalarisation: the farthest step from the default design's
+objectives, the corner of the hypervolume's box, along a direction that lowers both), whose next
+points fill the round's designs in order. The rays' weights bisect the directions in the order
+1/2, 1/4, 3/4, 1/8, ... (van der Corput), so that the front is covered evenly at every budget;
+the first three start from the default design, each other from where its parent in the
+bisection ended, and is ready once that one has converged. Every ray's path is a function of the record,
+as one SLSQP's: the walk is replayed from its start each round, and rays run side by side.
 """
 
 from __future__ import annotations
@@ -49,6 +46,7 @@ __all__ = [
     "MAX_ITERATIONS",
     "SQP",
     "Problem",
+    "Ray",
     "front_walk",
     "next_point",
     "replay",
@@ -63,12 +61,18 @@ MAX_ITERATIONS, TOLERANCE = 100, 1e-9
 # How far (unit cube, largest coordinate) a point SLSQP asks for may be from a verified design to
 # be that design: far above the replay's round-off (1e-15 seen), far below any step it takes.
 MATCH = 1e-10
-# The walk's tolerance on each problem's change of objective (relative to the default's): a point
-# of the front is of use to the hypervolume long before the last 1e-9, and each SLSQP iteration
-# is a solver run.
-WALK_TOLERANCE = 1e-6
-# The walk's levels at most: the bisection to a 64th of the ends' span.
-WALK_LEVELS = 63
+# The walk's tolerance on each ray's step (a fraction of the default design's objectives): a front
+# point 1e-3 short of its own along the ray shrinks the hypervolume's fraction of the default's box
+# by about 1e-3 times the width of its stair (a few hundredths on the ring problem), some 1e-5 of
+# a fraction of about 0.06, while each SLSQP iteration is a solver run.
+WALK_TOLERANCE = 1e-3
+# The walk's constraints are met by this margin (relative, as Constraint.violation): SLSQP stops
+# once the constraints' violation is below its tolerance, so its converged point may lie that far
+# beyond an active constraint, and a design beyond a constraint is no point of the front. (It is
+# also above the kinked peak contact pressure's noise, about 1e-4 relative, issue 31.)
+WALK_MARGIN = WALK_TOLERANCE
+# The walk's rays at most: the bisection of the weights to a 64th.
+WALK_RAYS = 63
 
 
 class _Asked(Exception):
@@ -104,7 +108,25 @@ class Problem:
     label: str = ""
 
 
-def replay(designs: Sequence[dict[str, Any]], problem: Problem, ring: Sequence[Any]
+@dataclass(frozen=True)
+class Ray:
+    """One SLSQP of the front walk (Pascoletti and Serafini 1984): the farthest step ``t`` from the
+    ``reference`` design's objectives (m,) [their units] along the direction that lowers each
+    signed objective over its reference's magnitude by ``weights`` (m,) per unit of ``t``, subject
+    to ``constraints`` met by WALK_MARGIN, from ``start`` (unit cube (r,)); every Pareto point lies
+    on some ray, and the ray's step at its end is a fraction of the default's objectives."""
+
+    objectives: tuple[Any, ...]
+    weights: tuple[float, ...]
+    reference: tuple[float, ...]
+    constraints: tuple[Any, ...]
+    start: tuple[float, ...]
+    tolerance: float = WALK_TOLERANCE
+    margin: float = WALK_MARGIN
+    label: str = ""
+
+
+def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequence[Any]
            ) -> tuple[NDArray | None, dict[str, Any] | None]:  # fmt: skip
     """SLSQP on ``problem`` replayed on the verified ``designs`` (as :func:`next_point` reads
     them): (the next point it asks for (r,), None), or (None, the verified design of its last
@@ -124,6 +146,9 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem, ring: Sequence[A
             raise _Asked(u)
         return int(np.argmin(distance))
 
+    if isinstance(problem, Ray):
+        return _replay_ray(problem, known, index_of, ring)
+
     def at(u: NDArray) -> dict[str, Any]:
         index = index_of(u)
         if index not in answers:
@@ -137,6 +162,52 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem, ring: Sequence[A
                                         "jac": lambda u: at(u)["jacobian"]}],
                           options={"maxiter": MAX_ITERATIONS, "ftol": problem.tolerance})  # fmt: skip
         return None, known[index_of(result.x)]  # its last iterate, solved (else it is asked for)
+    except _Asked as asked:
+        return asked.unit, None
+
+
+def _replay_ray(ray: Ray, known: Sequence[dict[str, Any]], index_of: Any, ring: Sequence[Any]
+                ) -> tuple[NDArray | None, dict[str, Any] | None]:  # fmt: skip
+    """:func:`replay` of a :class:`Ray`: SLSQP on (u, t), maximising t subject to each signed,
+    scaled objective at most its reference's less ``t`` times its weight, and the constraints."""
+    from scipy.optimize import minimize
+
+    r, weights = len(ring), np.asarray(ray.weights, dtype=float)
+    scales = [abs(float(value)) for value in ray.reference]
+    reference = np.array([o.sign * float(value) / scale
+                          for o, value, scale in zip(ray.objectives, ray.reference, scales, strict=True)])  # fmt: skip
+    answers: dict[int, dict[str, NDArray]] = {}
+
+    def at(z: NDArray) -> dict[str, NDArray]:
+        index = index_of(z[:r])
+        if index not in answers:
+            views = [slsqp_view(known[index], o, ray.constraints, ring, scale)
+                     for o, scale in zip(ray.objectives, scales, strict=True)]  # fmt: skip
+            answers[index] = {"values": np.array([v["value"] for v in views]),
+                              "gradients": np.array([v["gradient"] for v in views]),
+                              "margins": views[0]["margins"] - ray.margin, "jacobian": views[0]["jacobian"]}  # fmt: skip
+        return answers[index]
+
+    def margins(z: NDArray) -> NDArray:
+        view = at(z)
+        return np.concatenate([reference - view["values"] - z[r] * weights, view["margins"]])
+
+    def jacobian(z: NDArray) -> NDArray:
+        view = at(z)
+        along = np.column_stack([-view["gradients"], -weights])
+        return np.vstack([along, np.column_stack([view["jacobian"], np.zeros(len(view["margins"]))])])
+
+    goal = np.zeros(r + 1)
+    goal[r] = -1.0
+    try:
+        start = np.asarray(ray.start, dtype=float)
+        # the start's step: the farthest its objectives allow (0 at the reference design itself)
+        step = float(np.min((reference - at(start)["values"]) / weights))
+        result = minimize(lambda z: -z[r], np.append(start, step), jac=lambda z: goal, method="SLSQP",
+                          bounds=[(0.0, 1.0)] * r + [(None, None)],
+                          constraints=[{"type": "ineq", "fun": margins, "jac": jacobian}],
+                          options={"maxiter": MAX_ITERATIONS, "ftol": ray.tolerance})  # fmt: skip
+        return None, known[index_of(result.x[:r])]
     except _Asked as asked:
         return asked.unit, None
 
@@ -155,60 +226,45 @@ def next_point(designs: Sequence[dict[str, Any]], start: NDArray, objective: Any
 
 def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Sequence[Any],
                constraints: Sequence[Any], ring: Sequence[Any], reference: Sequence[float], count: int
-               ) -> list[tuple[NDArray, Problem]]:  # fmt: skip
+               ) -> list[tuple[NDArray, Problem | Ray]]:  # fmt: skip
     """The next points of the walk (module docstring) on the verified ``designs``: up to ``count``
     (unit cube (r,), the problem that asks for it), one per problem, in the walk's order; none once
     every problem has converged. ``start`` (r,): the default design's point; ``reference`` (m,)
     [the objectives' units]: its objectives. One objective: its SLSQP alone (:func:`next_point`)."""
     start, constraints = tuple(float(u) for u in start), tuple(constraints)
-    scales = [abs(float(r)) for r in reference]
     if len(objectives) == 1:
-        ends = [Problem(objectives[0], constraints, start, scales[0], label=objectives[0].name)]
-    else:
-        first, second = objectives
-        corner = _no_worse(first, reference[0])
-        ends = [Problem(first, constraints, start, scales[0], WALK_TOLERANCE, label=first.name),
-                Problem(second, (*constraints, corner), start, scales[1], WALK_TOLERANCE,
-                        label=f"{second.name} | {corner.describe()}")]  # fmt: skip
-    points: list[tuple[NDArray, Problem]] = []
-    solved: dict[Fraction, dict[str, Any]] = {}  # a problem's converged design, by its place on the span
-
-    def ask(problem: Problem, place: Fraction) -> None:
-        unit, design = replay(designs, problem, ring)
-        if design is not None:
-            solved[place] = design
-        elif all(np.abs(unit - u).max() > MATCH for u, _ in points):
-            points.append((unit, problem))
-
-    for place, problem in zip((Fraction(0), Fraction(1)), ends, strict=False):  # one end with one objective
-        ask(problem, place)
-    if len(objectives) == 1 or len(solved) < 2:
-        return points[:count]
-    first, second = objectives
-    high, low = (float(np.mean(solved[p]["solver"][second.name])) for p in (Fraction(0), Fraction(1)))
-    if not second.sign * (low - high) < 0:  # the second's end is no better: no span to walk
-        return points[:count]
-    for k in range(1, WALK_LEVELS + 1):
+        problem = Problem(objectives[0], constraints, start, abs(float(reference[0])), label=objectives[0].name)
+        unit, _ = replay(designs, problem, ring)
+        return [] if unit is None else [(unit, problem)][:count]
+    points: list[tuple[NDArray, Problem | Ray]] = []
+    solved: dict[Fraction, dict[str, Any]] = {}  # a ray's converged design, by its first weight
+    for k in range(1, WALK_RAYS + 1):
         if len(points) >= count:
             break
-        place = _van_der_corput(k)
-        # the end of its interval on the second objective's better side, one bisection up
-        parent = (place * place.denominator // 2 + 1) / Fraction(place.denominator // 2)
-        level = high + float(place) * (low - high)
-        if parent not in solved or level == 0:
-            continue
-        bound = _no_worse(second, level)
-        unit = tuple(float(u) for u in solved[parent]["unit"])
-        ask(Problem(first, (*constraints, bound), unit, scales[0], WALK_TOLERANCE,
-                    label=f"{first.name} | {bound.describe()}"), place)  # fmt: skip
-    return points[:count]
+        weight = _van_der_corput(k)
+        parent = _parent(weight)
+        if parent is not None and parent not in solved:
+            continue  # it starts where its parent ended
+        origin = start if parent is None else tuple(float(u) for u in solved[parent]["unit"])
+        ray = Ray(tuple(objectives), (float(weight), float(1 - weight)), tuple(float(v) for v in reference),
+                  constraints, origin, label=f"ray {weight}")  # fmt: skip
+        unit, design = replay(designs, ray, ring)
+        if design is not None:
+            solved[weight] = design
+        elif all(np.abs(unit - u).max() > MATCH for u, _ in points):
+            points.append((unit, ray))
+    return points
 
 
-def _no_worse(objective: Any, level: float) -> Any:
-    """The constraint that ``objective`` is no worse than ``level`` [its unit] at every operating point."""
-    from pipelines.workflows.search import Constraint
-
-    return Constraint(objective.name, float(level), "max" if objective.sign > 0 else "min")
+def _parent(weight: Fraction) -> Fraction | None:
+    """The ray ``weight`` (2 i + 1) / 2^m starts from: its parent in the bisection's tree, the end
+    of its interval of denominator 2^(m - 1); None for the first three (1/2, 1/4, 3/4), which start
+    from the default design, so that two rays run side by side from the first round."""
+    half = weight.denominator // 2
+    if half <= 2:
+        return None
+    below, above = Fraction(weight.numerator // 2, half), Fraction(weight.numerator // 2 + 1, half)
+    return below if below.denominator == half else above
 
 
 def _van_der_corput(k: int) -> Fraction:
