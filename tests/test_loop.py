@@ -461,7 +461,9 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
         stepped = [d for d in entry["designs"] if d["member"] == SQP]
         assert [u.tolist() for u, _ in asked] == [d["unit"] for d in stepped]
         history += entry["designs"]
-    assert designs[1]["verified"]["fmep_total"] < reference["fmep_total"][0]  # SLSQP's steps go down
+    # SLSQP's steps go down: the one objective's second step, or the first ray's first in both objectives
+    stepped = designs[1] if len(objectives) == 1 else designs[0]
+    assert all(stepped["verified"][o.name] < reference[o.name][0] for o in objectives)
     study = optuna.load_study(study_name="opt", storage=study_storage(tmp_path / "opt" / "study.log"))
     one, two = ["reference", "initial", SQP, "ei", SQP], ["reference", "initial", "initial", SQP, SQP]
     assert [t.user_attrs["source"] for t in study.trials] == (one if len(objectives) == 1 else two)
