@@ -175,6 +175,11 @@ def markdown(figures: dict[str, Any]) -> str:
             return "-"
         return f"{figure['median']:.4f} ({figure['min']:.4f} - {figure['max']:.4f})"
 
+    def spread_of(values: Sequence[float]) -> str:
+        ordered = sorted(values)
+        middle = (ordered[(len(ordered) - 1) // 2] + ordered[len(ordered) // 2]) / 2
+        return f"{middle:.0f} ({ordered[0]:.0f} - {ordered[-1]:.0f})"
+
     best = figures["best_peer"]
     lines = [f"# Two objectives: the front against solver runs (written by benchmarks/bench_optimize_pareto.py, "
              f"solver {figures['solver_version']}, commit {(figures.get('commit') or 'unknown')[:12]})", "",
@@ -187,7 +192,7 @@ def markdown(figures: dict[str, Any]) -> str:
     header = ["arm", *[f"front in {b} runs" for b in budgets]]
     if best:
         header.append(f"runs to {best}'s front in {budgets[-1]} runs")
-    header.append("optimiser CPU per run [s]")
+    header += ["optimiser CPU per run [s]", "wall time a seed [s]"]
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for arm, figure in figures["arms"].items():
         row = [arm, *[spread(figure["front_fraction"][str(b)]) for b in budgets]]
@@ -198,10 +203,15 @@ def markdown(figures: dict[str, Any]) -> str:
         cpu = figure["optimizer_cpu_seconds_per_run"]
         shown = f"{cpu['median']:.2f} ({cpu['min']:.2f} - {cpu['max']:.2f})" if math.isfinite(cpu["median"]) else "-"
         row.append(shown)
+        row.append(spread_of(figure["wall_seconds"]["per_seed"]))
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "Median (min - max) over the seeds; runs to a front: median (seeds that reached it / seeds), a seed "
               "that never did counting as more than any. The optimiser's CPU is its own process's, the solver's "
-              "workers apart."]  # fmt: skip
+              "workers apart; the wall time is the seed's whole run, the solver's included (a run with its tangent, "
+              "as loop_gradients', costs about five plain runs)."]  # fmt: skip
+    if "loop_gradients" in figures["arms"]:
+        lines[-1] += (" loop_gradients' designs are the front walk's SLSQP steps whenever it has any, and these do "
+                      "not depend on the seed.")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
