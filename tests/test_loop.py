@@ -486,3 +486,25 @@ def _ring():
     from pipelines.workflows.search import ring_space, ring_variables
 
     return ring_variables(ring_space())
+
+
+def test_the_expected_hypervolume_improvement_is_the_mean_of_the_sampled_improvements():
+    """The closed form against Monte Carlo over the point's normal objectives: the hypervolume of
+    the front with each sample less the front's alone (pipelines.workflows.search.hypervolume_2d),
+    within four standard errors of the sample mean; a dominated front point changes nothing."""
+    from pipelines.workflows.loop import expected_hypervolume_improvement
+    from pipelines.workflows.search import hypervolume_2d
+
+    rng = np.random.default_rng(3)
+    reference = np.array([1.0, 1.0])
+    front = np.array([[0.2, 0.9], [0.5, 0.6], [0.8, 0.3], [0.6, 0.7], [1.2, 0.1]])  # a dominated, a beyond
+    mean = np.array([[0.5, 0.5], [0.1, 1.1], [0.9, 0.9], [2.0, 2.0]])
+    spread = np.array([[0.1, 0.2], [0.3, 0.05], [0.02, 0.02], [0.1, 0.1]])
+    exact = expected_hypervolume_improvement(mean, spread, front, reference)
+    base = hypervolume_2d(front, reference)
+    for k in range(len(mean)):
+        samples = mean[k] + spread[k] * rng.standard_normal((4000, 2))
+        gains = np.array([hypervolume_2d(np.vstack([front, y]), reference) - base for y in samples])
+        assert abs(exact[k] - gains.mean()) <= 4 * gains.std() / np.sqrt(len(gains)) + 1e-12
+    assert exact[3] < 1e-12  # far beyond the reference
+    np.testing.assert_array_equal(expected_hypervolume_improvement(mean, spread, front[[0, 1, 2]], reference), exact)

@@ -77,6 +77,7 @@ __all__ = [
     "TrustRegion",
     "box",
     "choose",
+    "expected_hypervolume_improvement",
     "failure_tolerance",
     "judge",
     "optimize",
@@ -382,6 +383,8 @@ def choose(
     scale: NDArray,
     ideal: NDArray,
     rng: np.random.Generator,
+    front: NDArray | None = None,
+    reference: NDArray | None = None,
 ) -> list[dict[str, Any]]:
     """``count`` ring designs by Thompson sampling in the trust region.
 
@@ -393,7 +396,9 @@ def choose(
     BACKOFF standard deviations (exploitation: a trust-region step on the model), and with one
     objective the second by the constrained expected improvement of the model (member
     EXPECTED_IMPROVEMENT; :func:`_log_expected_improvement` plus the log probability that each
-    constraint is met, as Optuna's GPSampler and Gardner et al. 2014) in the whole cube.
+    constraint is met, as Optuna's GPSampler and Gardner et al. 2014) in the whole cube; with two,
+    the second by the constrained expected hypervolume improvement (:func:`expected_hypervolume_improvement`
+    on the verified ``front`` (k, 2) below ``reference`` (2,), both signed and over ``scale``).
     Each with its own objective ``weights`` (two objectives: uniform on the simplex) about the box
     centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
     box, the best score (:func:`_scalarise`) among those predicted feasible (every constraint at
@@ -450,11 +455,19 @@ def choose(
         matrix = design_matrix(space, values, operating)
         n = len(unit)
         prediction = model.predict(matrix)
-        first = objectives[0]
-        mean = first.sign * prediction.mean[first.name].reshape(points, n).mean(axis=0)
-        spread = np.sqrt((prediction.std[first.name].reshape(points, n) ** 2).sum(axis=0)) / points
-        spread = np.maximum(spread, 1e-12 * np.abs(mean))
-        log_score = _log_expected_improvement((ideal[0] * scale[0] - mean) / spread) + np.log(spread)
+        means, spreads = [], []
+        for o in objectives:
+            mean = o.sign * prediction.mean[o.name].reshape(points, n).mean(axis=0)
+            spread = np.sqrt((prediction.std[o.name].reshape(points, n) ** 2).sum(axis=0)) / points
+            means.append(mean)
+            spreads.append(np.maximum(spread, 1e-12 * np.abs(mean)))
+        if len(objectives) == 1:
+            mean, spread = means[0], spreads[0]
+            log_score = _log_expected_improvement((ideal[0] * scale[0] - mean) / spread) + np.log(spread)
+        else:
+            mean, spread = np.column_stack(means) / scale, np.column_stack(spreads) / scale
+            improvement = expected_hypervolume_improvement(mean, spread, front, reference)
+            log_score = np.log(np.maximum(improvement, np.finfo(float).tiny))
         for c in constraints:
             margin = -c.violation(prediction.mean[c.name]) * abs(c.bound) / np.maximum(prediction.std[c.name], 1e-300)
             log_score += norm.logcdf(margin).reshape(points, n).sum(axis=0)
@@ -467,7 +480,7 @@ def choose(
         member: int | str | None = int(order[j % model.members])
         if exploit_first and j == 0:
             member = None
-        elif exploit_first and j == 1 and len(objectives) == 1:
+        elif exploit_first and j == 1 and (len(objectives) == 1 or front is not None):
             member = EXPECTED_IMPROVEMENT
         weights = rng.dirichlet(np.ones(len(objectives)))
         # The expected improvement searches the whole cube: the global half of the batch, beside
@@ -504,6 +517,39 @@ def choose(
         })  # fmt: skip
         taken.append(best[None, :])
     return chosen
+
+
+def expected_hypervolume_improvement(mean: NDArray, spread: NDArray, front: NDArray, reference: NDArray) -> NDArray:
+    """The expected growth (n,) of the hypervolume of ``front`` (k, 2) bounded by ``reference``
+    (2,), both objectives minimised, by a point of independent normal objectives of ``mean`` and
+    ``spread`` (n, 2) each (Emmerich et al. 2006; exact in two dimensions). The region the front
+    leaves free below the reference is, between consecutive first objectives a_i <= x < a_(i+1)
+    of the front sorted by it (a_0 = -inf, a_(k+1) = reference[0]), the strip below b_i (the i-th
+    point's second objective; b_0 = reference[1]); the point's share of strip i is
+    (a_(i+1) - max(y1, a_i))^+ (b_i - y2)^+, whose expectation factorises into
+    (G(a_(i+1)) - G(a_i)) H(b_i), G(c) = E[(c - y1)^+] and H(b) = E[(b - y2)^+]."""
+    from scipy.stats import norm
+
+    front = np.asarray(front, dtype=float).reshape(-1, 2)
+    front = front[np.all(front < reference, axis=1)]
+    order = np.argsort(front[:, 0], kind="stable")
+    a, b = [-np.inf], [reference[1]]
+    for first, second in front[order]:
+        if second < b[-1]:  # the dominated points leave the staircase
+            a.append(first)
+            b.append(second)
+    a.append(reference[0])
+    a, b = np.array(a), np.array(b)
+
+    def below(level: NDArray, mean: NDArray, spread: NDArray) -> NDArray:
+        """E[(level - y)^+] (n, cells) of y ~ N(mean, spread^2) (n, 1); 0 at a level of -inf."""
+        unbounded = np.isinf(level)
+        gap = np.where(unbounded, 0.0, level) - mean
+        return np.where(unbounded, 0.0, gap * norm.cdf(gap / spread) + spread * norm.pdf(gap / spread))
+
+    widths = below(a[None, 1:], mean[:, :1], spread[:, :1]) - below(a[None, :-1], mean[:, :1], spread[:, :1])
+    heights = below(b[None, :], mean[:, 1:], spread[:, 1:])
+    return np.maximum(widths * heights, 0.0).sum(axis=1)
 
 
 def _recorded_prediction(model: Any, prediction: Any) -> dict[str, dict[str, list[float]]]:
@@ -929,12 +975,18 @@ class _Loop:
                 rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
         """The round's designs (:func:`choose`) about the best verified design(s) so far."""
         scale, ideal = self._scalarisation(history)
+        front = reference = None
+        if len(self.objectives) == 2:  # the verified front and its bound, signed and scaled as the scores
+            signs = np.array([o.sign for o in self.objectives])
+            front = np.array([[d["verified"][o.name] for o in self.objectives] for d in history
+                              if d["verified"]["feasible"]]).reshape(-1, 2) * signs / scale  # fmt: skip
+            reference = signs * self.reference_objectives / scale
         return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
                       constraints=self.constraints, failure=failure,
                       centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
                       length=region.length, step=region.step, count=count, exploit_first=self.batch >= 2,
                       candidates=self.options.candidates, avoid=np.array([d["unit"] for d in history]),
-                      scale=scale, ideal=ideal, rng=rng)  # fmt: skip
+                      scale=scale, ideal=ideal, rng=rng, front=front, reference=reference)  # fmt: skip
 
     def _scalarisation(self, history: Sequence[dict[str, Any]]) -> tuple[NDArray, NDArray]:
         """The scale (m,) [the objectives' units] and the ideal point (m,) [scaled] of
