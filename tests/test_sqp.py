@@ -88,7 +88,9 @@ def test_the_front_walk_s_rays_end_on_the_front_where_their_direction_meets_it()
     # the 63 rays (a ray may end where its parent did) cover the front: no gap over a 32nd, and
     # the ends within a 16th (the rays' weights stop a 64th short of 0 and 1)
     places = np.sort(places)
-    assert np.diff(places).max() <= 1 / 32 and places[0] <= 1 / 16 and places[-1] >= 1 - 1 / 16
+    assert np.diff(places).max() <= 1 / 32
+    assert places[0] <= 1 / 16
+    assert places[-1] >= 1 - 1 / 16
     # the rays' order of weight is their order along the front: more weight on the first, lower it
     ordered = sorted(solved.values(), key=lambda d: Fraction(d["problem"].split()[1]))
     first = [d["solver"]["fmep_total"][0] for d in ordered]

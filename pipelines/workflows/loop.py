@@ -19,8 +19,9 @@ and members that are draws of the posterior. One run of :func:`optimize`:
    on the loop's own record of predictions made before their solves; a failure classifier is
    fitted on the dataset's failed rows; ``batch`` designs are chosen (:func:`choose`): with two or
    more, the first by the model's mean in the step's box with each constraint backed off by
-   BACKOFF standard deviations, with one objective the second by constrained expected
-   improvement over the whole cube, the others each by one member (Thompson sampling), each as the best of
+   BACKOFF standard deviations, the second by constrained expected improvement over the whole
+   cube (two objectives: of the verified front's hypervolume), the others each by one member
+   (Thompson sampling), each as the best of
    ``candidates`` random designs in its box (the least violating when none is predicted
    feasible), polished by SLSQP on the same predictions; they are solved side by side (source
    "optimisation"); the trust region moves to the best verified design, doubles after

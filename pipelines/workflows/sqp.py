@@ -185,7 +185,8 @@ def _replay_ray(ray: Ray, known: Sequence[dict[str, Any]], index_of: Any, ring: 
                      for o, scale in zip(ray.objectives, scales, strict=True)]  # fmt: skip
             answers[index] = {"values": np.array([v["value"] for v in views]),
                               "gradients": np.array([v["gradient"] for v in views]),
-                              "margins": views[0]["margins"] - ray.margin, "jacobian": views[0]["jacobian"]}  # fmt: skip
+                              "margins": views[0]["margins"] - ray.margin,
+                              "jacobian": views[0]["jacobian"]}  # fmt: skip
         return answers[index]
 
     def margins(z: NDArray) -> NDArray:
