@@ -175,11 +175,6 @@ def markdown(figures: dict[str, Any]) -> str:
             return "-"
         return f"{figure['median']:.4f} ({figure['min']:.4f} - {figure['max']:.4f})"
 
-    def spread_of(values: Sequence[float]) -> str:
-        ordered = sorted(values)
-        middle = (ordered[(len(ordered) - 1) // 2] + ordered[len(ordered) // 2]) / 2
-        return f"{middle:.0f} ({ordered[0]:.0f} - {ordered[-1]:.0f})"
-
     best = figures["best_peer"]
     lines = [f"# Two objectives: the front against solver runs (written by benchmarks/bench_optimize_pareto.py, "
              f"solver {figures['solver_version']}, commit {(figures.get('commit') or 'unknown')[:12]})", "",
@@ -203,7 +198,8 @@ def markdown(figures: dict[str, Any]) -> str:
         cpu = figure["optimizer_cpu_seconds_per_run"]
         shown = f"{cpu['median']:.2f} ({cpu['min']:.2f} - {cpu['max']:.2f})" if math.isfinite(cpu["median"]) else "-"
         row.append(shown)
-        row.append(spread_of(figure["wall_seconds"]["per_seed"]))
+        wall = efficiency._spread(figure["wall_seconds"]["per_seed"])
+        row.append(f"{wall['median']:.0f} ({wall['min']:.0f} - {wall['max']:.0f})")
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "Median (min - max) over the seeds; runs to a front: median (seeds that reached it / seeds), a seed "
               "that never did counting as more than any. The optimiser's CPU is its own process's, the solver's "

@@ -78,7 +78,7 @@ def test_the_front_walk_s_rays_end_on_the_front_where_their_direction_meets_it()
         # step: the objectives are quadratic about the front
         along = np.mean(unit - A) / (B - A)
         np.testing.assert_allclose(unit, A + along * (B - A), atol=math.sqrt(WALK_TOLERANCE))
-        assert -1e-2 <= along <= 1 + 1e-2
+        assert -math.sqrt(WALK_TOLERANCE) <= along <= 1 + math.sqrt(WALK_TOLERANCE)
         places.append(along)
         # where the ray meets it: both objectives lowered by the same step times their weight, to
         # ten times SLSQP's tolerance on the step

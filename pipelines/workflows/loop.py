@@ -38,8 +38,8 @@ docs/model.md 3.9.8; the dataset holds them), the model needs two usable rows in
 and the round's first designs (the initial designs' too) are the next points scipy's SLSQP asks
 for on the solver's values and gradients from the default design (pipelines.workflows.sqp), in
 place of the model's: with one objective, its SLSQP's next point in place of the mean's design;
-with two, the front walk's, one per problem running (both ends of the front side by side, then
-epsilon-constraint levels between them), as many as the batch holds. The model chooses the
+with two, the front walk's, one per ray running (rays from the default design's objectives,
+their directions bisected), as many as the batch holds. The model chooses the
 designs the SQP leaves, and all of them once every problem has converged.
 
 Two objectives are scalarised per chosen design by a random augmented Chebyshev weighting of the
@@ -889,7 +889,7 @@ class _Loop:
         best_unit = np.asarray(self._centre(history, None), dtype=float)
         walk = self._walk(history, count) if sqp else []
         if missing > 0:
-            # the walk's first points may outnumber the rows missing (two objectives: both ends at once)
+            # the walk's first points may outnumber the rows missing (two objectives: two rays at once)
             count = min(max(missing, len(walk)), options.budget - self._runs())
             low, high = box(best_unit, region.length)
             unit = low + (high - low) * sobol_points(len(self.ring), count, rng)

@@ -3,15 +3,15 @@
 With ``LoopOptions.gradients`` and one objective, each round's first design is the next point
 that scipy's SLSQP asks for when it minimises the objective on the solver from the default
 design, with the solver's derivatives (every run's tangent, docs/model.md 3.9.8) for its
-gradients: :func:`next_point` replays SLSQP from its start on the verified designs of the loop's
+gradients: :func:`replay` runs SLSQP from its start on the verified designs of the loop's
 record, each answered from the record (its values and gradients), until SLSQP asks for a point
 the record does not hold: that point is the round's design. SLSQP is deterministic, so the
 replay retraces its path exactly and a resumed loop asks for the same points; its state is the
 record (points within MATCH of a verified design are taken as it, so that round-off in the
 replay cannot fork the path). The other designs of a round are chosen by the region's model as
 without gradients (expected improvement over the whole cube, Thompson draws), and a design of
-theirs that SLSQP asks for later is answered from the record too. Once SLSQP has converged, the first design is the
-model mean's again.
+theirs that SLSQP asks for later is answered from the record too. Once SLSQP has converged,
+the first design is the model mean's again.
 
 The problem SLSQP sees is the one of the arm ``slsqp_sensitivities`` of
 benchmarks/bench_optimize_efficiency.py: the unit cube of the ring variables (log units where
@@ -26,8 +26,9 @@ objectives, the corner of the hypervolume's box, along a direction that lowers b
 points fill the round's designs in order. The rays' weights bisect the directions in the order
 1/2, 1/4, 3/4, 1/8, ... (van der Corput), so that the front is covered evenly at every budget;
 the first three start from the default design, each other from where its parent in the
-bisection ended, and is ready once that one has converged. Every ray's path is a function of the record,
-as one SLSQP's: the walk is replayed from its start each round, and rays run side by side.
+bisection ended, and is ready once that one has converged. Every ray's path is a function of
+the record, as one SLSQP's: the walk is replayed from its start each round, and rays run side by
+side.
 """
 
 from __future__ import annotations
@@ -48,7 +49,6 @@ __all__ = [
     "Problem",
     "Ray",
     "front_walk",
-    "next_point",
     "replay",
     "slsqp_view",
     "unit_gradients",
@@ -128,14 +128,14 @@ class Ray:
 
 def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequence[Any]
            ) -> tuple[NDArray | None, dict[str, Any] | None]:  # fmt: skip
-    """SLSQP on ``problem`` replayed on the verified ``designs`` (as :func:`next_point` reads
-    them): (the next point it asks for (r,), None), or (None, the verified design of its last
+    """SLSQP on ``problem`` replayed on the verified ``designs`` (each with ``unit``, ``verified``
+    (its ``ok``), ``solver`` {name: per point} and ``gradients`` {name: per point, per
+    variable}): (the next point it asks for (r,), None), or (None, the verified design of its last
     point) once it has converged or spent MAX_ITERATIONS."""
     from scipy.optimize import minimize
 
     known = [d for d in designs if d.get("gradients")]
     units = np.array([d["unit"] for d in known], dtype=float).reshape(len(known), len(ring))
-    answers: dict[int, dict[str, NDArray | float]] = {}
 
     def index_of(u: NDArray) -> int:
         u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
@@ -148,6 +148,7 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequ
 
     if isinstance(problem, Ray):
         return _replay_ray(problem, known, index_of, ring)
+    answers: dict[int, dict[str, NDArray | float]] = {}
 
     def at(u: NDArray) -> dict[str, Any]:
         index = index_of(u)
@@ -213,25 +214,13 @@ def _replay_ray(ray: Ray, known: Sequence[dict[str, Any]], index_of: Any, ring: 
         return asked.unit, None
 
 
-def next_point(designs: Sequence[dict[str, Any]], start: NDArray, objective: Any, constraints: Sequence[Any],
-               ring: Sequence[Any], scale: float) -> NDArray | None:  # fmt: skip
-    """The next point (unit cube (r,)) SLSQP asks for from ``start`` (module docstring), or None
-    when it has converged (or spent MAX_ITERATIONS) on the points it asked for.
-
-    ``designs``: the verified designs (each with ``unit``, ``verified`` (its ``ok``), ``solver``
-    {name: per point} and ``gradients`` {name: per point, per variable}); ``scale`` [the
-    objective's unit] the objective's scale (the default design's)."""
-    problem = Problem(objective, tuple(constraints), tuple(float(u) for u in start), scale)
-    return replay(designs, problem, ring)[0]
-
-
 def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Sequence[Any],
                constraints: Sequence[Any], ring: Sequence[Any], reference: Sequence[float], count: int
                ) -> list[tuple[NDArray, Problem | Ray]]:  # fmt: skip
     """The next points of the walk (module docstring) on the verified ``designs``: up to ``count``
     (unit cube (r,), the problem that asks for it), one per problem, in the walk's order; none once
     every problem has converged. ``start`` (r,): the default design's point; ``reference`` (m,)
-    [the objectives' units]: its objectives. One objective: its SLSQP alone (:func:`next_point`)."""
+    [the objectives' units]: its objectives. One objective: its one SLSQP (a :class:`Problem`)."""
     start, constraints = tuple(float(u) for u in start), tuple(constraints)
     if len(objectives) == 1:
         problem = Problem(objectives[0], constraints, start, abs(float(reference[0])), label=objectives[0].name)
@@ -280,7 +269,7 @@ def _van_der_corput(k: int) -> Fraction:
 
 def slsqp_view(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
             scale: float) -> dict[str, Any]:  # fmt: skip
-    """SLSQP's view of a verified design (as :func:`next_point` reads one): {"value": the signed
+    """SLSQP's view of a verified design (as :func:`replay` reads one): {"value": the signed
     objective over ``scale``, "gradient" (r,) of it, "margins" (c p,) -Constraint.violation of each
     constraint at each point, "jacobian" (c p, r) of them}, in the unit cube; a failed design's is
     poor and flat (value 10, zero gradients, every margin -1)."""
