@@ -89,6 +89,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+# The tlocr command's kernel pin (pipelines._cpu_kernels), before numpy loads: the arms that solve
+# in this process (slsqp_sensitivities) and those whose solves run in spawned workers, which
+# inherit the pin, must compute with the same kernels, else the default design's figures differ
+# in their seventh digit and so do the constraints' bounds.
+import pipelines  # noqa: F401  (pins on import)
+
 # Outputs a run needs for the objective and the default constraints.
 OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_max", "oil_left_downstroke")
 # The objective of this benchmark; bench_optimize_pareto.py gives the arms two (each minimised).
