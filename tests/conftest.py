@@ -11,6 +11,13 @@ import os
 
 import pytest
 
+# The tlocr command's kernel pin (pipelines._cpu_kernels), set before anything loads numpy: the
+# tests' own process and the solver workers it spawns, which inherit the pin, then compute with
+# the same kernels, as the command's processes do. Without it a test that compares a worker's
+# result with its own to the last bits passed or failed by whether an earlier test had imported
+# pipelines (and so set the pin for the workers only).
+import pipelines  # noqa: F401
+
 _FIGURES: list[tuple[str, str, str]] = []
 
 
