@@ -317,6 +317,32 @@ def interp(x, xp, fp):
 
 
 @_jit
+def face_flux(j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed):
+    """The flux [m^2/s] through face j (between nodes j and j + 1) of a film (:func:`film_balance`'s
+    arrays) and its derivatives: d/dpressure of the left node (minus that of the right one),
+    d/dfill of the left and right nodes, d/dgap of the left and right nodes and d/dspeed.
+
+    q = -(a11 / 12 eta averaged over the face) dp/dx + speed b_face / 2 fill_upwind, the fill taken
+    upwind of the speed (reynolds.assemble documents the scheme)."""
+    conductance_left = a11[j] / (12.0 * viscosity[j])
+    conductance_right = a11[j + 1] / (12.0 * viscosity[j + 1])
+    face_conductance = 0.5 * (conductance_left + conductance_right)
+    gradient = (pressure[j + 1] - pressure[j]) / spacing[j]
+    face_b = 0.5 * (b[j] + b[j + 1])
+    forward = speed >= 0.0
+    upwind = fill[j] if forward else fill[j + 1]
+    couette = 0.5 * speed * face_b
+    flux = -face_conductance * gradient + couette * upwind
+    dq_dp = face_conductance / spacing[j]
+    dq_dfill_left = couette if forward else 0.0
+    dq_dfill_right = 0.0 if forward else couette
+    dq_dh_left = -0.5 * (da11[j] / (12.0 * viscosity[j])) * gradient + 0.25 * speed * db[j] * upwind
+    dq_dh_right = -0.5 * (da11[j + 1] / (12.0 * viscosity[j + 1])) * gradient + 0.25 * speed * db[j + 1] * upwind
+    dq_dspeed = 0.5 * face_b * upwind
+    return flux, dq_dp, dq_dfill_left, dq_dfill_right, dq_dh_left, dq_dh_right, dq_dspeed
+
+
+@_jit
 def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, h_t, dh_t, viscosity, speed, rate,
                  history):  # fmt: skip
     """Residual and exact Jacobian bands of a film's interior balances (reynolds.assemble documents them).
@@ -329,7 +355,6 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
     nodes = pressure.size
     faces = nodes - 1
     n = nodes - 2
-    forward = speed >= 0.0
     # The returned arrays are rows of two blocks: two heap allocations per call, not seven.
     nodal = np.empty((2, nodes))
     flux = nodal[0, :faces]
@@ -344,20 +369,9 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
     # call); every entry is the same expression, in the same order, as face by face then row by row.
     left_dq_dp = left_dq_dfill_left = left_dq_dfill_right = left_dq_dh_left = left_dq_dh_right = left_dq_dspeed = 0.0
     for j in range(faces):
-        conductance_left = a11[j] / (12.0 * viscosity[j])
-        conductance_right = a11[j + 1] / (12.0 * viscosity[j + 1])
-        face_conductance = 0.5 * (conductance_left + conductance_right)
-        gradient = (pressure[j + 1] - pressure[j]) / spacing[j]
-        face_b = 0.5 * (b[j] + b[j + 1])
-        upwind = fill[j] if forward else fill[j + 1]
-        couette = 0.5 * speed * face_b
-        flux[j] = -face_conductance * gradient + couette * upwind
-        dq_dp = face_conductance / spacing[j]
-        dq_dfill_left = couette if forward else 0.0
-        dq_dfill_right = 0.0 if forward else couette
-        dq_dh_left = -0.5 * (da11[j] / (12.0 * viscosity[j])) * gradient + 0.25 * speed * db[j] * upwind
-        dq_dh_right = -0.5 * (da11[j + 1] / (12.0 * viscosity[j + 1])) * gradient + 0.25 * speed * db[j + 1] * upwind
-        dq_dspeed = 0.5 * face_b * upwind
+        flux[j], dq_dp, dq_dfill_left, dq_dfill_right, dq_dh_left, dq_dh_right, dq_dspeed = face_flux(
+            j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed
+        )
         if j > 0:
             k = j - 1
             i = j  # the node of interior row k; faces i - 1 (left) and i (right)

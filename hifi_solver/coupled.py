@@ -572,6 +572,154 @@ def _evaluate(data, step, y, with_jacobian):
     return (OK, 0.0, residual, window, columns, rows, corner, outputs, stored)
 
 
+# The outputs :func:`_output_jacobian` differentiates: those the cycle's scalars read
+# (hifi_solver.metrics.cycle_metrics), the stored volumes and the rigid state. The others (the
+# balance rows' sum, a Newton residual; the loads, flank forces and gaps, the moment) are not.
+LINEARISED_OUTPUTS = tuple(
+    OUTPUTS.index(f"{name}_{land}") for name in ("moft", "viscous", "flux_first", "flux_last", "stored", "contact_max")
+    for land in ("upper", "lower")
+) + tuple(OUTPUTS.index(name) for name in ("viscous", "boundary", "friction", "sliding_speed", *RIGID))  # fmt: skip
+
+
+@_jit
+def _add_land_gap(row, coefficient, films, k, zeta, shapes, i):
+    """row += coefficient * d h_i / dy for the land gap h_i = h_r + phi zeta_i + profile_i + Phi_i a."""
+    row[films + k + H_R] += coefficient
+    row[films + k + PHI] += coefficient * zeta[i]
+    for j in range(k):
+        row[films + j] += coefficient * shapes[i, j]
+
+
+@_jit
+def _output_jacobian(data, step, y):
+    """The derivatives at y of the outputs of :data:`LINEARISED_OUTPUTS` and of the stored volumes
+    (:func:`_evaluate`'s), for the Häggström and half-Sommerfeld models (not LCP).
+
+    Returns (d_outputs (OUTPUT_COUNT, size): d output / dy, rows of NaN for the outputs not
+    linearised; d_stored_pressure (2n + 2m,): each stored volume's derivative with respect to its
+    node's pressure, the film unknown of the same index; d_stored_border (2n + 2m, b): with
+    respect to the border unknowns, through its node's gap). A minimum or maximum over the nodes
+    (MOFT, the largest contact pressure) is differentiated at its node.
+    """
+    n, m, k = data.land_interior, data.flank_interior, data.modes
+    nodes, flank_nodes = n + 2, m + 2
+    films = 2 * n + 2 * m
+    border = k + 6
+    size = films + border
+    d_outputs = np.zeros((OUTPUT_COUNT, size))
+    d_stored_pressure = np.zeros(films)
+    d_stored_border = np.zeros((films, border))
+    amplitudes = y[films : films + k]
+    rigid = y[films + k :]
+    h_r, z_g, phi, v_z = rigid[H_R], rigid[Z_G], rigid[PHI], rigid[V_Z]
+    sliding = step.forcing.piston_speed + v_z
+    contact_load = 0.0
+    d_contact_load = np.zeros(size)
+    pressure = np.empty(nodes)
+    for land in range(2):
+        zeta, shapes, volumes = data.zeta[land], data.mode_shapes[land], data.land_volumes[land]
+        start = land * n
+        pressure[0] = step.forcing.pressure_below if land == 1 else 0.0
+        pressure[-1] = step.forcing.pressure_above if land == 0 else 0.0
+        for q in range(n):
+            pressure[q + 1] = y[start + q]
+        h = kernels.land_gap(h_r, phi, zeta, data.profile[land], shapes, amplitudes)
+        fill, d_fill_dp = kernels.pressure_fill(data.model, pressure, data.beta, data.alpha)
+        values, slopes = _smooth_coefficients(h) if data.smooth else _curves(data.flow, h)
+        # The minimum film at its node.
+        lowest = 0
+        for i in range(nodes):
+            if h[i] < h[lowest]:
+                lowest = i
+        _add_land_gap(d_outputs[MOFT + land], 1.0, films, k, zeta, shapes, lowest)
+        # The stored volumes volumes * fill * h_T of the interior nodes, and their sum.
+        row = d_outputs[STORED + land]
+        for q in range(n):
+            i = q + 1
+            d_stored_pressure[start + q] = volumes[i] * d_fill_dp[i] * values[2, i]
+            d_gap = volumes[i] * fill[i] * slopes[2, i]
+            d_stored_border[start + q, k + H_R] = d_gap
+            d_stored_border[start + q, k + PHI] = d_gap * zeta[i]
+            for j in range(k):
+                d_stored_border[start + q, j] = d_gap * shapes[i, j]
+            row[start + q] += d_stored_pressure[start + q]
+            _add_land_gap(row, d_gap, films, k, zeta, shapes, i)
+        # The fluxes through the first and last faces; the film sees the liner at -U.
+        for output, face in ((FLUX_FIRST, 0), (FLUX_LAST, nodes - 2)):
+            _, dq_dp, dq_dfill_left, dq_dfill_right, dq_dh_left, dq_dh_right, dq_dspeed = kernels.face_flux(
+                face, data.land_spacing[land], pressure, fill, values[0], slopes[0], values[1], slopes[1],
+                step.forcing.viscosity[land], -sliding,
+            )  # fmt: skip
+            row = d_outputs[output + land]
+            if face > 0:  # its left node is interior
+                row[start + face - 1] += dq_dp + dq_dfill_left * d_fill_dp[face]
+            if face + 1 < nodes - 1:  # its right node is interior
+                row[start + face] += -dq_dp + dq_dfill_right * d_fill_dp[face + 1]
+            _add_land_gap(row, dq_dh_left, films, k, zeta, shapes, face)
+            _add_land_gap(row, dq_dh_right, films, k, zeta, shapes, face + 1)
+            row[films + k + V_Z] -= dq_dspeed
+        # The viscous force.
+        _, _, _, f_pressure, _, f_gap, f_speed = kernels.land_friction(
+            volumes, pressure, h, sliding, step.forcing.viscosity[land], fill, d_fill_dp, values[3], slopes[3],
+            values[4], slopes[4],
+        )  # fmt: skip
+        row = d_outputs[VISCOUS_LAND + land]
+        for q in range(n):
+            row[start + q] += f_pressure[q + 1]
+        for i in range(nodes):
+            _add_land_gap(row, f_gap[i], films, k, zeta, shapes, i)
+        row[films + k + V_Z] += f_speed
+        for c in range(size):
+            d_outputs[VISCOUS, c] += row[c]
+        # The asperity contact: its largest pressure at its node, and its load.
+        contact, d_contact = _curves(data.contact, h)
+        highest = 0
+        for i in range(nodes):
+            if contact[0, i] > contact[0, highest]:
+                highest = i
+        _add_land_gap(d_outputs[CONTACT_MAX + land], d_contact[0, highest], films, k, zeta, shapes, highest)
+        for i in range(nodes):
+            contact_load += volumes[i] * contact[0, i]
+            _add_land_gap(d_contact_load, volumes[i] * d_contact[0, i], films, k, zeta, shapes, i)
+    # Boundary friction F_c = -mu_b W_c g.
+    g, dg = kernels.boundary_scaling(
+        step.forcing.piston_speed, sliding, data.u_lim, data.ring_speed_friction, data.piston_sign_friction
+    )
+    for c in range(size):
+        d_outputs[BOUNDARY, c] = -data.mu_boundary * g * d_contact_load[c]
+    d_outputs[BOUNDARY, films + k + V_Z] += -data.mu_boundary * contact_load * dg
+    for c in range(size):
+        d_outputs[FRICTION, c] = d_outputs[VISCOUS, c] + d_outputs[BOUNDARY, c]
+    d_outputs[SLIDING_SPEED, films + k + V_Z] = 1.0
+    for i in range(6):
+        d_outputs[RIGID_STATE + i, films + k + i] = 1.0
+    # The flanks' stored volumes; their gaps move with z_g and phi (kernels.flank_gap).
+    arm = data.flank_arm
+    pressure = np.zeros(flank_nodes)
+    for flank in range(2):
+        gap_sign = -1.0 if flank == 0 else 1.0
+        gap = kernels.flank_gap(z_g, phi, arm, data.clearance, flank == 0)
+        start = 2 * n + flank * m
+        for q in range(m):
+            pressure[q + 1] = y[start + q]
+        fill, d_fill_dp = kernels.pressure_fill(data.flank_model, pressure, data.beta, data.alpha)
+        values, slopes = _smooth_coefficients(gap)
+        for q in range(m):
+            i = q + 1
+            d_stored_pressure[start + q] = data.flank_volumes[i] * d_fill_dp[i] * values[2, i]
+            d_gap = data.flank_volumes[i] * fill[i] * slopes[2, i]
+            d_stored_border[start + q, k + Z_G] = gap_sign * d_gap
+            d_stored_border[start + q, k + PHI] = gap_sign * d_gap * arm[i]
+    linearised = np.zeros(OUTPUT_COUNT, dtype=np.bool_)
+    for o in LINEARISED_OUTPUTS:
+        linearised[o] = True
+    for o in range(OUTPUT_COUNT):
+        if not linearised[o]:
+            for c in range(size):
+                d_outputs[o, c] = math.nan
+    return d_outputs, d_stored_pressure, d_stored_border
+
+
 @_jit
 def _scale_jacobian(window, columns, rows, corner, lower, unknown_scale, inverse):
     """The scaled Jacobian, in place: entry (r, c) times unknown_scale[c] / residual_scale[r]
@@ -753,6 +901,10 @@ class Linearisation(NamedTuple):
     schur: NDArray
     unknown_scale: NDArray
     inverse_scale: NDArray  # 1 / residual_scale
+    # :func:`_output_jacobian` at y (empty arrays for the LCP model, whose shadows evaluate their outputs)
+    d_outputs: NDArray
+    d_stored_pressure: NDArray
+    d_stored_border: NDArray
 
 
 @_jit
@@ -767,8 +919,12 @@ def _linearisation(data, step, y):
                                                                              corner)  # fmt: skip
     if status == OK and not ok:
         status = SINGULAR
+    if data.lcp or status != OK:
+        d_outputs, d_stored_pressure, d_stored_border = np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0))
+    else:
+        d_outputs, d_stored_pressure, d_stored_border = _output_jacobian(data, step, y)
     return Linearisation(status, residual, window, pivots, multipliers, solved_columns, rows, schur,
-                         data.unknown_scale, inverse)  # fmt: skip
+                         data.unknown_scale, inverse, d_outputs, d_stored_pressure, d_stored_border)  # fmt: skip
 
 
 @_jit
@@ -782,10 +938,15 @@ def _shadow(data, step, y, linear):
     """The solution y of a step, moved to first order by the change from the system and step
     inputs it was solved with (``linear``) to ``data`` and ``step``: one Newton update from y with
     the Jacobian at y, on the change of the residual there, so y's own Newton residual cancels.
+    The outputs and stored volumes move with the Jacobian of :func:`_output_jacobian` (one
+    evaluation, at y), NaN for the outputs it does not linearise; with the LCP model they are
+    evaluated at the moved state.
 
     Returns (status, moved y (size,), its outputs (OUTPUT_COUNT,), stored volumes (2n + 2m,)).
     """
     status, _, residual, _, _, _, _, outputs, stored = _evaluate(data, step, y, np.bool_(False))
+    if linear.status != OK:
+        status = linear.status
     if status != OK:
         return status, y, outputs, stored
     lower, upper = (2, 3) if data.lcp else (1, 1)
@@ -795,10 +956,41 @@ def _shadow(data, step, y, linear):
     if not ok:
         return SINGULAR, y, outputs, stored
     moved = np.empty(y.size)
+    delta = np.empty(y.size)
     for i in range(y.size):
-        moved[i] = y[i] - update[i] * linear.unknown_scale[i]
-    status, _, _, _, _, _, _, outputs, stored = _evaluate(data, step, moved, np.bool_(False))
-    return status, moved, outputs, stored
+        delta[i] = -update[i] * linear.unknown_scale[i]
+        moved[i] = y[i] + delta[i]
+    if data.lcp:
+        status, _, _, _, _, _, _, outputs, stored = _evaluate(data, step, moved, np.bool_(False))
+        return status, moved, outputs, stored
+    # The outputs and stored volumes at the moved state, to first order from those at y: the
+    # Jacobian at y of the run's system, not the field's, differs from the field's by O(h_k),
+    # so the error is O(h_k^2), that of the residual's own difference.
+    moved_outputs = _moved(outputs, linear.d_outputs, delta)
+    films = linear.d_stored_pressure.size
+    border = linear.d_stored_border.shape[1]
+    moved_stored = np.empty(stored.size)
+    for i in range(stored.size):
+        value = stored[i] + linear.d_stored_pressure[i] * delta[i]
+        for c in range(border):
+            value += linear.d_stored_border[i, c] * delta[films + c]
+        moved_stored[i] = value
+    return OK, moved, moved_outputs, moved_stored
+
+
+@_jit
+def _moved(outputs, d_outputs, delta):
+    """outputs (OUTPUT_COUNT,) + d_outputs @ delta, NaN where a row of d_outputs is NaN (not linearised)."""
+    moved = np.empty(outputs.size)
+    for o in range(outputs.size):
+        if math.isnan(d_outputs[o, 0]):
+            moved[o] = math.nan
+            continue
+        value = outputs[o]
+        for i in range(delta.size):
+            value += d_outputs[o, i] * delta[i]
+        moved[o] = value
+    return moved
 
 
 @_jit

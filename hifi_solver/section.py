@@ -39,6 +39,7 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -431,10 +432,7 @@ def build_section(
     from hifi_solver import _axisymmetric as axi
 
     ring = case.ring
-    nodes, triangles = axi.mesh_profile(source.boundary(), source.interfaces(), mesh_size,
-                                        refine=source.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
-    if refinements:
-        nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
+    nodes, triangles = _profile_mesh(source, mesh_size, levels, refinements)
     if mesh_of is not None:
         nodes = axi.morph_mesh(nodes, triangles, [*source.boundary(), *source.interfaces()],
                                [*profile.boundary(), *profile.interfaces()])  # fmt: skip
@@ -451,6 +449,29 @@ def build_section(
     fe = axi.build_fe(nodes, triangles, materials, material)
     faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
     return assemble_section(fe, faces, face_radius=profile.face_radius, profile=profile)
+
+
+def _profile_mesh(profile: RingProfile, mesh_size: float, levels: int,
+                  refinements: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The nodes (2, n) [m] and triangles (3, m) of :func:`build_section`'s mesh of ``profile``
+    (fresh copies of :func:`_memo_mesh`'s)."""
+    nodes, triangles = _memo_mesh(profile, mesh_size, levels, refinements)
+    return nodes.copy(), triangles.copy()
+
+
+@functools.lru_cache(maxsize=2)
+def _memo_mesh(profile: RingProfile, mesh_size: float, levels: int,
+               refinements: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    # The tangent moves one design's mesh onto the profile of each of its fields' steps
+    # (hifi_solver.tangent): meshing it once for all of them saves a mesh per field. Meshing is
+    # deterministic, so a remembered mesh is the bits of a new one.
+    from hifi_solver import _axisymmetric as axi
+
+    nodes, triangles = axi.mesh_profile(profile.boundary(), profile.interfaces(), mesh_size,
+                                        refine=profile.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
+    if refinements:
+        nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
+    return nodes, triangles
 
 
 def assemble_section(

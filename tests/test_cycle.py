@@ -100,6 +100,55 @@ def test_coupled_jacobian_matches_finite_differences(model, where):
     assert np.all(error <= allowed), f"worst entry {worst}: {analytic[worst]} vs {numeric[worst]}"
 
 
+@pytest.mark.parametrize("model", ["haggstrom", "half_sommerfeld"])
+@pytest.mark.parametrize("where", list(STATES))
+def test_output_jacobian_matches_finite_differences(model, where):
+    """The derivatives of the outputs the tangent moves to first order (coupled._output_jacobian)
+    and of the stored volumes, against central differences of an evaluation; NaN rows exactly
+    for the outputs it does not linearise."""
+    from hifi_solver.coupled import LINEARISED_OUTPUTS, OUTPUTS, _output_jacobian
+
+    flank_film = "cavitating" if where in ("mid-stroke", "near BDC") else "flooded"
+    flank_contact = {"groove.contact_offset": 0.5e-6, "groove.contact_scale": 3.0} if where == "in contact" else {}
+    case = small_case(**{"interface.cavitation": model, "groove.flank_film": flank_film, "numerics.land_nodes": 9,
+                         "numerics.flank_nodes": 5, "numerics.elastic_modes": 3, **flank_contact})  # fmt: skip
+    system = _system(case)
+    y, inputs = _state(system, **STATES[where])
+    d_outputs, d_stored_pressure, d_stored_border = _output_jacobian(system.data, system.step_data(inputs), y)
+    films = d_stored_pressure.size
+    d_stored = np.zeros((films, y.size))
+    d_stored[np.arange(films), np.arange(films)] = d_stored_pressure
+    d_stored[:, films:] = d_stored_border
+
+    def evaluated(state):
+        evaluation = system.evaluate(state, inputs)
+        return np.array(list(evaluation.outputs.values())), np.concatenate(list(evaluation.stored.values()))
+
+    numeric_outputs, numeric_stored = np.zeros_like(d_outputs), np.zeros_like(d_stored)
+    for j in range(y.size):
+        step = 1e-6 * system.scales.unknowns[j]
+        plus, minus = y.copy(), y.copy()
+        plus[j] += step
+        minus[j] -= step
+        (outputs_plus, stored_plus), (outputs_minus, stored_minus) = evaluated(plus), evaluated(minus)
+        numeric_outputs[:, j] = (outputs_plus - outputs_minus) / (2 * step)
+        numeric_stored[:, j] = (stored_plus - stored_minus) / (2 * step)
+    linearised = np.zeros(len(OUTPUTS), dtype=bool)
+    linearised[list(LINEARISED_OUTPUTS)] = True
+    assert np.all(np.isnan(d_outputs[~linearised]))
+    # Per unit move of each unknown's scale: central differences at 1e-6 of the scale err by
+    # O(1e-12) relative on the smooth parts and by round-off (~1e-16 of the output over 1e-6);
+    # 1e-4 of the entry leaves room for the C1 joints (Häggström's, the pressure's positive part)
+    # without hiding a wrong small entry, as for the residual's Jacobian above.
+    for name, analytic, numeric in (("outputs", d_outputs[linearised], numeric_outputs[linearised]),
+                                    ("stored", d_stored, numeric_stored)):  # fmt: skip
+        analytic, numeric = analytic * system.scales.unknowns, numeric * system.scales.unknowns
+        error, entry = np.abs(analytic - numeric), np.abs(numeric)
+        allowed = 1e-4 * entry + 1e-9 * np.max(entry, axis=1, keepdims=True) + 1e-300
+        worst = np.unravel_index(np.argmax(error / allowed), error.shape)
+        assert np.all(error <= allowed), f"{name}: worst entry {worst}: {analytic[worst]} vs {numeric[worst]}"
+
+
 @pytest.fixture(scope="module")
 def small_run():
     return simulate_cycle(small_case())
