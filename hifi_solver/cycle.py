@@ -110,19 +110,18 @@ def run_cycle(
     # One BLAS thread for everything a solve computes, the section's eigenvectors included:
     # results must not depend on where a design ran (docs/model.md 5), and small problems only contend.
     with one_thread():
-        model = section
+        model, section_fe = section, None
         if sensitivities is not None and model is None:  # the tangent moves the case's own FE model
-            from hifi_solver.section import section_model
+            from hifi_solver.section import section_and_model
 
-            model = section_model(case)
+            section_fe, model = section_and_model(case)
         geometry = RingGeometry.from_case(case, section_properties(case, model))
         system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
         shadows = None
         if sensitivities is not None:
             from hifi_solver.tangent import shadows_of
 
-            shadows = shadows_of(case, system, sensitivities, model, given=section is not None,
-                                 relative_step=sensitivity_step)  # fmt: skip
+            shadows = shadows_of(case, system, sensitivities, model, section_fe, relative_step=sensitivity_step)
         return _integrate(system, started, progress, grid, shadows)
 
 

@@ -39,7 +39,6 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
-import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -335,6 +334,13 @@ class SectionFE:
         return u[self.fe.basis.nodal_dofs]
 
 
+# The corrections of a solve by a reference's factors (_Constrained): each multiplies the error
+# by P_0^-1 (P - P_0), which at a land about 50 times the relative step of its width, as the
+# small elements there stretch (a relative error of the section's derivative of 0.27 after one
+# correction at a step of 1e-4, 2.7e-3 at 1e-6).
+CORRECTIONS = 2
+
+
 class _Constrained:
     """The system K u + B^T lam = f, B u = g (B: the rigid-mode rows), by one sparse Cholesky-like factorisation.
 
@@ -345,9 +351,15 @@ class _Constrained:
     with v zero at the pinned DOF j, the rows of K other than j give v = P^-1 Z (f - B^T lam) (Z: row
     j set to zero), and row j is the solvability condition b . lam = m_z . f with b = B m_z (m_z^T K = 0).
     With B u = g this leaves a 4 x 4 system in (lam, alpha) per right-hand side.
+
+    With a ``reference`` (the system of a section on the same mesh topology and pinned DOF, a small
+    move away) P is not factorised: P^-1 r is the reference's P_0^-1 r plus one correction
+    P_0^-1 (r - P P_0^-1 r), whose error is (P_0^-1 (P - P_0))^2 P^-1 r, second order in their
+    difference, so that the change from the reference's solutions is exact to first order.
     """
 
-    def __init__(self, stiffness: Any, rows: np.ndarray, axial: np.ndarray, pinned: int) -> None:
+    def __init__(self, stiffness: Any, rows: np.ndarray, axial: np.ndarray, pinned: int,
+                 reference: _Constrained | None = None) -> None:  # fmt: skip
         from scipy import sparse
         from scipy.sparse.linalg import splu
 
@@ -357,8 +369,13 @@ class _Constrained:
         entry_row = pinned_matrix.indices
         pinned_matrix.data[((entry_row == pinned) | (entry_column == pinned)) & (entry_row != entry_column)] = 0.0
         pinned_matrix.eliminate_zeros()
-        self.lu = splu(pinned_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options={"SymmetricMode": True})  # fmt: skip
+        if reference is None:
+            self.lu = splu(pinned_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})  # fmt: skip
+        elif reference.n != n or reference.pinned != pinned:
+            raise ValueError(f"reference: a system of {reference.n} DOFs pinned at {reference.pinned} is not allowed "
+                             f"for one of {n} pinned at {pinned}: expected the same mesh topology")  # fmt: skip
+        self.reference, self.matrix = reference, pinned_matrix
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
         self.rows, self.axial = rows, axial
         with one_thread():  # as in solve(): the bits must not depend on the thread count
@@ -369,7 +386,12 @@ class _Constrained:
     def _pinned_solve(self, rhs: np.ndarray) -> np.ndarray:
         rhs = np.array(rhs, dtype=float, order="F")
         rhs[self.pinned] = 0.0
-        return self.lu.solve(rhs)
+        if self.reference is None:
+            return self.lu.solve(rhs)
+        solution = self.reference.lu.solve(rhs)
+        for _ in range(CORRECTIONS):
+            solution += self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
+        return solution
 
     def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""
@@ -400,6 +422,7 @@ def build_section(
     hoop_factor: float = WEB_HOOP_FACTOR,
     refinements: int = 0,
     mesh_of: Any = None,
+    reference: SectionFE | None = None,
 ) -> SectionFE:
     """Mesh and assemble the cross section of a case's ring (see the module docstring).
 
@@ -412,8 +435,17 @@ def build_section(
     this case's profile (:func:`hifi_solver._axisymmetric.morph_mesh`) instead of a mesh of its
     own: the sections of neighbouring designs on one mesh, smooth in the design where a new mesh
     each would jump by its discretisation error (:func:`section_model_derivative`).
+    ``reference``: a section built by this function (without ``mesh_of``), whose mesh is moved
+    onto this case's profile as ``mesh_of`` would, and whose factorised stiffness solves this one's
+    to first order in their difference (:class:`_Constrained`'s ``reference``): for sections a small
+    step of a field away, whose change is then exact to first order (hifi_solver.tangent), for a
+    solve where a factorisation of their own would cost more than the whole rest of the section.
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
     """
+    if reference is not None:
+        if mesh_of is not None or reference.profile is None:
+            raise ValueError("reference is not allowed with mesh_of, or from a section without its profile")
+        return _moved_section(case, reference, hoop_factor)
     profile = ring_profile(case)
     source = profile if mesh_of is None else ring_profile(mesh_of)
     name, smallest = _smallest_feature(source)
@@ -431,11 +463,23 @@ def build_section(
         raise ValueError(f"hoop_factor = {hoop_factor!r} is not allowed: expected in (0, 1]")
     from hifi_solver import _axisymmetric as axi
 
-    ring = case.ring
-    nodes, triangles = _profile_mesh(source, mesh_size, levels, refinements)
+    nodes, triangles = axi.mesh_profile(source.boundary(), source.interfaces(), mesh_size,
+                                        refine=source.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
+    if refinements:
+        nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
     if mesh_of is not None:
         nodes = axi.morph_mesh(nodes, triangles, [*source.boundary(), *source.interfaces()],
                                [*profile.boundary(), *profile.interfaces()])  # fmt: skip
+    return _section_on(case, profile, nodes, triangles, hoop_factor)
+
+
+def _section_on(case: Any, profile: RingProfile, nodes: np.ndarray, triangles: np.ndarray, hoop_factor: float,
+                reference: Any = None) -> SectionFE:  # fmt: skip
+    """:func:`build_section`'s section of ``case`` (its ``profile``) on the mesh of ``nodes`` (2, n)
+    [m] and ``triangles`` (3, m), its stiffness solved by ``reference``'s factors if given."""
+    from hifi_solver import _axisymmetric as axi
+
+    ring = case.ring
     steel = axi.isotropic(ring.elastic_modulus, ring.poisson_ratio, ring.density)
     materials = [steel]
     centroids = nodes[:, triangles].mean(axis=1)
@@ -448,38 +492,33 @@ def build_section(
         material[profile.in_web(*centroids)] = 1
     fe = axi.build_fe(nodes, triangles, materials, material)
     faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
-    return assemble_section(fe, faces, face_radius=profile.face_radius, profile=profile)
+    return assemble_section(fe, faces, face_radius=profile.face_radius, profile=profile, reference=reference)
 
 
-def _profile_mesh(profile: RingProfile, mesh_size: float, levels: int,
-                  refinements: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """The nodes (2, n) [m] and triangles (3, m) of :func:`build_section`'s mesh of ``profile``
-    (fresh copies of :func:`_memo_mesh`'s)."""
-    nodes, triangles = _memo_mesh(profile, mesh_size, levels, refinements)
-    return nodes.copy(), triangles.copy()
-
-
-@functools.lru_cache(maxsize=2)
-def _memo_mesh(profile: RingProfile, mesh_size: float, levels: int,
-               refinements: int) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    # The tangent moves one design's mesh onto the profile of each of its fields' steps
-    # (hifi_solver.tangent): meshing it once for all of them saves a mesh per field. Meshing is
-    # deterministic, so a remembered mesh is the bits of a new one.
+def _moved_section(case: Any, reference: SectionFE, hoop_factor: float) -> SectionFE:
+    """:func:`build_section` with ``reference``: its mesh moved onto the case's profile, its factors reused."""
     from hifi_solver import _axisymmetric as axi
 
-    nodes, triangles = axi.mesh_profile(profile.boundary(), profile.interfaces(), mesh_size,
-                                        refine=profile.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
-    if refinements:
-        nodes, triangles = axi.refine_mesh(nodes, triangles, refinements)
-    return nodes, triangles
+    profile, source = ring_profile(case), reference.profile
+    mesh = reference.fe.mesh
+    nodes = axi.morph_mesh(mesh.p, mesh.t, [*source.boundary(), *source.interfaces()],
+                           [*profile.boundary(), *profile.interfaces()])  # fmt: skip
+    return _section_on(case, profile, nodes, mesh.t, hoop_factor, reference.constrained)
 
 
 def assemble_section(
-    fe: Any, faces: tuple[InterfaceFace, ...] = (), *, face_radius: float, profile: RingProfile | None = None
+    fe: Any,
+    faces: tuple[InterfaceFace, ...] = (),
+    *,
+    face_radius: float,
+    profile: RingProfile | None = None,
+    reference: _Constrained | None = None,
 ) -> SectionFE:
     """Centroid, rigid-mode functionals and face traces of an assembled FE model (any profile).
 
-    ``face_radius`` [m]: the radius at which per-length quantities are taken (bore/2 for a ring).
+    ``face_radius`` [m]: the radius at which per-length quantities are taken (bore/2 for a ring);
+    ``reference``: the constrained stiffness of a section on the same mesh topology, whose factors
+    solve this one's to first order in their difference (:class:`_Constrained`).
     """
     mass = fe.integrate(lambda r, z: np.ones_like(r))
     rc = fe.integrate(lambda r, z: r) / mass
@@ -493,7 +532,7 @@ def assemble_section(
     masses = np.array([rows[k] @ fe.interpolate(*modes[k]) for k in range(3)])
     trace, moments = _face_trace(fe, faces, (rc, zc)) if faces else (None, np.zeros(0))
     axial = fe.interpolate(*modes[1])
-    constrained = _Constrained(fe.stiffness, rows, axial, pinned=int(fe.basis.nodal_dofs[1, 0]))
+    constrained = _Constrained(fe.stiffness, rows, axial, pinned=int(fe.basis.nodal_dofs[1, 0]), reference=reference)
     return SectionFE(fe, profile, face_radius, (rc, zc), rows, masses, faces, trace, moments, constrained)
 
 
@@ -848,6 +887,37 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
     cache key holds the ring's fields, the bore, the flank overlap, the film node positions, the
     mesh size and grading, the web's hoop factor and the solver version (hifi_solver/_cache.py).
     """
+    from hifi_solver import _cache
+
+    key, mesh_size = _section_key(case, mesh_size)
+    if use_cache:
+        stored = _cache.load_arrays("section", key)
+        if stored is not None:
+            return SectionModel.from_arrays(stored)
+    model = model_from_section(build_section(case, mesh_size=mesh_size), mesh_size)
+    if use_cache:
+        _cache.store_arrays("section", key, model.to_arrays())
+    return model
+
+
+def section_and_model(case: Any) -> tuple[SectionFE, SectionModel]:
+    """The case's assembled section (default mesh) and its SectionModel, the cached one where
+    there is one (the same bits: both come from this section) and else this section's, cached:
+    for the tangent, which moves the section (hifi_solver.tangent), one section for both."""
+    from hifi_solver import _cache
+
+    key, mesh_size = _section_key(case, None)
+    section = build_section(case, mesh_size=mesh_size)
+    stored = _cache.load_arrays("section", key)
+    if stored is not None:
+        return section, SectionModel.from_arrays(stored)
+    model = model_from_section(section, mesh_size)
+    _cache.store_arrays("section", key, model.to_arrays())
+    return section, model
+
+
+def _section_key(case: Any, mesh_size: float | None) -> tuple[str, float]:
+    """The section cache's key of a case's SectionModel at ``mesh_size`` (None: the default), and that size."""
     from hifi_solver import _axisymmetric as axi
     from hifi_solver import _cache
 
@@ -866,11 +936,4 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
         hoop_factor=WEB_HOOP_FACTOR,
         compliance="lands",  # entries before the land-only compliance held the flank blocks too
     )
-    if use_cache:
-        stored = _cache.load_arrays("section", key)
-        if stored is not None:
-            return SectionModel.from_arrays(stored)
-    model = model_from_section(build_section(case, mesh_size=mesh_size), mesh_size)
-    if use_cache:
-        _cache.store_arrays("section", key, model.to_arrays())
-    return model
+    return key, mesh_size

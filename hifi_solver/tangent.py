@@ -20,9 +20,10 @@ period starts from the shadow's last state as the run does from its own: the tan
 periodic orbit converges with the state, period by period (``Sensitivities.periodicity``).
 
 A field the section model reads moves the section by a forward difference of the FE model on the
-base design's mesh moved onto the new profile (hifi_solver.section.build_section's ``mesh_of``,
-relative step SECTION_RELATIVE_STEP), scaled down to h_k; the surface tables do not move (such
-fields are refused, hifi_solver.sensitivity.check_paths).
+base design's mesh moved onto the new profile, solved by the base section's factors
+(hifi_solver.section.build_section's ``reference``, relative step SECTION_RELATIVE_STEP), scaled
+down to h_k; the surface tables do not move (such fields are refused,
+hifi_solver.sensitivity.check_paths).
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ __all__ = ["SECTION_RELATIVE_STEP", "TANGENT_RELATIVE_STEP", "Shadows", "shadows
 # at 1e-6 are 1 % off the central ones and at 1e-8 3e-4 (docs/benchmarks/sensitivities).
 TANGENT_RELATIVE_STEP = 1e-8
 # The section's forward difference: its error ~ this step (1e-4 gave 1e-4 of d FMEP / d radial
-# width) against the round-off of a moved mesh (K_phi to ~2e-11 relative, so ~2e-6 here).
+# width) against the round-off of a moved mesh (K_phi to ~2e-11 relative, so ~2e-6 here). Solved
+# by the base's factors the moved section differs from its own factorisation's by ~3e-11
+# (tests/test_section.py), the same round-off.
 SECTION_RELATIVE_STEP = 1e-5
 
 
@@ -210,23 +213,25 @@ class Shadows:
         return StepRecord(angles * self.seconds_per_degree[k], angles, speeds, *values.T)
 
 
-def shadows_of(case: Any, system: CoupledSystem, paths: Sequence[str], section_model: Any, *,
-               given: bool = False, relative_step: float | None = None) -> Shadows:  # fmt: skip
+def shadows_of(case: Any, system: CoupledSystem, paths: Sequence[str], section_model: Any, section: Any = None, *,
+               relative_step: float | None = None) -> Shadows:  # fmt: skip
     """The :class:`Shadows` of a run of ``case`` by ``system``, whose SectionModel is
-    ``section_model`` (``given``: the user's, not the case's FE model), for the case fields
-    ``paths`` (checked by hifi_solver.sensitivity.check_paths: ValueError), each at
-    ``relative_step`` (default TANGENT_RELATIVE_STEP) of its value (hifi_solver.sensitivity.field_step)."""
+    ``section_model``, that of the FE section ``section`` (hifi_solver.section.section_and_model;
+    None: the user's model, not the case's FE model), for the case fields ``paths`` (checked by
+    hifi_solver.sensitivity.check_paths: ValueError), each at ``relative_step`` (default
+    TANGENT_RELATIVE_STEP) of its value (hifi_solver.sensitivity.field_step)."""
     steps = check_paths(case, paths, TANGENT_RELATIVE_STEP if relative_step is None else relative_step)
-    systems = shadow_systems(case, system, list(steps), list(steps.values()), section_model, given=given)
+    systems = shadow_systems(case, system, list(steps), list(steps.values()), section_model, section)
     return Shadows(system, systems, list(steps), list(steps.values()))
 
 
 def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: Sequence[float],
-                   section_model: Any, *, given: bool = False) -> list[CoupledSystem]:  # fmt: skip
+                   section_model: Any, section: Any = None) -> list[CoupledSystem]:  # fmt: skip
     """The system of ``case`` at each field x_k + h_k (``steps``), the base run's ``base`` and its
-    SectionModel ``section_model`` given: the section moved by a forward difference (module
-    docstring), its modes' signs kept those of the base. ValueError for a field the section reads
-    when the model is ``given`` (another FE code's cannot be moved here)."""
+    SectionModel ``section_model`` given, that of the FE section ``section``: the section moved
+    by a forward difference on its own mesh and factors (module docstring), its modes' signs kept
+    those of the base. ValueError for a field the section reads when ``section`` is None (a
+    user's model, of another FE code, cannot be moved here)."""
     from hifi_solver.cycle import section_properties
     from hifi_solver.mixed import groove_contact, mixed_lubrication
     from hifi_solver.ring import RingGeometry
@@ -240,12 +245,12 @@ def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: 
         other = case.replace(**{path: case.get(path) + step})
         model = section_model
         if reads_field(path):
-            if given:
+            if section is None:
                 raise ValueError(f"sensitivities: {path} is not allowed with a given section model: only the "
                                  "case's own FE section moves with the field")  # fmt: skip
             section_step = field_step(case, path, SECTION_RELATIVE_STEP)
             far = case.replace(**{path: case.get(path) + section_step})
-            moved = model_from_section(build_section(far, mesh_size=mesh_size, mesh_of=case), mesh_size).to_arrays()
+            moved = model_from_section(build_section(far, reference=section), mesh_size).to_arrays()
             fraction = step / section_step
             model = type(section_model).from_arrays(
                 {name: base + fraction * (moved[name] - base) for name, base in base_arrays.items()}

@@ -714,6 +714,34 @@ def test_a_moved_mesh_is_as_good_a_discretisation_as_a_new_one():
         assert np.allclose(moved.node_weights, new.node_weights)
 
 
+@pytest.mark.parametrize("path", ["ring.radial_width", "ring.land_width_upper", "ring.web_solid_fraction"])
+def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections_error(path):
+    # build_section's reference: the default section's factors solve a section 1e-5 of a field
+    # away, each of its CORRECTIONS multiplying the error by P_0^-1 (P - P_0), about 50 times the
+    # step at a land (the small elements stretch); two leave (50 * 1e-5)^3 ~ 1e-10 relative. The
+    # section of its own factorisation (mesh_of) differs by that and by the round-off of
+    # refactorising, 1e-11 of K_phi (above): bound 1e-9 of each array's size.
+    case = default_case()
+    size = sec.default_mesh_size(sec.ring_profile(case))
+    reference = sec.build_section(case)
+    other = case.replace(**{path: case.get(path) * (1 + 1e-5)})
+    solved = sec.model_from_section(sec.build_section(other, reference=reference), size).to_arrays()
+    factorised = sec.model_from_section(sec.build_section(other, mesh_of=case), size).to_arrays()
+    base = sec.model_from_section(reference, size).to_arrays()
+    worst = 0.0
+    for name, value in factorised.items():
+        scale = max(np.max(np.abs(value)), 1e-300)
+        worst = max(worst, np.max(np.abs(solved[name] - value)) / scale)
+        assert np.max(np.abs(solved[name] - value)) <= 1e-9 * scale, name
+    # ... and the step moved the section by far more than that: the test can tell them apart.
+    assert np.max(np.abs(factorised["compliance"] - base["compliance"])) > 1e-7 * np.max(np.abs(base["compliance"]))
+    print(f"{path}: the section solved by the reference's factors within {worst:.2g} of its own")
+    coarse = sec.build_section(case, mesh_size=2 * size)  # another mesh: its factors cannot serve
+    with pytest.raises(ValueError, match="mesh topology"):
+        sec._Constrained(reference.fe.stiffness, reference.rigid_rows, np.zeros(reference.fe.basis.N),
+                         pinned=0, reference=coarse.constrained)  # fmt: skip
+
+
 def test_a_mesh_refuses_a_move_it_cannot_follow():
     case = default_case()
     # The lands 2.6 mm apart leave the seat's range: the outline has other segments.
