@@ -11,7 +11,9 @@ where R_k is the step's residual for the system at x_k + h_k, its BDF histories 
 shadow's own past states: the change of R over h_k is its derivative with respect to the field
 and to the past states along their tangents (a forward difference at a fixed y, error O(h_k);
 subtracting R(y) cancels y's own Newton residual). The shadow's outputs and stored volumes are
-those of the moved solution y + h_k dy_k. A summary scalar's derivative is then the difference
+those of the moved solution y + h_k dy_k to first order: the field's at y plus the run's output
+Jacobian at y times h_k dy_k (hifi_solver.coupled._output_jacobian; NaN for the outputs no cycle
+scalar reads). A summary scalar's derivative is then the difference
 of the cycle metrics of the shadow's steps and the run's, over h_k: exact for the integrals up to
 O(h_k), and a minimum or maximum over the cycle is taken at its step.
 
