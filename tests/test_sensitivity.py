@@ -105,7 +105,7 @@ def test_the_tangent_agrees_with_the_central_differences(study, tangent):
     # On the same step grid the tangent and the differences differentiate the same discrete
     # solution: they agree to the differences' own plateau (1e-4 of a derivative at most, and 1e-6
     # of an elasticity, as above) plus the tangent's step error (its forward difference of the
-    # residual at 1e-8: 1.4e-4 of a derivative at most over the step study's 13 designs,
+    # residual at 1e-8: 2.2e-4 of a derivative at most over the step study's 13 designs,
     # docs/benchmarks/sensitivities). Bound: issue 30's 1e-3, or 1e-5 of an elasticity.
     case, by_step = study
     found = tangent.sensitivities
