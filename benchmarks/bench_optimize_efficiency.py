@@ -798,9 +798,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             if [c.describe() for c in result["constraints"]] != constraints:
                 raise RuntimeError(f"{arm} seed {seed}: other constraints than the first arm's {constraints}")
 
-    # A budget beyond an arm's runs (the loop arms' with --loop-budget) has no figure (NaN).
-    table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total") if b <= len(r["runs"])
-                                    else None for r in per_seed]) for b in budgets}
+    # A budget beyond the loop arms' --loop-budget has no figure (NaN); an arm that ended by itself
+    # before a budget (a local method converged) keeps its best there.
+    table = {arm: {str(b): _spread([(best_within(r["runs"], b) or {}).get("fmep_total")
+                                    if b <= len(r["runs"]) or arm not in LOOP_ARMS else None for r in per_seed])
+                   for b in budgets}
              for arm, per_seed in results.items()}  # fmt: skip
     direct = [arm for arm in results if arm in SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS]
     strongest = min(direct, key=lambda arm: table[arm][str(largest)]["median"]) if direct else None
@@ -958,8 +960,12 @@ def markdown(figures: dict[str, Any]) -> str:
         lines.append("| " + " | ".join(row) + " |")
     lines += ["", "Median (min - max) over the seeds; runs to a target: median (seeds that reached it / seeds), "
               "a seed that never did counting as more than any. slsqp and cobyqa start from the default design and "
-              "are deterministic: one run. The optimiser's CPU is its own process's, the solver's workers "
-              "apart."]  # fmt: skip
+              "are deterministic: one run; a local arm that converged before a budget keeps its best there. The "
+              "optimiser's CPU is its own process's, the solver's workers apart (slsqp_sensitivities solves in "
+              "its own process, its tangent included: its CPU is the solver's).", "",
+              "Solver runs of each arm, by seed: "
+              + "; ".join(f"{arm} {', '.join(map(str, figure['runs']))}" for arm, figure in figures["arms"].items())
+              + "."]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
