@@ -112,9 +112,12 @@ def run_cycle(
     with one_thread():
         model, section_fe = section, None
         if sensitivities is not None and model is None:  # the tangent moves the case's own FE model
-            from hifi_solver.section import section_and_model
+            from hifi_solver.section import reads_field, section_and_model, section_model
 
-            section_fe, model = section_and_model(case)
+            if any(reads_field(path) for path in sensitivities):
+                section_fe, model = section_and_model(case)
+            else:  # no field moves the section: its model alone, from the cache where it is there
+                model = section_model(case)
         geometry = RingGeometry.from_case(case, section_properties(case, model))
         system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
         shadows = None

@@ -339,6 +339,8 @@ class SectionFE:
 # small elements there stretch (a relative error of the section's derivative of 0.27 after one
 # correction at a step of 1e-4, 2.7e-3 at 1e-6).
 CORRECTIONS = 2
+# The largest last correction, relative to the solution, of a reference's solve (_Constrained).
+REFERENCE_TOLERANCE = 1e-4
 
 
 class _Constrained:
@@ -390,7 +392,15 @@ class _Constrained:
             return self.lu.solve(rhs)
         solution = self.reference.lu.solve(rhs)
         for _ in range(CORRECTIONS):
-            solution += self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
+            correction = self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
+            solution += correction
+        # The last correction is ~2e-7 of the solution a step of 1e-5 away (radial width) and ~1e-1
+        # at 5 % of a land width, where the corrections no longer contract: refuse such a reference.
+        size = np.max(np.abs(solution))
+        if np.max(np.abs(correction)) > REFERENCE_TOLERANCE * size:
+            raise ValueError(f"reference: its factors do not solve this section (last correction "
+                             f"{np.max(np.abs(correction)) / size:.2g} of the solution, allowed "
+                             f"{REFERENCE_TOLERANCE:g}): expected a section a small step away")  # fmt: skip
         return solution
 
     def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

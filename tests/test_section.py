@@ -736,6 +736,10 @@ def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections
     # ... and the step moved the section by far more than that: the test can tell them apart.
     assert np.max(np.abs(factorised["compliance"] - base["compliance"])) > 1e-7 * np.max(np.abs(base["compliance"]))
     print(f"{path}: the section solved by the reference's factors within {worst:.2g} of its own")
+    # A section 5 % of a land width away: the corrections no longer contract, and it is refused.
+    far = case.replace(**{"ring.land_width_upper": case.ring.land_width_upper * 1.05})
+    with pytest.raises(ValueError, match="do not solve this section"):
+        sec.build_section(far, reference=reference)
     coarse = sec.build_section(case, mesh_size=2 * size)  # another mesh: its factors cannot serve
     with pytest.raises(ValueError, match="mesh topology"):
         sec._Constrained(reference.fe.stiffness, reference.rigid_rows, np.zeros(reference.fe.basis.N),
