@@ -140,6 +140,22 @@ def test_the_tangent_leaves_the_run_unchanged_to_the_bit(study, tangent):
     assert d["fmep_total"] == pytest.approx(d["fmep_viscous"] + d["fmep_boundary"], rel=1e-6)
 
 
+def test_fields_the_section_does_not_read_build_no_section_and_keep_their_derivatives(monkeypatch):
+    # Without a field the section reads, the run takes the section model from the cache and builds
+    # no FE section to move; a field's shadow does not depend on the others', to the bit.
+    from hifi_solver import section
+
+    case = default_case()
+    beside = simulate_cycle(case, sensitivities=["engine.speed_rpm", "ring.radial_width"]).sensitivities
+
+    def refused(*args, **kwargs):
+        raise AssertionError("a section was built")
+
+    monkeypatch.setattr(section, "build_section", refused)
+    alone = simulate_cycle(case, sensitivities=["engine.speed_rpm"]).sensitivities
+    assert alone.derivatives["engine.speed_rpm"] == beside.derivatives["engine.speed_rpm"]
+
+
 def test_the_tangent_refuses_what_it_cannot_differentiate():
     case = default_case()
     with pytest.raises(ValueError, match=r"paths: interface\.cavitation"):
