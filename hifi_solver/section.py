@@ -334,13 +334,15 @@ class SectionFE:
         return u[self.fe.basis.nodal_dofs]
 
 
-# The corrections of a solve by a reference's factors (_Constrained): each multiplies the error
-# by P_0^-1 (P - P_0), which at a land about 50 times the relative step of its width, as the
-# small elements there stretch (a relative error of the section's derivative of 0.27 after one
-# correction at a step of 1e-4, 2.7e-3 at 1e-6).
-CORRECTIONS = 2
-# The largest last correction, relative to the solution, of a reference's solve (_Constrained).
-REFERENCE_TOLERANCE = 1e-4
+# A solve by a reference's factors (_Constrained) corrects until the last correction is below
+# REFERENCE_TOLERANCE of the solution, the error of the iterate before it: each correction
+# multiplies the error by P_0^-1 (P - P_0), which at a step of 1e-5 of a field took the error from
+# 1e-5 to 1e-7 then 1e-10 on most designs (the round-off floor is 1e-10), but shrank it 5-fold a
+# correction where a land edge nears the seat, so that a fixed two corrections left 8 % of the
+# section's change there. A reference whose corrections do not get there in MAX_CORRECTIONS is
+# refused (a section too far from it, ~1e-1 a correction at 5 % of a land width).
+REFERENCE_TOLERANCE = 1e-9
+MAX_CORRECTIONS = 8
 
 
 class _Constrained:
@@ -357,7 +359,7 @@ class _Constrained:
     With a ``reference`` (the system of a section on the same mesh topology and pinned DOF, a small
     move away) P is not factorised: P^-1 r is the reference's P_0^-1 r plus one correction
     P_0^-1 (r - P P_0^-1 r), whose error is (P_0^-1 (P - P_0))^2 P^-1 r, second order in their
-    difference, so that the change from the reference's solutions is exact to first order.
+    difference, corrected again until the last correction is below REFERENCE_TOLERANCE.
     """
 
     def __init__(self, stiffness: Any, rows: np.ndarray, axial: np.ndarray, pinned: int,
@@ -391,17 +393,15 @@ class _Constrained:
         if self.reference is None:
             return self.lu.solve(rhs)
         solution = self.reference.lu.solve(rhs)
-        for _ in range(CORRECTIONS):
+        for _ in range(MAX_CORRECTIONS):
             correction = self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
             solution += correction
-        # The last correction is ~2e-7 of the solution a step of 1e-5 away (radial width) and ~1e-1
-        # at 5 % of a land width, where the corrections no longer contract: refuse such a reference.
-        size = np.max(np.abs(solution))
-        if np.max(np.abs(correction)) > REFERENCE_TOLERANCE * size:
-            raise ValueError(f"reference: its factors do not solve this section (last correction "
-                             f"{np.max(np.abs(correction)) / size:.2g} of the solution, allowed "
-                             f"{REFERENCE_TOLERANCE:g}): expected a section a small step away")  # fmt: skip
-        return solution
+            last = np.max(np.abs(correction)) / max(np.max(np.abs(solution)), 1e-300)
+            if last <= REFERENCE_TOLERANCE:
+                return solution
+        raise ValueError(f"reference: its factors do not solve this section (the last of {MAX_CORRECTIONS} corrections "
+                         f"{last:.2g} of the solution, allowed {REFERENCE_TOLERANCE:g}): expected a section a small "
+                         "step away")  # fmt: skip
 
     def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""

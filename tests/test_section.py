@@ -714,14 +714,32 @@ def test_a_moved_mesh_is_as_good_a_discretisation_as_a_new_one():
         assert np.allclose(moved.node_weights, new.node_weights)
 
 
-@pytest.mark.parametrize("path", ["ring.radial_width", "ring.land_width_upper", "ring.web_solid_fraction"])
-def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections_error(path):
-    # build_section's reference: the default section's factors solve a section 1e-5 of a field
-    # away, each of its CORRECTIONS multiplying the error by P_0^-1 (P - P_0), about 50 times the
-    # step at a land (the small elements stretch); two leave (50 * 1e-5)^3 ~ 1e-10 relative. The
-    # section of its own factorisation (mesh_of) differs by that and by the round-off of
-    # refactorising, 1e-11 of K_phi (above): bound 1e-9 of each array's size.
-    case = default_case()
+def _near_the_seat():
+    """A design of the default space (Latin hypercube seed 7, the first) whose lower land edge
+    nears the seat: a step of its land spacing stretches a short outline segment, and a
+    reference's corrections shrink the error only about 5-fold each."""
+    from dataset.design_space import default_design_space
+    from dataset.sampling import latin_hypercube
+
+    space = default_design_space()
+    values = space.values(latin_hypercube(space.dimension, 40, seed=7))[0]
+    return default_case().replace(**{path: float(value) for path, value in zip(space.paths, values, strict=True)})
+
+
+@pytest.mark.parametrize(
+    ("where", "path"),
+    [("default", "ring.radial_width"), ("default", "ring.land_width_upper"), ("default", "ring.web_solid_fraction"),
+     ("near the seat", "ring.land_spacing")],
+)  # fmt: skip
+def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections_error(where, path):
+    # build_section's reference: a section's factors solve one 1e-5 of a field away, correcting
+    # until the last correction is below REFERENCE_TOLERANCE (1e-9) of the solution: the default
+    # design takes two or three (the error 1e-5, 1e-7, then 1e-10, the round-off floor), the design near
+    # the seat seven (two left 8 % of the change). The section of its own factorisation (mesh_of)
+    # differs by that and by the round-off of refactorising, 1e-11 of K_phi (above): bounds 1e-9
+    # of each array's size and 1e-3 of its change (the change 1e-5 of the size at most, so the
+    # tolerance allows 1e-4 of it; the floor, a tenth of that, for an array the step leaves alone).
+    case = default_case() if where == "default" else _near_the_seat()
     size = sec.default_mesh_size(sec.ring_profile(case))
     reference = sec.build_section(case)
     other = case.replace(**{path: case.get(path) * (1 + 1e-5)})
@@ -731,11 +749,20 @@ def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections
     worst = 0.0
     for name, value in factorised.items():
         scale = max(np.max(np.abs(value)), 1e-300)
-        worst = max(worst, np.max(np.abs(solved[name] - value)) / scale)
-        assert np.max(np.abs(solved[name] - value)) <= 1e-9 * scale, name
+        change = max(np.max(np.abs(value - base[name])), 1e-6 * scale)
+        error = np.max(np.abs(solved[name] - value))
+        worst = max(worst, error / change)
+        assert error <= 1e-9 * scale, name
+        assert error <= 1e-3 * change, name
     # ... and the step moved the section by far more than that: the test can tell them apart.
     assert np.max(np.abs(factorised["compliance"] - base["compliance"])) > 1e-7 * np.max(np.abs(base["compliance"]))
-    print(f"{path}: the section solved by the reference's factors within {worst:.2g} of its own")
+    print(f"{where}, {path}: the section solved by the reference's factors within {worst:.2g} of its change")
+
+
+def test_a_reference_too_far_away_or_of_another_mesh_is_refused():
+    case = default_case()
+    size = sec.default_mesh_size(sec.ring_profile(case))
+    reference = sec.build_section(case)
     # A section 5 % of a land width away: the corrections no longer contract, and it is refused.
     far = case.replace(**{"ring.land_width_upper": case.ring.land_width_upper * 1.05})
     with pytest.raises(ValueError, match="do not solve this section"):
