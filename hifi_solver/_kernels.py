@@ -657,29 +657,44 @@ def bordered_factor(window, lower, upper, border_columns, border_rows, corner):
 
 @_jit
 def bordered_back(window, lower, upper, pivots, multipliers, solved_columns, border_rows, schur, rhs):
-    """x of :func:`bordered_solve` from the factors of :func:`bordered_factor`; rhs (F + b,). Returns (x, ok).
+    """x of :func:`bordered_solve` from the factors of :func:`bordered_factor`; rhs (F + b,). Returns (x, ok)."""
+    x, ok = bordered_back_many(window, lower, upper, pivots, multipliers, solved_columns, border_rows, schur,
+                               rhs.reshape((1, rhs.size)))  # fmt: skip
+    return x[0], ok[0]
 
-    Its last steps are bordered_solve's, on the right-hand side's own column: bordered_solve keeps
-    that column beside B's in one array for its single pass, which a shared helper would split."""
+
+@_jit
+def bordered_back_many(window, lower, upper, pivots, multipliers, solved_columns, border_rows, schur, rhs):
+    """:func:`bordered_back` of the right-hand sides rhs (p, F + b), in one pass over the factors
+    (each side's bits those of its own solve). Returns (x (p, F + b), ok (p,)).
+
+    Its last steps are bordered_solve's, on the right-hand sides' own columns: bordered_solve keeps
+    its column beside B's in one array for its single pass, which a shared helper would split."""
     size = window.shape[0]
     border = schur.shape[0]
-    solved = np.empty((size, 1))
+    count = rhs.shape[0]
+    solved = np.empty((size, count))
     for c in range(size):
-        solved[c, 0] = rhs[c]
+        for p in range(count):
+            solved[c, p] = rhs[p, c]
     band_solve(window, lower, upper, pivots, multipliers, solved)
-    reduced = rhs[size:].copy()
-    for i in range(border):
+    x = np.empty((count, size + border))
+    ok = np.ones(count, dtype=np.bool_)
+    reduced = np.empty(border)
+    for p in range(count):
+        for i in range(border):
+            reduced[i] = rhs[p, size + i]
+        for i in range(border):
+            for c in range(size):
+                weight = border_rows[i, c]
+                if weight != 0.0:
+                    reduced[i] -= weight * solved[c, p]
+        tail, ok[p] = dense_solve(schur, reduced)
+        for j in range(border):  # a loop, not a slice assignment (see smallest)
+            x[p, size + j] = tail[j]
         for c in range(size):
-            weight = border_rows[i, c]
-            if weight != 0.0:
-                reduced[i] -= weight * solved[c, 0]
-    tail, ok = dense_solve(schur, reduced)
-    x = np.empty(size + border)
-    for j in range(border):  # a loop, not a slice assignment (see smallest)
-        x[size + j] = tail[j]
-    for c in range(size):
-        total = solved[c, 0]
-        for j in range(border):
-            total -= solved_columns[c, j] * tail[j]
-        x[c] = total
+            total = solved[c, p]
+            for j in range(border):
+                total -= solved_columns[c, j] * tail[j]
+            x[p, c] = total
     return x, ok

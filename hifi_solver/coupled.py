@@ -245,6 +245,19 @@ class StepData(NamedTuple):
     stored_history: NDArray
 
 
+class LandTables(NamedTuple):
+    """The land films' surface curves at one state: its gaps (2, N) [m] and, at them, the flow
+    curves' values and slopes (2, 2, 5, N) and the contact pressure's (2, 2, 1, N), per land
+    [values, slopes]; 0-sized for none (:func:`_evaluate_near`)."""
+
+    gap: NDArray
+    flow: NDArray
+    contact: NDArray
+
+
+_NO_TABLES = LandTables(np.zeros((0, 0)), np.zeros((0, 2, 0, 0)), np.zeros((0, 2, 0, 0)))
+
+
 # -- the compiled residual and Jacobian ---------------------------------------------------------------
 
 
@@ -272,6 +285,53 @@ def _curves(curves, h):
 
 
 @_jit
+def _near(table, gap, h):
+    """Curves (values, slopes), both (C, N), at the gaps h (N,) to first order from their values
+    and slopes ``table`` (2, C, N) at the gaps ``gap`` (N,) [m]."""
+    count = table.shape[1]
+    both = np.empty((2, count, h.size))  # values and slopes in one allocation, as kernels.curves_at
+    values, slopes = both[0], both[1]
+    for c in range(count):
+        for i in range(h.size):
+            slopes[c, i] = table[1, c, i]
+            values[c, i] = table[0, c, i] + table[1, c, i] * (h[i] - gap[i])
+    return values, slopes
+
+
+@_jit
+def _film_unknowns(data):
+    """The number of film unknowns, before the border's (the modes, then the rigid state): each
+    land's pressures (with the LCP model each beside its fill), then both flanks' (Layout's order)."""
+    return 2 * (2 if data.lcp else 1) * data.land_interior + 2 * data.flank_interior
+
+
+@_jit
+def _land_tables(data, y):
+    """The :class:`LandTables` of the state y."""
+    n, k = data.land_interior, data.modes
+    films = _film_unknowns(data)
+    amplitudes, rigid = y[films : films + k], y[films + k :]
+    nodes = n + 2
+    gap = np.empty((2, nodes))
+    flow = np.empty((2, 2, data.flow.coefficients.shape[0], nodes))
+    contact = np.empty((2, 2, data.contact.coefficients.shape[0], nodes))
+    for land in range(2):
+        h = kernels.land_gap(rigid[H_R], rigid[PHI], data.zeta[land], data.profile[land], data.mode_shapes[land],
+                             amplitudes)  # fmt: skip
+        values, slopes = _curves(data.flow, h)
+        contact_values, contact_slopes = _curves(data.contact, h)
+        for i in range(nodes):
+            gap[land, i] = h[i]
+            for c in range(values.shape[0]):
+                flow[land, 0, c, i] = values[c, i]
+                flow[land, 1, c, i] = slopes[c, i]
+            for c in range(contact_values.shape[0]):
+                contact[land, 0, c, i] = contact_values[c, i]
+                contact[land, 1, c, i] = contact_slopes[c, i]
+    return LandTables(gap, flow, contact)
+
+
+@_jit
 def _evaluate(data, step, y, with_jacobian):
     """Residual (physical units) and, if asked, the structured Jacobian at y.
 
@@ -280,11 +340,19 @@ def _evaluate(data, step, y, with_jacobian):
     status OK, or a closed gap with its smallest value in ``detail``. The band window is the
     storage of kernels.band_factor; b = modes + 6.
     """
+    return _evaluate_near(data, step, y, with_jacobian, _NO_TABLES)
+
+
+@_jit
+def _evaluate_near(data, step, y, with_jacobian, tables):
+    """:func:`_evaluate`, the land films' surface curves taken to first order from ``tables``
+    (:class:`LandTables` of a state whose land gaps differ from y's by O(h), as a shadow's from its
+    run's: an error O(h^2), that of the shadow's own difference) unless they are empty."""
     n, m, k, lcp = data.land_interior, data.flank_interior, data.modes, data.lcp
     stride = 2 if lcp else 1
     nodes, flank_nodes = n + 2, m + 2
     lands = 2 * stride * n
-    films = lands + 2 * m
+    films = _film_unknowns(data)
     border = k + 6
     lower, upper = (2, 3) if lcp else (1, 1)
     residual = np.zeros(films + border)
@@ -332,7 +400,13 @@ def _evaluate(data, step, y, with_jacobian):
         else:
             fill, d_fill_dp = kernels.pressure_fill(data.model, pressure, data.beta, data.alpha)
             factor, d_factor_dp = fill, d_fill_dp
-        values, slopes = _smooth_coefficients(h) if data.smooth else _curves(data.flow, h)
+        near = tables.gap.shape[0] > 0
+        if data.smooth:
+            values, slopes = _smooth_coefficients(h)
+        elif near:
+            values, slopes = _near(tables.flow[land], tables.gap[land], h)
+        else:
+            values, slopes = _curves(data.flow, h)
         film_residual, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
             data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1], slopes[1],
             values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
@@ -342,7 +416,10 @@ def _evaluate(data, step, y, with_jacobian):
             residual[start + stride * q] = film_residual[q]
             balance += film_residual[q]
             stored[land * n + q] = stored_nodes[q + 1]
-        contact, d_contact = _curves(data.contact, h)
+        if near:
+            contact, d_contact = _near(tables.contact[land], tables.gap[land], h)
+        else:
+            contact, d_contact = _curves(data.contact, h)
         hydrodynamic = 0.0
         contact_on_land = 0.0
         for i in range(nodes):
@@ -591,7 +668,7 @@ def _add_land_gap(row, coefficient, films, k, zeta, shapes, i):
 
 
 @_jit
-def _output_jacobian(data, step, y):
+def _output_jacobian(data, step, y, tables):
     """The derivatives at y of the outputs of :data:`LINEARISED_OUTPUTS` and of the stored volumes
     (:func:`_evaluate`'s), for the Häggström and half-Sommerfeld models (not LCP).
 
@@ -599,7 +676,8 @@ def _output_jacobian(data, step, y):
     linearised; d_stored_pressure (2n + 2m,): each stored volume's derivative with respect to its
     node's pressure, the film unknown of the same index; d_stored_border (2n + 2m, b): with
     respect to the border unknowns, through its node's gap). A minimum or maximum over the nodes
-    (MOFT, the largest contact pressure) is differentiated at its node.
+    (MOFT, the largest contact pressure) is differentiated at its node. ``tables``: the
+    :class:`LandTables` of y.
     """
     n, m, k = data.land_interior, data.flank_interior, data.modes
     nodes, flank_nodes = n + 2, m + 2
@@ -625,7 +703,10 @@ def _output_jacobian(data, step, y):
             pressure[q + 1] = y[start + q]
         h = kernels.land_gap(h_r, phi, zeta, data.profile[land], shapes, amplitudes)
         fill, d_fill_dp = kernels.pressure_fill(data.model, pressure, data.beta, data.alpha)
-        values, slopes = _smooth_coefficients(h) if data.smooth else _curves(data.flow, h)
+        if data.smooth:
+            values, slopes = _smooth_coefficients(h)
+        else:
+            values, slopes = tables.flow[land, 0], tables.flow[land, 1]
         # The minimum film at its node.
         lowest = 0
         for i in range(nodes):
@@ -672,7 +753,7 @@ def _output_jacobian(data, step, y):
         for c in range(size):
             d_outputs[VISCOUS, c] += row[c]
         # The asperity contact: its largest pressure at its node, and its load.
-        contact, d_contact = _curves(data.contact, h)
+        contact, d_contact = tables.contact[land, 0], tables.contact[land, 1]
         highest = 0
         for i in range(nodes):
             if contact[0, i] > contact[0, highest]:
@@ -844,7 +925,12 @@ def _forcing(engine, flank_nodes, crank_angle_deg):
 @_jit
 def _step_data(engine, flank_nodes, weights, states, stored, target):
     """The :class:`StepData` of a BDF step to ``target`` [deg] from accepted states (as :func:`_step`)."""
-    forcing = _forcing(engine, flank_nodes, target)
+    return _step_data_with(_forcing(engine, flank_nodes, target), weights, states, stored)
+
+
+@_jit
+def _step_data_with(forcing, weights, states, stored):
+    """:func:`_step_data` with its :class:`Forcing` given."""
     rigid_start = states.shape[1] - 6
     rigid_history = np.zeros(6)
     stored_history = np.zeros(stored.shape[1])
@@ -905,6 +991,7 @@ class Linearisation(NamedTuple):
     d_outputs: NDArray
     d_stored_pressure: NDArray
     d_stored_border: NDArray
+    tables: LandTables  # at y, for the shadows' evaluations (:func:`_evaluate_near`)
 
 
 @_jit
@@ -912,7 +999,10 @@ def _linearisation(data, step, y):
     """The :class:`Linearisation` of ``data``'s system at y for the step inputs ``step``."""
     lower, upper = (2, 3) if data.lcp else (1, 1)
     inverse = 1.0 / data.residual_scale
-    status, _, residual, window, columns, rows, corner, _, _ = _evaluate(data, step, y, np.bool_(True))
+    # The tables at y give the evaluation at y its own bits (its gaps are theirs), once for it, the
+    # output Jacobian and every shadow.
+    tables = _land_tables(data, y)
+    status, _, residual, window, columns, rows, corner, _, _ = _evaluate_near(data, step, y, np.bool_(True), tables)
     if status == OK:
         _scale_jacobian(window, columns, rows, corner, lower, data.unknown_scale, inverse)
     pivots, multipliers, solved_columns, schur, ok = kernels.bordered_factor(window, lower, upper, columns, rows,
@@ -922,9 +1012,10 @@ def _linearisation(data, step, y):
     if data.lcp or status != OK:
         d_outputs, d_stored_pressure, d_stored_border = np.zeros((0, 0)), np.zeros(0), np.zeros((0, 0))
     else:
-        d_outputs, d_stored_pressure, d_stored_border = _output_jacobian(data, step, y)
+        d_outputs, d_stored_pressure, d_stored_border = _output_jacobian(data, step, y, tables)
     return Linearisation(status, residual, window, pivots, multipliers, solved_columns, rows, schur,
-                         data.unknown_scale, inverse, d_outputs, d_stored_pressure, d_stored_border)  # fmt: skip
+                         data.unknown_scale, inverse, d_outputs, d_stored_pressure, d_stored_border,
+                         tables)  # fmt: skip
 
 
 @_jit
@@ -944,16 +1035,37 @@ def _shadow(data, step, y, linear):
 
     Returns (status, moved y (size,), its outputs (OUTPUT_COUNT,), stored volumes (2n + 2m,)).
     """
-    status, _, residual, _, _, _, _, outputs, stored = _evaluate(data, step, y, np.bool_(False))
-    if linear.status != OK:
-        status = linear.status
+    status, change, outputs, stored = _shadow_change(data, step, y, linear)
     if status != OK:
         return status, y, outputs, stored
     lower, upper = (2, 3) if data.lcp else (1, 1)
-    change = (residual - linear.residual) * linear.inverse_scale
     update, ok = kernels.bordered_back(linear.window, lower, upper, linear.pivots, linear.multipliers,
                                        linear.solved_columns, linear.rows, linear.schur, change)  # fmt: skip
-    if not ok:
+    return _shadow_moved(data, step, y, linear, status, ok, update, outputs, stored)
+
+
+@_jit
+def _shadow_change(data, step, y, linear):
+    """:func:`_shadow`'s first part: (status, the scaled change of the residual at y (size,), the
+    outputs (OUTPUT_COUNT,) and stored volumes (2n + 2m,) at y), ``data``'s evaluation near the
+    run's surface curves (``linear.tables``)."""
+    status, _, residual, _, _, _, _, outputs, stored = _evaluate_near(data, step, y, np.bool_(False), linear.tables)
+    if linear.status != OK:
+        status = linear.status
+    change = np.zeros(y.size)
+    if status == OK:
+        for i in range(y.size):
+            change[i] = (residual[i] - linear.residual[i]) * linear.inverse_scale[i]
+    return status, change, outputs, stored
+
+
+@_jit
+def _shadow_moved(data, step, y, linear, status, solved, update, outputs, stored):
+    """:func:`_shadow`'s last part, from its :func:`_shadow_change` (``status``, ``outputs``,
+    ``stored``) and the Newton ``update`` (size,) of that change (``solved``: its solve succeeded)."""
+    if status != OK:
+        return status, y, outputs, stored
+    if not solved:
         return SINGULAR, y, outputs, stored
     moved = np.empty(y.size)
     delta = np.empty(y.size)
@@ -961,7 +1073,7 @@ def _shadow(data, step, y, linear):
         delta[i] = -update[i] * linear.unknown_scale[i]
         moved[i] = y[i] + delta[i]
     if data.lcp:
-        status, _, _, _, _, _, _, outputs, stored = _evaluate(data, step, moved, np.bool_(False))
+        status, _, _, _, _, _, _, outputs, stored = _evaluate_near(data, step, moved, np.bool_(False), linear.tables)
         return status, moved, outputs, stored
     # The outputs and stored volumes at the moved state, to first order from those at y: the
     # Jacobian at y of the run's system, not the field's, differs from the field's by O(h_k),
@@ -994,11 +1106,12 @@ def _moved(outputs, d_outputs, delta):
 
 
 @_jit
-def _shadow_steps(datas, engines, weights, speed_ratios, states, stored, target, y, linear):
+def _shadow_steps(datas, engines, same_engine, weights, speed_ratios, states, stored, target, y, linear):
     """:func:`_shadow` of the BDF step to ``target`` [deg] for each system of ``datas`` (a typed
     list, with its ``engines``) from its own accepted states ``states`` (p, c, size) and stored
     volumes ``stored`` (p, c, 2n + 2m); the BDF weights are ``weights`` times each system's
-    ``speed_ratios`` (p,) (its time runs at its own speed).
+    ``speed_ratios`` (p,) (its time runs at its own speed). The systems whose ``same_engine``
+    (p,) is True share the forcing of the first such one (their engines are equal).
 
     Returns (status (p,), moved y (p, size), outputs (p, OUTPUT_COUNT), stored volumes
     (p, 2n + 2m), piston speeds (p,) [m/s]).
@@ -1009,11 +1122,33 @@ def _shadow_steps(datas, engines, weights, speed_ratios, states, stored, target,
     outputs = np.empty((count, OUTPUT_COUNT))
     moved_stored = np.empty((count, stored.shape[2]))
     speeds = np.empty(count)
+    first = 0
+    for k in range(count):
+        if same_engine[k]:
+            first = k
+            break
+    shared = _forcing(engines[first], datas[first].flank_interior + 2, target)
+    # The changes of every field first, then one pass over the factors for all (kernels.bordered_back_many).
+    changes = np.empty((count, y.size))
+    steps = []
     for k in range(count):
         data = datas[k]
-        step = _step_data(engines[k], data.flank_interior + 2, weights * speed_ratios[k], states[k], stored[k], target)
-        status[k], moved[k], outputs[k], moved_stored[k] = _shadow(data, step, y, linear)
+        forcing = shared if same_engine[k] else _forcing(engines[k], data.flank_interior + 2, target)
+        step = _step_data_with(forcing, weights * speed_ratios[k], states[k], stored[k])
+        status[k], changes[k], outputs[k], moved_stored[k] = _shadow_change(data, step, y, linear)
         speeds[k] = step.forcing.piston_speed
+        steps.append(step)
+    if linear.status != OK:  # no factors to solve with: each status says so, each state stays y
+        for k in range(count):
+            moved[k] = y
+        return status, moved, outputs, moved_stored, speeds
+    lower, upper = (2, 3) if datas[0].lcp else (1, 1)
+    updates, solved = kernels.bordered_back_many(linear.window, lower, upper, linear.pivots, linear.multipliers,
+                                                 linear.solved_columns, linear.rows, linear.schur, changes)  # fmt: skip
+    for k in range(count):
+        status[k], moved[k], outputs[k], moved_stored[k] = _shadow_moved(
+            datas[k], steps[k], y, linear, status[k], solved[k], updates[k], outputs[k], moved_stored[k]
+        )
     return status, moved, outputs, moved_stored, speeds
 
 

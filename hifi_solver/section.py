@@ -39,6 +39,7 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import math
 from collections.abc import Sequence
@@ -359,7 +360,8 @@ class _Constrained:
     With a ``reference`` (the system of a section on the same mesh topology and pinned DOF, a small
     move away) P is not factorised: P^-1 r is the reference's P_0^-1 r plus one correction
     P_0^-1 (r - P P_0^-1 r), whose error is (P_0^-1 (P - P_0))^2 P^-1 r, second order in their
-    difference, corrected again until the last correction is below REFERENCE_TOLERANCE.
+    difference, corrected again until the last correction is below REFERENCE_TOLERANCE. The
+    reference keeps its P_0^-1 r for the next system with the same r (the faces' unit loads).
     """
 
     def __init__(self, stiffness: Any, rows: np.ndarray, axial: np.ndarray, pinned: int,
@@ -381,6 +383,9 @@ class _Constrained:
                              f"for one of {n} pinned at {pinned}: expected the same mesh topology")  # fmt: skip
         self.reference, self.matrix = reference, pinned_matrix
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
+        # P^-1 r of the right-hand sides solved for the systems that take this one as their
+        # reference: the unit loads of the faces are the same for every section moved from it.
+        self._solutions: dict[bytes, np.ndarray] = {}
         self.rows, self.axial = rows, axial
         with one_thread():  # as in solve(): the bits must not depend on the thread count
             self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
@@ -392,7 +397,7 @@ class _Constrained:
         rhs[self.pinned] = 0.0
         if self.reference is None:
             return self.lu.solve(rhs)
-        solution = self.reference.lu.solve(rhs)
+        solution = self.reference._solution_of(rhs).copy()
         for _ in range(MAX_CORRECTIONS):
             correction = self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
             solution += correction
@@ -402,6 +407,13 @@ class _Constrained:
         raise ValueError(f"reference: its factors do not solve this section (the last of {MAX_CORRECTIONS} corrections "
                          f"{last:.2g} of the solution, allowed {REFERENCE_TOLERANCE:g}): expected a section a small "
                          "step away")  # fmt: skip
+
+    def _solution_of(self, rhs: np.ndarray) -> np.ndarray:
+        """P^-1 rhs (rhs (n, m), its pinned row zero) by this system's own factors, kept by rhs."""
+        key = hashlib.sha1(repr(rhs.shape).encode() + np.ascontiguousarray(rhs).tobytes()).digest()
+        if key not in self._solutions:
+            self._solutions[key] = self.lu.solve(rhs)
+        return self._solutions[key]
 
     def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""

@@ -10,7 +10,11 @@ the step's residual R at its solution y (factorised once for all fields):
 where R_k is the step's residual for the system at x_k + h_k, its BDF histories taken from the
 shadow's own past states: the change of R over h_k is its derivative with respect to the field
 and to the past states along their tangents (a forward difference at a fixed y, error O(h_k);
-subtracting R(y) cancels y's own Newton residual). The shadow's outputs and stored volumes are
+subtracting R(y) cancels y's own Newton residual). R_k(y) takes the land films' surface curves to
+first order from the run's at y (hifi_solver.coupled._evaluate_near: the field moves the gaps by
+O(h_k), so the error is O(h_k^2)), whose exponentials are then paid once a step, not once a field;
+the fields that leave the engine as it is share one forcing, and one pass over the factors solves
+every field's update. The shadow's outputs and stored volumes are
 those of the moved solution y + h_k dy_k to first order: the field's at y plus the run's output
 Jacobian at y times h_k dy_k (hifi_solver.coupled._output_jacobian; NaN for the outputs no cycle
 scalar reads). A summary scalar's derivative is then the difference
@@ -99,6 +103,8 @@ class Shadows:
 
         self._datas = List([system.data for system in self.systems])
         self._engines = List([system.engine for system in self.systems])
+        # The fields that leave the engine as it is (a ring load, a land opening) share one forcing.
+        self._same_engine = np.array([_equal(system.engine, base.engine) for system in self.systems])
         self.failures: dict[str, str] = {}
         self._stepped = False  # advance() has been called (its first call compiles)
 
@@ -129,9 +135,10 @@ class Shadows:
         base = self.base
         with first:
             linear = _linearisation_step(base.data, base.engine, weights, history.states, history.stored, target, y)
-            status, moved, values, stored, speeds = _shadow_steps(self._datas, self._engines, weights,
-                                                                  self.speed_ratio, self.states, self.stored,
-                                                                  float(target), y, linear)  # fmt: skip
+            status, moved, values, stored, speeds = _shadow_steps(
+                self._datas, self._engines, self._same_engine, weights, self.speed_ratio, self.states, self.stored,
+                float(target), y, linear,
+            )  # fmt: skip
         self._check(linear.status, f"the step to {target:.4f} deg")
         self._push(status, moved, values, stored, speeds, target)
 
@@ -213,6 +220,11 @@ class Shadows:
         values = np.array([row[k] for row in self.outputs[first:last]])
         speeds = np.array([row[k] for row in self.speeds[first:last]])
         return StepRecord(angles * self.seconds_per_degree[k], angles, speeds, *values.T)
+
+
+def _equal(first: tuple, second: tuple) -> bool:
+    """Whether two NamedTuples of numbers and arrays hold the same values (NaN equal to NaN)."""
+    return all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True) for a, b in zip(first, second, strict=True))
 
 
 def shadows_of(case: Any, system: CoupledSystem, paths: Sequence[str], section_model: Any, section: Any = None, *,

@@ -100,13 +100,48 @@ def test_coupled_jacobian_matches_finite_differences(model, where):
     assert np.all(error <= allowed), f"worst entry {worst}: {analytic[worst]} vs {numeric[worst]}"
 
 
+@pytest.mark.parametrize("model", ["haggstrom", "lcp"])
+@pytest.mark.parametrize("where", ["mid-stroke", "in contact"])
+def test_an_evaluation_near_a_states_tables_is_exact_there_and_second_order_away(model, where):
+    """coupled._evaluate_near, as a shadow evaluates (its surface curves to first order from its
+    run's state): the same bits at that state, and an error falling as the square of the gap's
+    change (fitted order) at moves of 1e-2 of the gap and below (a shadow's are ~1e-8 of it, where
+    the error is round-off)."""
+    from hifi_solver.coupled import _evaluate, _evaluate_near, _land_tables
+
+    flank_contact = {"groove.contact_offset": 0.5e-6, "groove.contact_scale": 3.0} if where == "in contact" else {}
+    case = small_case(**{"interface.cavitation": model, "numerics.land_nodes": 9, "numerics.flank_nodes": 5,
+                         "numerics.elastic_modes": 3, **flank_contact})  # fmt: skip
+    system = _system(case)
+    y, inputs = _state(system, **STATES[where])
+    step = system.step_data(inputs)
+    tables = _land_tables(system.data, y)
+    at_y = _evaluate(system.data, step, y, np.bool_(False))
+    near_y = _evaluate_near(system.data, step, y, np.bool_(False), tables)
+    for exact, near in zip(at_y, near_y, strict=True):
+        np.testing.assert_array_equal(near, exact)
+    moves, errors = np.array([1e-2, 5e-3, 2.5e-3]) * STATES[where]["h_r"], []
+    for move in moves:
+        moved = y.copy()
+        moved[system.layout.index("h_r")] += move
+        exact = _evaluate(system.data, step, moved, np.bool_(False))
+        near = _evaluate_near(system.data, step, moved, np.bool_(False), tables)
+        change = np.abs(exact[2] - at_y[2]).max()  # the residual's own change, first order in the move
+        errors.append(np.abs(near[2] - exact[2]).max() / change)
+    order = np.polyfit(np.log(moves), np.log(errors), 1)[0]
+    # The error over the first-order change is first order in the move (the curves' second order);
+    # the round-off, ~1e-13 of the change at these moves, is far below it.
+    assert 0.8 < order < 1.2, (order, errors)
+    assert max(errors) < 5e-2  # 1.8 times the move over the gap here
+
+
 @pytest.mark.parametrize("model", ["haggstrom", "half_sommerfeld"])
 @pytest.mark.parametrize("where", list(STATES))
 def test_output_jacobian_matches_finite_differences(model, where):
     """The derivatives of the outputs the tangent moves to first order (coupled._output_jacobian)
     and of the stored volumes, against central differences of an evaluation; NaN rows exactly
     for the outputs it does not linearise."""
-    from hifi_solver.coupled import LINEARISED_OUTPUTS, OUTPUTS, _output_jacobian
+    from hifi_solver.coupled import LINEARISED_OUTPUTS, OUTPUTS, _land_tables, _output_jacobian
 
     flank_film = "cavitating" if where in ("mid-stroke", "near BDC") else "flooded"
     flank_contact = {"groove.contact_offset": 0.5e-6, "groove.contact_scale": 3.0} if where == "in contact" else {}
@@ -114,7 +149,8 @@ def test_output_jacobian_matches_finite_differences(model, where):
                          "numerics.flank_nodes": 5, "numerics.elastic_modes": 3, **flank_contact})  # fmt: skip
     system = _system(case)
     y, inputs = _state(system, **STATES[where])
-    d_outputs, d_stored_pressure, d_stored_border = _output_jacobian(system.data, system.step_data(inputs), y)
+    tables = _land_tables(system.data, y)
+    d_outputs, d_stored_pressure, d_stored_border = _output_jacobian(system.data, system.step_data(inputs), y, tables)
     films = d_stored_pressure.size
     d_stored = np.zeros((films, y.size))
     d_stored[np.arange(films), np.arange(films)] = d_stored_pressure
