@@ -3,20 +3,24 @@ finite differences; prints JSON.
 
     python benchmarks/bench_sensitivities.py [--designs 4] [--rounds 2] [--out FILE]
 
-Each method runs in a child process (one core, one BLAS thread) on ``--designs`` Latin hypercube
-designs of the default space (seed 1), each a new design: the child's ``TLOCR_CACHE_DIR`` is a
-fresh folder, so every design builds its finite element section model, as a design of a dataset or
-an optimisation does (the compiled kernels and the shipped surface tables are loaded before the
-clock starts, on the default design). Process time per design of:
+Each round runs in a child process (one core, one BLAS thread) on ``--designs`` Latin hypercube
+designs of the default space (seed 1), each a new design for every method: each measurement
+points ``TLOCR_CACHE_DIR`` at a fresh folder, so every design builds its finite element section
+model, as a design of a dataset or an optimisation does (the compiled kernels and the shipped
+surface tables are loaded before the clock starts, on the default design). Process time per
+design of:
 
 - ``plain``: ``simulate_cycle(case)``;
 - ``tangent``: ``simulate_cycle(case, sensitivities=paths)``, the eleven variables of the space;
 - ``forward`` and ``central``: ``finite_difference_sensitivities(case, paths, scheme=...)``.
 
-The children of the methods take turns, ``--rounds`` times (this VM has slow spells, in which
-everything runs up to twice slower): a method's time of a design is its median over the rounds,
-and its cost is the median over the designs of its time over the plain solve's. Target (issue
-30): the tangent at most 2.5 times a plain solve (stretch 1.5); differences cost about 23 (central).
+The methods of a design run one after the other, their order turning with the design and the
+round, so that a method's time and the plain solve's it is divided by are seconds apart: this VM
+has slow spells in which everything runs up to twice slower, which a method measured in a child
+of its own, minutes from the plain solve's, reads as a change of cost. A method's cost is the
+median over the designs of its time over the plain solve's of the same design and round, the
+median over the ``--rounds`` rounds. Target (issue 30): the tangent at most 2.5 times a plain
+solve (stretch 1.5); differences cost about 23 (central).
 """
 
 from __future__ import annotations
@@ -46,21 +50,25 @@ def _child(job: dict) -> dict:
     base = default_case()
     simulate_cycle(base, sensitivities=paths)  # loads the kernels (the tangent's too) and the tables
     designs = space.values(latin_hypercube(space.dimension, job["designs"], seed=1))
-    seconds, figures = [], []
-    for values in designs:
+    seconds = {method: [] for method in METHODS}
+    figures = {method: [] for method in METHODS}
+    for index, values in enumerate(designs):
         case = base.replace(**{path: float(value) for path, value in zip(paths, values, strict=True)})
-        started = time.process_time()
-        if job["method"] == "plain":
-            result = simulate_cycle(case)
-            found = {"converged": result.converged}
-        elif job["method"] == "tangent":
-            result = simulate_cycle(case, sensitivities=paths)
-            found = {"converged": result.converged, "failures": len(result.sensitivities.failures)}
-        else:
-            sensitivities = finite_difference_sensitivities(case, paths, scheme=job["method"])
-            found = {"converged": True, "failures": len(sensitivities.failures)}
-        seconds.append(time.process_time() - started)
-        figures.append(found)
+        turn = (job["round"] + index) % len(METHODS)
+        for method in METHODS[turn:] + METHODS[:turn]:
+            os.environ["TLOCR_CACHE_DIR"] = tempfile.mkdtemp(dir=job["cache"])  # a new design again
+            started = time.process_time()
+            if method == "plain":
+                result = simulate_cycle(case)
+                found = {"converged": result.converged}
+            elif method == "tangent":
+                result = simulate_cycle(case, sensitivities=paths)
+                found = {"converged": result.converged, "failures": len(result.sensitivities.failures)}
+            else:
+                sensitivities = finite_difference_sensitivities(case, paths, scheme=method)
+                found = {"converged": True, "failures": len(sensitivities.failures)}
+            seconds[method].append(time.process_time() - started)
+            figures[method].append(found)
     return {"seconds": seconds, "figures": figures}
 
 
@@ -82,24 +90,29 @@ def main(argv: list[str] | None = None) -> dict:
     runs: dict[str, list[list[float]]] = {method: [] for method in METHODS}
     started = time.perf_counter()
     for round_index in range(args.rounds):
+        with tempfile.TemporaryDirectory() as cache:
+            job = json.dumps({"designs": args.designs, "round": round_index, "cache": cache})
+            child_environment = {**environment, "TLOCR_CACHE_DIR": cache}
+            completed = subprocess.run([sys.executable, __file__, "--child"], input=job, capture_output=True,
+                                       text=True, env=child_environment, check=False)  # fmt: skip
+        if completed.returncode != 0:
+            raise SystemExit(f"bench_sensitivities: the child of round {round_index + 1} failed:\n"
+                             f"{completed.stderr[-2000:]}")  # fmt: skip
+        child = json.loads(completed.stdout.strip().splitlines()[-1])
         for method in METHODS:
-            job = json.dumps({"method": method, "designs": args.designs})
-            with tempfile.TemporaryDirectory() as cache:
-                child_environment = {**environment, "TLOCR_CACHE_DIR": cache}
-                completed = subprocess.run([sys.executable, __file__, "--child"], input=job, capture_output=True,
-                                           text=True, env=child_environment, check=False)  # fmt: skip
-            if completed.returncode != 0:
-                raise SystemExit(f"bench_sensitivities: the {method} child failed:\n{completed.stderr[-2000:]}")
-            child = json.loads(completed.stdout.strip().splitlines()[-1])
-            if not all(found["converged"] and not found.get("failures") for found in child["figures"]):
-                raise SystemExit(f"bench_sensitivities: a {method} design failed: {child['figures']}")
-            runs[method].append(child["seconds"])
-            print(f"[bench_sensitivities] round {round_index + 1}/{args.rounds}, {method}: "
-                  f"{statistics.median(child['seconds']):.3f} s per design", file=sys.stderr, flush=True)  # fmt: skip
+            if not all(found["converged"] and not found.get("failures") for found in child["figures"][method]):
+                raise SystemExit(f"bench_sensitivities: a {method} design failed: {child['figures'][method]}")
+            runs[method].append(child["seconds"][method])
+        print(f"[bench_sensitivities] round {round_index + 1}/{args.rounds}: " + ", ".join(
+            f"{method} {statistics.median(child['seconds'][method]):.3f} s" for method in METHODS) + " per design",
+            file=sys.stderr, flush=True)  # fmt: skip
     per_design = {method: [statistics.median(times) for times in zip(*rounds, strict=True)]
                   for method, rounds in runs.items()}  # fmt: skip
-    ratios = {method: statistics.median(t / p for t, p in zip(per_design[method], per_design["plain"], strict=True))
-              for method in METHODS if method != "plain"}  # fmt: skip
+    # Each design's time over the plain solve's of the same round (seconds apart), its median over the rounds.
+    ratios = {method: statistics.median(
+        statistics.median(t / p for t, p in zip(times, plain, strict=True))
+        for times, plain in zip(zip(*runs[method], strict=True), zip(*runs["plain"], strict=True), strict=True))
+        for method in METHODS if method != "plain"}  # fmt: skip
     figures = {
         "benchmark": "bench_sensitivities",
         "solver_version": SOLVER_VERSION,
