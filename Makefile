@@ -41,7 +41,7 @@ validate: install
 	$(BIN)/python -m pytest -m slow $(PYTEST_ARGS)
 
 # Each benchmark prints one JSON object. The robustness run (200 cycle simulations, most of an
-# hour on 2 cores) and the optimisation runs (the efficiency run's eight arms, 200 solver runs a
+# hour on 2 cores) and the optimisation runs (the efficiency run's eleven arms, 200 solver runs a
 # seed each, and a 300-design warm-start dataset; the two-objective run's three arms: hours) have
 # their own targets.
 LONG_BENCHMARKS := benchmarks/bench_robustness.py benchmarks/bench_optimize_efficiency.py \
@@ -59,8 +59,8 @@ EFFICIENCY_WARM ?= data/efficiency-warm
 EFFICIENCY_PAGE := docs/benchmarks/optimize-efficiency/optimize_efficiency.json
 efficiency: install
 	$(BIN)/tlocr generate --n 300 --seed 1 --out $(EFFICIENCY_WARM) --workers 2 --no-track
-	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 25 50 100 200 --seeds 5 --gp-seeds 3 \
-		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa slsqp_sensitivities qlognei loop loop_gradients loop_warm --warm-data $(EFFICIENCY_WARM) \
+	$(BIN)/python benchmarks/bench_optimize_efficiency.py --budgets 25 50 100 200 --seeds 5 --gp-seeds 5 \
+		--workers 2 --arms tpe_independent tpe gp slsqp cobyqa slsqp_sensitivities qlognei scbo loop loop_gradients loop_warm --warm-data $(EFFICIENCY_WARM) \
 		--loop-budget 100 --cache results/efficiency --polish 60 --resolve --report docs/benchmarks/optimize-efficiency \
 		$(if $(wildcard $(EFFICIENCY_PAGE)),--known $(EFFICIENCY_PAGE))
 	$(BIN)/python benchmarks/bench_optimize_pareto.py --budgets 25 50 100 --seeds 3 --workers 2 \

@@ -25,6 +25,11 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
 - ``qlognei``: BoTorch's constrained qLogNoisyExpectedImprovement in its tutorial's closed loop
   (:func:`run_botorch`): the default design, 10 Sobol' designs of the whole cube, then batches of
   ``--workers`` designs on a GP of the objective and the constrained outputs.
+- ``scbo``: SCBO, BoTorch's scalable constrained Bayesian optimisation in its tutorial's form
+  (:func:`run_botorch` with ``method="scbo"``): the same start, then batches of ``--workers``
+  designs by constrained Thompson sampling in a trust region about the best design (the feasible
+  best, else the least violating), on one GP per output, the region doubling after
+  SCBO_SUCCESSES improving batches and halving after max(4, d) / batch failing ones.
 - ``loop``: pipelines.workflows.loop.optimize from an empty store: the default design (the reference), the
   loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen on
   its Gaussian processes (pipelines.workflows.loop's docstring).
@@ -43,9 +48,9 @@ median over its seeds; the strongest arm's (the lowest) is *the* target. Runs to
 an arm needs for a feasible design at or below it, per seed (None where a seed never gets there
 within its runs), and their median, min and max, a seed that never got there counting as more
 than any. The loop arms may run fewer runs than the largest budget (``--loop-budget``); the
-budgets beyond have no figure. ``--gp-seeds`` runs the gp arm on fewer seeds: its own model
-fitting, not its solver runs, makes it the slowest arm (958 to 1251 s a seed here against 183 to
-276 s for the multivariate TPE's 200 solves, both beside other arms).
+budgets beyond have no figure. ``--gp-seeds`` and ``--botorch-seeds`` run the gp arm and the BoTorch
+arms on fewer seeds, where their own model fitting, not their solver runs, costs the most (on
+solver 0.4.1, 100 runs a seed: GPSampler 73 to 276 s, qLogNEI about 4.4 s of its own CPU a run).
 
 With ``--cache DIR`` each finished arm of a seed is kept in DIR (JSON, written atomically) and
 read back by a rerun with the same settings (for a budget no larger than the kept runs: an arm's
@@ -101,7 +106,7 @@ OUTPUTS = ("fmep_total", "moft_min_upper", "moft_min_lower", "contact_pressure_m
 OBJECTIVE = ("fmep_total",)
 SAMPLER_ARMS = ("tpe_independent", "tpe", "gp")
 LOCAL_ARMS = ("slsqp", "cobyqa", "slsqp_sensitivities")
-BOTORCH_ARMS = ("qlognei",)
+BOTORCH_ARMS = ("qlognei", "scbo")
 LOOP_ARMS = ("loop", "loop_gradients", "loop_warm")  # loop_warm last: the default arms are all but it
 ARMS = SAMPLER_ARMS + LOCAL_ARMS + BOTORCH_ARMS + LOOP_ARMS
 # The local arms' difference step and COBYQA's first trust radius, in the unit cube. The step: as
@@ -111,6 +116,12 @@ LOCAL_STEP, LOCAL_RADIUS = 1e-3, 0.1
 # The qlognei arm: Sobol' designs of the whole cube after the default design (GPSampler's 10
 # startup trials), and optimize_acqf's restarts and raw samples (the BoTorch tutorials' 10 and 512).
 BOTORCH_INITIAL, BOTORCH_RESTARTS, BOTORCH_RAW_SAMPLES = 10, 10, 512
+# The scbo arm, as BoTorch's SCBO tutorial (Eriksson and Poloczek 2021) sets it: Thompson
+# candidates, the trust region's first, least and largest edge (unit cube), its successes before
+# it doubles, the objective's relative gain that counts as one, and the GP's noise bounds
+# (standardised outputs) and length-scale bounds (unit cube).
+SCBO_CANDIDATES, SCBO_LENGTH, SCBO_LENGTH_MIN, SCBO_LENGTH_MAX = 2000, 0.8, 0.5**7, 1.6
+SCBO_SUCCESSES, SCBO_GAIN, SCBO_NOISE, SCBO_LENGTHSCALE = 10, 1e-3, (1e-8, 1e-3), (0.005, 4.0)
 # Runs to within these fractions of the reference optimum f* (issue 31).
 REFERENCE_TOLERANCES = (1e-2, 1e-3, 3e-4)
 
@@ -457,7 +468,7 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
 
 
 def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None,
-                objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
+                objectives: Sequence[str] = OBJECTIVE, method: str = "qlognei") -> dict[str, Any]:  # fmt: skip
     """BoTorch's constrained closed loop (its tutorial's form) on the solver for ``runs`` solver
     runs: the default design, BOTORCH_INITIAL designs of a scrambled Sobol' sample of the whole
     unit cube (seeded by ``seed``), then batches of ``workers`` designs maximising
@@ -468,8 +479,10 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
     outputs (Matern-5/2 ARD, BoTorch's dimension-scaled priors and its Standardize outcome
     transform) refitted each round on every converged run, in the unit cube of the ring variables
     (log units where log-scaled); optimize_acqf with BOTORCH_RESTARTS restarts from
-    BOTORCH_RAW_SAMPLES raw samples. A failed solve is a run the model does not see. One torch
-    thread, seeded per round. Same result shape as :func:`run_sampler`."""
+    BOTORCH_RAW_SAMPLES raw samples. With ``method="scbo"`` (one objective) the batches are
+    SCBO's instead (:class:`_ScboRegion`: Thompson samples of one GP per output in a trust
+    region). A failed solve is a run the model does not see. One torch thread, seeded per round.
+    Same result shape as :func:`run_sampler`."""
     import multiprocessing
     import warnings
     from concurrent.futures import ProcessPoolExecutor
@@ -495,7 +508,11 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
 
     space, base = _ring_space(), default_case()
     variables = space.variables
-    arm = "qlognei" if len(objectives) == 1 else "qnehvi"
+    if method not in BOTORCH_ARMS or (method == "scbo" and len(objectives) != 1):
+        raise ValueError(f"method {method!r} is not allowed for {len(objectives)} objectives: expected qlognei, "
+                         "or scbo for one objective")  # fmt: skip
+    arm = method if len(objectives) == 1 else "qnehvi"
+    region = _ScboRegion(len(variables), workers) if method == "scbo" else None
     started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
     inputs: list[Any] = []  # unit points of the converged runs
@@ -547,29 +564,140 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
                 warnings.filterwarnings("ignore", "Negative variance values detected", NumericalWarning)
                 torch.manual_seed(seed * 1000 + len(history))
                 x, y = (torch.tensor(np.array(a), dtype=torch.float64) for a in (inputs, outputs))
-                model = SingleTaskGP(x, y, outcome_transform=Standardize(m=y.shape[1]))
-                fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
-                limits = [violation(k) for k in range(len(constraints))]
-                if len(objectives) == 1:
-                    acquisition = qLogNoisyExpectedImprovement(
-                        model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
-                        constraints=limits)  # fmt: skip
+                if region is not None:
+                    chosen = region.batch(x, -y[:, 0], _violations(y, constraints), batch)
                 else:
-                    # Maximised: the negated objectives, about the default design's (the first run's).
-                    reference = [-v for v in outputs[0][: len(objectives)]]
-                    acquisition = qLogNoisyExpectedHypervolumeImprovement(
-                        model, reference, x, constraints=limits, prune_baseline=True,
-                        objective=WeightedMCMultiOutputObjective(-torch.ones(len(objectives), dtype=torch.float64),
-                                                                 outcomes=list(range(len(objectives)))),
-                    )  # fmt: skip
-                chosen, _ = optimize_acqf(acquisition, bounds=bounds, q=batch, num_restarts=BOTORCH_RESTARTS,
-                                          raw_samples=BOTORCH_RAW_SAMPLES)  # fmt: skip
+                    model = SingleTaskGP(x, y, outcome_transform=Standardize(m=y.shape[1]))
+                    fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+                    limits = [violation(k) for k in range(len(constraints))]
+                    if len(objectives) == 1:
+                        acquisition = qLogNoisyExpectedImprovement(
+                            model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
+                            constraints=limits)  # fmt: skip
+                    else:
+                        # Maximised: the negated objectives, about the default design's (the first run's).
+                        reference = [-v for v in outputs[0][: len(objectives)]]
+                        acquisition = qLogNoisyExpectedHypervolumeImprovement(
+                            model, reference, x, constraints=limits, prune_baseline=True,
+                            objective=WeightedMCMultiOutputObjective(-torch.ones(len(objectives), dtype=torch.float64),
+                                                                     outcomes=list(range(len(objectives)))),
+                        )  # fmt: skip
+                    chosen, _ = optimize_acqf(acquisition, bounds=bounds, q=batch, num_restarts=BOTORCH_RESTARTS,
+                                              raw_samples=BOTORCH_RAW_SAMPLES)  # fmt: skip
+            known = len(outputs)
             solve(chosen.detach().numpy())
+            if region is not None:
+                new = torch.tensor(np.array(outputs[known:], dtype=float).reshape(-1, 1 + len(constraints)),
+                                   dtype=torch.float64)  # fmt: skip
+                region.update(-new[:, 0], _violations(new, constraints))  # the batch's converged runs
     finally:
         if pool is not None:
             pool.shutdown()
     return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started,
             "cpu_seconds": time.process_time() - cpu}  # fmt: skip
+
+
+def _violations(y: Any, constraints: Sequence[Any]) -> Any:
+    """Each constraint's relative violation (n, c) of the outputs y (n, 1 + c) [their units]: <= 0 met."""
+    import torch
+
+    columns = [(1.0 if c.kind == "max" else -1.0) * (y[:, 1 + k] - c.bound) / abs(c.bound)
+               for k, c in enumerate(constraints)]  # fmt: skip
+    return torch.stack(columns, dim=-1)
+
+
+class _ScboRegion:
+    """SCBO's trust region (BoTorch's tutorial, Eriksson and Poloczek 2021): an edge ``length``
+    (unit cube) about the best design, doubling after SCBO_SUCCESSES batches whose best improved
+    (by SCBO_GAIN relative, or became feasible, or, while none is, violated less) and halving
+    after max(4, d) / batch failing ones; below SCBO_LENGTH_MIN it starts again at SCBO_LENGTH
+    about the same best (the tutorial stops there; this benchmark spends its budget)."""
+
+    def __init__(self, dimension: int, batch: int) -> None:
+        self.dimension = dimension
+        self.length = SCBO_LENGTH
+        self.failure_tolerance = math.ceil(max(4.0 / batch, dimension / batch))
+        self.successes = self.failures = 0
+        self.best_value = -math.inf  # maximised: -fmep_total
+        self.best_violations: Any = None  # (c,), None before any run
+        self.restarts = 0
+
+    @staticmethod
+    def best_index(values: Any, violations: Any) -> int:
+        """The best of values (n,) (maximised) among the rows meeting every constraint (n, c) of
+        ``violations``, else the least total violation."""
+        feasible = (violations <= 0).all(dim=-1)
+        if feasible.any():
+            return int(values.masked_fill(~feasible, -math.inf).argmax())
+        return int(violations.clamp(min=0).sum(dim=-1).argmin())
+
+    def update(self, values: Any, violations: Any) -> None:
+        """The region after a batch of converged runs (values (n,), violations (n, c); n may be 0)."""
+        improved = False
+        if len(values):
+            best = self.best_index(values, violations)
+            value, violation = float(values[best]), violations[best]
+            if self.best_violations is None:
+                improved = True
+            elif bool((violation <= 0).all()):
+                improved = value > self.best_value + SCBO_GAIN * abs(self.best_value) \
+                    or bool((self.best_violations > 0).any())  # fmt: skip
+            else:
+                improved = float(violation.clamp(min=0).sum()) < float(self.best_violations.clamp(min=0).sum())
+            if improved:
+                self.best_value, self.best_violations = value, violation
+        self.successes, self.failures = (self.successes + 1, 0) if improved else (0, self.failures + 1)
+        if self.successes == SCBO_SUCCESSES:
+            self.length, self.successes = min(2.0 * self.length, SCBO_LENGTH_MAX), 0
+        elif self.failures == self.failure_tolerance:
+            self.length, self.failures = self.length / 2.0, 0
+        if self.length < SCBO_LENGTH_MIN:
+            self.length, self.restarts = SCBO_LENGTH, self.restarts + 1
+
+    def batch(self, x: Any, values: Any, violations: Any, count: int) -> Any:
+        """``count`` designs (count, d) by constrained Thompson sampling (one draw of the posterior
+        of each output's GP, fitted on x (n, d), values (n,) and violations (n, c)) among
+        SCBO_CANDIDATES perturbations of the best design in the region: each coordinate replaced
+        by a scrambled Sobol' point's with probability min(1, 20 / d), at least one."""
+        import torch
+        from botorch.generation.sampling import ConstrainedMaxPosteriorSampling
+        from botorch.models import ModelListGP
+
+        dimension = self.dimension
+        center = x[self.best_index(values, violations)]
+        low = (center - self.length / 2).clamp(0.0, 1.0)
+        high = (center + self.length / 2).clamp(0.0, 1.0)
+        sobol = torch.quasirandom.SobolEngine(dimension, scramble=True)
+        perturbed = low + (high - low) * sobol.draw(SCBO_CANDIDATES).to(torch.float64)
+        mask = torch.rand(SCBO_CANDIDATES, dimension) <= min(20.0 / dimension, 1.0)
+        untouched = torch.where(mask.sum(dim=1) == 0)[0]
+        mask[untouched, torch.randint(0, dimension, size=(len(untouched),))] = True
+        candidates = center.expand(SCBO_CANDIDATES, dimension).clone()
+        candidates[mask] = perturbed[mask]
+        models = [self._fitted(x, column) for column in (values, *violations.T)]
+        sampling = ConstrainedMaxPosteriorSampling(model=models[0], constraint_model=ModelListGP(*models[1:]),
+                                                   replacement=False)  # fmt: skip
+        with torch.no_grad():
+            return sampling(candidates, num_samples=count)
+
+    def _fitted(self, x: Any, column: Any) -> Any:
+        """The tutorial's GP of one output: Matern-5/2 ARD in a scale kernel, bounded noise and
+        length scales, standardised output, fitted by marginal likelihood."""
+        from botorch.fit import fit_gpytorch_mll
+        from botorch.models import SingleTaskGP
+        from botorch.models.transforms.outcome import Standardize
+        from gpytorch.constraints import Interval
+        from gpytorch.kernels import MaternKernel, ScaleKernel
+        from gpytorch.likelihoods import GaussianLikelihood
+        from gpytorch.mlls import ExactMarginalLogLikelihood
+
+        kernel = ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=self.dimension,
+                                          lengthscale_constraint=Interval(*SCBO_LENGTHSCALE)))  # fmt: skip
+        model = SingleTaskGP(x, column[:, None], covar_module=kernel,
+                             likelihood=GaussianLikelihood(noise_constraint=Interval(*SCBO_NOISE)),
+                             outcome_transform=Standardize(m=1))  # fmt: skip
+        fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+        return model
 
 
 # -- the surrogate loop -------------------------------------------------------------------------
@@ -777,8 +905,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     return run_local(arm, largest, workers=args.workers, simulate=simulate)
             elif arm in BOTORCH_ARMS:
 
-                def work(seed: int = seed) -> dict[str, Any]:
-                    return run_botorch(seed, largest, workers=args.workers, simulate=simulate)
+                def work(seed: int = seed, arm: str = arm) -> dict[str, Any]:
+                    return run_botorch(seed, largest, workers=args.workers, simulate=simulate, method=arm)
             else:
                 warm = args.warm_data if arm == "loop_warm" else None
                 runs = loop_budget

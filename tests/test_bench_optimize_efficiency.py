@@ -46,12 +46,12 @@ def test_synthetic_solver_keeps_the_scalars_and_varies_the_curves(bench):
         assert not (results[0].curves[name] == results[1].curves[name]).all(), name
 
 
-@pytest.mark.parametrize("arm", ["tpe", "gp", "qlognei"])
+@pytest.mark.parametrize("arm", ["tpe", "gp", "qlognei", "scbo"])
 def test_a_model_based_arm_counts_the_default_design_and_judges_every_run(bench, report, arm):
-    """Optuna's samplers and BoTorch's qLogNEI (13 runs: the default, 10 Sobol' designs, 2 of its own)."""
-    if arm == "qlognei":
+    """Optuna's samplers, BoTorch's qLogNEI and SCBO (13 runs: the default, 10 Sobol' designs, 2 of their own)."""
+    if arm in bench.BOTORCH_ARMS:
         runs = 13
-        result = bench.run_botorch(0, runs, workers=1, simulate=bench.synthetic_solver)
+        result = bench.run_botorch(0, runs, workers=1, simulate=bench.synthetic_solver, method=arm)
     else:
         runs = 16
         result = bench.run_sampler(arm, 0, runs, workers=1, simulate=bench.synthetic_solver)
@@ -76,6 +76,44 @@ def test_a_model_based_arm_counts_the_default_design_and_judges_every_run(bench,
     assert bench.best_within([dict(first, feasible=False)], 1) is None
     assert bench.runs_to_target(result["runs"], bests[-1]) <= runs
     assert bench.runs_to_target(result["runs"], 0.0) is None
+
+
+def test_scbo_region_doubles_halves_and_starts_again_by_the_tutorials_rules(bench):
+    import torch
+
+    region = bench._ScboRegion(9, 2)
+    assert region.failure_tolerance == 5  # ceil(max(4 / 2, 9 / 2))
+    feasible, violated = torch.tensor([[-0.1, -0.2]]), torch.tensor([[0.3, -0.2]])
+    region.update(torch.tensor([-100.0]), violated)  # the first batch is a success, feasible or not
+    region.update(torch.tensor([-90.0]), torch.tensor([[0.1, -0.2]]))  # violates less: a success
+    region.update(torch.tensor([-95.0]), feasible)  # the first feasible one: a success
+    assert (region.successes, region.best_value) == (3, -95.0)
+    region.update(torch.tensor([-95.0 + 0.5e-3 * 95]), feasible)  # below SCBO_GAIN: a failure
+    assert (region.successes, region.failures, region.best_value) == (0, 1, -95.0)
+    for value in range(10):  # ten improving batches double the edge
+        region.update(torch.tensor([-94.0 + value]), feasible)
+    assert region.length == 2 * bench.SCBO_LENGTH
+    assert region.successes == 0
+    for _ in range(9):
+        region.update(torch.tensor([]), torch.empty(0, 2))  # nothing converged: a failure
+    assert region.length == bench.SCBO_LENGTH_MAX / 2 == bench.SCBO_LENGTH
+    assert region.failures == 4
+    for _ in range(5 * 8 + 1):
+        region.update(torch.tensor([-1000.0]), feasible)  # worse: failures halve it below its least
+    assert region.restarts == 1
+    assert region.length < bench.SCBO_LENGTH
+    best = region.best_index(torch.tensor([3.0, 5.0, 4.0]), torch.tensor([[0.0], [0.1], [-0.1]]))
+    assert best == 2  # the best feasible, not the best
+    assert region.best_index(torch.tensor([3.0, 5.0]), torch.tensor([[0.2], [0.1]])) == 1  # least violating
+    with pytest.raises(ValueError, match="scbo"):
+        bench.run_botorch(
+            0,
+            3,
+            workers=1,
+            simulate=bench.synthetic_solver,
+            method="scbo",
+            objectives=("fmep_total", "oil_left_downstroke"),
+        )
 
 
 @pytest.mark.parametrize("arm", ["slsqp", "cobyqa"])
