@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipelines.workflows.search import Constraint, Objective
-from pipelines.workflows.sqp import WALK_TOLERANCE, Problem, front_walk, replay
+from pipelines.workflows.sqp import SQP, WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
 
 OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
 # Two quadratic bowls in the unit cube of the ring variables: the front between their minima is
@@ -162,3 +162,120 @@ def test_a_constraint_bounds_the_walk_by_its_margin():
     assert np.all(violations <= 0)  # SLSQP's converged points lie within its tolerance of the margin's bound
     # the rays of more weight on the first end on it
     assert np.any(violations >= -2 * WALK_MARGIN)
+
+
+def _two_wells(unit, ring, member=SQP):
+    """A verified design of one objective with two wells: a shallow one at A (1.5 at its bottom)
+    and a deep one at C (1.0), each a Gaussian dip of width WELL in the unit cube."""
+    unit = np.asarray(unit, dtype=float)
+    at = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(ring)])
+    slopes = np.array([x * math.log(v.high / v.low) if v.log_scale else v.high - v.low
+                       for v, x in zip(ring, at, strict=True)])  # fmt: skip
+    value, gradient = 2.0, np.zeros(unit.size)
+    for centre, depth in ((A, 0.5), (C, 1.0)):
+        dip = depth * math.exp(-np.sum((unit - centre) ** 2) / WELL)
+        value -= dip
+        gradient += dip * 2 * (unit - centre) / WELL
+    return {"unit": unit.tolist(), "member": member, "verified": {"ok": True},
+            "solver": {"fmep_total": [value]}, "gradients": {"fmep_total": [list(gradient / slopes)]}}  # fmt: skip
+
+
+C, WELL = 0.7, 0.3
+
+
+def test_one_objective_restarts_its_slsqp_from_the_best_model_design_far_from_the_basins_found():
+    ring = _ring()
+    start = np.full(len(ring), A + 0.05)
+    reference = _two_wells(start, ring)
+    reference.pop("member")  # the reference carries no member: it is the first start
+    near_first = _two_wells(np.full(len(ring), A + 0.02), ring, member="ei")  # in the first well: not a start
+    far_worse = _two_wells(np.full(len(ring), 0.95), ring, member="ei")  # far, but above the next one
+    far_better = _two_wells(np.full(len(ring), C - 0.2), ring, member=0)  # a Thompson draw on the deep well's side
+    failed = _two_wells(np.full(len(ring), C), ring, member="ei")
+    failed["verified"] = {"ok": False}  # the best point of all, but its solve failed
+    designs, scale = [reference, near_first, far_worse, far_better, failed], 2.0
+    labels = []
+    for _ in range(300):
+        points = front_walk(designs, start, OBJECTIVES[:1], (), ring, [scale], 2)
+        if not points:
+            break
+        ((unit, problem),) = points
+        labels.append(problem.label)
+        designs.append(_two_wells(unit, ring) | {"problem": problem.label})
+    assert not points  # no model design is left far from the starts and ends
+    # from the default design to the shallow well, from the Thompson draw to the deep one, from
+    # far_worse (0.75 from the deep well's bottom) there too
+    assert list(dict.fromkeys(labels)) == ["fmep_total", "fmep_total, start 2", "fmep_total, start 3"]
+    ends = {label: [d for d in designs if d.get("problem") == label][-1]["unit"] for label in labels}
+    np.testing.assert_allclose(ends["fmep_total"], A, atol=1e-2)
+    np.testing.assert_allclose(ends["fmep_total, start 2"], C, atol=1e-2)
+    np.testing.assert_allclose(ends["fmep_total, start 3"], C, atol=1e-2)
+    # the first restart's rule: not the failed design, not the one in the first well
+    first = np.asarray(ends["fmep_total"])
+    np.testing.assert_array_equal(restart(designs, [start], [first], OBJECTIVES[0], (), ring, scale),
+                                  far_better["unit"])  # fmt: skip
+    # a model design found later, of less merit than far_better and far from every start and end,
+    # takes its place as the first restart's start: the choice follows the record as it is
+    later = _two_wells(np.full(len(ring), C + 0.1), ring, member="ei")
+    ((unit, problem),) = front_walk([*designs, later], start, OBJECTIVES[:1], (), ring, [scale], 2)
+    assert problem.label == "fmep_total, start 2"
+    assert problem.start == tuple(later["unit"])
+
+
+def test_an_slsqp_whose_best_feasible_value_stalls_has_converged_at_that_best(monkeypatch):
+    """STALL points in a row that do not lower the best feasible value by the tolerance end the
+    problem there (SLSQP's own test can be kept from passing by a constraint's noise)."""
+    import scipy.optimize
+
+    from pipelines.workflows.sqp import STALL, STALL_START
+
+    ring = _ring()
+    units = [np.full(len(ring), 0.1 + 0.05 * k) for k in range(STALL + 3)]
+    values = [1.0, 0.9, 0.95, 0.9 - 1e-7, 0.92, 0.91, 0.93, 0.5]  # the last beyond the stall: never asked
+    assert len(units) < STALL_START
+    flat = [[0.0] * len(ring)]  # the gradients: SLSQP's asks are scripted here
+    designs = [{"unit": u.tolist(), "member": SQP, "verified": {"ok": True}, "solver": {"fmep_total": [v]},
+                "gradients": {"fmep_total": flat}} for u, v in zip(units, values, strict=True)]  # fmt: skip
+
+    def scripted(fun, start, jac, **options):  # SLSQP asking for the points in order
+        for u in units:
+            fun(u)
+        fun(units[-1] + 0.05)
+
+    monkeypatch.setattr(scipy.optimize, "minimize", scripted)
+    problem = Problem(OBJECTIVES[0], (), tuple(units[0]), 1.0, tolerance=1e-6)
+    asked, final = replay(designs[: 2 + STALL], problem, ring)
+    assert asked is None
+    assert final is designs[1]  # 0.9 - 1e-7 is no gain of 1e-6
+    asked, _ = replay(designs[: 1 + STALL], problem, ring)  # one point short of the stall: it asks for it
+    np.testing.assert_array_equal(asked, units[1 + STALL])
+    # no point lowered the start's value: STALL_START points, the SLSQP still on its way
+    rising = [d | {"solver": {"fmep_total": [1.0 + 0.01 * k]}} for k, d in enumerate(designs)]
+    asked, _ = replay(rising, problem, ring)
+    np.testing.assert_array_equal(asked, units[-1] + 0.05)  # past the script's points: it asked for more
+
+
+def test_a_restart_ranks_the_model_designs_by_value_plus_violation():
+    """:func:`restart`'s merit: the objective over its scale plus the constraints' total relative
+    violation, so that a nearly feasible design of a low value starts before a feasible poor one."""
+    ring = _ring()
+    bound = Constraint("oil_left_downstroke", 1.0, "max")
+
+    def design(at, value, oil, member="ei", ok=True):
+        gradient = [[0.0] * len(ring)]
+        return {"unit": [at] * len(ring), "member": member, "verified": {"ok": ok},
+                "solver": {"fmep_total": [value], "oil_left_downstroke": [oil]},
+                "gradients": {"fmep_total": gradient, "oil_left_downstroke": gradient}}  # fmt: skip
+
+    feasible_poor = design(0.9, 1.5, 0.9)  # merit 1.5
+    nearly = design(0.8, 1.2, 1.1)  # 1.2 + 0.1
+    far_off = design(0.7, 1.0, 2.0)  # 1.0 + 1.0
+    failed = design(0.6, 0.5, 0.5, ok=False)
+    asked = design(0.5, 0.5, 0.5, member=SQP)  # the SQP's own point
+    designs = [feasible_poor, nearly, far_off, failed, asked]
+    assert merit(nearly, OBJECTIVES[0], (bound,), ring, 1.0) == pytest.approx(1.3)
+    chosen = restart(designs, [np.zeros(len(ring))], [], OBJECTIVES[0], (bound,), ring, 1.0)
+    np.testing.assert_array_equal(chosen, nearly["unit"])
+    # within RESTART_DISTANCE of a start or end it is not a start: the feasible one is next
+    chosen = restart(designs, [np.zeros(len(ring))], [np.full(len(ring), 0.8)], OBJECTIVES[0], (bound,), ring, 1.0)
+    np.testing.assert_array_equal(chosen, feasible_poor["unit"])

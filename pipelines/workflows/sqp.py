@@ -10,8 +10,12 @@ replay retraces its path exactly and a resumed loop asks for the same points; it
 record (points within MATCH of a verified design are taken as it, so that round-off in the
 replay cannot fork the path). The other designs of a round are chosen by the region's model as
 without gradients (expected improvement over the whole cube, Thompson draws), and a design of
-theirs that SLSQP asks for later is answered from the record too. Once SLSQP has converged,
-the first design is the model mean's again.
+theirs that SLSQP asks for later is answered from the record too. SLSQP finds the optimum of
+its start's basin only: once it has converged, another starts (:func:`restart`) from the best
+feasible design of the model's far from every earlier start and end (the model's expected
+improvement over the whole cube is the loop's search for other basins), up to MAX_STARTS; each
+start is a design of the record, so the replay retraces them all. Once no design is left to
+start from, the first design is the model mean's again.
 
 The problem SLSQP sees is the one of the arm ``slsqp_sensitivities`` of
 benchmarks/bench_optimize_efficiency.py: the unit cube of the ring variables (log units where
@@ -45,19 +49,42 @@ from numpy.typing import NDArray
 __all__ = [
     "MATCH",
     "MAX_ITERATIONS",
+    "MAX_STARTS",
+    "RESTART_DISTANCE",
     "SQP",
+    "STALL",
+    "STALL_START",
     "Problem",
     "Ray",
     "front_walk",
+    "merit",
     "replay",
+    "restart",
     "slsqp_view",
     "unit_gradients",
 ]
 
 # What the loop's designs chosen by the SQP are recorded as (their ``member``).
 SQP = "sqp"
-# SLSQP's iterations at most and its tolerance on the objective's change (relative to the default's).
-MAX_ITERATIONS, TOLERANCE = 100, 1e-9
+# SLSQP's iterations at most and its tolerance on the objective's change (relative to the
+# default's). The solver's FMEP carries 0.01-0.03 Pa of step-control noise (issue 31), 2e-6 to
+# 5e-6 of the default's: a tolerance below it keeps SLSQP crawling along an active constraint
+# (at 1e-9 it spent 70 runs from the default design, 3077.4 Pa after 25 and 3077.0 after 70),
+# runs a restart could use. 1e-5 is 0.06 Pa, a fifteenth of 0.03 % of the ring problem's optimum.
+MAX_ITERATIONS, TOLERANCE = 100, 1e-5
+# One objective's SLSQPs at most (the first from the default design, the others restarts), and
+# how far (unit cube, Euclidean) a restart's design must lie from every earlier start and end:
+# a quarter of a variable's range, where the ring problem's two basins found so far are some
+# 0.6 apart (web solid fraction 0.49 against 0.8, radial width 2.67 against 2.20 mm).
+MAX_STARTS, RESTART_DISTANCE = 8, 0.25
+# A Problem's SLSQP has converged once STALL points in a row (solver runs) did not lower its
+# best feasible value by its tolerance, once one has lowered its start's; STALL_START before that,
+# while it crosses infeasible designs towards the constraints' boundary (5 in a row on the ring
+# problem from the default design). SLSQP's own test also asks the constraints' violation below
+# the tolerance, which the peak contact pressure's kinks (1e-4 relative) can deny for good: from
+# the default design it crawled 16 runs at 3078.0-3078.2 Pa, in and out of feasibility (by
+# 1e-5 to 5e-4 of a constraint), which a restart can use.
+STALL, STALL_START = 5, 15
 # How far (unit cube, largest coordinate) a point SLSQP asks for may be from a verified design to
 # be that design: far above the replay's round-off (1e-15 seen), far below any step it takes.
 MATCH = 1e-10
@@ -73,6 +100,10 @@ WALK_TOLERANCE = 1e-3
 WALK_MARGIN = WALK_TOLERANCE
 # The walk's rays at most: the bisection of the weights to a 64th.
 WALK_RAYS = 63
+
+
+class _Stalled(Exception):
+    """SLSQP's last STALL points did not lower its best feasible value by its tolerance."""
 
 
 class _Asked(Exception):
@@ -131,7 +162,9 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequ
     """SLSQP on ``problem`` replayed on the verified ``designs`` (each with ``unit``, ``verified``
     (its ``ok``), ``solver`` {name: per point} and ``gradients`` {name: per point, per
     variable}): (the next point it asks for (r,), None), or (None, the verified design of its last
-    point) once it has converged or spent MAX_ITERATIONS."""
+    point) once it has converged or spent MAX_ITERATIONS; a :class:`Problem`'s SLSQP has also
+    converged once STALL points in a row did not lower its best feasible value by its tolerance,
+    and its design is then that best one."""
     from scipy.optimize import minimize
 
     known = [d for d in designs if d.get("gradients")]
@@ -149,11 +182,21 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequ
     if isinstance(problem, Ray):
         return _replay_ray(problem, known, index_of, ring)
     answers: dict[int, dict[str, NDArray | float]] = {}
+    # The best feasible point so far, its value, the points answered since, and whether a point
+    # after the start (the first answered) has lowered it.
+    best = {"index": None, "value": math.inf, "since": 0, "moved": False}
 
     def at(u: NDArray) -> dict[str, Any]:
         index = index_of(u)
         if index not in answers:
-            answers[index] = slsqp_view(known[index], problem.objective, problem.constraints, ring, problem.scale)
+            view = slsqp_view(known[index], problem.objective, problem.constraints, ring, problem.scale)
+            if _value_if_feasible(view) < best["value"] - problem.tolerance:
+                best.update(index=index, value=view["value"], since=0, moved=bool(answers))
+            else:
+                best["since"] += 1
+                if best["since"] >= (STALL if best["moved"] else STALL_START):
+                    raise _Stalled
+            answers[index] = view
         return answers[index]
 
     try:
@@ -165,6 +208,8 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequ
         return None, known[index_of(result.x)]  # its last iterate, solved (else it is asked for)
     except _Asked as asked:
         return asked.unit, None
+    except _Stalled:
+        return None, known[best["index"] if best["index"] is not None else next(iter(answers))]
 
 
 def _replay_ray(ray: Ray, known: Sequence[dict[str, Any]], index_of: Any, ring: Sequence[Any]
@@ -223,9 +268,7 @@ def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Se
     [the objectives' units]: its objectives. One objective: its one SLSQP (a :class:`Problem`)."""
     start, constraints = tuple(float(u) for u in start), tuple(constraints)
     if len(objectives) == 1:
-        problem = Problem(objectives[0], constraints, start, abs(float(reference[0])), label=objectives[0].name)
-        unit, _ = replay(designs, problem, ring)
-        return [] if unit is None else [(unit, problem)][:count]
+        return _restarted(designs, start, objectives[0], constraints, ring, abs(float(reference[0])))[:count]
     points: list[tuple[NDArray, Problem | Ray]] = []
     solved: dict[Fraction, dict[str, Any]] = {}  # a ray's converged design, by its first weight
     for k in range(1, WALK_RAYS + 1):
@@ -244,6 +287,69 @@ def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Se
         elif all(np.abs(unit - u).max() > MATCH for u, _ in points):
             points.append((unit, ray))
     return points
+
+
+def _restarted(designs: Sequence[dict[str, Any]], start: tuple[float, ...], objective: Any,
+               constraints: tuple[Any, ...], ring: Sequence[Any], scale: float
+               ) -> list[tuple[NDArray, Problem]]:  # fmt: skip
+    """One objective's next point: its SLSQP from the default design ``start`` (r,), then, each
+    time the last one has converged, another from :func:`restart`'s design, up to MAX_STARTS;
+    [(point (r,), its problem)], or [] once every start is spent or no design is left to start from."""
+    starts, ends = [np.asarray(start, dtype=float)], []
+    for k in range(MAX_STARTS):
+        label = objective.name if k == 0 else f"{objective.name}, start {k + 1}"
+        problem = Problem(objective, constraints, tuple(float(u) for u in starts[-1]), scale, label=label)
+        unit, end = replay(designs, problem, ring)
+        if unit is not None:
+            return [(unit, problem)]
+        ends.append(np.asarray(end["unit"], dtype=float))
+        following = restart(designs, starts, ends, objective, constraints, ring, scale)
+        if following is None:
+            return []
+        starts.append(following)
+    return []
+
+
+def restart(designs: Sequence[dict[str, Any]], starts: Sequence[NDArray], ends: Sequence[NDArray],
+            objective: Any, constraints: Sequence[Any], ring: Sequence[Any], scale: float
+            ) -> NDArray | None:  # fmt: skip
+    """Where the next SLSQP starts (unit cube (r,)), after SLSQPs from ``starts`` that ended at
+    ``ends``: of the designs the SQP did not ask for (the model's: expected improvement over the
+    whole cube, Thompson draws, the initial sample), solved with gradients and RESTART_DISTANCE
+    or more from every start and end, the one of the least :func:`merit`; None if there is none.
+    SLSQP finds the optimum of its start's basin; the model's designs far from the basins found
+    are the loop's evidence of others, and its expected improvement's best lie where the
+    constraints are nearly met, on either side. The choice is made again in every round, on the
+    record as it is: a model design of less merit found while a restarted SLSQP runs takes its
+    start's place (on the ring problem, 2 of 5 seeds reached f* + 0.1 % in 100 runs so, none of
+    4 with each start kept from the designs known when its predecessor ended; issue 31's note)."""
+    visited = [*starts, *ends]
+    far = [(merit(design, objective, constraints, ring, scale), k) for k, design in enumerate(designs)
+           if _may_start(design, visited)]  # fmt: skip
+    return np.asarray(designs[min(far)[1]]["unit"], dtype=float) if far else None
+
+
+def _may_start(design: dict[str, Any], visited: Sequence[NDArray]) -> bool:
+    """Whether :func:`restart` may start from a design: the model's (the reference carries no
+    member: it is the first start), solved with gradients, RESTART_DISTANCE or more from every
+    ``visited`` point (r,)."""
+    unit = np.asarray(design["unit"], dtype=float)
+    return (design.get("member", SQP) != SQP and bool(design.get("gradients")) and design["verified"]["ok"]
+            and all(np.linalg.norm(unit - u) >= RESTART_DISTANCE for u in visited))  # fmt: skip
+
+
+def merit(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
+          scale: float) -> float:  # fmt: skip
+    """SLSQP's value of a solved design (:func:`slsqp_view`: the objective over the default's)
+    plus its constraints' total relative violation: the exact penalty's ranking of starts, one
+    relative unit of violation for one of the objective."""
+    view = slsqp_view(design, objective, constraints, ring, scale)
+    return float(view["value"] + np.sum(np.maximum(-view["margins"], 0.0)))
+
+
+def _value_if_feasible(view: dict[str, Any]) -> float:
+    """A :func:`slsqp_view`'s value where every margin is met (a failed solve's never is), else inf."""
+    return float(view["value"]) if np.all(view["margins"] >= 0.0) else math.inf
 
 
 def _parent(weight: Fraction) -> Fraction | None:
