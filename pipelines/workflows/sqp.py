@@ -69,7 +69,8 @@ SQP = "sqp"
 # SLSQP's iterations at most and its tolerance on the objective's change (relative to the
 # default's). The solver's FMEP carries 0.01-0.03 Pa of step-control noise (issue 31), 2e-6 to
 # 5e-6 of the default's: a tolerance below it keeps SLSQP crawling along an active constraint
-# (at 1e-9 it spent 70 runs from the default design, 3077.4 Pa after 25 and 3077.0 after 70),
+# (at 1e-9 the arm slsqp_sensitivities of docs/benchmarks/optimize-efficiency spent 70 runs
+# from the default design, 3077.4 Pa after 25 and 3077.0 after 70),
 # runs a restart could use. 1e-5 is 0.06 Pa, a fifteenth of 0.03 % of the ring problem's optimum.
 MAX_ITERATIONS, TOLERANCE = 100, 1e-5
 # One objective's SLSQPs at most (the first from the default design, the others restarts), and
