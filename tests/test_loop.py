@@ -437,8 +437,13 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
 
     options = LoopOptions(budget=4, batch=2, workers=1, objectives=objectives, gradients=True)
     uri = f"sqlite:///{tmp_path}/m.db"
-    optimize(tmp_path / "new", options, out=tmp_path / "opt", tracking_uri=uri, log=lambda line: None)
+    lines = []
+    optimize(tmp_path / "new", options, out=tmp_path / "opt", tracking_uri=uri, log=lines.append)
     assert read_metadata(tmp_path / "new")["sensitivities"]["paths"] == [v.path for v in _ring()]
+    # the round's log names the problems that ask (a restart's label would say "start k")
+    asking = "fmep_total" if len(objectives) == 1 else "ray 1/2, ray 1/4"
+    steps = len(asking.split(", "))
+    assert any(f"verifying 2 designs ({steps} of them the SQP's steps: {asking})" in line for line in lines), lines
     record = json.loads((tmp_path / "opt" / "loop.json").read_text())
     designs = [d for entry in record["rounds"] for d in entry["designs"]]
     if len(objectives) == 1:  # 2 rows (the reference and the SQP's first step), then the SQP's step and EI's

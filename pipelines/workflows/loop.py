@@ -917,8 +917,10 @@ class _Loop:
                     chosen = self._choose(model, failure, history, region, count, rng)
                 chosen[: len(walk)] = [self._sqp_design(u, problem, model) for u, problem in walk]
             kind, fit = "thompson", model.info
+            # which SLSQP asks (a restart shows as "..., start k": pipelines.workflows.sqp.restart)
+            asking = f" ({len(walk)} of them the SQP's steps: {', '.join(p.label for _, p in walk)})" if walk else ""
             self.log(f"round {number}: {_describe_fit(self.options.model, fit)}; region {region.length:.3g}; "
-                     f"verifying {len(chosen)} designs")  # fmt: skip
+                     f"verifying {len(chosen)} designs{asking}")  # fmt: skip
         opened = {"round": number, "kind": kind, "model": fit, "region": asdict(region),
                   "designs": [{**c, "unit": [float(u) for u in c["unit"]],
                                "ring": dict(zip([v.path for v in self.ring], map(float, c["ring"]), strict=True))}
