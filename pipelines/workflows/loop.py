@@ -40,9 +40,9 @@ for on the solver's values and gradients from the default design (pipelines.work
 place of the model's: with one objective, its SLSQP's next point in place of the mean's design;
 with two, the front walk's, one per ray running (rays from the default design's objectives,
 their directions bisected), as many as the batch holds; one objective's SLSQP starts again
-from the best feasible design of the model's far from the basins found once it has converged
-(pipelines.workflows.sqp.restart). The model chooses the designs the SQP leaves, and all of
-them once every problem has converged.
+from the model's design of least value plus violation far from the basins found once it has
+converged (pipelines.workflows.sqp.restart). The model chooses the designs the SQP leaves, and
+all of them once every problem has converged.
 
 Two objectives are scalarised per chosen design by a random augmented Chebyshev weighting of the
 objectives relative to the default design (ParEGO, Knowles 2006), and the region's "improved" is

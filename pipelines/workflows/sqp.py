@@ -11,9 +11,10 @@ record (points within MATCH of a verified design are taken as it, so that round-
 replay cannot fork the path). The other designs of a round are chosen by the region's model as
 without gradients (expected improvement over the whole cube, Thompson draws), and a design of
 theirs that SLSQP asks for later is answered from the record too. SLSQP finds the optimum of
-its start's basin only: once it has converged, another starts (:func:`restart`) from the best
-feasible design of the model's far from every earlier start and end (the model's expected
-improvement over the whole cube is the loop's search for other basins), up to MAX_STARTS; each
+its start's basin only: once it has converged, another starts (:func:`restart`) from the
+model's design of least value plus violation (:func:`merit`) far from every earlier start and
+end (the model's expected improvement over the whole cube is the loop's search for other
+basins), up to MAX_STARTS; each
 start is a design of the record, so the replay retraces them all. Once no design is left to
 start from, the first design is the model mean's again.
 
@@ -71,7 +72,7 @@ SQP = "sqp"
 # 5e-6 of the default's: a tolerance below it keeps SLSQP crawling along an active constraint
 # (at 1e-9 the arm slsqp_sensitivities of docs/benchmarks/optimize-efficiency spent 70 runs
 # from the default design, 3077.4 Pa after 25 and 3077.0 after 70),
-# runs a restart could use. 1e-5 is 0.06 Pa, a fifteenth of 0.03 % of the ring problem's optimum.
+# runs a restart could use. 1e-5 is 0.06 Pa, about a sixteenth of 0.03 % of the ring problem's optimum.
 MAX_ITERATIONS, TOLERANCE = 100, 1e-5
 # One objective's SLSQPs at most (the first from the default design, the others restarts), and
 # how far (unit cube, Euclidean) a restart's design must lie from every earlier start and end:
@@ -80,11 +81,12 @@ MAX_ITERATIONS, TOLERANCE = 100, 1e-5
 MAX_STARTS, RESTART_DISTANCE = 8, 0.25
 # A Problem's SLSQP has converged once STALL points in a row (solver runs) did not lower its
 # best feasible value by its tolerance, once one has lowered its start's; STALL_START before that,
-# while it crosses infeasible designs towards the constraints' boundary (5 in a row on the ring
-# problem from the default design). SLSQP's own test also asks the constraints' violation below
-# the tolerance, which the peak contact pressure's kinks (1e-4 relative) can deny for good: from
-# the default design it crawled 16 runs at 3078.0-3078.2 Pa, in and out of feasibility (by
-# 1e-5 to 5e-4 of a constraint), which a restart can use.
+# while it crosses infeasible designs towards the constraints' boundary (6 steps in a row on the
+# ring problem from the default design). SLSQP's own test also asks the constraints' violation
+# below the tolerance, which the peak contact pressure's kinks (1e-4 relative) can deny for good:
+# from the default design, in an ad hoc loop without this test, it took 9 steps (16 of the loop's
+# runs) at 3078.0-3078.2 Pa, in and out of feasibility (by 1e-5 to 5e-4 of a constraint), which a
+# restart can use.
 STALL, STALL_START = 5, 15
 # How far (unit cube, largest coordinate) a point SLSQP asks for may be from a verified design to
 # be that design: far above the replay's round-off (1e-15 seen), far below any step it takes.
@@ -322,8 +324,8 @@ def restart(designs: Sequence[dict[str, Any]], starts: Sequence[NDArray], ends: 
     are the loop's evidence of others, and its expected improvement's best lie where the
     constraints are nearly met, on either side. The choice is made again in every round, on the
     record as it is: a model design of less merit found while a restarted SLSQP runs takes its
-    start's place (on the ring problem, 2 of 5 seeds reached f* + 0.1 % in 100 runs so, none of
-    4 with each start kept from the designs known when its predecessor ended; issue 31's note)."""
+    start's place (on the ring problem, 2 of 5 seeds reached f* + 0.1 % in 100 runs so; none of
+    4 in an ad hoc run with each start kept from the designs known when its predecessor ended)."""
     visited = [*starts, *ends]
     far = [(merit(design, objective, constraints, ring, scale), k) for k, design in enumerate(designs)
            if _may_start(design, visited)]  # fmt: skip
