@@ -344,6 +344,10 @@ class SectionFE:
 # refused (a section too far from it, ~1e-1 a correction at 5 % of a land width).
 REFERENCE_TOLERANCE = 1e-9
 MAX_CORRECTIONS = 8
+# _Constrained.inverse_block's energy estimate corrects until its error, relative to the change of
+# the section, is estimated below this: 1e-5, a tenth of the first-order error of the section's
+# forward difference at SECTION_RELATIVE_STEP (hifi_solver.tangent), which it is there for.
+ENERGY_TOLERANCE = 1e-5
 
 
 class _Constrained:
@@ -381,11 +385,16 @@ class _Constrained:
         elif reference.n != n or reference.pinned != pinned:
             raise ValueError(f"reference: a system of {reference.n} DOFs pinned at {reference.pinned} is not allowed "
                              f"for one of {n} pinned at {pinned}: expected the same mesh topology")  # fmt: skip
-        self.reference, self.matrix = reference, pinned_matrix
+        self.reference, self.matrix, self.stiffness = reference, pinned_matrix, stiffness
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
         # P^-1 r of the right-hand sides solved for the systems that take this one as their
-        # reference: the unit loads of the faces are the same for every section moved from it.
+        # reference, and (u, lam) of the unit loads of the DOFs of :meth:`inverse_block`: the
+        # faces' unit loads are the same for every section moved from it.
         self._solutions: dict[bytes, np.ndarray] = {}
+        self._unit_solutions: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        # With a reference: the largest ratio of successive corrections of its solves, the norm of
+        # P_0^-1 (P - P_0) as the corrections see it (:meth:`inverse_block` reads it).
+        self.contraction = 0.0
         self.rows, self.axial = rows, axial
         with one_thread():  # as in solve(): the bits must not depend on the thread count
             self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
@@ -398,10 +407,14 @@ class _Constrained:
         if self.reference is None:
             return self.lu.solve(rhs)
         solution = self.reference._solution_of(rhs).copy()
+        previous = math.nan
         for _ in range(MAX_CORRECTIONS):
             correction = self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
             solution += correction
             last = np.max(np.abs(correction)) / max(np.max(np.abs(solution)), 1e-300)
+            if previous > 0:  # the first correction is the change itself, the next ones its errors
+                self.contraction = max(self.contraction, last / previous)
+            previous = last
             if last <= REFERENCE_TOLERANCE:
                 return solution
         raise ValueError(f"reference: its factors do not solve this section (the last of {MAX_CORRECTIONS} corrections "
@@ -414,6 +427,49 @@ class _Constrained:
         if key not in self._solutions:
             self._solutions[key] = self.lu.solve(rhs)
         return self._solutions[key]
+
+    def inverse_block(self, dofs: np.ndarray, corrections: int | None = None) -> np.ndarray:
+        """(A^-1)_DD (d, d): the displacements at the DOFs ``dofs`` (d,) under unit loads R at them,
+        the rigid means held at zero (A = [[K, B^T], [B, 0]], symmetric).
+
+        With a reference, not by solves to REFERENCE_TOLERANCE: from the reference's solutions x_0
+        of R, j corrections x_j = x_{j-1} + d_j, d_j = -A_0^-1 (A - A_0) d_{j-1} (d_0 = x_0), and
+        the energy estimate R^T x_j + x_j^T R - x_j^T A x_j, whose error is (x - x_j)^T A (x - x_j)
+        exactly (A symmetric): the square of x_j's error, ~ c^(2j+1) of the section's change with c
+        the corrections' contraction (measured on the border's solves, ~1e-2 a step of 1e-5 of a
+        field away, 0.2 where a land edge nears the seat). j is the least with c^(2j+1) below
+        ENERGY_TOLERANCE (or ``corrections``): one solve where the solutions' own corrections take
+        two to seven.
+        """
+        if self.reference is None:
+            return self._unit_loads_solved(dofs)[0][dofs]
+        if corrections is None:
+            corrections = 1
+            while self.contraction ** (2 * corrections + 1) > ENERGY_TOLERANCE and corrections < MAX_CORRECTIONS:
+                corrections += 1
+        u, lam = (np.array(x) for x in self.reference._unit_loads_solved(dofs))
+        d_u, d_lam = u.copy(), lam.copy()
+        d_stiffness = self.stiffness - self.reference.stiffness
+        d_rows = self.rows - self.reference.rows
+        with one_thread():
+            for _ in range(corrections):
+                d_u, d_lam = self.reference.solve(d_stiffness @ d_u + d_rows.T @ d_lam, d_rows @ d_u)
+                d_u, d_lam = -d_u, -d_lam
+                u += d_u
+                lam += d_lam
+            constrained = self.rows @ u
+            energy = u.T @ (self.stiffness @ u) + constrained.T @ lam + lam.T @ constrained
+            block = u[dofs] + u[dofs].T - energy
+        return 0.5 * (block + block.T)
+
+    def _unit_loads_solved(self, dofs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u (n, d), lam (k, d)) of unit loads at ``dofs``, rigid means zero; kept by ``dofs``."""
+        key = np.ascontiguousarray(dofs, dtype=np.int64).tobytes()
+        if key not in self._unit_solutions:
+            loads = np.zeros((self.n, len(dofs)))
+            loads[dofs, np.arange(len(dofs))] = 1.0
+            self._unit_solutions[key] = self.solve(loads)
+        return self._unit_solutions[key]
 
     def solve(self, loads: np.ndarray, means: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(u, lam) for loads f (n,) or (n, m) and imposed rows B u = means (k,) or (k, m), default 0."""
@@ -796,7 +852,8 @@ def face_compliance(section: SectionFE, names: Sequence[str] = FACE_NAMES) -> np
     the cycle solver taking the flank faces rigid). The loads act only through the FE DOFs on
     the faces (on a land, the normal component of its P2 nodes: 21 at the default mesh, for 81
     film nodes), so S^T K^-1 S = S_D^T (K^-1)_DD S_D needs one solve per face DOF, not one per
-    film node.
+    film node (a section moved from a reference takes (K^-1)_DD from the reference's solutions
+    by :meth:`_Constrained.inverse_block`'s energy estimate).
     """
     offsets = np.cumsum([0] + [len(face.nodes) for face in section.faces])
     index = {face.name: k for k, face in enumerate(section.faces)}
@@ -807,9 +864,7 @@ def face_compliance(section: SectionFE, names: Sequence[str] = FACE_NAMES) -> np
     hat_masses = _hat_masses(section)[columns]
     trace = section.face_trace[:, columns].tocsc()
     face_dofs = np.unique(trace.indices)
-    unit_loads = np.zeros((section.fe.basis.N, len(face_dofs)))
-    unit_loads[face_dofs, np.arange(len(face_dofs))] = 1.0
-    inverse = section.solve_free(unit_loads)[face_dofs]  # (K^-1)_DD under the rigid-mean constraints
+    inverse = section.constrained.inverse_block(face_dofs)  # (K^-1)_DD under the rigid-mean constraints
     face_trace = trace[face_dofs].toarray()
     return section.face_radius * (face_trace.T @ inverse @ face_trace) / np.outer(hat_masses, hat_masses)
 

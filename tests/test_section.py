@@ -759,6 +759,28 @@ def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections
     print(f"{where}, {path}: the section solved by the reference's factors within {worst:.2g} of its change")
 
 
+def test_a_moved_sections_inverse_by_the_energy_estimate_is_fourth_order_in_the_move():
+    # _Constrained.inverse_block of a section solved by a reference's factors, one correction: its
+    # error is the square of the corrected solutions' error, itself second order in the move, so
+    # the fitted order of its error against the section's own factorisation is 4 (4.0 measured);
+    # 3.5 allows the round-off of refactorising (~1e-13 of the size, below the smallest error
+    # here, ~1e-11). The steps are large for a tangent's so that the error stands above it. Left
+    # to itself, inverse_block corrects more where the contraction asks for it (above).
+    case = default_case()
+    reference = sec.build_section(case)
+    dofs = np.unique(reference.face_trace.tocsc().indices)
+    steps = np.array([1e-3, 5e-4, 2.5e-4])
+    errors = []
+    for step in steps:
+        other = case.replace(**{"ring.radial_width": case.ring.radial_width * (1 + step)})
+        estimated = sec.build_section(other, reference=reference).constrained.inverse_block(dofs, corrections=1)
+        factorised = sec.build_section(other, mesh_of=case).constrained.inverse_block(dofs)
+        errors.append(np.max(np.abs(estimated - factorised)) / np.max(np.abs(factorised)))
+    order = np.polyfit(np.log(steps), np.log(errors), 1)[0]
+    assert order > 3.5, errors
+    print(f"a moved section's (A^-1)_DD by the energy estimate: fitted order {order:.2f}, errors {errors}")
+
+
 def test_a_reference_too_far_away_or_of_another_mesh_is_refused():
     case = default_case()
     size = sec.default_mesh_size(sec.ring_profile(case))
