@@ -317,13 +317,9 @@ def interp(x, xp, fp):
 
 
 @_jit
-def face_flux(j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed):
-    """The flux [m^2/s] through face j (between nodes j and j + 1) of a film (:func:`film_balance`'s
-    arrays) and its derivatives: d/dpressure of the left node (minus that of the right one),
-    d/dfill of the left and right nodes, d/dgap of the left and right nodes and d/dspeed.
-
-    q = -(a11 / 12 eta averaged over the face) dp/dx + speed b_face / 2 fill_upwind, the fill taken
-    upwind of the speed (reynolds.assemble documents the scheme)."""
+def _face_terms(j, spacing, pressure, fill, a11, b, viscosity, speed):
+    """:func:`face_flux`'s flux [m^2/s] and the terms its derivatives reuse: (flux, face
+    conductance, pressure gradient, face b, whether the speed is forward, upwind fill, couette)."""
     conductance_left = a11[j] / (12.0 * viscosity[j])
     conductance_right = a11[j + 1] / (12.0 * viscosity[j + 1])
     face_conductance = 0.5 * (conductance_left + conductance_right)
@@ -333,6 +329,20 @@ def face_flux(j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed):
     upwind = fill[j] if forward else fill[j + 1]
     couette = 0.5 * speed * face_b
     flux = -face_conductance * gradient + couette * upwind
+    return flux, face_conductance, gradient, face_b, forward, upwind, couette
+
+
+@_jit
+def face_flux(j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed):
+    """The flux [m^2/s] through face j (between nodes j and j + 1) of a film (:func:`film_balance`'s
+    arrays) and its derivatives: d/dpressure of the left node (minus that of the right one),
+    d/dfill of the left and right nodes, d/dgap of the left and right nodes and d/dspeed.
+
+    q = -(a11 / 12 eta averaged over the face) dp/dx + speed b_face / 2 fill_upwind, the fill taken
+    upwind of the speed (reynolds.assemble documents the scheme)."""
+    flux, face_conductance, gradient, face_b, forward, upwind, couette = _face_terms(
+        j, spacing, pressure, fill, a11, b, viscosity, speed
+    )
     dq_dp = face_conductance / spacing[j]
     dq_dfill_left = couette if forward else 0.0
     dq_dfill_right = 0.0 if forward else couette
@@ -340,6 +350,22 @@ def face_flux(j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed):
     dq_dh_right = -0.5 * (da11[j + 1] / (12.0 * viscosity[j + 1])) * gradient + 0.25 * speed * db[j + 1] * upwind
     dq_dspeed = 0.5 * face_b * upwind
     return flux, dq_dp, dq_dfill_left, dq_dfill_right, dq_dh_left, dq_dh_right, dq_dspeed
+
+
+@_jit
+def _stored_volumes(volumes, fill, h_t):
+    """The stored volumes (2, N) block's rows of a film: row 1 volumes * fill * h_t (N,), in
+    numpy's order; row 0, the first N - 1 entries, left for the face fluxes."""
+    nodal = np.empty((2, volumes.size))  # two heap allocations per call, not seven (film_balance)
+    for i in range(volumes.size):
+        nodal[1, i] = volumes[i] * fill[i] * h_t[i]
+    return nodal
+
+
+@_jit
+def _balance(rate, stored, history, flux_right, flux_left):
+    """An interior node's balance [m^2/s]: d/dt(stored) by the BDF weights plus outflow minus inflow."""
+    return rate * stored + history + flux_right - flux_left
 
 
 @_jit
@@ -355,12 +381,9 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
     nodes = pressure.size
     faces = nodes - 1
     n = nodes - 2
-    # The returned arrays are rows of two blocks: two heap allocations per call, not seven.
-    nodal = np.empty((2, nodes))
+    nodal = _stored_volumes(volumes, fill, h_t)
     flux = nodal[0, :faces]
     stored = nodal[1]
-    for i in range(nodes):  # volumes * fill * h_t, in numpy's order
-        stored[i] = volumes[i] * fill[i] * h_t[i]
     rows = np.empty((11, n))
     d_pressure, d_fill, d_gap = rows[0:3], rows[3:6], rows[6:9]
     residual, d_speed = rows[9], rows[10]
@@ -375,7 +398,7 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
         if j > 0:
             k = j - 1
             i = j  # the node of interior row k; faces i - 1 (left) and i (right)
-            residual[k] = rate * stored[i] + history[i] + flux[i] - flux[i - 1]
+            residual[k] = _balance(rate, stored[i], history[i], flux[i], flux[i - 1])
             # Row k gets +dq_i from its right face and -dq_{i-1} from its left face.
             fill_lower = -left_dq_dfill_left
             fill_diag = dq_dfill_left - left_dq_dfill_right + rate * volumes[i] * h_t[i]
@@ -395,9 +418,33 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
 
 
 @_jit
+def film_residual(spacing, volumes, pressure, fill, a11, b, h_t, viscosity, speed, rate, history):
+    """:func:`film_balance`'s residual (n,), face fluxes (N-1,) and stored volumes (N,) alone, the
+    same bits: a residual without its Jacobian (Newton's trials, the tangent's shadows) in a third
+    of the time (the derivatives' divisions and bands are most of film_balance's work)."""
+    nodes = pressure.size
+    faces = nodes - 1
+    nodal = _stored_volumes(volumes, fill, h_t)
+    flux = nodal[0, :faces]
+    stored = nodal[1]
+    residual = np.empty(nodes - 2)
+    for j in range(faces):
+        flux[j] = _face_terms(j, spacing, pressure, fill, a11, b, viscosity, speed)[0]
+        if j > 0:
+            residual[j - 1] = _balance(rate, stored[j], history[j], flux[j], flux[j - 1])
+    return residual, flux, stored
+
+
+@_jit
 def _positive_part(value):
     """numpy.maximum(value, 0.0) of a float, NaN kept (as numba's ufunc: -0.0 stays -0.0)."""
     return value if (math.isnan(value) or value >= 0.0) else 0.0
+
+
+@_jit
+def _friction_face(p_left, p_right, h_left, h_right, s_p_left, s_p_right):
+    """A face's terms of :func:`land_friction`: (load pressure rise, gap rise, face s_p, face load pressure)."""
+    return p_right - p_left, h_right - h_left, 0.5 * (s_p_left + s_p_right), 0.5 * (p_left + p_right)
 
 
 @_jit
@@ -414,10 +461,7 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
     p_left = _positive_part(pressure[0])
     for j in range(nodes - 1):
         p_right = _positive_part(pressure[j + 1])
-        dp_load = p_right - p_left
-        dh = h[j + 1] - h[j]
-        face_s_p = 0.5 * (s_p[j] + s_p[j + 1])
-        face_p_load = 0.5 * (p_left + p_right)
+        dp_load, dh, face_s_p, face_p_load = _friction_face(p_left, p_right, h[j], h[j + 1], s_p[j], s_p[j + 1])
         p_left = p_right
         poiseuille -= face_s_p * dp_load
         pressure_push -= face_p_load * dh
@@ -436,6 +480,25 @@ def land_friction(volumes, pressure, h, speed, viscosity, factor, d_factor_dp, s
         d_gap[i] -= speed * volumes[i] * viscosity[i] * factor[i] * ds_c[i]
         d_factor[i] = -speed * shear
     return poiseuille, -speed * density_sum, pressure_push, d_pressure, d_factor, d_gap, -density_sum
+
+
+@_jit
+def land_friction_forces(volumes, pressure, h, speed, viscosity, factor, s_p, s_c):
+    """:func:`land_friction`'s poiseuille, couette and pressure_push [N/m] alone, the same bits."""
+    poiseuille = 0.0
+    pressure_push = 0.0
+    p_left = _positive_part(pressure[0])
+    for j in range(pressure.size - 1):
+        p_right = _positive_part(pressure[j + 1])
+        dp_load, dh, face_s_p, face_p_load = _friction_face(p_left, p_right, h[j], h[j + 1], s_p[j], s_p[j + 1])
+        p_left = p_right
+        poiseuille -= face_s_p * dp_load
+        pressure_push -= face_p_load * dh
+    density_sum = 0.0
+    for i in range(pressure.size):
+        shear = volumes[i] * viscosity[i] * s_c[i]
+        density_sum += shear * factor[i]
+    return poiseuille, -speed * density_sum, pressure_push
 
 
 # Below this sliding speed [m/s] the asperity force falls linearly to zero: a stick region, so

@@ -407,10 +407,16 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
             values, slopes = _near(tables.flow[land], tables.gap[land], h)
         else:
             values, slopes = _curves(data.flow, h)
-        film_residual, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
-            data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1], slopes[1],
-            values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
-        )  # fmt: skip
+        if with_jacobian:
+            film_residual, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
+                data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
+                slopes[1], values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
+            )  # fmt: skip
+        else:  # the residual alone (the same bits); the bands below are read only with the Jacobian
+            film_residual, flux, stored_nodes = kernels.film_residual(
+                data.land_spacing[land], volumes, pressure, fill, values[0], values[1], values[2],
+                step.forcing.viscosity[land], -sliding, step.rate, history,
+            )  # fmt: skip
         balance = 0.0
         for q in range(n):
             residual[start + stride * q] = film_residual[q]
@@ -430,10 +436,15 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
             hydrodynamic += volumes[i] * p_load
             contact_on_land += volumes[i] * contact[0, i]
         contact_load += contact_on_land
-        poiseuille, couette, push, f_pressure, f_factor, f_gap, f_speed = kernels.land_friction(
-            volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, d_factor_dp, values[3], slopes[3],
-            values[4], slopes[4],
-        )  # fmt: skip
+        if with_jacobian:
+            poiseuille, couette, push, f_pressure, f_factor, f_gap, f_speed = kernels.land_friction(
+                volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, d_factor_dp, values[3],
+                slopes[3], values[4], slopes[4],
+            )  # fmt: skip
+        else:
+            poiseuille, couette, push = kernels.land_friction_forces(
+                volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, values[3], values[4]
+            )
         viscous = poiseuille + couette + push
         viscous_total += viscous
 
@@ -523,10 +534,16 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
         # cavitates instead of sucking in oil, and must refill before it carries load again.
         fill, d_fill_dp = kernels.pressure_fill(data.flank_model, pressure, data.beta, data.alpha)
         values, slopes = _smooth_coefficients(gap)
-        film_residual, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
-            data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
-            slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate, history,
-        )  # fmt: skip
+        if with_jacobian:
+            film_residual, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
+                data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
+                slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate, history,
+            )  # fmt: skip
+        else:
+            film_residual, _, stored_nodes = kernels.film_residual(
+                data.flank_spacing, data.flank_volumes, pressure, fill, values[0], values[1], values[2],
+                step.forcing.viscosity_flank, 0.0, step.rate, history,
+            )  # fmt: skip
         for q in range(m):
             residual[start + q] = film_residual[q]
             stored[2 * n + flank * m + q] = stored_nodes[q + 1]

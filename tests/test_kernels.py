@@ -2,7 +2,8 @@
 
 The physics kernels are checked through the functions that call them (test_reynolds.py,
 test_mixed.py, test_cycle.py: finite-difference Jacobians, analytic references, conservation);
-here the solver's linear algebra is checked against dense LAPACK solves.
+here the solver's linear algebra is checked against dense LAPACK solves, and the kernels that
+evaluate a residual alone against the full ones.
 """
 
 import subprocess
@@ -115,3 +116,26 @@ def test_the_loop_reductions_and_interp_give_numpys_values_bit_for_bit():
     at = np.concatenate([xp, rng.uniform(-40.0, 760.0, 400), [np.nan, -np.inf, np.inf]])
     got = np.array([kernels.interp(x, xp, fp) for x in at])
     np.testing.assert_array_equal(got, np.interp(at, xp, fp))
+
+
+@pytest.mark.parametrize("speed", [-0.7, 0.0, 1.3])
+def test_the_residual_alone_gives_the_full_kernels_values_bit_for_bit(speed):
+    # film_residual and land_friction_forces serve the evaluations without a Jacobian (Newton's
+    # trials, the tangent's shadows): a run must not depend on which was called, so the same bits,
+    # on pressures of both signs (cavitated nodes) and both senses of the speed (the upwind fill).
+    rng = np.random.default_rng(7)
+    nodes = 33
+    spacing = rng.uniform(1e-6, 3e-6, nodes - 1)
+    volumes, fill, d_fill = rng.uniform(0.5, 1.5, nodes), rng.uniform(0.1, 1.0, nodes), rng.normal(size=nodes)
+    pressure = rng.normal(0.0, 1e5, nodes)
+    a11, b, h_t = (rng.uniform(0.5, 2.0, nodes) * scale for scale in (1e-18, 1e-6, 1e-6))
+    slopes = [rng.normal(size=nodes) for _ in range(3)]
+    viscosity, history, h = rng.uniform(5e-3, 2e-2, nodes), rng.normal(size=nodes), rng.uniform(1e-7, 1e-6, nodes)
+    full = kernels.film_balance(spacing, volumes, pressure, fill, d_fill, a11, slopes[0], b, slopes[1], h_t,
+                                slopes[2], viscosity, speed, 3e4, history)  # fmt: skip
+    alone = kernels.film_residual(spacing, volumes, pressure, fill, a11, b, h_t, viscosity, speed, 3e4, history)
+    for got, expected in zip(alone, (full[0], full[5], full[6]), strict=True):
+        assert np.array_equal(got, expected)
+    s_p, s_c = rng.uniform(0.1, 1.0, nodes) * 1e-6, rng.uniform(0.5, 2.0, nodes) * 1e6
+    forces = kernels.land_friction(volumes, pressure, h, speed, viscosity, fill, d_fill, s_p, slopes[0], s_c, slopes[1])
+    assert kernels.land_friction_forces(volumes, pressure, h, speed, viscosity, fill, s_p, s_c) == forces[:3]
