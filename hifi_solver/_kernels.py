@@ -356,7 +356,7 @@ def face_flux(j, spacing, pressure, fill, a11, da11, b, db, viscosity, speed):
 def _stored_volumes(volumes, fill, h_t):
     """The stored volumes (2, N) block's rows of a film: row 1 volumes * fill * h_t (N,), in
     numpy's order; row 0, the first N - 1 entries, left for the face fluxes."""
-    nodal = np.empty((2, volumes.size))  # two heap allocations per call, not seven (film_balance)
+    nodal = np.empty((2, volumes.size))
     for i in range(volumes.size):
         nodal[1, i] = volumes[i] * fill[i] * h_t[i]
     return nodal
@@ -381,6 +381,7 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
     nodes = pressure.size
     faces = nodes - 1
     n = nodes - 2
+    # The returned arrays are rows of two blocks: two heap allocations per call, not seven.
     nodal = _stored_volumes(volumes, fill, h_t)
     flux = nodal[0, :faces]
     stored = nodal[1]
@@ -420,8 +421,8 @@ def film_balance(spacing, volumes, pressure, fill, d_fill_dp, a11, da11, b, db, 
 @_jit
 def film_residual(spacing, volumes, pressure, fill, a11, b, h_t, viscosity, speed, rate, history):
     """:func:`film_balance`'s residual (n,), face fluxes (N-1,) and stored volumes (N,) alone, the
-    same bits: a residual without its Jacobian (Newton's trials, the tangent's shadows) in a third
-    of the time (the derivatives' divisions and bands are most of film_balance's work)."""
+    same bits: a residual without its Jacobian (Newton's trials, the tangent's shadows) skips the
+    derivatives' divisions and bands."""
     nodes = pressure.size
     faces = nodes - 1
     nodal = _stored_volumes(volumes, fill, h_t)

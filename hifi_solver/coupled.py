@@ -408,19 +408,19 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
         else:
             values, slopes = _curves(data.flow, h)
         if with_jacobian:
-            film_residual, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
+            balances, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
                 data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
                 slopes[1], values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
             )  # fmt: skip
         else:  # the residual alone (the same bits); the bands below are read only with the Jacobian
-            film_residual, flux, stored_nodes = kernels.film_residual(
+            balances, flux, stored_nodes = kernels.film_residual(
                 data.land_spacing[land], volumes, pressure, fill, values[0], values[1], values[2],
                 step.forcing.viscosity[land], -sliding, step.rate, history,
             )  # fmt: skip
         balance = 0.0
         for q in range(n):
-            residual[start + stride * q] = film_residual[q]
-            balance += film_residual[q]
+            residual[start + stride * q] = balances[q]
+            balance += balances[q]
             stored[land * n + q] = stored_nodes[q + 1]
         if near:
             contact, d_contact = _near(tables.contact[land], tables.gap[land], h)
@@ -535,17 +535,17 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
         fill, d_fill_dp = kernels.pressure_fill(data.flank_model, pressure, data.beta, data.alpha)
         values, slopes = _smooth_coefficients(gap)
         if with_jacobian:
-            film_residual, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
+            balances, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
                 data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
                 slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate, history,
             )  # fmt: skip
         else:
-            film_residual, _, stored_nodes = kernels.film_residual(
+            balances, _, stored_nodes = kernels.film_residual(
                 data.flank_spacing, data.flank_volumes, pressure, fill, values[0], values[1], values[2],
                 step.forcing.viscosity_flank, 0.0, step.rate, history,
             )  # fmt: skip
         for q in range(m):
-            residual[start + q] = film_residual[q]
+            residual[start + q] = balances[q]
             stored[2 * n + flank * m + q] = stored_nodes[q + 1]
         contact, d_contact = _curves(data.groove, gap)
         force = 0.0

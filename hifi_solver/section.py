@@ -39,7 +39,6 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import itertools
 import math
 from collections.abc import Sequence
@@ -345,9 +344,11 @@ class SectionFE:
 REFERENCE_TOLERANCE = 1e-9
 MAX_CORRECTIONS = 8
 # _Constrained.inverse_block's energy estimate corrects until its error, relative to the change of
-# the section, is estimated below this: 1e-5, a tenth of the first-order error of the section's
-# forward difference at SECTION_RELATIVE_STEP (hifi_solver.tangent), which it is there for.
-ENERGY_TOLERANCE = 1e-5
+# the section, is estimated below this: 3e-5, near the section forward difference's own first-order
+# error at SECTION_RELATIVE_STEP (~1e-5, hifi_solver.tangent), which it is there for, and below
+# the round-off of refactorising the moved section that the tests compare it with (up to ~8e-5
+# of the change near the seat).
+ENERGY_TOLERANCE = 3e-5
 
 
 class _Constrained:
@@ -364,8 +365,9 @@ class _Constrained:
     With a ``reference`` (the system of a section on the same mesh topology and pinned DOF, a small
     move away) P is not factorised: P^-1 r is the reference's P_0^-1 r plus one correction
     P_0^-1 (r - P P_0^-1 r), whose error is (P_0^-1 (P - P_0))^2 P^-1 r, second order in their
-    difference, corrected again until the last correction is below REFERENCE_TOLERANCE. The
-    reference keeps its P_0^-1 r for the next system with the same r (the faces' unit loads).
+    difference, corrected again until the last correction is below REFERENCE_TOLERANCE (the
+    border's columns B^T, and any load a caller solves); the land compliance's block takes
+    :meth:`inverse_block`'s energy estimate instead.
     """
 
     def __init__(self, stiffness: Any, rows: np.ndarray, axial: np.ndarray, pinned: int,
@@ -387,46 +389,38 @@ class _Constrained:
                              f"for one of {n} pinned at {pinned}: expected the same mesh topology")  # fmt: skip
         self.reference, self.matrix, self.stiffness = reference, pinned_matrix, stiffness
         self.n, self.k, self.pinned = n, rows.shape[0], pinned
-        # P^-1 r of the right-hand sides solved for the systems that take this one as their
-        # reference, and (u, lam) of the unit loads of the DOFs of :meth:`inverse_block`: the
-        # faces' unit loads are the same for every section moved from it.
-        self._solutions: dict[bytes, np.ndarray] = {}
+        # (u, lam) of the unit loads of the DOFs of :meth:`inverse_block`, for the systems that
+        # take this one as their reference: the faces' unit loads are the same for all of them.
         self._unit_solutions: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-        # With a reference: the largest ratio of successive corrections of its solves, the norm of
-        # P_0^-1 (P - P_0) as the corrections see it (:meth:`inverse_block` reads it).
-        self.contraction = 0.0
         self.rows, self.axial = rows, axial
         with one_thread():  # as in solve(): the bits must not depend on the thread count
-            self.border = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
+            # With a reference, ``contraction`` is the largest ratio of successive corrections of
+            # the border's solve: the size of P_0^-1 (P - P_0) as the corrections see it, from
+            # this solve alone, so that inverse_block's corrections do not depend on other solves.
+            self.border, self.contraction = self._pinned_solve(rows.T)  # P^-1 Z B^T, (n, k)
         b = rows @ axial
         self.schur = np.block([[-rows @ self.border, b[:, None]], [b[None, :], np.zeros((1, 1))]])
 
-    def _pinned_solve(self, rhs: np.ndarray) -> np.ndarray:
+    def _pinned_solve(self, rhs: np.ndarray) -> tuple[np.ndarray, float]:
+        """(P^-1 Z rhs, the largest ratio of successive corrections: 0 without a reference)."""
         rhs = np.array(rhs, dtype=float, order="F")
         rhs[self.pinned] = 0.0
         if self.reference is None:
-            return self.lu.solve(rhs)
-        solution = self.reference._solution_of(rhs).copy()
-        previous = math.nan
+            return self.lu.solve(rhs), 0.0
+        solution = self.reference.lu.solve(rhs)
+        previous, contraction = math.nan, 0.0
         for _ in range(MAX_CORRECTIONS):
             correction = self.reference.lu.solve(np.asfortranarray(rhs - self.matrix @ solution))
             solution += correction
             last = np.max(np.abs(correction)) / max(np.max(np.abs(solution)), 1e-300)
             if previous > 0:  # the first correction is the change itself, the next ones its errors
-                self.contraction = max(self.contraction, last / previous)
+                contraction = max(contraction, last / previous)
             previous = last
             if last <= REFERENCE_TOLERANCE:
-                return solution
+                return solution, contraction
         raise ValueError(f"reference: its factors do not solve this section (the last of {MAX_CORRECTIONS} corrections "
                          f"{last:.2g} of the solution, allowed {REFERENCE_TOLERANCE:g}): expected a section a small "
                          "step away")  # fmt: skip
-
-    def _solution_of(self, rhs: np.ndarray) -> np.ndarray:
-        """P^-1 rhs (rhs (n, m), its pinned row zero) by this system's own factors, kept by rhs."""
-        key = hashlib.sha1(repr(rhs.shape).encode() + np.ascontiguousarray(rhs).tobytes()).digest()
-        if key not in self._solutions:
-            self._solutions[key] = self.lu.solve(rhs)
-        return self._solutions[key]
 
     def inverse_block(self, dofs: np.ndarray, corrections: int | None = None) -> np.ndarray:
         """(A^-1)_DD (d, d): the displacements at the DOFs ``dofs`` (d,) under unit loads R at them,
@@ -435,17 +429,23 @@ class _Constrained:
         With a reference, not by solves to REFERENCE_TOLERANCE: from the reference's solutions x_0
         of R, j corrections x_j = x_{j-1} + d_j, d_j = -A_0^-1 (A - A_0) d_{j-1} (d_0 = x_0), and
         the energy estimate R^T x_j + x_j^T R - x_j^T A x_j, whose error is (x - x_j)^T A (x - x_j)
-        exactly (A symmetric): the square of x_j's error, ~ c^(2j+1) of the section's change with c
-        the corrections' contraction (measured on the border's solves, ~1e-2 a step of 1e-5 of a
-        field away, 0.2 where a land edge nears the seat). j is the least with c^(2j+1) below
-        ENERGY_TOLERANCE (or ``corrections``): one solve where the solutions' own corrections take
-        two to seven.
+        exactly (A symmetric, not definite: the error's sign is not known), quadratic in x_j's
+        error, so ~ c^(4j) with c the corrections' contraction (``contraction``, the border's: ~1e-2
+        a step of 1e-5 of a field away, up to 0.47 where a land edge nears the seat). j is the least
+        with 0.1 c^(4j) below ENERGY_TOLERANCE, or ``corrections`` (>= 1): 0.1 c^(4j) bounds the
+        errors measured near the seat (0.065 c^(4j) over j = 1, 2, 3, land spacing; elsewhere the
+        errors sit at the round-off of refactorising). So one solve on most designs and three near
+        the seat, where solving the moved section's loads to REFERENCE_TOLERANCE took two to eight.
         """
         if self.reference is None:
             return self._unit_loads_solved(dofs)[0][dofs]
+        if corrections is not None and not (isinstance(corrections, int) and 1 <= corrections <= MAX_CORRECTIONS):
+            raise ValueError(
+                f"corrections = {corrections!r} is not allowed: expected an integer in [1, {MAX_CORRECTIONS}]"
+            )
         if corrections is None:
             corrections = 1
-            while self.contraction ** (2 * corrections + 1) > ENERGY_TOLERANCE and corrections < MAX_CORRECTIONS:
+            while 0.1 * self.contraction ** (4 * corrections) > ENERGY_TOLERANCE and corrections < MAX_CORRECTIONS:
                 corrections += 1
         u, lam = (np.array(x) for x in self.reference._unit_loads_solved(dofs))
         d_u, d_lam = u.copy(), lam.copy()
@@ -479,7 +479,7 @@ class _Constrained:
         f = np.asarray(loads, dtype=float).reshape(self.n, -1)
         g = np.zeros((self.k, f.shape[1])) if means is None else np.asarray(means, dtype=float).reshape(self.k, -1)
         with one_thread():
-            loaded = self._pinned_solve(f) if f.any() else np.zeros_like(f)  # P^-1 Z f (none for no load)
+            loaded = self._pinned_solve(f)[0] if f.any() else np.zeros_like(f)  # P^-1 Z f (none for no load)
             small = np.linalg.solve(self.schur, np.vstack((g - self.rows @ loaded, self.axial @ f)))
             lam, alpha = small[: self.k], small[self.k :]
             u = loaded - self.border @ lam + self.axial[:, None] * alpha

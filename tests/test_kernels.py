@@ -135,7 +135,8 @@ def test_the_residual_alone_gives_the_full_kernels_values_bit_for_bit(speed):
                                 slopes[2], viscosity, speed, 3e4, history)  # fmt: skip
     alone = kernels.film_residual(spacing, volumes, pressure, fill, a11, b, h_t, viscosity, speed, 3e4, history)
     for got, expected in zip(alone, (full[0], full[5], full[6]), strict=True):
-        assert np.array_equal(got, expected)
+        assert np.array_equal(got.view(np.int64), expected.view(np.int64))  # bits: -0.0 is not 0.0
     s_p, s_c = rng.uniform(0.1, 1.0, nodes) * 1e-6, rng.uniform(0.5, 2.0, nodes) * 1e6
     forces = kernels.land_friction(volumes, pressure, h, speed, viscosity, fill, d_fill, s_p, slopes[0], s_c, slopes[1])
-    assert kernels.land_friction_forces(volumes, pressure, h, speed, viscosity, fill, s_p, s_c) == forces[:3]
+    alone = kernels.land_friction_forces(volumes, pressure, h, speed, viscosity, fill, s_p, s_c)
+    assert np.array_equal(np.array(alone).view(np.int64), np.array(forces[:3]).view(np.int64))

@@ -732,13 +732,15 @@ def _near_the_seat():
      ("near the seat", "ring.land_spacing")],
 )  # fmt: skip
 def test_a_section_solved_by_a_reference_is_the_moved_section_to_its_corrections_error(where, path):
-    # build_section's reference: a section's factors solve one 1e-5 of a field away, correcting
-    # until the last correction is below REFERENCE_TOLERANCE (1e-9) of the solution: the default
-    # design takes two or three (the error 1e-5, 1e-7, then 1e-10, the round-off floor), the design near
-    # the seat seven (two left 8 % of the change). The section of its own factorisation (mesh_of)
-    # differs by that and by the round-off of refactorising, 1e-11 of K_phi (above): bounds 1e-9
-    # of each array's size and 1e-3 of its change (the change 1e-5 of the size at most, so the
-    # tolerance allows 1e-4 of it; the floor, a tenth of that, for an array the step leaves alone).
+    # build_section's reference: a section's factors solve one 1e-5 of a field away, the border
+    # (K_phi) corrected until the last correction is below REFERENCE_TOLERANCE (1e-9) of the
+    # solution (the default design takes two or three, the error 1e-5, 1e-7, then 1e-10, the
+    # round-off floor; the design near the seat seven), the land compliance by the energy estimate
+    # (_Constrained.inverse_block: one correction, three near the seat, where one left 3e-3 of the
+    # change). The section of its own factorisation (mesh_of) differs by that and by the round-off
+    # of refactorising, 1e-11 of K_phi (above): bounds 1e-9 of each array's size and 1e-3 of its
+    # change (the change 1e-5 of the size at most, so the tolerance allows 1e-4 of it; the floor,
+    # a tenth of that, for an array the step leaves alone).
     case = default_case() if where == "default" else _near_the_seat()
     size = sec.default_mesh_size(sec.ring_profile(case))
     reference = sec.build_section(case)
