@@ -384,6 +384,9 @@ class _Constrained:
         if reference is None:
             self.lu = splu(pinned_matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                            options={"SymmetricMode": True})  # fmt: skip
+        elif reference.reference is not None:
+            raise ValueError("reference: a system solved by another's factors is not allowed as a reference: expected "
+                             "a section with a factorisation of its own")  # fmt: skip
         elif reference.n != n or reference.pinned != pinned:
             raise ValueError(f"reference: a system of {reference.n} DOFs pinned at {reference.pinned} is not allowed "
                              f"for one of {n} pinned at {pinned}: expected the same mesh topology")  # fmt: skip

@@ -791,6 +791,10 @@ def test_a_reference_too_far_away_or_of_another_mesh_is_refused():
     far = case.replace(**{"ring.land_width_upper": case.ring.land_width_upper * 1.05})
     with pytest.raises(ValueError, match="do not solve this section"):
         sec.build_section(far, reference=reference)
+    moved = sec.build_section(case.replace(**{"ring.radial_width": case.ring.radial_width * (1 + 1e-5)}),
+                              reference=reference)  # fmt: skip
+    with pytest.raises(ValueError, match="factorisation of its own"):  # it has no factors to lend
+        sec.build_section(case, reference=moved)
     coarse = sec.build_section(case, mesh_size=2 * size)  # another mesh: its factors cannot serve
     with pytest.raises(ValueError, match="mesh topology"):
         sec._Constrained(reference.fe.stiffness, reference.rigid_rows, np.zeros(reference.fe.basis.N),
