@@ -435,10 +435,12 @@ class _Constrained:
         exactly (A symmetric, not definite: the error's sign is not known), quadratic in x_j's
         error, so ~ c^(4j) with c the corrections' contraction (``contraction``, the border's: ~1e-2
         a step of 1e-5 of a field away, up to 0.47 where a land edge nears the seat). j is the least
-        with 0.1 c^(4j) below ENERGY_TOLERANCE, or ``corrections`` (>= 1): 0.1 c^(4j) bounds the
-        errors measured near the seat (0.065 c^(4j) over j = 1, 2, 3, land spacing; elsewhere the
-        errors sit at the round-off of refactorising). So one solve on most designs and three near
-        the seat, where solving the moved section's loads to REFERENCE_TOLERANCE took two to eight.
+        with 0.1 c^(4j) below ENERGY_TOLERANCE, or ``corrections`` (>= 1): a bound fitted to the
+        errors measured near the seat (land spacing, c = 0.47: 3.2e-3 and 8e-5 of the change for
+        j = 1 and 2 against 5e-3 and 2.5e-4; from j = 3 the round-off of refactorising, 1.7e-5,
+        that the comparison carries; tests/test_section.py prints them), elsewhere at that
+        round-off from j = 1. So one solve on most designs and three near the seat, where solving
+        the moved section's loads to REFERENCE_TOLERANCE took two to eight.
         """
         if self.reference is None:
             return self._unit_loads_solved(dofs)[0][dofs]

@@ -783,6 +783,32 @@ def test_a_moved_sections_inverse_by_the_energy_estimate_is_fourth_order_in_the_
     print(f"a moved section's (A^-1)_DD by the energy estimate: fitted order {order:.2f}, errors {errors}")
 
 
+def test_near_the_seat_the_energy_estimate_takes_the_corrections_one_would_miss():
+    # inverse_block's rule (the least j with 0.1 c^(4j) below ENERGY_TOLERANCE, 3e-5 of the change)
+    # where the border's corrections contract slowest (c ~0.47, land spacing near the seat): one
+    # correction leaves ~3e-3 of the change, so the rule must take more; what it takes is bounded
+    # at 1e-4 of the change, above the round-off of refactorising that the comparison carries
+    # (~2e-5 here, the error with six corrections). Prints each j's error beside 0.1 c^(4j).
+    case = _near_the_seat()
+    reference = sec.build_section(case)
+    dofs = np.unique(reference.face_trace.tocsc().indices)
+    other = case.replace(**{"ring.land_spacing": case.ring.land_spacing * (1 + 1e-5)})
+    moved = sec.build_section(other, reference=reference).constrained
+    factorised = sec.build_section(other, mesh_of=case).constrained.inverse_block(dofs)
+    change = np.max(np.abs(factorised - reference.constrained.inverse_block(dofs)))
+
+    def error(corrections=None):
+        return np.max(np.abs(moved.inverse_block(dofs, corrections) - factorised)) / change
+
+    errors = {j: error(j) for j in (1, 2, 3, 6)}
+    assert errors[1] > 1e-3
+    assert error() <= 1e-4
+    c = moved.contraction
+    print(f"near the seat, contraction {c:.3g}: error / change by corrections "
+          + ", ".join(f"{j}: {e:.2g} (0.1 c^4j {0.1 * c ** (4 * j):.2g})" for j, e in errors.items())
+          + f"; the rule's {error():.2g}")  # fmt: skip
+
+
 def test_a_reference_too_far_away_or_of_another_mesh_is_refused():
     case = default_case()
     size = sec.default_mesh_size(sec.ring_profile(case))
