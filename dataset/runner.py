@@ -325,7 +325,7 @@ def _run_dask(
     }
     with dask.config.set(settings):
         if scheduler == "local":
-            from hifi_solver._cache import cache_dir
+            from hifi_solver.disk_cache import cache_dir
 
             cluster = LocalCluster(
                 n_workers=workers,
@@ -377,7 +377,7 @@ def run_designs(
     """
     import contextlib
 
-    from hifi_solver._cache import cache_dir
+    from hifi_solver.disk_cache import cache_dir
     from hifi_solver.progress import progress_reporter
 
     workers = check_workers(workers)

@@ -22,15 +22,12 @@ import math
 
 import numpy as np
 
+from hifi_solver._model_codes import HALF_SOMMERFELD
 from hifi_solver._numba_cache import cached_njit
-from hifi_solver.cavitation import Haggstrom, HalfSommerfeld, LinearComplementarity
 
 # error_model="numpy": a division by zero gives inf/nan (caught by the callers' finiteness
 # checks) rather than raising, and saves the zero tests in the inner loops.
 _jit = cached_njit(error_model="numpy")
-
-# Cavitation models, as the kernels know them (defined by hifi_solver.cavitation.Cavitation.kernel_code).
-HAGGSTROM, LCP, HALF_SOMMERFELD = Haggstrom.kernel_code, LinearComplementarity.kernel_code, HalfSommerfeld.kernel_code
 
 
 # -- forcing -----------------------------------------------------------------------------------------

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
-from hifi_solver.cavitation import CAVITATION_MODELS
+from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom
 from hifi_solver.files import write_atomic
 
 __all__ = [
@@ -325,7 +325,7 @@ class Surface(_Section):
         unit="-",
         source="numerics",
         doc="mean separations at which the contact and flow tables are computed (placed by "
-        "hifi_solver.mixed.table_separations, docs/model.md 3.6)",
+        "hifi_solver.tables.table_separations, docs/model.md 3.6)",
         ge=8,
         le=400,
     )
@@ -523,9 +523,9 @@ class Interface(_Section):
         choices=CAVITATION_MODELS.keys(),  # a live view: a model registered later is a choice too
         doc="cavitation model: Häggström density/viscosity scaling (the paper's), LCP, or half-Sommerfeld",
     )
-    beta: float = parameter(2e5, unit="Pa", source="paper", doc="Häggström transition width", gt=0.0)
+    beta: float = parameter(Haggstrom.beta, unit="Pa", source="paper", doc="Häggström transition width", gt=0.0)
     alpha: float = parameter(
-        0.01, unit="-", source="paper", doc="Häggström residual density and viscosity", gt=0.0, lt=1.0
+        Haggstrom.alpha, unit="-", source="paper", doc="Häggström residual density and viscosity", gt=0.0, lt=1.0
     )
     mu_boundary: float = parameter(0.1, unit="-", source="paper", doc="boundary friction coefficient mu_b", ge=0.0)
     u_lim: float = parameter(

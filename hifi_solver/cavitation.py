@@ -21,8 +21,9 @@ The compiled cycle solver takes the viscosity factor equal to the fill, which ho
 
 A new model is its class here, registered with :func:`register`, and its parameters as fields of
 the case's ``interface`` section; to run in the compiled cycle solver it also needs a branch in
-the kernels' ``pressure_fill`` (its ``kernel_code``). numpy is imported inside the methods: the
-case imports this module, and `tlocr case validate` stays fast without numpy.
+the kernels' ``pressure_fill`` (its ``kernel_code``, a constant of hifi_solver._model_codes).
+numpy is imported inside the methods: the case imports this module, and `tlocr case validate`
+stays fast without numpy.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+from hifi_solver import _model_codes
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -113,10 +116,8 @@ def cavitation_model(name: str, parameters: Any = None, *, pressure_scale: float
         raise ValueError(
             f"cavitation = {name!r} is not allowed: expected one of {', '.join(CAVITATION_MODELS)}"
         ) from None
-    if parameters is None:
-        from hifi_solver.case import Interface
-
-        parameters = Interface()
+    if parameters is None:  # Häggström's defaults are the case's (hifi_solver.case.Interface reads them)
+        parameters = Haggstrom()
     return model.from_parameters(parameters, pressure_scale)
 
 
@@ -139,7 +140,7 @@ class Haggstrom:
     alpha: float = 0.01
     name: ClassVar[str] = "haggstrom"
     complementarity: ClassVar[bool] = False
-    kernel_code: ClassVar[int | None] = 0
+    kernel_code: ClassVar[int | None] = _model_codes.HAGGSTROM
     starts_full_film: ClassVar[bool] = False
     # Continuation (docs/model.md 3.9): beta lowered geometrically by this factor from a transition
     # as wide as the pressures; small beta makes the density front steep and Newton slow or divergent.
@@ -183,7 +184,7 @@ class LinearComplementarity:
     pressure_scale: float = 1e6
     name: ClassVar[str] = "lcp"
     complementarity: ClassVar[bool] = True
-    kernel_code: ClassVar[int | None] = 1
+    kernel_code: ClassVar[int | None] = _model_codes.LCP
     starts_full_film: ClassVar[bool] = False
 
     @classmethod
@@ -229,7 +230,7 @@ class HalfSommerfeld:
 
     name: ClassVar[str] = "half_sommerfeld"
     complementarity: ClassVar[bool] = False
-    kernel_code: ClassVar[int | None] = 2
+    kernel_code: ClassVar[int | None] = _model_codes.HALF_SOMMERFELD
     starts_full_film: ClassVar[bool] = True  # its solution, exactly
 
     @classmethod

@@ -32,13 +32,13 @@ from hifi_solver.integration import MAX_STEP_RATIO, bdf_weights
 from hifi_solver.kinematics import CYCLE_DEG
 from hifi_solver.metrics import StepRecord, columns, cycle_metrics, cycle_result
 from hifi_solver.results import CycleResult
-from hifi_solver.ring import RingGeometry, SectionProperties
+from hifi_solver.ring import RingGeometry, section_properties
 
 if TYPE_CHECKING:
     from hifi_solver.section import SectionModel
     from hifi_solver.tangent import Shadows
 
-__all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "run_cycle", "section_properties", "simulate_cycle"]
+__all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "run_cycle", "simulate_cycle"]
 
 MILNE_BDF2 = 2.0 / 11.0  # local error of BDF2 over its difference from a quadratic predictor
 FIRST_STEP_DEG = 0.01  # [deg] backward Euler from a period's start state: its error is negligible
@@ -74,7 +74,7 @@ def simulate_cycle(
     ``sensitivities``: case fields (dotted paths, e.g. a design space's ``paths``) whose
     derivatives of every summary scalar the result carries (``result.sensitivities``), by the
     run's tangent (:mod:`hifi_solver.tangent`); the run itself is the same to the bit. Raises
-    ValueError for a field that cannot be differentiated (:func:`hifi_solver.sensitivity.check_paths`).
+    ValueError for a field that cannot be differentiated (:func:`hifi_solver.field_steps.check_paths`).
     """
     started = time.perf_counter()
     try:
@@ -129,38 +129,6 @@ def run_cycle(
 
 
 # -- the section and surfaces of a case ---------------------------------------------------------------
-
-
-def section_properties(case: SimulationCase, model: SectionModel | None = None) -> SectionProperties:
-    """The cycle solver's view of the section model (default: the case's FE model): rigid
-    properties and the largest land modes.
-
-    The land-face compliance C (symmetric) is reduced to its ``numerics.elastic_modes`` largest
-    eigenpairs, C ~ V diag(lambda) V^T; the flank compliance is not used (flank faces are taken
-    rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
-    and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
-    """
-    from hifi_solver.section import check_model_fits, section_model
-
-    if model is None:
-        model = section_model(case)
-    else:
-        check_model_fits(case, model)
-    lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
-    compliance = model.compliance[lands, lands]
-    values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
-    keep = np.argsort(values)[::-1][: case.numerics.elastic_modes]
-    ring = case.ring
-    return SectionProperties(
-        mass=model.mass_per_length,
-        polar_inertia=model.polar_inertia_per_length if ring.twist_inertia is None else ring.twist_inertia,
-        twist_stiffness=model.twist_stiffness if ring.twist_stiffness is None else ring.twist_stiffness,
-        centroid_axial=model.centroid_axial,
-        centroid_radius=model.centroid_radius,
-        face_radius=case.engine.bore / 2,
-        mode_shapes=vectors[:, keep],
-        mode_compliance=values[keep],
-    )
 
 
 def prepare(case: SimulationCase) -> None:

@@ -45,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from hifi_solver.tables import SurfaceTables, surface_tables
 from hifi_solver.topography import periodic_mirror
 
 __all__ = [
@@ -171,7 +172,7 @@ def scan_warnings(scan_shape: tuple[int, int], pixel_size: tuple[float, float], 
 class PatchedTables:
     """The tables of a scan as the mean over its patches (module docstring).
 
-    ``tables`` the mean (a :class:`hifi_solver.mixed.SurfaceTables`); ``standard_error`` the
+    ``tables`` the mean (a :class:`hifi_solver.tables.SurfaceTables`); ``standard_error`` the
     standard error of the mean of each column [its unit] (n,), None for one patch; ``layout``.
     """
 
@@ -213,12 +214,10 @@ def patched_surface_tables(
     """The tables of a scan (heights [m] (n_x, n_y), not mirrored) at ``separations`` [m] from its mean plane.
 
     Each patch of ``layout`` (default :func:`patch_layout`) is mirrored to periodic and tabled by
-    :func:`hifi_solver.mixed.surface_tables` (cached patch by patch) at d - m, m its mean above
+    :func:`hifi_solver.tables.surface_tables` (cached patch by patch) at d - m, m its mean above
     the scan's; the columns are averaged (module docstring). ``progress`` is called with the
     number of separations done, contact and flow solves counted apart.
     """
-    from hifi_solver.mixed import SurfaceTables, surface_tables
-
     h = np.asarray(scan, dtype=float)
     d = np.asarray(separations, dtype=float)
     layout = layout if layout is not None else patch_layout(h.shape)

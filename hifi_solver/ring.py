@@ -25,6 +25,7 @@ r / (bore / 2).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,7 +33,10 @@ from numpy.typing import NDArray
 from hifi_solver.case import SimulationCase
 from hifi_solver.reynolds import FilmGrid
 
-__all__ = ["RingGeometry", "SectionProperties"]
+if TYPE_CHECKING:
+    from hifi_solver.section import SectionModel
+
+__all__ = ["RingGeometry", "SectionProperties", "section_properties"]
 
 
 @dataclass(frozen=True)
@@ -60,6 +64,38 @@ class SectionProperties:
     @property
     def modes(self) -> int:
         return int(self.mode_compliance.size)
+
+
+def section_properties(case: SimulationCase, model: SectionModel | None = None) -> SectionProperties:
+    """The cycle solver's view of the section model (default: the case's FE model): rigid
+    properties and the largest land modes.
+
+    The land-face compliance C (symmetric) is reduced to its ``numerics.elastic_modes`` largest
+    eigenpairs, C ~ V diag(lambda) V^T; the flank compliance is not used (flank faces are taken
+    rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
+    and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
+    """
+    from hifi_solver.section import check_model_fits, section_model
+
+    if model is None:
+        model = section_model(case)
+    else:
+        check_model_fits(case, model)
+    lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
+    compliance = model.compliance[lands, lands]
+    values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
+    keep = np.argsort(values)[::-1][: case.numerics.elastic_modes]
+    ring = case.ring
+    return SectionProperties(
+        mass=model.mass_per_length,
+        polar_inertia=model.polar_inertia_per_length if ring.twist_inertia is None else ring.twist_inertia,
+        twist_stiffness=model.twist_stiffness if ring.twist_stiffness is None else ring.twist_stiffness,
+        centroid_axial=model.centroid_axial,
+        centroid_radius=model.centroid_radius,
+        face_radius=case.engine.bore / 2,
+        mode_shapes=vectors[:, keep],
+        mode_compliance=values[keep],
+    )
 
 
 @dataclass(frozen=True)

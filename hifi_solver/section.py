@@ -915,7 +915,7 @@ def check_model_fits(case: Any, model: Any) -> None:
 
 
 # Ring fields that no section model reads, so not part of its cache key: those the cycle solver
-# reads in place of the section model's (cycle.section_properties), the lands' film profile and
+# reads in place of the section model's (ring.section_properties), the lands' film profile and
 # the expander's load and mass. A sweep of the expander load or of the land openings builds one
 # section model (tests/test_section.py checks that a change of each leaves the model as it is).
 _NOT_SECTION = ("twist_stiffness", "twist_inertia", "land_opening_upper", "land_opening_lower", "expander_load",
@@ -940,10 +940,10 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     where a new mesh per design would add jumps of the discretisation error (1e-5 of K_phi, 6 %
     of the land compliance) divided by 2h. A field no section model reads has a zero derivative
     (the case's own section model, from the cache, gives its shapes). Raises ValueError for a
-    field :func:`hifi_solver.sensitivity.field_step` refuses, a step outside (0, 0.1] or a move
+    field :func:`hifi_solver.field_steps.field_step` refuses, a step outside (0, 0.1] or a move
     the mesh cannot follow (:func:`hifi_solver._axisymmetric.morph_mesh`).
     """
-    from hifi_solver.sensitivity import field_step
+    from hifi_solver.field_steps import field_step
 
     if not (isinstance(relative_step, (int, float)) and 0 < relative_step <= 0.1):
         raise ValueError(f"relative_step = {relative_step!r} is not allowed: expected in (0, 0.1]")
@@ -967,18 +967,18 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
 
     ``mesh_size`` [m]: the element size at the lands, default :func:`default_mesh_size`. The
     cache key holds the ring's fields, the bore, the flank overlap, the film node positions, the
-    mesh size and grading, the web's hoop factor and the solver version (hifi_solver/_cache.py).
+    mesh size and grading, the web's hoop factor and the solver version (hifi_solver/disk_cache.py).
     """
-    from hifi_solver import _cache
+    from hifi_solver import disk_cache
 
     key, mesh_size = _section_key(case, mesh_size)
     if use_cache:
-        stored = _cache.load_arrays("section", key)
+        stored = disk_cache.load_arrays("section", key)
         if stored is not None:
             return SectionModel.from_arrays(stored)
     model = model_from_section(build_section(case, mesh_size=mesh_size), mesh_size)
     if use_cache:
-        _cache.store_arrays("section", key, model.to_arrays())
+        disk_cache.store_arrays("section", key, model.to_arrays())
     return model
 
 
@@ -986,28 +986,28 @@ def section_and_model(case: Any) -> tuple[SectionFE, SectionModel]:
     """The case's assembled section (default mesh) and its SectionModel, the cached one where
     there is one (the same bits: both come from this section) and else this section's, cached:
     for the tangent, which moves the section (hifi_solver.tangent), one section for both."""
-    from hifi_solver import _cache
+    from hifi_solver import disk_cache
 
     key, mesh_size = _section_key(case, None)
     section = build_section(case, mesh_size=mesh_size)
-    stored = _cache.load_arrays("section", key)
+    stored = disk_cache.load_arrays("section", key)
     if stored is not None:
         return section, SectionModel.from_arrays(stored)
     model = model_from_section(section, mesh_size)
-    _cache.store_arrays("section", key, model.to_arrays())
+    disk_cache.store_arrays("section", key, model.to_arrays())
     return section, model
 
 
 def _section_key(case: Any, mesh_size: float | None) -> tuple[str, float]:
     """The section cache's key of a case's SectionModel at ``mesh_size`` (None: the default), and that size."""
     from hifi_solver import _axisymmetric as axi
-    from hifi_solver import _cache
+    from hifi_solver import disk_cache
 
     profile = ring_profile(case)
     if mesh_size is None:
         mesh_size = default_mesh_size(profile)
     faces = interface_faces(profile, case.numerics.land_nodes, case.numerics.flank_nodes)
-    key = _cache.cache_key(
+    key = disk_cache.cache_key(
         "section",
         [face.nodes for face in faces],
         ring={name: value for name, value in dataclasses.asdict(case.ring).items() if name not in _NOT_SECTION},

@@ -29,7 +29,7 @@ A field the section model reads moves the section by a forward difference of the
 base design's mesh moved onto the new profile, solved by the base section's factors
 (hifi_solver.section.build_section's ``reference``, relative step SECTION_RELATIVE_STEP), scaled
 down to h_k; the surface tables do not move (such fields are refused,
-hifi_solver.sensitivity.check_paths).
+hifi_solver.field_steps.check_paths).
 """
 
 from __future__ import annotations
@@ -46,9 +46,9 @@ from numpy.typing import NDArray
 from hifi_solver import outputs
 from hifi_solver._numba_cache import compile_notice
 from hifi_solver.coupled import OK, CoupledSystem, History, _linearisation, _linearisation_step, _shadow, _shadow_steps
+from hifi_solver.field_steps import check_paths, field_step
 from hifi_solver.metrics import StepRecord, cycle_metrics
 from hifi_solver.results import Sensitivities
-from hifi_solver.sensitivity import check_paths, field_step
 
 __all__ = ["SECTION_RELATIVE_STEP", "TANGENT_RELATIVE_STEP", "Shadows", "shadows_of"]
 
@@ -232,8 +232,8 @@ def shadows_of(case: Any, system: CoupledSystem, paths: Sequence[str], section_m
     """The :class:`Shadows` of a run of ``case`` by ``system``, whose SectionModel is
     ``section_model``, that of the FE section ``section`` (hifi_solver.section.section_and_model;
     None: the user's model, not the case's FE model), for the case fields ``paths`` (checked by
-    hifi_solver.sensitivity.check_paths: ValueError), each at ``relative_step`` (default
-    TANGENT_RELATIVE_STEP) of its value (hifi_solver.sensitivity.field_step)."""
+    hifi_solver.field_steps.check_paths: ValueError), each at ``relative_step`` (default
+    TANGENT_RELATIVE_STEP) of its value (hifi_solver.field_steps.field_step)."""
     steps = check_paths(case, paths, TANGENT_RELATIVE_STEP if relative_step is None else relative_step)
     systems = shadow_systems(case, system, list(steps), list(steps.values()), section_model, section)
     return Shadows(system, systems, list(steps), list(steps.values()))
@@ -246,9 +246,8 @@ def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: 
     by a forward difference on its own mesh and factors (module docstring), its modes' signs kept
     those of the base. ValueError for a field the section reads when ``section`` is None (a
     user's model, of another FE code, cannot be moved here)."""
-    from hifi_solver.cycle import section_properties
     from hifi_solver.mixed import groove_contact, mixed_lubrication
-    from hifi_solver.ring import RingGeometry
+    from hifi_solver.ring import RingGeometry, section_properties
     from hifi_solver.section import build_section, model_from_section, reads_field
 
     mesh_size = section_model.mesh_size

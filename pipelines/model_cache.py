@@ -103,7 +103,7 @@ def lookup(tracking_uri: str, model_uri: str) -> RegisteredVersion | None:
 
 
 def _cache() -> Path:
-    from hifi_solver._cache import cache_dir
+    from hifi_solver.disk_cache import cache_dir
 
     return cache_dir() / "models"
 

@@ -5,7 +5,7 @@
 The default liner's synthetic heights, its contact and flow tables and the groove flank's
 contact table, built as `tlocr simulate` builds them (one BLAS thread, the CPU kernels the
 command pins), into an empty temporary cache with the package's shipped entries switched off,
-then copied to ``--out`` under their cache names (kind and key: hifi_solver._cache), after
+then copied to ``--out`` under their cache names (kind and key: hifi_solver.disk_cache), after
 removing the entries there before. The cache finds them there when its own directory lacks
 them, so a fresh install answers the default case without a minute of table building.
 
@@ -29,10 +29,10 @@ KINDS = ("surface-heights", "surface-tables")  # the entries of a synthetic surf
 
 def build(out: Path) -> list[Path]:
     """Build the default case's entries and copy them into ``out``; the paths written."""
-    from hifi_solver import _cache, default_case
+    from hifi_solver import default_case, disk_cache
     from hifi_solver.mixed import build_tables
 
-    _cache.SHIPPED = None  # build, never read the entries being rebuilt
+    disk_cache.SHIPPED = None  # build, never read the entries being rebuilt
     with tempfile.TemporaryDirectory() as folder:
         os.environ["TLOCR_CACHE_DIR"] = folder
         build_tables(default_case())

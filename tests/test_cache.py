@@ -1,6 +1,6 @@
 import numpy as np
 
-from hifi_solver._cache import cache_key, load_arrays, store_arrays
+from hifi_solver.disk_cache import cache_key, load_arrays, store_arrays
 
 
 def test_round_trip_and_key_sensitivity(tmp_path, monkeypatch):

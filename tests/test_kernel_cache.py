@@ -149,7 +149,7 @@ def test_the_stamp_covers_every_module_the_compiled_code_reads():
     needed.discard(None)
     assert needed <= listed, f"add to COMPILED_SOURCES: {sorted(needed - listed)}"
     # The check sees what it must: coupled reads the kernels and CYCLE_DEG, _kernels the kernel codes.
-    assert {"_kernels.py", "kinematics.py", "cavitation.py"} <= needed
+    assert {"_kernels.py", "kinematics.py", "_model_codes.py"} <= needed
 
 
 _SMALLEST = """

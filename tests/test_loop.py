@@ -13,7 +13,6 @@ from dataset.store import StoreWriter, load_dataset, new_metadata, read_metadata
 from hifi_solver.case import default_case
 from pipelines.cli import main
 from pipelines.workflows.loop import (
-    EXPECTED_IMPROVEMENT,
     LENGTH_INIT,
     LENGTH_MAX,
     LENGTH_MIN,
@@ -30,6 +29,7 @@ from pipelines.workflows.loop import (
     parse_constraint,
     step_after,
 )
+from pipelines.workflows.members import EXPECTED_IMPROVEMENT
 from pipelines.workflows.search import DEFAULT_OBJECTIVES, Constraint, Objective
 from surrogate.scalar_ensemble import usable_rows
 from surrogate.testing import synthetic_simulate, write_synthetic_store
@@ -430,8 +430,9 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
     the record's designs before them gives again (the state a resumed loop rebuilds)."""
     import optuna
 
+    from pipelines.workflows.members import SQP
     from pipelines.workflows.search import default_constraints, worst
-    from pipelines.workflows.sqp import SQP, front_walk
+    from pipelines.workflows.sqp import front_walk
     from pipelines.workflows.study import study_storage
     from surrogate.threads import fixed_threads
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case
-from hifi_solver.mixed import liner_composite_modulus, surface_tables, table_separations, table_steps
+from hifi_solver.mixed import liner_composite_modulus
 from hifi_solver.patches import (
     correlation_length,
     patch_layout,
@@ -15,6 +15,7 @@ from hifi_solver.patches import (
     scan_warnings,
 )
 from hifi_solver.table_cost import table_cost
+from hifi_solver.tables import surface_tables, table_separations, table_steps
 from hifi_solver.topography import _gaussian_field, periodic_mirror, synthetic_liner
 
 CASE = default_case()

@@ -13,10 +13,10 @@ import pytest
 from test_cycle import SMALL, small_case
 
 from hifi_solver import preset_case, simulate_cycle
-from hifi_solver.cycle import section_properties
 from hifi_solver.mixed import groove_contact
 from hifi_solver.presets import PRESETS
 from hifi_solver.reversal import largest_peak, reversals
+from hifi_solver.ring import section_properties
 from hifi_solver.section import section_model
 
 

@@ -7,7 +7,8 @@ import json
 import optuna
 import pytest
 
-from pipelines.workflows.loop import EXPECTED_IMPROVEMENT, LoopOptions, optimize
+from pipelines.workflows.loop import LoopOptions, optimize
+from pipelines.workflows.members import EXPECTED_IMPROVEMENT
 from pipelines.workflows.sampler import RECORD_ATTR, TrustRegionSampler, solver_objective
 from pipelines.workflows.search import Objective, ring_space, ring_variables
 from pipelines.workflows.study import study_storage

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from hifi_solver import _cache, default_case, mixed, topography
+from hifi_solver import default_case, disk_cache, mixed, tables, topography
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 SCRIPT = REPOSITORY / "scripts" / "make_default_tables.py"
@@ -21,7 +21,7 @@ STALE = "the shipped default tables are stale: rerun scripts/make_default_tables
 
 
 def _shipped() -> list[Path]:
-    return sorted(_cache.SHIPPED.glob("*.npz"))
+    return sorted(disk_cache.SHIPPED.glob("*.npz"))
 
 
 def test_the_default_case_reads_every_shipped_entry_and_builds_nothing(tmp_path, monkeypatch):
@@ -32,15 +32,16 @@ def test_the_default_case_reads_every_shipped_entry_and_builds_nothing(tmp_path,
     def refuse(*args, **kwargs):
         raise AssertionError(STALE)
 
-    for module, name in ((mixed, "contact_curve"), (mixed, "compute_flow_factors"), (topography, "synthetic_liner")):
+    for module, name in ((tables, "contact_curve"), (tables, "compute_flow_factors"), (topography, "synthetic_liner")):
         monkeypatch.setattr(module, name, refuse)
     read = []
 
     def load(kind, key):
-        read.append(_cache.entry_name(kind, key))
-        return _cache.load_arrays(kind, key)
+        read.append(disk_cache.entry_name(kind, key))
+        return disk_cache.load_arrays(kind, key)
 
-    monkeypatch.setattr(mixed, "load_arrays", load)
+    monkeypatch.setattr(mixed, "load_arrays", load)  # the heights
+    monkeypatch.setattr(tables, "load_arrays", load)  # the tables
     case = default_case()
     assert not mixed.mixed_lubrication(case).is_smooth
     assert mixed.groove_contact(case).curve is not None

@@ -8,8 +8,9 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
+from pipelines.workflows.members import SQP
 from pipelines.workflows.search import Constraint, Objective
-from pipelines.workflows.sqp import SQP, WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
+from pipelines.workflows.sqp import WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
 
 OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
 # Two quadratic bowls in the unit cube of the ring variables: the front between their minima is

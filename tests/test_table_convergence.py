@@ -12,7 +12,7 @@ import pytest
 
 from hifi_solver import default_case
 from hifi_solver.contact import solve_contact
-from hifi_solver.mixed import table_separations
+from hifi_solver.tables import table_separations
 from hifi_solver.topography import synthetic_liner
 
 VALIDATION = Path(__file__).resolve().parents[1] / "validation"

@@ -37,7 +37,7 @@ TIGHT = {"numerics.newton_tolerance": 1e-7, "numerics.step_tolerance": 5e-3, "nu
 
 
 def _tables_on_disk() -> int:
-    from hifi_solver._cache import cache_dir
+    from hifi_solver.disk_cache import cache_dir
 
     return len(list(cache_dir().glob("surface-tables-*.npz")))
 

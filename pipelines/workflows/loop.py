@@ -71,6 +71,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipelines.workflows.members import EXPECTED_IMPROVEMENT, SQP
 from pipelines.workflows.search import DEFAULT_OBJECTIVES, Constraint, Objective
 
 __all__ = [
@@ -124,8 +125,6 @@ BACKOFF = 1.0
 # The models of the region (LoopOptions.model): Gaussian processes (surrogate.region_gp) or the
 # cross-validated MLP ensemble (surrogate.scalar_ensemble).
 MODELS = ("gp", "ensemble")
-# The member code of a design chosen by constrained expected improvement (choose).
-EXPECTED_IMPROVEMENT = "ei"
 
 
 @dataclass(frozen=True)
@@ -944,7 +943,6 @@ class _Loop:
         """The round design of the SQP's point ``unit`` (r,) of ``problem`` (its label recorded),
         with ``model``'s prediction there where there is a model."""
         from pipelines.workflows.search import design_matrix
-        from pipelines.workflows.sqp import SQP
 
         values = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(self.ring)])
         design = {"unit": unit, "ring": values, "member": SQP, "sampled": {}, "predicted": {},

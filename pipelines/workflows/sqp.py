@@ -47,12 +47,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from pipelines.workflows.members import SQP
+
 __all__ = [
     "MATCH",
     "MAX_ITERATIONS",
     "MAX_STARTS",
     "RESTART_DISTANCE",
-    "SQP",
     "STALL",
     "STALL_START",
     "Problem",
@@ -65,8 +66,6 @@ __all__ = [
     "unit_gradients",
 ]
 
-# What the loop's designs chosen by the SQP are recorded as (their ``member``).
-SQP = "sqp"
 # SLSQP's iterations at most and its tolerance on the objective's change (relative to the
 # default's). The solver's FMEP carries 0.01-0.03 Pa of step-control noise (issue 31), 2e-6 to
 # 5e-6 of the default's: a tolerance below it keeps SLSQP crawling along an active constraint

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from pipelines.workflows import members
 from pipelines.workflows.search import Constraint, Objective
 
 __all__ = ["SETTINGS_ATTR", "check_study_storage", "open_study", "study_storage", "sync_study"]
@@ -137,22 +138,11 @@ def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[t
                           "solver": {n: reference[n] for n in names}}  # fmt: skip
     for entry in record.get("rounds", []):
         for index, design in enumerate(entry["designs"]):
-            source = "initial" if entry["kind"] == "initial" else _source(design["member"])
+            source = "initial" if entry["kind"] == "initial" else members.source(design["member"])
             yield f"{entry['round']}/{index}", {
                 "round": entry["round"], "source": source, "ring": design["ring"], "ok": design["verified"]["ok"],
                 "ids": design["ids"], "solver": design["solver"], "prediction": design.get("prediction"),
             }  # fmt: skip
-
-
-def _source(member: Any) -> str:
-    from pipelines.workflows.loop import EXPECTED_IMPROVEMENT
-    from pipelines.workflows.sqp import SQP
-
-    if member is None:
-        return "mean"
-    if member == SQP:
-        return SQP
-    return "ei" if member == EXPECTED_IMPROVEMENT else "thompson"
 
 
 def _trial(key: str, design: dict[str, Any], ring: Sequence[Any], objectives: Sequence[Objective],
