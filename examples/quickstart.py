@@ -1,14 +1,15 @@
-"""The README's quickstart: build, change, save and check a case (run by the tests)."""
+"""The README's quickstart: a case changed, saved and solved with a sensitivity, and a bad value refused
+(run by the tests, which check what it prints)."""
 
-from hifi_solver import default_case
-from hifi_solver.kinematics import piston_speed
-from hifi_solver.lubricant import oil_viscosity
+from hifi_solver import default_case, simulate_cycle
 
-case = default_case()  # the paper's engine, 1200 rpm
-narrow = case.replace(**{"ring.land_width_upper": 0.15e-3, "engine.speed_rpm": 1500})
-narrow.to_toml("narrow.toml")  # every field, with unit and source
-print(piston_speed([0.0, 74.0, 180.0], narrow.engine))  # m/s, positive up
-print(oil_viscosity(388.15, narrow.oil))  # Pa s at 115 degC (Vogel)
+case = default_case()  # the paper's engine at 1200 rpm, the default ring
+narrow = case.replace(**{"ring.land_width_upper": 0.15e-3})
+narrow.to_toml("narrow.toml")  # every field, with its unit and source
+result = simulate_cycle(narrow, sensitivities=["ring.land_width_upper"])
+print(f"FMEP {result.scalars['fmep_total']:.1f} Pa, upper land MOFT {result.scalars['moft_min_upper'] * 1e6:.3f} um")
+slope = result.sensitivities.derivatives["ring.land_width_upper"]["fmep_total"]
+print(f"FMEP per 0.01 mm more upper land: {slope * 1e-5:+.2f} Pa")
 try:
     case.replace(**{"ring.land_width_upper": -1e-4})
 except ValueError as error:
