@@ -24,7 +24,7 @@ $(STAMP): pyproject.toml constraints.txt | $(BIN)/python
 # 30 s on 2 cores; hifi_solver/precompile.py), so that the first solve loads them; again when a
 # compiled source changes (a later solve would compile it anyway, with a line on stderr).
 COMPILED := $(VENV)/.compiled
-$(COMPILED): $(STAMP) $(addprefix hifi_solver/,_kernels.py coupled.py _model_codes.py kinematics.py _numba_cache.py)
+$(COMPILED): $(STAMP) $(addprefix hifi_solver/,_kernels.py dynamics/coupled.py _model_codes.py engine/kinematics.py _numba_cache.py)
 	$(BIN)/python -m hifi_solver.precompile
 	touch $(COMPILED)
 

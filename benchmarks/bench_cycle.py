@@ -50,8 +50,8 @@ def _child() -> None:
 
     import hifi_solver
     from hifi_solver import default_case, simulate_cycle
-    from hifi_solver.cycle import section_properties
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
+    from hifi_solver.dynamics.cycle import section_properties
+    from hifi_solver.surface.mixed import groove_contact, mixed_lubrication
 
     job = json.loads(sys.stdin.read())
     results = []

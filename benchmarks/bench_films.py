@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 import time
 
+from hifi_solver.film.reynolds import solve_stationary
 from hifi_solver.reference import double_parabolic_slider
-from hifi_solver.reynolds import solve_stationary
 
 
 def _best_time(model: str, repeats: int = 20) -> tuple[float, int]:

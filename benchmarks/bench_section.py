@@ -2,7 +2,7 @@
 
     python benchmarks/bench_section.py [--against REV] [--designs 20] [--repeats 5] [--rounds 3]
 
-What the cycle solver reads of a section model (hifi_solver.cycle.section_properties) is K_phi,
+What the cycle solver reads of a section model (hifi_solver.dynamics.cycle.section_properties) is K_phi,
 the mass, inertia and centroid, and the ``numerics.elastic_modes`` largest eigenpairs of the
 land compliance. Each revision runs in a child process on one core with one BLAS thread:
 
@@ -72,7 +72,7 @@ def _child(job: dict) -> None:
 
     import hifi_solver
     from hifi_solver import default_case
-    from hifi_solver import section as sec
+    from hifi_solver.structure import section as sec
 
     cases = [default_case().replace(**assignments) for assignments in job["designs"]]
     modes = cases[0].numerics.elastic_modes
@@ -122,8 +122,8 @@ def _cycle_figures(cases: list) -> dict[str, np.ndarray]:
     """The cycle figures (len(CYCLE_FIGURES),) of every case with each of CYCLE_MODELS' section models."""
     import dataclasses
 
-    from hifi_solver import section as sec
     from hifi_solver import simulate_cycle
+    from hifi_solver.structure import section as sec
 
     arrays = {}
     for index, case in enumerate(cases):

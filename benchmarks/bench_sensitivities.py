@@ -43,7 +43,7 @@ def _child(job: dict) -> dict:
     from dataset.design_space import default_design_space
     from dataset.sampling import latin_hypercube
     from hifi_solver import default_case, simulate_cycle
-    from hifi_solver.sensitivity import finite_difference_sensitivities
+    from hifi_solver.dynamics.sensitivity import finite_difference_sensitivities
 
     space = default_design_space()
     paths = list(space.paths)

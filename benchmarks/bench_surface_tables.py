@@ -22,10 +22,10 @@ METHODS = ("contact_pressure", "poiseuille", "couette", "mean_gap", "shear_poise
 
 
 def main() -> None:
-    from hifi_solver.contact import contact_curve
-    from hifi_solver.flow_factors import compute_flow_factors
-    from hifi_solver.mixed import case_surface, liner_composite_modulus, mixed_lubrication
-    from hifi_solver.tables import table_separations
+    from hifi_solver.surface.contact import contact_curve
+    from hifi_solver.surface.flow_factors import compute_flow_factors
+    from hifi_solver.surface.mixed import case_surface, liner_composite_modulus, mixed_lubrication
+    from hifi_solver.surface.tables import table_separations
 
     case = default_case()
     with tempfile.TemporaryDirectory() as folder:

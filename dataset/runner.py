@@ -163,7 +163,7 @@ def prepare_tables(base: Any) -> None:
     reads these tables; built once here, workers load them (and the kernels) instead of building
     them in every process.
     """
-    from hifi_solver.cycle import prepare
+    from hifi_solver.dynamics.cycle import prepare
 
     prepare(base)
 
@@ -522,7 +522,7 @@ def plan_generation(
     metadata["n"] = sum(metadata["blocks"])
     derivative_paths = tuple((metadata.get("sensitivities") or {}).get("paths", ()))
     if derivative_paths:
-        from hifi_solver.sensitivity import check_paths
+        from hifi_solver.dynamics.sensitivity import check_paths
 
         check_paths(base, derivative_paths)  # before any design runs: a count, a table's field, ...
     runs_per_design = 1 + TANGENT_RUNS_PER_FIELD * len(derivative_paths)

@@ -152,7 +152,7 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
                  sensitivities: bool = False) -> dict[str, Any]:  # fmt: skip
     """The metadata of a store drawn from ``space`` around the case ``base``; with
     ``sensitivities``, its rows also hold the learned scalars' derivatives with respect to the
-    space's variables (``sensitivities`` names them, hifi_solver.sensitivity.column_name)."""
+    space's variables (``sensitivities`` names them, hifi_solver.dynamics.sensitivity.column_name)."""
     from dataset.sampling import SAMPLER
     from hifi_solver import SOLVER_VERSION, __version__
     from hifi_solver.outputs import curve_names
@@ -180,7 +180,7 @@ def new_metadata(space: DesignSpace, base: Any, seed: int, block_sizes: Sequence
 def sensitivity_columns(paths: Sequence[str]) -> list[tuple[str, str, str]]:
     """(column, path, output) of a store's sensitivity columns: every learned scalar for each path."""
     from hifi_solver import outputs
-    from hifi_solver.sensitivity import column_name
+    from hifi_solver.dynamics.sensitivity import column_name
 
     names = [scalar.name for scalar in outputs.scalars(learned=True)]
     return [(column_name(name, path), path, name) for path in paths for name in names]
@@ -189,13 +189,13 @@ def sensitivity_columns(paths: Sequence[str]) -> list[tuple[str, str, str]]:
 def sensitivity_metadata(space: DesignSpace) -> dict[str, Any]:
     """What a store's sensitivity columns hold: the fields, the outputs, how they were computed."""
     from hifi_solver import outputs
-    from hifi_solver.tangent import SECTION_RELATIVE_STEP, TANGENT_RELATIVE_STEP
+    from hifi_solver.dynamics.tangent import SECTION_RELATIVE_STEP, TANGENT_RELATIVE_STEP
 
     return {
         "paths": list(space.paths),
         "outputs": [scalar.name for scalar in outputs.scalars(learned=True)],
         "columns": [column for column, _, _ in sensitivity_columns(space.paths)],
-        "method": "the run's tangent, carried through its steps (hifi_solver.tangent)",
+        "method": "the run's tangent, carried through its steps (hifi_solver.dynamics.tangent)",
         "relative_step": TANGENT_RELATIVE_STEP,
         "section_relative_step": SECTION_RELATIVE_STEP,
     }

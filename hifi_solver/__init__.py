@@ -17,7 +17,7 @@ def __getattr__(name: str):
     # Deferred: the solver pulls in scipy and the surface and section models, which `tlocr
     # --help` and `tlocr case validate` must not pay for.
     if name == "simulate_cycle":
-        from hifi_solver.cycle import simulate_cycle
+        from hifi_solver.dynamics.cycle import simulate_cycle
 
         return simulate_cycle
     if name == "preset_case":

@@ -36,7 +36,7 @@ _jit = cached_njit(error_model="numpy")
 @_jit
 def crank_slider(crank_angle_deg, stroke, rod_length, angular_speed):
     """Pin height x [m] above the crank axis, piston speed dx/dt [m/s] and acceleration [m/s2]
-    at crank angles (n,) [deg] (hifi_solver.kinematics documents the mechanism)."""
+    at crank angles (n,) [deg] (hifi_solver.engine.kinematics documents the mechanism)."""
     r = stroke / 2
     position = np.empty_like(crank_angle_deg)
     speed = np.empty_like(crank_angle_deg)
@@ -63,7 +63,7 @@ def oil_viscosity(temperature, constant, a, b, c, scale):
     return viscosity
 
 
-# -- the ring's gaps (hifi_solver.ring documents the frame and signs) -----------------------------------
+# -- the ring's gaps (hifi_solver.dynamics.ring documents the frame and signs) -----------------------------------
 
 
 @_jit

@@ -1,5 +1,5 @@
 """The integer codes by which the compiled kernels (:mod:`hifi_solver._kernels`) know the
-cavitation models (the ``kernel_code`` of each model of :mod:`hifi_solver.cavitation`).
+cavitation models (the ``kernel_code`` of each model of :mod:`hifi_solver.film.cavitation`).
 
 Plain constants in a module of their own, so that the models' registry imports no compiler (the
 case reads it, and `tlocr case validate` stays fast) and the kernels import no registry. numba

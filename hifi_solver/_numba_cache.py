@@ -2,10 +2,10 @@
 from, damaged files named and replaced, and one line on stderr while a cold cache compiles.
 
 numba (0.68 here) checks a cached function against a hash of the one file that defines it. The
-compiled code of :mod:`hifi_solver.coupled` calls the kernels of :mod:`hifi_solver._kernels`, and
+compiled code of :mod:`hifi_solver.dynamics.coupled` calls the kernels of :mod:`hifi_solver._kernels`, and
 numba compiles those calls into the caller's machine code; it also freezes the module constants
 that compiled code reads (the cavitation models' kernel codes of :mod:`hifi_solver._model_codes`,
-``CYCLE_DEG`` of :mod:`hifi_solver.kinematics`). With numba's stamp alone, a change of
+``CYCLE_DEG`` of :mod:`hifi_solver.engine.kinematics`). With numba's stamp alone, a change of
 ``_kernels.py`` would leave coupled.py's machine code, old kernels and all, in the cache. Every
 function compiled through :func:`cached_njit` is stamped with numba's own stamp and the SHA-256
 of all of :data:`COMPILED_SOURCES`, so that a change of any of them rebuilds all of them
@@ -46,7 +46,7 @@ __all__ = ["COMPILED_SOURCES", "cached_njit", "compile_notice", "sources_digest"
 PACKAGE = Path(__file__).resolve().parent
 # The modules with compiled code, and those whose constants the compiled code reads (numba
 # freezes their values into the machine code): a change of any rebuilds every compiled function.
-COMPILED_SOURCES = ("_kernels.py", "coupled.py", "_model_codes.py", "kinematics.py")
+COMPILED_SOURCES = ("_kernels.py", "dynamics/coupled.py", "_model_codes.py", "engine/kinematics.py")
 
 # What a cold cache costs the first solve on the 2-core machine of benchmarks/bench_compile.py.
 COMPILE_SECONDS = 30

@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Self
 
-from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom
 from hifi_solver.files import write_atomic
+from hifi_solver.film.cavitation import CAVITATION_MODELS, Haggstrom
 
 __all__ = [
     "Engine",
@@ -325,7 +325,7 @@ class Surface(_Section):
         unit="-",
         source="numerics",
         doc="mean separations at which the contact and flow tables are computed (placed by "
-        "hifi_solver.tables.table_separations, docs/model.md 3.6)",
+        "hifi_solver.surface.tables.table_separations, docs/model.md 3.6)",
         ge=8,
         le=400,
     )

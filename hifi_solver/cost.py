@@ -1,8 +1,8 @@
 """A run's estimated cost, told before it starts: what refuses work that would take hours or
 exhaust memory (docs/model.md 5; the `--allow-large` flag of the commands goes ahead anyway).
 
-Each estimate comes from its own calibrated model (:mod:`hifi_solver.table_cost` for surface
-tables, :func:`dataset.runner.generation_cost`, :func:`hifi_solver.section.section_cost`); this
+Each estimate comes from its own calibrated model (:mod:`hifi_solver.surface.table_cost` for surface
+tables, :func:`dataset.runner.generation_cost`, :func:`hifi_solver.structure.section.section_cost`); this
 module holds only what they share: the estimate, its limits and its words.
 """
 

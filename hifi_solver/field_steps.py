@@ -1,6 +1,6 @@
 """The step of a case field for its sensitivities: one rule for the tangent's shadows
-(:mod:`hifi_solver.tangent`), the section model's derivative (:mod:`hifi_solver.section`) and
-the finite differences (:mod:`hifi_solver.sensitivity`), and the check of the fields asked for."""
+(:mod:`hifi_solver.dynamics.tangent`), the section model's derivative (:mod:`hifi_solver.structure.section`) and
+the finite differences (:mod:`hifi_solver.dynamics.sensitivity`), and the check of the fields asked for."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def check_paths(case: Any, paths: Sequence[str], relative_step: float = DEFAULT_
     (naming the argument) for no paths, a repeated one, a field :func:`field_step` refuses, a
     numerical setting (``numerics``), a field the surface tables are built from (every perturbed
     run would build new tables, minutes each) or a step outside (0, 0.01]."""
-    from hifi_solver.mixed import reads_tables
+    from hifi_solver.surface.mixed import reads_tables
 
     if isinstance(paths, str):  # list() would take its characters for fields
         raise ValueError(f"paths = {paths!r} is not allowed: expected a list of case fields, not one string")

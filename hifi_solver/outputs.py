@@ -6,7 +6,7 @@ periodicity check watches it; each :class:`Curve` its unit, label and whether th
 learns it. Everything downstream reads these registries: the result's summary, failed rows, the
 dataset store, the surrogate's outputs, the commands' displays, the optimiser's directions and
 default constraints. A new summary output is its entry here and its computation in
-:func:`hifi_solver.metrics.cycle_metrics`.
+:func:`hifi_solver.dynamics.metrics.cycle_metrics`.
 
 The registries are ordered mappings (name -> entry): the order is the order of every table,
 column block and surrogate output. Read them through :func:`scalars` and :func:`curves` at the

@@ -3,7 +3,7 @@
 `make install` runs it once, as an installer byte-compiles Python files, so that the first
 `tlocr simulate` loads machine code (about 1 s) instead of compiling it (about 30 s on 2
 cores, benchmarks/bench_compile.py). It solves the default case for one cycle after the
-start-up period (:func:`hifi_solver.cycle.prepare`), which compiles exactly what any solve
+start-up period (:func:`hifi_solver.dynamics.cycle.prepare`), which compiles exactly what any solve
 compiles; the default surface tables come from the package (hifi_solver/tables) and the
 section model goes to a temporary cache, removed afterwards: only numba's cache is left
 (hifi_solver/__pycache__, numba's user cache where that is read-only, or NUMBA_CACHE_DIR).
@@ -20,8 +20,8 @@ import time
 
 def main() -> int:
     from hifi_solver import default_case
-    from hifi_solver.coupled import _step
-    from hifi_solver.cycle import prepare
+    from hifi_solver.dynamics.coupled import _step
+    from hifi_solver.dynamics.cycle import prepare
 
     started = time.perf_counter()
     previous = os.environ.get("TLOCR_CACHE_DIR")

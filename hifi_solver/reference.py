@@ -11,7 +11,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-# -- lubricant films (hifi_solver.reynolds) ------------------------------------------------------
+# -- lubricant films (hifi_solver.film.reynolds) ------------------------------------------------------
 
 
 def inclined_slider_load(
@@ -68,7 +68,7 @@ def double_parabolic_slider(nodes_per_pad: int) -> tuple[NDArray, NDArray]:
     return x, h
 
 
-# -- ring cross section (hifi_solver.section) ---------------------------------------------------
+# -- ring cross section (hifi_solver.structure.section) ---------------------------------------------------
 
 
 def lame_cylinder_radial_displacement(
@@ -130,7 +130,7 @@ def timoshenko_cantilever_deflection(
     return bending + load * length / (shear_factor * shear * thickness)
 
 
-# -- rough surfaces (hifi_solver.contact, hifi_solver.flow_factors) -------------------------------------
+# -- rough surfaces (hifi_solver.surface.contact, hifi_solver.surface.flow_factors) ----------------------------------
 
 
 def sinusoid_gap_moments(mean_gap: float, amplitude: float) -> dict[int, float]:

@@ -42,12 +42,12 @@ class CycleResult:
 
     ``step_curves``: the same curves on the solver's own steps of the reported cycle (nonuniform
     ``crank_angle_deg`` from 0 to 720), which keep the fast dynamics that the fixed grid can step
-    over (hifi_solver.metrics.cycle_result); empty for a run that failed.
+    over (hifi_solver.dynamics.metrics.cycle_result); empty for a run that failed.
 
     ``converged`` is False when the run failed or did not become periodic; ``reason`` says why
     (for people) and ``timed_out`` whether it stopped at numerics.wall_time_limit.
     ``sensitivities``: the scalars' derivatives where the run was asked for them
-    (:func:`hifi_solver.cycle.simulate_cycle`'s ``sensitivities``), else None.
+    (:func:`hifi_solver.dynamics.cycle.simulate_cycle`'s ``sensitivities``), else None.
     """
 
     curves: dict[str, NDArray]

@@ -6,7 +6,7 @@ exponentials with other instructions and other last bits. The solver's step-size
 surrogate's training amplify such bits: on the small demo, other OpenBLAS, torch and MKL kernels
 on this machine moved the default design's FMEP by 6e-11, the demo designs' by up to 2e-5 and the
 best verified design from 4758.64 Pa to 4462.33 Pa (issue 17). Thread counts are fixed where the
-work runs (hifi_solver.cycle, surrogate.threads); the kernel choice can only be made here, in the
+work runs (hifi_solver.dynamics.cycle, surrogate.threads); the kernel choice can only be made here, in the
 environment, before the libraries load.
 
 On x86-64 machines with AVX2 the `tlocr` command and the demo therefore pin every library to the

@@ -30,7 +30,7 @@ KINDS = ("surface-heights", "surface-tables")  # the entries of a synthetic surf
 def build(out: Path) -> list[Path]:
     """Build the default case's entries and copy them into ``out``; the paths written."""
     from hifi_solver import default_case, disk_cache
-    from hifi_solver.mixed import build_tables
+    from hifi_solver.surface.mixed import build_tables
 
     disk_cache.SHIPPED = None  # build, never read the entries being rebuilt
     with tempfile.TemporaryDirectory() as folder:

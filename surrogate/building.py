@@ -156,7 +156,7 @@ def nested_subset(ids: Sequence[str], mask: NDArray, count: int) -> NDArray:
 def _derivatives(rows: Any, metadata: dict[str, Any], scalars: Sequence[str], space: DesignSpace) -> NDArray | None:
     """The store's sensitivity columns of the learned ``scalars`` for the space's variables as
     (n, k, d), NaN where a pair is not stored; None when the store holds no sensitivities."""
-    from hifi_solver.sensitivity import column_name
+    from hifi_solver.dynamics.sensitivity import column_name
 
     if not (metadata.get("sensitivities") or {}).get("columns"):
         return None

@@ -86,13 +86,13 @@ def world(tmp_path_factory) -> Path:
 def _no_solving(monkeypatch):
     """Any solver run fails the test: a refusal must come before the work."""
     import hifi_solver
-    import hifi_solver.cycle
+    import hifi_solver.dynamics.cycle
 
     def refuse(*args, **kwargs):
         pytest.fail("a solver run started before the bad input was refused")
 
     monkeypatch.setattr(hifi_solver, "simulate_cycle", refuse)
-    monkeypatch.setattr(hifi_solver.cycle, "simulate_cycle", refuse)
+    monkeypatch.setattr(hifi_solver.dynamics.cycle, "simulate_cycle", refuse)
 
 
 # fmt: off

@@ -206,7 +206,7 @@ def test_a_case_file_names_surface_files_only_in_allowed_places(tmp_path, monkey
 
 
 def test_an_unreadable_surface_file_is_named_without_its_contents(tmp_path):
-    from hifi_solver.topography import read_height_map
+    from hifi_solver.surface.topography import read_height_map
 
     scan = tmp_path / "scan.plu"
     scan.write_text("SECRET-LINE-1\nSECRET-LINE-2\n")

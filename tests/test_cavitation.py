@@ -1,13 +1,13 @@
-"""The contract every registered cavitation model must meet (hifi_solver.cavitation.Cavitation).
+"""The contract every registered cavitation model must meet (hifi_solver.film.cavitation.Cavitation).
 
-A new model registered in hifi_solver/cavitation.py is tested here without a line added.
+A new model registered in hifi_solver/film/cavitation.py is tested here without a line added.
 """
 
 import numpy as np
 import pytest
 
 from hifi_solver.case import Interface
-from hifi_solver.cavitation import CAVITATION_MODELS, cavitation_model
+from hifi_solver.film.cavitation import CAVITATION_MODELS, cavitation_model
 
 PRESSURE_SCALE = 5e5  # [Pa] of the film the models are built for
 # Pressures across the Häggström transition (beta = 2e5 Pa by default) and well above and below it.

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from hifi_solver.contact import composite_modulus, contact_curve, solve_contact, upside_down
 from hifi_solver.reference import hertz_load, hertz_sphere
-from hifi_solver.topography import synthetic_liner
+from hifi_solver.surface.contact import composite_modulus, contact_curve, solve_contact, upside_down
+from hifi_solver.surface.topography import synthetic_liner
 
 E_STAR = 80.9e9  # [Pa] the default liner/ring composite modulus
 RADIUS = 10e-3  # [m] sphere radius of the Hertz tests

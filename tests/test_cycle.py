@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case, simulate_cycle
-from hifi_solver.cycle import RIGID, CoupledSystem, section_properties
-from hifi_solver.mixed import groove_contact, mixed_lubrication
-from hifi_solver.ring import RingGeometry
+from hifi_solver.dynamics.cycle import RIGID, CoupledSystem, section_properties
+from hifi_solver.dynamics.ring import RingGeometry
+from hifi_solver.surface.mixed import groove_contact, mixed_lubrication
 
 # A small synthetic liner (64 x 64 pixels at the default pixel size, 16 table separations) and
 # coarse film grids keep each run to seconds; the physics is the default case's.
@@ -107,7 +107,7 @@ def test_an_evaluation_near_a_states_tables_is_exact_there_and_second_order_away
     run's state): the same bits at that state, and an error falling as the square of the gap's
     change (fitted order) at moves of 1e-2 of the gap and below (a shadow's are ~1e-8 of it, where
     the error is round-off)."""
-    from hifi_solver.coupled import _evaluate, _evaluate_near, _land_tables
+    from hifi_solver.dynamics.coupled import _evaluate, _evaluate_near, _land_tables
 
     flank_contact = {"groove.contact_offset": 0.5e-6, "groove.contact_scale": 3.0} if where == "in contact" else {}
     case = small_case(**{"interface.cavitation": model, "numerics.land_nodes": 9, "numerics.flank_nodes": 5,
@@ -141,7 +141,7 @@ def test_output_jacobian_matches_finite_differences(model, where):
     """The derivatives of the outputs the tangent moves to first order (coupled._output_jacobian)
     and of the stored volumes, against central differences of an evaluation; NaN rows exactly
     for the outputs it does not linearise."""
-    from hifi_solver.coupled import LINEARISED_OUTPUTS, OUTPUTS, _land_tables, _output_jacobian
+    from hifi_solver.dynamics.coupled import LINEARISED_OUTPUTS, OUTPUTS, _land_tables, _output_jacobian
 
     flank_film = "cavitating" if where in ("mid-stroke", "near BDC") else "flooded"
     flank_contact = {"groove.contact_offset": 0.5e-6, "groove.contact_scale": 3.0} if where == "in contact" else {}
@@ -210,8 +210,8 @@ def test_small_default_case_becomes_periodic(small_run, report):
 
 def test_film_above_the_plateau_is_the_moft_less_the_core_upper_limit(small_run, report):
     """The plateau MOFT outputs are the mean-plane ones less the liner's core upper limit (ISO 13565-2)."""
-    from hifi_solver.mixed import case_surface
-    from hifi_solver.topography import roughness_parameters
+    from hifi_solver.surface.mixed import case_surface
+    from hifi_solver.surface.topography import roughness_parameters
 
     plateau = roughness_parameters(case_surface(small_case())[0]).core_upper_limit
     summary = small_run.summary()

@@ -116,7 +116,7 @@ def test_verify_runs_the_solver_on_the_design(model):
 def test_verify_with_sensitivities_shows_the_solvers_derivatives(model):
     # The page's table: each scalar's change per the display step of each variable, from the
     # verified run's tangent (the same computation as simulate_cycle's sensitivities).
-    from hifi_solver.sensitivity import display_step, tangent_sensitivities
+    from hifi_solver.dynamics.sensitivity import display_step, tangent_sensitivities
 
     explorer = Explorer(Surrogate.load(model), small_case(), None, str(model))
     design = _defaults() | {"ring.land_width_upper": 0.3e-3}

@@ -13,11 +13,12 @@ from test_cycle import small_case
 
 from dataset.design_space import DesignSpace, DesignVariable, Role, default_design_space
 from dataset.runner import DesignTask, run_design
-from hifi_solver import cycle, default_case, outputs, simulate_cycle
-from hifi_solver.cavitation import CAVITATION_MODELS
+from hifi_solver import default_case, outputs, simulate_cycle
+from hifi_solver.dynamics import cycle
+from hifi_solver.film.cavitation import CAVITATION_MODELS
+from hifi_solver.film.reynolds import solve_stationary
 from hifi_solver.outputs import Direction, Scalar
 from hifi_solver.results import CycleResult
-from hifi_solver.reynolds import solve_stationary
 from pipelines.cli._common import shown_scalars
 from pipelines.workflows.loop import _check_outputs
 from pipelines.workflows.search import Objective, operating_variables, ring_variables
@@ -30,7 +31,7 @@ TOY_OUTPUT = Scalar("moft_min_both", "m", "minimum MOFT of both lands", Directio
 @pytest.fixture
 def toy_output(monkeypatch):
     """A new summary output: its entry in hifi_solver/outputs.py and its computation in
-    hifi_solver/metrics.py (cycle_metrics), the two files it touches."""
+    hifi_solver/dynamics/metrics.py (cycle_metrics), the two files it touches."""
     monkeypatch.setitem(outputs.SCALAR_REGISTRY, TOY_OUTPUT.name, TOY_OUTPUT)
     computed = cycle.cycle_metrics
 
@@ -76,7 +77,7 @@ def test_outputs_say_which_way_is_better_and_what_periodicity_watches():
 class _ToyCavitation:
     """A new cavitation model: a smooth density ramp from 1 at ambient pressure down to a floor of
     0.01 over about ``width`` below it, rho / rho0 = 0.01 + 0.99 (1 + tanh(4 p / width + 2)) / 2,
-    the viscosity scaled with it. Its class is all that hifi_solver/cavitation.py gains; its
+    the viscosity scaled with it. Its class is all that hifi_solver/film/cavitation.py gains; its
     parameter would be a field of the case's interface section (here it reads interface.beta)."""
 
     name = "toy_ramp"

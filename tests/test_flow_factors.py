@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from hifi_solver.flow_factors import cell_flow_factors, compute_flow_factors
 from hifi_solver.reference import ridge_flow_factors, sinusoid_gap_moments
-from hifi_solver.topography import synthetic_liner
+from hifi_solver.surface.flow_factors import cell_flow_factors, compute_flow_factors
+from hifi_solver.surface.topography import synthetic_liner
 
 H0, AMPLITUDE = 1e-6, 0.5e-6  # [m] mean gap and ridge amplitude of the sinusoid tests
 PIXEL = 2e-6  # [m]

@@ -1,4 +1,4 @@
-"""The viscous friction of a land (hifi_solver.friction.land_friction, the compiled kernel the
+"""The viscous friction of a land (hifi_solver.film.friction.land_friction, the compiled kernel the
 cycle solver runs) against the closed forms of simple films, and its derivatives against
 central differences.
 
@@ -11,9 +11,9 @@ pressure push; on a tilted gap under a constant pressure the push is -p (h_end -
 import numpy as np
 import pytest
 
-from hifi_solver.cavitation import Haggstrom
-from hifi_solver.friction import land_friction
-from hifi_solver.reynolds import FilmGrid
+from hifi_solver.film.cavitation import Haggstrom
+from hifi_solver.film.friction import land_friction
+from hifi_solver.film.reynolds import FilmGrid
 
 LAND = 0.2e-3  # [m], the default land's width
 VISCOSITY = 0.01  # [Pa s]

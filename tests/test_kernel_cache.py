@@ -30,7 +30,7 @@ REPOSITORY = Path(__file__).resolve().parent.parent
 # The smallest compiled caller in coupled.py of a kernel of _kernels.py: _curves calls curves_at.
 _CURVES = """
 import json, numpy as np
-from hifi_solver import coupled
+from hifi_solver.dynamics import coupled
 curves = coupled._Curves(True, np.array([1e-6, 2e-6]), np.array([0.0, 1e-6, 2e-6]), np.full((1, 3, 4), 0.1))
 values, _ = coupled._curves(curves, np.array([0.5e-6, 1.5e-6, 2.5e-6]))
 stats = coupled._curves.stats
@@ -73,8 +73,8 @@ def _compiled_modules() -> dict[str, list]:
     from numba.core.registry import CPUDispatcher
 
     found: dict[str, list] = {}
-    for info in pkgutil.iter_modules(hifi_solver.__path__):
-        module = importlib.import_module(f"hifi_solver.{info.name}")
+    for info in pkgutil.walk_packages(hifi_solver.__path__, "hifi_solver."):  # the subpackages' modules too
+        module = importlib.import_module(info.name)
         for value in vars(module).values():
             if isinstance(value, CPUDispatcher) and value.__module__ == module.__name__:
                 found.setdefault(module.__name__, []).append(value)
@@ -93,7 +93,7 @@ def _module_of(module_name: str) -> str | None:
     """The file name of a hifi_solver module, else None."""
     if module_name == "hifi_solver" or not module_name.startswith("hifi_solver."):
         return None
-    return module_name.removeprefix("hifi_solver.") + ".py"
+    return module_name.removeprefix("hifi_solver.").replace(".", "/") + ".py"
 
 
 def _origins(tree: ast.Module, module: str) -> tuple[dict[str, str], dict[str, set[str]]]:
@@ -149,7 +149,8 @@ def test_the_stamp_covers_every_module_the_compiled_code_reads():
     needed.discard(None)
     assert needed <= listed, f"add to COMPILED_SOURCES: {sorted(needed - listed)}"
     # The check sees what it must: coupled reads the kernels and CYCLE_DEG, _kernels the kernel codes.
-    assert {"_kernels.py", "kinematics.py", "_model_codes.py"} <= needed
+    assert {"_kernels.py", "engine/kinematics.py", "_model_codes.py"} <= needed
+    assert {"hifi_solver._kernels", "hifi_solver.dynamics.coupled"} <= set(compiled)
 
 
 _SMALLEST = """
@@ -195,7 +196,7 @@ def test_a_damaged_cache_file_that_cannot_be_removed_says_to_delete_it(tmp_path,
 _SIGNATURES = """
 import json, sys
 from hifi_solver import default_case
-from hifi_solver.cycle import prepare
+from hifi_solver.dynamics.cycle import prepare
 from numba.core.registry import CPUDispatcher
 prepare(default_case())
 counts = {}
@@ -210,7 +211,7 @@ print(json.dumps(counts))
 
 def _one_signature_each(environment: dict[str, str], cwd: Path) -> dict:
     counts, _ = _run(_SIGNATURES, environment, cwd)
-    assert "hifi_solver.coupled._step" in counts
+    assert "hifi_solver.dynamics.coupled._step" in counts
     assert {name: listed for name, listed in counts.items() if len(listed) != 1} == {}
     return counts
 
@@ -219,7 +220,7 @@ def test_a_solve_loads_one_signature_of_each_function_it_calls(tmp_path):
     """With the project's compile cache, a process loads what the solve calls from Python: one
     signature each, or CoupledSystem.compile() and the calls disagree on an argument's type."""
     counts = _one_signature_each(dict(os.environ), tmp_path)
-    assert {"hifi_solver.coupled._forcing", "hifi_solver.coupled._newton"} <= set(counts)
+    assert {"hifi_solver.dynamics.coupled._forcing", "hifi_solver.dynamics.coupled._newton"} <= set(counts)
 
 
 @pytest.mark.slow
@@ -243,10 +244,10 @@ def test_the_compiled_step_refuses_arrays_it_would_misread():
     """step() calls the compiled entry point, which checks only item sizes: an int64, a
     Fortran-ordered or a wrongly ranked array is refused rather than read as other numbers."""
     from hifi_solver import default_case
-    from hifi_solver.coupled import CoupledSystem, History
-    from hifi_solver.cycle import section_properties
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
-    from hifi_solver.ring import RingGeometry
+    from hifi_solver.dynamics.coupled import CoupledSystem, History
+    from hifi_solver.dynamics.cycle import section_properties
+    from hifi_solver.dynamics.ring import RingGeometry
+    from hifi_solver.surface.mixed import groove_contact, mixed_lubrication
 
     case = default_case()
     system = CoupledSystem(case, RingGeometry.from_case(case, section_properties(case)), mixed_lubrication(case),

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case
-from hifi_solver.kinematics import (
+from hifi_solver.engine.kinematics import (
     angular_speed,
     cycle_period,
     piston_acceleration,

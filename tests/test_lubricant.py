@@ -3,7 +3,7 @@ import pytest
 
 from hifi_solver import default_case
 from hifi_solver.case import ZERO_CELSIUS
-from hifi_solver.lubricant import (
+from hifi_solver.engine.lubricant import (
     cavitation_scale,
     haggstrom_fraction,
     liner_temperature,

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case
-from hifi_solver.flow_factors import compute_flow_factors
-from hifi_solver.mixed import MixedLubrication, case_surface, groove_contact, mixed_lubrication
-from hifi_solver.tables import table_separations
+from hifi_solver.surface.flow_factors import compute_flow_factors
+from hifi_solver.surface.mixed import MixedLubrication, case_surface, groove_contact, mixed_lubrication
+from hifi_solver.surface.tables import table_separations
 
 METHODS = ("contact_pressure", "poiseuille", "couette", "mean_gap", "shear_poiseuille", "shear_couette")
 
@@ -135,7 +135,7 @@ def test_groove_contact_is_positive_and_decreasing(small_case):
 
 
 def test_tables_that_are_not_monotone_are_refused(small_case):
-    from hifi_solver.tables import SurfaceTables
+    from hifi_solver.surface.tables import SurfaceTables
 
     d = np.array([1e-6, 2e-6, 3e-6])
     good = {

@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case
-from hifi_solver.mixed import liner_composite_modulus
-from hifi_solver.patches import (
+from hifi_solver.surface.mixed import liner_composite_modulus
+from hifi_solver.surface.patches import (
     correlation_length,
     patch_layout,
     patched_surface_tables,
     scan_warnings,
 )
-from hifi_solver.table_cost import table_cost
-from hifi_solver.tables import surface_tables, table_separations, table_steps
-from hifi_solver.topography import _gaussian_field, periodic_mirror, synthetic_liner
+from hifi_solver.surface.table_cost import table_cost
+from hifi_solver.surface.tables import surface_tables, table_separations, table_steps
+from hifi_solver.surface.topography import _gaussian_field, periodic_mirror, synthetic_liner
 
 CASE = default_case()
 MATERIAL = {"e_star": liner_composite_modulus(CASE), "hardness": CASE.liner.hardness}

@@ -13,11 +13,11 @@ import pytest
 from test_cycle import SMALL, small_case
 
 from hifi_solver import preset_case, simulate_cycle
-from hifi_solver.mixed import groove_contact
+from hifi_solver.dynamics.reversal import largest_peak, reversals
+from hifi_solver.dynamics.ring import section_properties
 from hifi_solver.presets import PRESETS
-from hifi_solver.reversal import largest_peak, reversals
-from hifi_solver.ring import section_properties
-from hifi_solver.section import section_model
+from hifi_solver.structure.section import section_model
+from hifi_solver.surface.mixed import groove_contact
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def test_twist_overrides_replace_the_section_model_and_keep_its_cache_key(monkey
     assert properties.polar_inertia == 3e-7
     assert section_properties(case).twist_stiffness == model.twist_stiffness
     # The overrides are no part of the FE model: the cached model is found, not rebuilt.
-    import hifi_solver.section as section
+    import hifi_solver.structure.section as section
 
     def refuse(*args, **kwargs):
         raise AssertionError("the section model was rebuilt for a change of the twist overrides")

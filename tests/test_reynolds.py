@@ -5,16 +5,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, LinearComplementarity
-from hifi_solver.integration import bdf_weights
-from hifi_solver.reference import (
-    double_parabolic_slider,
-    inclined_slider_load,
-    parabolic_slider_load,
-    parallel_squeeze_load,
-    parallel_squeeze_pressure,
-)
-from hifi_solver.reynolds import (
+from hifi_solver.film.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, LinearComplementarity
+from hifi_solver.film.reynolds import (
     ROUNDOFF_FACTOR,
     FilmGrid,
     SmoothGap,
@@ -24,6 +16,14 @@ from hifi_solver.reynolds import (
     solve_stationary,
     solve_transient,
     tridiagonal_matrix,
+)
+from hifi_solver.integration import bdf_weights
+from hifi_solver.reference import (
+    double_parabolic_slider,
+    inclined_slider_load,
+    parabolic_slider_load,
+    parallel_squeeze_load,
+    parallel_squeeze_pressure,
 )
 
 ETA, SPEED = 0.01, 10.0

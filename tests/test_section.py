@@ -10,9 +10,9 @@ import pytest
 import skfem
 from skfem import condense, solve
 
-from hifi_solver import _axisymmetric as axi
 from hifi_solver import default_case, reference
-from hifi_solver import section as sec
+from hifi_solver.structure import _axisymmetric as axi
+from hifi_solver.structure import section as sec
 
 E, NU, RHO = 200e9, 0.3, 7850.0
 STEEL = axi.isotropic(E, NU, RHO)
@@ -388,7 +388,7 @@ def test_the_fields_left_out_of_the_cache_key_leave_the_section_model_as_it_is(f
 @pytest.mark.parametrize("constant", ["MAX_COARSENING", "SEAT_LEVEL", "LEVEL_WIDTH", "LAND_BOX_MARGIN"])
 def test_a_change_of_the_mesh_grading_is_a_cache_miss(constant, tmp_path, monkeypatch):
     # Otherwise a cached model of the old grading would survive a change of the mesher's constants.
-    from hifi_solver import _axisymmetric as axi
+    from hifi_solver.structure import _axisymmetric as axi
 
     monkeypatch.setenv("TLOCR_CACHE_DIR", str(tmp_path))
     case = default_case().replace(**{"numerics.land_nodes": 11, "numerics.flank_nodes": 5})

@@ -12,8 +12,12 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case, simulate_cycle
-from hifi_solver.cycle import SolverFailure
-from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, finite_difference_sensitivities, tangent_sensitivities
+from hifi_solver.dynamics.cycle import SolverFailure
+from hifi_solver.dynamics.sensitivity import (
+    DEFAULT_NEWTON_TOLERANCE,
+    finite_difference_sensitivities,
+    tangent_sensitivities,
+)
 
 FIGURES = ("fmep_total", "fmep_viscous", "fmep_boundary", "moft_min_upper", "moft_min_lower", "oil_left_downstroke",
            "oil_left_upstroke")  # fmt: skip
@@ -78,7 +82,7 @@ def test_bad_input_is_refused_naming_the_argument():
     for setting in ("numerics.land_nodes", "numerics.step_tolerance"):
         with pytest.raises(ValueError, match=f"paths: {setting} .*numerical setting"):
             finite_difference_sensitivities(case, [setting])
-    from hifi_solver.sensitivity import field_step
+    from hifi_solver.dynamics.sensitivity import field_step
 
     with pytest.raises(ValueError, match=r"paths: surface\.pixels = 256 .*real-valued"):  # a count
         field_step(case, "surface.pixels", 1e-4)
@@ -143,7 +147,7 @@ def test_the_tangent_leaves_the_run_unchanged_to_the_bit(study, tangent):
 def test_fields_the_section_does_not_read_build_no_section_and_keep_their_derivatives(monkeypatch):
     # Without a field the section reads, the run takes the section model from the cache and builds
     # no FE section to move; a field's shadow does not depend on the others', to the bit.
-    from hifi_solver import section
+    from hifi_solver.structure import section
 
     case = default_case()
     beside = simulate_cycle(case, sensitivities=["engine.speed_rpm", "ring.radial_width"]).sensitivities
@@ -164,7 +168,7 @@ def test_the_tangent_refuses_what_it_cannot_differentiate():
         tangent_sensitivities(case, ["numerics.step_tolerance"])
     with pytest.raises(ValueError, match="relative_step"):
         tangent_sensitivities(case, ["ring.expander_load"], relative_step=0.5)
-    from hifi_solver.section import section_model
+    from hifi_solver.structure.section import section_model
 
     coarse = section_model(case, mesh_size=2 * section_model(case).mesh_size)
     with pytest.raises(ValueError, match=r"ring\.land_width_upper is not allowed with a given section model"):
@@ -238,7 +242,7 @@ def test_a_store_with_sensitivities_holds_the_derivatives_of_its_designs(tmp_pat
     from dataset.design_space import DesignSpace, default_design_space
     from dataset.runner import generate, plan_generation, run_generation
     from dataset.store import load_dataset, read_metadata
-    from hifi_solver.sensitivity import column_name
+    from hifi_solver.dynamics.sensitivity import column_name
     from surrogate.testing import synthetic_simulate
 
     space = DesignSpace(tuple(v for v in default_design_space().variables
@@ -285,7 +289,7 @@ def test_a_field_whose_run_fails_on_the_grid_is_nan_and_named(monkeypatch):
     # A perturbed run can fail on the base run's grid (a Newton that does not reach 1e-10 at a step
     # the base run took, no step control to shrink it): that field's derivatives are NaN with the
     # reason, the others stand.
-    from hifi_solver import cycle
+    from hifi_solver.dynamics import cycle
 
     case = default_case()
     real = cycle.run_cycle

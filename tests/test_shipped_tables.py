@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from hifi_solver import default_case, disk_cache, mixed, tables, topography
+from hifi_solver import default_case, disk_cache
+from hifi_solver.surface import mixed, tables, topography
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 SCRIPT = REPOSITORY / "scripts" / "make_default_tables.py"

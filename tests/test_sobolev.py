@@ -53,7 +53,7 @@ def test_the_scalings_slopes_are_their_derivatives():
 
 
 def test_the_store_s_sensitivity_columns_become_an_array_by_output_and_variable():
-    from hifi_solver.sensitivity import column_name
+    from hifi_solver.dynamics.sensitivity import column_name
 
     space = default_design_space()
     paths = space.paths

@@ -49,7 +49,7 @@ def _matrix(path, pixels=24):
     """A plain text matrix of heights [um], one row per line: a crop of a synthetic liner."""
     import numpy as np
 
-    from hifi_solver.topography import synthetic_liner
+    from hifi_solver.surface.topography import synthetic_liner
 
     liner = synthetic_liner(patch_size=2 * pixels * 2e-6, pixels=2 * pixels, rk=0.6e-6, rpk=0.2e-6, rvk=1.5e-6,
                             honing_angle_deg=40.0, seed=5)  # fmt: skip
@@ -106,7 +106,7 @@ def test_allow_large_lets_a_large_build_through():
     import pytest
 
     from hifi_solver import default_case
-    from hifi_solver.table_cost import table_cost
+    from hifi_solver.surface.table_cost import table_cost
     from pipelines.cli.config import UsageError
     from pipelines.cli.surface import _check_cost
 

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from hifi_solver import default_case
-from hifi_solver.contact import solve_contact
-from hifi_solver.tables import table_separations
-from hifi_solver.topography import synthetic_liner
+from hifi_solver.surface.contact import solve_contact
+from hifi_solver.surface.tables import table_separations
+from hifi_solver.surface.topography import synthetic_liner
 
 VALIDATION = Path(__file__).resolve().parents[1] / "validation"
 

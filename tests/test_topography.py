@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from hifi_solver.topography import (
+from hifi_solver.surface.topography import (
     material_ratio_curve,
     periodic_mirror,
     read_height_map,
@@ -111,7 +111,7 @@ def test_bad_files_and_heights_are_refused(tmp_path):
 
 
 def test_ascii_matrix_takes_its_pixel_size_and_unit(tmp_path):
-    from hifi_solver.topography import ScanMetadataMissing
+    from hifi_solver.surface.topography import ScanMetadataMissing
 
     heights_um = np.random.default_rng(2).standard_normal((6, 7)) * 0.5  # 6 lines of 7 heights [um]
     path = tmp_path / "matrix.txt"

@@ -1,6 +1,6 @@
 """The paper's reversal study (its Figs. 7 to 9): the MOFT spike and bump after each dead centre.
 
-Measured on the solver's own steps with :mod:`hifi_solver.reversal` (spike, hump, dip, flank
+Measured on the solver's own steps with :mod:`hifi_solver.dynamics.reversal` (spike, hump, dip, flank
 strike), for the paper's u_lim set (0 to 0.5 m/s):
 
 0. the default case (this project's friction sign, Häggström): what the default model does;
@@ -44,7 +44,7 @@ TOLERANCE_AGREEMENT = 0.05  # relative, hump amplitude at the tolerance cut
 def _measure(case) -> tuple[dict, dict]:
     """The reversal measures of one run on its steps and on the fixed output grid."""
     from hifi_solver import simulate_cycle
-    from hifi_solver.reversal import reversals
+    from hifi_solver.dynamics.reversal import reversals
 
     result = simulate_cycle(case)
     if not result.converged:
@@ -136,7 +136,7 @@ def _table(study: dict) -> list[str]:
 
 
 def _plot(studies: dict, out: Path) -> Path:
-    from hifi_solver.reversal import DEAD_CENTRES_DEG
+    from hifi_solver.dynamics.reversal import DEAD_CENTRES_DEG
     from pipelines._figures import figure, save_png
 
     fig, axes = figure(2, 2, figsize=(12, 8))

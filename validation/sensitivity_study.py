@@ -4,7 +4,7 @@ run's tangent stand.
 For the default design and ``--designs`` Latin hypercube designs of the default space (seed 0),
 every derivative of seven figures (fmep_total, fmep_viscous, fmep_boundary, both MOFT minima, both
 oil-left figures) with respect to each of the space's eleven variables, by
-:func:`hifi_solver.sensitivity.finite_difference_sensitivities` at three relative steps (1e-3,
+:func:`hifi_solver.dynamics.sensitivity.finite_difference_sensitivities` at three relative steps (1e-3,
 1e-4, 1e-5: the default in the middle). Reported per figure, over every design and variable:
 
 - ``plateau``: the largest change from the default step to the one ten times smaller, relative to
@@ -15,7 +15,7 @@ oil-left figures) with respect to each of the space's eleven variables, by
   its tolerance on the base run's grid), left out of the two.
 
 On a plateau both are small and the first is smaller still. The tangent
-(:func:`hifi_solver.sensitivity.tangent_sensitivities`) at three relative steps (1e-7, 1e-8,
+(:func:`hifi_solver.dynamics.sensitivity.tangent_sensitivities`) at three relative steps (1e-7, 1e-8,
 1e-9: the default in the middle), at the differences' Newton tolerance (so on the same step grid),
 is measured the same way:
 
@@ -54,7 +54,11 @@ def _study(assignments: dict[str, float]) -> dict[str, Any]:
     """One design's values and derivatives at every step, by differences and by the tangent (runs in a worker)."""
     from dataset.design_space import default_design_space
     from hifi_solver import default_case
-    from hifi_solver.sensitivity import DEFAULT_NEWTON_TOLERANCE, finite_difference_sensitivities, tangent_sensitivities
+    from hifi_solver.dynamics.sensitivity import (
+        DEFAULT_NEWTON_TOLERANCE,
+        finite_difference_sensitivities,
+        tangent_sensitivities,
+    )
 
     case = default_case().replace(**assignments)
     paths = list(default_design_space().paths)
@@ -168,7 +172,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   "they are left out above:" if failures else f"Failed: none of {pairs * len(STEPS)}."]  # fmt: skip
         lines += [f"- design {f['design']}, {f['path']}, step {f['step']}: {f['reason']}" for f in failures]
         lines += ["", "## The run's tangent", "",
-                  f"The same designs and variables, the tangent (hifi_solver.tangent) at relative steps "
+                  f"The same designs and variables, the tangent (hifi_solver.dynamics.tangent) at relative steps "
                   f"{', '.join(f'{s:g}' for s in TANGENT_STEPS)} at the differences' Newton tolerance (the same step "
                   "grid), and the tangent of a plain run (default Newton tolerance, its own grid). Change as "
                   "above.", "",

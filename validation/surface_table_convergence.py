@@ -46,7 +46,7 @@ def run_count(count: int, case: Any = None) -> dict[str, Any]:
     """Build (or load) the tables of ``case`` (default: the default case) at ``count`` separations,
     timed, and solve its cycle at the case's and at the tight tolerances."""
     from hifi_solver import default_case, simulate_cycle
-    from hifi_solver.mixed import case_surface, groove_contact, mixed_lubrication
+    from hifi_solver.surface.mixed import case_surface, groove_contact, mixed_lubrication
 
     case = (case if case is not None else default_case()).replace(**{"surface.separations": count})
     case_surface(case)  # the heights are not part of the tables' cost

@@ -21,8 +21,8 @@ def cavitation_figures(out: Path) -> list[Path]:
     import pandas as pd
 
     from hifi_solver.files import write_atomic
+    from hifi_solver.film.reynolds import solve_stationary
     from hifi_solver.reference import double_parabolic_slider
-    from hifi_solver.reynolds import solve_stationary
     from pipelines._figures import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
@@ -93,15 +93,15 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
     """The paper's cycle studies: Figs. 7 and 9 (u_lim varied, at the preset's oil and at a constant
     0.03 Pa s) on the ``paper-reversal`` preset (hifi_solver.presets: the paper's friction sign and
     half-Sommerfeld, a ring that strikes the other flank after each reversal), plotted and
-    measured (hifi_solver.reversal) on the solver's own steps; Figs. 10 and 11 on the default case.
+    measured (hifi_solver.dynamics.reversal) on the solver's own steps; Figs. 10 and 11 on the default case.
     Writes the PNGs, per run the step curves as CSV and per study its reversal measures
     (``<fig>_reversals.csv``); returns the PNG paths."""
     import numpy as np
     import pandas as pd
 
     from hifi_solver import default_case, preset_case, simulate_cycle
+    from hifi_solver.dynamics.reversal import reversals
     from hifi_solver.files import write_atomic
-    from hifi_solver.reversal import reversals
     from pipelines._figures import figure, save_png
     from pipelines.cli.simulate import FRICTION_PARTS
 

@@ -36,7 +36,7 @@ def section_report(case: Any, mesh_size: float | None) -> tuple[dict[str, float]
     """The printed properties, the section FE model and its displacement [m] under the default loads."""
     import numpy as np
 
-    from hifi_solver import section as sec
+    from hifi_solver.structure import section as sec
 
     size = sec.DEFAULT_MESH_SIZE if mesh_size is None else mesh_size
     try:
@@ -110,7 +110,7 @@ def _section(args: argparse.Namespace) -> int:
         raise UsageError(f"--mesh-size {mesh_size!r}: expected a size > 0 m")
     out = output_dir(options["out"])
     case = load_case(options["case"], args.set, preset=args.preset)
-    from hifi_solver.section import section_cost
+    from hifi_solver.structure.section import section_cost
 
     refuse_large(section_cost(case, mesh_size), args.allow_large, "give a larger --mesh-size or a smaller ring")
     values, fe_section, u = section_report(case, mesh_size)

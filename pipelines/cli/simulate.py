@@ -111,8 +111,8 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
     left, in % of their values, per its display step) in ``out``."""
     import numpy as np
 
+    from hifi_solver.dynamics.sensitivity import display_step
     from hifi_solver.files import write_atomic
-    from hifi_solver.sensitivity import display_step
     from pipelines._figures import figure, save_png
 
     shown = {path: display_step(case, path) for path in sensitivities.derivatives}
@@ -143,7 +143,7 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
 
 def _print_sensitivities(sensitivities: Any, case: Any) -> None:
     from hifi_solver import outputs
-    from hifi_solver.sensitivity import display_step
+    from hifi_solver.dynamics.sensitivity import display_step
 
     units = {name: outputs.display(name) for name in SENSITIVITY_FIGURES}
     print("sensitivities: the change of each figure per the step of each field")
@@ -162,9 +162,9 @@ def _build_surface_tables(case: Any, *, allow_large: bool) -> None:
     """The surface tables before the cycle: a size refused before anything is computed, progress while built."""
     if case.surface.kind == "smooth":
         return
-    from hifi_solver.mixed import build_tables, case_surface, scan_of, table_work
     from hifi_solver.progress import progress_reporter
-    from hifi_solver.table_cost import table_cost
+    from hifi_solver.surface.mixed import build_tables, case_surface, scan_of, table_work
+    from hifi_solver.surface.table_cost import table_cost
 
     def check(cost: Any) -> None:
         refuse_large(cost, allow_large, "reduce surface.pixels, surface.patch_size or surface.separations")
@@ -186,7 +186,7 @@ def _simulate(args: argparse.Namespace) -> int:
 
     case = load_case(args.options["case"], args.set, preset=args.preset)
     out = output_dir(args.options["out"])  # before the solve, whose result would be lost
-    from hifi_solver.section import section_cost
+    from hifi_solver.structure.section import section_cost
 
     refuse_large(section_cost(case), args.allow_large, "give a smaller ring")
     paths = _sensitivity_paths(case, args.sensitivities)  # refused before the solve
@@ -245,7 +245,7 @@ def _track(args: argparse.Namespace, case: Any, result: Any, out: Path, written:
     import math
 
     from hifi_solver import SOLVER_VERSION, default_case
-    from hifi_solver.sensitivity import column_name
+    from hifi_solver.dynamics.sensitivity import column_name
     from pipelines.tracking import start_run
 
     default = default_case()
@@ -269,7 +269,7 @@ def _sensitivity_paths(case: Any, given: list[str] | None) -> list[str]:
     variables; not given: none), checked; a bad one is the user's input."""
     if given is None:
         return []
-    from hifi_solver.sensitivity import check_paths
+    from hifi_solver.dynamics.sensitivity import check_paths
 
     paths = list(given)
     if not paths:

@@ -52,8 +52,8 @@ def _log(line: str) -> None:
 
 def _read_surface(case: Any, read_options: dict[str, Any]) -> tuple[Any, tuple[float, float]]:
     """The case's heights and pixel size, a scan's missing size or unit named by its option."""
-    from hifi_solver.mixed import case_surface
-    from hifi_solver.topography import ScanMetadataMissing
+    from hifi_solver.surface.mixed import case_surface
+    from hifi_solver.surface.topography import ScanMetadataMissing
 
     try:
         return case_surface(case, **read_options)
@@ -85,11 +85,11 @@ def write_surface_report(
     import numpy as np
 
     from hifi_solver.files import write_atomic
-    from hifi_solver.mixed import liner_tables, scan_of, table_layout, table_work
-    from hifi_solver.patches import correlation_length, scan_warnings
     from hifi_solver.progress import progress_reporter
-    from hifi_solver.table_cost import table_cost
-    from hifi_solver.topography import material_ratio_curve, roughness_parameters
+    from hifi_solver.surface.mixed import liner_tables, scan_of, table_layout, table_work
+    from hifi_solver.surface.patches import correlation_length, scan_warnings
+    from hifi_solver.surface.table_cost import table_cost
+    from hifi_solver.surface.topography import material_ratio_curve, roughness_parameters
     from pipelines._figures import figure, save_png
 
     if case.surface.kind == "synthetic":  # generating the surface is work too: estimate first

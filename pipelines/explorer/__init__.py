@@ -13,7 +13,7 @@ data) draws its charts itself in SVG. It binds to 127.0.0.1 only. Its JSON API:
   of the base case with the design, its scalars and curves; with ``"sensitivities": true`` also
   the solver's derivatives of the scalars with respect to the model's variables (the run's
   tangent, about five times the solve), as the change of each scalar per a display step of each
-  variable (hifi_solver.sensitivity.display_step);
+  variable (hifi_solver.dynamics.sensitivity.display_step);
 - ``GET /api/pareto``: the verified designs of the last optimisation (``loop.json`` of
   ``--optimization DIR``) on the plane of its two objectives, with its front.
 
@@ -175,7 +175,7 @@ def verify_case(explorer: Explorer, payload: Any) -> Any:
     explorer.surrogate.design_matrix({path: [value] for path, value in design.items()})  # the model's variables
     case = explorer.base_case.replace(**design)
     if wants_sensitivities(payload):  # a variable the tangent cannot take, before the solve
-        from hifi_solver.sensitivity import check_paths
+        from hifi_solver.dynamics.sensitivity import check_paths
 
         check_paths(case, list(explorer.surrogate.space.paths))
     return case
@@ -222,7 +222,7 @@ def solved_payload(explorer: Explorer, case: Any, simulate: Callable[..., Any] |
 def _sensitivity_rows(case: Any, found: Any, paths: list[str], names: list[str]) -> dict[str, Any]:
     """The page's table of the derivatives ``found`` (hifi_solver.results.Sensitivities): for each
     variable its display step and each scalar's change per that step (value [SI] and text, or None)."""
-    from hifi_solver.sensitivity import display_step
+    from hifi_solver.dynamics.sensitivity import display_step
     from pipelines.workflows.query import shown_text
 
     rows = []

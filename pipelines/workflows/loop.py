@@ -256,7 +256,7 @@ def _verified(rows: Sequence[dict], names: Sequence[str], points: int,
     and ``ok``, whether every solve succeeded and converged; with ``gradient_paths``, also
     ``gradients`` {name: per point, d name / d path for each path [its units]} from the rows'
     sensitivity columns (NaN where a row has none)."""
-    from hifi_solver.sensitivity import column_name
+    from hifi_solver.dynamics.sensitivity import column_name
 
     designs = len(rows) // points
     result = []

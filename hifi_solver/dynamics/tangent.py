@@ -11,12 +11,12 @@ where R_k is the step's residual for the system at x_k + h_k, its BDF histories 
 shadow's own past states: the change of R over h_k is its derivative with respect to the field
 and to the past states along their tangents (a forward difference at a fixed y, error O(h_k);
 subtracting R(y) cancels y's own Newton residual). R_k(y) takes the land films' surface curves to
-first order from the run's at y (hifi_solver.coupled._evaluate_near: the field moves the gaps by
+first order from the run's at y (hifi_solver.dynamics.coupled._evaluate_near: the field moves the gaps by
 O(h_k), so the error is O(h_k^2)), whose exponentials are then paid once a step, not once a field;
 the fields that leave the engine as it is share one forcing, and one pass over the factors solves
 every field's update. The shadow's outputs and stored volumes are
 those of the moved solution y + h_k dy_k to first order: the field's at y plus the run's output
-Jacobian at y times h_k dy_k (hifi_solver.coupled._output_jacobian; NaN for the outputs no cycle
+Jacobian at y times h_k dy_k (hifi_solver.dynamics.coupled._output_jacobian; NaN for the outputs no cycle
 scalar reads). A summary scalar's derivative is then the difference
 of the cycle metrics of the shadow's steps and the run's, over h_k: exact for the integrals up to
 O(h_k), and a minimum or maximum over the cycle is taken at its step.
@@ -27,7 +27,7 @@ periodic orbit converges with the state, period by period (``Sensitivities.perio
 
 A field the section model reads moves the section by a forward difference of the FE model on the
 base design's mesh moved onto the new profile, solved by the base section's factors
-(hifi_solver.section.build_section's ``reference``, relative step SECTION_RELATIVE_STEP), scaled
+(hifi_solver.structure.section.build_section's ``reference``, relative step SECTION_RELATIVE_STEP), scaled
 down to h_k; the surface tables do not move (such fields are refused,
 hifi_solver.field_steps.check_paths).
 """
@@ -45,9 +45,17 @@ from numpy.typing import NDArray
 
 from hifi_solver import outputs
 from hifi_solver._numba_cache import compile_notice
-from hifi_solver.coupled import OK, CoupledSystem, History, _linearisation, _linearisation_step, _shadow, _shadow_steps
+from hifi_solver.dynamics.coupled import (
+    OK,
+    CoupledSystem,
+    History,
+    _linearisation,
+    _linearisation_step,
+    _shadow,
+    _shadow_steps,
+)
+from hifi_solver.dynamics.metrics import StepRecord, cycle_metrics
 from hifi_solver.field_steps import check_paths, field_step
-from hifi_solver.metrics import StepRecord, cycle_metrics
 from hifi_solver.results import Sensitivities
 
 __all__ = ["SECTION_RELATIVE_STEP", "TANGENT_RELATIVE_STEP", "Shadows", "shadows_of"]
@@ -94,7 +102,7 @@ class Shadows:
         self.speed_ratio = speeds / base.case.engine.speed_rpm
         self.seconds_per_degree = 1.0 / (6.0 * speeds)
         # What the shadows record of each step: its angle [deg], and for each field the piston
-        # speed (p,) and the outputs (p, OUTPUT_COUNT) (hifi_solver.metrics.StepRecord's fields).
+        # speed (p,) and the outputs (p, OUTPUT_COUNT) (hifi_solver.dynamics.metrics.StepRecord's fields).
         self.angles: list[float] = []
         self.speeds: list[NDArray] = []
         self.outputs: list[NDArray] = []
@@ -150,7 +158,7 @@ class Shadows:
     def derivatives(self, metrics: dict[str, float], first: int, last: int, plateau_height: float,
                     names: Sequence[str]) -> dict[str, dict[str, float]]:  # fmt: skip
         """{path: {name: d metric / d field}} of the run's cycle metrics ``metrics`` of its
-        records first, ..., last - 1 (hifi_solver.metrics.cycle_metrics), by the same metrics of
+        records first, ..., last - 1 (hifi_solver.dynamics.metrics.cycle_metrics), by the same metrics of
         the shadows' records; NaN for a failed shadow."""
         result = {}
         for k, (system, path, step) in enumerate(zip(self.systems, self.paths, self.steps, strict=True)):
@@ -166,7 +174,7 @@ class Shadows:
                       plateau_height: float) -> Sensitivities:  # fmt: skip
         """The :class:`Sensitivities` of the run's scalars ``metrics`` over its records first, ...,
         last - 1 (the reported cycle). ``period_metrics`` and ``period_starts``: the metrics of
-        each period and the index of its first record (hifi_solver.cycle's periods), from which
+        each period and the index of its first record (hifi_solver.dynamics.cycle's periods), from which
         the tangent's periodicity: the largest change, between the last two periods, of the
         derivatives of the periodic scalars times the field's scale |x| over the scalar."""
         names = outputs.scalar_names()
@@ -190,7 +198,7 @@ class Shadows:
             grid_steps=last - 1,
             failures=dict(self.failures),
             periodicity=periodicity,
-            method="the run's tangent, carried through its steps (hifi_solver.tangent)",
+            method="the run's tangent, carried through its steps (hifi_solver.dynamics.tangent)",
         )
 
     # -- internals ---------------------------------------------------------------------------
@@ -230,7 +238,7 @@ def _equal(first: tuple, second: tuple) -> bool:
 def shadows_of(case: Any, system: CoupledSystem, paths: Sequence[str], section_model: Any, section: Any = None, *,
                relative_step: float | None = None) -> Shadows:  # fmt: skip
     """The :class:`Shadows` of a run of ``case`` by ``system``, whose SectionModel is
-    ``section_model``, that of the FE section ``section`` (hifi_solver.section.section_and_model;
+    ``section_model``, that of the FE section ``section`` (hifi_solver.structure.section.section_and_model;
     None: the user's model, not the case's FE model), for the case fields ``paths`` (checked by
     hifi_solver.field_steps.check_paths: ValueError), each at ``relative_step`` (default
     TANGENT_RELATIVE_STEP) of its value (hifi_solver.field_steps.field_step)."""
@@ -246,9 +254,9 @@ def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: 
     by a forward difference on its own mesh and factors (module docstring), its modes' signs kept
     those of the base. ValueError for a field the section reads when ``section`` is None (a
     user's model, of another FE code, cannot be moved here)."""
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
-    from hifi_solver.ring import RingGeometry, section_properties
-    from hifi_solver.section import build_section, model_from_section, reads_field
+    from hifi_solver.dynamics.ring import RingGeometry, section_properties
+    from hifi_solver.structure.section import build_section, model_from_section, reads_field
+    from hifi_solver.surface.mixed import groove_contact, mixed_lubrication
 
     mesh_size = section_model.mesh_size
     base_arrays = section_model.to_arrays()

@@ -1,8 +1,8 @@
 """The rough-surface tables of one surface: its contact curve and flow factors at the table
-separations (docs/model.md 3.6), computed by :mod:`hifi_solver.contact` and
-:mod:`hifi_solver.flow_factors` and cached on disk (:mod:`hifi_solver.disk_cache`), keyed by the hash
-of the heights and of every parameter. :mod:`hifi_solver.patches` averages the tables of a
-scan's patches; :mod:`hifi_solver.mixed` interpolates them and wires them to a case.
+separations (docs/model.md 3.6), computed by :mod:`hifi_solver.surface.contact` and
+:mod:`hifi_solver.surface.flow_factors` and cached on disk (:mod:`hifi_solver.disk_cache`), keyed by the hash
+of the heights and of every parameter. :mod:`hifi_solver.surface.patches` averages the tables of a
+scan's patches; :mod:`hifi_solver.surface.mixed` interpolates them and wires them to a case.
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hifi_solver.contact import check_separations, contact_curve
 from hifi_solver.disk_cache import cache_key, load_arrays, store_arrays
-from hifi_solver.flow_factors import MIN_FILM, compute_flow_factors
-from hifi_solver.topography import validate_heights
+from hifi_solver.surface.contact import check_separations, contact_curve
+from hifi_solver.surface.flow_factors import MIN_FILM, compute_flow_factors
+from hifi_solver.surface.topography import validate_heights
 
 __all__ = ["SurfaceTables", "surface_tables", "table_separations", "table_steps"]
 

@@ -7,7 +7,7 @@ at r = bore/2; the body's outer face is ``land_height`` further in, the inter-la
 bore/2 - radial_width with the expander seat, a semicircle of radius ``expander_seat_radius``
 centred on the inner side at mid-height. 45 deg chamfers cut the body's outer corners. The web
 (behind the inter-land groove, between the groove bottom and the inner side, over the groove's
-axial extent) holds the drain slots and is orthotropic (:func:`hifi_solver._axisymmetric.slotted_web`):
+axial extent) holds the drain slots and is orthotropic (:func:`hifi_solver.structure._axisymmetric.slotted_web`):
 in-plane moduli and density scaled by the solid fraction s, hoop modulus
 ``WEB_HOOP_FACTOR`` * s * E. A solid fraction of exactly 1 means no slots: the web is plain steel.
 
@@ -93,8 +93,9 @@ _COST_EXPONENTS = (1.25, 1.09)  # of seconds and of bytes above the imports, in 
 
 def section_triangles(case: Any, mesh_size: float | None = None) -> float:
     """About how many P2 triangles the mesh of a case's section has at ``mesh_size`` [m] (default
-    :func:`default_mesh_size`), from its geometry alone (:func:`hifi_solver._axisymmetric.triangle_estimate`)."""
-    from hifi_solver import _axisymmetric as axi
+    :func:`default_mesh_size`), from its geometry alone
+    (:func:`hifi_solver.structure._axisymmetric.triangle_estimate`)."""
+    from hifi_solver.structure import _axisymmetric as axi
 
     profile = ring_profile(case)
     size = default_mesh_size(profile) if mesh_size is None else mesh_size
@@ -174,7 +175,7 @@ class RingProfile:
 
     def boundary(self) -> list[Any]:
         """The outline, counter-clockwise, as Line and Arc segments (material on the left)."""
-        from hifi_solver._axisymmetric import Arc, Line
+        from hifi_solver.structure._axisymmetric import Arc, Line
 
         ri, rw, rf, rb = self.inner_radius, self.groove_bottom_radius, self.outer_face_radius, self.face_radius
         h2, c, a = self.half_height, self.chamfer, self.seat_radius
@@ -195,7 +196,7 @@ class RingProfile:
 
     def interfaces(self) -> list[Any]:
         """The web's material boundaries: the lines z = lower land top and z = upper land bottom."""
-        from hifi_solver._axisymmetric import Line
+        from hifi_solver.structure._axisymmetric import Line
 
         return [
             Line(self._seat_point(z), (self.groove_bottom_radius, z)) for z in (self.lower_land[1], self.upper_land[0])
@@ -345,7 +346,7 @@ REFERENCE_TOLERANCE = 1e-9
 MAX_CORRECTIONS = 8
 # _Constrained.inverse_block's energy estimate corrects until its error, relative to the change of
 # the section, is estimated below this: 3e-5, near the section forward difference's own first-order
-# error at SECTION_RELATIVE_STEP (~1e-5, hifi_solver.tangent), which it is there for, and below
+# error at SECTION_RELATIVE_STEP (~1e-5, hifi_solver.dynamics.tangent), which it is there for, and below
 # the round-off of refactorising the moved section that the tests compare it with (up to ~8e-5
 # of the change near the seat).
 ENERGY_TOLERANCE = 3e-5
@@ -515,13 +516,13 @@ def build_section(
     ``refinements``: uniform refinements of that mesh, each halving every element, for
     convergence studies on one fixed discrete geometry (the seat keeps the first mesh's chords).
     ``mesh_of``: another case whose ring's mesh (its size and refinements as given) is moved onto
-    this case's profile (:func:`hifi_solver._axisymmetric.morph_mesh`) instead of a mesh of its
+    this case's profile (:func:`hifi_solver.structure._axisymmetric.morph_mesh`) instead of a mesh of its
     own: the sections of neighbouring designs on one mesh, smooth in the design where a new mesh
     each would jump by its discretisation error (:func:`section_model_derivative`).
     ``reference``: a section built by this function (without ``mesh_of``), whose mesh is moved
     onto this case's profile as ``mesh_of`` would, and whose factorised stiffness solves this one's
     to first order in their difference (:class:`_Constrained`'s ``reference``): for sections a small
-    step of a field away, whose change is then exact to first order (hifi_solver.tangent), for a
+    step of a field away, whose change is then exact to first order (hifi_solver.dynamics.tangent), for a
     solve where a factorisation of their own would cost more than the whole rest of the section.
     Raises ValueError, before meshing, for sizes the profile cannot be meshed with.
     """
@@ -544,7 +545,7 @@ def build_section(
         raise ValueError(f"refinements = {refinements!r} is not allowed: expected an integer in [0, 4]")
     if not 0 < hoop_factor <= 1:
         raise ValueError(f"hoop_factor = {hoop_factor!r} is not allowed: expected in (0, 1]")
-    from hifi_solver import _axisymmetric as axi
+    from hifi_solver.structure import _axisymmetric as axi
 
     nodes, triangles = axi.mesh_profile(source.boundary(), source.interfaces(), mesh_size,
                                         refine=source.land_boxes(), levels=levels, arc_level=SEAT_LEVEL)  # fmt: skip
@@ -560,7 +561,7 @@ def _section_on(case: Any, profile: RingProfile, nodes: np.ndarray, triangles: n
                 reference: Any = None) -> SectionFE:  # fmt: skip
     """:func:`build_section`'s section of ``case`` (its ``profile``) on the mesh of ``nodes`` (2, n)
     [m] and ``triangles`` (3, m), its stiffness solved by ``reference``'s factors if given."""
-    from hifi_solver import _axisymmetric as axi
+    from hifi_solver.structure import _axisymmetric as axi
 
     ring = case.ring
     steel = axi.isotropic(ring.elastic_modulus, ring.poisson_ratio, ring.density)
@@ -580,7 +581,7 @@ def _section_on(case: Any, profile: RingProfile, nodes: np.ndarray, triangles: n
 
 def _moved_section(case: Any, reference: SectionFE, hoop_factor: float) -> SectionFE:
     """:func:`build_section` with ``reference``: its mesh moved onto the case's profile, its factors reused."""
-    from hifi_solver import _axisymmetric as axi
+    from hifi_solver.structure import _axisymmetric as axi
 
     profile, source = ring_profile(case), reference.profile
     mesh = reference.fe.mesh
@@ -712,7 +713,7 @@ def default_loads(section: SectionFE, expander_load: float) -> np.ndarray:
     """
     if section.profile is None or not expander_load > 0:
         raise ValueError(f"expander_load = {expander_load!r} is not allowed: expected > 0 N/m on a ring section")
-    from hifi_solver import _axisymmetric as axi
+    from hifi_solver.structure import _axisymmetric as axi
 
     profile, fe = section.profile, section.fe
     mesh = fe.mesh
@@ -896,7 +897,7 @@ def check_model_fits(case: Any, model: Any) -> None:
     node for node against the wrong film."""
     if not isinstance(model, SectionModel):
         raise ValueError(
-            f"section = {type(model).__name__} is not allowed: expected a SectionModel (hifi_solver.section)"
+            f"section = {type(model).__name__} is not allowed: expected a SectionModel (hifi_solver.structure.section)"
         )
     faces = interface_faces(ring_profile(case), case.numerics.land_nodes, case.numerics.flank_nodes)
     for face, nodes in zip(faces, (model.land_upper_z, model.land_lower_z, model.flank_radius, model.flank_radius),
@@ -941,7 +942,7 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     of the land compliance) divided by 2h. A field no section model reads has a zero derivative
     (the case's own section model, from the cache, gives its shapes). Raises ValueError for a
     field :func:`hifi_solver.field_steps.field_step` refuses, a step outside (0, 0.1] or a move
-    the mesh cannot follow (:func:`hifi_solver._axisymmetric.morph_mesh`).
+    the mesh cannot follow (:func:`hifi_solver.structure._axisymmetric.morph_mesh`).
     """
     from hifi_solver.field_steps import field_step
 
@@ -985,7 +986,7 @@ def section_model(case: Any, *, mesh_size: float | None = None, use_cache: bool 
 def section_and_model(case: Any) -> tuple[SectionFE, SectionModel]:
     """The case's assembled section (default mesh) and its SectionModel, the cached one where
     there is one (the same bits: both come from this section) and else this section's, cached:
-    for the tangent, which moves the section (hifi_solver.tangent), one section for both."""
+    for the tangent, which moves the section (hifi_solver.dynamics.tangent), one section for both."""
     from hifi_solver import disk_cache
 
     key, mesh_size = _section_key(case, None)
@@ -1000,8 +1001,8 @@ def section_and_model(case: Any) -> tuple[SectionFE, SectionModel]:
 
 def _section_key(case: Any, mesh_size: float | None) -> tuple[str, float]:
     """The section cache's key of a case's SectionModel at ``mesh_size`` (None: the default), and that size."""
-    from hifi_solver import _axisymmetric as axi
     from hifi_solver import disk_cache
+    from hifi_solver.structure import _axisymmetric as axi
 
     profile = ring_profile(case)
     if mesh_size is None:

@@ -1,6 +1,6 @@
 """Cavitation models of the land films, behind one contract and one registry (docs/model.md 3.5).
 
-A model tells the film operator (hifi_solver.reynolds) what the fill rho / rho0 is, how the
+A model tells the film operator (hifi_solver.film.reynolds) what the fill rho / rho0 is, how the
 viscosity scales with it, whether the fill is an unknown of its own with a complementarity
 equation, how to reach a hard problem by continuation, and which code the compiled coupled
 system (hifi_solver._kernels) knows it by. :data:`CAVITATION_MODELS` maps each name to its class
@@ -215,7 +215,7 @@ class LinearComplementarity:
 
     def complementarity_magnitude(self, pressure: NDArray, fill: NDArray) -> NDArray:
         """|a| + |b| + sqrt(a^2 + b^2): the size of the terms that cancel in a Fischer-Burmeister
-        row, which bounds its round-off (hifi_solver.reynolds.ROUNDOFF_FACTOR)."""
+        row, which bounds its round-off (hifi_solver.film.reynolds.ROUNDOFF_FACTOR)."""
         import numpy as np
 
         a = np.asarray(pressure, dtype=float) / self.pressure_scale

@@ -2,7 +2,7 @@
 
 :func:`mixed_lubrication` gives the liner/land interface of a case, :func:`groove_contact` the
 groove flank contact (docs/model.md 3.5, 3.6). Both are built once per surface from the contact
-curve and the flow factors (:mod:`hifi_solver.contact`, :mod:`hifi_solver.flow_factors`) at the
+curve and the flow factors (:mod:`hifi_solver.surface.contact`, :mod:`hifi_solver.surface.flow_factors`) at the
 table separations and cached on disk (:mod:`hifi_solver.disk_cache`), keyed by the hash of the
 heights and of every parameter; the heights themselves are cached too, keyed by what determines
 them (the synthetic generator's inputs, or a file's bytes), so a cached case loads without
@@ -44,11 +44,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hifi_solver.contact import check_separations, composite_modulus, upside_down
 from hifi_solver.disk_cache import cache_key, load_arrays, store_arrays
-from hifi_solver.patches import PatchedTables, PatchLayout, patch_layout, patched_surface_tables
-from hifi_solver.tables import SurfaceTables, surface_tables, table_separations, table_steps
-from hifi_solver.topography import roughness_parameters
+from hifi_solver.surface.contact import check_separations, composite_modulus, upside_down
+from hifi_solver.surface.patches import PatchedTables, PatchLayout, patch_layout, patched_surface_tables
+from hifi_solver.surface.tables import SurfaceTables, surface_tables, table_separations, table_steps
+from hifi_solver.surface.topography import roughness_parameters
 
 __all__ = [
     "A11_FLOOR",
@@ -65,7 +65,7 @@ __all__ = [
     "table_work",
 ]
 
-# The flow curves in the order the compiled film model reads them (hifi_solver.coupled).
+# The flow curves in the order the compiled film model reads them (hifi_solver.dynamics.coupled).
 FLOW_CURVES = ("a11", "couette", "mean_gap", "shear_p", "shear_c")
 
 # a11 >= A11_FLOOR h^3 in the table (docs/model.md 3.6): a closed gap keeps a tiny conductance.
@@ -358,12 +358,12 @@ def case_surface(
     """The liner heights [m] (periodic, mean zero, [i_x, i_y]) and pixel size [m] of a rough case surface.
 
     Synthetic surfaces are generated from ``case.surface``; files are read with
-    :func:`hifi_solver.topography.read_height_map` (``pixel_size`` [m] and ``unit`` for a format
+    :func:`hifi_solver.surface.topography.read_height_map` (``pixel_size`` [m] and ``unit`` for a format
     that does not store them, such as a plain matrix of heights). Both are cached, keyed by the
     generator's inputs or the file's bytes (and those two). Raises ValueError for kind "smooth"
     (no heights).
     """
-    from hifi_solver.topography import read_height_map, synthetic_liner
+    from hifi_solver.surface.topography import read_height_map, synthetic_liner
 
     surface = case.surface
     if surface.kind == "smooth":
@@ -402,7 +402,7 @@ def scan_of(case: Any, heights: NDArray) -> NDArray | None:
 
 
 def table_layout(case: Any, heights: NDArray) -> PatchLayout:
-    """The patches the tables of a case's surface are built on: a scan's (:mod:`hifi_solver.patches`), or
+    """The patches the tables of a case's surface are built on: a scan's (:mod:`hifi_solver.surface.patches`), or
     the whole periodic patch of a synthetic surface."""
     scan = scan_of(case, heights)
     if scan is None:
@@ -491,7 +491,7 @@ def mixed_lubrication(
 
     Composite modulus of liner and ring, the liner's hardness, ``case.surface.separations``
     table entries (:func:`table_separations`); a scan's tables are the mean over its patches
-    (:mod:`hifi_solver.patches`). ``progress`` as in :func:`surface_tables`.
+    (:mod:`hifi_solver.surface.patches`). ``progress`` as in :func:`surface_tables`.
     """
     if case.surface.kind == "smooth":
         return MixedLubrication.smooth()
@@ -532,7 +532,7 @@ def groove_contact(
 def build_tables(case: Any, *, progress: Callable[[int], None] | None = None) -> None:
     """Build (or load) the liner and groove tables of a case into this process, as simulate_cycle would.
 
-    Under one BLAS thread, as in :func:`hifi_solver.cycle.simulate_cycle`, so the tables do not
+    Under one BLAS thread, as in :func:`hifi_solver.dynamics.cycle.simulate_cycle`, so the tables do not
     depend on who built them; ``progress`` counts :func:`table_work` steps.
     """
     from hifi_solver.threads import one_thread

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from hifi_solver.reynolds import FilmGrid
+from hifi_solver.film.reynolds import FilmGrid
 
 __all__ = ["LandFriction", "land_friction"]
 

@@ -31,10 +31,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hifi_solver.case import SimulationCase
-from hifi_solver.reynolds import FilmGrid
+from hifi_solver.film.reynolds import FilmGrid
 
 if TYPE_CHECKING:
-    from hifi_solver.section import SectionModel
+    from hifi_solver.structure.section import SectionModel
 
 __all__ = ["RingGeometry", "SectionProperties", "section_properties"]
 
@@ -75,7 +75,7 @@ def section_properties(case: SimulationCase, model: SectionModel | None = None) 
     rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
     and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
     """
-    from hifi_solver.section import check_model_fits, section_model
+    from hifi_solver.structure.section import check_model_fits, section_model
 
     if model is None:
         model = section_model(case)

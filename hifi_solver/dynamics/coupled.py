@@ -35,11 +35,11 @@ from hifi_solver import _kernels as kernels
 from hifi_solver._kernels import _jit
 from hifi_solver._numba_cache import compile_notice
 from hifi_solver.case import SimulationCase
-from hifi_solver.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, cavitation_model
-from hifi_solver.kinematics import CYCLE_DEG, angular_speed
-from hifi_solver.mixed import ContactInterpolation, MixedLubrication
-from hifi_solver.reynolds import FilmGrid
-from hifi_solver.ring import RingGeometry
+from hifi_solver.dynamics.ring import RingGeometry
+from hifi_solver.engine.kinematics import CYCLE_DEG, angular_speed
+from hifi_solver.film.cavitation import CAVITATION_MODELS, Haggstrom, HalfSommerfeld, cavitation_model
+from hifi_solver.film.reynolds import FilmGrid
+from hifi_solver.surface.mixed import ContactInterpolation, MixedLubrication
 
 __all__ = [
     "OUTPUTS", "RIGID", "CoupledSystem", "Evaluation", "Forcing", "History", "Layout", "StepFailure", "StepInputs",
@@ -667,7 +667,7 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
 
 
 # The outputs :func:`_output_jacobian` differentiates: those the cycle's scalars read
-# (hifi_solver.metrics.cycle_metrics), the stored volumes and the rigid state. The others (the
+# (hifi_solver.dynamics.metrics.cycle_metrics), the stored volumes and the rigid state. The others (the
 # balance rows' sum, a Newton residual; the loads, flank forces and gaps, the moment) are not.
 LINEARISED_OUTPUTS = tuple(
     OUTPUTS.index(f"{name}_{land}") for name in ("moft", "viscous", "flux_first", "flux_last", "stored", "contact_max")
@@ -987,7 +987,7 @@ def _step(data, engine, weights, angles, states, stored, totals, target, toleran
     return status, detail, y, iterations, outputs, solved, new_totals, error, forcing.piston_speed
 
 
-# -- the tangent of a step (hifi_solver.tangent) ------------------------------------------------------
+# -- the tangent of a step (hifi_solver.dynamics.tangent) ------------------------------------------------------
 
 
 class Linearisation(NamedTuple):
@@ -1485,7 +1485,7 @@ def _raise_failure(status: int, detail: float, iterations: int) -> None:
 
 
 def _engine_data(case: SimulationCase, geometry: RingGeometry) -> EngineData:
-    from hifi_solver.lubricant import _liner_spline
+    from hifi_solver.engine.lubricant import _liner_spline
 
     engine, oil, gas = case.engine, case.oil, case.gas
     breaks, coefficients = _liner_spline(case.liner, engine)

@@ -1,7 +1,7 @@
 """Design sensitivities of the cycle's summary scalars: the run's tangent, and its reference,
 central differences on one step grid.
 
-:func:`tangent_sensitivities` (simulate_cycle's ``sensitivities``, :mod:`hifi_solver.tangent`) is
+:func:`tangent_sensitivities` (simulate_cycle's ``sensitivities``, :mod:`hifi_solver.dynamics.tangent`) is
 what the product computes: about five plain runs for eleven fields. :func:`finite_difference_sensitivities`
 is the reference it is measured against (docs/model.md 3.9.7, 3.9.8): for each case field, the
 derivative of every summary scalar (:func:`hifi_solver.outputs.scalars`) by central differences
@@ -11,7 +11,7 @@ are noise: each run draws its own step grid (step control, periodicity), and a p
 the step grid of the base run (every accepted angle of every period, the start-up's included,
 no step control), Newton is converged far below its default tolerance, and a field the
 section model reads moves the base design's mesh onto the new profile instead of meshing it
-anew (:func:`hifi_solver.section.build_section`'s ``mesh_of``): the discrete solution is then a
+anew (:func:`hifi_solver.structure.section.build_section`'s ``mesh_of``): the discrete solution is then a
 smooth function of the field and its differences reach a plateau in h (tests/test_sensitivity.py,
 validation/sensitivity_study.py).
 A minimum over the cycle is differentiated at its step, which holds while the step of the
@@ -54,11 +54,11 @@ def display_step(case: Any, path: str) -> tuple[float, str]:
 
 def tangent_sensitivities(case: Any, paths: Sequence[str], *, relative_step: float | None = None) -> Sensitivities:
     """The derivatives of the case's summary scalars with respect to the case fields ``paths`` by
-    the run's tangent (:mod:`hifi_solver.tangent`): :func:`hifi_solver.cycle.simulate_cycle`'s
+    the run's tangent (:mod:`hifi_solver.dynamics.tangent`): :func:`hifi_solver.dynamics.cycle.simulate_cycle`'s
     ``sensitivities``, with the tangent's relative step ``relative_step`` in (0, 0.01] (default
-    hifi_solver.tangent.TANGENT_RELATIVE_STEP). Raises ValueError for a bad argument and
+    hifi_solver.dynamics.tangent.TANGENT_RELATIVE_STEP). Raises ValueError for a bad argument and
     SolverFailure when the run fails or does not become periodic."""
-    from hifi_solver.cycle import SolverFailure, run_cycle
+    from hifi_solver.dynamics.cycle import SolverFailure, run_cycle
 
     result = run_cycle(case, sensitivities=paths, sensitivity_step=relative_step)[0]
     if not result.converged:
@@ -102,8 +102,14 @@ def finite_difference_sensitivities(
 
 def _differences(base: Any, steps: dict[str, float], scheme: str) -> Sensitivities:
     from hifi_solver import outputs
-    from hifi_solver.cycle import SolverFailure, run_cycle
-    from hifi_solver.section import build_section, default_mesh_size, model_from_section, reads_field, ring_profile
+    from hifi_solver.dynamics.cycle import SolverFailure, run_cycle
+    from hifi_solver.structure.section import (
+        build_section,
+        default_mesh_size,
+        model_from_section,
+        reads_field,
+        ring_profile,
+    )
 
     names = [scalar.name for scalar in outputs.scalars()]
     result, grid = run_cycle(base)

@@ -1,6 +1,6 @@
 """The tables of a measured scan from patches of it, with their statistical error (docs/model.md 3.6).
 
-Why patches: a scan is made periodic by mirroring (:mod:`hifi_solver.topography`), which gives
+Why patches: a scan is made periodic by mirroring (:mod:`hifi_solver.surface.topography`), which gives
 four times its pixels, and the cell problems cost about N^1.45 in the N pixels of the cell (the
 sparse factorisation of the flow problem; the FFT contact about N^0.95). The 768 x 576 confocal
 scan plu-1.plu mirrors to 1536 x 1152 = 27 times the default 256 x 256 liner, whose tables take
@@ -45,8 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hifi_solver.tables import SurfaceTables, surface_tables
-from hifi_solver.topography import periodic_mirror
+from hifi_solver.surface.tables import SurfaceTables, surface_tables
+from hifi_solver.surface.topography import periodic_mirror
 
 __all__ = [
     "MAX_PATCHES",
@@ -172,7 +172,7 @@ def scan_warnings(scan_shape: tuple[int, int], pixel_size: tuple[float, float], 
 class PatchedTables:
     """The tables of a scan as the mean over its patches (module docstring).
 
-    ``tables`` the mean (a :class:`hifi_solver.tables.SurfaceTables`); ``standard_error`` the
+    ``tables`` the mean (a :class:`hifi_solver.surface.tables.SurfaceTables`); ``standard_error`` the
     standard error of the mean of each column [its unit] (n,), None for one patch; ``layout``.
     """
 
@@ -214,7 +214,7 @@ def patched_surface_tables(
     """The tables of a scan (heights [m] (n_x, n_y), not mirrored) at ``separations`` [m] from its mean plane.
 
     Each patch of ``layout`` (default :func:`patch_layout`) is mirrored to periodic and tabled by
-    :func:`hifi_solver.tables.surface_tables` (cached patch by patch) at d - m, m its mean above
+    :func:`hifi_solver.surface.tables.surface_tables` (cached patch by patch) at d - m, m its mean above
     the scan's; the columns are averaged (module docstring). ``progress`` is called with the
     number of separations done, contact and flow solves counted apart.
     """

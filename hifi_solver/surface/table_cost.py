@@ -36,7 +36,7 @@ BASE_BYTES = 250e6
 LU_BYTES = 104.0
 LATTICE_SECONDS = 0.8e-6
 VALLEY_SECONDS = 5e-8
-SPACING = 100e-6  # [m] valley_spacing of hifi_solver.topography.synthetic_liner
+SPACING = 100e-6  # [m] valley_spacing of hifi_solver.surface.topography.synthetic_liner
 
 
 def _cell_seconds(pixels: int, separations: int, flow: bool) -> float:
@@ -52,7 +52,7 @@ def _cell_bytes(pixels: int, separations: int) -> float:
 def table_cost(case: Any, *, scan_shape: tuple[int, int] | None = None, groove: bool = True) -> Cost:
     """The cost of generating a case's surface and building its liner tables (and, with ``groove``, the
     groove contact's), for a file surface from its ``scan_shape`` (pixels, before mirroring)."""
-    from hifi_solver.patches import patch_layout
+    from hifi_solver.surface.patches import patch_layout
 
     surface = case.surface
     n = surface.separations

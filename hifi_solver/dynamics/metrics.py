@@ -17,8 +17,8 @@ from numpy.typing import NDArray
 
 from hifi_solver import outputs
 from hifi_solver.case import SimulationCase
-from hifi_solver.coupled import OUTPUTS
-from hifi_solver.kinematics import CYCLE_DEG, piston_speed
+from hifi_solver.dynamics.coupled import OUTPUTS
+from hifi_solver.engine.kinematics import CYCLE_DEG, piston_speed
 from hifi_solver.results import CycleResult
 
 __all__ = ["StepRecord", "columns", "cycle_metrics", "cycle_result"]
@@ -28,7 +28,7 @@ class StepRecord(NamedTuple):
     """One accepted step (or, from :func:`columns`, every step's values as arrays).
 
     Forces per unit bore circumference [N/m], positive up; films per unit width. The fields
-    after ``piston_speed`` are the coupled system's outputs (hifi_solver.coupled.OUTPUTS).
+    after ``piston_speed`` are the coupled system's outputs (hifi_solver.dynamics.coupled.OUTPUTS).
     """
 
     time: float  # [s]
@@ -72,7 +72,7 @@ class StepRecord(NamedTuple):
 
 
 if StepRecord._fields[3:] != OUTPUTS:  # the record reads the outputs vector by position
-    raise ImportError("StepRecord's fields must follow hifi_solver.coupled.OUTPUTS")
+    raise ImportError("StepRecord's fields must follow hifi_solver.dynamics.coupled.OUTPUTS")
 
 
 def columns(records: list[StepRecord]) -> StepRecord:
@@ -96,7 +96,7 @@ def cycle_metrics(case: SimulationCase, steps: StepRecord, plateau_height: float
 
     MOFT is the mean separation: the land's distance to the liner's mean plane. The film above
     the plateau subtracts ``plateau_height`` [m], the core profile's upper limit above that plane
-    (hifi_solver.mixed.MixedLubrication.plateau_height): on a negatively skewed honed liner the
+    (hifi_solver.surface.mixed.MixedLubrication.plateau_height): on a negatively skewed honed liner the
     mean plane lies well below the plateau the ring runs on.
     """
     engine = case.engine

@@ -1,4 +1,4 @@
-"""The cycle solver: the coupled system of :mod:`hifi_solver.coupled` stepped over engine cycles
+"""The cycle solver: the coupled system of :mod:`hifi_solver.dynamics.coupled` stepped over engine cycles
 until periodic (docs/model.md 3.9).
 
 Time is variable-step BDF2 (backward Euler on the first step), the step ratio capped at 2, the
@@ -27,16 +27,16 @@ from numpy.typing import NDArray
 
 from hifi_solver import outputs
 from hifi_solver.case import SimulationCase
-from hifi_solver.coupled import RIGID, CoupledSystem, History, Solution, StepFailure, StepInputs
+from hifi_solver.dynamics.coupled import RIGID, CoupledSystem, History, Solution, StepFailure, StepInputs
+from hifi_solver.dynamics.metrics import StepRecord, columns, cycle_metrics, cycle_result
+from hifi_solver.dynamics.ring import RingGeometry, section_properties
+from hifi_solver.engine.kinematics import CYCLE_DEG
 from hifi_solver.integration import MAX_STEP_RATIO, bdf_weights
-from hifi_solver.kinematics import CYCLE_DEG
-from hifi_solver.metrics import StepRecord, columns, cycle_metrics, cycle_result
 from hifi_solver.results import CycleResult
-from hifi_solver.ring import RingGeometry, section_properties
 
 if TYPE_CHECKING:
-    from hifi_solver.section import SectionModel
-    from hifi_solver.tangent import Shadows
+    from hifi_solver.dynamics.tangent import Shadows
+    from hifi_solver.structure.section import SectionModel
 
 __all__ = ["RIGID", "CoupledSystem", "SolverFailure", "prepare", "run_cycle", "simulate_cycle"]
 
@@ -68,12 +68,12 @@ def simulate_cycle(
 
     ``progress``, if given, is called with the fraction of the largest number of periods done.
     ``section``: the ring's structural model, in place of the finite element model of the case's
-    cross section (:func:`hifi_solver.section.section_model`), e.g. one from another FE code. A
+    cross section (:func:`hifi_solver.structure.section.section_model`), e.g. one from another FE code. A
     run that fails (a step below numerics.min_step_deg, the wall-clock limit, a gap that closes
     on a smooth surface) or does not become periodic returns ``converged = False`` with the reason.
     ``sensitivities``: case fields (dotted paths, e.g. a design space's ``paths``) whose
     derivatives of every summary scalar the result carries (``result.sensitivities``), by the
-    run's tangent (:mod:`hifi_solver.tangent`); the run itself is the same to the bit. Raises
+    run's tangent (:mod:`hifi_solver.dynamics.tangent`); the run itself is the same to the bit. Raises
     ValueError for a field that cannot be differentiated (:func:`hifi_solver.field_steps.check_paths`).
     """
     started = time.perf_counter()
@@ -99,11 +99,11 @@ def run_cycle(
 
     ``grid``: the accepted angles of an earlier run of the case's periods, taken as they are (no
     step control; a Newton failure at one of them ends the run) and ending where they end: the
-    discrete solution on one fixed grid, smooth in the case's fields (hifi_solver.sensitivity).
+    discrete solution on one fixed grid, smooth in the case's fields (hifi_solver.dynamics.sensitivity).
     ``sensitivities`` as for simulate_cycle, ``sensitivity_step`` the tangent's relative step
-    (default hifi_solver.tangent.TANGENT_RELATIVE_STEP).
+    (default hifi_solver.dynamics.tangent.TANGENT_RELATIVE_STEP).
     """
-    from hifi_solver.mixed import groove_contact, mixed_lubrication
+    from hifi_solver.surface.mixed import groove_contact, mixed_lubrication
     from hifi_solver.threads import one_thread
 
     started = time.perf_counter()
@@ -112,7 +112,7 @@ def run_cycle(
     with one_thread():
         model, section_fe = section, None
         if sensitivities is not None and model is None:  # the tangent moves the case's own FE model
-            from hifi_solver.section import reads_field, section_and_model, section_model
+            from hifi_solver.structure.section import reads_field, section_and_model, section_model
 
             if any(reads_field(path) for path in sensitivities):
                 section_fe, model = section_and_model(case)
@@ -122,7 +122,7 @@ def run_cycle(
         system = CoupledSystem(case, geometry, mixed_lubrication(case), groove_contact(case))
         shadows = None
         if sensitivities is not None:
-            from hifi_solver.tangent import shadows_of
+            from hifi_solver.dynamics.tangent import shadows_of
 
             shadows = shadows_of(case, system, sensitivities, model, section_fe, relative_step=sensitivity_step)
         return _integrate(system, started, progress, grid, shadows)
@@ -220,7 +220,7 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
                grid: Sequence[float] | None = None, shadows: Shadows | None = None
                ) -> tuple[CycleResult, list[float]]:  # fmt: skip
     """The run and its accepted step angles [deg], on ``grid`` if given (see :func:`run_cycle`),
-    with the ``shadows`` of the tangent carried along if given (hifi_solver.tangent)."""
+    with the ``shadows`` of the tangent carried along if given (hifi_solver.dynamics.tangent)."""
     case = system.case
     numerics = case.numerics
     layout, scales = system.layout, system.scales
