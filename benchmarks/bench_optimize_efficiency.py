@@ -3,7 +3,7 @@
 The problem: minimise fmep_total [Pa] over the nine ring variables of the default design space at
 the default operating point (engine.speed_rpm = 1200, oil.viscosity_scale = 1.0), subject to the
 default constraints against the default design's solver values
-(pipelines.workflows.search.default_constraints: each land's minimum MOFT at least, the peak contact
+(pipelines.optimization.search.default_constraints: each land's minimum MOFT at least, the peak contact
 pressure and the oil left on the down-strokes at most the default design's). The default design
 is feasible and sits on every bound. Every solver run is counted, the default design's included.
 
@@ -30,12 +30,12 @@ The arms (``--arms``), each run for max(budgets) solver runs per seed and read a
   designs by constrained Thompson sampling in a trust region about the best design (the feasible
   best, else the least violating), on one GP per output, the region doubling after
   SCBO_SUCCESSES improving batches and halving after max(4, d) / batch failing ones.
-- ``loop``: pipelines.workflows.loop.optimize from an empty store: the default design (the reference), the
+- ``loop``: pipelines.optimization.loop.optimize from an empty store: the default design (the reference), the
   loop's initial designs in the first trust region, then batches of ``--workers`` designs chosen on
-  its Gaussian processes (pipelines.workflows.loop's docstring).
+  its Gaussian processes (pipelines.optimization.loop's docstring).
 - ``loop_gradients``: the loop with ``--gradients`` from an empty store: every run with its
   tangent, each round's first design the next step of SLSQP on the solver's values and gradients
-  (pipelines.workflows.sqp), the second by expected improvement (its CPU, about five plain runs a run,
+  (pipelines.optimization.sqp), the second by expected improvement (its CPU, about five plain runs a run,
   is the solver workers', not the arm's).
 - ``loop_warm``: the same loop started from an existing dataset of the full design space
   (``--warm-data``, which also varies speed and viscosity); its dataset is not counted in its runs
@@ -156,7 +156,7 @@ def synthetic_solver(case: Any) -> Any:
 
 
 def _ring_space() -> Any:
-    from pipelines.workflows.search import ring_space
+    from pipelines.optimization.search import ring_space
 
     return ring_space()
 
@@ -165,10 +165,10 @@ def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequenc
            objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
     """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
     ``summary``: each objective's value (fmep_total [Pa] alone by default), "feasible" and "ring",
-    feasibility by the loop's own rule (pipelines.workflows.loop.judge), so that every arm is
+    feasibility by the loop's own rule (pipelines.optimization.verdicts.judge), so that every arm is
     judged alike."""
-    from pipelines.workflows.loop import judge
-    from pipelines.workflows.search import Objective
+    from pipelines.optimization.search import Objective
+    from pipelines.optimization.verdicts import judge
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
     verified = {"ok": ok} | {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}
@@ -178,7 +178,7 @@ def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequenc
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
     """The default constraints against the default design's solver values (one operating point)."""
-    from pipelines.workflows.search import default_constraints
+    from pipelines.optimization.search import default_constraints
 
     return default_constraints({name: float(reference[name]) for name in OUTPUTS})
 
@@ -405,8 +405,8 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
 
     from hifi_solver import simulate_cycle
     from hifi_solver.case import default_case
-    from pipelines.workflows.search import Objective
-    from pipelines.workflows.sqp import slsqp_view
+    from pipelines.optimization.search import Objective
+    from pipelines.optimization.sqp import slsqp_view
 
     if simulate is not None:
         raise ValueError("slsqp_sensitivities needs the real solver (its gradients are the solver's tangent)")
@@ -439,7 +439,7 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
         history.append(_judge(values, ring, constraints))
         found = result.sensitivities
         ok = bool(result.converged and found is not None and not found.failures)
-        # SLSQP's view of the run, the loop's own (pipelines.workflows.sqp): one problem for both
+        # SLSQP's view of the run, the loop's own (pipelines.optimization.sqp): one problem for both
         design = {"unit": u, "verified": {"ok": ok}, "solver": {name: [values[name]] for name in OUTPUTS},
                   "gradients": {name: [[found.derivatives[path][name] if ok else math.nan for path in paths]]
                                 for name in OUTPUTS}}  # fmt: skip
@@ -503,7 +503,7 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
 
     from dataset.runner import DesignTask
     from hifi_solver.case import default_case
-    from pipelines.workflows.loop import sobol_points
+    from pipelines.optimization.acquisition import sobol_points
     from surrogate.threads import fixed_threads
 
     space, base = _ring_space(), default_case()
@@ -706,18 +706,18 @@ class _ScboRegion:
 def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None, folder: Path,
              warm_data: Path | None = None, objectives: Sequence[str] = OBJECTIVE,
              gradients: bool = False) -> dict[str, Any]:  # fmt: skip
-    """pipelines.workflows.loop.optimize for ``budget`` solver runs, the reference included, working in
+    """pipelines.optimization.loop.optimize for ``budget`` solver runs, the reference included, working in
     ``folder``: from an empty store of the ring variables, or from a copy of ``warm_data``; with
     ``gradients`` the loop's --gradients (an empty store with sensitivities: its SQP on the
-    solver's tangent, pipelines.workflows.sqp).
+    solver's tangent, pipelines.optimization.sqp).
     {"runs": its runs in order (reference, initial designs, candidates; see :func:`_judge`),
     "constraints", "dataset_runs": the warm dataset's rows (0 cold), "seconds": wall time [s]}."""
     import shutil
 
     from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
-    from pipelines.workflows.loop import RECORD, LoopOptions, optimize
-    from pipelines.workflows.search import Objective
+    from pipelines.optimization.loop import RECORD, LoopOptions, optimize
+    from pipelines.optimization.search import Objective
 
     started, cpu = time.perf_counter(), time.process_time()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
@@ -779,7 +779,7 @@ def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callab
     """The result of ``run()`` for one arm and seed, kept in ``folder`` (None: not kept) as JSON;
     read back instead of run when kept with equal ``settings``. Constraints come back as such."""
     from hifi_solver.files import write_atomic
-    from pipelines.workflows.search import Constraint
+    from pipelines.optimization.search import Constraint
 
     if folder is None:
         return run()

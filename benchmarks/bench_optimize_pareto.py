@@ -6,17 +6,17 @@ default constraints against the default design's solver values (as bench_optimiz
 whose arms this script runs with two objectives). Every solver run is counted, the default
 design's included. The arms (``--arms``), ``max(budgets)`` solver runs a seed:
 
-- ``loop``: pipelines.workflows.loop.optimize from an empty store with its default objectives
+- ``loop``: pipelines.optimization.loop.optimize from an empty store with its default objectives
   (ParEGO-weighted batches; the region improves when the verified front's hypervolume grows);
 - ``loop_gradients``: the loop with ``--gradients``: every run with its tangent, the round's
-  designs the front walk's SLSQP steps (pipelines.workflows.sqp.front_walk) while it has any;
+  designs the front walk's SLSQP steps (pipelines.optimization.sqp.front_walk) while it has any;
 - ``gp``: Optuna's GPSampler with both objectives and the constraints (``Trial.set_constraint``),
   from the default design;
 - ``qnehvi``: BoTorch's constrained qLogNoisyExpectedHypervolumeImprovement about the default
   design's objectives (bench_optimize_efficiency.run_botorch).
 
 The figure: the hypervolume of the feasible runs' two objectives, bounded by the default design's
-(pipelines.workflows.search.hypervolume_2d), over the area the default design bounds (its
+(pipelines.optimization.search.hypervolume_2d), over the area the default design bounds (its
 fmep_total times its oil_left_downstroke): a fraction, so the units fall away. Per arm and budget
 its median, min and max over the seeds, and the runs each arm needs to reach the best peer's
 median at the largest budget (issue 31: the loop's at 50 runs is to be at least the best peer's at
@@ -52,7 +52,7 @@ def front_fraction(runs: Sequence[dict[str, Any]], budget: int, reference: Seque
     bounded by ``reference`` (2,) [their units], over reference[0] * reference[1]."""
     import numpy as np
 
-    from pipelines.workflows.search import hypervolume_2d
+    from pipelines.optimization.search import hypervolume_2d
 
     points = np.array([[run[name] for name in OBJECTIVES] for run in runs[:budget] if run["feasible"]])
     area = hypervolume_2d(points.reshape(-1, 2), np.asarray(reference, dtype=float)) if len(points) else 0.0

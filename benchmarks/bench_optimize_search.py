@@ -1,4 +1,4 @@
-"""Trials per second of pipelines.workflows.search.search: 2000 trials of the default two-objective NSGA-II
+"""Trials per second of pipelines.optimization.search.search: 2000 trials of the default two-objective NSGA-II
 on a surrogate trained on a synthetic dataset (CPU), in memory and with a journal file (the
 resumable form the closed loop uses); target: thousands of trials in seconds. Prints JSON."""
 
@@ -9,7 +9,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipelines.workflows.search import Constraint, parse_operating, search
+from pipelines.optimization.search import Constraint, parse_operating, search
 from surrogate.building import SurrogateConfig, fit_surrogate, prepare_data
 from surrogate.ensemble_training import TrainConfig
 from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_dataset

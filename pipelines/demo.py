@@ -5,7 +5,7 @@
 2. `tlocr train`: the surrogate on it, default hyperparameters (no HPO), registered in MLflow;
 3. `tlocr optimize`: 20 solver runs at the default operating point, two a round (on any number of
    workers, so that the answer is the same on any machine), each chosen by Thompson sampling of a
-   cross-validated ensemble refitted on the grown dataset (pipelines.workflows.loop);
+   cross-validated ensemble refitted on the grown dataset (pipelines.optimization.loop);
 then the verified best designs, and where the plots and MLflow runs are. The steps are the
 commands' own functions, each resumable: a rerun of an interrupted demo continues it. The
 tracking store is ``<out>/mlflow.db``.
@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     from dataset.runner import generate
-    from pipelines.workflows.loop import LoopOptions, optimize
+    from pipelines.optimization.loop import LoopOptions, optimize
     from pipelines.workflows.train import TrainOptions, train
 
     out = Path(args.out)

@@ -1,6 +1,6 @@
 """Gaussian processes of a few dozen solver runs: the optimisation loop's model of its region.
 
-The loop (pipelines.workflows.loop) chooses every design from a model refitted on every solver run.
+The loop (pipelines.optimization.loop) chooses every design from a model refitted on every solver run.
 Where the runs are few, a Gaussian process predicts the outputs a constraint reads better than the
 scalar ensemble (validation/loop_model_accuracy.py: standardised RMSE 0.028 / 0.033 against the
 ensemble's 0.080 / 0.052 for the two MOFT minima on 40 runs of the first region), and its spread

@@ -1,6 +1,6 @@
 """A scalar ensemble trained on every solver run by cross-validation: the optimisation loop's model.
 
-The loop (pipelines.workflows.loop) refits its model after every batch of a few solver runs. The full
+The loop (pipelines.optimization.loop) refits its model after every batch of a few solver runs. The full
 :class:`surrogate.predictor.Surrogate` is the wrong tool there: it holds rows out for early stopping,
 calibration and test (60 % of a few dozen runs would train it), learns curves the loop never reads,
 and is trained from scratch under MLflow. A :class:`ScalarEnsemble` learns only the scalars the

@@ -1,4 +1,4 @@
-"""The closed optimisation loop (pipelines.workflows.loop) on synthetic stores with the synthetic "solver"."""
+"""The closed optimisation loop (pipelines.optimization.loop) on synthetic stores with the synthetic "solver"."""
 
 from __future__ import annotations
 
@@ -12,7 +12,12 @@ import pytest
 from dataset.store import StoreWriter, load_dataset, new_metadata, read_metadata
 from hifi_solver.case import default_case
 from pipelines.cli import main
-from pipelines.workflows.loop import (
+from pipelines.optimization.acquisition import _log_expected_improvement
+from pipelines.optimization.loop import LoopOptions, optimize
+from pipelines.optimization.members import EXPECTED_IMPROVEMENT
+from pipelines.optimization.options import parse_constraint
+from pipelines.optimization.search import DEFAULT_OBJECTIVES, Constraint, Objective
+from pipelines.optimization.trust_region import (
     LENGTH_INIT,
     LENGTH_MAX,
     LENGTH_MIN,
@@ -20,17 +25,11 @@ from pipelines.workflows.loop import (
     RATIO_POOR,
     STEP_INIT,
     SUCCESS_TOLERANCE,
-    LoopOptions,
     TrustRegion,
-    _log_expected_improvement,
     box,
     failure_tolerance,
-    optimize,
-    parse_constraint,
     step_after,
 )
-from pipelines.workflows.members import EXPECTED_IMPROVEMENT
-from pipelines.workflows.search import DEFAULT_OBJECTIVES, Constraint, Objective
 from surrogate.scalar_ensemble import usable_rows
 from surrogate.testing import synthetic_simulate, write_synthetic_store
 
@@ -61,7 +60,7 @@ def _study(out):
     """The Optuna study a loop wrote to its output folder."""
     import optuna
 
-    from pipelines.workflows.study import study_storage
+    from pipelines.optimization.study import study_storage
 
     return optuna.load_study(study_name=out.resolve().name, storage=study_storage(out / "study.log"))
 
@@ -224,7 +223,7 @@ def test_an_empty_store_starts_with_designs_of_the_first_trust_region(tmp_path):
     """From nothing: the reference, then d + 2 - 1 Sobol' designs in the box about the default
     design, then the model's choices."""
     from dataset.design_space import DesignSpace, default_design_space
-    from pipelines.workflows.search import ring_variables
+    from pipelines.optimization.search import ring_variables
 
     space = DesignSpace(ring_variables(default_design_space()))
     with StoreWriter(tmp_path / "store", new_metadata(space, default_case(), 0, [])):
@@ -248,7 +247,7 @@ def test_a_new_folder_begins_a_ring_dataset_at_the_conditions_given(tmp_path):
     import tomllib
 
     from hifi_solver.case import SimulationCase
-    from pipelines.workflows.search import ring_space
+    from pipelines.optimization.search import ring_space
 
     options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP, constraints=_constraints(),
                           operating=("engine.speed_rpm=1600",))  # fmt: skip
@@ -267,7 +266,7 @@ def test_a_new_folder_begins_a_ring_dataset_at_the_conditions_given(tmp_path):
 
 def test_conditions_are_split_from_the_operating_points():
     from dataset.design_space import default_design_space
-    from pipelines.workflows.search import parse_operating, ring_space, split_conditions
+    from pipelines.optimization.search import parse_operating, ring_space, split_conditions
 
     points, conditions = split_conditions(["engine.speed_rpm=1600 ring.land_width_upper=1e-4; oil.viscosity_scale=1.1"],
                                           default_design_space())  # fmt: skip
@@ -407,18 +406,18 @@ def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsy
 
 
 def test_the_first_feasible_design_is_an_improvement_whatever_its_objective():
-    from pipelines.workflows.loop import _improved, _progress
+    from pipelines.optimization.verdicts import improves, progress_score
 
     infeasible = {"verified": {"feasible": False, "violation": 0.2, "fmep_total": 5000.0}}
     feasible = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 5000.0}}
     reference = np.array([4000.0])
-    before = _progress([infeasible], FMEP, reference)
-    assert _improved(before, _progress([infeasible, feasible], FMEP, reference))
+    before = progress_score([infeasible], FMEP, reference)
+    assert improves(before, progress_score([infeasible, feasible], FMEP, reference))
     less = {"verified": {"feasible": False, "violation": 0.1, "fmep_total": 9000.0}}
-    assert _improved(before, _progress([infeasible, less], FMEP, reference))
+    assert improves(before, progress_score([infeasible, less], FMEP, reference))
     better = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 4000.0}}
-    assert not _improved(_progress([feasible], FMEP, reference), _progress([feasible, less], FMEP, reference))
-    assert _improved(_progress([feasible], FMEP, reference), _progress([feasible, better], FMEP, reference))
+    assert not improves(progress_score([feasible], FMEP, reference), progress_score([feasible, less], FMEP, reference))
+    assert improves(progress_score([feasible], FMEP, reference), progress_score([feasible, better], FMEP, reference))
 
 
 @pytest.mark.parametrize("objectives", [pytest.param(FMEP, marks=pytest.mark.slow, id="one"),
@@ -430,10 +429,10 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
     the record's designs before them gives again (the state a resumed loop rebuilds)."""
     import optuna
 
-    from pipelines.workflows.members import SQP
-    from pipelines.workflows.search import default_constraints, worst
-    from pipelines.workflows.sqp import front_walk
-    from pipelines.workflows.study import study_storage
+    from pipelines.optimization.members import SQP
+    from pipelines.optimization.search import default_constraints, worst
+    from pipelines.optimization.sqp import front_walk
+    from pipelines.optimization.study import study_storage
     from surrogate.threads import fixed_threads
 
     options = LoopOptions(budget=4, batch=2, workers=1, objectives=objectives, gradients=True)
@@ -476,7 +475,7 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
 
 
 def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
-    from pipelines.workflows.sampler import TrustRegionSampler
+    from pipelines.optimization.sampler import TrustRegionSampler
 
     root, uri = setup
     options = LoopOptions(budget=2, batch=2, workers=1, objectives=FMEP, gradients=True)
@@ -489,17 +488,17 @@ def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
 
 
 def _ring():
-    from pipelines.workflows.search import ring_space, ring_variables
+    from pipelines.optimization.search import ring_space, ring_variables
 
     return ring_variables(ring_space())
 
 
 def test_the_expected_hypervolume_improvement_is_the_mean_of_the_sampled_improvements():
     """The closed form against Monte Carlo over the point's normal objectives: the hypervolume of
-    the front with each sample less the front's alone (pipelines.workflows.search.hypervolume_2d),
+    the front with each sample less the front's alone (pipelines.optimization.search.hypervolume_2d),
     within four standard errors of the sample mean; a dominated front point changes nothing."""
-    from pipelines.workflows.loop import expected_hypervolume_improvement
-    from pipelines.workflows.search import hypervolume_2d
+    from pipelines.optimization.acquisition import expected_hypervolume_improvement
+    from pipelines.optimization.search import hypervolume_2d
 
     rng = np.random.default_rng(3)
     reference = np.array([1.0, 1.0])

@@ -1,4 +1,4 @@
-"""The search core of issue 9 (pipelines.workflows.search) on fake surrogates whose outputs are analytic
+"""The search core of issue 9 (pipelines.optimization.search) on fake surrogates whose outputs are analytic
 functions of the design, so that optima, fronts and sensitivities are known exactly."""
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import pytest
 
 from dataset.design_space import default_design_space
 from hifi_solver.reference import ishigami_sobol_indices, zdt1_hypervolume
-from pipelines.workflows.search import (
+from pipelines.optimization.search import (
     DEFAULT_CONSTRAINT_KINDS,
     Constraint,
     FailureClassifier,

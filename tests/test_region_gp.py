@@ -1,5 +1,5 @@
 """The loop's Gaussian processes (surrogate.region_gp), and the contract every model of the loop's
-region keeps (the GP and the scalar ensemble alike): what pipelines.workflows.loop.choose reads."""
+region keeps (the GP and the scalar ensemble alike): what pipelines.optimization.acquisition.choose reads."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The loop as an Optuna sampler (pipelines.workflows.sampler) on the synthetic "solver"."""
+"""The loop as an Optuna sampler (pipelines.optimization.sampler) on the synthetic "solver"."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import json
 import optuna
 import pytest
 
-from pipelines.workflows.loop import LoopOptions, optimize
-from pipelines.workflows.members import EXPECTED_IMPROVEMENT
-from pipelines.workflows.sampler import RECORD_ATTR, TrustRegionSampler, solver_objective
-from pipelines.workflows.search import Objective, ring_space, ring_variables
-from pipelines.workflows.study import study_storage
+from pipelines.optimization.loop import LoopOptions, optimize
+from pipelines.optimization.members import EXPECTED_IMPROVEMENT
+from pipelines.optimization.sampler import RECORD_ATTR, TrustRegionSampler, solver_objective
+from pipelines.optimization.search import Objective, ring_space, ring_variables
+from pipelines.optimization.study import study_storage
 from surrogate.testing import synthetic_simulate
 
 FMEP = (Objective("fmep_total"),)

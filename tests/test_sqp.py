@@ -1,4 +1,4 @@
-"""The loop's SQP on the solver (pipelines.workflows.sqp): the front walk on an analytic problem."""
+"""The loop's SQP on the solver (pipelines.optimization.sqp): the front walk on an analytic problem."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from pipelines.workflows.members import SQP
-from pipelines.workflows.search import Constraint, Objective
-from pipelines.workflows.sqp import WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
+from pipelines.optimization.members import SQP
+from pipelines.optimization.search import Constraint, Objective
+from pipelines.optimization.sqp import WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
 
 OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
 # Two quadratic bowls in the unit cube of the ring variables: the front between their minima is
@@ -28,7 +28,7 @@ def _start(dimension):
 
 
 def _ring():
-    from pipelines.workflows.search import ring_space, ring_variables
+    from pipelines.optimization.search import ring_space, ring_variables
 
     return ring_variables(ring_space())
 
@@ -142,7 +142,7 @@ def test_one_objective_walks_its_slsqp_alone_and_a_failed_run_is_stepped_back_fr
 def test_a_constraint_bounds_the_walk_by_its_margin():
     """Every converged ray meets a constraint of the problem (its margin WALK_MARGIN, SLSQP's
     tolerance), and the rays whose point on the front lies beyond it end on it."""
-    from pipelines.workflows.sqp import WALK_MARGIN
+    from pipelines.optimization.sqp import WALK_MARGIN
 
     ring = _ring()
     start = _start(len(ring))
@@ -228,7 +228,7 @@ def test_an_slsqp_whose_best_feasible_value_stalls_has_converged_at_that_best(mo
     problem there (SLSQP's own test can be kept from passing by a constraint's noise)."""
     import scipy.optimize
 
-    from pipelines.workflows.sqp import STALL, STALL_START
+    from pipelines.optimization.sqp import STALL, STALL_START
 
     ring = _ring()
     units = [np.full(len(ring), 0.1 + 0.05 * k) for k in range(STALL + 3)]

@@ -1,4 +1,4 @@
-"""The loop's record as an Optuna study (pipelines.workflows.study), on hand-made records."""
+"""The loop's record as an Optuna study (pipelines.optimization.study), on hand-made records."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import optuna
 import pytest
 
 from dataset.design_space import default_design_space
-from pipelines.workflows.search import Constraint, Objective, ring_variables
-from pipelines.workflows.study import SETTINGS_ATTR, open_study, study_storage, sync_study
+from pipelines.optimization.search import Constraint, Objective, ring_variables
+from pipelines.optimization.study import SETTINGS_ATTR, open_study, study_storage, sync_study
 
 RING = ring_variables(default_design_space())
 OBJECTIVES = (Objective("fmep_total"),)

@@ -1,6 +1,6 @@
 """How well the loop's model predicts from a few solver runs, against a Gaussian process; prints JSON.
 
-The optimisation loop (pipelines.workflows.loop) chooses designs from a scalar ensemble refitted on every
+The optimisation loop (pipelines.optimization.loop) chooses designs from a scalar ensemble refitted on every
 solver run (surrogate.scalar_ensemble); Optuna's GPSampler chooses from a Gaussian process. This
 solves ``--designs`` ring designs of a scrambled Sobol' sample of the loop's first trust region
 (a box of side LENGTH_INIT about the default design, the default operating point) into a store in
@@ -31,7 +31,8 @@ import numpy as np
 
 def _sample(space, designs: int) -> np.ndarray:
     """Ring values (designs, 9) of the loop's first trust region [their units]."""
-    from pipelines.workflows.loop import LENGTH_INIT, box, sobol_points
+    from pipelines.optimization.acquisition import sobol_points
+    from pipelines.optimization.trust_region import LENGTH_INIT, box
 
     centre = np.array([v.to_unit(np.array([v.default]))[0] for v in space.variables])
     low, high = box(centre, LENGTH_INIT)
@@ -72,8 +73,8 @@ def main(argv: list[str] | None = None) -> dict:
     from dataset.runner import add_designs
     from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
-    from pipelines.workflows.loop import LEARNING_RATE
-    from pipelines.workflows.search import DEFAULT_CONSTRAINT_KINDS, ring_variables
+    from pipelines.optimization.loop import LEARNING_RATE
+    from pipelines.optimization.search import DEFAULT_CONSTRAINT_KINDS, ring_variables
     from surrogate.ensemble_training import TrainConfig
     from surrogate.features import InputScaler, OutputTransform
     from surrogate.scalar_ensemble import fit_scalar_ensemble

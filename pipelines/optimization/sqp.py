@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipelines.workflows.members import SQP
+from pipelines.optimization.members import SQP
 
 __all__ = [
     "MATCH",

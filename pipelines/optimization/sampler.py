@@ -1,6 +1,6 @@
 """The loop's trust region as an Optuna sampler: a user's own study proposes its designs by it.
 
-``tlocr optimize`` drives the solver itself (pipelines.workflows.loop). :class:`TrustRegionSampler`
+``tlocr optimize`` drives the solver itself (pipelines.optimization.loop). :class:`TrustRegionSampler`
 offers the same search to a study a user drives, ``study.optimize(objective)`` or ask and tell:
 the first trial is the default design (the reference, whose values set the default constraints),
 then rounds of ``LoopOptions.batch`` trials, each round chosen by the loop's own steps
@@ -14,7 +14,7 @@ trials are the designs `tlocr optimize` solves in a new dataset folder, value fo
 - the runs are the study's finished trials: their parameters (the ring variables of the space,
   default the default design space's) and the user attribute ``outputs``, the solver outputs the
   search reads, per operating point, as the trials of the loop's own study hold them
-  (pipelines.workflows.study). :func:`solver_objective` is such an objective; a trial without
+  (pipelines.optimization.study). :func:`solver_objective` is such an objective; a trial without
   them, or not COMPLETE, is a failed design;
 - the loop's record is the study's user attribute ``tlocr_sampler``, rewritten after every step,
   so that a new process with a new sampler continues the same search; the model of the last fit
@@ -44,8 +44,8 @@ import numpy as np
 import optuna
 from optuna.samplers import BaseSampler
 
-from pipelines.workflows.loop import LoopOptions, _Loop, loop_outputs
-from pipelines.workflows.search import Constraint
+from pipelines.optimization.loop import LoopOptions, _Loop, loop_outputs
+from pipelines.optimization.search import Constraint
 
 __all__ = ["RECORD_ATTR", "TrustRegionSampler", "solver_objective"]
 
@@ -64,7 +64,7 @@ class TrustRegionSampler(BaseSampler):
     """
 
     def __init__(self, options: LoopOptions | None = None, *, space: Any = None, out: str | Path | None = None) -> None:
-        from pipelines.workflows.search import parse_operating, ring_space
+        from pipelines.optimization.search import parse_operating, ring_space
 
         options = LoopOptions(batch=2) if options is None else options
         if options.operating:
@@ -231,7 +231,7 @@ def solver_objective(options: LoopOptions | None = None, *, case: Any = None, sp
     solve (Optuna's FAIL trial). ``options``: its objectives and constraints (None: the default
     constraints from the default design's values, solved once at the first trial)."""
     from hifi_solver.case import default_case
-    from pipelines.workflows.search import default_constraints, ring_space
+    from pipelines.optimization.search import default_constraints, ring_space
 
     options = LoopOptions(batch=2) if options is None else options
     ring = ring_space(space).variables

@@ -1,0 +1,140 @@
+"""The loop's verdicts on its verified designs: their values per operating point, feasibility
+and violation, the scalarised objectives, the best design, the front's hypervolume, whether a
+round improved, and the calibration of the model's spread on the designs it predicted
+(pipelines.optimization.loop)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from pipelines.optimization.search import Constraint, Objective
+
+__all__ = [
+    "AUGMENTATION",
+    "IMPROVEMENT",
+    "best_design",
+    "front_volume",
+    "improves",
+    "judge",
+    "progress_score",
+    "scalarise",
+    "spread_scale",
+    "verified_entries",
+]
+
+# An improvement smaller than this fraction of the best value is no improvement (TuRBO's 1e-3).
+IMPROVEMENT = 1e-3
+# ParEGO's augmentation of the Chebyshev scalarisation, which keeps weakly dominated designs out.
+AUGMENTATION = 0.05
+
+
+def verified_entries(rows: Sequence[dict], names: Sequence[str], points: int,
+              gradient_paths: Sequence[str] = ()) -> list[dict[str, Any]]:  # fmt: skip
+    """Per design, from its solver rows (ordered point-major, as design_matrix stacks them: every
+    design at point 0, then at point 1, ...): each output's values per point (lists), the row ids,
+    and ``ok``, whether every solve succeeded and converged; with ``gradient_paths``, also
+    ``gradients`` {name: per point, d name / d path for each path [its units]} from the rows'
+    sensitivity columns (NaN where a row has none)."""
+    from hifi_solver.dynamics.sensitivity import column_name
+
+    designs = len(rows) // points
+    result = []
+    for j in range(designs):
+        at = [rows[k * designs + j] for k in range(points)]
+        ok = all(r["status"] == "ok" and r.get("converged", 0) == 1 for r in at)
+        entry = {"ok": ok, "ids": [r["id"] for r in at],
+                 **{name: [float(r.get(name, math.nan)) for r in at] for name in names}}  # fmt: skip
+        if gradient_paths:
+            entry["gradients"] = {name: [[float(r.get(column_name(name, path), math.nan)) for path in gradient_paths]
+                                         for r in at] for name in names}  # fmt: skip
+        result.append(entry)
+    return result
+
+
+def judge(verified: dict[str, Any], objectives: Sequence[Objective], constraints: Sequence[Constraint]
+          ) -> dict[str, Any]:  # fmt: skip
+    """Objectives (mean over points), ``violation`` (the sum of the positive relative violations at
+    the worst point, inf when a solve failed) and ``feasible`` (every solve converged, every
+    constraint met at every point) of a verified design."""
+    summary = {o.name: float(np.mean(verified[o.name])) for o in objectives}
+    violation = 0.0
+    for c in constraints:
+        violation += max(float(np.max(c.violation(np.asarray(verified[c.name])))), 0.0)
+    if not verified["ok"] or not math.isfinite(violation):
+        violation = math.inf
+    return summary | {"feasible": bool(verified["ok"] and violation == 0.0), "ok": verified["ok"],
+                      "violation": violation}  # fmt: skip
+
+
+def scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray, weights: NDArray,
+               ideal: NDArray) -> NDArray:  # fmt: skip
+    """Lower-is-better score (n,) of objective values (n, m) [their units]: ``sign * value / scale``
+    for one objective; for two, the augmented Chebyshev scalarisation with ``weights`` (m,) of those
+    signed, scaled values about ``ideal`` (m,), the best of each so far."""
+    signed = values * np.array([o.sign for o in objectives]) / scale
+    if len(objectives) == 1:
+        return signed[:, 0]
+    terms = weights * (signed - ideal)
+    return terms.max(axis=1) + AUGMENTATION * terms.sum(axis=1)
+
+
+def front_volume(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
+    """Hypervolume of the feasible verified designs' two signed objectives, bounded by the
+    reference design's (pipelines.optimization.search.hypervolume_2d; both minimised after the sign)."""
+    from pipelines.optimization.search import hypervolume_2d
+
+    signs = np.array([o.sign for o in objectives])
+    points = np.array([[d["verified"][o.name] for o in objectives] for d in history if d["verified"]["feasible"]])
+    return hypervolume_2d(points.reshape(-1, 2) * signs, reference * signs) if len(points) else 0.0
+
+
+def best_design(history: Sequence[dict[str, Any]], objective: Objective) -> dict[str, Any] | None:
+    """The feasible verified design of the best ``objective`` (None if none is feasible)."""
+    feasible = [d for d in history if d["verified"]["feasible"]]
+    return min(feasible, key=lambda d: objective.sign * d["verified"][objective.name]) if feasible else None
+
+
+def progress_score(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray
+              ) -> tuple[bool, float]:  # fmt: skip
+    """How far the verified designs have come, as (any feasible, a score to lower): while none is
+    feasible, the least total violation; then minus the hypervolume (two objectives) or the
+    signed best objective (one)."""
+    if not any(d["verified"]["feasible"] for d in history):
+        return False, min(d["verified"]["violation"] for d in history)
+    if len(objectives) == 2:
+        return True, -front_volume(history, objectives, reference)
+    best = best_design(history, objectives[0])
+    return True, objectives[0].sign * best["verified"][objectives[0].name]
+
+
+def spread_scale(history: Sequence[dict[str, Any]], names: Sequence[str]) -> NDArray:
+    """The calibration (k,) of the members' spread for ``names``, from every design the loop chose
+    with a model and then solved: each one's prediction was made before its solve, by an ensemble
+    like the one to calibrate (surrogate.scalar_ensemble.calibrated_scale)."""
+    from surrogate.scalar_ensemble import calibrated_scale
+
+    predicted = [d for d in history if d.get("prediction") and d["verified"]["ok"]]
+    if not predicted:
+        return np.ones(len(names))
+
+    def stacked(value: Callable[[dict[str, Any], str], list[float]]) -> NDArray:
+        """(designs * points, k): a row per design and operating point."""
+        return np.vstack([np.column_stack([value(d, name) for name in names]) for d in predicted])
+
+    mean = stacked(lambda d, name: d["prediction"][name]["mean"])
+    spread = stacked(lambda d, name: d["prediction"][name]["raw_std"])
+    truth = stacked(lambda d, name: d["solver"][name])
+    return calibrated_scale(mean, spread, truth)
+
+
+def improves(before: tuple[bool, float], after: tuple[bool, float]) -> bool:
+    """Whether ``after`` (:func:`progress_score`) improves on ``before``: the first feasible design
+    does; otherwise a score lower by more than IMPROVEMENT of it."""
+    if after[0] != before[0]:
+        return after[0]
+    return after[1] < before[1] - IMPROVEMENT * abs(before[1])
