@@ -3,7 +3,7 @@
 The problem: minimise fmep_total [Pa] over the nine ring variables of the default design space at
 the default operating point (engine.speed_rpm = 1200, oil.viscosity_scale = 1.0), subject to the
 default constraints against the default design's solver values
-(pipelines.optimization.search.default_constraints: each land's minimum MOFT at least, the peak contact
+(pipelines.optimization.problem.default_constraints: each land's minimum MOFT at least, the peak contact
 pressure and the oil left on the down-strokes at most the default design's). The default design
 is feasible and sits on every bound. Every solver run is counted, the default design's included.
 
@@ -156,7 +156,7 @@ def synthetic_solver(case: Any) -> Any:
 
 
 def _ring_space() -> Any:
-    from pipelines.optimization.search import ring_space
+    from pipelines.optimization.problem import ring_space
 
     return ring_space()
 
@@ -167,7 +167,7 @@ def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequenc
     ``summary``: each objective's value (fmep_total [Pa] alone by default), "feasible" and "ring",
     feasibility by the loop's own rule (pipelines.optimization.verdicts.judge), so that every arm is
     judged alike."""
-    from pipelines.optimization.search import Objective
+    from pipelines.optimization.problem import Objective
     from pipelines.optimization.verdicts import judge
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
@@ -178,7 +178,7 @@ def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequenc
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
     """The default constraints against the default design's solver values (one operating point)."""
-    from pipelines.optimization.search import default_constraints
+    from pipelines.optimization.problem import default_constraints
 
     return default_constraints({name: float(reference[name]) for name in OUTPUTS})
 
@@ -405,7 +405,7 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
 
     from hifi_solver import simulate_cycle
     from hifi_solver.case import default_case
-    from pipelines.optimization.search import Objective
+    from pipelines.optimization.problem import Objective
     from pipelines.optimization.sqp import slsqp_view
 
     if simulate is not None:
@@ -717,7 +717,7 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
     from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
     from pipelines.optimization.loop import RECORD, LoopOptions, optimize
-    from pipelines.optimization.search import Objective
+    from pipelines.optimization.problem import Objective
 
     started, cpu = time.perf_counter(), time.process_time()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
@@ -779,7 +779,7 @@ def _cached(folder: Path | None, arm: str, settings: dict[str, Any], run: Callab
     """The result of ``run()`` for one arm and seed, kept in ``folder`` (None: not kept) as JSON;
     read back instead of run when kept with equal ``settings``. Constraints come back as such."""
     from hifi_solver.files import write_atomic
-    from pipelines.optimization.search import Constraint
+    from pipelines.optimization.problem import Constraint
 
     if folder is None:
         return run()

@@ -16,7 +16,7 @@ design's included. The arms (``--arms``), ``max(budgets)`` solver runs a seed:
   design's objectives (bench_optimize_efficiency.run_botorch).
 
 The figure: the hypervolume of the feasible runs' two objectives, bounded by the default design's
-(pipelines.optimization.search.hypervolume_2d), over the area the default design bounds (its
+(pipelines.optimization.pareto.hypervolume_2d), over the area the default design bounds (its
 fmep_total times its oil_left_downstroke): a fraction, so the units fall away. Per arm and budget
 its median, min and max over the seeds, and the runs each arm needs to reach the best peer's
 median at the largest budget (issue 31: the loop's at 50 runs is to be at least the best peer's at
@@ -52,7 +52,7 @@ def front_fraction(runs: Sequence[dict[str, Any]], budget: int, reference: Seque
     bounded by ``reference`` (2,) [their units], over reference[0] * reference[1]."""
     import numpy as np
 
-    from pipelines.optimization.search import hypervolume_2d
+    from pipelines.optimization.pareto import hypervolume_2d
 
     points = np.array([[run[name] for name in OBJECTIVES] for run in runs[:budget] if run["feasible"]])
     area = hypervolume_2d(points.reshape(-1, 2), np.asarray(reference, dtype=float)) if len(points) else 0.0

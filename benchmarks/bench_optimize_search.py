@@ -9,7 +9,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipelines.optimization.search import Constraint, parse_operating, search
+from pipelines.optimization.problem import Constraint, parse_operating
+from pipelines.optimization.search import search
 from surrogate.building import SurrogateConfig, fit_surrogate, prepare_data
 from surrogate.ensemble_training import TrainConfig
 from surrogate.testing import SYNTHETIC_OUTPUTS, synthetic_dataset

@@ -189,7 +189,7 @@ def hertz_load(*, approach: float, radius: float, e_star: float) -> float:
     return 4 / 3 * e_star * math.sqrt(radius) * approach**1.5
 
 
-# -- global sensitivity (pipelines.optimization.search.sobol_sensitivity) ------------------------------------
+# -- global sensitivity (pipelines.optimization.sensitivity.sobol_sensitivity) -------------------------------
 
 
 def ishigami_sobol_indices(*, a: float = 7.0, b: float = 0.1) -> dict[str, NDArray]:

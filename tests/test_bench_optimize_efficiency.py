@@ -15,7 +15,7 @@ import pytest
 
 from hifi_solver.case import default_case
 from hifi_solver.outputs import curve_names, scalar_names
-from pipelines.optimization.search import default_constraints
+from pipelines.optimization.problem import default_constraints
 from surrogate.testing import synthetic_simulate
 
 BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"

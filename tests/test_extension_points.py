@@ -21,7 +21,7 @@ from hifi_solver.outputs import Direction, Scalar
 from hifi_solver.results import CycleResult
 from pipelines.cli._common import shown_scalars
 from pipelines.optimization.loop import _check_outputs
-from pipelines.optimization.search import Objective, operating_variables, ring_variables
+from pipelines.optimization.problem import Objective, operating_variables, ring_variables
 from surrogate.building import prepare_data
 from surrogate.testing import synthetic_simulate, write_synthetic_store
 

@@ -16,7 +16,7 @@ from pipelines.optimization.acquisition import _log_expected_improvement
 from pipelines.optimization.loop import LoopOptions, optimize
 from pipelines.optimization.members import EXPECTED_IMPROVEMENT
 from pipelines.optimization.options import parse_constraint
-from pipelines.optimization.search import DEFAULT_OBJECTIVES, Constraint, Objective
+from pipelines.optimization.problem import DEFAULT_OBJECTIVES, Constraint, Objective
 from pipelines.optimization.trust_region import (
     LENGTH_INIT,
     LENGTH_MAX,
@@ -223,7 +223,7 @@ def test_an_empty_store_starts_with_designs_of_the_first_trust_region(tmp_path):
     """From nothing: the reference, then d + 2 - 1 Sobol' designs in the box about the default
     design, then the model's choices."""
     from dataset.design_space import DesignSpace, default_design_space
-    from pipelines.optimization.search import ring_variables
+    from pipelines.optimization.problem import ring_variables
 
     space = DesignSpace(ring_variables(default_design_space()))
     with StoreWriter(tmp_path / "store", new_metadata(space, default_case(), 0, [])):
@@ -247,7 +247,7 @@ def test_a_new_folder_begins_a_ring_dataset_at_the_conditions_given(tmp_path):
     import tomllib
 
     from hifi_solver.case import SimulationCase
-    from pipelines.optimization.search import ring_space
+    from pipelines.optimization.problem import ring_space
 
     options = LoopOptions(budget=4, batch=2, workers=1, objectives=FMEP, constraints=_constraints(),
                           operating=("engine.speed_rpm=1600",))  # fmt: skip
@@ -266,7 +266,7 @@ def test_a_new_folder_begins_a_ring_dataset_at_the_conditions_given(tmp_path):
 
 def test_conditions_are_split_from_the_operating_points():
     from dataset.design_space import default_design_space
-    from pipelines.optimization.search import parse_operating, ring_space, split_conditions
+    from pipelines.optimization.problem import parse_operating, ring_space, split_conditions
 
     points, conditions = split_conditions(["engine.speed_rpm=1600 ring.land_width_upper=1e-4; oil.viscosity_scale=1.1"],
                                           default_design_space())  # fmt: skip
@@ -430,7 +430,7 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
     import optuna
 
     from pipelines.optimization.members import SQP
-    from pipelines.optimization.search import default_constraints, worst
+    from pipelines.optimization.problem import default_constraints, worst
     from pipelines.optimization.sqp import front_walk
     from pipelines.optimization.study import study_storage
     from surrogate.threads import fixed_threads
@@ -488,17 +488,17 @@ def test_a_loop_with_gradients_needs_a_store_that_holds_them(setup):
 
 
 def _ring():
-    from pipelines.optimization.search import ring_space, ring_variables
+    from pipelines.optimization.problem import ring_space, ring_variables
 
     return ring_variables(ring_space())
 
 
 def test_the_expected_hypervolume_improvement_is_the_mean_of_the_sampled_improvements():
     """The closed form against Monte Carlo over the point's normal objectives: the hypervolume of
-    the front with each sample less the front's alone (pipelines.optimization.search.hypervolume_2d),
+    the front with each sample less the front's alone (pipelines.optimization.pareto.hypervolume_2d),
     within four standard errors of the sample mean; a dominated front point changes nothing."""
     from pipelines.optimization.acquisition import expected_hypervolume_improvement
-    from pipelines.optimization.search import hypervolume_2d
+    from pipelines.optimization.pareto import hypervolume_2d
 
     rng = np.random.default_rng(3)
     reference = np.array([1.0, 1.0])

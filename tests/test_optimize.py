@@ -14,26 +14,22 @@ import pytest
 
 from dataset.design_space import default_design_space
 from hifi_solver.reference import ishigami_sobol_indices, zdt1_hypervolume
-from pipelines.optimization.search import (
+from pipelines.optimization.failure import FailureClassifier
+from pipelines.optimization.pareto import hypervolume_2d, least_violating_candidates, select_candidates
+from pipelines.optimization.problem import (
     DEFAULT_CONSTRAINT_KINDS,
     Constraint,
-    FailureClassifier,
-    NoFeasibleDesign,
     Objective,
     OperatingPoint,
     default_constraints,
     default_reference,
     design_matrix,
-    hypervolume_2d,
-    least_violating_candidates,
     operating_variables,
     parse_operating,
-    predict_designs,
     ring_variables,
-    search,
-    select_candidates,
-    sobol_sensitivity,
 )
+from pipelines.optimization.search import NoFeasibleDesign, predict_designs, search
+from pipelines.optimization.sensitivity import sobol_sensitivity
 
 SPACE = default_design_space()
 RING = [v.path for v in ring_variables(SPACE)]

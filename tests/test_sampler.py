@@ -9,8 +9,8 @@ import pytest
 
 from pipelines.optimization.loop import LoopOptions, optimize
 from pipelines.optimization.members import EXPECTED_IMPROVEMENT
+from pipelines.optimization.problem import Objective, ring_space, ring_variables
 from pipelines.optimization.sampler import RECORD_ATTR, TrustRegionSampler, solver_objective
-from pipelines.optimization.search import Objective, ring_space, ring_variables
 from pipelines.optimization.study import study_storage
 from surrogate.testing import synthetic_simulate
 

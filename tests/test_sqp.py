@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipelines.optimization.members import SQP
-from pipelines.optimization.search import Constraint, Objective
+from pipelines.optimization.problem import Constraint, Objective
 from pipelines.optimization.sqp import WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
 
 OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
@@ -28,7 +28,7 @@ def _start(dimension):
 
 
 def _ring():
-    from pipelines.optimization.search import ring_space, ring_variables
+    from pipelines.optimization.problem import ring_space, ring_variables
 
     return ring_variables(ring_space())
 

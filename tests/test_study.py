@@ -8,7 +8,7 @@ import optuna
 import pytest
 
 from dataset.design_space import default_design_space
-from pipelines.optimization.search import Constraint, Objective, ring_variables
+from pipelines.optimization.problem import Constraint, Objective, ring_variables
 from pipelines.optimization.study import SETTINGS_ATTR, open_study, study_storage, sync_study
 
 RING = ring_variables(default_design_space())

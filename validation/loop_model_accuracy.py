@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> dict:
     from dataset.store import StoreWriter, load_dataset, new_metadata
     from hifi_solver.case import default_case
     from pipelines.optimization.loop import LEARNING_RATE
-    from pipelines.optimization.search import DEFAULT_CONSTRAINT_KINDS, ring_variables
+    from pipelines.optimization.problem import DEFAULT_CONSTRAINT_KINDS, ring_variables
     from surrogate.ensemble_training import TrainConfig
     from surrogate.features import InputScaler, OutputTransform
     from surrogate.scalar_ensemble import fit_scalar_ensemble

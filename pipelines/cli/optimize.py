@@ -30,7 +30,7 @@ from pipelines.cli._common import EXIT_OK, UsageError, dataset_dir, handler, out
 def _optimize(args: argparse.Namespace) -> int:
     from pipelines.optimization.loop import LoopOptions, optimize
     from pipelines.optimization.options import parse_constraint
-    from pipelines.optimization.search import Objective
+    from pipelines.optimization.problem import Objective
 
     options = args.options
     data = dataset_dir(options["data"], may_begin=True)

@@ -260,12 +260,12 @@ def _finite(value: Any) -> bool:
 
 
 def check_record(record: Any) -> list[Any]:
-    """The objectives (pipelines.optimization.search.Objective) of an optimisation record (the
+    """The objectives (pipelines.optimization.problem.Objective) of an optimisation record (the
     content of a loop.json), once it is known that the Pareto chart can draw it; ValueError in one
     line saying what it lacks. Every objective must be a registered output (hifi_solver.outputs)
     and every feasible verified design must have a finite value of each."""
     from hifi_solver import outputs
-    from pipelines.optimization.search import Objective
+    from pipelines.optimization.problem import Objective
 
     if not isinstance(record, Mapping):
         raise ValueError(f"loop.json holds {_json_kind(record)}, not an optimisation record (expected an object "
@@ -311,7 +311,7 @@ def pareto_payload(explorer: Explorer) -> dict[str, Any]:
     """The last optimisation's verified designs on its first two objectives, and which are on the front."""
     import numpy as np
 
-    from pipelines.optimization.search import non_dominated
+    from pipelines.optimization.pareto import non_dominated
 
     record = explorer.record
     if record is None:

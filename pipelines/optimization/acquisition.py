@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipelines.optimization.members import EXPECTED_IMPROVEMENT
-from pipelines.optimization.search import Constraint, Objective
+from pipelines.optimization.problem import Constraint, Objective
 from pipelines.optimization.trust_region import box
 from pipelines.optimization.verdicts import scalarise
 
@@ -85,7 +85,7 @@ def choose(
     centred at ``centres(weights)`` (unit cube): of ``candidates`` scrambled Sobol' designs in the
     box, the best score (:func:`scalarise`) among those predicted feasible (every constraint at
     every point, and a predicted failure probability at most
-    pipelines.optimization.search.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
+    pipelines.optimization.failure.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
     :func:`_polish` on the same predictions. Designs within MIN_DISTANCE of ``avoid`` (n, r) (unit
     cube) or of one chosen before are left out. Returns per design: ``unit`` (r,), ``ring`` values
     [their units], the ``member`` (None: the mean), the ``weights``, its ``sampled`` objective values (the
@@ -94,7 +94,8 @@ def choose(
     """
     from scipy.spatial import cKDTree
 
-    from pipelines.optimization.search import MAX_FAILURE_PROBABILITY, design_matrix, ring_variables
+    from pipelines.optimization.failure import MAX_FAILURE_PROBABILITY
+    from pipelines.optimization.problem import design_matrix, ring_variables
 
     ring = ring_variables(space)
     points = len(operating)

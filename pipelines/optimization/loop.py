@@ -74,8 +74,8 @@ from numpy.typing import NDArray
 from pipelines.optimization.acquisition import choose, recorded_prediction, sobol_points
 from pipelines.optimization.members import SQP
 from pipelines.optimization.options import LoopOptions
+from pipelines.optimization.problem import Constraint, Objective
 from pipelines.optimization.report import LoopReport, write_report
-from pipelines.optimization.search import Constraint, Objective
 from pipelines.optimization.trust_region import TrustRegion, box, failure_tolerance
 from pipelines.optimization.verdicts import (
     best_design,
@@ -117,7 +117,7 @@ def _write_record(out: Path, record: dict[str, Any]) -> None:
 def loop_outputs(objectives: Sequence[Objective], constraints: Sequence[Constraint] | None) -> list[str]:
     """The solver outputs the loop keeps per verified design and models: the objectives, the
     default constraints' outputs (the defaults may be chosen) and whatever a given constraint reads."""
-    from pipelines.optimization.search import DEFAULT_CONSTRAINED
+    from pipelines.optimization.problem import DEFAULT_CONSTRAINED
 
     return sorted({o.name for o in objectives} | set(DEFAULT_CONSTRAINED) | {c.name for c in constraints or ()})
 
@@ -157,7 +157,7 @@ def optimize(
     from dataset.runner import SolverPool, check_workers
     from hifi_solver.files import output_folder
     from pipelines.optimization import study as studies
-    from pipelines.optimization.search import parse_operating
+    from pipelines.optimization.problem import parse_operating
     from pipelines.tracking import start_run
     from pipelines.tracking import tracking_uri as resolve_uri
 
@@ -203,7 +203,7 @@ def _open_store(data_dir: Path, operating: list[str], log: Callable[[str], None]
     from dataset.design_space import DesignSpace
     from dataset.store import METADATA, StoreWriter, base_case, new_metadata, read_metadata
     from hifi_solver.case import default_case
-    from pipelines.optimization.search import parse_operating, ring_space, split_conditions
+    from pipelines.optimization.problem import parse_operating, ring_space, split_conditions
 
     if (data_dir / METADATA).is_file():
         metadata = read_metadata(data_dir)
@@ -270,7 +270,7 @@ class _Loop:
         dataset at ``data_dir`` on ``pool`` (``simulate``: the solver, None the real one) and keeps
         the Optuna ``study`` of its verified designs; a study sampler drives the steps itself
         (pipelines.optimization.sampler)."""
-        from pipelines.optimization.search import ring_variables
+        from pipelines.optimization.problem import ring_variables
 
         self.data_dir, self.out, self.options, self.space, self.operating = data_dir, out, options, space, operating
         self.names, self.batch, self.record, self.pool, self.simulate = names, batch, record, pool, simulate
@@ -307,7 +307,7 @@ class _Loop:
     def prepare(self) -> None:
         """The constraints (given, or the default ones from the reference) and the reference's
         objectives, for the steps after the reference."""
-        from pipelines.optimization.search import default_constraints, worst
+        from pipelines.optimization.problem import default_constraints, worst
 
         reference = self.record["reference"]
         worst_values = {name: worst(name, reference[name]) for name in self.names}  # over the operating points
@@ -331,7 +331,8 @@ class _Loop:
 
     def open_round(self) -> dict[str, Any]:
         """Choose the next round's designs and record them as the open round (not yet solved)."""
-        from pipelines.optimization.search import FailureClassifier, design_matrix
+        from pipelines.optimization.failure import FailureClassifier
+        from pipelines.optimization.problem import design_matrix
         from surrogate.scalar_ensemble import usable_rows
         from surrogate.threads import fixed_threads
 
@@ -401,7 +402,7 @@ class _Loop:
     def _sqp_design(self, unit: NDArray, problem: Any, model: Any) -> dict[str, Any]:
         """The round design of the SQP's point ``unit`` (r,) of ``problem`` (its label recorded),
         with ``model``'s prediction there where there is a model."""
-        from pipelines.optimization.search import design_matrix
+        from pipelines.optimization.problem import design_matrix
 
         values = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(self.ring)])
         design = {"unit": unit, "ring": values, "member": SQP, "sampled": {}, "predicted": {},
@@ -583,7 +584,7 @@ class _Loop:
 
     def _verify(self, ring_values: NDArray, source: str) -> list[dict[str, Any]]:
         from dataset.runner import add_designs
-        from pipelines.optimization.search import design_matrix
+        from pipelines.optimization.problem import design_matrix
 
         values = design_matrix(self.space, ring_values, self.operating)
         # The surface tables are built (or loaded) before the first batch; every later batch finds

@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from pipelines.optimization.search import DEFAULT_OBJECTIVES, Constraint, Objective
+from pipelines.optimization.problem import DEFAULT_OBJECTIVES, Constraint, Objective
 
 __all__ = ["MODELS", "LoopOptions", "parse_constraint"]
 

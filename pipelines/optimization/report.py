@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from pipelines.optimization.options import LoopOptions
-from pipelines.optimization.search import Constraint, Objective
+from pipelines.optimization.problem import Constraint, Objective
 from pipelines.optimization.verdicts import best_design
 
 __all__ = ["LoopReport", "write_report"]
@@ -38,7 +38,7 @@ def _held(data_dir: Path, space: Any) -> str:
     base case holds fixed, with their values."""
     from dataset.design_space import default_design_space
     from dataset.store import base_case, read_metadata
-    from pipelines.optimization.search import operating_variables
+    from pipelines.optimization.problem import operating_variables
 
     base = base_case(read_metadata(data_dir), str(data_dir))
     fixed = [v.path for v in operating_variables(default_design_space()) if v.path not in space.paths]
@@ -128,7 +128,7 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     runs, the Sobol sensitivities of the last model."""
     from hifi_solver.files import write_atomic
     from pipelines._figures import figure, save_png
-    from pipelines.optimization.search import sobol_sensitivity
+    from pipelines.optimization.sensitivity import sobol_sensitivity
 
     plots = []
     objectives = options.objectives

@@ -45,7 +45,7 @@ import optuna
 from optuna.samplers import BaseSampler
 
 from pipelines.optimization.loop import LoopOptions, _Loop, loop_outputs
-from pipelines.optimization.search import Constraint
+from pipelines.optimization.problem import Constraint
 
 __all__ = ["RECORD_ATTR", "TrustRegionSampler", "solver_objective"]
 
@@ -64,7 +64,7 @@ class TrustRegionSampler(BaseSampler):
     """
 
     def __init__(self, options: LoopOptions | None = None, *, space: Any = None, out: str | Path | None = None) -> None:
-        from pipelines.optimization.search import parse_operating, ring_space
+        from pipelines.optimization.problem import parse_operating, ring_space
 
         options = LoopOptions(batch=2) if options is None else options
         if options.operating:
@@ -231,7 +231,7 @@ def solver_objective(options: LoopOptions | None = None, *, case: Any = None, sp
     solve (Optuna's FAIL trial). ``options``: its objectives and constraints (None: the default
     constraints from the default design's values, solved once at the first trial)."""
     from hifi_solver.case import default_case
-    from pipelines.optimization.search import default_constraints, ring_space
+    from pipelines.optimization.problem import default_constraints, ring_space
 
     options = LoopOptions(batch=2) if options is None else options
     ring = ring_space(space).variables

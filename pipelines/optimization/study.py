@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from pipelines.optimization import members
-from pipelines.optimization.search import Constraint, Objective
+from pipelines.optimization.problem import Constraint, Objective
 
 __all__ = ["SETTINGS_ATTR", "check_study_storage", "open_study", "study_storage", "sync_study"]
 

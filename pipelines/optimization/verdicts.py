@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from pipelines.optimization.search import Constraint, Objective
+from pipelines.optimization.problem import Constraint, Objective
 
 __all__ = [
     "AUGMENTATION",
@@ -85,8 +85,8 @@ def scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray, 
 
 def front_volume(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
     """Hypervolume of the feasible verified designs' two signed objectives, bounded by the
-    reference design's (pipelines.optimization.search.hypervolume_2d; both minimised after the sign)."""
-    from pipelines.optimization.search import hypervolume_2d
+    reference design's (pipelines.optimization.pareto.hypervolume_2d; both minimised after the sign)."""
+    from pipelines.optimization.pareto import hypervolume_2d
 
     signs = np.array([o.sign for o in objectives])
     points = np.array([[d["verified"][o.name] for o in objectives] for d in history if d["verified"]["feasible"]])
