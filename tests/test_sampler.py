@@ -100,3 +100,17 @@ def test_the_sampler_refuses_what_it_cannot_search():
     study.sampler = TrustRegionSampler(LoopOptions(batch=3, objectives=FMEP))
     with pytest.raises(ValueError, match="holds a search with other settings"):
         study.ask(RING)
+
+
+def test_a_sampler_without_a_folder_removes_its_temporary_one_when_it_goes(tmp_path, monkeypatch):
+    import gc
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    sampler = TrustRegionSampler(LoopOptions(batch=2))
+    (made,) = tmp_path.iterdir()
+    assert made.name.startswith("tlocr-sampler-")
+    assert made.is_dir()
+    del sampler
+    gc.collect()
+    assert list(tmp_path.iterdir()) == []

@@ -33,9 +33,11 @@ import dataclasses
 import hashlib
 import json
 import math
+import shutil
 import sys
 import tempfile
 import warnings
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -60,7 +62,8 @@ class TrustRegionSampler(BaseSampler):
     ``options``: the loop's settings (LoopOptions; ``budget`` and ``workers`` are not read: the
     study's trials are the budget, its objective the solver; ``batch`` defaults to 2 and
     ``operating`` must be empty); ``space``: whose ring variables the trials vary (default the
-    default design space); ``out``: a folder for the model of the last fit.
+    default design space); ``out``: a folder for the model of the last fit (None: a temporary one,
+    removed with the sampler).
     """
 
     def __init__(self, options: LoopOptions | None = None, *, space: Any = None, out: str | Path | None = None) -> None:
@@ -77,7 +80,10 @@ class TrustRegionSampler(BaseSampler):
         self._space = ring_space(space)
         self._operating = parse_operating([], self._space)
         self._names = loop_outputs(options.objectives, options.constraints)
-        self._out = Path(tempfile.mkdtemp(prefix="tlocr-sampler-")) if out is None else Path(out)
+        if out is None:  # the last fit's model, for the sampler's life only: removed with it, or at exit
+            out = tempfile.mkdtemp(prefix="tlocr-sampler-")
+            weakref.finalize(self, shutil.rmtree, out, ignore_errors=True)
+        self._out = Path(out)
         self._random = optuna.samplers.RandomSampler(seed=options.seed)
         self._loops: dict[str, _StudyLoop] = {}
 
