@@ -347,19 +347,14 @@ def _evaluate(data, step, y, with_jacobian):
 def _evaluate_near(data, step, y, with_jacobian, tables):
     """:func:`_evaluate`, the land films' surface curves taken to first order from ``tables``
     (:class:`LandTables` of a state whose land gaps differ from y's by O(h), as a shadow's from its
-    run's: an error O(h^2), that of the shadow's own difference) unless they are empty.
-
-    One block per physics, each writing its rows of the residual and of the structured Jacobian
-    into the arrays it is given, in this order: the land films (:func:`_land_block`), boundary
-    friction (:func:`_boundary_block`), the flank films (:func:`_flank_block`), the elastic modes
-    (:func:`_modes_block`) and the rigid ring (:func:`_rigid_block`); the loads, friction and their
-    derivatives that later blocks read are accumulated by the earlier ones.
-    """
-    n, m, k = data.land_interior, data.flank_interior, data.modes
-    nodes = n + 2
+    run's: an error O(h^2), that of the shadow's own difference) unless they are empty."""
+    n, m, k, lcp = data.land_interior, data.flank_interior, data.modes, data.lcp
+    stride = 2 if lcp else 1
+    nodes, flank_nodes = n + 2, m + 2
+    lands = 2 * stride * n
     films = _film_unknowns(data)
     border = k + 6
-    lower, upper = (2, 3) if data.lcp else (1, 1)
+    lower, upper = (2, 3) if lcp else (1, 1)
     residual = np.zeros(films + border)
     outputs = np.zeros(OUTPUT_COUNT)
     stored = np.empty(2 * n + 2 * m)
@@ -368,6 +363,10 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
     columns = np.zeros((shape[0], shape[2]))
     rows = np.zeros((shape[2], shape[0]))
     corner = np.zeros((shape[2], shape[2]))
+    amplitudes = y[films : films + k]
+    rigid = y[films + k :]
+    h_r, z_g, phi, v_z = rigid[H_R], rigid[Z_G], rigid[PHI], rigid[V_Z]
+    sliding = step.forcing.piston_speed + v_z  # U, the ring's speed on the liner
     d_friction_films = np.zeros(films)  # d(F_h + F_c)/dy
     d_friction_border = np.zeros(border)
     land_loads = np.empty((2, nodes))  # nodal radial loads [N/m]
@@ -375,308 +374,222 @@ def _evaluate_near(data, step, y, with_jacobian, tables):
     positive_volumes = np.empty((2, nodes))
     viscous_total = 0.0
     contact_load = 0.0
-    # Nodal pressures and BDF histories of a film, refilled for each land: every kernel the
-    # blocks call returns new arrays, so nothing keeps these past its own film.
+    no_fill_derivative = np.zeros(nodes)
+    # Nodal pressures and BDF histories of a film, refilled for each land (and each flank):
+    # every kernel below returns new arrays, so nothing keeps these past its own film.
     pressure = np.empty(nodes)
     history = np.zeros(nodes)  # zero at the end nodes, which store nothing
+
     for land in range(2):
-        status, detail, viscous, contact_on_land = _land_block(
-            data, step, y, with_jacobian, tables, land, pressure, history, residual, window, columns, outputs,
-            stored, land_loads, d_load_d_gap, positive_volumes, d_friction_films, d_friction_border,
-        )  # fmt: skip
-        if status != OK:
-            return (status, detail, residual, window, columns, rows, corner, outputs, stored)
-        contact_load += contact_on_land
-        viscous_total += viscous
-    boundary = _boundary_block(data, step, y, with_jacobian, contact_load, d_load_d_gap, d_friction_border)
-    friction = viscous_total + boundary
-    flank_force = np.zeros(2)
-    flank_moment = np.zeros(2)
-    pressure = np.zeros(m + 2)  # ambient at both ends
-    history = np.zeros(m + 2)
-    for flank in range(2):
-        status, detail = _flank_block(data, step, y, with_jacobian, flank, pressure, history, residual, window,
-                                      columns, rows, corner, outputs, stored, flank_force, flank_moment)  # fmt: skip
-        if status != OK:
-            return (status, detail, residual, window, columns, rows, corner, outputs, stored)
-    _modes_block(data, y, with_jacobian, land_loads, d_load_d_gap, positive_volumes, residual, rows, corner)
-    radial_load, moment = _rigid_block(
-        data, step, y, with_jacobian, friction, flank_force, flank_moment, land_loads, d_load_d_gap,
-        positive_volumes, d_friction_films, d_friction_border, residual, rows, corner,
-    )  # fmt: skip
-    outputs[VISCOUS] = viscous_total
-    outputs[BOUNDARY] = boundary
-    outputs[CONTACT_LOAD] = contact_load
-    outputs[RADIAL_LOAD] = radial_load
-    outputs[MOMENT] = moment
-    outputs[SLIDING_SPEED] = step.forcing.piston_speed + y[films + k + V_Z]
-    outputs[FRICTION] = friction
-    for i in range(6):
-        outputs[RIGID_STATE + i] = y[films + k + i]
-    return (OK, 0.0, residual, window, columns, rows, corner, outputs, stored)
-
-
-@_jit
-def _land_block(data, step, y, with_jacobian, tables, land, pressure, history, residual, window, columns, outputs,
-                stored, land_loads, d_load_d_gap, positive_volumes, d_friction_films, d_friction_border):  # fmt: skip
-    """One land's film (docs/model.md 3.4-3.7): its rows, outputs, stored volumes, nodal loads (row
-    ``land`` of the load arrays) and friction derivatives; ``pressure``, ``history`` (n + 2,) are work
-    arrays. Returns (status, smallest gap if closed, viscous force [N/m], contact load [N/m])."""
-    n, k, lcp = data.land_interior, data.modes, data.lcp
-    stride, nodes, films = 2 if lcp else 1, n + 2, _film_unknowns(data)
-    amplitudes = y[films : films + k]
-    rigid = y[films + k :]
-    sliding = step.forcing.piston_speed + rigid[V_Z]  # U, the ring's speed on the liner
-    zeta, shapes, volumes = data.zeta[land], data.mode_shapes[land], data.land_volumes[land]
-    start = land * stride * n
-    pressure[0] = step.forcing.pressure_below if land == 1 else 0.0
-    pressure[-1] = step.forcing.pressure_above if land == 0 else 0.0
-    for q in range(n):
-        pressure[q + 1] = y[start + stride * q]
-        history[q + 1] = step.stored_history[land * n + q]
-    h = kernels.land_gap(rigid[H_R], rigid[PHI], zeta, data.profile[land], shapes, amplitudes)
-    h_min = kernels.smallest(h)
-    if h_min <= 0.0:
-        return UPPER_LAND_CLOSED + land, h_min, 0.0, 0.0
-    if lcp:
-        no_fill_derivative = np.zeros(nodes)
-        fill = np.ones(nodes)
+        zeta, shapes, volumes = data.zeta[land], data.mode_shapes[land], data.land_volumes[land]
+        start = land * stride * n
+        pressure[0] = step.forcing.pressure_below if land == 1 else 0.0
+        pressure[-1] = step.forcing.pressure_above if land == 0 else 0.0
         for q in range(n):
-            fill[q + 1] = y[start + 2 * q + 1]
-        d_fill_dp, factor, d_factor_dp = no_fill_derivative, fill, no_fill_derivative
-    else:
-        fill, d_fill_dp = kernels.pressure_fill(data.model, pressure, data.beta, data.alpha)
-        factor, d_factor_dp = fill, d_fill_dp
-    near = tables.gap.shape[0] > 0
-    if data.smooth:
-        values, slopes = _smooth_coefficients(h)
-    elif near:
-        values, slopes = _near(tables.flow[land], tables.gap[land], h)
-    else:
-        values, slopes = _curves(data.flow, h)
-    if with_jacobian:
-        balances, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
-            data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
-            slopes[1], values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
-        )  # fmt: skip
-        poiseuille, couette, push, f_pressure, f_factor, f_gap, f_speed = kernels.land_friction(
-            volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, d_factor_dp, values[3],
-            slopes[3], values[4], slopes[4],
-        )  # fmt: skip
-        _land_jacobian(data, land, d_pressure, d_fill, d_gap, d_speed, f_pressure, f_factor, f_gap, f_speed,
-                       window, columns, d_friction_films, d_friction_border)  # fmt: skip
-    else:  # the residual alone (the same bits)
-        balances, flux, stored_nodes = kernels.film_residual(
-            data.land_spacing[land], volumes, pressure, fill, values[0], values[1], values[2],
-            step.forcing.viscosity[land], -sliding, step.rate, history,
-        )  # fmt: skip
-        poiseuille, couette, push = kernels.land_friction_forces(
-            volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, values[3], values[4]
-        )
-    balance = 0.0
-    for q in range(n):
-        residual[start + stride * q] = balances[q]
-        balance += balances[q]
-        stored[land * n + q] = stored_nodes[q + 1]
-    contact, d_contact = _near(tables.contact[land], tables.gap[land], h) if near else _curves(data.contact, h)
-    hydrodynamic, contact_on_land = _land_loads(volumes, pressure, contact, d_contact, land_loads[land],
-                                                d_load_d_gap[land], positive_volumes[land])  # fmt: skip
-    viscous = poiseuille + couette + push
-    if lcp:
-        _complementarity_rows(data, with_jacobian, start, pressure, fill, residual, window)
-    outputs[MOFT + land] = h_min
-    outputs[VISCOUS_LAND + land] = viscous
-    outputs[FLUX_FIRST + land] = flux[0]
-    outputs[FLUX_LAST + land] = flux[-1]
-    outputs[STORED + land] = stored_nodes[1:-1].sum()
-    outputs[BALANCE + land] = balance  # d/dt(stored) + outflow - inflow with the BDF weights
-    outputs[CONTACT_MAX + land] = kernels.largest(contact[0])
-    outputs[HYDRODYNAMIC_LOAD + land] = hydrodynamic
-    outputs[CONTACT_LOAD_LAND + land] = contact_on_land
-    return OK, 0.0, viscous, contact_on_land
-
-
-@_jit
-def _land_loads(volumes, pressure, contact, d_contact, loads, d_load_d_gap, positive_volumes):
-    """A land's nodal radial loads [N/m] (n + 2,) of its film pressure (its positive part) and
-    asperity contact, into ``loads``, with their gap derivatives and the volumes of the nodes whose
-    pressure carries load. Returns (hydrodynamic load, contact load) [N/m]."""
-    hydrodynamic = 0.0
-    contact_load = 0.0
-    for i in range(volumes.size):
-        p_load = max(pressure[i], 0.0)
-        loads[i] = volumes[i] * (p_load + contact[0, i])
-        d_load_d_gap[i] = volumes[i] * d_contact[0, i]
-        positive_volumes[i] = volumes[i] if pressure[i] > 0.0 else 0.0
-        hydrodynamic += volumes[i] * p_load
-        contact_load += volumes[i] * contact[0, i]
-    return hydrodynamic, contact_load
-
-
-@_jit
-def _land_jacobian(data, land, d_pressure, d_fill, d_gap, d_speed, f_pressure, f_factor, f_gap, f_speed, window,
-                   columns, d_friction_films, d_friction_border):  # fmt: skip
-    """:func:`_land_block`'s Jacobian entries: the film balance's band and border columns, and the
-    derivatives of the land's friction, from the kernels' derivatives (kernels.film_balance,
-    kernels.land_friction)."""
-    n, k, lcp = data.land_interior, data.modes, data.lcp
-    stride = 2 if lcp else 1
-    lower = 2 if lcp else 1
-    zeta, shapes = data.zeta[land], data.mode_shapes[land]
-    start = land * stride * n
-    for q in range(n):
-        row = start + stride * q
-        if q > 0:
-            window[row, lower - stride] += d_pressure[0, q]
-        window[row, lower] += d_pressure[1, q]
-        if q < n - 1:
-            window[row, lower + stride] += d_pressure[2, q]
-        band_lower, band_diag, band_upper = d_gap[0, q], d_gap[1, q], d_gap[2, q]
-        columns[row, k + H_R] += band_lower + band_diag + band_upper
-        columns[row, k + PHI] += band_lower * zeta[q] + band_diag * zeta[q + 1] + band_upper * zeta[q + 2]
-        for j in range(k):
-            columns[row, j] += band_lower * shapes[q, j] + band_diag * shapes[q + 1, j] + band_upper * shapes[q + 2, j]
-        columns[row, k + V_Z] = -d_speed[q]  # the film sees the speed -U
-        d_friction_films[row] += f_pressure[q + 1]
+            pressure[q + 1] = y[start + stride * q]
+            history[q + 1] = step.stored_history[land * n + q]
+        h = kernels.land_gap(h_r, phi, zeta, data.profile[land], shapes, amplitudes)
+        h_min = kernels.smallest(h)
+        if h_min <= 0.0:
+            return (UPPER_LAND_CLOSED + land, h_min, residual, window, columns, rows, corner, outputs, stored)
         if lcp:
-            if q > 0:
-                window[row, lower - 1] += d_fill[0, q]
-            window[row, lower + 1] += d_fill[1, q]
-            if q < n - 1:
-                window[row, lower + 3] += d_fill[2, q]
-            d_friction_films[row + 1] += f_factor[q + 1]
-    for i in range(n + 2):
-        d_friction_border[k + H_R] += f_gap[i]
-        d_friction_border[k + PHI] += f_gap[i] * zeta[i]
-        for j in range(k):
-            d_friction_border[j] += f_gap[i] * shapes[i, j]
-    d_friction_border[k + V_Z] += f_speed
-
-
-@_jit
-def _complementarity_rows(data, with_jacobian, start, pressure, fill, residual, window):
-    """The LCP model's Fischer-Burmeister rows of the land whose unknowns start at ``start``."""
-    n, lower = data.land_interior, 2
-    fb, d_fb_pressure, d_fb_fill = kernels.fischer_burmeister(pressure[1:-1], fill[1:-1], data.pressure_scale)
-    for q in range(n):
-        row = start + 2 * q + 1
-        residual[row] = fb[q]
+            fill = np.ones(nodes)
+            for q in range(n):
+                fill[q + 1] = y[start + 2 * q + 1]
+            d_fill_dp, factor, d_factor_dp = no_fill_derivative, fill, no_fill_derivative
+        else:
+            fill, d_fill_dp = kernels.pressure_fill(data.model, pressure, data.beta, data.alpha)
+            factor, d_factor_dp = fill, d_fill_dp
+        near = tables.gap.shape[0] > 0
+        if data.smooth:
+            values, slopes = _smooth_coefficients(h)
+        elif near:
+            values, slopes = _near(tables.flow[land], tables.gap[land], h)
+        else:
+            values, slopes = _curves(data.flow, h)
         if with_jacobian:
-            window[row, lower - 1] += d_fb_pressure[q]
-            window[row, lower] += d_fb_fill[q]
+            balances, d_pressure, d_fill, d_gap, d_speed, flux, stored_nodes = kernels.film_balance(
+                data.land_spacing[land], volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
+                slopes[1], values[2], slopes[2], step.forcing.viscosity[land], -sliding, step.rate, history,
+            )  # fmt: skip
+        else:  # the residual alone (the same bits); the bands below are read only with the Jacobian
+            balances, flux, stored_nodes = kernels.film_residual(
+                data.land_spacing[land], volumes, pressure, fill, values[0], values[1], values[2],
+                step.forcing.viscosity[land], -sliding, step.rate, history,
+            )  # fmt: skip
+        balance = 0.0
+        for q in range(n):
+            residual[start + stride * q] = balances[q]
+            balance += balances[q]
+            stored[land * n + q] = stored_nodes[q + 1]
+        if near:
+            contact, d_contact = _near(tables.contact[land], tables.gap[land], h)
+        else:
+            contact, d_contact = _curves(data.contact, h)
+        hydrodynamic = 0.0
+        contact_on_land = 0.0
+        for i in range(nodes):
+            p_load = max(pressure[i], 0.0)
+            land_loads[land, i] = volumes[i] * (p_load + contact[0, i])
+            d_load_d_gap[land, i] = volumes[i] * d_contact[0, i]
+            positive_volumes[land, i] = volumes[i] if pressure[i] > 0.0 else 0.0
+            hydrodynamic += volumes[i] * p_load
+            contact_on_land += volumes[i] * contact[0, i]
+        contact_load += contact_on_land
+        if with_jacobian:
+            poiseuille, couette, push, f_pressure, f_factor, f_gap, f_speed = kernels.land_friction(
+                volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, d_factor_dp, values[3],
+                slopes[3], values[4], slopes[4],
+            )  # fmt: skip
+        else:
+            poiseuille, couette, push = kernels.land_friction_forces(
+                volumes, pressure, h, sliding, step.forcing.viscosity[land], factor, values[3], values[4]
+            )
+        viscous = poiseuille + couette + push
+        viscous_total += viscous
 
+        if with_jacobian:
+            for q in range(n):
+                row = start + stride * q
+                if q > 0:
+                    window[row, lower - stride] += d_pressure[0, q]
+                window[row, lower] += d_pressure[1, q]
+                if q < n - 1:
+                    window[row, lower + stride] += d_pressure[2, q]
+                band_lower, band_diag, band_upper = d_gap[0, q], d_gap[1, q], d_gap[2, q]
+                columns[row, k + H_R] += band_lower + band_diag + band_upper
+                columns[row, k + PHI] += band_lower * zeta[q] + band_diag * zeta[q + 1] + band_upper * zeta[q + 2]
+                for j in range(k):
+                    columns[row, j] += (
+                        band_lower * shapes[q, j] + band_diag * shapes[q + 1, j] + band_upper * shapes[q + 2, j]
+                    )
+                columns[row, k + V_Z] = -d_speed[q]  # the film sees the speed -U
+                d_friction_films[row] += f_pressure[q + 1]
+                if lcp:
+                    if q > 0:
+                        window[row, lower - 1] += d_fill[0, q]
+                    window[row, lower + 1] += d_fill[1, q]
+                    if q < n - 1:
+                        window[row, lower + 3] += d_fill[2, q]
+                    d_friction_films[row + 1] += f_factor[q + 1]
+            for i in range(nodes):
+                d_friction_border[k + H_R] += f_gap[i]
+                d_friction_border[k + PHI] += f_gap[i] * zeta[i]
+                for j in range(k):
+                    d_friction_border[j] += f_gap[i] * shapes[i, j]
+            d_friction_border[k + V_Z] += f_speed
+        if lcp:
+            fb, d_fb_pressure, d_fb_fill = kernels.fischer_burmeister(pressure[1:-1], fill[1:-1], data.pressure_scale)
+            for q in range(n):
+                row = start + 2 * q + 1
+                residual[row] = fb[q]
+                if with_jacobian:
+                    window[row, lower - 1] += d_fb_pressure[q]
+                    window[row, lower] += d_fb_fill[q]
+        outputs[MOFT + land] = h_min
+        outputs[VISCOUS_LAND + land] = viscous
+        outputs[FLUX_FIRST + land] = flux[0]
+        outputs[FLUX_LAST + land] = flux[-1]
+        outputs[STORED + land] = stored_nodes[1:-1].sum()
+        outputs[BALANCE + land] = balance  # d/dt(stored) + outflow - inflow with the BDF weights
+        outputs[CONTACT_MAX + land] = kernels.largest(contact[0])
+        outputs[HYDRODYNAMIC_LOAD + land] = hydrodynamic
+        outputs[CONTACT_LOAD_LAND + land] = contact_on_land
 
-@_jit
-def _boundary_block(data, step, y, with_jacobian, contact_load, d_load_d_gap, d_friction_border):
-    """Boundary friction F_c = -mu_b W_c g [N/m] of the lands' contact load ``contact_load``, and
-    (with the Jacobian) its derivatives added to ``d_friction_border``."""
-    k = data.modes
-    sliding = step.forcing.piston_speed + y[_film_unknowns(data) + k + V_Z]
+    # Boundary friction F_c = -mu_b W_c g.
     g, dg = kernels.boundary_scaling(
         step.forcing.piston_speed, sliding, data.u_lim, data.ring_speed_friction, data.piston_sign_friction
     )
     boundary = -data.mu_boundary * contact_load * g
     if with_jacobian:
         for land in range(2):
-            for i in range(data.land_interior + 2):
+            for i in range(nodes):
                 d_node = -data.mu_boundary * g * d_load_d_gap[land, i]
                 d_friction_border[k + H_R] += d_node
                 d_friction_border[k + PHI] += d_node * data.zeta[land, i]
                 for j in range(k):
                     d_friction_border[j] += d_node * data.mode_shapes[land, i, j]
         d_friction_border[k + V_Z] += -data.mu_boundary * contact_load * dg
-    return boundary
+    friction = viscous_total + boundary
 
-
-@_jit
-def _flank_block(data, step, y, with_jacobian, flank, pressure, history, residual, window, columns, rows, corner,
-                 outputs, stored, flank_force, flank_moment):  # fmt: skip
-    """One flank's squeeze film and contact (0 upper, 1 lower): its balance rows, outputs, stored
-    volumes, force and moment (``flank_force``, ``flank_moment`` [N/m, N m/m]) and Jacobian
-    entries. Returns (status, smallest gap if closed)."""
-    n, m, k = data.land_interior, data.flank_interior, data.modes
-    lower = 2 if data.lcp else 1
-    films = _film_unknowns(data)
-    z_g, phi = y[films + k + Z_G], y[films + k + PHI]
+    # Flank films and flank contact (0 upper, 1 lower).
     arm, weight = data.flank_arm, data.flank_weight
-    gap_sign = -1.0 if flank == 0 else 1.0  # d gap / d z_g; d gap / d phi is gap_sign * arm
-    axial_sign = -1.0 if flank == 0 else 1.0  # the upper flank pushes the ring down
-    gap = kernels.flank_gap(z_g, phi, arm, data.clearance, flank == 0)
-    gap_min = kernels.smallest(gap)
-    if gap_min <= 0.0:
-        return UPPER_FLANK_CLOSED + flank, gap_min
-    start = 2 * (2 if data.lcp else 1) * n + flank * m
-    for q in range(m):
-        pressure[q + 1] = y[start + q]
-        history[q + 1] = step.stored_history[2 * n + flank * m + q]
-    # Smooth and squeeze only (reynolds.flank_system), oil at ambient pressure at both ends;
-    # flooded (fill 1, the paper's) or with the Häggström fill, so that a film drawn apart
-    # cavitates instead of sucking in oil, and must refill before it carries load again.
-    fill, d_fill_dp = kernels.pressure_fill(data.flank_model, pressure, data.beta, data.alpha)
-    values, slopes = _smooth_coefficients(gap)
-    if with_jacobian:
-        balances, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
-            data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
-            slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate, history,
-        )  # fmt: skip
-    else:
-        balances, _, stored_nodes = kernels.film_residual(
-            data.flank_spacing, data.flank_volumes, pressure, fill, values[0], values[1], values[2],
-            step.forcing.viscosity_flank, 0.0, step.rate, history,
-        )  # fmt: skip
-    for q in range(m):
-        residual[start + q] = balances[q]
-        stored[2 * n + flank * m + q] = stored_nodes[q + 1]
-    contact, d_contact = _curves(data.groove, gap)
-    force = 0.0
-    moment = 0.0
-    for i in range(m + 2):
-        load = max(pressure[i], 0.0) + contact[0, i]
-        force += weight[i] * load
-        moment += weight[i] * arm[i] * load
-    flank_force[flank], flank_moment[flank] = force, moment
-    outputs[FLANK_FORCE + flank] = force
-    outputs[FLANK_GAP_MIN + flank] = gap_min
-    if not with_jacobian:
-        return OK, 0.0
-    for q in range(m):
-        row = start + q
-        if q > 0:
-            window[row, lower - 1] += d_pressure[0, q]
-        window[row, lower] += d_pressure[1, q]
-        if q < m - 1:
-            window[row, lower + 1] += d_pressure[2, q]
-        columns[row, k + Z_G] += gap_sign * (d_gap[0, q] + d_gap[1, q] + d_gap[2, q])
-        columns[row, k + PHI] += gap_sign * (d_gap[0, q] * arm[q] + d_gap[1, q] * arm[q + 1] + d_gap[2, q] * arm[q + 2])
-        if pressure[q + 1] > 0.0:
-            rows[k + V_Z, row] -= axial_sign * weight[q + 1]
-            rows[k + OMEGA, row] -= axial_sign * weight[q + 1] * arm[q + 1]
-    d_force_z, d_force_phi, d_moment_z, d_moment_phi = 0.0, 0.0, 0.0, 0.0
-    for i in range(m + 2):
-        d_force_z += weight[i] * d_contact[0, i]
-        d_force_phi += weight[i] * d_contact[0, i] * arm[i]
-        d_moment_z += weight[i] * arm[i] * d_contact[0, i]
-        d_moment_phi += weight[i] * arm[i] * d_contact[0, i] * arm[i]
-    corner[k + V_Z, k + Z_G] -= axial_sign * gap_sign * d_force_z
-    corner[k + V_Z, k + PHI] -= axial_sign * gap_sign * d_force_phi
-    corner[k + OMEGA, k + Z_G] -= axial_sign * gap_sign * d_moment_z
-    corner[k + OMEGA, k + PHI] -= axial_sign * gap_sign * d_moment_phi
-    return OK, 0.0
+    flank_force = np.zeros(2)
+    flank_moment = np.zeros(2)
+    pressure = np.zeros(flank_nodes)  # ambient at both ends
+    history = np.zeros(flank_nodes)
+    for flank in range(2):
+        gap_sign = -1.0 if flank == 0 else 1.0  # d gap / d z_g; d gap / d phi is gap_sign * arm
+        axial_sign = -1.0 if flank == 0 else 1.0  # the upper flank pushes the ring down
+        gap = kernels.flank_gap(z_g, phi, arm, data.clearance, flank == 0)
+        gap_min = kernels.smallest(gap)
+        if gap_min <= 0.0:
+            return (UPPER_FLANK_CLOSED + flank, gap_min, residual, window, columns, rows, corner, outputs, stored)
+        start = lands + flank * m
+        for q in range(m):
+            pressure[q + 1] = y[start + q]
+            history[q + 1] = step.stored_history[2 * n + flank * m + q]
+        # Smooth and squeeze only (reynolds.flank_system), oil at ambient pressure at both ends;
+        # flooded (fill 1, the paper's) or with the Häggström fill, so that a film drawn apart
+        # cavitates instead of sucking in oil, and must refill before it carries load again.
+        fill, d_fill_dp = kernels.pressure_fill(data.flank_model, pressure, data.beta, data.alpha)
+        values, slopes = _smooth_coefficients(gap)
+        if with_jacobian:
+            balances, d_pressure, _, d_gap, _, _, stored_nodes = kernels.film_balance(
+                data.flank_spacing, data.flank_volumes, pressure, fill, d_fill_dp, values[0], slopes[0], values[1],
+                slopes[1], values[2], slopes[2], step.forcing.viscosity_flank, 0.0, step.rate, history,
+            )  # fmt: skip
+        else:
+            balances, _, stored_nodes = kernels.film_residual(
+                data.flank_spacing, data.flank_volumes, pressure, fill, values[0], values[1], values[2],
+                step.forcing.viscosity_flank, 0.0, step.rate, history,
+            )  # fmt: skip
+        for q in range(m):
+            residual[start + q] = balances[q]
+            stored[2 * n + flank * m + q] = stored_nodes[q + 1]
+        contact, d_contact = _curves(data.groove, gap)
+        force = 0.0
+        moment = 0.0
+        for i in range(flank_nodes):
+            load = max(pressure[i], 0.0) + contact[0, i]
+            force += weight[i] * load
+            moment += weight[i] * arm[i] * load
+        flank_force[flank], flank_moment[flank] = force, moment
+        outputs[FLANK_FORCE + flank] = force
+        outputs[FLANK_GAP_MIN + flank] = gap_min
+        if with_jacobian:
+            for q in range(m):
+                row = start + q
+                if q > 0:
+                    window[row, lower - 1] += d_pressure[0, q]
+                window[row, lower] += d_pressure[1, q]
+                if q < m - 1:
+                    window[row, lower + 1] += d_pressure[2, q]
+                columns[row, k + Z_G] += gap_sign * (d_gap[0, q] + d_gap[1, q] + d_gap[2, q])
+                columns[row, k + PHI] += gap_sign * (d_gap[0, q] * arm[q] + d_gap[1, q] * arm[q + 1]
+                                                     + d_gap[2, q] * arm[q + 2])  # fmt: skip
+                if pressure[q + 1] > 0.0:
+                    rows[k + V_Z, row] -= axial_sign * weight[q + 1]
+                    rows[k + OMEGA, row] -= axial_sign * weight[q + 1] * arm[q + 1]
+            d_force_z, d_force_phi, d_moment_z, d_moment_phi = 0.0, 0.0, 0.0, 0.0
+            for i in range(flank_nodes):
+                d_force_z += weight[i] * d_contact[0, i]
+                d_force_phi += weight[i] * d_contact[0, i] * arm[i]
+                d_moment_z += weight[i] * arm[i] * d_contact[0, i]
+                d_moment_phi += weight[i] * arm[i] * d_contact[0, i] * arm[i]
+            corner[k + V_Z, k + Z_G] -= axial_sign * gap_sign * d_force_z
+            corner[k + V_Z, k + PHI] -= axial_sign * gap_sign * d_force_phi
+            corner[k + OMEGA, k + Z_G] -= axial_sign * gap_sign * d_moment_z
+            corner[k + OMEGA, k + PHI] -= axial_sign * gap_sign * d_moment_phi
 
-
-@_jit
-def _modes_block(data, y, with_jacobian, land_loads, d_load_d_gap, positive_volumes, residual, rows, corner):
-    """The elastic land modes' rows: a = lambda Phi^T f of the lands' nodal loads ``land_loads``."""
-    n, k = data.land_interior, data.modes
-    stride = 2 if data.lcp else 1
-    films = _film_unknowns(data)
+    # Elastic land modes: a = lambda * Phi^T f.
     compliance = data.mode_compliance
     for j in range(k):
         projected = 0.0
         for land in range(2):
-            for i in range(n + 2):
+            for i in range(nodes):
                 projected += data.mode_shapes[land, i, j] * land_loads[land, i]
-        residual[films + j] = y[films + j] - compliance[j] * projected
+        residual[films + j] = amplitudes[j] - compliance[j] * projected
         if with_jacobian:
             corner[j, j] += 1.0
             for land in range(2):
@@ -685,29 +598,19 @@ def _modes_block(data, y, with_jacobian, land_loads, d_load_d_gap, positive_volu
                     rows[j, land * stride * n + stride * q] -= (
                         compliance[j] * shapes[q + 1, j] * positive_volumes[land, q + 1]
                     )
-                for i in range(n + 2):
+                for i in range(nodes):
                     d_node = -compliance[j] * shapes[i, j] * d_load_d_gap[land, i]
                     corner[j, k + H_R] += d_node
                     corner[j, k + PHI] += d_node * zeta[i]
                     for other in range(k):
                         corner[j, other] += d_node * shapes[i, other]
 
-
-@_jit
-def _rigid_block(data, step, y, with_jacobian, friction, flank_force, flank_moment, land_loads, d_load_d_gap,
-                 positive_volumes, d_friction_films, d_friction_border, residual, rows, corner):  # fmt: skip
-    """The rigid ring's rows (docs/model.md 3.8): radial, axial and twist balance with the lands'
-    loads, the friction [N/m], the flanks' forces and moments, the expander and the gas. Returns
-    (radial load [N/m], moment [N m/m])."""
-    n, k = data.land_interior, data.modes
-    stride = 2 if data.lcp else 1
-    films = _film_unknowns(data)
-    rigid = y[films + k :]
+    # Rigid-body equations.
     rates = step.rate * rigid + step.rigid_history
     radial_load = 0.0
     moment = 0.0
     for land in range(2):
-        for i in range(n + 2):
+        for i in range(nodes):
             radial_load += land_loads[land, i]
             moment += data.zeta[land, i] * land_loads[land, i]
     moment += -data.expander_load * data.seat_zeta + friction * data.face_arm
@@ -720,38 +623,47 @@ def _rigid_block(data, step, y, with_jacobian, friction, flank_force, flank_mome
         residual[rigid_rows + position] = rates[position] - rigid[velocity]
     residual[rigid_rows + V_R] = data.mass * rates[V_R] - (radial_load - data.expander_load)
     residual[rigid_rows + V_Z] = data.mass * rates[V_Z] - axial
-    residual[rigid_rows + OMEGA] = data.inertia * rates[OMEGA] - (moment - data.stiffness * rigid[PHI])
-    if not with_jacobian:
-        return radial_load, moment
-    for position, velocity in ((H_R, V_R), (Z_G, V_Z), (PHI, OMEGA)):
-        corner[k + position, k + position] = step.rate
-        corner[k + position, k + velocity] = -1.0
-    corner[k + V_R, k + V_R] += data.mass * step.rate
-    corner[k + V_Z, k + V_Z] += data.mass * step.rate
-    corner[k + OMEGA, k + OMEGA] += data.inertia * step.rate
-    corner[k + OMEGA, k + PHI] += data.stiffness
-    for land in range(2):
-        shapes, zeta = data.mode_shapes[land], data.zeta[land]
-        for q in range(n):
-            column = land * stride * n + stride * q
-            rows[k + V_R, column] -= positive_volumes[land, q + 1]
-            rows[k + OMEGA, column] -= zeta[q + 1] * positive_volumes[land, q + 1]
-        for i in range(n + 2):
-            d_node = -d_load_d_gap[land, i]
-            corner[k + V_R, k + H_R] += d_node
-            corner[k + V_R, k + PHI] += d_node * zeta[i]
-            corner[k + OMEGA, k + H_R] += d_node * zeta[i]
-            corner[k + OMEGA, k + PHI] += d_node * zeta[i] * zeta[i]
-            for j in range(k):
-                corner[k + V_R, j] += d_node * shapes[i, j]
-                corner[k + OMEGA, j] += d_node * zeta[i] * shapes[i, j]
-    for c in range(films):
-        rows[k + V_Z, c] -= d_friction_films[c]
-        rows[k + OMEGA, c] -= data.face_arm * d_friction_films[c]
-    for c in range(k + 6):
-        corner[k + V_Z, c] -= d_friction_border[c]
-        corner[k + OMEGA, c] -= data.face_arm * d_friction_border[c]
-    return radial_load, moment
+    residual[rigid_rows + OMEGA] = data.inertia * rates[OMEGA] - (moment - data.stiffness * phi)
+    if with_jacobian:
+        for position, velocity in ((H_R, V_R), (Z_G, V_Z), (PHI, OMEGA)):
+            corner[k + position, k + position] = step.rate
+            corner[k + position, k + velocity] = -1.0
+        corner[k + V_R, k + V_R] += data.mass * step.rate
+        corner[k + V_Z, k + V_Z] += data.mass * step.rate
+        corner[k + OMEGA, k + OMEGA] += data.inertia * step.rate
+        corner[k + OMEGA, k + PHI] += data.stiffness
+        for land in range(2):
+            shapes, zeta = data.mode_shapes[land], data.zeta[land]
+            for q in range(n):
+                column = land * stride * n + stride * q
+                rows[k + V_R, column] -= positive_volumes[land, q + 1]
+                rows[k + OMEGA, column] -= zeta[q + 1] * positive_volumes[land, q + 1]
+            for i in range(nodes):
+                d_node = -d_load_d_gap[land, i]
+                corner[k + V_R, k + H_R] += d_node
+                corner[k + V_R, k + PHI] += d_node * zeta[i]
+                corner[k + OMEGA, k + H_R] += d_node * zeta[i]
+                corner[k + OMEGA, k + PHI] += d_node * zeta[i] * zeta[i]
+                for j in range(k):
+                    corner[k + V_R, j] += d_node * shapes[i, j]
+                    corner[k + OMEGA, j] += d_node * zeta[i] * shapes[i, j]
+        for c in range(films):
+            rows[k + V_Z, c] -= d_friction_films[c]
+            rows[k + OMEGA, c] -= data.face_arm * d_friction_films[c]
+        for c in range(border):
+            corner[k + V_Z, c] -= d_friction_border[c]
+            corner[k + OMEGA, c] -= data.face_arm * d_friction_border[c]
+
+    outputs[VISCOUS] = viscous_total
+    outputs[BOUNDARY] = boundary
+    outputs[CONTACT_LOAD] = contact_load
+    outputs[RADIAL_LOAD] = radial_load
+    outputs[MOMENT] = moment
+    outputs[SLIDING_SPEED] = sliding
+    outputs[FRICTION] = friction
+    for i in range(6):
+        outputs[RIGID_STATE + i] = rigid[i]
+    return (OK, 0.0, residual, window, columns, rows, corner, outputs, stored)
 
 
 # The outputs :func:`_output_jacobian` differentiates: those the cycle's scalars read
