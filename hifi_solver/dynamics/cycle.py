@@ -20,7 +20,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -229,8 +229,78 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     seconds_per_degree = 1.0 / (6.0 * case.engine.speed_rpm)
     run = _Run()
     plateau = system.mixed.plateau_height
+    history = _steady_start(system, shadows, run)
+    stored_scale = np.array([case.ring.land_width_upper, case.ring.land_width_lower]) * scales.gap
+    error_scale = np.concatenate([scales.unknowns[rigid_index], stored_scale])
+    if system.data.inertia == 0.0:  # a quasi-static twist: omega is phi's rate, not a state, and may jump
+        error_scale[RIGID.index("omega")] = math.inf
+    angle = 0.0
+    # Without gas pressures the forcing (kinematics, liner temperature) repeats every revolution,
+    # so periodicity is checked revolution by revolution and the cycle is the last two of them.
+    period = CYCLE_DEG / 2 if not case.gas.crank_angle_deg else CYCLE_DEG
+    per_cycle = round(CYCLE_DEG / period)
+    max_periods = 1 + numerics.max_cycles * per_cycle  # the start-up period, then the cycles
+    periods = _Periods(per_cycle, error_scale, history.boundary_state(rigid_index))
+    control = _StepControl(numerics, grid)
+    taken: list[float] = []
+    while True:
+        period_start = len(periods.metrics) * period
+        period_end = period_start + period
+        target = control.target(angle, period_start, period_end, history, taken)
+        if time.perf_counter() > deadline:
+            raise WallClockLimit(f"wall-clock limit of {numerics.wall_time_limit:g} s reached at {angle:.2f} deg")
+        previous = history.angle_list[-1] - history.angle_list[-2] if history.count >= 2 else None
+        dt_previous = previous * seconds_per_degree if previous else None
+        weights = np.array(bdf_weights(control.step_deg * seconds_per_degree, dt_previous))
+        try:
+            solution, totals, error, speed = system.step(
+                weights, history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations,
+                error_scale,
+            )  # fmt: skip
+        except StepFailure as failure:
+            control.failed(angle, failure)
+            run.rejected += 1
+            run.failed_newton += 1
+            continue
+        run.newton += solution.iterations
+        # Local error ~ C |solution - predictor| with Milne's C = 2/11 for BDF2 and a quadratic
+        # predictor (exact for constant steps; the step ratio stays within [0.2, 2]). The first
+        # step of a period (backward Euler, FIRST_STEP_DEG) has no predictor to compare with.
+        if not control.accepts(error * MILNE_BDF2 if history.count >= 2 else 0.0, angle):
+            run.rejected += 1
+            continue
+        run.steps += 1
+        angle = target
+        taken.append(angle)
+        if shadows is not None:
+            shadows.advance(weights, history.view, target, solution.y)
+        history.push(angle, solution, totals)
+        control.advance(angle - period_start)
+        run.records.append(_record(angle * seconds_per_degree, angle, speed, solution))
+        if angle >= period_end - 1e-9:
+            angle = period_end
+            periods.close(cycle_metrics(case, columns(run.records[periods.starts[-1] :]), plateau),
+                          history.boundary_state(rigid_index), len(run.records) - 1)  # fmt: skip
+            # Each period starts afresh from its boundary state (backward Euler, the first step):
+            # see _StepControl.new_period.
+            history.keep_last()
+            if shadows is not None:
+                shadows.new_period()
+            control.new_period(period, len(periods.metrics))
+            if progress is not None:
+                progress(len(periods.metrics) / max_periods)
+            if grid is not None:
+                if len(taken) == len(grid):
+                    break
+            elif periods.change < numerics.periodicity_tolerance or len(periods.metrics) >= max_periods:
+                break
+    return _outcome(system, run, periods, started, shadows), taken
 
-    # Steady state at TDC: no storage terms, the ring at rest on its asperities and a flank.
+
+def _steady_start(system: CoupledSystem, shadows: Shadows | None, run: _Run) -> _History:
+    """The steady state at TDC (no storage terms, the ring at rest on its asperities and a flank),
+    recorded in ``run`` and started in ``shadows``: the history a run steps from."""
+    layout, numerics = system.layout, system.case.numerics
     steady = system.inputs(0.0, (0.0,), (), ())
     try:
         solution = system.solve(_initial_state(system, steady), system.step_data(steady), numerics.newton_tolerance,
@@ -240,122 +310,21 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
     run.newton += solution.iterations
     if shadows is not None:
         shadows.start(system.step_data(steady), solution.y)
-    stored_size = 2 * layout.land_interior + 2 * layout.flank_interior
-    history = _History(layout.size, stored_size)
+    history = _History(layout.size, 2 * layout.land_interior + 2 * layout.flank_interior)
     history.push(0.0, solution, _stored_totals(system, solution))
     run.records.append(_record(0.0, 0.0, steady.piston_speed, solution))
+    return history
 
-    stored_scale = np.array([case.ring.land_width_upper, case.ring.land_width_lower]) * scales.gap
-    error_scale = np.concatenate([scales.unknowns[rigid_index], stored_scale])
-    if system.data.inertia == 0.0:  # a quasi-static twist: omega is phi's rate, not a state, and may jump
-        error_scale[RIGID.index("omega")] = math.inf
-    step_deg = FIRST_STEP_DEG
-    angle = 0.0
-    # Without gas pressures the forcing (kinematics, liner temperature) repeats every revolution,
-    # so periodicity is checked revolution by revolution and the cycle is the last two of them.
-    period = CYCLE_DEG / 2 if not case.gas.crank_angle_deg else CYCLE_DEG
-    per_cycle = round(CYCLE_DEG / period)
-    max_periods = 1 + numerics.max_cycles * per_cycle  # the start-up period, then the cycles
-    periods = _Periods(per_cycle, error_scale, history.boundary_state(rigid_index))
-    # The step angles of the last period (offsets from its start), replayed by the next periods.
-    template: list[float] = []
-    offsets = [0.0]
-    replay = False
-    rejected_last = False
-    taken: list[float] = []
-    while True:
-        period_start = len(periods.metrics) * period
-        period_end = period_start + period
-        if grid is not None:
-            if len(taken) == len(grid):
-                raise SolverFailure(f"the step grid ends at {angle:.4f} deg, inside a period")
-            target = grid[len(taken)]
-            step_deg = target - angle
-        elif replay:
-            target = period_start + template[len(offsets)]
-            step_deg = target - angle
-        else:
-            step_deg = min(step_deg, numerics.max_step_deg)
-            remaining = period_end - angle
-            # Land on the period's end without a sliver of a step: split what is left in two.
-            step_deg = remaining if remaining <= step_deg else min(step_deg, max(remaining / 2, remaining - step_deg))
-            if history.count >= 2:
-                step_deg = min(step_deg, MAX_STEP_RATIO * (history.angle_list[-1] - history.angle_list[-2]))
-            target = angle + step_deg
-        if time.perf_counter() > deadline:
-            raise WallClockLimit(f"wall-clock limit of {numerics.wall_time_limit:g} s reached at {angle:.2f} deg")
-        previous = history.angle_list[-1] - history.angle_list[-2] if history.count >= 2 else None
-        dt_previous = previous * seconds_per_degree if previous else None
-        weights = np.array(bdf_weights(step_deg * seconds_per_degree, dt_previous))
-        try:
-            solution, totals, error, speed = system.step(
-                weights, history.view, target, numerics.newton_tolerance, numerics.newton_max_iterations,
-                error_scale,
-            )  # fmt: skip
-        except StepFailure as failure:
-            if grid is not None:
-                raise SolverFailure(f"a step of the given grid failed at {angle:.4f} deg: {failure}") from None
-            run.rejected += 1
-            run.failed_newton += 1
-            rejected_last, replay = True, False
-            step_deg /= 4
-            if step_deg < numerics.min_step_deg:
-                raise SolverFailure(f"step below {numerics.min_step_deg:g} deg at {angle:.4f} deg: {failure}") from None
-            continue
-        run.newton += solution.iterations
-        # Local error ~ C |solution - predictor| with Milne's C = 2/11 for BDF2 and a quadratic
-        # predictor (exact for constant steps; the step ratio stays within [0.2, 2]). The first
-        # step of a period (backward Euler, FIRST_STEP_DEG) has no predictor to compare with.
-        error = error * MILNE_BDF2 if history.count >= 2 else 0.0
-        factor = 0.9 * (numerics.step_tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
-        if grid is None and error > numerics.step_tolerance * (REPLAY_SLACK if replay else 1.0):
-            if step_deg <= numerics.min_step_deg:
-                raise SolverFailure(
-                    f"local error {error:.2g} above numerics.step_tolerance at the minimum step, at {angle:.4f} deg"
-                )
-            run.rejected += 1
-            rejected_last, replay = True, False
-            step_deg = max(step_deg * max(0.2, factor), numerics.min_step_deg)
-            continue
-        run.steps += 1
-        angle = target
-        taken.append(angle)
-        if shadows is not None:
-            shadows.advance(weights, history.view, target, solution.y)
-        history.push(angle, solution, totals)
-        offsets.append(angle - period_start)
-        run.records.append(_record(angle * seconds_per_degree, angle, speed, solution))
-        # No growth right after a rejection: the controller would otherwise oscillate.
-        step_deg *= min(1.0 if rejected_last else MAX_STEP_RATIO, max(0.5, factor))
-        rejected_last = False
-        if angle >= period_end - 1e-9:
-            angle = period_end
-            periods.close(cycle_metrics(case, columns(run.records[periods.starts[-1] :]), plateau),
-                          history.boundary_state(rigid_index), len(run.records) - 1)  # fmt: skip
-            # Each period starts afresh from its boundary state (backward Euler, the first step)
-            # and, once the start-up period is over, on the step angles of the period before:
-            # the discrete map over a period is then one smooth function of the boundary state,
-            # whose fixed point the periods approach geometrically, rather than a new draw of
-            # step-control decisions each period (a step accepted at 0.999 of the tolerance in
-            # one period and rejected at 1.001 in the next makes periods differ by the local error).
-            history.keep_last()
-            if shadows is not None:
-                shadows.new_period()
-            step_deg = FIRST_STEP_DEG
-            template, offsets = offsets, [0.0]
-            template[-1] = period
-            replay = len(periods.metrics) >= 2
-            if progress is not None:
-                progress(len(periods.metrics) / max_periods)
-            if grid is not None:
-                if len(taken) == len(grid):
-                    break
-            elif periods.change < numerics.periodicity_tolerance or len(periods.metrics) >= max_periods:
-                break
+
+def _outcome(system: CoupledSystem, run: _Run, periods: _Periods, started: float, shadows: Shadows | None
+             ) -> CycleResult:  # fmt: skip
+    """The CycleResult of a finished run: the last cycle's figures and curves, the diagnostics and,
+    with ``shadows``, the sensitivities."""
+    case, plateau, per_cycle = system.case, system.mixed.plateau_height, periods.per_cycle
     steps = columns(run.records[periods.starts[-1 - per_cycle] :])
     metrics = cycle_metrics(case, steps, plateau)
     change = periods.change
-    periodic = bool(change < numerics.periodicity_tolerance)
+    periodic = bool(change < case.numerics.periodicity_tolerance)
     cycles = len(periods.metrics) / per_cycle
     diagnostics = {
         "cycles": cycles,
@@ -377,7 +346,91 @@ def _integrate(system: CoupledSystem, started: float, progress: Callable[[float]
         sensitivities = shadows.sensitivities(metrics, periods.starts[-1 - per_cycle], len(run.records),
                                               periods.metrics, periods.starts, plateau)  # fmt: skip
         result = dataclasses.replace(result, sensitivities=sensitivities)
-    return result, taken
+    return result
+
+
+class _StepControl:
+    """The step controller of a run (docs/model.md 3.9): the size of the next step ``step_deg``,
+    growth and rejection by the local error, and, once the start-up period is over, the replay of
+    the period before's step angles. On a given ``grid`` it takes the grid's steps and judges none."""
+
+    def __init__(self, numerics: Any, grid: Sequence[float] | None) -> None:
+        self.numerics, self.grid = numerics, grid
+        self.step_deg = FIRST_STEP_DEG
+        # The step angles of the last period (offsets from its start), replayed by the next periods.
+        self.template: list[float] = []
+        self.offsets = [0.0]
+        self.replay = False
+        self.rejected_last = False
+        self._factor = MAX_STEP_RATIO
+
+    def target(self, angle: float, period_start: float, period_end: float, history: _History,
+               taken: Sequence[float]) -> float:  # fmt: skip
+        """The angle [deg] of the next step from ``angle``, whose size becomes ``step_deg``."""
+        if self.grid is not None:
+            if len(taken) == len(self.grid):
+                raise SolverFailure(f"the step grid ends at {angle:.4f} deg, inside a period")
+            target = self.grid[len(taken)]
+            self.step_deg = target - angle
+            return target
+        if self.replay:
+            target = period_start + self.template[len(self.offsets)]
+            self.step_deg = target - angle
+            return target
+        step_deg = min(self.step_deg, self.numerics.max_step_deg)
+        remaining = period_end - angle
+        # Land on the period's end without a sliver of a step: split what is left in two.
+        step_deg = remaining if remaining <= step_deg else min(step_deg, max(remaining / 2, remaining - step_deg))
+        if history.count >= 2:
+            step_deg = min(step_deg, MAX_STEP_RATIO * (history.angle_list[-1] - history.angle_list[-2]))
+        self.step_deg = step_deg
+        return angle + step_deg
+
+    def failed(self, angle: float, failure: StepFailure) -> None:
+        """Newton failed on the step from ``angle``: a quarter of it next (SolverFailure on a grid or
+        below the least step)."""
+        if self.grid is not None:
+            raise SolverFailure(f"a step of the given grid failed at {angle:.4f} deg: {failure}") from None
+        self.rejected_last, self.replay = True, False
+        self.step_deg /= 4
+        if self.step_deg < self.numerics.min_step_deg:
+            raise SolverFailure(
+                f"step below {self.numerics.min_step_deg:g} deg at {angle:.4f} deg: {failure}"
+            ) from None
+
+    def accepts(self, error: float, angle: float) -> bool:
+        """Whether the step from ``angle`` of local ``error`` (relative to numerics.step_tolerance's
+        scales) is kept; a rejected step is retried smaller (SolverFailure at the least step)."""
+        tolerance = self.numerics.step_tolerance
+        self._factor = 0.9 * (tolerance / error) ** (1 / 3) if error > 0 else MAX_STEP_RATIO
+        if self.grid is not None or error <= tolerance * (REPLAY_SLACK if self.replay else 1.0):
+            return True
+        if self.step_deg <= self.numerics.min_step_deg:
+            raise SolverFailure(
+                f"local error {error:.2g} above numerics.step_tolerance at the minimum step, at {angle:.4f} deg"
+            )
+        self.rejected_last, self.replay = True, False
+        self.step_deg = max(self.step_deg * max(0.2, self._factor), self.numerics.min_step_deg)
+        return False
+
+    def advance(self, offset: float) -> None:
+        """A step was kept, ending ``offset`` [deg] into its period: the next one's size."""
+        self.offsets.append(offset)
+        # No growth right after a rejection: the controller would otherwise oscillate.
+        self.step_deg *= min(1.0 if self.rejected_last else MAX_STEP_RATIO, max(0.5, self._factor))
+        self.rejected_last = False
+
+    def new_period(self, period: float, periods_done: int) -> None:
+        """A period of ``period`` [deg] has ended, ``periods_done`` in all. The next starts afresh
+        with backward Euler and, once the start-up period is over, on the step angles of the period
+        before: the discrete map over a period is then one smooth function of the boundary state,
+        whose fixed point the periods approach geometrically, rather than a new draw of
+        step-control decisions each period (a step accepted at 0.999 of the tolerance in one period
+        and rejected at 1.001 in the next makes periods differ by the local error)."""
+        self.step_deg = FIRST_STEP_DEG
+        self.template, self.offsets = self.offsets, [0.0]
+        self.template[-1] = period
+        self.replay = periods_done >= 2
 
 
 class _Periods:
