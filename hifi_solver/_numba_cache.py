@@ -9,7 +9,7 @@ that compiled code reads (the cavitation models' kernel codes of :mod:`hifi_solv
 ``_kernels.py`` would leave coupled.py's machine code, old kernels and all, in the cache. Every
 function compiled through :func:`cached_njit` is stamped with numba's own stamp and the SHA-256
 of all of :data:`COMPILED_SOURCES`, so that a change of any of them rebuilds all of them
-(``tests/test_kernel_cache.py`` checks that the list covers every module the compiled code reads).
+(``tests/hifi_solver/test_kernel_cache.py`` checks that the list covers every module the compiled code reads).
 
 The cache stays where numba puts it (``__pycache__`` beside the sources, numba's user cache
 where that is read-only, or ``NUMBA_CACHE_DIR``): only the stamp and the handling of unreadable

@@ -10,7 +10,7 @@ removing the entries there before. The cache finds them there when its own direc
 them, so a fresh install answers the default case without a minute of table building.
 
 Rerun after a change of the default surface, of the table code or of SOLVER_VERSION:
-tests/test_shipped_tables.py fails fast when the shipped entries no longer match the keys the
+tests/hifi_solver/surface/test_shipped_tables.py fails fast when the shipped entries no longer match the keys the
 default case computes, and (slow) checks that this script rebuilds them byte for byte.
 """
 

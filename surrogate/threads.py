@@ -6,7 +6,7 @@ more 721-point curves come out with other last bits on 2 threads than on 1, and 
 reductions over more than its grain size (32768 elements) add in another order. The thread
 counts default to the machine's core count, so the same seeds could give another sigma
 calibration, PCA basis or early-stopping epoch, hence another model, and other Sobol indices
-in every optimisation report, on another machine (tests/test_demo_reproducible.py shows each).
+in every optimisation report, on another machine (tests/pipelines/test_demo_reproducible.py shows each).
 
 Training and prediction therefore run on one thread whatever the machine and the environment
 say. For these small ensembles that costs nothing: the small demo's fit took 3.7 s on one

@@ -6,11 +6,12 @@ import importlib
 import inspect
 import re
 import runpy
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.support import REPOSITORY
+
+ROOT = REPOSITORY
 EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 
 

@@ -9,7 +9,6 @@ import math
 
 import numpy as np
 import pytest
-from test_cycle import small_case
 
 from dataset.design_space import DesignSpace, DesignVariable, Role, default_design_space
 from dataset.runner import DesignTask, run_design
@@ -24,6 +23,7 @@ from pipelines.optimization.loop import _check_outputs
 from pipelines.optimization.problem import Objective, operating_variables, ring_variables
 from surrogate.building import prepare_data
 from surrogate.testing import synthetic_simulate, write_synthetic_store
+from tests.support import small_case
 
 TOY_OUTPUT = Scalar("moft_min_both", "m", "minimum MOFT of both lands", Direction.MAXIMIZE, 1e6, "um")
 

@@ -12,7 +12,7 @@ the step grid of the base run (every accepted angle of every period, the start-u
 no step control), Newton is converged far below its default tolerance, and a field the
 section model reads moves the base design's mesh onto the new profile instead of meshing it
 anew (:func:`hifi_solver.structure.section.build_section`'s ``mesh_of``): the discrete solution is then a
-smooth function of the field and its differences reach a plateau in h (tests/test_sensitivity.py,
+smooth function of the field and its differences reach a plateau in h (tests/hifi_solver/dynamics/test_sensitivity.py,
 validation/sensitivity_study.py).
 A minimum over the cycle is differentiated at its step, which holds while the step of the
 minimum does not change between x - h and x + h.
@@ -82,7 +82,7 @@ def finite_difference_sensitivities(
     ``newton_tolerance``: the scaled Newton tolerance of every run, in (0, 1e-6].
     ``scheme``: "central" (x +- h, two runs a field, error O(h^2)) or "forward" (x + h, one run a
     field, error O(h): within 1.4e-3 of a central derivative on the default case,
-    tests/test_sensitivity.py, an optimiser's gradient at half the cost).
+    tests/hifi_solver/dynamics/test_sensitivity.py, an optimiser's gradient at half the cost).
     Raises ValueError for a bad argument and SolverFailure when the base run does not converge;
     a field whose perturbed run fails on the grid has NaN derivatives and its reason in
     ``failures``.

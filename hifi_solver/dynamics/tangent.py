@@ -68,7 +68,7 @@ TANGENT_RELATIVE_STEP = 1e-8
 # The section's forward difference: its error ~ this step (1e-4 gave 1e-4 of d FMEP / d radial
 # width) against the round-off of a moved mesh (K_phi to ~2e-11 relative, so ~2e-6 here). Solved
 # by the base's factors the moved section differs from its own factorisation's by ~3e-11
-# (tests/test_section.py), the same round-off.
+# (tests/hifi_solver/structure/test_section.py), the same round-off.
 SECTION_RELATIVE_STEP = 1e-5
 
 

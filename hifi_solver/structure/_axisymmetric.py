@@ -54,7 +54,7 @@ _LATTICE_CLEARANCE = 0.6
 
 # Each coarsening level of a graded mesh spans this many of its own lattice spacings. 3 since solver
 # 0.4.0 (4 before): 16 % fewer DOFs on the default section when it changed, for the same cycle
-# figures (docs/model.md 3.8.1); 2 makes slivers (tests/test_section.py's angle bound).
+# figures (docs/model.md 3.8.1); 2 makes slivers (tests/hifi_solver/structure/test_section.py's angle bound).
 LEVEL_WIDTH = 3.0
 
 

@@ -131,7 +131,7 @@ SEAT_LEVEL = 1
 # Hoop modulus of the slotted web as a fraction of s * E. The slots cut the hoop: what is left
 # of the hoop path is bending of the bridges between the slots, a small fraction of the solid's
 # stretching stiffness. 1e-2 is our assumption, not a measurement; it hardly matters as long as
-# it is far below 1: cutting it to 1e-3 changes K_phi by about 1e-4 (tests/test_section.py).
+# it is far below 1: cutting it to 1e-3 changes K_phi by about 1e-4 (tests/hifi_solver/structure/test_section.py).
 WEB_HOOP_FACTOR = 1e-2
 
 # Gauss-Legendre points per piece of the face integrals: the integrand (film hat times P2 trace
@@ -439,7 +439,7 @@ class _Constrained:
         with 0.1 c^(4j) below ENERGY_TOLERANCE, or ``corrections`` (>= 1): a bound fitted to the
         errors measured near the seat (land spacing, c = 0.47: 3.2e-3 and 8e-5 of the change for
         j = 1 and 2 against 5e-3 and 2.5e-4; from j = 3 the round-off of refactorising, 1.7e-5,
-        that the comparison carries; tests/test_section.py prints them), elsewhere at that
+        that the comparison carries; tests/hifi_solver/structure/test_section.py prints them), elsewhere at that
         round-off from j = 1. So one solve on most designs and three near the seat, where solving
         the moved section's loads to REFERENCE_TOLERANCE took two to eight.
         """
@@ -918,7 +918,7 @@ def check_model_fits(case: Any, model: Any) -> None:
 # Ring fields that no section model reads, so not part of its cache key: those the cycle solver
 # reads in place of the section model's (ring.section_properties), the lands' film profile and
 # the expander's load and mass. A sweep of the expander load or of the land openings builds one
-# section model (tests/test_section.py checks that a change of each leaves the model as it is).
+# section model (tests/hifi_solver/structure/test_section.py checks that a change of each leaves the model as it is).
 _NOT_SECTION = ("twist_stiffness", "twist_inertia", "land_opening_upper", "land_opening_lower", "expander_load",
                 "expander_mass")  # fmt: skip
 
@@ -937,7 +937,7 @@ def section_model_derivative(case: Any, path: str, *, relative_step: float = 1e-
     Central differences of the sections at x +- h (x the field's value, h = ``relative_step``
     times |x|, or times the ring height for a length at 0, such as a centred land offset), both
     on the case's own mesh moved onto their profiles (:func:`build_section`'s ``mesh_of``): the
-    models are then smooth in x and the error is O(h^2) (tests/test_section.py fits the order),
+    models are then smooth in x and the error is O(h^2) (tests/hifi_solver/structure/test_section.py fits the order),
     where a new mesh per design would add jumps of the discretisation error (1e-5 of K_phi, 6 %
     of the land compliance) divided by 2h. A field no section model reads has a zero derivative
     (the case's own section model, from the cache, gives its shapes). Raises ValueError for a

@@ -9,7 +9,7 @@ mean's trust-region step, expected improvement and Thompson draws) and judged, w
 have all finished, by the loop's own rules (``_Loop.close_round``: the region moves, grows or
 shrinks). One definition of the search serves both: on the same solver and settings, a study's
 trials are the designs `tlocr optimize` solves in a new dataset folder, value for value
-(tests/test_sampler.py). What differs is where the runs come from and where the state is kept:
+(tests/pipelines/optimization/test_sampler.py). What differs is where the runs come from and where the state is kept:
 
 - the runs are the study's finished trials: their parameters (the ring variables of the space,
   default the default design space's) and the user attribute ``outputs``, the solver outputs the

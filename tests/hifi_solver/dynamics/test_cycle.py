@@ -5,24 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from hifi_solver import default_case, simulate_cycle
+from hifi_solver import simulate_cycle
 from hifi_solver.dynamics.cycle import RIGID, CoupledSystem, section_properties
 from hifi_solver.dynamics.ring import RingGeometry
 from hifi_solver.surface.mixed import groove_contact, mixed_lubrication
-
-# A small synthetic liner (64 x 64 pixels at the default pixel size, 16 table separations) and
-# coarse film grids keep each run to seconds; the physics is the default case's.
-SMALL = {
-    "surface.pixels": 64,
-    "surface.patch_size": 0.125e-3,
-    "surface.separations": 16,
-    "numerics.land_nodes": 21,
-    "numerics.flank_nodes": 9,
-}
-
-
-def small_case(**changes):
-    return default_case().replace(**{**SMALL, **changes})
+from tests.support import SMALL, small_case
 
 
 def _system(case):

@@ -27,8 +27,9 @@ import torch
 from threadpoolctl import threadpool_limits
 
 from surrogate.predictor import EnsembleWeights
+from tests.support import REPOSITORY
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = REPOSITORY
 
 needs_two_cores = pytest.mark.skipif(
     len(os.sched_getaffinity(0)) < 2, reason="needs two cores: a BLAS or torch runs one thread on one core"

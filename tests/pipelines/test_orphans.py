@@ -13,9 +13,9 @@ import time
 from pathlib import Path
 
 import pytest
-from test_dataset_cli import SMALL_SET
 
 from pipelines.cli import main
+from tests.support import SMALL_SET
 
 # The bound; the workers look for their parent every 0.5 s (PARENT_POLL_SECONDS).
 ENDED_WITHIN_SECONDS = 5.0

@@ -25,8 +25,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _browser import Browser, find_chromium
-from test_cycle import SMALL, small_case
 
 import pipelines.explorer
 from dataset.design_space import default_design_space
@@ -44,6 +42,8 @@ from pipelines.explorer import (
 from pipelines.workflows.query import shown_text
 from surrogate.predictor import Surrogate
 from surrogate.testing import synthetic_simulate, write_synthetic_store
+from tests._browser import Browser, find_chromium
+from tests.support import SMALL, small_case
 
 # The page must answer a slider move within this (issue 21), measured by the server.
 SLIDER_MS = 100.0

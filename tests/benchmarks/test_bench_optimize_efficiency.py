@@ -9,7 +9,6 @@ from __future__ import annotations
 import importlib
 import json
 import math
-from pathlib import Path
 
 import pytest
 
@@ -17,8 +16,9 @@ from hifi_solver.case import default_case
 from hifi_solver.outputs import curve_names, scalar_names
 from pipelines.optimization.problem import default_constraints
 from surrogate.testing import synthetic_simulate
+from tests.support import REPOSITORY
 
-BENCHMARKS = Path(__file__).resolve().parent.parent / "benchmarks"
+BENCHMARKS = REPOSITORY / "benchmarks"
 BUDGETS = (12, 16)
 
 

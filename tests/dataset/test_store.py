@@ -1,8 +1,8 @@
 """The dataset store: ids, atomic parts, the writer lock, resume, extension, refusals, a SIGKILL midway.
 
-All generations here run the deterministic stand-in of test_runner.py (``standin_simulate``),
+All generations here run the deterministic stand-in of tests/support.py (``standin_simulate``),
 which exercises the store and runner on many designs in seconds; the same resume after a kill
-with the real solver is test_dataset_cli.py::test_kill_and_resume_real_solver (slow).
+with the real solver is tests/pipelines/test_dataset_cli.py::test_kill_and_resume_real_solver (slow).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from test_runner import assert_same_rows, standin_simulate
 
 from dataset.design_space import DesignSpace, DesignVariable, default_design_space
 from dataset.runner import generate
@@ -36,9 +35,9 @@ from dataset.store import (
 )
 from hifi_solver import SOLVER_VERSION, default_case
 from hifi_solver.outputs import curve_names
+from tests.support import REPOSITORY, assert_same_rows, standin_simulate
 
 FAST = {"simulate": standin_simulate, "prepare": None, "progress": False}
-TESTS = Path(__file__).resolve().parent
 
 
 def _snapshot(path: Path) -> dict[str, bytes]:
@@ -123,7 +122,7 @@ def test_a_second_writer_is_refused_and_a_killed_writer_leaves_no_stale_lock(tmp
     holder = subprocess.Popen(
         [sys.executable, "-c", textwrap.dedent(f"""
             import sys, time
-            sys.path.insert(0, {str(TESTS)!r})
+            sys.path.insert(0, {str(REPOSITORY)!r})
             from dataset.store import StoreWriter, new_metadata
             from dataset.design_space import default_design_space
             from hifi_solver import default_case
@@ -217,8 +216,8 @@ def test_killed_midway_and_rerun_gives_every_design_once_as_if_never_killed(tmp_
     log.mkdir()
     script = textwrap.dedent(f"""
         import sys
-        sys.path.insert(0, {str(TESTS)!r})
-        from test_runner import standin_simulate
+        sys.path.insert(0, {str(REPOSITORY)!r})
+        from tests.support import standin_simulate
         from dataset.runner import generate
         generate({str(out)!r}, n=40, seed=6, workers=2, simulate=standin_simulate, prepare=None,
                  flush_rows=2, progress=False)

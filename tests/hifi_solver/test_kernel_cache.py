@@ -24,8 +24,7 @@ import pytest
 
 import hifi_solver
 from hifi_solver import _numba_cache
-
-REPOSITORY = Path(__file__).resolve().parent.parent
+from tests.support import REPOSITORY
 
 # The smallest compiled caller in coupled.py of a kernel of _kernels.py: _curves calls curves_at.
 _CURVES = """

@@ -15,8 +15,8 @@ import pytest
 
 from hifi_solver import default_case, disk_cache
 from hifi_solver.surface import mixed, tables, topography
+from tests.support import REPOSITORY
 
-REPOSITORY = Path(__file__).resolve().parent.parent
 SCRIPT = REPOSITORY / "scripts" / "make_default_tables.py"
 STALE = "the shipped default tables are stale: rerun scripts/make_default_tables.py"
 

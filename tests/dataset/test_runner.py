@@ -4,99 +4,31 @@ Two kinds of tests. Most use ``standin_simulate``, a fast deterministic stand-in
 ``simulate_cycle`` (scalars and curves computed from the design values, a real CycleResult), so
 that the machinery (processes, Dask, crashes, kills, resume, dedup) can be exercised on many
 designs in seconds; the stand-in is honest about what it tests: the plumbing, not the solver.
-Tests named ``*_real_solver`` run ``simulate_cycle`` itself on the small case of test_cycle.py.
+Tests named ``*_real_solver`` run ``simulate_cycle`` itself on the small case of tests/support.py.
 
-The stand-ins live here (a module the spawned worker processes can import) and are shared by
-test_store.py and test_dataset_cli.py.
+The stand-ins live in tests/support.py (a module the spawned worker processes can import).
 """
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-import test_cycle
 
 from dataset.design_space import DesignSpace, DesignVariable, default_design_space
 from dataset.runner import DesignTask, generate, run_design, run_designs
-from dataset.store import TIMING_COLUMNS, load_dataset
+from dataset.store import load_dataset
 from hifi_solver import SOLVER_VERSION, default_case
-from hifi_solver.outputs import curve_names
 from hifi_solver.results import CycleResult
-
-# The small, fast case of tests/test_cycle.py (a few seconds a design), six cycles at most: a
-# heavily loaded slow design needs more than the default's 1.5 (seed 1's first, 1324 N/m at
-# 899 rpm, becomes periodic after 4.5).
-SMALL = {**test_cycle.SMALL, "numerics.max_cycles": 6}
-# Stand-in behaviours, keyed on the expander load [N/m] of the design (default space: 400..1400).
-FAIL_ABOVE = 1300.0  # returns converged=False
-RAISE_ABOVE = 1360.0  # raises inside the "solver"
-
-
-def standin_simulate(case) -> CycleResult:
-    """A deterministic function of the design values shaped like simulate_cycle's result.
-
-    ``STANDIN_SECONDS`` (env) makes each call sleep that long (for kills midway);
-    ``STANDIN_LOG`` (env, a folder) gets one file per call, to count what was simulated.
-    """
-    seconds = float(os.environ.get("STANDIN_SECONDS", "0"))
-    if seconds:
-        time.sleep(seconds)
-    ring = case.ring
-    if folder := os.environ.get("STANDIN_LOG"):
-        Path(folder, f"{os.getpid()}-{time.monotonic_ns()}.call").write_text(repr(ring.expander_load))
-    if ring.expander_load > RAISE_ABOVE:
-        raise FloatingPointError("stand-in: diverged")
-    angle = np.linspace(0.0, 720.0, case.numerics.output_points)
-    scale = ring.land_width_upper * ring.expander_load * case.oil.viscosity_scale
-    curves = {name: np.cos(np.deg2rad(angle) * (k + 1)) * scale for k, name in enumerate(curve_names())}
-    curves["crank_angle_deg"] = angle
-    scalars = {"fmep_total": 1e5 * scale, "moft_min_upper": ring.land_opening_upper * case.engine.speed_rpm}
-    converged = ring.expander_load <= FAIL_ABOVE
-    reason = "" if converged else "stand-in: not periodic after 2 cycles"
-    return CycleResult(curves, scalars, {"wall_time": seconds, "steps": 7.0}, converged, reason)
-
-
-def crashing_simulate(case) -> CycleResult:
-    """The stand-in, except that designs with expander load above ``STANDIN_CRASH_ABOVE`` (env) kill their process.
-
-    With ``STANDIN_KILL_ONCE`` (env, a folder) each such design kills its process only the
-    first time it runs (a marker file remembers), as a worker lost to something outside would.
-    """
-    load = case.ring.expander_load
-    if load > float(os.environ.get("STANDIN_CRASH_ABOVE", "inf")):
-        once = os.environ.get("STANDIN_KILL_ONCE")
-        marker = Path(once, f"{load.hex()}.killed") if once else None
-        if marker is None or not marker.exists():
-            if marker is not None:
-                marker.write_text("killed once")
-            os.kill(os.getpid(), signal.SIGKILL)
-    return standin_simulate(case)
-
-
-def comparable(designs):
-    """The designs without the columns that say where and how long a design ran."""
-    return designs.drop(columns=list(TIMING_COLUMNS)).reset_index(drop=True)
-
-
-def assert_same_rows(first, second) -> None:
-    """Rows bitwise equal in every column except timing and host (curves compared as arrays)."""
-    a, b = comparable(first.designs), comparable(second.designs)
-    assert list(a.columns) == list(b.columns)
-    assert a["id"].tolist() == b["id"].tolist()
-    for column in a.columns:
-        if a[column].dtype.kind == "f":
-            assert np.array_equal(a[column].to_numpy(), b[column].to_numpy(), equal_nan=True), column
-        else:
-            assert a[column].tolist() == b[column].tolist(), column
-    for name in first.curves:
-        assert np.array_equal(first.curves[name], second.curves[name], equal_nan=True), name
+from tests.support import (
+    FAIL_ABOVE,
+    SMALL_RUN,
+    assert_same_rows,
+    crashing_simulate,
+    standin_simulate,
+)
 
 
 def _tasks(n: int, seed: int = 3) -> list[DesignTask]:
@@ -222,7 +154,7 @@ def test_real_solver_rows_do_not_depend_on_threads_workers_dask_or_load(tmp_path
     processes started with two BLAS threads on a machine kept busy by two spinning processes
     (4 x 3 small designs). Nothing the solver computes depends on threads, timing or order."""
     pytest.importorskip("distributed")
-    base = default_case().replace(**SMALL)
+    base = default_case().replace(**SMALL_RUN)
     options = {"n": 3, "seed": 2, "base": base, "progress": False}
     generate(tmp_path / "w1", workers=1, **options)
     generate(tmp_path / "w2", workers=2, **options)

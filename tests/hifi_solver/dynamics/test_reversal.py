@@ -10,7 +10,6 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
-from test_cycle import SMALL, small_case
 
 from hifi_solver import preset_case, simulate_cycle
 from hifi_solver.dynamics.reversal import largest_peak, reversals
@@ -18,12 +17,13 @@ from hifi_solver.dynamics.ring import section_properties
 from hifi_solver.presets import PRESETS
 from hifi_solver.structure.section import section_model
 from hifi_solver.surface.mixed import groove_contact
+from tests.support import SMALL, small_case
 
 
 @pytest.fixture(scope="module")
 def paper_sign_run():
     # A thinner oil lets the ring cross its groove against the piston for more steps (as in
-    # test_cycle.py::test_boundary_friction_never_does_positive_work).
+    # tests/hifi_solver/dynamics/test_cycle.py::test_boundary_friction_never_does_positive_work).
     return simulate_cycle(small_case(**{"interface.friction_sign": "piston", "oil.vogel_a": 5e-5}))
 
 

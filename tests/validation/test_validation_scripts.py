@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
 from surrogate.evaluation import HEADLINE_OUTPUTS
 from surrogate.testing import write_synthetic_store
+from tests.support import REPOSITORY
 
-VALIDATION = Path(__file__).resolve().parents[1] / "validation"
+VALIDATION = REPOSITORY / "validation"
 
 
 def _script(name: str):

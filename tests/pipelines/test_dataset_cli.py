@@ -1,7 +1,7 @@
 """`tlocr generate` and `tlocr dataset info|plot`, with MLflow tracking.
 
 test_generate_real_solver_tracks_and_resumes runs simulate_cycle itself (two small designs).
-The info/plot tests read stores written by the stand-in of test_runner.py (fast); the bad-input
+The info/plot tests read stores written by the stand-in of tests/support.py (fast); the bad-input
 tests stop before any design runs. test_kill_and_resume_real_solver (slow) is the issue's kill
 test with the real solver through the command line.
 """
@@ -17,13 +17,12 @@ import time
 from pathlib import Path
 
 import pytest
-from test_runner import SMALL, assert_same_rows, standin_simulate
 
 from dataset.runner import generate
 from dataset.store import dataset_digest, load_dataset, stored_ids
 from pipelines.cli import main
+from tests.support import SMALL_SET, assert_same_rows, standin_simulate
 
-SMALL_SET = [item for path, value in SMALL.items() for item in ("--set", f"{path}={value}")]
 FAST = {"simulate": standin_simulate, "prepare": None, "progress": False}
 
 

@@ -5,7 +5,6 @@ FMEP and MOFT within 0.05 % (validation/surface_table_convergence.py prints the 
 from __future__ import annotations
 
 import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +13,9 @@ from hifi_solver import default_case
 from hifi_solver.surface.contact import solve_contact
 from hifi_solver.surface.tables import table_separations
 from hifi_solver.surface.topography import synthetic_liner
+from tests.support import REPOSITORY
 
-VALIDATION = Path(__file__).resolve().parents[1] / "validation"
+VALIDATION = REPOSITORY / "validation"
 
 
 def _liner(pixels: int = 64):
