@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 DEMO_OUT ?= results/demo
 
-.PHONY: install test test-fast validate validate-surrogate bench robustness efficiency demo lint format constraints clean
+.PHONY: install test test-fast validate validate-surrogate bench robustness efficiency sensitivities pages pages-quick demo lint format constraints clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -93,6 +93,23 @@ validate-surrogate: install
 	issue8=$$?; $(BIN)/python validation/surrogate_report.py --train $(VALIDATION_OUT) \
 		--gradients $(SURROGATE_PAGE)/gradient_training.json --query $(VALIDATION_OUT)/query.json \
 		--report $(SURROGATE_PAGE) && exit $$issue8
+
+# The sensitivities' cost (issue 30) and their step study against central differences (13 designs).
+SENSITIVITIES_PAGE := docs/benchmarks/sensitivities
+sensitivities: install
+	$(BIN)/python benchmarks/bench_sensitivities.py --out $(SENSITIVITIES_PAGE)/bench_sensitivities.json
+	$(BIN)/python validation/sensitivity_study.py --out $(SENSITIVITIES_PAGE)
+
+# docs/benchmarks/, each page written by what measured it (benchmarks/pages.py), stamped with the
+# solver version and commit: `pages-quick` the quick benchmarks one after another and the default
+# suite's measured figures (most of an hour on 2 cores, idle); `pages` all of them (hours).
+pages-quick: install
+	$(BIN)/python benchmarks/pages.py quick
+	$(BIN)/python -m pytest --figures-page docs/benchmarks/tests $(PYTEST_ARGS)
+	$(BIN)/python benchmarks/pages.py index
+
+pages: pages-quick sensitivities efficiency validate-surrogate
+	$(BIN)/python benchmarks/pages.py index
 
 # The main job (pipelines/demo.py): 120 solver designs, the surrogate, a verified 2-round optimisation.
 demo: install

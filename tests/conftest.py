@@ -7,7 +7,9 @@ numbers quoted in notes and the README are ones the test suite printed.
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from pathlib import Path
 
 import pytest
 
@@ -17,6 +19,8 @@ import pytest
 # result with its own to the last bits passed or failed by whether an earlier test had imported
 # pipelines (and so set the pin for the workers only).
 import pipelines  # noqa: F401
+
+REPOSITORY = Path(__file__).resolve().parent.parent
 
 _FIGURES: list[tuple[str, str, str]] = []
 
@@ -53,6 +57,25 @@ def report(request: pytest.FixtureRequest):
         _FIGURES.append((request.node.nodeid, name, f"{text} {unit}".strip()))
 
     return record
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--figures-page", metavar="DIR", help="after a passing run, write the measured figures "
+                     "to DIR/tests.json and DIR/tests.md, stamped (benchmarks/pages.py)")  # fmt: skip
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    folder = session.config.getoption("--figures-page")
+    if folder is None:
+        return
+    if exitstatus != 0:
+        print(f"\n--figures-page: not written, the run did not pass (exit status {exitstatus})")
+        return
+    # benchmarks/ is a folder of scripts, not a package: its page writer is loaded from its file.
+    spec = importlib.util.spec_from_file_location("_pages", REPOSITORY / "benchmarks" / "pages.py")
+    pages = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pages)
+    pages.write_test_figures(Path(folder), _FIGURES)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:
