@@ -586,6 +586,126 @@ class TransientFilm:
     mass_error: NDArray
 
 
+def _check_times(times: ArrayLike) -> tuple[NDArray, NDArray]:
+    """The ``times`` [s] of :func:`solve_transient` as floats (T,) and their steps (T - 1,) [s]; ValueError if bad."""
+    from hifi_solver.integration import MAX_STEP_RATIO
+
+    times = np.asarray(times, dtype=float)
+    steps = np.diff(times)
+    _require(times.ndim == 1 and times.size >= 2 and bool(np.all(steps > 0)), "times", "not increasing",
+             "at least two increasing times")  # fmt: skip
+    _require(bool(np.all(steps[1:] / steps[:-1] <= MAX_STEP_RATIO)), "times", "step ratio above 2",
+             "step ratios at most 2 (BDF2 stability)")  # fmt: skip
+    return times, steps
+
+
+def _initial_film(
+    x: ArrayLike,
+    t: float,
+    gap_at: Callable[[float], NDArray],
+    *,
+    speed: Callable[[float], float],
+    viscosity: float | ArrayLike,
+    cavitation: str,
+    beta: float,
+    alpha: float,
+    pressure_ends: Callable[[float], tuple[float, float]],
+    tolerance: float,
+    max_iterations: int,
+) -> tuple[StationaryFilm, FilmGrid, NDArray, Cavitation]:
+    """The steady film at the first time ``t`` [s], the grid, the viscosity (N,) [Pa s] and the steps' model."""
+    p_start, p_end = pressure_ends(t)
+    first = solve_stationary(x, gap_at(t), speed=speed(t), viscosity=viscosity, cavitation=cavitation, beta=beta,
+                             alpha=alpha, p_start=p_start, p_end=p_end, tolerance=tolerance,
+                             max_iterations=max_iterations)  # fmt: skip
+    grid = FilmGrid(np.asarray(x, dtype=float))
+    viscosity = _node_array("viscosity", viscosity, grid.size)
+    model = cavitation_model(cavitation, _film_parameters(beta, alpha),
+                             pressure_scale=max(float(np.max(first.pressure)), 1.0))  # fmt: skip
+    return first, grid, viscosity, model
+
+
+def _bdf_history(weights: tuple[float, ...], stored_history: list[NDArray], size: int) -> NDArray:
+    """The past times' part sum_{k >= 1} w_k stored^{n-k} of the BDF storage rate (N,) [m^2/s], zero at the ends."""
+    history = np.zeros(size)
+    history[1:-1] = sum(w * m for w, m in zip(weights[1:], stored_history[::-1], strict=False))
+    return history
+
+
+def _step_problem(
+    grid: FilmGrid,
+    t: float,
+    h: NDArray,
+    pressure: NDArray,
+    fill: NDArray,
+    rate: float,
+    history: NDArray,
+    *,
+    speed: Callable[[float], float],
+    viscosity: NDArray,
+    gap: GapCoefficients,
+    model: Cavitation,
+) -> _FilmProblem:
+    """The film's system at the step's time ``t`` [s] and gap ``h`` (N,) [m], scaled for its start.
+
+    ``pressure`` (N,) [Pa] (the new end pressures, the previous step inside) and the previous
+    ``fill`` (N,) set the scales; ``rate`` [1/s] is the BDF weight w_0, ``history`` as
+    :func:`_bdf_history`.
+    """
+    scales = _FilmScales.of(grid, h, speed(t), viscosity, max(float(np.max(np.abs(pressure))), 1.0))
+    # With little sliding the squeeze sets the flux scale: the storage rate at the new gap
+    # with the previous fill.
+    squeeze = rate * grid.volumes * fill * h + history
+    scales = dataclasses.replace(scales, flux=max(scales.flux, float(np.max(np.abs(squeeze[1:-1])))))
+    return _FilmProblem(grid, h, speed(t), viscosity, gap, model, scales, rate=rate, history=history)
+
+
+@dataclass
+class _TransientRecord:
+    """What :func:`solve_transient` keeps of the times solved so far, one entry per time.
+
+    ``pressures`` [Pa] and ``fills`` [-], each (N,); ``inflow`` and ``outflow`` [m^2/s] the first
+    and last face fluxes; ``errors`` [m^2/s] the steps' mass balances (0 at the start);
+    ``stored_history`` the interior stored volumes (N - 2,) [m^2] of the last two times, oldest
+    first: all that BDF2 reads.
+    """
+
+    pressures: list[NDArray]
+    fills: list[NDArray]
+    stored_history: list[NDArray]
+    inflow: list[float]
+    outflow: list[float]
+    errors: list[float]
+
+    def add(self, system: FilmSystem, pressure: NDArray, fill: NDArray, rate: float, history: NDArray) -> None:
+        """Append a solved step: its assembled ``system``, ``pressure`` and ``fill``, BDF ``rate`` and ``history``."""
+        interior = slice(1, -1)
+        stored = system.stored[interior]
+        rate_of_storage = rate * stored + history[interior]
+        self.errors.append(float(rate_of_storage.sum() + system.flux[-1] - system.flux[0]))
+        self.pressures.append(pressure)
+        self.fills.append(fill)
+        self.stored_history = [*self.stored_history[-1:], stored]
+        self.inflow.append(system.flux[0])
+        self.outflow.append(system.flux[-1])
+
+    def film(self, times: NDArray, grid: FilmGrid, gap_at: Callable[[float], NDArray]) -> TransientFilm:
+        """The :class:`TransientFilm` of all the ``times`` [s] (T,)."""
+        interior = slice(1, -1)
+        stored = [
+            grid.volumes[interior] @ (f[interior] * gap_at(t)[interior]) for f, t in zip(self.fills, times, strict=True)
+        ]
+        return TransientFilm(
+            times=times,
+            pressure=np.array(self.pressures),
+            fill=np.array(self.fills),
+            stored=np.array(stored),
+            inflow=np.array(self.inflow),
+            outflow=np.array(self.outflow),
+            mass_error=np.array(self.errors),
+        )
+
+
 def solve_transient(
     x: ArrayLike,
     times: ArrayLike,
@@ -608,67 +728,41 @@ def solve_transient(
     solver use the same weights (hifi_solver.integration.bdf_weights). ``tolerance`` and
     ``max_iterations`` hold for every step's Newton solve, as in :func:`solve_stationary`.
     """
-    from hifi_solver.integration import MAX_STEP_RATIO, bdf_weights
+    from hifi_solver.integration import bdf_weights
 
-    times = np.asarray(times, dtype=float)
-    steps = np.diff(times)
-    _require(times.ndim == 1 and times.size >= 2 and bool(np.all(steps > 0)), "times", "not increasing",
-             "at least two increasing times")  # fmt: skip
-    _require(bool(np.all(steps[1:] / steps[:-1] <= MAX_STEP_RATIO)), "times", "step ratio above 2",
-             "step ratios at most 2 (BDF2 stability)")  # fmt: skip
-    p_start, p_end = pressure_ends(times[0])
-    first = solve_stationary(x, gap_at(times[0]), speed=speed(times[0]), viscosity=viscosity, cavitation=cavitation,
-                             beta=beta, alpha=alpha, p_start=p_start, p_end=p_end, tolerance=tolerance,
-                             max_iterations=max_iterations)  # fmt: skip
-    grid = FilmGrid(np.asarray(x, dtype=float))
-    viscosity = _node_array("viscosity", viscosity, grid.size)
-    model = cavitation_model(cavitation, _film_parameters(beta, alpha),
-                             pressure_scale=max(float(np.max(first.pressure)), 1.0))  # fmt: skip
+    times, steps = _check_times(times)
+    first, grid, viscosity, model = _initial_film(
+        x, times[0], gap_at, speed=speed, viscosity=viscosity, cavitation=cavitation, beta=beta, alpha=alpha,
+        pressure_ends=pressure_ends, tolerance=tolerance, max_iterations=max_iterations,
+    )  # fmt: skip
     gap = SmoothGap()
-    pressures, fills = [first.pressure], [first.fill]
     interior = slice(1, -1)
-    stored_history = [grid.volumes[interior] * first.fill[interior] * gap_at(times[0])[interior]]
-    inflow, outflow, errors = [first.face_flux[0]], [first.face_flux[-1]], [0.0]
-    stored_totals = [float(stored_history[0].sum())]
+    record = _TransientRecord(
+        pressures=[first.pressure],
+        fills=[first.fill],
+        stored_history=[grid.volumes[interior] * first.fill[interior] * gap_at(times[0])[interior]],
+        inflow=[first.face_flux[0]],
+        outflow=[first.face_flux[-1]],
+        errors=[0.0],
+    )
     for n in range(1, times.size):
-        t, dt = times[n], steps[n - 1]
-        weights = bdf_weights(dt, steps[n - 2] if n >= 2 else None)
-        history = np.zeros(grid.size)
-        history[interior] = sum(w * m for w, m in zip(weights[1:], stored_history[::-1], strict=False))
+        t = times[n]
+        weights = bdf_weights(steps[n - 1], steps[n - 2] if n >= 2 else None)
+        history = _bdf_history(weights, record.stored_history, grid.size)
         h = gap_at(t)
-        pressure = pressures[-1].copy()
+        pressure = record.pressures[-1].copy()
         pressure[0], pressure[-1] = pressure_ends(t)
-        scales = _FilmScales.of(grid, h, speed(t), viscosity, max(float(np.max(np.abs(pressure))), 1.0))
-        # With little sliding the squeeze sets the flux scale: the storage rate at the new gap
-        # with the previous fill.
-        squeeze = weights[0] * grid.volumes * fills[-1] * h + history
-        scales = dataclasses.replace(scales, flux=max(scales.flux, float(np.max(np.abs(squeeze[interior])))))
-        problem = _FilmProblem(grid, h, speed(t), viscosity, gap, model, scales, rate=weights[0], history=history)
+        fill = record.fills[-1]
+        problem = _step_problem(
+            grid, t, h, pressure, fill, weights[0], history, speed=speed, viscosity=viscosity, gap=gap, model=model
+        )
         try:
-            pressure, fill, _, _ = _solve_with_continuation(problem, pressure, fills[-1], tolerance, max_iterations)
+            pressure, fill, _, _ = _solve_with_continuation(problem, pressure, fill, tolerance, max_iterations)
         except _NotConverged as error:
             raise RuntimeError(f"step {n} at t = {t:g} s: {error}") from None
         system = problem.assemble(pressure, fill if model.complementarity else None)
-        stored = system.stored[interior]
-        rate_of_storage = weights[0] * stored + history[interior]
-        errors.append(float(rate_of_storage.sum() + system.flux[-1] - system.flux[0]))
-        pressures.append(pressure)
-        fills.append(fill)
-        stored_history = [*stored_history[-1:], stored]
-        stored_totals.append(float(stored.sum()))
-        inflow.append(system.flux[0])
-        outflow.append(system.flux[-1])
-    return TransientFilm(
-        times=times,
-        pressure=np.array(pressures),
-        fill=np.array(fills),
-        stored=np.array(
-            [grid.volumes[interior] @ (f[interior] * gap_at(t)[interior]) for f, t in zip(fills, times, strict=True)]
-        ),
-        inflow=np.array(inflow),
-        outflow=np.array(outflow),
-        mass_error=np.array(errors),
-    )
+        record.add(system, pressure, fill, weights[0], history)
+    return record.film(times, grid, gap_at)
 
 
 # -- the groove flank squeeze film ------------------------------------------------------------------

@@ -240,6 +240,100 @@ def triangle_estimate(
     return float(np.sum(cell[0] * cell[1] / (math.sqrt(3) / 4 * spacing**2)))
 
 
+def _merged_pieces(chains: list[np.ndarray], scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct points (m, 2) [m] of the discretised segments ``chains`` and their pieces (k, 2) as point indices.
+
+    ``scale`` [m] is the profile's size: points closer than 1e-9 of it are one point.
+    """
+    # Shared segment ends are given with the same coordinates; rounding merges them robustly.
+    key = np.round(np.concatenate(chains) / (1e-9 * scale)).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.ravel()
+    fixed = np.concatenate(chains)[first]
+    piece_ids, offset = [], 0
+    for chain in chains:
+        ids = inverse[offset : offset + len(chain)]
+        piece_ids.append(np.column_stack((ids[:-1], ids[1:])))
+        offset += len(chain)
+    return fixed, np.concatenate(piece_ids)
+
+
+def _graded_lattice(grading: _Grading, polygon: np.ndarray, size: float, levels: int) -> np.ndarray:
+    """Hexagonal lattice points (n, 2) [m] inside ``polygon`` (m, 2), each from the lattice of its own level.
+
+    Level k's lattice has spacing ``size`` 2^k [m].
+    """
+    from scipy.spatial import cKDTree
+
+    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
+    lattice = np.zeros((0, 2))
+    for k in range(levels + 1):
+        h = size * 2.0**k
+        rows = np.arange(lo[1], hi[1] + h, h * math.sqrt(3) / 2)
+        cols = np.arange(lo[0] - h, hi[0] + h, h)
+        shift = 0.5 * h * (np.arange(len(rows)) % 2)
+        points = np.column_stack(((cols[None, :] + shift[:, None]).ravel(), np.repeat(rows, len(cols))))
+        points = points[grading.may_be_on(points, k)]
+        points = points[grading.level(points) == k]
+        points = points[_inside(points, polygon)]
+        if len(lattice) and len(points):
+            # Where a coarser lattice meets a finer one, points closer than 0.7 of the coarse
+            # spacing to a finer point would make slivers.
+            near, _ = cKDTree(lattice).query(points)
+            points = points[near > 0.7 * h]
+        lattice = np.concatenate((lattice, points))
+    return lattice
+
+
+def _clear_of_pieces(lattice: np.ndarray, grading: _Grading, fixed: np.ndarray, pieces: np.ndarray) -> np.ndarray:
+    """The ``lattice`` points (n, 2) [m] that keep the clearance (``_LATTICE_CLEARANCE``) from every piece.
+
+    ``pieces`` (k, 2) are index pairs into the segment points ``fixed`` (m, 2) [m].
+    """
+    from scipy.spatial import cKDTree
+
+    starts, ends = fixed[pieces[:, 0]], fixed[pieces[:, 1]]
+    lengths = np.hypot(*(ends - starts).T)
+    own = grading.spacing(lattice)
+    reach = _LATTICE_CLEARANCE * max(float(lengths.max()), float(own.max())) + float(lengths.max()) / 2
+    candidates = cKDTree((starts + ends) / 2).query_ball_point(lattice, reach)
+    point = np.repeat(np.arange(len(lattice)), [len(c) for c in candidates])
+    piece = np.concatenate([np.asarray(c, dtype=int) for c in candidates] + [np.zeros(0, dtype=int)])
+    d = ends[piece] - starts[piece]
+    t = np.clip(np.einsum("ij,ij->i", lattice[point] - starts[piece], d) / lengths[piece] ** 2, 0.0, 1.0)
+    gap = np.hypot(*(lattice[point] - starts[piece] - t[:, None] * d).T)
+    # the clearance holds for each piece against the larger of its length and the point's spacing
+    too_close = gap <= _LATTICE_CLEARANCE * np.maximum(lengths[piece], own[point])
+    keep = np.bincount(point[too_close], minlength=len(lattice)) == 0
+    return lattice[keep]
+
+
+def _triangulate(nodes: np.ndarray, polygon: np.ndarray, size: float) -> np.ndarray:
+    """Delaunay triangles (m, 3) of ``nodes`` (n, 2) [m] inside ``polygon``, counter-clockwise.
+
+    Raises RuntimeError for a degenerate triangle (area below 1e-12 ``size``^2) or an unused node.
+    """
+    triangles = Delaunay(nodes).simplices
+    centroids = nodes[triangles].mean(axis=1)
+    triangles = triangles[_inside(centroids, polygon)]
+    signed = _signed_areas(nodes, triangles)
+    if np.any(np.abs(signed) <= 1e-12 * size**2) or len(np.unique(triangles)) < len(nodes):
+        # A flat triangle or a point Qhull left out (collinear input) would leave a hanging node.
+        raise RuntimeError("mesh has a degenerate triangle or an unused point; change the mesh size slightly")
+    triangles[signed < 0] = triangles[signed < 0][:, [0, 2, 1]]
+    return triangles
+
+
+def _check_conforming(triangles: np.ndarray, pieces: np.ndarray, count: int) -> None:
+    """Raises RuntimeError unless every piece (k, 2) is an edge of the triangles (m, 3) on ``count`` nodes."""
+    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
+    sorted_pieces = np.sort(pieces, axis=1)
+    # an edge (a, b), a < b, as the one integer a * count + b
+    missing = ~np.isin(sorted_pieces[:, 0] * count + sorted_pieces[:, 1], edges[:, 0] * count + edges[:, 1])
+    if np.any(missing):
+        raise RuntimeError(f"mesh does not conform: {missing.sum()} boundary/interface pieces are not mesh edges")
+
+
 def mesh_profile(
     boundary: Sequence[Segment],
     interfaces: Sequence[Segment],
@@ -259,78 +353,19 @@ def mesh_profile(
     coarsest level on the boundary's arcs (see :class:`_Grading`). Raises ValueError for a non-positive
     size or negative levels, RuntimeError if a segment piece is not a mesh edge.
     """
-    from scipy.spatial import cKDTree
-
     if not size > 0:
         raise ValueError(f"size = {size!r} is not allowed: expected a mesh size > 0 m")
     if levels < 0 or (levels > 0 and not refine):
         raise ValueError(f"levels = {levels!r} is not allowed: expected >= 0, and refine boxes when > 0")
     grading = _Grading(boundary, size, refine, levels, arc_level)
-    level, spacing = grading.level, grading.spacing
-    chains = _discretise([*boundary, *interfaces], spacing)
+    chains = _discretise([*boundary, *interfaces], grading.spacing)
     outline = chains[: len(boundary)]
     polygon = np.concatenate([pts[:-1] for pts in outline])
-    scale = float(np.max(np.ptp(polygon, axis=0)))
-    # Shared segment ends are given with the same coordinates; rounding merges them robustly.
-    key = np.round(np.concatenate(chains) / (1e-9 * scale)).astype(np.int64)
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.ravel()
-    fixed = np.concatenate(chains)[first]
-    piece_ids, offset = [], 0
-    for chain in chains:
-        ids = inverse[offset : offset + len(chain)]
-        piece_ids.append(np.column_stack((ids[:-1], ids[1:])))
-        offset += len(chain)
-    pieces = np.concatenate(piece_ids)
-    starts, ends = fixed[pieces[:, 0]], fixed[pieces[:, 1]]
-    lengths = np.hypot(*(ends - starts).T)
-
-    lo, hi = polygon.min(axis=0), polygon.max(axis=0)
-    lattice = np.zeros((0, 2))
-    for k in range(levels + 1):
-        h = size * 2.0**k
-        rows = np.arange(lo[1], hi[1] + h, h * math.sqrt(3) / 2)
-        cols = np.arange(lo[0] - h, hi[0] + h, h)
-        shift = 0.5 * h * (np.arange(len(rows)) % 2)
-        points = np.column_stack(((cols[None, :] + shift[:, None]).ravel(), np.repeat(rows, len(cols))))
-        points = points[grading.may_be_on(points, k)]
-        points = points[level(points) == k]
-        points = points[_inside(points, polygon)]
-        if len(lattice) and len(points):
-            # Where a coarser lattice meets a finer one, points closer than 0.7 of the coarse
-            # spacing to a finer point would make slivers.
-            near, _ = cKDTree(lattice).query(points)
-            points = points[near > 0.7 * h]
-        lattice = np.concatenate((lattice, points))
-    own = spacing(lattice)
-    reach = _LATTICE_CLEARANCE * max(float(lengths.max()), float(own.max())) + float(lengths.max()) / 2
-    candidates = cKDTree((starts + ends) / 2).query_ball_point(lattice, reach)
-    point = np.repeat(np.arange(len(lattice)), [len(c) for c in candidates])
-    piece = np.concatenate([np.asarray(c, dtype=int) for c in candidates] + [np.zeros(0, dtype=int)])
-    d = ends[piece] - starts[piece]
-    t = np.clip(np.einsum("ij,ij->i", lattice[point] - starts[piece], d) / lengths[piece] ** 2, 0.0, 1.0)
-    gap = np.hypot(*(lattice[point] - starts[piece] - t[:, None] * d).T)
-    # the clearance holds for each piece against the larger of its length and the point's spacing
-    too_close = gap <= _LATTICE_CLEARANCE * np.maximum(lengths[piece], own[point])
-    keep = np.bincount(point[too_close], minlength=len(lattice)) == 0
-    lattice = lattice[keep]
-
+    fixed, pieces = _merged_pieces(chains, float(np.max(np.ptp(polygon, axis=0))))
+    lattice = _clear_of_pieces(_graded_lattice(grading, polygon, size, levels), grading, fixed, pieces)
     nodes = np.concatenate((fixed, lattice))
-    triangles = Delaunay(nodes).simplices
-    centroids = nodes[triangles].mean(axis=1)
-    triangles = triangles[_inside(centroids, polygon)]
-    signed = _signed_areas(nodes, triangles)
-    if np.any(np.abs(signed) <= 1e-12 * size**2) or len(np.unique(triangles)) < len(nodes):
-        # A flat triangle or a point Qhull left out (collinear input) would leave a hanging node.
-        raise RuntimeError("mesh has a degenerate triangle or an unused point; change the mesh size slightly")
-    triangles[signed < 0] = triangles[signed < 0][:, [0, 2, 1]]
-
-    edges = np.sort(np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), axis=1)
-    sorted_pieces = np.sort(pieces, axis=1)
-    count = len(nodes)  # an edge (a, b), a < b, as the one integer a * count + b
-    missing = ~np.isin(sorted_pieces[:, 0] * count + sorted_pieces[:, 1], edges[:, 0] * count + edges[:, 1])
-    if np.any(missing):
-        raise RuntimeError(f"mesh does not conform: {missing.sum()} boundary/interface pieces are not mesh edges")
+    triangles = _triangulate(nodes, polygon, size)
+    _check_conforming(triangles, pieces, len(nodes))
     return nodes.T.copy(), triangles.T.copy()
 
 

@@ -146,6 +146,141 @@ def _substrate(shape: tuple[int, int], pixel: tuple[float, float], e_star: float
     raise ValueError(f"boundary = {boundary!r} is not allowed: 'periodic' or 'free'")
 
 
+@dataclass(frozen=True)
+class _ContactProblem:
+    """The checked inputs of one :func:`solve_contact` call, shared by its solver runs.
+
+    ``heights`` [m] (n_x, n_y); ``area`` [m^2] of one pixel; ``hardness`` [Pa] or None;
+    ``tolerance`` [m] the penetration tolerance (None for a flat surface); ``separation`` [m] as
+    requested; ``solver`` ContactMechanics' constrained_conjugate_gradients.
+    """
+
+    heights: NDArray
+    substrate: Any
+    e_star: float
+    hardness: float | None
+    area: float
+    tolerance: float | None
+    separation: float
+    solver: Callable[..., Any]
+
+
+def _contact_problem(
+    heights: ArrayLike,
+    pixel_size: float | tuple[float, float],
+    separation: float,
+    *,
+    e_star: float,
+    hardness: float | None,
+    boundary: str,
+    substrate: object | None,
+) -> _ContactProblem:
+    """Checks the inputs of :func:`solve_contact` and builds the substrate unless one is given."""
+    from ContactMechanics.Optimization import constrained_conjugate_gradients
+
+    h, pixel = validate_heights(heights, pixel_size)
+    _check_material(e_star, hardness)
+    substrate = substrate if substrate is not None else _substrate(h.shape, pixel, e_star, boundary)
+    relief = float(h.max() - h.min())
+    return _ContactProblem(
+        heights=h,
+        substrate=substrate,
+        e_star=e_star,
+        hardness=hardness,
+        area=pixel[0] * pixel[1],
+        tolerance=PENETRATION_TOLERANCE * relief if relief > 0 else None,
+        separation=separation,
+        solver=constrained_conjugate_gradients,
+    )
+
+
+def _run_solver(problem: _ContactProblem, offset: float, initial: NDArray | None) -> Any:
+    """One constrained conjugate gradient run at the rigid ``offset`` [m]; raises _Stalled if it stops moving."""
+    tolerance, area = problem.tolerance, problem.area
+    return problem.solver(
+        problem.substrate,
+        problem.heights,
+        hardness=None if problem.hardness is None else problem.hardness * area,
+        offset=offset,
+        initial_displacements=initial,
+        pentol=tolerance,
+        forcetol=PRESSURE_TOLERANCE * problem.e_star * area,
+        maxiter=5000,
+        callback=None if tolerance is None else _stall_watch(tolerance),
+    )
+
+
+def _solve_at_offset(problem: _ContactProblem, offset: float, start: NDArray | None) -> tuple[Any, float]:
+    """The solver's converged result at the rigid ``offset`` [m] and the mean separation [m] it reaches.
+
+    ``start`` is a warm start (the solver's displacement field) or None; raises RuntimeError if
+    the solver stalls (also cold) or does not converge.
+    """
+    separation, h = problem.separation, problem.heights
+    try:
+        result = _run_solver(problem, offset, start)
+    except _Stalled:
+        result = None
+    if result is None and start is not None:
+        with contextlib.suppress(_Stalled):  # a stalled warm start (STALL_ITERATIONS): again, cold
+            result = _run_solver(problem, offset, None)
+    if result is None:
+        raise RuntimeError(f"contact solver stalled at separation {separation:g} m, also from a cold start")
+    if not result.success:
+        raise RuntimeError(
+            f"contact solver did not converge at separation {separation:g} m: {result.message} (max "
+            f"penetration {result.maxcv['max_pen']:.3g} m, pressure residual {result.maxcv['max_pres']:.3g} N)"
+        )
+    window = tuple(slice(0, n) for n in h.shape)
+    # The separation this state has: the mean of the gap, penetrations (plastic) included.
+    return result, float(np.mean(np.asarray(result.x)[window] - h - offset) + h.mean())
+
+
+def _remove_mean_deflection(problem: _ContactProblem, offset: float, result: Any, reached: float) -> tuple[float, Any]:
+    """The rigid offset [m] whose mean separation is the requested one, by a secant, and its solver result.
+
+    ``offset``, ``result`` and ``reached`` [m] are the first solve's; raises RuntimeError if 50
+    secant steps do not get there.
+    """
+    separation = problem.separation
+    # The solver's own accuracy: a mean gap is known to about the penetration tolerance.
+    step_tolerance = problem.tolerance if problem.tolerance else 1e-15
+    previous: tuple[float, float] | None = None
+    for _ in range(50):
+        error = reached - separation
+        if abs(error) <= step_tolerance:
+            break
+        if previous is None or previous[1] == error:
+            new_offset = offset + error
+        else:
+            new_offset = offset - error * (offset - previous[0]) / (error - previous[1])
+        previous = (offset, error)
+        offset = new_offset
+        result, reached = _solve_at_offset(problem, offset, np.asarray(result.x))
+    else:
+        raise RuntimeError(f"contact solver: mean deflection not removed at separation {separation:g} m")
+    return offset, result
+
+
+def _contact_solution(problem: _ContactProblem, result: Any, displacement: NDArray, offset: float) -> ContactSolution:
+    """The pressure [Pa], gap [m] and plastic fields of a converged solver result at the rigid ``offset`` [m]."""
+    h, hardness = problem.heights, problem.hardness
+    window = tuple(slice(0, n) for n in h.shape)  # the topography inside the free solver's padding
+    pressure = np.asarray(result.jac)[window] / problem.area
+    # A pixel that carries pressure is closed: the solver leaves it a gap of the order of its
+    # penetration tolerance (pm), either sign, which the flow factors would take for an open film
+    # (in s_c, at MIN_FILM thickness: half the contact pixels so, at random).
+    gap = np.where(pressure > 0, 0.0, np.clip(displacement[window] - h - offset, 0.0, None))
+    plastic = np.zeros(h.shape, dtype=bool) if hardness is None else pressure >= hardness * (1 - 1e-12)
+    return ContactSolution(
+        separation=float(problem.separation),
+        pressure=np.clip(pressure, 0.0, None),
+        gap=gap,
+        plastic=plastic,
+        iterations=int(result.nit),
+    )
+
+
 def solve_contact(
     heights: ArrayLike,
     pixel_size: float | tuple[float, float],
@@ -165,86 +300,19 @@ def solve_contact(
     for a nearby separation (the solver's displacement field and the mean deflection of the
     library's mean mode). Raises RuntimeError if the solver does not converge.
     """
-    from ContactMechanics.Optimization import constrained_conjugate_gradients
-
-    h, pixel = validate_heights(heights, pixel_size)
-    _check_material(e_star, hardness)
-    substrate = _substrate_cache if _substrate_cache is not None else _substrate(h.shape, pixel, e_star, boundary)
-    area = pixel[0] * pixel[1]
-    relief = float(h.max() - h.min())
-    tolerance = PENETRATION_TOLERANCE * relief if relief > 0 else None
-
-    def solve(offset: float, start: NDArray | None) -> tuple[Any, float]:
-        def run(initial: NDArray | None) -> Any:
-            return constrained_conjugate_gradients(
-                substrate,
-                h,
-                hardness=None if hardness is None else hardness * area,
-                offset=offset,
-                initial_displacements=initial,
-                pentol=tolerance,
-                forcetol=PRESSURE_TOLERANCE * e_star * area,
-                maxiter=5000,
-                callback=None if tolerance is None else _stall_watch(tolerance),
-            )
-
-        try:
-            result = run(start)
-        except _Stalled:
-            result = None
-        if result is None and start is not None:
-            with contextlib.suppress(_Stalled):  # a stalled warm start (STALL_ITERATIONS): again, cold
-                result = run(None)
-        if result is None:
-            raise RuntimeError(f"contact solver stalled at separation {separation:g} m, also from a cold start")
-        if not result.success:
-            raise RuntimeError(
-                f"contact solver did not converge at separation {separation:g} m: {result.message} (max "
-                f"penetration {result.maxcv['max_pen']:.3g} m, pressure residual {result.maxcv['max_pres']:.3g} N)"
-            )
-        window = tuple(slice(0, n) for n in h.shape)
-        # The separation this state has: the mean of the gap, penetrations (plastic) included.
-        return result, float(np.mean(np.asarray(result.x)[window] - h - offset) + h.mean())
-
+    problem = _contact_problem(
+        heights, pixel_size, separation, e_star=e_star, hardness=hardness, boundary=boundary, substrate=_substrate_cache
+    )
     # Periodic: the library's mean-mode stiffness adds a uniform deflection u0 to the zero-mean
     # solution, which is that solution at separation u0 - offset; a secant on the offset finds
     # the one whose separation is the requested one (the mean deflection is smooth in it).
     start, mean_deflection = warm_start if warm_start is not None else (None, 0.0)
     offset = mean_deflection - separation
-    result, reached = solve(offset, start)
+    result, reached = _solve_at_offset(problem, offset, start)
     if boundary == "periodic":
-        # The solver's own accuracy: a mean gap is known to about the penetration tolerance.
-        step_tolerance = tolerance if tolerance else 1e-15
-        previous: tuple[float, float] | None = None
-        for _ in range(50):
-            error = reached - separation
-            if abs(error) <= step_tolerance:
-                break
-            if previous is None or previous[1] == error:
-                new_offset = offset + error
-            else:
-                new_offset = offset - error * (offset - previous[0]) / (error - previous[1])
-            previous = (offset, error)
-            offset = new_offset
-            result, reached = solve(offset, np.asarray(result.x))
-        else:
-            raise RuntimeError(f"contact solver: mean deflection not removed at separation {separation:g} m")
-    window = tuple(slice(0, n) for n in h.shape)  # the topography inside the free solver's padding
+        offset, result = _remove_mean_deflection(problem, offset, result, reached)
     displacement = np.asarray(result.x)
-    pressure = np.asarray(result.jac)[window] / area
-    # A pixel that carries pressure is closed: the solver leaves it a gap of the order of its
-    # penetration tolerance (pm), either sign, which the flow factors would take for an open film
-    # (in s_c, at MIN_FILM thickness: half the contact pixels so, at random).
-    gap = np.where(pressure > 0, 0.0, np.clip(displacement[window] - h - offset, 0.0, None))
-    plastic = np.zeros(h.shape, dtype=bool) if hardness is None else pressure >= hardness * (1 - 1e-12)
-    solution = ContactSolution(
-        separation=float(separation),
-        pressure=np.clip(pressure, 0.0, None),
-        gap=gap,
-        plastic=plastic,
-        iterations=int(result.nit),
-    )
-    return solution, (displacement, offset + separation)
+    return _contact_solution(problem, result, displacement, offset), (displacement, offset + separation)
 
 
 @dataclass(frozen=True)

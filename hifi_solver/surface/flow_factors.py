@@ -30,12 +30,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hifi_solver.surface.contact import ContactCurve, check_separations
 from hifi_solver.surface.topography import validate_heights
+
+if TYPE_CHECKING:  # scipy is imported where it is used: importing this module stays cheap
+    from scipy.sparse import csc_matrix
 
 __all__ = ["FlowFactors", "cell_flow_factors", "compute_flow_factors"]
 
@@ -45,7 +49,7 @@ __all__ = ["FlowFactors", "cell_flow_factors", "compute_flow_factors"]
 # is a named parameter.
 MIN_FILM = 10e-9
 
-# Faces conducting less than this share of the best face are closed (see cell_flow_factors).
+# Faces conducting less than this share of the best face are closed (see _open_faces).
 CLOSED_FACE = 1e-12
 
 
@@ -79,37 +83,33 @@ def _face_values(g_here: NDArray, g_next: NDArray) -> tuple[NDArray, NDArray]:
     return conductance, couette
 
 
-def cell_flow_factors(
-    gap: ArrayLike, pixel_size: float | tuple[float, float], *, min_film: float = MIN_FILM
-) -> dict[str, float]:
-    """Flow and shear factors of one periodic gap field ``gap`` [m] (n_x, n_y), >= 0, zero where closed.
+def _open_faces(g: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """Face conductances kx, ky and Couette gaps gx of a scaled gap ``g`` (n_x, n_y), near-closed faces zeroed.
 
-    Returns a11, a22 [m^3], b12, mean_gap, shear_p [m], shear_c [1/m] and open_fraction [-].
+    The x faces lie between [i, j] and [i + 1, j], the y faces between [i, j] and [i, j + 1]
+    (periodic); all three arrays have the shape of ``g``, in its units (k ~ g^3).
     """
-    import scipy.sparse as sparse
-    from scipy.sparse.csgraph import connected_components
-    from scipy.sparse.linalg import splu
-
-    g, (dx, dy) = validate_heights(gap, pixel_size)
-    if np.any(g < 0):
-        raise ValueError(f"gap has negative values (min {g.min():.3g} m): a gap field is >= 0, zero where closed")
-    if not min_film > 0:
-        raise ValueError(f"min_film = {min_film!r} is not allowed: must be > 0 [m]")
-    scale = float(g.max())
-    if scale == 0.0:  # fully closed: nothing flows, no fluid shear
-        return dict.fromkeys(("a11", "a22", "b12", "mean_gap", "shear_p", "shear_c", "open_fraction"), 0.0)
-    # Solved in units of the largest gap and the pixel length dx, scaled back at the end.
-    g = g / scale
-    aspect = dy / dx
-    nx, ny = g.shape
-    n = g.size
-    index = np.arange(n).reshape(nx, ny)
     kx, gx = _face_values(g, np.roll(g, -1, axis=0))  # face between [i, j] and [i + 1, j]
     ky, _ = _face_values(g, np.roll(g, -1, axis=1))  # face between [i, j] and [i, j + 1]
     # A face conducting less than this share of the best one is closed: its flow is below the
     # round-off of the cell's mean flow, and keeping it would leave near-singular pivots.
     closed = CLOSED_FACE * max(kx.max(), ky.max())
-    kx, gx, ky = np.where(kx > closed, kx, 0.0), np.where(kx > closed, gx, 0.0), np.where(ky > closed, ky, 0.0)
+    return np.where(kx > closed, kx, 0.0), np.where(kx > closed, gx, 0.0), np.where(ky > closed, ky, 0.0)
+
+
+def _pinned_system(kx: NDArray, ky: NDArray, aspect: float) -> tuple[csc_matrix, NDArray]:
+    """The corrector operator (n, n) with one pinned value per cluster, CSC, and ``keep`` (n,): 0 on the pinned rows.
+
+    ``kx``, ``ky`` the face conductances (n_x, n_y); ``aspect`` dy / dx [-]. Pixels are linked
+    by their open faces; each connected cluster of open pixels, and each closed pixel, gets one
+    pinned (identity) row so that the system is not singular.
+    """
+    import scipy.sparse as sparse
+    from scipy.sparse.csgraph import connected_components
+
+    nx, ny = kx.shape
+    n = kx.size
+    index = np.arange(n).reshape(nx, ny)
     east, north = np.roll(index, -1, axis=0).ravel(), np.roll(index, -1, axis=1).ravel()
     here = index.ravel()
     wx, wy = kx.ravel(), ky.ravel() / aspect**2
@@ -125,27 +125,56 @@ def cell_flow_factors(
     keep = np.ones(n)
     keep[first] = 0.0
     pin = sparse.diags(keep)
-    system = (pin @ laplacian @ pin + sparse.diags(1.0 - keep)).tocsc()
+    return (pin @ laplacian @ pin + sparse.diags(1.0 - keep)).tocsc(), keep
 
-    def divergence_x(face: NDArray) -> NDArray:
-        return (face - np.roll(face, 1, axis=0)).ravel()
 
-    def divergence_y(face: NDArray) -> NDArray:
-        return ((face - np.roll(face, 1, axis=1)) / aspect).ravel()
+def _divergence_x(face: NDArray) -> NDArray:
+    """Net outflow through the x faces of each pixel, flattened to (n,)."""
+    return (face - np.roll(face, 1, axis=0)).ravel()
 
-    rhs = np.column_stack([divergence_x(kx), divergence_y(ky), -divergence_x(gx)]) * keep[:, None]
+
+def _divergence_y(face: NDArray, aspect: float) -> NDArray:
+    """Net outflow through the y faces of each pixel, in units of dx, flattened to (n,)."""
+    return ((face - np.roll(face, 1, axis=1)) / aspect).ravel()
+
+
+def _gradient_x(chi: NDArray) -> NDArray:
+    """Difference of a pixel field across each x face (to the pixel at i + 1), per pixel length."""
+    return np.roll(chi, -1, axis=0) - chi
+
+
+def _correctors(kx: NDArray, gx: NDArray, ky: NDArray, aspect: float) -> tuple[NDArray, NDArray, NDArray]:
+    """The cell correctors chi_p, chi_q, chi_c (n_x, n_y) of the three cell problems (module docstring)."""
+    from scipy.sparse.linalg import splu
+
+    system, keep = _pinned_system(kx, ky, aspect)
+    rhs = np.column_stack([_divergence_x(kx), _divergence_y(ky, aspect), -_divergence_x(gx)]) * keep[:, None]
     # The pinned system is symmetric positive definite: no pivoting is needed, and a symmetric
     # fill-reducing ordering keeps the factor small (partial pivoting can cost 30x here).
     factor = splu(system, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     solution = factor.solve(rhs)
-    chi_p, chi_q, chi_c = (solution[:, m].reshape(nx, ny) for m in range(3))
+    chi_p, chi_q, chi_c = (solution[:, m].reshape(kx.shape) for m in range(3))
+    return chi_p, chi_q, chi_c
 
-    def gradient_x(chi: NDArray) -> NDArray:
-        return np.roll(chi, -1, axis=0) - chi
 
-    poiseuille_x = kx * (1 + gradient_x(chi_p))  # x-face flux of the chi_p problem
+def _homogenised(
+    g: NDArray,
+    faces: tuple[NDArray, NDArray, NDArray],
+    chi: tuple[NDArray, NDArray, NDArray],
+    *,
+    aspect: float,
+    scale: float,
+    min_film: float,
+) -> dict[str, float]:
+    """:func:`cell_flow_factors`' result from the scaled gap ``g``, its faces (kx, gx, ky) and correctors.
+
+    ``g`` and the faces are in units of ``scale`` [m], the largest gap; the factors returned are in SI.
+    """
+    kx, gx, ky = faces
+    chi_p, chi_q, chi_c = chi
+    poiseuille_x = kx * (1 + _gradient_x(chi_p))  # x-face flux of the chi_p problem
     poiseuille_y = ky * (1 + (np.roll(chi_q, -1, axis=1) - chi_q) / aspect)
-    couette_x = gx - kx * gradient_x(chi_c)
+    couette_x = gx - kx * _gradient_x(chi_c)
 
     # Half-cell stresses on the smooth face: with a face flux Q in a half cell of gap g,
     # g (1 + chi_p') = Q / g^2 and g chi_c' = 1/g - B / g^2.
@@ -165,6 +194,29 @@ def cell_flow_factors(
         "shear_c": shear_c / scale,
         "open_fraction": float(open_pixels.mean()),
     }
+
+
+def cell_flow_factors(
+    gap: ArrayLike, pixel_size: float | tuple[float, float], *, min_film: float = MIN_FILM
+) -> dict[str, float]:
+    """Flow and shear factors of one periodic gap field ``gap`` [m] (n_x, n_y), >= 0, zero where closed.
+
+    Returns a11, a22 [m^3], b12, mean_gap, shear_p [m], shear_c [1/m] and open_fraction [-].
+    """
+    g, (dx, dy) = validate_heights(gap, pixel_size)
+    if np.any(g < 0):
+        raise ValueError(f"gap has negative values (min {g.min():.3g} m): a gap field is >= 0, zero where closed")
+    if not min_film > 0:
+        raise ValueError(f"min_film = {min_film!r} is not allowed: must be > 0 [m]")
+    scale = float(g.max())
+    if scale == 0.0:  # fully closed: nothing flows, no fluid shear
+        return dict.fromkeys(("a11", "a22", "b12", "mean_gap", "shear_p", "shear_c", "open_fraction"), 0.0)
+    # Solved in units of the largest gap and the pixel length dx, scaled back at the end.
+    g = g / scale
+    aspect = dy / dx
+    faces = _open_faces(g)
+    chi = _correctors(*faces, aspect)
+    return _homogenised(g, faces, chi, aspect=aspect, scale=scale, min_film=min_film)
 
 
 def compute_flow_factors(

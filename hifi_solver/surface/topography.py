@@ -169,6 +169,99 @@ class ScanMetadataMissing(ValueError):
         self.field = field
 
 
+def _check_read_arguments(
+    path: Path, *, sliding_axis: int, detrend: str, pixel_size: float | None, physical_sizes: tuple[float, float] | None
+) -> None:
+    """Raises ValueError for a missing file or a bad argument of :func:`read_height_map`."""
+    if not path.is_file():
+        raise ValueError(f"surface file {str(path)!r} does not exist")
+    if sliding_axis not in (0, 1):
+        raise ValueError(f"sliding_axis = {sliding_axis!r} is not allowed: 0 or 1")
+    if detrend not in ("center", "height", "curvature"):
+        raise ValueError(f"detrend = {detrend!r} is not allowed: one of 'center', 'height', 'curvature'")
+    if pixel_size is not None and not (isinstance(pixel_size, (int, float)) and math.isfinite(pixel_size)
+                                       and pixel_size > 0):  # fmt: skip
+        raise ValueError(f"pixel_size = {pixel_size!r} is not allowed: a positive length [m]")
+    if pixel_size is not None and physical_sizes is not None:
+        raise ValueError("give pixel_size or physical_sizes, not both")
+
+
+def _check_scan_metadata(
+    path: Path,
+    channel: Any,
+    *,
+    physical_sizes: tuple[float, float] | None,
+    pixel_size: float | None,
+    unit: str | None,
+) -> tuple[float, ...] | None:
+    """The scan's physical sizes [m] to give the reader (None: the file's own), checked against what it stores.
+
+    Raises ValueError for a line scan or a size or unit given for a file that stores its own,
+    ScanMetadataMissing for one the file lacks and the caller did not give.
+    """
+    if channel.dim != 2:
+        raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
+    stored_sizes = channel.physical_sizes is not None and all(s is not None for s in channel.physical_sizes)
+    if pixel_size is not None:
+        physical_sizes = tuple(float(n) * pixel_size for n in channel.nb_grid_pts)
+    if stored_sizes and physical_sizes is not None:
+        raise ValueError(f"surface file {str(path)!r} stores its own size ({channel.physical_sizes[0]:g} x "
+                         f"{channel.physical_sizes[1]:g} {channel.unit}): leave the pixel size out")  # fmt: skip
+    if not stored_sizes and physical_sizes is None:
+        raise ScanMetadataMissing("pixel_size", f"surface file {str(path)!r} does not store its pixel size "
+                                  "(e.g. a plain matrix of heights): give pixel_size [m]")  # fmt: skip
+    if channel.unit is not None and unit is not None:
+        raise ValueError(f"surface file {str(path)!r} stores its own unit ({channel.unit!r}): leave the unit out")
+    if channel.unit is None and unit is None:
+        raise ScanMetadataMissing("unit", f"surface file {str(path)!r} does not say the unit of its heights: "
+                                  "give unit (e.g. 'um')")  # fmt: skip
+    return physical_sizes
+
+
+def _reader_options(channel: Any, physical_sizes: tuple[float, ...] | None, unit: str | None) -> dict[str, Any]:
+    """SurfaceTopography.read_topography's ``unit`` and ``physical_sizes`` (from metres) for what the file lacks."""
+    from SurfaceTopography.Support.UnitConversion import get_unit_conversion_factor
+
+    options: dict[str, Any] = {}
+    if unit is not None:
+        try:
+            per_metre = get_unit_conversion_factor("m", unit)
+        except Exception:  # an unknown unit name
+            raise ValueError(f"unit = {unit!r} is not allowed: a length unit such as 'm', 'mm', 'um', 'nm'") from None
+        options["unit"] = unit
+    if physical_sizes is not None:
+        # SurfaceTopography takes the lateral sizes in the unit of the heights (or the file's).
+        scale = per_metre if unit is not None else get_unit_conversion_factor("m", channel.unit)
+        options["physical_sizes"] = tuple(float(s) * scale for s in physical_sizes)
+    return options
+
+
+def _oriented_heights(
+    path: Path, topography: Any, *, detrend: str, sliding_axis: int
+) -> tuple[NDArray, tuple[float, float]]:
+    """The read scan's detrended heights [m], sliding direction along axis 0, and its pixel size (dx, dy) [m].
+
+    Raises ValueError for a line scan, undefined (NaN) pixels or heights that fail
+    :func:`validate_heights`, ScanMetadataMissing if the reader found no height unit.
+    """
+    if topography.dim != 2:
+        raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
+    if topography.has_undefined_data:
+        raise ValueError(f"surface file {str(path)!r} has undefined (NaN) pixels: fill or crop them first")
+    if topography.unit is None:
+        raise ScanMetadataMissing("unit", f"surface file {str(path)!r} does not say the unit of its heights: "
+                                  "give unit (e.g. 'um')")  # fmt: skip
+    topography = topography.to_unit("m").detrend(detrend)
+    heights = np.asarray(topography.heights(), dtype=float)
+    pixel = tuple(float(s) for s in topography.pixel_size)
+    if sliding_axis == 1:
+        heights, pixel = heights.T, pixel[::-1]
+    try:
+        return validate_heights(heights, pixel)
+    except ValueError as error:
+        raise ValueError(f"surface file {str(path)!r}: {error}") from None
+
+
 def read_height_map(
     path: str | os.PathLike[str],
     *,
@@ -193,17 +286,9 @@ def read_height_map(
     import SurfaceTopography
 
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"surface file {str(path)!r} does not exist")
-    if sliding_axis not in (0, 1):
-        raise ValueError(f"sliding_axis = {sliding_axis!r} is not allowed: 0 or 1")
-    if detrend not in ("center", "height", "curvature"):
-        raise ValueError(f"detrend = {detrend!r} is not allowed: one of 'center', 'height', 'curvature'")
-    if pixel_size is not None and not (isinstance(pixel_size, (int, float)) and math.isfinite(pixel_size)
-                                       and pixel_size > 0):  # fmt: skip
-        raise ValueError(f"pixel_size = {pixel_size!r} is not allowed: a positive length [m]")
-    if pixel_size is not None and physical_sizes is not None:
-        raise ValueError("give pixel_size or physical_sizes, not both")
+    _check_read_arguments(
+        path, sliding_axis=sliding_axis, detrend=detrend, pixel_size=pixel_size, physical_sizes=physical_sizes
+    )
     unreadable = (f"surface file {str(path)!r} cannot be read as a topography ({{}}); "
                   "expected a scan format SurfaceTopography reads")  # fmt: skip
     try:
@@ -211,55 +296,13 @@ def read_height_map(
     except Exception as error:  # the readers raise many kinds; all mean "not a readable scan"
         # The reader's own message is left out: it may quote the file's contents.
         raise ValueError(unreadable.format(type(error).__name__)) from None
-    if channel.dim != 2:
-        raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
-    stored_sizes = channel.physical_sizes is not None and all(s is not None for s in channel.physical_sizes)
-    if pixel_size is not None:
-        physical_sizes = tuple(float(n) * pixel_size for n in channel.nb_grid_pts)
-    if stored_sizes and physical_sizes is not None:
-        raise ValueError(f"surface file {str(path)!r} stores its own size ({channel.physical_sizes[0]:g} x "
-                         f"{channel.physical_sizes[1]:g} {channel.unit}): leave the pixel size out")  # fmt: skip
-    if not stored_sizes and physical_sizes is None:
-        raise ScanMetadataMissing("pixel_size", f"surface file {str(path)!r} does not store its pixel size "
-                                  "(e.g. a plain matrix of heights): give pixel_size [m]")  # fmt: skip
-    if channel.unit is not None and unit is not None:
-        raise ValueError(f"surface file {str(path)!r} stores its own unit ({channel.unit!r}): leave the unit out")
-    if channel.unit is None and unit is None:
-        raise ScanMetadataMissing("unit", f"surface file {str(path)!r} does not say the unit of its heights: "
-                                  "give unit (e.g. 'um')")  # fmt: skip
-    from SurfaceTopography.Support.UnitConversion import get_unit_conversion_factor
-
-    options: dict[str, Any] = {}
-    if unit is not None:
-        try:
-            per_metre = get_unit_conversion_factor("m", unit)
-        except Exception:  # an unknown unit name
-            raise ValueError(f"unit = {unit!r} is not allowed: a length unit such as 'm', 'mm', 'um', 'nm'") from None
-        options["unit"] = unit
-    if physical_sizes is not None:
-        # SurfaceTopography takes the lateral sizes in the unit of the heights (or the file's).
-        scale = per_metre if unit is not None else get_unit_conversion_factor("m", channel.unit)
-        options["physical_sizes"] = tuple(float(s) * scale for s in physical_sizes)
+    sizes = _check_scan_metadata(path, channel, physical_sizes=physical_sizes, pixel_size=pixel_size, unit=unit)
+    options = _reader_options(channel, sizes, unit)
     try:
         topography = SurfaceTopography.read_topography(str(path), **options)
     except Exception as error:
         raise ValueError(unreadable.format(type(error).__name__)) from None
-    if topography.dim != 2:
-        raise ValueError(f"surface file {str(path)!r} holds a line scan, not a 2D height map")
-    if topography.has_undefined_data:
-        raise ValueError(f"surface file {str(path)!r} has undefined (NaN) pixels: fill or crop them first")
-    if topography.unit is None:
-        raise ScanMetadataMissing("unit", f"surface file {str(path)!r} does not say the unit of its heights: "
-                                  "give unit (e.g. 'um')")  # fmt: skip
-    topography = topography.to_unit("m").detrend(detrend)
-    heights = np.asarray(topography.heights(), dtype=float)
-    pixel = tuple(float(s) for s in topography.pixel_size)
-    if sliding_axis == 1:
-        heights, pixel = heights.T, pixel[::-1]
-    try:
-        heights, pixel = validate_heights(heights, pixel)
-    except ValueError as error:
-        raise ValueError(f"surface file {str(path)!r}: {error}") from None
+    heights, pixel = _oriented_heights(path, topography, detrend=detrend, sliding_axis=sliding_axis)
     periodic = periodic_mirror(heights)
     return MeasuredSurface(
         heights=periodic - periodic.mean(),
