@@ -181,9 +181,15 @@ def write_test_figures(folder: Path, figures: Sequence[tuple[str, str, str]]) ->
     write_atomic(folder / "tests.md", test_figures_page(figures, page_stamp))
 
 
+def _named_first(folder: Path, suffix: str) -> list[Path]:
+    """A folder's files of ``suffix``, the one named like the folder (surrogate/surrogate.md) first."""
+    stem = folder.name.replace("-", "_")
+    return sorted(folder.glob(f"*{suffix}"), key=lambda p: (p.stem != stem, p.name))
+
+
 def _page_stamp(folder: Path) -> dict[str, Any]:
-    """The commit and solver version a folder's JSON files are stamped with (the first that says)."""
-    for path in sorted(folder.glob("*.json")):
+    """The commit and solver version a folder's JSON files are stamped with (the main page's first)."""
+    for path in _named_first(folder, ".json"):
         figures = json.loads(path.read_text())
         found = figures.get("stamp", figures)
         if found.get("commit") or found.get("solver_version"):
@@ -204,8 +210,7 @@ def index_page(out: Path) -> str:
         found = _page_stamp(folder)
         version = found.get("solver_version", "?")
         older = " (older solver)" if version != SOLVER_VERSION else ""
-        # The page named like its folder (surrogate/surrogate.md) before its others.
-        pages = sorted(folder.glob("*.md"), key=lambda p: (p.stem != folder.name.replace("-", "_"), p.name))
+        pages = _named_first(folder, ".md")
         link = f"[{folder.name}]({folder.name}/{pages[0].name})" if pages else folder.name
         commit = str(found.get("commit") or "?")[:12]
         if commit != "?" and not _git("cat-file", "-t", f"{commit}^{{commit}}"):

@@ -23,7 +23,6 @@ import argparse
 import itertools
 import json
 import math
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -111,11 +110,11 @@ def main() -> int:
     for label, curve in curves.items():
         points = sorted((int(k), v["fmep_total_median_relative_error"]) for k, v in curve.items())
         needed[label] = rows_to_reach(points, reference)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPOSITORY, capture_output=True,
-                            text=True).stdout.strip()  # fmt: skip
+    from dataset.store import git_commit
+
     result = {
         "benchmark": "gradient_training",
-        "commit": commit,
+        "commit": git_commit(),
         "solver_version": plain.info["solver_version"],
         "plain_dataset": {"path": str(args.plain), "digest": plain.info["dataset_digest"]},
         "sensitive_dataset": {
@@ -145,8 +144,8 @@ def markdown(result: dict) -> str:
     lines = [
         "# Gradient-enhanced training against plain (written by validation/gradient_training.py)",
         "",
-        f"Commit {result['commit']}, solver {result['solver_version']}; plain dataset {plain['path']} (digest "
-        f"{plain['digest'][:12]}), sensitivities {sensitive['path']} (digest {sensitive['digest'][:12]}). Test "
+        f"Commit {str(result['commit'])[:12]}, solver {result['solver_version']}; plain dataset {plain['path']} "
+        f"(digest {plain['digest'][:12]}), sensitivities {sensitive['path']} (digest {sensitive['digest'][:12]}). Test "
         "designs: the plain dataset's test split.",
         "",
         "| " + " | ".join(header) + " |",

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -88,7 +87,7 @@ def markdown(result: dict) -> str:
     lines = [
         "# The surrogate at scale (written by validation/surrogate_report.py)",
         "",
-        f"Commit {result['commit']}, solver {dataset['solver_version']}, dataset {dataset['path']} (digest "
+        f"Commit {str(result['commit'])[:12]}, solver {dataset['solver_version']}, dataset {dataset['path']} (digest "
         f"{dataset['digest'][:12]}): {evaluation['rows']['usable']} usable designs, "
         f"{evaluation['rows']['train']} train, {evaluation['rows']['validation']} validation, "
         f"{evaluation['rows']['calibration']} calibration, {evaluation['rows']['test_lhs']} test.",
@@ -134,11 +133,12 @@ def main() -> int:
         raise SystemExit(f"{args.train / 'evaluation.json'} has no learning curve: train with --full-evaluation")
     gradients = json.loads(args.gradients.read_text()) if args.gradients else None
     query = json.loads(args.query.read_text()) if args.query else None
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPOSITORY, capture_output=True,
-                            text=True).stdout.strip()  # fmt: skip
+    from dataset.store import git_commit
+
     table = checks(evaluation, gradients, query)
-    result = {"benchmark": "surrogate", "commit": commit, "checks": table, "evaluation": evaluation,
-              "gradients": gradients, "query": query}  # fmt: skip
+    solver_version = evaluation["dataset"]["solver_version"]
+    result = {"benchmark": "surrogate", "commit": git_commit(), "solver_version": solver_version, "checks": table,
+              "evaluation": evaluation, "gradients": gradients, "query": query}  # fmt: skip
     from hifi_solver.files import json_safe, write_atomic
 
     args.report.mkdir(parents=True, exist_ok=True)
