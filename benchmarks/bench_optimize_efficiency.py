@@ -168,12 +168,13 @@ def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequenc
     feasibility by the loop's own rule (pipelines.optimization.verdicts.judge), so that every arm is
     judged alike."""
     from pipelines.optimization.problem import Objective
+    from pipelines.optimization.record import Solve
     from pipelines.optimization.verdicts import judge
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
-    verified = {"ok": ok} | {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}
-    judged = judge(verified, tuple(Objective(name) for name in objectives), constraints)
-    return {name: judged[name] for name in objectives} | {"feasible": judged["feasible"], "ring": dict(ring)}
+    solve = Solve(ok, (), {name: [float(summary.get(name, math.nan))] for name in OUTPUTS})
+    verdict = judge(solve, tuple(Objective(name) for name in objectives), constraints)
+    return {name: verdict.objectives[name] for name in objectives} | {"feasible": verdict.feasible, "ring": dict(ring)}
 
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
@@ -406,7 +407,9 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
     from hifi_solver import simulate_cycle
     from hifi_solver.case import default_case
     from pipelines.optimization.problem import Objective
+    from pipelines.optimization.record import LoopDesign, Solve
     from pipelines.optimization.sqp import slsqp_view
+    from pipelines.optimization.verdicts import judge
 
     if simulate is not None:
         raise ValueError("slsqp_sensitivities needs the real solver (its gradients are the solver's tangent)")
@@ -440,9 +443,10 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
         found = result.sensitivities
         ok = bool(result.converged and found is not None and not found.failures)
         # SLSQP's view of the run, the loop's own (pipelines.optimization.sqp): one problem for both
-        design = {"unit": u, "verified": {"ok": ok}, "solver": {name: [values[name]] for name in OUTPUTS},
-                  "gradients": {name: [[found.derivatives[path][name] if ok else math.nan for path in paths]]
-                                for name in OUTPUTS}}  # fmt: skip
+        solve = Solve(ok, (), {name: [values[name]] for name in OUTPUTS},
+                      {name: [[found.derivatives[path][name] if ok else math.nan for path in paths]]
+                       for name in OUTPUTS})  # fmt: skip
+        design = LoopDesign(tuple(map(float, u)), solve, judge(solve, (Objective("fmep_total"),), constraints))
         entry = slsqp_view(design, Objective("fmep_total"), constraints, variables, scale)
         solved[u.tobytes()] = entry
         if len(history) % 10 == 0 or len(history) >= runs:
@@ -718,6 +722,7 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
     from hifi_solver.case import default_case
     from pipelines.optimization.loop import RECORD, LoopOptions, optimize
     from pipelines.optimization.problem import Objective
+    from pipelines.optimization.record import history as loop_history
 
     started, cpu = time.perf_counter(), time.process_time()
     store, uri = folder / "store", f"sqlite:///{folder / 'mlflow.db'}"
@@ -741,11 +746,10 @@ def run_loop(seed: int, budget: int, *, workers: int, simulate: Callable | None,
                            f"{record['constraints']}")  # fmt: skip
     default = {v.path: v.default for v in _ring_space().variables}
     history = [_judge({"status": "ok", "converged": 1} | reference, default, constraints, objectives)]
-    for entry in record["rounds"]:
-        for design in entry["designs"]:
-            if design.get("solved", True):
-                history.append({**{name: design["verified"][name] for name in objectives},
-                                "feasible": design["verified"]["feasible"], "ring": design["ring"]})  # fmt: skip
+    for design in loop_history(record):
+        if design.solved:
+            history.append({**{name: design.verdict.objectives[name] for name in objectives},
+                            "feasible": design.verdict.feasible, "ring": dict(design.proposal.ring)})  # fmt: skip
     return {"runs": history[:budget], "constraints": constraints, "dataset_runs": dataset_runs,
             "seconds": time.perf_counter() - started, "cpu_seconds": time.process_time() - cpu}  # fmt: skip
 

@@ -56,7 +56,8 @@ def _optimize(args: argparse.Namespace) -> int:
     except ValueError as error:
         raise UsageError(str(error)) from None
     if args.json:
-        print(json.dumps({"best": report.best, "improvement_over_default": report.improvement_over_default,
+        best = None if report.best is None else report.best.to_json()
+        print(json.dumps({"best": best, "improvement_over_default": report.improvement_over_default,
                           "improvement_over_initial": report.improvement_over_initial,
                           "initial": report.initial_comparison, "out": str(report.out), "study": report.study,
                           "rounds": report.record["rounds"]}, default=float))  # fmt: skip

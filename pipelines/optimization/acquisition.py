@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 
 from pipelines.optimization.members import EXPECTED_IMPROVEMENT
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.record import Proposal
 from pipelines.optimization.trust_region import box
 from pipelines.optimization.verdicts import scalarise
 
@@ -67,7 +68,7 @@ def choose(
     rng: np.random.Generator,
     front: NDArray | None = None,
     reference: NDArray | None = None,
-) -> list[dict[str, Any]]:
+) -> list[Proposal]:
     """``count`` ring designs by Thompson sampling in the trust region.
 
     Design j is chosen by a draw of the posterior, the model's member j (members in a random order,
@@ -87,10 +88,10 @@ def choose(
     every point, and a predicted failure probability at most
     pipelines.optimization.failure.MAX_FAILURE_PROBABILITY), else the least total violation; then polished by
     :func:`_polish` on the same predictions. Designs within MIN_DISTANCE of ``avoid`` (n, r) (unit
-    cube) or of one chosen before are left out. Returns per design: ``unit`` (r,), ``ring`` values
-    [their units], the ``member`` (None: the mean), the ``weights``, its ``sampled`` objective values (the
-    mean's for EXPECTED_IMPROVEMENT), the
-    ensemble's ``predicted`` mean, and ``predicted_feasible``.
+    cube) or of one chosen before are left out. Returns per design its :class:`Proposal`: ``unit``
+    (r,), ``ring`` values [their units], the ``member`` (None: the mean), the ``weights``, its
+    ``sampled`` objective values (the mean's for EXPECTED_IMPROVEMENT), the model's ``predicted``
+    mean, ``predicted_feasible`` and the recorded ``prediction``.
     """
     from scipy.spatial import cKDTree
 
@@ -101,7 +102,7 @@ def choose(
     points = len(operating)
     column = {name: k for k, name in enumerate(model.scalar_names)}
     order = rng.permutation(model.members)
-    chosen: list[dict[str, Any]] = []
+    chosen: list[Proposal] = []
     taken = [np.asarray(avoid, dtype=float).reshape(-1, len(ring))]
 
     def predict(unit: NDArray, member: int | None) -> tuple[NDArray, NDArray]:
@@ -191,13 +192,14 @@ def choose(
         objective_values, violations = predict(best[None, :], None if member == EXPECTED_IMPROVEMENT else member)
         values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
         prediction = model.predict(design_matrix(space, values[None, :], operating))
-        chosen.append({
-            "unit": best, "ring": values, "member": member, "weights": weights.tolist(),
-            "sampled": {o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
-            "predicted": {o.name: float(np.mean(prediction.mean[o.name])) for o in objectives},
-            "predicted_feasible": bool(np.all(violations <= 0.0)),
-            "prediction": recorded_prediction(model, prediction),
-        })  # fmt: skip
+        chosen.append(Proposal(
+            unit=tuple(map(float, best)), ring=dict(zip([v.path for v in ring], map(float, values), strict=True)),
+            member=member, weights=tuple(weights.tolist()),
+            sampled={o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
+            predicted={o.name: float(np.mean(prediction.mean[o.name])) for o in objectives},
+            predicted_feasible=bool(np.all(violations <= 0.0)),
+            prediction=recorded_prediction(model, prediction),
+        ))  # fmt: skip
         taken.append(best[None, :])
     return chosen
 

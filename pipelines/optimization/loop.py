@@ -63,7 +63,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -75,6 +75,7 @@ from pipelines.optimization.acquisition import choose, recorded_prediction, sobo
 from pipelines.optimization.members import SQP
 from pipelines.optimization.options import LoopOptions
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.record import LoopDesign, Proposal, Solve, history
 from pipelines.optimization.report import LoopReport, write_report
 from pipelines.optimization.trust_region import TrustRegion, box, failure_tolerance
 from pipelines.optimization.verdicts import (
@@ -296,11 +297,11 @@ class _Loop:
         while self._runs() < self.options.budget:
             self._finish_round(self.open_round())
 
-    def set_reference(self, reference: dict[str, Any]) -> None:
-        """Record the default design's verified values (:func:`verified_entries`) and the first region."""
-        if not reference["ok"]:
+    def set_reference(self, reference: Solve) -> None:
+        """Record the default design's solve (:func:`verified_entries`) and the first region."""
+        if not reference.ok:
             raise RuntimeError("the default design's solve failed at the operating points; no reference")
-        self.record["reference"] = reference
+        self.record["reference"] = reference.to_json()
         self.record["region"] = asdict(TrustRegion())
         self._save()
 
@@ -309,7 +310,7 @@ class _Loop:
         objectives, for the steps after the reference."""
         from pipelines.optimization.problem import default_constraints, worst
 
-        reference = self.record["reference"]
+        reference = Solve.from_json(self.record["reference"]).values
         worst_values = {name: worst(name, reference[name]) for name in self.names}  # over the operating points
         self.constraints = (self.options.constraints if self.options.constraints is not None
                             else default_constraints(worst_values))  # fmt: skip
@@ -320,14 +321,12 @@ class _Loop:
     def _runs(self) -> int:
         return sum(1 for r in self.record["rounds"] for d in r["designs"] if d["solved"])
 
-    def _history(self) -> list[dict[str, Any]]:
-        """The reference and every verified design, as round designs."""
-        verified = self.record["reference"]
-        reference = {"verified": judge(verified, self.objectives, self.constraints),
-                     "unit": [float(v.to_unit(np.array([v.default]))[0]) for v in self.ring],
-                     "solver": {n: verified[n] for n in self.names},
-                     "gradients": verified.get("gradients")}  # fmt: skip
-        return [reference] + [d for r in self.record["rounds"] for d in r["designs"]]
+    def _history(self) -> list[LoopDesign]:
+        """The reference (the default design) and every verified design, in the order verified."""
+        solve = Solve.from_json(self.record["reference"])
+        unit = tuple(float(v.to_unit(np.array([v.default]))[0]) for v in self.ring)
+        reference = LoopDesign(unit, solve, judge(solve, self.objectives, self.constraints))
+        return [reference, *history(self.record)]
 
     def open_round(self) -> dict[str, Any]:
         """Choose the next round's designs and record them as the open round (not yet solved)."""
@@ -348,6 +347,7 @@ class _Loop:
         usable = len(usable_rows(designs, self.names)) if len(designs) else 0
         missing = needed - usable if number == 0 else 0
         best_unit = np.asarray(self._centre(history, None), dtype=float)
+        paths = [v.path for v in self.ring]
         walk = self._walk(history, count) if sqp else []
         if missing > 0:
             # the walk's first points may outnumber the rows missing (two objectives: two rays at once)
@@ -355,7 +355,7 @@ class _Loop:
             low, high = box(best_unit, region.length)
             unit = low + (high - low) * sobol_points(len(self.ring), count, rng)
             values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(self.ring)])
-            chosen = [{"unit": u, "ring": x, "member": None, "sampled": {}, "predicted": {}, "predicted_feasible": None}
+            chosen = [Proposal(tuple(map(float, u)), dict(zip(paths, map(float, x), strict=True)))
                       for u, x in zip(unit, values, strict=True)]  # fmt: skip
             chosen[: len(walk)] = [self._sqp_design(u, problem, None) for u, problem in walk]
             stepped = f" ({len(walk)} of them the SQP's steps)" if walk else ""
@@ -381,40 +381,38 @@ class _Loop:
             self.log(f"round {number}: {_describe_fit(self.options.model, fit)}; region {region.length:.3g}; "
                      f"verifying {len(chosen)} designs{asking}")  # fmt: skip
         opened = {"round": number, "kind": kind, "model": fit, "region": asdict(region),
-                  "designs": [{**c, "unit": [float(u) for u in c["unit"]],
-                               "ring": dict(zip([v.path for v in self.ring], map(float, c["ring"]), strict=True))}
-                              for c in chosen]}  # fmt: skip
+                  "designs": [c.to_json() for c in chosen]}  # fmt: skip
         self.record["open_round"] = opened  # a kill while solving leaves these to the rerun
         self._save()
         return opened
 
-    def _walk(self, history: Sequence[dict[str, Any]], count: int) -> list[tuple[NDArray, Any]]:
+    def _walk(self, history: Sequence[LoopDesign], count: int) -> list[tuple[NDArray, Any]]:
         """Up to ``count`` next points of the SQP on the solver (pipelines.optimization.sqp.front_walk,
         from the default design), each with the problem that asks for it."""
         from pipelines.optimization.sqp import front_walk
         from surrogate.threads import fixed_threads
 
-        start = np.asarray(history[0]["unit"], dtype=float)  # the reference's
+        start = np.asarray(history[0].unit, dtype=float)  # the reference's
         with fixed_threads():  # one thread, as every choice: the same bits in every round and on resume
             return front_walk(history, start, self.objectives, self.constraints, self.ring,
                               self.reference_objectives, count)  # fmt: skip
 
-    def _sqp_design(self, unit: NDArray, problem: Any, model: Any) -> dict[str, Any]:
+    def _sqp_design(self, unit: NDArray, problem: Any, model: Any) -> Proposal:
         """The round design of the SQP's point ``unit`` (r,) of ``problem`` (its label recorded),
         with ``model``'s prediction there where there is a model."""
         from pipelines.optimization.problem import design_matrix
 
         values = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(self.ring)])
-        design = {"unit": unit, "ring": values, "member": SQP, "sampled": {}, "predicted": {},
-                  "predicted_feasible": None, "problem": problem.label}  # fmt: skip
-        if model is not None:  # the model's prediction before the solve, as for every design it could judge
-            prediction = model.predict(design_matrix(self.space, values[None, :], self.operating))
-            design["predicted"] = {o.name: float(np.mean(prediction.mean[o.name])) for o in self.objectives}
-            design["sampled"] = dict(design["predicted"])
-            design["prediction"] = recorded_prediction(model, prediction)
-        return design
+        ring = dict(zip([v.path for v in self.ring], map(float, values), strict=True))
+        if model is None:
+            return Proposal(tuple(map(float, unit)), ring, SQP, problem=problem.label)
+        # the model's prediction before the solve, as for every design it could judge
+        prediction = model.predict(design_matrix(self.space, values[None, :], self.operating))
+        predicted = {o.name: float(np.mean(prediction.mean[o.name])) for o in self.objectives}
+        return Proposal(tuple(map(float, unit)), ring, SQP, sampled=dict(predicted), predicted=predicted,
+                        prediction=recorded_prediction(model, prediction), problem=problem.label)  # fmt: skip
 
-    def _fit(self, designs: Any, history: Sequence[dict[str, Any]], centre: NDArray, number: int) -> Any:
+    def _fit(self, designs: Any, history: Sequence[LoopDesign], centre: NDArray, number: int) -> Any:
         """The round's model of the dataset's usable rows (LoopOptions.model), started from the
         previous round's where the output folder holds one; ``centre`` (d,) [the space's units]
         the region's centre, about which a Gaussian process keeps its rows."""
@@ -434,57 +432,57 @@ class _Loop:
         return fit_scalar_ensemble(designs, self.space, self.names, config=config, previous=previous,
                                    spread_scale=spread_scale(history, self.names))  # fmt: skip
 
-    def _choose(self, model: Any, failure: Any, history: Sequence[dict[str, Any]], region: TrustRegion, count: int,
-                rng: np.random.Generator) -> list[dict[str, Any]]:  # fmt: skip
+    def _choose(self, model: Any, failure: Any, history: Sequence[LoopDesign], region: TrustRegion, count: int,
+                rng: np.random.Generator) -> list[Proposal]:  # fmt: skip
         """The round's designs (:func:`choose`) about the best verified design(s) so far."""
         scale, ideal = self._scalarisation(history)
         front = reference = None
         if len(self.objectives) == 2:  # the verified front and its bound, signed and scaled as the scores
             signs = np.array([o.sign for o in self.objectives])
-            front = np.array([[d["verified"][o.name] for o in self.objectives] for d in history
-                              if d["verified"]["feasible"]]).reshape(-1, 2) * signs / scale  # fmt: skip
+            front = np.array([[d.verdict.objectives[o.name] for o in self.objectives] for d in history
+                              if d.verdict.feasible]).reshape(-1, 2) * signs / scale  # fmt: skip
             reference = signs * self.reference_objectives / scale
         return choose(model, space=self.space, operating=self.operating, objectives=self.objectives,
                       constraints=self.constraints, failure=failure,
                       centres=lambda weights: np.asarray(self._centre(history, (weights, scale, ideal))),
                       length=region.length, step=region.step, count=count, exploit_first=self.batch >= 2,
-                      candidates=self.options.candidates, avoid=np.array([d["unit"] for d in history]),
+                      candidates=self.options.candidates, avoid=np.array([d.unit for d in history]),
                       scale=scale, ideal=ideal, rng=rng, front=front, reference=reference)  # fmt: skip
 
-    def _scalarisation(self, history: Sequence[dict[str, Any]]) -> tuple[NDArray, NDArray]:
+    def _scalarisation(self, history: Sequence[LoopDesign]) -> tuple[NDArray, NDArray]:
         """The scale (m,) [the objectives' units] and the ideal point (m,) [scaled] of
         :func:`scalarise` for a round after ``history``: the default design's objectives, and the
         best of each over the feasible verified designs (the default's while none is feasible)."""
         scale = np.abs(self.reference_objectives)
-        feasible = [d for d in history if d["verified"]["feasible"]]
+        feasible = [d for d in history if d.verdict.feasible]
         signs = np.array([o.sign for o in self.objectives])
-        verified = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
+        verified = np.array([[d.verdict.objectives[o.name] for o in self.objectives] for d in feasible])
         ideal = (verified * signs).min(axis=0) / scale if feasible else signs * self.reference_objectives / scale
         return scale, ideal
 
-    def _mean_ratio(self, history: Sequence[dict[str, Any]], designs: Sequence[dict[str, Any]]) -> float | None:
+    def _mean_ratio(self, history: Sequence[LoopDesign], designs: Sequence[LoopDesign]) -> float | None:
         """The ratio of the verified to the predicted decrease of the round's design of the model's
         mean, in its scalarised score below the best feasible verified design's under the same
         weights (-inf when it is infeasible or its solve failed; -inf too when the mean predicted
         no decrease: the box is too large for the model to see one, or the centre is optimal in
         it). None without such a design, or while no verified design is feasible."""
-        mean = [d for d in designs if d["member"] is None and d.get("weights") is not None]
-        feasible = [d for d in history if d["verified"]["feasible"]]
+        mean = [d for d in designs if d.member is None and d.proposal.weights is not None]
+        feasible = [d for d in history if d.verdict.feasible]
         if not mean or not feasible:
             return None
         design = mean[0]
         scale, ideal = self._scalarisation(history)
-        weights = np.asarray(design["weights"])
+        weights = np.asarray(design.proposal.weights)
 
-        def score(values: Sequence[dict[str, float]]) -> NDArray:
+        def score(values: Sequence[Mapping[str, float]]) -> NDArray:
             matrix = np.array([[v[o.name] for o in self.objectives] for v in values])
             return scalarise(matrix, self.objectives, scale, weights, ideal)
 
-        best = float(score([d["verified"] for d in feasible]).min())
-        predicted = best - float(score([design["sampled"]])[0])
-        if not design["verified"]["feasible"] or predicted <= 0:
+        best = float(score([d.verdict.objectives for d in feasible]).min())
+        predicted = best - float(score([design.proposal.sampled])[0])
+        if not design.verdict.feasible or predicted <= 0:
             return -math.inf
-        return (best - float(score([design["verified"]])[0])) / predicted
+        return (best - float(score([design.verdict.objectives])[0])) / predicted
 
     def _finish_round(self, opened: dict[str, Any]) -> None:
         """Solve an opened round's designs (those stored already are not solved again) and close it."""
@@ -493,19 +491,16 @@ class _Loop:
         known = stored_ids(self.data_dir)
         ring_values = np.array([[d["ring"][v.path] for v in self.ring] for d in opened["designs"]])
         verified = self._verify(ring_values, "optimisation")
-        self.close_round(opened, verified, [not set(v["ids"]) <= known for v in verified])
+        self.close_round(opened, verified, [not set(v.ids) <= known for v in verified])
 
-    def close_round(self, opened: dict[str, Any], verified: Sequence[dict[str, Any]], solved: Sequence[bool]) -> None:
+    def close_round(self, opened: dict[str, Any], verified: Sequence[Solve], solved: Sequence[bool]) -> None:
         """Judge an opened round's ``verified`` designs (:func:`verified_entries`; ``solved``: whether each
         was a new solver run), move the region, record the round."""
         history = self._history()
         before = progress_score(history, self.objectives, self.reference_objectives)
-        designs = []
-        for design, v, new in zip(opened["designs"], verified, solved, strict=True):
-            designs.append(design | {"ids": v["ids"], "solved": bool(new),
-                                     "verified": judge(v, self.objectives, self.constraints),
-                                     "solver": {n: v[n] for n in self.names},
-                                     "gradients": v.get("gradients")})  # fmt: skip
+        designs = [LoopDesign(tuple(map(float, design["unit"])), v, judge(v, self.objectives, self.constraints),
+                              Proposal.from_json(design), bool(new))
+                   for design, v, new in zip(opened["designs"], verified, solved, strict=True)]  # fmt: skip
         self.record.pop("open_round", None)
         after = progress_score(history + designs, self.objectives, self.reference_objectives)
         improved = improves(before, after)
@@ -514,7 +509,8 @@ class _Loop:
         if opened["kind"] == "thompson":
             ratio = self._mean_ratio(history, designs)
             region = region.after(improved, failure_tolerance(len(self.ring), self.batch), ratio)
-        entry = opened | {"designs": designs, "improved": improved, "mean_ratio": ratio}
+        entry = opened | {"designs": [d.to_json() for d in designs], "improved": improved,
+                          "mean_ratio": ratio}  # fmt: skip
         self.record["rounds"].append(entry)
         self.record["region"] = asdict(region)
         self._save()
@@ -537,17 +533,17 @@ class _Loop:
 
         sync_study(self.study, self.record, self.ring, self.objectives, self.constraints)
 
-    def _log_round(self, entry: dict[str, Any], history: Sequence[dict[str, Any]], region: TrustRegion) -> None:
+    def _log_round(self, entry: dict[str, Any], history: Sequence[LoopDesign], region: TrustRegion) -> None:
         runs = self._runs()
         first = self.objectives[0]
         best = best_design(history, first)
         metrics = {"region_length": region.length, "runs": runs}
         if best is not None:
-            metrics[f"best_{first.name}"] = best["verified"][first.name]
+            metrics[f"best_{first.name}"] = best.verdict.objectives[first.name]
         if len(self.objectives) == 2:
             metrics["hypervolume"] = front_volume(history, self.objectives, self.reference_objectives)
         self.mlflow.log_metrics(metrics, step=runs)
-        shown = "none feasible" if best is None else f"{best['verified'][first.name]:.6g}"
+        shown = "none feasible" if best is None else f"{best.verdict.objectives[first.name]:.6g}"
         if len(self.objectives) == 2:  # the region's verdict is the front's, not the first objective's
             grew = "grew" if entry["improved"] else "did not grow"
             verdict = f"front hypervolume {metrics['hypervolume']:.4g}, {grew}"
@@ -567,22 +563,22 @@ class _Loop:
         left = max(self.options.budget - runs, 0) * elapsed / done
         return f"; {3600 * done / elapsed:.0f} runs/hour, about {left:.0f} s left"
 
-    def _centre(self, history: Sequence[dict[str, Any]], scalarisation: tuple | None) -> list[float]:
+    def _centre(self, history: Sequence[LoopDesign], scalarisation: tuple | None) -> tuple[float, ...]:
         """The region's centre (unit cube): the feasible verified design of the best score (for
         ``scalarisation`` (weights, scale, ideal) of two objectives, else the first objective),
         or the least violating one while none is feasible."""
-        feasible = [d for d in history if d["verified"]["feasible"]]
+        feasible = [d for d in history if d.verdict.feasible]
         if not feasible:
-            return min(history, key=lambda d: d["verified"]["violation"])["unit"]
-        values = np.array([[d["verified"][o.name] for o in self.objectives] for d in feasible])
+            return min(history, key=lambda d: d.verdict.violation).unit
+        values = np.array([[d.verdict.objectives[o.name] for o in self.objectives] for d in feasible])
         if scalarisation is None or len(self.objectives) == 1:
             score = values[:, 0] * self.objectives[0].sign
         else:
             weights, scale, ideal = scalarisation
             score = scalarise(values, self.objectives, scale, weights, ideal)
-        return feasible[int(np.argmin(score))]["unit"]
+        return feasible[int(np.argmin(score))].unit
 
-    def _verify(self, ring_values: NDArray, source: str) -> list[dict[str, Any]]:
+    def _verify(self, ring_values: NDArray, source: str) -> list[Solve]:
         from dataset.runner import add_designs
         from pipelines.optimization.problem import design_matrix
 

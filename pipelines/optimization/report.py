@@ -14,6 +14,7 @@ import numpy as np
 
 from pipelines.optimization.options import LoopOptions
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.record import LoopDesign, Solve, history
 from pipelines.optimization.verdicts import best_design
 
 __all__ = ["LoopReport", "write_report"]
@@ -25,7 +26,7 @@ class LoopReport:
 
     out: Path
     record: dict[str, Any]
-    best: dict[str, Any] | None
+    best: LoopDesign | None
     improvement_over_default: float | None
     improvement_over_initial: float | None
     initial_comparison: str
@@ -58,12 +59,11 @@ def write_report(record: dict[str, Any], options: LoopOptions, constraints: Sequ
     from hifi_solver.files import write_atomic
 
     first = options.objectives[0]
-    reference = record["reference"]
-    default_value = float(np.mean(reference[first.name]))
-    designs = [d for r in record["rounds"] for d in r["designs"]]
+    default_value = float(np.mean(Solve.from_json(record["reference"]).values[first.name]))
+    designs = history(record)
     best = best_design(designs, first)
-    over_default = _improvement(first, default_value, best["verified"][first.name]) if best else None
-    runs = sum(d["solved"] for d in designs)
+    over_default = _improvement(first, default_value, best.verdict.objectives[first.name]) if best else None
+    runs = sum(d.solved for d in designs)
 
     # The best initial (Latin hypercube) design at the same operating points that meets the same
     # constraints: only rows sampled exactly at the point qualify, so a space that samples the
@@ -81,7 +81,7 @@ def write_report(record: dict[str, Any], options: LoopOptions, constraints: Sequ
         if len(rows) and best:
             signed = first.sign * rows[first.name].to_numpy(dtype=float)
             initial = float(rows[first.name].to_numpy(dtype=float)[np.argmin(signed)])
-            over_initial = _improvement(first, initial, best["verified"][first.name])
+            over_initial = _improvement(first, initial, best.verdict.objectives[first.name])
             comparison = (f"best of {int(at.sum())} initial designs at the point meeting the constraints: "
                           f"{initial:.6g}")  # fmt: skip
         elif at.any():
@@ -99,20 +99,18 @@ def write_report(record: dict[str, Any], options: LoopOptions, constraints: Sequ
     lines += ["| round | design | kind | " + " | ".join(f"{o.name} predicted | {o.name} solver" for o in objectives)
               + " | feasible |", "|" + " --- |" * (4 + 2 * len(objectives))]  # fmt: skip
     for r in record["rounds"]:
-        for k, d in enumerate(r["designs"]):
-            cells = " | ".join(f"{d['predicted'][o.name]:.5g} | {d['verified'][o.name]:.5g}"
-                               if o.name in d["predicted"] else f"- | {d['verified'][o.name]:.5g}"
-                               for o in objectives)  # fmt: skip
-            lines.append(
-                f"| {r['round']} | {k} | {r['kind']} | {cells} | {'yes' if d['verified']['feasible'] else 'no'} |"
-            )
+        for k, d in enumerate(map(LoopDesign.from_json, r["designs"])):
+            predicted, verified = d.proposal.predicted, d.verdict.objectives
+            cells = " | ".join(f"{predicted[o.name]:.5g} | {verified[o.name]:.5g}" if o.name in predicted
+                               else f"- | {verified[o.name]:.5g}" for o in objectives)  # fmt: skip
+            lines.append(f"| {r['round']} | {k} | {r['kind']} | {cells} | {'yes' if d.verdict.feasible else 'no'} |")
     lines.append("")
     if best:
         word = "below" if first.sign > 0 else "above"
-        lines.append(f"Best verified design: {first.name} = {best['verified'][first.name]:.6g}, "
+        lines.append(f"Best verified design: {first.name} = {best.verdict.objectives[first.name]:.6g}, "
                      f"{100 * abs(over_default):.2f} % {word if over_default >= 0 else 'worse than'} "
                      "the default design")  # fmt: skip
-        lines += [f"- {path} = {value:.6g}" for path, value in best["ring"].items()]
+        lines += [f"- {path} = {value:.6g}" for path, value in best.proposal.ring.items()]
     else:
         lines.append("No verified design met the constraints.")
     lines.append(f"Initial dataset: {comparison}"
@@ -132,14 +130,14 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
 
     plots = []
     objectives = options.objectives
-    reference = record["reference"]
-    designs = [d for r in record["rounds"] for d in r["designs"]]
+    reference = Solve.from_json(record["reference"]).values
+    designs = history(record)
     if len(objectives) == 2:
         fig, ax = figure(figsize=(7, 5))
         a, b = (o.name for o in objectives)
         for feasible, style, label in ((False, "x", "verified, infeasible"), (True, "o", "verified, feasible")):
-            kept = [d for d in designs if d["verified"]["ok"] and d["verified"]["feasible"] == feasible]
-            points = np.array([[d["verified"][a], d["verified"][b]] for d in kept]).reshape(-1, 2)
+            kept = [d.verdict for d in designs if d.verdict.ok and d.verdict.feasible == feasible]
+            points = np.array([[v.objectives[a], v.objectives[b]] for v in kept]).reshape(-1, 2)
             ax.plot(points[:, 0], points[:, 1], style, mfc="none", ms=6, label=label)
         ax.plot(np.mean(reference[a]), np.mean(reference[b]), "k*", ms=12, label="default design (verified)")
         ax.set(xlabel=f"{a} ({objectives[0].direction.value})", ylabel=f"{b} ({objectives[1].direction.value})",
@@ -151,12 +149,11 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     fig, ax = figure(figsize=(7, 4))
     runs, best, trace, lengths = 0, None, [], []
     for r in record["rounds"]:
-        for d in r["designs"]:
-            runs += d["solved"]
-            if d["verified"]["feasible"] and (
-                best is None or first.sign * d["verified"][first.name] < first.sign * best
-            ):
-                best = d["verified"][first.name]
+        for d in map(LoopDesign.from_json, r["designs"]):
+            runs += d.solved
+            value = d.verdict.objectives[first.name]
+            if d.verdict.feasible and (best is None or first.sign * value < first.sign * best):
+                best = value
             trace.append((runs, math.nan if best is None else best))
         lengths.append((runs, r["region"]["length"]))
     default = float(np.mean(reference[first.name]))

@@ -48,6 +48,7 @@ from optuna.samplers import BaseSampler
 
 from pipelines.optimization.loop import LoopOptions, _Loop, loop_outputs
 from pipelines.optimization.problem import Constraint
+from pipelines.optimization.record import Solve
 
 __all__ = ["RECORD_ATTR", "TrustRegionSampler", "solver_objective"]
 
@@ -197,13 +198,13 @@ class _StudyLoop(_Loop):
         trial = self.trials.get(number)
         return trial is not None and trial.state in _FINISHED
 
-    def _verified(self, number: int) -> dict[str, Any]:
-        """A finished trial as the loop's verified design (its outputs; failed without them)."""
+    def _verified(self, number: int) -> Solve:
+        """A finished trial as the loop's solve of its design (its outputs; failed without them)."""
         trial = self.trials[number]
         outputs = trial.user_attrs.get(OUTPUTS_ATTR) or {}
         values = {name: [float(v) for v in np.atleast_1d(outputs.get(name, math.nan))] for name in self.names}
         ok = trial.state == optuna.trial.TrialState.COMPLETE and all(np.isfinite(v).all() for v in values.values())
-        return {"ok": bool(ok), "ids": [f"trial {number}"], **values}
+        return Solve(bool(ok), (f"trial {number}",), values)
 
     def _designs(self) -> Any:
         """The finished trials as a dataset's designs: the ring values, the outputs, status and converged."""
@@ -213,10 +214,10 @@ class _StudyLoop(_Loop):
         for number, trial in sorted(self.trials.items()):
             if not self._finished(number) or not set(self.space.paths) <= set(trial.params):
                 continue
-            verified = self._verified(number)
+            solve = self._verified(number)
             rows.append({**{p: trial.params[p] for p in self.space.paths},
-                         **{n: verified[n][0] for n in self.names},
-                         "status": "ok" if verified["ok"] else "failed", "converged": int(verified["ok"])})  # fmt: skip
+                         **{n: solve.values[n][0] for n in self.names},
+                         "status": "ok" if solve.ok else "failed", "converged": int(solve.ok)})  # fmt: skip
         return pd.DataFrame(rows, columns=[*self.space.paths, *self.names, "status", "converged"])
 
     def _save(self) -> None:

@@ -48,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from pipelines.optimization.members import SQP
+from pipelines.optimization.record import LoopDesign
 
 __all__ = [
     "MATCH",
@@ -159,18 +160,18 @@ class Ray:
     label: str = ""
 
 
-def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequence[Any]
-           ) -> tuple[NDArray | None, dict[str, Any] | None]:  # fmt: skip
-    """SLSQP on ``problem`` replayed on the verified ``designs`` (each with ``unit``, ``verified``
-    (its ``ok``), ``solver`` {name: per point} and ``gradients`` {name: per point, per
-    variable}): (the next point it asks for (r,), None), or (None, the verified design of its last
+def replay(designs: Sequence[LoopDesign], problem: Problem | Ray, ring: Sequence[Any]
+           ) -> tuple[NDArray | None, LoopDesign | None]:  # fmt: skip
+    """SLSQP on ``problem`` replayed on the verified ``designs`` (their unit points, their solves'
+    values and gradients, their verdicts' ``ok``; those without gradients are not read): (the next
+    point it asks for (r,), None), or (None, the verified design of its last
     point) once it has converged or spent MAX_ITERATIONS; a :class:`Problem`'s SLSQP has also
     converged once STALL points in a row did not lower its best feasible value by its tolerance,
     and its design is then that best one."""
     from scipy.optimize import minimize
 
-    known = [d for d in designs if d.get("gradients")]
-    units = np.array([d["unit"] for d in known], dtype=float).reshape(len(known), len(ring))
+    known = [d for d in designs if d.solve.gradients]
+    units = np.array([d.unit for d in known], dtype=float).reshape(len(known), len(ring))
 
     def index_of(u: NDArray) -> int:
         u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
@@ -214,8 +215,8 @@ def replay(designs: Sequence[dict[str, Any]], problem: Problem | Ray, ring: Sequ
         return None, known[best["index"] if best["index"] is not None else next(iter(answers))]
 
 
-def _replay_ray(ray: Ray, known: Sequence[dict[str, Any]], index_of: Any, ring: Sequence[Any]
-                ) -> tuple[NDArray | None, dict[str, Any] | None]:  # fmt: skip
+def _replay_ray(ray: Ray, known: Sequence[LoopDesign], index_of: Any, ring: Sequence[Any]
+                ) -> tuple[NDArray | None, LoopDesign | None]:  # fmt: skip
     """:func:`replay` of a :class:`Ray`: SLSQP on (u, t), maximising t subject to each signed,
     scaled objective at most its reference's less ``t`` times its weight, and the constraints."""
     from scipy.optimize import minimize
@@ -261,7 +262,7 @@ def _replay_ray(ray: Ray, known: Sequence[dict[str, Any]], index_of: Any, ring: 
         return asked.unit, None
 
 
-def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Sequence[Any],
+def front_walk(designs: Sequence[LoopDesign], start: NDArray, objectives: Sequence[Any],
                constraints: Sequence[Any], ring: Sequence[Any], reference: Sequence[float], count: int
                ) -> list[tuple[NDArray, Problem | Ray]]:  # fmt: skip
     """The next points of the walk (module docstring) on the verified ``designs``: up to ``count``
@@ -272,7 +273,7 @@ def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Se
     if len(objectives) == 1:
         return _restarted(designs, start, objectives[0], constraints, ring, abs(float(reference[0])))[:count]
     points: list[tuple[NDArray, Problem | Ray]] = []
-    solved: dict[Fraction, dict[str, Any]] = {}  # a ray's converged design, by its first weight
+    solved: dict[Fraction, LoopDesign] = {}  # a ray's converged design, by its first weight
     for k in range(1, WALK_RAYS + 1):
         if len(points) >= count:
             break
@@ -280,7 +281,7 @@ def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Se
         parent = _parent(weight)
         if parent is not None and parent not in solved:
             continue  # it starts where its parent ended
-        origin = start if parent is None else tuple(float(u) for u in solved[parent]["unit"])
+        origin = start if parent is None else solved[parent].unit
         ray = Ray(tuple(objectives), (float(weight), float(1 - weight)), tuple(float(v) for v in reference),
                   constraints, origin, label=f"ray {weight}")  # fmt: skip
         unit, design = replay(designs, ray, ring)
@@ -291,7 +292,7 @@ def front_walk(designs: Sequence[dict[str, Any]], start: NDArray, objectives: Se
     return points
 
 
-def _restarted(designs: Sequence[dict[str, Any]], start: tuple[float, ...], objective: Any,
+def _restarted(designs: Sequence[LoopDesign], start: tuple[float, ...], objective: Any,
                constraints: tuple[Any, ...], ring: Sequence[Any], scale: float
                ) -> list[tuple[NDArray, Problem]]:  # fmt: skip
     """One objective's next point: its SLSQP from the default design ``start`` (r,), then, each
@@ -304,7 +305,7 @@ def _restarted(designs: Sequence[dict[str, Any]], start: tuple[float, ...], obje
         unit, end = replay(designs, problem, ring)
         if unit is not None:
             return [(unit, problem)]
-        ends.append(np.asarray(end["unit"], dtype=float))
+        ends.append(np.asarray(end.unit, dtype=float))
         following = restart(designs, starts, ends, objective, constraints, ring, scale)
         if following is None:
             return []
@@ -312,7 +313,7 @@ def _restarted(designs: Sequence[dict[str, Any]], start: tuple[float, ...], obje
     return []
 
 
-def restart(designs: Sequence[dict[str, Any]], starts: Sequence[NDArray], ends: Sequence[NDArray],
+def restart(designs: Sequence[LoopDesign], starts: Sequence[NDArray], ends: Sequence[NDArray],
             objective: Any, constraints: Sequence[Any], ring: Sequence[Any], scale: float
             ) -> NDArray | None:  # fmt: skip
     """Where the next SLSQP starts (unit cube (r,)), after SLSQPs from ``starts`` that ended at
@@ -328,19 +329,19 @@ def restart(designs: Sequence[dict[str, Any]], starts: Sequence[NDArray], ends: 
     visited = [*starts, *ends]
     far = [(merit(design, objective, constraints, ring, scale), k) for k, design in enumerate(designs)
            if _may_start(design, visited)]  # fmt: skip
-    return np.asarray(designs[min(far)[1]]["unit"], dtype=float) if far else None
+    return np.asarray(designs[min(far)[1]].unit, dtype=float) if far else None
 
 
-def _may_start(design: dict[str, Any], visited: Sequence[NDArray]) -> bool:
+def _may_start(design: LoopDesign, visited: Sequence[NDArray]) -> bool:
     """Whether :func:`restart` may start from a design: the model's (the reference carries no
     member: it is the first start), solved with gradients, RESTART_DISTANCE or more from every
     ``visited`` point (r,)."""
-    unit = np.asarray(design["unit"], dtype=float)
-    return (design.get("member", SQP) != SQP and bool(design.get("gradients")) and design["verified"]["ok"]
+    unit = np.asarray(design.unit, dtype=float)
+    return (design.proposal is not None and design.member != SQP and bool(design.solve.gradients) and design.verdict.ok
             and all(np.linalg.norm(unit - u) >= RESTART_DISTANCE for u in visited))  # fmt: skip
 
 
-def merit(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
+def merit(design: LoopDesign, objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
           scale: float) -> float:  # fmt: skip
     """SLSQP's value of a solved design (:func:`slsqp_view`: the objective over the default's)
     plus its constraints' total relative violation: the exact penalty's ranking of starts, one
@@ -375,13 +376,13 @@ def _van_der_corput(k: int) -> Fraction:
     return value
 
 
-def slsqp_view(design: dict[str, Any], objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
+def slsqp_view(design: LoopDesign, objective: Any, constraints: Sequence[Any], ring: Sequence[Any],
             scale: float) -> dict[str, Any]:  # fmt: skip
     """SLSQP's view of a verified design (as :func:`replay` reads one): {"value": the signed
     objective over ``scale``, "gradient" (r,) of it, "margins" (c p,) -Constraint.violation of each
     constraint at each point, "jacobian" (c p, r) of them}, in the unit cube; a failed design's is
     poor and flat (value 10, zero gradients, every margin -1)."""
-    unit, solver, gradients = np.asarray(design["unit"], dtype=float), design["solver"], design["gradients"]
+    unit, solver, gradients = np.asarray(design.unit, dtype=float), design.solve.values, design.solve.gradients
     points = len(solver[objective.name])
     value = objective.sign * float(np.mean(solver[objective.name])) / scale
     gradient = objective.sign * unit_gradients(ring, unit, gradients[objective.name]).mean(axis=0) / scale
@@ -395,7 +396,7 @@ def slsqp_view(design: dict[str, Any], objective: Any, constraints: Sequence[Any
     margins, jacobian = np.asarray(margins, dtype=float), np.asarray(jacobian, dtype=float).reshape(-1, len(ring))
     finite = math.isfinite(value) and np.all(np.isfinite(gradient)) and np.all(np.isfinite(margins)) \
         and np.all(np.isfinite(jacobian))  # fmt: skip
-    if not (design["verified"]["ok"] and finite):
+    if not (design.verdict.ok and finite):
         count = len(constraints) * points
         return {"value": 10.0, "gradient": np.zeros(len(ring)), "margins": -np.ones(count),
                 "jacobian": np.zeros((count, len(ring)))}  # fmt: skip

@@ -27,14 +27,15 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from pipelines.optimization import members
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.record import LoopDesign, Solve
 
 __all__ = ["SETTINGS_ATTR", "check_study_storage", "open_study", "study_storage", "sync_study"]
 
@@ -122,42 +123,48 @@ def sync_study(study: Any, record: dict[str, Any], ring: Sequence[Any], objectiv
     """Add to ``study`` every verified design of the loop ``record`` that it lacks (by its key), in
     the record's order; returns how many were added. ``ring``: the space's ring variables."""
     known = {t.user_attrs.get(DESIGN_ATTR) for t in study.get_trials(deepcopy=False)}
-    new = [_trial(key, design, ring, objectives, constraints)
-           for key, design in _verified_designs(record, ring) if key not in known]  # fmt: skip
+    new = [_trial(design, ring, objectives, constraints) for design in _verified_designs(record, ring)
+           if design.key not in known]  # fmt: skip
     study.add_trials(new)
     return len(new)
 
 
-def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[tuple[str, dict[str, Any]]]:
-    """(key, design) of the reference and of every finished round's designs, as the trials read them."""
+class _Checked(NamedTuple):
+    """A design of the record as its trial reads it."""
+
+    key: str  # "reference" or "ROUND/INDEX"
+    round: int | None
+    source: str  # what chose it (members.source), "initial" or "reference"
+    ring: Mapping[str, float]
+    solve: Solve
+    prediction: Mapping[str, Any] | None
+
+
+def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[_Checked]:
+    """The reference and every finished round's designs, in the record's order."""
     if "reference" in record:
-        reference = record["reference"]
-        names = [k for k in reference if k not in ("ok", "ids", "gradients")]
-        yield REFERENCE, {"round": None, "source": REFERENCE, "ring": {v.path: v.default for v in ring},
-                          "ok": reference["ok"], "ids": reference["ids"],
-                          "solver": {n: reference[n] for n in names}}  # fmt: skip
+        reference = Solve.from_json(record["reference"])
+        yield _Checked(REFERENCE, None, REFERENCE, {v.path: v.default for v in ring}, reference, None)
     for entry in record.get("rounds", []):
-        for index, design in enumerate(entry["designs"]):
-            source = "initial" if entry["kind"] == "initial" else members.source(design["member"])
-            yield f"{entry['round']}/{index}", {
-                "round": entry["round"], "source": source, "ring": design["ring"], "ok": design["verified"]["ok"],
-                "ids": design["ids"], "solver": design["solver"], "prediction": design.get("prediction"),
-            }  # fmt: skip
+        for index, design in enumerate(map(LoopDesign.from_json, entry["designs"])):
+            source = "initial" if entry["kind"] == "initial" else members.source(design.member)
+            yield _Checked(f"{entry['round']}/{index}", entry["round"], source, design.proposal.ring, design.solve,
+                           design.prediction)  # fmt: skip
 
 
-def _trial(key: str, design: dict[str, Any], ring: Sequence[Any], objectives: Sequence[Objective],
+def _trial(design: _Checked, ring: Sequence[Any], objectives: Sequence[Objective],
            constraints: Sequence[Constraint]) -> Any:  # fmt: skip
     import optuna
 
     distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in ring}
-    params = {v.path: float(np.clip(design["ring"][v.path], v.low, v.high)) for v in ring}
-    solver = design["solver"]
-    attrs = {DESIGN_ATTR: key, "round": design["round"], "source": design["source"], "outputs": solver,
-             "dataset_ids": design["ids"]}  # fmt: skip
-    if design.get("prediction"):
-        attrs["predicted"] = {name: p["mean"] for name, p in design["prediction"].items()}
+    params = {v.path: float(np.clip(design.ring[v.path], v.low, v.high)) for v in ring}
+    solver = design.solve.values
+    attrs = {DESIGN_ATTR: design.key, "round": design.round, "source": design.source, "outputs": dict(solver),
+             "dataset_ids": list(design.solve.ids)}  # fmt: skip
+    if design.prediction:
+        attrs["predicted"] = {name: p["mean"] for name, p in design.prediction.items()}
     values = [float(np.mean(solver[o.name])) for o in objectives]
-    if not design["ok"] or not all(math.isfinite(v) for v in values):
+    if not design.solve.ok or not all(math.isfinite(v) for v in values):
         return optuna.trial.create_trial(state=optuna.trial.TrialState.FAIL, params=params,
                                          distributions=distributions, user_attrs=attrs)  # fmt: skip
     violations = {c.label: float(np.max(c.violation(np.asarray(solver[c.name], dtype=float)))) for c in constraints}

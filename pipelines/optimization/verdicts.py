@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.record import LoopDesign, Solve, Verdict
 
 __all__ = [
     "AUGMENTATION",
@@ -34,11 +34,11 @@ AUGMENTATION = 0.05
 
 
 def verified_entries(rows: Sequence[dict], names: Sequence[str], points: int,
-              gradient_paths: Sequence[str] = ()) -> list[dict[str, Any]]:  # fmt: skip
-    """Per design, from its solver rows (ordered point-major, as design_matrix stacks them: every
-    design at point 0, then at point 1, ...): each output's values per point (lists), the row ids,
-    and ``ok``, whether every solve succeeded and converged; with ``gradient_paths``, also
-    ``gradients`` {name: per point, d name / d path for each path [its units]} from the rows'
+                     gradient_paths: Sequence[str] = ()) -> list[Solve]:  # fmt: skip
+    """Per design, its :class:`Solve` from its solver rows (ordered point-major, as design_matrix
+    stacks them: every design at point 0, then at point 1, ...): each output's values per point,
+    the row ids, and whether every solve succeeded and converged; with ``gradient_paths``, also the
+    gradients {name: per point, d name / d path for each path [its units]} from the rows'
     sensitivity columns (NaN where a row has none)."""
     from hifi_solver.dynamics.sensitivity import column_name
 
@@ -47,28 +47,26 @@ def verified_entries(rows: Sequence[dict], names: Sequence[str], points: int,
     for j in range(designs):
         at = [rows[k * designs + j] for k in range(points)]
         ok = all(r["status"] == "ok" and r.get("converged", 0) == 1 for r in at)
-        entry = {"ok": ok, "ids": [r["id"] for r in at],
-                 **{name: [float(r.get(name, math.nan)) for r in at] for name in names}}  # fmt: skip
+        values = {name: [float(r.get(name, math.nan)) for r in at] for name in names}
+        gradients = None
         if gradient_paths:
-            entry["gradients"] = {name: [[float(r.get(column_name(name, path), math.nan)) for path in gradient_paths]
-                                         for r in at] for name in names}  # fmt: skip
-        result.append(entry)
+            gradients = {name: [[float(r.get(column_name(name, path), math.nan)) for path in gradient_paths]
+                                for r in at] for name in names}  # fmt: skip
+        result.append(Solve(ok, tuple(r["id"] for r in at), values, gradients))
     return result
 
 
-def judge(verified: dict[str, Any], objectives: Sequence[Objective], constraints: Sequence[Constraint]
-          ) -> dict[str, Any]:  # fmt: skip
-    """Objectives (mean over points), ``violation`` (the sum of the positive relative violations at
-    the worst point, inf when a solve failed) and ``feasible`` (every solve converged, every
-    constraint met at every point) of a verified design."""
-    summary = {o.name: float(np.mean(verified[o.name])) for o in objectives}
+def judge(solve: Solve, objectives: Sequence[Objective], constraints: Sequence[Constraint]) -> Verdict:
+    """The :class:`Verdict` of a solve: objectives (mean over points), ``violation`` (the sum of
+    the positive relative violations at the worst point, inf when a solve failed) and ``feasible``
+    (every solve converged, every constraint met at every point)."""
+    summary = {o.name: float(np.mean(solve.values[o.name])) for o in objectives}
     violation = 0.0
     for c in constraints:
-        violation += max(float(np.max(c.violation(np.asarray(verified[c.name])))), 0.0)
-    if not verified["ok"] or not math.isfinite(violation):
+        violation += max(float(np.max(c.violation(np.asarray(solve.values[c.name])))), 0.0)
+    if not solve.ok or not math.isfinite(violation):
         violation = math.inf
-    return summary | {"feasible": bool(verified["ok"] and violation == 0.0), "ok": verified["ok"],
-                      "violation": violation}  # fmt: skip
+    return Verdict(summary, bool(solve.ok and violation == 0.0), bool(solve.ok), violation)
 
 
 def scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray, weights: NDArray,
@@ -83,52 +81,52 @@ def scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray, 
     return terms.max(axis=1) + AUGMENTATION * terms.sum(axis=1)
 
 
-def front_volume(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray) -> float:
+def front_volume(history: Sequence[LoopDesign], objectives: Sequence[Objective], reference: NDArray) -> float:
     """Hypervolume of the feasible verified designs' two signed objectives, bounded by the
     reference design's (pipelines.optimization.pareto.hypervolume_2d; both minimised after the sign)."""
     from pipelines.optimization.pareto import hypervolume_2d
 
     signs = np.array([o.sign for o in objectives])
-    points = np.array([[d["verified"][o.name] for o in objectives] for d in history if d["verified"]["feasible"]])
+    points = np.array([[d.verdict.objectives[o.name] for o in objectives] for d in history if d.verdict.feasible])
     return hypervolume_2d(points.reshape(-1, 2) * signs, reference * signs) if len(points) else 0.0
 
 
-def best_design(history: Sequence[dict[str, Any]], objective: Objective) -> dict[str, Any] | None:
+def best_design(history: Sequence[LoopDesign], objective: Objective) -> LoopDesign | None:
     """The feasible verified design of the best ``objective`` (None if none is feasible)."""
-    feasible = [d for d in history if d["verified"]["feasible"]]
-    return min(feasible, key=lambda d: objective.sign * d["verified"][objective.name]) if feasible else None
+    feasible = [d for d in history if d.verdict.feasible]
+    return min(feasible, key=lambda d: objective.sign * d.verdict.objectives[objective.name]) if feasible else None
 
 
-def progress_score(history: Sequence[dict[str, Any]], objectives: Sequence[Objective], reference: NDArray
+def progress_score(history: Sequence[LoopDesign], objectives: Sequence[Objective], reference: NDArray
               ) -> tuple[bool, float]:  # fmt: skip
     """How far the verified designs have come, as (any feasible, a score to lower): while none is
     feasible, the least total violation; then minus the hypervolume (two objectives) or the
     signed best objective (one)."""
-    if not any(d["verified"]["feasible"] for d in history):
-        return False, min(d["verified"]["violation"] for d in history)
+    if not any(d.verdict.feasible for d in history):
+        return False, min(d.verdict.violation for d in history)
     if len(objectives) == 2:
         return True, -front_volume(history, objectives, reference)
     best = best_design(history, objectives[0])
-    return True, objectives[0].sign * best["verified"][objectives[0].name]
+    return True, objectives[0].sign * best.verdict.objectives[objectives[0].name]
 
 
-def spread_scale(history: Sequence[dict[str, Any]], names: Sequence[str]) -> NDArray:
+def spread_scale(history: Sequence[LoopDesign], names: Sequence[str]) -> NDArray:
     """The calibration (k,) of the members' spread for ``names``, from every design the loop chose
     with a model and then solved: each one's prediction was made before its solve, by an ensemble
     like the one to calibrate (surrogate.scalar_ensemble.calibrated_scale)."""
     from surrogate.scalar_ensemble import calibrated_scale
 
-    predicted = [d for d in history if d.get("prediction") and d["verified"]["ok"]]
+    predicted = [d for d in history if d.prediction and d.verdict.ok]
     if not predicted:
         return np.ones(len(names))
 
-    def stacked(value: Callable[[dict[str, Any], str], list[float]]) -> NDArray:
+    def stacked(value: Callable[[LoopDesign, str], Sequence[float]]) -> NDArray:
         """(designs * points, k): a row per design and operating point."""
         return np.vstack([np.column_stack([value(d, name) for name in names]) for d in predicted])
 
-    mean = stacked(lambda d, name: d["prediction"][name]["mean"])
-    spread = stacked(lambda d, name: d["prediction"][name]["raw_std"])
-    truth = stacked(lambda d, name: d["solver"][name])
+    mean = stacked(lambda d, name: d.prediction[name]["mean"])
+    spread = stacked(lambda d, name: d.prediction[name]["raw_std"])
+    truth = stacked(lambda d, name: d.solve.values[name])
     return calibrated_scale(mean, spread, truth)
 
 

@@ -17,6 +17,7 @@ from pipelines.optimization.loop import LoopOptions, optimize
 from pipelines.optimization.members import EXPECTED_IMPROVEMENT
 from pipelines.optimization.options import parse_constraint
 from pipelines.optimization.problem import DEFAULT_OBJECTIVES, Constraint, Objective
+from pipelines.optimization.record import LoopDesign, Solve, Verdict, history
 from pipelines.optimization.trust_region import (
     LENGTH_INIT,
     LENGTH_MAX,
@@ -30,6 +31,7 @@ from pipelines.optimization.trust_region import (
     failure_tolerance,
     step_after,
 )
+from pipelines.optimization.verdicts import judge
 from surrogate.scalar_ensemble import usable_rows
 from surrogate.testing import synthetic_simulate, write_synthetic_store
 
@@ -95,7 +97,7 @@ def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     # in the way; 3 % leaves room for a short search.
     report("loop: verified FMEP improvement over the default design in 8 runs", result.improvement_over_default)
     assert result.improvement_over_default >= 0.03
-    assert result.best["verified"]["feasible"]
+    assert result.best.verdict.feasible
     for name in ("history.png", "sensitivity.png", "report.md"):
         assert (root / "opt" / name).stat().st_size > 100
     assert "8 (budget 8, 2 a round)" in (root / "opt" / "report.md").read_text()
@@ -105,14 +107,14 @@ def test_loop_beats_the_default_within_its_budget_and_resumes(setup, report):
     keys = ["reference"] + [f"{r}/{k}" for r in range(4) for k in (0, 1)]
     assert [t.user_attrs["design"] for t in study.trials] == keys
     assert [t.user_attrs["source"] for t in study.trials[:3]] == ["reference", "mean", "ei"]
-    assert study.best_trial.user_attrs["dataset_ids"] == result.best["ids"]
-    assert study.best_trial.value == pytest.approx(result.best["verified"]["fmep_total"], rel=1e-12)
+    assert study.best_trial.user_attrs["dataset_ids"] == list(result.best.solve.ids)
+    assert study.best_trial.value == pytest.approx(result.best.verdict.objectives["fmep_total"], rel=1e-12)
     assert set(study.best_trial.constraints) == {c.label for c in _constraints()}
     assert max(study.best_trial.constraints.values()) <= 0.0
     # A rerun with the same settings resumes: nothing is solved again, no trial added twice.
     again = optimize(store, options, out=root / "opt", tracking_uri=uri, **QUIET)
     assert len(load_dataset(store).designs) == len(designs)
-    assert again.best["ids"] == result.best["ids"]
+    assert again.best.solve.ids == result.best.solve.ids
     assert len(_study(root / "opt").trials) == 9
     with pytest.raises(ValueError, match="other settings"):
         optimize(store, LoopOptions(budget=9, batch=2, workers=1, objectives=FMEP, constraints=_constraints()),
@@ -161,9 +163,10 @@ def test_a_maximised_objective_is_maximised_end_to_end(setup):
     options = LoopOptions(budget=6, batch=2, workers=1, objectives=(Objective.parse("max:moft_min_upper"),),
                           constraints=(Constraint("fmep_total", default["fmep_total"], "max"),), **LOGIC)  # fmt: skip
     result = optimize(_fresh(root, "maximise"), options, out=root / "maximised", tracking_uri=uri, **QUIET)
-    designs = [d for r in result.record["rounds"] for d in r["designs"] if d["verified"]["feasible"]]
-    assert result.best["verified"]["moft_min_upper"] == max(d["verified"]["moft_min_upper"] for d in designs)
-    assert result.best["verified"]["moft_min_upper"] > default["moft_min_upper"]
+    designs = [d for d in history(result.record) if d.verdict.feasible]
+    best = result.best.verdict.objectives["moft_min_upper"]
+    assert best == max(d.verdict.objectives["moft_min_upper"] for d in designs)
+    assert best > default["moft_min_upper"]
     assert result.improvement_over_default > 0
     text = (root / "maximised" / "report.md").read_text()
     assert "Objectives: maximise moft_min_upper" in text
@@ -408,14 +411,18 @@ def test_cli_runs_the_loop_with_a_maximised_objective_on_the_solver(setup, capsy
 def test_the_first_feasible_design_is_an_improvement_whatever_its_objective():
     from pipelines.optimization.verdicts import improves, progress_score
 
-    infeasible = {"verified": {"feasible": False, "violation": 0.2, "fmep_total": 5000.0}}
-    feasible = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 5000.0}}
+    def verified(feasible, violation, fmep_total):
+        verdict = Verdict({"fmep_total": fmep_total}, feasible, True, violation)
+        return LoopDesign((0.5,), Solve(True, (), {"fmep_total": [fmep_total]}), verdict)
+
+    infeasible = verified(False, 0.2, 5000.0)
+    feasible = verified(True, 0.0, 5000.0)
     reference = np.array([4000.0])
     before = progress_score([infeasible], FMEP, reference)
     assert improves(before, progress_score([infeasible, feasible], FMEP, reference))
-    less = {"verified": {"feasible": False, "violation": 0.1, "fmep_total": 9000.0}}
+    less = verified(False, 0.1, 9000.0)
     assert improves(before, progress_score([infeasible, less], FMEP, reference))
-    better = {"verified": {"feasible": True, "violation": 0.0, "fmep_total": 4000.0}}
+    better = verified(True, 0.0, 4000.0)
     assert not improves(progress_score([feasible], FMEP, reference), progress_score([feasible, less], FMEP, reference))
     assert improves(progress_score([feasible], FMEP, reference), progress_score([feasible, better], FMEP, reference))
 
@@ -453,19 +460,18 @@ def test_the_loop_with_gradients_takes_slsqps_steps_on_the_solvers_tangent(tmp_p
         assert [d["member"] for d in designs] == [SQP] * 4
         assert [d["problem"] for d in designs] == ["ray 1/2", "ray 1/4"] * 2
     assert all(len(d["gradients"]["fmep_total"][0]) == len(_ring()) for d in designs)
-    reference = record["reference"]
-    start = [float(v.to_unit(np.array([v.default]))[0]) for v in _ring()]
-    history = [{"unit": start, "verified": {"ok": reference["ok"]}, "solver": reference,
-                "gradients": reference["gradients"]}]  # fmt: skip
-    constraints = default_constraints({name: worst(name, reference[name]) for name in reference
-                                       if name not in ("ok", "ids", "gradients")})  # fmt: skip
+    solve = Solve.from_json(record["reference"])
+    reference = solve.values
+    start = tuple(float(v.to_unit(np.array([v.default]))[0]) for v in _ring())
+    constraints = default_constraints({name: worst(name, values) for name, values in reference.items()})
+    replayed = [LoopDesign(start, solve, judge(solve, objectives, constraints))]
     objective_values = [reference[o.name][0] for o in objectives]
     for entry in record["rounds"]:
         with fixed_threads():  # as the loop asks
-            asked = front_walk(history, np.array(start), objectives, constraints, _ring(), objective_values, 2)
+            asked = front_walk(replayed, np.array(start), objectives, constraints, _ring(), objective_values, 2)
         stepped = [d for d in entry["designs"] if d["member"] == SQP]
         assert [u.tolist() for u, _ in asked] == [d["unit"] for d in stepped]
-        history += entry["designs"]
+        replayed += [LoopDesign.from_json(d) for d in entry["designs"]]
     # SLSQP's steps go down: the one objective's second step, or the first ray's first in both objectives
     stepped = designs[1] if len(objectives) == 1 else designs[0]
     assert all(stepped["verified"][o.name] < reference[o.name][0] for o in objectives)

@@ -10,6 +10,7 @@ import pytest
 
 from pipelines.optimization.members import SQP
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.record import LoopDesign, Proposal, Solve, Verdict
 from pipelines.optimization.sqp import WALK_TOLERANCE, Problem, front_walk, merit, replay, restart
 
 OBJECTIVES = (Objective("fmep_total"), Objective("oil_left_downstroke"))
@@ -33,7 +34,22 @@ def _ring():
     return ring_variables(ring_space())
 
 
-def _solve(unit, ring, failed=()):
+def _design(unit, values, gradients, *, member=SQP, ok=True, problem=None, reference=False):
+    """A verified design at ``unit`` (r,) of solver ``values`` {name: per point} and ``gradients``
+    {name: per point, per variable}, as the loop records one; ``reference``: the default design's
+    (no proposal)."""
+    unit = tuple(float(u) for u in unit)
+    proposal = None if reference else Proposal(unit, {}, member, problem=problem)
+    verdict = Verdict({}, ok, ok, 0.0 if ok else math.inf)
+    return LoopDesign(unit, Solve(ok, (), values, gradients), verdict, proposal, solved=not reference)
+
+
+def _problem(design):
+    """The label of the SQP problem that asked for ``design`` (None for the reference)."""
+    return None if design.proposal is None else design.proposal.problem
+
+
+def _solve(unit, ring, failed=(), problem=None, reference=False):
     """A verified design of the analytic problem at ``unit`` (r,), as the loop records one: both
     objectives (their unit's scale about 1) and their derivatives per unit of each variable."""
     unit = np.asarray(unit, dtype=float)
@@ -43,23 +59,23 @@ def _solve(unit, ring, failed=()):
     values = {"fmep_total": 1.0 + np.sum((unit - A) ** 2), "oil_left_downstroke": 1.0 + np.sum((unit - B) ** 2)}
     slopes_u = {"fmep_total": 2 * (unit - A), "oil_left_downstroke": 2 * (unit - B)}
     ok = not any(np.abs(unit - f).max() < 1e-12 for f in failed)
-    return {"unit": unit.tolist(), "verified": {"ok": ok},
-            "solver": {name: [float(value)] for name, value in values.items()},
-            "gradients": {name: [list(slopes_u[name] / slopes)] for name in values}}  # fmt: skip
+    return _design(unit, {name: [float(value)] for name, value in values.items()},
+                   {name: [list(slopes_u[name] / slopes)] for name in values}, ok=ok, problem=problem,
+                   reference=reference)  # fmt: skip
 
 
 def _walk(start, ring, runs, count=2):
     """The walk driven to ``runs`` solves (or its end), a round of ``count`` points at a time: the
     designs, and per round the points asked."""
-    reference = _solve(start, ring)
+    reference = _solve(start, ring, reference=True)
     designs, rounds = [reference], []
-    objectives = [reference["solver"][o.name][0] for o in OBJECTIVES]
+    objectives = [reference.solve.values[o.name][0] for o in OBJECTIVES]
     while len(designs) - 1 < runs:
         points = front_walk(designs, start, OBJECTIVES, (), ring, objectives, count)
         if not points:
             break
         rounds.append(points)
-        designs += [_solve(u, ring) | {"problem": p.label} for u, p in points]
+        designs += [_solve(u, ring, problem=p.label) for u, p in points]
     return designs, rounds, objectives
 
 
@@ -71,10 +87,10 @@ def test_the_front_walk_s_rays_end_on_the_front_where_their_direction_meets_it()
     assert [p.label for _, p in rounds[0]] == ["ray 1/2", "ray 1/4"]  # from the default, side by side
     solved = {}
     for d in designs[1:]:
-        solved[d["problem"]] = d  # the last point of each ray: where it converged
+        solved[_problem(d)] = d  # the last point of each ray: where it converged
     places = []
     for label, design in solved.items():
-        unit = np.array(design["unit"])
+        unit = np.array(design.unit)
         # on the front: the segment from A to B, to the square root of SLSQP's tolerance on the
         # step: the objectives are quadratic about the front
         along = np.mean(unit - A) / (B - A)
@@ -84,7 +100,7 @@ def test_the_front_walk_s_rays_end_on_the_front_where_their_direction_meets_it()
         # where the ray meets it: both objectives lowered by the same step times their weight, to
         # ten times SLSQP's tolerance on the step
         weight = float(Fraction(label.split()[1]))
-        lowered = [1 - design["solver"][o.name][0] / r for o, r in zip(OBJECTIVES, reference, strict=True)]
+        lowered = [1 - design.solve.values[o.name][0] / r for o, r in zip(OBJECTIVES, reference, strict=True)]
         assert lowered[0] / weight == pytest.approx(lowered[1] / (1 - weight), abs=10 * WALK_TOLERANCE)
     # the 63 rays (a ray may end where its parent did) cover the front: no gap over a 32nd, and
     # the ends within a 16th (the rays' weights stop a 64th short of 0 and 1)
@@ -93,8 +109,8 @@ def test_the_front_walk_s_rays_end_on_the_front_where_their_direction_meets_it()
     assert places[0] <= 1 / 16
     assert places[-1] >= 1 - 1 / 16
     # the rays' order of weight is their order along the front: more weight on the first, lower it
-    ordered = sorted(solved.values(), key=lambda d: Fraction(d["problem"].split()[1]))
-    first = [d["solver"]["fmep_total"][0] for d in ordered]
+    ordered = sorted(solved.values(), key=lambda d: Fraction(_problem(d).split()[1]))
+    first = [d.solve.values["fmep_total"][0] for d in ordered]
     assert all(np.diff(first) <= 1e-6)
 
 
@@ -112,17 +128,17 @@ def test_the_front_walk_is_replayed_from_the_record():
     single, _, _ = _walk(start, ring, 40, count=1)
     by_problem = {}
     for d in single[1:]:
-        by_problem.setdefault(d["problem"], []).append(d["unit"])
+        by_problem.setdefault(_problem(d), []).append(d.unit)
     for label, units in by_problem.items():  # the same path, only interleaved otherwise
-        paired = [d["unit"] for d in designs[1:] if d["problem"] == label]
+        paired = [d.unit for d in designs[1:] if _problem(d) == label]
         assert units[: len(paired)] == paired[: len(units)]
 
 
 def test_one_objective_walks_its_slsqp_alone_and_a_failed_run_is_stepped_back_from():
     ring = _ring()
     start = _start(len(ring))
-    reference = _solve(start, ring)
-    designs, scale = [reference], reference["solver"]["fmep_total"][0]
+    reference = _solve(start, ring, reference=True)
+    designs, scale = [reference], reference.solve.values["fmep_total"][0]
     for _ in range(60):
         points = front_walk(designs, start, OBJECTIVES[:1], (), ring, [scale], 2)
         if not points:
@@ -131,7 +147,7 @@ def test_one_objective_walks_its_slsqp_alone_and_a_failed_run_is_stepped_back_fr
         designs.append(_solve(points[0][0], ring))
     asked, final = replay(designs, Problem(OBJECTIVES[0], (), tuple(start), scale), ring)
     assert asked is None
-    np.testing.assert_allclose(final["unit"], A, atol=1e-4)
+    np.testing.assert_allclose(final.unit, A, atol=1e-4)
     # a failed first step: SLSQP is answered a poor, flat point and asks for another
     first = front_walk(designs[:1], start, OBJECTIVES[:1], (), ring, [1.0], 1)[0][0]
     failed = [designs[0], _solve(first, ring, failed=[first])]
@@ -146,26 +162,26 @@ def test_a_constraint_bounds_the_walk_by_its_margin():
 
     ring = _ring()
     start = _start(len(ring))
-    reference = _solve(start, ring)
+    reference = _solve(start, ring, reference=True)
     bound = Constraint("oil_left_downstroke", 1.1, "max")  # mid-way along the front's 1 to 1.2025
     designs = [reference]
-    objectives = [reference["solver"][o.name][0] for o in OBJECTIVES]
+    objectives = [reference.solve.values[o.name][0] for o in OBJECTIVES]
     for _ in range(300):
         points = front_walk(designs, start, OBJECTIVES, (bound,), ring, objectives, 2)
         if not points:
             break
-        designs += [_solve(u, ring) | {"problem": p.label} for u, p in points]
+        designs += [_solve(u, ring, problem=p.label) for u, p in points]
     assert not points
     finals = {}
     for d in designs[1:]:
-        finals[d["problem"]] = d
-    violations = np.array([bound.violation(d["solver"]["oil_left_downstroke"][0]) for d in finals.values()])
+        finals[_problem(d)] = d
+    violations = np.array([bound.violation(d.solve.values["oil_left_downstroke"][0]) for d in finals.values()])
     assert np.all(violations <= 0)  # SLSQP's converged points lie within its tolerance of the margin's bound
     # the rays of more weight on the first end on it
     assert np.any(violations >= -2 * WALK_MARGIN)
 
 
-def _two_wells(unit, ring, member=SQP):
+def _two_wells(unit, ring, member=SQP, ok=True, problem=None, reference=False):
     """A verified design of one objective with two wells: a shallow one at A (1.5 at its bottom)
     and a deep one at C (1.0), each a Gaussian dip of width WELL in the unit cube."""
     unit = np.asarray(unit, dtype=float)
@@ -177,8 +193,8 @@ def _two_wells(unit, ring, member=SQP):
         dip = depth * math.exp(-np.sum((unit - centre) ** 2) / WELL)
         value -= dip
         gradient += dip * 2 * (unit - centre) / WELL
-    return {"unit": unit.tolist(), "member": member, "verified": {"ok": True},
-            "solver": {"fmep_total": [value]}, "gradients": {"fmep_total": [list(gradient / slopes)]}}  # fmt: skip
+    return _design(unit, {"fmep_total": [value]}, {"fmep_total": [list(gradient / slopes)]}, member=member, ok=ok,
+                   problem=problem, reference=reference)  # fmt: skip
 
 
 C, WELL = 0.7, 0.3
@@ -187,13 +203,11 @@ C, WELL = 0.7, 0.3
 def test_one_objective_restarts_its_slsqp_from_the_best_model_design_far_from_the_basins_found():
     ring = _ring()
     start = np.full(len(ring), A + 0.05)
-    reference = _two_wells(start, ring)
-    reference.pop("member")  # the reference carries no member: it is the first start
+    reference = _two_wells(start, ring, reference=True)  # the reference carries no member: it is the first start
     near_first = _two_wells(np.full(len(ring), A + 0.02), ring, member="ei")  # in the first well: not a start
     far_worse = _two_wells(np.full(len(ring), 0.95), ring, member="ei")  # far, but above the next one
     far_better = _two_wells(np.full(len(ring), C - 0.2), ring, member=0)  # a Thompson draw on the deep well's side
-    failed = _two_wells(np.full(len(ring), C), ring, member="ei")
-    failed["verified"] = {"ok": False}  # the best point of all, but its solve failed
+    failed = _two_wells(np.full(len(ring), C), ring, member="ei", ok=False)  # the best point of all, but failed
     designs, scale = [reference, near_first, far_worse, far_better, failed], 2.0
     labels = []
     for _ in range(300):
@@ -202,25 +216,25 @@ def test_one_objective_restarts_its_slsqp_from_the_best_model_design_far_from_th
             break
         ((unit, problem),) = points
         labels.append(problem.label)
-        designs.append(_two_wells(unit, ring) | {"problem": problem.label})
+        designs.append(_two_wells(unit, ring, problem=problem.label))
     assert not points  # no model design is left far from the starts and ends
     # from the default design to the shallow well, from the Thompson draw to the deep one, from
     # far_worse (0.75 from the deep well's bottom) there too
     assert list(dict.fromkeys(labels)) == ["fmep_total", "fmep_total, start 2", "fmep_total, start 3"]
-    ends = {label: [d for d in designs if d.get("problem") == label][-1]["unit"] for label in labels}
+    ends = {label: [d for d in designs if _problem(d) == label][-1].unit for label in labels}
     np.testing.assert_allclose(ends["fmep_total"], A, atol=1e-2)
     np.testing.assert_allclose(ends["fmep_total, start 2"], C, atol=1e-2)
     np.testing.assert_allclose(ends["fmep_total, start 3"], C, atol=1e-2)
     # the first restart's rule: not the failed design, not the one in the first well
     first = np.asarray(ends["fmep_total"])
     np.testing.assert_array_equal(restart(designs, [start], [first], OBJECTIVES[0], (), ring, scale),
-                                  far_better["unit"])  # fmt: skip
+                                  far_better.unit)  # fmt: skip
     # a model design found later, of less merit than far_better and far from every start and end,
     # takes its place as the first restart's start: the choice follows the record as it is
     later = _two_wells(np.full(len(ring), C + 0.1), ring, member="ei")
     ((unit, problem),) = front_walk([*designs, later], start, OBJECTIVES[:1], (), ring, [scale], 2)
     assert problem.label == "fmep_total, start 2"
-    assert problem.start == tuple(later["unit"])
+    assert problem.start == later.unit
 
 
 def test_an_slsqp_whose_best_feasible_value_stalls_has_converged_at_that_best(monkeypatch):
@@ -235,8 +249,7 @@ def test_an_slsqp_whose_best_feasible_value_stalls_has_converged_at_that_best(mo
     values = [1.0, 0.9, 0.95, 0.9 - 1e-7, 0.92, 0.91, 0.93, 0.5]  # the last beyond the stall: never asked
     assert len(units) < STALL_START
     flat = [[0.0] * len(ring)]  # the gradients: SLSQP's asks are scripted here
-    designs = [{"unit": u.tolist(), "member": SQP, "verified": {"ok": True}, "solver": {"fmep_total": [v]},
-                "gradients": {"fmep_total": flat}} for u, v in zip(units, values, strict=True)]  # fmt: skip
+    designs = [_design(u, {"fmep_total": [v]}, {"fmep_total": flat}) for u, v in zip(units, values, strict=True)]
 
     def scripted(fun, start, jac, **options):  # SLSQP asking for the points in order
         for u in units:
@@ -251,7 +264,7 @@ def test_an_slsqp_whose_best_feasible_value_stalls_has_converged_at_that_best(mo
     asked, _ = replay(designs[: 1 + STALL], problem, ring)  # one point short of the stall: it asks for it
     np.testing.assert_array_equal(asked, units[1 + STALL])
     # no point lowered the start's value: STALL_START points, the SLSQP still on its way
-    rising = [d | {"solver": {"fmep_total": [1.0 + 0.01 * k]}} for k, d in enumerate(designs)]
+    rising = [_design(d.unit, {"fmep_total": [1.0 + 0.01 * k]}, {"fmep_total": flat}) for k, d in enumerate(designs)]
     asked, _ = replay(rising, problem, ring)
     np.testing.assert_array_equal(asked, units[-1] + 0.05)  # past the script's points: it asked for more
 
@@ -264,9 +277,8 @@ def test_a_restart_ranks_the_model_designs_by_value_plus_violation():
 
     def design(at, value, oil, member="ei", ok=True):
         gradient = [[0.0] * len(ring)]
-        return {"unit": [at] * len(ring), "member": member, "verified": {"ok": ok},
-                "solver": {"fmep_total": [value], "oil_left_downstroke": [oil]},
-                "gradients": {"fmep_total": gradient, "oil_left_downstroke": gradient}}  # fmt: skip
+        return _design([at] * len(ring), {"fmep_total": [value], "oil_left_downstroke": [oil]},
+                       {"fmep_total": gradient, "oil_left_downstroke": gradient}, member=member, ok=ok)  # fmt: skip
 
     feasible_poor = design(0.9, 1.5, 0.9)  # merit 1.5
     nearly = design(0.8, 1.2, 1.1)  # 1.2 + 0.1
@@ -276,7 +288,7 @@ def test_a_restart_ranks_the_model_designs_by_value_plus_violation():
     designs = [feasible_poor, nearly, far_off, failed, asked]
     assert merit(nearly, OBJECTIVES[0], (bound,), ring, 1.0) == pytest.approx(1.3)
     chosen = restart(designs, [np.zeros(len(ring))], [], OBJECTIVES[0], (bound,), ring, 1.0)
-    np.testing.assert_array_equal(chosen, nearly["unit"])
+    np.testing.assert_array_equal(chosen, nearly.unit)
     # within RESTART_DISTANCE of a start or end it is not a start: the feasible one is next
     chosen = restart(designs, [np.zeros(len(ring))], [np.full(len(ring), 0.8)], OBJECTIVES[0], (bound,), ring, 1.0)
-    np.testing.assert_array_equal(chosen, feasible_poor["unit"])
+    np.testing.assert_array_equal(chosen, feasible_poor.unit)

@@ -9,6 +9,7 @@ import pytest
 
 from dataset.design_space import default_design_space
 from pipelines.optimization.problem import Constraint, Objective, ring_variables
+from pipelines.optimization.record import LoopDesign, Proposal, Solve, Verdict
 from pipelines.optimization.study import SETTINGS_ATTR, open_study, study_storage, sync_study
 
 RING = ring_variables(default_design_space())
@@ -26,12 +27,15 @@ def _record(rounds: int) -> dict:
     for r in range(rounds):
         top = RING[0]
         ring = default | {top.path: top.high * (1 + 1e-15)}  # a unit-cube map's last-bit overshoot
-        met = {"ring": ring, "member": None, "ids": [f"{r}a", f"{r}b"], "verified": {"ok": True},
-               "solver": {"fmep_total": [2.0, 4.0], "moft_min_upper": [3e-6, 0.5e-6]},
-               "prediction": {"fmep_total": {"mean": [2.1, 3.9], "raw_std": [0.1, 0.1]}}}  # fmt: skip
-        failed = {"ring": default, "member": 3, "ids": [f"{r}c", f"{r}d"], "verified": {"ok": False},
-                  "solver": {"fmep_total": [math.nan, 4.0], "moft_min_upper": [math.nan, 1e-6]}}  # fmt: skip
-        record["rounds"].append({"round": r, "kind": "thompson", "designs": [met, failed]})
+        unit = (0.5,) * len(RING)  # the study reads the ring values, not the unit point
+        prediction = {"fmep_total": {"mean": [2.1, 3.9], "raw_std": [0.1, 0.1]}}
+        values = {"fmep_total": [2.0, 4.0], "moft_min_upper": [3e-6, 0.5e-6]}
+        met = LoopDesign(unit, Solve(True, (f"{r}a", f"{r}b"), values), Verdict({}, True, True, 0.0),
+                         Proposal(unit, ring, None, prediction=prediction), solved=True)  # fmt: skip
+        failed = LoopDesign(unit, Solve(False, (f"{r}c", f"{r}d"), {"fmep_total": [math.nan, 4.0],
+                                                                   "moft_min_upper": [math.nan, 1e-6]}),
+                            Verdict({}, False, False, math.inf), Proposal(unit, default, 3), solved=True)  # fmt: skip
+        record["rounds"].append({"round": r, "kind": "thompson", "designs": [met.to_json(), failed.to_json()]})
     return record
 
 
