@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -95,77 +96,16 @@ def choose(
     """
     from scipy.spatial import cKDTree
 
-    from pipelines.optimization.failure import MAX_FAILURE_PROBABILITY
-    from pipelines.optimization.problem import design_matrix, ring_variables
+    from pipelines.optimization.problem import ring_variables
 
-    ring = ring_variables(space)
-    points = len(operating)
-    column = {name: k for k, name in enumerate(model.scalar_names)}
+    scores = _RegionScores(model, space, tuple(ring_variables(space)), tuple(operating), tuple(objectives),
+                           tuple(constraints), failure, scale, ideal, front, reference)  # fmt: skip
+    ring = scores.ring
     order = rng.permutation(model.members)
     chosen: list[Proposal] = []
     taken = [np.asarray(avoid, dtype=float).reshape(-1, len(ring))]
-
-    def predict(unit: NDArray, member: int | None) -> tuple[NDArray, NDArray]:
-        """Objective values (n, m) and constraint violations (n, c) [relative; <= 0 met] of the
-        designs ``unit`` (n, r) under ``member`` (None: the model's mean, each constraint backed off
-        by BACKOFF of its spread)."""
-        values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(ring)])
-        matrix = design_matrix(space, values, operating)
-        n = len(unit)
-        if member is None:
-            prediction = model.predict(matrix)
-            sampled = np.column_stack([prediction.mean[name] for name in model.scalar_names])  # (p n, k)
-            margin = BACKOFF * np.column_stack([prediction.std[name] for name in model.scalar_names])
-        else:
-            sampled, margin = model.member_means(matrix, member), np.zeros((points * n, len(column)))
-
-        def per_point(name: str, array: NDArray) -> NDArray:
-            return array[:, column[name]].reshape(points, n)
-
-        objective_values = np.column_stack([per_point(o.name, sampled).mean(axis=0) for o in objectives])
-        violations = [(c.violation(per_point(c.name, sampled)) + per_point(c.name, margin) / abs(c.bound)).max(axis=0)
-                      for c in constraints]  # fmt: skip
-        if failure is not None:
-            violations.append(failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)
-        return objective_values, np.column_stack(violations) if violations else np.zeros((n, 0))
-
-    def acquisition(unit: NDArray) -> tuple[NDArray, NDArray]:
-        """Minus the log of the first objective's expected improvement on the best feasible verified
-        value times the probability that every constraint is met at every point (n,), and the
-        failure probability's excess (n, 1 or 0), of the designs ``unit`` (n, r)."""
-        from scipy.stats import norm
-
-        values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(ring)])
-        matrix = design_matrix(space, values, operating)
-        n = len(unit)
-        prediction = model.predict(matrix)
-        means, spreads = [], []
-        for o in objectives:
-            mean = o.sign * prediction.mean[o.name].reshape(points, n).mean(axis=0)
-            spread = np.sqrt((prediction.std[o.name].reshape(points, n) ** 2).sum(axis=0)) / points
-            means.append(mean)
-            spreads.append(np.maximum(spread, 1e-12 * np.abs(mean)))
-        if len(objectives) == 1:
-            mean, spread = means[0], spreads[0]
-            log_score = _log_expected_improvement((ideal[0] * scale[0] - mean) / spread) + np.log(spread)
-        else:
-            mean, spread = np.column_stack(means) / scale, np.column_stack(spreads) / scale
-            improvement = expected_hypervolume_improvement(mean, spread, front, reference)
-            log_score = np.log(np.maximum(improvement, np.finfo(float).tiny))
-        for c in constraints:
-            margin = -c.violation(prediction.mean[c.name]) * abs(c.bound) / np.maximum(prediction.std[c.name], 1e-300)
-            log_score += norm.logcdf(margin).reshape(points, n).sum(axis=0)
-        violations = np.zeros((n, 0))
-        if failure is not None:
-            violations = (failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)[:, None]
-        return -log_score, violations
-
     for j in range(count):
-        member: int | str | None = int(order[j % model.members])
-        if exploit_first and j == 0:
-            member = None
-        elif exploit_first and j == 1 and (len(objectives) == 1 or front is not None):
-            member = EXPECTED_IMPROVEMENT
+        member = _member(j, order, exploit_first, two_objectives=len(objectives) == 2, front=front)
         weights = rng.dirichlet(np.ones(len(objectives)))
         # The expected improvement searches the whole cube: the global half of the batch, beside
         # the mean's local step, so that a better basin outside the region can still be found.
@@ -177,31 +117,141 @@ def choose(
 
         def score(u: NDArray, member: int | str | None = member, weights: NDArray = weights
                   ) -> tuple[NDArray, NDArray]:  # fmt: skip
-            if member == EXPECTED_IMPROVEMENT:
-                return acquisition(np.atleast_2d(u))
-            objective_values, violations = predict(np.atleast_2d(u), member)
-            return scalarise(objective_values, objectives, scale, weights, ideal), violations
+            return scores.score(np.atleast_2d(u), member, weights)
 
-        scores, violations = score(unit)
+        values, violations = score(unit)
         total = np.maximum(violations, 0.0).sum(axis=1)
         feasible = total <= 0.0
-        pick = int(np.flatnonzero(feasible)[np.argmin(scores[feasible])]) if feasible.any() else int(np.argmin(total))
+        pick = int(np.flatnonzero(feasible)[np.argmin(values[feasible])]) if feasible.any() else int(np.argmin(total))
         best = _polish(score, unit[pick], low, high)
         if len(known) and cKDTree(known).query(best)[0] <= MIN_DISTANCE:
             best = unit[pick]
-        objective_values, violations = predict(best[None, :], None if member == EXPECTED_IMPROVEMENT else member)
-        values = np.array([v.from_unit(best[k : k + 1])[0] for k, v in enumerate(ring)])
-        prediction = model.predict(design_matrix(space, values[None, :], operating))
-        chosen.append(Proposal(
-            unit=tuple(map(float, best)), ring=dict(zip([v.path for v in ring], map(float, values), strict=True)),
-            member=member, weights=tuple(weights.tolist()),
-            sampled={o.name: float(objective_values[0, i]) for i, o in enumerate(objectives)},
-            predicted={o.name: float(np.mean(prediction.mean[o.name])) for o in objectives},
-            predicted_feasible=bool(np.all(violations <= 0.0)),
-            prediction=recorded_prediction(model, prediction),
-        ))  # fmt: skip
+        chosen.append(scores.proposal(best, member, weights))
         taken.append(best[None, :])
     return chosen
+
+
+def _member(j: int, order: NDArray, exploit_first: bool, *, two_objectives: bool, front: NDArray | None
+            ) -> int | str | None:  # fmt: skip
+    """What chooses a round's design ``j`` (:func:`choose`): the mean (None) first and expected
+    improvement second where the batch exploits first, else the member ``order[j]`` (cyclically)."""
+    if exploit_first and j == 0:
+        return None
+    if exploit_first and j == 1 and (not two_objectives or front is not None):
+        return EXPECTED_IMPROVEMENT
+    return int(order[j % len(order)])
+
+
+@dataclass(frozen=True)
+class _RegionScores:
+    """The region model's scores of designs of the unit cube for :func:`choose`: the problem (its
+    ring variables, operating points, objectives, constraints and failure classifier) and the
+    scalarisation's ``scale`` (m,) and ``ideal`` (m,); with two objectives the verified ``front``
+    (k, 2) and its ``reference`` (2,), signed and over ``scale``."""
+
+    model: Any
+    space: Any
+    ring: tuple[Any, ...]
+    operating: tuple[Any, ...]
+    objectives: tuple[Objective, ...]
+    constraints: tuple[Constraint, ...]
+    failure: Any
+    scale: NDArray
+    ideal: NDArray
+    front: NDArray | None
+    reference: NDArray | None
+
+    def matrix(self, unit: NDArray) -> NDArray:
+        """The model's inputs (p n, k) of the designs ``unit`` (n, r) at every operating point."""
+        from pipelines.optimization.problem import design_matrix
+
+        values = np.column_stack([v.from_unit(unit[:, k]) for k, v in enumerate(self.ring)])
+        return design_matrix(self.space, values, self.operating)
+
+    def score(self, unit: NDArray, member: int | str | None, weights: NDArray) -> tuple[NDArray, NDArray]:
+        """Lower-is-better scores (n,) and constraint violations (n, c) of the designs ``unit``
+        (n, r) as ``member`` sees them: the expected improvement's, or the scalarised objectives
+        of the mean's or a member's prediction under ``weights`` (m,)."""
+        if member == EXPECTED_IMPROVEMENT:
+            return self.acquisition(unit)
+        objective_values, violations = self.predict(unit, member)
+        return scalarise(objective_values, self.objectives, self.scale, weights, self.ideal), violations
+
+    def predict(self, unit: NDArray, member: int | None) -> tuple[NDArray, NDArray]:
+        """Objective values (n, m) and constraint violations (n, c) [relative; <= 0 met] of the
+        designs ``unit`` (n, r) under ``member`` (None: the model's mean, each constraint backed off
+        by BACKOFF of its spread)."""
+        from pipelines.optimization.failure import MAX_FAILURE_PROBABILITY
+
+        model, points, n = self.model, len(self.operating), len(unit)
+        column = {name: k for k, name in enumerate(model.scalar_names)}
+        matrix = self.matrix(unit)
+        if member is None:
+            prediction = model.predict(matrix)
+            sampled = np.column_stack([prediction.mean[name] for name in model.scalar_names])  # (p n, k)
+            margin = BACKOFF * np.column_stack([prediction.std[name] for name in model.scalar_names])
+        else:
+            sampled, margin = model.member_means(matrix, member), np.zeros((points * n, len(column)))
+
+        def per_point(name: str, array: NDArray) -> NDArray:
+            return array[:, column[name]].reshape(points, n)
+
+        objective_values = np.column_stack([per_point(o.name, sampled).mean(axis=0) for o in self.objectives])
+        violations = [(c.violation(per_point(c.name, sampled)) + per_point(c.name, margin) / abs(c.bound)).max(axis=0)
+                      for c in self.constraints]  # fmt: skip
+        if self.failure is not None:
+            violations.append(self.failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY)
+        return objective_values, np.column_stack(violations) if violations else np.zeros((n, 0))
+
+    def acquisition(self, unit: NDArray) -> tuple[NDArray, NDArray]:
+        """Minus the log of the first objective's expected improvement on the best feasible verified
+        value (two objectives: of the front's hypervolume) times the probability that every
+        constraint is met at every point (n,), and the failure probability's excess (n, 1 or 0), of
+        the designs ``unit`` (n, r)."""
+        from scipy.stats import norm
+
+        from pipelines.optimization.failure import MAX_FAILURE_PROBABILITY
+
+        points, n = len(self.operating), len(unit)
+        matrix = self.matrix(unit)
+        prediction = self.model.predict(matrix)
+        means, spreads = [], []
+        for o in self.objectives:
+            mean = o.sign * prediction.mean[o.name].reshape(points, n).mean(axis=0)
+            spread = np.sqrt((prediction.std[o.name].reshape(points, n) ** 2).sum(axis=0)) / points
+            means.append(mean)
+            spreads.append(np.maximum(spread, 1e-12 * np.abs(mean)))
+        if len(self.objectives) == 1:
+            mean, spread = means[0], spreads[0]
+            log_score = _log_expected_improvement((self.ideal[0] * self.scale[0] - mean) / spread) + np.log(spread)
+        else:
+            mean, spread = np.column_stack(means) / self.scale, np.column_stack(spreads) / self.scale
+            improvement = expected_hypervolume_improvement(mean, spread, self.front, self.reference)
+            log_score = np.log(np.maximum(improvement, np.finfo(float).tiny))
+        for c in self.constraints:
+            margin = -c.violation(prediction.mean[c.name]) * abs(c.bound) / np.maximum(prediction.std[c.name], 1e-300)
+            log_score += norm.logcdf(margin).reshape(points, n).sum(axis=0)
+        violations = np.zeros((n, 0))
+        if self.failure is not None:
+            excess = self.failure.probability(matrix).reshape(points, n).max(axis=0) - MAX_FAILURE_PROBABILITY
+            violations = excess[:, None]
+        return -log_score, violations
+
+    def proposal(self, unit: NDArray, member: int | str | None, weights: NDArray) -> Proposal:
+        """The chosen design ``unit`` (r,) as a :class:`Proposal`: ``member``'s sampled objectives
+        (the mean's for the expected improvement), the model's prediction and whether the draw met
+        every constraint."""
+        objective_values, violations = self.predict(unit[None, :], None if member == EXPECTED_IMPROVEMENT else member)
+        values = np.array([v.from_unit(unit[k : k + 1])[0] for k, v in enumerate(self.ring)])
+        prediction = self.model.predict(self.matrix(unit[None, :]))
+        return Proposal(
+            unit=tuple(map(float, unit)), ring=dict(zip([v.path for v in self.ring], map(float, values), strict=True)),
+            member=member, weights=tuple(weights.tolist()),
+            sampled={o.name: float(objective_values[0, i]) for i, o in enumerate(self.objectives)},
+            predicted={o.name: float(np.mean(prediction.mean[o.name])) for o in self.objectives},
+            predicted_feasible=bool(np.all(violations <= 0.0)),
+            prediction=recorded_prediction(self.model, prediction),
+        )  # fmt: skip
 
 
 def expected_hypervolume_improvement(mean: NDArray, spread: NDArray, front: NDArray, reference: NDArray) -> NDArray:
