@@ -192,11 +192,7 @@ def _positive(name: str, value: Any, *, zero: bool = False) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from dataset.runner import plan_generation, run_generation
-    from dataset.store import StoreLocked, dataset_digest, load_dataset
-
+    """`tlocr generate`: check the options, plan, run (tracked unless --no-track) and report a generation."""
     options = args.options
     if not options["out"]:
         raise UsageError("--out DIR is required: the dataset directory (new, or one to resume)")
@@ -208,6 +204,26 @@ def _generate(args: argparse.Namespace) -> int:
     workers = _positive("workers", options["workers"], zero=True) or None  # 0: one per core
     scheduler = options["scheduler"] or None
     space = _space(options["space"])
+    _refuse_sampled_changes(args, space)
+    base = load_case(options["case"] or None, args.set, preset=args.preset)
+    out = output_dir(options["out"])
+    plan = _plan(args, out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers,
+                 scheduler=scheduler)  # fmt: skip
+    if args.no_track:
+        generation = _run(plan)
+        data = _load(out)
+    else:
+        generation, data = _run_tracked(args, plan, space, out, n=n, seed=seed, extend=extend, scheduler=scheduler)
+    report = _generation_report(generation, data, out)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        _print_generation(report, generation, data, out)
+    return EXIT_OK
+
+
+def _refuse_sampled_changes(args: argparse.Namespace, space: Any) -> None:
+    """Refuse (UsageError) a --set or --preset change of a design variable of the space."""
     # A value given for a design variable would be silently replaced by the sampled ones.
     sampled = sorted({item.partition("=")[0].strip() for item in args.set} & set(space.paths))
     if sampled:
@@ -219,8 +235,14 @@ def _generate(args: argparse.Namespace) -> int:
         if sampled := sorted(set(PRESETS[args.preset].changes) & set(space.paths)):
             raise UsageError(f"--preset {args.preset} sets {', '.join(sampled)}, a design variable of the space, "
                              "which the sample sets; leave it out of the space (--space FILE)")  # fmt: skip
-    base = load_case(options["case"] or None, args.set, preset=args.preset)
-    out = output_dir(options["out"])
+
+
+def _plan(args: argparse.Namespace, out: Path, *, n: int, seed: int, space: Any, base: Any, extend: int,
+          workers: int | None, scheduler: str | None) -> Any:  # fmt: skip
+    """The generation's plan, and the tracking store checked writable, before anything is written;
+    a mismatch with the directory's metadata or an unusable store is a UsageError."""
+    from dataset.runner import plan_generation
+
     try:
         plan = plan_generation(out, n=n, seed=seed, space=space, base=base, extend=extend, workers=workers,
                                scheduler=scheduler, allow_large=args.allow_large,
@@ -228,48 +250,69 @@ def _generate(args: argparse.Namespace) -> int:
         if not args.no_track:
             from pipelines.tracking import check_store, tracking_uri
 
-            check_store(tracking_uri(options["tracking_uri"] or None), write=True)
+            check_store(tracking_uri(args.options["tracking_uri"] or None), write=True)
     except ValueError as error:
         raise UsageError(str(error)) from None
+    return plan
 
-    def run() -> Any:
-        try:
-            return run_generation(plan)
-        except StoreLocked as error:
-            raise UsageError(str(error)) from None
 
-    if args.no_track:
-        generation = run()
-        data = load_dataset(out, curves=plot_curves())
-    else:
-        from pipelines.tracking import DATASETS_EXPERIMENT, start_run
+def _run(plan: Any) -> Any:
+    """Run the planned generation; a store another generation holds is a UsageError."""
+    from dataset.runner import run_generation
+    from dataset.store import StoreLocked
 
-        with start_run(
-            DATASETS_EXPERIMENT, uri=options["tracking_uri"] or None, run_name=f"generate {out.name}"
-        ) as mlflow:
-            mlflow.log_params(
-                {
-                    "space": options["space"] or "the default space (docs/model.md 3.11)",
-                    "space_dimension": space.dimension,
-                    "n": n,
-                    "seed": seed,
-                    "extend": extend,
-                    "blocks": json.dumps(plan.metadata["blocks"]),
-                    "workers": plan.workers,
-                    "scheduler": scheduler or "local processes",
-                    "out": str(out.resolve()),
-                    "solver_version": plan.metadata["solver_version"],
-                    "solver_config_digest": plan.metadata["solver_config_digest"],
-                    "git_commit": str(plan.metadata["git_commit"]),
-                }
-            )
-            mlflow.log_dict(dict(options), "options.json")  # the resolved configuration (docs/model.md 5)
-            generation = run()
-            data = load_dataset(out, curves=plot_curves())
-            _log_generation(mlflow, generation, data, out)
-            mlflow.log_text(space.to_toml(), "space.toml")
+    try:
+        return run_generation(plan)
+    except StoreLocked as error:
+        raise UsageError(str(error)) from None
+
+
+def _load(out: Path) -> Any:
+    """The generated dataset, with the curves its plots need."""
+    from dataset.store import load_dataset
+
+    return load_dataset(out, curves=plot_curves())
+
+
+def _run_tracked(args: argparse.Namespace, plan: Any, space: Any, out: Path, *, n: int, seed: int, extend: int,
+                 scheduler: str | None) -> tuple[Any, Any]:  # fmt: skip
+    """Run the generation as one MLflow run of DATASETS_EXPERIMENT; return it and the loaded dataset."""
+    from pipelines.tracking import DATASETS_EXPERIMENT, start_run
+
+    options = args.options
+    with start_run(DATASETS_EXPERIMENT, uri=options["tracking_uri"] or None, run_name=f"generate {out.name}") as mlflow:
+        mlflow.log_params(
+            {
+                "space": options["space"] or "the default space (docs/model.md 3.11)",
+                "space_dimension": space.dimension,
+                "n": n,
+                "seed": seed,
+                "extend": extend,
+                "blocks": json.dumps(plan.metadata["blocks"]),
+                "workers": plan.workers,
+                "scheduler": scheduler or "local processes",
+                "out": str(out.resolve()),
+                "solver_version": plan.metadata["solver_version"],
+                "solver_config_digest": plan.metadata["solver_config_digest"],
+                "git_commit": str(plan.metadata["git_commit"]),
+            }
+        )
+        mlflow.log_dict(dict(options), "options.json")  # the resolved configuration (docs/model.md 5)
+        generation = _run(plan)
+        data = _load(out)
+        _log_generation(mlflow, generation, data, out)
+        mlflow.log_text(space.to_toml(), "space.toml")
+    return generation, data
+
+
+def _generation_report(generation: Any, data: Any, out: Path) -> dict[str, Any]:
+    """The figures of a finished generation that `tlocr generate --json` prints."""
+    import numpy as np
+
+    from dataset.store import dataset_digest
+
     seconds = np.array(generation.design_seconds, dtype=float)
-    report = {
+    return {
         "path": str(out),
         "designs": generation.designs,
         "already_stored": generation.skipped,
@@ -283,17 +326,17 @@ def _generate(args: argparse.Namespace) -> int:
         "discrepancy": generation.discrepancy,
         "digest": dataset_digest(data.designs),
     }
-    if args.json:
-        print(json.dumps(report))
-    else:
-        counts = ", ".join(f"{k} {v}" for k, v in report["counts"].items() if v)
-        print(f"{out}: {len(data.designs)} designs ({counts}), digest {report['digest']}")
-        print(
-            f"this run: {generation.simulated} simulated in {generation.seconds:.1f} s "
-            f"({report['designs_per_hour']:.0f} designs/hour), {generation.skipped} already stored"
-        )
-        print(f"centred L2 discrepancy of the sample: {generation.discrepancy:.4g}")
-    return EXIT_OK
+
+
+def _print_generation(report: dict[str, Any], generation: Any, data: Any, out: Path) -> None:
+    """Print a finished generation's figures as three lines of text."""
+    counts = ", ".join(f"{k} {v}" for k, v in report["counts"].items() if v)
+    print(f"{out}: {len(data.designs)} designs ({counts}), digest {report['digest']}")
+    print(
+        f"this run: {generation.simulated} simulated in {generation.seconds:.1f} s "
+        f"({report['designs_per_hour']:.0f} designs/hour), {generation.skipped} already stored"
+    )
+    print(f"centred L2 discrepancy of the sample: {generation.discrepancy:.4g}")
 
 
 def _log_generation(mlflow: Any, generation: Any, data: Any, out: Path) -> None:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from pipelines.cli._common import EXIT_OK, Parser, handler
 
@@ -96,67 +98,97 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
     measured (hifi_solver.dynamics.reversal) on the solver's own steps; Figs. 10 and 11 on the default case.
     Writes the PNGs, per run the step curves as CSV and per study its reversal measures
     (``<fig>_reversals.csv``); returns the PNG paths."""
-    import numpy as np
-    import pandas as pd
-
-    from hifi_solver import default_case, preset_case, simulate_cycle
-    from hifi_solver.dynamics.reversal import reversals
-    from hifi_solver.files import write_atomic
-    from pipelines._figures import figure, save_png
-    from pipelines.cli.simulate import FRICTION_PARTS
+    from hifi_solver import default_case, preset_case
 
     out.mkdir(parents=True, exist_ok=True)
     base = default_case()
-    written = []
-
-    def run(name: str, case):
-        result = simulate_cycle(case)
-        status = "converged" if result.converged else f"NOT converged ({result.reason})"
-        log(f"{name}: {status}, FMEP {result.summary().get('fmep_total', float('nan')) / 1e3:.3f} kPa")
-        write_atomic(out / f"{name}.csv", result.to_frame(on_steps=bool(result.step_curves)).to_csv(index=False))
-        return result
-
     reversal = preset_case("paper-reversal")
     studies = {
         "fig7": ("Fig. 7: MOFT, u_lim varied (preset paper-reversal)", {}),
         "fig9": ("Fig. 9: MOFT at a constant 0.03 Pa s, u_lim varied (preset paper-reversal)",
                  {"oil.constant_viscosity": 0.03}),
     }  # fmt: skip
-    for key, (title, changes) in studies.items():
-        cases = {u: reversal.replace(**{**changes, "interface.u_lim": u}) for u in U_LIM_VALUES}
-        results = {u: run(f"{key}_u_lim_{u:.1f}", case) for u, case in cases.items()}
-        rows = []
-        for u, result in results.items():
-            if not result.converged:
-                continue
-            for name, m in reversals(result, cases[u]).items():
-                rows.append((u, name, m.spike.amplitude * 1e9, m.spike.angle_deg, m.hump.amplitude * 1e9,
-                             m.hump.angle_deg, m.dip.amplitude * 1e9, m.dip.angle_deg, m.strike_force, m.strike_deg,
-                             m.ramp_end_deg))  # fmt: skip
-                log(
-                    f"  u_lim {u:.1f} {name}: trailing hump {m.hump.amplitude * 1e9:.2f} nm at {m.hump.angle_deg:.2f} "
-                    f"deg, leading dip {m.dip.amplitude * 1e9:.2f} nm, spike {m.spike.amplitude * 1e9:.2f} nm"
-                )
-        write_atomic(out / f"{key}_reversals.csv", pd.DataFrame(rows, columns=REVERSAL_COLUMNS).to_csv(index=False))
-        windows = (("full cycle", (0, 720)), ("BDC", (179, 186)), ("TDC", (359, 366)))
-        fig, axes = figure(1, 3, figsize=(15, 4.5), width_ratios=(2.2, 1, 1))
-        for ax, (label, (low, high)) in zip(axes, windows, strict=True):
-            for index, (u, result) in enumerate(results.items()):
-                if not result.step_curves:
-                    continue
-                curves = result.step_curves
-                angle = curves["crank_angle_deg"]
-                inside = (angle >= low) & (angle <= high)
-                color = f"C{index}"
-                label = f"u_lim = {u:.1f} m/s"
-                ax.plot(angle[inside], curves["moft_upper"][inside] * 1e6, "-", color=color, label=label)
-                ax.plot(angle[inside], curves["moft_lower"][inside] * 1e6, "--", color=color)
-            ax.set(title=label, xlabel="crank angle [deg]", ylabel="MOFT [um] (solid upper, dashed lower)")
-        axes[0].legend(fontsize=8)
-        fig.suptitle(title + ", on the solver's steps")
-        written.append(save_png(fig, out / f"{key}_moft.png"))
+    written = [_u_lim_study(key, title, reversal, changes, out, log) for key, (title, changes) in studies.items()]
+    return written + _friction_figures(base, out, log)
 
-    result = run("fig10_11_default", base)
+
+def _run(name: str, case: Any, out: Path, log: Callable[[str], None]) -> Any:
+    """Simulate one cycle, log how it ended and write its curves (on the solver's steps) as ``<name>.csv``."""
+    from hifi_solver import simulate_cycle
+    from hifi_solver.files import write_atomic
+
+    result = simulate_cycle(case)
+    status = "converged" if result.converged else f"NOT converged ({result.reason})"
+    log(f"{name}: {status}, FMEP {result.summary().get('fmep_total', float('nan')) / 1e3:.3f} kPa")
+    write_atomic(out / f"{name}.csv", result.to_frame(on_steps=bool(result.step_curves)).to_csv(index=False))
+    return result
+
+
+def _u_lim_study(key: str, title: str, reversal: Any, changes: dict[str, Any], out: Path,
+                 log: Callable[[str], None]) -> Path:  # fmt: skip
+    """One u_lim study (Fig. 7 or 9): its runs, their reversal measures as ``<key>_reversals.csv``
+    and the MOFT plot ``<key>_moft.png``, whose path it returns."""
+    import pandas as pd
+
+    from hifi_solver.files import write_atomic
+
+    cases = {u: reversal.replace(**{**changes, "interface.u_lim": u}) for u in U_LIM_VALUES}
+    results = {u: _run(f"{key}_u_lim_{u:.1f}", case, out, log) for u, case in cases.items()}
+    rows = _reversal_rows(results, cases, log)
+    write_atomic(out / f"{key}_reversals.csv", pd.DataFrame(rows, columns=REVERSAL_COLUMNS).to_csv(index=False))
+    return _plot_moft(title, results, out / f"{key}_moft.png")
+
+
+def _reversal_rows(results: dict[float, Any], cases: dict[float, Any], log: Callable[[str], None]) -> list[tuple]:
+    """The reversal measures (REVERSAL_COLUMNS) of each converged run at each dead centre, each logged."""
+    from hifi_solver.dynamics.reversal import reversals
+
+    rows = []
+    for u, result in results.items():
+        if not result.converged:
+            continue
+        for name, m in reversals(result, cases[u]).items():
+            rows.append((u, name, m.spike.amplitude * 1e9, m.spike.angle_deg, m.hump.amplitude * 1e9,
+                         m.hump.angle_deg, m.dip.amplitude * 1e9, m.dip.angle_deg, m.strike_force, m.strike_deg,
+                         m.ramp_end_deg))  # fmt: skip
+            log(
+                f"  u_lim {u:.1f} {name}: trailing hump {m.hump.amplitude * 1e9:.2f} nm at {m.hump.angle_deg:.2f} "
+                f"deg, leading dip {m.dip.amplitude * 1e9:.2f} nm, spike {m.spike.amplitude * 1e9:.2f} nm"
+            )
+    return rows
+
+
+def _plot_moft(title: str, results: dict[float, Any], path: Path) -> Path:
+    """Plot the MOFT of each run on its steps, over the cycle and around BDC and TDC, into ``path``."""
+    from pipelines._figures import figure, save_png
+
+    windows = (("full cycle", (0, 720)), ("BDC", (179, 186)), ("TDC", (359, 366)))
+    fig, axes = figure(1, 3, figsize=(15, 4.5), width_ratios=(2.2, 1, 1))
+    for ax, (window, (low, high)) in zip(axes, windows, strict=True):
+        for index, (u, result) in enumerate(results.items()):
+            if not result.step_curves:
+                continue
+            curves = result.step_curves
+            angle = curves["crank_angle_deg"]
+            inside = (angle >= low) & (angle <= high)
+            color = f"C{index}"
+            label = f"u_lim = {u:.1f} m/s"
+            ax.plot(angle[inside], curves["moft_upper"][inside] * 1e6, "-", color=color, label=label)
+            ax.plot(angle[inside], curves["moft_lower"][inside] * 1e6, "--", color=color)
+        ax.set(title=window, xlabel="crank angle [deg]", ylabel="MOFT [um] (solid upper, dashed lower)")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title + ", on the solver's steps")
+    return save_png(fig, path)
+
+
+def _friction_figures(base: Any, out: Path, log: Callable[[str], None]) -> list[Path]:
+    """Figs. 10 and 11: the cumulative FMEP and the friction forces of the default case over the cycle."""
+    import numpy as np
+
+    from pipelines._figures import figure, save_png
+    from pipelines.cli.simulate import FRICTION_PARTS
+
+    result = _run("fig10_11_default", base, out, log)
     curves = result.step_curves or result.curves  # none for a run that failed
     angle = curves["crank_angle_deg"]
     seconds = angle / (6.0 * base.engine.speed_rpm)
@@ -168,7 +200,7 @@ def paper_figures(out: Path, *, log=print) -> list[Path]:
         ax.plot(angle, cumulative / swept / 1e3, label=label)
     ax.set(xlabel="crank angle [deg]", ylabel="cumulative FMEP [kPa]", title="Fig. 10: FMEP over the cycle")
     ax.legend()
-    written.append(save_png(fig, out / "fig10_fmep.png"))
+    written = [save_png(fig, out / "fig10_fmep.png")]
     fig, ax = figure(figsize=(9, 4))
     for name, label in FRICTION_PARTS:
         ax.plot(angle, curves[name], label=label)

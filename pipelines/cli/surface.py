@@ -82,23 +82,12 @@ def write_surface_report(
     is estimated before anything is computed (the scan itself is read first) and a build over an
     hour or half the memory is refused unless ``allow_large``; progress and warnings go to stderr.
     """
-    import numpy as np
-
-    from hifi_solver.files import write_atomic
     from hifi_solver.progress import progress_reporter
-    from hifi_solver.surface.mixed import liner_tables, scan_of, table_layout, table_work
+    from hifi_solver.surface.mixed import liner_tables, table_layout, table_work
     from hifi_solver.surface.patches import correlation_length, scan_warnings
-    from hifi_solver.surface.table_cost import table_cost
-    from hifi_solver.surface.topography import material_ratio_curve, roughness_parameters
-    from pipelines._figures import figure, save_png
+    from hifi_solver.surface.topography import roughness_parameters
 
-    if case.surface.kind == "synthetic":  # generating the surface is work too: estimate first
-        _check_cost(table_cost(case, groove=False), allow_large)
-    heights, pixel = _read_surface(case, read_options or {})
-    scan = scan_of(case, heights)
-    if scan is not None:
-        _check_cost(table_cost(case, scan_shape=scan.shape, groove=False), allow_large)
-    sample = heights if scan is None else scan
+    heights, pixel, sample = _costed_surface(case, read_options or {}, allow_large)
     sal = correlation_length(sample, pixel)
     layout = table_layout(case, heights)
     warnings = scan_warnings(sample.shape, pixel, sal, layout)
@@ -109,18 +98,71 @@ def write_surface_report(
     tables = patched.tables
     errors = patched.error_summary()
     if patched.standard_error is not None:
-        stated = "; ".join(f"d {row['separation'] * 1e6:.4g} um: P_c {_relative(row, 'pressure')}, "
-                           f"a11 {_relative(row, 'a11')}" for row in errors)  # fmt: skip
-        _log(f"tables are the mean of {layout.count} patches of {layout.tiles} in the scan; "
-             f"standard error of the mean: {stated}")  # fmt: skip
+        _log_standard_error(errors, layout)
     roughness = roughness_parameters(heights)
     out.mkdir(parents=True, exist_ok=True)
+    written = [
+        _write_tables_csv(tables, out),
+        _plot_topography(heights, pixel, roughness, out),
+        _plot_material_ratio(heights, roughness, out),
+        _plot_contact_pressure(tables, out),
+        _plot_flow_factors(tables, out),
+    ]
+    return {
+        "roughness": roughness.as_dict(),
+        "separations": int(tables.separation.size),
+        "correlation_length": sal,
+        "patches": {
+            "count": layout.count,
+            "tiles": layout.tiles,
+            "patch_pixels": list(layout.patch_shape),
+            "origins": [list(origin) for origin in layout.origins],
+        },
+        "standard_error": errors if patched.standard_error is not None else None,
+        "warnings": warnings,
+        "files": written,
+    }
+
+
+def _costed_surface(case: Any, read_options: dict[str, Any], allow_large: bool) -> tuple[Any, tuple[float, float], Any]:
+    """The case's heights, pixel size and the sample its statistics are taken on (the scan, when it
+    has one), each build's cost checked before it is paid."""
+    from hifi_solver.surface.mixed import scan_of
+    from hifi_solver.surface.table_cost import table_cost
+
+    if case.surface.kind == "synthetic":  # generating the surface is work too: estimate first
+        _check_cost(table_cost(case, groove=False), allow_large)
+    heights, pixel = _read_surface(case, read_options)
+    scan = scan_of(case, heights)
+    if scan is not None:
+        _check_cost(table_cost(case, scan_shape=scan.shape, groove=False), allow_large)
+    return heights, pixel, heights if scan is None else scan
+
+
+def _log_standard_error(errors: list[dict[str, float]], layout: Any) -> None:
+    """Log the standard error of tables averaged over several patches of a scan."""
+    stated = "; ".join(f"d {row['separation'] * 1e6:.4g} um: P_c {_relative(row, 'pressure')}, "
+                       f"a11 {_relative(row, 'a11')}" for row in errors)  # fmt: skip
+    _log(f"tables are the mean of {layout.count} patches of {layout.tiles} in the scan; "
+         f"standard error of the mean: {stated}")  # fmt: skip
+
+
+def _write_tables_csv(tables: Any, out: Path) -> str:
+    """Write the tables as ``surface_tables.csv``, one column per table; return its path."""
+    import numpy as np
+
+    from hifi_solver.files import write_atomic
+
     columns = tables.as_arrays()
     header = ",".join(f"{name}" for name in columns)
     rows = np.column_stack(list(columns.values()))
     lines = [header] + [",".join(f"{value:.10g}" for value in row) for row in rows]
-    table_path = write_atomic(out / "surface_tables.csv", "\n".join(lines) + "\n")
-    written = [str(table_path)]
+    return str(write_atomic(out / "surface_tables.csv", "\n".join(lines) + "\n"))
+
+
+def _plot_topography(heights: Any, pixel: tuple[float, float], roughness: Any, out: Path) -> str:
+    """Plot the height map as ``topography.png``; return its path."""
+    from pipelines._figures import figure, save_png
 
     fig, ax = figure(figsize=(6, 5))
     extent = (0, heights.shape[1] * pixel[1] * 1e3, heights.shape[0] * pixel[0] * 1e3, 0)
@@ -129,7 +171,13 @@ def write_surface_report(
     ax.set_xlabel("circumferential y [mm]")
     ax.set_ylabel("axial (sliding) x [mm]")
     ax.set_title(f"liner topography, Sq = {roughness.sq * 1e6:.2f} um")
-    written.append(str(save_png(fig, out / "topography.png")))
+    return str(save_png(fig, out / "topography.png"))
+
+
+def _plot_material_ratio(heights: Any, roughness: Any, out: Path) -> str:
+    """Plot the material ratio (Abbott-Firestone) curve as ``material_ratio.png``; return its path."""
+    from hifi_solver.surface.topography import material_ratio_curve
+    from pipelines._figures import figure, save_png
 
     ratio, curve = material_ratio_curve(heights)
     fig, ax = figure(figsize=(6, 4))
@@ -138,16 +186,26 @@ def write_surface_report(
     ax.set_ylabel("height [um]")
     ax.set_title(f"Rk {roughness.rk * 1e6:.2f}, Rpk {roughness.rpk * 1e6:.2f}, Rvk {roughness.rvk * 1e6:.2f} um")
     ax.grid(True, alpha=0.3)
-    written.append(str(save_png(fig, out / "material_ratio.png")))
+    return str(save_png(fig, out / "material_ratio.png"))
 
-    touching = tables.pressure > 0
+
+def _plot_contact_pressure(tables: Any, out: Path) -> str:
+    """Plot the contact curve as ``contact_pressure.png``; return its path."""
+    from pipelines._figures import figure, save_png
+
+    touching = tables.pressure > 0  # a log axis: the separations without contact have none to show
     fig, ax = figure(figsize=(6, 4))
     ax.semilogy(tables.separation[touching] * 1e6, tables.pressure[touching], "o-")
     ax.set_xlabel("mean separation [um]")
     ax.set_ylabel("mean asperity contact pressure [Pa]")
     ax.set_title("contact curve (the paper's Fig. 2)")
     ax.grid(True, which="both", alpha=0.3)
-    written.append(str(save_png(fig, out / "contact_pressure.png")))
+    return str(save_png(fig, out / "contact_pressure.png"))
+
+
+def _plot_flow_factors(tables: Any, out: Path) -> str:
+    """Plot each flow and shear factor over its smooth limit as ``flow_factors.png``; return its path."""
+    from pipelines._figures import figure, save_png
 
     d = tables.separation
     fig, ax = figure(figsize=(6, 4))
@@ -167,21 +225,7 @@ def write_surface_report(
     ax.set_ylabel("flow factor over its smooth limit [-]")
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
-    written.append(str(save_png(fig, out / "flow_factors.png")))
-    return {
-        "roughness": roughness.as_dict(),
-        "separations": int(d.size),
-        "correlation_length": sal,
-        "patches": {
-            "count": layout.count,
-            "tiles": layout.tiles,
-            "patch_pixels": list(layout.patch_shape),
-            "origins": [list(origin) for origin in layout.origins],
-        },
-        "standard_error": errors if patched.standard_error is not None else None,
-        "warnings": warnings,
-        "files": written,
-    }
+    return str(save_png(fig, out / "flow_factors.png"))
 
 
 def _relative(row: dict[str, float], name: str) -> str:

@@ -427,17 +427,10 @@ async def _body(request: Any, timeout: float) -> Any:
 
 def _routes(explorer: Explorer, log: Callable[[str], None], request_timeout: float) -> list[Any]:
     """The page's files and the API's routes, each answering every failure in one line."""
-    from starlette.requests import ClientDisconnect
-    from starlette.responses import Response
     from starlette.routing import Route
 
     files = {route: (Path(__file__).with_name(name).read_bytes(), kind) for route, (name, kind) in FILES.items()}
-    space_payload = {"model": explorer.model,
-                     "variables": [{"path": v.path, "unit": v.unit, "low": v.low, "high": v.high, "default": v.default}
-                                   for v in explorer.surrogate.space.variables],
-                     "scalars": list(explorer.surrogate.scalar_names),
-                     "curves": list(explorer.surrogate.curve_names)}  # fmt: skip
-    busy = threading.Lock()  # held while a verify's solve runs: one at a time
+    space_payload = _space_payload(explorer)
 
     async def predict(request: Any) -> Any:
         from starlette.concurrency import run_in_threadpool
@@ -445,6 +438,35 @@ def _routes(explorer: Explorer, log: Callable[[str], None], request_timeout: flo
         answer = await run_in_threadpool(predict_payload, explorer, await _body(request, request_timeout))
         log(f"POST /api/predict: computed in {answer['server_ms']:.1f} ms")
         return answer
+
+    async def space(request: Any) -> Any:
+        return space_payload
+
+    async def pareto(request: Any) -> Any:
+        return pareto_payload(explorer)
+
+    verify = _verifier(explorer, request_timeout)
+    return [
+        *(Route(route, _page(*files[route]), methods=["GET"]) for route in files),
+        Route("/api/space", _endpoint(space, "the model's space could not be given", log), methods=["GET"]),
+        Route("/api/pareto", _endpoint(pareto, "the optimisation record could not be drawn", log), methods=["GET"]),
+        Route("/api/predict", _endpoint(predict, "the surrogate failed on this design", log), methods=["POST"]),
+        Route("/api/verify", _endpoint(verify, "the solver failed on this design", log), methods=["POST"]),
+    ]
+
+
+def _space_payload(explorer: Explorer) -> dict[str, Any]:
+    """What ``GET /api/space`` answers: the model, its design variables and its outputs."""
+    return {"model": explorer.model,
+            "variables": [{"path": v.path, "unit": v.unit, "low": v.low, "high": v.high, "default": v.default}
+                          for v in explorer.surrogate.space.variables],
+            "scalars": list(explorer.surrogate.scalar_names),
+            "curves": list(explorer.surrogate.curve_names)}  # fmt: skip
+
+
+def _verifier(explorer: Explorer, request_timeout: float) -> Callable[[Any], Any]:
+    """The ``POST /api/verify`` handler: the solve of the design on a thread of its own, one at a time."""
+    busy = threading.Lock()  # held while a verify's solve runs: one at a time
 
     async def verify(request: Any) -> Any:
         body = await _body(request, request_timeout)
@@ -474,45 +496,40 @@ def _routes(explorer: Explorer, log: Callable[[str], None], request_timeout: flo
             raise
         return await asyncio.wrap_future(done)
 
-    async def space(request: Any) -> Any:
-        return space_payload
+    return verify
 
-    async def pareto(request: Any) -> Any:
-        return pareto_payload(explorer)
 
-    def endpoint(make: Callable[[Any], Any], failure: str) -> Callable[[Any], Any]:
-        async def answer(request: Any) -> Any:
-            try:
-                return _answer(200, await make(request))
-            except Refusal as refusal:
-                return _answer(refusal.status, {"error": refusal.text})
-            except ClientDisconnect:  # no one to answer; uvicorn drops what is sent
-                return Response(status_code=400)
-            except ValueError as error:  # the design, or the case it makes: the user's input
-                return _answer(400, {"error": _one_line(error)})
-            except Exception as error:
-                log(f"{request.method} {request.url.path}: {failure}: {type(error).__name__}: {_one_line(error)}\n"
-                    + "".join(traceback.format_exception(error)).rstrip())  # fmt: skip
-                return _answer(500, {"error": f"{failure} ({type(error).__name__}); tlocr explore --log-requests "
-                                              "logs what went wrong"})  # fmt: skip
+def _endpoint(make: Callable[[Any], Any], failure: str, log: Callable[[str], None]) -> Callable[[Any], Any]:
+    """A route answering ``make``'s payload as JSON, and every failure as one line (``failure`` says what failed)."""
+    from starlette.requests import ClientDisconnect
+    from starlette.responses import Response
 
-        return answer
+    async def answer(request: Any) -> Any:
+        try:
+            return _answer(200, await make(request))
+        except Refusal as refusal:
+            return _answer(refusal.status, {"error": refusal.text})
+        except ClientDisconnect:  # no one to answer; uvicorn drops what is sent
+            return Response(status_code=400)
+        except ValueError as error:  # the design, or the case it makes: the user's input
+            return _answer(400, {"error": _one_line(error)})
+        except Exception as error:
+            log(f"{request.method} {request.url.path}: {failure}: {type(error).__name__}: {_one_line(error)}\n"
+                + "".join(traceback.format_exception(error)).rstrip())  # fmt: skip
+            return _answer(500, {"error": f"{failure} ({type(error).__name__}); tlocr explore --log-requests "
+                                          "logs what went wrong"})  # fmt: skip
 
-    def page(route: str) -> Callable[[Any], Any]:
-        body, kind = files[route]
+    return answer
 
-        async def answer(request: Any) -> Any:
-            return Response(body, headers={"content-type": kind})
 
-        return answer
+def _page(body: bytes, kind: str) -> Callable[[Any], Any]:
+    """A route answering one of the page's files, ``body`` of content type ``kind``."""
+    from starlette.responses import Response
 
-    return [
-        *(Route(route, page(route), methods=["GET"]) for route in files),
-        Route("/api/space", endpoint(space, "the model's space could not be given"), methods=["GET"]),
-        Route("/api/pareto", endpoint(pareto, "the optimisation record could not be drawn"), methods=["GET"]),
-        Route("/api/predict", endpoint(predict, "the surrogate failed on this design"), methods=["POST"]),
-        Route("/api/verify", endpoint(verify, "the solver failed on this design"), methods=["POST"]),
-    ]
+    async def answer(request: Any) -> Any:
+        return Response(body, headers={"content-type": kind})
+
+    return answer
 
 
 def _protocol(request_timeout: float) -> type:

@@ -32,7 +32,7 @@ Heavy libraries (optuna, pandas, scikit-learn, scipy.stats) are imported inside 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -227,6 +227,32 @@ def search(
     objectives, constraints, operating = tuple(objectives), tuple(constraints), tuple(operating)
     check_search_inputs(surrogate, operating, objectives, constraints, k_sigma, max_failure_probability)
     batch_size = DEFAULT_BATCH_SIZE if batch_size is None else batch_size
+    _check_run_options(n_trials, batch_size, storage, study_name)
+
+    ring = ring_variables(surrogate.space)
+    distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in ring}
+    directions = [o.direction.value for o in objectives]
+    settings = _settings(ring, operating, objectives, constraints, k_sigma, failure, max_failure_probability)
+    sampler = optuna.samplers.NSGAIISampler(seed=seed, population_size=batch_size)
+    working = optuna.create_study(directions=directions, sampler=sampler)
+    stored = None if storage is None else _resume(working, storage, study_name, directions, settings)
+
+    def evaluate(ring_values: NDArray) -> tuple[dict[str, NDArray], dict[str, NDArray]]:
+        """The batch's prediction columns and constraint violations (:func:`_evaluate`)."""
+        return _evaluate(surrogate, ring_values, operating, objectives, constraints, k_sigma, failure,
+                         max_failure_probability)  # fmt: skip
+
+    _run_batches(working, stored, distributions, ring, objectives, evaluate, n_trials, batch_size)
+    study = working if stored is None else stored
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    front, n_feasible = _feasible_front(complete, ring, objectives)
+    if n_feasible == 0:
+        raise _no_feasible_design(complete, ring)
+    return SearchResult(study, front, len(complete), n_feasible, operating, objectives, constraints, k_sigma)
+
+
+def _check_run_options(n_trials: Any, batch_size: Any, storage: Any, study_name: str | None) -> None:
+    """Refuse (ValueError) a trial count, batch size or storage that :func:`search` cannot run with."""
     if not (isinstance(n_trials, int) and n_trials >= 1):
         raise ValueError(f"n_trials = {n_trials!r} is not allowed: expected an integer >= 1")
     if not (isinstance(batch_size, int) and batch_size >= 2):
@@ -234,10 +260,18 @@ def search(
     if (storage is None) != (study_name is None):
         raise ValueError("storage and study_name go together: give both to store and resume a search, or neither")
 
-    ring = ring_variables(surrogate.space)
-    distributions = {v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in ring}
-    directions = [o.direction.value for o in objectives]
-    settings = {
+
+def _settings(
+    ring: Sequence[DesignVariable],
+    operating: Sequence[OperatingPoint],
+    objectives: Sequence[Objective],
+    constraints: Sequence[Constraint],
+    k_sigma: float,
+    failure: FailureClassifier | None,
+    max_failure_probability: float,
+) -> dict[str, Any]:
+    """The search's settings as plain JSON values (_SETTINGS_ATTR), which a resumed study must match."""
+    return {
         "objectives": [[o.name, o.direction.value] for o in objectives],
         "constraints": [[c.name, c.bound, c.kind] for c in constraints],
         "failure": None if failure is None else max_failure_probability,
@@ -245,24 +279,45 @@ def search(
         "k_sigma": k_sigma,
         "variables": [[v.path, v.low, v.high, v.log_scale] for v in ring],
     }
-    sampler = optuna.samplers.NSGAIISampler(seed=seed, population_size=batch_size)
-    working = optuna.create_study(directions=directions, sampler=sampler)
-    stored = None
-    if storage is not None:
-        stored = optuna.create_study(storage=storage, study_name=study_name, directions=directions,
-                                     load_if_exists=True)  # fmt: skip
-        previous = stored.user_attrs.get(_SETTINGS_ATTR)
-        if previous is None and stored.trials:
-            raise ValueError(f"study_name = {study_name!r} names a study that no search made; choose another name")
-        if previous is not None and previous != settings:
-            raise ValueError(
-                f"study_name = {study_name!r} was stored with other settings ({previous}); "
-                f"this search has {settings}: choose another study_name"
-            )
-        if stored.directions != working.directions:
-            raise ValueError(f"study_name = {study_name!r} has other directions than {directions}")
-        stored.set_user_attr(_SETTINGS_ATTR, settings)
-        working.add_trials(stored.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+
+
+def _resume(
+    working: optuna.Study, storage: Any, study_name: str | None, directions: list[str], settings: dict[str, Any]
+) -> optuna.Study:
+    """The stored study of ``study_name`` (created when new), its settings checked against ``settings``
+    and its complete trials copied into the in-memory ``working`` study."""
+    import optuna
+
+    stored = optuna.create_study(storage=storage, study_name=study_name, directions=directions,
+                                 load_if_exists=True)  # fmt: skip
+    previous = stored.user_attrs.get(_SETTINGS_ATTR)
+    if previous is None and stored.trials:
+        raise ValueError(f"study_name = {study_name!r} names a study that no search made; choose another name")
+    if previous is not None and previous != settings:
+        raise ValueError(
+            f"study_name = {study_name!r} was stored with other settings ({previous}); "
+            f"this search has {settings}: choose another study_name"
+        )
+    if stored.directions != working.directions:
+        raise ValueError(f"study_name = {study_name!r} has other directions than {directions}")
+    stored.set_user_attr(_SETTINGS_ATTR, settings)
+    working.add_trials(stored.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
+    return stored
+
+
+def _run_batches(
+    working: optuna.Study,
+    stored: optuna.Study | None,
+    distributions: dict[str, optuna.distributions.BaseDistribution],
+    ring: Sequence[DesignVariable],
+    objectives: Sequence[Objective],
+    evaluate: Callable[[NDArray], tuple[dict[str, NDArray], dict[str, NDArray]]],
+    n_trials: int,
+    batch_size: int,
+) -> None:
+    """Ask, evaluate and tell batches on ``working`` until it has ``n_trials`` complete trials,
+    adding each finished batch to ``stored`` (when given)."""
+    import optuna
 
     done = len(working.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,)))
     # Top up a generation a previous run left short, so that later batches are whole generations.
@@ -270,8 +325,7 @@ def search(
     while done < n_trials:
         trials = [working.ask(distributions) for _ in range(min(batch, n_trials - done))]
         ring_values = np.array([[trial.params[v.path] for v in ring] for trial in trials])
-        columns, violations = _evaluate(surrogate, ring_values, operating, objectives, constraints, k_sigma,
-                                        failure, max_failure_probability)  # fmt: skip
+        columns, violations = evaluate(ring_values)
         for k, trial in enumerate(trials):
             for label, violation in violations.items():
                 trial.set_constraint(label, float(violation[k]))
@@ -282,19 +336,19 @@ def search(
         done += len(trials)
         batch = batch_size
 
-    study = working if stored is None else stored
-    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-    front, n_feasible = _feasible_front(complete, ring, objectives)
-    if n_feasible == 0:
-        counts = dict.fromkeys(complete[0].constraints, 0) if complete else {}
-        for trial in complete:
-            for label, value in trial.constraints.items():
-                counts[label] += value > 0
-        ordered = dict(sorted(counts.items(), key=lambda item: -item[1]))
-        excess = [sum(max(value, 0.0) for value in t.constraints.values()) for t in complete]
-        least = _trial_rows([complete[k] for k in np.argsort(excess, kind="stable")], ring)
-        raise NoFeasibleDesign(len(complete), ordered, least)
-    return SearchResult(study, front, len(complete), n_feasible, operating, objectives, constraints, k_sigma)
+
+def _no_feasible_design(
+    complete: Sequence[optuna.trial.FrozenTrial], ring: Sequence[DesignVariable]
+) -> NoFeasibleDesign:
+    """The NoFeasibleDesign of a search whose ``complete`` trials all violate a constraint."""
+    counts = dict.fromkeys(complete[0].constraints, 0) if complete else {}
+    for trial in complete:
+        for label, value in trial.constraints.items():
+            counts[label] += value > 0
+    ordered = dict(sorted(counts.items(), key=lambda item: -item[1]))
+    excess = [sum(max(value, 0.0) for value in t.constraints.values()) for t in complete]
+    least = _trial_rows([complete[k] for k in np.argsort(excess, kind="stable")], ring)
+    return NoFeasibleDesign(len(complete), ordered, least)
 
 
 def _feasible_front(
