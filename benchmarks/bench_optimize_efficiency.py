@@ -94,7 +94,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-# The tlocr command's kernel pin (pipelines._cpu_kernels), before numpy loads: the arms that solve
+# The tlocr command's kernel pin (pipelines.cpu_kernels), before numpy loads: the arms that solve
 # in this process (slsqp_sensitivities) and those whose solves run in spawned workers, which
 # inherit the pin, must compute with the same kernels, else the default design's figures differ
 # in their seventh digit and so do the constraints' bounds.

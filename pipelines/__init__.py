@@ -1,5 +1,5 @@
 """The `tlocr` command: simulate, generate, train, optimise and query, tracked in MLflow."""
 
-from pipelines._cpu_kernels import pin_cpu_kernels
+from pipelines.cpu_kernels import pin_cpu_kernels
 
-pin_cpu_kernels()  # before anything loads numpy, OpenBLAS or torch (pipelines._cpu_kernels)
+pin_cpu_kernels()  # before anything loads numpy, OpenBLAS or torch (pipelines.cpu_kernels)

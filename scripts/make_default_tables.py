@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="folder for the entries (default: the package's hifi_solver/tables)")  # fmt: skip
     options = parser.parse_args(argv)
     sys.path.insert(0, str(REPOSITORY))
-    from pipelines._cpu_kernels import pin_cpu_kernels
+    from pipelines.cpu_kernels import pin_cpu_kernels
 
     pin_cpu_kernels()  # before numpy loads: the same kernels as the tlocr command
     written = build(options.out)

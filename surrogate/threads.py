@@ -16,7 +16,7 @@ on two (threads waiting for cores that others hold).
 Not fixed by a thread count: the kernels a BLAS, MKL or torch choose for the CPU they find (an
 x86 without AVX2, or one with AVX-512, computes the same products with other instructions and
 other last bits). Those choices are made when the libraries load, from the environment, which
-the `tlocr` command pins on x86-64 before they load (pipelines._cpu_kernels).
+the `tlocr` command pins on x86-64 before they load (pipelines.cpu_kernels).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-# The tlocr command's kernel pin (pipelines._cpu_kernels), set before anything loads numpy: the
+# The tlocr command's kernel pin (pipelines.cpu_kernels), set before anything loads numpy: the
 # tests' own process and the solver workers it spawns, which inherit the pin, then compute with
 # the same kernels, as the command's processes do. Without it a test that compares a worker's
 # result with its own to the last bits passed or failed by whether an earlier test had imported

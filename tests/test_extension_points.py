@@ -18,7 +18,7 @@ from hifi_solver.film.cavitation import CAVITATION_MODELS
 from hifi_solver.film.reynolds import solve_stationary
 from hifi_solver.outputs import Direction, Scalar
 from hifi_solver.results import CycleResult
-from pipelines.cli._common import shown_scalars
+from pipelines.cli.common import shown_scalars
 from pipelines.optimization.loop import _check_outputs
 from pipelines.optimization.problem import Objective, operating_variables, ring_variables
 from surrogate.building import prepare_data

@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from hifi_solver import simulate_cycle
     from hifi_solver.files import write_atomic
-    from pipelines._figures import figure, save_png
-    from pipelines.cli._common import load_case
+    from pipelines.cli.common import load_case
+    from pipelines.plotting import figure, save_png
 
     base = load_case(None, args.set)
     runs, table = {}, {}

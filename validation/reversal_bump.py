@@ -137,7 +137,7 @@ def _table(study: dict) -> list[str]:
 
 def _plot(studies: dict, out: Path) -> Path:
     from hifi_solver.dynamics.reversal import DEAD_CENTRES_DEG
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     fig, axes = figure(2, 2, figsize=(12, 8))
     for row, key in enumerate(("paper-fig7", "paper-reversal")):

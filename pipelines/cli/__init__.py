@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 
 from hifi_solver import SOLVER_VERSION, __version__
-from pipelines.cli._common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Parser, UsageError
+from pipelines.cli.common import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE, Parser, UsageError
 from pipelines.cli.config import check_sections, load_config, resolve
 from pipelines.tracking import mlflow_defaults
 

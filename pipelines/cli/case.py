@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pipelines.cli._common import EXIT_OK, Parser, add_case_options, handler, load_case
+from pipelines.cli.common import EXIT_OK, Parser, add_case_options, handler, load_case
 
 
 def _case_show(args: argparse.Namespace) -> int:

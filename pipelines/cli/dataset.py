@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import (
+from pipelines.cli.common import (
     EXIT_OK,
     Parser,
     UsageError,
@@ -103,7 +103,7 @@ def write_plots(data: Any, out: Path) -> list[Path]:
     """PNGs of a dataset in ``out``: pairwise projections of the sample, output histograms, curves."""
     import numpy as np
 
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
     designs, variables = data.designs, data.metadata["space"]["variable"]

@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from pipelines.cli._common import EXIT_INTERRUPTED, EXIT_OK, UsageError, add_case_options, handler, load_case
+from pipelines.cli.common import EXIT_INTERRUPTED, EXIT_OK, UsageError, add_case_options, handler, load_case
 
 DEFAULT_PORT = 8765
 

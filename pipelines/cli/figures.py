@@ -7,7 +7,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import EXIT_OK, Parser, handler
+from pipelines.cli.common import EXIT_OK, Parser, handler
 
 # Fig. 6 of the paper: a smooth 0.25 mm land with a 1 um minimum gap, at mid-stroke and close to
 # reversal; the error in load is relative to the smallest beta.
@@ -25,7 +25,7 @@ def cavitation_figures(out: Path) -> list[Path]:
     from hifi_solver.files import write_atomic
     from hifi_solver.film.reynolds import solve_stationary
     from hifi_solver.reference import double_parabolic_slider
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -160,7 +160,7 @@ def _reversal_rows(results: dict[float, Any], cases: dict[float, Any], log: Call
 
 def _plot_moft(title: str, results: dict[float, Any], path: Path) -> Path:
     """Plot the MOFT of each run on its steps, over the cycle and around BDC and TDC, into ``path``."""
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     windows = (("full cycle", (0, 720)), ("BDC", (179, 186)), ("TDC", (359, 366)))
     fig, axes = figure(1, 3, figsize=(15, 4.5), width_ratios=(2.2, 1, 1))
@@ -185,8 +185,8 @@ def _friction_figures(base: Any, out: Path, log: Callable[[str], None]) -> list[
     """Figs. 10 and 11: the cumulative FMEP and the friction forces of the default case over the cycle."""
     import numpy as np
 
-    from pipelines._figures import figure, save_png
     from pipelines.cli.simulate import FRICTION_PARTS
+    from pipelines.plotting import figure, save_png
 
     result = _run("fig10_11_default", base, out, log)
     curves = result.step_curves or result.curves  # none for a run that failed

@@ -24,7 +24,7 @@ import argparse
 import json
 import sys
 
-from pipelines.cli._common import EXIT_OK, UsageError, dataset_dir, handler, output_dir
+from pipelines.cli.common import EXIT_OK, UsageError, dataset_dir, handler, output_dir
 
 
 def _optimize(args: argparse.Namespace) -> int:

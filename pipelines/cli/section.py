@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import (
+from pipelines.cli.common import (
     EXIT_OK,
     UsageError,
     add_allow_large,
@@ -65,7 +65,7 @@ def write_plots(fe_section: Any, u: Any, out: Path) -> list[Path]:
     """The mesh (web shaded) and the exaggerated deformed shape under the default loads, as PNGs."""
     import numpy as np
 
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
     mesh = fe_section.fe.mesh

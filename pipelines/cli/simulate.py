@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from hifi_solver.files import json_safe
-from pipelines.cli._common import (
+from pipelines.cli.common import (
     EXIT_FAILURE,
     EXIT_OK,
     UsageError,
@@ -41,7 +41,7 @@ def write_result(result: Any, case: Any, out: Path) -> list[Path]:
     import numpy as np
 
     from hifi_solver.files import write_atomic
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
     frame = result.to_frame(on_steps=bool(result.step_curves))
@@ -113,7 +113,7 @@ def write_sensitivities(sensitivities: Any, case: Any, out: Path) -> list[Path]:
 
     from hifi_solver.dynamics.sensitivity import display_step
     from hifi_solver.files import write_atomic
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     shown = {path: display_step(case, path) for path in sensitivities.derivatives}
     record = {

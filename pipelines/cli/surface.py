@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipelines.cli._common import (
+from pipelines.cli.common import (
     EXIT_OK,
     UsageError,
     add_allow_large,
@@ -162,7 +162,7 @@ def _write_tables_csv(tables: Any, out: Path) -> str:
 
 def _plot_topography(heights: Any, pixel: tuple[float, float], roughness: Any, out: Path) -> str:
     """Plot the height map as ``topography.png``; return its path."""
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     fig, ax = figure(figsize=(6, 5))
     extent = (0, heights.shape[1] * pixel[1] * 1e3, heights.shape[0] * pixel[0] * 1e3, 0)
@@ -177,7 +177,7 @@ def _plot_topography(heights: Any, pixel: tuple[float, float], roughness: Any, o
 def _plot_material_ratio(heights: Any, roughness: Any, out: Path) -> str:
     """Plot the material ratio (Abbott-Firestone) curve as ``material_ratio.png``; return its path."""
     from hifi_solver.surface.topography import material_ratio_curve
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     ratio, curve = material_ratio_curve(heights)
     fig, ax = figure(figsize=(6, 4))
@@ -191,7 +191,7 @@ def _plot_material_ratio(heights: Any, roughness: Any, out: Path) -> str:
 
 def _plot_contact_pressure(tables: Any, out: Path) -> str:
     """Plot the contact curve as ``contact_pressure.png``; return its path."""
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     touching = tables.pressure > 0  # a log axis: the separations without contact have none to show
     fig, ax = figure(figsize=(6, 4))
@@ -205,7 +205,7 @@ def _plot_contact_pressure(tables: Any, out: Path) -> str:
 
 def _plot_flow_factors(tables: Any, out: Path) -> str:
     """Plot each flow and shear factor over its smooth limit as ``flow_factors.png``; return its path."""
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     d = tables.separation
     fig, ax = figure(figsize=(6, 4))

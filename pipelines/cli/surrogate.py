@@ -19,7 +19,7 @@ import math
 import sys
 from typing import Any
 
-from pipelines.cli._common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler, output_dir
+from pipelines.cli.common import EXIT_OK, EXIT_USAGE, UsageError, dataset_dir, handler, output_dir
 
 DEFAULT_HPO_TRIALS = 10
 

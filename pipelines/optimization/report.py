@@ -125,8 +125,8 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     """The verified designs and front (two objectives), the best value and the region against solver
     runs, the Sobol sensitivities of the last model."""
     from hifi_solver.files import write_atomic
-    from pipelines._figures import figure, save_png
     from pipelines.optimization.sensitivity import sobol_sensitivity
+    from pipelines.plotting import figure, save_png
 
     plots = []
     objectives = options.objectives

@@ -467,7 +467,7 @@ def _flat_metrics(report: TrainReport) -> dict[str, float]:
 
 def _plots(surrogate: Any, data: Any, test: np.ndarray, report: TrainReport, fit: Any, out: Path) -> list[Path]:
     """Parity plots of the scalars, curve overlays, the training history and the learning curve."""
-    from pipelines._figures import figure, save_png
+    from pipelines.plotting import figure, save_png
 
     out.mkdir(parents=True, exist_ok=True)
     written = []

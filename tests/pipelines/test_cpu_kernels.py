@@ -1,4 +1,4 @@
-"""The kernel pin of the command (pipelines._cpu_kernels): set before the libraries load, user settings kept."""
+"""The kernel pin of the command (pipelines.cpu_kernels): set before the libraries load, user settings kept."""
 
 import os
 import subprocess
@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from pipelines._cpu_kernels import PINNED_KERNELS, _has_avx2, pin_cpu_kernels
+from pipelines.cpu_kernels import PINNED_KERNELS, _has_avx2, pin_cpu_kernels
 
 x86_avx2 = pytest.mark.skipif(
     not (sys.platform == "linux" and os.uname().machine == "x86_64" and _has_avx2()),

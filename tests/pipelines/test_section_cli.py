@@ -11,7 +11,9 @@ import pytest
 from pipelines.cli import main
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-COARSE = "60e-6"  # [m] a quick mesh: these tests check the command, tests/hifi_solver/structure/test_section.py the numbers
+COARSE = (
+    "60e-6"  # [m] a quick mesh: these tests check the command, tests/hifi_solver/structure/test_section.py the numbers
+)
 
 
 def test_section_prints_properties_and_writes_plots(tmp_path, capsys):
