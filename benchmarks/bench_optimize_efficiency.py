@@ -7,7 +7,12 @@ default constraints against the default design's solver values
 pressure and the oil left on the down-strokes at most the default design's). The default design
 is feasible and sits on every bound. Every solver run is counted, the default design's included.
 
-The arms (``--arms``), each run for max(budgets) solver runs per seed and read at each budget:
+The arms (``--arms``), each run for max(budgets) solver runs per seed and read at each budget.
+Every arm but ``slsqp_sensitivities`` (whose runs are the solver's own, in this process, with their
+tangents) proposes its designs through the project's one contract
+(pipelines.optimization.proposer): the samplers as an OptunaProposer, the local methods as a
+CallbackProposer, the BoTorch arms as :class:`_BotorchProposer`, the loop as the loop; one driver
+(:func:`_driven`) solves and judges what they propose alike.
 
 - ``tpe_independent``: Optuna's TPE as the first comparison ran it (issue 9): univariate, no
   constant liar; ``tpe``: TPE with multivariate sampling and the constant liar; ``gp``: Optuna's
@@ -161,20 +166,36 @@ def _ring_space() -> Any:
     return ring_space()
 
 
-def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any],
-           objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
-    """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
-    ``summary``: each objective's value (fmep_total [Pa] alone by default), "feasible" and "ring",
-    feasibility by the loop's own rule (pipelines.optimization.verdicts.judge), so that every arm is
+def _design(proposal: Any, summary: dict[str, Any], constraints: Sequence[Any],
+            objectives: Sequence[str] = OBJECTIVE) -> Any:  # fmt: skip
+    """The verified design (pipelines.optimization.record.LoopDesign) of ``proposal`` whose solver
+    row is ``summary``, judged by the loop's own rule (pipelines.optimization.verdicts.judge) on
+    ``objectives`` (fmep_total [Pa] alone by default) and ``constraints``, so that every arm is
     judged alike."""
     from pipelines.optimization.problem import Objective
-    from pipelines.optimization.record import Solve
+    from pipelines.optimization.record import LoopDesign, Solve
     from pipelines.optimization.verdicts import judge
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
     solve = Solve(ok, (), {name: [float(summary.get(name, math.nan))] for name in OUTPUTS})
     verdict = judge(solve, tuple(Objective(name) for name in objectives), constraints)
-    return {name: verdict.objectives[name] for name in objectives} | {"feasible": verdict.feasible, "ring": dict(ring)}
+    return LoopDesign(proposal.unit, solve, verdict, proposal, solved=True)
+
+
+def _run_of(design: Any, objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:
+    """A verified design as the benchmark's run: each objective's value, "feasible" and "ring"."""
+    verdict = design.verdict
+    return {name: verdict.objectives[name] for name in objectives} | {"feasible": verdict.feasible,
+                                                                      "ring": dict(design.proposal.ring)}  # fmt: skip
+
+
+def _judge(summary: dict[str, Any], ring: dict[str, float], constraints: Sequence[Any],
+           objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
+    """One solver run of the ring design ``ring`` (path -> value [its unit]) with solver row
+    ``summary`` as the benchmark's run (:func:`_run_of` of its :func:`_design`)."""
+    from pipelines.optimization.record import Proposal
+
+    return _run_of(_design(Proposal((), dict(ring)), summary, constraints, objectives), objectives)
 
 
 def _constraints_from(reference: dict[str, float]) -> tuple[Any, ...]:
@@ -230,56 +251,66 @@ def _solve(tasks: Sequence[Any], simulate: Callable | None, pool: Any) -> list[d
 def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Callable | None,
                 objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
     """The Optuna arm ``arm`` on the solver for ``runs`` solver runs (``simulate`` None:
-    hifi_solver.simulate_cycle), minimising ``objectives``: {"runs": its runs in order (see
-    :func:`_judge`), "constraints", "seconds": wall time [s]}."""
+    hifi_solver.simulate_cycle), minimising ``objectives``: the sampler behind the project's
+    proposer contract (pipelines.optimization.proposer.OptunaProposer), the default design its
+    first trial, alone in the first batch (its solve sets the constraints' bounds), then batches
+    of ``workers``. {"runs": its runs in order (see :func:`_judge`), "constraints", "seconds":
+    wall time [s]}."""
+    from pipelines.optimization.problem import Objective
+    from pipelines.optimization.proposer import OptunaProposer
+
+    ring = _ring_space().variables
+    proposer = OptunaProposer(make_sampler(arm, seed), ring, [Objective(name) for name in objectives],
+                              enqueue=[{v.path: v.default for v in ring}], member=arm)  # fmt: skip
+    return _driven(proposer, f"{arm} seed {seed}", f"{arm}-{seed}", runs, workers=workers, simulate=simulate,
+                   objectives=objectives)  # fmt: skip
+
+
+def _driven(proposer: Any, name: str, prefix: str, runs: int, *, workers: int, simulate: Callable | None,
+            objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
+    """``proposer`` driven (pipelines.optimization.proposer.drive) for ``runs`` solver runs: the
+    first batch its first design alone (the default design: its solve sets the constraints'
+    bounds, :func:`_constraints_from`), then ``workers`` side by side on a pool of as many
+    processes; dataset ids ``prefix``-k. Same result shape as :func:`run_sampler`."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    import optuna
-
     from dataset.runner import DesignTask
     from hifi_solver.case import default_case
+    from pipelines.optimization.proposer import drive
 
     space, base = _ring_space(), default_case()
-    distributions = {
-        v.path: optuna.distributions.FloatDistribution(v.low, v.high, log=v.log_scale) for v in space.variables
-    }
-    study = optuna.create_study(directions=["minimize"] * len(objectives), sampler=make_sampler(arm, seed))
-    study.enqueue_trial({v.path: v.default for v in space.variables})
     started, cpu = time.perf_counter(), time.process_time()
     history: list[dict[str, Any]] = []
     constraints: tuple[Any, ...] = ()
     pool = None
     if workers > 1:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def verify(proposals: Sequence[Any]) -> list[Any]:
+        nonlocal constraints
+        tasks = [DesignTask(f"{prefix}-{len(history) + i}", 0, len(history) + i,
+                            tuple(p.ring[path] for path in space.paths), space, base, "optimisation")
+                 for i, p in enumerate(proposals)]  # fmt: skip
+        designs = []
+        for proposal, row in zip(proposals, _solve(tasks, simulate, pool), strict=True):
+            if not constraints:
+                if row["status"] != "ok" or row.get("converged") != 1:
+                    raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
+                constraints = _constraints_from(row)
+            designs.append(_design(proposal, row, constraints, objectives))
+            history.append(_run_of(designs[-1], objectives))
+        if len(history) % 20 < len(proposals) or len(history) == runs:
+            _log(f"{name}: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa fmep_total")
+        return designs
+
     try:
-        while len(history) < runs:
-            # The first batch is the default design alone: its solve sets the constraints' bounds.
-            batch = 1 if not history else min(workers, runs - len(history))
-            trials = [study.ask(distributions) for _ in range(batch)]
-            tasks = [DesignTask(f"{arm}-{seed}-{t.number}", 0, t.number, tuple(t.params[p] for p in space.paths),
-                                space, base, "optimisation") for t in trials]  # fmt: skip
-            for trial, row in zip(trials, _solve(tasks, simulate, pool), strict=True):
-                if not constraints:
-                    if row["status"] != "ok" or row.get("converged") != 1:
-                        raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
-                    constraints = _constraints_from(row)
-                run = _judge(row, trial.params, constraints, objectives)
-                history.append(run)
-                if row["status"] == "ok" and row.get("converged") == 1:
-                    for c in constraints:
-                        # Relative violations (<= 0 feasible), as the loop measures them, so that
-                        # MOFT [m] and pressure [Pa] weigh alike.
-                        trial.set_constraint(c.label, c.violation(row[c.name]))
-                    study.tell(trial, [run[name] for name in objectives])
-                else:
-                    study.tell(trial, state=optuna.trial.TrialState.FAIL)
-            if len(history) % 20 < batch or len(history) == runs:
-                _log(f"{arm} seed {seed}: {len(history)}/{runs} runs, best feasible "
-                     f"{_fmep(best_within(history, runs))} Pa fmep_total")  # fmt: skip
+        drive(proposer, verify, budget=runs, batch=workers, first=1)
     finally:
         if pool is not None:
             pool.shutdown()
+        if hasattr(proposer, "close"):
+            proposer.close()
     return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started,
             "cpu_seconds": time.process_time() - cpu}  # fmt: skip
 
@@ -303,92 +334,72 @@ def run_local(arm: str, runs: int, *, workers: int, simulate: Callable | None,
     its documentation advises). A failed solve scores 10 and violates by 1. Deterministic: the
     start and the methods are, so one run stands for every seed. Same result shape as
     :func:`run_sampler`."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
     import numpy as np
     from scipy.optimize import minimize
 
-    from dataset.runner import DesignTask
-    from hifi_solver.case import default_case
+    from pipelines.optimization.proposer import CallbackProposer
 
-    space, base = _ring_space(), default_case()
-    variables = space.variables
-    started, cpu = time.perf_counter(), time.process_time()
-    history: list[dict[str, Any]] = []
+    variables = _ring_space().variables
     solved: dict[bytes, tuple[float, Any]] = {}  # unit point -> (objective, margins (c,))
-    state: dict[str, Any] = {"constraints": (), "scale": 1.0}
-    pool = None
-    if workers > 1:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    scale: list[float] = []  # the default design's fmep_total, the objective's unit
 
-    def evaluate(points: Sequence[Any]) -> None:
-        """Solve the points (unit cube) not solved yet, side by side, each counted as a run."""
-        missing = list({u.tobytes(): u for u in points if u.tobytes() not in solved}.values())
-        if len(history) + len(missing) > runs:
-            missing = missing[: runs - len(history)]
-        rings = [{v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)} for u in missing]
-        tasks = [DesignTask(f"{arm}-{len(history) + i}", 0, len(history) + i, tuple(r[p] for p in space.paths),
-                            space, base, "optimisation") for i, r in enumerate(rings)]  # fmt: skip
-        for u, ring, row in zip(missing, rings, _solve(tasks, simulate, pool), strict=True):
-            ok = row["status"] == "ok" and row.get("converged") == 1
-            if not state["constraints"]:
-                if not ok:
-                    raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
-                state["constraints"], state["scale"] = _constraints_from(row), float(row["fmep_total"])
-            constraints = state["constraints"]
-            history.append(_judge(row, ring, constraints))
-            margins = np.array([-c.violation(row[c.name]) if ok else -1.0 for c in constraints])
-            solved[u.tobytes()] = (float(row["fmep_total"]) / state["scale"] if ok else 10.0, margins)
-        if len(history) % 20 < len(missing) or len(history) >= runs:
-            _log(f"{arm}: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa")
-        if any(u.tobytes() not in solved for u in points):
-            raise _Spent
+    def run(verified: Callable[[Any], list[Any]]) -> None:
+        """The optimiser, calling ``verified`` (the proposer's) for the points it needs solved."""
 
-    def steps(u: Any) -> Any:
-        """The difference steps (d,): forward, backward where a forward one leaves the cube."""
-        return np.where(u + LOCAL_STEP <= 1.0, LOCAL_STEP, -LOCAL_STEP)
+        def evaluate(points: Sequence[Any]) -> None:
+            """Solve the points (unit cube) not solved yet, side by side, each counted as a run."""
+            missing = list({u.tobytes(): u for u in points if u.tobytes() not in solved}.values())
+            for u, design in zip(missing, verified(np.array(missing)) if missing else [], strict=False):
+                ok = design.verdict.ok
+                if not scale:
+                    scale.append(design.solve.values["fmep_total"][0])
+                margins = np.array([-v if ok else -1.0 for v in design.verdict.violations.values()])
+                solved[u.tobytes()] = (design.solve.values["fmep_total"][0] / scale[0] if ok else 10.0, margins)
+            if any(u.tobytes() not in solved for u in points):
+                raise _Spent  # the budget ended within the points
 
-    def at(u: Any, gradient: bool) -> tuple[Any, Any]:
-        u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
-        points = [u] + ([u + h * e for h, e in zip(steps(u), np.eye(len(u)), strict=True)] if gradient else [])
-        evaluate(points)
-        return solved[u.tobytes()], [solved[p.tobytes()] for p in points[1:]]
+        def steps(u: Any) -> Any:
+            """The difference steps (d,): forward, backward where a forward one leaves the cube."""
+            return np.where(u + LOCAL_STEP <= 1.0, LOCAL_STEP, -LOCAL_STEP)
 
-    def objective(u: Any) -> float:
-        return at(u, False)[0][0]
+        def at(u: Any, gradient: bool) -> tuple[Any, Any]:
+            u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+            points = [u] + ([u + h * e for h, e in zip(steps(u), np.eye(len(u)), strict=True)] if gradient else [])
+            evaluate(points)
+            return solved[u.tobytes()], [solved[p.tobytes()] for p in points[1:]]
 
-    def margins(u: Any) -> Any:
-        return at(u, False)[0][1]
+        def objective(u: Any) -> float:
+            return at(u, False)[0][0]
 
-    def objective_gradient(u: Any) -> Any:
-        (value, _), shifted = at(u, True)
-        return (np.array([f for f, _ in shifted]) - value) / steps(np.clip(u, 0.0, 1.0))
+        def margins(u: Any) -> Any:
+            return at(u, False)[0][1]
 
-    def margin_gradient(u: Any) -> Any:
-        (_, value), shifted = at(u, True)
-        return (np.array([m for _, m in shifted]) - value).T / steps(np.clip(u, 0.0, 1.0))
+        def objective_gradient(u: Any) -> Any:
+            (value, _), shifted = at(u, True)
+            return (np.array([f for f, _ in shifted]) - value) / steps(np.clip(u, 0.0, 1.0))
 
-    default = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])
-    start = default if start_ring is None else np.array([float(v.to_unit(np.array([start_ring[v.path]]))[0])
-                                                         for v in variables])  # fmt: skip
-    bounds = [(0.0, 1.0)] * len(start)
-    try:
-        evaluate([default])
-        if arm == "slsqp":
-            constraint = {"type": "ineq", "fun": margins, "jac": margin_gradient}
-            minimize(objective, start, jac=objective_gradient, method="SLSQP", bounds=bounds,
-                     constraints=[constraint], options={"maxiter": runs, "ftol": 1e-9})  # fmt: skip
-        else:
-            minimize(objective, start, method="COBYQA", bounds=bounds, constraints=[{"type": "ineq", "fun": margins}],
-                     options={"maxfev": runs, "initial_tr_radius": LOCAL_RADIUS})  # fmt: skip
-    except _Spent:
-        pass
-    finally:
-        if pool is not None:
-            pool.shutdown()
-    return {"runs": history, "constraints": state["constraints"], "seconds": time.perf_counter() - started,
-            "cpu_seconds": time.process_time() - cpu}  # fmt: skip
+        def margin_gradient(u: Any) -> Any:
+            (_, value), shifted = at(u, True)
+            return (np.array([m for _, m in shifted]) - value).T / steps(np.clip(u, 0.0, 1.0))
+
+        default = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])
+        start = default if start_ring is None else np.array([float(v.to_unit(np.array([start_ring[v.path]]))[0])
+                                                             for v in variables])  # fmt: skip
+        bounds = [(0.0, 1.0)] * len(start)
+        try:
+            evaluate([default])
+            if arm == "slsqp":
+                constraint = {"type": "ineq", "fun": margins, "jac": margin_gradient}
+                minimize(objective, start, jac=objective_gradient, method="SLSQP", bounds=bounds,
+                         constraints=[constraint], options={"maxiter": runs, "ftol": 1e-9})  # fmt: skip
+            else:
+                minimize(objective, start, method="COBYQA", bounds=bounds,
+                         constraints=[{"type": "ineq", "fun": margins}],
+                         options={"maxfev": runs, "initial_tr_radius": LOCAL_RADIUS})  # fmt: skip
+        except _Spent:
+            pass
+
+    return _driven(CallbackProposer(run, variables, member=arm), arm, arm, runs, workers=workers, simulate=simulate)
 
 
 def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | None,
@@ -487,118 +498,129 @@ def run_botorch(seed: int, runs: int, *, workers: int, simulate: Callable | None
     SCBO's instead (:class:`_ScboRegion`: Thompson samples of one GP per output in a trust
     region). A failed solve is a run the model does not see. One torch thread, seeded per round.
     Same result shape as :func:`run_sampler`."""
-    import multiprocessing
-    import warnings
-    from concurrent.futures import ProcessPoolExecutor
-
-    import numpy as np
-    import torch
-    from botorch.acquisition.logei import qLogNoisyExpectedImprovement
-    from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolumeImprovement
-    from botorch.acquisition.multi_objective.objective import WeightedMCMultiOutputObjective
-    from botorch.acquisition.objective import GenericMCObjective
-    from botorch.exceptions.warnings import BotorchWarning
-    from botorch.fit import fit_gpytorch_mll
-    from botorch.models import SingleTaskGP
-    from botorch.models.transforms.outcome import Standardize
-    from botorch.optim import optimize_acqf
-    from gpytorch.mlls import ExactMarginalLogLikelihood
-    from linear_operator.utils.warnings import NumericalWarning
-
-    from dataset.runner import DesignTask
-    from hifi_solver.case import default_case
-    from pipelines.optimization.acquisition import sobol_points
-    from surrogate.threads import fixed_threads
-
-    space, base = _ring_space(), default_case()
-    variables = space.variables
+    variables = _ring_space().variables
     if method not in BOTORCH_ARMS or (method == "scbo" and len(objectives) != 1):
         raise ValueError(f"method {method!r} is not allowed for {len(objectives)} objectives: expected qlognei, "
                          "or scbo for one objective")  # fmt: skip
     arm = method if len(objectives) == 1 else "qnehvi"
-    region = _ScboRegion(len(variables), workers) if method == "scbo" else None
-    started, cpu = time.perf_counter(), time.process_time()
-    history: list[dict[str, Any]] = []
-    inputs: list[Any] = []  # unit points of the converged runs
-    outputs: list[list[float]] = []  # their fmep_total and constrained outputs
-    constraints: tuple[Any, ...] = ()
-    pool = None
-    if workers > 1:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    proposer = _BotorchProposer(seed, runs, variables, objectives, method, workers)
+    return _driven(proposer, f"{arm} seed {seed}", f"{arm}-{seed}", runs, workers=workers, simulate=simulate,
+                   objectives=objectives)  # fmt: skip
 
-    def solve(unit: Any) -> None:
-        nonlocal constraints
-        rings = [{v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)} for u in unit]
-        tasks = [DesignTask(f"{arm}-{seed}-{len(history) + i}", 0, len(history) + i, tuple(r[p] for p in space.paths),
-                            space, base, "optimisation") for i, r in enumerate(rings)]  # fmt: skip
-        for u, ring, row in zip(unit, rings, _solve(tasks, simulate, pool), strict=True):
-            ok = row["status"] == "ok" and row.get("converged") == 1
-            if not constraints:
-                if not ok:
-                    raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
-                constraints = _constraints_from(row)
-            history.append(_judge(row, ring, constraints, objectives))
-            if ok:
-                inputs.append(np.asarray(u, dtype=float))
-                outputs.append([float(row[name]) for name in objectives] + [float(row[c.name]) for c in constraints])
-        if len(history) % 20 < len(unit) or len(history) >= runs:
-            best = _fmep(best_within(history, runs))
-            _log(f"{arm} seed {seed}: {len(history)}/{runs} runs, best feasible {best} Pa fmep_total")
 
-    def violation(k: int) -> Callable[..., Any]:
-        c = constraints[k]
+class _BotorchProposer:
+    """:func:`run_botorch`'s designs behind the proposer contract (pipelines.optimization.proposer):
+    the default design, then the Sobol' sample, then each ask's batch by the acquisition (or SCBO's
+    region); told designs that converged are the model's rows."""
+
+    def __init__(self, seed: int, runs: int, variables: Sequence[Any], objectives: Sequence[str], method: str,
+                 workers: int) -> None:  # fmt: skip
+        self.seed, self.runs, self.variables, self.objectives = seed, runs, tuple(variables), tuple(objectives)
+        self.region = _ScboRegion(len(variables), workers) if method == "scbo" else None
+        self.told = 0  # designs told so far
+        self.inputs: list[Any] = []  # unit points of the converged runs
+        self.outputs: list[list[float]] = []  # their objectives and constrained outputs
+        self.constraints: tuple[Any, ...] = ()
+        self.modelled = False  # whether the last ask's designs came from the model (SCBO's region moves after those)
+
+    def _proposals(self, unit: Any) -> list[Any]:
+        import numpy as np
+
+        from pipelines.optimization.record import Proposal
+
+        return [Proposal(tuple(map(float, u)), {v.path: float(v.from_unit(np.array([u[k]]))[0])
+                                                for k, v in enumerate(self.variables)}, "botorch")
+                for u in unit]  # fmt: skip
+
+    def ask(self, count: int) -> list[Any]:
+        import numpy as np
+
+        from pipelines.optimization.acquisition import sobol_points
+
+        if self.told == 0:
+            return self._proposals(np.array([[float(v.to_unit(np.array([v.default]))[0]) for v in self.variables]]))
+        if self.told == 1 and (initial := min(BOTORCH_INITIAL, self.runs - self.told)) > 0:
+            return self._proposals(sobol_points(len(self.variables), initial, np.random.default_rng(self.seed)))
+        return self._proposals(self._chosen(count).detach().numpy())
+
+    def tell(self, designs: Sequence[Any]) -> None:
+        import numpy as np
+        import torch
+
+        if not self.constraints:
+            self.constraints = _constraints_from({name: values[0] for name, values in designs[0].solve.values.items()})
+        known = len(self.outputs)
+        for design in designs:
+            if design.verdict.ok:
+                values = design.solve.values
+                self.inputs.append(np.asarray(design.unit, dtype=float))
+                self.outputs.append([values[name][0] for name in self.objectives]
+                                    + [values[c.name][0] for c in self.constraints])  # fmt: skip
+        if self.region is not None and self.modelled:
+            new = torch.tensor(np.array(self.outputs[known:], dtype=float).reshape(-1, 1 + len(self.constraints)),
+                               dtype=torch.float64)  # fmt: skip
+            self.region.update(-new[:, 0], _violations(new, self.constraints))  # the batch's converged runs
+        self.modelled = False
+        self.told += len(designs)
+
+    def _violation(self, k: int) -> Callable[..., Any]:
+        c = self.constraints[k]
         sign = 1.0 if c.kind == "max" else -1.0
-        column = len(objectives) + k
+        column = len(self.objectives) + k
         return lambda samples, c=c, sign=sign: sign * (samples[..., column] - c.bound) / abs(c.bound)
 
-    try:
-        solve(np.array([[float(v.to_unit(np.array([v.default]))[0]) for v in variables]]))
-        initial = min(BOTORCH_INITIAL, runs - len(history))
-        if initial > 0:
-            solve(sobol_points(len(variables), initial, np.random.default_rng(seed)))
-        bounds = torch.stack([torch.zeros(len(variables)), torch.ones(len(variables))]).double()
-        while len(history) < runs:
-            batch = min(workers, runs - len(history))
-            with fixed_threads(), torch.random.fork_rng(), warnings.catch_warnings():
-                # The default design sits on every bound, so its sampled violations straddle zero and
-                # BoTorch may call every baseline point infeasible: its advice (probability of
-                # feasibility alone) is not the tutorial's arm; qLogNEI then weighs feasibility itself.
-                warnings.filterwarnings("ignore", "When all training points are infeasible", BotorchWarning)
-                # gpytorch's own clamp of round-off negative variances to 1e-10, as BoTorch runs it
-                warnings.filterwarnings("ignore", "Negative variance values detected", NumericalWarning)
-                torch.manual_seed(seed * 1000 + len(history))
-                x, y = (torch.tensor(np.array(a), dtype=torch.float64) for a in (inputs, outputs))
-                if region is not None:
-                    chosen = region.batch(x, -y[:, 0], _violations(y, constraints), batch)
-                else:
-                    model = SingleTaskGP(x, y, outcome_transform=Standardize(m=y.shape[1]))
-                    fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
-                    limits = [violation(k) for k in range(len(constraints))]
-                    if len(objectives) == 1:
-                        acquisition = qLogNoisyExpectedImprovement(
-                            model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
-                            constraints=limits)  # fmt: skip
-                    else:
-                        # Maximised: the negated objectives, about the default design's (the first run's).
-                        reference = [-v for v in outputs[0][: len(objectives)]]
-                        acquisition = qLogNoisyExpectedHypervolumeImprovement(
-                            model, reference, x, constraints=limits, prune_baseline=True,
-                            objective=WeightedMCMultiOutputObjective(-torch.ones(len(objectives), dtype=torch.float64),
-                                                                     outcomes=list(range(len(objectives)))),
-                        )  # fmt: skip
-                    chosen, _ = optimize_acqf(acquisition, bounds=bounds, q=batch, num_restarts=BOTORCH_RESTARTS,
-                                              raw_samples=BOTORCH_RAW_SAMPLES)  # fmt: skip
-            known = len(outputs)
-            solve(chosen.detach().numpy())
-            if region is not None:
-                new = torch.tensor(np.array(outputs[known:], dtype=float).reshape(-1, 1 + len(constraints)),
-                                   dtype=torch.float64)  # fmt: skip
-                region.update(-new[:, 0], _violations(new, constraints))  # the batch's converged runs
-    finally:
-        if pool is not None:
-            pool.shutdown()
-    return {"runs": history, "constraints": constraints, "seconds": time.perf_counter() - started,
-            "cpu_seconds": time.process_time() - cpu}  # fmt: skip
+    def _chosen(self, batch: int) -> Any:
+        """The next ``batch`` designs (batch, d) of the model (module docstring of :func:`run_botorch`)."""
+        import warnings
+
+        import numpy as np
+        import torch
+        from botorch.acquisition.logei import qLogNoisyExpectedImprovement
+        from botorch.acquisition.multi_objective.logei import qLogNoisyExpectedHypervolumeImprovement
+        from botorch.acquisition.multi_objective.objective import WeightedMCMultiOutputObjective
+        from botorch.acquisition.objective import GenericMCObjective
+        from botorch.exceptions.warnings import BotorchWarning
+        from botorch.fit import fit_gpytorch_mll
+        from botorch.models import SingleTaskGP
+        from botorch.models.transforms.outcome import Standardize
+        from botorch.optim import optimize_acqf
+        from gpytorch.mlls import ExactMarginalLogLikelihood
+        from linear_operator.utils.warnings import NumericalWarning
+
+        from surrogate.threads import fixed_threads
+
+        self.modelled = True
+        dimension, objectives = len(self.variables), self.objectives
+        bounds = torch.stack([torch.zeros(dimension), torch.ones(dimension)]).double()
+        with fixed_threads(), torch.random.fork_rng(), warnings.catch_warnings():
+            # The default design sits on every bound, so its sampled violations straddle zero and
+            # BoTorch may call every baseline point infeasible: its advice (probability of
+            # feasibility alone) is not the tutorial's arm; qLogNEI then weighs feasibility itself.
+            warnings.filterwarnings("ignore", "When all training points are infeasible", BotorchWarning)
+            # gpytorch's own clamp of round-off negative variances to 1e-10, as BoTorch runs it
+            warnings.filterwarnings("ignore", "Negative variance values detected", NumericalWarning)
+            torch.manual_seed(self.seed * 1000 + self.told)
+            x, y = (torch.tensor(np.array(a), dtype=torch.float64) for a in (self.inputs, self.outputs))
+            if self.region is not None:
+                return self.region.batch(x, -y[:, 0], _violations(y, self.constraints), batch)
+            model = SingleTaskGP(x, y, outcome_transform=Standardize(m=y.shape[1]))
+            fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+            limits = [self._violation(k) for k in range(len(self.constraints))]
+            if len(objectives) == 1:
+                acquisition = qLogNoisyExpectedImprovement(
+                    model, x, objective=GenericMCObjective(lambda samples, X=None: -samples[..., 0]),
+                    constraints=limits)  # fmt: skip
+            else:
+                # Maximised: the negated objectives, about the default design's (the first run's).
+                reference = [-v for v in self.outputs[0][: len(objectives)]]
+                acquisition = qLogNoisyExpectedHypervolumeImprovement(
+                    model, reference, x, constraints=limits, prune_baseline=True,
+                    objective=WeightedMCMultiOutputObjective(-torch.ones(len(objectives), dtype=torch.float64),
+                                                             outcomes=list(range(len(objectives)))),
+                )  # fmt: skip
+            chosen, _ = optimize_acqf(acquisition, bounds=bounds, q=batch, num_restarts=BOTORCH_RESTARTS,
+                                      raw_samples=BOTORCH_RAW_SAMPLES)  # fmt: skip
+        return chosen
 
 
 def _violations(y: Any, constraints: Sequence[Any]) -> Any:

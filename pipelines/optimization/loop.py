@@ -75,6 +75,7 @@ from pipelines.optimization.acquisition import choose, recorded_prediction, sobo
 from pipelines.optimization.members import SQP
 from pipelines.optimization.options import LoopOptions
 from pipelines.optimization.problem import Constraint, Objective
+from pipelines.optimization.proposer import drive
 from pipelines.optimization.record import LoopDesign, Proposal, Solve, history
 from pipelines.optimization.report import LoopReport, write_report
 from pipelines.optimization.trust_region import TrustRegion, box, failure_tolerance
@@ -281,6 +282,7 @@ class _Loop:
         self.constraints: tuple[Constraint, ...] = ()
         self.prepared = False
         self.pace_origin: tuple[float, int] | None = None  # (time, runs) at this session's first round
+        self._opened: dict[str, Any] | None = None  # the round asked last (ask), until it is told
 
     # -- steps --
 
@@ -294,8 +296,22 @@ class _Loop:
         self.prepare()
         if "open_round" in self.record:
             self._finish_round(self.record["open_round"])
-        while self._runs() < self.options.budget:
-            self._finish_round(self.open_round())
+        drive(self, self._verified, budget=None, batch=self.batch)
+
+    # -- the proposer contract (pipelines.optimization.proposer) --
+
+    def ask(self, count: int) -> list[Proposal]:
+        """The next round's designs (:meth:`open_round`, recorded before they are solved; a round
+        is the loop's ``batch``, the initial sample's larger), none once the budget is spent."""
+        if self._runs() >= self.options.budget:
+            return []
+        self._opened = self.open_round()
+        return [Proposal.from_json(d) for d in self._opened["designs"]]
+
+    def tell(self, designs: Sequence[LoopDesign]) -> None:
+        """Close the round asked last (:meth:`close_round`) with its verified designs."""
+        opened, self._opened = self._opened, None
+        self.close_round(opened, [d.solve for d in designs], [d.solved for d in designs])
 
     def set_reference(self, reference: Solve) -> None:
         """Record the default design's solve (:func:`verified_entries`) and the first region."""
@@ -485,13 +501,20 @@ class _Loop:
         return (best - float(score([design.verdict.objectives])[0])) / predicted
 
     def _finish_round(self, opened: dict[str, Any]) -> None:
-        """Solve an opened round's designs (those stored already are not solved again) and close it."""
+        """Solve an opened round's designs (a resumed run's open round) and close it."""
+        designs = self._verified([Proposal.from_json(d) for d in opened["designs"]])
+        self.close_round(opened, [d.solve for d in designs], [d.solved for d in designs])
+
+    def _verified(self, proposals: Sequence[Proposal]) -> list[LoopDesign]:
+        """The designs of ``proposals`` solved into the dataset (those stored already are not solved
+        again) and judged."""
         from dataset.store import stored_ids
 
         known = stored_ids(self.data_dir)
-        ring_values = np.array([[d["ring"][v.path] for v in self.ring] for d in opened["designs"]])
-        verified = self._verify(ring_values, "optimisation")
-        self.close_round(opened, verified, [not set(v.ids) <= known for v in verified])
+        ring_values = np.array([[p.ring[v.path] for v in self.ring] for p in proposals])
+        solves = self._verify(ring_values, "optimisation")
+        return [LoopDesign(p.unit, s, judge(s, self.objectives, self.constraints), p, not set(s.ids) <= known)
+                for p, s in zip(proposals, solves, strict=True)]  # fmt: skip
 
     def close_round(self, opened: dict[str, Any], verified: Sequence[Solve], solved: Sequence[bool]) -> None:
         """Judge an opened round's ``verified`` designs (:func:`verified_entries`; ``solved``: whether each

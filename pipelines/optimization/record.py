@@ -24,7 +24,7 @@ from typing import Any
 __all__ = ["LoopDesign", "Proposal", "Solve", "Verdict", "history"]
 
 _SOLVE_KEYS = ("ok", "ids", "gradients")
-_VERDICT_KEYS = ("feasible", "ok", "violation")
+_VERDICT_KEYS = ("feasible", "ok", "violation", "violations")
 _OPTIONAL = ("weights", "prediction", "problem")
 
 
@@ -56,20 +56,25 @@ class Solve:
 class Verdict:
     """What a solve says against the problem: each objective's mean over the points [its units],
     ``violation`` (the sum of the positive relative violations at the worst point; inf when a solve
-    failed), ``feasible`` (``ok`` and no violation) and ``ok`` (every solve converged)."""
+    failed), ``feasible`` (``ok`` and no violation), ``ok`` (every solve converged) and
+    ``violations`` {constraint label: its relative violation at its worst point, <= 0 met} (what
+    Optuna's constraints read; empty in records written before it was kept)."""
 
     objectives: Mapping[str, float]
     feasible: bool
     ok: bool
     violation: float
+    violations: Mapping[str, float] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
-        return {**self.objectives, "feasible": self.feasible, "ok": self.ok, "violation": self.violation}
+        return {**self.objectives, "feasible": self.feasible, "ok": self.ok, "violation": self.violation,
+                "violations": dict(self.violations)}  # fmt: skip
 
     @classmethod
     def from_json(cls, entry: Mapping[str, Any]) -> Verdict:
         objectives = {k: float(v) for k, v in entry.items() if k not in _VERDICT_KEYS}
-        return cls(objectives, bool(entry["feasible"]), bool(entry["ok"]), float(entry["violation"]))
+        return cls(objectives, bool(entry["feasible"]), bool(entry["ok"]), float(entry["violation"]),
+                   dict(entry.get("violations", {})))  # fmt: skip
 
 
 @dataclass(frozen=True)

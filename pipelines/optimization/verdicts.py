@@ -61,12 +61,14 @@ def judge(solve: Solve, objectives: Sequence[Objective], constraints: Sequence[C
     the positive relative violations at the worst point, inf when a solve failed) and ``feasible``
     (every solve converged, every constraint met at every point)."""
     summary = {o.name: float(np.mean(solve.values[o.name])) for o in objectives}
+    worst = [float(np.max(c.violation(np.asarray(solve.values[c.name])))) for c in constraints]
     violation = 0.0
-    for c in constraints:
-        violation += max(float(np.max(c.violation(np.asarray(solve.values[c.name])))), 0.0)
+    for value in worst:
+        violation += max(value, 0.0)
     if not solve.ok or not math.isfinite(violation):
         violation = math.inf
-    return Verdict(summary, bool(solve.ok and violation == 0.0), bool(solve.ok), violation)
+    violations = {c.label: value for c, value in zip(constraints, worst, strict=True)}
+    return Verdict(summary, bool(solve.ok and violation == 0.0), bool(solve.ok), violation, violations)
 
 
 def scalarise(values: NDArray, objectives: Sequence[Objective], scale: NDArray, weights: NDArray,
