@@ -6,10 +6,10 @@
 ``quick`` runs the quick benchmarks (``make bench``'s: every ``benchmarks/bench_*.py`` but the
 long optimisation and robustness runs) one after another, so that none times another, and writes
 each one's JSON with its stamp to ``quick/<benchmark>.json`` and all of them as tables to
-``quick/benchmarks.md``. A benchmark that fails is reported on that page and the others go on;
-the command then exits 1. ``index`` writes ``README.md``: every page, the command that writes it
-and the commit and solver version it is stamped with, flagging pages of an older solver and
-pages that no command writes.
+``quick/benchmarks.md`` (with ``--only``, the others' last runs). A benchmark that fails is
+reported on that page and the others go on; the command then exits 1. ``index`` writes
+``README.md``: every page, the command that writes it and the commit and solver version it is
+stamped with, flagging pages of an older solver and pages that no command writes.
 
 `make pages-quick` runs ``quick``, the default test suite with its measured figures
 (``--figures-page``, tests/conftest.py) and ``index`` (most of an hour on 2 cores);
@@ -108,7 +108,10 @@ def run_benchmark(script: Path) -> dict[str, Any]:
     try:
         if done.returncode != 0 or not lines:
             raise ValueError(f"exit status {done.returncode}")
-        entry["figures"] = json.loads(lines[-1])
+        # One JSON object, on one line or indented, after any lines of the benchmark's own: from
+        # the last line that opens an object at the margin.
+        starts = [k for k, line in enumerate(lines) if line.startswith("{")]
+        entry["figures"] = json.loads("\n".join(lines[starts[-1] if starts else 0 :]))
     except ValueError as error:
         entry["failed"] = f"{error}: {done.stderr.strip().splitlines()[-1:] or ['no output']}"
     return entry
@@ -131,13 +134,14 @@ def _text(value: Any) -> str:
     return f"{value:.6g}" if isinstance(value, float) else str(value)
 
 
-def quick_page(entries: Mapping[str, Mapping[str, Any]], page_stamp: Mapping[str, Any]) -> str:
-    """The quick benchmarks' Markdown page: one table of figures per benchmark."""
-    lines = ["# The quick benchmarks (written by benchmarks/pages.py quick)", "", stamp_line(page_stamp), "",
+def quick_page(entries: Mapping[str, Mapping[str, Any]]) -> str:
+    """The quick benchmarks' Markdown page: one table of figures per benchmark, each with its stamp."""
+    lines = ["# The quick benchmarks (written by benchmarks/pages.py quick)", "",
              "Each ran alone, one after another; the figures are the JSON it printed (`<name>.json` beside "
              "this page). A benchmark's own docstring says what it measures and its targets.", ""]  # fmt: skip
     for name, entry in entries.items():
-        lines += [f"## {name}", "", f"`{entry['command']}`: {entry['wall_seconds']} s wall.", ""]
+        stamp_text = stamp_line(entry["stamp"]) if "stamp" in entry else ""
+        lines += [f"## {name}", "", f"`{entry['command']}`: {entry['wall_seconds']} s wall. {stamp_text}".rstrip(), ""]
         if "failed" in entry:
             lines += [f"**Failed**: {entry['failed']}", ""]
             continue
@@ -149,18 +153,21 @@ def quick_page(entries: Mapping[str, Mapping[str, Any]], page_stamp: Mapping[str
 
 def write_quick(out: Path, only: Sequence[str]) -> int:
     scripts = [s for s in quick_benchmarks() if not only or s.stem in only]
-    page_stamp, entries = stamp(), {}
+    page_stamp, failed = stamp(), {}
     for k, script in enumerate(scripts, 1):
         print(f"pages: [{k}/{len(scripts)}] {script.name} ...", file=sys.stderr, flush=True)
-        entry = entries[script.stem] = run_benchmark(script)
+        entry = {"stamp": page_stamp, **run_benchmark(script)}
         print(f"pages: {script.name} {'FAILED' if 'failed' in entry else 'done'} in {entry['wall_seconds']} s",
               file=sys.stderr, flush=True)  # fmt: skip
         if "figures" in entry:
-            write_atomic(out / "quick" / f"{script.stem}.json",
-                         json.dumps({"stamp": page_stamp, **entry}, indent=2) + "\n")  # fmt: skip
-    if not only:
-        write_atomic(out / "quick" / "benchmarks.md", quick_page(entries, page_stamp))
-    return 1 if any("failed" in e for e in entries.values()) else 0
+            write_atomic(out / "quick" / f"{script.stem}.json", json.dumps(entry, indent=2) + "\n")
+        else:
+            failed[script.stem] = entry
+    # The page of every benchmark's last good run (and this run's failures): `--only` updates one.
+    entries = {s.stem: json.loads((out / "quick" / f"{s.stem}.json").read_text())
+               for s in quick_benchmarks() if (out / "quick" / f"{s.stem}.json").is_file()}  # fmt: skip
+    write_atomic(out / "quick" / "benchmarks.md", quick_page(entries | failed))
+    return 1 if failed else 0
 
 
 def test_figures_page(figures: Sequence[tuple[str, str, str]], page_stamp: Mapping[str, Any]) -> str:
@@ -226,7 +233,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("what", choices=("quick", "index"))
     parser.add_argument("--out", type=Path, default=DOCS, help="the pages' folder (default docs/benchmarks)")
     parser.add_argument("--only", nargs="+", default=[], metavar="NAME", help="quick: only these benchmarks "
-                        "(their JSON only; the page is written by a full run)")  # fmt: skip
+                        "(the page keeps the others' last runs)")  # fmt: skip
     parser.add_argument("--allow-dirty", action="store_true", help="write pages from uncommitted code")
     args = parser.parse_args(argv)
     if args.what == "index":

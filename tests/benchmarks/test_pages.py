@@ -27,9 +27,9 @@ def test_figures_flatten_to_dotted_keys_short_lists_on_one_line(pages):
 
 def test_the_quick_page_says_which_benchmark_failed_and_tables_the_others(pages):
     stamp = {"solver_version": "9", "commit": "abc", "dirty": True, "written": "now", "machine": {"cpus": 2}}
-    entries = {"bench_a": {"command": "bench_a", "wall_seconds": 1.0, "figures": {"x": 2.0}},
+    entries = {"bench_a": {"stamp": stamp, "command": "bench_a", "wall_seconds": 1.0, "figures": {"x": 2.0}},
                "bench_b": {"command": "bench_b", "wall_seconds": 0.5, "failed": "exit status 1"}}  # fmt: skip
-    page = pages.quick_page(entries, stamp)
+    page = pages.quick_page(entries)
     assert "| x | 2 |" in page
     assert "**Failed**: exit status 1" in page
     assert "commit abc with uncommitted changes" in page
@@ -56,3 +56,11 @@ def test_the_index_lists_every_page_and_flags_one_no_command_writes(pages, tmp_p
 def test_an_unknown_benchmark_is_refused_by_name(pages, capsys):
     assert pages.main(["quick", "--only", "bench_nothing"]) == 2
     assert "bench_nothing: no such quick benchmark (allowed: bench_cli_startup" in capsys.readouterr().err
+
+
+def test_a_benchmark_s_indented_json_is_read_whole(pages, tmp_path):
+    script = tmp_path / "bench_x.py"
+    script.write_text('import json\nprint("warming up")\nprint(json.dumps({"a": 1, "b": [2, 3]}, indent=1))\n')
+    assert pages.run_benchmark(script)["figures"] == {"a": 1, "b": [2, 3]}
+    script.write_text('import json\nprint(json.dumps({"a": 1}, indent=1))\n')
+    assert pages.run_benchmark(script)["figures"] == {"a": 1}
