@@ -7,7 +7,6 @@ numbers quoted in notes and the README are ones the test suite printed.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 from pathlib import Path
 
@@ -19,8 +18,6 @@ import pytest
 # result with its own to the last bits passed or failed by whether an earlier test had imported
 # pipelines (and so set the pin for the workers only).
 import pipelines  # noqa: F401
-
-REPOSITORY = Path(__file__).resolve().parent.parent
 
 _FIGURES: list[tuple[str, str, str]] = []
 
@@ -71,11 +68,9 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if exitstatus != 0:
         print(f"\n--figures-page: not written, the run did not pass (exit status {exitstatus})")
         return
-    # benchmarks/ is a folder of scripts, not a package: its page writer is loaded from its file.
-    spec = importlib.util.spec_from_file_location("_pages", REPOSITORY / "benchmarks" / "pages.py")
-    pages = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(pages)
-    pages.write_test_figures(Path(folder), _FIGURES)
+    from tests.support import script
+
+    script("benchmarks/pages.py", "_pages").write_test_figures(Path(folder), _FIGURES)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config) -> None:

@@ -6,10 +6,12 @@ that the runner spawns unpickle them by name: ``tests.support.standin_simulate``
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import time
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -20,6 +22,17 @@ from hifi_solver.results import CycleResult
 
 # The repository's root, for the tests that run its scripts, examples and benchmarks.
 REPOSITORY = Path(__file__).resolve().parent.parent
+
+
+def script(relative: str, name: str | None = None) -> ModuleType:
+    """The repository's script at ``relative`` (benchmarks/ and validation/ are folders of scripts,
+    not packages) loaded as a module, named ``name`` (default its file's stem)."""
+    path = REPOSITORY / relative
+    spec = importlib.util.spec_from_file_location(name or path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
 
 # A small synthetic liner (64 x 64 pixels at the default pixel size, 16 table separations) and
 # coarse film grids keep each run to seconds; the physics is the default case's.

@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import pytest
 
 from hifi_solver import SOLVER_VERSION
-from tests.support import REPOSITORY
+from tests.support import script
 
 
 @pytest.fixture(scope="module")
 def pages():
-    spec = importlib.util.spec_from_file_location("_pages", REPOSITORY / "benchmarks" / "pages.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script("benchmarks/pages.py", "_pages")
 
 
 def test_figures_flatten_to_dotted_keys_short_lists_on_one_line(pages):

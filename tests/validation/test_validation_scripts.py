@@ -3,23 +3,17 @@ judges its figures on the real dataset; here: that it runs, and prints and write
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import pytest
 
 from surrogate.evaluation import HEADLINE_OUTPUTS
 from surrogate.testing import write_synthetic_store
-from tests.support import REPOSITORY
-
-VALIDATION = REPOSITORY / "validation"
+from tests.support import script
 
 
 def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, VALIDATION / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return script(f"validation/{name}.py")
 
 
 def test_calibration_seeds_prints_and_writes_every_seed(tmp_path, capsys):

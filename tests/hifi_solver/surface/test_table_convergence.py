@@ -4,8 +4,6 @@ FMEP and MOFT within 0.05 % (validation/surface_table_convergence.py prints the 
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pytest
 
@@ -13,9 +11,7 @@ from hifi_solver import default_case
 from hifi_solver.surface.contact import solve_contact
 from hifi_solver.surface.tables import table_separations
 from hifi_solver.surface.topography import synthetic_liner
-from tests.support import REPOSITORY
-
-VALIDATION = REPOSITORY / "validation"
+from tests.support import script
 
 
 def _liner(pixels: int = 64):
@@ -69,12 +65,9 @@ def test_a_surface_without_a_contact_range_is_refused():
 
 @pytest.mark.slow
 def test_doubling_the_default_table_moves_fmep_and_moft_by_under_005_percent(report):
-    path = VALIDATION / "surface_table_convergence.py"
-    spec = importlib.util.spec_from_file_location("surface_table_convergence", path)
-    script = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(script)
+    study_script = script("validation/surface_table_convergence.py")
     count = default_case().surface.separations
-    study = script.convergence([count, 2 * count])  # in the session's fresh cache: real builds
+    study = study_script.convergence([count, 2 * count])  # in the session's fresh cache: real builds
     for n in (count, 2 * count):
         for name in ("liner", "groove"):
             report(f"{n} separations: {name} tables build", study["runs"][str(n)][f"{name}_tables_s"], "s")
