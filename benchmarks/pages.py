@@ -86,11 +86,12 @@ def stamp_line(page_stamp: Mapping[str, Any]) -> str:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """``text`` to ``path`` through a temporary file beside it: a kill leaves the old page or the new."""
+    """``text`` to ``path`` in a folder made where missing (hifi_solver.files.write_atomic: a kill
+    leaves the old page or the new)."""
+    from hifi_solver.files import write_atomic as write
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    write(path, text)
 
 
 def quick_benchmarks() -> list[Path]:
