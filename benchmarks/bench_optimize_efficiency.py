@@ -524,13 +524,9 @@ class _BotorchProposer:
         self.modelled = False  # whether the last ask's designs came from the model (SCBO's region moves after those)
 
     def _proposals(self, unit: Any) -> list[Any]:
-        import numpy as np
+        from pipelines.optimization.proposer import proposal_at
 
-        from pipelines.optimization.record import Proposal
-
-        return [Proposal(tuple(map(float, u)), {v.path: float(v.from_unit(np.array([u[k]]))[0])
-                                                for k, v in enumerate(self.variables)}, "botorch")
-                for u in unit]  # fmt: skip
+        return [proposal_at(self.variables, u, "botorch") for u in unit]
 
     def ask(self, count: int) -> list[Any]:
         import numpy as np

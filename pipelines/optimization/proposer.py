@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from pipelines.optimization.problem import Objective
 from pipelines.optimization.record import LoopDesign, Proposal
 
-__all__ = ["CallbackProposer", "OptunaProposer", "Proposer", "SearchProposer", "drive"]
+__all__ = ["CallbackProposer", "OptunaProposer", "Proposer", "SearchProposer", "drive", "proposal_at"]
 
 
 @runtime_checkable
@@ -70,6 +70,12 @@ def drive(proposer: Proposer, verify: Callable[[Sequence[Proposal]], Sequence[Lo
 def _unit(ring: Sequence[Any], values: Mapping[str, float]) -> tuple[float, ...]:
     """A design's point (r,) in the unit cube of the ring variables."""
     return tuple(float(v.to_unit(np.array([values[v.path]]))[0]) for v in ring)
+
+
+def proposal_at(ring: Sequence[Any], unit: NDArray, member: str) -> Proposal:
+    """The proposal of the unit-cube point ``unit`` (r,) of the ring variables ``ring``, chosen by ``member``."""
+    values = {v.path: float(v.from_unit(np.array([unit[k]]))[0]) for k, v in enumerate(ring)}
+    return Proposal(tuple(map(float, unit)), values, member)
 
 
 class OptunaProposer:
@@ -161,9 +167,7 @@ class CallbackProposer:
             if self.error is not None:
                 raise self.error
             return []
-        paths = [v.path for v in self.ring]
-        return [Proposal(tuple(map(float, u)), dict(zip(paths, map(float, _values(self.ring, u)), strict=True)),
-                         self.member) for u in points]  # fmt: skip
+        return [proposal_at(self.ring, u, self.member) for u in points]
 
     def tell(self, designs: Sequence[LoopDesign]) -> None:
         self._answers.put(list(designs))
@@ -171,16 +175,10 @@ class CallbackProposer:
     def close(self) -> None:
         """Stop the optimiser where it waits (after the caller's last tell): its thread ends."""
         if self._thread is not None and not self._finished:
-            while (points := self._requests.get()) is not None:
-                del points
+            while self._requests.get() is not None:  # each request the optimiser still makes is refused
                 self._answers.put(None)
             self._finished = True
             self._thread.join()
-
-
-def _values(ring: Sequence[Any], unit: NDArray) -> NDArray:
-    """Ring values (r,) [their units] of a unit-cube point (r,)."""
-    return np.array([v.from_unit(np.array([unit[k]]))[0] for k, v in enumerate(ring)])
 
 
 class SearchProposer:
