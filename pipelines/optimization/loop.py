@@ -76,7 +76,7 @@ from pipelines.optimization.members import SQP
 from pipelines.optimization.options import LoopOptions
 from pipelines.optimization.problem import Constraint, Objective
 from pipelines.optimization.proposer import drive
-from pipelines.optimization.record import LoopDesign, Proposal, Solve, history
+from pipelines.optimization.record import LoopDesign, Proposal, Solve, history, reference_solve
 from pipelines.optimization.report import LoopReport, write_report
 from pipelines.optimization.trust_region import TrustRegion, box, failure_tolerance
 from pipelines.optimization.verdicts import (
@@ -326,7 +326,7 @@ class _Loop:
         objectives, for the steps after the reference."""
         from pipelines.optimization.problem import default_constraints, worst
 
-        reference = Solve.from_json(self.record["reference"]).values
+        reference = reference_solve(self.record).values
         worst_values = {name: worst(name, reference[name]) for name in self.names}  # over the operating points
         self.constraints = (self.options.constraints if self.options.constraints is not None
                             else default_constraints(worst_values))  # fmt: skip
@@ -339,7 +339,7 @@ class _Loop:
 
     def _history(self) -> list[LoopDesign]:
         """The reference (the default design) and every verified design, in the order verified."""
-        solve = Solve.from_json(self.record["reference"])
+        solve = reference_solve(self.record)
         unit = tuple(float(v.to_unit(np.array([v.default]))[0]) for v in self.ring)
         reference = LoopDesign(unit, solve, judge(solve, self.objectives, self.constraints))
         return [reference, *history(self.record)]

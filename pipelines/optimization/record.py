@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["LoopDesign", "Proposal", "Solve", "Verdict", "history"]
+__all__ = ["LoopDesign", "Proposal", "Solve", "Verdict", "history", "reference_solve", "round_designs"]
 
 _SOLVE_KEYS = ("ok", "ids", "gradients")
 _VERDICT_KEYS = ("feasible", "ok", "violation", "violations")
@@ -157,5 +157,33 @@ class LoopDesign:
 
 
 def history(record: Mapping[str, Any]) -> list[LoopDesign]:
-    """Every verified design of a loop ``record``'s finished rounds, in the order it verified them."""
-    return [LoopDesign.from_json(d) for r in record.get("rounds", []) for d in r["designs"]]
+    """Every verified design of a loop ``record``'s finished rounds, in the order it verified them.
+    Raises ValueError, naming the round and design, for an entry the loop did not write (a record
+    edited or damaged by hand)."""
+    return [design for designs in round_designs(record) for design in designs]
+
+
+def round_designs(record: Mapping[str, Any]) -> list[list[LoopDesign]]:
+    """The verified designs of each finished round of a loop ``record`` (:func:`history`'s, by round)."""
+    rounds = []
+    for number, entry in enumerate(record.get("rounds", [])):
+        entries = entry.get("designs", []) if isinstance(entry, Mapping) else [None]
+        rounds.append([_read(LoopDesign.from_json, design, f"round {number}, design {index}")
+                       for index, design in enumerate(entries)])  # fmt: skip
+    return rounds
+
+
+def reference_solve(record: Mapping[str, Any]) -> Solve:
+    """The solve of a loop ``record``'s reference (the default design); ValueError for one the loop did not write."""
+    return _read(Solve.from_json, record.get("reference"), "reference")
+
+
+def _read(read: Any, entry: Any, where: str) -> Any:
+    """``read(entry)``, its failures on a malformed entry as one ValueError naming ``where``."""
+    try:
+        return read(entry)
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        raise ValueError(
+            f"the loop record's {where} is not allowed: expected an entry the loop wrote ({error!r}); "
+            "use another --out or the loop's own record"
+        ) from None

@@ -14,7 +14,7 @@ import numpy as np
 
 from pipelines.optimization.options import LoopOptions
 from pipelines.optimization.problem import Constraint, Objective
-from pipelines.optimization.record import LoopDesign, Solve, history
+from pipelines.optimization.record import LoopDesign, history, reference_solve, round_designs
 from pipelines.optimization.verdicts import best_design
 
 __all__ = ["LoopReport", "write_report"]
@@ -59,7 +59,7 @@ def write_report(record: dict[str, Any], options: LoopOptions, constraints: Sequ
     from hifi_solver.files import write_atomic
 
     first = options.objectives[0]
-    default_value = float(np.mean(Solve.from_json(record["reference"]).values[first.name]))
+    default_value = float(np.mean(reference_solve(record).values[first.name]))
     designs = history(record)
     best = best_design(designs, first)
     over_default = _improvement(first, default_value, best.verdict.objectives[first.name]) if best else None
@@ -98,8 +98,8 @@ def write_report(record: dict[str, Any], options: LoopOptions, constraints: Sequ
              "the default design's not counted", ""]  # fmt: skip
     lines += ["| round | design | kind | " + " | ".join(f"{o.name} predicted | {o.name} solver" for o in objectives)
               + " | feasible |", "|" + " --- |" * (4 + 2 * len(objectives))]  # fmt: skip
-    for r in record["rounds"]:
-        for k, d in enumerate(map(LoopDesign.from_json, r["designs"])):
+    for r, designs in zip(record["rounds"], round_designs(record), strict=True):
+        for k, d in enumerate(designs):
             predicted, verified = d.proposal.predicted, d.verdict.objectives
             cells = " | ".join(f"{predicted[o.name]:.5g} | {verified[o.name]:.5g}" if o.name in predicted
                                else f"- | {verified[o.name]:.5g}" for o in objectives)  # fmt: skip
@@ -130,7 +130,7 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
 
     plots = []
     objectives = options.objectives
-    reference = Solve.from_json(record["reference"]).values
+    reference = reference_solve(record).values
     designs = history(record)
     if len(objectives) == 2:
         fig, ax = figure(figsize=(7, 5))
@@ -148,8 +148,8 @@ def _plots(record: dict[str, Any], options: LoopOptions, out: Path, operating: S
     first = objectives[0]
     fig, ax = figure(figsize=(7, 4))
     runs, best, trace, lengths = 0, None, [], []
-    for r in record["rounds"]:
-        for d in map(LoopDesign.from_json, r["designs"]):
+    for r, verified in zip(record["rounds"], round_designs(record), strict=True):
+        for d in verified:
             runs += d.solved
             value = d.verdict.objectives[first.name]
             if d.verdict.feasible and (best is None or first.sign * value < first.sign * best):

@@ -35,7 +35,7 @@ import numpy as np
 
 from pipelines.optimization import members
 from pipelines.optimization.problem import Constraint, Objective
-from pipelines.optimization.record import LoopDesign, Solve
+from pipelines.optimization.record import Solve, reference_solve, round_designs
 
 __all__ = ["SETTINGS_ATTR", "check_study_storage", "open_study", "study_storage", "sync_study"]
 
@@ -143,10 +143,10 @@ class _Checked(NamedTuple):
 def _verified_designs(record: dict[str, Any], ring: Sequence[Any]) -> Iterator[_Checked]:
     """The reference and every finished round's designs, in the record's order."""
     if "reference" in record:
-        reference = Solve.from_json(record["reference"])
+        reference = reference_solve(record)
         yield _Checked(REFERENCE, None, REFERENCE, {v.path: v.default for v in ring}, reference, None)
-    for entry in record.get("rounds", []):
-        for index, design in enumerate(map(LoopDesign.from_json, entry["designs"])):
+    for entry, designs in zip(record.get("rounds", []), round_designs(record), strict=True):
+        for index, design in enumerate(designs):
             source = "initial" if entry["kind"] == "initial" else members.source(design.member)
             yield _Checked(f"{entry['round']}/{index}", entry["round"], source, design.proposal.ring, design.solve,
                            design.prediction)  # fmt: skip
