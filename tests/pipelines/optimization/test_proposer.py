@@ -8,7 +8,6 @@ same designs from the same seed, failed designs taken in their stride, progress 
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import threading
 from types import SimpleNamespace
@@ -20,7 +19,7 @@ from pipelines.optimization.problem import Constraint, Objective, ring_space
 from pipelines.optimization.proposer import CallbackProposer, OptunaProposer, Proposer, SearchProposer, drive
 from pipelines.optimization.record import LoopDesign, Solve
 from pipelines.optimization.verdicts import judge
-from tests.support import REPOSITORY
+from tests.support import script
 
 RING = ring_space().variables
 CENTRE = np.linspace(0.3, 0.7, len(RING))  # the bowl's minimum (unit cube)
@@ -100,10 +99,7 @@ def _surrogate_search(seed, budget):
 
 def _botorch(method):
     def make(seed, budget):
-        spec = importlib.util.spec_from_file_location("_bench_efficiency", REPOSITORY / "benchmarks" /
-                                                      "bench_optimize_efficiency.py")  # fmt: skip
-        bench = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(bench)
+        bench = script("benchmarks/bench_optimize_efficiency.py", "_bench_efficiency")
         return bench._BotorchProposer(seed, budget, RING, ("fmep_total",), method, 2)
 
     return make
@@ -111,7 +107,8 @@ def _botorch(method):
 
 # Each proposer, the runs the suite gives it (the BoTorch arms' GP fits are slow: their default
 # design, ten Sobol' points and a round or two of the model), and the best bowl value its method
-# reaches in them (the bowl's minimum is 1). Seeds 1 to 3 printed: random sampling 1.29-1.46,
+# reaches in them (the bowl's minimum is 1; the suite prints seed 1's, ad hoc runs of seeds 1 to 3
+# in this suite's setup printed): random sampling 1.29-1.46,
 # TPE 1.05-1.25 from the default design's 1.2467 (its bits, and so its designs, follow the CPU
 # kernels numpy was given: the suite's pinned ones keep seed 1 at the default), COBYQA 1.22-1.34
 # from a random start at 1.85-2.55 (still in its first model's 2 r + 1 points), the surrogate's
@@ -175,13 +172,14 @@ def test_the_same_seed_gives_the_same_designs(named):
     assert [d.unit for d in first] == [d.unit for d in again]
 
 
-def test_failed_designs_are_taken_in_their_stride_and_the_bowl_is_descended(named):
+def test_failed_designs_are_taken_in_their_stride_and_the_bowl_is_descended(named, report):
     name, factory, budget, reaches = named
     designs = _driven(factory, 1, budget)
     if name != "surrogate search":  # the search learns nothing from the solver: nothing of it to fail
         assert any(not d.verdict.ok for d in designs)  # the verifier failed some: the proposer went on
     assert len({d.unit for d in designs}) > len(designs) // 2  # it does not propose one design again and again
     best = min(d.verdict.objectives["fmep_total"] for d in designs if d.verdict.ok)
+    report(f"proposer {name}: best bowl value in {budget} runs (seed 1; minimum 1)", best)
     assert best < reaches, best
 
 
