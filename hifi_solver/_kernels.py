@@ -616,9 +616,21 @@ def band_solve(window, lower, upper, pivots, multipliers, rhs):
 @_jit
 def dense_solve(matrix, rhs):
     """x with matrix x = rhs by Gaussian elimination with partial pivoting (small systems); ok flag."""
+    column = np.empty((rhs.size, 1))
+    for i in range(rhs.size):  # a loop, not a reshape: rhs may be a strided view
+        column[i, 0] = rhs[i]
+    x, ok = dense_solve_columns(matrix, column)
+    return x[:, 0], ok
+
+
+@_jit
+def dense_solve_columns(matrix, rhs):
+    """:func:`dense_solve` of the right-hand sides rhs (size, R), the matrix eliminated once for
+    all: each column takes the operations, in the order, of its own solve (the same bits)."""
     a = matrix.copy()
     x = rhs.copy()
     size = a.shape[0]
+    columns = x.shape[1]
     for k in range(size):
         pivot = k
         for r in range(k + 1, size):
@@ -629,18 +641,25 @@ def dense_solve(matrix, rhs):
         if pivot != k:
             for c in range(size):
                 a[k, c], a[pivot, c] = a[pivot, c], a[k, c]
-            x[k], x[pivot] = x[pivot], x[k]
+            for j in range(columns):
+                x[k, j], x[pivot, j] = x[pivot, j], x[k, j]
         for r in range(k + 1, size):
             factor = a[r, k] / a[k, k]
             if factor != 0.0:
                 for c in range(k, size):
                     a[r, c] -= factor * a[k, c]
-                x[r] -= factor * x[k]
+                for j in range(columns):
+                    x[r, j] -= factor * x[k, j]
+    total = np.empty(columns)
     for k in range(size - 1, -1, -1):
-        total = x[k]
+        for j in range(columns):
+            total[j] = x[k, j]
         for c in range(k + 1, size):
-            total -= a[k, c] * x[c]
-        x[k] = total / a[k, k]
+            entry = a[k, c]
+            for j in range(columns):
+                total[j] -= entry * x[c, j]
+        for j in range(columns):
+            x[k, j] = total[j] / a[k, k]
     return x, True
 
 
@@ -734,28 +753,35 @@ def bordered_back_many(window, lower, upper, pivots, multipliers, solved_columns
     size = window.shape[0]
     border = schur.shape[0]
     count = rhs.shape[0]
+    # Every array below keeps the right-hand sides along its last, contiguous axis, and each sum
+    # runs over the same terms in the same order as for one side alone.
     solved = np.empty((size, count))
     for c in range(size):
         for p in range(count):
             solved[c, p] = rhs[p, c]
     band_solve(window, lower, upper, pivots, multipliers, solved)
-    x = np.empty((count, size + border))
-    ok = np.ones(count, dtype=np.bool_)
-    reduced = np.empty(border)
-    for p in range(count):
-        for i in range(border):
-            reduced[i] = rhs[p, size + i]
-        for i in range(border):
-            for c in range(size):
-                weight = border_rows[i, c]
-                if weight != 0.0:
-                    reduced[i] -= weight * solved[c, p]
-        tail, ok[p] = dense_solve(schur, reduced)
-        for j in range(border):  # a loop, not a slice assignment (see smallest)
-            x[p, size + j] = tail[j]
+    reduced = np.empty((border, count))
+    for i in range(border):
+        for p in range(count):
+            reduced[i, p] = rhs[p, size + i]
         for c in range(size):
-            total = solved[c, p]
-            for j in range(border):
-                total -= solved_columns[c, j] * tail[j]
-            x[p, c] = total
-    return x, ok
+            weight = border_rows[i, c]
+            if weight != 0.0:
+                for p in range(count):
+                    reduced[i, p] -= weight * solved[c, p]
+    tails, solvable = dense_solve_columns(schur, reduced)
+    x = np.empty((count, size + border))
+    for p in range(count):
+        for j in range(border):
+            x[p, size + j] = tails[j, p]
+    total = np.empty(count)
+    for c in range(size):
+        for p in range(count):
+            total[p] = solved[c, p]
+        for j in range(border):
+            entry = solved_columns[c, j]
+            for p in range(count):
+                total[p] -= entry * tails[j, p]
+        for p in range(count):
+            x[p, c] = total[p]
+    return x, np.full(count, solvable)

@@ -1058,7 +1058,13 @@ def _shadow(data, step, y, linear):
     lower, upper = (2, 3) if data.lcp else (1, 1)
     update, ok = kernels.bordered_back(linear.window, lower, upper, linear.pivots, linear.multipliers,
                                        linear.solved_columns, linear.rows, linear.schur, change)  # fmt: skip
-    return _shadow_moved(data, step, y, linear, status, ok, update, outputs, stored)
+    statuses, moved, moved_outputs, moved_stored = _shadows_moved(
+        y, linear, np.array([status]), np.array([ok]), update.reshape((1, y.size)),
+        outputs.reshape((1, outputs.size)), stored.reshape((1, stored.size)), data.lcp,
+    )  # fmt: skip
+    if data.lcp and statuses[0] == OK:
+        statuses[0], moved_outputs[0], moved_stored[0] = _evaluated_at(data, step, moved[0], linear.tables)
+    return statuses[0], moved[0], moved_outputs[0], moved_stored[0]
 
 
 @_jit
@@ -1077,49 +1083,73 @@ def _shadow_change(data, step, y, linear):
 
 
 @_jit
-def _shadow_moved(data, step, y, linear, status, solved, update, outputs, stored):
-    """:func:`_shadow`'s last part, from its :func:`_shadow_change` (``status``, ``outputs``,
-    ``stored``) and the Newton ``update`` (size,) of that change (``solved``: its solve succeeded)."""
-    if status != OK:
-        return status, y, outputs, stored
-    if not solved:
-        return SINGULAR, y, outputs, stored
-    moved = np.empty(y.size)
-    delta = np.empty(y.size)
-    for i in range(y.size):
-        delta[i] = -update[i] * linear.unknown_scale[i]
-        moved[i] = y[i] + delta[i]
-    if data.lcp:
-        status, _, _, _, _, _, _, outputs, stored = _evaluate_near(data, step, moved, np.bool_(False), linear.tables)
-        return status, moved, outputs, stored
-    # The outputs and stored volumes at the moved state, to first order from those at y: the
+def _shadows_moved(y, linear, status, solved, updates, outputs, stored, lcp):
+    """:func:`_shadow`'s last part for p shadows at once, from their :func:`_shadow_change`'s
+    ``status`` (p,), ``outputs`` (p, OUTPUT_COUNT) and ``stored`` (p, 2n + 2m) and the Newton
+    ``updates`` (p, size) of their changes (``solved`` (p,): the solve succeeded).
+
+    Returns (status (p,), moved y (p, size), outputs, stored volumes): a failed shadow's state
+    stays y, its outputs and stored volumes those given; with the LCP model (``lcp``) the outputs
+    and stored volumes are the given ones, for the caller to evaluate at the moved states.
+    """
+    count, size = updates.shape
+    status = status.copy()
+    moved = np.empty((count, size))
+    delta = np.zeros((size, count))  # the shadows along the contiguous axis, as every loop below reads it
+    for p in range(count):
+        if status[p] == OK and not solved[p]:
+            status[p] = SINGULAR
+        for i in range(size):
+            if status[p] == OK:
+                delta[i, p] = -updates[p, i] * linear.unknown_scale[i]
+            moved[p, i] = y[i] + delta[i, p]
+    if lcp:
+        return status, moved, outputs.copy(), stored.copy()
+    # The outputs and stored volumes at the moved states, to first order from those at y: the
     # Jacobian at y of the run's system, not the field's, differs from the field's by O(h_k),
-    # so the error is O(h_k^2), that of the residual's own difference.
-    moved_outputs = _moved(outputs, linear.d_outputs, delta)
+    # so the error is O(h_k^2), that of the residual's own difference. Each sum runs over the
+    # same terms in the same order for every shadow; its zero terms (most: an output reads a few
+    # unknowns) are left out, which leaves every sum as it was.
+    moved_outputs = outputs.copy()
+    value = np.empty(count)
+    for o in range(outputs.shape[1]):
+        if math.isnan(linear.d_outputs[o, 0]):  # not linearised
+            for p in range(count):
+                if status[p] == OK:
+                    moved_outputs[p, o] = math.nan
+            continue
+        for p in range(count):
+            value[p] = outputs[p, o]
+        for i in range(size):
+            slope = linear.d_outputs[o, i]
+            if slope != 0.0:
+                for p in range(count):
+                    value[p] += slope * delta[i, p]
+        for p in range(count):
+            if status[p] == OK:
+                moved_outputs[p, o] = value[p]
     films = linear.d_stored_pressure.size
     border = linear.d_stored_border.shape[1]
-    moved_stored = np.empty(stored.size)
-    for i in range(stored.size):
-        value = stored[i] + linear.d_stored_pressure[i] * delta[i]
+    moved_stored = stored.copy()
+    for i in range(stored.shape[1]):
+        for p in range(count):
+            value[p] = stored[p, i] + linear.d_stored_pressure[i] * delta[i, p]
         for c in range(border):
-            value += linear.d_stored_border[i, c] * delta[films + c]
-        moved_stored[i] = value
-    return OK, moved, moved_outputs, moved_stored
+            slope = linear.d_stored_border[i, c]
+            if slope != 0.0:
+                for p in range(count):
+                    value[p] += slope * delta[films + c, p]
+        for p in range(count):
+            if status[p] == OK:
+                moved_stored[p, i] = value[p]
+    return status, moved, moved_outputs, moved_stored
 
 
 @_jit
-def _moved(outputs, d_outputs, delta):
-    """outputs (OUTPUT_COUNT,) + d_outputs @ delta, NaN where a row of d_outputs is NaN (not linearised)."""
-    moved = np.empty(outputs.size)
-    for o in range(outputs.size):
-        if math.isnan(d_outputs[o, 0]):
-            moved[o] = math.nan
-            continue
-        value = outputs[o]
-        for i in range(delta.size):
-            value += d_outputs[o, i] * delta[i]
-        moved[o] = value
-    return moved
+def _evaluated_at(data, step, y, tables):
+    """(status, outputs, stored volumes) of ``data``'s evaluation at y near ``tables``."""
+    status, _, _, _, _, _, _, outputs, stored = _evaluate_near(data, step, y, np.bool_(False), tables)
+    return status, outputs, stored
 
 
 @_jit
@@ -1162,10 +1192,13 @@ def _shadow_steps(datas, engines, same_engine, weights, speed_ratios, states, st
     lower, upper = (2, 3) if datas[0].lcp else (1, 1)
     updates, solved = kernels.bordered_back_many(linear.window, lower, upper, linear.pivots, linear.multipliers,
                                                  linear.solved_columns, linear.rows, linear.schur, changes)  # fmt: skip
-    for k in range(count):
-        status[k], moved[k], outputs[k], moved_stored[k] = _shadow_moved(
-            datas[k], steps[k], y, linear, status[k], solved[k], updates[k], outputs[k], moved_stored[k]
-        )
+    lcp = datas[0].lcp
+    status, moved, outputs, moved_stored = _shadows_moved(y, linear, status, solved, updates, outputs, moved_stored,
+                                                          lcp)  # fmt: skip
+    if lcp:
+        for k in range(count):
+            if status[k] == OK:
+                status[k], outputs[k], moved_stored[k] = _evaluated_at(datas[k], steps[k], moved[k], linear.tables)
     return status, moved, outputs, moved_stored, speeds
 
 

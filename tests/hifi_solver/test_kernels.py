@@ -70,6 +70,44 @@ def test_bordered_solve_matches_the_dense_system():
     np.testing.assert_allclose(solution, expected, rtol=0, atol=tolerance * np.abs(expected).max())
 
 
+def test_factored_solves_of_many_sides_give_each_sides_own_bits():
+    """The tangent's shadows solve all fields' changes in one pass over the factors
+    (bordered_back_many, the Schur complement eliminated once for all sides): each side's
+    solution must be the bits of its own solve, so a design's sensitivities do not depend on
+    which other fields were asked for, and match the dense system to round-off."""
+    rng = np.random.default_rng(11)
+    films, border, lower, upper = 60, 9, 2, 3
+    band = _band_matrix(rng, films, lower, upper, weak_diagonal=True) + 4 * np.eye(films)
+    columns, rows = rng.normal(size=(films, border)), rng.normal(size=(border, films))
+    corner = rng.normal(size=(border, border)) + 5 * np.eye(border)
+    window = _window(band, lower, upper)
+    pivots, multipliers, solved_columns, schur, ok = kernels.bordered_factor(window, lower, upper, columns, rows,
+                                                                             corner)  # fmt: skip
+    assert ok
+    sides = rng.normal(size=(7, films + border))
+    many, solved = kernels.bordered_back_many(window, lower, upper, pivots, multipliers, solved_columns, rows, schur,
+                                              sides)  # fmt: skip
+    assert solved.all()
+    for side, solution in zip(sides, many, strict=True):
+        alone, one_ok = kernels.bordered_back(window, lower, upper, pivots, multipliers, solved_columns, rows, schur,
+                                              side)  # fmt: skip
+        assert one_ok
+        assert np.array_equal(solution, alone)
+    dense = np.block([[band, columns], [rows, corner]])
+    # as test_bordered_solve_matches_the_dense_system
+    tolerance = 1e-12 * np.linalg.cond(dense)
+    expected = np.linalg.solve(dense, sides.T).T
+    np.testing.assert_allclose(many, expected, rtol=0, atol=tolerance * np.abs(expected).max())
+    small = rng.normal(size=(border, border)) + 3 * np.eye(border)
+    several = rng.normal(size=(border, 4))
+    together, small_ok = kernels.dense_solve_columns(small, several)
+    assert small_ok
+    for j in range(several.shape[1]):
+        assert np.array_equal(together[:, j], kernels.dense_solve(small, several[:, j])[0])
+    np.testing.assert_allclose(together, np.linalg.solve(small, several), rtol=0,
+                               atol=1e-13 * np.linalg.cond(small) * np.abs(together).max())  # fmt: skip
+
+
 def test_a_singular_band_is_reported_not_divided_by():
     matrix = np.diag(np.ones(5))
     matrix[2, 2] = 0.0
