@@ -1202,6 +1202,20 @@ def _shadow_steps(datas, engines, same_engine, weights, speed_ratios, states, st
     return status, moved, outputs, moved_stored, speeds
 
 
+@_jit
+def _tangent_step(data, engine, datas, engines, same_engine, weights, speed_ratios, run_states, run_stored, states,
+                  stored, target, y):  # fmt: skip
+    """One step of the tangent: the run's :func:`_linearisation_step` at its solution y of the BDF
+    step to ``target`` [deg] from its accepted ``run_states`` and ``run_stored``, then
+    :func:`_shadow_steps` of the shadows' ``states`` and ``stored`` with it, in one call (the
+    linearisation's arrays never become Python objects). Returns (the linearisation's status,
+    then :func:`_shadow_steps`'s five arrays)."""
+    linear = _linearisation_step(data, engine, weights, run_states, run_stored, target, y)
+    status, moved, outputs, moved_stored, speeds = _shadow_steps(datas, engines, same_engine, weights, speed_ratios,
+                                                                 states, stored, target, y, linear)  # fmt: skip
+    return linear.status, status, moved, outputs, moved_stored, speeds
+
+
 # -- the system of one design ---------------------------------------------------------------------
 
 

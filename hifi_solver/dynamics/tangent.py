@@ -50,9 +50,8 @@ from hifi_solver.dynamics.coupled import (
     CoupledSystem,
     History,
     _linearisation,
-    _linearisation_step,
     _shadow,
-    _shadow_steps,
+    _tangent_step,
 )
 from hifi_solver.dynamics.metrics import StepRecord, cycle_metrics
 from hifi_solver.field_steps import check_paths, field_step
@@ -119,7 +118,7 @@ class Shadows:
     def start(self, step: Any, y: NDArray) -> None:
         """The shadows of the steady state y at TDC, whose step inputs (no history) are ``step``."""
         # The first calls compile (or load) the tangent's compiled functions: say so if it takes long.
-        with compile_notice(_shadow_steps._cache.cache_path):
+        with compile_notice(_tangent_step._cache.cache_path):
             self._start(step, y)
 
     def _start(self, step: Any, y: NDArray) -> None:
@@ -138,16 +137,15 @@ class Shadows:
     def advance(self, weights: NDArray, history: History, target: float, y: NDArray) -> None:
         """The shadows of the solution y of the BDF step to ``target`` [deg] from ``history``."""
         # The first step compiles (or loads) the compiled step of all fields.
-        first = contextlib.nullcontext() if self._stepped else compile_notice(_shadow_steps._cache.cache_path)
+        first = contextlib.nullcontext() if self._stepped else compile_notice(_tangent_step._cache.cache_path)
         self._stepped = True
         base = self.base
         with first:
-            linear = _linearisation_step(base.data, base.engine, weights, history.states, history.stored, target, y)
-            status, moved, values, stored, speeds = _shadow_steps(
-                self._datas, self._engines, self._same_engine, weights, self.speed_ratio, self.states, self.stored,
-                float(target), y, linear,
+            linear_status, status, moved, values, stored, speeds = _tangent_step(
+                base.data, base.engine, self._datas, self._engines, self._same_engine, weights, self.speed_ratio,
+                history.states, history.stored, self.states, self.stored, float(target), y,
             )  # fmt: skip
-        self._check(linear.status, f"the step to {target:.4f} deg")
+        self._check(linear_status, f"the step to {target:.4f} deg")
         self._push(status, moved, values, stored, speeds, target)
 
     def new_period(self) -> None:

@@ -36,6 +36,7 @@ __all__ = [
     "ElasticFE",
     "Line",
     "Material",
+    "MeshMorph",
     "build_fe",
     "isotropic",
     "mesh_profile",
@@ -411,34 +412,70 @@ def morph_mesh(nodes: np.ndarray, triangles: np.ndarray, segments: Sequence[Segm
     those moves (P1 Laplace on the mesh, a node on a refined arc's chord among them). The moved
     nodes are a smooth function of the segments' ends: sections of neighbouring designs on one
     mesh, whose differences have none of a new mesh's jumps. Raises ValueError if the segments
-    differ in number or kind, or if the move turns a triangle inside out.
+    differ in number or kind, or if the move turns a triangle inside out. :class:`MeshMorph`
+    keeps the work that depends on the mesh alone, for many moves of one mesh.
     """
-    kinds = [type(segment).__name__ for segment in segments]
-    moved_kinds = [type(segment).__name__ for segment in moved_segments]
-    if kinds != moved_kinds:
-        raise ValueError(f"the moved profile's segments ({', '.join(moved_kinds)}) are not the mesh's "
-                         f"({', '.join(kinds)}): a mesh moves only onto a profile of the same outline")  # fmt: skip
-    points = nodes.T
-    scale = float(np.max(np.ptp(points, axis=0)))
-    placed = np.zeros(len(points), dtype=bool)
-    target = points.copy()
-    for segment, moved in zip(segments, moved_segments, strict=True):
-        on, fraction = _locate(points, segment, 1e-9 * scale)
-        on &= ~placed  # a corner keeps its first segment's place, the next one's start
-        target[on] = moved.at(fraction[on])
-        placed |= on
-    move = target - points
-    basis = skfem.Basis(skfem.MeshTri(nodes, triangles), skfem.ElementTriP1())
-    from skfem.models.poisson import laplace
+    return MeshMorph.of(nodes, triangles, segments).onto(moved_segments)
 
-    laplacian = laplace.assemble(basis)
-    fixed = np.flatnonzero(placed)
-    for k in range(2):
-        move[:, k] = skfem.solve(*skfem.condense(laplacian, np.zeros(len(points)), x=move[:, k].copy(), D=fixed))
-    moved = points + move
-    if np.any(np.sign(_signed_areas(moved, triangles.T)) != np.sign(_signed_areas(points, triangles.T))):
-        raise ValueError("the move turns a triangle of the mesh inside out: the profiles are too far apart")
-    return moved.T
+
+@dataclass(frozen=True, eq=False)
+class MeshMorph:
+    """A mesh of ``segments``, ready to move onto the same segments of other profiles
+    (:func:`morph_mesh`): which nodes lie on which segment and where along it, and the
+    factorised Laplacian of the free nodes, both the mesh's alone.
+
+    ``nodes`` (2, n) [m], ``triangles`` (3, m); ``placements``: per segment, the indices of the
+    nodes it places and their fractions along it; ``free``/``fixed``: the nodes the harmonic
+    extension moves and those the segments place; ``coupling`` the Laplacian's free-fixed block.
+    """
+
+    nodes: np.ndarray
+    triangles: np.ndarray
+    kinds: tuple[str, ...]
+    placements: tuple[tuple[np.ndarray, np.ndarray], ...]
+    free: np.ndarray
+    fixed: np.ndarray
+    coupling: object
+    factor: object
+
+    @classmethod
+    def of(cls, nodes: np.ndarray, triangles: np.ndarray, segments: Sequence[Segment]) -> MeshMorph:
+        """The morph of the mesh (nodes (2, n) [m], triangles (3, m)) made for ``segments``."""
+        from scipy.sparse.linalg import splu
+        from skfem.models.poisson import laplace
+
+        points = nodes.T
+        scale = float(np.max(np.ptp(points, axis=0)))
+        placed = np.zeros(len(points), dtype=bool)
+        placements = []
+        for segment in segments:
+            on, fraction = _locate(points, segment, 1e-9 * scale)
+            on &= ~placed  # a corner keeps its first segment's place, the next one's start
+            placements.append((np.flatnonzero(on), fraction[on]))
+            placed |= on
+        laplacian = laplace.assemble(skfem.Basis(skfem.MeshTri(nodes, triangles), skfem.ElementTriP1())).tocsr()
+        free, fixed = np.flatnonzero(~placed), np.flatnonzero(placed)
+        interior = laplacian[free][:, free].tocsc()
+        return cls(nodes, triangles, tuple(type(segment).__name__ for segment in segments), tuple(placements), free,
+                   fixed, laplacian[free][:, fixed], splu(interior))  # fmt: skip
+
+    def onto(self, moved_segments: Sequence[Segment]) -> np.ndarray:
+        """The nodes (2, n) [m] moved onto ``moved_segments`` (:func:`morph_mesh`)."""
+        moved_kinds = [type(segment).__name__ for segment in moved_segments]
+        if list(self.kinds) != moved_kinds:
+            raise ValueError(f"the moved profile's segments ({', '.join(moved_kinds)}) are not the mesh's "
+                             f"({', '.join(self.kinds)}): a mesh moves only onto a profile of the same "
+                             "outline")  # fmt: skip
+        points = self.nodes.T
+        target = points.copy()
+        for (index, fraction), moved in zip(self.placements, moved_segments, strict=True):
+            target[index] = moved.at(fraction)
+        move = target - points
+        move[self.free] = self.factor.solve(np.asfortranarray(-(self.coupling @ move[self.fixed])))
+        moved = points + move
+        if np.any(np.sign(_signed_areas(moved, self.triangles.T)) != np.sign(_signed_areas(points, self.triangles.T))):
+            raise ValueError("the move turns a triangle of the mesh inside out: the profiles are too far apart")
+        return moved.T
 
 
 # -- materials -----------------------------------------------------------------------------

@@ -39,6 +39,7 @@ R_t) and the rigid twist is the separate degree of freedom phi with stiffness ``
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -321,6 +322,18 @@ class SectionFE:
     face_moments: np.ndarray
     constrained: Any
 
+    @functools.cached_property
+    def mesh_morph(self) -> Any:
+        """The mesh ready to move onto other profiles of the outline it was made for
+        (hifi_solver.structure._axisymmetric.MeshMorph): the sections :func:`build_section` moves
+        from this one as their ``reference``, one per field of a tangent, share its work."""
+        from hifi_solver.structure import _axisymmetric as axi
+
+        if self.profile is None:
+            raise ValueError("a section without its profile cannot be moved onto another profile")
+        mesh = self.fe.mesh
+        return axi.MeshMorph.of(mesh.p, mesh.t, [*self.profile.boundary(), *self.profile.interfaces()])
+
     def solve_free(self, loads: np.ndarray) -> np.ndarray:
         """Displacements (n_dofs, k) under loads (n_dofs, k) [N per radian] with the rigid means held at zero.
 
@@ -581,13 +594,9 @@ def _section_on(case: Any, profile: RingProfile, nodes: np.ndarray, triangles: n
 
 def _moved_section(case: Any, reference: SectionFE, hoop_factor: float) -> SectionFE:
     """:func:`build_section` with ``reference``: its mesh moved onto the case's profile, its factors reused."""
-    from hifi_solver.structure import _axisymmetric as axi
-
-    profile, source = ring_profile(case), reference.profile
-    mesh = reference.fe.mesh
-    nodes = axi.morph_mesh(mesh.p, mesh.t, [*source.boundary(), *source.interfaces()],
-                           [*profile.boundary(), *profile.interfaces()])  # fmt: skip
-    return _section_on(case, profile, nodes, mesh.t, hoop_factor, reference.constrained)
+    profile = ring_profile(case)
+    nodes = reference.mesh_morph.onto([*profile.boundary(), *profile.interfaces()])
+    return _section_on(case, profile, nodes, reference.fe.mesh.t, hoop_factor, reference.constrained)
 
 
 def assemble_section(

@@ -837,6 +837,28 @@ def test_a_mesh_refuses_a_move_it_cannot_follow():
         sec.build_section(case.replace(**{"ring.radial_width": 0.002}), mesh_of=case)
 
 
+def test_a_reference_moves_its_mesh_onto_many_profiles_as_a_fresh_morph_would():
+    """The tangent moves one reference's mesh onto a profile per field through the morph the
+    reference keeps (SectionFE.mesh_morph: the nodes' places and the factorised Laplacian):
+    each move must be that of a morph made for it alone, whatever moves came before."""
+    from hifi_solver.structure import _axisymmetric as axi
+
+    case = default_case()
+    reference = sec.build_section(case)
+    mesh = reference.fe.mesh
+    outline = [*reference.profile.boundary(), *reference.profile.interfaces()]
+    moves = []
+    for path, change in (("ring.land_width_upper", 2e-5), ("ring.radial_width", -3e-5), ("ring.land_offset", 1e-5)):
+        profile = sec.ring_profile(case.replace(**{path: case.get(path) + change}))
+        moves.append([*profile.boundary(), *profile.interfaces()])
+    shared = [reference.mesh_morph.onto(move) for move in [*moves, moves[0]]]
+    assert reference.mesh_morph is reference.mesh_morph  # kept, not rebuilt
+    for move, nodes in zip([*moves, moves[0]], shared, strict=True):
+        assert np.array_equal(nodes, axi.morph_mesh(mesh.p, mesh.t, outline, move))
+        assert np.max(np.abs(nodes - mesh.p)) > 1e-6  # it moved
+    assert np.array_equal(shared[0], shared[-1])
+
+
 def test_a_field_no_section_reads_has_a_zero_derivative():
     case = default_case()
     for path in ("ring.expander_load", "ring.land_opening_upper", "engine.speed_rpm", "oil.viscosity_scale"):
