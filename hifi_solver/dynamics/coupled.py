@@ -1209,11 +1209,27 @@ def _tangent_step(data, engine, datas, engines, same_engine, weights, speed_rati
     step to ``target`` [deg] from its accepted ``run_states`` and ``run_stored``, then
     :func:`_shadow_steps` of the shadows' ``states`` and ``stored`` with it, in one call (the
     linearisation's arrays never become Python objects). Returns (the linearisation's status,
-    then :func:`_shadow_steps`'s five arrays)."""
+    then :func:`_shadow_steps`'s five arrays, then the shadows' last three states and stored
+    volumes with the moved ones: (p, c', size) and (p, c', 2n + 2m), c' = min(c, 2) + 1)."""
     linear = _linearisation_step(data, engine, weights, run_states, run_stored, target, y)
     status, moved, outputs, moved_stored, speeds = _shadow_steps(datas, engines, same_engine, weights, speed_ratios,
                                                                  states, stored, target, y, linear)  # fmt: skip
-    return linear.status, status, moved, outputs, moved_stored, speeds
+    return (linear.status, status, moved, outputs, moved_stored, speeds, _pushed(states, moved),
+            _pushed(stored, moved_stored))  # fmt: skip
+
+
+@_jit
+def _pushed(rows, newest):
+    """The last two of ``rows`` (p, c, w) (fewer if c < 2) and then ``newest`` (p, w): (p, min(c, 2) + 1, w)."""
+    count, kept, width = rows.shape[0], min(rows.shape[1], 2), rows.shape[2]
+    result = np.empty((count, kept + 1, width))
+    for p in range(count):
+        for r in range(kept):
+            for i in range(width):
+                result[p, r, i] = rows[p, rows.shape[1] - kept + r, i]
+        for i in range(width):
+            result[p, kept, i] = newest[p, i]
+    return result
 
 
 # -- the system of one design ---------------------------------------------------------------------

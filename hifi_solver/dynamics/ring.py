@@ -66,7 +66,8 @@ class SectionProperties:
         return int(self.mode_compliance.size)
 
 
-def section_properties(case: SimulationCase, model: SectionModel | None = None) -> SectionProperties:
+def section_properties(case: SimulationCase, model: SectionModel | None = None, *,
+                       modes: SectionProperties | None = None) -> SectionProperties:  # fmt: skip
     """The cycle solver's view of the section model (default: the case's FE model): rigid
     properties and the largest land modes.
 
@@ -74,6 +75,8 @@ def section_properties(case: SimulationCase, model: SectionModel | None = None) 
     eigenpairs, C ~ V diag(lambda) V^T; the flank compliance is not used (flank faces are taken
     rigid: the flank films are 2-100 um thick, against sub-micron deformation). ``ring.twist_stiffness``
     and ``ring.twist_inertia``, where set, replace the section's K_phi and polar inertia.
+    ``modes``: the properties of another case with this same model and ``numerics.elastic_modes``,
+    whose modes are taken as they are (the tangent's fields that leave the section as it is).
     """
     from hifi_solver.structure.section import check_model_fits, section_model
 
@@ -81,10 +84,14 @@ def section_properties(case: SimulationCase, model: SectionModel | None = None) 
         model = section_model(case)
     else:
         check_model_fits(case, model)
-    lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
-    compliance = model.compliance[lands, lands]
-    values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
-    keep = np.argsort(values)[::-1][: case.numerics.elastic_modes]
+    if modes is not None:
+        vectors, values = modes.mode_shapes, modes.mode_compliance
+        keep = slice(None)
+    else:
+        lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
+        compliance = model.compliance[lands, lands]
+        values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
+        keep = np.argsort(values)[::-1][: case.numerics.elastic_modes]
     ring = case.ring
     return SectionProperties(
         mass=model.mass_per_length,

@@ -132,7 +132,8 @@ class Shadows:
             status[k], moved[k], outputs_k, stored[k] = _shadow(system.data, steady, y, linear)
             values.append(outputs_k)
             speeds[k] = steady.forcing.piston_speed
-        self._push(status, moved, np.array(values), stored, speeds, 0.0)
+        self.states, self.stored = np.ascontiguousarray(moved[:, None]), np.ascontiguousarray(stored[:, None])
+        self._record(status, np.array(values), speeds, 0.0)
 
     def advance(self, weights: NDArray, history: History, target: float, y: NDArray) -> None:
         """The shadows of the solution y of the BDF step to ``target`` [deg] from ``history``."""
@@ -141,12 +142,12 @@ class Shadows:
         self._stepped = True
         base = self.base
         with first:
-            linear_status, status, moved, values, stored, speeds = _tangent_step(
+            linear_status, status, _, values, _, speeds, self.states, self.stored = _tangent_step(
                 base.data, base.engine, self._datas, self._engines, self._same_engine, weights, self.speed_ratio,
                 history.states, history.stored, self.states, self.stored, float(target), y,
             )  # fmt: skip
         self._check(linear_status, f"the step to {target:.4f} deg")
-        self._push(status, moved, values, stored, speeds, target)
+        self._record(status, values, speeds, target)
 
     def new_period(self) -> None:
         """A period starts: each shadow keeps only its last state, as the run does."""
@@ -206,16 +207,14 @@ class Shadows:
             for path in self.paths:
                 self.failures.setdefault(path, f"the run's Jacobian failed at {where}")
 
-    def _push(self, status: NDArray, moved: NDArray, values: NDArray, stored: NDArray, speeds: NDArray,
-              angle: float) -> None:  # fmt: skip
-        """Append each shadow's moved state (p, size), outputs (p, OUTPUT_COUNT), stored volumes
-        (p, 2n + 2m) and piston speed (p,) at ``angle`` [deg], dropping the oldest of three."""
-        kept = min(self.states.shape[1], 2)
-        self.states = np.concatenate([self.states[:, self.states.shape[1] - kept :], moved[:, None]], axis=1)
-        self.stored = np.concatenate([self.stored[:, self.stored.shape[1] - kept :], stored[:, None]], axis=1)
-        for k, path in enumerate(self.paths):
-            if status[k] != OK and path not in self.failures:
-                self.failures[path] = f"the shadow's update failed at {angle:.4f} deg (status {status[k]})"
+    def _record(self, status: NDArray, values: NDArray, speeds: NDArray, angle: float) -> None:
+        """Record each shadow's outputs (p, OUTPUT_COUNT) and piston speed (p,) at ``angle`` [deg],
+        and the first failure of each whose ``status`` (p,) says so (its states are kept by
+        :meth:`start` and the compiled step, hifi_solver.dynamics.coupled._tangent_step)."""
+        if np.any(status != OK):
+            for k, path in enumerate(self.paths):
+                if status[k] != OK and path not in self.failures:
+                    self.failures[path] = f"the shadow's update failed at {angle:.4f} deg (status {status[k]})"
         self.angles.append(angle)
         self.speeds.append(speeds)
         self.outputs.append(values)
@@ -274,8 +273,10 @@ def shadow_systems(case: Any, base: CoupledSystem, paths: Sequence[str], steps: 
             model = type(section_model).from_arrays(
                 {name: base + fraction * (moved[name] - base) for name, base in base_arrays.items()}
             )
-        properties = section_properties(other, model)
-        if properties.modes:
+        # A field that leaves the section as it is leaves its modes too (the eigenpairs of the same compliance).
+        same = model is section_model and other.numerics.elastic_modes == case.numerics.elastic_modes
+        properties = section_properties(other, model, modes=base.geometry.section if same else None)
+        if properties.modes and not same:
             # eigh's sign of each mode is arbitrary: a flipped mode would flip its amplitude's meaning.
             overlap = np.sum(properties.mode_shapes * base_shapes, axis=0)
             if np.any(np.abs(overlap) < 0.99):
