@@ -262,8 +262,9 @@ def _finite(value: Any) -> bool:
 def check_record(record: Any) -> list[Any]:
     """The objectives (pipelines.optimization.problem.Objective) of an optimisation record (the
     content of a loop.json), once it is known that the Pareto chart can draw it; ValueError in one
-    line saying what it lacks. Every objective must be a registered output (hifi_solver.outputs)
-    and every feasible verified design must have a finite value of each."""
+    line saying what it lacks. Every objective must be a registered output (hifi_solver.outputs),
+    every design one the loop wrote (read as the loop reads it: pipelines.optimization.record) and
+    every feasible one must have a finite value of each objective."""
     from hifi_solver import outputs
     from pipelines.optimization.problem import Objective
 
@@ -292,15 +293,16 @@ def check_record(record: Any) -> list[Any]:
             raise ValueError(f"loop.json objective {_quoted(name)} is not allowed: expected one of "
                              f"{', '.join(outputs.SCALAR_REGISTRY)}")  # fmt: skip
         objectives.append(Objective(name, direction) if isinstance(entry, Mapping) else Objective.parse(entry))
-    for number, entry in enumerate(rounds):
-        designs = entry.get("designs") if isinstance(entry, Mapping) else None
-        if not isinstance(designs, list):
-            raise ValueError(f"loop.json round {number} has no designs list")
+    from pipelines.optimization.record import round_designs
+
+    try:
+        verified = round_designs(record)  # the loop's own reader: each design typed, a damaged one named
+    except ValueError as error:
+        raise ValueError(f"loop.json: {error}") from None
+    for number, designs in enumerate(verified):
         for index, design in enumerate(designs):
-            verified = design.get("verified") if isinstance(design, Mapping) else None
-            if not isinstance(verified, Mapping):
-                raise ValueError(f"loop.json round {number} design {index} has no verified outputs")
-            missing = [o.name for o in objectives if verified.get("feasible") and not _finite(verified.get(o.name))]
+            values = design.verdict.objectives
+            missing = [o.name for o in objectives if design.verdict.feasible and not _finite(values.get(o.name))]
             if missing:
                 raise ValueError(f"loop.json round {number} design {index} is feasible but lacks a finite "
                                  f"{', '.join(missing)}")  # fmt: skip
@@ -312,6 +314,7 @@ def pareto_payload(explorer: Explorer) -> dict[str, Any]:
     import numpy as np
 
     from pipelines.optimization.pareto import non_dominated
+    from pipelines.optimization.record import history
 
     record = explorer.record
     if record is None:
@@ -323,8 +326,8 @@ def pareto_payload(explorer: Explorer) -> dict[str, Any]:
     if len(objectives) < 2:
         return {"available": False, "reason": "the optimisation had one objective"}
     first, second = objectives[:2]
-    designs = [d for r in record["rounds"] for d in r["designs"] if d["verified"].get("feasible")]
-    points = np.array([[d["verified"][first.name], d["verified"][second.name]] for d in designs], float)
+    designs = [design for design in history(record) if design.verdict.feasible]
+    points = np.array([[d.verdict.objectives[first.name], d.verdict.objectives[second.name]] for d in designs], float)
     points = points.reshape(-1, 2)
     on_front = non_dominated(points * [first.sign, second.sign]) if len(points) else np.zeros(0, bool)
     return {"available": True, "x": first.name, "y": second.name,

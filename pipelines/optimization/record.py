@@ -184,6 +184,6 @@ def _read(read: Any, entry: Any, where: str) -> Any:
         return read(entry)
     except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise ValueError(
-            f"the loop record's {where} is not allowed: expected an entry the loop wrote ({error!r}); "
-            "use another --out or the loop's own record"
+            f"the loop record's {where} is not allowed: expected an entry the loop wrote ({error!r}), not one "
+            "edited or damaged by hand"
         ) from None

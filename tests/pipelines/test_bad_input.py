@@ -19,6 +19,7 @@ import pytest
 
 from hifi_solver.case import default_case
 from pipelines.cli import main
+from pipelines.optimization.record import LoopDesign, Proposal, Solve, Verdict
 from surrogate.testing import write_synthetic_store
 
 # A folder no process can create files in, root included: the read-only case of every writer.
@@ -40,6 +41,12 @@ class Case:
 
 def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns) for p in sorted(root.rglob("*"))}
+
+
+def _feasible_lacking() -> dict:
+    """A round design as the loop writes it, feasible, its verdict holding FMEP but not the oil left."""
+    verdict = Verdict({"fmep_total": 4.0e3}, feasible=True, ok=True, violation=0.0)
+    return LoopDesign((0.5,), Solve(True, ("row-1",), {}), verdict, Proposal((0.5,), {})).to_json()
 
 
 @pytest.fixture(scope="module")
@@ -69,8 +76,7 @@ def world(tmp_path_factory) -> Path:
         "loop-array": [SECRET],
         "loop-injected": {"settings": {"objectives": [{"name": "<img src=x onerror=alert(1)>", "direction": "minimize"},
                                                       objectives[1]]}, "rounds": []},
-        "loop-lacking": {"settings": {"objectives": objectives},
-                         "rounds": [{"designs": [{"verified": {"feasible": True, "fmep_total": 4.0e3}}]}]},
+        "loop-lacking": {"settings": {"objectives": objectives}, "rounds": [{"designs": [_feasible_lacking()]}]},
     }  # fmt: skip
     for name, record in records.items():
         (root / name).mkdir()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import http.client
 import http.server
 import json
+import math
 import re
 import signal
 import socket
@@ -39,6 +40,7 @@ from pipelines.explorer import (
     predict_payload,
     verify_payload,
 )
+from pipelines.optimization.record import LoopDesign, Proposal, Solve, Verdict
 from pipelines.workflows.query import shown_text
 from surrogate.predictor import Surrogate
 from surrogate.testing import synthetic_simulate, write_synthetic_store
@@ -166,8 +168,7 @@ def test_the_pareto_front_of_an_optimisation_record(model):
         {"name": "fmep_total", "direction": "minimize"},
         {"name": "oil_left_downstroke", "direction": "minimize"},
     ]
-    record = {"settings": {"objectives": objectives}, "rounds": [{"designs": [{"verified": v} for v in verified]}]}
-    front = pareto_payload(_explorer(model, record))
+    front = pareto_payload(_explorer(model, _record(objectives, verified)))
     assert [p["front"] for p in front["points"]] == [True, True, True, False]
     assert not pareto_payload(_explorer(model))["available"]
 
@@ -294,8 +295,18 @@ def test_the_page_in_a_browser(server, model, tmp_path, capsys, report):
 INJECTED = '<img src=x onerror="window.pwned = (window.pwned || 0) + 1">'
 
 
+def _design(verified: dict[str, Any]) -> dict[str, Any]:
+    """A round design as the loop writes it (pipelines.optimization.record.LoopDesign), whose
+    verdict holds ``verified``'s entries (the objectives and feasibility) over a converged solve's."""
+    verdict = Verdict({}, bool(verified.get("feasible")), ok=True, violation=0.0 if verified.get("feasible") else 1.0)
+    design = LoopDesign((0.5,), Solve(True, ("row-1",), {}), verdict, Proposal((0.5,), {"ring.expander_load": 40.0}))
+    entry = design.to_json()
+    entry["verified"] |= verified
+    return entry
+
+
 def _record(objectives: list[Any], verified: list[dict[str, Any]]) -> dict[str, Any]:
-    return {"settings": {"objectives": objectives}, "rounds": [{"designs": [{"verified": v} for v in verified]}]}
+    return {"settings": {"objectives": objectives}, "rounds": [{"designs": [_design(v) for v in verified]}]}
 
 
 FEASIBLE = {"feasible": True, "fmep_total": 1.0, "oil_left_downstroke": 2.0}
@@ -314,13 +325,15 @@ BOTH = [{"name": "fmep_total", "direction": "minimize"}, {"name": "oil_left_down
         (_record([{"name": ["fmep_total"]}], [FEASIBLE]), "expected an output's name"),
         (_record(BOTH, [{"feasible": True, "fmep_total": 1.0}]), "round 0 design 0 is feasible but lacks a finite "
                                                                  "oil_left_downstroke"),
-        (_record(BOTH, [{"feasible": True, "fmep_total": "1", "oil_left_downstroke": 2.0}]), "lacks a finite "
-                                                                                            "fmep_total"),
-        ({"settings": {"objectives": BOTH}, "rounds": [{"designs": [{}]}]}, "has no verified outputs"),
+        (_record(BOTH, [{"feasible": True, "fmep_total": "one", "oil_left_downstroke": 2.0}]), "round 0, design 0 "
+                                                                                              "is not allowed"),
+        (_record(BOTH, [{"feasible": True, "fmep_total": math.inf, "oil_left_downstroke": 2.0}]), "lacks a finite "
+                                                                                                 "fmep_total"),
+        ({"settings": {"objectives": BOTH}, "rounds": [{"designs": [{}]}]}, "round 0, design 0 is not allowed"),
     ],
     ids=["a list", "a number", "null", "no objectives", "no rounds", "an injected objective name",
          "an objective that is no name", "a feasible design lacking an objective", "an objective value as text",
-         "a design without its outputs"],
+         "an infinite objective value", "a design without its outputs"],
 )  # fmt: skip
 def test_a_record_the_chart_cannot_draw_is_refused_in_one_line(model, record, message):
     with pytest.raises(ValueError, match=r"^loop\.json") as refused:
