@@ -10,7 +10,7 @@ STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 DEMO_OUT ?= results/demo
 
-.PHONY: install test test-fast validate validate-surrogate bench robustness efficiency sensitivities pages pages-quick demo lint format constraints clean
+.PHONY: install test test-fast validate validate-surrogate bench robustness efficiency sensitivities reversal pages pages-quick demo lint format constraints clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -100,6 +100,10 @@ sensitivities: install
 	$(BIN)/python benchmarks/bench_sensitivities.py --out $(SENSITIVITIES_PAGE)/bench_sensitivities.json
 	$(BIN)/python validation/sensitivity_study.py --out $(SENSITIVITIES_PAGE)
 
+# The paper's reversal study (docs/model.md 6.6): its checks, tables and plot (42 cycle runs, under a minute).
+reversal: install
+	$(BIN)/python validation/reversal_bump.py --out docs/benchmarks/reversal-bump
+
 # docs/benchmarks/, each page written by what measured it (benchmarks/pages.py), stamped with the
 # solver version and commit: `pages-quick` the quick benchmarks one after another and the default
 # suite's measured figures (most of an hour on 2 cores, idle); `pages` all of them (hours).
@@ -108,7 +112,7 @@ pages-quick: install
 	$(BIN)/python -m pytest --figures-page docs/benchmarks/tests $(PYTEST_ARGS)
 	$(BIN)/python benchmarks/pages.py index
 
-pages: pages-quick sensitivities efficiency validate-surrogate
+pages: pages-quick sensitivities reversal efficiency validate-surrogate
 	$(BIN)/python benchmarks/pages.py index
 
 # The main job (pipelines/demo.py): 120 solver designs, the surrogate, a verified 2-round optimisation.

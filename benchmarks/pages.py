@@ -47,6 +47,7 @@ PAGES = {
     "optimize-efficiency": ("benchmarks/bench_optimize_efficiency.py", "make efficiency"),
     "optimize-pareto": ("benchmarks/bench_optimize_pareto.py", "make efficiency"),
     "surrogate": ("validation/surrogate_report.py, validation/gradient_training.py", "make validate-surrogate"),
+    "reversal-bump": ("validation/reversal_bump.py", "make reversal"),
 }
 # One core's BLAS, as the solver runs (a benchmark that wants more threads sets them itself).
 _ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

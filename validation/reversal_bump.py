@@ -17,7 +17,7 @@ measured fact that is no check); the script exits 1 if any fails. Writes ``rever
 (every measure), ``reversal_bump.md`` (the tables and the checks) and ``reversal_bump.png`` (MOFT
 around both dead centres, steps against the fixed grid) into ``--out``.
 
-Usage: ``python validation/reversal_bump.py [--out results/reversal-bump] [--tolerance-cut 8]``
+Usage: ``python validation/reversal_bump.py [--out docs/benchmarks/reversal-bump] [--tolerance-cut 8]``
 (42 cycle runs, about 40 s on one core).
 """
 
@@ -159,10 +159,11 @@ def _plot(studies: dict, out: Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="results/reversal-bump", help="folder for the JSON, Markdown and PNG")
+    parser.add_argument("--out", default="docs/benchmarks/reversal-bump", help="folder for the JSON, Markdown and PNG")
     parser.add_argument("--tolerance-cut", type=int, default=8, help="factor on the step tolerance for the check")
     args = parser.parse_args(argv)
 
+    from dataset.store import git_commit
     from hifi_solver import SOLVER_VERSION, default_case
     from hifi_solver.files import write_atomic
     from hifi_solver.presets import preset_case
@@ -184,12 +185,14 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     _plot(studies, out)
-    record = {"solver_version": SOLVER_VERSION, "u_lim": list(U_LIM_VALUES),
+    commit = git_commit()
+    record = {"solver_version": SOLVER_VERSION, "commit": commit, "u_lim": list(U_LIM_VALUES),
               "checks": [{"passed": passed, "check": text} for passed, text in checks],
               "studies": {key: {str(u): {k: v for k, v in run.items() if k != "_result"} for u, run in study.items()}
                           for key, study in studies.items()}}  # fmt: skip
     write_atomic(out / "reversal_bump.json", json.dumps(record, indent=2, allow_nan=True) + "\n")
-    lines = [f"# The paper's reversal study (written by validation/reversal_bump.py, solver {SOLVER_VERSION})", "",
+    lines = [f"# The paper's reversal study (written by validation/reversal_bump.py, solver {SOLVER_VERSION}, "
+             f"commit {(commit or '?')[:12]})", "",
              "## Checks", ""] + [f"- {_verdict(passed)}: {text}" for passed, text in checks]  # fmt: skip
     for key, study in studies.items():
         lines += ["", f"## {key}", "", *_table(study)]
