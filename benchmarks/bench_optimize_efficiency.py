@@ -8,11 +8,11 @@ pressure and the oil left on the down-strokes at most the default design's). The
 is feasible and sits on every bound. Every solver run is counted, the default design's included.
 
 The arms (``--arms``), each run for max(budgets) solver runs per seed and read at each budget.
-Every arm but ``slsqp_sensitivities`` (whose runs are the solver's own, in this process, with their
-tangents) proposes its designs through the project's one contract
+Every arm proposes its designs through the project's one contract
 (pipelines.optimization.proposer): the samplers as an OptunaProposer, the local methods as a
 CallbackProposer, the BoTorch arms as :class:`_BotorchProposer`, the loop as the loop; one driver
-(:func:`_driven`) solves and judges what they propose alike.
+(:func:`_driven`) solves and judges what they propose alike (``slsqp_sensitivities``' runs with
+their tangents, in this process).
 
 - ``tpe_independent``: Optuna's TPE as the first comparison ran it (issue 9): univariate, no
   constant liar; ``tpe``: TPE with multivariate sampling and the constant liar; ``gp``: Optuna's
@@ -167,17 +167,25 @@ def _ring_space() -> Any:
 
 
 def _design(proposal: Any, summary: dict[str, Any], constraints: Sequence[Any],
-            objectives: Sequence[str] = OBJECTIVE) -> Any:  # fmt: skip
+            objectives: Sequence[str] = OBJECTIVE, sensitivities: Sequence[str] = ()) -> Any:  # fmt: skip
     """The verified design (pipelines.optimization.record.LoopDesign) of ``proposal`` whose solver
     row is ``summary``, judged by the loop's own rule (pipelines.optimization.verdicts.judge) on
     ``objectives`` (fmep_total [Pa] alone by default) and ``constraints``, so that every arm is
-    judged alike."""
+    judged alike. With ``sensitivities`` (the ring paths the row's run differentiated) the solve
+    holds their derivatives (dataset.store.sensitivity_columns), and a run whose tangent failed
+    somewhere (its row's reason says so) is a failed solve: its gradients are not all there."""
+    from hifi_solver.dynamics.sensitivity import column_name
     from pipelines.optimization.problem import Objective
     from pipelines.optimization.record import LoopDesign, Solve
     from pipelines.optimization.verdicts import judge
 
     ok = summary.get("status", "ok") == "ok" and summary.get("converged", 0) == 1
-    solve = Solve(ok, (), {name: [float(summary.get(name, math.nan))] for name in OUTPUTS})
+    gradients = None
+    if sensitivities:
+        ok = ok and not summary.get("reason")
+        gradients = {name: [[float(summary[column_name(name, path)]) if ok else math.nan for path in sensitivities]]
+                     for name in OUTPUTS}  # fmt: skip
+    solve = Solve(ok, (), {name: [float(summary.get(name, math.nan))] for name in OUTPUTS}, gradients)
     verdict = judge(solve, tuple(Objective(name) for name in objectives), constraints)
     return LoopDesign(proposal.unit, solve, verdict, proposal, solved=True)
 
@@ -267,11 +275,13 @@ def run_sampler(arm: str, seed: int, runs: int, *, workers: int, simulate: Calla
 
 
 def _driven(proposer: Any, name: str, prefix: str, runs: int, *, workers: int, simulate: Callable | None,
-            objectives: Sequence[str] = OBJECTIVE) -> dict[str, Any]:  # fmt: skip
+            objectives: Sequence[str] = OBJECTIVE, sensitivities: bool = False) -> dict[str, Any]:  # fmt: skip
     """``proposer`` driven (pipelines.optimization.proposer.drive) for ``runs`` solver runs: the
     first batch its first design alone (the default design: its solve sets the constraints'
     bounds, :func:`_constraints_from`), then ``workers`` side by side on a pool of as many
-    processes; dataset ids ``prefix``-k. Same result shape as :func:`run_sampler`."""
+    processes (one: in this process); dataset ids ``prefix``-k; ``sensitivities``: each run with
+    its tangent for the ring variables, the designs told their gradients (:func:`_design`). Same
+    result shape as :func:`run_sampler`."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -287,10 +297,12 @@ def _driven(proposer: Any, name: str, prefix: str, runs: int, *, workers: int, s
     if workers > 1:
         pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
 
+    paths = tuple(space.paths) if sensitivities else ()
+
     def verify(proposals: Sequence[Any]) -> list[Any]:
         nonlocal constraints
         tasks = [DesignTask(f"{prefix}-{len(history) + i}", 0, len(history) + i,
-                            tuple(p.ring[path] for path in space.paths), space, base, "optimisation")
+                            tuple(p.ring[path] for path in space.paths), space, base, "optimisation", paths)
                  for i, p in enumerate(proposals)]  # fmt: skip
         designs = []
         for proposal, row in zip(proposals, _solve(tasks, simulate, pool), strict=True):
@@ -298,7 +310,7 @@ def _driven(proposer: Any, name: str, prefix: str, runs: int, *, workers: int, s
                 if row["status"] != "ok" or row.get("converged") != 1:
                     raise RuntimeError(f"the default design's solve failed ({row['reason']}); no constraints")
                 constraints = _constraints_from(row)
-            designs.append(_design(proposal, row, constraints, objectives))
+            designs.append(_design(proposal, row, constraints, objectives, paths))
             history.append(_run_of(designs[-1], objectives))
         if len(history) % 20 < len(proposals) or len(history) == runs:
             _log(f"{name}: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa fmep_total")
@@ -408,75 +420,56 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
     solver's design sensitivities for its gradients: every point is one run of ``simulate_cycle``
     with its tangent (``sensitivities``, docs/model.md 3.9.8), whose values and derivatives are
     those of the same run, where run_local's differences of separate solves carry the step
-    control's noise over their step. Each run is counted once; its CPU (about five plain runs for
-    the nine ring variables, in this process) is in the arm's CPU. The constraints are those of
-    the default design's run (the first, as for every arm). Runs one solve at a time (``workers``
-    unused); ``simulate`` must be None (the real solver). Same result shape as :func:`run_sampler`."""
+    control's noise over their step. Behind the proposer contract as run_local (a
+    CallbackProposer driven by :func:`_driven`), one point at a time, in this process (``workers``
+    unused): each run is counted once, its CPU (about four plain runs for the nine ring variables)
+    in the arm's. The constraints are those of the default design's run (the first, as for every
+    arm). ``simulate`` must be None (the real solver). Same result shape as :func:`run_sampler`."""
     import numpy as np
     from scipy.optimize import minimize
 
-    from hifi_solver import simulate_cycle
-    from hifi_solver.case import default_case
     from pipelines.optimization.problem import Objective
-    from pipelines.optimization.record import LoopDesign, Solve
+    from pipelines.optimization.proposer import CallbackProposer
     from pipelines.optimization.sqp import slsqp_view
-    from pipelines.optimization.verdicts import judge
 
     if simulate is not None:
         raise ValueError("slsqp_sensitivities needs the real solver (its gradients are the solver's tangent)")
-    space, base = _ring_space(), default_case()
-    variables, paths = space.variables, list(space.paths)
-    started, cpu = time.perf_counter(), time.process_time()
-    history: list[dict[str, Any]] = []
-    solved: dict[bytes, dict[str, Any]] = {}  # unit point -> {"value", "margins", "gradient", "jacobian"}
-    state: dict[str, Any] = {}  # the default run's constraints and the objective's scale
+    variables = _ring_space().variables
+    objective = Objective("fmep_total")
 
-    def ring_of(u: Any) -> dict[str, float]:
-        return {v.path: float(v.from_unit(np.array([u[k]]))[0]) for k, v in enumerate(variables)}
+    def run(verified: Callable[[Any], list[Any]]) -> None:
+        """The optimiser, calling ``verified`` (the proposer's) for each point it needs solved."""
+        solved: dict[bytes, dict[str, Any]] = {}  # unit point -> {"value", "margins", "gradient", "jacobian"}
+        reference: list[Any] = []  # the default design's constraints and the objective's scale
 
-    def at(u: Any) -> dict[str, Any]:
-        u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
-        entry = solved.get(u.tobytes())
-        if entry is not None:
-            return entry
-        if len(history) + 1 > runs:
-            raise _Spent
-        ring = ring_of(u)
-        result = simulate_cycle(base.replace(**ring), sensitivities=paths)
-        values = {**result.summary(), "converged": int(result.converged)}
-        if not state:
-            if not result.converged:
-                raise RuntimeError(f"the default design's solve failed ({result.reason}); no constraints")
-            constraints = _constraints_from(values)
-            state.update(constraints=constraints, scale=float(values["fmep_total"]))
-        constraints, scale = state["constraints"], state["scale"]
-        history.append(_judge(values, ring, constraints))
-        found = result.sensitivities
-        ok = bool(result.converged and found is not None and not found.failures)
-        # SLSQP's view of the run, the loop's own (pipelines.optimization.sqp): one problem for both
-        solve = Solve(ok, (), {name: [values[name]] for name in OUTPUTS},
-                      {name: [[found.derivatives[path][name] if ok else math.nan for path in paths]]
-                       for name in OUTPUTS})  # fmt: skip
-        design = LoopDesign(tuple(map(float, u)), solve, judge(solve, (Objective("fmep_total"),), constraints))
-        entry = slsqp_view(design, Objective("fmep_total"), constraints, variables, scale)
-        solved[u.tobytes()] = entry
-        if len(history) % 10 == 0 or len(history) >= runs:
-            _log(
-                f"slsqp_sensitivities: {len(history)}/{runs} runs, best feasible {_fmep(best_within(history, runs))} Pa"
-            )
-        return entry
+        def at(u: Any) -> dict[str, Any]:
+            u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
+            if u.tobytes() not in solved:
+                designs = verified(u[None])
+                if not designs:
+                    raise _Spent
+                design = designs[0]
+                if not reference:  # the default design's values set the constraints, as _driven's
+                    values = {name: design.solve.values[name][0] for name in OUTPUTS}
+                    reference.extend((_constraints_from(values), values["fmep_total"]))
+                # SLSQP's view of the run, the loop's own (pipelines.optimization.sqp): one problem for both
+                solved[u.tobytes()] = slsqp_view(design, objective, reference[0], variables, reference[1])
+            return solved[u.tobytes()]
 
-    default = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])
-    start = default if start_ring is None else np.array([float(v.to_unit(np.array([start_ring[v.path]]))[0])
-                                                         for v in variables])  # fmt: skip
-    with contextlib.suppress(_Spent):
-        at(default)  # the reference: its values set the constraints
-        minimize(lambda u: at(u)["value"], start, jac=lambda u: at(u)["gradient"], method="SLSQP",
-                 bounds=[(0.0, 1.0)] * len(start),
-                 constraints=[{"type": "ineq", "fun": lambda u: at(u)["margins"], "jac": lambda u: at(u)["jacobian"]}],
-                 options={"maxiter": runs, "ftol": 1e-9})  # fmt: skip
-    return {"runs": history, "constraints": state.get("constraints", ()), "seconds": time.perf_counter() - started,
-            "cpu_seconds": time.process_time() - cpu}  # fmt: skip
+        default = np.array([float(v.to_unit(np.array([v.default]))[0]) for v in variables])
+        start = default if start_ring is None else np.array([float(v.to_unit(np.array([start_ring[v.path]]))[0])
+                                                             for v in variables])  # fmt: skip
+        with contextlib.suppress(_Spent):
+            at(default)  # the reference: its values set the constraints
+            minimize(lambda u: at(u)["value"], start, jac=lambda u: at(u)["gradient"], method="SLSQP",
+                     bounds=[(0.0, 1.0)] * len(start),
+                     constraints=[{"type": "ineq", "fun": lambda u: at(u)["margins"],
+                                   "jac": lambda u: at(u)["jacobian"]}],
+                     options={"maxiter": runs, "ftol": 1e-9})  # fmt: skip
+
+    proposer = CallbackProposer(run, variables, member="slsqp_sensitivities")
+    return _driven(proposer, "slsqp_sensitivities", "slsqp_sensitivities", runs, workers=1, simulate=None,
+                   sensitivities=True)  # fmt: skip
 
 
 # -- BoTorch's constrained qLogNEI on the solver ---------------------------------------------------
