@@ -422,9 +422,10 @@ def run_local_sensitivities(runs: int, *, workers: int, simulate: Callable | Non
     those of the same run, where run_local's differences of separate solves carry the step
     control's noise over their step. Behind the proposer contract as run_local (a
     CallbackProposer driven by :func:`_driven`), one point at a time, in this process (``workers``
-    unused): each run is counted once, its CPU (about four plain runs for the nine ring variables)
-    in the arm's. The constraints are those of the default design's run (the first, as for every
-    arm). ``simulate`` must be None (the real solver). Same result shape as :func:`run_sampler`."""
+    unused): each run is counted once, its CPU (about three plain runs, the tangent's cost in
+    docs/benchmarks/sensitivities) in the arm's. The constraints are those of the default
+    design's run (the first, as for every arm). ``simulate`` must be None (the real solver).
+    Same result shape as :func:`run_sampler`."""
     import numpy as np
     from scipy.optimize import minimize
 
