@@ -168,6 +168,9 @@ def round_designs(record: Mapping[str, Any]) -> list[list[LoopDesign]]:
     rounds = []
     for number, entry in enumerate(record.get("rounds", [])):
         entries = entry.get("designs", []) if isinstance(entry, Mapping) else [None]
+        if not isinstance(entries, list):  # a number, a string or an object of designs: none the loop wrote
+            raise ValueError(f"the loop record's round {number} is not allowed: its designs are "
+                             f"{type(entries).__name__}, expected the list the loop wrote")  # fmt: skip
         rounds.append([_read(LoopDesign.from_json, design, f"round {number}, design {index}")
                        for index, design in enumerate(entries)])  # fmt: skip
     return rounds

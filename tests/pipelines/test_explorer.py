@@ -330,10 +330,11 @@ BOTH = [{"name": "fmep_total", "direction": "minimize"}, {"name": "oil_left_down
         (_record(BOTH, [{"feasible": True, "fmep_total": math.inf, "oil_left_downstroke": 2.0}]), "lacks a finite "
                                                                                                  "fmep_total"),
         ({"settings": {"objectives": BOTH}, "rounds": [{"designs": [{}]}]}, "round 0, design 0 is not allowed"),
+        ({"settings": {"objectives": BOTH}, "rounds": [{"designs": 5}]}, "round 0 is not allowed: its designs are int"),
     ],
     ids=["a list", "a number", "null", "no objectives", "no rounds", "an injected objective name",
          "an objective that is no name", "a feasible design lacking an objective", "an objective value as text",
-         "an infinite objective value", "a design without its outputs"],
+         "an infinite objective value", "a design without its outputs", "designs that are no list"],
 )  # fmt: skip
 def test_a_record_the_chart_cannot_draw_is_refused_in_one_line(model, record, message):
     with pytest.raises(ValueError, match=r"^loop\.json") as refused:

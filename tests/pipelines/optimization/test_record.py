@@ -53,6 +53,8 @@ def test_a_record_of_before_the_per_constraint_violations_reads_back_without_the
         (lambda r: r["rounds"][0]["designs"][1].update(unit="x"), "round 0, design 1"),
         (lambda r: r["rounds"][0].update(designs=[None]), "round 0, design 0"),
         (lambda r: r["rounds"].__setitem__(1, "a round"), "round 1, design 0"),
+        (lambda r: r["rounds"][1].update(designs=5), "round 1"),
+        (lambda r: r["rounds"][0].update(designs="two designs"), "round 0"),
     ],
 )
 def test_a_damaged_design_is_refused_by_where_it_stands(damage, where):
@@ -60,7 +62,8 @@ def test_a_damaged_design_is_refused_by_where_it_stands(damage, where):
         "rounds": [{"designs": [_design(0).to_json(), _design(1).to_json()]}, {"designs": [_design(2).to_json()]}]
     }
     damage(record)
-    with pytest.raises(ValueError, match=f"the loop record's {where} is not allowed: expected an entry the loop"):
+    with pytest.raises(ValueError, match=f"the loop record's {where} is not allowed: (expected an entry the loop|its "
+                                         "designs are)"):  # fmt: skip
         history(record)
 
 
