@@ -1209,13 +1209,13 @@ def _tangent_step(data, engine, datas, engines, same_engine, weights, speed_rati
     step to ``target`` [deg] from its accepted ``run_states`` and ``run_stored``, then
     :func:`_shadow_steps` of the shadows' ``states`` and ``stored`` with it, in one call (the
     linearisation's arrays never become Python objects). Returns (the linearisation's status,
-    then :func:`_shadow_steps`'s five arrays, then the shadows' last three states and stored
-    volumes with the moved ones: (p, c', size) and (p, c', 2n + 2m), c' = min(c, 2) + 1)."""
+    :func:`_shadow_steps`'s status (p,), outputs (p, OUTPUT_COUNT) and piston speeds (p,), then
+    the shadows' last three states and stored volumes, the moved ones last: (p, c', size) and
+    (p, c', 2n + 2m), c' = min(c, 2) + 1)."""
     linear = _linearisation_step(data, engine, weights, run_states, run_stored, target, y)
     status, moved, outputs, moved_stored, speeds = _shadow_steps(datas, engines, same_engine, weights, speed_ratios,
                                                                  states, stored, target, y, linear)  # fmt: skip
-    return (linear.status, status, moved, outputs, moved_stored, speeds, _pushed(states, moved),
-            _pushed(stored, moved_stored))  # fmt: skip
+    return linear.status, status, outputs, speeds, _pushed(states, moved), _pushed(stored, moved_stored)
 
 
 @_jit

@@ -84,11 +84,16 @@ def section_properties(case: SimulationCase, model: SectionModel | None = None, 
         model = section_model(case)
     else:
         check_model_fits(case, model)
+    nodes = model.land_upper_z.size + model.land_lower_z.size
     if modes is not None:
         vectors, values = modes.mode_shapes, modes.mode_compliance
         keep = slice(None)
+        if vectors.shape != (nodes, min(case.numerics.elastic_modes, nodes)):
+            raise ValueError(f"modes: {vectors.shape[1]} mode shapes at {vectors.shape[0]} land nodes are not "
+                             f"allowed: expected {min(case.numerics.elastic_modes, nodes)} at this model's "
+                             f"{nodes}")  # fmt: skip
     else:
-        lands = slice(0, model.land_upper_z.size + model.land_lower_z.size)
+        lands = slice(0, nodes)
         compliance = model.compliance[lands, lands]
         values, vectors = np.linalg.eigh(0.5 * (compliance + compliance.T))
         keep = np.argsort(values)[::-1][: case.numerics.elastic_modes]

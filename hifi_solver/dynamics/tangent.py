@@ -142,7 +142,7 @@ class Shadows:
         self._stepped = True
         base = self.base
         with first:
-            linear_status, status, _, values, _, speeds, self.states, self.stored = _tangent_step(
+            linear_status, status, values, speeds, self.states, self.stored = _tangent_step(
                 base.data, base.engine, self._datas, self._engines, self._same_engine, weights, self.speed_ratio,
                 history.states, history.stored, self.states, self.stored, float(target), y,
             )  # fmt: skip

@@ -104,6 +104,8 @@ def test_factored_solves_of_many_sides_give_each_sides_own_bits():
     assert small_ok
     for j in range(several.shape[1]):
         assert np.array_equal(together[:, j], kernels.dense_solve(small, several[:, j])[0])
+    # Gaussian elimination with partial pivoting and LAPACK's are both backward stable on a 9 x 9
+    # system: round-off times the condition number, as for the band LU above.
     np.testing.assert_allclose(together, np.linalg.solve(small, several), rtol=0,
                                atol=1e-13 * np.linalg.cond(small) * np.abs(together).max())  # fmt: skip
 

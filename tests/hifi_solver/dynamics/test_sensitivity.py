@@ -349,3 +349,21 @@ def test_the_tangent_follows_gas_pressures_and_the_complementarity_model():
             worst = max(worst, abs(a - b) / abs(b))
             assert a == pytest.approx(b, rel=1e-3), (path, name)
     print(f"gas pressures and LCP: the tangent within {worst:.2g} of the central differences")
+
+
+def test_modes_taken_from_another_case_must_fit_the_model():
+    """The tangent's fields that leave the section as it is take the run's land modes
+    (section_properties' ``modes``): the same properties as computing them, and a refusal where
+    they cannot be this model's (another number of modes kept)."""
+    from hifi_solver.dynamics.ring import section_properties
+    from hifi_solver.structure.section import section_model
+
+    case = default_case()
+    model = section_model(case)
+    computed = section_properties(case, model)
+    taken = section_properties(case.replace(**{"ring.expander_load": 41.0}), model, modes=computed)
+    assert np.array_equal(taken.mode_shapes, computed.mode_shapes)
+    assert np.array_equal(taken.mode_compliance, computed.mode_compliance)
+    fewer = case.replace(**{"numerics.elastic_modes": computed.modes - 1})
+    with pytest.raises(ValueError, match=f"modes: {computed.modes} mode shapes .* expected {computed.modes - 1}"):
+        section_properties(fewer, model, modes=computed)
