@@ -501,9 +501,9 @@ class _Loop:
         return (best - float(score([design.verdict.objectives])[0])) / predicted
 
     def _finish_round(self, opened: dict[str, Any]) -> None:
-        """Solve an opened round's designs (a resumed run's open round) and close it."""
-        designs = self._verified([Proposal.from_json(d) for d in opened["designs"]])
-        self.close_round(opened, [d.solve for d in designs], [d.solved for d in designs])
+        """Solve an opened round's designs (a resumed run's open round) and close it, as if asked."""
+        self._opened = opened
+        self.tell(self._verified([Proposal.from_json(d) for d in opened["designs"]]))
 
     def _verified(self, proposals: Sequence[Proposal]) -> list[LoopDesign]:
         """The designs of ``proposals`` solved into the dataset (those stored already are not solved
